@@ -1,0 +1,395 @@
+//! Running the appliance: build the source and the reference, start the
+//! pipeline and the PLC writer (and the built-in PLC simulator when asked),
+//! watch the measurements, and sum everything up at the end.
+
+use super::config::{AppConfig, PlcMode, SourceKind};
+use crate::camera::CameraModel;
+use crate::geometry::tilt::Tilt;
+use crate::measurement::Measurement;
+use crate::pipeline::{self, PipelineSpec};
+use crate::plc::client::{PlcClientConfig, PlcWriter, WriterShared, WriterStats};
+use crate::plc::registers::{decode, DecodedBlock};
+use crate::plc::server::PlcSimulator;
+use crate::reference::{PlanePose, ReferenceKeyframe};
+use crate::rt::clock::monotonic_ns;
+use crate::source::synthetic::render::{FrameParams, Renderer};
+use crate::source::synthetic::profile::TiltProfile;
+use crate::source::synthetic::{SceneConfig, SyntheticOptions, SyntheticSource};
+use crate::source::FrameSource;
+use crate::stages::chain::build_reference;
+use crate::stages::messages::STAGE_NAMES;
+use crate::telemetry::{Axes, ErrorStats, Percentiles};
+use anyhow::{anyhow, bail, Context, Result};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// How a run is watched and bounded.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    pub seconds: Option<f64>,
+    /// Print a live row every N measurements (0: none).
+    pub every: u64,
+    /// Send to this PLC (client mode) instead of what the config says.
+    pub plc_override: Option<SocketAddr>,
+    /// Name space for the shared-memory links (unique per process by default).
+    pub instance: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StageSummary {
+    pub p50_us: u64,
+    pub p99_us: u64,
+    pub p999_us: u64,
+    pub max_us: u64,
+    pub count: u64,
+    pub wait_p99_us: u64,
+    pub cpu_ms: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PlcSummary {
+    pub mode: String,
+    pub addr: String,
+    pub writes: u64,
+    pub measurements_sent: u64,
+    pub superseded: u64,
+    pub timeouts: u64,
+    pub errors: u64,
+    pub reconnects: u64,
+    pub last_heartbeat: u16,
+    /// What the PLC (simulator) holds at the end, decoded.
+    pub received: Option<ReceivedBlock>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ReceivedBlock {
+    pub writes_received: u64,
+    pub heartbeat: u16,
+    pub frame_seq: u32,
+    pub tilt_x_deg: f64,
+    pub tilt_y_deg: f64,
+    pub valid: bool,
+}
+
+/// The run's summary (`tiltcam demo --json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub source: String,
+    pub seconds: f64,
+    pub frames: crate::supervisor::FrameCounts,
+    pub source_skipped: u64,
+    pub valid_with_truth: u64,
+    pub rms_deg: Axes,
+    pub max_abs_deg: Axes,
+    pub mean_abs_deg: Axes,
+    pub valid_but_wrong: u64,
+    /// Capture → registers acknowledged by the PLC, µs.
+    pub e2e_us: Percentiles,
+    /// Capture → pose stage done, µs.
+    pub pipeline_us: Percentiles,
+    pub fps: f64,
+    pub best_effort: bool,
+    pub rt_grants: BTreeMap<String, String>,
+    pub stages: BTreeMap<String, StageSummary>,
+    pub cpu_ms_per_frame: f64,
+    pub plc: Option<PlcSummary>,
+}
+
+fn print_row(m: &Measurement, e2e_us: Option<u32>) {
+    let t = m.truth;
+    println!(
+        "{:>7} {:>8.3} {:>8.3}  {:>8.3} {:>8.3}  {:>7.3} {:>7.3}  {:>6} {:>5} {:>7}",
+        m.seq,
+        t.tilt_x_deg,
+        t.tilt_y_deg,
+        m.tilt_x_deg,
+        m.tilt_y_deg,
+        m.tilt_x_deg - t.tilt_x_deg,
+        m.tilt_y_deg - t.tilt_y_deg,
+        if m.is_valid() { "yes" } else { m.reason().name() },
+        m.inliers,
+        e2e_us.map(|u| format!("{:.2}", u as f64 / 1000.0)).unwrap_or_else(|| "-".into())
+    );
+}
+
+/// Set by SIGINT/SIGTERM: stop cleanly, still print the summary.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+fn install_signal_handlers() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+fn plane_of(scene: &SceneConfig) -> PlanePose {
+    PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent))
+}
+
+fn profile_named(name: &str) -> Result<TiltProfile> {
+    match name {
+        "demo" => Ok(TiltProfile::demo()),
+        "level" => Ok(TiltProfile::static_level()),
+        other => bail!("source.profile = {other:?}: use \"demo\" or \"level\""),
+    }
+}
+
+/// The source and the reference keyframe it is measured against.
+pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource>, ReferenceKeyframe)> {
+    let vision = cfg.vision();
+    match cfg.source.kind {
+        SourceKind::Synthetic => {
+            let cam = cfg.camera_model()?;
+            let scene = SceneConfig::default();
+            let renderer = Arc::new(Renderer::new(&cam, &scene));
+            // Commissioning on the synthetic cell: the level platform, nominal light.
+            let mut level = vec![0u8; (cam.width * cam.height) as usize];
+            renderer.render(&FrameParams::clean(Tilt::default()), &mut level);
+            let reference = build_reference(&cam, &level, plane_of(&scene), &vision.orb)?;
+            let opts = SyntheticOptions { fps: cfg.source.fps, noise_sigma: cfg.source.noise, seed: cfg.source.seed, ..Default::default() };
+            let src = SyntheticSource::with_renderer(renderer, profile_named(&cfg.source.profile)?, opts).map_err(|e| anyhow!("{e}"))?;
+            Ok((cam, Box::new(src), reference))
+        }
+        SourceKind::Replay => {
+            let dir = cfg.resolve(cfg.source.dir.as_ref().expect("checked at load"));
+            { let _ = dir; bail!("TEMP") }
+        }
+        SourceKind::V4l2 => bail!(
+            "source.kind = \"v4l2\" needs a reference of the level platform, made at commissioning; \
+             `tiltcam reference` is not built yet — use kind = \"replay\" on a recorded DATASET directory"
+        ),
+    }
+}
+
+struct PlcSetup {
+    mode: String,
+    sim: Option<PlcSimulator>,
+    client: Option<PlcClientConfig>,
+}
+
+fn plc_setup(cfg: &AppConfig, opts: &RunOptions) -> Result<PlcSetup> {
+    if let Some(addr) = opts.plc_override {
+        let mut c = cfg.plc.client.clone().unwrap_or_else(|| PlcClientConfig::new(addr));
+        c.addr = addr;
+        return Ok(PlcSetup { mode: "client".into(), sim: None, client: Some(c) });
+    }
+    match cfg.plc.mode {
+        PlcMode::Off => Ok(PlcSetup { mode: "off".into(), sim: None, client: None }),
+        PlcMode::Client => Ok(PlcSetup { mode: "client".into(), sim: None, client: cfg.plc.client.clone() }),
+        PlcMode::Simulator => {
+            let sim = PlcSimulator::start("127.0.0.1:0").context("starting the built-in PLC simulator on loopback")?;
+            let mut c = cfg.plc.client.clone().unwrap_or_else(|| PlcClientConfig::new(sim.local_addr()));
+            c.addr = sim.local_addr();
+            Ok(PlcSetup { mode: "simulator".into(), sim: Some(sim), client: Some(c) })
+        }
+    }
+}
+
+/// Run the appliance until `seconds` pass, the source ends, or Ctrl-C.
+pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
+    install_signal_handlers();
+    let (cam, source, reference) = build_source(cfg)?;
+    let source_name = source.describe();
+    let reference = Arc::new(reference);
+    eprintln!("tiltcam: {source_name}; reference keyframe: {} platform features", reference.len());
+    let locked = if cfg.rt.lock_memory { crate::rt::memory::lock_memory(cfg.rt.policy).map_err(|e| anyhow!("{e}"))? } else { false };
+    let plc = plc_setup(cfg, opts)?;
+
+    let spec = PipelineSpec {
+        instance: opts.instance.clone().unwrap_or_else(|| format!("p{}", std::process::id())),
+        camera: cam,
+        vision: cfg.vision(),
+        threads: cfg.threads.clone(),
+        rt_policy: cfg.rt.policy,
+        budgets: cfg.budgets.budgets(),
+    };
+    let (tap_tx, tap_rx) = crossbeam::channel::bounded::<Measurement>(1024);
+    let running = pipeline::start(&spec, source, reference, Some(tap_tx))?;
+
+    let writer_shared = WriterShared::new();
+    let writer_stop = Arc::new(AtomicBool::new(false));
+    let writer_grant = Arc::new(std::sync::Mutex::new(None));
+    let writer = match &plc.client {
+        Some(c) => {
+            let (ts, pol, g) = (cfg.threads.plc_writer.clone(), cfg.rt.policy, writer_grant.clone());
+            Some(
+                PlcWriter::spawn_with(c.clone(), running.shared().latest.clone(), writer_shared.clone(), writer_stop.clone(), move || {
+                    *g.lock().unwrap() = Some(crate::rt::thread::apply_current("plc_writer", &ts, pol));
+                })
+                .context("starting the PLC writer")?,
+            )
+        }
+        None => None,
+    };
+
+    let t_start = monotonic_ns();
+    let deadline = opts.seconds.map(|s| t_start + (s * 1e9) as u64);
+    let mut errors = ErrorStats::default();
+    let mut valid_but_wrong = 0u64;
+    let mut pipeline_us = crate::stages::new_histogram();
+    let mut seen = 0u64;
+    let mut pending_row: Option<Measurement> = None;
+    if opts.every > 0 {
+        println!("{:>7} {:>8} {:>8}  {:>8} {:>8}  {:>7} {:>7}  {:>6} {:>5} {:>7}", "seq", "true_x", "true_y", "meas_x", "meas_y", "err_x", "err_y", "valid", "inl", "e2e_ms");
+    }
+    loop {
+        let now = monotonic_ns();
+        if INTERRUPTED.load(Ordering::SeqCst) || deadline.is_some_and(|d| now >= d) || running.capture_done() {
+            break;
+        }
+        let Ok(m) = tap_rx.recv_timeout(Duration::from_millis(50)) else { continue };
+        seen += 1;
+        pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
+        let t = m.truth;
+        if m.is_valid() && t.known == 1 {
+            let (ex, ey) = (m.tilt_x_deg - t.tilt_x_deg, m.tilt_y_deg - t.tilt_y_deg);
+            errors.add(ex, ey);
+            if ex.abs() > 0.5 || ey.abs() > 0.5 || t.expect_invalid == 1 {
+                valid_but_wrong += 1;
+            }
+        }
+        if opts.every > 0 && seen % opts.every == 1 {
+            if let Some(p) = pending_row.take() {
+                print_row(&p, None);
+            }
+            pending_row = Some(m);
+        }
+        // A row waits until the PLC acknowledged its measurement, so it can show the true end-to-end latency.
+        if let Some(p) = pending_row {
+            let (seq, e2e_us) = writer_shared.counters().last_acked;
+            if seq >= p.seq || plc.client.is_none() {
+                print_row(&p, (seq == p.seq).then_some(e2e_us));
+                pending_row = None;
+            }
+        }
+    }
+    let report = running.join()?;
+    let elapsed_s = (monotonic_ns() - t_start) as f64 / 1e9;
+    // Measurements still in the tap after the pipeline drained.
+    while let Ok(m) = tap_rx.try_recv() {
+        pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
+        if m.is_valid() && m.truth.known == 1 {
+            let (ex, ey) = (m.tilt_x_deg - m.truth.tilt_x_deg, m.tilt_y_deg - m.truth.tilt_y_deg);
+            errors.add(ex, ey);
+            if ex.abs() > 0.5 || ey.abs() > 0.5 || m.truth.expect_invalid == 1 {
+                valid_but_wrong += 1;
+            }
+        }
+    }
+    // Let the writer put the last measurement on the wire, then stop it.
+    std::thread::sleep(Duration::from_millis(50));
+    writer_stop.store(true, Ordering::SeqCst);
+    let writer_stats: Option<WriterStats> = match writer {
+        Some(h) => Some(h.join().map_err(|_| anyhow!("the PLC writer thread panicked"))?),
+        None => None,
+    };
+    let mut grants: BTreeMap<String, String> = report.grants.iter().map(|(n, g)| (n.clone(), g.detail.clone())).collect();
+    let mut best_effort = report.best_effort || (cfg.rt.lock_memory && !locked);
+    if let Some(g) = writer_grant.lock().unwrap().take() {
+        match g {
+            Ok(g) => {
+                best_effort |= g.degraded;
+                grants.insert("plc_writer".into(), g.detail);
+            }
+            Err(e) => bail!("{e}"),
+        }
+    }
+    if cfg.rt.lock_memory {
+        grants.insert("memory".into(), if locked { "mlockall granted".into() } else { "mlockall refused: running best-effort".into() });
+    }
+
+    let received = plc.sim.as_ref().map(|sim| -> Result<ReceivedBlock> {
+        let words = sim.snapshot();
+        let b: DecodedBlock = decode(&words, plc.client.as_ref().map(|c| c.map.word_order).unwrap_or_default()).map_err(|e| anyhow!("the PLC simulator holds a block that does not decode: {e:?}"))?;
+        Ok(ReceivedBlock { writes_received: sim.writes_received(), heartbeat: b.heartbeat, frame_seq: b.frame_seq, tilt_x_deg: b.tilt_x_real as f64, tilt_y_deg: b.tilt_y_real as f64, valid: b.valid() })
+    });
+    let received = received.transpose()?;
+    if let Some(sim) = plc.sim {
+        sim.stop();
+    }
+
+    let mut stages = BTreeMap::new();
+    let mut cpu_total_ns = 0u64;
+    for r in &report.stages {
+        let p = Percentiles::of(&r.service_us);
+        cpu_total_ns += r.cpu_ns;
+        stages.insert(
+            STAGE_NAMES[r.stage].to_string(),
+            StageSummary { p50_us: p.p50, p99_us: p.p99, p999_us: p.p999, max_us: p.max, count: p.count, wait_p99_us: Percentiles::of(&r.wait_us).p99, cpu_ms: r.cpu_ns as f64 / 1e6 },
+        );
+    }
+    let frames = report.frames;
+    let plc_summary = match (&plc.client, &writer_stats) {
+        (Some(c), Some(w)) => Some(PlcSummary {
+            mode: plc.mode.clone(),
+            addr: c.addr.to_string(),
+            writes: w.written,
+            measurements_sent: w.measurements_sent,
+            superseded: w.superseded,
+            timeouts: w.timeouts,
+            errors: w.errors,
+            reconnects: w.reconnects,
+            last_heartbeat: w.last_heartbeat,
+            received,
+        }),
+        _ => None,
+    };
+    Ok(Summary {
+        source: source_name,
+        seconds: elapsed_s,
+        source_skipped: report.source_events.source_skipped,
+        valid_with_truth: errors.count(),
+        rms_deg: errors.rms(),
+        max_abs_deg: errors.max_abs(),
+        mean_abs_deg: errors.mean_abs(),
+        valid_but_wrong,
+        e2e_us: writer_stats.as_ref().map(|w| Percentiles::of(&w.e2e_us)).unwrap_or_default(),
+        pipeline_us: Percentiles::of(&pipeline_us),
+        fps: frames.captured as f64 / elapsed_s.max(1e-9),
+        cpu_ms_per_frame: cpu_total_ns as f64 / 1e6 / frames.captured.max(1) as f64,
+        frames,
+        best_effort,
+        rt_grants: grants,
+        stages,
+        plc: plc_summary,
+    })
+}
+
+impl Summary {
+    /// The human summary printed at the end of a run.
+    pub fn print(&self) {
+        let f = &self.frames;
+        println!();
+        println!("== tiltcam summary: {} for {:.1} s", self.source, self.seconds);
+        println!("frames    captured {}  measured {}  dropped {} {:?}  (accounted: {})", f.captured, f.measured, f.dropped_total(), f.dropped, if f.balanced() { "exact" } else { "MISMATCH" });
+        if self.source_skipped > 0 {
+            println!("          the source skipped {} frames before capture (we were late)", self.source_skipped);
+        }
+        println!("accuracy  rms x {:.4}°  y {:.4}°   max |err| x {:.4}°  y {:.4}°   over {} valid frames, valid-but-wrong {}",
+            self.rms_deg.tilt_x, self.rms_deg.tilt_y, self.max_abs_deg.tilt_x, self.max_abs_deg.tilt_y, self.valid_with_truth, self.valid_but_wrong);
+        let e = &self.e2e_us;
+        println!("latency   capture→PLC ack  p50 {} µs  p99 {} µs  p99.9 {} µs  max {} µs ({} writes)", e.p50, e.p99, e.p999, e.max, e.count);
+        let p = &self.pipeline_us;
+        println!("          capture→pose     p50 {} µs  p99 {} µs  max {} µs", p.p50, p.p99, p.max);
+        for (name, s) in &self.stages {
+            println!("  {:<10} p50 {:>6} µs  p99 {:>6} µs  max {:>6} µs  queue p99 {:>6} µs  cpu {:>8.1} ms", name, s.p50_us, s.p99_us, s.max_us, s.wait_p99_us, s.cpu_ms);
+        }
+        println!("rate      {:.1} fps, {:.2} ms CPU per frame (pipeline threads)", self.fps, self.cpu_ms_per_frame);
+        if let Some(plc) = &self.plc {
+            println!("plc       {} {}: {} writes, {} timeouts, {} errors, {} reconnects, heartbeat {}", plc.mode, plc.addr, plc.writes, plc.timeouts, plc.errors, plc.reconnects, plc.last_heartbeat);
+            if let Some(r) = &plc.received {
+                println!("          the PLC holds frame {} tilt ({:.3}°, {:.3}°) valid={} heartbeat {} after {} writes", r.frame_seq, r.tilt_x_deg, r.tilt_y_deg, r.valid, r.heartbeat, r.writes_received);
+            }
+        }
+        println!("real-time {}", if self.best_effort { "BEST-EFFORT (some request refused, see rt_grants)" } else { "granted as configured" });
+    }
+}

@@ -1,0 +1,218 @@
+//! rt-config: the appliance's configuration file (TOML). Every section is
+//! optional except where said; unknown keys are errors, so a typo never
+//! silently falls back to a default. Errors name the file, the line and the key.
+
+use crate::camera::CameraModel;
+use crate::pipeline::ThreadsConfig;
+use crate::plc::client::PlcClientConfig;
+use crate::rt::thread::RtPolicy;
+use crate::stages::chain::VisionConfig;
+use crate::stages::messages::STAGE_COUNT;
+use crate::stages::Budgets;
+use anyhow::{anyhow, bail, Context, Result};
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AppConfig {
+    pub camera: CameraSection,
+    pub source: SourceSection,
+    pub rt: RtSection,
+    pub threads: ThreadsConfig,
+    pub budgets: BudgetSection,
+    pub orb: crate::stages::orb::OrbConfig,
+    pub matching: crate::stages::matcher::MatchConfig,
+    pub pose: crate::stages::pose::PoseConfig,
+    pub plc: PlcSection,
+    /// Where the file was read from (relative paths in it are relative to its folder).
+    #[serde(skip)]
+    pub path: Option<PathBuf>,
+}
+
+/// `[camera]`: `model = "study"` (the study's camera, built in) or
+/// `file = "camera.yaml"` (OpenCV FileStorage or ROS camera_info).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraSection {
+    pub model: Option<String>,
+    pub file: Option<PathBuf>,
+}
+
+impl Default for CameraSection {
+    fn default() -> Self {
+        CameraSection { model: Some("study".into()), file: None }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SourceKind {
+    Synthetic,
+    Replay,
+    V4l2,
+}
+
+/// `[source]`: where frames come from.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SourceSection {
+    pub kind: SourceKind,
+    pub fps: f64,
+    /// synthetic: sensor noise σ in gray levels; seed; tilt profile ("demo" | "level").
+    pub noise: f64,
+    pub seed: u64,
+    pub profile: String,
+    /// replay: a DATASET.md directory; loop at the end.
+    pub dir: Option<PathBuf>,
+    #[serde(rename = "loop")]
+    pub looping: bool,
+    /// v4l2: the device.
+    pub device: Option<PathBuf>,
+}
+
+impl Default for SourceSection {
+    fn default() -> Self {
+        SourceSection { kind: SourceKind::Synthetic, fps: 30.0, noise: 2.0, seed: 1, profile: "demo".into(), dir: None, looping: true, device: None }
+    }
+}
+
+/// `[rt]`: what to do when the system refuses real-time requests.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RtSection {
+    pub policy: RtPolicy,
+    pub lock_memory: bool,
+}
+
+impl Default for RtSection {
+    fn default() -> Self {
+        RtSection { policy: RtPolicy::BestEffort, lock_memory: true }
+    }
+}
+
+/// `[budgets]`: a frame older than `stale_after_us` (since capture) when a
+/// stage receives it is dropped as stale.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BudgetSection {
+    pub stale_after_us: u64,
+}
+
+impl Default for BudgetSection {
+    fn default() -> Self {
+        BudgetSection { stale_after_us: 200_000 }
+    }
+}
+
+impl BudgetSection {
+    pub fn budgets(&self) -> Budgets {
+        Budgets { stale_after_us: [self.stale_after_us; STAGE_COUNT] }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PlcMode {
+    /// The built-in PLC simulator on loopback (demo).
+    #[default]
+    Simulator,
+    /// tiltcam writes into the PLC's holding registers (`[plc.client]`).
+    Client,
+    /// No PLC link.
+    Off,
+}
+
+/// `[plc]`: `mode`, and `[plc.client]` for client mode.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlcSection {
+    pub mode: PlcMode,
+    pub client: Option<PlcClientConfig>,
+}
+
+impl AppConfig {
+    /// Read and check an rt-config file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the rt-config file", path.display()))?;
+        Self::parse(&text, path)
+    }
+
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let mut cfg: AppConfig = toml::from_str(text).map_err(|e| {
+            let at = e.span().map(|s| {
+                let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
+                format!(":{line}")
+            });
+            anyhow!("{}{}: {}", path.display(), at.unwrap_or_default(), e.message())
+        })?;
+        cfg.path = Some(path.to_path_buf());
+        cfg.check().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        Ok(cfg)
+    }
+
+    fn check(&self) -> Result<()> {
+        if !(self.source.fps > 0.0 && self.source.fps <= 1000.0) {
+            bail!("source.fps = {}: must be between 0 and 1000", self.source.fps);
+        }
+        if self.plc.mode == PlcMode::Client && self.plc.client.is_none() {
+            bail!("plc.mode = \"client\" needs a [plc.client] table with at least addr = \"IP:PORT\"");
+        }
+        match self.source.kind {
+            SourceKind::Replay if self.source.dir.is_none() => bail!("source.kind = \"replay\" needs source.dir = \"DATASET-DIR\""),
+            _ => {}
+        }
+        if self.camera.model.is_some() && self.camera.file.is_some() {
+            bail!("camera: give either model or file, not both");
+        }
+        Ok(())
+    }
+
+    /// A path from the file, relative to the file's folder.
+    pub fn resolve(&self, p: &Path) -> PathBuf {
+        match (&self.path, p.is_relative()) {
+            (Some(f), true) => f.parent().unwrap_or(Path::new(".")).join(p),
+            _ => p.to_path_buf(),
+        }
+    }
+
+    pub fn vision(&self) -> VisionConfig {
+        VisionConfig { orb: self.orb.clone(), matching: self.matching.clone(), pose: self.pose.clone() }
+    }
+
+    pub fn camera_model(&self) -> Result<CameraModel> {
+        if let Some(f) = &self.camera.file {
+            return Ok(crate::camera::files::read_camera_yaml(&self.resolve(f))?);
+        }
+        match self.camera.model.as_deref() {
+            None | Some("study") => Ok(CameraModel::study()),
+            Some(other) => bail!("camera.model = {other:?}: the only built-in model is \"study\"; for your camera use camera.file = \"camera.yaml\""),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_configs_parse() {
+        for f in ["rt-config/demo.toml", "rt-config/plant-cell.toml"] {
+            let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(f);
+            AppConfig::load(&p).unwrap_or_else(|e| panic!("{f}: {e:#}"));
+        }
+    }
+
+    #[test]
+    fn a_typo_is_an_error_naming_file_line_and_key() {
+        let e = AppConfig::parse("[source]\nfps = 30\nnoize = 2\n", Path::new("cell.toml")).unwrap_err().to_string();
+        assert!(e.starts_with("cell.toml:3:"), "{e}");
+        assert!(e.contains("noize"), "{e}");
+    }
+
+    #[test]
+    fn client_mode_without_address_is_refused() {
+        let e = AppConfig::parse("[plc]\nmode = \"client\"\n", Path::new("x.toml")).unwrap_err().to_string();
+        assert!(e.contains("[plc.client]"), "{e}");
+    }
+}

@@ -1,0 +1,275 @@
+//! `tiltcam synth`: render a dataset in the DATASET.md layout.
+//!
+//! - [`SynthKind::Classes21`]: the study's 21 classes (`0`, `x+1`..`x+10`,
+//!   `y+1`..`y+10`: that many degrees about one axis), several images per
+//!   class with small yaw, illumination and noise variation; `class` filled.
+//! - [`SynthKind::Continuous`]: tilts uniform in ±10° on both axes.
+//!
+//! Images are what the camera delivers: distorted, 8-bit gray PNG.
+
+use std::fmt;
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+
+use super::reference::{write_reference_yaml, Reference};
+use super::truth::{write_truth_csv, TruthRow};
+use super::{write_png_gray, CAMERA_FILE, IMAGES_DIR, REFERENCE_FILE, TRUTH_FILE};
+use crate::camera::files::write_camera_yaml;
+use crate::camera::CameraModel;
+use crate::geometry::tilt::Tilt;
+use crate::source::synthetic::{frame_seed, FrameParams, Renderer, SceneConfig};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SynthKind {
+    Classes21,
+    Continuous,
+}
+
+impl FromStr for SynthKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "classes21" => Ok(SynthKind::Classes21),
+            "continuous" => Ok(SynthKind::Continuous),
+            _ => Err(format!("unknown dataset kind '{s}' (use classes21 or continuous)")),
+        }
+    }
+}
+
+impl fmt::Display for SynthKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            SynthKind::Classes21 => "classes21",
+            SynthKind::Continuous => "continuous",
+        })
+    }
+}
+
+/// The study's 21 classes: (name, tilt).
+pub fn classes21() -> Vec<(String, Tilt)> {
+    let mut v = vec![("0".to_string(), Tilt::default())];
+    for k in 1..=10 {
+        v.push((format!("x+{k}"), Tilt { tilt_x_deg: k as f64, ..Tilt::default() }));
+    }
+    for k in 1..=10 {
+        v.push((format!("y+{k}"), Tilt { tilt_y_deg: k as f64, ..Tilt::default() }));
+    }
+    v
+}
+
+/// How to render a dataset.
+#[derive(Debug, Clone)]
+pub struct SynthOptions {
+    /// Continuous: number of images (default 200). Classes21: images *per
+    /// class* (default 10, so 210 images).
+    pub count: Option<usize>,
+    /// Seed of everything that varies per image (tilts, yaw, light, noise).
+    /// The platform itself is `scene.texture_seed`.
+    pub seed: u64,
+    /// Nominal sensor noise, gray levels (one sigma); images vary it ±25 %.
+    pub noise_sigma: f64,
+    pub camera: CameraModel,
+    pub scene: SceneConfig,
+    /// Continuous: tilts are uniform in ±max_tilt_deg on both axes.
+    pub max_tilt_deg: f64,
+    /// Progress on stderr.
+    pub progress: bool,
+    /// Write into a directory that already holds a dataset (its old
+    /// images/*.png are removed first).
+    pub overwrite: bool,
+}
+
+impl Default for SynthOptions {
+    fn default() -> Self {
+        SynthOptions {
+            count: None,
+            seed: 1,
+            noise_sigma: 2.0,
+            camera: CameraModel::study(),
+            scene: SceneConfig::default(),
+            max_tilt_deg: 10.0,
+            progress: true,
+            overwrite: false,
+        }
+    }
+}
+
+/// What was written.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    pub dir: PathBuf,
+    pub kind: SynthKind,
+    pub images: usize,
+    pub classes: usize,
+    pub seconds: f64,
+    /// Mean render time per image (ms), encoding excluded.
+    pub render_ms: f64,
+    /// Share of the image the level platform covers.
+    pub platform_fraction: f64,
+}
+
+impl fmt::Display for Summary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "wrote {} {} images", self.images, self.kind)?;
+        if self.classes > 0 {
+            write!(f, " ({} classes)", self.classes)?;
+        }
+        write!(
+            f,
+            " + reference to {} in {:.1} s (render {:.1} ms/image; the level platform covers {:.0} % of the view)",
+            self.dir.display(),
+            self.seconds,
+            self.render_ms,
+            self.platform_fraction * 100.0
+        )
+    }
+}
+
+fn round4(x: f64) -> f64 {
+    (x * 1e4).round() / 1e4
+}
+
+struct Progress {
+    on: bool,
+    tty: bool,
+    total: usize,
+    last_pct: usize,
+    last_t: Instant,
+}
+
+impl Progress {
+    fn tick(&mut self, done: usize) {
+        if !self.on {
+            return;
+        }
+        let pct = done * 100 / self.total.max(1);
+        let now = Instant::now();
+        let mut e = std::io::stderr().lock();
+        if self.tty {
+            if done == self.total || now.duration_since(self.last_t).as_millis() >= 200 {
+                let _ = write!(e, "\rsynth: {done}/{} images ({pct}%)", self.total);
+                if done == self.total {
+                    let _ = writeln!(e);
+                }
+                self.last_t = now;
+            }
+        } else if pct / 10 > self.last_pct / 10 || done == self.total {
+            let _ = writeln!(e, "synth: {done}/{} images ({pct}%)", self.total);
+            self.last_pct = pct;
+        }
+    }
+}
+
+/// Render a dataset into `out` (created if needed): camera.yaml,
+/// reference.yaml + images/reference.png, images/NNNNNN.png, truth.csv
+/// (written last).
+pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions) -> anyhow::Result<Summary> {
+    let t_start = Instant::now();
+    if !(opts.noise_sigma.is_finite() && opts.noise_sigma >= 0.0) {
+        bail!("noise sigma must be >= 0 gray levels, got {}", opts.noise_sigma);
+    }
+    if !(opts.max_tilt_deg.is_finite() && opts.max_tilt_deg >= 0.0 && opts.max_tilt_deg <= 45.0) {
+        bail!("max tilt must be in [0, 45] degrees, got {}", opts.max_tilt_deg);
+    }
+    let count = opts.count.unwrap_or(match kind {
+        SynthKind::Classes21 => 10,
+        SynthKind::Continuous => 200,
+    });
+    if count == 0 {
+        bail!("count must be at least 1");
+    }
+    if (out.join(TRUTH_FILE).exists() || out.join(CAMERA_FILE).exists()) && !opts.overwrite {
+        bail!("{} already holds a dataset ({} or {} exists): choose a new directory, or overwrite it on purpose", out.display(), TRUTH_FILE, CAMERA_FILE);
+    }
+    let img_dir = out.join(IMAGES_DIR);
+    std::fs::create_dir_all(&img_dir).with_context(|| format!("cannot create {}", img_dir.display()))?;
+    if opts.overwrite {
+        for e in std::fs::read_dir(&img_dir).with_context(|| format!("cannot list {}", img_dir.display()))?.flatten() {
+            if e.file_name().to_string_lossy().to_ascii_lowercase().ends_with(".png") {
+                std::fs::remove_file(e.path()).with_context(|| format!("cannot remove the old {}", e.path().display()))?;
+            }
+        }
+    }
+
+    // plan the images: (file, class, tilt, gain, offset, sigma)
+    let mut rng = SmallRng::seed_from_u64(frame_seed(opts.seed, 0x0515_74e7));
+    let mut plan: Vec<(Option<String>, Tilt, f64, f64, f64)> = Vec::new();
+    let vary = |rng: &mut SmallRng| (round4(rng.gen_range(0.85..1.15)), round4(rng.gen_range(-8.0..8.0)), round4(opts.noise_sigma * rng.gen_range(0.75..1.25)));
+    let classes = match kind {
+        SynthKind::Classes21 => {
+            let cl = classes21();
+            for (name, t) in &cl {
+                for _ in 0..count {
+                    let yaw = round4(rng.gen_range(-0.5..0.5));
+                    let (g, o, s) = vary(&mut rng);
+                    plan.push((Some(name.clone()), Tilt { yaw_deg: yaw, ..*t }, g, o, s));
+                }
+            }
+            cl.len()
+        }
+        SynthKind::Continuous => {
+            let m = opts.max_tilt_deg;
+            for _ in 0..count {
+                let t = Tilt {
+                    tilt_x_deg: if m > 0.0 { round4(rng.gen_range(-m..=m)) } else { 0.0 },
+                    tilt_y_deg: if m > 0.0 { round4(rng.gen_range(-m..=m)) } else { 0.0 },
+                    yaw_deg: round4(rng.gen_range(-1.0..1.0)),
+                };
+                let (g, o, s) = vary(&mut rng);
+                plan.push((None, t, g, o, s));
+            }
+            0
+        }
+    };
+
+    let cam = &opts.camera;
+    let renderer = Renderer::new(cam, &opts.scene);
+    let (w, h) = (cam.width, cam.height);
+    let mut buf = vec![0u8; w as usize * h as usize];
+
+    write_camera_yaml(&out.join(CAMERA_FILE), cam)?;
+    let reference = Reference {
+        image: format!("{IMAGES_DIR}/reference.png"),
+        plane_rvec: opts.scene.plane_rvec,
+        plane_tvec: opts.scene.plane_tvec,
+        pivot: opts.scene.pivot,
+        platform_extent: Some(opts.scene.platform_extent),
+    };
+    renderer.render_reference(opts.noise_sigma, opts.seed, &mut buf);
+    write_png_gray(&out.join(&reference.image), w, h, &buf)?;
+    write_reference_yaml(&out.join(REFERENCE_FILE), &reference)?;
+
+    let mut progress = Progress { on: opts.progress, tty: std::io::stderr().is_terminal(), total: plan.len(), last_pct: 0, last_t: Instant::now() };
+    let mut rows = Vec::with_capacity(plan.len());
+    let mut render_s = 0.0;
+    for (i, (class, tilt, gain, offset, sigma)) in plan.iter().enumerate() {
+        let file = format!("{IMAGES_DIR}/{i:06}.png");
+        let p = FrameParams { tilt: *tilt, gain: *gain, offset: *offset, noise_sigma: *sigma, noise_seed: frame_seed(opts.seed, i as u64) };
+        let t0 = Instant::now();
+        renderer.render(&p, &mut buf);
+        render_s += t0.elapsed().as_secs_f64();
+        write_png_gray(&out.join(&file), w, h, &buf)?;
+        let mut row = TruthRow::new(file, *tilt);
+        row.class = class.clone();
+        row.extra = vec![("noise_sigma".into(), format!("{sigma}")), ("gain".into(), format!("{gain}")), ("offset".into(), format!("{offset}"))];
+        rows.push(row);
+        progress.tick(i + 1);
+    }
+    write_truth_csv(&out.join(TRUTH_FILE), &rows)?;
+
+    Ok(Summary {
+        dir: out.to_path_buf(),
+        kind,
+        images: rows.len(),
+        classes,
+        seconds: t_start.elapsed().as_secs_f64(),
+        render_ms: render_s * 1e3 / rows.len().max(1) as f64,
+        platform_fraction: renderer.platform_fraction(&Tilt::default()),
+    })
+}

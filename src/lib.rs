@@ -1,0 +1,22 @@
+//! tiltcam — a vision inclinometer for industrial assembly platforms.
+//!
+//! A fixed camera watches the platform; the pipeline (capture → undistort →
+//! ORB → match/NMS → PnP-LM → PLC writer) measures the platform's tilt about
+//! its own x and y axes against a level reference, and writes every
+//! measurement to the cell's PLC over Modbus TCP. See DESIGN.md in the shared
+//! folder and the README for the whole picture.
+
+
+pub mod app;
+pub mod camera;
+pub mod pipeline;
+pub mod reference;
+pub mod dataset;
+pub mod geometry;
+pub mod measurement;
+pub mod plc;
+pub mod rt;
+pub mod source;
+pub mod stages;
+pub mod supervisor;
+pub mod telemetry;

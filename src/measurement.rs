@@ -1,0 +1,124 @@
+//! What the pose stage produces for every frame it receives, and what the PLC
+//! writer turns into registers. Plain `#[repr(C)]` data so it can travel through
+//! shared memory (iceoryx2) and through a latest-value slot unchanged.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Why a measurement is not valid. The numeric code is what the PLC sees in
+/// register `invalid_reason` (DESIGN.md §4), so codes never change meaning.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u16)]
+pub enum InvalidReason {
+    None = 0,
+    /// Not enough features or matches to attempt a pose.
+    NoFeatures = 1,
+    TooFewInliers = 2,
+    PoorSpread = 3,
+    HighReprojection = 4,
+    HighSigma = 5,
+    ReferenceNotFound = 6,
+    /// The robust solver or LM did not converge.
+    NoPose = 7,
+    /// A frame that was dropped before it was measured (stale, source error).
+    Dropped = 8,
+}
+
+impl InvalidReason {
+    pub const ALL: [InvalidReason; 9] = [
+        InvalidReason::None,
+        InvalidReason::NoFeatures,
+        InvalidReason::TooFewInliers,
+        InvalidReason::PoorSpread,
+        InvalidReason::HighReprojection,
+        InvalidReason::HighSigma,
+        InvalidReason::ReferenceNotFound,
+        InvalidReason::NoPose,
+        InvalidReason::Dropped,
+    ];
+    pub fn code(self) -> u16 {
+        self as u16
+    }
+    pub fn from_code(code: u16) -> Option<Self> {
+        Self::ALL.iter().copied().find(|r| r.code() == code)
+    }
+    /// snake_case name used in JSON reports (DATASET.md `invalid_reasons`).
+    pub fn name(self) -> &'static str {
+        match self {
+            InvalidReason::None => "none",
+            InvalidReason::NoFeatures => "no_features",
+            InvalidReason::TooFewInliers => "too_few_inliers",
+            InvalidReason::PoorSpread => "poor_spread",
+            InvalidReason::HighReprojection => "high_reprojection",
+            InvalidReason::HighSigma => "high_sigma",
+            InvalidReason::ReferenceNotFound => "reference_not_found",
+            InvalidReason::NoPose => "no_pose",
+            InvalidReason::Dropped => "dropped",
+        }
+    }
+}
+
+/// Keyframe (registered by ORB + matching) or tracked (LK between keyframes).
+pub const FRAME_KIND_KEYFRAME: u8 = 0;
+pub const FRAME_KIND_TRACKED: u8 = 1;
+
+/// Ground truth that travels with a synthetic or replayed frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct Truth {
+    /// 1 when the fields below are meaningful.
+    pub known: u8,
+    /// 1 when the frame should be refused (DATASET.md `expect=invalid`).
+    pub expect_invalid: u8,
+    pub _pad: [u8; 6],
+    pub tilt_x_deg: f64,
+    pub tilt_y_deg: f64,
+    pub yaw_deg: f64,
+}
+
+/// One frame's measurement.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct Measurement {
+    pub seq: u64,
+    /// CLOCK_MONOTONIC nanoseconds when the frame was captured.
+    pub t_capture_ns: u64,
+    /// CLOCK_MONOTONIC nanoseconds when the pose stage finished.
+    pub t_measured_ns: u64,
+    pub tilt_x_deg: f64,
+    pub tilt_y_deg: f64,
+    pub yaw_deg: f64,
+    /// One standard deviation of each tilt, from the LM normal equations.
+    pub sigma_x_deg: f64,
+    pub sigma_y_deg: f64,
+    pub reproj_rms_px: f64,
+    pub truth: Truth,
+    pub inliers: u16,
+    /// `InvalidReason` code; 0 when valid.
+    pub invalid_reason: u16,
+    /// 1 when the measurement may be used by the PLC.
+    pub valid: u8,
+    /// FRAME_KIND_KEYFRAME or FRAME_KIND_TRACKED.
+    pub kind: u8,
+    pub _pad: [u8; 2],
+}
+
+impl Measurement {
+    pub fn is_valid(&self) -> bool {
+        self.valid != 0
+    }
+    pub fn reason(&self) -> InvalidReason {
+        InvalidReason::from_code(self.invalid_reason).unwrap_or(InvalidReason::NoPose)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn reason_codes_round_trip() {
+        for r in InvalidReason::ALL {
+            assert_eq!(InvalidReason::from_code(r.code()), Some(r));
+        }
+        assert_eq!(InvalidReason::from_code(999), None);
+    }
+}

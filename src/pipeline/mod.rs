@@ -1,0 +1,165 @@
+//! Wiring the appliance: one pinned thread per stage, linked by iceoryx2
+//! services, started together and drained in order on stop.
+
+use crate::camera::CameraModel;
+use crate::reference::ReferenceKeyframe;
+use crate::rt::channel::{self, Links};
+use crate::rt::thread::{spawn_stage, RtGrant, RtPolicy, StageThread, ThreadSpec};
+use crate::source::FrameSource;
+use crate::stages::capture::SourceEvents;
+use crate::stages::chain::VisionConfig;
+use crate::stages::messages::STAGE_NAMES;
+use crate::stages::pose::PoseSolver;
+use crate::stages::{self, Budgets, Shared, StageReport};
+use crate::supervisor::FrameCounts;
+use anyhow::{anyhow, Result};
+use serde::Deserialize;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Barrier};
+
+/// `[threads.*]` of rt-config: where each stage runs and at what priority.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ThreadsConfig {
+    pub capture: ThreadSpec,
+    pub undistort: ThreadSpec,
+    pub orb: ThreadSpec,
+    #[serde(rename = "match")]
+    pub matcher: ThreadSpec,
+    pub pose: ThreadSpec,
+    pub plc_writer: ThreadSpec,
+}
+
+pub struct PipelineSpec {
+    /// Name space of this appliance's shared-memory links (unique per run in tests).
+    pub instance: String,
+    pub camera: CameraModel,
+    pub vision: VisionConfig,
+    pub threads: ThreadsConfig,
+    pub rt_policy: RtPolicy,
+    pub budgets: Budgets,
+}
+
+enum StageOutput {
+    Capture(StageReport, SourceEvents),
+    Stage(StageReport),
+}
+
+/// A running pipeline.
+pub struct Running {
+    shared: Arc<Shared>,
+    threads: Vec<StageThread<Result<StageOutput>>>,
+}
+
+/// Everything the pipeline measured about itself, after it drained.
+pub struct PipelineReport {
+    pub frames: FrameCounts,
+    pub stages: Vec<StageReport>,
+    pub source_events: SourceEvents,
+    pub grants: Vec<(String, RtGrant)>,
+    /// Some real-time request was refused and the pipeline ran anyway.
+    pub best_effort: bool,
+}
+
+/// Start every stage thread; returns when all of them have their ports and
+/// the capture stage is taking frames.
+pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: Arc<ReferenceKeyframe>, tap: Option<crossbeam::channel::Sender<crate::measurement::Measurement>>) -> Result<Running> {
+    if source.width() != spec.camera.width || source.height() != spec.camera.height {
+        return Err(anyhow!(
+            "the source {} delivers {}x{} but the camera calibration is for {}x{}: calibrate at the resolution you capture",
+            source.describe(), source.width(), source.height(), spec.camera.width, spec.camera.height
+        ));
+    }
+    channel::cleanup_dead_nodes();
+    let shared = Arc::new(Shared::new(spec.budgets, tap));
+    let barrier = Arc::new(Barrier::new(5));
+    let links = Links::new(spec.instance.clone());
+    let policy = spec.rt_policy;
+    let mut threads = Vec::new();
+
+    let spawn = |name: &str, ts: &ThreadSpec, f: Box<dyn FnOnce() -> Result<StageOutput> + Send>| -> Result<StageThread<Result<StageOutput>>> {
+        spawn_stage(name, ts, policy, f).map_err(|e| anyhow!("{e}"))
+    };
+
+    {
+        let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
+        let cam = spec.camera;
+        threads.push(spawn("undistort", &spec.threads.undistort, Box::new(move || {
+            stages::undistort::run(&sh, &ln, &cam, &b).map(StageOutput::Stage)
+        }))?);
+    }
+    {
+        let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
+        let (cfg, w, h) = (spec.vision.orb.clone(), spec.camera.width, spec.camera.height);
+        threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, w, h, &b).map(StageOutput::Stage)))?);
+    }
+    {
+        let (sh, ln, b, r) = (shared.clone(), links.clone(), barrier.clone(), reference.clone());
+        let cfg = spec.vision.matching.clone();
+        threads.push(spawn("match", &spec.threads.matcher, Box::new(move || stages::matcher::run(&sh, &ln, &cfg, &r, &b).map(StageOutput::Stage)))?);
+    }
+    {
+        let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
+        let cam = spec.camera;
+        let mut solver = PoseSolver::new(&spec.vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, crate::stages::messages::MAX_CORRESPONDENCES);
+        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, &b).map(StageOutput::Stage)))?);
+    }
+    {
+        let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
+        threads.push(spawn("capture", &spec.threads.capture, Box::new(move || {
+            stages::capture::run(&sh, &ln, source.as_mut(), &b).map(|(r, e)| StageOutput::Capture(r, e))
+        }))?);
+    }
+    Ok(Running { shared, threads })
+}
+
+impl Running {
+    pub fn shared(&self) -> &Arc<Shared> {
+        &self.shared
+    }
+
+    /// Ask the capture stage to stop; the others drain what is in flight.
+    pub fn stop(&self) {
+        self.shared.stop.store(true, Ordering::SeqCst);
+    }
+
+    /// Has the capture stage ended by itself (finite source, error)?
+    pub fn capture_done(&self) -> bool {
+        self.shared.done[crate::stages::messages::STAGE_CAPTURE].load(Ordering::Acquire) || self.shared.failed.load(Ordering::Relaxed)
+    }
+
+    /// Stop (if not yet), wait for every stage to drain and end.
+    pub fn join(self) -> Result<PipelineReport> {
+        self.stop();
+        let mut stages = Vec::new();
+        let mut source_events = SourceEvents::default();
+        let mut grants = Vec::new();
+        let mut errors = Vec::new();
+        for t in self.threads {
+            let name = t.name().to_string();
+            let grant = t.grant().clone();
+            match t.join() {
+                Ok(Ok(StageOutput::Stage(r))) => stages.push(r),
+                Ok(Ok(StageOutput::Capture(r, e))) => {
+                    stages.push(r);
+                    source_events = e;
+                }
+                Ok(Err(e)) => errors.push(format!("{name}: {e:#}")),
+                Err(e) => errors.push(format!("{name}: {e}")),
+            }
+            grants.push((name, grant));
+        }
+        if !errors.is_empty() {
+            return Err(anyhow!("pipeline failed: {}", errors.join("; ")));
+        }
+        stages.sort_by_key(|r| r.stage);
+        let best_effort = grants.iter().any(|(_, g)| g.degraded);
+        Ok(PipelineReport { frames: self.shared.accounting.snapshot(), stages, source_events, grants, best_effort })
+    }
+}
+
+/// Stage names in pipeline order, for reports.
+pub fn stage_name(stage: usize) -> &'static str {
+    STAGE_NAMES[stage]
+}
+

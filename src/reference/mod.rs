@@ -1,0 +1,130 @@
+//! The reference keyframe: the level platform as the camera saw it at
+//! commissioning — its ORB features, each back-projected onto the platform
+//! plane so it carries a known 3D point. Every frame is registered against it,
+//! so there is no drift, no triangulation and no scale ambiguity.
+
+use crate::camera::Intrinsics;
+use crate::stages::messages::{Keypoint, MAX_FEATURES};
+use crate::stages::orb::OrbExtractor;
+use anyhow::{bail, Result};
+use nalgebra::{Rotation3, Vector3};
+
+/// Pose of the level platform plane (platform → camera) and its extent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanePose {
+    pub r_ref: Rotation3<f64>,
+    pub t_ref: Vector3<f64>,
+    pub pivot: Vector3<f64>,
+    /// xmin, xmax, ymin, ymax on the plane (metres); None = whole image.
+    pub extent: Option<[f64; 4]>,
+}
+
+impl PlanePose {
+    pub fn from_rvec_tvec(rvec: [f64; 3], tvec: [f64; 3], pivot: [f64; 3], extent: Option<[f64; 4]>) -> Self {
+        PlanePose {
+            r_ref: Rotation3::new(Vector3::from(rvec)),
+            t_ref: Vector3::from(tvec),
+            pivot: Vector3::from(pivot),
+            extent,
+        }
+    }
+
+    /// Intersect the ray of an undistorted pixel with the level plane; the
+    /// point in the platform frame (z = 0), or None if the ray misses it.
+    pub fn back_project(&self, k: &Intrinsics, u: f64, v: f64) -> Option<Vector3<f64>> {
+        let d = Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0);
+        let n = self.r_ref * Vector3::z();
+        let denom = n.dot(&d);
+        if denom.abs() < 1e-12 {
+            return None;
+        }
+        let s = n.dot(&self.t_ref) / denom;
+        if s <= 0.0 {
+            return None;
+        }
+        let p = self.r_ref.transpose() * (d * s - self.t_ref);
+        Some(Vector3::new(p.x, p.y, 0.0))
+    }
+
+    pub fn inside(&self, p: &Vector3<f64>) -> bool {
+        match self.extent {
+            None => true,
+            Some([x0, x1, y0, y1]) => p.x >= x0 && p.x <= x1 && p.y >= y0 && p.y <= y1,
+        }
+    }
+}
+
+pub struct ReferenceKeyframe {
+    pub plane: PlanePose,
+    pub intrinsics: Intrinsics,
+    pub width: u32,
+    pub height: u32,
+    /// Undistorted pixel of each feature in the reference image.
+    pub pixels: Vec<[f32; 2]>,
+    /// Platform-frame point of each feature (z = 0).
+    pub points: Vec<[f32; 3]>,
+    pub descriptors: Vec<[u8; 32]>,
+}
+
+/// At least this many platform features make a usable reference.
+pub const MIN_REFERENCE_FEATURES: usize = 40;
+
+impl ReferenceKeyframe {
+    /// Build from the undistorted image of the level platform.
+    pub fn build(undistorted: &[u8], width: u32, height: u32, k: &Intrinsics, plane: PlanePose, orb: &mut OrbExtractor) -> Result<Self> {
+        let mut kps = vec![Keypoint::default(); MAX_FEATURES];
+        let mut desc = vec![[0u8; 32]; MAX_FEATURES];
+        let n = orb.extract(undistorted, width, height, &mut kps, &mut desc)?;
+        let mut r = ReferenceKeyframe {
+            plane,
+            intrinsics: *k,
+            width,
+            height,
+            pixels: Vec::with_capacity(n),
+            points: Vec::with_capacity(n),
+            descriptors: Vec::with_capacity(n),
+        };
+        for i in 0..n {
+            let Some(p) = plane.back_project(k, kps[i].x as f64, kps[i].y as f64) else { continue };
+            if !plane.inside(&p) {
+                continue; // background: it does not tilt with the platform, it must not vote
+            }
+            r.pixels.push([kps[i].x, kps[i].y]);
+            r.points.push([p.x as f32, p.y as f32, 0.0]);
+            r.descriptors.push(desc[i]);
+        }
+        if r.len() < MIN_REFERENCE_FEATURES {
+            bail!(
+                "the reference image has only {} features on the platform (need {MIN_REFERENCE_FEATURES}): \
+                 check the platform extent in reference.yaml, the lighting and the focus",
+                r.len()
+            );
+        }
+        Ok(r)
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn back_projection_lands_on_the_plane_and_reprojects() {
+        let k = crate::camera::CameraModel::study().intrinsics();
+        let plane = PlanePose::from_rvec_tvec([2.6, 0.0, 0.0], [0.0, 0.02, 0.8], [0.0; 3], None);
+        for &(u, v) in &[(100.0, 80.0), (352.0, 198.0), (650.0, 350.0)] {
+            let p = plane.back_project(&k, u, v).expect("ray hits the plane");
+            let c = plane.r_ref * p + plane.t_ref;
+            let px = k.project(&c).unwrap();
+            assert!((px.x - u).abs() < 1e-9 && (px.y - v).abs() < 1e-9);
+        }
+    }
+}

@@ -1,0 +1,225 @@
+//! Zero-copy links between stages: an iceoryx2 publish/subscribe service in
+//! shared memory, paired with an event service so the receiving stage sleeps
+//! until data arrives instead of spinning.
+//!
+//! Each stage thread creates its own node and ports (iceoryx2 ports belong to
+//! the thread that made them). A full queue refuses the new sample instead of
+//! blocking the sender (backpressure `DiscardData`): the sender sees that the
+//! frame reached nobody and accounts it as dropped (`overrun`) on the spot, so
+//! frame accounting stays exact without sequence-gap bookkeeping downstream.
+
+use crate::stages::messages::FrameHeader;
+use anyhow::{anyhow, Result};
+use iceoryx2::prelude::*;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::sample::Sample;
+use std::fmt::Debug;
+use std::time::Duration;
+
+/// How many samples a subscriber queues before the oldest is overwritten.
+pub const QUEUE_DEPTH: usize = 4;
+
+/// A name space for one running appliance: `tiltcam/<instance>/<link>`. Tests
+/// give each appliance its own instance so runs never see each other.
+#[derive(Clone, Debug)]
+pub struct Links {
+    pub instance: String,
+}
+
+pub type FrameTx = Tx<[u8], FrameHeader>;
+pub type FrameRx = Rx<[u8], FrameHeader>;
+
+pub struct Tx<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
+    pub publisher: Publisher<ipc::Service, P, H>,
+    notifier: Notifier<ipc::Service>,
+}
+
+pub struct Rx<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, P, H>,
+    listener: Listener<ipc::Service>,
+}
+
+impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> Tx<P, H> {
+    /// Wake the receiving stage after a `send`.
+    pub fn notify(&self) {
+        // A failed notify only means nobody listens (shutdown); the sample is queued anyway.
+        let _ = self.notifier.notify();
+    }
+}
+
+impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> Rx<P, H> {
+    fn take(&self) -> Result<Option<Sample<ipc::Service, P, H>>>
+    where
+        Subscriber<ipc::Service, P, H>: Receive<P, H>,
+    {
+        self.subscriber.receive_one()
+    }
+
+    /// The next sample, waiting at most `timeout` for one to arrive.
+    pub fn recv(&self, timeout: Duration) -> Result<Option<Sample<ipc::Service, P, H>>>
+    where
+        Subscriber<ipc::Service, P, H>: Receive<P, H>,
+    {
+        if let Some(s) = self.take()? {
+            return Ok(Some(s));
+        }
+        if timeout.is_zero() {
+            return Ok(None);
+        }
+        // Consume the wake-ups that came with samples already taken, then wait.
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map_err(|e| anyhow!("waiting on link: {e:?}"))?;
+        self.take()
+    }
+}
+
+/// `Subscriber::receive` exists separately for sized and slice payloads; this
+/// trait lets `Rx::recv` serve both.
+pub trait Receive<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
+    fn receive_one(&self) -> Result<Option<Sample<ipc::Service, P, H>>>;
+}
+
+impl<P: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> Receive<P, H> for Subscriber<ipc::Service, P, H> {
+    fn receive_one(&self) -> Result<Option<Sample<ipc::Service, P, H>>> {
+        self.receive().map_err(|e| anyhow!("receive: {e:?}"))
+    }
+}
+
+impl<H: Debug + ZeroCopySend + 'static> Receive<[u8], H> for Subscriber<ipc::Service, [u8], H> {
+    fn receive_one(&self) -> Result<Option<Sample<ipc::Service, [u8], H>>> {
+        self.receive().map_err(|e| anyhow!("receive: {e:?}"))
+    }
+}
+
+/// One node per stage thread.
+pub fn node(stage: &str) -> Result<Node<ipc::Service>> {
+    let name = NodeName::new(stage).map_err(|e| anyhow!("node name {stage}: {e:?}"))?;
+    NodeBuilder::new()
+        .config(&quiet_config())
+        .name(&name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow!("creating iceoryx2 node for {stage}: {e:?}"))
+}
+
+/// iceoryx2's defaults, given explicitly: without a config file it would
+/// otherwise warn on every start that it uses them.
+fn quiet_config() -> Config {
+    Config::default()
+}
+
+/// Remove what crashed earlier runs left in shared memory and the temp folder.
+pub fn cleanup_dead_nodes() {
+    if let Ok(n) = NodeBuilder::new().config(&quiet_config()).create::<ipc::Service>() {
+        let _ = n.try_cleanup_dead_nodes();
+    }
+}
+
+impl Links {
+    pub fn new(instance: impl Into<String>) -> Self {
+        Links { instance: instance.into() }
+    }
+
+    fn service_name(&self, link: &str) -> Result<ServiceName> {
+        let s = format!("tiltcam/{}/{}", self.instance, link);
+        ServiceName::new(&s).map_err(|e| anyhow!("service name {s}: {e:?}"))
+    }
+
+    fn event_pair(&self, node: &Node<ipc::Service>, link: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
+        node.service_builder(&self.service_name(&format!("{link}/ready"))?)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(2)
+            .max_nodes(8)
+            .open_or_create()
+            .map_err(|e| anyhow!("event service {link}: {e:?}"))
+    }
+
+    /// Image link: a byte slice of up to `max_len` pixels with a `FrameHeader`.
+    pub fn frames_tx(&self, node: &Node<ipc::Service>, link: &str, max_len: usize) -> Result<FrameTx> {
+        let svc = node
+            .service_builder(&self.service_name(link)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(QUEUE_DEPTH)
+            .history_size(0)
+            .max_publishers(1)
+            .max_subscribers(2)
+            .max_nodes(8)
+            .open_or_create()
+            .map_err(|e| anyhow!("image link {link}: {e:?}"))?;
+        let publisher = svc
+            .publisher_builder()
+            .initial_max_slice_len(max_len)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| anyhow!("publisher on {link}: {e:?}"))?;
+        let notifier = self.event_pair(node, link)?.notifier_builder().create().map_err(|e| anyhow!("notifier on {link}: {e:?}"))?;
+        Ok(Tx { publisher, notifier })
+    }
+
+    pub fn frames_rx(&self, node: &Node<ipc::Service>, link: &str) -> Result<FrameRx> {
+        let svc = node
+            .service_builder(&self.service_name(link)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(QUEUE_DEPTH)
+            .history_size(0)
+            .max_publishers(1)
+            .max_subscribers(2)
+            .max_nodes(8)
+            .open_or_create()
+            .map_err(|e| anyhow!("image link {link}: {e:?}"))?;
+        let subscriber = svc.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+        let listener = self.event_pair(node, link)?.listener_builder().create().map_err(|e| anyhow!("listener on {link}: {e:?}"))?;
+        Ok(Rx { subscriber, listener })
+    }
+
+    /// Fixed-size message link (features, matches).
+    pub fn tx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Tx<T, ()>> {
+        let svc = node
+            .service_builder(&self.service_name(link)?)
+            .publish_subscribe::<T>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(QUEUE_DEPTH)
+            .history_size(0)
+            .max_publishers(1)
+            .max_subscribers(2)
+            .max_nodes(8)
+            .open_or_create()
+            .map_err(|e| anyhow!("link {link}: {e:?}"))?;
+        let publisher = svc.publisher_builder().backpressure_strategy(BackpressureStrategy::DiscardData).max_loaned_samples(2).create().map_err(|e| anyhow!("publisher on {link}: {e:?}"))?;
+        let notifier = self.event_pair(node, link)?.notifier_builder().create().map_err(|e| anyhow!("notifier on {link}: {e:?}"))?;
+        Ok(Tx { publisher, notifier })
+    }
+
+    pub fn rx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Rx<T, ()>> {
+        let svc = node
+            .service_builder(&self.service_name(link)?)
+            .publish_subscribe::<T>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(QUEUE_DEPTH)
+            .history_size(0)
+            .max_publishers(1)
+            .max_subscribers(2)
+            .max_nodes(8)
+            .open_or_create()
+            .map_err(|e| anyhow!("link {link}: {e:?}"))?;
+        let subscriber = svc.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+        let listener = self.event_pair(node, link)?.listener_builder().create().map_err(|e| anyhow!("listener on {link}: {e:?}"))?;
+        Ok(Rx { subscriber, listener })
+    }
+}
+
+/// Give a loaned-but-unwritten sample a context for `?` in stage loops.
+pub fn loan_err<E: Debug>(link: &'static str) -> impl FnOnce(E) -> anyhow::Error {
+    move |e| anyhow!("loan on {link}: {e:?}")
+}
+

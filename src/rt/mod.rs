@@ -1,0 +1,6 @@
+//! Real-time plumbing: clock, threads, channels, latest-value handoff.
+pub mod clock;
+pub mod latest;
+pub mod channel;
+pub mod memory;
+pub mod thread;

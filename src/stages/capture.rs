@@ -1,0 +1,84 @@
+//! The capture stage: takes each frame from the source straight into a loaned
+//! shared-memory sample, stamps it with the source's monotonic timestamp and a
+//! pipeline sequence number, and decides its kind (every frame is a keyframe
+//! until the tracking stage exists).
+
+use super::messages::{DropReason, FrameHeader, STAGE_CAPTURE};
+use super::{finish, start_together, Shared, StageReport};
+use crate::measurement::FRAME_KIND_KEYFRAME;
+use crate::rt::channel::{self, Links};
+use crate::rt::clock::monotonic_ns;
+use crate::source::{FrameSource, SourceError};
+use anyhow::{anyhow, Result};
+use std::sync::Barrier;
+
+/// Counts of source events that are not frames (for the report).
+#[derive(Debug, Default, Clone, Copy)]
+pub struct SourceEvents {
+    pub timeouts: u64,
+    pub disconnects: u64,
+    /// Frames the source skipped before capture (gaps in its own sequence:
+    /// a camera or renderer that dropped frames because we were late).
+    pub source_skipped: u64,
+}
+
+pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, barrier: &Barrier) -> Result<(StageReport, SourceEvents)> {
+    let (w, h) = (source.width(), source.height());
+    let len = (w * h) as usize;
+    let (_node, tx) = start_together(shared, barrier, || {
+        let node = channel::node("capture")?;
+        let tx = links.frames_tx(&node, "raw", len)?;
+        Ok((node, tx))
+    })?;
+    let mut report = StageReport::new(STAGE_CAPTURE);
+    let mut events = SourceEvents::default();
+    let mut seq: u64 = 0;
+    let mut last_source_seq: Option<u64> = None;
+    let result = loop {
+        shared.beat(STAGE_CAPTURE);
+        if shared.should_stop() {
+            break Ok(());
+        }
+        // loan_slice fills with zeros once; the source then writes every pixel.
+        let mut sample = match tx.publisher.loan_slice(len) {
+            Ok(s) => s,
+            Err(e) => break Err(anyhow!("capture: no shared-memory sample to loan: {e:?}")),
+        };
+        match source.next_frame(sample.payload_mut()) {
+            Ok(meta) => {
+                if let Some(last) = last_source_seq {
+                    events.source_skipped += meta.source_seq.saturating_sub(last + 1);
+                }
+                last_source_seq = Some(meta.source_seq);
+                seq += 1;
+                shared.accounting.captured();
+                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind: FRAME_KIND_KEYFRAME, ..Default::default() };
+                hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
+                hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
+                report.service_us.saturating_record(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000);
+                report.frames += 1;
+                *sample.user_header_mut() = hdr;
+                match sample.send() {
+                    Ok(0) => shared.accounting.dropped(DropReason::Overrun),
+                    Ok(_) => tx.notify(),
+                    Err(e) => break Err(anyhow!("capture: send failed: {e:?}")),
+                }
+            }
+            Err(SourceError::Timeout(_)) => events.timeouts += 1,
+            Err(SourceError::Corrupt(_)) => {
+                seq += 1;
+                shared.accounting.captured();
+                shared.accounting.dropped(DropReason::SourceError);
+            }
+            Err(SourceError::EndOfStream) => break Ok(()),
+            Err(SourceError::Disconnected(what)) => {
+                events.disconnects += 1;
+                tracing::error!("camera disconnected: {what}; retrying");
+                std::thread::sleep(std::time::Duration::from_millis(200));
+            }
+            Err(SourceError::Other(e)) => break Err(anyhow!("capture: {e}")),
+        }
+    };
+    finish(shared, STAGE_CAPTURE);
+    result.map(|_| (report.closed(), events))
+}

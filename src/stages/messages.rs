@@ -1,0 +1,130 @@
+//! What travels between the stages, in shared memory (iceoryx2). All plain
+//! `#[repr(C)]` data of fixed capacity: a stage loans a sample, writes it in
+//! place and sends it; the next stage reads the same memory.
+
+use crate::geometry::pnp::Correspondence;
+use crate::measurement::Truth;
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Stage indices into `Stamps` (and names for reports).
+pub const STAGE_CAPTURE: usize = 0;
+pub const STAGE_UNDISTORT: usize = 1;
+pub const STAGE_ORB: usize = 2;
+pub const STAGE_MATCH: usize = 3;
+pub const STAGE_POSE: usize = 4;
+pub const STAGE_TRACK: usize = 5;
+pub const STAGE_WRITER: usize = 6;
+pub const STAGE_COUNT: usize = 7;
+pub const STAGE_NAMES: [&str; STAGE_COUNT] = ["capture", "undistort", "orb", "match", "pose", "track", "plc_writer"];
+
+/// Most ORB features one frame carries.
+pub const MAX_FEATURES: usize = 1024;
+/// Most screened 2D–3D pairs that reach the pose stage.
+pub const MAX_CORRESPONDENCES: usize = 512;
+
+/// Why a frame was dropped before it was measured. The stage that drops a
+/// frame counts it (crate::supervisor::Accounting), so every captured frame is
+/// accounted exactly once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum DropReason {
+    None = 0,
+    /// Older than its budget when a stage received it.
+    Stale = 1,
+    /// The source delivered a frame that cannot be used.
+    SourceError = 2,
+    /// The next stage's queue was full (it is behind), so the frame reached nobody.
+    Overrun = 3,
+    NoFeatures = 4,
+    TooFewMatches = 5,
+}
+
+impl DropReason {
+    pub const ALL: [DropReason; 6] = [
+        DropReason::None,
+        DropReason::Stale,
+        DropReason::SourceError,
+        DropReason::Overrun,
+        DropReason::NoFeatures,
+        DropReason::TooFewMatches,
+    ];
+    pub fn from_u8(v: u8) -> DropReason {
+        Self::ALL.get(v as usize).copied().unwrap_or(DropReason::SourceError)
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            DropReason::None => "none",
+            DropReason::Stale => "stale",
+            DropReason::SourceError => "source_error",
+            DropReason::Overrun => "overrun",
+            DropReason::NoFeatures => "no_features",
+            DropReason::TooFewMatches => "too_few_matches",
+        }
+    }
+}
+
+/// When each stage received (`t_in`) and finished with (`t_out`) the frame,
+/// CLOCK_MONOTONIC ns; 0 = the frame did not pass that stage.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct Stamps {
+    pub t_in: [u64; STAGE_COUNT],
+    pub t_out: [u64; STAGE_COUNT],
+}
+
+/// Header of every message.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct FrameHeader {
+    /// Pipeline sequence number, +1 per captured frame, never reused.
+    pub seq: u64,
+    pub t_capture_ns: u64,
+    pub truth: Truth,
+    pub stamps: Stamps,
+    pub width: u32,
+    pub height: u32,
+    /// FRAME_KIND_KEYFRAME or FRAME_KIND_TRACKED (crate::measurement).
+    pub kind: u8,
+    pub _pad: [u8; 7],
+}
+
+/// One ORB keypoint in the undistorted image.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct Keypoint {
+    pub x: f32,
+    pub y: f32,
+    pub response: f32,
+    pub octave: i32,
+}
+
+/// orb → match: keypoints and their 256-bit descriptors.
+#[derive(Debug, ZeroCopySend)]
+#[repr(C)]
+pub struct Features {
+    pub hdr: FrameHeader,
+    pub count: u32,
+    pub _pad: u32,
+    pub keypoints: [Keypoint; MAX_FEATURES],
+    pub descriptors: [[u8; 32]; MAX_FEATURES],
+}
+
+/// `Correspondence` lives in geometry (no shared-memory concerns there); it is
+/// plain `#[repr(C)]` f32 data, so it is safe to send as it is.
+// SAFETY: Correspondence is #[repr(C)], Copy, holds only f32 fields: no pointers, no
+// process-local state, identical layout in every process of this binary.
+unsafe impl ZeroCopySend for Correspondence {}
+
+/// match → pose: the screened 2D–3D pairs.
+#[derive(Debug, ZeroCopySend)]
+#[repr(C)]
+pub struct MatchSet {
+    pub hdr: FrameHeader,
+    /// Pairs in `pairs` (after screening).
+    pub count: u32,
+    /// Matches that passed brute force + ratio test, before NMS screening.
+    pub raw_matches: u32,
+    pub features: u32,
+    pub _pad: u32,
+    pub pairs: [Correspondence; MAX_CORRESPONDENCES],
+}

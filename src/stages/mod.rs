@@ -1,0 +1,183 @@
+//! The pipeline's stages, one file each: capture → undistort → orb →
+//! match/NMS → pose (→ PLC writer, in crate::plc). Each file holds the stage's
+//! processing (plain structs, also used single-threaded by `tiltcam eval`) and
+//! its thread loop. This file holds what the loops share.
+
+pub mod capture;
+pub mod chain;
+pub mod matcher;
+pub mod messages;
+pub mod orb;
+pub mod pose;
+pub mod undistort;
+
+use crate::measurement::Measurement;
+use crate::rt::clock::monotonic_ns;
+use crate::rt::channel::{Receive, Rx};
+use crate::rt::latest::Latest;
+use crate::supervisor::Accounting;
+use anyhow::Result;
+use hdrhistogram::Histogram;
+use iceoryx2::prelude::*;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::sample::Sample;
+use messages::{FrameHeader, STAGE_COUNT};
+use std::fmt::Debug;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Barrier;
+use std::time::Duration;
+
+/// How long a stage waits on its input before it looks at the stop flags and
+/// beats its heartbeat.
+pub const IDLE_WAIT: Duration = Duration::from_millis(20);
+
+/// Frame-age budgets: a frame older than `stale_after_us[stage]` (capture →
+/// arrival at that stage) is dropped as stale instead of processed late.
+#[derive(Debug, Clone, Copy)]
+pub struct Budgets {
+    pub stale_after_us: [u64; STAGE_COUNT],
+}
+
+impl Default for Budgets {
+    fn default() -> Self {
+        Budgets { stale_after_us: [200_000; STAGE_COUNT] }
+    }
+}
+
+/// What every stage thread can see. Only atomics and lock-free structures:
+/// no stage ever waits on another through this.
+pub struct Shared {
+    /// Set to stop the capture stage; the others drain and stop after it.
+    pub stop: AtomicBool,
+    /// A stage sets its flag when it has sent its last message.
+    pub done: [AtomicBool; STAGE_COUNT],
+    /// A stage failed to start or died; the others stop.
+    pub failed: AtomicBool,
+    /// Last time (monotonic ns) each stage's loop came round.
+    pub heartbeat_ns: [AtomicU64; STAGE_COUNT],
+    pub accounting: Accounting,
+    /// Newest measurement, for the PLC writer.
+    pub latest: std::sync::Arc<Latest<Measurement>>,
+    /// Optional copy of every measurement for the demo's live view (never blocks: `try_send`).
+    pub tap: Option<crossbeam::channel::Sender<Measurement>>,
+    pub budgets: Budgets,
+}
+
+impl Shared {
+    pub fn new(budgets: Budgets, tap: Option<crossbeam::channel::Sender<Measurement>>) -> Self {
+        Shared {
+            stop: AtomicBool::new(false),
+            done: Default::default(),
+            failed: AtomicBool::new(false),
+            heartbeat_ns: Default::default(),
+            accounting: Accounting::default(),
+            latest: std::sync::Arc::new(Latest::new(Measurement::default())),
+            tap,
+            budgets,
+        }
+    }
+
+    pub fn beat(&self, stage: usize) {
+        self.heartbeat_ns[stage].store(monotonic_ns(), Ordering::Relaxed);
+    }
+
+    pub fn should_stop(&self) -> bool {
+        self.stop.load(Ordering::Relaxed) || self.failed.load(Ordering::Relaxed)
+    }
+}
+
+/// Latency of one stage: service time (in → out) and queue wait (previous
+/// stage out → this stage in), in µs. Histograms are created once; recording
+/// never allocates (values beyond the range saturate).
+pub struct StageReport {
+    pub stage: usize,
+    pub service_us: Histogram<u64>,
+    pub wait_us: Histogram<u64>,
+    pub frames: u64,
+    /// Process CPU time this thread spent in its loop, ns.
+    pub cpu_ns: u64,
+}
+
+pub fn new_histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 60_000_000, 3).expect("valid histogram bounds")
+}
+
+impl StageReport {
+    pub fn new(stage: usize) -> Self {
+        StageReport { stage, service_us: new_histogram(), wait_us: new_histogram(), frames: 0, cpu_ns: 0 }
+    }
+
+    /// The report at the end of the stage loop, with the thread's CPU time.
+    pub fn closed(mut self) -> Self {
+        self.cpu_ns = crate::rt::thread::current_thread_cpu_time_ns();
+        self
+    }
+
+    /// Stamp arrival; returns the arrival time. `prev` = upstream stage index.
+    pub fn arrive(&mut self, hdr: &mut FrameHeader, prev: usize) -> u64 {
+        let now = monotonic_ns();
+        hdr.stamps.t_in[self.stage] = now;
+        let sent = hdr.stamps.t_out[prev];
+        if sent != 0 {
+            self.wait_us.saturating_record(now.saturating_sub(sent) / 1000);
+        }
+        now
+    }
+
+    /// Stamp departure.
+    pub fn depart(&mut self, hdr: &mut FrameHeader) {
+        let now = monotonic_ns();
+        hdr.stamps.t_out[self.stage] = now;
+        self.service_us.saturating_record(now.saturating_sub(hdr.stamps.t_in[self.stage]) / 1000);
+        self.frames += 1;
+    }
+}
+
+/// Is this frame already too old for `stage`? (Counted by the caller.)
+pub fn is_stale(shared: &Shared, stage: usize, hdr: &FrameHeader, now_ns: u64) -> bool {
+    now_ns.saturating_sub(hdr.t_capture_ns) > shared.budgets.stale_after_us[stage] * 1000
+}
+
+/// The next input sample, or None when the upstream stage is done and its
+/// queue is empty (time for this stage to finish). Beats the heartbeat.
+pub fn next_input<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static>(
+    rx: &Rx<P, H>,
+    shared: &Shared,
+    stage: usize,
+    upstream: usize,
+) -> Result<Option<Sample<ipc::Service, P, H>>>
+where
+    Subscriber<ipc::Service, P, H>: Receive<P, H>,
+{
+    loop {
+        shared.beat(stage);
+        if let Some(s) = rx.recv(IDLE_WAIT)? {
+            return Ok(Some(s));
+        }
+        if shared.done[upstream].load(Ordering::Acquire) || shared.failed.load(Ordering::Relaxed) {
+            // The upstream stage sent its last sample before raising its flag.
+            return rx.recv(Duration::ZERO);
+        }
+    }
+}
+
+/// Create ports, then wait for every stage to be ready (so no early frame is
+/// sent to a subscriber that does not exist yet). A stage that fails to set up
+/// still meets the others at the barrier, then everyone stops.
+pub fn start_together<T>(shared: &Shared, barrier: &Barrier, setup: impl FnOnce() -> Result<T>) -> Result<T> {
+    let r = setup();
+    if r.is_err() {
+        shared.failed.store(true, Ordering::SeqCst);
+    }
+    barrier.wait();
+    let v = r?;
+    if shared.failed.load(Ordering::SeqCst) {
+        anyhow::bail!("another stage failed to start");
+    }
+    Ok(v)
+}
+
+/// Mark the stage finished (its last sample is sent).
+pub fn finish(shared: &Shared, stage: usize) {
+    shared.done[stage].store(true, Ordering::Release);
+}

@@ -1,0 +1,198 @@
+//! The pose stage: planar PnP on the screened 2D–3D pairs — a robust start
+//! (RANSAC over 4-point homographies) refined by Levenberg–Marquardt on SE(3)
+//! with a robust kernel — then the tilt by the DATASET.md convention, its
+//! standard deviation, and the verdict: valid, or invalid with a reason.
+
+use crate::camera::Intrinsics;
+use crate::geometry::{ransac_planar_pose, refine_lm, tilt_with_sigma, Correspondence, LmParams, RansacParams, Se3};
+use crate::measurement::{InvalidReason, Measurement};
+use nalgebra::Rotation3;
+use serde::Deserialize;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PoseConfig {
+    /// Fewer inliers than this: invalid (too_few_inliers).
+    pub min_inliers: usize,
+    /// Inlier reprojection RMS above this (pixels): invalid (high_reprojection).
+    pub max_rms_px: f64,
+    /// Tilt standard deviation above this on either axis (degrees): invalid (high_sigma).
+    pub max_sigma_deg: f64,
+    /// Share of the 4x4 image grid cells with inliers below this: invalid (poor_spread).
+    pub min_spread: f64,
+    /// RANSAC inlier threshold (pixels).
+    pub ransac_threshold_px: f64,
+    pub ransac_iterations: u32,
+    /// Huber kernel width for LM (pixels).
+    pub huber_px: f64,
+    /// A pair counts as an LM inlier under this residual (pixels).
+    pub inlier_px: f64,
+}
+
+impl Default for PoseConfig {
+    fn default() -> Self {
+        PoseConfig {
+            min_inliers: 30,
+            max_rms_px: 1.5,
+            max_sigma_deg: 0.1,
+            min_spread: 0.3,
+            ransac_threshold_px: 3.0,
+            ransac_iterations: 300,
+            huber_px: 1.5,
+            inlier_px: 3.0,
+        }
+    }
+}
+
+pub struct PoseSolver {
+    cfg: PoseConfig,
+    k: Intrinsics,
+    r_ref: Rotation3<f64>,
+    width: f64,
+    height: f64,
+    mask: Vec<bool>,
+    /// Last good pose, the start for the next solve when RANSAC is not needed.
+    pub last_pose: Option<Se3>,
+}
+
+/// The solver's verdict on one frame, before the stage stamps it.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PoseOutcome {
+    pub valid: bool,
+    pub reason: u16,
+    pub tilt_x_deg: f64,
+    pub tilt_y_deg: f64,
+    pub yaw_deg: f64,
+    pub sigma_x_deg: f64,
+    pub sigma_y_deg: f64,
+    pub rms_px: f64,
+    pub inliers: usize,
+}
+
+impl PoseSolver {
+    pub fn new(cfg: &PoseConfig, k: Intrinsics, r_ref: Rotation3<f64>, width: u32, height: u32, max_pairs: usize) -> Self {
+        PoseSolver { cfg: cfg.clone(), k, r_ref, width: width as f64, height: height as f64, mask: vec![false; max_pairs], last_pose: None }
+    }
+
+    /// Solve one keyframe's pairs (RANSAC start) or a tracked frame's (start
+    /// from `last_pose` when `use_prior`).
+    pub fn solve(&mut self, pairs: &[Correspondence], use_prior: bool, seed: u64) -> PoseOutcome {
+        let mut out = PoseOutcome::default();
+        let n = pairs.len().min(self.mask.len());
+        let pairs = &pairs[..n];
+        let mask = &mut self.mask[..n];
+        if n < 4 {
+            out.reason = InvalidReason::NoFeatures.code();
+            return out;
+        }
+        let init = match (use_prior, self.last_pose) {
+            (true, Some(p)) => Some(p),
+            _ => {
+                let rp = RansacParams {
+                    max_iterations: self.cfg.ransac_iterations,
+                    threshold_px: self.cfg.ransac_threshold_px,
+                    min_inliers: 4,
+                    seed,
+                    ..RansacParams::default()
+                };
+                ransac_planar_pose(pairs, &self.k, &rp, mask).map(|(p, _)| p)
+            }
+        };
+        let Some(init) = init else {
+            out.reason = InvalidReason::NoPose.code();
+            return out;
+        };
+        let lp = LmParams { huber_px: self.cfg.huber_px, inlier_px: self.cfg.inlier_px, ..LmParams::default() };
+        let Some(est) = refine_lm(pairs, &self.k, &init, &lp, mask) else {
+            out.reason = InvalidReason::NoPose.code();
+            return out;
+        };
+        let (tilt, sx, sy) = tilt_with_sigma(&self.r_ref, &est);
+        out.tilt_x_deg = tilt.tilt_x_deg;
+        out.tilt_y_deg = tilt.tilt_y_deg;
+        out.yaw_deg = tilt.yaw_deg;
+        out.sigma_x_deg = sx;
+        out.sigma_y_deg = sy;
+        out.rms_px = est.rms_px;
+        out.inliers = est.inliers;
+        let spread = grid_spread(pairs, mask, self.width, self.height);
+        let reason = if est.inliers < self.cfg.min_inliers {
+            InvalidReason::TooFewInliers
+        } else if spread < self.cfg.min_spread {
+            InvalidReason::PoorSpread
+        } else if est.rms_px > self.cfg.max_rms_px {
+            InvalidReason::HighReprojection
+        } else if !(sx.is_finite() && sy.is_finite()) || sx.max(sy) > self.cfg.max_sigma_deg {
+            InvalidReason::HighSigma
+        } else {
+            InvalidReason::None
+        };
+        out.valid = reason == InvalidReason::None;
+        out.reason = reason.code();
+        self.last_pose = if out.valid { Some(est.pose) } else { None };
+        out
+    }
+}
+
+/// Share of the 4x4 image grid cells that hold at least one inlier.
+pub fn grid_spread(pairs: &[Correspondence], mask: &[bool], width: f64, height: f64) -> f64 {
+    let mut cells = 0u16;
+    for (p, _) in pairs.iter().zip(mask).filter(|(_, &m)| m) {
+        let cx = ((p.u as f64 / width * 4.0) as i32).clamp(0, 3);
+        let cy = ((p.v as f64 / height * 4.0) as i32).clamp(0, 3);
+        cells |= 1 << (cy * 4 + cx);
+    }
+    cells.count_ones() as f64 / 16.0
+}
+
+impl PoseOutcome {
+    /// Fill the measurement fields this outcome decides.
+    pub fn write_into(&self, m: &mut Measurement) {
+        m.valid = self.valid as u8;
+        m.invalid_reason = self.reason;
+        m.tilt_x_deg = self.tilt_x_deg;
+        m.tilt_y_deg = self.tilt_y_deg;
+        m.yaw_deg = self.yaw_deg;
+        m.sigma_x_deg = self.sigma_x_deg;
+        m.sigma_y_deg = self.sigma_y_deg;
+        m.reproj_rms_px = self.rms_px;
+        m.inliers = self.inliers.min(u16::MAX as usize) as u16;
+    }
+}
+
+/// The pose stage loop: matches → measurement (latest-value slot for the PLC
+/// writer, and the optional tap).
+pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, solver: &mut PoseSolver, barrier: &std::sync::Barrier) -> anyhow::Result<super::StageReport> {
+    use super::messages::{DropReason, MatchSet, STAGE_MATCH, STAGE_POSE};
+    let (_node, rx) = super::start_together(shared, barrier, || {
+        let node = crate::rt::channel::node("pose")?;
+        let rx = links.rx::<MatchSet>(&node, "matches")?;
+        Ok((node, rx))
+    })?;
+    let mut report = super::StageReport::new(STAGE_POSE);
+    while let Some(input) = super::next_input(&rx, shared, STAGE_POSE, STAGE_MATCH)? {
+        let set: &MatchSet = &input;
+        let mut hdr = set.hdr;
+        let t_in = report.arrive(&mut hdr, STAGE_MATCH);
+        if super::is_stale(shared, STAGE_POSE, &hdr, t_in) {
+            shared.accounting.dropped(DropReason::Stale);
+            continue;
+        }
+        let outcome = solver.solve(&set.pairs[..set.count as usize], false, hdr.seq);
+        drop(input);
+        report.depart(&mut hdr);
+        let mut m = Measurement { seq: hdr.seq, t_capture_ns: hdr.t_capture_ns, t_measured_ns: hdr.stamps.t_out[STAGE_POSE], truth: hdr.truth, kind: hdr.kind, ..Default::default() };
+        outcome.write_into(&mut m);
+        if m.is_valid() {
+            shared.accounting.measured();
+        } else {
+            shared.accounting.invalid(m.reason());
+        }
+        shared.latest.publish(m);
+        if let Some(tap) = &shared.tap {
+            let _ = tap.try_send(m);
+        }
+    }
+    super::finish(shared, STAGE_POSE);
+    Ok(report.closed())
+}

@@ -1,0 +1,93 @@
+//! Exact frame accounting: every captured frame ends as measured (valid) or
+//! dropped with exactly one named reason — a stage-level drop (stale, overrun,
+//! source error, ...) or the pose stage's verdict (too few inliers, poor
+//! spread, ...). Counters are relaxed atomics: stages increment, nobody locks.
+
+use crate::measurement::InvalidReason;
+use crate::stages::messages::DropReason;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+
+#[derive(Default)]
+pub struct Accounting {
+    captured: AtomicU64,
+    measured: AtomicU64,
+    dropped: [AtomicU64; DropReason::ALL.len()],
+    invalid: [AtomicU64; InvalidReason::ALL.len()],
+}
+
+/// A consistent-enough copy for reports (taken after the pipeline drained it
+/// is exact).
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct FrameCounts {
+    pub captured: u64,
+    pub measured: u64,
+    pub dropped: BTreeMap<String, u64>,
+}
+
+impl FrameCounts {
+    pub fn dropped_total(&self) -> u64 {
+        self.dropped.values().sum()
+    }
+    /// captured = measured + Σ dropped.
+    pub fn balanced(&self) -> bool {
+        self.captured == self.measured + self.dropped_total()
+    }
+}
+
+impl Accounting {
+    pub fn captured(&self) {
+        self.captured.fetch_add(1, Relaxed);
+    }
+    pub fn measured(&self) {
+        self.measured.fetch_add(1, Relaxed);
+    }
+    pub fn dropped(&self, why: DropReason) {
+        self.dropped[why as usize].fetch_add(1, Relaxed);
+    }
+    /// The pose stage refused the frame's measurement.
+    pub fn invalid(&self, why: InvalidReason) {
+        self.invalid[why.code() as usize].fetch_add(1, Relaxed);
+    }
+
+    pub fn snapshot(&self) -> FrameCounts {
+        let mut dropped = BTreeMap::new();
+        for r in DropReason::ALL.iter().skip(1) {
+            let n = self.dropped[*r as usize].load(Relaxed);
+            if n > 0 {
+                dropped.insert(r.name().to_string(), n);
+            }
+        }
+        for r in InvalidReason::ALL.iter().skip(1) {
+            let n = self.invalid[r.code() as usize].load(Relaxed);
+            if n > 0 {
+                *dropped.entry(r.name().to_string()).or_insert(0) += n;
+            }
+        }
+        FrameCounts { captured: self.captured.load(Relaxed), measured: self.measured.load(Relaxed), dropped }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn counts_balance() {
+        let a = Accounting::default();
+        for _ in 0..10 {
+            a.captured();
+        }
+        for _ in 0..6 {
+            a.measured();
+        }
+        a.dropped(DropReason::Stale);
+        a.dropped(DropReason::Overrun);
+        a.invalid(InvalidReason::TooFewInliers);
+        a.invalid(InvalidReason::TooFewInliers);
+        let s = a.snapshot();
+        assert!(s.balanced(), "{s:?}");
+        assert_eq!(s.dropped["too_few_inliers"], 2);
+        assert_eq!(s.dropped["stale"], 1);
+    }
+}

@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Installs the third-party Modbus peers that tests/plc_peers.rs runs against:
+#   - a Python venv at $REPO/.venv-peers with pymodbus==3.16.1 (the PLC as a server)
+#   - mbpoll (the PLC as a client), from Debian's packages if missing
+# Idempotent and quiet when everything is already there.
+set -euo pipefail
+
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+VENV="$REPO/.venv-peers"
+PYMODBUS_VERSION="3.16.1"
+PY="${PYTHON:-python3}"
+
+have_pymodbus() {
+    [ -x "$VENV/bin/python" ] &&
+        "$VENV/bin/python" -c "import pymodbus, sys; sys.exit(0 if pymodbus.__version__ == '$PYMODBUS_VERSION' else 1)" 2>/dev/null
+}
+
+if ! have_pymodbus; then
+    echo "setup-peers: creating $VENV with pymodbus==$PYMODBUS_VERSION"
+    if [ ! -x "$VENV/bin/python" ]; then
+        if ! "$PY" -m venv "$VENV" 2>/dev/null; then
+            # Debian's python3 needs python3-venv for ensurepip.
+            if command -v apt-get >/dev/null; then
+                apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-venv >/dev/null
+            fi
+            rm -rf "$VENV"
+            "$PY" -m venv "$VENV"
+        fi
+    fi
+    "$VENV/bin/python" -m pip install -q "pymodbus==$PYMODBUS_VERSION"
+    printf "*\n" > "$VENV/.gitignore"
+    have_pymodbus || { echo "setup-peers: pymodbus import failed in $VENV" >&2; exit 1; }
+fi
+
+if ! command -v mbpoll >/dev/null; then
+    echo "setup-peers: installing mbpoll (apt)"
+    if [ "$(id -u)" -ne 0 ]; then
+        echo "setup-peers: mbpoll is missing and needs root to install: sudo apt-get install mbpoll" >&2
+        exit 1
+    fi
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get install -y -qq mbpoll >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq mbpoll >/dev/null; }
+    command -v mbpoll >/dev/null || { echo "setup-peers: mbpoll install failed" >&2; exit 1; }
+fi
