@@ -53,7 +53,7 @@ enum Command {
         /// classes21: the study's 21 classes (0, x+1..x+10, y+1..y+10); continuous: uniform tilts in ±10°.
         #[arg(long, default_value = "continuous")]
         kind: String,
-        /// Images (continuous) or images per class (classes21).
+        /// continuous: number of images (default 200); classes21: images PER CLASS (default 10, so 210).
         #[arg(long)]
         count: Option<usize>,
         #[arg(long, default_value_t = 7)]
@@ -61,6 +61,9 @@ enum Command {
         /// Sensor noise σ, gray levels.
         #[arg(long, default_value_t = 2.0)]
         noise: f64,
+        /// Replace a dataset already in --out (its images are removed first).
+        #[arg(long)]
+        force: bool,
     },
     /// Measure every image of a DATASET.md directory and report the errors.
     Eval {
@@ -81,7 +84,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo { seconds, json, plc, fps, every } => tiltcam::app::demo(tiltcam::app::DemoOptions { seconds, json, plc, fps, every }),
         Command::Run { config, seconds, json, every } => tiltcam::app::run(&config, seconds, json, every),
-        Command::Synth { out, kind, count, seed, noise } => tiltcam::app::synth(&out, &kind, count, seed, noise),
+        Command::Synth { out, kind, count, seed, noise, force } => tiltcam::app::synth(&out, &kind, count, seed, noise, force),
         Command::Eval { dataset, json, config } => tiltcam::app::eval(&dataset, json, config.as_deref()),
     };
     match result {

@@ -9,4 +9,4 @@ bash deploy/bootstrap.sh
 bash tests/peers/setup-peers.sh
 export TILTCAM_PEER_PYTHON="${TILTCAM_PEER_PYTHON:-$here/.venv-peers/bin/python}"
 # Release: the pipeline tests run real frames through real stages.
-cargo test --release "$@"
+cargo test --release --no-fail-fast "$@"

@@ -161,7 +161,7 @@ pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource
         }
         SourceKind::Replay => {
             let dir = cfg.resolve(cfg.source.dir.as_ref().expect("checked at load"));
-            { let _ = dir; bail!("TEMP") }
+            super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb)
         }
         SourceKind::V4l2 => bail!(
             "source.kind = \"v4l2\" needs a reference of the level platform, made at commissioning; \

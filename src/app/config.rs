@@ -32,17 +32,12 @@ pub struct AppConfig {
 
 /// `[camera]`: `model = "study"` (the study's camera, built in) or
 /// `file = "camera.yaml"` (OpenCV FileStorage or ROS camera_info).
-#[derive(Debug, Clone, Deserialize)]
+/// Neither given: the study's camera.
+#[derive(Debug, Clone, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CameraSection {
     pub model: Option<String>,
     pub file: Option<PathBuf>,
-}
-
-impl Default for CameraSection {
-    fn default() -> Self {
-        CameraSection { model: Some("study".into()), file: None }
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]

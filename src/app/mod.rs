@@ -2,6 +2,8 @@
 
 pub mod appliance;
 pub mod config;
+pub mod eval;
+pub mod replay;
 
 use anyhow::{Context, Result};
 use appliance::{run_appliance, RunOptions, Summary};
@@ -50,9 +52,9 @@ pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u6
     finish(&summary, json.as_deref())
 }
 
-pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64) -> Result<ExitCode> {
-    let _ = (out, kind, count, seed, noise);
-    anyhow::bail!("TEMP")
+pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, force: bool) -> Result<ExitCode> {
+    eval::synth(out, kind, count, seed, noise, force)?;
+    Ok(ExitCode::SUCCESS)
 }
 
 pub fn eval(dataset: &Path, json: bool, config: Option<&Path>) -> Result<ExitCode> {
@@ -60,6 +62,11 @@ pub fn eval(dataset: &Path, json: bool, config: Option<&Path>) -> Result<ExitCod
         Some(p) => AppConfig::load(p)?.vision(),
         None => AppConfig::parse(DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?.vision(),
     };
-    let _ = (dataset, json, vision);
-    anyhow::bail!("TEMP")
+    let report = eval::evaluate(dataset, &vision)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        report.print_table();
+    }
+    Ok(ExitCode::SUCCESS)
 }

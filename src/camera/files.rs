@@ -143,7 +143,7 @@ pub mod fsyaml {
         s
     }
 
-    pub struct Parser<'a> {
+    struct Parser<'a> {
         file: &'a str,
         lines: Vec<Line>,
         pos: usize,

@@ -229,7 +229,7 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
     };
 
     let cam = &opts.camera;
-    let renderer = Renderer::new(cam, &opts.scene);
+    let renderer = Renderer::try_new(cam, &opts.scene).map_err(anyhow::Error::msg)?;
     let (w, h) = (cam.width, cam.height);
     let mut buf = vec![0u8; w as usize * h as usize];
 

@@ -8,6 +8,13 @@
 //! - [`TiltProfile`]: the scripted motion (steps, ramps, sines, vibration).
 //! - [`SyntheticSource`]: a [`FrameSource`] that renders ahead on its own
 //!   thread and releases frames at their due time.
+//!
+//! The default scene: camera 0.90 m from the platform centre, optical axis
+//! 25° off the platform normal (seen from 4° to the side), so
+//! `plane_rvec ≈ [2.70608, -0.00973, -0.04400]`, `plane_tvec = [0, 0, 0.9]`;
+//! the 0.5 x 0.4 m platform covers 55 % of the 704x396 view at level (all of
+//! it in view), 47–58 % at ±10°; a concrete floor with a safety line and two
+//! steel rails lies 0.15 m below it and never moves.
 
 pub mod profile;
 pub mod render;
@@ -146,6 +153,45 @@ impl SceneConfig {
         }
     }
 
+    /// Check the numbers (e.g. after reading a config file); the message
+    /// names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let all = self.plane_rvec.iter().chain(&self.plane_tvec).chain(&self.pivot).chain(&self.platform_extent);
+        if all.clone().any(|v| !v.is_finite()) {
+            return Err("scene: plane_rvec, plane_tvec, pivot and platform_extent must be finite numbers".into());
+        }
+        let [x0, x1, y0, y1] = self.platform_extent;
+        if !(x0 < x1 && y0 < y1) {
+            return Err(format!("scene.platform_extent: expected xmin < xmax and ymin < ymax, got {:?}", self.platform_extent));
+        }
+        if !(self.texel_m >= 1e-4 && self.texel_m <= 0.01) {
+            return Err(format!("scene.texel_m: {} m is outside [0.0001, 0.01]", self.texel_m));
+        }
+        if (x1 - x0).max(y1 - y0) / self.texel_m > 8000.0 {
+            return Err(format!("scene: the platform is over 8000 texels across at texel_m {}; use a coarser texel", self.texel_m));
+        }
+        if self.plane_tvec[2] <= 0.0 {
+            return Err(format!("scene.plane_tvec: the platform must be in front of the camera (tz > 0), got {}", self.plane_tvec[2]));
+        }
+        if !(self.platform_thickness_m >= 0.0 && self.floor_depth_m > self.platform_thickness_m) {
+            return Err(format!("scene: need 0 <= platform_thickness_m ({}) < floor_depth_m ({})", self.platform_thickness_m, self.floor_depth_m));
+        }
+        if !(self.texture_blur_m >= 0.0 && self.texture_blur_m <= 0.01) {
+            return Err(format!("scene.texture_blur_m: {} m is outside [0, 0.01]", self.texture_blur_m));
+        }
+        let l = &self.lighting;
+        if !(l.gain > 0.0 && l.gain.is_finite() && l.offset.is_finite() && (0.0..1.0).contains(&l.vignetting) && (0.0..=1.0).contains(&l.ambient)) {
+            return Err("scene.lighting: need gain > 0, 0 <= vignetting < 1, 0 <= ambient <= 1".into());
+        }
+        if !(l.gain_period_s > 0.0 && l.offset_period_s > 0.0 && l.gain_swing.abs() < 1.0 && l.offset_swing.is_finite()) {
+            return Err("scene.lighting: need periods > 0 and |gain_swing| < 1".into());
+        }
+        if l.light_dir.iter().all(|v| *v == 0.0) || l.light_dir.iter().any(|v| !v.is_finite()) {
+            return Err("scene.lighting.light_dir: must be a non-zero direction".into());
+        }
+        Ok(())
+    }
+
     /// `R_ref` (platform → camera) of the level platform.
     pub fn level_rotation(&self) -> Rotation3<f64> {
         Rotation3::new(Vector3::from(self.plane_rvec))
@@ -264,7 +310,8 @@ impl SyntheticSource {
         frame_limit: Option<u64>,
     ) -> Result<Self, SourceError> {
         let opts = SyntheticOptions { fps, noise_sigma, seed, frame_limit, ..SyntheticOptions::default() };
-        Self::with_renderer(Arc::new(Renderer::new(&camera, &scene)), profile, opts)
+        let renderer = Renderer::try_new(&camera, &scene).map_err(|e| SourceError::Other(format!("synthetic: {e}")))?;
+        Self::with_renderer(Arc::new(renderer), profile, opts)
     }
 
     /// A synthetic camera on an existing renderer (share one between sources).

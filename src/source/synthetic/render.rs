@@ -8,6 +8,12 @@
 //! one division, a bilinear texture sample, lighting, vignetting, Gaussian
 //! sensor noise, clamp. Edges of the platform are anti-aliased analytically.
 //! No allocation per frame.
+//!
+//! Cost (release, one thread, 704x396, default scene): 3.6 ms per frame at
+//! best, 5–6 ms mean, measured on the shared 2-core development VM with other
+//! builds running (`cargo test --release --lib -- --ignored render_cost_report
+//! --nocapture`). Building a renderer takes ~1.2 s the first time (textures,
+//! then cached per process), ~0.3 s after.
 
 use std::sync::Arc;
 
@@ -74,8 +80,23 @@ pub struct Renderer {
 }
 
 impl Renderer {
-    /// Precompute rays, background and textures (a few hundred ms in release).
+    /// Precompute rays, background and textures (about a second in release
+    /// the first time; textures are then cached). Panics on an invalid scene
+    /// (see [`Renderer::try_new`]).
     pub fn new(cam: &CameraModel, scene: &SceneConfig) -> Renderer {
+        Self::try_new(cam, scene).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// As `new`, but an invalid scene or camera is an error naming the field.
+    pub fn try_new(cam: &CameraModel, scene: &SceneConfig) -> Result<Renderer, String> {
+        scene.validate()?;
+        if cam.width == 0 || cam.height == 0 || cam.width > 16384 || cam.height > 16384 || !(cam.fx > 0.0 && cam.fy > 0.0) {
+            return Err(format!("camera: unusable model {}x{} fx {} fy {}", cam.width, cam.height, cam.fx, cam.fy));
+        }
+        Ok(Self::build(cam, scene))
+    }
+
+    fn build(cam: &CameraModel, scene: &SceneConfig) -> Renderer {
         let (w, h) = (cam.width as usize, cam.height as usize);
         let r_ref = scene.level_rotation();
         let t_ref = scene.level_translation();
@@ -266,6 +287,9 @@ impl Renderer {
         let faces = &faces[..nf];
 
         let (tw, th) = (self.top.width as f32, self.top.height as f32);
+        // texels: pixels nearer the border than this take the anti-aliased
+        // path (a pixel is at most ~3 texels wide at 0.5 mm and the coverage
+        // ramp is +-0.5 px, so 4 texels is safe)
         let margin = 4.0f32;
         let gain = p.gain as f32;
         let offset = p.offset as f32 + 0.5; // + 0.5: round on the cast

@@ -296,3 +296,15 @@ fn render_cost_report() {
     }
     eprintln!("render 704x396: mean {:.2} ms/frame, best {:.2} ms", t0.elapsed().as_secs_f64() * 1e3 / n as f64, best * 1e3);
 }
+
+#[test]
+fn invalid_scenes_are_refused_by_field() {
+    let bad = SceneConfig { texel_m: 0.0, ..SceneConfig::default() };
+    let e = Renderer::try_new(&CameraModel::study(), &bad).err().unwrap();
+    assert!(e.starts_with("scene.texel_m"), "{e}");
+    let bad = SceneConfig { platform_extent: [0.2, -0.2, -0.1, 0.1], ..SceneConfig::default() };
+    assert!(bad.validate().unwrap_err().starts_with("scene.platform_extent"));
+    let e = SyntheticSource::new(CameraModel::study(), SceneConfig::default(), TiltProfile::static_level(), 0.0, 2.0, 1, None).err().unwrap();
+    assert!(e.to_string().contains("fps"), "{e}");
+    assert!(SceneConfig::default().validate().is_ok());
+}

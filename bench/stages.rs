@@ -1,0 +1,66 @@
+//! Per-stage benchmarks on rendered frames of the study's camera (704x396):
+//! undistort, ORB, match/NMS, pose (RANSAC + LM), and the whole chain.
+//!
+//!     cargo bench --bench stages
+//!
+//! Criterion prints each stage's time; compare stages side by side in one run.
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use std::sync::Arc;
+use tiltcam::camera::CameraModel;
+use tiltcam::geometry::tilt::Tilt;
+use tiltcam::geometry::Correspondence;
+use tiltcam::reference::PlanePose;
+use tiltcam::source::synthetic::render::{FrameParams, Renderer};
+use tiltcam::source::synthetic::SceneConfig;
+use tiltcam::stages::chain::{build_reference, Chain, VisionConfig};
+use tiltcam::stages::matcher::Matcher;
+use tiltcam::stages::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
+use tiltcam::stages::orb::OrbExtractor;
+use tiltcam::stages::pose::PoseSolver;
+use tiltcam::stages::undistort::Undistorter;
+
+fn stages(c: &mut Criterion) {
+    opencv::core::set_num_threads(1).unwrap();
+    let cam = CameraModel::study();
+    let scene = SceneConfig::default();
+    let renderer = Renderer::new(&cam, &scene);
+    let n = (cam.width * cam.height) as usize;
+    let mut level = vec![0u8; n];
+    renderer.render(&FrameParams::clean(Tilt::default()), &mut level);
+    let vision = VisionConfig::default();
+    let plane = PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent));
+    let reference = Arc::new(build_reference(&cam, &level, plane, &vision.orb).unwrap());
+    let tilt = Tilt { tilt_x_deg: 4.0, tilt_y_deg: -3.0, yaw_deg: 0.2 };
+    let mut frame = vec![0u8; n];
+    renderer.render(&renderer.frame_params(tilt, 0.0, 1, 2.0, 5), &mut frame);
+
+    let und = Undistorter::new(&cam).unwrap();
+    let mut rect = vec![0u8; n];
+    c.bench_function("undistort remap 704x396", |b| b.iter(|| und.apply(black_box(&frame), &mut rect).unwrap()));
+    und.apply(&frame, &mut rect).unwrap();
+
+    let mut orb = OrbExtractor::new(&vision.orb).unwrap();
+    let mut kps = vec![Keypoint::default(); MAX_FEATURES];
+    let mut desc = vec![[0u8; 32]; MAX_FEATURES];
+    c.bench_function("orb detect+spread+describe", |b| b.iter(|| orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap()));
+    let nf = orb.extract(&rect, cam.width, cam.height, &mut kps, &mut desc).unwrap();
+
+    let mut matcher = Matcher::new(&vision.matching, &reference, MAX_FEATURES);
+    let mut pairs = vec![Correspondence::default(); MAX_CORRESPONDENCES];
+    c.bench_function("match brute-force hamming + ratio + NMS", |b| b.iter(|| matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs)));
+    let np = matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs).screened;
+
+    let mut solver = PoseSolver::new(&vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
+    c.bench_function("pose ransac + LM + tilt sigma", |b| b.iter(|| solver.solve(black_box(&pairs[..np]), false, 7)));
+
+    let mut chain = Chain::new(&cam, reference.clone(), &vision).unwrap();
+    c.bench_function("whole chain per keyframe", |b| b.iter(|| chain.measure(black_box(&frame), 3).unwrap()));
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(30);
+    targets = stages
+}
+criterion_main!(benches);

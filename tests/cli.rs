@@ -1,0 +1,49 @@
+//! The `tiltcam` binary as a user runs it.
+
+use std::process::Command;
+
+fn tiltcam() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_tiltcam"))
+}
+
+#[test]
+fn demo_writes_the_summary_json_with_the_documented_keys() {
+    let dir = std::env::temp_dir().join(format!("tiltcam-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("summary.json");
+    let out = tiltcam().args(["demo", "--seconds", "3", "--every", "30", "--json"]).arg(&json).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "demo failed: {}\n{}", stdout, String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("true_x") && stdout.contains("e2e_ms"), "no live rows header:\n{stdout}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in ["captured", "measured", "dropped"] {
+        assert!(v["frames"][key].is_number() || v["frames"][key].is_object(), "frames.{key} missing: {v}");
+    }
+    for axis in ["tilt_x", "tilt_y"] {
+        assert!(v["rms_deg"][axis].as_f64().unwrap() < 0.1, "{v}");
+        assert!(v["max_abs_deg"][axis].is_number());
+    }
+    for p in ["p50", "p99", "p999", "max"] {
+        assert!(v["e2e_us"][p].as_u64().unwrap() > 0, "e2e_us.{p}: {v}");
+    }
+    assert!(v["fps"].as_f64().unwrap() > 20.0, "{v}");
+    assert!(v["best_effort"].is_boolean());
+    let captured = v["frames"]["captured"].as_u64().unwrap();
+    let measured = v["frames"]["measured"].as_u64().unwrap();
+    let dropped: u64 = v["frames"]["dropped"].as_object().unwrap().values().map(|x| x.as_u64().unwrap()).sum();
+    assert_eq!(captured, measured + dropped);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_malformed_config_names_the_file_and_line_and_exits_non_zero() {
+    let dir = std::env::temp_dir().join(format!("tiltcam-cli-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("cell.toml");
+    std::fs::write(&cfg, "[source]\nkind = \"synthetic\"\nfsp = 30\n").unwrap();
+    let out = tiltcam().args(["run", "--config"]).arg(&cfg).args(["--seconds", "1"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("cell.toml:3") && err.contains("fsp"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
