@@ -48,6 +48,39 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
         // A failed notify only means nobody listens (shutdown); the sample is queued anyway.
         let _ = self.notifier.notify();
     }
+
+    /// After `send`: true when the sample reached the next stage (which is
+    /// then woken), false when its queue was full (the caller accounts the
+    /// frame as an overrun).
+    pub fn delivered(&self, sent: Result<usize, iceoryx2::port::SendError>) -> Result<bool> {
+        match sent.map_err(|e| anyhow!("send: {e:?}"))? {
+            0 => Ok(false),
+            _ => {
+                self.notify();
+                Ok(true)
+            }
+        }
+    }
+}
+
+/// Message types for which all-zero bytes are a valid value (plain numbers
+/// and arrays of them), so a loaned sample can be zeroed and used in place.
+///
+/// # Safety
+/// Implement only for `#[repr(C)]` types made of integers, floats and arrays
+/// or structs of them.
+pub unsafe trait ZeroValid {}
+
+impl<T: Debug + ZeroCopySend + ZeroValid + 'static> Tx<T, ()> {
+    /// Loan a sample, zeroed, ready to fill in place.
+    pub fn loan_zeroed(&self) -> Result<iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>> {
+        let mut s = self.publisher.loan_uninit().map_err(|e| anyhow!("loan: {e:?}"))?;
+        // SAFETY: T: ZeroValid, so the zeroed memory holds a valid T.
+        unsafe {
+            std::ptr::write_bytes(s.payload_mut().as_mut_ptr(), 0, 1);
+            Ok(s.assume_init())
+        }
+    }
 }
 
 impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> Rx<P, H> {
@@ -139,87 +172,72 @@ impl Links {
             .map_err(|e| anyhow!("event service {link}: {e:?}"))
     }
 
-    /// Image link: a byte slice of up to `max_len` pixels with a `FrameHeader`.
+    /// The image service: a byte slice of pixels with a `FrameHeader`.
+    fn frame_service(&self, node: &Node<ipc::Service>, link: &str) -> Result<PubSubFactory<[u8], FrameHeader>> {
+        let b = node.service_builder(&self.service_name(link)?).publish_subscribe::<[u8]>().user_header::<FrameHeader>();
+        link_settings(b).open_or_create().map_err(|e| anyhow!("image link {link}: {e:?}"))
+    }
+
+    /// A fixed-size message service (features, matches).
+    fn message_service<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<PubSubFactory<T, ()>> {
+        let b = node.service_builder(&self.service_name(link)?).publish_subscribe::<T>();
+        link_settings(b).open_or_create().map_err(|e| anyhow!("link {link}: {e:?}"))
+    }
+
+    fn notifier(&self, node: &Node<ipc::Service>, link: &str) -> Result<Notifier<ipc::Service>> {
+        self.event_pair(node, link)?.notifier_builder().create().map_err(|e| anyhow!("notifier on {link}: {e:?}"))
+    }
+
+    fn listener(&self, node: &Node<ipc::Service>, link: &str) -> Result<Listener<ipc::Service>> {
+        self.event_pair(node, link)?.listener_builder().create().map_err(|e| anyhow!("listener on {link}: {e:?}"))
+    }
+
+    /// Image link sender; frames of up to `max_len` pixels.
     pub fn frames_tx(&self, node: &Node<ipc::Service>, link: &str, max_len: usize) -> Result<FrameTx> {
-        let svc = node
-            .service_builder(&self.service_name(link)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>()
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(QUEUE_DEPTH)
-            .history_size(0)
-            .max_publishers(1)
-            .max_subscribers(2)
-            .max_nodes(8)
-            .open_or_create()
-            .map_err(|e| anyhow!("image link {link}: {e:?}"))?;
-        let publisher = svc
+        let publisher = self
+            .frame_service(node, link)?
             .publisher_builder()
             .initial_max_slice_len(max_len)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .max_loaned_samples(2)
             .create()
             .map_err(|e| anyhow!("publisher on {link}: {e:?}"))?;
-        let notifier = self.event_pair(node, link)?.notifier_builder().create().map_err(|e| anyhow!("notifier on {link}: {e:?}"))?;
-        Ok(Tx { publisher, notifier })
+        Ok(Tx { publisher, notifier: self.notifier(node, link)? })
     }
 
     pub fn frames_rx(&self, node: &Node<ipc::Service>, link: &str) -> Result<FrameRx> {
-        let svc = node
-            .service_builder(&self.service_name(link)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>()
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(QUEUE_DEPTH)
-            .history_size(0)
-            .max_publishers(1)
-            .max_subscribers(2)
-            .max_nodes(8)
-            .open_or_create()
-            .map_err(|e| anyhow!("image link {link}: {e:?}"))?;
-        let subscriber = svc.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
-        let listener = self.event_pair(node, link)?.listener_builder().create().map_err(|e| anyhow!("listener on {link}: {e:?}"))?;
-        Ok(Rx { subscriber, listener })
+        let subscriber = self.frame_service(node, link)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+        Ok(Rx { subscriber, listener: self.listener(node, link)? })
     }
 
-    /// Fixed-size message link (features, matches).
     pub fn tx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Tx<T, ()>> {
-        let svc = node
-            .service_builder(&self.service_name(link)?)
-            .publish_subscribe::<T>()
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(QUEUE_DEPTH)
-            .history_size(0)
-            .max_publishers(1)
-            .max_subscribers(2)
-            .max_nodes(8)
-            .open_or_create()
-            .map_err(|e| anyhow!("link {link}: {e:?}"))?;
-        let publisher = svc.publisher_builder().backpressure_strategy(BackpressureStrategy::DiscardData).max_loaned_samples(2).create().map_err(|e| anyhow!("publisher on {link}: {e:?}"))?;
-        let notifier = self.event_pair(node, link)?.notifier_builder().create().map_err(|e| anyhow!("notifier on {link}: {e:?}"))?;
-        Ok(Tx { publisher, notifier })
+        let publisher = self
+            .message_service::<T>(node, link)?
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| anyhow!("publisher on {link}: {e:?}"))?;
+        Ok(Tx { publisher, notifier: self.notifier(node, link)? })
     }
 
     pub fn rx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Rx<T, ()>> {
-        let svc = node
-            .service_builder(&self.service_name(link)?)
-            .publish_subscribe::<T>()
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(QUEUE_DEPTH)
-            .history_size(0)
-            .max_publishers(1)
-            .max_subscribers(2)
-            .max_nodes(8)
-            .open_or_create()
-            .map_err(|e| anyhow!("link {link}: {e:?}"))?;
-        let subscriber = svc.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
-        let listener = self.event_pair(node, link)?.listener_builder().create().map_err(|e| anyhow!("listener on {link}: {e:?}"))?;
-        Ok(Rx { subscriber, listener })
+        let subscriber = self.message_service::<T>(node, link)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+        Ok(Rx { subscriber, listener: self.listener(node, link)? })
     }
 }
 
-/// Give a loaned-but-unwritten sample a context for `?` in stage loops.
-pub fn loan_err<E: Debug>(link: &'static str) -> impl FnOnce(E) -> anyhow::Error {
-    move |e| anyhow!("loan on {link}: {e:?}")
-}
+type PubSubFactory<P, H> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, P, H>;
 
+/// Every link has the same shape: one publisher, a short queue that refuses
+/// (rather than overwrites) when full, no history for late subscribers.
+fn link_settings<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
+    b: iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service>,
+) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service> {
+    b.enable_safe_overflow(false)
+        .subscriber_max_buffer_size(QUEUE_DEPTH)
+        .history_size(0)
+        .max_publishers(1)
+        .max_subscribers(2)
+        .max_nodes(8)
+}

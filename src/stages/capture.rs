@@ -58,10 +58,10 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, barrier
                 report.service_us.saturating_record(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000);
                 report.frames += 1;
                 *sample.user_header_mut() = hdr;
-                match sample.send() {
-                    Ok(0) => shared.accounting.dropped(DropReason::Overrun),
-                    Ok(_) => tx.notify(),
-                    Err(e) => break Err(anyhow!("capture: send failed: {e:?}")),
+                match tx.delivered(sample.send()) {
+                    Ok(true) => {}
+                    Ok(false) => shared.accounting.dropped(DropReason::Overrun),
+                    Err(e) => break Err(e.context("capture")),
                 }
             }
             Err(SourceError::Timeout(_)) => events.timeouts += 1,

@@ -217,13 +217,8 @@ pub fn run(
             shared.accounting.dropped(DropReason::Stale);
             continue;
         }
-        let mut out = tx.publisher.loan_uninit().map_err(|e| anyhow::anyhow!("match: loan: {e:?}"))?;
-        // SAFETY: MatchSet is plain numeric data; all-zero bytes are a valid value.
-        let set: &mut MatchSet = unsafe {
-            let p = out.payload_mut().as_mut_ptr();
-            std::ptr::write_bytes(p, 0, 1);
-            &mut *p
-        };
+        let mut out = tx.loan_zeroed()?;
+        let set: &mut MatchSet = out.payload_mut();
         let n = f.count as usize;
         let stats = matcher.match_frame(reference, &f.keypoints[..n], &f.descriptors[..n], &mut set.pairs);
         drop(input);
@@ -236,11 +231,8 @@ pub fn run(
         set.features = n as u32;
         report.depart(&mut hdr);
         set.hdr = hdr;
-        // SAFETY: fully initialised above.
-        let out = unsafe { out.assume_init() };
-        match out.send().map_err(|e| anyhow::anyhow!("match: send: {e:?}"))? {
-            0 => shared.accounting.dropped(DropReason::Overrun),
-            _ => tx.notify(),
+        if !tx.delivered(out.send())? {
+            shared.accounting.dropped(DropReason::Overrun);
         }
     }
     super::finish(shared, STAGE_MATCH);

@@ -128,3 +128,7 @@ pub struct MatchSet {
     pub _pad: u32,
     pub pairs: [Correspondence; MAX_CORRESPONDENCES],
 }
+
+// SAFETY: both are #[repr(C)] structs of integers, floats and arrays of them.
+unsafe impl crate::rt::channel::ZeroValid for Features {}
+unsafe impl crate::rt::channel::ZeroValid for MatchSet {}

@@ -170,14 +170,8 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbC
             shared.accounting.dropped(DropReason::SourceError);
             continue;
         }
-        let mut out = tx.publisher.loan_uninit().map_err(|e| anyhow::anyhow!("orb: loan: {e:?}"))?;
-        // SAFETY: Features is plain data (numbers and arrays of numbers), for which
-        // all-zero bytes are a valid value; zeroing makes the loaned memory initialised.
-        let feats: &mut Features = unsafe {
-            let p = out.payload_mut().as_mut_ptr();
-            std::ptr::write_bytes(p, 0, 1);
-            &mut *p
-        };
+        let mut out = tx.loan_zeroed()?;
+        let feats: &mut Features = out.payload_mut();
         let n = orb.extract(input.payload(), width, height, &mut feats.keypoints, &mut feats.descriptors)?;
         drop(input);
         if n == 0 {
@@ -187,11 +181,8 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbC
         feats.count = n as u32;
         report.depart(&mut hdr);
         feats.hdr = hdr;
-        // SAFETY: fully initialised above.
-        let out = unsafe { out.assume_init() };
-        match out.send().map_err(|e| anyhow::anyhow!("orb: send: {e:?}"))? {
-            0 => shared.accounting.dropped(DropReason::Overrun),
-            _ => tx.notify(),
+        if !tx.delivered(out.send())? {
+            shared.accounting.dropped(DropReason::Overrun);
         }
     }
     super::finish(shared, STAGE_ORB);

@@ -89,9 +89,8 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         // SAFETY: every byte was written by remap above.
         let mut out = unsafe { out.assume_init() };
         *out.user_header_mut() = hdr;
-        match out.send().map_err(|e| anyhow::anyhow!("undistort: send: {e:?}"))? {
-            0 => shared.accounting.dropped(DropReason::Overrun),
-            _ => tx.notify(),
+        if !tx.delivered(out.send())? {
+            shared.accounting.dropped(DropReason::Overrun);
         }
     }
     super::finish(shared, STAGE_UNDISTORT);
