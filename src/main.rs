@@ -33,6 +33,15 @@ enum Command {
         /// Print a live row every N frames (0: no live rows).
         #[arg(long, default_value_t = 15)]
         every: u64,
+        /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory at the end.
+        #[arg(long, value_name = "DIR")]
+        report: Option<PathBuf>,
+        /// ORB + matching on every frame, no tracking between keyframes (for comparison).
+        #[arg(long)]
+        no_tracking: bool,
+        /// Also serve the registers as a Modbus TCP server (server mode) on this address, for a PLC that polls.
+        #[arg(long, value_name = "ADDR:PORT")]
+        serve: Option<SocketAddr>,
     },
     /// Run the appliance from an rt-config file.
     Run {
@@ -45,6 +54,9 @@ enum Command {
         /// Print a live row every N frames (0: none).
         #[arg(long, default_value_t = 0)]
         every: u64,
+        /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory at the end.
+        #[arg(long, value_name = "DIR")]
+        report: Option<PathBuf>,
     },
     /// Render a DATASET.md dataset with the synthetic camera.
     Synth {
@@ -75,17 +87,42 @@ enum Command {
         /// rt-config whose [orb], [matching] and [pose] sections to use.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// pnp (tiltcam's), or a baseline: epipolar (essential matrix + recoverPose), homography.
+        #[arg(long, default_value = "pnp")]
+        method: String,
+        /// Use the matches unscreened (no ratio test, no NMS) to measure what screening brings.
+        #[arg(long)]
+        no_screening: bool,
     },
+    /// Calibrate the camera from chessboard views (Zhang's method): a folder
+    /// of images, or live from the V4L2 camera.
+    Calibrate(tiltcam::app::commission::CalibrateArgs),
+    /// Teach the level reference: the platform plane's pose (from a
+    /// chessboard on the level platform, or given) and its reference keyframe.
+    Reference(tiltcam::app::commission::ReferenceArgs),
+    /// Render a latency report again (report.txt, report.svg) from its report.json and report.hlog.
+    Report(tiltcam::app::report_cmd::ReportArgs),
+    /// The acceptance test: exit 0 when every latency/accounting budget holds
+    /// in a report, 1 otherwise, naming each budget that failed.
+    Accept(tiltcam::app::report_cmd::AcceptArgs),
+    /// What this host allows: real-time scheduling, memlock, isolated cores,
+    /// CPU governor, PREEMPT_RT, V4L2 cameras — each with a verdict and advice.
+    CheckSystem(tiltcam::app::check_system::CheckSystemArgs),
 }
 
 fn main() -> ExitCode {
     tiltcam::app::init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo { seconds, json, plc, fps, every } => tiltcam::app::demo(tiltcam::app::DemoOptions { seconds, json, plc, fps, every }),
-        Command::Run { config, seconds, json, every } => tiltcam::app::run(&config, seconds, json, every),
+        Command::Demo { seconds, json, plc, fps, every, report, no_tracking, serve } => tiltcam::app::demo(tiltcam::app::DemoOptions { seconds, json, plc, fps, every, report, no_tracking, serve }),
+        Command::Run { config, seconds, json, every, report } => tiltcam::app::run(&config, seconds, json, every, report),
         Command::Synth { out, kind, count, seed, noise, force } => tiltcam::app::synth(&out, &kind, count, seed, noise, force),
-        Command::Eval { dataset, json, config } => tiltcam::app::eval(&dataset, json, config.as_deref()),
+        Command::Eval { dataset, json, config, method, no_screening } => tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening),
+        Command::Calibrate(a) => tiltcam::app::commission::calibrate_command(&a),
+        Command::Reference(a) => tiltcam::app::commission::reference_command(&a),
+        Command::Report(a) => tiltcam::app::report_cmd::report_command(&a),
+        Command::Accept(a) => tiltcam::app::report_cmd::accept_command(&a),
+        Command::CheckSystem(a) => tiltcam::app::check_system::check_system_command(&a),
     };
     match result {
         Ok(code) => code,

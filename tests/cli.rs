@@ -47,3 +47,47 @@ fn a_malformed_config_names_the_file_and_line_and_exits_non_zero() {
     assert!(err.contains("cell.toml:3") && err.contains("fsp"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn under_systemd_the_demo_says_ready_and_feeds_the_watchdog_while_healthy() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = std::env::temp_dir().join(format!("tiltcam-notify-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sock_path = dir.join("notify.sock");
+    let _ = std::fs::remove_file(&sock_path);
+    let sock = UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_read_timeout(Some(std::time::Duration::from_millis(200))).unwrap();
+    // Read while the demo runs, as systemd does.
+    let reader = std::thread::spawn(move || {
+        let mut msgs = Vec::new();
+        let mut buf = [0u8; 256];
+        let mut quiet = 0;
+        while quiet < 40 {
+            match sock.recv(&mut buf) {
+                Ok(n) => {
+                    quiet = 0;
+                    msgs.push(String::from_utf8_lossy(&buf[..n]).to_string());
+                    if msgs.last().map(String::as_str) == Some("STOPPING=1") {
+                        break;
+                    }
+                }
+                Err(_) => quiet += 1,
+            }
+        }
+        msgs
+    });
+    let out = tiltcam()
+        .args(["demo", "--seconds", "3", "--every", "0"])
+        .env("NOTIFY_SOCKET", &sock_path)
+        .env("WATCHDOG_USEC", "400000")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let msgs = reader.join().unwrap();
+    assert_eq!(msgs.first().map(String::as_str), Some("READY=1"), "{msgs:?}");
+    let pings = msgs.iter().filter(|m| *m == "WATCHDOG=1").count();
+    // 3 s at one ping per 200 ms (half of WatchdogSec), less start-up.
+    assert!(pings >= 8, "only {pings} watchdog pings: {msgs:?}");
+    assert_eq!(msgs.last().map(String::as_str), Some("STOPPING=1"), "{msgs:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -88,3 +88,27 @@ fn replay_through_the_pipeline_accounts_every_image() {
     assert!(s.rms_deg.tilt_x <= 0.1 && s.rms_deg.tilt_y <= 0.1, "{:?}", s.rms_deg);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn pnp_beats_the_baselines_and_screening_raises_the_good_match_ratio() {
+    use tiltcam::app::eval::{evaluate, Method};
+    use tiltcam::stages::chain::VisionConfig;
+    let dir = temp("eval-baselines");
+    small_set(&dir, SynthKind::Continuous, 24);
+    let v = VisionConfig::default();
+    let pnp = evaluate(&dir, &v, Method::Pnp, true).unwrap();
+    let epi = evaluate(&dir, &v, Method::Epipolar, true).unwrap();
+    let hom = evaluate(&dir, &v, Method::Homography, true).unwrap();
+    let raw = evaluate(&dir, &v, Method::Pnp, false).unwrap();
+    eprintln!("pnp {:?} epipolar {:?} homography {:?}", pnp.rms_deg, epi.rms_deg, hom.rms_deg);
+    eprintln!("good-match ratio: screened {:.3}, unscreened {:.3}", pnp.good_match_ratio, pnp.good_match_ratio_unscreened);
+    // The study: PnP + LM had 90% lower error than the epipolar method.
+    let worse = |a: f64, b: f64| a <= 0.1 * b;
+    assert!(worse(pnp.rms_deg.tilt_x, epi.rms_deg.tilt_x) && worse(pnp.rms_deg.tilt_y, epi.rms_deg.tilt_y), "pnp {:?} vs epipolar {:?}", pnp.rms_deg, epi.rms_deg);
+    assert!(pnp.rms_deg.tilt_x < hom.rms_deg.tilt_x && pnp.rms_deg.tilt_y < hom.rms_deg.tilt_y);
+    // Screening (ratio test + NMS) raises the share of good matches.
+    assert!(pnp.good_match_ratio > pnp.good_match_ratio_unscreened + 0.1, "{} vs {}", pnp.good_match_ratio, pnp.good_match_ratio_unscreened);
+    assert!((raw.good_match_ratio - raw.good_match_ratio_unscreened).abs() < 1e-9);
+    assert_eq!(pnp.valid_but_wrong, 0);
+    std::fs::remove_dir_all(&dir).ok();
+}

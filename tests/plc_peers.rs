@@ -538,3 +538,72 @@ fn mbpoll_reads_the_demo_simulator_fed_by_the_writer() {
     assert_eq!(sim.writes_received(), stats.written);
     sim.stop();
 }
+
+/// Server mode end to end: tiltcam publishes into its own Modbus server and
+/// mbpoll, as the PLC's MB_CLIENT, reads what was measured and sends a command.
+#[test]
+fn server_mode_serves_measurements_and_commands_to_mbpoll() {
+    use tiltcam::plc::serve::{ServeConfig, ServerMode};
+    use tiltcam::plc::server::PlcServerConfig;
+    let latest = Arc::new(Latest::new(Measurement::default()));
+    let shared = WriterShared::new();
+    let cfg = ServeConfig { stale_after: Duration::from_secs(30), ..ServeConfig::new(PlcServerConfig { bind: "127.0.0.1:0".into(), ..Default::default() }) };
+    let serve = ServerMode::start(cfg, latest.clone(), shared.clone()).unwrap();
+    let port = serve.local_addr().port();
+    let m = Measurement { seq: 4242, t_capture_ns: monotonic_ns(), tilt_x_deg: -3.21, tilt_y_deg: 7.5, sigma_x_deg: 0.004, sigma_y_deg: 0.005, inliers: 180, valid: 1, kind: FRAME_KIND_KEYFRAME, ..Default::default() };
+    latest.publish(m);
+    wait_until("the block is served", Duration::from_secs(5), || {
+        mbpoll_values(&["-r", "0", "-c", "22", "-t", "4"], port).map(|v| as_u16s(&v)[12..14] == [0, 4242]).unwrap_or(false)
+    });
+    let words = as_u16s(&mbpoll_values(&["-r", "0", "-c", "22", "-t", "4"], port).unwrap());
+    let b = tiltcam::plc::registers::decode(&words, tiltcam::plc::registers::WordOrder::Abcd).unwrap();
+    assert!(b.valid());
+    assert_eq!((b.tilt_x_centideg, b.tilt_y_centideg, b.inliers, b.frame_seq), (-321, 750, 180, 4242));
+    assert!((b.tilt_x_real as f64 + 3.21).abs() < 1e-5 && (b.tilt_y_real as f64 - 7.5).abs() < 1e-5);
+    // The heartbeat keeps moving without new measurements (quiet-period refresh).
+    let hb0 = b.heartbeat;
+    std::thread::sleep(Duration::from_millis(300));
+    let hb1 = as_u16s(&mbpoll_values(&["-r", "3", "-c", "1", "-t", "4"], port).unwrap())[0];
+    assert!(hb1.wrapping_sub(hb0) >= 2, "heartbeat {hb0} -> {hb1}");
+    // The PLC writes command 3 (force keyframe): the application gets it once, BUSY meanwhile, DONE after.
+    mbpoll_values(&["-r", "20", "-t", "4", "--write", "3"], port).unwrap();
+    wait_until("the command reaches the application", Duration::from_secs(5), || shared.take_command() == Some(3));
+    assert_eq!(as_u16s(&mbpoll_values(&["-r", "21", "-c", "1", "-t", "4"], port).unwrap())[0], 3, "command_result BUSY");
+    shared.complete_command(1);
+    wait_until("the command word is cleared", Duration::from_secs(5), || {
+        mbpoll_values(&["-r", "20", "-c", "2", "-t", "4"], port).map(|v| as_u16s(&v) == [0, 1]).unwrap_or(false)
+    });
+    // Writing anything but the command word is refused.
+    assert!(mbpoll_values(&["-r", "4", "-t", "4", "--write", "1"], port).is_err());
+    let st = serve.stop();
+    assert!(st.blocks >= 3 && st.commands == 1, "{st:?}");
+}
+
+#[test]
+fn server_mode_enforces_its_allowlist_connection_limit_and_idle_timeout() {
+    use std::io::Read;
+    use tiltcam::plc::serve::{ServeConfig, ServerMode};
+    use tiltcam::plc::server::PlcServerConfig;
+    let latest = Arc::new(Latest::new(Measurement::default()));
+    // Only 127.0.0.2 may connect: mbpoll from 127.0.0.1 is refused.
+    let only_other = PlcServerConfig { bind: "127.0.0.1:0".into(), allow: vec!["127.0.0.2".parse().unwrap()], ..Default::default() };
+    let serve = ServerMode::start(ServeConfig::new(only_other), latest.clone(), WriterShared::new()).unwrap();
+    assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], serve.local_addr().port()).is_err());
+    assert!(serve.server().refused_connections() >= 1);
+    serve.stop();
+    // One connection at most, idle ones closed after 300 ms.
+    let limited = PlcServerConfig { bind: "127.0.0.1:0".into(), max_connections: 1, idle_timeout_ms: 300, ..Default::default() };
+    let serve = ServerMode::start(ServeConfig::new(limited), latest, WriterShared::new()).unwrap();
+    let port = serve.local_addr().port();
+    let mut idle = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    wait_until("the idle connection is counted", Duration::from_secs(5), || serve.server().active_connections() == 1);
+    assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_err(), "a second connection must be refused");
+    idle.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let t0 = Instant::now();
+    let n = idle.read(&mut [0u8; 8]).unwrap_or(0);
+    assert_eq!(n, 0, "the idle connection is closed by the server");
+    assert!(t0.elapsed() < Duration::from_secs(4));
+    wait_until("the slot is free again", Duration::from_secs(5), || serve.server().active_connections() == 0);
+    assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_ok());
+    serve.stop();
+}

@@ -37,6 +37,8 @@ pub struct RunOptions {
     pub plc_override: Option<SocketAddr>,
     /// Name space for the shared-memory links (unique per process by default).
     pub instance: Option<String>,
+    /// Also serve the registers (server mode) on this address, for a PLC that polls.
+    pub serve: Option<SocketAddr>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -95,8 +97,68 @@ pub struct Summary {
     pub best_effort: bool,
     pub rt_grants: BTreeMap<String, String>,
     pub stages: BTreeMap<String, StageSummary>,
-    pub cpu_ms_per_frame: f64,
+    /// Thread CPU per frame of all pipeline stage threads: `mean` over every
+    /// captured frame (the whole run's stage-thread CPU, idle loops included),
+    /// `keyframe` / `tracked` the per-frame work attributed to each kind.
+    pub cpu_ms_per_frame: CpuPerFrame,
+    /// Tracking between keyframes on (`[tracking] enabled`; `--no-tracking` turns it off).
+    pub tracking: bool,
+    /// Frames by kind: the capture stage's decision, and the measurements (valid or not) of each kind.
+    pub frame_kinds: BTreeMap<String, KindSummary>,
     pub plc: Option<PlcSummary>,
+    /// Alarms the watchdog raised during the run (when, and when they cleared).
+    pub supervisor: crate::supervisor::SupervisorStats,
+    /// Server mode: blocks published for polling PLCs, commands received.
+    pub served_blocks: Option<u64>,
+    /// The raw histograms, for the latency report (`--report DIR`); not in the JSON summary.
+    #[serde(skip)]
+    pub histograms: crate::telemetry::report::RunHistograms,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Default)]
+pub struct CpuPerFrame {
+    pub mean: f64,
+    pub keyframe: f64,
+    pub tracked: f64,
+}
+
+/// One frame kind (keyframe / tracked) in the summary.
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct KindSummary {
+    /// Frames the capture stage made of this kind.
+    pub captured: u64,
+    /// Measurements of this kind published (valid or not), and the valid ones.
+    pub measurements: u64,
+    pub valid: u64,
+    pub rms_deg: Axes,
+    pub max_abs_deg: Axes,
+    /// Capture → pose stage done, µs.
+    pub pipeline_us: Percentiles,
+    pub cpu_ms_per_frame: f64,
+}
+
+/// Per-kind accumulators of the run's measurements.
+struct KindStats {
+    errors: ErrorStats,
+    latency: hdrhistogram::Histogram<u64>,
+    measurements: u64,
+    valid: u64,
+}
+
+impl KindStats {
+    fn new() -> Self {
+        KindStats { errors: ErrorStats::default(), latency: crate::stages::new_histogram(), measurements: 0, valid: 0 }
+    }
+    fn add(&mut self, m: &Measurement) {
+        self.measurements += 1;
+        self.latency.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
+        if m.is_valid() {
+            self.valid += 1;
+            if m.truth.known == 1 {
+                self.errors.add(m.tilt_x_deg - m.truth.tilt_x_deg, m.tilt_y_deg - m.truth.tilt_y_deg);
+            }
+        }
+    }
 }
 
 fn print_row(m: &Measurement, e2e_us: Option<u32>) {
@@ -163,10 +225,7 @@ pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource
             let dir = cfg.resolve(cfg.source.dir.as_ref().expect("checked at load"));
             super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb)
         }
-        SourceKind::V4l2 => bail!(
-            "source.kind = \"v4l2\" needs a reference of the level platform, made at commissioning; \
-             `tiltcam reference` is not built yet — use kind = \"replay\" on a recorded DATASET directory"
-        ),
+        SourceKind::V4l2 => super::commission::v4l2_source(cfg),
     }
 }
 
@@ -231,12 +290,45 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         None => None,
     };
 
+    // Server mode: the PLC's MB_CLIENT polls tiltcam (rt-config [plc.server] or --serve).
+    let server_cfg = match (opts.serve, &cfg.plc.server) {
+        (Some(addr), c) => Some(crate::plc::server::PlcServerConfig { bind: addr.to_string(), ..c.clone().unwrap_or_default() }),
+        (None, c) => c.clone(),
+    };
+    let server_mode = match server_cfg {
+        Some(sc) => {
+            let mut serve_cfg = crate::plc::serve::ServeConfig::new(sc);
+            if let Some(c) = &plc.client {
+                serve_cfg.map = c.map;
+                serve_cfg.stale_after = c.stale_after;
+            }
+            let sm = crate::plc::serve::ServerMode::start(serve_cfg, running.shared().latest.clone(), writer_shared.clone()).context("starting server mode")?;
+            eprintln!("tiltcam: serving the registers (Modbus TCP server mode) on {}", sm.local_addr());
+            Some(sm)
+        }
+        None => None,
+    };
+
+    // The supervisor: watchdog over the stages and the camera, alarms to the PLC.
+    let supervisor_stop = Arc::new(AtomicBool::new(false));
+    let supervisor = {
+        use crate::stages::messages::*;
+        let mut watched = [false; STAGE_COUNT];
+        for s in [STAGE_CAPTURE, STAGE_UNDISTORT, STAGE_ORB, STAGE_MATCH, STAGE_POSE] {
+            watched[s] = true;
+        }
+        watched[STAGE_TRACK] = cfg.vision().tracking.enabled;
+        let spec = crate::supervisor::SupervisorSpec { frame_period_ns: (1e9 / cfg.source.fps) as u64, base_status: 0 };
+        crate::supervisor::spawn(spec, running.shared().clone(), writer_shared.clone(), supervisor_stop.clone(), watched).context("starting the supervisor")?
+    };
+
     let t_start = monotonic_ns();
     let deadline = opts.seconds.map(|s| t_start + (s * 1e9) as u64);
     let mut errors = ErrorStats::default();
     let mut valid_but_wrong = 0u64;
     let mut pipeline_us = crate::stages::new_histogram();
     let mut seen = 0u64;
+    let mut kinds = [KindStats::new(), KindStats::new()];
     let mut pending_row: Option<Measurement> = None;
     if opts.every > 0 {
         println!("{:>7} {:>8} {:>8}  {:>8} {:>8}  {:>7} {:>7}  {:>6} {:>5} {:>7}", "seq", "true_x", "true_y", "meas_x", "meas_y", "err_x", "err_y", "valid", "inl", "e2e_ms");
@@ -246,8 +338,29 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         if INTERRUPTED.load(Ordering::SeqCst) || deadline.is_some_and(|d| now >= d) || running.capture_done() {
             break;
         }
+        // PLC commands. 3 forces a keyframe (the capture stage takes the flag
+        // on its next frame); 2 acknowledges alarms (they clear by themselves
+        // when the fault does, so there is nothing to latch); 1, re-reference,
+        // needs commissioning's reference swap, not built yet: refused. Any
+        // other value is refused and logged, never acted on.
+        if let Some(cmd) = writer_shared.take_command() {
+            use crate::plc::registers::{COMMAND_ACK_ALARMS, COMMAND_FORCE_KEYFRAME, COMMAND_RESULT_DONE, COMMAND_RESULT_REFUSED};
+            let result = match cmd {
+                COMMAND_FORCE_KEYFRAME => {
+                    running.shared().force_keyframe.store(true, Ordering::Release);
+                    COMMAND_RESULT_DONE
+                }
+                COMMAND_ACK_ALARMS => COMMAND_RESULT_DONE,
+                other => {
+                    tracing::warn!(command = other, "PLC command refused (unknown, or re-reference which this build cannot do while running)");
+                    COMMAND_RESULT_REFUSED
+                }
+            };
+            writer_shared.complete_command(result);
+        }
         let Ok(m) = tap_rx.recv_timeout(Duration::from_millis(50)) else { continue };
         seen += 1;
+        kinds[(m.kind as usize).min(1)].add(&m);
         pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
         let t = m.truth;
         if m.is_valid() && t.known == 1 {
@@ -274,8 +387,12 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
     }
     let report = running.join()?;
     let elapsed_s = (monotonic_ns() - t_start) as f64 / 1e9;
+    supervisor_stop.store(true, Ordering::SeqCst);
+    let supervisor_stats = supervisor.join().map_err(|_| anyhow!("the supervisor thread panicked"))?;
+    let serve_stats = server_mode.map(|s| s.stop());
     // Measurements still in the tap after the pipeline drained.
     while let Ok(m) = tap_rx.try_recv() {
+        kinds[(m.kind as usize).min(1)].add(&m);
         pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
         if m.is_valid() && m.truth.known == 1 {
             let (ex, ey) = (m.tilt_x_deg - m.truth.tilt_x_deg, m.tilt_y_deg - m.truth.tilt_y_deg);
@@ -319,9 +436,16 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
 
     let mut stages = BTreeMap::new();
     let mut cpu_total_ns = 0u64;
+    let mut cpu_kind_ns = [0u64; 2];
+    let mut captured_kind = [0u64; 2];
     for r in &report.stages {
         let p = Percentiles::of(&r.service_us);
         cpu_total_ns += r.cpu_ns;
+        cpu_kind_ns[0] += r.cpu_by_kind_ns[0];
+        cpu_kind_ns[1] += r.cpu_by_kind_ns[1];
+        if r.stage == crate::stages::messages::STAGE_CAPTURE {
+            captured_kind = r.frames_by_kind;
+        }
         stages.insert(
             STAGE_NAMES[r.stage].to_string(),
             StageSummary { p50_us: p.p50, p99_us: p.p99, p999_us: p.p999, max_us: p.max, count: p.count, wait_p99_us: Percentiles::of(&r.wait_us).p99, cpu_ms: r.cpu_ns as f64 / 1e6 },
@@ -355,12 +479,36 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         e2e_us: writer_stats.as_ref().map(|w| Percentiles::of(&w.e2e_us)).unwrap_or_default(),
         pipeline_us: Percentiles::of(&pipeline_us),
         fps: frames.captured as f64 / elapsed_s.max(1e-9),
-        cpu_ms_per_frame: cpu_total_ns as f64 / 1e6 / frames.captured.max(1) as f64,
+        cpu_ms_per_frame: CpuPerFrame {
+            mean: cpu_total_ns as f64 / 1e6 / frames.captured.max(1) as f64,
+            keyframe: cpu_kind_ns[0] as f64 / 1e6 / captured_kind[0].max(1) as f64,
+            tracked: cpu_kind_ns[1] as f64 / 1e6 / captured_kind[1].max(1) as f64,
+        },
+        tracking: cfg.tracking.enabled,
+        frame_kinds: ["keyframe", "tracked"]
+            .iter()
+            .enumerate()
+            .map(|(k, name)| {
+                let st = &kinds[k];
+                (name.to_string(), KindSummary {
+                    captured: captured_kind[k],
+                    measurements: st.measurements,
+                    valid: st.valid,
+                    rms_deg: st.errors.rms(),
+                    max_abs_deg: st.errors.max_abs(),
+                    pipeline_us: Percentiles::of(&st.latency),
+                    cpu_ms_per_frame: cpu_kind_ns[k] as f64 / 1e6 / captured_kind[k].max(1) as f64,
+                })
+            })
+            .collect(),
         frames,
         best_effort,
         rt_grants: grants,
         stages,
         plc: plc_summary,
+        supervisor: supervisor_stats,
+        served_blocks: serve_stats.map(|s| s.blocks),
+        histograms: crate::telemetry::report::RunHistograms::from_stage_reports(&report.stages, writer_stats.as_ref().map(|w| &w.e2e_us)),
     })
 }
 
@@ -383,7 +531,15 @@ impl Summary {
         for (name, s) in &self.stages {
             println!("  {:<10} p50 {:>6} µs  p99 {:>6} µs  max {:>6} µs  queue p99 {:>6} µs  cpu {:>8.1} ms", name, s.p50_us, s.p99_us, s.max_us, s.wait_p99_us, s.cpu_ms);
         }
-        println!("rate      {:.1} fps, {:.2} ms CPU per frame (pipeline threads)", self.fps, self.cpu_ms_per_frame);
+        let c = &self.cpu_ms_per_frame;
+        println!("rate      {:.1} fps, {:.2} ms CPU per frame (pipeline threads; keyframe {:.2} ms, tracked {:.2} ms)", self.fps, c.mean, c.keyframe, c.tracked);
+        println!("kinds     tracking {}", if self.tracking { "on" } else { "off (ORB + matching on every frame)" });
+        for (name, k) in &self.frame_kinds {
+            println!(
+                "  {:<9} captured {:>6}  measured {:>6} valid {:>6}  rms x {:.4}° y {:.4}°  capture→pose p50 {} µs p99 {} µs  cpu {:.2} ms/frame",
+                name, k.captured, k.measurements, k.valid, k.rms_deg.tilt_x, k.rms_deg.tilt_y, k.pipeline_us.p50, k.pipeline_us.p99, k.cpu_ms_per_frame
+            );
+        }
         if let Some(plc) = &self.plc {
             println!("plc       {} {}: {} writes, {} timeouts, {} errors, {} reconnects, heartbeat {}", plc.mode, plc.addr, plc.writes, plc.timeouts, plc.errors, plc.reconnects, plc.last_heartbeat);
             if let Some(r) = &plc.received {

@@ -24,7 +24,9 @@ pub struct AppConfig {
     pub orb: crate::stages::orb::OrbConfig,
     pub matching: crate::stages::matcher::MatchConfig,
     pub pose: crate::stages::pose::PoseConfig,
+    pub tracking: crate::stages::track::TrackingConfig,
     pub plc: PlcSection,
+    pub reference: ReferenceSection,
     /// Where the file was read from (relative paths in it are relative to its folder).
     #[serde(skip)]
     pub path: Option<PathBuf>,
@@ -70,6 +72,14 @@ impl Default for SourceSection {
     fn default() -> Self {
         SourceSection { kind: SourceKind::Synthetic, fps: 30.0, noise: 2.0, seed: 1, profile: "demo".into(), dir: None, looping: true, device: None }
     }
+}
+
+/// `[reference]`: the level reference made at commissioning by `tiltcam
+/// reference` (`file = "reference.tkf"`); what a V4L2 camera is measured against.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReferenceSection {
+    pub file: Option<PathBuf>,
 }
 
 /// `[rt]`: what to do when the system refuses real-time requests.
@@ -124,6 +134,8 @@ pub enum PlcMode {
 pub struct PlcSection {
     pub mode: PlcMode,
     pub client: Option<PlcClientConfig>,
+    /// Server mode (`[plc.server]`, off unless given): the PLC polls tiltcam.
+    pub server: Option<crate::plc::server::PlcServerConfig>,
 }
 
 impl AppConfig {
@@ -157,6 +169,7 @@ impl AppConfig {
             SourceKind::Replay if self.source.dir.is_none() => bail!("source.kind = \"replay\" needs source.dir = \"DATASET-DIR\""),
             _ => {}
         }
+        self.tracking.check().map_err(|e| anyhow!("{e}"))?;
         if self.camera.model.is_some() && self.camera.file.is_some() {
             bail!("camera: give either model or file, not both");
         }
@@ -172,7 +185,7 @@ impl AppConfig {
     }
 
     pub fn vision(&self) -> VisionConfig {
-        VisionConfig { orb: self.orb.clone(), matching: self.matching.clone(), pose: self.pose.clone() }
+        VisionConfig { orb: self.orb.clone(), matching: self.matching.clone(), pose: self.pose.clone(), tracking: self.tracking.clone() }
     }
 
     pub fn camera_model(&self) -> Result<CameraModel> {

@@ -1,9 +1,12 @@
 //! What the subcommands do (src/main.rs only parses arguments).
 
 pub mod appliance;
+pub mod check_system;
+pub mod commission;
 pub mod config;
 pub mod eval;
 pub mod replay;
+pub mod report_cmd;
 
 use anyhow::{Context, Result};
 use appliance::{run_appliance, RunOptions, Summary};
@@ -27,13 +30,22 @@ pub struct DemoOptions {
     pub plc: Option<SocketAddr>,
     pub fps: f64,
     pub every: u64,
+    /// Write the latency report into this directory at the end.
+    pub report: Option<PathBuf>,
+    /// ORB + matching on every frame (`[tracking] enabled = false`), for comparison.
+    pub no_tracking: bool,
+    /// Also serve the registers (server mode) here.
+    pub serve: Option<SocketAddr>,
 }
 
-fn finish(summary: &Summary, json: Option<&Path>) -> Result<ExitCode> {
+fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
     summary.print();
     if let Some(p) = json {
         std::fs::write(p, serde_json::to_string_pretty(summary)? + "\n").with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
         eprintln!("summary written to {}", p.display());
+    }
+    if let Some(dir) = report {
+        report_cmd::write_run_report(dir, summary)?;
     }
     Ok(if summary.frames.balanced() { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
@@ -42,14 +54,17 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
     let mut cfg = AppConfig::parse(DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?;
     cfg.path = None;
     cfg.source.fps = o.fps;
-    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None })?;
-    finish(&summary, o.json.as_deref())
+    if o.no_tracking {
+        cfg.tracking.enabled = false;
+    }
+    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None, serve: o.serve })?;
+    finish(&summary, o.json.as_deref(), o.report.as_deref())
 }
 
-pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u64) -> Result<ExitCode> {
+pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u64, report: Option<PathBuf>) -> Result<ExitCode> {
     let cfg = AppConfig::load(config)?;
-    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None })?;
-    finish(&summary, json.as_deref())
+    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None, serve: None })?;
+    finish(&summary, json.as_deref(), report.as_deref())
 }
 
 pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, force: bool) -> Result<ExitCode> {
@@ -57,12 +72,13 @@ pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64
     Ok(ExitCode::SUCCESS)
 }
 
-pub fn eval(dataset: &Path, json: bool, config: Option<&Path>) -> Result<ExitCode> {
+pub fn eval(dataset: &Path, json: bool, config: Option<&Path>, method: &str, screening: bool) -> Result<ExitCode> {
+    let method: eval::Method = method.parse().map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
     let vision = match config {
         Some(p) => AppConfig::load(p)?.vision(),
         None => AppConfig::parse(DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?.vision(),
     };
-    let report = eval::evaluate(dataset, &vision)?;
+    let report = eval::evaluate(dataset, &vision, method, screening)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -806,6 +806,73 @@ pub fn write_camera_yaml(path: &Path, cam: &CameraModel) -> Result<(), FileError
     std::fs::write(path, camera_yaml_string(cam)).map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
 }
 
+/// A number as YAML 1.1 (PyYAML, rospy) reads it as a float: always with a
+/// `.`, exponents signed (`1.0e-20`, not `1e-20`, which PyYAML takes for a
+/// string). Reads back exactly.
+fn ros_number(x: f64) -> String {
+    let s = fsyaml::fmt_number(x);
+    if s.starts_with('.') || s.starts_with("-.") {
+        return s; // .Inf / .Nan
+    }
+    match s.split_once('e') {
+        Some((m, e)) => {
+            let m = if m.contains('.') { m.to_string() } else { format!("{m}.0") };
+            let e = if e.starts_with('-') || e.starts_with('+') { e.to_string() } else { format!("+{e}") };
+            format!("{m}e{e}")
+        }
+        None => s,
+    }
+}
+
+fn ros_list(v: &[f64]) -> String {
+    let items: Vec<String> = v.iter().map(|&x| ros_number(x)).collect();
+    format!("[{}]", items.join(", "))
+}
+
+/// ROS `camera_info` YAML (camera_calibration_parsers' layout, plumb_bob).
+/// Monocular: R = I, and P = [K | 0], because tiltcam rectifies into the
+/// same camera matrix (its undistort stage keeps K).
+pub fn ros_camera_info_string(cam: &CameraModel, camera_name: &str) -> String {
+    let k = [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0];
+    let r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    let p = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0];
+    format!(
+        "image_width: {}\nimage_height: {}\ncamera_name: {}\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: {}\ndistortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n  data: {}\nrectification_matrix:\n  rows: 3\n  cols: 3\n  data: {}\nprojection_matrix:\n  rows: 3\n  cols: 4\n  data: {}\n",
+        cam.width,
+        cam.height,
+        fsyaml::fmt_string(camera_name),
+        ros_list(&k),
+        ros_list(&cam.dist),
+        ros_list(&r),
+        ros_list(&p)
+    )
+}
+
+/// Write ROS camera_info YAML.
+pub fn write_ros_camera_info(path: &Path, cam: &CameraModel, camera_name: &str) -> Result<(), FileError> {
+    std::fs::write(path, ros_camera_info_string(cam, camera_name)).map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
+}
+
+#[cfg(test)]
+mod ros_writer_tests {
+    use super::*;
+
+    #[test]
+    fn ros_camera_info_round_trips_and_is_yaml11_safe() {
+        let cam = CameraModel { width: 720, height: 480, fx: 1087.741910162058, fy: 1087.8491069326187, cx: 364.39985766766665, cy: 240.58796822091008, dist: [-0.087222752500863837, 1.1577861744543154, 1e-20, 0.007313352736858611, -46.300752493472658] };
+        let text = ros_camera_info_string(&cam, "cell 3 camera");
+        assert!(text.contains("distortion_model: plumb_bob\n"), "{text}");
+        assert!(text.contains("camera_name: \"cell 3 camera\"\n"), "{text}");
+        assert!(text.contains("1.0e-20"), "{text}");
+        assert!(text.contains("projection_matrix:\n  rows: 3\n  cols: 4\n  data: [1087.741910162058, 0., 364.39985766766665, 0., 0., 1087.8491069326187"), "{text}");
+        assert_eq!(parse_camera_yaml(&text, "camera_info.yaml").unwrap(), cam);
+        for (x, want) in [(1e-20, "1.0e-20"), (1.5e300, "1.5e+300"), (-2.0, "-2."), (0.25, "0.25")] {
+            assert_eq!(ros_number(x), want);
+            assert_eq!(fsyaml::parse_number(want), Some(x));
+        }
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::excessive_precision)]
 mod tests {

@@ -4,6 +4,7 @@
 //! All per-frame functions (`ransac_planar_pose`, `refine_lm`,
 //! `fit_homography*`, `tilt_with_sigma`) are f64, fixed-size nalgebra and
 //! allocation-free.
+pub mod epipolar;
 pub mod homography;
 pub mod lm;
 pub mod pnp;

@@ -27,6 +27,7 @@ pub struct ThreadsConfig {
     #[serde(rename = "match")]
     pub matcher: ThreadSpec,
     pub pose: ThreadSpec,
+    pub track: ThreadSpec,
     pub plc_writer: ThreadSpec,
 }
 
@@ -70,9 +71,15 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
             source.describe(), source.width(), source.height(), spec.camera.width, spec.camera.height
         ));
     }
+    if spec.vision.tracking.enabled && spec.vision.tracking.mode != crate::stages::track::TrackMode::Reference {
+        return Err(anyhow!("tracking.mode = \"frame\" is an offline baseline (cargo bench --bench tracking); the appliance tracks against the reference: use mode = \"reference\""));
+    }
+    // OpenCV's own worker pool would run remap / warps / pyramids on threads
+    // that are neither pinned nor accounted: every stage does its work on its own thread.
+    opencv::core::set_num_threads(1).map_err(|e| anyhow!("opencv set_num_threads: {e}"))?;
     channel::cleanup_dead_nodes();
     let shared = Arc::new(Shared::new(spec.budgets, tap));
-    let barrier = Arc::new(Barrier::new(5));
+    let barrier = Arc::new(Barrier::new(6));
     let links = Links::new(spec.instance.clone());
     let policy = spec.rt_policy;
     let mut threads = Vec::new();
@@ -84,8 +91,9 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
     {
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
         let cam = spec.camera;
+        let sensor_tracked = spec.vision.tracking.sensor_frames;
         threads.push(spawn("undistort", &spec.threads.undistort, Box::new(move || {
-            stages::undistort::run(&sh, &ln, &cam, &b).map(StageOutput::Stage)
+            stages::undistort::run(&sh, &ln, &cam, sensor_tracked, &b).map(StageOutput::Stage)
         }))?);
     }
     {
@@ -102,12 +110,19 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
         let cam = spec.camera;
         let mut solver = PoseSolver::new(&spec.vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, crate::stages::messages::MAX_CORRESPONDENCES);
-        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, &b).map(StageOutput::Stage)))?);
+        let tracking = spec.vision.tracking.clone();
+        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, &tracking, &b).map(StageOutput::Stage)))?);
+    }
+    {
+        let (sh, ln, b, r) = (shared.clone(), links.clone(), barrier.clone(), reference.clone());
+        let (tracking, cam) = (spec.vision.tracking.clone(), spec.camera);
+        threads.push(spawn("track", &spec.threads.track, Box::new(move || stages::track::run(&sh, &ln, &tracking, &r, &cam, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
+        let tracking = spec.vision.tracking.clone();
         threads.push(spawn("capture", &spec.threads.capture, Box::new(move || {
-            stages::capture::run(&sh, &ln, source.as_mut(), &b).map(|(r, e)| StageOutput::Capture(r, e))
+            stages::capture::run(&sh, &ln, source.as_mut(), &tracking, &b).map(|(r, e)| StageOutput::Capture(r, e))
         }))?);
     }
     Ok(Running { shared, threads })

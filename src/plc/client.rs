@@ -305,6 +305,39 @@ impl WriterShared {
         self.command_done.store(0x1_0000 | result as u32, Ordering::Release);
     }
 
+    /// Server mode: the PLC wrote `cmd` into the bank; hand it to the
+    /// application (false when one is still pending).
+    pub(crate) fn offer_command(&self, cmd: u16) -> bool {
+        self.command_pending.compare_exchange(0, cmd, Ordering::AcqRel, Ordering::Acquire).is_ok()
+    }
+
+    /// Server mode: the application's result for the command, once.
+    pub(crate) fn take_completion(&self) -> Option<u16> {
+        match self.command_done.swap(0, Ordering::AcqRel) {
+            0 => None,
+            d => Some(d as u16),
+        }
+    }
+
+    /// An alarm that means the pipeline cannot be trusted right now.
+    pub fn fault_active(&self) -> bool {
+        AlarmCode::from_code(self.alarm_code.load(Ordering::Acquire)).is_some_and(|a| a.invalidates_measurements())
+    }
+
+    pub(crate) fn extra_status(&self) -> u16 {
+        self.extra_status.load(Ordering::Acquire)
+    }
+
+    pub(crate) fn alarm_code(&self) -> u16 {
+        self.alarm_code.load(Ordering::Acquire)
+    }
+
+    pub(crate) fn note_cycle(&self, heartbeat: u16, now_ns: u64) {
+        self.heartbeat.store(heartbeat, Ordering::Relaxed);
+        self.last_ack_ns.store(now_ns, Ordering::Relaxed);
+        self.written.fetch_add(1, Ordering::Release);
+    }
+
     fn set_link(&self, s: LinkState) {
         self.link.store(s as u8, Ordering::Release);
     }
@@ -646,7 +679,9 @@ impl WriterTask {
         let mut m = self.current;
         let age_ns = now_ns.saturating_sub(m.t_capture_ns);
         let stale = self.current_version == 0 || m.t_capture_ns == 0 || age_ns > self.cfg.stale_after.as_nanos() as u64;
-        if stale || final_block {
+        // A fault the supervisor raised (stalled stage, silent camera) makes the
+        // newest measurement untrustworthy at once, whatever its age.
+        if stale || final_block || self.shared.fault_active() {
             m.valid = 0;
             if m.invalid_reason == 0 {
                 m.invalid_reason = InvalidReason::Dropped as u16;

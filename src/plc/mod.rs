@@ -4,6 +4,7 @@
 //! server mode where the PLC polls tiltcam).
 pub mod client;
 pub mod registers;
+pub mod serve;
 pub mod server;
 
 pub use client::{latency_us, LinkState, PlcClientConfig, PlcWriter, WriterCounters, WriterShared, WriterStats};

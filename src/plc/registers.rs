@@ -185,6 +185,12 @@ impl AlarmCode {
         }
     }
 
+    /// Alarms under which no measurement may go out valid: the pipeline or
+    /// the camera is not working, so the newest value is not current.
+    pub fn invalidates_measurements(self) -> bool {
+        matches!(self, AlarmCode::CameraStalled | AlarmCode::CameraLost | AlarmCode::CameraBadFrames | AlarmCode::StageStalled | AlarmCode::ReferenceMissing)
+    }
+
     /// The status bits (besides bit 15) an active alarm implies, so the
     /// supervisor raises both consistently.
     pub fn status_bits(self) -> u16 {

@@ -24,7 +24,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::Duration;
 use tokio_modbus::prelude::{ExceptionCode, Request, Response};
-use tokio_modbus::server::tcp::{accept_tcp_connection, Server};
+use tokio_modbus::server::tcp::Server;
 
 /// Protocol limits (Modbus application protocol v1.1b3).
 const MAX_READ_REGS: u16 = 125;
@@ -313,11 +313,87 @@ pub struct PlcServerConfig {
     /// Listen address. Loopback by default: serving the plant network is an
     /// explicit decision (e.g. "192.168.0.10:502").
     pub bind: String,
+    /// Client IP addresses allowed to connect; empty = any.
+    pub allow: Vec<std::net::IpAddr>,
+    /// Most simultaneous connections; more are refused at accept.
+    pub max_connections: usize,
+    /// A connection that sends nothing for this long is closed (ms).
+    pub idle_timeout_ms: u64,
 }
 
 impl Default for PlcServerConfig {
     fn default() -> Self {
-        PlcServerConfig { bind: "127.0.0.1:502".into() }
+        PlcServerConfig { bind: "127.0.0.1:502".into(), allow: Vec::new(), max_connections: 4, idle_timeout_ms: 10_000 }
+    }
+}
+
+/// Who may connect, how many at once, how long they may stay silent.
+#[derive(Debug, Clone, Default)]
+pub struct ConnectionPolicy {
+    pub allow: Vec<std::net::IpAddr>,
+    /// 0 = unlimited.
+    pub max_connections: usize,
+    pub idle_timeout: Option<Duration>,
+}
+
+impl From<&PlcServerConfig> for ConnectionPolicy {
+    fn from(c: &PlcServerConfig) -> Self {
+        ConnectionPolicy { allow: c.allow.clone(), max_connections: c.max_connections, idle_timeout: (c.idle_timeout_ms > 0).then(|| Duration::from_millis(c.idle_timeout_ms)) }
+    }
+}
+
+/// A served TCP stream that counts itself out of the active connections when
+/// it ends, and ends itself when the peer stays silent past the idle timeout.
+struct GuardedStream {
+    inner: tokio::net::TcpStream,
+    active: Arc<AtomicU64>,
+    idle: Option<(Duration, std::pin::Pin<Box<tokio::time::Sleep>>)>,
+}
+
+impl Drop for GuardedStream {
+    fn drop(&mut self) {
+        self.active.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl tokio::io::AsyncRead for GuardedStream {
+    fn poll_read(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &mut tokio::io::ReadBuf<'_>) -> std::task::Poll<io::Result<()>> {
+        use std::task::Poll;
+        let before = buf.filled().len();
+        match std::pin::Pin::new(&mut self.inner).poll_read(cx, buf) {
+            Poll::Ready(r) => {
+                if buf.filled().len() > before {
+                    if let Some((d, sleep)) = self.idle.as_mut() {
+                        let d = *d;
+                        sleep.as_mut().reset(tokio::time::Instant::now() + d);
+                    }
+                }
+                Poll::Ready(r)
+            }
+            Poll::Pending => {
+                let expired = match self.idle.as_mut() {
+                    Some((_, sleep)) => std::future::Future::poll(sleep.as_mut(), cx).is_ready(),
+                    None => false,
+                };
+                if expired {
+                    Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "modbus client idle past the timeout")))
+                } else {
+                    Poll::Pending
+                }
+            }
+        }
+    }
+}
+
+impl tokio::io::AsyncWrite for GuardedStream {
+    fn poll_write(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &[u8]) -> std::task::Poll<io::Result<usize>> {
+        std::pin::Pin::new(&mut self.inner).poll_write(cx, buf)
+    }
+    fn poll_flush(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<io::Result<()>> {
+        std::pin::Pin::new(&mut self.inner).poll_flush(cx)
+    }
+    fn poll_shutdown(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<io::Result<()>> {
+        std::pin::Pin::new(&mut self.inner).poll_shutdown(cx)
     }
 }
 
@@ -326,6 +402,8 @@ pub struct PlcServer {
     local_addr: SocketAddr,
     bank: Arc<RegisterBank>,
     connections: Arc<AtomicU64>,
+    active: Arc<AtomicU64>,
+    refused: Arc<AtomicU64>,
     stop_tx: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<JoinHandle<()>>,
 }
@@ -334,25 +412,43 @@ impl PlcServer {
     /// Binds (synchronously, so errors and the chosen port come back here)
     /// and starts serving `bank`.
     pub fn start<A: ToSocketAddrs>(addr: A, bank: Arc<RegisterBank>) -> io::Result<Self> {
+        Self::start_with_policy(addr, bank, ConnectionPolicy::default())
+    }
+
+    /// As [`Self::start`], refusing peers outside `policy.allow`, beyond
+    /// `policy.max_connections`, and closing connections idle past the timeout.
+    pub fn start_with_policy<A: ToSocketAddrs>(addr: A, bank: Arc<RegisterBank>, policy: ConnectionPolicy) -> io::Result<Self> {
         let listener = std::net::TcpListener::bind(addr)?;
         listener.set_nonblocking(true)?;
         let local_addr = listener.local_addr()?;
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let connections = Arc::new(AtomicU64::new(0));
+        let active = Arc::new(AtomicU64::new(0));
+        let refused = Arc::new(AtomicU64::new(0));
         let svc = BankService(bank.clone());
         let conns = connections.clone();
+        let (act, refu) = (active.clone(), refused.clone());
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         let thread = std::thread::Builder::new().name("plc-server".into()).spawn(move || {
             let res: io::Result<()> = rt.block_on(async move {
                 let listener = tokio::net::TcpListener::from_std(listener)?;
                 let server = Server::new(listener);
-                let new_service = move |_peer: SocketAddr| Ok(Some(svc.clone()));
                 let on_connected = move |stream: tokio::net::TcpStream, peer: SocketAddr| {
-                    let _ = stream.set_nodelay(true);
-                    conns.fetch_add(1, Ordering::Relaxed);
-                    tracing::debug!(%peer, "modbus peer connected");
-                    let ns = new_service.clone();
-                    async move { accept_tcp_connection(stream, peer, ns) }
+                    let allowed = policy.allow.is_empty() || policy.allow.contains(&peer.ip());
+                    let room = policy.max_connections == 0 || (act.load(Ordering::Acquire) as usize) < policy.max_connections;
+                    let accepted = if allowed && room {
+                        let _ = stream.set_nodelay(true);
+                        conns.fetch_add(1, Ordering::Relaxed);
+                        act.fetch_add(1, Ordering::AcqRel);
+                        tracing::debug!(%peer, "modbus peer connected");
+                        let idle = policy.idle_timeout.map(|d| (d, Box::pin(tokio::time::sleep(d))));
+                        Some((svc.clone(), GuardedStream { inner: stream, active: act.clone(), idle }))
+                    } else {
+                        refu.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(%peer, allowed, "modbus peer refused ({})", if allowed { "connection limit" } else { "not in plc.server.allow" });
+                        None
+                    };
+                    std::future::ready(Ok(accepted))
                 };
                 let on_error = |e: io::Error| tracing::debug!("modbus connection ended: {e}");
                 server
@@ -367,7 +463,7 @@ impl PlcServer {
             }
             // Dropping the runtime here ends every connection task.
         })?;
-        Ok(PlcServer { local_addr, bank, connections, stop_tx: Some(stop_tx), thread: Some(thread) })
+        Ok(PlcServer { local_addr, bank, connections, active, refused, stop_tx: Some(stop_tx), thread: Some(thread) })
     }
 
     pub fn local_addr(&self) -> SocketAddr {
@@ -381,6 +477,16 @@ impl PlcServer {
     /// TCP connections accepted so far.
     pub fn connections(&self) -> u64 {
         self.connections.load(Ordering::Relaxed)
+    }
+
+    /// Connections open now.
+    pub fn active_connections(&self) -> u64 {
+        self.active.load(Ordering::Acquire)
+    }
+
+    /// Connections refused (not allowed, or over the limit).
+    pub fn refused_connections(&self) -> u64 {
+        self.refused.load(Ordering::Relaxed)
     }
 
     /// Stops listening, closes every connection, joins the thread.

@@ -3,6 +3,9 @@
 //! plane so it carries a known 3D point. Every frame is registered against it,
 //! so there is no drift, no triangulation and no scale ambiguity.
 
+pub mod file;
+pub mod teach;
+
 use crate::camera::Intrinsics;
 use crate::stages::messages::{Keypoint, MAX_FEATURES};
 use crate::stages::orb::OrbExtractor;
@@ -64,6 +67,9 @@ pub struct ReferenceKeyframe {
     /// Platform-frame point of each feature (z = 0).
     pub points: Vec<[f32; 3]>,
     pub descriptors: Vec<[u8; 32]>,
+    /// The undistorted reference image itself (`width*height` gray bytes):
+    /// the template the track stage follows the platform with.
+    pub image: Vec<u8>,
 }
 
 /// At least this many platform features make a usable reference.
@@ -83,6 +89,7 @@ impl ReferenceKeyframe {
             pixels: Vec::with_capacity(n),
             points: Vec::with_capacity(n),
             descriptors: Vec::with_capacity(n),
+            image: undistorted.to_vec(),
         };
         for i in 0..n {
             let Some(p) = plane.back_project(k, kps[i].x as f64, kps[i].y as f64) else { continue };

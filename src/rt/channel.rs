@@ -178,10 +178,10 @@ impl Links {
         link_settings(b).open_or_create().map_err(|e| anyhow!("image link {link}: {e:?}"))
     }
 
-    /// A fixed-size message service (features, matches).
-    fn message_service<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<PubSubFactory<T, ()>> {
+    /// A fixed-size message service (features, matches) with up to `publishers` senders.
+    fn message_service<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str, publishers: usize) -> Result<PubSubFactory<T, ()>> {
         let b = node.service_builder(&self.service_name(link)?).publish_subscribe::<T>();
-        link_settings(b).open_or_create().map_err(|e| anyhow!("link {link}: {e:?}"))
+        link_settings(b).max_publishers(publishers).open_or_create().map_err(|e| anyhow!("link {link}: {e:?}"))
     }
 
     fn notifier(&self, node: &Node<ipc::Service>, link: &str) -> Result<Notifier<ipc::Service>> {
@@ -211,8 +211,27 @@ impl Links {
     }
 
     pub fn tx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Tx<T, ()>> {
+        self.tx_of::<T>(node, link, 1)
+    }
+
+    pub fn rx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Rx<T, ()>> {
+        self.rx_of::<T>(node, link, 1)
+    }
+
+    /// A link two stages publish into and one stage receives from (match and
+    /// track → pose): one queue per publisher, one wake-up event for both.
+    /// Every port of the link must be made with these two.
+    pub fn merged_tx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Tx<T, ()>> {
+        self.tx_of::<T>(node, link, 2)
+    }
+
+    pub fn merged_rx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Rx<T, ()>> {
+        self.rx_of::<T>(node, link, 2)
+    }
+
+    fn tx_of<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str, publishers: usize) -> Result<Tx<T, ()>> {
         let publisher = self
-            .message_service::<T>(node, link)?
+            .message_service::<T>(node, link, publishers)?
             .publisher_builder()
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .max_loaned_samples(2)
@@ -221,8 +240,8 @@ impl Links {
         Ok(Tx { publisher, notifier: self.notifier(node, link)? })
     }
 
-    pub fn rx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Rx<T, ()>> {
-        let subscriber = self.message_service::<T>(node, link)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+    fn rx_of<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str, publishers: usize) -> Result<Rx<T, ()>> {
+        let subscriber = self.message_service::<T>(node, link, publishers)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
         Ok(Rx { subscriber, listener: self.listener(node, link)? })
     }
 }

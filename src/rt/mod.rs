@@ -3,4 +3,5 @@ pub mod clock;
 pub mod latest;
 pub mod channel;
 pub mod memory;
+pub mod notify;
 pub mod thread;

@@ -1,11 +1,14 @@
 //! The capture stage: takes each frame from the source straight into a loaned
 //! shared-memory sample, stamps it with the source's monotonic timestamp and a
-//! pipeline sequence number, and decides its kind (every frame is a keyframe
-//! until the tracking stage exists).
+//! pipeline sequence number, and decides its kind: a keyframe (ORB +
+//! matching) or a tracked frame (LK), by the keyframe policy of `[tracking]`
+//! — at least every `max_interval_frames`, at once when the track or pose
+//! stage says the tracks degraded, or when the PLC forces one.
 
 use super::messages::{DropReason, FrameHeader, STAGE_CAPTURE};
 use super::{finish, start_together, Shared, StageReport};
-use crate::measurement::FRAME_KIND_KEYFRAME;
+use crate::measurement::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
+use crate::stages::track::TrackingConfig;
 use crate::rt::channel::{self, Links};
 use crate::rt::clock::monotonic_ns;
 use crate::source::{FrameSource, SourceError};
@@ -22,7 +25,7 @@ pub struct SourceEvents {
     pub source_skipped: u64,
 }
 
-pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, barrier: &Barrier) -> Result<(StageReport, SourceEvents)> {
+pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, tracking: &TrackingConfig, barrier: &Barrier) -> Result<(StageReport, SourceEvents)> {
     let (w, h) = (source.width(), source.height());
     let len = (w * h) as usize;
     let (_node, tx) = start_together(shared, barrier, || {
@@ -34,6 +37,7 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, barrier
     let mut events = SourceEvents::default();
     let mut seq: u64 = 0;
     let mut last_source_seq: Option<u64> = None;
+    let mut since_keyframe: u32 = 0;
     let result = loop {
         shared.beat(STAGE_CAPTURE);
         if shared.should_stop() {
@@ -52,11 +56,18 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, barrier
                 last_source_seq = Some(meta.source_seq);
                 seq += 1;
                 shared.accounting.captured();
-                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind: FRAME_KIND_KEYFRAME, ..Default::default() };
+                let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
+                // The keyframe policy (the feedback flag also carries the PLC's force command).
+                let needed = shared.keyframe_needed();
+                let keyframe = !tracking.enabled || needed || since_keyframe + 1 >= tracking.max_interval_frames;
+                let kind = if keyframe { FRAME_KIND_KEYFRAME } else { FRAME_KIND_TRACKED };
+                since_keyframe = if keyframe { 0 } else { since_keyframe + 1 };
+                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind, ..Default::default() };
                 hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
                 hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
                 report.service_us.saturating_record(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000);
                 report.frames += 1;
+                report.charge(kind, cpu0);
                 *sample.user_header_mut() = hdr;
                 match tx.delivered(sample.send()) {
                     Ok(true) => {}

@@ -204,7 +204,7 @@ pub fn run(
     let (_node, rx, tx) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("match")?;
         let rx = links.rx::<Features>(&node, "features")?;
-        let tx = links.tx::<MatchSet>(&node, "matches")?;
+        let tx = links.merged_tx::<MatchSet>(&node, "matches")?;
         Ok((node, rx, tx))
     })?;
     let mut matcher = Matcher::new(cfg, reference, MAX_FEATURES);
@@ -212,6 +212,7 @@ pub fn run(
     while let Some(input) = super::next_input(&rx, shared, STAGE_MATCH, STAGE_ORB)? {
         let f: &Features = &input;
         let mut hdr = f.hdr;
+        let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_ORB);
         if super::is_stale(shared, STAGE_MATCH, &hdr, t_in) {
             shared.accounting.dropped(DropReason::Stale);
@@ -224,6 +225,9 @@ pub fn run(
         drop(input);
         if stats.screened < MIN_PAIRS {
             shared.accounting.dropped(DropReason::TooFewMatches);
+            report.charge(hdr.kind, cpu0);
+            // A keyframe that found nothing: the next frame tries again.
+            shared.want_keyframe_after(hdr.seq);
             continue;
         }
         set.count = stats.screened as u32;
@@ -234,6 +238,7 @@ pub fn run(
         if !tx.delivered(out.send())? {
             shared.accounting.dropped(DropReason::Overrun);
         }
+        report.charge(hdr.kind, cpu0);
     }
     super::finish(shared, STAGE_MATCH);
     Ok(report.closed())

@@ -129,6 +129,25 @@ pub struct MatchSet {
     pub pairs: [Correspondence; MAX_CORRESPONDENCES],
 }
 
-// SAFETY: both are #[repr(C)] structs of integers, floats and arrays of them.
+/// pose → track: after every valid measurement, its pose (the track stage's
+/// prediction for the next frame); after a valid keyframe also its LM inliers
+/// at their refined positions with their 3D points (the new tracks).
+#[derive(Debug, ZeroCopySend)]
+#[repr(C)]
+pub struct Seed {
+    pub seq: u64,
+    /// FRAME_KIND_* of the measured frame.
+    pub kind: u8,
+    pub _pad: [u8; 3],
+    /// Pairs in `pairs` (0: the pose only, keep the tracks).
+    pub count: u32,
+    /// Platform → camera: rotation (row-major) and translation.
+    pub rot: [f64; 9],
+    pub t: [f64; 3],
+    pub pairs: [Correspondence; MAX_CORRESPONDENCES],
+}
+
+// SAFETY: all are #[repr(C)] structs of integers, floats and arrays of them.
 unsafe impl crate::rt::channel::ZeroValid for Features {}
 unsafe impl crate::rt::channel::ZeroValid for MatchSet {}
+unsafe impl crate::rt::channel::ZeroValid for Seed {}

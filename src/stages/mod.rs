@@ -9,6 +9,7 @@ pub mod matcher;
 pub mod messages;
 pub mod orb;
 pub mod pose;
+pub mod track;
 pub mod undistort;
 
 use crate::measurement::Measurement;
@@ -61,6 +62,13 @@ pub struct Shared {
     /// Optional copy of every measurement for the demo's live view (never blocks: `try_send`).
     pub tap: Option<crossbeam::channel::Sender<Measurement>>,
     pub budgets: Budgets,
+    /// Keyframe policy feedback: 0 = tracking may go on; otherwise the
+    /// smallest frame seq a keyframe must have to satisfy the request (set by
+    /// the track and pose stages when tracks degrade, cleared by the pose
+    /// stage on a valid keyframe). The capture stage reads it per frame.
+    pub keyframe_wanted: AtomicU64,
+    /// One-shot request (PLC command 3): the next captured frame is a keyframe.
+    pub force_keyframe: AtomicBool,
 }
 
 impl Shared {
@@ -74,7 +82,26 @@ impl Shared {
             latest: std::sync::Arc::new(Latest::new(Measurement::default())),
             tap,
             budgets,
+            // Nothing is seeded at start: the first frame must be a keyframe.
+            keyframe_wanted: AtomicU64::new(1),
+            force_keyframe: AtomicBool::new(false),
         }
+    }
+
+    /// Tracking cannot go on after frame `seq`: a later frame must be a keyframe.
+    pub fn want_keyframe_after(&self, seq: u64) {
+        self.keyframe_wanted.fetch_max(seq + 1, Ordering::AcqRel);
+    }
+
+    /// A valid keyframe `seq` seeded the tracks: requests it satisfies are done.
+    pub fn keyframe_done(&self, seq: u64) {
+        let _ = self.keyframe_wanted.fetch_update(Ordering::AcqRel, Ordering::Acquire, |w| (w != 0 && w <= seq).then_some(0));
+    }
+
+    /// Must the next frame be a keyframe (policy feedback or the PLC's command)?
+    pub fn keyframe_needed(&self) -> bool {
+        let forced = self.force_keyframe.swap(false, Ordering::AcqRel);
+        forced || self.keyframe_wanted.load(Ordering::Acquire) != 0
     }
 
     pub fn beat(&self, stage: usize) {
@@ -96,6 +123,9 @@ pub struct StageReport {
     pub frames: u64,
     /// Process CPU time this thread spent in its loop, ns.
     pub cpu_ns: u64,
+    /// Frames handled and thread CPU spent on them, by FRAME_KIND_* (keyframe, tracked).
+    pub frames_by_kind: [u64; 2],
+    pub cpu_by_kind_ns: [u64; 2],
 }
 
 pub fn new_histogram() -> Histogram<u64> {
@@ -104,7 +134,15 @@ pub fn new_histogram() -> Histogram<u64> {
 
 impl StageReport {
     pub fn new(stage: usize) -> Self {
-        StageReport { stage, service_us: new_histogram(), wait_us: new_histogram(), frames: 0, cpu_ns: 0 }
+        StageReport { stage, service_us: new_histogram(), wait_us: new_histogram(), frames: 0, cpu_ns: 0, frames_by_kind: [0; 2], cpu_by_kind_ns: [0; 2] }
+    }
+
+    /// Attribute the thread CPU since `cpu0_ns` (`current_thread_cpu_time_ns()`
+    /// taken when the frame arrived) to a frame of `kind`.
+    pub fn charge(&mut self, kind: u8, cpu0_ns: u64) {
+        let k = (kind as usize).min(1);
+        self.frames_by_kind[k] += 1;
+        self.cpu_by_kind_ns[k] += crate::rt::thread::current_thread_cpu_time_ns().saturating_sub(cpu0_ns);
     }
 
     /// The report at the end of the stage loop, with the thread's CPU time.
@@ -149,12 +187,26 @@ pub fn next_input<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopy
 where
     Subscriber<ipc::Service, P, H>: Receive<P, H>,
 {
+    next_input_from(rx, shared, stage, &[upstream])
+}
+
+/// `next_input` for a link several upstream stages publish into: None only
+/// when all of them are done and the queue is empty.
+pub fn next_input_from<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static>(
+    rx: &Rx<P, H>,
+    shared: &Shared,
+    stage: usize,
+    upstreams: &[usize],
+) -> Result<Option<Sample<ipc::Service, P, H>>>
+where
+    Subscriber<ipc::Service, P, H>: Receive<P, H>,
+{
     loop {
         shared.beat(stage);
         if let Some(s) = rx.recv(IDLE_WAIT)? {
             return Ok(Some(s));
         }
-        if shared.done[upstream].load(Ordering::Acquire) || shared.failed.load(Ordering::Relaxed) {
+        if upstreams.iter().all(|&u| shared.done[u].load(Ordering::Acquire)) || shared.failed.load(Ordering::Relaxed) {
             // The upstream stage sent its last sample before raising its flag.
             return rx.recv(Duration::ZERO);
         }

@@ -90,8 +90,16 @@ impl OrbExtractor {
         self.candidates.clear();
         self.orb.detect(&mat, &mut self.candidates, &core::no_array())?;
         self.spread(width, height, self.cfg.max_features.min(out_kps.len()));
+        if self.kept.is_empty() {
+            // A covered lens, a black or saturated frame: nothing to describe
+            // (and OpenCV's empty descriptor Mat has no data to read).
+            return Ok(0);
+        }
         self.orb.compute(&mat, &mut self.kept, &mut self.descriptors)?;
         let n = (self.kept.len()).min(self.descriptors.rows() as usize).min(out_kps.len());
+        if n == 0 {
+            return Ok(0);
+        }
         let bytes = self.descriptors.data_bytes()?;
         for i in 0..n {
             let kp = self.kept.get(i)?;
@@ -161,6 +169,7 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbC
     let len = (width * height) as usize;
     while let Some(input) = super::next_input(&rx, shared, STAGE_ORB, STAGE_UNDISTORT)? {
         let mut hdr = *input.user_header();
+        let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_UNDISTORT);
         if super::is_stale(shared, STAGE_ORB, &hdr, t_in) {
             shared.accounting.dropped(DropReason::Stale);
@@ -176,6 +185,9 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbC
         drop(input);
         if n == 0 {
             shared.accounting.dropped(DropReason::NoFeatures);
+            report.charge(hdr.kind, cpu0);
+            // A keyframe that found nothing: the next frame tries again.
+            shared.want_keyframe_after(hdr.seq);
             continue;
         }
         feats.count = n as u32;
@@ -184,6 +196,7 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbC
         if !tx.delivered(out.send())? {
             shared.accounting.dropped(DropReason::Overrun);
         }
+        report.charge(hdr.kind, cpu0);
     }
     super::finish(shared, STAGE_ORB);
     Ok(report.closed())

@@ -67,11 +67,18 @@ pub struct PoseOutcome {
     pub sigma_y_deg: f64,
     pub rms_px: f64,
     pub inliers: usize,
+    /// Share of the 4x4 image grid cells holding inliers.
+    pub spread: f64,
 }
 
 impl PoseSolver {
     pub fn new(cfg: &PoseConfig, k: Intrinsics, r_ref: Rotation3<f64>, width: u32, height: u32, max_pairs: usize) -> Self {
         PoseSolver { cfg: cfg.clone(), k, r_ref, width: width as f64, height: height as f64, mask: vec![false; max_pairs], last_pose: None }
+    }
+
+    /// The LM inlier mask of the last `solve` (one flag per pair given).
+    pub fn inlier_mask(&self) -> &[bool] {
+        &self.mask
     }
 
     /// Solve one keyframe's pairs (RANSAC start) or a tracked frame's (start
@@ -116,6 +123,7 @@ impl PoseSolver {
         out.rms_px = est.rms_px;
         out.inliers = est.inliers;
         let spread = grid_spread(pairs, mask, self.width, self.height);
+        out.spread = spread;
         let reason = if est.inliers < self.cfg.min_inliers {
             InvalidReason::TooFewInliers
         } else if spread < self.cfg.min_spread {
@@ -160,26 +168,41 @@ impl PoseOutcome {
     }
 }
 
-/// The pose stage loop: matches → measurement (latest-value slot for the PLC
-/// writer, and the optional tap).
-pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, solver: &mut PoseSolver, barrier: &std::sync::Barrier) -> anyhow::Result<super::StageReport> {
-    use super::messages::{DropReason, MatchSet, STAGE_MATCH, STAGE_POSE};
-    let (_node, rx) = super::start_together(shared, barrier, || {
+/// The pose stage loop: matches (keyframes, from the match stage) and tracks
+/// (tracked frames, from the track stage) → measurement (latest-value slot
+/// for the PLC writer, and the optional tap). Keyframes start with RANSAC,
+/// tracked frames with LM from the last pose. After every valid measurement
+/// the pose goes back to the track stage (its next prediction); after a valid
+/// keyframe also its inliers (the new tracks). Applies the keyframe policy's
+/// feedback: degraded tracks → the next frame is a keyframe.
+pub fn run(
+    shared: &super::Shared,
+    links: &crate::rt::channel::Links,
+    solver: &mut PoseSolver,
+    tracking: &crate::stages::track::TrackingConfig,
+    barrier: &std::sync::Barrier,
+) -> anyhow::Result<super::StageReport> {
+    use super::messages::{DropReason, MatchSet, Seed, STAGE_MATCH, STAGE_POSE, STAGE_TRACK};
+    use crate::measurement::FRAME_KIND_TRACKED;
+    let (_node, rx, seed_tx) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("pose")?;
-        let rx = links.rx::<MatchSet>(&node, "matches")?;
-        Ok((node, rx))
+        let rx = links.merged_rx::<MatchSet>(&node, "matches")?;
+        let seed_tx = links.tx::<Seed>(&node, "seed")?;
+        Ok((node, rx, seed_tx))
     })?;
     let mut report = super::StageReport::new(STAGE_POSE);
-    while let Some(input) = super::next_input(&rx, shared, STAGE_POSE, STAGE_MATCH)? {
+    while let Some(input) = super::next_input_from(&rx, shared, STAGE_POSE, &[STAGE_MATCH, STAGE_TRACK])? {
         let set: &MatchSet = &input;
         let mut hdr = set.hdr;
-        let t_in = report.arrive(&mut hdr, STAGE_MATCH);
+        let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
+        let tracked = hdr.kind == FRAME_KIND_TRACKED;
+        let t_in = report.arrive(&mut hdr, if tracked { STAGE_TRACK } else { STAGE_MATCH });
         if super::is_stale(shared, STAGE_POSE, &hdr, t_in) {
             shared.accounting.dropped(DropReason::Stale);
             continue;
         }
-        let outcome = solver.solve(&set.pairs[..set.count as usize], false, hdr.seq);
-        drop(input);
+        let n = set.count as usize;
+        let outcome = solver.solve(&set.pairs[..n], tracked, hdr.seq);
         report.depart(&mut hdr);
         let mut m = Measurement { seq: hdr.seq, t_capture_ns: hdr.t_capture_ns, t_measured_ns: hdr.stamps.t_out[STAGE_POSE], truth: hdr.truth, kind: hdr.kind, ..Default::default() };
         outcome.write_into(&mut m);
@@ -192,6 +215,46 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, solver: &m
         if let Some(tap) = &shared.tap {
             let _ = tap.try_send(m);
         }
+        // The keyframe policy's feedback.
+        if tracking.enabled {
+            if tracked && tracking.degraded(&outcome) {
+                shared.want_keyframe_after(hdr.seq);
+            } else if !tracked && !outcome.valid {
+                shared.want_keyframe_after(hdr.seq);
+            }
+        }
+        if tracking.enabled && outcome.valid {
+            if let Some(pose) = solver.last_pose {
+                let mut out = seed_tx.loan_zeroed()?;
+                let seed: &mut Seed = out.payload_mut();
+                seed.seq = hdr.seq;
+                seed.kind = hdr.kind;
+                let r = pose.rot.matrix();
+                for i in 0..3 {
+                    for j in 0..3 {
+                        seed.rot[i * 3 + j] = r[(i, j)];
+                    }
+                    seed.t[i] = pose.t[i];
+                }
+                if !tracked {
+                    let mut c = 0usize;
+                    for (p, &inl) in set.pairs[..n].iter().zip(solver.inlier_mask()) {
+                        if inl {
+                            seed.pairs[c] = *p;
+                            c += 1;
+                        }
+                    }
+                    seed.count = c as u32;
+                }
+                // A full seed queue only means the track stage is behind; it takes the newest it has.
+                seed_tx.delivered(out.send())?;
+                if !tracked {
+                    shared.keyframe_done(hdr.seq);
+                }
+            }
+        }
+        drop(input);
+        report.charge(hdr.kind, cpu0);
     }
     super::finish(shared, STAGE_POSE);
     Ok(report.closed())

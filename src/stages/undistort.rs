@@ -58,20 +58,29 @@ impl Undistorter {
     }
 }
 
-/// The undistort stage loop: raw → rect.
-pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &CameraModel, barrier: &std::sync::Barrier) -> Result<super::StageReport> {
+/// The undistort stage loop: raw → rect (keyframes, to ORB) and raw →
+/// rect_track (tracked frames, to the track stage). With `sensor_tracked`
+/// the tracked frames are passed on as the sensor delivered them (the track
+/// stage undistorts only its points): a copy instead of a remap.
+pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &CameraModel, sensor_tracked: bool, barrier: &std::sync::Barrier) -> Result<super::StageReport> {
     use super::messages::{DropReason, STAGE_CAPTURE, STAGE_UNDISTORT};
     let len = (cam.width * cam.height) as usize;
     let (_node, rx, tx, und) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("undistort")?;
         let rx = links.frames_rx(&node, "raw")?;
+        // Keyframes go to ORB, tracked frames to the track stage.
         let tx = links.frames_tx(&node, "rect", len)?;
-        Ok((node, rx, tx, Undistorter::new(cam)?))
+        let tx_track = links.frames_tx(&node, "rect_track", len)?;
+        Ok((node, rx, (tx, tx_track), Undistorter::new(cam)?))
     })?;
+    let (tx, tx_track) = tx;
     let mut report = super::StageReport::new(STAGE_UNDISTORT);
     while let Some(input) = super::next_input(&rx, shared, STAGE_UNDISTORT, STAGE_CAPTURE)? {
         let mut hdr = *input.user_header();
+        let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_CAPTURE);
+        let tracked = hdr.kind == crate::measurement::FRAME_KIND_TRACKED;
+        let tx = if tracked { &tx_track } else { &tx };
         if super::is_stale(shared, STAGE_UNDISTORT, &hdr, t_in) {
             shared.accounting.dropped(DropReason::Stale);
             continue;
@@ -83,7 +92,12 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         let mut out = tx.publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("undistort: loan: {e:?}"))?;
         // SAFETY: the loaned slice has `len` bytes, exclusively ours until sent;
         // remap writes every one of them.
-        unsafe { und.apply_raw(input.payload(), out.payload_mut().as_mut_ptr().cast())? };
+        if tracked && sensor_tracked {
+            // SAFETY: both are `len` bytes (checked above), distinct samples.
+            unsafe { std::ptr::copy_nonoverlapping(input.payload().as_ptr(), out.payload_mut().as_mut_ptr().cast::<u8>(), len) };
+        } else {
+            unsafe { und.apply_raw(input.payload(), out.payload_mut().as_mut_ptr().cast())? };
+        }
         drop(input);
         report.depart(&mut hdr);
         // SAFETY: every byte was written by remap above.
@@ -92,6 +106,7 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         if !tx.delivered(out.send())? {
             shared.accounting.dropped(DropReason::Overrun);
         }
+        report.charge(hdr.kind, cpu0);
     }
     super::finish(shared, STAGE_UNDISTORT);
     Ok(report.closed())

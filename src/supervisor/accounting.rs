@@ -51,6 +51,11 @@ impl Accounting {
         self.invalid[why.code() as usize].fetch_add(1, Relaxed);
     }
 
+    /// Frames captured so far (the watchdog watches it move).
+    pub fn snapshot_captured(&self) -> u64 {
+        self.captured.load(Relaxed)
+    }
+
     pub fn snapshot(&self) -> FrameCounts {
         let mut dropped = BTreeMap::new();
         for r in DropReason::ALL.iter().skip(1) {

@@ -1,5 +1,9 @@
 //! Latency and accuracy figures for reports: HDR histogram percentiles and
 //! error statistics, in the shapes the JSON summaries use.
+pub mod hlog;
+pub mod interval;
+pub mod report;
+
 use hdrhistogram::Histogram;
 use serde::Serialize;
 

@@ -42,3 +42,19 @@ if ! command -v mbpoll >/dev/null; then
     apt-get install -y -qq mbpoll >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq mbpoll >/dev/null; }
     command -v mbpoll >/dev/null || { echo "setup-peers: mbpoll install failed" >&2; exit 1; }
 fi
+
+# The latency-report tests (tests/report.rs): HdrHistogram's Java reference
+# implementation reads our interval log (what HistogramLogAnalyzer uses), and
+# rsvg-convert renders the percentile plot.
+HDR_JAR=/usr/share/java/hdrhistogram.jar
+if [ ! -f "$HDR_JAR" ] || ! command -v java >/dev/null || ! command -v rsvg-convert >/dev/null; then
+    echo "setup-peers: installing libhdrhistogram-java, a Java runtime and librsvg2-bin (apt)"
+    if [ "$(id -u)" -ne 0 ]; then
+        echo "setup-peers: needs root: sudo apt-get install default-jre-headless libhdrhistogram-java librsvg2-bin" >&2
+        exit 1
+    fi
+    export DEBIAN_FRONTEND=noninteractive
+    pkgs="default-jre-headless libhdrhistogram-java librsvg2-bin"
+    apt-get install -y -qq $pkgs >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq $pkgs >/dev/null; }
+    [ -f "$HDR_JAR" ] && command -v java >/dev/null && command -v rsvg-convert >/dev/null || { echo "setup-peers: hdrhistogram/java/rsvg install failed" >&2; exit 1; }
+fi

@@ -253,6 +253,10 @@ pub struct SyntheticOptions {
     pub late_policy: LatePolicy,
     /// How long `next_frame` waits for the render thread before Timeout.
     pub timeout: Duration,
+    /// Scripted occlusions, `(start_s, end_s)` of profile time: the lens is
+    /// covered (a dark, flat, noisy frame), and the truth says the frame must
+    /// be refused (`expect_invalid`). None by default.
+    pub occlusions: Vec<(f64, f64)>,
 }
 
 impl Default for SyntheticOptions {
@@ -265,6 +269,7 @@ impl Default for SyntheticOptions {
             ring: 4,
             late_policy: LatePolicy::SkipStale,
             timeout: Duration::from_secs(2),
+            occlusions: Vec::new(),
         }
     }
 }
@@ -334,6 +339,7 @@ impl SyntheticSource {
         let stop2 = stop.clone();
         let keep = renderer.clone();
         let (fps, sigma, seed, limit) = (opts.fps, opts.noise_sigma, opts.seed, opts.frame_limit);
+        let occlusions = opts.occlusions.clone();
         let thread = std::thread::Builder::new()
             .name("synth-render".into())
             .spawn(move || {
@@ -342,9 +348,14 @@ impl SyntheticSource {
                     let Ok(mut pixels) = free_rx.recv() else { break };
                     let t = index as f64 / fps;
                     let tl = profile.at(t);
-                    let p = renderer.frame_params(tl, t, index, sigma, seed);
-                    renderer.render(&p, &mut pixels);
-                    let truth = Truth { known: 1, expect_invalid: 0, _pad: [0; 6], tilt_x_deg: tl.tilt_x_deg, tilt_y_deg: tl.tilt_y_deg, yaw_deg: tl.yaw_deg };
+                    let covered = occlusions.iter().any(|&(a, b)| t >= a && t < b);
+                    if covered {
+                        cover(&mut pixels, frame_seed(seed, index), sigma);
+                    } else {
+                        let p = renderer.frame_params(tl, t, index, sigma, seed);
+                        renderer.render(&p, &mut pixels);
+                    }
+                    let truth = Truth { known: 1, expect_invalid: covered as u8, _pad: [0; 6], tilt_x_deg: tl.tilt_x_deg, tilt_y_deg: tl.tilt_y_deg, yaw_deg: tl.yaw_deg };
                     if full_tx.send(Rendered { index, truth, pixels }).is_err() {
                         break;
                     }
@@ -405,6 +416,19 @@ impl SyntheticSource {
                 }
             }
         }
+    }
+}
+
+/// A covered lens: a dark flat frame with sensor noise (no allocation).
+fn cover(pixels: &mut [u8], seed: u64, sigma: f64) {
+    let mut x = seed | 1;
+    let amp = (sigma * 1.7).max(0.0) as u64 + 1;
+    for p in pixels.iter_mut() {
+        // xorshift64: uniform noise of about the sensor's sigma around 12 gray levels
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        *p = (12 + (x >> 40) % (2 * amp + 1)) as u8 - amp as u8;
     }
 }
 

@@ -1,0 +1,177 @@
+//! Tracking between keyframes, measured offline on one rendered sequence
+//! (the demo profile at 30 fps: steps, ramps, a cone, vibration, drifting
+//! light, sensor noise), every configuration on the same frames, one thread:
+//!
+//!     cargo bench --bench tracking                 # modes and LK window / pyramid sweep, 20 s of frames
+//!     cargo bench --bench tracking -- --frames 900
+//!     cargo bench --bench tracking -- --drift 18000   # the 10-minute no-drift run (streams frames)
+//!
+//! Prints, per configuration: RMS / max error over valid frames (all, keyframes,
+//! tracked), invalid frames, keyframes, and thread CPU per frame by kind
+//! (undistort + ORB + match + pose for keyframes; undistort + LK + pose for
+//! tracked frames; rendering excluded).
+
+use std::sync::Arc;
+use tiltcam::camera::CameraModel;
+use tiltcam::geometry::tilt::Tilt;
+use tiltcam::measurement::FRAME_KIND_TRACKED;
+use tiltcam::reference::PlanePose;
+use tiltcam::rt::thread::current_thread_cpu_time_ns;
+use tiltcam::source::synthetic::profile::TiltProfile;
+use tiltcam::source::synthetic::render::{FrameParams, Renderer};
+use tiltcam::source::synthetic::SceneConfig;
+use tiltcam::stages::chain::{build_reference, Chain, VisionConfig};
+use tiltcam::stages::track::{TrackMode, TrackingConfig};
+use tiltcam::telemetry::ErrorStats;
+
+struct Row {
+    name: String,
+    all: ErrorStats,
+    key: ErrorStats,
+    trk: ErrorStats,
+    invalid: u64,
+    frames: [u64; 2],
+    cpu_ns: [u64; 2],
+    /// Error over the first and the last tenth of the run (drift).
+    first: ErrorStats,
+    last: ErrorStats,
+}
+
+impl Row {
+    fn new(name: String) -> Self {
+        Row { name, all: ErrorStats::default(), key: ErrorStats::default(), trk: ErrorStats::default(), invalid: 0, frames: [0; 2], cpu_ns: [0; 2], first: ErrorStats::default(), last: ErrorStats::default() }
+    }
+    fn cpu_ms(&self, k: usize) -> f64 {
+        self.cpu_ns[k] as f64 / 1e6 / self.frames[k].max(1) as f64
+    }
+    fn mean_cpu_ms(&self) -> f64 {
+        (self.cpu_ns[0] + self.cpu_ns[1]) as f64 / 1e6 / (self.frames[0] + self.frames[1]).max(1) as f64
+    }
+    fn print_header() {
+        println!("{:<34} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7} {:>7}", "config", "rms_x", "rms_y", "max_x", "max_y", "trk_rmsx", "trk_rmsy", "invalid", "keys", "cpu_key", "cpu_trk", "cpu_all");
+    }
+    fn print(&self) {
+        let (r, m, t) = (self.all.rms(), self.all.max_abs(), self.trk.rms());
+        println!(
+            "{:<34} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>7} {:>6} {:>7.2} {:>7.2} {:>7.2}",
+            self.name, r.tilt_x, r.tilt_y, m.tilt_x, m.tilt_y, t.tilt_x, t.tilt_y, self.invalid, self.frames[0], self.cpu_ms(0), self.cpu_ms(1), self.mean_cpu_ms()
+        );
+    }
+}
+
+fn run(chain: &mut Chain, name: String, n: usize, mut frame: impl FnMut(usize) -> (Vec<u8>, Tilt)) -> Row {
+    let mut row = Row::new(name);
+    for i in 0..n {
+        let (img, truth) = frame(i);
+        let c0 = current_thread_cpu_time_ns();
+        let r = chain.measure_next(&img, i as u64 + 1, false).expect("measure");
+        let dt = current_thread_cpu_time_ns() - c0;
+        let k = (r.kind == FRAME_KIND_TRACKED) as usize;
+        row.frames[k] += 1;
+        row.cpu_ns[k] += dt;
+        if !r.outcome.valid {
+            row.invalid += 1;
+            continue;
+        }
+        let (ex, ey) = (r.outcome.tilt_x_deg - truth.tilt_x_deg, r.outcome.tilt_y_deg - truth.tilt_y_deg);
+        row.all.add(ex, ey);
+        if k == 1 { &mut row.trk } else { &mut row.key }.add(ex, ey);
+        if i < n / 10 {
+            row.first.add(ex, ey);
+        } else if i >= n - n / 10 {
+            row.last.add(ex, ey);
+        }
+    }
+    row
+}
+
+fn main() {
+    opencv::core::set_num_threads(1).unwrap();
+    let args: Vec<String> = std::env::args().collect();
+    let arg = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse::<usize>().ok());
+    let cam = CameraModel::study();
+    let scene = SceneConfig::default();
+    let renderer = Arc::new(Renderer::new(&cam, &scene));
+    let npx = (cam.width * cam.height) as usize;
+    let mut level = vec![0u8; npx];
+    renderer.render(&FrameParams::clean(Tilt::default()), &mut level);
+    let plane = PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent));
+    let base = VisionConfig::default();
+    let reference = Arc::new(build_reference(&cam, &level, plane, &base.orb).unwrap());
+    let profile = TiltProfile::demo();
+    let (fps, noise, seed) = (30.0, 2.0, 1u64);
+    let render = |i: usize, out: &mut Vec<u8>| -> Tilt {
+        let t = i as f64 / fps;
+        let tilt = profile.at(t);
+        renderer.render(&renderer.frame_params(tilt, t, i as u64, noise, seed), out);
+        tilt
+    };
+    let vision = |f: &dyn Fn(&mut TrackingConfig)| {
+        let mut v = base.clone();
+        f(&mut v.tracking);
+        v
+    };
+
+    if let Some(n) = arg("--drift") {
+        println!("no-drift run: {n} frames ({:.1} min at 30 fps) of the demo profile, rendered on the fly", n as f64 / fps / 60.0);
+        Row::print_header();
+        let configs: Vec<(String, VisionConfig)> = vec![
+            ("reference, keyframe every 30".into(), base.clone()),
+            ("reference, no periodic keyframe".into(), vision(&|t| t.max_interval_frames = u32::MAX)),
+            ("frame-to-frame, no periodic keyframe".into(), vision(&|t| {
+                t.mode = TrackMode::Frame;
+                t.sensor_frames = false;
+                t.max_interval_frames = u32::MAX;
+            })),
+        ];
+        for (name, v) in configs {
+            let mut chain = Chain::new(&cam, reference.clone(), &v).unwrap();
+            let mut buf = vec![0u8; npx];
+            let row = run(&mut chain, name, n, |i| {
+                let t = render(i, &mut buf);
+                (buf.clone(), t)
+            });
+            row.print();
+            let (f, l) = (row.first.rms(), row.last.rms());
+            println!("    first tenth rms x {:.4} y {:.4} ({} valid)   last tenth rms x {:.4} y {:.4} ({} valid)", f.tilt_x, f.tilt_y, row.first.count(), l.tilt_x, l.tilt_y, row.last.count());
+        }
+        return;
+    }
+
+    let n = arg("--frames").unwrap_or(600);
+    println!("rendering {n} frames of the demo profile ({:.0} s at 30 fps)...", n as f64 / fps);
+    let frames: Vec<(Vec<u8>, Tilt)> = (0..n)
+        .map(|i| {
+            let mut b = vec![0u8; npx];
+            let t = render(i, &mut b);
+            (b, t)
+        })
+        .collect();
+    let mut configs: Vec<(String, VisionConfig)> = vec![
+        ("orb+match every frame".into(), vision(&|t| t.enabled = false)),
+        ("ref sensor w11 L2 (default)".into(), base.clone()),
+        ("ref rectified w11 L2".into(), vision(&|t| t.sensor_frames = false)),
+        ("ref rectified prewarp w11 L2".into(), vision(&|t| {
+            t.sensor_frames = false;
+            t.prewarp = true;
+        })),
+        ("frame-to-frame rectified w11 L2".into(), vision(&|t| {
+            t.sensor_frames = false;
+            t.mode = TrackMode::Frame;
+        })),
+    ];
+    for (w, l) in [(7, 1), (7, 2), (9, 1), (9, 2), (11, 1), (11, 3), (15, 1), (15, 2), (21, 2)] {
+        configs.push((format!("ref sensor w{w} L{l}"), vision(&|t| {
+            t.window_px = w;
+            t.pyramid_levels = l;
+        })));
+    }
+    for m in [60usize, 200] {
+        configs.push((format!("ref sensor w11 L2 {m} tracks"), vision(&|t| t.max_tracks = m)));
+    }
+    Row::print_header();
+    for (name, v) in configs {
+        let mut chain = Chain::new(&cam, reference.clone(), &v).unwrap();
+        run(&mut chain, name, n, |i| frames[i].clone()).print();
+    }
+}

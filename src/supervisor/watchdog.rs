@@ -1,0 +1,162 @@
+//! The watchdog: every few milliseconds it looks at each stage's heartbeat and
+//! at the capture count, and decides the alarm the PLC sees. A stalled stage
+//! or a silent camera raises its alarm within two frame periods; the
+//! measurement then goes stale, and the PLC writer sends it invalid. When the
+//! fault clears, the alarm clears by itself.
+
+use crate::plc::registers::AlarmCode;
+use crate::stages::messages::{STAGE_CAPTURE, STAGE_COUNT, STAGE_NAMES, STAGE_WRITER};
+use crate::stages::Shared;
+use std::sync::atomic::Ordering;
+
+/// The watchdog's verdict.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Health {
+    pub alarm: AlarmCode,
+    /// The stage that stalled, when `alarm` is StageStalled.
+    pub stalled_stage: Option<usize>,
+}
+
+impl Health {
+    pub fn healthy(&self) -> bool {
+        self.alarm == AlarmCode::None
+    }
+    pub fn describe(&self) -> String {
+        match (self.alarm, self.stalled_stage) {
+            (AlarmCode::None, _) => "healthy".into(),
+            (AlarmCode::StageStalled, Some(s)) => format!("stage {} stalled", STAGE_NAMES[s]),
+            (a, _) => a.name().replace('_', " "),
+        }
+    }
+}
+
+pub struct Watchdog {
+    /// A stage or the camera silent for longer than this is a fault (ns).
+    limit_ns: u64,
+    last_captured: u64,
+    last_capture_change_ns: u64,
+    /// Stages that run in this pipeline (the others never beat).
+    watched: [bool; STAGE_COUNT],
+}
+
+impl Watchdog {
+    /// `period_ns`: the camera's frame period; faults are raised after
+    /// `periods` of them (2 by default), but never sooner than `floor_ns` (a
+    /// stage waiting on an empty input beats every 20 ms).
+    pub fn new(period_ns: u64, periods: f64, floor_ns: u64, watched: [bool; STAGE_COUNT], now_ns: u64) -> Self {
+        Watchdog { limit_ns: ((period_ns as f64 * periods) as u64).max(floor_ns), last_captured: 0, last_capture_change_ns: now_ns, watched }
+    }
+
+    pub fn limit_ns(&self) -> u64 {
+        self.limit_ns
+    }
+
+    /// One look at the pipeline.
+    pub fn check(&mut self, shared: &Shared, now_ns: u64) -> Health {
+        let captured = shared.accounting.snapshot_captured();
+        if captured != self.last_captured {
+            self.last_captured = captured;
+            self.last_capture_change_ns = now_ns;
+        }
+        for s in 0..STAGE_COUNT {
+            if !self.watched[s] || s == STAGE_CAPTURE || s == STAGE_WRITER || shared.done[s].load(Ordering::Acquire) {
+                continue;
+            }
+            let beat = shared.heartbeat_ns[s].load(Ordering::Relaxed);
+            if beat != 0 && now_ns.saturating_sub(beat) > self.limit_ns {
+                return Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(s) };
+            }
+        }
+        if now_ns.saturating_sub(self.last_capture_change_ns) > self.limit_ns {
+            return Health { alarm: AlarmCode::CameraStalled, stalled_stage: None };
+        }
+        Health { alarm: AlarmCode::None, stalled_stage: None }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stages::messages::{STAGE_MATCH, STAGE_ORB, STAGE_POSE, STAGE_UNDISTORT};
+    use crate::stages::Budgets;
+
+    const MS: u64 = 1_000_000;
+
+    fn watched() -> [bool; STAGE_COUNT] {
+        let mut w = [false; STAGE_COUNT];
+        for s in [STAGE_CAPTURE, STAGE_UNDISTORT, STAGE_ORB, STAGE_MATCH, STAGE_POSE] {
+            w[s] = true;
+        }
+        w
+    }
+
+    fn beat_all(sh: &Shared, t: u64) {
+        for s in 0..STAGE_COUNT {
+            sh.heartbeat_ns[s].store(t, Ordering::Relaxed);
+        }
+    }
+
+    #[test]
+    fn a_stalled_stage_is_named_within_two_periods_and_clears_by_itself() {
+        let sh = Shared::new(Budgets::default(), None);
+        let t0 = 1_000 * MS;
+        let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), t0);
+        assert_eq!(w.limit_ns(), 66 * MS);
+        let mut t = t0;
+        for _ in 0..10 {
+            t += 33 * MS;
+            sh.accounting.captured();
+            beat_all(&sh, t);
+            assert!(w.check(&sh, t).healthy());
+        }
+        // ORB stops beating; everything else goes on.
+        let stuck = t;
+        for k in 1..=3u64 {
+            t += 33 * MS;
+            sh.accounting.captured();
+            beat_all(&sh, t);
+            sh.heartbeat_ns[STAGE_ORB].store(stuck, Ordering::Relaxed);
+            let h = w.check(&sh, t);
+            if k < 3 {
+                assert!(h.healthy(), "after {k} periods: {h:?}");
+            } else {
+                assert_eq!(h, Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(STAGE_ORB) });
+                assert_eq!(h.describe(), "stage orb stalled");
+            }
+        }
+        t += 33 * MS;
+        sh.accounting.captured();
+        beat_all(&sh, t);
+        assert!(w.check(&sh, t).healthy(), "recovers when the stage beats again");
+    }
+
+    #[test]
+    fn a_silent_camera_raises_camera_stalled_and_recovers() {
+        let sh = Shared::new(Budgets::default(), None);
+        let t0 = 5 * MS;
+        let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), t0);
+        let mut t = t0;
+        sh.accounting.captured();
+        beat_all(&sh, t);
+        assert!(w.check(&sh, t).healthy());
+        for _ in 0..3 {
+            t += 33 * MS;
+            beat_all(&sh, t); // stages idle but alive; no new frame
+        }
+        assert_eq!(w.check(&sh, t).alarm, AlarmCode::CameraStalled);
+        sh.accounting.captured();
+        assert!(w.check(&sh, t + MS).healthy());
+    }
+
+    #[test]
+    fn finished_stages_and_unused_ones_are_not_watched() {
+        let sh = Shared::new(Budgets::default(), None);
+        let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
+        sh.accounting.captured();
+        beat_all(&sh, 100 * MS);
+        sh.heartbeat_ns[STAGE_POSE].store(1, Ordering::Relaxed);
+        sh.done[STAGE_POSE].store(true, Ordering::Release);
+        sh.heartbeat_ns[crate::stages::messages::STAGE_TRACK].store(1, Ordering::Relaxed);
+        assert!(w.check(&sh, 110 * MS).healthy());
+    }
+}

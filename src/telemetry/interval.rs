@@ -1,0 +1,311 @@
+//! Interval histograms from a stage thread to the reporter, with no
+//! allocation and no lock in the stage loop.
+//!
+//! Each stage owns an [`IntervalRecorder`]: the histograms it records into
+//! for the current interval (`data()`), and a share of one exchange cell that
+//! holds a second, pre-allocated set. The reporter owns the matching
+//! [`IntervalCollector`]. One atomic says who may touch the cell:
+//!
+//! ```text
+//!   IDLE ──request()──► REQUESTED ──poll() (stage: swap)──► READY ──take() (reporter: read, reset)──► IDLE
+//! ```
+//!
+//! * `poll(now)` (stage loop, once per frame and when idle) is one acquire
+//!   load; on a request it swaps its active set with the cell's spare
+//!   (`mem::swap` of the histograms' headers: no copy, no allocation), stamps
+//!   the interval's start and end, and publishes READY.
+//! * `take(f)` (reporter) reads the finished interval, resets it (counts
+//!   zeroed, memory kept) and gives it back as the next spare.
+//!
+//! The stage never waits: when the reporter is slow the cell stays READY and
+//! the stage simply keeps recording into its active set (that interval gets
+//! longer). The interval boundaries are the stage's own swap times.
+//!
+//! # Wiring (not done yet: src/stages and src/plc belong to other work)
+//!
+//! 1. `StageReport` (src/stages/mod.rs) gets
+//!    `pub interval: Option<IntervalRecorder<StageInterval>>`, set by
+//!    `pipeline::start` from [`stage_interval_pair`]`(monotonic_ns())` before
+//!    the thread is spawned; the [`IntervalCollector`]s go into `Running`
+//!    (e.g. `Running::interval_collectors() -> Vec<(&str, IntervalCollector<_>)>`).
+//! 2. `StageReport::arrive` records the wait into `interval.data().wait_us`
+//!    too, `depart` the service time into `interval.data().service_us` and
+//!    `frames += 1`, then calls `interval.poll(now)`: the cumulative
+//!    histograms stay as they are (the summary and the final report use
+//!    them), the interval set is recorded in addition (one more
+//!    `saturating_record`, no allocation).
+//! 3. `next_input` calls `poll(monotonic_ns())` next to `shared.beat(stage)`
+//!    so an idle stage still hands over within `IDLE_WAIT`.
+//! 4. The PLC writer (src/plc/client.rs) does the same with an
+//!    `interval_pair(hist, hist, now)` of plain histograms next to
+//!    `WriterStats.e2e_us`; its collector goes to [`Reporter::set_e2e`].
+//! 5. `run_appliance`'s main loop (it wakes every 50 ms) creates a
+//!    [`Reporter`] when `--report DIR` is given, `add_stage`s every collector,
+//!    calls `reporter.tick_if_due(now, &snapshot)` with
+//!    `Snapshot { frames: running.shared().accounting.snapshot(), .. }`, and
+//!    at the end `reporter.finish(now, &snapshot, &RunHistograms::from_stage_reports(..))`
+//!    instead of `report::write_final`. `finish` logs what the cumulative
+//!    histograms hold beyond the intervals as the last interval, so the log
+//!    always adds up to the final figures; it fails loudly if an interval
+//!    holds a value the cumulative histogram lacks (a stage that records
+//!    into the interval set only).
+//!
+//! [`Reporter`]: super::report::Reporter
+//! [`Reporter::set_e2e`]: super::report::Reporter::set_e2e
+
+use hdrhistogram::Histogram;
+use std::cell::UnsafeCell;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// What one interval holds. `reset` must keep the memory (no deallocation).
+pub trait IntervalData: Send {
+    fn reset(&mut self);
+}
+
+impl IntervalData for Histogram<u64> {
+    fn reset(&mut self) {
+        Histogram::reset(self);
+    }
+}
+
+/// A stage's interval: service time and queue wait (µs), frames served.
+#[derive(Debug, Clone)]
+pub struct StageInterval {
+    pub service_us: Histogram<u64>,
+    pub wait_us: Histogram<u64>,
+    pub frames: u64,
+}
+
+impl StageInterval {
+    pub fn new() -> Self {
+        StageInterval { service_us: crate::stages::new_histogram(), wait_us: crate::stages::new_histogram(), frames: 0 }
+    }
+}
+
+impl Default for StageInterval {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl IntervalData for StageInterval {
+    fn reset(&mut self) {
+        self.service_us.reset();
+        self.wait_us.reset();
+        self.frames = 0;
+    }
+}
+
+const IDLE: u8 = 0;
+const REQUESTED: u8 = 1;
+const READY: u8 = 2;
+
+struct Slot<T> {
+    data: T,
+    start_ns: u64,
+    end_ns: u64,
+}
+
+struct Exchange<T> {
+    state: AtomicU8,
+    slot: UnsafeCell<Slot<T>>,
+}
+
+// SAFETY: the slot is touched only by the side the state gives it to: the
+// stage in REQUESTED, the reporter in READY (and nobody in IDLE); each hands
+// it over with a release store that the other side's acquire load sees.
+unsafe impl<T: Send> Sync for Exchange<T> {}
+
+/// The stage's side: record into `data()`, call `poll(now)` every loop.
+pub struct IntervalRecorder<T> {
+    active: T,
+    start_ns: u64,
+    x: Arc<Exchange<T>>,
+}
+
+/// The reporter's side.
+pub struct IntervalCollector<T> {
+    x: Arc<Exchange<T>>,
+}
+
+/// A recorder/collector pair; `active` and `spare` must be alike (same
+/// histogram bounds), both allocated now, never in the loop. `now_ns` starts
+/// the first interval.
+pub fn interval_pair<T: IntervalData>(active: T, mut spare: T, now_ns: u64) -> (IntervalRecorder<T>, IntervalCollector<T>) {
+    spare.reset();
+    let x = Arc::new(Exchange { state: AtomicU8::new(IDLE), slot: UnsafeCell::new(Slot { data: spare, start_ns: now_ns, end_ns: now_ns }) });
+    (IntervalRecorder { active, start_ns: now_ns, x: x.clone() }, IntervalCollector { x })
+}
+
+/// A pair for one stage: two [`StageInterval`]s.
+pub fn stage_interval_pair(now_ns: u64) -> (IntervalRecorder<StageInterval>, IntervalCollector<StageInterval>) {
+    interval_pair(StageInterval::new(), StageInterval::new(), now_ns)
+}
+
+impl<T: IntervalData> IntervalRecorder<T> {
+    /// The current interval's data, to record into.
+    #[inline]
+    pub fn data(&mut self) -> &mut T {
+        &mut self.active
+    }
+
+    /// Hand the current interval over if the reporter asked for it. Returns
+    /// true when it did. Never blocks, never allocates.
+    #[inline]
+    pub fn poll(&mut self, now_ns: u64) -> bool {
+        if self.x.state.load(Ordering::Acquire) != REQUESTED {
+            return false;
+        }
+        // SAFETY: in REQUESTED only this side touches the slot (see Exchange).
+        let slot = unsafe { &mut *self.x.slot.get() };
+        std::mem::swap(&mut slot.data, &mut self.active);
+        slot.start_ns = self.start_ns;
+        slot.end_ns = now_ns;
+        self.start_ns = now_ns;
+        self.x.state.store(READY, Ordering::Release);
+        true
+    }
+
+    /// Start of the interval being recorded (monotonic ns).
+    pub fn interval_start_ns(&self) -> u64 {
+        self.start_ns
+    }
+}
+
+impl<T: IntervalData> IntervalCollector<T> {
+    /// Ask the stage for its interval (no effect when already asked or when
+    /// the previous one waits to be taken).
+    pub fn request(&self) {
+        let _ = self.x.state.compare_exchange(IDLE, REQUESTED, Ordering::AcqRel, Ordering::Acquire);
+    }
+
+    pub fn is_ready(&self) -> bool {
+        self.x.state.load(Ordering::Acquire) == READY
+    }
+
+    /// Read a finished interval (`f(data, start_ns, end_ns)`), then reset it
+    /// and give it back as the stage's next spare. None when none is ready.
+    pub fn take<R>(&self, f: impl FnOnce(&T, u64, u64) -> R) -> Option<R> {
+        if self.x.state.load(Ordering::Acquire) != READY {
+            return None;
+        }
+        // SAFETY: in READY only this side touches the slot (see Exchange).
+        let slot = unsafe { &mut *self.x.slot.get() };
+        let r = f(&slot.data, slot.start_ns, slot.end_ns);
+        slot.data.reset();
+        self.x.state.store(IDLE, Ordering::Release);
+        Some(r)
+    }
+
+    /// Request, wait up to `timeout` for the stage to hand over (sleeping
+    /// 1 ms between looks: this is the reporter's thread), and take it.
+    pub fn request_and_take<R>(&self, timeout: Duration, f: impl FnOnce(&T, u64, u64) -> R) -> Option<R> {
+        self.request();
+        let t0 = Instant::now();
+        while !self.is_ready() {
+            if t0.elapsed() >= timeout {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        self.take(f)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicBool;
+
+    #[test]
+    fn state_machine_single_thread() {
+        let (mut rec, col) = stage_interval_pair(100);
+        rec.data().service_us.record(5).unwrap();
+        assert!(!rec.poll(150), "nothing requested yet");
+        assert!(col.take(|_, _, _| ()).is_none());
+        col.request();
+        rec.data().service_us.record(6).unwrap();
+        assert!(rec.poll(200));
+        // The stage now records into the (empty) spare.
+        assert_eq!(rec.data().service_us.len(), 0);
+        rec.data().service_us.record(7).unwrap();
+        col.request(); // READY: a second request must not hand the slot back to the stage
+        assert!(!rec.poll(250));
+        let (n, start, end) = col.take(|d, s, e| (d.service_us.len(), s, e)).unwrap();
+        assert_eq!((n, start, end), (2, 100, 200));
+        assert!(col.take(|_, _, _| ()).is_none());
+        col.request();
+        assert!(rec.poll(300));
+        let (n, max, start, end) = col.take(|d, s, e| (d.service_us.len(), d.service_us.max(), s, e)).unwrap();
+        assert_eq!((n, max, start, end), (1, 7, 200, 300));
+    }
+
+    /// A real stage thread records 200 000 values while a reporter thread
+    /// collects intervals every few ms: nothing is lost or counted twice, and
+    /// the intervals tile the stage's time without gaps.
+    #[test]
+    fn threads_hand_over_every_value_exactly_once() {
+        const N: u64 = 200_000;
+        let (mut rec, col) = stage_interval_pair(0);
+        let stop = Arc::new(AtomicBool::new(false));
+        let stage = std::thread::spawn(move || {
+            for i in 1..=N {
+                let d = rec.data();
+                d.service_us.saturating_record(i % 5000 + 1);
+                d.wait_us.saturating_record(i % 7 + 1);
+                d.frames += 1;
+                rec.poll(i);
+                if i % 2000 == 0 {
+                    std::thread::sleep(Duration::from_millis(1)); // a stage that waits for frames
+                }
+            }
+            rec
+        });
+        let reporter = {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut total = crate::stages::new_histogram();
+                let mut frames = 0u64;
+                let mut intervals: Vec<(u64, u64)> = Vec::new();
+                loop {
+                    let done = stop.load(Ordering::Acquire);
+                    if let Some((s, e)) = col.request_and_take(Duration::from_millis(50), |d, s, e| {
+                        total.add(&d.service_us).unwrap();
+                        frames += d.frames;
+                        assert_eq!(d.frames, d.wait_us.len());
+                        (s, e)
+                    }) {
+                        intervals.push((s, e));
+                    }
+                    if done {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(2));
+                }
+                (total, frames, intervals, col)
+            })
+        };
+        let mut rec = stage.join().unwrap();
+        stop.store(true, Ordering::Release);
+        let (mut total, mut frames, intervals, col) = reporter.join().unwrap();
+        // Whatever was handed over after the reporter's last look, and the stage's active rest.
+        col.take(|d, _, _| {
+            total.add(&d.service_us).unwrap();
+            frames += d.frames;
+        });
+        total.add(&rec.data().service_us).unwrap();
+        frames += rec.data().frames;
+        assert_eq!(frames, N);
+        let mut expected = crate::stages::new_histogram();
+        for i in 1..=N {
+            expected.saturating_record(i % 5000 + 1);
+        }
+        assert_eq!(total, expected);
+        assert!(intervals.len() >= 2, "the reporter should have collected intervals while the stage ran: {}", intervals.len());
+        for w in intervals.windows(2) {
+            assert_eq!(w[0].1, w[1].0, "intervals must tile: {:?}", w);
+        }
+    }
+}

@@ -1,0 +1,94 @@
+//! The per-frame work of every stage (undistort, ORB, match/NMS, pose) makes
+//! no Rust heap allocation once warmed up. A counting global allocator counts
+//! this thread's allocations around the frames. (Allocations inside OpenCV's
+//! C++ code do not go through Rust's allocator; they are measured separately.)
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::Arc;
+use tiltcam::camera::CameraModel;
+use tiltcam::geometry::tilt::Tilt;
+use tiltcam::reference::PlanePose;
+use tiltcam::source::synthetic::render::{FrameParams, Renderer};
+use tiltcam::source::synthetic::SceneConfig;
+use tiltcam::stages::chain::{build_reference, Chain, VisionConfig};
+
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.with(|c| c.set(c.get() + 1));
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+fn allocations() -> u64 {
+    ALLOCS.with(|c| c.get())
+}
+
+#[test]
+fn the_measurement_chain_allocates_nothing_per_frame() {
+    let cam = CameraModel::study();
+    let scene = SceneConfig::default();
+    let renderer = Renderer::new(&cam, &scene);
+    let n = (cam.width * cam.height) as usize;
+    let mut img = vec![0u8; n];
+    renderer.render(&FrameParams::clean(Tilt::default()), &mut img);
+    let plane = PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent));
+    let v = VisionConfig::default();
+    let reference = Arc::new(build_reference(&cam, &img, plane, &v.orb).unwrap());
+    let mut chain = Chain::new(&cam, reference, &v).unwrap();
+    let frames: Vec<Vec<u8>> = (0..12u64)
+        .map(|i| {
+            let t = Tilt { tilt_x_deg: (i as f64 * 0.7).sin() * 8.0, tilt_y_deg: (i as f64 * 0.4).cos() * 6.0, yaw_deg: 0.1 };
+            let mut f = vec![0u8; n];
+            renderer.render(&renderer.frame_params(t, i as f64 / 30.0, i, 2.0, 1), &mut f);
+            f
+        })
+        .collect();
+    for f in &frames[..4] {
+        chain.measure(f, 0).unwrap(); // warm-up: buffers reach their working size
+    }
+    let before = allocations();
+    let mut valid = 0;
+    for (i, f) in frames[4..].iter().enumerate() {
+        valid += chain.measure(f, i as u64).unwrap().outcome.valid as usize;
+    }
+    let per_frame = (allocations() - before) as f64 / (frames.len() - 4) as f64;
+    assert_eq!(valid, frames.len() - 4, "the frames must be measured for the count to mean anything");
+    assert_eq!(per_frame, 0.0, "{per_frame} Rust heap allocations per frame in the chain");
+}
+
+#[test]
+fn black_and_saturated_frames_are_refused_not_fatal() {
+    let cam = CameraModel::study();
+    let scene = SceneConfig::default();
+    let renderer = Renderer::new(&cam, &scene);
+    let n = (cam.width * cam.height) as usize;
+    let mut img = vec![0u8; n];
+    renderer.render(&FrameParams::clean(Tilt::default()), &mut img);
+    let plane = PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent));
+    let v = VisionConfig::default();
+    let reference = Arc::new(build_reference(&cam, &img, plane, &v.orb).unwrap());
+    let mut chain = Chain::new(&cam, reference, &v).unwrap();
+    for level in [0u8, 255u8] {
+        let frame = vec![level; n];
+        let r = chain.measure(&frame, 1).expect("a flat frame is a measurement outcome, not an error");
+        assert!(!r.outcome.valid, "a flat {level} frame must be invalid");
+        assert_eq!(r.features, 0);
+    }
+}
