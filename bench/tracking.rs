@@ -15,12 +15,11 @@ use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
 use tiltcam::measurement::FRAME_KIND_TRACKED;
-use tiltcam::reference::PlanePose;
 use tiltcam::rt::thread::current_thread_cpu_time_ns;
 use tiltcam::source::synthetic::profile::TiltProfile;
-use tiltcam::source::synthetic::render::{FrameParams, Renderer};
+use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
-use tiltcam::stages::chain::{build_reference, Chain, VisionConfig};
+use tiltcam::stages::chain::{synthetic_reference, Chain, VisionConfig};
 use tiltcam::stages::track::{TrackMode, TrackingConfig};
 use tiltcam::telemetry::ErrorStats;
 
@@ -93,11 +92,8 @@ fn main() {
     let scene = SceneConfig::default();
     let renderer = Arc::new(Renderer::new(&cam, &scene));
     let npx = (cam.width * cam.height) as usize;
-    let mut level = vec![0u8; npx];
-    renderer.render(&FrameParams::clean(Tilt::default()), &mut level);
-    let plane = PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent));
     let base = VisionConfig::default();
-    let reference = Arc::new(build_reference(&cam, &level, plane, &base.orb).unwrap());
+    let reference = Arc::new(synthetic_reference(&renderer, &base.orb).unwrap());
     let profile = TiltProfile::demo();
     let (fps, noise, seed) = (30.0, 2.0, 1u64);
     let render = |i: usize, out: &mut Vec<u8>| -> Tilt {

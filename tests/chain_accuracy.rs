@@ -3,26 +3,19 @@
 
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
-use tiltcam::reference::PlanePose;
-use tiltcam::source::synthetic::render::{FrameParams, Renderer};
+use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
-use tiltcam::stages::chain::{build_reference, Chain, VisionConfig};
+use tiltcam::stages::chain::{synthetic_reference, Chain, VisionConfig};
 use tiltcam::telemetry::ErrorStats;
 use std::sync::Arc;
-
-fn plane_of(scene: &SceneConfig) -> PlanePose {
-    PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent))
-}
 
 #[test]
 fn tilts_within_ten_degrees_are_measured_to_a_tenth_of_a_degree() {
     let cam = CameraModel::study();
     let scene = SceneConfig::default();
     let renderer = Renderer::new(&cam, &scene);
-    let n = (cam.width * cam.height) as usize;
-    let mut img = vec![0u8; n];
-    renderer.render(&FrameParams::clean(Tilt::default()), &mut img);
-    let reference = Arc::new(build_reference(&cam, &img, plane_of(&scene), &VisionConfig::default().orb).unwrap());
+    let mut img = vec![0u8; (cam.width * cam.height) as usize];
+    let reference = Arc::new(synthetic_reference(&renderer, &VisionConfig::default().orb).unwrap());
     let mut chain = Chain::new(&cam, reference, &VisionConfig::default()).unwrap();
     let mut stats = ErrorStats::default();
     let mut invalid = 0;

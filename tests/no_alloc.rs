@@ -8,10 +8,9 @@ use std::cell::Cell;
 use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
-use tiltcam::reference::PlanePose;
-use tiltcam::source::synthetic::render::{FrameParams, Renderer};
+use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
-use tiltcam::stages::chain::{build_reference, Chain, VisionConfig};
+use tiltcam::stages::chain::{synthetic_reference, Chain, VisionConfig};
 
 struct Counting;
 
@@ -46,11 +45,8 @@ fn the_measurement_chain_allocates_nothing_per_frame() {
     let scene = SceneConfig::default();
     let renderer = Renderer::new(&cam, &scene);
     let n = (cam.width * cam.height) as usize;
-    let mut img = vec![0u8; n];
-    renderer.render(&FrameParams::clean(Tilt::default()), &mut img);
-    let plane = PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent));
     let v = VisionConfig::default();
-    let reference = Arc::new(build_reference(&cam, &img, plane, &v.orb).unwrap());
+    let reference = Arc::new(synthetic_reference(&renderer, &v.orb).unwrap());
     let mut chain = Chain::new(&cam, reference, &v).unwrap();
     let frames: Vec<Vec<u8>> = (0..12u64)
         .map(|i| {
@@ -79,11 +75,8 @@ fn black_and_saturated_frames_are_refused_not_fatal() {
     let scene = SceneConfig::default();
     let renderer = Renderer::new(&cam, &scene);
     let n = (cam.width * cam.height) as usize;
-    let mut img = vec![0u8; n];
-    renderer.render(&FrameParams::clean(Tilt::default()), &mut img);
-    let plane = PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent));
     let v = VisionConfig::default();
-    let reference = Arc::new(build_reference(&cam, &img, plane, &v.orb).unwrap());
+    let reference = Arc::new(synthetic_reference(&renderer, &v.orb).unwrap());
     let mut chain = Chain::new(&cam, reference, &v).unwrap();
     for level in [0u8, 255u8] {
         let frame = vec![level; n];

@@ -13,23 +13,19 @@ use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
 use tiltcam::measurement::{Measurement, FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
 use tiltcam::pipeline::{self, PipelineSpec};
-use tiltcam::reference::{PlanePose, ReferenceKeyframe};
+use tiltcam::reference::ReferenceKeyframe;
 use tiltcam::source::synthetic::profile::TiltProfile;
-use tiltcam::source::synthetic::render::{FrameParams, Renderer};
+use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::{LatePolicy, SceneConfig, SyntheticOptions, SyntheticSource};
-use tiltcam::stages::chain::{build_reference, Chain, VisionConfig};
+use tiltcam::stages::chain::{Chain, VisionConfig};
 use tiltcam::telemetry::ErrorStats;
 
 fn demo_config() -> AppConfig {
     AppConfig::parse(DEMO_CONFIG, Path::new("demo.toml")).unwrap()
 }
 
-fn scene_reference(cam: &CameraModel, renderer: &Renderer, vision: &VisionConfig) -> ReferenceKeyframe {
-    let scene = SceneConfig::default();
-    let mut level = vec![0u8; (cam.width * cam.height) as usize];
-    renderer.render(&FrameParams::clean(Tilt::default()), &mut level);
-    let plane = PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent));
-    build_reference(cam, &level, plane, &vision.orb).unwrap()
+fn scene_reference(_cam: &CameraModel, renderer: &Renderer, vision: &VisionConfig) -> ReferenceKeyframe {
+    tiltcam::stages::chain::synthetic_reference(renderer, &vision.orb).unwrap()
 }
 
 /// Run the threaded pipeline on a finite synthetic sequence (every frame

@@ -4,19 +4,18 @@
 
 use super::config::{AppConfig, PlcMode, SourceKind};
 use crate::camera::CameraModel;
-use crate::geometry::tilt::Tilt;
 use crate::measurement::Measurement;
 use crate::pipeline::{self, PipelineSpec};
 use crate::plc::client::{PlcClientConfig, PlcWriter, WriterShared, WriterStats};
 use crate::plc::registers::{decode, DecodedBlock};
 use crate::plc::server::PlcSimulator;
-use crate::reference::{PlanePose, ReferenceKeyframe};
+use crate::reference::ReferenceKeyframe;
 use crate::rt::clock::monotonic_ns;
-use crate::source::synthetic::render::{FrameParams, Renderer};
+use crate::source::synthetic::render::Renderer;
 use crate::source::synthetic::profile::TiltProfile;
 use crate::source::synthetic::{SceneConfig, SyntheticOptions, SyntheticSource};
 use crate::source::FrameSource;
-use crate::stages::chain::build_reference;
+use crate::stages::chain::synthetic_reference;
 use crate::stages::messages::STAGE_NAMES;
 use crate::telemetry::{Axes, ErrorStats, Percentiles};
 use anyhow::{anyhow, bail, Context, Result};
@@ -193,10 +192,6 @@ fn install_signal_handlers() {
     }
 }
 
-fn plane_of(scene: &SceneConfig) -> PlanePose {
-    PlanePose::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent))
-}
-
 fn profile_named(name: &str) -> Result<TiltProfile> {
     match name {
         "demo" => Ok(TiltProfile::demo()),
@@ -213,10 +208,7 @@ pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource
             let cam = cfg.camera_model()?;
             let scene = SceneConfig::default();
             let renderer = Arc::new(Renderer::new(&cam, &scene));
-            // Commissioning on the synthetic cell: the level platform, nominal light.
-            let mut level = vec![0u8; (cam.width * cam.height) as usize];
-            renderer.render(&FrameParams::clean(Tilt::default()), &mut level);
-            let reference = build_reference(&cam, &level, plane_of(&scene), &vision.orb)?;
+            let reference = synthetic_reference(&renderer, &vision.orb)?;
             let opts = SyntheticOptions { fps: cfg.source.fps, noise_sigma: cfg.source.noise, seed: cfg.source.seed, ..Default::default() };
             let src = SyntheticSource::with_renderer(renderer, profile_named(&cfg.source.profile)?, opts).map_err(|e| anyhow!("{e}"))?;
             Ok((cam, Box::new(src), reference))

@@ -32,6 +32,11 @@ impl PlanePose {
         }
     }
 
+    /// The level plane of a synthetic scene.
+    pub fn of_scene(scene: &crate::source::synthetic::SceneConfig) -> Self {
+        Self::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent))
+    }
+
     /// Intersect the ray of an undistorted pixel with the level plane; the
     /// point in the platform frame (z = 0), or None if the ray misses it.
     pub fn back_project(&self, k: &Intrinsics, u: f64, v: f64) -> Option<Vector3<f64>> {

@@ -702,8 +702,9 @@ mod tests {
     fn cpu_time_counts_this_thread_and_the_process() {
         // Spin until this thread's CPU clock has advanced 10 ms (robust on a
         // loaded machine), and check the wall clock and process clock agree.
-        let t0 = current_thread_cpu_time_ns();
+        // Process clock read first and last, so its interval encloses the thread's.
         let p0 = process_cpu_time_ns();
+        let t0 = current_thread_cpu_time_ns();
         let start = std::time::Instant::now();
         let mut x = 0u64;
         while current_thread_cpu_time_ns() - t0 < 10_000_000 {
@@ -712,6 +713,7 @@ mod tests {
         }
         let dt = current_thread_cpu_time_ns() - t0;
         let dp = process_cpu_time_ns() - p0;
+        // (dp is read after dt, so dp >= dt holds unless the clocks disagree.)
         assert!(start.elapsed().as_nanos() as u64 >= dt - 1_000_000, "thread cpu {dt} ns exceeds wall time");
         assert!(dp >= dt, "process cpu {dp} < thread cpu {dt}");
     }

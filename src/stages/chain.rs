@@ -55,6 +55,17 @@ pub struct Chain {
     want_key: bool,
 }
 
+/// Commissioning on the synthetic cell: the level platform rendered under
+/// nominal light without noise, and its reference keyframe.
+pub fn synthetic_reference(renderer: &crate::source::synthetic::render::Renderer, orb: &OrbConfig) -> Result<ReferenceKeyframe> {
+    use crate::geometry::tilt::Tilt;
+    use crate::source::synthetic::render::FrameParams;
+    let cam = renderer.camera();
+    let mut level = vec![0u8; (cam.width * cam.height) as usize];
+    renderer.render(&FrameParams::clean(Tilt::default()), &mut level);
+    build_reference(cam, &level, PlanePose::of_scene(renderer.scene()), orb)
+}
+
 /// Undistort the level platform's image and build the reference keyframe.
 pub fn build_reference(cam: &CameraModel, distorted: &[u8], plane: PlanePose, orb: &OrbConfig) -> Result<ReferenceKeyframe> {
     let und = Undistorter::new(cam)?;

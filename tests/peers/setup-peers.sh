@@ -58,3 +58,14 @@ if [ ! -f "$HDR_JAR" ] || ! command -v java >/dev/null || ! command -v rsvg-conv
     apt-get install -y -qq $pkgs >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq $pkgs >/dev/null; }
     [ -f "$HDR_JAR" ] && command -v java >/dev/null && command -v rsvg-convert >/dev/null || { echo "setup-peers: hdrhistogram/java/rsvg install failed" >&2; exit 1; }
 fi
+
+# tests/deploy.rs checks the unit file with systemd-analyze (package systemd).
+if ! command -v systemd-analyze >/dev/null; then
+    echo "setup-peers: installing systemd (for systemd-analyze verify, apt)"
+    if [ "$(id -u)" -ne 0 ]; then
+        echo "setup-peers: needs root: sudo apt-get install systemd" >&2
+        exit 1
+    fi
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get install -y -qq systemd >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq systemd >/dev/null; }
+fi
