@@ -29,4 +29,7 @@ fn synthetic_run_accounts_every_frame_and_measures_the_tilt() {
     assert_eq!(got.heartbeat as u64, plc.writes % 65536, "{got:?} vs {} writes", plc.writes);
     assert_eq!(got.frame_seq as u64, f.captured, "the PLC holds the last frame");
     assert!(s.e2e_us.count > 0 && s.e2e_us.p50 > 0);
+    // A healthy run raises no watchdog alarm (neither at start-up nor at the end).
+    assert!(s.supervisor.faults.is_empty(), "{:?}", s.supervisor.faults);
+    assert!(s.supervisor.checks > 100, "the supervisor looked only {} times", s.supervisor.checks);
 }

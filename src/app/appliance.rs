@@ -227,9 +227,17 @@ struct PlcSetup {
     client: Option<PlcClientConfig>,
 }
 
+/// Writer settings when rt-config has no `[plc.client]`: the defaults, with
+/// the timing tied to the camera — a block at least every frame period, and a
+/// measurement older than three periods goes out invalid (never stale as fresh).
+fn default_client(addr: SocketAddr, fps: f64) -> PlcClientConfig {
+    let period = Duration::from_secs_f64(1.0 / fps);
+    PlcClientConfig { max_quiet_period: period, stale_after: period * 3, ..PlcClientConfig::new(addr) }
+}
+
 fn plc_setup(cfg: &AppConfig, opts: &RunOptions) -> Result<PlcSetup> {
     if let Some(addr) = opts.plc_override {
-        let mut c = cfg.plc.client.clone().unwrap_or_else(|| PlcClientConfig::new(addr));
+        let mut c = cfg.plc.client.clone().unwrap_or_else(|| default_client(addr, cfg.source.fps));
         c.addr = addr;
         return Ok(PlcSetup { mode: "client".into(), sim: None, client: Some(c) });
     }
@@ -238,7 +246,7 @@ fn plc_setup(cfg: &AppConfig, opts: &RunOptions) -> Result<PlcSetup> {
         PlcMode::Client => Ok(PlcSetup { mode: "client".into(), sim: None, client: cfg.plc.client.clone() }),
         PlcMode::Simulator => {
             let sim = PlcSimulator::start("127.0.0.1:0").context("starting the built-in PLC simulator on loopback")?;
-            let mut c = cfg.plc.client.clone().unwrap_or_else(|| PlcClientConfig::new(sim.local_addr()));
+            let mut c = cfg.plc.client.clone().unwrap_or_else(|| default_client(sim.local_addr(), cfg.source.fps));
             c.addr = sim.local_addr();
             Ok(PlcSetup { mode: "simulator".into(), sim: Some(sim), client: Some(c) })
         }
@@ -377,10 +385,11 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             }
         }
     }
-    let report = running.join()?;
-    let elapsed_s = (monotonic_ns() - t_start) as f64 / 1e9;
+    // The supervisor stops first: the end of the run is not a camera fault.
     supervisor_stop.store(true, Ordering::SeqCst);
     let supervisor_stats = supervisor.join().map_err(|_| anyhow!("the supervisor thread panicked"))?;
+    let report = running.join()?;
+    let elapsed_s = (monotonic_ns() - t_start) as f64 / 1e9;
     let serve_stats = server_mode.map(|s| s.stop());
     // Measurements still in the tap after the pipeline drained.
     while let Ok(m) = tap_rx.try_recv() {

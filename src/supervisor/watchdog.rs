@@ -30,6 +30,9 @@ impl Health {
     }
 }
 
+/// How long the camera may take to deliver its first frame.
+pub const STARTUP_GRACE_NS: u64 = 2_000_000_000;
+
 pub struct Watchdog {
     /// A stage or the camera silent for longer than this is a fault (ns).
     limit_ns: u64,
@@ -67,7 +70,10 @@ impl Watchdog {
                 return Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(s) };
             }
         }
-        if now_ns.saturating_sub(self.last_capture_change_ns) > self.limit_ns {
+        // Before the first frame the camera gets a start-up grace (a camera
+        // takes a moment to stream); after it, two periods.
+        let camera_limit = if captured == 0 { self.limit_ns.max(STARTUP_GRACE_NS) } else { self.limit_ns };
+        if now_ns.saturating_sub(self.last_capture_change_ns) > camera_limit {
             return Health { alarm: AlarmCode::CameraStalled, stalled_stage: None };
         }
         Health { alarm: AlarmCode::None, stalled_stage: None }
@@ -146,6 +152,16 @@ mod tests {
         assert_eq!(w.check(&sh, t).alarm, AlarmCode::CameraStalled);
         sh.accounting.captured();
         assert!(w.check(&sh, t + MS).healthy());
+    }
+
+    #[test]
+    fn the_camera_gets_a_start_up_grace_before_its_first_frame() {
+        let sh = Shared::new(Budgets::default(), None);
+        let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
+        beat_all(&sh, 500 * MS);
+        assert!(w.check(&sh, 500 * MS).healthy(), "no alarm while the first frame is on its way");
+        beat_all(&sh, STARTUP_GRACE_NS + MS);
+        assert_eq!(w.check(&sh, STARTUP_GRACE_NS + MS).alarm, AlarmCode::CameraStalled);
     }
 
     #[test]
