@@ -39,15 +39,19 @@ fn allocations() -> u64 {
     ALLOCS.with(|c| c.get())
 }
 
-#[test]
-fn the_measurement_chain_allocates_nothing_per_frame() {
+/// The study camera on the synthetic cell, its reference, the chain; and the frame size.
+fn synthetic_chain() -> (Renderer, Chain, usize) {
     let cam = CameraModel::study();
-    let scene = SceneConfig::default();
-    let renderer = Renderer::new(&cam, &scene);
-    let n = (cam.width * cam.height) as usize;
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
     let v = VisionConfig::default();
     let reference = Arc::new(synthetic_reference(&renderer, &v.orb).unwrap());
-    let mut chain = Chain::new(&cam, reference, &v).unwrap();
+    let chain = Chain::new(&cam, reference, &v).unwrap();
+    (renderer, chain, (cam.width * cam.height) as usize)
+}
+
+#[test]
+fn the_measurement_chain_allocates_nothing_per_frame() {
+    let (renderer, mut chain, n) = synthetic_chain();
     let frames: Vec<Vec<u8>> = (0..12u64)
         .map(|i| {
             let t = Tilt { tilt_x_deg: (i as f64 * 0.7).sin() * 8.0, tilt_y_deg: (i as f64 * 0.4).cos() * 6.0, yaw_deg: 0.1 };
@@ -71,13 +75,7 @@ fn the_measurement_chain_allocates_nothing_per_frame() {
 
 #[test]
 fn black_and_saturated_frames_are_refused_not_fatal() {
-    let cam = CameraModel::study();
-    let scene = SceneConfig::default();
-    let renderer = Renderer::new(&cam, &scene);
-    let n = (cam.width * cam.height) as usize;
-    let v = VisionConfig::default();
-    let reference = Arc::new(synthetic_reference(&renderer, &v.orb).unwrap());
-    let mut chain = Chain::new(&cam, reference, &v).unwrap();
+    let (_, mut chain, n) = synthetic_chain();
     for level in [0u8, 255u8] {
         let frame = vec![level; n];
         let r = chain.measure(&frame, 1).expect("a flat frame is a measurement outcome, not an error");

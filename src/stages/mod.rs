@@ -171,6 +171,19 @@ impl StageReport {
     }
 }
 
+/// Why an image arriving at `stage` must be dropped, if it must: older than
+/// the stage's budget, or not a whole frame of `want_len` bytes. The caller
+/// counts the reason and moves on to the next frame.
+pub fn unusable_image(shared: &Shared, stage: usize, hdr: &FrameHeader, now_ns: u64, got_len: usize, want_len: usize) -> Option<messages::DropReason> {
+    if is_stale(shared, stage, hdr, now_ns) {
+        Some(messages::DropReason::Stale)
+    } else if got_len != want_len {
+        Some(messages::DropReason::SourceError)
+    } else {
+        None
+    }
+}
+
 /// Is this frame already too old for `stage`? (Counted by the caller.)
 pub fn is_stale(shared: &Shared, stage: usize, hdr: &FrameHeader, now_ns: u64) -> bool {
     now_ns.saturating_sub(hdr.t_capture_ns) > shared.budgets.stale_after_us[stage] * 1000

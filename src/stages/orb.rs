@@ -171,12 +171,8 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbC
         let mut hdr = *input.user_header();
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_UNDISTORT);
-        if super::is_stale(shared, STAGE_ORB, &hdr, t_in) {
-            shared.accounting.dropped(DropReason::Stale);
-            continue;
-        }
-        if input.payload().len() != len {
-            shared.accounting.dropped(DropReason::SourceError);
+        if let Some(why) = super::unusable_image(shared, STAGE_ORB, &hdr, t_in, input.payload().len(), len) {
+            shared.accounting.dropped(why);
             continue;
         }
         let mut out = tx.loan_zeroed()?;

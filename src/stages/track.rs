@@ -586,12 +586,8 @@ pub fn run(
                 tracker.seed(&seed.pairs[..n], &all[..n], &p, None)?;
             }
         }
-        if super::is_stale(shared, STAGE_TRACK, &hdr, t_in) {
-            shared.accounting.dropped(DropReason::Stale);
-            continue;
-        }
-        if input.payload().len() != len {
-            shared.accounting.dropped(DropReason::SourceError);
+        if let Some(why) = super::unusable_image(shared, STAGE_TRACK, &hdr, t_in, input.payload().len(), len) {
+            shared.accounting.dropped(why);
             continue;
         }
         let mut out = tx.loan_zeroed()?;

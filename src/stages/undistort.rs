@@ -81,12 +81,8 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         let t_in = report.arrive(&mut hdr, STAGE_CAPTURE);
         let tracked = hdr.kind == crate::measurement::FRAME_KIND_TRACKED;
         let tx = if tracked { &tx_track } else { &tx };
-        if super::is_stale(shared, STAGE_UNDISTORT, &hdr, t_in) {
-            shared.accounting.dropped(DropReason::Stale);
-            continue;
-        }
-        if input.payload().len() != len {
-            shared.accounting.dropped(DropReason::SourceError);
+        if let Some(why) = super::unusable_image(shared, STAGE_UNDISTORT, &hdr, t_in, input.payload().len(), len) {
+            shared.accounting.dropped(why);
             continue;
         }
         let mut out = tx.publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("undistort: loan: {e:?}"))?;

@@ -125,13 +125,7 @@ impl Hlog {
 mod tests {
     use super::*;
 
-    fn hist(values: impl IntoIterator<Item = u64>) -> Histogram<u64> {
-        let mut h = crate::stages::new_histogram();
-        for v in values {
-            h.saturating_record(v);
-        }
-        h
-    }
+    use crate::telemetry::histogram_of as hist;
 
     #[test]
     fn written_log_reads_back_with_the_crates_interval_log_reader() {

@@ -76,6 +76,16 @@ impl ErrorStats {
     }
 }
 
+/// A histogram holding `values` (for tests of the report code).
+#[cfg(test)]
+pub(crate) fn histogram_of(values: impl IntoIterator<Item = u64>) -> Histogram<u64> {
+    let mut h = crate::stages::new_histogram();
+    for v in values {
+        h.saturating_record(v);
+    }
+    h
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

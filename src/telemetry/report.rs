@@ -695,13 +695,7 @@ pub fn write_final(dir: &Path, snap: &Snapshot, fin: &RunHistograms, seconds: f6
 mod tests {
     use super::*;
 
-    fn hist(values: impl IntoIterator<Item = u64>) -> Histogram<u64> {
-        let mut h = crate::stages::new_histogram();
-        for v in values {
-            h.saturating_record(v);
-        }
-        h
-    }
+    use crate::telemetry::histogram_of as hist;
 
     fn tmpdir(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("tiltcam-report-{name}-{}", std::process::id()));
