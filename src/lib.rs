@@ -12,6 +12,7 @@ pub mod camera;
 pub mod pipeline;
 pub mod reference;
 pub mod dataset;
+pub mod faults;
 pub mod geometry;
 pub mod measurement;
 pub mod plc;

@@ -42,6 +42,8 @@ enum Command {
         /// Also serve the registers as a Modbus TCP server (server mode) on this address, for a PLC that polls.
         #[arg(long, value_name = "ADDR:PORT")]
         serve: Option<SocketAddr>,
+        #[command(flatten)]
+        faults: tiltcam::faults::FaultArgs,
     },
     /// Run the appliance from an rt-config file.
     Run {
@@ -57,22 +59,34 @@ enum Command {
         /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory at the end.
         #[arg(long, value_name = "DIR")]
         report: Option<PathBuf>,
+        #[command(flatten)]
+        faults: tiltcam::faults::FaultArgs,
     },
     /// Render a DATASET.md dataset with the synthetic camera.
     Synth {
         #[arg(long)]
         out: PathBuf,
-        /// classes21: the study's 21 classes (0, x+1..x+10, y+1..y+10); continuous: uniform tilts in ±10°.
+        /// continuous: tilts uniform in ±10°; classes21: the study's 21 classes (0, x+1..x+10,
+        /// y+1..y+10); hard: continuous under hard conditions, one case per image in turn (light
+        /// gain 0.6–1.4 / offset / vignetting / noise σ 1–5 on all, plus defocus, motion blur,
+        /// vibration, a robot arm over 5–40 % of the view hiding at most half the platform, glare, all combined); refuse: frames that
+        /// must be refused, marked expect=invalid (covered lens, black, saturated, another scene, no
+        /// platform, 60–80 % of the platform hidden). truth.csv's `case` column names each one.
         #[arg(long, default_value = "continuous")]
         kind: String,
-        /// continuous: number of images (default 200); classes21: images PER CLASS (default 10, so 210).
+        /// continuous: number of images (default 200); classes21: images PER CLASS (default 10, so 210);
+        /// hard, refuse: images PER CASE (default 15 and 10: 105 and 60).
         #[arg(long)]
         count: Option<usize>,
+        /// Seed of everything that varies per image; the same seed renders the same set.
         #[arg(long, default_value_t = 7)]
         seed: u64,
-        /// Sensor noise σ, gray levels.
+        /// Sensor noise σ, gray levels (continuous, classes21 and the reference image; hard and refuse draw their own).
         #[arg(long, default_value_t = 2.0)]
         noise: f64,
+        /// Another platform and floor: the seed of their textures (the reference is rendered from them too).
+        #[arg(long)]
+        texture_seed: Option<u64>,
         /// Replace a dataset already in --out (its images are removed first).
         #[arg(long)]
         force: bool,
@@ -94,6 +108,35 @@ enum Command {
         #[arg(long)]
         no_screening: bool,
     },
+    /// The accuracy table (method × set → RMS, max, valid, invalid, valid_but_wrong, time):
+    /// renders the sets into a temporary directory, measures each with each method, writes markdown.
+    EvalTable {
+        /// Write the markdown here (e.g. docs/accuracy.md); default: stdout.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Also write every measured report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Images per set (classes21, hard and refuse round to whole classes / cases); about
+        /// a minute at the default on 2 cores.
+        #[arg(long, default_value_t = 60)]
+        count: usize,
+        /// Seed of the rendered sets (as `tiltcam synth --seed`).
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Comma-separated sets: continuous, classes21, hard, refuse.
+        #[arg(long, default_value = "continuous,classes21,hard,refuse")]
+        sets: String,
+        /// Comma-separated methods: pnp, homography, epipolar, each optionally with -unscreened.
+        #[arg(long, default_value = "pnp,pnp-unscreened,homography,epipolar")]
+        methods: String,
+        /// rt-config whose [orb], [matching] and [pose] sections to use.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Render the sets into this directory and keep them (default: a temporary one, removed).
+        #[arg(long)]
+        keep: Option<PathBuf>,
+    },
     /// Calibrate the camera from chessboard views (Zhang's method): a folder
     /// of images, or live from the V4L2 camera.
     Calibrate(tiltcam::app::commission::CalibrateArgs),
@@ -114,10 +157,15 @@ fn main() -> ExitCode {
     tiltcam::app::init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo { seconds, json, plc, fps, every, report, no_tracking, serve } => tiltcam::app::demo(tiltcam::app::DemoOptions { seconds, json, plc, fps, every, report, no_tracking, serve }),
-        Command::Run { config, seconds, json, every, report } => tiltcam::app::run(&config, seconds, json, every, report),
-        Command::Synth { out, kind, count, seed, noise, force } => tiltcam::app::synth(&out, &kind, count, seed, noise, force),
+        Command::Demo { seconds, json, plc, fps, every, report, no_tracking, serve, faults } => {
+            tiltcam::app::demo(tiltcam::app::DemoOptions { seconds, json, plc, fps, every, report, no_tracking, serve, faults })
+        }
+        Command::Run { config, seconds, json, every, report, faults } => tiltcam::app::run(&config, seconds, json, every, report, &faults),
+        Command::Synth { out, kind, count, seed, noise, texture_seed, force } => tiltcam::app::synth(&out, &kind, count, seed, noise, texture_seed, force),
         Command::Eval { dataset, json, config, method, no_screening } => tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening),
+        Command::EvalTable { out, json, count, seed, sets, methods, config, keep } => {
+            tiltcam::app::eval_table(tiltcam::app::EvalTableArgs { out, json, count, seed, sets, methods, config, keep })
+        }
         Command::Calibrate(a) => tiltcam::app::commission::calibrate_command(&a),
         Command::Reference(a) => tiltcam::app::commission::reference_command(&a),
         Command::Report(a) => tiltcam::app::report_cmd::report_command(&a),

@@ -112,3 +112,121 @@ fn pnp_beats_the_baselines_and_screening_raises_the_good_match_ratio() {
     assert_eq!(pnp.valid_but_wrong, 0);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// truth.csv as rows of (column → value).
+fn truth_rows(dir: &Path) -> Vec<std::collections::HashMap<String, String>> {
+    let text = std::fs::read_to_string(dir.join("truth.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines.map(|l| header.iter().cloned().zip(l.split(',').map(String::from)).collect()).collect()
+}
+
+fn eval_json(dir: &Path) -> serde_json::Value {
+    let out = tiltcam().args(["eval", "--json", "--dataset"]).arg(dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn hard_and_refuse_sets_have_well_formed_truth_and_every_refused_frame_is_scored_as_such() {
+    use tiltcam::dataset::hard::{HARD_CASES, REFUSE_CASES};
+    use tiltcam::dataset::{Dataset, Expect};
+    let (hard, refuse) = (temp("hard"), temp("refuse"));
+    for (kind, dir) in [("hard", &hard), ("refuse", &refuse)] {
+        let out = tiltcam().args(["synth", "--kind", kind, "--count", "1", "--seed", "5", "--out"]).arg(dir).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stdout).contains("cases"), "{}", String::from_utf8_lossy(&out.stdout));
+    }
+
+    // the ground truth: one row per image, the cases in turn, expect as the preset says
+    for (dir, cases, expect) in [(&hard, &HARD_CASES[..], Expect::Valid), (&refuse, &REFUSE_CASES[..], Expect::Invalid)] {
+        let ds = Dataset::open(dir).unwrap();
+        assert_eq!(ds.len(), cases.len());
+        for (i, e) in ds.iter().enumerate() {
+            let t = e.truth.as_ref().unwrap();
+            assert_eq!(t.extra("case"), Some(cases[i]), "{}", e.file);
+            assert_eq!(t.expect, expect, "{}", e.file);
+            assert!(t.tilt.tilt_x_deg.abs() <= 10.0 && t.tilt.tilt_y_deg.abs() <= 10.0, "{}: {:?}", e.file, t.tilt);
+        }
+    }
+    let num = |r: &std::collections::HashMap<String, String>, k: &str| r[k].parse::<f64>().unwrap_or_else(|_| panic!("{k}: '{}' is not a number", r[k]));
+    let rows = truth_rows(&hard);
+    assert!(rows.iter().all(|r| !r.contains_key("expect")), "a hard set is all expect=valid: no expect column");
+    for r in &rows {
+        assert!((0.6..=1.4).contains(&num(r, "gain")) && (1.0..=5.0).contains(&num(r, "noise_sigma")) && num(r, "offset").abs() <= 20.0, "{r:?}");
+        match r["case"].as_str() {
+            "occluder" => assert!((0.04..=0.41).contains(&num(r, "occlusion")) && num(r, "platform_hidden") <= 0.51, "{r:?}"),
+            "combined" => assert!(num(r, "occlusion") <= 0.26 && num(r, "glare_peak") >= 250.0 && num(r, "motion_px") >= 1.0, "{r:?}"),
+            "defocus" => assert!((0.7..=2.0).contains(&num(r, "defocus_px")), "{r:?}"),
+            "vibration" => assert!((0.05..=0.3).contains(&num(r, "vibration_deg")), "{r:?}"),
+            _ => {}
+        }
+    }
+    let rows = truth_rows(&refuse);
+    assert!(rows.iter().all(|r| r["expect"] == "invalid"));
+    let hidden = rows.iter().find(|r| r["case"] == "occluded_60").unwrap();
+    assert!(num(hidden, "platform_hidden") >= 0.59, "{hidden:?}");
+
+    // deterministic by --seed
+    let again = temp("hard-again");
+    let out = tiltcam().args(["synth", "--kind", "hard", "--count", "1", "--seed", "5", "--out"]).arg(&again).output().unwrap();
+    assert!(out.status.success());
+    for i in 0..HARD_CASES.len() {
+        let f = format!("images/{i:06}.png");
+        assert!(std::fs::read(hard.join(&f)).unwrap() == std::fs::read(again.join(&f)).unwrap(), "{f} differs between two runs with seed 5");
+    }
+    assert_eq!(std::fs::read(hard.join("truth.csv")).unwrap(), std::fs::read(again.join("truth.csv")).unwrap());
+
+    // the scoring: every expect=invalid frame reported valid is valid_but_wrong,
+    // named; none of them counts in the errors
+    let v = eval_json(&refuse);
+    eprintln!("refuse: {v}");
+    assert_eq!(v["images"], REFUSE_CASES.len());
+    assert_eq!(v["expect_invalid"], REFUSE_CASES.len());
+    assert_eq!(v["error_images"], 0);
+    assert_eq!(v["valid_but_wrong"], v["valid"], "every valid refuse frame is valid_but_wrong");
+    let wrong = v["valid_but_wrong_images"].as_array().unwrap();
+    assert_eq!(wrong.len() as u64, v["valid"].as_u64().unwrap());
+    assert!(wrong.iter().all(|w| w["expect"] == "invalid" && w["error_deg"].is_null()));
+    let cases = v["cases"].as_object().unwrap();
+    assert_eq!(cases.len(), REFUSE_CASES.len());
+    for (name, c) in cases {
+        assert_eq!(c["images"], 1, "{name}");
+        assert_eq!(c["expect_invalid"], 1, "{name}");
+        assert_eq!(c["valid_but_wrong"], c["valid"], "{name}");
+    }
+    let v = eval_json(&hard);
+    eprintln!("hard: {v}");
+    assert_eq!((v["images"].as_u64(), v["expect_invalid"].as_u64()), (Some(HARD_CASES.len() as u64), Some(0)));
+    assert_eq!(v["error_images"], v["valid"]);
+    assert_eq!(v["cases"].as_object().unwrap().len(), HARD_CASES.len());
+    for d in [hard, refuse, again] {
+        std::fs::remove_dir_all(&d).ok();
+    }
+}
+
+#[test]
+fn a_frame_marked_expect_invalid_but_measured_valid_is_valid_but_wrong() {
+    // Ordinary frames tiltcam measures well, half of them marked to be
+    // refused: the scorer must count those as the worst outcome whatever
+    // their error, and keep them out of the error statistics.
+    let dir = temp("eval-marked");
+    small_set(&dir, SynthKind::Continuous, 6);
+    let csv = dir.join("truth.csv");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    lines[0].push_str(",expect");
+    for (i, l) in lines.iter_mut().enumerate().skip(1) {
+        l.push_str(if i % 2 == 0 { ",invalid" } else { ",valid" });
+    }
+    std::fs::write(&csv, lines.join("\n") + "\n").unwrap();
+    let v = eval_json(&dir);
+    eprintln!("{v}");
+    assert_eq!(v["expect_invalid"], 3);
+    assert_eq!(v["valid"], 6, "these are ordinary frames: {v}");
+    assert_eq!(v["valid_but_wrong"], 3);
+    assert_eq!(v["error_images"], 3);
+    let wrong: Vec<&str> = v["valid_but_wrong_images"].as_array().unwrap().iter().map(|w| w["file"].as_str().unwrap()).collect();
+    assert_eq!(wrong, ["images/000001.png", "images/000003.png", "images/000005.png"]);
+    std::fs::remove_dir_all(&dir).ok();
+}

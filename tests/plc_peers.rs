@@ -607,3 +607,91 @@ fn server_mode_enforces_its_allowlist_connection_limit_and_idle_timeout() {
     assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_ok());
     serve.stop();
 }
+
+/// Appliances run one at a time: two real-time pipelines on the same two cores would measure each other.
+static APPLIANCE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// The appliance (demo config) on its own thread, with faults injected; its summary when done.
+fn appliance_with_faults(
+    name: &str,
+    plan: &str,
+    seconds: f64,
+    adjust: impl FnOnce(&mut tiltcam::app::config::AppConfig, &mut tiltcam::app::appliance::RunOptions),
+) -> std::thread::JoinHandle<tiltcam::app::appliance::Summary> {
+    use tiltcam::app::appliance::{run_appliance, RunOptions};
+    let mut cfg = tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
+    let plan = tiltcam::faults::FaultPlan { count: Some(plan.split(',').count()), ..tiltcam::faults::FaultPlan::parse(plan, 2.5, 0.8).unwrap() };
+    let mut opts = RunOptions { seconds: Some(seconds), instance: Some(format!("peer-{name}-{}", std::process::id())), faults: Some(plan), ..Default::default() };
+    adjust(&mut cfg, &mut opts);
+    std::thread::spawn(move || run_appliance(&cfg, &opts).unwrap())
+}
+
+fn assert_faults_shown_in_time(s: &tiltcam::app::appliance::Summary) {
+    let report = s.faults.as_ref().expect("a fault report");
+    report.print();
+    assert!(s.frames.balanced(), "{:?}", s.frames);
+    assert_eq!(s.valid_but_wrong, 0);
+    for r in &report.faults {
+        let p = r.visible_after_periods.unwrap_or_else(|| panic!("{} never showed: {r:?}", r.fault.name()));
+        assert!(p <= 2.0 && r.ok, "{} shown after {p:.2} periods: {r:?}", r.fault.name());
+    }
+    assert!(report.injected >= 1 && report.all_passed(), "passed {}/{}", report.passed, report.injected);
+}
+
+/// Client mode against the pymodbus PLC: camera and stage faults show in the
+/// PLC's own registers (read back over Modbus by the observer) within two
+/// frame periods; then the PLC is killed for 2 s and started again on the
+/// same port, and the writes resume within 1 s of its return.
+#[test]
+fn injected_faults_reach_the_pymodbus_plc_and_writes_resume_after_it_returns() {
+    let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
+    let port = free_port();
+    let plc = PyPlc::start(port);
+    let addr = plc.addr();
+    // Faults at 1.25, 3.75 and 6.25 s; the PLC goes away at 9 s, back at 11 s.
+    let run = appliance_with_faults("pymodbus", "camera_stall,black_frames,stage_stall", 14.0, |_, o| o.plc_override = Some(addr));
+    std::thread::sleep(Duration::from_secs(9));
+    plc.kill();
+    std::thread::sleep(Duration::from_secs(2));
+    let mut plc = PyPlc::start(port);
+    let resumed = wait_until("the writer's first block in the restarted PLC", Duration::from_secs(5), || plc.dump().0 > 0);
+    eprintln!("writes resumed {} ms after the pymodbus PLC came back", resumed.as_millis());
+    assert!(resumed <= Duration::from_secs(1), "writes resumed only after {resumed:?}");
+    let s = run.join().unwrap();
+    assert_faults_shown_in_time(&s);
+    let p = s.plc.as_ref().unwrap();
+    assert!(p.reconnects >= 1, "{p:?}");
+}
+
+/// Server mode: the appliance serves the registers and mbpoll, as the PLC's
+/// MB_CLIENT, polls them during a camera stall: it reads the alarm code and
+/// the valid bit cleared, and healthy values again afterwards.
+#[test]
+fn mbpoll_sees_the_camera_stall_alarm_in_server_mode() {
+    let port = free_port();
+    let serve: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    // One camera stall at 1.25 s for 0.8 s; the observer reads the server too.
+    let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
+    let run = appliance_with_faults("serve", "camera_stall", 4.0, |c, o| {
+        c.plc.mode = tiltcam::app::config::PlcMode::Off;
+        o.serve = Some(serve);
+    });
+    let mut saw_alarm = false;
+    let mut healthy_after = false;
+    while !run.is_finished() {
+        if let Ok(v) = mbpoll_values(&["-r", "0", "-c", "4", "-t", "4"], port) {
+            let w = as_u16s(&v);
+            let (status, alarm) = (w[1], w[2]);
+            if alarm == AlarmCode::CameraStalled.code() && status & STATUS_VALID == 0 {
+                saw_alarm = true;
+            } else if saw_alarm && alarm == 0 && status & STATUS_VALID != 0 {
+                healthy_after = true;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(40));
+    }
+    let s = run.join().unwrap();
+    assert!(saw_alarm, "mbpoll never read alarm {} with valid clear", AlarmCode::CameraStalled.code());
+    assert!(healthy_after, "mbpoll never read healthy values after the stall");
+    assert_faults_shown_in_time(&s);
+}

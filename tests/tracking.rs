@@ -59,7 +59,7 @@ fn run_pipeline(cfg: &AppConfig, profile: TiltProfile, opts: SyntheticOptions, n
 fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurate() {
     let cfg = demo_config();
     assert!(cfg.tracking.enabled, "the demo tracks between keyframes");
-    let opts = RunOptions { seconds: Some(4.0), every: 0, plc_override: None, serve: None, instance: Some(format!("test-tracking-{}", std::process::id())) };
+    let opts = RunOptions { seconds: Some(4.0), instance: Some(format!("test-tracking-{}", std::process::id())), ..Default::default() };
     let s = run_appliance(&cfg, &opts).unwrap();
     let f = &s.frames;
     eprintln!("{f:?} rms {:?} kinds {:?} cpu {:?}", s.rms_deg, s.frame_kinds, s.cpu_ms_per_frame);
@@ -97,13 +97,16 @@ fn after_a_one_second_occlusion_valid_measurements_return_within_two_frames() {
         let t = (seq - 1) as f64 / fps;
         t >= t0 && t < t1
     };
-    // During the occlusion no measurement is valid (frames dropped before the pose stage publish nothing).
+    // During the occlusion every frame comes out as an invalid measurement
+    // (a frame dropped before the pose stage too: its marker reaches the pose stage).
     for m in ms.iter().filter(|m| covered(m.seq)) {
         assert!(!m.is_valid(), "frame {} is covered but measured valid: {m:?}", m.seq);
         assert_eq!(m.truth.expect_invalid, 1);
     }
     let n_covered = (1..=150u64).filter(|&s| covered(s)).count() as u64;
     assert!(n_covered >= 29, "{n_covered}");
+    let overruns = f.dropped.get("overrun").copied().unwrap_or(0);
+    assert!(ms.len() as u64 + overruns >= f.captured, "{} measurements for {} frames ({overruns} overruns)", ms.len(), f.captured);
     // Every covered frame ended as dropped or invalid: none counts as measured.
     let valid_outside = ms.iter().filter(|m| m.is_valid() && !covered(m.seq)).count() as u64;
     assert_eq!(f.measured, valid_outside, "{f:?}");
@@ -139,7 +142,12 @@ fn a_forced_keyframe_comes_with_the_next_frame() {
     assert_eq!(keys[0], 1);
     let f = forced_after.get();
     assert!(f > 1 && keys[1] > f && keys[1] <= f + 3, "forced after frame {f}, keyframe at {}", keys[1]);
-    assert!(ms.iter().all(|m| m.is_valid()));
+    // Frames captured while the first keyframe was still being measured have
+    // no tracks yet (invalid, and no extra keyframe for them); all later ones are valid.
+    let first_valid = ms.iter().find(|m| m.is_valid()).map(|m| m.seq).expect("valid measurements");
+    assert!(first_valid <= 10, "first valid measurement only at frame {first_valid}");
+    let late_invalid: Vec<u64> = ms.iter().filter(|m| m.seq > first_valid && !m.is_valid()).map(|m| m.seq).collect();
+    assert!(late_invalid.is_empty(), "invalid after the first valid one: {late_invalid:?}");
 }
 
 /// Render the demo profile at 30 fps and measure it with the tracking chain.

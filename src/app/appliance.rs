@@ -38,6 +38,8 @@ pub struct RunOptions {
     pub instance: Option<String>,
     /// Also serve the registers (server mode) on this address, for a PLC that polls.
     pub serve: Option<SocketAddr>,
+    /// Inject these faults while running, and report on each (`--inject-faults`).
+    pub faults: Option<crate::faults::FaultPlan>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -109,6 +111,8 @@ pub struct Summary {
     pub supervisor: crate::supervisor::SupervisorStats,
     /// Server mode: blocks published for polling PLCs, commands received.
     pub served_blocks: Option<u64>,
+    /// `--inject-faults`: every fault, when the registers showed it and its recovery.
+    pub faults: Option<crate::faults::campaign::CampaignReport>,
     /// The raw histograms, for the latency report (`--report DIR`); not in the JSON summary.
     #[serde(skip)]
     pub histograms: crate::telemetry::report::RunHistograms,
@@ -257,11 +261,17 @@ fn plc_setup(cfg: &AppConfig, opts: &RunOptions) -> Result<PlcSetup> {
 pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
     install_signal_handlers();
     let (cam, source, reference) = build_source(cfg)?;
+    // Fault injection wraps the camera (the other faults act on the running parts).
+    let fault_switch = Arc::new(crate::faults::FaultSwitch::default());
+    let source: Box<dyn FrameSource> = match &opts.faults {
+        Some(_) => Box::new(crate::faults::source::FaultySource::new(source, fault_switch.clone())),
+        None => source,
+    };
     let source_name = source.describe();
     let reference = Arc::new(reference);
     eprintln!("tiltcam: {source_name}; reference keyframe: {} platform features", reference.len());
     let locked = if cfg.rt.lock_memory { crate::rt::memory::lock_memory(cfg.rt.policy).map_err(|e| anyhow!("{e}"))? } else { false };
-    let plc = plc_setup(cfg, opts)?;
+    let mut plc = plc_setup(cfg, opts)?;
 
     let spec = PipelineSpec {
         instance: opts.instance.clone().unwrap_or_else(|| format!("p{}", std::process::id())),
@@ -318,8 +328,31 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             watched[s] = true;
         }
         watched[STAGE_TRACK] = cfg.vision().tracking.enabled;
-        let spec = crate::supervisor::SupervisorSpec { frame_period_ns: (1e9 / cfg.source.fps) as u64, base_status: 0 };
+        let spec = crate::supervisor::SupervisorSpec { frame_period_ns: (1e9 / cfg.source.fps) as u64, base_status: 0, thread: cfg.threads.supervisor.clone(), rt_policy: cfg.rt.policy };
         crate::supervisor::spawn(spec, running.shared().clone(), writer_shared.clone(), supervisor_stop.clone(), watched).context("starting the supervisor")?
+    };
+
+    // Fault injection: the register observer reads what the PLC sees; the
+    // campaign takes the simulator (to take it away and bring it back).
+    let mut faults = match &opts.faults {
+        Some(plan) => {
+            let (addr, map) = match (&plc.client, &server_mode) {
+                (Some(c), _) => (c.addr, c.map),
+                (None, Some(sm)) => (sm.local_addr(), plc.client.as_ref().map(|c| c.map).unwrap_or_default()),
+                (None, None) => bail!("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve"),
+            };
+            let observer = crate::faults::observer::Observer::spawn(addr, map, Duration::from_millis(2)).context("starting the register observer")?;
+            let setup = crate::faults::campaign::CampaignSetup {
+                plan: plan.clone(),
+                switch: fault_switch.clone(),
+                shared: running.shared().clone(),
+                sim: plc.sim.take(),
+                frame_period_ns: (1e9 / cfg.source.fps) as u64,
+                run_ends_ns: opts.seconds.map(|s| monotonic_ns() + (s * 1e9) as u64),
+            };
+            Some((crate::faults::campaign::Campaign::start(setup).context("starting the fault injector")?, observer))
+        }
+        None => None,
     };
 
     let t_start = monotonic_ns();
@@ -360,6 +393,9 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         }
         let Ok(m) = tap_rx.recv_timeout(Duration::from_millis(50)) else { continue };
         seen += 1;
+        if let Some((c, _)) = &mut faults {
+            c.note_measurement(&m);
+        }
         kinds[(m.kind as usize).min(1)].add(&m);
         pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
         let t = m.truth;
@@ -385,14 +421,26 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             }
         }
     }
-    // The supervisor stops first: the end of the run is not a camera fault.
+    // The campaign ends first (clearing any fault in force), then the supervisor: the end of the run is not a camera fault.
+    let mut tail: Vec<Measurement> = Vec::new();
+    let fault_report = match faults.take() {
+        Some((mut campaign, observer)) => {
+            tail.extend(tap_rx.try_iter());
+            tail.iter().for_each(|m| campaign.note_measurement(m));
+            let seen = observer.finish();
+            let end = campaign.finish(&seen);
+            plc.sim = end.sim;
+            Some(end.report)
+        }
+        None => None,
+    };
     supervisor_stop.store(true, Ordering::SeqCst);
     let supervisor_stats = supervisor.join().map_err(|_| anyhow!("the supervisor thread panicked"))?;
     let report = running.join()?;
     let elapsed_s = (monotonic_ns() - t_start) as f64 / 1e9;
     let serve_stats = server_mode.map(|s| s.stop());
     // Measurements still in the tap after the pipeline drained.
-    while let Ok(m) = tap_rx.try_recv() {
+    for m in tail.into_iter().chain(tap_rx.try_iter()) {
         kinds[(m.kind as usize).min(1)].add(&m);
         pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
         if m.is_valid() && m.truth.known == 1 {
@@ -509,6 +557,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         plc: plc_summary,
         supervisor: supervisor_stats,
         served_blocks: serve_stats.map(|s| s.blocks),
+        faults: fault_report,
         histograms: crate::telemetry::report::RunHistograms::from_stage_reports(&report.stages, writer_stats.as_ref().map(|w| &w.e2e_us)),
     })
 }

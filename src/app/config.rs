@@ -147,9 +147,12 @@ impl AppConfig {
 
     pub fn parse(text: &str, path: &Path) -> Result<Self> {
         let mut cfg: AppConfig = toml::from_str(text).map_err(|e| {
+            // file:line: the line itself (it names the field): what is wrong.
             let at = e.span().map(|s| {
-                let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
-                format!(":{line}")
+                let start = s.start.min(text.len());
+                let line = text[..start].matches('\n').count() + 1;
+                let shown = text.lines().nth(line - 1).map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('['));
+                format!(":{line}{}", shown.map(|l| format!(": `{l}`")).unwrap_or_default())
             });
             anyhow!("{}{}: {}", path.display(), at.unwrap_or_default(), e.message())
         })?;

@@ -21,9 +21,12 @@ pub const WRONG_DEG: f64 = 0.5;
 /// A screened match is good when the ground-truth pose puts its 3D point this close (px).
 pub const GOOD_MATCH_PX: f64 = 3.0;
 
-pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, overwrite: bool) -> Result<()> {
+pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, texture_seed: Option<u64>, overwrite: bool) -> Result<()> {
     let kind: SynthKind = kind.parse().map_err(|e: String| anyhow!("--kind: {e}"))?;
-    let opts = SynthOptions { count, seed, noise_sigma: noise, overwrite, ..SynthOptions::default() };
+    let mut opts = SynthOptions { count, seed, noise_sigma: noise, overwrite, ..SynthOptions::default() };
+    if let Some(t) = texture_seed {
+        opts.scene.texture_seed = t;
+    }
     let summary = write_synthetic_dataset(out, kind, &opts)?;
     println!("{summary}");
     Ok(())
@@ -65,6 +68,39 @@ pub fn unscreened(v: &VisionConfig) -> VisionConfig {
     u
 }
 
+/// One image reported valid that should not have been: refused
+/// (`expect=invalid`) or off by more than WRONG_DEG.
+#[derive(Debug, Clone, Serialize)]
+pub struct WrongImage {
+    pub file: String,
+    /// truth.csv's `case` column, when it has one.
+    pub case: Option<String>,
+    pub expect: &'static str,
+    pub tilt_x_deg: f64,
+    pub tilt_y_deg: f64,
+    /// Measured minus true; None for expect=invalid (no truth to compare).
+    pub error_deg: Option<Axes>,
+    pub inliers: usize,
+    pub rms_px: f64,
+    pub sigma_deg: Axes,
+    pub spread: f64,
+}
+
+/// The figures of one `case` of a hard or refuse set.
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct CaseReport {
+    pub images: usize,
+    pub expect_invalid: usize,
+    pub valid: usize,
+    pub invalid: usize,
+    pub invalid_reasons: BTreeMap<String, usize>,
+    pub valid_but_wrong: usize,
+    pub rms_deg: Axes,
+    pub max_abs_deg: Axes,
+    #[serde(skip)]
+    errors: ErrorStats,
+}
+
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct TimeMs {
     pub median: f64,
@@ -87,6 +123,15 @@ pub struct EvalReport {
     pub mean_abs_deg: Axes,
     pub max_abs_deg: Axes,
     pub valid_but_wrong: usize,
+    /// Every image behind `valid_but_wrong`, by name.
+    pub valid_but_wrong_images: Vec<WrongImage>,
+    /// Rows with `expect=invalid`.
+    pub expect_invalid: usize,
+    /// `expect=valid` rows reported valid: what the errors are over.
+    pub error_images: usize,
+    /// Per `case` (truth.csv's column of that name, as `tiltcam synth
+    /// --kind hard|refuse` writes it); empty when there is none.
+    pub cases: BTreeMap<String, CaseReport>,
     /// Share of the matches used (screened, unless --no-screening) within
     /// GOOD_MATCH_PX of the ground truth.
     pub good_match_ratio: f64,
@@ -183,6 +228,9 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
     let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
     let (mut good, mut screened) = (0usize, 0usize);
     let mut times = Vec::with_capacity(ds.len());
+    let mut wrong_images = Vec::new();
+    let mut cases: BTreeMap<String, CaseReport> = BTreeMap::new();
+    let mut expect_invalid = 0usize;
     for (i, e) in ds.iter().enumerate() {
         loader.load_gray(&e.path, &mut img)?;
         let t0 = Instant::now();
@@ -204,31 +252,81 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
         }
         times.push(t0.elapsed().as_secs_f64() * 1e3);
         let o = &o;
+        let reason = InvalidReason::from_code(o.reason).map(|r| r.name()).unwrap_or("unknown");
         if o.valid {
             valid += 1;
         } else {
             invalid += 1;
-            let name = InvalidReason::from_code(o.reason).map(|r| r.name()).unwrap_or("unknown");
-            *reasons.entry(name.to_string()).or_insert(0) += 1;
+            *reasons.entry(reason.to_string()).or_insert(0) += 1;
         }
         let Some(t) = &e.truth else { continue };
+        let case_name = t.extra("case").filter(|c| !c.is_empty()).map(str::to_string);
+        let mut case = case_name.as_ref().map(|c| cases.entry(c.clone()).or_default());
+        if let Some(c) = case.as_mut() {
+            c.images += 1;
+            c.expect_invalid += (t.expect == Expect::Invalid) as usize;
+            if o.valid {
+                c.valid += 1;
+            } else {
+                c.invalid += 1;
+                *c.invalid_reasons.entry(reason.to_string()).or_insert(0) += 1;
+            }
+        }
+        let wrong_image = |error_deg: Option<Axes>| WrongImage {
+            file: e.file.clone(),
+            case: case_name.clone(),
+            expect: t.expect.as_str(),
+            tilt_x_deg: o.tilt_x_deg,
+            tilt_y_deg: o.tilt_y_deg,
+            error_deg,
+            inliers: o.inliers,
+            rms_px: o.rms_px,
+            sigma_deg: Axes { tilt_x: o.sigma_x_deg, tilt_y: o.sigma_y_deg },
+            spread: o.spread,
+        };
         match t.expect {
-            Expect::Invalid => wrong += o.valid as usize,
+            Expect::Invalid => {
+                // a frame that must be refused, reported valid: the worst outcome
+                expect_invalid += 1;
+                if o.valid {
+                    wrong += 1;
+                    wrong_images.push(wrong_image(None));
+                    if let Some(c) = case.as_mut() {
+                        c.valid_but_wrong += 1;
+                    }
+                }
+            }
             Expect::Valid => {
                 good += good_matches(chain.last_pairs(), &ds.camera, &plane, &t.tilt);
                 screened += r.matches.screened;
-                let raw = raw_chain.measure(&img, i as u64)?;
-                good_raw += good_matches(raw_chain.last_pairs(), &ds.camera, &plane, &t.tilt);
-                raw_pairs += raw.matches.screened;
+                if screening {
+                    let raw = raw_chain.measure(&img, i as u64)?;
+                    good_raw += good_matches(raw_chain.last_pairs(), &ds.camera, &plane, &t.tilt);
+                    raw_pairs += raw.matches.screened;
+                } else {
+                    // the chain itself runs unscreened: the same pairs, measured once
+                    good_raw += good_matches(chain.last_pairs(), &ds.camera, &plane, &t.tilt);
+                    raw_pairs += r.matches.screened;
+                }
                 if o.valid {
                     let (ex, ey) = (o.tilt_x_deg - t.tilt.tilt_x_deg, o.tilt_y_deg - t.tilt.tilt_y_deg);
                     errors.add(ex, ey);
-                    if ex.abs() > WRONG_DEG || ey.abs() > WRONG_DEG {
+                    let off = ex.abs() > WRONG_DEG || ey.abs() > WRONG_DEG;
+                    if let Some(c) = case.as_mut() {
+                        c.errors.add(ex, ey);
+                        c.valid_but_wrong += off as usize;
+                    }
+                    if off {
                         wrong += 1;
+                        wrong_images.push(wrong_image(Some(Axes { tilt_x: ex, tilt_y: ey })));
                     }
                 }
             }
         }
+    }
+    for c in cases.values_mut() {
+        c.rms_deg = c.errors.rms();
+        c.max_abs_deg = c.errors.max_abs();
     }
     let mut sorted = times.clone();
     sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -244,6 +342,10 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
         mean_abs_deg: errors.mean_abs(),
         max_abs_deg: errors.max_abs(),
         valid_but_wrong: wrong,
+        valid_but_wrong_images: wrong_images,
+        expect_invalid,
+        error_images: errors.count() as usize,
+        cases,
         good_match_ratio: if screened > 0 { good as f64 / screened as f64 } else { 0.0 },
         good_match_ratio_unscreened: if raw_pairs > 0 { good_raw as f64 / raw_pairs as f64 } else { 0.0 },
         pairs_mean: screened as f64 / ds.len().max(1) as f64,
@@ -260,9 +362,282 @@ impl EvalReport {
         println!("rms error         x {:.4}°  y {:.4}°", self.rms_deg.tilt_x, self.rms_deg.tilt_y);
         println!("mean |error|      x {:.4}°  y {:.4}°", self.mean_abs_deg.tilt_x, self.mean_abs_deg.tilt_y);
         println!("max |error|       x {:.4}°  y {:.4}°", self.max_abs_deg.tilt_x, self.max_abs_deg.tilt_y);
-        println!("valid but wrong   {}   (error > {WRONG_DEG}° or should have been refused)", self.valid_but_wrong);
+        println!("valid but wrong   {}   (error > {WRONG_DEG}° or should have been refused; {} rows expect=invalid)", self.valid_but_wrong, self.expect_invalid);
+        for w in &self.valid_but_wrong_images {
+            let why = match &w.error_deg {
+                Some(e) => format!("error x {:+.3}° y {:+.3}°", e.tilt_x, e.tilt_y),
+                None => "should have been refused".to_string(),
+            };
+            println!("  {}{}: measured x {:.3}° y {:.3}°, {why} ({} inliers, rms {:.2} px, σ {:.3}°/{:.3}°, spread {:.2})", w.file, w.case.as_ref().map(|c| format!(" [{c}]")).unwrap_or_default(), w.tilt_x_deg, w.tilt_y_deg, w.inliers, w.rms_px, w.sigma_deg.tilt_x, w.sigma_deg.tilt_y, w.spread);
+        }
+        if !self.cases.is_empty() {
+            println!("by case           images  valid  invalid  wrong   rms x / y (°)      reasons");
+            for (name, c) in &self.cases {
+                let rms = if c.errors.count() > 0 { format!("{:.4} / {:.4}", c.rms_deg.tilt_x, c.rms_deg.tilt_y) } else { "—".to_string() };
+                println!("  {name:<15} {:>6} {:>6} {:>8} {:>6}   {rms:<18} {:?}", c.images, c.valid, c.invalid, c.valid_but_wrong, c.invalid_reasons);
+            }
+        }
         println!("good-match ratio  {:.3} used ({:.0} pairs per image), {:.3} before screening", self.good_match_ratio, self.pairs_mean, self.good_match_ratio_unscreened);
         println!("frame kinds       {:?}", self.frame_kinds);
         println!("time per image    median {:.2} ms  p99 {:.2} ms  max {:.2} ms (one thread, decode excluded)", self.time_ms.median, self.time_ms.p99, self.time_ms.max);
+    }
+}
+
+/// One column of the accuracy table: a method, with or without screening.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MethodRun {
+    pub method: Method,
+    pub screening: bool,
+}
+
+impl MethodRun {
+    /// `pnp`, `pnp-unscreened`, `homography`, `epipolar` (as `--methods` takes them).
+    pub fn name(&self) -> String {
+        let m = match self.method {
+            Method::Pnp => "pnp",
+            Method::Homography => "homography",
+            Method::Epipolar => "epipolar",
+        };
+        if self.screening {
+            m.to_string()
+        } else {
+            format!("{m}-unscreened")
+        }
+    }
+}
+
+impl std::str::FromStr for MethodRun {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (m, screening) = match s.strip_suffix("-unscreened") {
+            Some(m) => (m, false),
+            None => (s, true),
+        };
+        Ok(MethodRun { method: m.parse()?, screening })
+    }
+}
+
+/// What `tiltcam eval-table` measures.
+#[derive(Debug, Clone)]
+pub struct TableOptions {
+    /// Sets to render, in table order.
+    pub sets: Vec<SynthKind>,
+    /// Images per set (classes21, hard and refuse: rounded to whole classes / cases, at least one each).
+    pub count: usize,
+    pub seed: u64,
+    pub methods: Vec<MethodRun>,
+    pub vision: VisionConfig,
+    /// Render the sets here and keep them; else a temporary directory, removed after.
+    pub keep: Option<std::path::PathBuf>,
+    /// The command line, quoted in the document so anyone can rerun it.
+    pub command: String,
+    pub progress: bool,
+}
+
+/// Everything `tiltcam eval-table` measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct AccuracyTable {
+    pub command: String,
+    pub seed: u64,
+    /// (set, per-group count, images, seconds to render).
+    pub sets: Vec<(String, usize, usize, f64)>,
+    /// (set, method name, report).
+    pub runs: Vec<(String, String, EvalReport)>,
+    pub seconds: f64,
+    /// /proc/loadavg's 1-minute figure when the run started (Linux): other
+    /// work on the machine stretches `time_ms`.
+    pub load_average: Option<f64>,
+}
+
+fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
+}
+
+/// Render every set of `opts` and measure it with every method.
+pub fn accuracy_table(opts: &TableOptions) -> Result<AccuracyTable> {
+    let t0 = Instant::now();
+    if opts.sets.is_empty() || opts.methods.is_empty() {
+        anyhow::bail!("eval-table: need at least one set (--sets) and one method (--methods)");
+    }
+    if opts.count == 0 {
+        anyhow::bail!("eval-table: --count must be at least 1");
+    }
+    let temp = opts.keep.is_none();
+    let root = match &opts.keep {
+        Some(d) => d.clone(),
+        None => std::env::temp_dir().join(format!("tiltcam-eval-table-{}", std::process::id())),
+    };
+    if temp {
+        let _ = std::fs::remove_dir_all(&root);
+    }
+    let result = (|| {
+        let mut table = AccuracyTable { command: opts.command.clone(), seed: opts.seed, sets: Vec::new(), runs: Vec::new(), seconds: 0.0, load_average: load_average() };
+        for &kind in &opts.sets {
+            let dir = root.join(kind.to_string());
+            let per_group = (opts.count as f64 / kind.groups() as f64).round().max(1.0) as usize;
+            let so = SynthOptions { count: Some(per_group), seed: opts.seed, overwrite: true, progress: false, ..SynthOptions::default() };
+            let summary = write_synthetic_dataset(&dir, kind, &so).with_context(|| format!("eval-table: rendering the {kind} set into {}", dir.display()))?;
+            if opts.progress {
+                eprintln!("eval-table: {summary}");
+            }
+            table.sets.push((kind.to_string(), per_group, summary.images, summary.seconds));
+            for m in &opts.methods {
+                let t = Instant::now();
+                let report = evaluate(&dir, &opts.vision, m.method, m.screening)?;
+                if opts.progress {
+                    eprintln!("eval-table: {kind} × {}: {} valid, {} invalid, {} valid_but_wrong ({:.1} s)", m.name(), report.valid, report.invalid, report.valid_but_wrong, t.elapsed().as_secs_f64());
+                }
+                table.runs.push((kind.to_string(), m.name(), report));
+            }
+        }
+        table.seconds = t0.elapsed().as_secs_f64();
+        Ok(table)
+    })();
+    if temp {
+        let _ = std::fs::remove_dir_all(&root);
+    }
+    result
+}
+
+fn set_description(kind: &str) -> &'static str {
+    match kind {
+        "continuous" => "tilts uniform in ±10° on both axes, yaw ±1°, gain 0.85–1.15, offset ±8, noise σ 1.5–2.5 gray levels",
+        "classes21" => "the study's 21 classes (0°, x+1..x+10, y+1..y+10), yaw ±0.5°, light and noise as continuous",
+        "hard" => "tilts as continuous; gain 0.6–1.4, offset ±20, extra vignetting ≤ 40 %, light gradient ±20 %, noise σ 1–5, and per case: light only, defocus (disc r 0.7–2 px), motion blur (1.5–5 px), vibration (0.05–0.3° during the exposure), a robot arm over 5–40 % of the view hiding at most half the platform, glare (saturated core), all combined (arm ≤ 25 %, glare, 1–3 px blur); all expect=valid",
+        "refuse" => "all expect=invalid: covered lens, black frame, saturated (15–40x overexposed), another scene (other textures), no platform (floor only), a robot arm hiding 60–80 % of the platform",
+        _ => "",
+    }
+}
+
+fn fmt_axes(a: &Axes, digits: usize) -> String {
+    format!("{:.d$} / {:.d$}", a.tilt_x, a.tilt_y, d = digits)
+}
+
+impl AccuracyTable {
+    fn report(&self, set: &str, method: &str) -> Option<&EvalReport> {
+        self.runs.iter().find(|(s, m, _)| s == set && m == method).map(|(_, _, r)| r)
+    }
+
+    /// The document: how it was made, the table, the cases, the failures,
+    /// and what the numbers say about the epipolar baseline.
+    pub fn markdown(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let _ = writeln!(s, "# Accuracy: tiltcam against the study's baselines\n");
+        let load = self.load_average.map(|l| format!(", load average {l:.1} at the start")).unwrap_or_default();
+        let _ = writeln!(s, "Made by one command (tiltcam {}, {} s on a machine with {cpus} logical CPUs{load}):\n", env!("CARGO_PKG_VERSION"), self.seconds.round());
+        let _ = writeln!(s, "```sh\n{}\n```\n", self.command);
+        let _ = writeln!(
+            s,
+            "It renders each set below with `tiltcam synth` (seed {}) into a temporary directory and measures it with \
+             `tiltcam eval --method M [--no-screening]`, the frames one by one as independent keyframes (ORB, \
+             matching against the reference, pose; no tracking, no temporal filter). Every number here comes from \
+             that run; nothing is edited by hand.\n",
+            self.seed
+        );
+        let _ = writeln!(s, "| set | images | what |\n|---|---|---|");
+        for (set, _, n, _) in &self.sets {
+            let _ = writeln!(s, "| `{set}` | {n} | {} |", set_description(set));
+        }
+        let _ = writeln!(
+            s,
+            "\nErrors (RMS, max) are over `expect=valid` images reported valid. `valid_but_wrong` counts images \
+             reported valid with an error above {WRONG_DEG}° on either axis plus `expect=invalid` images reported valid \
+             (DATASET.md). `good` is the share of the used matches within {GOOD_MATCH_PX} px of the ground-truth \
+             pose. `M-unscreened` is method M with `--no-screening` (brute-force matches, no ratio test, no NMS). \
+             `time` is per image, one thread, decode excluded, and is the whole chain for every method: the \
+             baselines run on the same screened matches as `pnp`, after it.\n"
+        );
+        let _ = writeln!(s, "## Method × set\n");
+        let _ = writeln!(s, "| set | method | valid | invalid | valid_but_wrong | RMS x / y (°) | max x / y (°) | good | time median / p99 (ms) |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+        for (set, method, r) in &self.runs {
+            let (rms, max) = if r.error_images > 0 { (fmt_axes(&r.rms_deg, 4), fmt_axes(&r.max_abs_deg, 3)) } else { ("—".into(), "—".into()) };
+            let good = if r.images > r.expect_invalid { format!("{:.3}", r.good_match_ratio) } else { "—".into() };
+            let _ = writeln!(
+                s,
+                "| `{set}` | `{method}` | {} / {} | {} | **{}** | {rms} | {max} | {good} | {:.1} / {:.1} |",
+                r.valid, r.images, r.invalid, r.valid_but_wrong, r.time_ms.median, r.time_ms.p99
+            );
+        }
+        for set in ["hard", "refuse"] {
+            let Some(r) = self.report(set, "pnp") else { continue };
+            if r.cases.is_empty() {
+                continue;
+            }
+            let _ = writeln!(s, "\n## `{set}` by case (`pnp`)\n");
+            let _ = writeln!(s, "| case | images | valid | invalid (reasons) | valid_but_wrong | RMS x / y (°) | max x / y (°) |\n|---|---|---|---|---|---|---|");
+            for (name, c) in &r.cases {
+                let reasons: Vec<String> = c.invalid_reasons.iter().map(|(k, v)| format!("{k} {v}")).collect();
+                let (rms, max) = if c.errors.count() > 0 { (fmt_axes(&c.rms_deg, 4), fmt_axes(&c.max_abs_deg, 3)) } else { ("—".into(), "—".into()) };
+                let reasons = if reasons.is_empty() { String::new() } else { format!(" ({})", reasons.join(", ")) };
+                let _ = writeln!(s, "| `{name}` | {} | {} | {}{reasons} | **{}** | {rms} | {max} |", c.images, c.valid, c.invalid, c.valid_but_wrong);
+            }
+        }
+        let wrong: Vec<(&String, &WrongImage)> = self.runs.iter().filter(|(_, m, _)| m == "pnp").flat_map(|(set, _, r)| r.valid_but_wrong_images.iter().map(move |w| (set, w))).collect();
+        let _ = writeln!(s, "\n## Valid but wrong (`pnp`)\n");
+        if wrong.is_empty() {
+            let _ = writeln!(s, "None: tiltcam reported no wrong angle as valid on these sets.");
+        } else {
+            let _ = writeln!(s, "| set | image | case | expect | measured x / y (°) | error x / y (°) | inliers | reproj. RMS (px) | σ x / y (°) | spread |\n|---|---|---|---|---|---|---|---|---|---|");
+            for (set, w) in wrong {
+                let err = w.error_deg.map(|e| format!("{:+.3} / {:+.3}", e.tilt_x, e.tilt_y)).unwrap_or_else(|| "must be refused".into());
+                let _ = writeln!(
+                    s,
+                    "| `{set}` | `{}` | {} | {} | {:.3} / {:.3} | {err} | {} | {:.2} | {:.4} / {:.4} | {:.2} |",
+                    w.file,
+                    w.case.as_deref().unwrap_or(""),
+                    w.expect,
+                    w.tilt_x_deg,
+                    w.tilt_y_deg,
+                    w.inliers,
+                    w.rms_px,
+                    w.sigma_deg.tilt_x,
+                    w.sigma_deg.tilt_y,
+                    w.spread
+                );
+            }
+        }
+        s.push_str(&self.epipolar_paragraph());
+        s
+    }
+
+    /// Why the essential-matrix baseline fails on this scene, with the
+    /// numbers this run measured.
+    fn epipolar_paragraph(&self) -> String {
+        let mut s = String::from("\n## Why the epipolar baseline fails here\n\n");
+        s.push_str(
+            "The essential matrix `E = [t]ₓR` relates two views through the camera's motion between them. Here one \
+             fixed camera watches a platform that turns about a pivot on itself; seen from the platform, that is the \
+             camera orbiting the pivot: it turns by the tilt θ and its centre moves by about 0.9 m × θ (≈ 1.6 cm per \
+             degree) — a short baseline next to the 0.9 m depth, and for small tilts almost none. With a short \
+             baseline and a 47° field of view, a small rotation and a small sideways translation move the image \
+             points nearly the same way; only the perspective part of the flow separates them, and pixel noise swamps \
+             it, so the rotation that recoverPose returns trades tilt for translation. And every point lies on one \
+             plane: the linear (8-point) estimate is degenerate there, and the five-point solution is ambiguous up to \
+             the plane homography's twofold decomposition, which the cheirality test cannot always resolve. The \
+             method also throws away what is known — the points' 3D positions on the platform and the metric scale \
+             — which is exactly what the homography and, with least squares on all points, PnP use.",
+        );
+        let rms = |r: &EvalReport| (r.rms_deg.tilt_x.powi(2) + r.rms_deg.tilt_y.powi(2)).sqrt() / 2f64.sqrt();
+        for set in ["continuous", "classes21"] {
+            if let (Some(p), Some(e)) = (self.report(set, "pnp"), self.report(set, "epipolar")) {
+                if e.valid > 0 && rms(e) > 0.0 {
+                    s.push_str(&format!(
+                        " On `{set}` this run measured the epipolar method at RMS {} ° (max {} °; {} of {} images valid_but_wrong) against PnP's {} ° — {:.1} % lower error with PnP (the study reported 90 %).",
+                        fmt_axes(&e.rms_deg, 3),
+                        fmt_axes(&e.max_abs_deg, 1),
+                        e.valid_but_wrong,
+                        e.images,
+                        fmt_axes(&p.rms_deg, 4),
+                        100.0 * (1.0 - rms(p) / rms(e))
+                    ));
+                }
+                break;
+            }
+        }
+        s.push('\n');
+        s
     }
 }

@@ -36,18 +36,29 @@ pub struct DemoOptions {
     pub no_tracking: bool,
     /// Also serve the registers (server mode) here.
     pub serve: Option<SocketAddr>,
+    /// `--inject-faults` and its timing.
+    pub faults: crate::faults::FaultArgs,
 }
 
 fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
     summary.print();
+    if let Some(f) = &summary.faults {
+        f.print();
+    }
     if let Some(p) = json {
         std::fs::write(p, serde_json::to_string_pretty(summary)? + "\n").with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
         eprintln!("summary written to {}", p.display());
     }
     if let Some(dir) = report {
         report_cmd::write_run_report(dir, summary)?;
+        if let Some(f) = &summary.faults {
+            let p = dir.join("faults.json");
+            std::fs::write(&p, serde_json::to_string_pretty(f)? + "\n").with_context(|| format!("{}: cannot write the fault report", p.display()))?;
+            eprintln!("fault report written to {}", p.display());
+        }
     }
-    Ok(if summary.frames.balanced() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+    let faults_ok = summary.faults.as_ref().is_none_or(|f| f.all_passed());
+    Ok(if summary.frames.balanced() && faults_ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
 pub fn demo(o: DemoOptions) -> Result<ExitCode> {
@@ -57,32 +68,75 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
     if o.no_tracking {
         cfg.tracking.enabled = false;
     }
-    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None, serve: o.serve })?;
+    let faults = o.faults.plan()?;
+    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None, serve: o.serve, faults })?;
     finish(&summary, o.json.as_deref(), o.report.as_deref())
 }
 
-pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u64, report: Option<PathBuf>) -> Result<ExitCode> {
+pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u64, report: Option<PathBuf>, faults: &crate::faults::FaultArgs) -> Result<ExitCode> {
     let cfg = AppConfig::load(config)?;
-    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None, serve: None })?;
+    let faults = faults.plan()?;
+    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None, serve: None, faults })?;
     finish(&summary, json.as_deref(), report.as_deref())
 }
 
-pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, force: bool) -> Result<ExitCode> {
-    eval::synth(out, kind, count, seed, noise, force)?;
+pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, texture_seed: Option<u64>, force: bool) -> Result<ExitCode> {
+    eval::synth(out, kind, count, seed, noise, texture_seed, force)?;
     Ok(ExitCode::SUCCESS)
+}
+
+fn eval_vision(config: Option<&Path>) -> Result<crate::stages::chain::VisionConfig> {
+    Ok(match config {
+        Some(p) => AppConfig::load(p)?.vision(),
+        None => AppConfig::parse(DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?.vision(),
+    })
 }
 
 pub fn eval(dataset: &Path, json: bool, config: Option<&Path>, method: &str, screening: bool) -> Result<ExitCode> {
     let method: eval::Method = method.parse().map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
-    let vision = match config {
-        Some(p) => AppConfig::load(p)?.vision(),
-        None => AppConfig::parse(DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?.vision(),
-    };
+    let vision = eval_vision(config)?;
     let report = eval::evaluate(dataset, &vision, method, screening)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         report.print_table();
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `tiltcam eval-table`'s arguments.
+pub struct EvalTableArgs {
+    pub out: Option<PathBuf>,
+    pub json: Option<PathBuf>,
+    pub count: usize,
+    pub seed: u64,
+    pub sets: String,
+    pub methods: String,
+    pub config: Option<PathBuf>,
+    pub keep: Option<PathBuf>,
+}
+
+pub fn eval_table(a: EvalTableArgs) -> Result<ExitCode> {
+    let list = |s: &str| s.split(',').map(str::trim).filter(|x| !x.is_empty()).map(String::from).collect::<Vec<_>>();
+    let sets = list(&a.sets).iter().map(|k| k.parse()).collect::<Result<Vec<crate::dataset::SynthKind>, String>>().map_err(|e| anyhow::anyhow!("--sets: {e}"))?;
+    let methods = list(&a.methods).iter().map(|m| m.parse()).collect::<Result<Vec<eval::MethodRun>, String>>().map_err(|e| anyhow::anyhow!("--methods: {e} (add -unscreened for no screening)"))?;
+    // the command as given, so the document says how to make it again
+    let command = std::iter::once("tiltcam".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
+    let opts = eval::TableOptions { sets, count: a.count, seed: a.seed, methods, vision: eval_vision(a.config.as_deref())?, keep: a.keep, command, progress: true };
+    let table = eval::accuracy_table(&opts)?;
+    let md = table.markdown();
+    match &a.out {
+        Some(p) => {
+            if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).with_context(|| format!("--out: cannot create {}", dir.display()))?;
+            }
+            std::fs::write(p, &md).with_context(|| format!("--out: cannot write {}", p.display()))?;
+            eprintln!("eval-table: wrote {} ({:.0} s)", p.display(), table.seconds);
+        }
+        None => print!("{md}"),
+    }
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&table)? + "\n").with_context(|| format!("--json: cannot write {}", p.display()))?;
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -13,6 +13,7 @@
 //! into a caller's buffer as 8-bit gray. [`write_synthetic_dataset`] renders
 //! a new one.
 
+pub mod hard;
 pub mod reference;
 pub mod synth;
 pub mod truth;

@@ -4,6 +4,12 @@
 //!   `y+1`..`y+10`: that many degrees about one axis), several images per
 //!   class with small yaw, illumination and noise variation; `class` filled.
 //! - [`SynthKind::Continuous`]: tilts uniform in ±10° on both axes.
+//! - [`SynthKind::Hard`]: tilts as continuous, under hard conditions, one
+//!   case per image in turn (light, defocus, motion blur, vibration, a robot
+//!   arm, glare, all at once); `case` and its parameters in extra columns.
+//! - [`SynthKind::Refuse`]: frames that must be refused (`expect=invalid`):
+//!   covered lens, black, saturated, another scene, no platform, 60 % of the
+//!   platform hidden. The cases are documented in [`super::hard`].
 //!
 //! Images are what the camera delivers: distorted, 8-bit gray PNG.
 
@@ -17,18 +23,36 @@ use anyhow::{bail, Context};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
+use super::hard::{plan_hard, plan_refuse, SceneChoice, HARD_CASES, REFUSE_CASES};
 use super::reference::{write_reference_yaml, Reference};
 use super::truth::{write_truth_csv, TruthRow};
 use super::{write_png_gray, CAMERA_FILE, IMAGES_DIR, REFERENCE_FILE, TRUTH_FILE};
 use crate::camera::files::write_camera_yaml;
 use crate::camera::CameraModel;
 use crate::geometry::tilt::Tilt;
-use crate::source::synthetic::{frame_seed, FrameParams, Renderer, SceneConfig};
+use crate::source::synthetic::{frame_seed, render_hard, FrameParams, Renderer, SceneConfig, Workspace};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SynthKind {
     Classes21,
     Continuous,
+    Hard,
+    Refuse,
+}
+
+impl SynthKind {
+    pub const ALL: [SynthKind; 4] = [SynthKind::Continuous, SynthKind::Classes21, SynthKind::Hard, SynthKind::Refuse];
+
+    /// Images per count unit: classes21 has 21 classes, hard and refuse
+    /// their cases; continuous counts images.
+    pub fn groups(self) -> usize {
+        match self {
+            SynthKind::Continuous => 1,
+            SynthKind::Classes21 => 21,
+            SynthKind::Hard => HARD_CASES.len(),
+            SynthKind::Refuse => REFUSE_CASES.len(),
+        }
+    }
 }
 
 impl FromStr for SynthKind {
@@ -37,7 +61,9 @@ impl FromStr for SynthKind {
         match s.to_ascii_lowercase().as_str() {
             "classes21" => Ok(SynthKind::Classes21),
             "continuous" => Ok(SynthKind::Continuous),
-            _ => Err(format!("unknown dataset kind '{s}' (use classes21 or continuous)")),
+            "hard" => Ok(SynthKind::Hard),
+            "refuse" => Ok(SynthKind::Refuse),
+            _ => Err(format!("unknown dataset kind '{s}' (use continuous, classes21, hard or refuse)")),
         }
     }
 }
@@ -47,6 +73,8 @@ impl fmt::Display for SynthKind {
         f.write_str(match self {
             SynthKind::Classes21 => "classes21",
             SynthKind::Continuous => "continuous",
+            SynthKind::Hard => "hard",
+            SynthKind::Refuse => "refuse",
         })
     }
 }
@@ -67,12 +95,15 @@ pub fn classes21() -> Vec<(String, Tilt)> {
 #[derive(Debug, Clone)]
 pub struct SynthOptions {
     /// Continuous: number of images (default 200). Classes21: images *per
-    /// class* (default 10, so 210 images).
+    /// class* (default 10, so 210 images). Hard and refuse: images *per
+    /// case* (default 15 and 10: 105 and 60 images).
     pub count: Option<usize>,
     /// Seed of everything that varies per image (tilts, yaw, light, noise).
     /// The platform itself is `scene.texture_seed`.
     pub seed: u64,
     /// Nominal sensor noise, gray levels (one sigma); images vary it ±25 %.
+    /// Hard and refuse sets draw their own (1–5 and 1–3 gray levels); the
+    /// reference image has this one.
     pub noise_sigma: f64,
     pub camera: CameraModel,
     pub scene: SceneConfig,
@@ -107,6 +138,8 @@ pub struct Summary {
     pub kind: SynthKind,
     pub images: usize,
     pub classes: usize,
+    /// Hard and refuse: the number of cases.
+    pub cases: usize,
     pub seconds: f64,
     /// Mean render time per image (ms), encoding excluded.
     pub render_ms: f64,
@@ -119,6 +152,9 @@ impl fmt::Display for Summary {
         write!(f, "wrote {} {} images", self.images, self.kind)?;
         if self.classes > 0 {
             write!(f, " ({} classes)", self.classes)?;
+        }
+        if self.cases > 0 {
+            write!(f, " ({} cases)", self.cases)?;
         }
         write!(
             f,
@@ -180,6 +216,8 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
     let count = opts.count.unwrap_or(match kind {
         SynthKind::Classes21 => 10,
         SynthKind::Continuous => 200,
+        SynthKind::Hard => 15,
+        SynthKind::Refuse => 10,
     });
     if count == 0 {
         bail!("count must be at least 1");
@@ -226,6 +264,7 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
             }
             0
         }
+        SynthKind::Hard | SynthKind::Refuse => 0,
     };
 
     let cam = &opts.camera;
@@ -245,9 +284,16 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
     write_png_gray(&out.join(&reference.image), w, h, &buf)?;
     write_reference_yaml(&out.join(REFERENCE_FILE), &reference)?;
 
-    let mut progress = Progress { on: opts.progress, tty: std::io::stderr().is_terminal(), total: plan.len(), last_pct: 0, last_t: Instant::now() };
-    let mut rows = Vec::with_capacity(plan.len());
+    let total = match kind {
+        SynthKind::Hard | SynthKind::Refuse => count * kind.groups(),
+        _ => plan.len(),
+    };
+    let mut progress = Progress { on: opts.progress, tty: std::io::stderr().is_terminal(), total, last_pct: 0, last_t: Instant::now() };
+    let mut rows = Vec::with_capacity(total);
     let mut render_s = 0.0;
+    if matches!(kind, SynthKind::Hard | SynthKind::Refuse) {
+        render_s = render_hard_images(out, kind, total, opts, &renderer, &mut buf, &mut rows, &mut progress)?;
+    }
     for (i, (class, tilt, gain, offset, sigma)) in plan.iter().enumerate() {
         let file = format!("{IMAGES_DIR}/{i:06}.png");
         let p = FrameParams { tilt: *tilt, gain: *gain, offset: *offset, noise_sigma: *sigma, noise_seed: frame_seed(opts.seed, i as u64) };
@@ -268,8 +314,57 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
         kind,
         images: rows.len(),
         classes,
+        cases: match kind {
+            SynthKind::Hard | SynthKind::Refuse => kind.groups(),
+            _ => 0,
+        },
         seconds: t_start.elapsed().as_secs_f64(),
         render_ms: render_s * 1e3 / rows.len().max(1) as f64,
         platform_fraction: renderer.platform_fraction(&Tilt::default()),
     })
+}
+
+/// Another cell for the refuse set's `other_scene`: the same geometry,
+/// other textures on the platform and the floor.
+pub const OTHER_SCENE_TEXTURE_SALT: u64 = 0x0dd5_ce4e_5eed_0001;
+
+/// Render the images of a hard or refuse set, in case order, into `rows`;
+/// returns the render time (s).
+#[allow(clippy::too_many_arguments)]
+fn render_hard_images(out: &Path, kind: SynthKind, total: usize, opts: &SynthOptions, renderer: &Renderer, buf: &mut [u8], rows: &mut Vec<TruthRow>, progress: &mut Progress) -> anyhow::Result<f64> {
+    let cam = &opts.camera;
+    let mut ws = Workspace::new(cam.width, cam.height);
+    let mut other: Option<Renderer> = None;
+    let mut render_s = 0.0;
+    for i in 0..total {
+        // each image its own generator: image i is the same whatever the count
+        let mut rng = SmallRng::seed_from_u64(frame_seed(opts.seed ^ 0x4a7d_0c45e5, i as u64));
+        let noise_seed = frame_seed(opts.seed, i as u64);
+        let plan = match kind {
+            SynthKind::Hard => plan_hard(i, &mut rng, renderer, opts.max_tilt_deg, noise_seed),
+            _ => plan_refuse(i, &mut rng, renderer, opts.max_tilt_deg, noise_seed),
+        };
+        let r = match plan.scene {
+            SceneChoice::Own => renderer,
+            SceneChoice::Other => {
+                if other.is_none() {
+                    let scene = SceneConfig { texture_seed: opts.scene.texture_seed ^ OTHER_SCENE_TEXTURE_SALT, ..opts.scene.clone() };
+                    other = Some(Renderer::try_new(cam, &scene).map_err(anyhow::Error::msg)?);
+                }
+                other.as_ref().expect("built above")
+            }
+        };
+        let t0 = Instant::now();
+        render_hard(r, &plan.frame, &mut ws, buf);
+        render_s += t0.elapsed().as_secs_f64();
+        let file = format!("{IMAGES_DIR}/{i:06}.png");
+        write_png_gray(&out.join(&file), cam.width, cam.height, buf)?;
+        let mut row = TruthRow::new(file, plan.tilt);
+        row.expect = plan.expect;
+        row.extra = vec![("case".to_string(), plan.case.to_string())];
+        row.extra.extend(plan.extra);
+        rows.push(row);
+        progress.tick(i + 1);
+    }
+    Ok(render_s)
 }

@@ -191,9 +191,38 @@ fn png_loader_turns_any_png_into_gray() {
 fn synth_kind_parses() {
     assert_eq!("classes21".parse::<SynthKind>(), Ok(SynthKind::Classes21));
     assert_eq!("Continuous".parse::<SynthKind>(), Ok(SynthKind::Continuous));
-    assert!("other".parse::<SynthKind>().is_err());
+    assert_eq!("hard".parse::<SynthKind>(), Ok(SynthKind::Hard));
+    assert_eq!("REFUSE".parse::<SynthKind>(), Ok(SynthKind::Refuse));
+    assert!("other".parse::<SynthKind>().unwrap_err().contains("continuous, classes21, hard or refuse"));
+    for k in SynthKind::ALL {
+        assert_eq!(k.to_string().parse::<SynthKind>(), Ok(k));
+    }
     let c = synth::classes21();
     assert_eq!(c.len(), 21);
     assert_eq!(c[10].0, "x+10");
     assert_eq!(c[11].1.tilt_y_deg, 1.0);
+}
+
+#[test]
+fn hard_and_refuse_sets_are_the_same_for_a_seed_and_cycle_their_cases() {
+    use super::hard::{HARD_CASES, REFUSE_CASES};
+    for (kind, cases, expect) in [(SynthKind::Hard, &HARD_CASES[..], Expect::Valid), (SynthKind::Refuse, &REFUSE_CASES[..], Expect::Invalid)] {
+        let (a, b, c) = (TempDir::new("hard-a"), TempDir::new("hard-b"), TempDir::new("hard-c"));
+        let opts = small_opts(4);
+        let sum = write_synthetic_dataset(&a.0, kind, &opts).unwrap();
+        assert_eq!((sum.images, sum.cases), (cases.len(), cases.len()));
+        write_synthetic_dataset(&b.0, kind, &opts).unwrap();
+        write_synthetic_dataset(&c.0, kind, &SynthOptions { seed: 5, ..small_opts(5) }).unwrap();
+        let ds = Dataset::open(&a.0).unwrap();
+        let mut differs = 0;
+        for (i, e) in ds.iter().enumerate() {
+            let t = e.truth.as_ref().unwrap();
+            assert_eq!((t.extra("case"), t.expect), (Some(cases[i]), expect));
+            let bytes = std::fs::read(&e.path).unwrap();
+            assert!(bytes == std::fs::read(b.0.join(&e.file)).unwrap(), "{kind} {}: not deterministic", e.file);
+            differs += (bytes != std::fs::read(c.0.join(&e.file)).unwrap()) as usize;
+        }
+        // black and fully saturated frames are the same whatever the seed; the rest changes
+        assert!(differs >= cases.len() - 2, "{kind}: only {differs} images change with the seed");
+    }
 }

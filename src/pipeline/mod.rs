@@ -29,6 +29,8 @@ pub struct ThreadsConfig {
     pub pose: ThreadSpec,
     pub track: ThreadSpec,
     pub plc_writer: ThreadSpec,
+    /// The watchdog: light, but it must run on time to raise an alarm within two periods.
+    pub supervisor: ThreadSpec,
 }
 
 pub struct PipelineSpec {

@@ -65,7 +65,8 @@ pub struct PlcClientConfig {
     pub connect_timeout: Duration,
     /// First wait before reconnecting after a failure; doubles per failure...
     pub backoff_min: Duration,
-    /// ...up to this. Reset by the first acknowledged write.
+    /// ...up to this (keep it ≤ 1 s: writes must resume within 1 s of the PLC
+    /// coming back; a connect attempt is one SYN). Reset by the first acknowledged write.
     pub backoff_max: Duration,
     /// Rewrite the block at least this often without a new measurement.
     pub max_quiet_period: Duration,
@@ -85,7 +86,7 @@ impl PlcClientConfig {
             request_timeout: Duration::from_millis(200),
             connect_timeout: Duration::from_millis(1000),
             backoff_min: Duration::from_millis(100),
-            backoff_max: Duration::from_millis(5000),
+            backoff_max: Duration::from_millis(500),
             max_quiet_period: Duration::from_millis(100),
             stale_after: Duration::from_millis(500),
             command_poll_interval: Some(Duration::from_millis(100)),
@@ -151,7 +152,7 @@ fn d_bmin() -> u64 {
     100
 }
 fn d_bmax() -> u64 {
-    5000
+    500
 }
 fn d_quiet() -> u64 {
     100
@@ -246,6 +247,13 @@ pub struct WriterShared {
     last_acked: AtomicU64,
     extra_status: AtomicU16,
     alarm_code: AtomicU16,
+    /// +1 whenever the alarm or the extra status changes: the writer sends
+    /// a block at once (a fault must reach the PLC within two frame periods,
+    /// not at the next quiet-period repeat).
+    supervision_version: AtomicU64,
+    /// Woken on such a change: the client writer, and the server-mode publisher.
+    wake_writer: tokio::sync::Notify,
+    wake_server: tokio::sync::Notify,
     command_pending: AtomicU16,
     command_done: AtomicU32,
 }
@@ -282,12 +290,31 @@ impl WriterShared {
     /// Status bits 3..8 (`STATUS_*`) the next blocks carry (bits 0..2 come
     /// from the measurement, bit 15 from the alarm code).
     pub fn set_extra_status(&self, bits: u16) {
-        self.extra_status.store(bits, Ordering::Release);
+        if self.extra_status.swap(bits, Ordering::AcqRel) != bits {
+            self.supervision_changed();
+        }
     }
 
     /// The alarm the next blocks carry; `AlarmCode::None` clears it.
     pub fn set_alarm(&self, alarm: AlarmCode) {
-        self.alarm_code.store(alarm.code(), Ordering::Release);
+        if self.alarm_code.swap(alarm.code(), Ordering::AcqRel) != alarm.code() {
+            self.supervision_changed();
+        }
+    }
+
+    fn supervision_changed(&self) {
+        self.supervision_version.fetch_add(1, Ordering::AcqRel);
+        self.wake_writer.notify_one();
+        self.wake_server.notify_one();
+    }
+
+    /// Server mode: resolves at the next alarm or status change.
+    pub(crate) async fn supervision_changed_for_server(&self) {
+        self.wake_server.notified().await
+    }
+
+    pub(crate) fn supervision_version(&self) -> u64 {
+        self.supervision_version.load(Ordering::Acquire)
     }
 
     /// A command the PLC placed in offset 20, once (then it is yours until
@@ -507,6 +534,8 @@ struct WriterTask {
     pending_result: Option<u16>,
     next_cmd_poll: Instant,
     cmd_poll_enabled: bool,
+    /// `WriterShared::supervision_version` the last block written carried.
+    written_supervision: u64,
     words: [u16; BLOCK_LEN],
 }
 
@@ -535,6 +564,7 @@ impl WriterTask {
             cmd_state: CmdState::Idle,
             pending_result: None,
             next_cmd_poll: now,
+            written_supervision: 0,
             words: [0; BLOCK_LEN],
         }
     }
@@ -548,7 +578,8 @@ impl WriterTask {
             self.take_newest();
             let now = Instant::now();
             let quiet_due = self.last_write.is_none_or(|t| now >= t + self.cfg.max_quiet_period);
-            if self.current_version != self.acked_version || quiet_due {
+            let supervision_changed = self.shared.supervision_version() != self.written_supervision;
+            if self.current_version != self.acked_version || quiet_due || supervision_changed {
                 if let Err(f) = self.write_block(false).await {
                     self.fail(f);
                     continue;
@@ -566,8 +597,11 @@ impl WriterTask {
                 until = until.min(self.next_cmd_poll);
             }
             let wait = until.saturating_duration_since(now).min(IDLE_SLICE);
-            if !wait.is_zero() {
-                let _ = self.source.wait_newer(self.seen, wait).await;
+            if !wait.is_zero() && self.shared.supervision_version() == self.written_supervision {
+                tokio::select! {
+                    _ = self.source.wait_newer(self.seen, wait) => {}
+                    _ = self.shared.wake_writer.notified() => {}
+                }
             }
         }
         // Orderly stop: tell the PLC the values are no longer live.
@@ -693,6 +727,7 @@ impl WriterTask {
         if fresh {
             self.current_latency_us = latency_us(m.t_capture_ns, now_ns);
         }
+        self.written_supervision = self.shared.supervision_version();
         let mut alarm = self.shared.alarm_code.load(Ordering::Acquire);
         if alarm == 0 && stale {
             alarm = AlarmCode::MeasurementStale.code();

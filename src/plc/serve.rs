@@ -90,10 +90,20 @@ async fn publish(cfg: ServeConfig, bank: Arc<RegisterBank>, latest: Arc<Latest<M
     let mut words = [0u16; BLOCK_LEN];
     let (base, cmd_addr, result_addr) = (cfg.map.base, cfg.map.addr(offset::COMMAND), cfg.map.addr(offset::COMMAND_RESULT));
     let mut command_pending = false;
+    // The supervision state (alarm, status bits) the bank holds: a change is published at once.
+    let mut published_supervision = 0u64;
     while !stop.load(Ordering::Relaxed) {
         let wait = cfg.quiet_period.min(Duration::from_millis(20));
         let now_ns;
-        if let Some((v, m)) = latest.wait_newer(seen, wait).await {
+        let newer = if shared.supervision_version() != published_supervision {
+            latest.newer_than(seen)
+        } else {
+            tokio::select! {
+                r = latest.wait_newer(seen, wait) => r,
+                _ = shared.supervision_changed_for_server() => latest.newer_than(seen),
+            }
+        };
+        if let Some((v, m)) = newer {
             seen = v;
             current = m;
             now_ns = monotonic_ns();
@@ -104,14 +114,17 @@ async fn publish(cfg: ServeConfig, bank: Arc<RegisterBank>, latest: Arc<Latest<M
             }
         } else {
             now_ns = monotonic_ns();
-            // Nothing new: refresh at the quiet period so the heartbeat keeps moving.
-            if shared.counters().last_ack_ns + (cfg.quiet_period.as_nanos() as u64) > now_ns {
+            // Nothing new: refresh at the quiet period so the heartbeat keeps
+            // moving, and at once when the alarm or status changed.
+            let quiet = shared.counters().last_ack_ns + (cfg.quiet_period.as_nanos() as u64) > now_ns;
+            if quiet && shared.supervision_version() == published_supervision {
                 serve_commands(&bank, &shared, cmd_addr, result_addr, &mut command_pending, &mut st);
                 continue;
             }
         }
         let mut m = current;
         let stale = seen == 0 || m.t_capture_ns == 0 || now_ns.saturating_sub(m.t_capture_ns) > cfg.stale_after.as_nanos() as u64;
+        published_supervision = shared.supervision_version();
         let mut alarm = shared.alarm_code();
         // A fault the supervisor raised makes the newest measurement untrustworthy at once.
         if stale || shared.fault_active() {

@@ -430,6 +430,9 @@ impl PlcServer {
         let (act, refu) = (active.clone(), refused.clone());
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         let thread = std::thread::Builder::new().name("plc-server".into()).spawn(move || {
+            // It answers the PLC (server mode) or stands for it (the simulator):
+            // a busy host must not make its replies late.
+            crate::rt::thread::prefer_realtime("plc-server", SERVER_PRIORITY);
             let res: io::Result<()> = rt.block_on(async move {
                 let listener = tokio::net::TcpListener::from_std(listener)?;
                 let server = Server::new(listener);
@@ -509,6 +512,10 @@ impl Drop for PlcServer {
         self.shutdown();
     }
 }
+
+/// SCHED_FIFO priority of the Modbus server thread: below the PLC writer (50)
+/// and the stages, above everything ordinary.
+pub const SERVER_PRIORITY: i32 = 40;
 
 /// Holding registers the simulator offers beyond the block (an S7
 /// `MB_HOLD_REG` is usually a little larger than the UDT).

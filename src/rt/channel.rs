@@ -22,6 +22,10 @@ use std::time::Duration;
 /// How many samples a subscriber queues before the oldest is overwritten.
 pub const QUEUE_DEPTH: usize = 4;
 
+/// Most publishers of a merged link: into "matches" the match and track
+/// stages send their pairs, and capture, undistort and ORB their drop markers.
+pub const MERGED_PUBLISHERS: usize = 5;
+
 /// A name space for one running appliance: `tiltcam/<instance>/<link>`. Tests
 /// give each appliance its own instance so runs never see each other.
 #[derive(Clone, Debug)]
@@ -165,7 +169,7 @@ impl Links {
     fn event_pair(&self, node: &Node<ipc::Service>, link: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
         node.service_builder(&self.service_name(&format!("{link}/ready"))?)
             .event()
-            .max_notifiers(2)
+            .max_notifiers(MERGED_PUBLISHERS)
             .max_listeners(2)
             .max_nodes(8)
             .open_or_create()
@@ -218,15 +222,15 @@ impl Links {
         self.rx_of::<T>(node, link, 1)
     }
 
-    /// A link two stages publish into and one stage receives from (match and
-    /// track → pose): one queue per publisher, one wake-up event for both.
-    /// Every port of the link must be made with these two.
+    /// A link several stages publish into and one stage receives from
+    /// (match, track and the drop markers → pose): one queue per publisher,
+    /// one wake-up event for all. Every port of the link must be made with these two.
     pub fn merged_tx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Tx<T, ()>> {
-        self.tx_of::<T>(node, link, 2)
+        self.tx_of::<T>(node, link, MERGED_PUBLISHERS)
     }
 
     pub fn merged_rx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Rx<T, ()>> {
-        self.rx_of::<T>(node, link, 2)
+        self.rx_of::<T>(node, link, MERGED_PUBLISHERS)
     }
 
     fn tx_of<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str, publishers: usize) -> Result<Tx<T, ()>> {

@@ -276,6 +276,16 @@ pub fn apply_current(name: &str, spec: &ThreadSpec, policy: RtPolicy) -> Result<
     Ok(applied.grant)
 }
 
+/// SCHED_FIFO at `priority` for the calling helper thread (the Modbus server
+/// that stands for the PLC, the register observer) when the system allows it,
+/// unpinned; refused quietly: these threads are not the pipeline's.
+pub fn prefer_realtime(name: &str, priority: i32) {
+    let applied = apply_to_current_thread(&ThreadSpec { core: None, priority: Some(priority) }, &StageOptions::default());
+    if !applied.refusals.is_empty() {
+        tracing::debug!(thread = name, "stays SCHED_OTHER: {}", applied.refusals[0]);
+    }
+}
+
 fn validate_spec(name: &str, spec: &ThreadSpec) -> Result<(), RtError> {
     if let Some(p) = spec.priority {
         if !(1..=99).contains(&p) {

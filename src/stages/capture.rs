@@ -5,8 +5,8 @@
 //! — at least every `max_interval_frames`, at once when the track or pose
 //! stage says the tracks degraded, or when the PLC forces one.
 
-use super::messages::{DropReason, FrameHeader, STAGE_CAPTURE};
-use super::{finish, start_together, Shared, StageReport};
+use super::messages::{DropReason, FrameHeader, MatchSet, STAGE_CAPTURE};
+use super::{finish, forward_drop, start_together, Shared, StageReport};
 use crate::measurement::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
 use crate::stages::track::TrackingConfig;
 use crate::rt::channel::{self, Links};
@@ -28,16 +28,19 @@ pub struct SourceEvents {
 pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, tracking: &TrackingConfig, barrier: &Barrier) -> Result<(StageReport, SourceEvents)> {
     let (w, h) = (source.width(), source.height());
     let len = (w * h) as usize;
-    let (_node, tx) = start_together(shared, barrier, || {
+    let (_node, tx, drops) = start_together(shared, barrier, || {
         let node = channel::node("capture")?;
         let tx = links.frames_tx(&node, "raw", len)?;
-        Ok((node, tx))
+        let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
+        Ok((node, tx, drops))
     })?;
     let mut report = StageReport::new(STAGE_CAPTURE);
     let mut events = SourceEvents::default();
     let mut seq: u64 = 0;
     let mut last_source_seq: Option<u64> = None;
     let mut since_keyframe: u32 = 0;
+    // Seq of the newest keyframe issued (0: none yet).
+    let mut last_key: u64 = 0;
     let result = loop {
         shared.beat(STAGE_CAPTURE);
         if shared.should_stop() {
@@ -48,7 +51,14 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
             Ok(s) => s,
             Err(e) => break Err(anyhow!("capture: no shared-memory sample to loan: {e:?}")),
         };
-        match source.next_frame(sample.payload_mut()) {
+        let got = source.next_frame(sample.payload_mut());
+        let state = match &got {
+            Err(SourceError::Timeout(_)) => super::SOURCE_TIMEOUT,
+            Err(SourceError::Disconnected(_)) => super::SOURCE_DISCONNECTED,
+            _ => super::SOURCE_OK,
+        };
+        shared.source_state.store(state, std::sync::atomic::Ordering::Relaxed);
+        match got {
             Ok(meta) => {
                 if let Some(last) = last_source_seq {
                     events.source_skipped += meta.source_seq.saturating_sub(last + 1);
@@ -58,28 +68,37 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
                 shared.accounting.captured();
                 let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
                 // The keyframe policy (the feedback flag also carries the PLC's force command).
-                let needed = shared.keyframe_needed();
+                let needed = shared.keyframe_needed(seq, last_key);
                 let keyframe = !tracking.enabled || needed || since_keyframe + 1 >= tracking.max_interval_frames;
                 let kind = if keyframe { FRAME_KIND_KEYFRAME } else { FRAME_KIND_TRACKED };
                 since_keyframe = if keyframe { 0 } else { since_keyframe + 1 };
-                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind, ..Default::default() };
+                if keyframe {
+                    last_key = seq;
+                }
+                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind, key_seq: last_key, ..Default::default() };
                 hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
                 hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
                 report.service_us.saturating_record(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000);
                 report.frames += 1;
                 report.charge(kind, cpu0);
                 *sample.user_header_mut() = hdr;
-                match tx.delivered(sample.send()) {
-                    Ok(true) => {}
-                    Ok(false) => shared.accounting.dropped(DropReason::Overrun),
-                    Err(e) => break Err(e.context("capture")),
+                let sent = match tx.delivered(sample.send()) {
+                    Ok(true) => Ok(()),
+                    Ok(false) => forward_drop(&drops, shared, &hdr, DropReason::Overrun),
+                    Err(e) => Err(e),
+                };
+                if let Err(e) = sent {
+                    break Err(e.context("capture"));
                 }
             }
             Err(SourceError::Timeout(_)) => events.timeouts += 1,
             Err(SourceError::Corrupt(_)) => {
                 seq += 1;
                 shared.accounting.captured();
-                shared.accounting.dropped(DropReason::SourceError);
+                let hdr = FrameHeader { seq, t_capture_ns: monotonic_ns(), width: w, height: h, kind: FRAME_KIND_TRACKED, key_seq: last_key, ..Default::default() };
+                if let Err(e) = forward_drop(&drops, shared, &hdr, DropReason::SourceError) {
+                    break Err(e.context("capture"));
+                }
             }
             Err(SourceError::EndOfStream) => break Ok(()),
             Err(SourceError::Disconnected(what)) => {

@@ -215,7 +215,7 @@ pub fn run(
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_ORB);
         if super::is_stale(shared, STAGE_MATCH, &hdr, t_in) {
-            shared.accounting.dropped(DropReason::Stale);
+            super::forward_drop(&tx, shared, &hdr, DropReason::Stale)?;
             continue;
         }
         let mut out = tx.loan_zeroed()?;
@@ -224,10 +224,10 @@ pub fn run(
         let stats = matcher.match_frame(reference, &f.keypoints[..n], &f.descriptors[..n], &mut set.pairs);
         drop(input);
         if stats.screened < MIN_PAIRS {
-            shared.accounting.dropped(DropReason::TooFewMatches);
+            // A keyframe that found nothing (the next frame tries again).
+            drop(out);
+            super::forward_drop(&tx, shared, &hdr, DropReason::TooFewMatches)?;
             report.charge(hdr.kind, cpu0);
-            // A keyframe that found nothing: the next frame tries again.
-            shared.want_keyframe_after(hdr.seq);
             continue;
         }
         set.count = stats.screened as u32;

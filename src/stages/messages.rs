@@ -23,8 +23,10 @@ pub const MAX_FEATURES: usize = 1024;
 pub const MAX_CORRESPONDENCES: usize = 512;
 
 /// Why a frame was dropped before it was measured. The stage that drops a
-/// frame counts it (crate::supervisor::Accounting), so every captured frame is
-/// accounted exactly once.
+/// frame sends the pose stage a marker (`stages::forward_drop`), which counts
+/// it (crate::supervisor::Accounting) and publishes an invalid measurement;
+/// a marker that cannot be delivered is counted by its sender. So every
+/// captured frame is accounted exactly once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum DropReason {
@@ -50,6 +52,14 @@ impl DropReason {
     ];
     pub fn from_u8(v: u8) -> DropReason {
         Self::ALL.get(v as usize).copied().unwrap_or(DropReason::SourceError)
+    }
+    /// What the PLC is told (`invalid_reason`) about a frame dropped for this reason.
+    pub fn invalid_reason(self) -> crate::measurement::InvalidReason {
+        use crate::measurement::InvalidReason;
+        match self {
+            DropReason::NoFeatures | DropReason::TooFewMatches => InvalidReason::NoFeatures,
+            _ => InvalidReason::Dropped,
+        }
     }
     pub fn name(self) -> &'static str {
         match self {
@@ -83,9 +93,23 @@ pub struct FrameHeader {
     pub stamps: Stamps,
     pub width: u32,
     pub height: u32,
+    /// The newest keyframe the capture stage had issued when it took this
+    /// frame (a keyframe's own seq): a tracked frame whose tracks are not yet
+    /// seeded from it knows a keyframe is on its way.
+    pub key_seq: u64,
     /// FRAME_KIND_KEYFRAME or FRAME_KIND_TRACKED (crate::measurement).
     pub kind: u8,
-    pub _pad: [u8; 7],
+    /// `DropReason` of a frame a stage could not pass on: the stage sends
+    /// the pose stage an empty set marked with it, so the PLC sees an invalid
+    /// measurement for that frame at once (not the previous value).
+    pub drop_reason: u8,
+    pub _pad: [u8; 6],
+}
+
+impl FrameHeader {
+    pub fn dropped(&self) -> Option<DropReason> {
+        (self.drop_reason != 0).then(|| DropReason::from_u8(self.drop_reason))
+    }
 }
 
 /// One ORB keypoint in the undistorted image.

@@ -69,7 +69,18 @@ pub struct Shared {
     pub keyframe_wanted: AtomicU64,
     /// One-shot request (PLC command 3): the next captured frame is a keyframe.
     pub force_keyframe: AtomicBool,
+    /// Fault injection (`--inject-faults`): the stage stops, as if stuck,
+    /// until this monotonic time (ns; 0 = never). One load per loop.
+    pub stall_until_ns: [AtomicU64; STAGE_COUNT],
+    /// What the camera last said (`SOURCE_*`): the watchdog tells a silent
+    /// camera from one that is gone.
+    pub source_state: std::sync::atomic::AtomicU8,
 }
+
+/// `Shared::source_state`: frames arrive; the last call timed out; the device is gone.
+pub const SOURCE_OK: u8 = 0;
+pub const SOURCE_TIMEOUT: u8 = 1;
+pub const SOURCE_DISCONNECTED: u8 = 2;
 
 impl Shared {
     pub fn new(budgets: Budgets, tap: Option<crossbeam::channel::Sender<Measurement>>) -> Self {
@@ -85,6 +96,8 @@ impl Shared {
             // Nothing is seeded at start: the first frame must be a keyframe.
             keyframe_wanted: AtomicU64::new(1),
             force_keyframe: AtomicBool::new(false),
+            stall_until_ns: Default::default(),
+            source_state: Default::default(),
         }
     }
 
@@ -98,10 +111,16 @@ impl Shared {
         let _ = self.keyframe_wanted.fetch_update(Ordering::AcqRel, Ordering::Acquire, |w| (w != 0 && w <= seq).then_some(0));
     }
 
-    /// Must the next frame be a keyframe (policy feedback or the PLC's command)?
-    pub fn keyframe_needed(&self) -> bool {
+    /// Must frame `seq` be a keyframe (policy feedback or the PLC's command),
+    /// when the newest keyframe issued so far is `last_key`? A request that a
+    /// keyframe in flight already answers waits for that keyframe's outcome:
+    /// more keyframes while the first is still measured only add load (and a
+    /// failed one asks again). After `KEYFRAME_REISSUE_FRAMES` without an
+    /// answer the request is issued again, in case its answer was lost.
+    pub fn keyframe_needed(&self, seq: u64, last_key: u64) -> bool {
         let forced = self.force_keyframe.swap(false, Ordering::AcqRel);
-        forced || self.keyframe_wanted.load(Ordering::Acquire) != 0
+        let wanted = self.keyframe_wanted.load(Ordering::Acquire);
+        forced || (wanted != 0 && (last_key < wanted || seq >= last_key + KEYFRAME_REISSUE_FRAMES))
     }
 
     pub fn beat(&self, stage: usize) {
@@ -184,6 +203,27 @@ pub fn unusable_image(shared: &Shared, stage: usize, hdr: &FrameHeader, now_ns: 
     }
 }
 
+/// Frames after which a keyframe request still unanswered is issued again.
+pub const KEYFRAME_REISSUE_FRAMES: u64 = 30;
+
+/// A frame this stage cannot pass on (stale, no features, next queue full,
+/// ...): sent to the pose stage as an empty set marked with `why` on `tx`
+/// (a publisher on the merged "matches" link), so the PLC gets an invalid
+/// measurement with the reason for this very frame instead of keeping the
+/// previous value. The pose stage counts it; a marker that finds the pose
+/// stage's queue full is counted here. A dropped keyframe asks for another.
+pub fn forward_drop(tx: &crate::rt::channel::Tx<messages::MatchSet, ()>, shared: &Shared, hdr: &FrameHeader, why: messages::DropReason) -> Result<()> {
+    if hdr.kind == crate::measurement::FRAME_KIND_KEYFRAME {
+        shared.want_keyframe_after(hdr.seq);
+    }
+    let mut out = tx.loan_zeroed()?;
+    out.payload_mut().hdr = FrameHeader { drop_reason: why as u8, ..*hdr };
+    if !tx.delivered(out.send())? {
+        shared.accounting.dropped(why);
+    }
+    Ok(())
+}
+
 /// Is this frame already too old for `stage`? (Counted by the caller.)
 pub fn is_stale(shared: &Shared, stage: usize, hdr: &FrameHeader, now_ns: u64) -> bool {
     now_ns.saturating_sub(hdr.t_capture_ns) > shared.budgets.stale_after_us[stage] * 1000
@@ -215,6 +255,7 @@ where
     Subscriber<ipc::Service, P, H>: Receive<P, H>,
 {
     loop {
+        stall_if_injected(shared, stage);
         shared.beat(stage);
         if let Some(s) = rx.recv(IDLE_WAIT)? {
             return Ok(Some(s));
@@ -223,6 +264,14 @@ where
             // The upstream stage sent its last sample before raising its flag.
             return rx.recv(Duration::ZERO);
         }
+    }
+}
+
+/// A stall injected by `--inject-faults`: sleep (without a heartbeat) until it ends.
+fn stall_if_injected(shared: &Shared, stage: usize) {
+    let until = shared.stall_until_ns[stage].load(Ordering::Relaxed);
+    while until != 0 && monotonic_ns() < until && !shared.should_stop() {
+        std::thread::sleep(Duration::from_millis(2));
     }
 }
 

@@ -37,16 +37,72 @@ impl Default for OrbConfig {
 pub struct OrbExtractor {
     orb: Ptr<ORB>,
     cfg: OrbConfig,
+    /// Detected keypoints; after spreading, the kept ones (described in place).
     candidates: Vector<KeyPoint>,
-    kept: Vector<KeyPoint>,
     descriptors: Mat,
     order: Vec<u32>,
     cell_count: Vec<u16>,
     taken: Vec<bool>,
+    /// Spreading's picks (candidate indices), and the swap bookkeeping:
+    /// `pos[i]` = where candidate i is now, `at[p]` = which candidate is at p.
+    chosen: Vec<u32>,
+    pos: Vec<u32>,
+    at: Vec<u32>,
+}
+
+/// `cv::KeyPoint` as OpenCV 4 lays it out (Point2f pt; float size, angle,
+/// response; int octave, class_id). The opencv crate boxes every KeyPoint it
+/// hands out (one C++ `new` per `Vector::get`: ~43 000 per keyframe in the
+/// spreading sort), so the keypoints are read where OpenCV put them.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct RawKeyPoint {
+    x: f32,
+    y: f32,
+    size: f32,
+    angle: f32,
+    response: f32,
+    octave: i32,
+    class_id: i32,
+}
+
+/// The elements of a `std::vector<cv::KeyPoint>`, in place.
+///
+/// # Safety
+/// libstdc++'s `std::vector<T>` is three pointers (begin, end, end of
+/// storage); `check_keypoint_layout` verifies that and `RawKeyPoint` against
+/// this very OpenCV when an extractor is built. The slice is valid until `v`
+/// is next changed.
+unsafe fn keypoints_in_place(v: &Vector<KeyPoint>) -> &[RawKeyPoint] {
+    let raw = v.as_raw() as *const [*const RawKeyPoint; 3];
+    let (begin, end) = unsafe { ((*raw)[0], (*raw)[1]) };
+    if begin.is_null() {
+        return &[];
+    }
+    unsafe { std::slice::from_raw_parts(begin, end.offset_from(begin) as usize) }
+}
+
+/// Refuse to run where reading keypoints in place would read garbage.
+fn check_keypoint_layout() -> Result<()> {
+    let mut v = Vector::<KeyPoint>::new();
+    let probe = [(1.5f32, 2.5f32, 31.0f32, 45.0f32, 0.25f32, 3i32, 7i32), (100.0, 200.0, 12.0, -1.0, 9.5, 0, -1)];
+    for (x, y, size, angle, response, octave, class_id) in probe {
+        v.push(KeyPoint::new_coords(x, y, size, angle, response, octave, class_id)?);
+    }
+    // SAFETY: this is the check; the slice is only compared, and v lives on.
+    let got = unsafe { keypoints_in_place(&v) };
+    let want: Vec<RawKeyPoint> = probe.iter().map(|&(x, y, size, angle, response, octave, class_id)| RawKeyPoint { x, y, size, angle, response, octave, class_id }).collect();
+    anyhow::ensure!(
+        got == want.as_slice() && std::mem::size_of::<RawKeyPoint>() == 28,
+        "this OpenCV build lays out std::vector<cv::KeyPoint> differently from what the ORB stage reads in place (got {got:?}); \
+         it was written for OpenCV 4 with libstdc++ (Debian's libopencv-dev)"
+    );
+    Ok(())
 }
 
 impl OrbExtractor {
     pub fn new(cfg: &OrbConfig) -> Result<Self> {
+        check_keypoint_layout()?;
         let orb = ORB::create(
             (cfg.max_features * cfg.oversample.max(1)) as i32,
             cfg.scale_factor,
@@ -64,11 +120,13 @@ impl OrbExtractor {
             orb,
             cfg: cfg.clone(),
             candidates: Vector::with_capacity(n),
-            kept: Vector::with_capacity(cfg.max_features),
             descriptors: Mat::default(),
             order: Vec::with_capacity(n * 2),
             cell_count: vec![0; cfg.grid_cols * cfg.grid_rows],
             taken: Vec::with_capacity(n * 2),
+            chosen: Vec::with_capacity(n * 2),
+            pos: Vec::with_capacity(n * 2),
+            at: Vec::with_capacity(n * 2),
         })
     }
 
@@ -89,82 +147,105 @@ impl OrbExtractor {
         let mat = Mat::new_rows_cols_with_data::<u8>(height as i32, width as i32, img)?;
         self.candidates.clear();
         self.orb.detect(&mat, &mut self.candidates, &core::no_array())?;
-        self.spread(width, height, self.cfg.max_features.min(out_kps.len()));
-        if self.kept.is_empty() {
+        self.spread(width, height, self.cfg.max_features.min(out_kps.len()))?;
+        if self.candidates.is_empty() {
             // A covered lens, a black or saturated frame: nothing to describe
             // (and OpenCV's empty descriptor Mat has no data to read).
             return Ok(0);
         }
-        self.orb.compute(&mat, &mut self.kept, &mut self.descriptors)?;
-        let n = (self.kept.len()).min(self.descriptors.rows() as usize).min(out_kps.len());
+        self.orb.compute(&mat, &mut self.candidates, &mut self.descriptors)?;
+        // SAFETY: layout checked in `new`; candidates is not changed while `kept` lives.
+        let kept = unsafe { keypoints_in_place(&self.candidates) };
+        let n = kept.len().min(self.descriptors.rows() as usize).min(out_kps.len());
         if n == 0 {
             return Ok(0);
         }
         let bytes = self.descriptors.data_bytes()?;
-        for i in 0..n {
-            let kp = self.kept.get(i)?;
-            let pt = kp.pt();
-            out_kps[i] = Keypoint { x: pt.x, y: pt.y, response: kp.response(), octave: kp.octave() };
+        for (i, kp) in kept[..n].iter().enumerate() {
+            out_kps[i] = Keypoint { x: kp.x, y: kp.y, response: kp.response, octave: kp.octave };
             out_desc[i].copy_from_slice(&bytes[i * 32..i * 32 + 32]);
         }
         Ok(n)
     }
 
     /// Keep the strongest candidates, but at most a fair share per grid cell
-    /// first, so texture-rich corners do not take all the features.
-    fn spread(&mut self, width: u32, height: u32, cap: usize) {
-        let n = self.candidates.len();
+    /// first, so texture-rich corners do not take all the features; the kept
+    /// ones end up at the front of `candidates` in pick order, the rest go.
+    fn spread(&mut self, width: u32, height: u32, cap: usize) -> Result<()> {
+        // SAFETY: layout checked in `new`; candidates is not changed while `cands` lives.
+        let cands = unsafe { keypoints_in_place(&self.candidates) };
+        let n = cands.len();
         self.order.clear();
         self.order.extend(0..n as u32);
-        let cands = &self.candidates;
-        self.order.sort_unstable_by(|&a, &b| {
-            let ra = cands.get(a as usize).map(|k| k.response()).unwrap_or(0.0);
-            let rb = cands.get(b as usize).map(|k| k.response()).unwrap_or(0.0);
-            rb.partial_cmp(&ra).unwrap_or(std::cmp::Ordering::Equal)
-        });
+        self.order.sort_unstable_by(|&a, &b| cands[b as usize].response.partial_cmp(&cands[a as usize].response).unwrap_or(std::cmp::Ordering::Equal));
         let (gc, gr) = (self.cfg.grid_cols.max(1), self.cfg.grid_rows.max(1));
         let quota = cap.div_ceil(gc * gr).max(1) as u16;
         self.cell_count.iter_mut().for_each(|c| *c = 0);
         self.taken.clear();
         self.taken.resize(n, false);
-        self.kept.clear();
+        // Picked candidates, strongest first (later stages take the first ones when they thin out).
+        self.chosen.clear();
         for &i in &self.order {
-            if self.kept.len() >= cap {
+            if self.chosen.len() >= cap {
                 break;
             }
-            let Ok(kp) = self.candidates.get(i as usize) else { continue };
-            let cx = ((kp.pt().x / width as f32) * gc as f32).clamp(0.0, (gc - 1) as f32) as usize;
-            let cy = ((kp.pt().y / height as f32) * gr as f32).clamp(0.0, (gr - 1) as f32) as usize;
+            let kp = &cands[i as usize];
+            let cx = ((kp.x / width as f32) * gc as f32).clamp(0.0, (gc - 1) as f32) as usize;
+            let cy = ((kp.y / height as f32) * gr as f32).clamp(0.0, (gr - 1) as f32) as usize;
             let cell = &mut self.cell_count[cy * gc + cx];
             if *cell < quota {
                 *cell += 1;
                 self.taken[i as usize] = true;
-                self.kept.push(kp);
+                self.chosen.push(i);
             }
         }
         // Cells without texture leave room: fill it with the best of the rest.
         for &i in &self.order {
-            if self.kept.len() >= cap {
+            if self.chosen.len() >= cap {
                 break;
             }
             if !self.taken[i as usize] {
-                if let Ok(kp) = self.candidates.get(i as usize) {
-                    self.kept.push(kp);
-                }
+                self.taken[i as usize] = true;
+                self.chosen.push(i);
             }
         }
+        // The picks to the front, in pick order, by swaps inside the C++
+        // vector (no allocation); `pos`/`at` track where each one went. Then
+        // drop the tail.
+        self.pos.clear();
+        self.pos.extend(0..n as u32);
+        self.at.clear();
+        self.at.extend(0..n as u32);
+        for k in 0..self.chosen.len() {
+            let i = self.chosen[k] as usize;
+            let p = self.pos[i] as usize;
+            if p != k {
+                self.candidates.swap(k, p)?;
+                let displaced = self.at[k] as usize;
+                self.pos[displaced] = p as u32;
+                self.at[p] = displaced as u32;
+                self.at[k] = i as u32;
+                self.pos[i] = k as u32;
+            }
+        }
+        while self.candidates.len() > self.chosen.len() {
+            self.candidates.remove(self.candidates.len() - 1)?;
+        }
+        Ok(())
     }
 }
 
 /// The ORB stage loop: rect → features.
 pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbConfig, width: u32, height: u32, barrier: &std::sync::Barrier) -> Result<super::StageReport> {
-    use super::messages::{DropReason, Features, STAGE_ORB, STAGE_UNDISTORT};
+    use super::messages::{DropReason, Features, MatchSet, STAGE_ORB, STAGE_UNDISTORT};
     let (_node, rx, tx, mut orb) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("orb")?;
         let rx = links.frames_rx(&node, "rect")?;
         let tx = links.tx::<Features>(&node, "features")?;
-        Ok((node, rx, tx, OrbExtractor::new(cfg)?))
+        let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
+        Ok((node, rx, (tx, drops), OrbExtractor::new(cfg)?))
     })?;
+    let (tx, drops) = tx;
     let mut report = super::StageReport::new(STAGE_ORB);
     let len = (width * height) as usize;
     while let Some(input) = super::next_input(&rx, shared, STAGE_ORB, STAGE_UNDISTORT)? {
@@ -172,7 +253,7 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbC
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_UNDISTORT);
         if let Some(why) = super::unusable_image(shared, STAGE_ORB, &hdr, t_in, input.payload().len(), len) {
-            shared.accounting.dropped(why);
+            super::forward_drop(&drops, shared, &hdr, why)?;
             continue;
         }
         let mut out = tx.loan_zeroed()?;
@@ -180,17 +261,17 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbC
         let n = orb.extract(input.payload(), width, height, &mut feats.keypoints, &mut feats.descriptors)?;
         drop(input);
         if n == 0 {
-            shared.accounting.dropped(DropReason::NoFeatures);
+            // A keyframe that found nothing (the next frame tries again).
+            drop(out);
+            super::forward_drop(&drops, shared, &hdr, DropReason::NoFeatures)?;
             report.charge(hdr.kind, cpu0);
-            // A keyframe that found nothing: the next frame tries again.
-            shared.want_keyframe_after(hdr.seq);
             continue;
         }
         feats.count = n as u32;
         report.depart(&mut hdr);
         feats.hdr = hdr;
         if !tx.delivered(out.send())? {
-            shared.accounting.dropped(DropReason::Overrun);
+            super::forward_drop(&drops, shared, &hdr, DropReason::Overrun)?;
         }
         report.charge(hdr.kind, cpu0);
     }

@@ -197,8 +197,24 @@ pub fn run(
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let tracked = hdr.kind == FRAME_KIND_TRACKED;
         let t_in = report.arrive(&mut hdr, if tracked { STAGE_TRACK } else { STAGE_MATCH });
-        if super::is_stale(shared, STAGE_POSE, &hdr, t_in) {
-            shared.accounting.dropped(DropReason::Stale);
+        // A frame an earlier stage dropped (its marker), or one too old now:
+        // the PLC gets an invalid measurement naming why, for this frame.
+        let stale = || super::is_stale(shared, STAGE_POSE, &hdr, t_in).then_some(DropReason::Stale);
+        if let Some(why) = hdr.dropped().or_else(stale) {
+            if hdr.drop_reason == 0 && !tracked {
+                shared.want_keyframe_after(hdr.seq);
+            }
+            shared.accounting.dropped(why);
+            let m = Measurement {
+                seq: hdr.seq,
+                t_capture_ns: hdr.t_capture_ns,
+                t_measured_ns: crate::rt::clock::monotonic_ns(),
+                truth: hdr.truth,
+                kind: hdr.kind,
+                invalid_reason: why.invalid_reason().code(),
+                ..Default::default()
+            };
+            publish(shared, m);
             continue;
         }
         let n = set.count as usize;
@@ -211,10 +227,7 @@ pub fn run(
         } else {
             shared.accounting.invalid(m.reason());
         }
-        shared.latest.publish(m);
-        if let Some(tap) = &shared.tap {
-            let _ = tap.try_send(m);
-        }
+        publish(shared, m);
         // The keyframe policy's feedback.
         if tracking.enabled {
             if tracked && tracking.degraded(&outcome) {
@@ -258,4 +271,12 @@ pub fn run(
     }
     super::finish(shared, STAGE_POSE);
     Ok(report.closed())
+}
+
+/// Hand a measurement to the PLC writer (newest value) and the optional tap.
+fn publish(shared: &super::Shared, m: Measurement) {
+    shared.latest.publish(m);
+    if let Some(tap) = &shared.tap {
+        let _ = tap.try_send(m);
+    }
 }

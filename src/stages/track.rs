@@ -567,27 +567,31 @@ pub fn run(
     let len = (reference.width * reference.height) as usize;
     // The newest pose measured, and the seq it belongs to.
     let mut pose: Option<(u64, Se3)> = None;
+    // Seq of the keyframe the tracks were seeded from (0: not seeded yet).
+    let mut seeded_from: u64 = 0;
     while let Some(input) = super::next_input(&rx, shared, STAGE_TRACK, STAGE_UNDISTORT)? {
         let mut hdr = *input.user_header();
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_UNDISTORT);
-        // Take every seed / pose that came back meanwhile (the newest wins).
+        // Take every seed / pose that came back meanwhile: the newest pose is
+        // the prediction; a keyframe's seed re-seeds the tracks even when
+        // tracked frames captured after it were measured first.
         while let Some(s) = seeds.recv(std::time::Duration::ZERO)? {
             let seed: &Seed = &s;
-            if pose.is_some_and(|(seq, _)| seq >= seed.seq) {
-                continue;
-            }
             let r = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_row_slice(&seed.rot));
             let p = Se3::new(r, nalgebra::Vector3::from_row_slice(&seed.t));
-            pose = Some((seed.seq, p));
-            if seed.count > 0 {
+            if pose.is_none_or(|(seq, _)| seed.seq > seq) {
+                pose = Some((seed.seq, p));
+            }
+            if seed.count > 0 && seed.seq > seeded_from {
                 let n = seed.count as usize;
                 let all = [true; MAX_CORRESPONDENCES];
                 tracker.seed(&seed.pairs[..n], &all[..n], &p, None)?;
+                seeded_from = seed.seq;
             }
         }
         if let Some(why) = super::unusable_image(shared, STAGE_TRACK, &hdr, t_in, input.payload().len(), len) {
-            shared.accounting.dropped(why);
+            super::forward_drop(&tx, shared, &hdr, why)?;
             continue;
         }
         let mut out = tx.loan_zeroed()?;
@@ -597,7 +601,11 @@ pub fn run(
             None => TrackStats { lost: true, ..Default::default() },
         };
         drop(input);
-        if stats.lost || stats.tracked < cfg.min_tracks {
+        // Ask for a keyframe, unless one newer than the seed is already on its
+        // way (at start-up, or while a requested keyframe is being measured):
+        // it will seed the tracks, or ask again itself if it fails.
+        let keyframe_on_its_way = hdr.key_seq > seeded_from && hdr.seq < hdr.key_seq + super::KEYFRAME_REISSUE_FRAMES;
+        if (stats.lost || stats.tracked < cfg.min_tracks) && !keyframe_on_its_way {
             shared.want_keyframe_after(hdr.seq);
         }
         set.count = stats.tracked as u32;

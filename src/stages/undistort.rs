@@ -63,7 +63,7 @@ impl Undistorter {
 /// the tracked frames are passed on as the sensor delivered them (the track
 /// stage undistorts only its points): a copy instead of a remap.
 pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &CameraModel, sensor_tracked: bool, barrier: &std::sync::Barrier) -> Result<super::StageReport> {
-    use super::messages::{DropReason, STAGE_CAPTURE, STAGE_UNDISTORT};
+    use super::messages::{DropReason, MatchSet, STAGE_CAPTURE, STAGE_UNDISTORT};
     let len = (cam.width * cam.height) as usize;
     let (_node, rx, tx, und) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("undistort")?;
@@ -71,9 +71,10 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         // Keyframes go to ORB, tracked frames to the track stage.
         let tx = links.frames_tx(&node, "rect", len)?;
         let tx_track = links.frames_tx(&node, "rect_track", len)?;
-        Ok((node, rx, (tx, tx_track), Undistorter::new(cam)?))
+        let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
+        Ok((node, rx, (tx, tx_track, drops), Undistorter::new(cam)?))
     })?;
-    let (tx, tx_track) = tx;
+    let (tx, tx_track, drops) = tx;
     let mut report = super::StageReport::new(STAGE_UNDISTORT);
     while let Some(input) = super::next_input(&rx, shared, STAGE_UNDISTORT, STAGE_CAPTURE)? {
         let mut hdr = *input.user_header();
@@ -82,7 +83,7 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         let tracked = hdr.kind == crate::measurement::FRAME_KIND_TRACKED;
         let tx = if tracked { &tx_track } else { &tx };
         if let Some(why) = super::unusable_image(shared, STAGE_UNDISTORT, &hdr, t_in, input.payload().len(), len) {
-            shared.accounting.dropped(why);
+            super::forward_drop(&drops, shared, &hdr, why)?;
             continue;
         }
         let mut out = tx.publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("undistort: loan: {e:?}"))?;
@@ -100,7 +101,7 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         let mut out = unsafe { out.assume_init() };
         *out.user_header_mut() = hdr;
         if !tx.delivered(out.send())? {
-            shared.accounting.dropped(DropReason::Overrun);
+            super::forward_drop(&drops, shared, &hdr, DropReason::Overrun)?;
         }
         report.charge(hdr.kind, cpu0);
     }

@@ -26,6 +26,8 @@ pub struct FaultEvent {
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct SupervisorStats {
+    /// What the supervisor thread was granted (pinning, SCHED_FIFO).
+    pub rt_grant: String,
     pub checks: u64,
     pub watchdog_pings: u64,
     pub faults: Vec<FaultEvent>,
@@ -36,19 +38,30 @@ pub struct SupervisorSpec {
     pub frame_period_ns: u64,
     /// Status bits always set (e.g. degraded when running best-effort).
     pub base_status: u16,
+    /// `[threads.supervisor]` and the rt policy.
+    pub thread: crate::rt::thread::ThreadSpec,
+    pub rt_policy: crate::rt::thread::RtPolicy,
 }
 
 /// The supervisor thread: the watchdog every few ms, the alarm and status
 /// bits to the PLC writer, and systemd's watchdog fed only while healthy.
 pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared>, stop: Arc<AtomicBool>, watched: [bool; crate::stages::messages::STAGE_COUNT]) -> std::io::Result<JoinHandle<SupervisorStats>> {
     std::thread::Builder::new().name("supervisor".into()).spawn(move || {
+        let mut st = SupervisorStats::default();
+        st.rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
+            Ok(g) => g.detail,
+            Err(e) => {
+                // Required real-time refused: the pipeline's own threads refuse the same way and stop the run.
+                tracing::error!("supervisor: {e}");
+                e.to_string()
+            }
+        };
         let notifier = Notifier::from_env();
         let ping_every = crate::rt::notify::watchdog_interval();
         let mut last_ping = 0u64;
-        let mut wd = Watchdog::new(spec.frame_period_ns, 2.0, 25_000_000, watched, monotonic_ns());
+        let mut wd = Watchdog::new(spec.frame_period_ns, watchdog::SILENT_PERIODS, 25_000_000, watched, monotonic_ns());
         // Look often enough that a fault is seen well inside two periods.
         let tick = Duration::from_nanos((spec.frame_period_ns / 8).clamp(1_000_000, 10_000_000));
-        let mut st = SupervisorStats::default();
         let mut current = Health { alarm: AlarmCode::None, stalled_stage: None };
         if let Some(n) = &notifier {
             let _ = n.ready();

@@ -1,6 +1,7 @@
 //! The watchdog: every few milliseconds it looks at each stage's heartbeat and
 //! at the capture count, and decides the alarm the PLC sees. A stalled stage
-//! or a silent camera raises its alarm within two frame periods; the
+//! (no heartbeat) or a silent camera (no frame) for `SILENT_PERIODS` raises
+//! its alarm, so the PLC sees it within two frame periods; the
 //! measurement then goes stale, and the PLC writer sends it invalid. When the
 //! fault clears, the alarm clears by itself.
 
@@ -33,6 +34,12 @@ impl Health {
 /// How long the camera may take to deliver its first frame.
 pub const STARTUP_GRACE_NS: u64 = 2_000_000_000;
 
+/// A stage without a heartbeat, or a camera without a frame, for this many
+/// frame periods is at fault: half a period late is far beyond any camera's
+/// jitter or a stage's loop, and it leaves room (the check tick, the block
+/// write) to show the fault within two periods of its onset.
+pub const SILENT_PERIODS: f64 = 1.5;
+
 pub struct Watchdog {
     /// A stage or the camera silent for longer than this is a fault (ns).
     limit_ns: u64,
@@ -44,10 +51,15 @@ pub struct Watchdog {
 
 impl Watchdog {
     /// `period_ns`: the camera's frame period; faults are raised after
-    /// `periods` of them (2 by default), but never sooner than `floor_ns` (a
+    /// `periods` of them (`SILENT_PERIODS` in the appliance), but never sooner than `floor_ns` (a
     /// stage waiting on an empty input beats every 20 ms).
     pub fn new(period_ns: u64, periods: f64, floor_ns: u64, watched: [bool; STAGE_COUNT], now_ns: u64) -> Self {
-        Watchdog { limit_ns: ((period_ns as f64 * periods) as u64).max(floor_ns), last_captured: 0, last_capture_change_ns: now_ns, watched }
+        Watchdog {
+            limit_ns: ((period_ns as f64 * periods) as u64).max(floor_ns),
+            last_captured: 0,
+            last_capture_change_ns: now_ns,
+            watched,
+        }
     }
 
     pub fn limit_ns(&self) -> u64 {
@@ -71,10 +83,11 @@ impl Watchdog {
             }
         }
         // Before the first frame the camera gets a start-up grace (a camera
-        // takes a moment to stream); after it, two periods.
+        // takes a moment to stream); after it, the same limit as the stages.
         let camera_limit = if captured == 0 { self.limit_ns.max(STARTUP_GRACE_NS) } else { self.limit_ns };
         if now_ns.saturating_sub(self.last_capture_change_ns) > camera_limit {
-            return Health { alarm: AlarmCode::CameraStalled, stalled_stage: None };
+            let gone = shared.source_state.load(Ordering::Relaxed) == crate::stages::SOURCE_DISCONNECTED;
+            return Health { alarm: if gone { AlarmCode::CameraLost } else { AlarmCode::CameraStalled }, stalled_stage: None };
         }
         Health { alarm: AlarmCode::None, stalled_stage: None }
     }

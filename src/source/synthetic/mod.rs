@@ -8,6 +8,9 @@
 //! - [`TiltProfile`]: the scripted motion (steps, ramps, sines, vibration).
 //! - [`SyntheticSource`]: a [`FrameSource`] that renders ahead on its own
 //!   thread and releases frames at their due time.
+//! - [`effects`]: hard cases for datasets (a robot arm, glare, vibration,
+//!   bad exposure, blur, heavy noise, covered lens, black frames), rendered
+//!   on float radiance in physical order.
 //!
 //! The default scene: camera 0.90 m from the platform centre, optical axis
 //! 25° off the platform normal (seen from 4° to the side), so
@@ -16,6 +19,7 @@
 //! it in view), 47–58 % at ±10°; a concrete floor with a safety line and two
 //! steel rails lies 0.15 m below it and never moves.
 
+pub mod effects;
 pub mod profile;
 pub mod render;
 pub mod texture;
@@ -34,6 +38,7 @@ use crate::measurement::Truth;
 use crate::rt::clock::{monotonic_ns, sleep_until_ns};
 use crate::source::{FrameMeta, FrameSource, SourceError};
 
+pub use effects::{render_hard, Content, Exposure, Glare, HardFrame, Optics, RobotArm, Sensor, Workspace};
 pub use profile::{tilt, Overlay, Segment, TiltProfile};
 pub use render::{frame_seed, FrameParams, Renderer};
 pub use texture::Texture;

@@ -215,7 +215,56 @@ impl Renderer {
     pub fn render(&self, p: &FrameParams, out: &mut [u8]) {
         let n = self.w * self.h;
         assert!(out.len() >= n, "render: output buffer has {} bytes, need {}", out.len(), n);
-        let out = &mut out[..n];
+        self.render_core::<false>(p, &mut out[..n], &mut []);
+    }
+
+    /// The scene's radiance at `tilt` into `out` (`width*height` floats, gray
+    /// levels at gain 1): shading and textures only, before the lens
+    /// (no vignetting), the exposure (no gain, offset) and the sensor (no
+    /// noise, no clipping). The hard-case renderer (`effects`) composes
+    /// occluders and glare on it, then applies optics and sensor in
+    /// physical order.
+    pub fn render_radiance(&self, tilt: &Tilt, out: &mut [f32]) {
+        let n = self.w * self.h;
+        assert!(out.len() >= n, "render_radiance: output buffer has {} floats, need {}", out.len(), n);
+        self.render_core::<true>(&FrameParams::clean(*tilt), &mut [], &mut out[..n]);
+    }
+
+    /// The static floor's radiance alone (the cell with the platform taken
+    /// away), as `render_radiance` gives it.
+    pub fn floor_radiance(&self) -> &[f32] {
+        &self.background
+    }
+
+    /// Which pixels see the platform's top face at `tilt` (row-major).
+    pub fn platform_mask(&self, tilt: &Tilt) -> Vec<bool> {
+        let hm = self.top_homography(tilt);
+        let (tw, th) = (self.top.width as f32, self.top.height as f32);
+        self.rays
+            .iter()
+            .map(|&[x, y]| {
+                let wz = hm[6] * x + hm[7] * y + hm[8];
+                wz > 0.0 && {
+                    let ex = (hm[0] * x + hm[1] * y + hm[2]) / wz;
+                    let ey = (hm[3] * x + hm[4] * y + hm[5]) / wz;
+                    ex >= 0.0 && ex <= tw && ey >= 0.0 && ey <= th
+                }
+            })
+            .collect()
+    }
+
+    /// Radial vignetting factor of the scene's lens at pixel (u, v): 1 at
+    /// the principal point, 1 - vignetting in the farthest corner.
+    pub fn vignetting_at(&self, u: usize, v: usize) -> f32 {
+        let (du, dv) = (u as f32 - self.cam.cx as f32, v as f32 - self.cam.cy as f32);
+        1.0 - self.vig_k * (du * du + dv * dv)
+    }
+
+    /// One pass for both outputs, so the live frames and the hard cases see
+    /// the same scene: RADIANCE = false writes sensor bytes into `out`
+    /// (lighting, vignetting, noise, clamp), true writes the bare radiance
+    /// into `rad` and skips the lighting and noise work.
+    fn render_core<const RADIANCE: bool>(&self, p: &FrameParams, out: &mut [u8], rad: &mut [f32]) {
         let tilt = &p.tilt;
         let (r_t, t_t) = self.pose(tilt);
         let hm = self.top_homography(tilt);
@@ -318,10 +367,12 @@ impl Renderer {
                     exb[k] = (hm[0] * x + hm[1] * y + hm[2]) * iw;
                     eyb[k] = (hm[3] * x + hm[4] * y + hm[5]) * iw;
                     wzb[k] = wz;
-                    let du = (u0 + k) as f32 - cx;
-                    mulb[k] = gain * (1.0 - self.vig_k * (du * du + dv2));
+                    if !RADIANCE {
+                        let du = (u0 + k) as f32 - cx;
+                        mulb[k] = gain * (1.0 - self.vig_k * (du * du + dv2));
+                    }
                 }
-                for a in addb[..nb].iter_mut() {
+                for a in addb[..nb].iter_mut().filter(|_| !RADIANCE) {
                     if nbits < NOISE_BITS {
                         bits = rng.next_u64();
                         nbits = 64;
@@ -330,7 +381,9 @@ impl Renderer {
                     bits >>= NOISE_BITS;
                     nbits -= NOISE_BITS;
                 }
-                let outb = &mut out[row + u0..row + u0 + nb];
+                // one of the two outputs is empty (RADIANCE picks which)
+                let outb: &mut [u8] = if RADIANCE { &mut [] } else { &mut out[row + u0..row + u0 + nb] };
+                let radb: &mut [f32] = if RADIANCE { &mut rad[row + u0..row + u0 + nb] } else { &mut [] };
                 for k in 0..nb {
                     let (ex, ey, wz) = (exb[k], eyb[k], wzb[k]);
                     let val = if ok(ex, ey, wz) {
@@ -343,7 +396,11 @@ impl Renderer {
                             self.edge_pixel(i, u, v, &hm, ex, ey, 1.0 / wz, shade_top, faces)
                         }
                     };
-                    outb[k] = (mulb[k] * val + addb[k]) as u8; // saturating cast: clamps to 0..=255
+                    if RADIANCE {
+                        radb[k] = val;
+                    } else {
+                        outb[k] = (mulb[k] * val + addb[k]) as u8; // saturating cast: clamps to 0..=255
+                    }
                 }
                 u0 += nb;
             }

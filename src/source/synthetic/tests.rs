@@ -308,3 +308,158 @@ fn invalid_scenes_are_refused_by_field() {
     assert!(e.to_string().contains("fps"), "{e}");
     assert!(SceneConfig::default().validate().is_ok());
 }
+
+// ---------------------------------------------------------- hard cases ---
+
+use rand::rngs::SmallRng;
+use rand::SeedableRng;
+
+fn mean_sd(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = v.clone().count().max(1) as f64;
+    let m = v.clone().sum::<f64>() / n;
+    (m, (v.map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt())
+}
+
+#[test]
+fn hard_renderer_without_effects_is_the_live_renderer() {
+    // Same scene, nominal light, no noise: the radiance path (lens
+    // vignetting, rounding) must give the live camera's bytes.
+    let cam = small_camera();
+    let r = Renderer::new(&cam, &coarse_scene());
+    let t = tilt(4.0, -3.0, 0.5);
+    let n = 176 * 99;
+    let (mut live, mut hard) = (vec![0u8; n], vec![0u8; n]);
+    r.render(&FrameParams::clean(t), &mut live);
+    render_hard(&r, &HardFrame::plain(t), &mut Workspace::new(176, 99), &mut hard);
+    let worst = live.iter().zip(&hard).map(|(a, b)| (*a as i32 - *b as i32).abs()).max().unwrap();
+    assert!(worst <= 1, "hard renderer differs from the live one by {worst} gray levels");
+}
+
+#[test]
+fn black_frame_is_black_and_saturated_frame_clips() {
+    let cam = small_camera();
+    let r = Renderer::new(&cam, &coarse_scene());
+    let mut ws = Workspace::new(176, 99);
+    let mut img = vec![7u8; 176 * 99];
+    let black = HardFrame { content: Content::Black, sensor: Sensor { noise_sigma: 4.0, noise_seed: 1 }, ..HardFrame::plain(Tilt::default()) };
+    render_hard(&r, &black, &mut ws, &mut img);
+    assert!(img.iter().all(|&p| p == 0), "a black frame has a non-zero pixel");
+    let over = HardFrame { exposure: Exposure { gain: 15.0, ..Exposure::default() }, sensor: Sensor { noise_sigma: 2.0, noise_seed: 1 }, ..HardFrame::plain(Tilt::default()) };
+    render_hard(&r, &over, &mut ws, &mut img);
+    let clipped = img.iter().filter(|&&p| p == 255).count() as f64 / img.len() as f64;
+    assert!(clipped > 0.9, "15x overexposed: only {clipped:.3} of the pixels clip");
+}
+
+#[test]
+fn gain_and_offset_are_applied_to_the_radiance() {
+    let cam = small_camera();
+    let r = Renderer::new(&cam, &coarse_scene());
+    let mut ws = Workspace::new(176, 99);
+    let n = 176 * 99;
+    let (mut a, mut b) = (vec![0u8; n], vec![0u8; n]);
+    let t = tilt(1.0, 2.0, 0.0);
+    render_hard(&r, &HardFrame::plain(t), &mut ws, &mut a);
+    let f = HardFrame { exposure: Exposure { gain: 0.6, offset: 12.0, ..Exposure::default() }, ..HardFrame::plain(t) };
+    render_hard(&r, &f, &mut ws, &mut b);
+    // b = 0.6 a + 12 up to the rounding of both images (a is rounded once, b once)
+    let worst = a.iter().zip(&b).filter(|(x, _)| **x < 250).map(|(x, y)| (0.6 * *x as f64 + 12.0 - *y as f64).abs()).fold(0.0, f64::max);
+    assert!(worst <= 0.5 * 0.6 + 0.5 + 1e-9, "gain 0.6 offset 12: worst deviation {worst} gray levels");
+    // extra vignetting darkens the corners, not the principal point
+    let v = HardFrame { exposure: Exposure { vignetting: 0.4, ..Exposure::default() }, ..HardFrame::plain(t) };
+    render_hard(&r, &v, &mut ws, &mut b);
+    let (cu, cv) = (cam.cx.round() as usize, cam.cy.round() as usize);
+    let centre = cv * 176 + cu;
+    assert!((a[centre] as i32 - b[centre] as i32).abs() <= 1);
+    let corner_ratio = (b[0] as f64 + b[175] as f64 + b[98 * 176] as f64 + b[n - 1] as f64) / (a[0] as f64 + a[175] as f64 + a[98 * 176] as f64 + a[n - 1] as f64);
+    assert!((0.55..0.7).contains(&corner_ratio), "corners kept {corner_ratio} of their light with 40 % extra vignetting");
+}
+
+#[test]
+fn robot_arm_covers_the_requested_share_and_only_that() {
+    let cam = CameraModel::study();
+    let r = Renderer::new(&cam, &SceneConfig { texel_m: 0.002, texture_blur_m: 0.0025, ..SceneConfig::default() });
+    let (w, h) = (704usize, 396usize);
+    let t = tilt(2.0, -1.0, 0.0);
+    let mask = r.platform_mask(&t);
+    let mut ws = Workspace::new(704, 396);
+    let (mut clear, mut img) = (vec![0u8; w * h], vec![0u8; w * h]);
+    render_hard(&r, &HardFrame::plain(t), &mut ws, &mut clear);
+    for (k, target) in [0.05, 0.25, 0.40].into_iter().enumerate() {
+        let mut rng = SmallRng::seed_from_u64(40 + k as u64);
+        let mut arm = RobotArm::reaching(&mut rng, w, h, [352.0, 200.0]);
+        let got = arm.fit(target, w, h, None);
+        assert!((got - target).abs() < 0.01, "arm sized for {target} of the view covers {got}");
+        render_hard(&r, &HardFrame { arm: Some(arm), ..HardFrame::plain(t) }, &mut ws, &mut img);
+        // pixels that changed: the arm's, give or take its anti-aliased rim
+        let changed = clear.iter().zip(&img).filter(|(a, b)| a != b).count() as f64 / (w * h) as f64;
+        assert!((changed - got).abs() < 0.03, "arm covers {got} but {changed} of the pixels changed");
+        // textured, not a flat shape: its pixels take many gray levels
+        let mut levels = [false; 256];
+        clear.iter().zip(&img).filter(|(a, b)| a != b).for_each(|(_, b)| levels[*b as usize] = true);
+        assert!(levels.iter().filter(|&&l| l).count() > 60, "the arm is nearly flat");
+    }
+    // sized on the platform instead: hides the requested share of it
+    let mut arm = RobotArm::reaching(&mut SmallRng::seed_from_u64(9), w, h, [352.0, 200.0]);
+    let hidden = arm.fit(0.6, w, h, Some(&mask));
+    assert!((hidden - 0.6).abs() < 0.01 && (arm.coverage(w, h, Some(&mask), 1) - hidden).abs() < 1e-9, "hidden {hidden}");
+}
+
+#[test]
+fn blur_comes_before_the_noise_and_glare_saturates_through_it() {
+    let cam = small_camera();
+    let r = Renderer::new(&cam, &coarse_scene());
+    let mut ws = Workspace::new(176, 99);
+    let n = 176 * 99;
+    let t = Tilt::default();
+    let (mut sharp, mut soft, mut noisy) = (vec![0u8; n], vec![0u8; n], vec![0u8; n]);
+    let blurred = HardFrame { optics: Optics { defocus_px: 2.0, motion_px: 3.0, motion_angle_deg: 30.0 }, ..HardFrame::plain(t) };
+    render_hard(&r, &HardFrame::plain(t), &mut ws, &mut sharp);
+    render_hard(&r, &blurred, &mut ws, &mut soft);
+    let grad = |img: &[u8]| mean_sd((1..n).filter(|i| i % 176 != 0).map(|i| (img[i] as f64 - img[i - 1] as f64).abs())).0;
+    assert!(grad(&soft) < 0.6 * grad(&sharp), "blur did not soften: {} vs {}", grad(&soft), grad(&sharp));
+    // the noise added after the blur keeps its full sigma
+    render_hard(&r, &HardFrame { sensor: Sensor { noise_sigma: 3.0, noise_seed: 5 }, ..blurred.clone() }, &mut ws, &mut noisy);
+    let (m, sd) = mean_sd(soft.iter().zip(&noisy).filter(|(a, _)| **a > 12 && **a < 243).map(|(a, b)| *b as f64 - *a as f64));
+    assert!(m.abs() < 0.1 && (sd - (9.0f64 + 2.0 / 12.0).sqrt()).abs() < 0.15, "noise after blur: mean {m}, sd {sd}");
+    // a glare well above full scale stays saturated in its core through the blur
+    let glare = Glare { centre: [88.0, 50.0], sigma_px: 4.0, aspect: 0.6, angle_deg: 20.0, peak: 500.0 };
+    render_hard(&r, &HardFrame { glare: Some(glare), sensor: Sensor { noise_sigma: 3.0, noise_seed: 5 }, ..blurred }, &mut ws, &mut noisy);
+    assert!((-1i32..=1).all(|d| noisy[50 * 176 + (88 + d) as usize] == 255), "glare core is not saturated");
+    assert!(noisy[50 * 176 + 88 + 40] < 250, "glare reaches 40 px out");
+}
+
+#[test]
+fn vibration_averages_the_exposure_and_a_covered_lens_shows_nothing() {
+    let cam = small_camera();
+    let r = Renderer::new(&cam, &coarse_scene());
+    let mut ws = Workspace::new(176, 99);
+    let n = 176 * 99;
+    let t = tilt(3.0, 1.0, 0.0);
+    let (mut still, mut same, mut shaken) = (vec![0u8; n], vec![0u8; n], vec![0u8; n]);
+    render_hard(&r, &HardFrame::plain(t), &mut ws, &mut still);
+    // the same tilt over the whole exposure is a still platform
+    render_hard(&r, &HardFrame { content: Content::Platform(vec![t; 4]), ..HardFrame::plain(t) }, &mut ws, &mut same);
+    assert!(still.iter().zip(&same).all(|(a, b)| (*a as i32 - *b as i32).abs() <= 1));
+    // vibrating +-1 deg about it blurs the platform but leaves the floor
+    let sub = vec![tilt(4.0, 1.0, 0.0), tilt(2.0, 1.0, 0.0), tilt(3.0, 2.0, 0.0), tilt(3.0, 0.0, 0.0)];
+    render_hard(&r, &HardFrame { content: Content::Platform(sub.clone()), ..HardFrame::plain(t) }, &mut ws, &mut shaken);
+    // the floor: 6 px (past the slab's sides) from where the platform is at any sub-tilt
+    let masks: Vec<Vec<bool>> = sub.iter().map(|s| r.platform_mask(s)).collect();
+    let near = |i: usize| {
+        let (u, v) = ((i % 176) as i64, (i / 176) as i64);
+        (-6i64..=6).any(|dv| (-6i64..=6).any(|du| {
+            let (uu, vv) = (u + du, v + dv);
+            (0..176).contains(&uu) && (0..99).contains(&vv) && masks.iter().any(|m| m[(vv * 176 + uu) as usize])
+        }))
+    };
+    let inside = r.platform_mask(&t);
+    let on_platform = mean_sd((0..n).filter(|&i| inside[i]).map(|i| (still[i] as f64 - shaken[i] as f64).abs())).0;
+    let floor_changed = (0..n).filter(|&i| !near(i)).filter(|&i| still[i] != shaken[i]).count();
+    assert!(on_platform > 0.3 && floor_changed == 0, "vibration changed the platform by {on_platform} gray levels on average and {floor_changed} floor pixels");
+    // a covered lens: dark, no edges, just noise
+    let cover = HardFrame { content: Content::CoveredLens { level: 8.0, leak: 10.0, seed: 3 }, sensor: Sensor { noise_sigma: 2.0, noise_seed: 2 }, ..HardFrame::plain(t) };
+    render_hard(&r, &cover, &mut ws, &mut shaken);
+    let (m, _) = mean_sd(shaken.iter().map(|&p| p as f64));
+    let (_, sd_step) = mean_sd((1..n).filter(|i| i % 176 != 0).map(|i| shaken[i] as f64 - shaken[i - 1] as f64));
+    assert!(m < 25.0 && sd_step < 2.0 * 2.0 * 1.2, "covered lens: mean {m}, neighbour-difference sd {sd_step}");
+}

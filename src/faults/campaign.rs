@@ -1,0 +1,399 @@
+//! The fault campaign: a thread that injects the plan's faults in turn into
+//! the running appliance, and the report that holds each one against what the
+//! registers showed (the observer) and what the pipeline measured.
+//!
+//! Per fault: *onset* is when the first frame felt it (the camera wrapper
+//! notes it) or, for the others, when it was injected; *visible* is the first
+//! block after the onset that tells the PLC something is wrong (valid clear
+//! or an alarm); *recovered* is the first healthy block (valid, no alarm)
+//! after the fault cleared. Targets: visible within two frame periods, no
+//! valid measurement of a spoilt frame, no valid block between visible and
+//! cleared, recovered, and (PLC away) writes again within 1 s of its return.
+
+use super::observer::Seen;
+use super::{FaultKind, FaultPlan, FaultSwitch};
+use crate::measurement::Measurement;
+use crate::plc::server::PlcSimulator;
+use crate::rt::clock::monotonic_ns;
+use crate::stages::messages::STAGE_ORB;
+use crate::stages::Shared;
+use serde::Serialize;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// What the campaign works on.
+pub struct CampaignSetup {
+    pub plan: FaultPlan,
+    pub switch: Arc<FaultSwitch>,
+    pub shared: Arc<Shared>,
+    /// The built-in PLC simulator, taken away and brought back for `plc_away`
+    /// (None: a real PLC, which the campaign cannot unplug; that fault is skipped).
+    pub sim: Option<PlcSimulator>,
+    pub frame_period_ns: u64,
+    /// When the run will end (monotonic ns), if it is bounded: no fault starts
+    /// that could not run its course and recover before then.
+    pub run_ends_ns: Option<u64>,
+}
+
+/// One fault as it happened.
+#[derive(Debug, Clone, Serialize)]
+struct Window {
+    fault: FaultKind,
+    injected_ns: u64,
+    onset_ns: u64,
+    cleared_ns: u64,
+    /// PLC away: when the simulator listened again, and when the first write reached it.
+    plc_back_ns: u64,
+    plc_written_ns: u64,
+    skipped: Option<String>,
+}
+
+/// One line of the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct FaultRecord {
+    pub fault: FaultKind,
+    /// Seconds since the campaign started.
+    pub injected_s: f64,
+    pub lasted_s: f64,
+    /// Onset → first block showing the fault, ms and frame periods.
+    pub visible_after_ms: Option<f64>,
+    pub visible_after_periods: Option<f64>,
+    /// Cleared → first healthy block, ms.
+    pub recovered_after_ms: Option<f64>,
+    /// Valid measurements of frames this fault spoilt (must be 0).
+    pub valid_measurements_of_faulty_frames: u64,
+    /// Blocks with valid set seen after the fault was visible and before it cleared (must be 0).
+    pub valid_blocks_while_shown: u64,
+    /// Measurements of frames captured during the fault, and the valid ones.
+    pub measurements: u64,
+    pub valid: u64,
+    /// PLC away: its return → first write received, ms (target ≤ 1000).
+    pub writes_resumed_after_ms: Option<f64>,
+    pub skipped: Option<String>,
+    pub ok: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CampaignReport {
+    pub plan: FaultPlan,
+    pub frame_period_ms: f64,
+    pub faults: Vec<FaultRecord>,
+    /// Faults whose every target held / all that were injected.
+    pub passed: usize,
+    pub injected: usize,
+    pub worst_visible_periods: Option<f64>,
+    pub worst_recovery_ms: Option<f64>,
+    pub worst_writes_resumed_ms: Option<f64>,
+    /// Resident memory at the first fault, at the end, and the most seen (kB).
+    pub rss_kb_first: u64,
+    pub rss_kb_last: u64,
+    pub rss_kb_max: u64,
+    pub register_blocks_seen: usize,
+}
+
+impl CampaignReport {
+    pub fn all_passed(&self) -> bool {
+        self.passed == self.injected
+    }
+
+    pub fn print(&self) {
+        println!("fault injection ({} faults, one every {:.1} s, {:.1} s each):", self.injected, self.plan.every.as_secs_f64(), self.plan.duration.as_secs_f64());
+        println!("  {:<17} {:>8} {:>18} {:>13} {:>11} {:>10} {:>6}", "fault", "at_s", "visible_ms (per.)", "recovered_ms", "valid_bad", "resumed_ms", "ok");
+        let ms = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
+        for r in &self.faults {
+            let vis = match (r.visible_after_ms, r.visible_after_periods) {
+                (Some(m), Some(p)) => format!("{m:.1} ({p:.2})"),
+                _ => "-".into(),
+            };
+            let ok = if r.skipped.is_some() { "skip" } else if r.ok { "yes" } else { "NO" };
+            println!(
+                "  {:<17} {:>8.1} {:>18} {:>13} {:>11} {:>10} {:>6}",
+                r.fault.name(),
+                r.injected_s,
+                vis,
+                ms(r.recovered_after_ms),
+                r.valid_measurements_of_faulty_frames + r.valid_blocks_while_shown,
+                ms(r.writes_resumed_after_ms),
+                ok
+            );
+            if let Some(why) = &r.skipped {
+                println!("      skipped: {why}");
+            }
+        }
+        println!(
+            "  passed {}/{}; worst visible {} periods, worst recovery {} ms, PLC writes resumed after {} ms; RSS {} kB at the first fault, {} kB at the end (max {} kB)",
+            self.passed,
+            self.injected,
+            self.worst_visible_periods.map(|p| format!("{p:.2}")).unwrap_or_else(|| "-".into()),
+            ms(self.worst_recovery_ms),
+            ms(self.worst_writes_resumed_ms),
+            self.rss_kb_first,
+            self.rss_kb_last,
+            self.rss_kb_max
+        );
+    }
+}
+
+/// The running campaign.
+pub struct Campaign {
+    stop: Arc<AtomicBool>,
+    thread: JoinHandle<(Vec<Window>, Option<PlcSimulator>, Vec<u64>)>,
+    plan: FaultPlan,
+    frame_period_ns: u64,
+    t0_ns: u64,
+    /// Every measurement's (capture time, valid, spoilt frame), for the report.
+    measured: Vec<(u64, bool, bool)>,
+}
+
+/// The campaign's result: the report, and the simulator back for the run's summary.
+pub struct CampaignEnd {
+    pub report: CampaignReport,
+    pub sim: Option<PlcSimulator>,
+}
+
+impl Campaign {
+    pub fn start(setup: CampaignSetup) -> std::io::Result<Campaign> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let (plan, period) = (setup.plan.clone(), setup.frame_period_ns);
+        let st = stop.clone();
+        let t0_ns = monotonic_ns();
+        let thread = std::thread::Builder::new().name("fault-injector".into()).spawn(move || inject(setup, st, t0_ns))?;
+        Ok(Campaign { stop, thread, plan, frame_period_ns: period, t0_ns, measured: Vec::with_capacity(1 << 16) })
+    }
+
+    /// Every measurement the pipeline published (the appliance's tap).
+    pub fn note_measurement(&mut self, m: &Measurement) {
+        self.measured.push((m.t_capture_ns, m.is_valid(), m.truth.expect_invalid == 1));
+    }
+
+    /// Stop (clearing any fault in force) and hold every fault against `seen`.
+    pub fn finish(self, seen: &[Seen]) -> CampaignEnd {
+        self.stop.store(true, Ordering::SeqCst);
+        let (windows, sim, rss) = self.thread.join().unwrap_or_else(|_| (Vec::new(), None, Vec::new()));
+        let faults: Vec<FaultRecord> = windows.iter().map(|w| judge(w, seen, &self.measured, self.frame_period_ns, self.t0_ns)).collect();
+        let worst = |f: fn(&FaultRecord) -> Option<f64>| faults.iter().filter_map(f).fold(None, |a: Option<f64>, x| Some(a.map_or(x, |a| a.max(x))));
+        let report = CampaignReport {
+            plan: self.plan,
+            frame_period_ms: self.frame_period_ns as f64 / 1e6,
+            passed: faults.iter().filter(|r| r.ok).count(),
+            injected: faults.iter().filter(|r| r.skipped.is_none()).count(),
+            worst_visible_periods: worst(|r| r.visible_after_periods),
+            worst_recovery_ms: worst(|r| r.recovered_after_ms),
+            worst_writes_resumed_ms: worst(|r| r.writes_resumed_after_ms),
+            rss_kb_first: rss.first().copied().unwrap_or(0),
+            rss_kb_last: rss.last().copied().unwrap_or(0),
+            rss_kb_max: rss.iter().copied().max().unwrap_or(0),
+            register_blocks_seen: seen.len(),
+            faults,
+        };
+        CampaignEnd { report, sim }
+    }
+}
+
+/// Resident set size of this process, kB (/proc/self/statm; 0 if unreadable).
+pub fn rss_kb() -> u64 {
+    let page_kb = 4; // x86_64 and aarch64 Debian kernels: 4 KiB pages
+    std::fs::read_to_string("/proc/self/statm").ok().and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<u64>().ok())).map_or(0, |p| p * page_kb)
+}
+
+/// Sleep until `t_ns` or until asked to stop; false when stopped.
+fn sleep_until(t_ns: u64, stop: &AtomicBool) -> bool {
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            return false;
+        }
+        let now = monotonic_ns();
+        if now >= t_ns {
+            return true;
+        }
+        std::thread::sleep(Duration::from_nanos((t_ns - now).min(5_000_000)));
+    }
+}
+
+/// The injector thread.
+fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Window>, Option<PlcSimulator>, Vec<u64>) {
+    let mut windows = Vec::new();
+    let mut rss = Vec::new();
+    let plan = s.plan.clone();
+    for i in 0..plan.count.unwrap_or(usize::MAX) {
+        let fault = plan.faults[i % plan.faults.len()];
+        let start = t0_ns + (plan.first_after + plan.every * i as u32).as_nanos() as u64;
+        let needs = plan.duration.max(plan.plc_away).as_nanos() as u64 + 1_000_000_000;
+        if s.run_ends_ns.is_some_and(|end| start + needs > end) || !sleep_until(start, &stop) {
+            break;
+        }
+        rss.push(rss_kb());
+        let injected_ns = monotonic_ns();
+        let mut w = Window { fault, injected_ns, onset_ns: injected_ns, cleared_ns: 0, plc_back_ns: 0, plc_written_ns: 0, skipped: None };
+        tracing::warn!("fault injection: {} for {:.1} s", fault.name(), plan.duration.as_secs_f64());
+        let end = injected_ns + plan.duration.as_nanos() as u64;
+        match fault {
+            k if k.is_camera() => {
+                s.switch.set_camera(Some(k));
+                sleep_until(end, &stop);
+                w.onset_ns = s.switch.onset_ns().unwrap_or(injected_ns);
+                s.switch.set_camera(None);
+            }
+            FaultKind::StageStall => {
+                s.shared.stall_until_ns[STAGE_ORB].store(end, Ordering::Relaxed);
+                // The stage stops at the top of its loop, within one input wait:
+                // its last heartbeat is when it stopped making progress (the onset).
+                sleep_until(injected_ns + 2 * crate::stages::IDLE_WAIT.as_nanos() as u64, &stop);
+                w.onset_ns = s.shared.heartbeat_ns[STAGE_ORB].load(Ordering::Relaxed).max(injected_ns);
+                sleep_until(end, &stop);
+                s.shared.stall_until_ns[STAGE_ORB].store(0, Ordering::Relaxed);
+            }
+            FaultKind::CpuHog => {
+                let hogs: Vec<_> = (0..available_cores()).map(|_| std::thread::spawn(move || spin_until(end))).collect();
+                sleep_until(end, &stop);
+                for h in hogs {
+                    let _ = h.join();
+                }
+            }
+            FaultKind::PlcAway => match s.sim.take() {
+                Some(sim) => {
+                    let addr = sim.local_addr();
+                    sim.stop();
+                    let back = injected_ns + plan.plc_away.as_nanos() as u64;
+                    sleep_until(back, &stop);
+                    let (restarted, back_ns) = restart_simulator(addr);
+                    w.plc_back_ns = back_ns;
+                    if let Some(sim) = &restarted {
+                        // When the writer's first block reaches the PLC again.
+                        let give_up = back_ns + 5_000_000_000;
+                        while sim.writes_received() == 0 && monotonic_ns() < give_up && !stop.load(Ordering::Relaxed) {
+                            std::thread::sleep(Duration::from_millis(1));
+                        }
+                        if sim.writes_received() > 0 {
+                            w.plc_written_ns = sim.last_write_ns().unwrap_or(0);
+                        }
+                    } else {
+                        w.skipped = Some(format!("the simulator could not listen on {addr} again"));
+                    }
+                    s.sim = restarted;
+                }
+                None => w.skipped = Some("plc_away needs the built-in PLC simulator (plc.mode = \"simulator\"); a real PLC has to be unplugged by hand".into()),
+            },
+            _ => unreachable!("every fault kind is handled"),
+        }
+        w.cleared_ns = monotonic_ns();
+        if stop.load(Ordering::Relaxed) && w.skipped.is_none() {
+            w.skipped = Some("the run ended during this fault".into());
+        }
+        windows.push(w);
+    }
+    // Never leave a fault behind.
+    s.switch.set_camera(None);
+    s.shared.stall_until_ns[STAGE_ORB].store(0, Ordering::Relaxed);
+    rss.push(rss_kb());
+    (windows, s.sim, rss)
+}
+
+fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
+}
+
+/// A CPU hog: ordinary (non-real-time) threads busy until `end_ns`.
+fn spin_until(end_ns: u64) {
+    let mut x = 0u64;
+    while monotonic_ns() < end_ns {
+        for _ in 0..10_000 {
+            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        }
+    }
+}
+
+/// The PLC comes back on the same port (retrying while the old socket lingers).
+fn restart_simulator(addr: std::net::SocketAddr) -> (Option<PlcSimulator>, u64) {
+    for _ in 0..100 {
+        if let Ok(sim) = PlcSimulator::start(addr) {
+            return (Some(sim), monotonic_ns());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    (None, monotonic_ns())
+}
+
+/// Hold one fault against the registers and the measurements.
+fn judge(w: &Window, seen: &[Seen], measured: &[(u64, bool, bool)], period_ns: u64, t0_ns: u64) -> FaultRecord {
+    let ms = |ns: u64| ns as f64 / 1e6;
+    let visible = w.fault.must_be_visible().then(|| seen.iter().find(|s| s.t_ns >= w.onset_ns && s.shows_fault())).flatten();
+    let visible_after = visible.map(|v| v.t_ns.saturating_sub(w.onset_ns));
+    // Recovery: the first healthy block after the fault cleared.
+    let recovered = seen.iter().find(|s| s.t_ns >= w.cleared_ns && s.healthy()).map(|s| s.t_ns - w.cleared_ns);
+    let valid_blocks_while_shown = match visible {
+        Some(v) => seen.iter().filter(|s| s.t_ns > v.t_ns && s.t_ns < w.cleared_ns && s.reachable && s.valid).count() as u64,
+        None => 0,
+    };
+    let during: Vec<&(u64, bool, bool)> = measured.iter().filter(|(t, _, _)| *t >= w.onset_ns && *t < w.cleared_ns).collect();
+    let valid_bad = during.iter().filter(|(_, valid, spoilt)| *valid && *spoilt).count() as u64;
+    let writes_resumed = (w.fault == FaultKind::PlcAway && w.plc_written_ns != 0).then(|| ms(w.plc_written_ns.saturating_sub(w.plc_back_ns)));
+    let visible_ok = !w.fault.must_be_visible() || visible_after.is_some_and(|v| v <= 2 * period_ns);
+    let resumed_ok = w.fault != FaultKind::PlcAway || writes_resumed.is_some_and(|m| m <= 1000.0);
+    FaultRecord {
+        fault: w.fault,
+        injected_s: (w.injected_ns.saturating_sub(t0_ns)) as f64 / 1e9,
+        lasted_s: (w.cleared_ns.saturating_sub(w.injected_ns)) as f64 / 1e9,
+        visible_after_ms: visible_after.map(ms),
+        visible_after_periods: visible_after.map(|v| v as f64 / period_ns as f64),
+        recovered_after_ms: recovered.map(ms),
+        valid_measurements_of_faulty_frames: valid_bad,
+        valid_blocks_while_shown,
+        measurements: during.len() as u64,
+        valid: during.iter().filter(|(_, v, _)| *v).count() as u64,
+        writes_resumed_after_ms: writes_resumed,
+        ok: w.skipped.is_none() && visible_ok && resumed_ok && recovered.is_some() && valid_bad == 0 && valid_blocks_while_shown == 0,
+        skipped: w.skipped.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    fn block(t_ms: u64, valid: bool, alarm: u16) -> Seen {
+        Seen { t_ns: t_ms * MS, reachable: true, valid, alarm, reason: if valid { 0 } else { 8 }, heartbeat: t_ms as u16, frame_seq: t_ms as u32 }
+    }
+
+    fn window(fault: FaultKind, onset_ms: u64, cleared_ms: u64) -> Window {
+        Window { fault, injected_ns: onset_ms * MS, onset_ns: onset_ms * MS, cleared_ns: cleared_ms * MS, plc_back_ns: 0, plc_written_ns: 0, skipped: None }
+    }
+
+    #[test]
+    fn a_fault_shown_in_time_and_recovered_passes_and_a_late_or_lying_one_fails() {
+        let seen = [block(1000, true, 0), block(1040, false, 10), block(2000, false, 10), block(2030, true, 0)];
+        let r = judge(&window(FaultKind::CameraStall, 1000, 2000), &seen, &[], 33 * MS, 0);
+        assert_eq!(r.visible_after_ms, Some(40.0));
+        assert_eq!(r.recovered_after_ms, Some(30.0));
+        assert!(r.ok, "{r:?}");
+        // Shown only after 3 periods: fails.
+        let late = [block(1000, true, 0), block(1100, false, 10), block(2030, true, 0)];
+        assert!(!judge(&window(FaultKind::CameraStall, 1000, 2000), &late, &[], 33 * MS, 0).ok);
+        // A valid block while the fault is shown: fails.
+        let lying = [block(1040, false, 10), block(1500, true, 0), block(1510, false, 10), block(2030, true, 0)];
+        let r = judge(&window(FaultKind::BlackFrames, 1000, 2000), &lying, &[], 33 * MS, 0);
+        assert_eq!(r.valid_blocks_while_shown, 1);
+        assert!(!r.ok);
+        // A valid measurement of a spoilt frame: fails.
+        let r = judge(&window(FaultKind::BlackFrames, 1000, 2000), &seen, &[(1500 * MS, true, true), (1600 * MS, false, true)], 33 * MS, 0);
+        assert_eq!((r.valid_measurements_of_faulty_frames, r.measurements, r.valid), (1, 2, 1));
+        assert!(!r.ok);
+    }
+
+    #[test]
+    fn plc_away_is_judged_on_the_writes_resuming() {
+        let seen = [block(1000, true, 0), block(7000, true, 0)];
+        let mut w = window(FaultKind::PlcAway, 1000, 6000);
+        w.plc_back_ns = 6000 * MS;
+        w.plc_written_ns = 6300 * MS;
+        let r = judge(&w, &seen, &[], 33 * MS, 0);
+        assert_eq!(r.writes_resumed_after_ms, Some(300.0));
+        assert!(r.ok, "{r:?}");
+        w.plc_written_ns = 7500 * MS;
+        assert!(!judge(&w, &seen, &[], 33 * MS, 0).ok);
+    }
+}

@@ -1,0 +1,247 @@
+//! Fault injection through the real pipeline (`tiltcam run --inject-faults`,
+//! `tiltcam demo --inject-faults`): the camera stalls, vanishes and comes
+//! back, delivers corrupt, black or saturated frames; a stage gets stuck; a
+//! CPU hog competes; the PLC goes away and comes back. A register observer
+//! reads what the PLC sees over Modbus while it happens, and the campaign
+//! reports, per fault, when it was injected, when the registers showed it,
+//! and when they showed recovery.
+//!
+//! - `source`: the camera wrapper that stalls, vanishes or spoils frames.
+//! - `observer`: polls the PLC's registers (Modbus TCP) every few ms.
+//! - `campaign`: the schedule thread, the CPU hog, the PLC restart, the report.
+
+pub mod campaign;
+pub mod observer;
+pub mod source;
+
+use anyhow::{bail, Result};
+use serde::Serialize;
+use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
+use std::time::Duration;
+
+/// One kind of fault the campaign injects.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FaultKind {
+    /// The camera delivers nothing (the driver times out).
+    CameraStall,
+    /// The camera is unplugged, then plugged back in.
+    CameraVanish,
+    /// Frames arrive truncated (the wrong size): the source refuses them.
+    CorruptFrames,
+    /// All-black frames (lens covered, light off).
+    BlackFrames,
+    /// All-white frames (sensor saturated).
+    SaturatedFrames,
+    /// The ORB stage stops, as if stuck.
+    StageStall,
+    /// Busy threads on every core compete with the pipeline.
+    CpuHog,
+    /// The PLC's Modbus server goes away, then comes back (built-in simulator only).
+    PlcAway,
+}
+
+impl FaultKind {
+    pub const ALL: [FaultKind; 8] = [
+        FaultKind::CameraStall,
+        FaultKind::CameraVanish,
+        FaultKind::CorruptFrames,
+        FaultKind::BlackFrames,
+        FaultKind::SaturatedFrames,
+        FaultKind::StageStall,
+        FaultKind::CpuHog,
+        FaultKind::PlcAway,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            FaultKind::CameraStall => "camera_stall",
+            FaultKind::CameraVanish => "camera_vanish",
+            FaultKind::CorruptFrames => "corrupt_frames",
+            FaultKind::BlackFrames => "black_frames",
+            FaultKind::SaturatedFrames => "saturated_frames",
+            FaultKind::StageStall => "stage_stall",
+            FaultKind::CpuHog => "cpu_hog",
+            FaultKind::PlcAway => "plc_away",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.iter().copied().find(|k| k.name() == s)
+    }
+
+    /// Must the registers show this fault (valid cleared, or an alarm)? A
+    /// CPU hog is a stress, not a fault of the measurement; while the PLC is
+    /// away nobody can show it anything.
+    pub fn must_be_visible(self) -> bool {
+        !matches!(self, FaultKind::CpuHog | FaultKind::PlcAway)
+    }
+
+    /// Handled by the camera wrapper.
+    pub fn is_camera(self) -> bool {
+        matches!(self, FaultKind::CameraStall | FaultKind::CameraVanish | FaultKind::CorruptFrames | FaultKind::BlackFrames | FaultKind::SaturatedFrames)
+    }
+
+    fn code(self) -> u8 {
+        Self::ALL.iter().position(|&k| k == self).expect("in ALL") as u8 + 1
+    }
+
+    fn from_code(c: u8) -> Option<Self> {
+        (c as usize).checked_sub(1).and_then(|i| Self::ALL.get(i).copied())
+    }
+}
+
+/// What to inject and when: fault `i` (of `faults`, in turn) starts at
+/// `first_after + i * every` and lasts `duration` (the PLC stays away `plc_away`).
+#[derive(Debug, Clone, Serialize)]
+pub struct FaultPlan {
+    pub faults: Vec<FaultKind>,
+    #[serde(with = "secs")]
+    pub every: Duration,
+    #[serde(with = "secs")]
+    pub duration: Duration,
+    #[serde(with = "secs")]
+    pub plc_away: Duration,
+    #[serde(with = "secs")]
+    pub first_after: Duration,
+    /// Stop after this many faults (None: go round until the run ends).
+    pub count: Option<usize>,
+}
+
+mod secs {
+    pub fn serialize<S: serde::Serializer>(d: &std::time::Duration, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_f64(d.as_secs_f64())
+    }
+}
+
+impl FaultPlan {
+    /// `spec`: "all", or fault names separated by commas (see `FaultKind::name`).
+    pub fn parse(spec: &str, every_s: f64, duration_s: f64) -> Result<Self> {
+        let faults = if spec.trim() == "all" {
+            FaultKind::ALL.to_vec()
+        } else {
+            let mut v = Vec::new();
+            for name in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+                match FaultKind::parse(name) {
+                    Some(k) => v.push(k),
+                    None => bail!(
+                        "--inject-faults: unknown fault {name:?}; use \"all\" or some of {}",
+                        FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>().join(", ")
+                    ),
+                }
+            }
+            v
+        };
+        if faults.is_empty() {
+            bail!("--inject-faults: no fault named");
+        }
+        if !(duration_s > 0.0) || !(every_s > duration_s) {
+            bail!("--fault-every ({every_s} s) must be longer than --fault-duration ({duration_s} s), both > 0");
+        }
+        // The PLC stays away 5 s (the drill) unless the slot is shorter.
+        let plc_away = Duration::from_secs_f64(5.0_f64.min(every_s * 0.5).max(duration_s.min(every_s * 0.5)));
+        Ok(FaultPlan {
+            faults,
+            every: Duration::from_secs_f64(every_s),
+            duration: Duration::from_secs_f64(duration_s),
+            plc_away,
+            // Let the pipeline settle (first keyframe, PLC link up) first.
+            first_after: Duration::from_secs_f64((every_s * 0.5).min(5.0)),
+            count: None,
+        })
+    }
+}
+
+/// `--inject-faults` and its timing, for `tiltcam run` and `tiltcam demo`.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct FaultArgs {
+    /// Inject faults while running and report on each (when injected, when the
+    /// registers showed it, when they showed recovery): "all", or some of
+    /// camera_stall, camera_vanish, corrupt_frames, black_frames,
+    /// saturated_frames, stage_stall, cpu_hog, plc_away (comma-separated).
+    #[arg(long, value_name = "FAULTS")]
+    pub inject_faults: Option<String>,
+    /// One fault every this many seconds, in turn.
+    #[arg(long, default_value_t = 30.0, value_name = "S")]
+    pub fault_every: f64,
+    /// How long each fault lasts (the PLC stays away 5 s, or half a slot if shorter).
+    #[arg(long, default_value_t = 3.0, value_name = "S")]
+    pub fault_duration: f64,
+    /// Stop injecting after this many faults (default: go round until the run ends).
+    #[arg(long, value_name = "N")]
+    pub fault_count: Option<usize>,
+}
+
+impl FaultArgs {
+    pub fn plan(&self) -> Result<Option<FaultPlan>> {
+        let plan = self.inject_faults.as_deref().map(|spec| FaultPlan::parse(spec, self.fault_every, self.fault_duration)).transpose()?;
+        Ok(plan.map(|p| FaultPlan { count: self.fault_count, ..p }))
+    }
+}
+
+/// The camera fault in force, shared by the campaign (sets it) and the
+/// camera wrapper (obeys it and notes when the first frame felt it).
+#[derive(Default)]
+pub struct FaultSwitch {
+    camera: AtomicU8,
+    /// Monotonic ns when the wrapper first acted on the current camera fault (0: not yet).
+    onset_ns: AtomicU64,
+}
+
+impl FaultSwitch {
+    pub fn set_camera(&self, fault: Option<FaultKind>) {
+        self.onset_ns.store(0, Ordering::Release);
+        self.camera.store(fault.map_or(0, FaultKind::code), Ordering::Release);
+    }
+
+    pub fn camera(&self) -> Option<FaultKind> {
+        FaultKind::from_code(self.camera.load(Ordering::Acquire))
+    }
+
+    /// The wrapper acted on the fault at `t_ns` (kept only the first time).
+    pub fn note_onset(&self, t_ns: u64) {
+        let _ = self.onset_ns.compare_exchange(0, t_ns, Ordering::AcqRel, Ordering::Acquire);
+    }
+
+    pub fn onset_ns(&self) -> Option<u64> {
+        match self.onset_ns.load(Ordering::Acquire) {
+            0 => None,
+            t => Some(t),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plans_parse_names_and_refuse_unknown_ones() {
+        let p = FaultPlan::parse("all", 30.0, 3.0).unwrap();
+        assert_eq!(p.faults.len(), FaultKind::ALL.len());
+        assert_eq!(p.plc_away, Duration::from_secs(5));
+        let p = FaultPlan::parse("camera_stall, black_frames", 4.0, 1.0).unwrap();
+        assert_eq!(p.faults, vec![FaultKind::CameraStall, FaultKind::BlackFrames]);
+        assert_eq!(p.plc_away, Duration::from_secs(2));
+        let e = FaultPlan::parse("camera_stall,lightning", 30.0, 3.0).unwrap_err().to_string();
+        assert!(e.contains("lightning") && e.contains("camera_vanish"), "{e}");
+        assert!(FaultPlan::parse("all", 3.0, 3.0).is_err());
+    }
+
+    #[test]
+    fn the_switch_keeps_the_first_onset_only() {
+        let s = FaultSwitch::default();
+        assert_eq!(s.camera(), None);
+        s.set_camera(Some(FaultKind::BlackFrames));
+        assert_eq!(s.camera(), Some(FaultKind::BlackFrames));
+        s.note_onset(10);
+        s.note_onset(20);
+        assert_eq!(s.onset_ns(), Some(10));
+        s.set_camera(None);
+        assert_eq!((s.camera(), s.onset_ns()), (None, None));
+        for k in FaultKind::ALL {
+            assert_eq!(FaultKind::from_code(k.code()), Some(k));
+            assert_eq!(FaultKind::parse(k.name()), Some(k));
+        }
+    }
+}

@@ -1,0 +1,89 @@
+//! Fault injection through the real appliance (pipeline threads, iceoryx2
+//! links, the PLC writer into the built-in Modbus simulator, the supervisor),
+//! watched by the register observer over Modbus TCP: every fault the PLC must
+//! see shows in the registers within two frame periods, no spoilt frame is
+//! measured valid, everything recovers, the PLC link resumes within 1 s of
+//! the PLC's return, and the frame accounting stays exact. The 10-minute soak
+//! is the same campaign run longer (README, "Fault injection").
+
+use std::path::Path;
+use std::process::Command;
+use tiltcam::app::appliance::{run_appliance, RunOptions};
+use tiltcam::app::config::AppConfig;
+use tiltcam::app::DEMO_CONFIG;
+use tiltcam::faults::{FaultKind, FaultPlan};
+
+#[test]
+fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
+    let cfg = AppConfig::parse(DEMO_CONFIG, Path::new("demo.toml")).unwrap();
+    // All eight faults, one every 2.5 s, 0.8 s each (the PLC stays away 1.25 s).
+    let plan = FaultPlan::parse("all", 2.5, 0.8).unwrap();
+    let seconds = plan.first_after.as_secs_f64() + plan.every.as_secs_f64() * plan.faults.len() as f64;
+    let opts = RunOptions { seconds: Some(seconds), instance: Some(format!("test-faults-{}", std::process::id())), faults: Some(plan), ..Default::default() };
+    let s = run_appliance(&cfg, &opts).unwrap();
+    let report = s.faults.as_ref().expect("a fault report");
+    report.print();
+    assert!(s.frames.balanced(), "accounting: {:?}", s.frames);
+    assert_eq!(s.valid_but_wrong, 0, "a spoilt frame was measured valid");
+    let injected: Vec<FaultKind> = report.faults.iter().map(|r| r.fault).collect();
+    for k in FaultKind::ALL {
+        assert!(injected.contains(&k), "{} was not injected: {injected:?}", k.name());
+    }
+    for r in &report.faults {
+        assert!(r.skipped.is_none(), "{r:?}");
+        if r.fault.must_be_visible() {
+            let p = r.visible_after_periods.unwrap_or_else(|| panic!("{} never showed in the registers: {r:?}", r.fault.name()));
+            assert!(p <= 2.0, "{} showed after {p:.2} frame periods: {r:?}", r.fault.name());
+        }
+        assert_eq!(r.valid_measurements_of_faulty_frames, 0, "{r:?}");
+        assert_eq!(r.valid_blocks_while_shown, 0, "{r:?}");
+        assert!(r.recovered_after_ms.is_some(), "{} did not recover: {r:?}", r.fault.name());
+        if r.fault == FaultKind::PlcAway {
+            let ms = r.writes_resumed_after_ms.expect("writes resumed after the PLC came back");
+            assert!(ms <= 1000.0, "writes resumed {ms:.0} ms after the PLC came back");
+        }
+        // Frames measured during a CPU hog stay valid: the stages run real-time above it.
+        if r.fault == FaultKind::CpuHog {
+            assert!(r.valid as f64 >= 0.9 * r.measurements as f64, "{r:?}");
+        }
+    }
+    assert!(report.all_passed(), "passed {}/{}", report.passed, report.injected);
+    // The camera's own faults are named by the watchdog too.
+    let alarms: Vec<&str> = s.supervisor.faults.iter().map(|f| f.alarm.as_str()).collect();
+    for a in ["camera_stalled", "camera_lost", "stage_stalled"] {
+        assert!(alarms.contains(&a), "no {a} alarm raised: {alarms:?}");
+    }
+}
+
+#[test]
+fn run_with_injected_faults_writes_the_fault_report_and_exits_0() {
+    let dir = std::env::temp_dir().join(format!("tiltcam-faults-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = Command::new(env!("CARGO_BIN_EXE_tiltcam"))
+        .args(["run", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/demo.toml"), "--seconds", "6.5"])
+        .args(["--inject-faults", "camera_stall,black_frames", "--fault-every", "2.5", "--fault-duration", "0.8"])
+        .arg("--report")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "exit {:?}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("fault injection") && stdout.contains("passed 2/2"), "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("faults.json")).unwrap()).unwrap();
+    let faults = v["faults"].as_array().unwrap();
+    assert_eq!(faults.iter().map(|f| f["fault"].as_str().unwrap()).collect::<Vec<_>>(), ["camera_stall", "black_frames"]);
+    assert!(faults.iter().all(|f| f["ok"] == true && f["visible_after_ms"].as_f64().is_some()), "{v}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn an_unknown_fault_is_refused_before_anything_starts() {
+    let out = Command::new(env!("CARGO_BIN_EXE_tiltcam"))
+        .args(["run", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/demo.toml"), "--seconds", "5", "--inject-faults", "camera_stall,meteor"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("meteor") && err.contains("camera_vanish"), "{err}");
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("summary"), "nothing may start");
+}
