@@ -13,8 +13,13 @@ use tiltcam::app::config::AppConfig;
 use tiltcam::app::DEMO_CONFIG;
 use tiltcam::faults::{FaultKind, FaultPlan};
 
+/// One appliance at a time: two real-time pipelines on the same two cores
+/// would delay each other's frames and alarms (the timing is what is tested).
+static APPLIANCE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
+    let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
     let cfg = AppConfig::parse(DEMO_CONFIG, Path::new("demo.toml")).unwrap();
     // All eight faults, one every 2.5 s, 0.8 s each (the PLC stays away 1.25 s).
     let plan = FaultPlan::parse("all", 2.5, 0.8).unwrap();
@@ -57,6 +62,7 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
 
 #[test]
 fn run_with_injected_faults_writes_the_fault_report_and_exits_0() {
+    let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
     let dir = std::env::temp_dir().join(format!("tiltcam-faults-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let out = Command::new(env!("CARGO_BIN_EXE_tiltcam"))

@@ -90,6 +90,8 @@ pub struct CampaignReport {
     pub rss_kb_first: u64,
     pub rss_kb_last: u64,
     pub rss_kb_max: u64,
+    /// Resident memory at every fault's start and at the end (kB): flat means no growth.
+    pub rss_kb: Vec<u64>,
     pub register_blocks_seen: usize,
 }
 
@@ -185,6 +187,7 @@ impl Campaign {
             rss_kb_first: rss.first().copied().unwrap_or(0),
             rss_kb_last: rss.last().copied().unwrap_or(0),
             rss_kb_max: rss.iter().copied().max().unwrap_or(0),
+            rss_kb: rss,
             register_blocks_seen: seen.len(),
             faults,
         };
