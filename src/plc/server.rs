@@ -683,16 +683,22 @@ mod tests {
         assert!(bank.store_block(0, &[0; BLOCK_LEN]));
         let server = PlcServer::start("127.0.0.1:0", bank.clone()).unwrap();
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let (b2, s2) = (bank.clone(), stop.clone());
+        let stores = Arc::new(AtomicU64::new(0));
+        let (b2, s2, n2) = (bank.clone(), stop.clone(), stores.clone());
         let updater = std::thread::spawn(move || {
             let mut k = 0u16;
             while !s2.load(Ordering::Relaxed) {
                 k = k.wrapping_add(1);
                 let blk = [k; BLOCK_LEN];
                 b2.store_block(0, &blk);
+                n2.fetch_add(1, Ordering::Relaxed);
             }
-            k
         });
+        // The updater is busy before the reads start (the server thread may run
+        // real-time and finish its reads before an ordinary thread is scheduled).
+        while stores.load(Ordering::Relaxed) < 1000 {
+            std::thread::yield_now();
+        }
         let addr = server.local_addr();
         rt().block_on(async {
             let mut ctx = tcp::connect(addr).await.unwrap();
@@ -702,7 +708,8 @@ mod tests {
             }
         });
         stop.store(true, Ordering::Relaxed);
-        assert!(updater.join().unwrap() > 0);
+        updater.join().unwrap();
+        assert!(stores.load(Ordering::Relaxed) >= 1000);
         server.stop();
     }
 }
