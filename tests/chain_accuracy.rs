@@ -1,5 +1,7 @@
-//! The measurement chain (undistort → ORB → match/NMS → PnP-LM) on rendered
-//! frames of known tilt: the errors are small and no wrong angle is valid.
+//! The measurement chain (undistort → ORB → match/NMS → PnP-LM → sub-pixel
+//! refinement → LM) on rendered frames of known tilt: the errors are small,
+//! the refinement cuts them several times, no wrong angle is valid, and a
+//! mostly hidden platform is never made valid by the refinement.
 
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
@@ -44,4 +46,116 @@ fn tilts_within_ten_degrees_are_measured_to_a_tenth_of_a_degree() {
     eprintln!("rms {rms:?} max {:?} over {} valid, {invalid} invalid", stats.max_abs(), stats.count());
     assert!(invalid <= 2, "{invalid} of 40 frames invalid");
     assert!(rms.tilt_x <= 0.1 && rms.tilt_y <= 0.1, "rms {rms:?}");
+}
+
+/// The rendered frames of the refinement tests: tilts uniform in ±10°, small
+/// yaw, sensor noise σ 3 gray levels (the target conditions).
+fn rendered_frames(renderer: &Renderer, n: usize, seed: u64) -> Vec<(Tilt, Vec<u8>)> {
+    let cam = renderer.camera();
+    let mut rng = seed | 1;
+    let mut uniform = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+    };
+    (0..n as u64)
+        .map(|i| {
+            let tilt = Tilt { tilt_x_deg: 10.0 * uniform(), tilt_y_deg: 10.0 * uniform(), yaw_deg: 0.5 * uniform() };
+            let mut img = vec![0u8; (cam.width * cam.height) as usize];
+            renderer.render(&renderer.frame_params(tilt, i as f64 / 30.0, i, 3.0, seed), &mut img);
+            (tilt, img)
+        })
+        .collect()
+}
+
+#[test]
+fn refined_keyframes_are_at_least_five_times_more_accurate_than_orb_alone() {
+    use tiltcam::stages::chain::RefineVerdict;
+    use tiltcam::stages::refine::RefineConfig;
+    let cam = CameraModel::study();
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
+    let vision = VisionConfig::default();
+    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let mut refined = Chain::new(&cam, reference.clone(), &vision).unwrap();
+    let off = RefineConfig { enabled: false, ..RefineConfig::default() };
+    let mut orb_only = Chain::with_refine(&cam, reference, &vision, &off).unwrap();
+    let (mut fine, mut coarse) = (ErrorStats::default(), ErrorStats::default());
+    let mut used = 0;
+    for (i, (tilt, img)) in rendered_frames(&renderer, 30, 4242).iter().enumerate() {
+        let r = refined.measure(img, i as u64).unwrap();
+        assert!(r.outcome.valid, "frame {i} {tilt:?}: refined keyframe invalid (reason {}, refinement {:?})", r.outcome.reason, r.refine.verdict);
+        let (ex, ey) = (r.outcome.tilt_x_deg - tilt.tilt_x_deg, r.outcome.tilt_y_deg - tilt.tilt_y_deg);
+        assert!(ex.abs() < 0.5 && ey.abs() < 0.5, "frame {i}: valid but wrong: {tilt:?} measured ({}, {})", r.outcome.tilt_x_deg, r.outcome.tilt_y_deg);
+        fine.add(ex, ey);
+        used += (r.refine.verdict == RefineVerdict::Refined) as usize;
+        assert!(r.refine.stats.tracked <= r.refine.stats.attempted);
+        let o = orb_only.measure(img, i as u64).unwrap();
+        assert_eq!(o.refine.verdict, RefineVerdict::Off);
+        if o.outcome.valid {
+            coarse.add(o.outcome.tilt_x_deg - tilt.tilt_x_deg, o.outcome.tilt_y_deg - tilt.tilt_y_deg);
+        }
+    }
+    let (rf, rc) = (fine.rms(), coarse.rms());
+    eprintln!("refined: rms {rf:?} max {:?} ({used}/30 refined); ORB alone: rms {rc:?}", fine.max_abs());
+    assert!(used >= 28, "only {used} of 30 keyframes used their refined pairs");
+    assert!(rf.tilt_x <= 0.01 && rf.tilt_y <= 0.01, "refined rms {rf:?}");
+    assert!(rf.tilt_x * 5.0 <= rc.tilt_x && rf.tilt_y * 5.0 <= rc.tilt_y, "refined rms {rf:?} is not well below ORB's {rc:?}");
+}
+
+#[test]
+fn refinement_never_turns_a_mostly_hidden_platform_valid() {
+    use tiltcam::geometry::{Correspondence, Se3};
+    use tiltcam::stages::chain::RefineVerdict;
+    use tiltcam::stages::messages::MAX_CORRESPONDENCES;
+    use tiltcam::stages::refine::{KeyframeRefiner, RefineConfig};
+    let cam = CameraModel::study();
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
+    let vision = VisionConfig::default();
+    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let mut chain = Chain::new(&cam, reference.clone(), &vision).unwrap();
+    // Seeded with the true pose, the refiner itself must see how little of the platform is left.
+    let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig::default()).unwrap();
+    let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
+    let w = cam.width as usize;
+    let mut verdicts = Vec::new();
+    for (i, (tilt, mut img)) in rendered_frames(&renderer, 8, 77).into_iter().enumerate() {
+        // A cover over the left 65 % of the view (most of the platform):
+        // flat on even frames, textured (blocks of 3 px) on odd ones.
+        for (k, p) in img.iter_mut().enumerate() {
+            let (x, y) = (k % w, k / w);
+            if x < w * 65 / 100 {
+                let block = ((x / 3) * 7919 + (y / 3) * 104729) as u64;
+                *p = if i % 2 == 0 { 90 + (k % 5) as u8 } else { 30 + (block.wrapping_mul(2654435761) >> 7 & 0xbf) as u8 };
+            }
+        }
+        let r = chain.measure(&img, i as u64).unwrap();
+        assert_ne!(r.refine.verdict, RefineVerdict::Refined, "frame {i} {tilt:?}: refined pairs used with 65 % of the view hidden ({:?})", r.refine.stats);
+        if r.outcome.valid {
+            // Only the ORB measurement may stand, as it would without refinement.
+            assert!(r.refine.seed.valid, "frame {i}: refinement promoted an invalid ORB measurement");
+        }
+        verdicts.push(r.refine.verdict);
+        let (rot, t) = renderer.pose(&tilt);
+        let st = refiner.refine(chain.rectified(), &Se3::new(rot, t), &mut out).unwrap();
+        let st = if st.lost || st.fb_checked { st } else { refiner.check_backward(chain.rectified(), &mut out).unwrap() };
+        let share = st.tracked as f64 / st.attempted.max(1) as f64;
+        assert!(st.lost || share < RefineConfig::default().min_coverage, "frame {i}: {share:.2} of the points found with 65 % of the view hidden ({st:?})");
+    }
+    eprintln!("hidden platform: {verdicts:?}");
+}
+
+#[test]
+fn flat_frames_have_nothing_to_refine() {
+    use tiltcam::stages::chain::RefineVerdict;
+    let cam = CameraModel::study();
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
+    let vision = VisionConfig::default();
+    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let mut chain = Chain::new(&cam, reference, &vision).unwrap();
+    for level in [0u8, 128, 255] {
+        let r = chain.measure(&vec![level; (cam.width * cam.height) as usize], 1).unwrap();
+        assert!(!r.outcome.valid, "a flat {level} frame must be invalid");
+        assert_eq!(r.refine.verdict, RefineVerdict::NoSeed);
+    }
 }

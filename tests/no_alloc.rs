@@ -83,3 +83,40 @@ fn black_and_saturated_frames_are_refused_not_fatal() {
         assert_eq!(r.features, 0);
     }
 }
+
+#[test]
+fn the_keyframe_refiner_allocates_nothing_per_call() {
+    use tiltcam::geometry::Correspondence;
+    use tiltcam::stages::messages::MAX_CORRESPONDENCES;
+    use tiltcam::stages::refine::{FbCheck, KeyframeRefiner, RefineConfig};
+    let cam = CameraModel::study();
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
+    let v = VisionConfig::default();
+    let reference = Arc::new(synthetic_reference(&renderer, &v.orb).unwrap());
+    // Seeds (rectified frame, ORB pose) from the unrefined chain.
+    let mut chain = Chain::with_refine(&cam, reference.clone(), &v, &RefineConfig { enabled: false, ..RefineConfig::default() }).unwrap();
+    let n = (cam.width * cam.height) as usize;
+    let seeds: Vec<(Vec<u8>, tiltcam::geometry::Se3)> = (0..10u64)
+        .map(|i| {
+            let t = Tilt { tilt_x_deg: (i as f64 * 0.9).sin() * 9.0, tilt_y_deg: (i as f64 * 0.5).cos() * 7.0, yaw_deg: -0.2 };
+            let mut f = vec![0u8; n];
+            renderer.render(&renderer.frame_params(t, i as f64 / 30.0, i, 3.0, 2), &mut f);
+            assert!(chain.measure(&f, i).unwrap().outcome.valid, "seed frame {i} must be measured");
+            (chain.rectified().to_vec(), chain.last_pose().unwrap())
+        })
+        .collect();
+    for fb in [FbCheck::Auto, FbCheck::Always] {
+        let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig { fb_check: fb, ..RefineConfig::default() }).unwrap();
+        let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
+        let mut run = |(rect, pose): &(Vec<u8>, tiltcam::geometry::Se3)| {
+            let st = refiner.refine(rect, pose, &mut out).unwrap();
+            let st = if st.fb_checked { st } else { refiner.check_backward(rect, &mut out).unwrap() };
+            assert!(st.tracked >= 100, "{fb:?}: only {} points tracked", st.tracked);
+        };
+        seeds[..3].iter().for_each(&mut run); // warm-up: buffers reach their working size
+        let before = allocations();
+        seeds[3..].iter().for_each(&mut run);
+        let per_call = (allocations() - before) as f64 / (seeds.len() - 3) as f64;
+        assert_eq!(per_call, 0.0, "{fb:?}: {per_call} Rust heap allocations per refinement");
+    }
+}

@@ -1,11 +1,21 @@
 //! The measurement chain run single-threaded on one image: what `tiltcam
 //! eval`, the reference builder and the tests use. The same structs the stage
 //! threads use, so both paths measure the same way.
+//!
+//! A keyframe: undistort → ORB → match/NMS → RANSAC + LM (the seed pose) →
+//! sub-pixel refinement against the reference (`refine.rs`) → LM again on
+//! the refined pairs. The seed is held to looser limits than a measurement
+//! (`[refine] seed_*`); the refined measurement to `[pose]` in full. When
+//! the refinement cannot be trusted (too few points or too little of the
+//! platform survive, the refined solve is invalid or disagrees with the
+//! seed) the keyframe keeps its ORB measurement, judged by `[pose]`, and
+//! `ChainResult::refine` says why.
 
 use super::matcher::{MatchConfig, MatchStats, Matcher};
 use super::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use super::orb::{OrbConfig, OrbExtractor};
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
+use super::refine::{FbCheck, KeyframeRefiner, RefineConfig, RefineStats};
 use super::track::{TrackStats, Tracker, TrackingConfig};
 use super::undistort::Undistorter;
 use crate::camera::CameraModel;
@@ -16,6 +26,8 @@ use serde::Deserialize;
 use std::sync::Arc;
 
 /// The vision settings of rt-config: `[orb]`, `[matching]`, `[pose]`, `[tracking]`.
+/// (`[refine]`, `stages::refine::RefineConfig`, goes to `Chain::with_refine`
+/// beside it; `Chain::new` takes its defaults.)
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct VisionConfig {
@@ -33,6 +45,77 @@ pub struct ChainResult {
     pub kind: u8,
     /// Tracked frames: what the tracker found.
     pub track: TrackStats,
+    /// Keyframes: what the sub-pixel refinement did.
+    pub refine: RefineReport,
+    /// Time spent in each step of this frame.
+    pub times: ChainTimes,
+}
+
+/// What became of a keyframe's sub-pixel refinement.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum RefineVerdict {
+    /// Refinement is off (or the frame was tracked, not a keyframe).
+    #[default]
+    Off,
+    /// The ORB measurement was invalid: there was no pose to refine from.
+    NoSeed,
+    /// The measurement comes from the refined pairs.
+    Refined,
+    /// The view does not look like the platform (flat, implausible gain): ORB's measurement kept.
+    Lost,
+    /// Fewer points than `refine.min_points` survived: ORB's measurement kept.
+    TooFewPoints,
+    /// Fewer than `refine.min_coverage` of the attempted points survived
+    /// (much of the platform hidden or unrecognisable): ORB's measurement kept.
+    LowCoverage,
+    /// The refined solve was invalid: ORB's measurement kept.
+    SolveInvalid,
+    /// The refined tilt moved more than `refine.max_change_deg` from ORB's: ORB's kept.
+    Disagrees,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RefineReport {
+    pub verdict: RefineVerdict,
+    /// The last refinement pass's counts and photometry.
+    pub stats: RefineStats,
+    /// The ORB measurement the refinement started from (equal to `outcome`
+    /// unless the verdict is `Refined`).
+    pub seed: PoseOutcome,
+}
+
+/// CPU time of the calling thread in each step of one `measure`,
+/// microseconds (OpenCV on one thread, as in the stage threads; with more,
+/// its workers' share is not counted).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ChainTimes {
+    pub undistort_us: f64,
+    pub orb_us: f64,
+    pub match_us: f64,
+    /// RANSAC + LM on the ORB matches.
+    pub pose_us: f64,
+    /// Warp, gain fit, LK (and the backward check when it runs), all passes.
+    pub refine_us: f64,
+    /// LM on the refined pairs (all passes).
+    pub refine_pose_us: f64,
+}
+
+impl ChainTimes {
+    pub fn total_us(&self) -> f64 {
+        self.undistort_us + self.orb_us + self.match_us + self.pose_us + self.refine_us + self.refine_pose_us
+    }
+}
+
+/// CPU µs of this thread since `*t`; moves `*t` to now.
+fn us_since(t: &mut u64) -> f64 {
+    let now = crate::rt::thread::current_thread_cpu_time_ns();
+    let us = now.saturating_sub(*t) as f64 / 1e3;
+    *t = now;
+    us
+}
+
+fn cpu_now() -> u64 {
+    crate::rt::thread::current_thread_cpu_time_ns()
 }
 
 pub struct Chain {
@@ -42,11 +125,28 @@ pub struct Chain {
     orb: OrbExtractor,
     matcher: Matcher,
     solver: PoseSolver,
+    /// Refining: solves the ORB seed, with `[refine] seed_max_sigma_deg` and
+    /// `seed_min_inliers` instead of `[pose] max_sigma_deg` and `min_inliers`.
+    seed_solver: Option<PoseSolver>,
+    /// Refining: solves the refined pairs, with `[refine] huber_px` / `inlier_px`.
+    refined_solver: Option<PoseSolver>,
+    /// `[pose]`: what the ORB measurement is held to when the refinement is not used.
+    strict: PoseConfig,
     rect: Vec<u8>,
     kps: Vec<Keypoint>,
     desc: Vec<[u8; 32]>,
     pairs: Vec<Correspondence>,
     pairs_len: usize,
+    /// Built at construction when `[refine] enabled`.
+    refiner: Option<KeyframeRefiner>,
+    refined: Vec<Correspondence>,
+    refined_next: Vec<Correspondence>,
+    refined_len: usize,
+    /// The last keyframe's measurement came from `refined` (else from `pairs`).
+    used_refined: bool,
+    /// The LM inlier mask of the pairs the last keyframe's measurement used
+    /// (the solver's own mask is overwritten when a refined solve is refused).
+    used_mask: Vec<bool>,
     tracking: TrackingConfig,
     /// Built on first use of `measure_next` with tracking enabled.
     tracker: Option<Tracker>,
@@ -76,19 +176,43 @@ pub fn build_reference(cam: &CameraModel, distorted: &[u8], plane: PlanePose, or
 }
 
 impl Chain {
+    /// The chain with the default `[refine]` (on).
     pub fn new(cam: &CameraModel, reference: Arc<ReferenceKeyframe>, cfg: &VisionConfig) -> Result<Self> {
+        Self::with_refine(cam, reference, cfg, &RefineConfig::default())
+    }
+
+    /// The chain with the given `[refine]`.
+    pub fn with_refine(cam: &CameraModel, reference: Arc<ReferenceKeyframe>, cfg: &VisionConfig, refine: &RefineConfig) -> Result<Self> {
+        let refiner = if refine.enabled { Some(KeyframeRefiner::new(&reference, cam, refine)?) } else { None };
+        let new_solver = |pose: &PoseConfig| PoseSolver::new(pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
+        let seed_pose = PoseConfig {
+            max_sigma_deg: refine.seed_max_sigma_deg.max(cfg.pose.max_sigma_deg),
+            min_inliers: refine.seed_min_inliers.min(cfg.pose.min_inliers),
+            ..cfg.pose.clone()
+        };
+        let seed_solver = refine.enabled.then(|| new_solver(&seed_pose));
+        let refined_solver = refine.enabled.then(|| new_solver(&PoseConfig { huber_px: refine.huber_px, inlier_px: refine.inlier_px, ..cfg.pose.clone() }));
         Ok(Chain {
             cam: *cam,
             undistorter: Undistorter::new(cam)?,
-            orb: OrbExtractor::new(&cfg.orb)?,
+            orb: OrbExtractor::new(&refine.seed_orb(&cfg.orb))?,
             matcher: Matcher::new(&cfg.matching, &reference, MAX_FEATURES),
-            solver: PoseSolver::new(&cfg.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES),
+            solver: new_solver(&cfg.pose),
+            seed_solver,
+            refined_solver,
+            strict: cfg.pose.clone(),
             reference,
             rect: vec![0; (cam.width * cam.height) as usize],
             kps: vec![Keypoint::default(); MAX_FEATURES],
             desc: vec![[0; 32]; MAX_FEATURES],
             pairs: vec![Correspondence::default(); MAX_CORRESPONDENCES],
             pairs_len: 0,
+            refiner,
+            refined: vec![Correspondence::default(); MAX_CORRESPONDENCES],
+            refined_next: vec![Correspondence::default(); MAX_CORRESPONDENCES],
+            refined_len: 0,
+            used_refined: false,
+            used_mask: vec![false; MAX_CORRESPONDENCES],
             tracking: cfg.tracking.clone(),
             tracker: None,
             since_key: 0,
@@ -116,8 +240,12 @@ impl Chain {
                 let tracker = self.tracker.as_mut().expect("built above");
                 match (r.outcome.valid, self.solver.last_pose) {
                     (true, Some(pose)) => {
-                        let n = self.pairs_len;
-                        tracker.seed(&self.pairs[..n], &self.solver.inlier_mask()[..n], &pose, Some(&self.rect))?;
+                        let (pairs, mask) = if self.used_refined {
+                            (&self.refined[..self.refined_len], &self.used_mask[..self.refined_len])
+                        } else {
+                            (&self.pairs[..self.pairs_len], &self.used_mask[..self.pairs_len])
+                        };
+                        tracker.seed(pairs, mask, &pose, Some(&self.rect))?;
                         self.want_key = !tracker.is_seeded();
                     }
                     _ => {
@@ -139,24 +267,184 @@ impl Chain {
             tracker.track(&self.rect, &pred, &mut self.pairs)?
         };
         self.pairs_len = ts.tracked;
+        self.used_refined = false;
         let outcome = self.solver.solve(&self.pairs[..ts.tracked], true, seq);
         self.want_key = ts.lost || ts.tracked < self.tracking.min_tracks || self.tracking.degraded(&outcome);
-        Ok(ChainResult { outcome, matches: MatchStats { raw: ts.attempted, screened: ts.tracked }, features: 0, kind: FRAME_KIND_TRACKED, track: ts })
+        Ok(ChainResult {
+            outcome,
+            matches: MatchStats { raw: ts.attempted, screened: ts.tracked },
+            features: 0,
+            kind: FRAME_KIND_TRACKED,
+            track: ts,
+            refine: RefineReport::default(),
+            times: ChainTimes::default(),
+        })
     }
 
-    /// Measure one distorted gray image (as the camera delivers it).
+    /// Measure one distorted gray image (as the camera delivers it): a keyframe.
     pub fn measure(&mut self, distorted: &[u8], seed: u64) -> Result<ChainResult> {
+        let mut times = ChainTimes::default();
+        let mut t = cpu_now();
         self.undistorter.apply(distorted, &mut self.rect)?;
+        times.undistort_us = us_since(&mut t);
         let n = self.orb.extract(&self.rect, self.cam.width, self.cam.height, &mut self.kps, &mut self.desc)?;
+        times.orb_us = us_since(&mut t);
         let stats = self.matcher.match_frame(&self.reference, &self.kps[..n], &self.desc[..n], &mut self.pairs);
         self.pairs_len = stats.screened;
-        let outcome = self.solver.solve(&self.pairs[..stats.screened], false, seed);
-        Ok(ChainResult { outcome, matches: stats, features: n, kind: crate::measurement::FRAME_KIND_KEYFRAME, track: TrackStats::default() })
+        times.match_us = us_since(&mut t);
+        let pairs = &self.pairs[..stats.screened];
+        let (seed_outcome, seed_pose, mask) = match self.seed_solver.as_mut() {
+            Some(s) => {
+                let o = s.solve(pairs, false, seed);
+                (o, s.last_pose, s.inlier_mask())
+            }
+            None => {
+                let o = self.solver.solve(pairs, false, seed);
+                (o, self.solver.last_pose, self.solver.inlier_mask())
+            }
+        };
+        times.pose_us = us_since(&mut t);
+        self.used_refined = false;
+        self.refined_len = 0;
+        let np = self.pairs_len;
+        self.used_mask[..np].copy_from_slice(&mask[..np]);
+        let (outcome, refine) = self.refine_keyframe(seed_outcome, seed_pose, seed, &mut times)?;
+        Ok(ChainResult { outcome, matches: stats, features: n, kind: crate::measurement::FRAME_KIND_KEYFRAME, track: TrackStats::default(), refine, times })
     }
 
-    /// The screened pairs of the last `measure`.
+    /// Refine the keyframe just solved from ORB's matches (`self.rect`,
+    /// `seed_pose`): LK against the reference, then LM from the seed pose on
+    /// the refined pairs, `passes` times. Any failure keeps ORB's
+    /// measurement (judged by `[pose]` in full), pose and inlier mask.
+    fn refine_keyframe(&mut self, seed_outcome: PoseOutcome, seed_pose: Option<crate::geometry::Se3>, seed: u64, times: &mut ChainTimes) -> Result<(PoseOutcome, RefineReport)> {
+        let Some(refiner) = self.refiner.as_mut() else {
+            return Ok((seed_outcome, RefineReport { seed: seed_outcome, ..RefineReport::default() }));
+        };
+        // The seed solver relaxed only the inlier count and the σ limit, the
+        // first and the last of PoseSolver's checks: the ORB measurement's own verdict.
+        let mut orb_outcome = seed_outcome;
+        if seed_outcome.valid {
+            use crate::measurement::InvalidReason;
+            let sigma = seed_outcome.sigma_x_deg.max(seed_outcome.sigma_y_deg);
+            let reason = if seed_outcome.inliers < self.strict.min_inliers {
+                InvalidReason::TooFewInliers
+            } else if !(sigma.is_finite() && sigma <= self.strict.max_sigma_deg) {
+                InvalidReason::HighSigma
+            } else {
+                InvalidReason::None
+            };
+            orb_outcome.valid = reason == InvalidReason::None;
+            orb_outcome.reason = reason.code();
+        }
+        let mut report = RefineReport { seed: orb_outcome, ..RefineReport::default() };
+        let (true, Some(orb_pose)) = (seed_outcome.valid, seed_pose) else {
+            report.verdict = RefineVerdict::NoSeed;
+            self.solver.last_pose = None;
+            return Ok((orb_outcome, report));
+        };
+        let solver = self.refined_solver.as_mut().expect("built with the refiner");
+        let cfg = refiner.config();
+        let (passes, max_change) = (cfg.passes, cfg.max_change_deg);
+        let auto_fb = (cfg.fb_check == FbCheck::Auto).then_some(cfg.fb_auto_inlier_share);
+        // Enough of the platform's points survived to trust the pairs?
+        let (min_points, min_coverage) = (cfg.min_points, cfg.min_coverage);
+        let usable = |st: &RefineStats| {
+            if st.lost || st.tracked < min_points {
+                Some(if st.lost { RefineVerdict::Lost } else { RefineVerdict::TooFewPoints })
+            } else if (st.tracked as f64) < min_coverage * st.attempted as f64 {
+                Some(RefineVerdict::LowCoverage)
+            } else {
+                None
+            }
+        };
+        let mut best: Option<PoseOutcome> = None;
+        let mut verdict = RefineVerdict::Refined;
+        let mut pose = orb_pose;
+        for _ in 0..passes {
+            let mut t = cpu_now();
+            // Into the spare buffer: a failed later pass must not spoil the pairs of the last good one.
+            let mut st = refiner.refine(&self.rect, &pose, &mut self.refined_next)?;
+            times.refine_us += us_since(&mut t);
+            report.stats = st;
+            if let Some(v) = usable(&st) {
+                verdict = v;
+                break;
+            }
+            // LM starts from the pose the template was warped with.
+            solver.last_pose = Some(pose);
+            let mut o = solver.solve(&self.refined_next[..st.tracked], true, seed);
+            times.refine_pose_us += us_since(&mut t);
+            if let Some(share) = auto_fb {
+                if !o.valid || (o.inliers as f64) < share * st.tracked as f64 {
+                    // The forward tracks look contaminated (an occluder, glare): check them backward.
+                    st = refiner.check_backward(&self.rect, &mut self.refined_next)?;
+                    times.refine_us += us_since(&mut t);
+                    report.stats = st;
+                    if let Some(v) = usable(&st) {
+                        verdict = v;
+                        break;
+                    }
+                    solver.last_pose = Some(pose);
+                    o = solver.solve(&self.refined_next[..st.tracked], true, seed);
+                    times.refine_pose_us += us_since(&mut t);
+                }
+            }
+            if !o.valid {
+                verdict = RefineVerdict::SolveInvalid;
+                break;
+            }
+            if (o.tilt_x_deg - orb_outcome.tilt_x_deg).abs() > max_change || (o.tilt_y_deg - orb_outcome.tilt_y_deg).abs() > max_change {
+                verdict = RefineVerdict::Disagrees;
+                break;
+            }
+            pose = solver.last_pose.expect("a valid solve sets the pose");
+            std::mem::swap(&mut self.refined, &mut self.refined_next);
+            self.refined_len = st.tracked;
+            self.used_mask[..st.tracked].copy_from_slice(&solver.inlier_mask()[..st.tracked]);
+            best = Some(o);
+        }
+        // A later pass that failed falls back to the last good one (or ORB's).
+        // The chain's own solver carries the pose on (tracked frames start from it).
+        let outcome = match best {
+            Some(o) => {
+                report.verdict = RefineVerdict::Refined;
+                self.used_refined = true;
+                self.solver.last_pose = Some(pose);
+                o
+            }
+            None => {
+                report.verdict = verdict;
+                // `used_mask` still holds ORB's mask: it is only written on success.
+                self.solver.last_pose = orb_outcome.valid.then_some(orb_pose);
+                orb_outcome
+            }
+        };
+        Ok((outcome, report))
+    }
+
+    /// The screened ORB pairs of the last `measure` (tracked frames: the tracks).
     pub fn last_pairs(&self) -> &[Correspondence] {
         &self.pairs[..self.pairs_len]
+    }
+
+    /// The pairs the last measurement was solved from: the refined ones when
+    /// the refinement was used, else `last_pairs`.
+    pub fn solved_pairs(&self) -> &[Correspondence] {
+        if self.used_refined {
+            &self.refined[..self.refined_len]
+        } else {
+            self.last_pairs()
+        }
+    }
+
+    /// The pose of the last valid measurement (platform → camera).
+    pub fn last_pose(&self) -> Option<crate::geometry::Se3> {
+        self.solver.last_pose
+    }
+
+    /// The sub-pixel refiner, when `[refine] enabled`.
+    pub fn refiner(&self) -> Option<&KeyframeRefiner> {
+        self.refiner.as_ref()
     }
 
     pub fn rectified(&self) -> &[u8] {

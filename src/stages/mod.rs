@@ -9,6 +9,7 @@ pub mod matcher;
 pub mod messages;
 pub mod orb;
 pub mod pose;
+pub mod refine;
 pub mod track;
 pub mod undistort;
 
