@@ -22,7 +22,6 @@
 use opencv::core::{self, KeyPoint, Mat, Point2f, Scalar, Size, TermCriteria, ToInputArray, Vector};
 use opencv::features2d::{ORB_ScoreType, ORB};
 use opencv::prelude::*;
-use opencv::traits::Boxed;
 use opencv::{imgproc, video};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -363,9 +362,12 @@ fn child_stages(config: &str) {
     let mut orb = OrbExtractor::new(&s.vision.orb).unwrap();
     let mut kps = vec![Keypoint::default(); MAX_FEATURES];
     let mut desc = vec![[0u8; 32]; MAX_FEATURES];
+    // The extractor reads OpenCV's keypoints in place (it checks their layout when built).
+    let mut n_out = 0usize;
     m.measure("orb", WARM, nk, |i| {
-        orb.extract(&rects[i], w, h, &mut kps, &mut desc).unwrap();
+        n_out = orb.extract(&rects[i], w, h, &mut kps, &mut desc).unwrap();
     });
+    assert!(n_out >= s.vision.orb.max_features / 2, "the extractor must keep features ({n_out})");
 
     // track: Tracker::track (sensor frames, against the reference), seeded
     // from a keyframe's pairs at the true pose, predicted from the previous
@@ -477,70 +479,6 @@ fn child_stages(config: &str) {
     m.measure("cv::ORB::compute (600 keypoints)", WARM, nk, |i| {
         det.compute(&rect_mats[i], &mut kept, &mut descriptors).unwrap();
     });
-    // The fix proposed for OrbExtractor::spread/extract: the same detect,
-    // spread and compute, but OpenCV's keypoints read in place (each
-    // Vector<KeyPoint>::get is a `new cv::KeyPoint` in the crate's glue) and
-    // the kept ones pushed from one reused KeyPoint.
-    assert_in_place_layout(&cands);
-    let mut order: Vec<u32> = Vec::with_capacity(4096);
-    let mut cells = vec![0u16; oc.grid_cols * oc.grid_rows];
-    let mut taken: Vec<bool> = Vec::with_capacity(4096);
-    let mut scratch = KeyPoint::default().unwrap();
-    let mut out_kps = vec![Keypoint::default(); MAX_FEATURES];
-    let mut n_out = 0usize;
-    m.measure("orb, keypoints read in place (proposed OrbExtractor::extract)", WARM, nk, |i| {
-        cands.clear();
-        det.detect(&rect_mats[i], &mut cands, &core::no_array()).unwrap();
-        let c = keypoints_in_place(&cands);
-        order.clear();
-        order.extend(0..c.len() as u32);
-        order.sort_unstable_by(|&a, &b| c[b as usize].response.partial_cmp(&c[a as usize].response).unwrap_or(std::cmp::Ordering::Equal));
-        let (gc, gr) = (oc.grid_cols, oc.grid_rows);
-        let cap = oc.max_features;
-        let quota = cap.div_ceil(gc * gr) as u16;
-        cells.iter_mut().for_each(|x| *x = 0);
-        taken.clear();
-        taken.resize(c.len(), false);
-        kept.clear();
-        for pass in 0..2 {
-            for &j in &order {
-                if kept.len() >= cap {
-                    break;
-                }
-                let k = &c[j as usize];
-                if taken[j as usize] {
-                    continue;
-                }
-                if pass == 0 {
-                    let cx = ((k.x / w as f32) * gc as f32).clamp(0.0, (gc - 1) as f32) as usize;
-                    let cy = ((k.y / h as f32) * gr as f32).clamp(0.0, (gr - 1) as f32) as usize;
-                    if cells[cy * gc + cx] >= quota {
-                        continue;
-                    }
-                    cells[cy * gc + cx] += 1;
-                }
-                taken[j as usize] = true;
-                scratch.set_pt(Point2f::new(k.x, k.y));
-                scratch.set_size(k.size);
-                scratch.set_angle(k.angle);
-                scratch.set_response(k.response);
-                scratch.set_octave(k.octave);
-                scratch.set_class_id(k.class_id);
-                // Vector::push takes a KeyPoint by value (one `new` per push
-                // through the glue); the raw push copies from the reused one.
-                // SAFETY: both pointers are live objects of the types the extern expects.
-                unsafe { opencv::sys::std_vectorLcv_KeyPointG_push_const_KeyPoint(kept.as_raw_mut(), scratch.as_raw()) };
-            }
-        }
-        det.compute(&rect_mats[i], &mut kept, &mut descriptors).unwrap();
-        let kp = keypoints_in_place(&kept);
-        n_out = kp.len().min(descriptors.rows() as usize).min(out_kps.len());
-        for (o, k) in out_kps.iter_mut().zip(kp) {
-            *o = Keypoint { x: k.x, y: k.y, response: k.response, octave: k.octave };
-        }
-    });
-    assert!(n_out >= oc.max_features / 2, "the in-place variant must keep features ({n_out})");
-
     let mut one = ORB::create(oc.max_features as i32, oc.scale_factor, oc.levels, 31, 0, 2, ORB_ScoreType::HARRIS_SCORE, 31, oc.fast_threshold).unwrap();
     m.measure("cv::ORB::detectAndCompute (600, 1 level, one call)", WARM, nk, |i| {
         cands.clear();
@@ -621,46 +559,6 @@ fn child_stages(config: &str) {
         copy_points(&p0, &mut pb);
         video::calc_optical_flow_pyr_lk(&frame_pyr_d, &ref_pyr, &p1, &mut pb, &mut stb, &mut erb, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
     });
-}
-
-/// cv::KeyPoint as laid out in memory (standard layout, 28 bytes).
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq)]
-struct CvKeyPoint {
-    x: f32,
-    y: f32,
-    size: f32,
-    angle: f32,
-    response: f32,
-    octave: i32,
-    class_id: i32,
-}
-
-/// The keypoints of a `Vector<KeyPoint>` in place, without the glue's
-/// per-element `new cv::KeyPoint`.
-fn keypoints_in_place(v: &Vector<KeyPoint>) -> &[CvKeyPoint] {
-    if v.is_empty() {
-        return &[];
-    }
-    // SAFETY: the Vector wraps a std::vector<cv::KeyPoint>, whose first member
-    // in libstdc++ is the pointer to its first element; cv::KeyPoint has the
-    // layout of CvKeyPoint (checked by assert_in_place_layout). The slice
-    // borrows `v`, so the vector cannot change while it lives.
-    unsafe {
-        let begin = *(v.as_raw() as *const *const CvKeyPoint);
-        std::slice::from_raw_parts(begin, v.len())
-    }
-}
-
-fn assert_in_place_layout(v: &Vector<KeyPoint>) {
-    assert_eq!(std::mem::size_of::<CvKeyPoint>(), 28);
-    let raw = keypoints_in_place(v);
-    assert!(raw.len() > 10);
-    for i in [0, raw.len() / 2, raw.len() - 1] {
-        let k = v.get(i).unwrap();
-        let want = CvKeyPoint { x: k.pt().x, y: k.pt().y, size: k.size(), angle: k.angle(), response: k.response(), octave: k.octave(), class_id: k.class_id() };
-        assert_eq!(raw[i], want, "std::vector<cv::KeyPoint> is not laid out as assumed");
-    }
 }
 
 fn summarize(config: &str, stage: &str, d: &[Delta]) -> Row {
