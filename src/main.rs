@@ -14,6 +14,22 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+enum CtlRequest {
+    /// The platform as it is now becomes the level reference (as PLC command 1):
+    /// the next keyframe, measured validly, is taught; the previous reference
+    /// stays if that fails. Saved to `[reference] file` when there is one.
+    ReReference {
+        /// Load `[reference] file` again instead (after `tiltcam reference` made a new one).
+        #[arg(long)]
+        reload: bool,
+    },
+    /// The next frame is a keyframe (as PLC command 3).
+    ForceKeyframe,
+    /// The reference epoch and the newest measurement.
+    Status,
+}
+
+#[derive(Subcommand)]
 enum Command {
     /// The whole appliance on the built-in synthetic camera and PLC simulator,
     /// with live rows (true vs measured tilt, latency) and a summary.
@@ -42,6 +58,9 @@ enum Command {
         /// Also serve the registers as a Modbus TCP server (server mode) on this address, for a PLC that polls.
         #[arg(long, value_name = "ADDR:PORT")]
         serve: Option<SocketAddr>,
+        /// Listen for `tiltcam ctl` (re-reference, force-keyframe, status) on this Unix socket.
+        #[arg(long, value_name = "PATH", default_value = "/tmp/tiltcam-demo.sock")]
+        control: PathBuf,
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
     },
@@ -59,8 +78,19 @@ enum Command {
         /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory at the end.
         #[arg(long, value_name = "DIR")]
         report: Option<PathBuf>,
+        /// Listen for `tiltcam ctl` on this Unix socket (instead of `[control] socket`).
+        #[arg(long, value_name = "PATH")]
+        control: Option<PathBuf>,
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
+    },
+    /// Ask the running appliance (its control socket): re-reference, force a keyframe, status.
+    Ctl {
+        /// The appliance's control socket (`[control] socket`; `tiltcam demo` uses /tmp/tiltcam-demo.sock).
+        #[arg(long, value_name = "PATH", default_value = tiltcam::app::control::DEFAULT_SOCKET)]
+        socket: PathBuf,
+        #[command(subcommand)]
+        request: CtlRequest,
     },
     /// Render a DATASET.md dataset with the synthetic camera.
     Synth {
@@ -157,10 +187,19 @@ fn main() -> ExitCode {
     tiltcam::app::init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo { seconds, json, plc, fps, every, report, no_tracking, serve, faults } => {
-            tiltcam::app::demo(tiltcam::app::DemoOptions { seconds, json, plc, fps, every, report, no_tracking, serve, faults })
+        Command::Demo { seconds, json, plc, fps, every, report, no_tracking, serve, control, faults } => {
+            tiltcam::app::demo(tiltcam::app::DemoOptions { seconds, json, plc, fps, every, report, no_tracking, serve, control: Some(control), faults })
         }
-        Command::Run { config, seconds, json, every, report, faults } => tiltcam::app::run(&config, seconds, json, every, report, &faults),
+        Command::Run { config, seconds, json, every, report, control, faults } => tiltcam::app::run(&config, seconds, json, every, report, control, &faults),
+        Command::Ctl { socket, request } => {
+            use tiltcam::app::control::ControlRequest;
+            let r = match request {
+                CtlRequest::ReReference { reload } => ControlRequest::ReReference { reload },
+                CtlRequest::ForceKeyframe => ControlRequest::ForceKeyframe,
+                CtlRequest::Status => ControlRequest::Status,
+            };
+            tiltcam::app::ctl(&socket, r)
+        }
         Command::Synth { out, kind, count, seed, noise, texture_seed, force } => tiltcam::app::synth(&out, &kind, count, seed, noise, texture_seed, force),
         Command::Eval { dataset, json, config, method, no_screening } => tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening),
         Command::EvalTable { out, json, count, seed, sets, methods, config, keep } => {

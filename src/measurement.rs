@@ -100,6 +100,9 @@ pub struct Measurement {
     /// FRAME_KIND_KEYFRAME or FRAME_KIND_TRACKED.
     pub kind: u8,
     pub _pad: [u8; 2],
+    /// The reference epoch it was measured against: 1 at start, +1 per
+    /// re-reference (the level it is a tilt from).
+    pub ref_epoch: u32,
 }
 
 impl Measurement {

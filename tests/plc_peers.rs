@@ -695,3 +695,69 @@ fn mbpoll_sees_the_camera_stall_alarm_in_server_mode() {
     assert!(healthy_after, "mbpoll never read healthy values after the stall");
     assert_faults_shown_in_time(&s);
 }
+
+/// PLC command 1 (re-reference) through the pymodbus PLC's own command word:
+/// BUSY, then DONE, and the platform (held at 2.0° / -1.5°) reads ≈ 0 from
+/// then on, valid throughout. Asked again while the camera sends black
+/// frames (nothing can be measured), it is refused with alarm 43, which
+/// stays (the measurements valid again, against the level taught first)
+/// until the PLC acknowledges alarms (command 2).
+#[test]
+fn plc_command_re_references_and_a_failed_one_raises_alarm_43_until_acknowledged() {
+    use tiltcam::app::appliance::{run_appliance, RunOptions};
+    use tiltcam::plc::registers::{COMMAND_ACK_ALARMS, COMMAND_RESULT_REFUSED, COMMAND_RE_REFERENCE};
+    let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
+    let mut plc = PyPlc::start(free_port());
+    let mut cfg = tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
+    cfg.source.profile = "constant:2.0,-1.5".into();
+    // Black frames from 6 s to 8.5 s.
+    let plan = tiltcam::faults::FaultPlan { count: Some(1), ..tiltcam::faults::FaultPlan::parse("black_frames", 12.0, 2.5).unwrap() };
+    let opts = RunOptions { seconds: Some(13.0), instance: Some(format!("peer-reref-{}", std::process::id())), plc_override: Some(plc.addr()), faults: Some(plan), ..Default::default() };
+    let t0 = Instant::now();
+    let run = std::thread::spawn(move || run_appliance(&cfg, &opts).unwrap());
+    let order = WordOrder::Abcd;
+    let reads = |plc: &mut PyPlc, x: f64, y: f64, tol: f64| {
+        let d = plc.decoded(order, 0);
+        u(&d, "status") as u16 & STATUS_VALID != 0 && (f(&d, "tilt_x_real") - x).abs() < tol && (f(&d, "tilt_y_real") - y).abs() < tol
+    };
+    wait_until("the PLC reads the tilted platform", Duration::from_secs(5), || reads(&mut plc, 2.0, -1.5, 0.1));
+
+    plc.set(offset::COMMAND, COMMAND_RE_REFERENCE);
+    let mut saw_busy = false;
+    wait_until("re-reference DONE", Duration::from_secs(4), || {
+        let r = plc.dump().1;
+        saw_busy |= r[21] == COMMAND_RESULT_BUSY;
+        r[20] == 0 && r[21] == COMMAND_RESULT_DONE
+    });
+    eprintln!("re-reference done {:.2} s into the run (BUSY seen: {saw_busy})", t0.elapsed().as_secs_f64());
+    wait_until("the PLC reads the new level", Duration::from_secs(3), || reads(&mut plc, 0.0, 0.0, 0.06));
+    assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), 0);
+    assert!(t0.elapsed() < Duration::from_millis(5800), "too slow to test the failing case in the black frames: {:?}", t0.elapsed());
+
+    // Into the black frames: the second re-reference cannot measure anything.
+    while t0.elapsed() < Duration::from_millis(6300) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    plc.set(offset::COMMAND, COMMAND_RE_REFERENCE);
+    wait_until("re-reference REFUSED", Duration::from_secs(5), || {
+        let r = plc.dump().1;
+        r[20] == 0 && r[21] == COMMAND_RESULT_REFUSED
+    });
+    assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), AlarmCode::ReReferenceFailed.code() as i64);
+    // The frames clear: valid again against the first taught level, the alarm stays.
+    wait_until("valid after the black frames", Duration::from_secs(6), || reads(&mut plc, 0.0, 0.0, 0.06));
+    assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), AlarmCode::ReReferenceFailed.code() as i64, "alarm 43 is latched");
+    plc.set(offset::COMMAND, COMMAND_ACK_ALARMS);
+    wait_until("alarms acknowledged", Duration::from_secs(3), || {
+        let d = plc.decoded(order, 0);
+        u(&d, "alarm_code") == 0 && plc.dump().1[21] == COMMAND_RESULT_DONE
+    });
+
+    let s = run.join().unwrap();
+    assert!(s.frames.balanced(), "{:?}", s.frames);
+    assert_eq!(s.valid_but_wrong, 0);
+    let oks: Vec<bool> = s.rereferences.iter().map(|r| r.ok).collect();
+    assert_eq!(oks, [true, false], "{:?}", s.rereferences);
+    assert!(s.rereferences[1].message.contains("cannot be measured"), "{}", s.rereferences[1].message);
+    assert!(s.rereferences.iter().all(|r| r.asked_by == "plc"));
+}

@@ -40,6 +40,18 @@ pub struct RunOptions {
     pub serve: Option<SocketAddr>,
     /// Inject these faults while running, and report on each (`--inject-faults`).
     pub faults: Option<crate::faults::FaultPlan>,
+    /// Listen for `tiltcam ctl` here (instead of `[control] socket`).
+    pub control: Option<std::path::PathBuf>,
+}
+
+/// `tiltcam ctl status`: the reference epoch and the newest measurement.
+fn status_line(shared: &crate::stages::Shared, m: Option<&Measurement>) -> String {
+    let epoch = shared.reference_epoch.load(Ordering::Acquire);
+    match m {
+        None => format!("reference epoch {epoch}; no measurement yet"),
+        Some(m) if m.is_valid() => format!("reference epoch {epoch}; frame {} tilt x {:+.4}° y {:+.4}° (σ {:.4}° / {:.4}°), valid", m.seq, m.tilt_x_deg, m.tilt_y_deg, m.sigma_x_deg, m.sigma_y_deg),
+        Some(m) => format!("reference epoch {epoch}; frame {} invalid ({})", m.seq, m.reason().name()),
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -113,6 +125,11 @@ pub struct Summary {
     pub served_blocks: Option<u64>,
     /// `--inject-faults`: every fault, when the registers showed it and its recovery.
     pub faults: Option<crate::faults::campaign::CampaignReport>,
+    /// Every re-reference asked for during the run, and how it went.
+    pub rereferences: Vec<super::rereference::Record>,
+    /// Valid measurements against a re-referenced level: not compared with
+    /// the synthetic truth (which stays against the scene's level).
+    pub valid_after_rereference: u64,
     /// The raw histograms, for the latency report (`--report DIR`); not in the JSON summary.
     #[serde(skip)]
     pub histograms: crate::telemetry::report::RunHistograms,
@@ -152,12 +169,12 @@ impl KindStats {
     fn new() -> Self {
         KindStats { errors: ErrorStats::default(), latency: crate::stages::new_histogram(), measurements: 0, valid: 0 }
     }
-    fn add(&mut self, m: &Measurement) {
+    fn add(&mut self, m: &Measurement, against_truth: bool) {
         self.measurements += 1;
         self.latency.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
         if m.is_valid() {
             self.valid += 1;
-            if m.truth.known == 1 {
+            if m.truth.known == 1 && against_truth {
                 self.errors.add(m.tilt_x_deg - m.truth.tilt_x_deg, m.tilt_y_deg - m.truth.tilt_y_deg);
             }
         }
@@ -197,10 +214,58 @@ fn install_signal_handlers() {
 }
 
 fn profile_named(name: &str) -> Result<TiltProfile> {
+    let usage = || anyhow!("source.profile = {name:?}: use \"demo\", \"level\" or \"constant:X,Y\" (a platform held at tilt X, Y degrees)");
     match name {
         "demo" => Ok(TiltProfile::demo()),
         "level" => Ok(TiltProfile::static_level()),
-        other => bail!("source.profile = {other:?}: use \"demo\" or \"level\""),
+        other => {
+            let (x, y) = other.strip_prefix("constant:").and_then(|xy| xy.split_once(',')).ok_or_else(usage)?;
+            let (x, y): (f64, f64) = (x.trim().parse().map_err(|_| usage())?, y.trim().parse().map_err(|_| usage())?);
+            if x.abs() > 15.0 || y.abs() > 15.0 {
+                bail!("source.profile = {name:?}: the synthetic cell renders tilts up to 15°");
+            }
+            Ok(TiltProfile::constant(crate::geometry::tilt::Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 }))
+        }
+    }
+}
+
+/// The run's measurements, summed up as they come (the main loop and the
+/// final drain alike). Errors against the synthetic truth count only for
+/// the first reference: after a re-reference the level is wherever the
+/// platform was, and the truth is still against the scene's level.
+struct Tally {
+    errors: ErrorStats,
+    valid_but_wrong: u64,
+    pipeline_us: hdrhistogram::Histogram<u64>,
+    kinds: [KindStats; 2],
+    /// Valid measurements against a later reference (not compared with the truth).
+    after_rereference: u64,
+}
+
+impl Tally {
+    fn new() -> Self {
+        Tally { errors: ErrorStats::default(), valid_but_wrong: 0, pipeline_us: crate::stages::new_histogram(), kinds: [KindStats::new(), KindStats::new()], after_rereference: 0 }
+    }
+
+    fn note(&mut self, m: &Measurement) {
+        self.pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
+        let first_reference = m.ref_epoch <= 1;
+        self.kinds[(m.kind as usize).min(1)].add(m, first_reference);
+        if !m.is_valid() {
+            return;
+        }
+        if !first_reference {
+            self.after_rereference += 1;
+            return;
+        }
+        let t = m.truth;
+        if t.known == 1 {
+            let (ex, ey) = (m.tilt_x_deg - t.tilt_x_deg, m.tilt_y_deg - t.tilt_y_deg);
+            self.errors.add(ex, ey);
+            if ex.abs() > 0.5 || ey.abs() > 0.5 || t.expect_invalid == 1 {
+                self.valid_but_wrong += 1;
+            }
+        }
     }
 }
 
@@ -212,14 +277,23 @@ pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource
             let cam = cfg.camera_model()?;
             let scene = SceneConfig::default();
             let renderer = Arc::new(Renderer::new(&cam, &scene));
-            let reference = synthetic_reference(&renderer, &vision.orb)?;
+            // The commissioned reference when one is given, else the cell's level image.
+            let reference = match &cfg.reference.file {
+                Some(f) => super::commission::load_reference_file(cfg, &cfg.resolve(f), &cam)?,
+                None => synthetic_reference(&renderer, &vision.orb)?,
+            };
             let opts = SyntheticOptions { fps: cfg.source.fps, noise_sigma: cfg.source.noise, seed: cfg.source.seed, ..Default::default() };
             let src = SyntheticSource::with_renderer(renderer, profile_named(&cfg.source.profile)?, opts).map_err(|e| anyhow!("{e}"))?;
             Ok((cam, Box::new(src), reference))
         }
         SourceKind::Replay => {
             let dir = cfg.resolve(cfg.source.dir.as_ref().expect("checked at load"));
-            super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb)
+            let (cam, src, reference) = super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb)?;
+            // A recording measured against the commissioned reference, when one is given.
+            match &cfg.reference.file {
+                Some(f) => Ok((cam, src, super::commission::load_reference_file(cfg, &cfg.resolve(f), &cam)?)),
+                None => Ok((cam, src, reference)),
+            }
         }
         SourceKind::V4l2 => super::commission::v4l2_source(cfg),
     }
@@ -355,13 +429,27 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         None => None,
     };
 
+    // Re-reference (PLC command 1, `tiltcam ctl re-reference`) and the control socket.
+    let reference_file = cfg.reference.file.as_ref().map(|f| cfg.resolve(f));
+    let mut rereference = super::rereference::Desk::new(running.references().clone(), writer_shared.clone(), reference_file);
+    let control = match opts.control.clone().or_else(|| cfg.control.socket.clone().map(|p| cfg.resolve(&p))) {
+        Some(path) => match super::control::ControlSocket::bind(&path) {
+            Ok(c) => {
+                eprintln!("tiltcam: control socket {} (tiltcam ctl --socket {} re-reference | force-keyframe | status)", path.display(), path.display());
+                Some(c)
+            }
+            Err(e) => {
+                eprintln!("tiltcam: warning: no control socket: {e:#}");
+                None
+            }
+        },
+        None => None,
+    };
+
     let t_start = monotonic_ns();
     let deadline = opts.seconds.map(|s| t_start + (s * 1e9) as u64);
-    let mut errors = ErrorStats::default();
-    let mut valid_but_wrong = 0u64;
-    let mut pipeline_us = crate::stages::new_histogram();
+    let mut tally = Tally::new();
     let mut seen = 0u64;
-    let mut kinds = [KindStats::new(), KindStats::new()];
     let mut pending_row: Option<Measurement> = None;
     if opts.every > 0 {
         println!("{:>7} {:>8} {:>8}  {:>8} {:>8}  {:>7} {:>7}  {:>6} {:>5} {:>7}", "seq", "true_x", "true_y", "meas_x", "meas_y", "err_x", "err_y", "valid", "inl", "e2e_ms");
@@ -372,40 +460,52 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             break;
         }
         // PLC commands. 3 forces a keyframe (the capture stage takes the flag
-        // on its next frame); 2 acknowledges alarms (they clear by themselves
-        // when the fault does, so there is nothing to latch); 1, re-reference,
-        // needs commissioning's reference swap, not built yet: refused. Any
-        // other value is refused and logged, never acted on.
+        // on its next frame); 2 acknowledges alarms (the watchdog's clear by
+        // themselves when the fault does; a failed re-reference's alarm 43
+        // stays until acknowledged); 1 re-references: the writer shows BUSY
+        // until the job answers. Any other value is refused and logged, never acted on.
         if let Some(cmd) = writer_shared.take_command() {
-            use crate::plc::registers::{COMMAND_ACK_ALARMS, COMMAND_FORCE_KEYFRAME, COMMAND_RESULT_DONE, COMMAND_RESULT_REFUSED};
-            let result = match cmd {
+            use crate::plc::registers::{COMMAND_ACK_ALARMS, COMMAND_FORCE_KEYFRAME, COMMAND_RESULT_DONE, COMMAND_RESULT_REFUSED, COMMAND_RE_REFERENCE};
+            match cmd {
                 COMMAND_FORCE_KEYFRAME => {
                     running.shared().force_keyframe.store(true, Ordering::Release);
-                    COMMAND_RESULT_DONE
+                    writer_shared.complete_command(COMMAND_RESULT_DONE);
                 }
-                COMMAND_ACK_ALARMS => COMMAND_RESULT_DONE,
+                COMMAND_ACK_ALARMS => {
+                    running.shared().acknowledge_alarms();
+                    writer_shared.complete_command(COMMAND_RESULT_DONE);
+                }
+                COMMAND_RE_REFERENCE => rereference.ask(super::rereference::Asker::Plc, super::rereference::Request::Teach),
                 other => {
-                    tracing::warn!(command = other, "PLC command refused (unknown, or re-reference which this build cannot do while running)");
-                    COMMAND_RESULT_REFUSED
+                    tracing::warn!(command = other, "PLC command refused (unknown)");
+                    writer_shared.complete_command(COMMAND_RESULT_REFUSED);
                 }
-            };
-            writer_shared.complete_command(result);
+            }
         }
+        if let Some(p) = control.as_ref().and_then(|c| c.try_next()) {
+            use super::control::ControlRequest;
+            match p.request {
+                ControlRequest::ReReference { reload } => {
+                    let what = if reload { super::rereference::Request::Reload } else { super::rereference::Request::Teach };
+                    rereference.ask(super::rereference::Asker::Socket(p), what);
+                }
+                ControlRequest::ForceKeyframe => {
+                    running.shared().force_keyframe.store(true, Ordering::Release);
+                    p.answer(Ok("the next frame is a keyframe".into()));
+                }
+                ControlRequest::Status => {
+                    let m = running.shared().latest.newer_than(0).map(|(_, m)| m);
+                    p.answer(Ok(status_line(running.shared(), m.as_ref())));
+                }
+            }
+        }
+        rereference.poll();
         let Ok(m) = tap_rx.recv_timeout(Duration::from_millis(50)) else { continue };
         seen += 1;
         if let Some((c, _)) = &mut faults {
             c.note_measurement(&m);
         }
-        kinds[(m.kind as usize).min(1)].add(&m);
-        pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
-        let t = m.truth;
-        if m.is_valid() && t.known == 1 {
-            let (ex, ey) = (m.tilt_x_deg - t.tilt_x_deg, m.tilt_y_deg - t.tilt_y_deg);
-            errors.add(ex, ey);
-            if ex.abs() > 0.5 || ey.abs() > 0.5 || t.expect_invalid == 1 {
-                valid_but_wrong += 1;
-            }
-        }
+        tally.note(&m);
         if opts.every > 0 && seen % opts.every == 1 {
             if let Some(p) = pending_row.take() {
                 print_row(&p, None);
@@ -441,16 +541,10 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
     let serve_stats = server_mode.map(|s| s.stop());
     // Measurements still in the tap after the pipeline drained.
     for m in tail.into_iter().chain(tap_rx.try_iter()) {
-        kinds[(m.kind as usize).min(1)].add(&m);
-        pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
-        if m.is_valid() && m.truth.known == 1 {
-            let (ex, ey) = (m.tilt_x_deg - m.truth.tilt_x_deg, m.tilt_y_deg - m.truth.tilt_y_deg);
-            errors.add(ex, ey);
-            if ex.abs() > 0.5 || ey.abs() > 0.5 || m.truth.expect_invalid == 1 {
-                valid_but_wrong += 1;
-            }
-        }
+        tally.note(&m);
     }
+    let rereferences = rereference.finish();
+    let Tally { errors, valid_but_wrong, pipeline_us, kinds, after_rereference } = tally;
     // Let the writer put the last measurement on the wire, then stop it.
     std::thread::sleep(Duration::from_millis(50));
     writer_stop.store(true, Ordering::SeqCst);
@@ -558,6 +652,8 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         supervisor: supervisor_stats,
         served_blocks: serve_stats.map(|s| s.blocks),
         faults: fault_report,
+        rereferences,
+        valid_after_rereference: after_rereference,
         histograms: crate::telemetry::report::RunHistograms::from_stage_reports(&report.stages, writer_stats.as_ref().map(|w| &w.e2e_us)),
     })
 }
@@ -574,6 +670,12 @@ impl Summary {
         }
         println!("accuracy  rms x {:.4}°  y {:.4}°   max |err| x {:.4}°  y {:.4}°   over {} valid frames, valid-but-wrong {}",
             self.rms_deg.tilt_x, self.rms_deg.tilt_y, self.max_abs_deg.tilt_x, self.max_abs_deg.tilt_y, self.valid_with_truth, self.valid_but_wrong);
+        if self.valid_after_rereference > 0 {
+            println!("          {} valid frames after a re-reference are not compared with the truth (it stays against the scene's level)", self.valid_after_rereference);
+        }
+        for r in &self.rereferences {
+            println!("reference {} ({}, asked by {}): {}", if r.ok { "re-referenced" } else { "NOT re-referenced" }, r.request, r.asked_by, r.message);
+        }
         let e = &self.e2e_us;
         println!("latency   capture→PLC ack  p50 {} µs  p99 {} µs  p99.9 {} µs  max {} µs ({} writes)", e.p50, e.p99, e.p999, e.max, e.count);
         let p = &self.pipeline_us;

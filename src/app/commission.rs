@@ -502,14 +502,20 @@ pub fn v4l2_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource>
     let file = cfg.reference.file.as_ref().ok_or_else(|| {
         anyhow!("source.kind = \"v4l2\" needs the level reference made at commissioning: add [reference] file = \"…/reference.tkf\" (written by `tiltcam reference`)")
     })?;
-    let path = cfg.resolve(file);
-    let kff = read_keyframe(&path)?;
-    kff.check_camera(&cam, &path.display().to_string())?;
-    for d in kff.orb.differences(&cfg.orb) {
-        eprintln!("tiltcam: warning: {}: made with other ORB settings ({d}); re-run `tiltcam reference --config` with this rt-config", path.display());
-    }
+    let kf = load_reference_file(cfg, &cfg.resolve(file), &cam)?;
     let device = cfg.source.device.clone().unwrap_or_else(|| PathBuf::from("/dev/video0"));
     let fps = cfg.source.fps.round().max(1.0) as u32;
     let src = V4l2Source::open(&V4l2Config::new(&device, cam.width, cam.height, fps)).map_err(|e| anyhow!("{e}"))?;
-    Ok((cam, Box::new(src), kff.keyframe))
+    Ok((cam, Box::new(src), kf))
+}
+
+/// The reference keyframe of `[reference] file`, checked against the camera
+/// it will measure (and warned about when made with other ORB settings).
+pub fn load_reference_file(cfg: &AppConfig, path: &Path, cam: &CameraModel) -> Result<ReferenceKeyframe> {
+    let kff = read_keyframe(path)?;
+    kff.check_camera(cam, &path.display().to_string())?;
+    for d in kff.orb.differences(&cfg.orb) {
+        eprintln!("tiltcam: warning: {}: made with other ORB settings ({d}); re-run `tiltcam reference --config` with this rt-config", path.display());
+    }
+    Ok(kff.keyframe)
 }

@@ -27,6 +27,7 @@ pub struct AppConfig {
     pub tracking: crate::stages::track::TrackingConfig,
     pub plc: PlcSection,
     pub reference: ReferenceSection,
+    pub control: ControlSection,
     /// Where the file was read from (relative paths in it are relative to its folder).
     #[serde(skip)]
     pub path: Option<PathBuf>,
@@ -75,11 +76,22 @@ impl Default for SourceSection {
 }
 
 /// `[reference]`: the level reference made at commissioning by `tiltcam
-/// reference` (`file = "reference.tkf"`); what a V4L2 camera is measured against.
+/// reference` (`file = "reference.tkf"`); what a V4L2 camera is measured
+/// against (the synthetic and replay sources too, when given). A live
+/// re-reference writes its new level over this file (the previous one kept
+/// as `reference.tkf.prev`).
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReferenceSection {
     pub file: Option<PathBuf>,
+}
+
+/// `[control]`: the local socket `tiltcam ctl` talks to (re-reference,
+/// force a keyframe, status). None: no socket.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ControlSection {
+    pub socket: Option<PathBuf>,
 }
 
 /// `[rt]`: what to do when the system refuses real-time requests.

@@ -4,9 +4,11 @@ pub mod appliance;
 pub mod check_system;
 pub mod commission;
 pub mod config;
+pub mod control;
 pub mod eval;
 pub mod replay;
 pub mod report_cmd;
+pub mod rereference;
 
 use anyhow::{Context, Result};
 use appliance::{run_appliance, RunOptions, Summary};
@@ -38,6 +40,8 @@ pub struct DemoOptions {
     pub serve: Option<SocketAddr>,
     /// `--inject-faults` and its timing.
     pub faults: crate::faults::FaultArgs,
+    /// The control socket for `tiltcam ctl`.
+    pub control: Option<PathBuf>,
 }
 
 fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
@@ -69,15 +73,33 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
         cfg.tracking.enabled = false;
     }
     let faults = o.faults.plan()?;
-    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None, serve: o.serve, faults })?;
+    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None, serve: o.serve, faults, control: o.control })?;
     finish(&summary, o.json.as_deref(), o.report.as_deref())
 }
 
-pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u64, report: Option<PathBuf>, faults: &crate::faults::FaultArgs) -> Result<ExitCode> {
+pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u64, report: Option<PathBuf>, control: Option<PathBuf>, faults: &crate::faults::FaultArgs) -> Result<ExitCode> {
     let cfg = AppConfig::load(config)?;
     let faults = faults.plan()?;
-    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None, serve: None, faults })?;
+    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None, serve: None, faults, control })?;
     finish(&summary, json.as_deref(), report.as_deref())
+}
+
+/// `tiltcam ctl`: 0 when the appliance did it, 1 when it refused, 2 when it cannot be reached.
+pub fn ctl(socket: &Path, request: control::ControlRequest) -> Result<ExitCode> {
+    match control::send(socket, request) {
+        Ok(answer) => {
+            println!("{answer}");
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) if e.to_string().contains("is the appliance running") => {
+            eprintln!("tiltcam ctl: {e:#}");
+            Ok(ExitCode::from(2))
+        }
+        Err(e) => {
+            eprintln!("tiltcam ctl: {request}: {e:#}", request = request.line());
+            Ok(ExitCode::from(1))
+        }
+    }
 }
 
 pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, texture_seed: Option<u64>, force: bool) -> Result<ExitCode> {

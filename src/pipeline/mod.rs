@@ -10,7 +10,7 @@ use crate::stages::capture::SourceEvents;
 use crate::stages::chain::VisionConfig;
 use crate::stages::messages::STAGE_NAMES;
 use crate::stages::pose::PoseSolver;
-use crate::stages::{self, Budgets, Shared, StageReport};
+use crate::stages::{self, Budgets, ReferenceHandoffs, Shared, StageReport};
 use crate::supervisor::FrameCounts;
 use anyhow::{anyhow, Result};
 use serde::Deserialize;
@@ -52,6 +52,32 @@ enum StageOutput {
 pub struct Running {
     shared: Arc<Shared>,
     threads: Vec<StageThread<Result<StageOutput>>>,
+    references: Arc<ReferenceControl>,
+}
+
+/// Swapping the reference of the running pipeline (re-reference), from any
+/// non-real-time thread.
+pub struct ReferenceControl {
+    shared: Arc<Shared>,
+    handoffs: Arc<ReferenceHandoffs>,
+    /// What a new reference's stage state is built from.
+    camera: CameraModel,
+    vision: VisionConfig,
+    /// The reference new frames are measured against (the newest installed).
+    current: std::sync::Mutex<Arc<ReferenceKeyframe>>,
+    /// One swap at a time.
+    swapping: std::sync::Mutex<()>,
+}
+
+/// Why `Running::install_reference` did not install.
+#[derive(Debug, thiserror::Error)]
+pub enum InstallError {
+    #[error("a re-reference is still being taken up by the stages: try again in a moment")]
+    Busy,
+    #[error("the new reference is for {got_w}x{got_h} images, the camera delivers {want_w}x{want_h}")]
+    WrongSize { got_w: u32, got_h: u32, want_w: u32, want_h: u32 },
+    #[error("building the stages' state for the new reference: {0:#}")]
+    Build(anyhow::Error),
 }
 
 /// Everything the pipeline measured about itself, after it drained.
@@ -81,6 +107,8 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
     opencv::core::set_num_threads(1).map_err(|e| anyhow!("opencv set_num_threads: {e}"))?;
     channel::cleanup_dead_nodes();
     let shared = Arc::new(Shared::new(spec.budgets, tap));
+    shared.snapshot.reserve((spec.camera.width * spec.camera.height) as usize);
+    let handoffs = Arc::new(ReferenceHandoffs::default());
     let barrier = Arc::new(Barrier::new(6));
     let links = Links::new(spec.instance.clone());
     let policy = spec.rt_policy;
@@ -104,21 +132,21 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, w, h, &b).map(StageOutput::Stage)))?);
     }
     {
-        let (sh, ln, b, r) = (shared.clone(), links.clone(), barrier.clone(), reference.clone());
+        let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
         let cfg = spec.vision.matching.clone();
-        threads.push(spawn("match", &spec.threads.matcher, Box::new(move || stages::matcher::run(&sh, &ln, &cfg, &r, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn("match", &spec.threads.matcher, Box::new(move || stages::matcher::run(&sh, &ln, &cfg, r, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
-        let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
+        let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
         let cam = spec.camera;
         let mut solver = PoseSolver::new(&spec.vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, crate::stages::messages::MAX_CORRESPONDENCES);
         let tracking = spec.vision.tracking.clone();
-        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, &tracking, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, &tracking, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
-        let (sh, ln, b, r) = (shared.clone(), links.clone(), barrier.clone(), reference.clone());
+        let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
         let (tracking, cam) = (spec.vision.tracking.clone(), spec.camera);
-        threads.push(spawn("track", &spec.threads.track, Box::new(move || stages::track::run(&sh, &ln, &tracking, &r, &cam, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn("track", &spec.threads.track, Box::new(move || stages::track::run(&sh, &ln, &tracking, &r, &cam, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
@@ -127,12 +155,25 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
             stages::capture::run(&sh, &ln, source.as_mut(), &tracking, &b).map(|(r, e)| StageOutput::Capture(r, e))
         }))?);
     }
-    Ok(Running { shared, threads })
+    let references = Arc::new(ReferenceControl {
+        shared: shared.clone(),
+        handoffs,
+        camera: spec.camera,
+        vision: spec.vision.clone(),
+        current: std::sync::Mutex::new(reference),
+        swapping: std::sync::Mutex::new(()),
+    });
+    Ok(Running { shared, threads, references })
 }
 
 impl Running {
     pub fn shared(&self) -> &Arc<Shared> {
         &self.shared
+    }
+
+    /// Re-referencing this pipeline while it runs.
+    pub fn references(&self) -> &Arc<ReferenceControl> {
+        &self.references
     }
 
     /// Ask the capture stage to stop; the others drain what is in flight.
@@ -172,6 +213,66 @@ impl Running {
         stages.sort_by_key(|r| r.stage);
         let best_effort = grants.iter().any(|(_, g)| g.degraded);
         Ok(PipelineReport { frames: self.shared.accounting.snapshot(), stages, source_events, grants, best_effort })
+    }
+}
+
+impl ReferenceControl {
+    pub fn shared(&self) -> &Arc<Shared> {
+        &self.shared
+    }
+
+    pub fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+
+    pub fn vision(&self) -> &VisionConfig {
+        &self.vision
+    }
+
+    /// The reference new frames are measured against.
+    pub fn current(&self) -> Arc<ReferenceKeyframe> {
+        self.current.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Swap the reference without stopping: build every stage's state for
+    /// `new` here (on the caller's thread: it allocates and takes a few ms),
+    /// offer it, then publish the next epoch. Frames captured from then on
+    /// are measured against `new`, each stage changing over with the epoch's
+    /// first frame (a keyframe); frames already in flight finish against the
+    /// old one. Returns the new epoch; `Shared::measured_epoch` reaching it
+    /// says a valid measurement against `new` is out.
+    pub fn install(&self, new: Arc<ReferenceKeyframe>) -> Result<u32, InstallError> {
+        let _one_at_a_time = self.swapping.try_lock().map_err(|_| InstallError::Busy)?;
+        self.handoffs.collect();
+        if self.handoffs.pending() {
+            return Err(InstallError::Busy);
+        }
+        if (new.width, new.height) != (self.camera.width, self.camera.height) {
+            return Err(InstallError::WrongSize { got_w: new.width, got_h: new.height, want_w: self.camera.width, want_h: self.camera.height });
+        }
+        let matcher = crate::stages::matcher::Matcher::new(&self.vision.matching, &new, crate::stages::messages::MAX_FEATURES);
+        // Without tracking the track stage gets no frames and would never take its part.
+        let tracker = match self.vision.tracking.enabled {
+            true => Some(crate::stages::track::Tracker::new(&self.vision.tracking, &new, &self.camera).map_err(InstallError::Build)?),
+            false => None,
+        };
+        let epoch = self.shared.reference_epoch.load(Ordering::Acquire) + 1;
+        // The slots are empty (checked above, and only this thread offers).
+        let offered = self.handoffs.level.offer(epoch, new.plane.r_ref).is_ok()
+            && tracker.is_none_or(|t| self.handoffs.tracker.offer(epoch, t).is_ok())
+            && self.handoffs.matcher.offer(epoch, (new.clone(), matcher)).is_ok();
+        if !offered {
+            self.handoffs.withdraw();
+            return Err(InstallError::Busy);
+        }
+        *self.current.lock().unwrap_or_else(|e| e.into_inner()) = new;
+        self.shared.reference_epoch.store(epoch, Ordering::Release);
+        Ok(epoch)
+    }
+
+    /// Free the state the stages handed back after a swap.
+    pub fn collect_retired(&self) {
+        self.handoffs.collect();
     }
 }
 

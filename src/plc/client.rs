@@ -460,6 +460,7 @@ const NO_MEASUREMENT: Measurement = Measurement {
     valid: 0,
     kind: 0xFF,
     _pad: [0; 2],
+    ref_epoch: 0,
 };
 
 /// The PLC writer thread.

@@ -4,6 +4,7 @@
 //! so there is no drift, no triangulation and no scale ambiguity.
 
 pub mod file;
+pub mod live;
 pub mod teach;
 
 use crate::camera::Intrinsics;
@@ -62,6 +63,7 @@ impl PlanePose {
     }
 }
 
+#[derive(Clone)]
 pub struct ReferenceKeyframe {
     pub plane: PlanePose,
     pub intrinsics: Intrinsics,

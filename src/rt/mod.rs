@@ -1,5 +1,6 @@
 //! Real-time plumbing: clock, threads, channels, latest-value handoff.
 pub mod clock;
+pub mod handoff;
 pub mod latest;
 pub mod channel;
 pub mod memory;

@@ -41,6 +41,8 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
     let mut since_keyframe: u32 = 0;
     // Seq of the newest keyframe issued (0: none yet).
     let mut last_key: u64 = 0;
+    // The reference epoch of the last frame (the first frame is a keyframe anyway).
+    let mut last_epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let result = loop {
         shared.beat(STAGE_CAPTURE);
         if shared.should_stop() {
@@ -69,13 +71,17 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
                 let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
                 // The keyframe policy (the feedback flag also carries the PLC's force command).
                 let needed = shared.keyframe_needed(seq, last_key);
-                let keyframe = !tracking.enabled || needed || since_keyframe + 1 >= tracking.max_interval_frames;
+                // A new reference (re-reference) starts with a keyframe: the tracks belong to the old one.
+                let epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
+                let new_epoch = epoch != last_epoch;
+                last_epoch = epoch;
+                let keyframe = !tracking.enabled || needed || new_epoch || since_keyframe + 1 >= tracking.max_interval_frames;
                 let kind = if keyframe { FRAME_KIND_KEYFRAME } else { FRAME_KIND_TRACKED };
                 since_keyframe = if keyframe { 0 } else { since_keyframe + 1 };
                 if keyframe {
                     last_key = seq;
                 }
-                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind, key_seq: last_key, ..Default::default() };
+                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind, key_seq: last_key, ref_epoch: epoch, ..Default::default() };
                 hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
                 hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
                 report.service_us.saturating_record(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000);
@@ -95,7 +101,7 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
             Err(SourceError::Corrupt(_)) => {
                 seq += 1;
                 shared.accounting.captured();
-                let hdr = FrameHeader { seq, t_capture_ns: monotonic_ns(), width: w, height: h, kind: FRAME_KIND_TRACKED, key_seq: last_key, ..Default::default() };
+                let hdr = FrameHeader { seq, t_capture_ns: monotonic_ns(), width: w, height: h, kind: FRAME_KIND_TRACKED, key_seq: last_key, ref_epoch: last_epoch, ..Default::default() };
                 if let Err(e) = forward_drop(&drops, shared, &hdr, DropReason::SourceError) {
                     break Err(e.context("capture"));
                 }

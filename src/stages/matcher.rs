@@ -197,7 +197,8 @@ pub fn run(
     shared: &super::Shared,
     links: &crate::rt::channel::Links,
     cfg: &MatchConfig,
-    reference: &ReferenceKeyframe,
+    reference: std::sync::Arc<ReferenceKeyframe>,
+    handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> anyhow::Result<super::StageReport> {
     use super::messages::{DropReason, Features, MatchSet, MAX_FEATURES, STAGE_MATCH, STAGE_ORB};
@@ -207,21 +208,41 @@ pub fn run(
         let tx = links.merged_tx::<MatchSet>(&node, "matches")?;
         Ok((node, rx, tx))
     })?;
-    let mut matcher = Matcher::new(cfg, reference, MAX_FEATURES);
+    let mut reference = reference;
+    let mut matcher = Matcher::new(cfg, &reference, MAX_FEATURES);
+    let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let mut report = super::StageReport::new(STAGE_MATCH);
     while let Some(input) = super::next_input(&rx, shared, STAGE_MATCH, STAGE_ORB)? {
         let f: &Features = &input;
         let mut hdr = f.hdr;
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_ORB);
-        if super::is_stale(shared, STAGE_MATCH, &hdr, t_in) {
-            super::forward_drop(&tx, shared, &hdr, DropReason::Stale)?;
+        // The first frame of a new reference epoch: change over to its
+        // reference and matcher (built off this thread; the old ones are
+        // handed back to be freed there).
+        if hdr.ref_epoch != epoch {
+            if let Some(new) = handoffs.matcher.take(hdr.ref_epoch) {
+                let old_ref = std::mem::replace(&mut reference, new.0);
+                let old_matcher = std::mem::replace(&mut matcher, new.1);
+                handoffs.matcher.retire((old_ref, old_matcher));
+                epoch = hdr.ref_epoch;
+            }
+        }
+        let why = if super::is_stale(shared, STAGE_MATCH, &hdr, t_in) {
+            Some(DropReason::Stale)
+        } else if hdr.ref_epoch != epoch {
+            Some(DropReason::ReferenceSwap)
+        } else {
+            None
+        };
+        if let Some(why) = why {
+            super::forward_drop(&tx, shared, &hdr, why)?;
             continue;
         }
         let mut out = tx.loan_zeroed()?;
         let set: &mut MatchSet = out.payload_mut();
         let n = f.count as usize;
-        let stats = matcher.match_frame(reference, &f.keypoints[..n], &f.descriptors[..n], &mut set.pairs);
+        let stats = matcher.match_frame(&reference, &f.keypoints[..n], &f.descriptors[..n], &mut set.pairs);
         drop(input);
         if stats.screened < MIN_PAIRS {
             // A keyframe that found nothing (the next frame tries again).

@@ -39,16 +39,20 @@ pub enum DropReason {
     Overrun = 3,
     NoFeatures = 4,
     TooFewMatches = 5,
+    /// Measured against a reference that was replaced while the frame was in
+    /// flight (a re-reference): its tilt would be against the old level.
+    ReferenceSwap = 6,
 }
 
 impl DropReason {
-    pub const ALL: [DropReason; 6] = [
+    pub const ALL: [DropReason; 7] = [
         DropReason::None,
         DropReason::Stale,
         DropReason::SourceError,
         DropReason::Overrun,
         DropReason::NoFeatures,
         DropReason::TooFewMatches,
+        DropReason::ReferenceSwap,
     ];
     pub fn from_u8(v: u8) -> DropReason {
         Self::ALL.get(v as usize).copied().unwrap_or(DropReason::SourceError)
@@ -69,6 +73,7 @@ impl DropReason {
             DropReason::Overrun => "overrun",
             DropReason::NoFeatures => "no_features",
             DropReason::TooFewMatches => "too_few_matches",
+            DropReason::ReferenceSwap => "reference_swap",
         }
     }
 }
@@ -103,7 +108,11 @@ pub struct FrameHeader {
     /// the pose stage an empty set marked with it, so the PLC sees an invalid
     /// measurement for that frame at once (not the previous value).
     pub drop_reason: u8,
-    pub _pad: [u8; 6],
+    pub _pad: [u8; 2],
+    /// The reference epoch the frame is measured against (`Shared::reference_epoch`
+    /// when it was captured): a re-reference takes effect from one frame on,
+    /// in every stage alike.
+    pub ref_epoch: u32,
 }
 
 impl FrameHeader {
@@ -165,6 +174,9 @@ pub struct Seed {
     pub _pad: [u8; 3],
     /// Pairs in `pairs` (0: the pose only, keep the tracks).
     pub count: u32,
+    /// The reference epoch of the measured frame (its 3D points and pose belong to it).
+    pub ref_epoch: u32,
+    pub _pad2: u32,
     /// Platform → camera: rotation (row-major) and translation.
     pub rot: [f64; 9],
     pub t: [f64; 3],

@@ -76,6 +76,54 @@ pub struct Shared {
     /// What the camera last said (`SOURCE_*`): the watchdog tells a silent
     /// camera from one that is gone.
     pub source_state: std::sync::atomic::AtomicU8,
+    /// The reference epoch new frames are measured against: +1 per
+    /// re-reference, published after every stage's new state is on offer
+    /// (`pipeline::Running::install_reference`). The capture stage stamps it
+    /// on each frame; the first frame of a new epoch is a keyframe.
+    pub reference_epoch: std::sync::atomic::AtomicU32,
+    /// The newest reference epoch the pose stage has measured validly: a
+    /// re-reference is done when this reaches its epoch.
+    pub measured_epoch: std::sync::atomic::AtomicU32,
+    /// One keyframe's image and pose, for teaching the reference live.
+    pub snapshot: crate::reference::live::Snapshot,
+    /// An alarm the application raised that stays until the PLC
+    /// acknowledges alarms (command 2), e.g. a failed re-reference; the
+    /// supervisor shows it while the watchdog has nothing worse. 0 = none.
+    pub latched_alarm: std::sync::atomic::AtomicU16,
+}
+
+/// Where the stages find their state for a new reference (re-reference while
+/// running), built off their threads by `pipeline::Running::install_reference`:
+/// each stage takes its part with the first frame of the new epoch.
+#[derive(Default)]
+pub struct ReferenceHandoffs {
+    /// The match stage: the reference and a matcher over its descriptors.
+    pub matcher: crate::rt::handoff::Handoff<(std::sync::Arc<crate::reference::ReferenceKeyframe>, matcher::Matcher)>,
+    /// The track stage: a tracker with the new reference image as its template.
+    pub tracker: crate::rt::handoff::Handoff<track::Tracker>,
+    /// The pose stage: the level rotation tilt is measured from.
+    pub level: crate::rt::handoff::Handoff<nalgebra::Rotation3<f64>>,
+}
+
+impl ReferenceHandoffs {
+    /// Is a swap still being taken up by some stage?
+    pub fn pending(&self) -> bool {
+        self.matcher.pending() || self.tracker.pending() || self.level.pending()
+    }
+
+    /// Drop what the stages retired (on the caller's thread).
+    pub fn collect(&self) {
+        self.matcher.collect();
+        self.tracker.collect();
+        self.level.collect();
+    }
+
+    /// Take back offers no stage took (an abandoned swap).
+    pub fn withdraw(&self) {
+        self.matcher.withdraw();
+        self.tracker.withdraw();
+        self.level.withdraw();
+    }
 }
 
 /// `Shared::source_state`: frames arrive; the last call timed out; the device is gone.
@@ -99,6 +147,10 @@ impl Shared {
             force_keyframe: AtomicBool::new(false),
             stall_until_ns: Default::default(),
             source_state: Default::default(),
+            reference_epoch: std::sync::atomic::AtomicU32::new(1),
+            measured_epoch: Default::default(),
+            latched_alarm: Default::default(),
+            snapshot: Default::default(),
         }
     }
 
@@ -122,6 +174,21 @@ impl Shared {
         let forced = self.force_keyframe.swap(false, Ordering::AcqRel);
         let wanted = self.keyframe_wanted.load(Ordering::Acquire);
         forced || (wanted != 0 && (last_key < wanted || seq >= last_key + KEYFRAME_REISSUE_FRAMES))
+    }
+
+    /// Raise `alarm` until acknowledged.
+    pub fn latch_alarm(&self, alarm: crate::plc::registers::AlarmCode) {
+        self.latched_alarm.store(alarm.code(), Ordering::Release);
+    }
+
+    /// Clear `alarm` if it is the one latched.
+    pub fn clear_alarm(&self, alarm: crate::plc::registers::AlarmCode) {
+        let _ = self.latched_alarm.compare_exchange(alarm.code(), 0, Ordering::AcqRel, Ordering::Acquire);
+    }
+
+    /// PLC command 2.
+    pub fn acknowledge_alarms(&self) {
+        self.latched_alarm.store(0, Ordering::Release);
     }
 
     pub fn beat(&self, stage: usize) {

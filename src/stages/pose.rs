@@ -76,6 +76,13 @@ impl PoseSolver {
         PoseSolver { cfg: cfg.clone(), k, r_ref, width: width as f64, height: height as f64, mask: vec![false; max_pairs], last_pose: None }
     }
 
+    /// A new level (re-reference): tilt is measured from `r_ref` from now on,
+    /// and the last pose no longer serves as a prior.
+    pub fn set_level(&mut self, r_ref: Rotation3<f64>) {
+        self.r_ref = r_ref;
+        self.last_pose = None;
+    }
+
     /// The LM inlier mask of the last `solve` (one flag per pair given).
     pub fn inlier_mask(&self) -> &[bool] {
         &self.mask
@@ -180,6 +187,7 @@ pub fn run(
     links: &crate::rt::channel::Links,
     solver: &mut PoseSolver,
     tracking: &crate::stages::track::TrackingConfig,
+    handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> anyhow::Result<super::StageReport> {
     use super::messages::{DropReason, MatchSet, Seed, STAGE_MATCH, STAGE_POSE, STAGE_TRACK};
@@ -191,18 +199,34 @@ pub fn run(
         Ok((node, rx, seed_tx))
     })?;
     let mut report = super::StageReport::new(STAGE_POSE);
+    // The reference epoch the level rotation belongs to, and the newest
+    // epoch measured validly (told to `Shared::measured_epoch` on change).
+    let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
+    let mut measured_epoch = 0u32;
     while let Some(input) = super::next_input_from(&rx, shared, STAGE_POSE, &[STAGE_MATCH, STAGE_TRACK])? {
         let set: &MatchSet = &input;
         let mut hdr = set.hdr;
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let tracked = hdr.kind == FRAME_KIND_TRACKED;
         let t_in = report.arrive(&mut hdr, if tracked { STAGE_TRACK } else { STAGE_MATCH });
-        // A frame an earlier stage dropped (its marker), or one too old now:
-        // the PLC gets an invalid measurement naming why, for this frame.
+        // The first frame of a new reference epoch brings its level (built off this thread).
+        if hdr.ref_epoch > epoch {
+            if let Some(r_ref) = handoffs.level.take(hdr.ref_epoch) {
+                solver.set_level(r_ref);
+                epoch = hdr.ref_epoch;
+            }
+        }
+        // A frame an earlier stage dropped (its marker), one too old now, or
+        // one of a reference replaced while it was in flight: the PLC gets an
+        // invalid measurement naming why, for this frame.
         let stale = || super::is_stale(shared, STAGE_POSE, &hdr, t_in).then_some(DropReason::Stale);
-        if let Some(why) = hdr.dropped().or_else(stale) {
+        let swapped = || (hdr.ref_epoch != epoch).then_some(DropReason::ReferenceSwap);
+        if let Some(why) = hdr.dropped().or_else(stale).or_else(swapped) {
             if hdr.drop_reason == 0 && !tracked {
                 shared.want_keyframe_after(hdr.seq);
+            }
+            if !tracked {
+                shared.snapshot.offer_pose(hdr.seq, None, (0.0, 0.0));
             }
             shared.accounting.dropped(why);
             let m = Measurement {
@@ -212,6 +236,7 @@ pub fn run(
                 truth: hdr.truth,
                 kind: hdr.kind,
                 invalid_reason: why.invalid_reason().code(),
+                ref_epoch: hdr.ref_epoch,
                 ..Default::default()
             };
             publish(shared, m);
@@ -220,10 +245,17 @@ pub fn run(
         let n = set.count as usize;
         let outcome = solver.solve(&set.pairs[..n], tracked, hdr.seq);
         report.depart(&mut hdr);
-        let mut m = Measurement { seq: hdr.seq, t_capture_ns: hdr.t_capture_ns, t_measured_ns: hdr.stamps.t_out[STAGE_POSE], truth: hdr.truth, kind: hdr.kind, ..Default::default() };
+        let mut m = Measurement { seq: hdr.seq, t_capture_ns: hdr.t_capture_ns, t_measured_ns: hdr.stamps.t_out[STAGE_POSE], truth: hdr.truth, kind: hdr.kind, ref_epoch: epoch, ..Default::default() };
         outcome.write_into(&mut m);
+        if !tracked {
+            shared.snapshot.offer_pose(hdr.seq, if outcome.valid { solver.last_pose } else { None }, (outcome.tilt_x_deg, outcome.tilt_y_deg));
+        }
         if m.is_valid() {
             shared.accounting.measured();
+            if epoch != measured_epoch {
+                measured_epoch = epoch;
+                shared.measured_epoch.store(epoch, std::sync::atomic::Ordering::Release);
+            }
         } else {
             shared.accounting.invalid(m.reason());
         }
@@ -242,6 +274,7 @@ pub fn run(
                 let seed: &mut Seed = out.payload_mut();
                 seed.seq = hdr.seq;
                 seed.kind = hdr.kind;
+                seed.ref_epoch = epoch;
                 let r = pose.rot.matrix();
                 for i in 0..3 {
                     for j in 0..3 {

@@ -551,6 +551,7 @@ pub fn run(
     cfg: &TrackingConfig,
     reference: &ReferenceKeyframe,
     cam: &CameraModel,
+    handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> Result<super::StageReport> {
     use super::messages::{DropReason, MatchSet, Seed, STAGE_TRACK, STAGE_UNDISTORT};
@@ -569,15 +570,30 @@ pub fn run(
     let mut pose: Option<(u64, Se3)> = None;
     // Seq of the keyframe the tracks were seeded from (0: not seeded yet).
     let mut seeded_from: u64 = 0;
+    // The reference epoch of the tracker's template and of its tracks.
+    let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     while let Some(input) = super::next_input(&rx, shared, STAGE_TRACK, STAGE_UNDISTORT)? {
         let mut hdr = *input.user_header();
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_UNDISTORT);
+        // The first frame of a new reference epoch: change over to a tracker
+        // built on the new reference (off this thread). It has no tracks yet:
+        // the epoch's first frame is a keyframe, whose seed brings them.
+        if hdr.ref_epoch != epoch {
+            if let Some(new) = handoffs.tracker.take(hdr.ref_epoch) {
+                handoffs.tracker.retire(std::mem::replace(&mut tracker, new));
+                epoch = hdr.ref_epoch;
+                pose = None;
+            }
+        }
         // Take every seed / pose that came back meanwhile: the newest pose is
         // the prediction; a keyframe's seed re-seeds the tracks even when
         // tracked frames captured after it were measured first.
         while let Some(s) = seeds.recv(std::time::Duration::ZERO)? {
             let seed: &Seed = &s;
+            if seed.ref_epoch != epoch {
+                continue; // measured against another reference: its points and pose are not this tracker's
+            }
             let r = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_row_slice(&seed.rot));
             let p = Se3::new(r, nalgebra::Vector3::from_row_slice(&seed.t));
             if pose.is_none_or(|(seq, _)| seed.seq > seq) {
@@ -590,7 +606,8 @@ pub fn run(
                 seeded_from = seed.seq;
             }
         }
-        if let Some(why) = super::unusable_image(shared, STAGE_TRACK, &hdr, t_in, input.payload().len(), len) {
+        let why = super::unusable_image(shared, STAGE_TRACK, &hdr, t_in, input.payload().len(), len).or((hdr.ref_epoch != epoch).then_some(DropReason::ReferenceSwap));
+        if let Some(why) = why {
             super::forward_drop(&tx, shared, &hdr, why)?;
             continue;
         }

@@ -69,7 +69,14 @@ pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared
         while !stop.load(Ordering::Relaxed) {
             std::thread::sleep(tick);
             let now = monotonic_ns();
-            let h = wd.check(&shared, now);
+            let pipeline = wd.check(&shared, now);
+            // An application alarm (a failed re-reference) shows while the
+            // watchdog has nothing worse; it does not starve systemd's watchdog.
+            let latched = shared.latched_alarm.load(Ordering::Acquire);
+            let h = match AlarmCode::from_code(latched) {
+                Some(a) if pipeline.healthy() && a != AlarmCode::None => Health { alarm: a, stalled_stage: None },
+                _ => pipeline,
+            };
             st.checks += 1;
             if h != current {
                 if !h.healthy() {
@@ -87,7 +94,7 @@ pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared
                 writer.set_alarm(h.alarm);
                 writer.set_extra_status(spec.base_status | h.alarm.status_bits());
             }
-            if h.healthy() {
+            if pipeline.healthy() {
                 if let (Some(n), Some(every)) = (&notifier, ping_every) {
                     if now.saturating_sub(last_ping) >= every.as_nanos() as u64 {
                         let _ = n.watchdog();

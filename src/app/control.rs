@@ -1,0 +1,208 @@
+//! The appliance's local control socket and `tiltcam ctl`, its client: what a
+//! technician at the industrial PC can ask the running appliance, the same
+//! way the PLC can through its command word.
+//!
+//! One request per connection, one line each way (plain text, so `socat`
+//! works too):
+//!
+//! | request | what | reply |
+//! |---|---|---|
+//! | `re-reference` | the platform as it is now becomes the level (PLC command 1) | `ok reference epoch …` |
+//! | `re-reference --reload` | load `[reference] file` again | `ok reference epoch …` |
+//! | `force-keyframe` | the next frame is a keyframe (PLC command 3) | `ok …` |
+//! | `status` | the reference epoch and the newest measurement | `ok …` |
+//!
+//! A failure answers `error <why>`. The socket is served by an ordinary
+//! thread; the appliance's main loop carries the requests out, never a stage.
+
+use anyhow::{anyhow, bail, Context, Result};
+use crossbeam::channel::{bounded, Receiver, Sender};
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Where `tiltcam run` listens unless `[control] socket` or `--control` says otherwise.
+pub const DEFAULT_SOCKET: &str = "/run/tiltcam/control.sock";
+
+/// The longest a request may take (a re-reference waits for keyframes).
+pub const REPLY_TIMEOUT: Duration = Duration::from_secs(15);
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ControlRequest {
+    ReReference { reload: bool },
+    ForceKeyframe,
+    Status,
+}
+
+impl ControlRequest {
+    pub fn parse(line: &str) -> Result<Self, String> {
+        let words: Vec<&str> = line.split_whitespace().collect();
+        match words.as_slice() {
+            ["re-reference"] => Ok(ControlRequest::ReReference { reload: false }),
+            ["re-reference", "--reload"] => Ok(ControlRequest::ReReference { reload: true }),
+            ["force-keyframe"] => Ok(ControlRequest::ForceKeyframe),
+            ["status"] => Ok(ControlRequest::Status),
+            _ => Err(format!("unknown request {line:?}: use re-reference [--reload], force-keyframe or status")),
+        }
+    }
+
+    pub fn line(&self) -> &'static str {
+        match self {
+            ControlRequest::ReReference { reload: false } => "re-reference",
+            ControlRequest::ReReference { reload: true } => "re-reference --reload",
+            ControlRequest::ForceKeyframe => "force-keyframe",
+            ControlRequest::Status => "status",
+        }
+    }
+}
+
+/// A request from the socket, and where its answer goes.
+pub struct Pending {
+    pub request: ControlRequest,
+    reply: Sender<Result<String, String>>,
+}
+
+impl Pending {
+    pub fn answer(self, r: Result<String, String>) {
+        let _ = self.reply.try_send(r);
+    }
+}
+
+/// The listening socket; dropped, it removes its file.
+#[derive(Debug)]
+pub struct ControlSocket {
+    path: PathBuf,
+    requests: Receiver<Pending>,
+}
+
+impl ControlSocket {
+    /// Listen on `path`. A socket file left by an appliance that died is
+    /// replaced; one that a running appliance answers on is refused.
+    pub fn bind(path: &Path) -> Result<Self> {
+        if path.exists() {
+            if UnixStream::connect(path).is_ok() {
+                bail!("{}: another tiltcam is listening there (give this one another --control path)", path.display());
+            }
+            std::fs::remove_file(path).with_context(|| format!("{}: removing the stale control socket", path.display()))?;
+        }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("{}: creating the control socket's folder", dir.display()))?;
+        }
+        let listener = UnixListener::bind(path).with_context(|| format!("{}: cannot listen for `tiltcam ctl`", path.display()))?;
+        let (tx, rx) = bounded::<Pending>(4);
+        std::thread::Builder::new()
+            .name("control".into())
+            .spawn(move || {
+                for conn in listener.incoming() {
+                    match conn {
+                        Ok(c) => serve_one(c, &tx),
+                        Err(e) => tracing::warn!("control socket: {e}"),
+                    }
+                }
+            })
+            .context("starting the control socket thread")?;
+        Ok(ControlSocket { path: path.to_path_buf(), requests: rx })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The next request, if one is waiting (never blocks).
+    pub fn try_next(&self) -> Option<Pending> {
+        self.requests.try_recv().ok()
+    }
+}
+
+impl Drop for ControlSocket {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// One connection: read its line, hand it over, write the answer.
+fn serve_one(conn: UnixStream, tx: &Sender<Pending>) {
+    let _ = conn.set_read_timeout(Some(Duration::from_secs(2)));
+    let _ = conn.set_write_timeout(Some(Duration::from_secs(2)));
+    let mut line = String::new();
+    let Ok(reader) = conn.try_clone() else { return };
+    if BufReader::new(reader).read_line(&mut line).is_err() {
+        return;
+    }
+    let answer = match ControlRequest::parse(line.trim()) {
+        Err(e) => Err(e),
+        Ok(request) => {
+            let (reply, answer) = bounded(1);
+            if tx.try_send(Pending { request, reply }).is_err() {
+                Err("busy: too many requests waiting".into())
+            } else {
+                answer.recv_timeout(REPLY_TIMEOUT).unwrap_or_else(|_| Err("no answer from the appliance in time".into()))
+            }
+        }
+    };
+    let text = match answer {
+        Ok(s) => format!("ok {s}\n"),
+        Err(s) => format!("error {s}\n"),
+    };
+    let mut conn = conn;
+    let _ = conn.write_all(text.as_bytes());
+}
+
+/// `tiltcam ctl`: send one request, return the appliance's answer (Err on `error …`).
+pub fn send(path: &Path, request: ControlRequest) -> Result<String> {
+    let mut conn = UnixStream::connect(path).map_err(|e| anyhow!("{}: {e}: is the appliance running (tiltcam run / demo), with this control socket?", path.display()))?;
+    conn.set_read_timeout(Some(REPLY_TIMEOUT + Duration::from_secs(2)))?;
+    conn.write_all(format!("{}\n", request.line()).as_bytes())?;
+    let mut line = String::new();
+    BufReader::new(conn).read_line(&mut line).with_context(|| format!("{}: no answer", path.display()))?;
+    let line = line.trim_end();
+    match line.split_once(' ') {
+        Some(("ok", rest)) => Ok(rest.to_string()),
+        Some(("error", rest)) => bail!("{rest}"),
+        _ if line == "ok" => Ok(String::new()),
+        _ => bail!("{}: unexpected answer {line:?}", path.display()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requests_parse_and_print_the_same() {
+        for r in [ControlRequest::ReReference { reload: false }, ControlRequest::ReReference { reload: true }, ControlRequest::ForceKeyframe, ControlRequest::Status] {
+            assert_eq!(ControlRequest::parse(r.line()), Ok(r));
+        }
+        assert!(ControlRequest::parse("reboot").unwrap_err().contains("unknown request"));
+    }
+
+    #[test]
+    fn a_request_travels_to_the_loop_and_its_answer_back() {
+        let dir = std::env::temp_dir().join(format!("tiltcam-control-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("c.sock");
+        let sock = ControlSocket::bind(&path).unwrap();
+        let client = std::thread::spawn({
+            let p = path.clone();
+            move || send(&p, ControlRequest::Status)
+        });
+        let pending = loop {
+            if let Some(p) = sock.try_next() {
+                break p;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        };
+        assert_eq!(pending.request, ControlRequest::Status);
+        pending.answer(Ok("epoch 1".into()));
+        assert_eq!(client.join().unwrap().unwrap(), "epoch 1");
+        // A second appliance on the same path is refused; a stale file is replaced.
+        assert!(ControlSocket::bind(&path).unwrap_err().to_string().contains("another tiltcam"));
+        drop(sock);
+        std::fs::write(&path, b"").unwrap();
+        let again = ControlSocket::bind(&path).unwrap();
+        drop(again);
+        assert!(!path.exists(), "the socket file goes with the socket");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -1,0 +1,348 @@
+//! Re-reference while running: "the platform is level now" (PLC command 1,
+//! `tiltcam ctl re-reference`), or "load the reference file again" (`tiltcam
+//! ctl re-reference --reload`, after `tiltcam reference` made a new one).
+//!
+//! The job runs on its own ordinary thread, never on a stage's: it asks the
+//! pipeline for one keyframe's image and measured pose
+//! (crate::reference::live), builds the new reference keyframe from them,
+//! checks its texture, installs it (`ReferenceControl::install`: the stages
+//! change over with the next frame, without stopping), and waits for the
+//! first valid measurement against it. If none comes, the previous reference
+//! is put back. On success the new reference is written to `[reference]
+//! file` (the previous file kept as `.prev`), so a restart keeps the new level.
+
+use crate::pipeline::ReferenceControl;
+use crate::reference::file::{write_keyframe, KeyframeFile, OrbSettings};
+use crate::reference::live::SnapshotPose;
+use crate::reference::teach::check_texture;
+use crate::reference::{PlanePose, ReferenceKeyframe};
+use crate::stages::orb::OrbExtractor;
+use anyhow::{anyhow, bail, Context, Result};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+const NOTHING_TO_RELOAD: &str = "nothing to reload: this appliance has no [reference] file (the synthetic cell's reference is made at start)";
+
+/// What to re-reference from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Request {
+    /// The platform as it is now becomes the level.
+    Teach,
+    /// Load `[reference] file` again.
+    Reload,
+}
+
+/// A re-reference that took effect.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    pub epoch: u32,
+    pub features: usize,
+    /// Share of the 4x4 platform grid that holds features.
+    pub spread: f64,
+    /// Teach: the tilt the platform had against the previous level (now zero).
+    pub previous_tilt: Option<(f64, f64)>,
+    /// Teach: the keyframe taught from.
+    pub keyframe_seq: Option<u64>,
+    /// Where the new reference was written, if anywhere.
+    pub saved: Option<PathBuf>,
+    pub took_ms: f64,
+}
+
+impl Outcome {
+    /// One line for the log and `tiltcam ctl`.
+    pub fn describe(&self) -> String {
+        let mut s = format!("reference epoch {}: {} platform features, spread {:.0} %", self.epoch, self.features, self.spread * 100.0);
+        if let (Some(seq), Some((x, y))) = (self.keyframe_seq, self.previous_tilt) {
+            s += &format!(", taught from keyframe {seq}, which the previous level measured at tilt x {x:+.4}° y {y:+.4}° (now 0)");
+        }
+        match &self.saved {
+            Some(p) => s += &format!(", saved to {}", p.display()),
+            None => s += ", not saved (no [reference] file: the synthetic cell's reference lives in memory)",
+        }
+        s + &format!(", {:.0} ms", self.took_ms)
+    }
+}
+
+/// Timing of the job.
+#[derive(Debug, Clone, Copy)]
+pub struct Timeouts {
+    /// For one keyframe's snapshot to come back measured.
+    pub snapshot: Duration,
+    /// Keyframes tried before giving up (one may be invalid: a passing arm, glare).
+    pub attempts: u32,
+    /// For the first valid measurement against the new reference.
+    pub first_valid: Duration,
+}
+
+impl Default for Timeouts {
+    fn default() -> Self {
+        Timeouts { snapshot: Duration::from_secs(1), attempts: 3, first_valid: Duration::from_secs(2) }
+    }
+}
+
+/// A job in progress.
+pub struct Job {
+    pub request: Request,
+    handle: JoinHandle<Result<Outcome>>,
+}
+
+impl Job {
+    pub fn start(request: Request, ctl: Arc<ReferenceControl>, file: Option<PathBuf>, timeouts: Timeouts) -> Result<Job> {
+        let handle = std::thread::Builder::new()
+            .name("re-reference".into())
+            .spawn(move || run(request, &ctl, file.as_deref(), timeouts))
+            .context("starting the re-reference thread")?;
+        Ok(Job { request, handle })
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.handle.is_finished()
+    }
+
+    pub fn join(self) -> Result<Outcome> {
+        self.handle.join().map_err(|_| anyhow!("the re-reference thread panicked"))?
+    }
+}
+
+/// The whole job, on the caller's thread.
+pub fn run(request: Request, ctl: &ReferenceControl, file: Option<&Path>, timeouts: Timeouts) -> Result<Outcome> {
+    let t0 = Instant::now();
+    let previous = ctl.current();
+    let (new, taught) = match request {
+        Request::Teach => {
+            let (image, sp) = snapshot(ctl, timeouts)?;
+            (teach(ctl, &previous, &image, &sp)?, Some(sp))
+        }
+        Request::Reload => {
+            let path = file.ok_or_else(|| anyhow!(NOTHING_TO_RELOAD))?;
+            let kff = crate::reference::file::read_keyframe(path)?;
+            kff.check_camera(ctl.camera(), &path.display().to_string())?;
+            (kff.keyframe, None)
+        }
+    };
+    let tex = check_texture(&new);
+    if !tex.ok() {
+        bail!("the new reference is too weak, the previous one stays: {}", tex.advice.join("; "));
+    }
+    let new = Arc::new(new);
+    let epoch = ctl.install(new.clone())?;
+    if !wait_measured(ctl, epoch, timeouts.first_valid) {
+        let back = ctl.install(previous.clone()).map(|e| format!("the previous reference is back (epoch {e})")).unwrap_or_else(|e| format!("putting the previous reference back failed too: {e}"));
+        bail!("no valid measurement against the new reference within {:.1} s: {back}", timeouts.first_valid.as_secs_f64());
+    }
+    ctl.collect_retired();
+    let saved = match (request, file) {
+        (Request::Teach, Some(path)) => {
+            save(path, ctl, &new, taught.as_ref())?;
+            Some(path.to_path_buf())
+        }
+        (Request::Reload, Some(path)) => Some(path.to_path_buf()),
+        _ => None,
+    };
+    Ok(Outcome {
+        epoch,
+        features: tex.features,
+        spread: tex.spread(),
+        previous_tilt: taught.map(|s| (s.tilt_x_deg, s.tilt_y_deg)),
+        keyframe_seq: taught.map(|s| s.seq),
+        saved,
+        took_ms: t0.elapsed().as_secs_f64() * 1e3,
+    })
+}
+
+/// One keyframe's rectified image and its valid pose: force a keyframe and
+/// take it, trying again when it is not measured validly.
+fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPose)> {
+    let sh = ctl.shared();
+    let mut last = String::from("no keyframe came");
+    for _ in 0..t.attempts.max(1) {
+        sh.snapshot.request();
+        sh.force_keyframe.store(true, Ordering::Release);
+        let until = Instant::now() + t.snapshot;
+        let got = loop {
+            if let Some(s) = sh.snapshot.take() {
+                break Some(s);
+            }
+            if Instant::now() >= until || sh.should_stop() {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        };
+        match got {
+            Some((img, sp)) if sp.pose.is_some() => return Ok((img, sp)),
+            Some((_, sp)) => last = format!("keyframe {} was not measured validly", sp.seq),
+            None => {
+                sh.snapshot.cancel();
+                last = format!("no keyframe was measured within {:.1} s", t.snapshot.as_secs_f64());
+            }
+        }
+    }
+    bail!("the platform cannot be measured now ({last}): re-reference needs a clear, valid view; the previous reference stays")
+}
+
+/// The new reference from a keyframe and its measured pose: that pose is the
+/// new level; the keyframe's features, back-projected through it, are the
+/// new reference features (in the platform's own frame, as before: the
+/// platform extent and pivot carry over).
+pub fn teach(ctl: &ReferenceControl, previous: &ReferenceKeyframe, image: &[u8], sp: &SnapshotPose) -> Result<ReferenceKeyframe> {
+    let pose = sp.pose.ok_or_else(|| anyhow!("keyframe {} has no valid pose", sp.seq))?;
+    let plane = PlanePose { r_ref: pose.rot, t_ref: pose.t, pivot: previous.plane.pivot, extent: previous.plane.extent };
+    let cam = ctl.camera();
+    let mut orb = OrbExtractor::for_reference(&ctl.vision().orb)?;
+    ReferenceKeyframe::build(image, cam.width, cam.height, &cam.intrinsics(), plane, &mut orb)
+}
+
+/// Has a valid measurement against `epoch` come out within `timeout`?
+fn wait_measured(ctl: &ReferenceControl, epoch: u32, timeout: Duration) -> bool {
+    let until = Instant::now() + timeout;
+    while Instant::now() < until && !ctl.shared().should_stop() {
+        if ctl.shared().measured_epoch.load(Ordering::Acquire) >= epoch {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    ctl.shared().measured_epoch.load(Ordering::Acquire) >= epoch
+}
+
+/// Write the taught reference over `path`, keeping the previous file as `<path>.prev`.
+fn save(path: &Path, ctl: &ReferenceControl, kf: &ReferenceKeyframe, taught: Option<&SnapshotPose>) -> Result<()> {
+    let note = match taught {
+        Some(s) => format!("re-referenced live, keyframe {}", s.seq),
+        None => "re-referenced".into(),
+    };
+    let f = KeyframeFile {
+        camera: *ctl.camera(),
+        orb: OrbSettings::of(&ctl.vision().orb),
+        created: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
+        note,
+        keyframe: kf.clone(),
+    };
+    if path.exists() {
+        let prev = PathBuf::from(format!("{}.prev", path.display()));
+        std::fs::copy(path, &prev).with_context(|| format!("keeping the previous reference as {}", prev.display()))?;
+    }
+    write_keyframe(path, &f)?;
+    Ok(())
+}
+
+/// Who asked for a re-reference, to be answered when it is done.
+pub enum Asker {
+    /// The PLC's command word (offset 20): answered in offset 21.
+    Plc,
+    /// `tiltcam ctl`: answered on its connection.
+    Socket(super::control::Pending),
+}
+
+/// One re-reference of the run, for the summary.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Record {
+    pub asked_by: &'static str,
+    pub request: &'static str,
+    pub ok: bool,
+    /// The reference epoch in force afterwards.
+    pub epoch: u32,
+    pub message: String,
+    pub took_ms: f64,
+}
+
+/// The appliance's re-reference desk: one job at a time, its answer to
+/// whoever asked, alarm 43 (ReReferenceFailed, latched until the PLC
+/// acknowledges alarms or a re-reference succeeds) when it fails.
+pub struct Desk {
+    ctl: Arc<ReferenceControl>,
+    writer: Arc<crate::plc::client::WriterShared>,
+    file: Option<PathBuf>,
+    pub timeouts: Timeouts,
+    job: Option<(Job, Asker, Instant)>,
+    records: Vec<Record>,
+}
+
+impl Desk {
+    pub fn new(ctl: Arc<ReferenceControl>, writer: Arc<crate::plc::client::WriterShared>, file: Option<PathBuf>) -> Self {
+        Desk { ctl, writer, file, timeouts: Timeouts::default(), job: None, records: Vec::new() }
+    }
+
+    /// Start a re-reference, or refuse it while one is in progress.
+    pub fn ask(&mut self, asker: Asker, request: Request) {
+        // Requests that cannot be carried out are refused without an alarm:
+        // nothing was tried, the reference in force is untouched.
+        if self.job.is_some() {
+            answer(asker, Err("a re-reference is already in progress".into()), &self.writer);
+            return;
+        }
+        if request == Request::Reload && self.file.is_none() {
+            answer(asker, Err(NOTHING_TO_RELOAD.into()), &self.writer);
+            return;
+        }
+        match Job::start(request, self.ctl.clone(), self.file.clone(), self.timeouts) {
+            Ok(job) => {
+                tracing::info!(?request, "re-reference started");
+                self.job = Some((job, asker, Instant::now()));
+            }
+            Err(e) => answer(asker, Err(format!("{e:#}")), &self.writer),
+        }
+    }
+
+    /// Answer a finished job (called by the appliance's loop).
+    pub fn poll(&mut self) {
+        if self.job.as_ref().is_some_and(|(j, _, _)| j.is_finished()) {
+            let (job, asker, t0) = self.job.take().expect("checked");
+            let request = job.request;
+            let result = job.join();
+            let asked_by = match asker {
+                Asker::Plc => "plc",
+                Asker::Socket(_) => "ctl",
+            };
+            let epoch = self.ctl.shared().reference_epoch.load(Ordering::Acquire);
+            let (ok, message) = match &result {
+                Ok(o) => (true, o.describe()),
+                Err(e) => (false, format!("re-reference failed: {e:#}")),
+            };
+            if ok {
+                eprintln!("tiltcam: {message}");
+                self.ctl.shared().clear_alarm(crate::plc::registers::AlarmCode::ReReferenceFailed);
+            } else {
+                eprintln!("tiltcam: {message}");
+                self.ctl.shared().latch_alarm(crate::plc::registers::AlarmCode::ReReferenceFailed);
+            }
+            self.records.push(Record {
+                asked_by,
+                request: match request {
+                    Request::Teach => "teach",
+                    Request::Reload => "reload",
+                },
+                ok,
+                epoch,
+                message: message.clone(),
+                took_ms: t0.elapsed().as_secs_f64() * 1e3,
+            });
+            answer(asker, if ok { Ok(message) } else { Err(message) }, &self.writer);
+        }
+    }
+
+    /// Wait for a job in progress and answer it; the run's records.
+    pub fn finish(mut self) -> Vec<Record> {
+        while self.job.is_some() {
+            self.poll();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        self.ctl.collect_retired();
+        self.records
+    }
+}
+
+fn answer(asker: Asker, r: Result<String, String>, writer: &crate::plc::client::WriterShared) {
+    use crate::plc::registers::{COMMAND_RESULT_DONE, COMMAND_RESULT_REFUSED};
+    match asker {
+        Asker::Plc => {
+            if let Err(e) = &r {
+                tracing::warn!("PLC re-reference refused: {e}");
+            }
+            writer.complete_command(if r.is_ok() { COMMAND_RESULT_DONE } else { COMMAND_RESULT_REFUSED });
+        }
+        Asker::Socket(p) => p.answer(r),
+    }
+}
