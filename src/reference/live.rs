@@ -10,27 +10,26 @@
 //! every point and only the level (the rotation tilt is measured from)
 //! changes.
 //!
-//! The pipeline helps with two one-shot hooks, both idle unless a snapshot is
-//! asked for: the undistort stage copies the next keyframe's rectified image
-//! into a buffer sized at start, and the pose stage writes that keyframe's
-//! measured pose next to it. Everything else (ORB on the image, the new
+//! The pipeline helps with one one-shot hook, idle unless a snapshot is
+//! asked for: the pose stage, which reads each keyframe's rectified image
+//! from shared memory, copies the next keyframe's image and its measured pose
+//! into a buffer sized at start. Everything else (ORB on the image, the new
 //! keyframe, the stages' new state) is built on the caller's thread, never on
 //! a stage's.
 
 use crate::geometry::Se3;
 use crossbeam::atomic::AtomicCell;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
 /// The snapshot of one keyframe: its rectified image and its measured pose.
 #[derive(Default)]
 pub struct Snapshot {
-    /// Set by the requester; the undistort stage takes the next keyframe.
+    /// Set by the requester; the pose stage takes the next keyframe.
     wanted: AtomicBool,
-    /// Seq of the keyframe whose image is in `image` (0: none yet).
-    image_seq: AtomicU64,
+    /// Set by the pose stage once `image` and `pose` hold the keyframe.
+    ready: AtomicBool,
     image: Mutex<Vec<u8>>,
-    /// The pose stage's verdict on that keyframe: its seq, valid, and the pose.
     pose: AtomicCell<Option<SnapshotPose>>,
 }
 
@@ -54,7 +53,7 @@ impl Snapshot {
 
     /// Ask for the next keyframe's image and pose.
     pub fn request(&self) {
-        self.image_seq.store(0, Ordering::Release);
+        self.ready.store(false, Ordering::Release);
         self.pose.store(None);
         self.wanted.store(true, Ordering::Release);
     }
@@ -64,42 +63,41 @@ impl Snapshot {
         self.wanted.store(false, Ordering::Release);
     }
 
-    /// Undistort stage, per keyframe: one atomic load unless a snapshot is
-    /// wanted; then the copy into the buffer sized at start. Never blocks:
-    /// if the requester holds the buffer, the next keyframe is taken.
-    pub fn offer_image(&self, seq: u64, rectified: &[u8]) {
-        if !self.wanted.load(Ordering::Acquire) {
-            return;
-        }
-        let Ok(mut img) = self.image.try_lock() else { return };
-        if img.capacity() < rectified.len() {
-            return; // not reserved for this size: never allocate here
-        }
-        img.clear();
-        img.extend_from_slice(rectified);
-        drop(img);
-        self.image_seq.store(seq, Ordering::Release);
-        self.wanted.store(false, Ordering::Release);
+    /// Pose stage, per keyframe: is a snapshot wanted? (One atomic load.)
+    pub fn wanted(&self) -> bool {
+        self.wanted.load(Ordering::Acquire)
     }
 
-    /// Pose stage, per keyframe: one atomic load, and the pose when this is
-    /// the snapshot's keyframe.
-    pub fn offer_pose(&self, seq: u64, pose: Option<Se3>, tilt: (f64, f64)) {
-        let s = self.image_seq.load(Ordering::Acquire);
-        if s == 0 || s != seq {
+    /// Pose stage: keyframe `seq`, its rectified image (None: not at hand)
+    /// and its pose (None: not measured validly). The copy goes into the
+    /// buffer sized at start; never blocks (if the requester holds the
+    /// buffer, the next keyframe is taken).
+    pub fn offer(&self, seq: u64, image: Option<&[u8]>, pose: Option<Se3>, tilt: (f64, f64)) {
+        if !self.wanted() {
             return;
         }
+        let Ok(mut buf) = self.image.try_lock() else { return };
+        let pose = match image {
+            Some(img) if buf.capacity() >= img.len() => {
+                buf.clear();
+                buf.extend_from_slice(img);
+                pose
+            }
+            _ => None, // no image to teach from (or not reserved for its size: never allocate here)
+        };
+        drop(buf);
         self.pose.store(Some(SnapshotPose { seq, pose, tilt_x_deg: tilt.0, tilt_y_deg: tilt.1 }));
+        self.wanted.store(false, Ordering::Release);
+        self.ready.store(true, Ordering::Release);
     }
 
-    /// The snapshot, once both halves are in: the image copied out (on the
-    /// requester's thread) and the pose.
+    /// The snapshot once the pose stage has offered it: the image copied out
+    /// (on the requester's thread) and the pose.
     pub fn take(&self) -> Option<(Vec<u8>, SnapshotPose)> {
-        let seq = self.image_seq.load(Ordering::Acquire);
-        let pose = self.pose.load()?;
-        if seq == 0 || pose.seq != seq {
+        if !self.ready.load(Ordering::Acquire) {
             return None;
         }
+        let pose = self.pose.load()?;
         let img = self.image.lock().unwrap_or_else(|e| e.into_inner()).clone();
         Some((img, pose))
     }

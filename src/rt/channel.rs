@@ -214,6 +214,14 @@ impl Links {
         Ok(Rx { subscriber, listener: self.listener(node, link)? })
     }
 
+    /// A second reader of an image link that is never woken by it: it takes
+    /// what is queued when something else tells it to (the pose stage reads
+    /// a keyframe's image when the keyframe's matches arrive).
+    pub fn frames_peek(&self, node: &Node<ipc::Service>, link: &str) -> Result<FramePeek> {
+        let subscriber = self.frame_service(node, link)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+        Ok(FramePeek { subscriber, held: None })
+    }
+
     pub fn tx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Tx<T, ()>> {
         self.tx_of::<T>(node, link, 1)
     }
@@ -247,6 +255,37 @@ impl Links {
     fn rx_of<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str, publishers: usize) -> Result<Rx<T, ()>> {
         let subscriber = self.message_service::<T>(node, link, publishers)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
         Ok(Rx { subscriber, listener: self.listener(node, link)? })
+    }
+}
+
+/// An image link read by frame number: `Links::frames_peek`.
+pub struct FramePeek {
+    subscriber: Subscriber<ipc::Service, [u8], FrameHeader>,
+    /// A frame newer than the one last asked for, kept for the next ask.
+    held: Option<Sample<ipc::Service, [u8], FrameHeader>>,
+}
+
+impl FramePeek {
+    /// The image of frame `seq` if it is queued; older ones are released on
+    /// the way, a newer one is kept for later. Never waits, never copies.
+    pub fn find(&mut self, seq: u64) -> Result<Option<Sample<ipc::Service, [u8], FrameHeader>>> {
+        loop {
+            let s = match self.held.take() {
+                Some(s) => s,
+                None => match self.subscriber.receive_one()? {
+                    Some(s) => s,
+                    None => return Ok(None),
+                },
+            };
+            let got = s.user_header().seq;
+            if got == seq {
+                return Ok(Some(s));
+            }
+            if got > seq {
+                self.held = Some(s);
+                return Ok(None);
+            }
+        }
     }
 }
 

@@ -196,8 +196,11 @@ pub fn run(
         let node = crate::rt::channel::node("pose")?;
         let rx = links.merged_rx::<MatchSet>(&node, "matches")?;
         let seed_tx = links.tx::<Seed>(&node, "seed")?;
-        Ok((node, rx, seed_tx))
+        // Keyframes' rectified images, read (in place) when their matches arrive.
+        let images = links.frames_peek(&node, "rect")?;
+        Ok((node, rx, (seed_tx, images)))
     })?;
+    let (seed_tx, mut images) = seed_tx;
     let mut report = super::StageReport::new(STAGE_POSE);
     // The reference epoch the level rotation belongs to, and the newest
     // epoch measured validly (told to `Shared::measured_epoch` on change).
@@ -226,7 +229,7 @@ pub fn run(
                 shared.want_keyframe_after(hdr.seq);
             }
             if !tracked {
-                shared.snapshot.offer_pose(hdr.seq, None, (0.0, 0.0));
+                shared.snapshot.offer(hdr.seq, None, None, (0.0, 0.0));
             }
             shared.accounting.dropped(why);
             let m = Measurement {
@@ -248,7 +251,13 @@ pub fn run(
         let mut m = Measurement { seq: hdr.seq, t_capture_ns: hdr.t_capture_ns, t_measured_ns: hdr.stamps.t_out[STAGE_POSE], truth: hdr.truth, kind: hdr.kind, ref_epoch: epoch, ..Default::default() };
         outcome.write_into(&mut m);
         if !tracked {
-            shared.snapshot.offer_pose(hdr.seq, if outcome.valid { solver.last_pose } else { None }, (outcome.tilt_x_deg, outcome.tilt_y_deg));
+            // The keyframe's image (every keyframe: older ones queued are let go).
+            let image = images.find(hdr.seq)?;
+            if shared.snapshot.wanted() {
+                // Teaching the reference live: this keyframe's image and pose.
+                let pose = if outcome.valid { solver.last_pose } else { None };
+                shared.snapshot.offer(hdr.seq, image.as_ref().map(|s| s.payload()), pose, (outcome.tilt_x_deg, outcome.tilt_y_deg));
+            }
         }
         if m.is_valid() {
             shared.accounting.measured();

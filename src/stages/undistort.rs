@@ -99,10 +99,6 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         report.depart(&mut hdr);
         // SAFETY: every byte was written by remap above.
         let mut out = unsafe { out.assume_init() };
-        if !tracked {
-            // Teaching the reference live wants one keyframe's image (idle otherwise).
-            shared.snapshot.offer_image(hdr.seq, out.payload());
-        }
         *out.user_header_mut() = hdr;
         if !tx.delivered(out.send())? {
             super::forward_drop(&drops, shared, &hdr, DropReason::Overrun)?;
