@@ -25,6 +25,8 @@ pub struct AppConfig {
     pub matching: crate::stages::matcher::MatchConfig,
     pub pose: crate::stages::pose::PoseConfig,
     pub tracking: crate::stages::track::TrackingConfig,
+    /// `[refine]`: the keyframes' sub-pixel refinement and seed (stages::refine::RefineConfig).
+    pub refine: crate::stages::refine::RefineConfig,
     pub plc: PlcSection,
     pub reference: ReferenceSection,
     /// Where the file was read from (relative paths in it are relative to its folder).
@@ -173,6 +175,7 @@ impl AppConfig {
             _ => {}
         }
         self.tracking.check().map_err(|e| anyhow!("{e}"))?;
+        self.refine.check().map_err(|e| anyhow!("{e}"))?;
         if self.camera.model.is_some() && self.camera.file.is_some() {
             bail!("camera: give either model or file, not both");
         }
@@ -188,7 +191,7 @@ impl AppConfig {
     }
 
     pub fn vision(&self) -> VisionConfig {
-        VisionConfig { orb: self.orb.clone(), matching: self.matching.clone(), pose: self.pose.clone(), tracking: self.tracking.clone() }
+        VisionConfig { orb: self.orb.clone(), matching: self.matching.clone(), pose: self.pose.clone(), tracking: self.tracking.clone(), refine: self.refine.clone() }
     }
 
     pub fn camera_model(&self) -> Result<CameraModel> {

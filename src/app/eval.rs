@@ -56,15 +56,16 @@ impl std::str::FromStr for Method {
     }
 }
 
-/// Matching without screening: brute force with one frame feature per
-/// reference feature (like a cross-check), no ratio test, no NMS, no cap
-/// below the message capacity.
+/// Matching without screening: brute force (no motion envelope) with one
+/// frame feature per reference feature (like a cross-check), no ratio test,
+/// no NMS, no cap below the message capacity.
 pub fn unscreened(v: &VisionConfig) -> VisionConfig {
     let mut u = v.clone();
     u.matching.ratio = 1.01;
     u.matching.max_distance = 256;
     u.matching.nms_cell_px = 1.0;
     u.matching.max_pairs = crate::stages::messages::MAX_CORRESPONDENCES;
+    u.refine.envelope_tilt_deg = 0.0;
     u
 }
 

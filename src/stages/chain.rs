@@ -25,9 +25,8 @@ use anyhow::Result;
 use serde::Deserialize;
 use std::sync::Arc;
 
-/// The vision settings of rt-config: `[orb]`, `[matching]`, `[pose]`, `[tracking]`.
-/// (`[refine]`, `stages::refine::RefineConfig`, goes to `Chain::with_refine`
-/// beside it; `Chain::new` takes its defaults.)
+/// The vision settings of rt-config: `[orb]`, `[matching]`, `[pose]`,
+/// `[tracking]`, `[refine]`.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct VisionConfig {
@@ -35,6 +34,7 @@ pub struct VisionConfig {
     pub matching: MatchConfig,
     pub pose: PoseConfig,
     pub tracking: TrackingConfig,
+    pub refine: RefineConfig,
 }
 
 pub struct ChainResult {
@@ -176,12 +176,12 @@ pub fn build_reference(cam: &CameraModel, distorted: &[u8], plane: PlanePose, or
 }
 
 impl Chain {
-    /// The chain with the default `[refine]` (on).
+    /// The chain with `cfg.refine`.
     pub fn new(cam: &CameraModel, reference: Arc<ReferenceKeyframe>, cfg: &VisionConfig) -> Result<Self> {
-        Self::with_refine(cam, reference, cfg, &RefineConfig::default())
+        Self::with_refine(cam, reference, cfg, &cfg.refine)
     }
 
-    /// The chain with the given `[refine]`.
+    /// The chain with the given `[refine]` in place of `cfg.refine`.
     pub fn with_refine(cam: &CameraModel, reference: Arc<ReferenceKeyframe>, cfg: &VisionConfig, refine: &RefineConfig) -> Result<Self> {
         let refiner = if refine.enabled { Some(KeyframeRefiner::new(&reference, cam, refine)?) } else { None };
         let new_solver = |pose: &PoseConfig| PoseSolver::new(pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
@@ -196,7 +196,7 @@ impl Chain {
             cam: *cam,
             undistorter: Undistorter::new(cam)?,
             orb: OrbExtractor::new(&refine.seed_orb(&cfg.orb))?,
-            matcher: Matcher::new(&cfg.matching, &reference, MAX_FEATURES),
+            matcher: Matcher::new(&cfg.matching, &reference, MAX_FEATURES).with_envelope(refine.envelope().as_ref(), &reference),
             solver: new_solver(&cfg.pose),
             seed_solver,
             refined_solver,

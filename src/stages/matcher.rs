@@ -1,8 +1,17 @@
-//! The match/NMS stage: brute-force Hamming matching of the frame's ORB
-//! descriptors against the reference keyframe, then screening: ratio test,
-//! one frame feature per reference feature, non-maximum suppression in image
-//! space (the best match per cell), and a cap, so that a few hundred
-//! well-spread, reliable 2D–3D pairs reach the solver.
+//! The match/NMS stage: Hamming matching of the frame's ORB descriptors
+//! against the reference keyframe, then screening: ratio test, one frame
+//! feature per reference feature, non-maximum suppression in image space
+//! (the best match per cell), and a cap, so that a few hundred well-spread,
+//! reliable 2D–3D pairs reach the solver.
+//!
+//! With a motion envelope (`with_envelope`), matching is guided by the
+//! platform's range of motion even without a prior pose: the platform only
+//! tilts (a few degrees, about its pivot) and barely yaws, so each reference
+//! feature can only appear in a small box of the image (where the extreme
+//! tilts project it). A frame feature is compared with the reference
+//! features whose box holds it only: a few dozen instead of all, which is
+//! cheaper and keeps most wrong partners from ever being candidates.
+//! Without one, every frame feature is compared with every reference feature.
 
 use crate::geometry::pnp::Correspondence;
 use crate::reference::ReferenceKeyframe;
@@ -25,6 +34,114 @@ pub struct MatchConfig {
 impl Default for MatchConfig {
     fn default() -> Self {
         MatchConfig { ratio: 0.8, max_distance: 64, nms_cell_px: 8.0, max_pairs: 400 }
+    }
+}
+
+/// The platform's range of motion for guided matching (`[refine] envelope_*`,
+/// `Matcher::with_envelope`): tilt about either axis up to `tilt_deg`, yaw
+/// up to `yaw_deg`. A reference feature is only a candidate where some
+/// motion in that range can put it, widened by `margin_px` (calibration
+/// error, the platform's play).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MotionEnvelope {
+    pub tilt_deg: f64,
+    pub yaw_deg: f64,
+    pub margin_px: f64,
+}
+
+/// Side (px) of the lookup cells of the motion envelope.
+const ENVELOPE_CELL_PX: f32 = 16.0;
+
+/// Which reference features can appear in each cell of the image, given the
+/// platform's range of motion (compressed rows: the candidates of cell c are
+/// `refs[start[c]..start[c + 1]]`).
+struct Envelope {
+    cells_x: usize,
+    cells_y: usize,
+    start: Vec<u32>,
+    refs: Vec<u32>,
+}
+
+impl Envelope {
+    /// The box each reference feature's pixel sweeps over the range of
+    /// motion (tilts and yaws at the range's corners, edges and centre: the
+    /// projection of a plane point is smooth and nearly linear in small
+    /// angles, so the extremes are there), then the cells each box covers.
+    fn new(env: &MotionEnvelope, reference: &ReferenceKeyframe) -> Self {
+        use crate::geometry::tilt::{tilted_pose, Tilt};
+        let plane = &reference.plane;
+        let k = &reference.intrinsics;
+        let (t, y) = (env.tilt_deg.max(0.0), env.yaw_deg.max(0.0));
+        let mut poses = Vec::with_capacity(27);
+        for tx in [-t, 0.0, t] {
+            for ty in [-t, 0.0, t] {
+                for yaw in [-y, 0.0, y] {
+                    poses.push(tilted_pose(&plane.r_ref, &plane.t_ref, &plane.pivot, &Tilt { tilt_x_deg: tx, tilt_y_deg: ty, yaw_deg: yaw }));
+                }
+            }
+        }
+        let cells_x = (reference.width as f32 / ENVELOPE_CELL_PX).ceil() as usize;
+        let cells_y = (reference.height as f32 / ENVELOPE_CELL_PX).ceil() as usize;
+        let m = env.margin_px.max(0.0);
+        // Per reference feature, the cell range its box covers (None: never in view).
+        let ranges: Vec<Option<[usize; 4]>> = reference
+            .points
+            .iter()
+            .map(|p| {
+                let x = nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+                for (r, tr) in &poses {
+                    let q = k.project(&(r * x + tr))?;
+                    lo = [lo[0].min(q.x), lo[1].min(q.y)];
+                    hi = [hi[0].max(q.x), hi[1].max(q.y)];
+                }
+                let cell = |v: f64, n: usize| ((v / ENVELOPE_CELL_PX as f64).floor().max(0.0) as usize).min(n - 1);
+                let (x1, y1) = (hi[0] + m, hi[1] + m);
+                if x1 < 0.0 || y1 < 0.0 {
+                    return None;
+                }
+                Some([cell(lo[0] - m, cells_x), cell(x1, cells_x), cell(lo[1] - m, cells_y), cell(y1, cells_y)])
+            })
+            .collect();
+        let mut count = vec![0u32; cells_x * cells_y];
+        for r in ranges.iter().flatten() {
+            for cy in r[2]..=r[3] {
+                for cx in r[0]..=r[1] {
+                    count[cy * cells_x + cx] += 1;
+                }
+            }
+        }
+        let mut start = Vec::with_capacity(count.len() + 1);
+        start.push(0u32);
+        for c in &count {
+            start.push(start.last().unwrap() + c);
+        }
+        let mut fill = start.clone();
+        let mut refs = vec![0u32; *start.last().unwrap() as usize];
+        for (j, r) in ranges.iter().enumerate() {
+            let Some(r) = r else { continue };
+            for cy in r[2]..=r[3] {
+                for cx in r[0]..=r[1] {
+                    let c = cy * cells_x + cx;
+                    refs[fill[c] as usize] = j as u32;
+                    fill[c] += 1;
+                }
+            }
+        }
+        Envelope { cells_x, cells_y, start, refs }
+    }
+
+    /// The reference features that can appear at pixel (x, y).
+    fn candidates(&self, x: f32, y: f32) -> &[u32] {
+        let cx = ((x / ENVELOPE_CELL_PX).max(0.0) as usize).min(self.cells_x - 1);
+        let cy = ((y / ENVELOPE_CELL_PX).max(0.0) as usize).min(self.cells_y - 1);
+        let c = cy * self.cells_x + cx;
+        &self.refs[self.start[c] as usize..self.start[c + 1] as usize]
+    }
+
+    /// Mean candidates per cell (for reports and tests).
+    fn mean_candidates(&self) -> f64 {
+        self.refs.len() as f64 / (self.cells_x * self.cells_y) as f64
     }
 }
 
@@ -55,6 +172,8 @@ pub struct Matcher {
     cells_x: usize,
     cells_y: usize,
     reference_descriptors_words: Vec<[u64; 4]>,
+    /// None: brute force over every reference feature.
+    envelope: Option<Envelope>,
 }
 
 #[inline]
@@ -96,6 +215,31 @@ unsafe fn best_two_popcnt(q: &[u64; 4], refs: &[[u64; 4]]) -> (u32, u32, u32) {
     best_two(q, refs)
 }
 
+/// `best_two` over the reference features `idx` only; `at` is an index into `refs`.
+#[inline(always)]
+fn best_two_of(q: &[u64; 4], refs: &[[u64; 4]], idx: &[u32]) -> (u32, u32, u32) {
+    let (mut best, mut second, mut at) = (u32::MAX, u32::MAX, 0u32);
+    for &j in idx {
+        let d = hamming(q, &refs[j as usize]);
+        if d < second {
+            if d < best {
+                second = best;
+                best = d;
+                at = j;
+            } else {
+                second = d;
+            }
+        }
+    }
+    (best, second, at)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "popcnt")]
+unsafe fn best_two_of_popcnt(q: &[u64; 4], refs: &[[u64; 4]], idx: &[u32]) -> (u32, u32, u32) {
+    best_two_of(q, refs, idx)
+}
+
 impl Matcher {
     pub fn new(cfg: &MatchConfig, reference: &ReferenceKeyframe, max_frame_features: usize) -> Self {
         let cell = cfg.nms_cell_px.max(1.0);
@@ -110,7 +254,21 @@ impl Matcher {
             cells_x,
             cells_y,
             reference_descriptors_words: reference.descriptors.iter().map(words).collect(),
+            envelope: None,
         }
+    }
+
+    /// Guide the matching by the platform's range of motion (see the module
+    /// notes); `None` (the default) matches brute force.
+    pub fn with_envelope(mut self, env: Option<&MotionEnvelope>, reference: &ReferenceKeyframe) -> Self {
+        self.envelope = env.map(|e| Envelope::new(e, reference));
+        self
+    }
+
+    /// Reference features a frame feature is compared with, on average over
+    /// the image (all of them without an envelope).
+    pub fn mean_candidates(&self) -> f64 {
+        self.envelope.as_ref().map_or(self.reference_descriptors_words.len() as f64, Envelope::mean_candidates)
     }
 
     /// Match `n` frame features against the reference and write the screened
@@ -124,11 +282,25 @@ impl Matcher {
         let have_popcnt = std::arch::is_x86_feature_detected!("popcnt");
         for (i, d) in desc.iter().enumerate().take(kps.len()) {
             let q = words(d);
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: only called when the CPU has popcnt.
-            let (best, second, at) = if have_popcnt { unsafe { best_two_popcnt(&q, refs) } } else { best_two(&q, refs) };
-            #[cfg(not(target_arch = "x86_64"))]
-            let (best, second, at) = best_two(&q, refs);
+            let (best, second, at) = match &self.envelope {
+                Some(env) => {
+                    let idx = env.candidates(kps[i].x, kps[i].y);
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: only called when the CPU has popcnt.
+                    let r = if have_popcnt { unsafe { best_two_of_popcnt(&q, refs, idx) } } else { best_two_of(&q, refs, idx) };
+                    #[cfg(not(target_arch = "x86_64"))]
+                    let r = best_two_of(&q, refs, idx);
+                    r
+                }
+                None => {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: only called when the CPU has popcnt.
+                    let r = if have_popcnt { unsafe { best_two_popcnt(&q, refs) } } else { best_two(&q, refs) };
+                    #[cfg(not(target_arch = "x86_64"))]
+                    let r = best_two(&q, refs);
+                    r
+                }
+            };
             if best > self.cfg.max_distance || (best as f32) >= self.cfg.ratio * second as f32 {
                 continue;
             }

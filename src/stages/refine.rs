@@ -32,6 +32,7 @@
 use crate::camera::CameraModel;
 use crate::geometry::{Correspondence, Se3};
 use crate::reference::ReferenceKeyframe;
+use crate::stages::matcher::MotionEnvelope;
 use crate::stages::messages::MAX_CORRESPONDENCES;
 use crate::stages::orb::OrbConfig;
 use anyhow::{ensure, Context, Result};
@@ -126,6 +127,15 @@ pub struct RefineConfig {
     /// ORB's FAST threshold for the seed when refining (stronger corners
     /// only: fewer candidates to score); 0 = `[orb] fast_threshold`.
     pub seed_fast_threshold: i32,
+    /// Keyframe matching guided by the platform's range of motion
+    /// (`matcher::MotionEnvelope`): tilt up to this about either axis
+    /// (degrees), yaw up to `envelope_yaw_deg`, widened by
+    /// `envelope_margin_px`. Cheaper than brute force and fewer wrong
+    /// matches; a tilt beyond it is refused (too few matches), never
+    /// measured wrong. 0 = brute force. Applies with or without `enabled`.
+    pub envelope_tilt_deg: f64,
+    pub envelope_yaw_deg: f64,
+    pub envelope_margin_px: f64,
 }
 
 impl Default for RefineConfig {
@@ -156,6 +166,9 @@ impl Default for RefineConfig {
             seed_min_inliers: 12,
             seed_features: 0,
             seed_fast_threshold: 20,
+            envelope_tilt_deg: 12.0,
+            envelope_yaw_deg: 3.0,
+            envelope_margin_px: 12.0,
         }
     }
 }
@@ -176,6 +189,13 @@ impl RefineConfig {
             }
         }
         o
+    }
+
+    /// The motion envelope keyframe matching is guided by (None: brute force).
+    /// The threaded pipeline's match stage must use the same
+    /// (`Matcher::with_envelope`), so both paths match alike.
+    pub fn envelope(&self) -> Option<MotionEnvelope> {
+        (self.envelope_tilt_deg > 0.0).then_some(MotionEnvelope { tilt_deg: self.envelope_tilt_deg, yaw_deg: self.envelope_yaw_deg, margin_px: self.envelope_margin_px })
     }
 
     // `!(x > 0.0)` on purpose: a NaN must fail the checks too.
@@ -219,6 +239,12 @@ impl RefineConfig {
         }
         if self.seed_features != 0 && self.seed_features < 50 {
             return Err(format!("refine.seed_features = {}: use 0 ([orb] max_features) or at least 50", self.seed_features));
+        }
+        if !(0.0..=45.0).contains(&self.envelope_tilt_deg) || !(0.0..=45.0).contains(&self.envelope_yaw_deg) || !(0.0..=200.0).contains(&self.envelope_margin_px) {
+            return Err(format!(
+                "refine: envelope_tilt_deg = {}, envelope_yaw_deg = {} (use 0..=45, tilt 0 = brute-force matching) and envelope_margin_px = {} (use 0..=200)",
+                self.envelope_tilt_deg, self.envelope_yaw_deg, self.envelope_margin_px
+            ));
         }
         if !(0.0..=1.0).contains(&self.fb_auto_inlier_share) {
             return Err(format!("refine.fb_auto_inlier_share = {}: a share, 0..=1", self.fb_auto_inlier_share));
