@@ -83,6 +83,9 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
     for v in variants {
         let reference = Arc::new(dataset_reference(&ds, &v.vision).expect("the dataset's reference"));
         let mut chain = Chain::with_refine(&ds.camera, reference, &v.vision, &v.refine).expect("chain");
+        if let Some(b) = chain.search_bounds() {
+            println!("{:<30} search box {b:?} ({:.0} % of the image)", v.name, 100.0 * ((b[2] - b[0]) * (b[3] - b[1])) as f64 / (ds.camera.width * ds.camera.height) as f64);
+        }
         let name = match chain.refiner() {
             Some(r) => format!("{} [{} pts]", v.name, r.point_count()),
             None => v.name.clone(),

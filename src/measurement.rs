@@ -21,10 +21,14 @@ pub enum InvalidReason {
     NoPose = 7,
     /// A frame that was dropped before it was measured (stale, source error).
     Dropped = 8,
+    /// Too little of the platform is visible where the pose puts it (an arm
+    /// or a cover over most of it): its refinement points do not track or
+    /// do not look like the reference.
+    PlatformHidden = 9,
 }
 
 impl InvalidReason {
-    pub const ALL: [InvalidReason; 9] = [
+    pub const ALL: [InvalidReason; 10] = [
         InvalidReason::None,
         InvalidReason::NoFeatures,
         InvalidReason::TooFewInliers,
@@ -34,6 +38,7 @@ impl InvalidReason {
         InvalidReason::ReferenceNotFound,
         InvalidReason::NoPose,
         InvalidReason::Dropped,
+        InvalidReason::PlatformHidden,
     ];
     pub fn code(self) -> u16 {
         self as u16
@@ -53,6 +58,7 @@ impl InvalidReason {
             InvalidReason::ReferenceNotFound => "reference_not_found",
             InvalidReason::NoPose => "no_pose",
             InvalidReason::Dropped => "dropped",
+            InvalidReason::PlatformHidden => "platform_hidden",
         }
     }
 }

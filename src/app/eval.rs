@@ -146,7 +146,12 @@ pub struct EvalReport {
     /// tracking between frames is measured by `tiltcam demo` and
     /// `cargo bench --bench tracking`.
     pub frame_kinds: BTreeMap<String, usize>,
+    /// Per image: CPU time of the measuring thread (OpenCV on that one
+    /// thread, so this is all the work; other load on the machine does not
+    /// stretch it), decode excluded.
     pub time_ms: TimeMs,
+    /// The same, wall-clock (stretched by whatever else runs on the machine).
+    pub wall_ms: TimeMs,
 }
 
 /// The reference keyframe of a dataset: reference.yaml's plane and its image.
@@ -214,6 +219,9 @@ fn baseline_tilt(method: Method, pairs: &[Correspondence], cam: &CameraModel, pl
 }
 
 pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bool) -> Result<EvalReport> {
+    // One thread, as in the appliance's stage threads: the CPU time of this
+    // thread is then the whole cost of an image.
+    opencv::core::set_num_threads(1).context("opencv set_num_threads(1)")?;
     let ds = Dataset::open(dir)?;
     let reference = Arc::new(dataset_reference(&ds, vision)?);
     let plane = reference.plane;
@@ -229,12 +237,14 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
     let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
     let (mut good, mut screened) = (0usize, 0usize);
     let mut times = Vec::with_capacity(ds.len());
+    let mut walls = Vec::with_capacity(ds.len());
     let mut wrong_images = Vec::new();
     let mut cases: BTreeMap<String, CaseReport> = BTreeMap::new();
     let mut expect_invalid = 0usize;
     for (i, e) in ds.iter().enumerate() {
         loader.load_gray(&e.path, &mut img)?;
         let t0 = Instant::now();
+        let c0 = crate::rt::thread::current_thread_cpu_time_ns();
         let r = chain.measure(&img, i as u64)?;
         let mut o = r.outcome;
         if method != Method::Pnp {
@@ -251,7 +261,8 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
                 }
             }
         }
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        times.push(crate::rt::thread::current_thread_cpu_time_ns().saturating_sub(c0) as f64 / 1e6);
+        walls.push(t0.elapsed().as_secs_f64() * 1e3);
         let o = &o;
         let reason = InvalidReason::from_code(o.reason).map(|r| r.name()).unwrap_or("unknown");
         if o.valid {
@@ -329,8 +340,11 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
         c.rms_deg = c.errors.rms();
         c.max_abs_deg = c.errors.max_abs();
     }
-    let mut sorted = times.clone();
-    sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let summary = |v: &[f64]| {
+        let mut sorted = v.to_vec();
+        sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        TimeMs { median: quantile(&sorted, 0.5), p99: quantile(&sorted, 0.99), max: sorted.last().copied().unwrap_or(0.0) }
+    };
     Ok(EvalReport {
         dataset: dir.display().to_string(),
         method,
@@ -351,7 +365,8 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
         good_match_ratio_unscreened: if raw_pairs > 0 { good_raw as f64 / raw_pairs as f64 } else { 0.0 },
         pairs_mean: screened as f64 / ds.len().max(1) as f64,
         frame_kinds: BTreeMap::from([("keyframe".to_string(), ds.len()), ("tracked".to_string(), 0)]),
-        time_ms: TimeMs { median: quantile(&sorted, 0.5), p99: quantile(&sorted, 0.99), max: sorted.last().copied().unwrap_or(0.0) },
+        time_ms: summary(&times),
+        wall_ms: summary(&walls),
     })
 }
 
@@ -380,7 +395,7 @@ impl EvalReport {
         }
         println!("good-match ratio  {:.3} used ({:.0} pairs per image), {:.3} before screening", self.good_match_ratio, self.pairs_mean, self.good_match_ratio_unscreened);
         println!("frame kinds       {:?}", self.frame_kinds);
-        println!("time per image    median {:.2} ms  p99 {:.2} ms  max {:.2} ms (one thread, decode excluded)", self.time_ms.median, self.time_ms.p99, self.time_ms.max);
+        println!("time per image    median {:.2} ms  p99 {:.2} ms  max {:.2} ms CPU (one thread, decode excluded); wall median {:.2} ms", self.time_ms.median, self.time_ms.p99, self.time_ms.max, self.wall_ms.median);
     }
 }
 
@@ -547,11 +562,12 @@ impl AccuracyTable {
              reported valid with an error above {WRONG_DEG}° on either axis plus `expect=invalid` images reported valid \
              (DATASET.md). `good` is the share of the used matches within {GOOD_MATCH_PX} px of the ground-truth \
              pose. `M-unscreened` is method M with `--no-screening` (brute-force matches, no ratio test, no NMS). \
-             `time` is per image, one thread, decode excluded, and is the whole chain for every method: the \
-             baselines run on the same screened matches as `pnp`, after it.\n"
+             `time` is the CPU time per image of the one thread that measures it (OpenCV on that thread \
+             only), decode excluded, and is the whole chain for every method: the baselines run on the same \
+             screened matches as `pnp`, after it. Wall time, stretched by other load, is in `--json` (`wall_ms`).\n"
         );
         let _ = writeln!(s, "## Method × set\n");
-        let _ = writeln!(s, "| set | method | valid | invalid | valid_but_wrong | RMS x / y (°) | max x / y (°) | good | time median / p99 (ms) |");
+        let _ = writeln!(s, "| set | method | valid | invalid | valid_but_wrong | RMS x / y (°) | max x / y (°) | good | CPU time median / p99 (ms) |");
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
         for (set, method, r) in &self.runs {
             let (rms, max) = if r.error_images > 0 { (fmt_axes(&r.rms_deg, 4), fmt_axes(&r.max_abs_deg, 3)) } else { ("—".into(), "—".into()) };

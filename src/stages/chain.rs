@@ -15,7 +15,7 @@ use super::matcher::{MatchConfig, MatchStats, Matcher};
 use super::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use super::orb::{OrbConfig, OrbExtractor};
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
-use super::refine::{FbCheck, KeyframeRefiner, RefineConfig, RefineStats};
+use super::refine::{KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineStats};
 use super::track::{TrackStats, Tracker, TrackingConfig};
 use super::undistort::Undistorter;
 use crate::camera::CameraModel;
@@ -51,28 +51,7 @@ pub struct ChainResult {
     pub times: ChainTimes,
 }
 
-/// What became of a keyframe's sub-pixel refinement.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub enum RefineVerdict {
-    /// Refinement is off (or the frame was tracked, not a keyframe).
-    #[default]
-    Off,
-    /// The ORB measurement was invalid: there was no pose to refine from.
-    NoSeed,
-    /// The measurement comes from the refined pairs.
-    Refined,
-    /// The view does not look like the platform (flat, implausible gain): ORB's measurement kept.
-    Lost,
-    /// Fewer points than `refine.min_points` survived: ORB's measurement kept.
-    TooFewPoints,
-    /// Fewer than `refine.min_coverage` of the attempted points survived
-    /// (much of the platform hidden or unrecognisable): ORB's measurement kept.
-    LowCoverage,
-    /// The refined solve was invalid: ORB's measurement kept.
-    SolveInvalid,
-    /// The refined tilt moved more than `refine.max_change_deg` from ORB's: ORB's kept.
-    Disagrees,
-}
+pub use super::refine::RefineVerdict;
 
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RefineReport {
@@ -126,10 +105,9 @@ pub struct Chain {
     matcher: Matcher,
     solver: PoseSolver,
     /// Refining: solves the ORB seed, with `[refine] seed_max_sigma_deg` and
-    /// `seed_min_inliers` instead of `[pose] max_sigma_deg` and `min_inliers`.
+    /// `seed_min_inliers` instead of `[pose] max_sigma_deg` and `min_inliers`,
+    /// and any spread (the refinement judges how much of the platform is seen).
     seed_solver: Option<PoseSolver>,
-    /// Refining: solves the refined pairs, with `[refine] huber_px` / `inlier_px`.
-    refined_solver: Option<PoseSolver>,
     /// `[pose]`: what the ORB measurement is held to when the refinement is not used.
     strict: PoseConfig,
     rect: Vec<u8>,
@@ -138,11 +116,8 @@ pub struct Chain {
     pairs: Vec<Correspondence>,
     pairs_len: usize,
     /// Built at construction when `[refine] enabled`.
-    refiner: Option<KeyframeRefiner>,
-    refined: Vec<Correspondence>,
-    refined_next: Vec<Correspondence>,
-    refined_len: usize,
-    /// The last keyframe's measurement came from `refined` (else from `pairs`).
+    refinement: Option<KeyframeRefinement>,
+    /// The last keyframe's measurement came from the refined pairs (else from `pairs`).
     used_refined: bool,
     /// The LM inlier mask of the pairs the last keyframe's measurement used
     /// (the solver's own mask is overwritten when a refined solve is refused).
@@ -153,6 +128,21 @@ pub struct Chain {
     /// Frames since the last keyframe, and whether the next one must be a keyframe.
     since_key: u32,
     want_key: bool,
+}
+
+/// Share of the platform where `pairs` (those of `mask`) have their points:
+/// the platform extent cut into 3 x 3 cells, the share of cells holding at
+/// least one. None without a platform extent.
+fn platform_coverage(pairs: &[Correspondence], mask: &[bool], plane: &PlanePose) -> Option<f64> {
+    let [x0, x1, y0, y1] = plane.extent?;
+    const N: usize = 3;
+    let mut cells = [false; N * N];
+    for (p, _) in pairs.iter().zip(mask).filter(|(_, &m)| m) {
+        let cx = (((p.x as f64 - x0) / (x1 - x0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
+        let cy = (((p.y as f64 - y0) / (y1 - y0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
+        cells[cy * N + cx] = true;
+    }
+    Some(cells.iter().filter(|&&c| c).count() as f64 / (N * N) as f64)
 }
 
 /// Commissioning on the synthetic cell: the level platform rendered under
@@ -183,23 +173,26 @@ impl Chain {
 
     /// The chain with the given `[refine]` in place of `cfg.refine`.
     pub fn with_refine(cam: &CameraModel, reference: Arc<ReferenceKeyframe>, cfg: &VisionConfig, refine: &RefineConfig) -> Result<Self> {
-        let refiner = if refine.enabled { Some(KeyframeRefiner::new(&reference, cam, refine)?) } else { None };
+        let refinement = if refine.enabled { Some(KeyframeRefinement::new(&reference, cam, refine, &cfg.pose)?) } else { None };
         let new_solver = |pose: &PoseConfig| PoseSolver::new(pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
         let seed_pose = PoseConfig {
             max_sigma_deg: refine.seed_max_sigma_deg.max(cfg.pose.max_sigma_deg),
             min_inliers: refine.seed_min_inliers.min(cfg.pose.min_inliers),
+            min_spread: 0.0,
             ..cfg.pose.clone()
         };
         let seed_solver = refine.enabled.then(|| new_solver(&seed_pose));
-        let refined_solver = refine.enabled.then(|| new_solver(&PoseConfig { huber_px: refine.huber_px, inlier_px: refine.inlier_px, ..cfg.pose.clone() }));
+        // With a motion envelope, ORB looks only where the platform's features can be.
+        let matcher = Matcher::new(&cfg.matching, &reference, MAX_FEATURES).with_envelope(refine.envelope().as_ref(), &reference);
+        let mut orb = OrbExtractor::new(&refine.seed_orb(&cfg.orb))?;
+        orb.set_search_bounds(matcher.search_bounds());
         Ok(Chain {
             cam: *cam,
             undistorter: Undistorter::new(cam)?,
-            orb: OrbExtractor::new(&refine.seed_orb(&cfg.orb))?,
-            matcher: Matcher::new(&cfg.matching, &reference, MAX_FEATURES).with_envelope(refine.envelope().as_ref(), &reference),
+            orb,
+            matcher,
             solver: new_solver(&cfg.pose),
             seed_solver,
-            refined_solver,
             strict: cfg.pose.clone(),
             reference,
             rect: vec![0; (cam.width * cam.height) as usize],
@@ -207,10 +200,7 @@ impl Chain {
             desc: vec![[0; 32]; MAX_FEATURES],
             pairs: vec![Correspondence::default(); MAX_CORRESPONDENCES],
             pairs_len: 0,
-            refiner,
-            refined: vec![Correspondence::default(); MAX_CORRESPONDENCES],
-            refined_next: vec![Correspondence::default(); MAX_CORRESPONDENCES],
-            refined_len: 0,
+            refinement,
             used_refined: false,
             used_mask: vec![false; MAX_CORRESPONDENCES],
             tracking: cfg.tracking.clone(),
@@ -240,10 +230,9 @@ impl Chain {
                 let tracker = self.tracker.as_mut().expect("built above");
                 match (r.outcome.valid, self.solver.last_pose) {
                     (true, Some(pose)) => {
-                        let (pairs, mask) = if self.used_refined {
-                            (&self.refined[..self.refined_len], &self.used_mask[..self.refined_len])
-                        } else {
-                            (&self.pairs[..self.pairs_len], &self.used_mask[..self.pairs_len])
+                        let (pairs, mask) = match (&self.refinement, self.used_refined) {
+                            (Some(r), true) => (r.pairs(), r.inlier_mask()),
+                            _ => (&self.pairs[..self.pairs_len], &self.used_mask[..self.pairs_len]),
                         };
                         tracker.seed(pairs, mask, &pose, Some(&self.rect))?;
                         self.want_key = !tracker.is_seeded();
@@ -305,7 +294,6 @@ impl Chain {
         };
         times.pose_us = us_since(&mut t);
         self.used_refined = false;
-        self.refined_len = 0;
         let np = self.pairs_len;
         self.used_mask[..np].copy_from_slice(&mask[..np]);
         let (outcome, refine) = self.refine_keyframe(seed_outcome, seed_pose, seed, &mut times)?;
@@ -313,21 +301,24 @@ impl Chain {
     }
 
     /// Refine the keyframe just solved from ORB's matches (`self.rect`,
-    /// `seed_pose`): LK against the reference, then LM from the seed pose on
-    /// the refined pairs, `passes` times. Any failure keeps ORB's
-    /// measurement (judged by `[pose]` in full), pose and inlier mask.
+    /// `seed_pose`; `refine.rs`, `KeyframeRefinement::run`). A platform the
+    /// refinement finds mostly hidden makes the keyframe invalid
+    /// (`platform_hidden`); any other failure keeps ORB's measurement (judged
+    /// by `[pose]` in full), pose and inlier mask.
     fn refine_keyframe(&mut self, seed_outcome: PoseOutcome, seed_pose: Option<crate::geometry::Se3>, seed: u64, times: &mut ChainTimes) -> Result<(PoseOutcome, RefineReport)> {
-        let Some(refiner) = self.refiner.as_mut() else {
+        use crate::measurement::InvalidReason;
+        let Some(refinement) = self.refinement.as_mut() else {
             return Ok((seed_outcome, RefineReport { seed: seed_outcome, ..RefineReport::default() }));
         };
-        // The seed solver relaxed only the inlier count and the σ limit, the
-        // first and the last of PoseSolver's checks: the ORB measurement's own verdict.
+        // The seed solver relaxed the inlier count, the spread and the σ
+        // limit: the ORB measurement's own verdict on those.
         let mut orb_outcome = seed_outcome;
         if seed_outcome.valid {
-            use crate::measurement::InvalidReason;
             let sigma = seed_outcome.sigma_x_deg.max(seed_outcome.sigma_y_deg);
             let reason = if seed_outcome.inliers < self.strict.min_inliers {
                 InvalidReason::TooFewInliers
+            } else if seed_outcome.spread < self.strict.min_spread {
+                InvalidReason::PoorSpread
             } else if !(sigma.is_finite() && sigma <= self.strict.max_sigma_deg) {
                 InvalidReason::HighSigma
             } else {
@@ -340,81 +331,41 @@ impl Chain {
         let (true, Some(orb_pose)) = (seed_outcome.valid, seed_pose) else {
             report.verdict = RefineVerdict::NoSeed;
             self.solver.last_pose = None;
-            return Ok((orb_outcome, report));
-        };
-        let solver = self.refined_solver.as_mut().expect("built with the refiner");
-        let cfg = refiner.config();
-        let (passes, max_change) = (cfg.passes, cfg.max_change_deg);
-        let auto_fb = (cfg.fb_check == FbCheck::Auto).then_some(cfg.fb_auto_inlier_share);
-        // Enough of the platform's points survived to trust the pairs?
-        let (min_points, min_coverage) = (cfg.min_points, cfg.min_coverage);
-        let usable = |st: &RefineStats| {
-            if st.lost || st.tracked < min_points {
-                Some(if st.lost { RefineVerdict::Lost } else { RefineVerdict::TooFewPoints })
-            } else if (st.tracked as f64) < min_coverage * st.attempted as f64 {
-                Some(RefineVerdict::LowCoverage)
-            } else {
-                None
-            }
-        };
-        let mut best: Option<PoseOutcome> = None;
-        let mut verdict = RefineVerdict::Refined;
-        let mut pose = orb_pose;
-        for _ in 0..passes {
-            let mut t = cpu_now();
-            // Into the spare buffer: a failed later pass must not spoil the pairs of the last good one.
-            let mut st = refiner.refine(&self.rect, &pose, &mut self.refined_next)?;
-            times.refine_us += us_since(&mut t);
-            report.stats = st;
-            if let Some(v) = usable(&st) {
-                verdict = v;
-                break;
-            }
-            // LM starts from the pose the template was warped with.
-            solver.last_pose = Some(pose);
-            let mut o = solver.solve(&self.refined_next[..st.tracked], true, seed);
-            times.refine_pose_us += us_since(&mut t);
-            if let Some(share) = auto_fb {
-                if !o.valid || (o.inliers as f64) < share * st.tracked as f64 {
-                    // The forward tracks look contaminated (an occluder, glare): check them backward.
-                    st = refiner.check_backward(&self.rect, &mut self.refined_next)?;
-                    times.refine_us += us_since(&mut t);
-                    report.stats = st;
-                    if let Some(v) = usable(&st) {
-                        verdict = v;
-                        break;
+            // A pose was solved but not trusted (too few inliers, poor spread,
+            // high σ): if its inliers lie on a small part of the platform, the
+            // rest of it is not seen, and that is the reason to give.
+            let solved = [InvalidReason::TooFewInliers, InvalidReason::PoorSpread, InvalidReason::HighReprojection, InvalidReason::HighSigma].map(InvalidReason::code).contains(&orb_outcome.reason);
+            if solved {
+                let min_coverage = refinement.refiner().config().min_coverage;
+                let mask = &self.used_mask[..self.pairs_len];
+                if let Some(c) = platform_coverage(&self.pairs[..self.pairs_len], mask, &self.reference.plane) {
+                    if c < min_coverage {
+                        orb_outcome.reason = InvalidReason::PlatformHidden.code();
                     }
-                    solver.last_pose = Some(pose);
-                    o = solver.solve(&self.refined_next[..st.tracked], true, seed);
-                    times.refine_pose_us += us_since(&mut t);
                 }
             }
-            if !o.valid {
-                verdict = RefineVerdict::SolveInvalid;
-                break;
-            }
-            if (o.tilt_x_deg - orb_outcome.tilt_x_deg).abs() > max_change || (o.tilt_y_deg - orb_outcome.tilt_y_deg).abs() > max_change {
-                verdict = RefineVerdict::Disagrees;
-                break;
-            }
-            pose = solver.last_pose.expect("a valid solve sets the pose");
-            std::mem::swap(&mut self.refined, &mut self.refined_next);
-            self.refined_len = st.tracked;
-            self.used_mask[..st.tracked].copy_from_slice(&solver.inlier_mask()[..st.tracked]);
-            best = Some(o);
-        }
-        // A later pass that failed falls back to the last good one (or ORB's).
+            return Ok((orb_outcome, report));
+        };
+        let r = refinement.run(&self.rect, &orb_pose, (seed_outcome.tilt_x_deg, seed_outcome.tilt_y_deg), seed)?;
+        times.refine_us = r.refine_us;
+        times.refine_pose_us = r.lm_us;
+        report.verdict = r.verdict;
+        report.stats = r.stats;
         // The chain's own solver carries the pose on (tracked frames start from it).
-        let outcome = match best {
-            Some(o) => {
-                report.verdict = RefineVerdict::Refined;
+        let outcome = match r.outcome {
+            Some((o, pose)) => {
                 self.used_refined = true;
                 self.solver.last_pose = Some(pose);
                 o
             }
+            None if r.verdict.platform_hidden() => {
+                // Too little of the platform is where the seed pose puts it:
+                // not a measurement, whatever ORB's few matches say.
+                self.solver.last_pose = None;
+                PoseOutcome { valid: false, reason: InvalidReason::PlatformHidden.code(), ..orb_outcome }
+            }
             None => {
-                report.verdict = verdict;
-                // `used_mask` still holds ORB's mask: it is only written on success.
+                // `used_mask` still holds ORB's mask.
                 self.solver.last_pose = orb_outcome.valid.then_some(orb_pose);
                 orb_outcome
             }
@@ -430,10 +381,9 @@ impl Chain {
     /// The pairs the last measurement was solved from: the refined ones when
     /// the refinement was used, else `last_pairs`.
     pub fn solved_pairs(&self) -> &[Correspondence] {
-        if self.used_refined {
-            &self.refined[..self.refined_len]
-        } else {
-            self.last_pairs()
+        match (&self.refinement, self.used_refined) {
+            (Some(r), true) => r.pairs(),
+            _ => self.last_pairs(),
         }
     }
 
@@ -442,9 +392,14 @@ impl Chain {
         self.solver.last_pose
     }
 
+    /// Where keyframe features can find a partner (the motion envelope's box), if guided.
+    pub fn search_bounds(&self) -> Option<[u32; 4]> {
+        self.matcher.search_bounds()
+    }
+
     /// The sub-pixel refiner, when `[refine] enabled`.
     pub fn refiner(&self) -> Option<&KeyframeRefiner> {
-        self.refiner.as_ref()
+        self.refinement.as_ref().map(KeyframeRefinement::refiner)
     }
 
     pub fn rectified(&self) -> &[u8] {

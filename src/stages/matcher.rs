@@ -60,6 +60,8 @@ struct Envelope {
     cells_y: usize,
     start: Vec<u32>,
     refs: Vec<u32>,
+    /// The cells holding any candidate, as a pixel box: x0, y0, x1, y1 (exclusive).
+    bounds: [u32; 4],
 }
 
 impl Envelope {
@@ -128,7 +130,18 @@ impl Envelope {
                 }
             }
         }
-        Envelope { cells_x, cells_y, start, refs }
+        let (mut b0, mut b1) = ([usize::MAX; 2], [0usize; 2]);
+        for r in ranges.iter().flatten() {
+            b0 = [b0[0].min(r[0]), b0[1].min(r[2])];
+            b1 = [b1[0].max(r[1] + 1), b1[1].max(r[3] + 1)];
+        }
+        let c = ENVELOPE_CELL_PX as usize;
+        let bounds = if b0[0] == usize::MAX {
+            [0; 4]
+        } else {
+            [(b0[0] * c) as u32, (b0[1] * c) as u32, ((b1[0] * c) as u32).min(reference.width), ((b1[1] * c) as u32).min(reference.height)]
+        };
+        Envelope { cells_x, cells_y, start, refs, bounds }
     }
 
     /// The reference features that can appear at pixel (x, y).
@@ -263,6 +276,13 @@ impl Matcher {
     pub fn with_envelope(mut self, env: Option<&MotionEnvelope>, reference: &ReferenceKeyframe) -> Self {
         self.envelope = env.map(|e| Envelope::new(e, reference));
         self
+    }
+
+    /// Where frame features can find a partner at all: the pixel box (x0,
+    /// y0, x1, y1; x1, y1 exclusive) of the envelope's cells that hold a
+    /// candidate. None without an envelope (anywhere).
+    pub fn search_bounds(&self) -> Option<[u32; 4]> {
+        self.envelope.as_ref().map(|e| e.bounds)
     }
 
     /// Reference features a frame feature is compared with, on average over

@@ -48,7 +48,14 @@ pub struct OrbExtractor {
     chosen: Vec<u32>,
     pos: Vec<u32>,
     at: Vec<u32>,
+    /// Detect only inside this box (x0, y0, x1, y1, exclusive ends), when set.
+    roi: Option<[u32; 4]>,
 }
+
+/// Pixels ORB needs around a keypoint (its patch and FAST's ring): the
+/// search box is widened by this, so a feature inside it is described from
+/// real pixels.
+const ORB_BORDER: u32 = 32;
 
 /// `cv::KeyPoint` as OpenCV 4 lays it out (Point2f pt; float size, angle,
 /// response; int octave, class_id). The opencv crate boxes every KeyPoint it
@@ -127,7 +134,16 @@ impl OrbExtractor {
             chosen: Vec::with_capacity(n * 2),
             pos: Vec::with_capacity(n * 2),
             at: Vec::with_capacity(n * 2),
+            roi: None,
         })
+    }
+
+    /// Detect only where a feature can matter: `bounds` (x0, y0, x1, y1,
+    /// exclusive ends; e.g. `Matcher::search_bounds`, where the platform can
+    /// be), widened by ORB's own border. FAST, scoring and spreading then
+    /// skip the rest of the image. None: the whole image.
+    pub fn set_search_bounds(&mut self, bounds: Option<[u32; 4]>) {
+        self.roi = bounds.map(|[x0, y0, x1, y1]| [x0.saturating_sub(ORB_BORDER), y0.saturating_sub(ORB_BORDER), x1 + ORB_BORDER, y1 + ORB_BORDER]);
     }
 
     pub fn config(&self) -> &OrbConfig {
@@ -144,10 +160,17 @@ impl OrbExtractor {
     /// Extract up to `min(max_features, out_kps.len())` features of a gray
     /// image; returns how many were written into `out_kps` / `out_desc`.
     pub fn extract(&mut self, img: &[u8], width: u32, height: u32, out_kps: &mut [Keypoint], out_desc: &mut [[u8; 32]]) -> Result<usize> {
-        let mat = Mat::new_rows_cols_with_data::<u8>(height as i32, width as i32, img)?;
+        let full = Mat::new_rows_cols_with_data::<u8>(height as i32, width as i32, img)?;
+        // The search box, clipped to this image (keypoints come back relative to it).
+        let [x0, y0, x1, y1] = self.roi.map_or([0, 0, width, height], |[x0, y0, x1, y1]| [x0.min(width), y0.min(height), x1.min(width), y1.min(height)]);
+        let (w, h) = (x1.saturating_sub(x0), y1.saturating_sub(y0));
+        if w <= 2 * ORB_BORDER || h <= 2 * ORB_BORDER {
+            return Ok(0);
+        }
+        let mat = Mat::roi(&full, core::Rect::new(x0 as i32, y0 as i32, w as i32, h as i32))?;
         self.candidates.clear();
         self.orb.detect(&mat, &mut self.candidates, &core::no_array())?;
-        self.spread(width, height, self.cfg.max_features.min(out_kps.len()))?;
+        self.spread(w, h, self.cfg.max_features.min(out_kps.len()))?;
         if self.candidates.is_empty() {
             // A covered lens, a black or saturated frame: nothing to describe
             // (and OpenCV's empty descriptor Mat has no data to read).
@@ -162,7 +185,7 @@ impl OrbExtractor {
         }
         let bytes = self.descriptors.data_bytes()?;
         for (i, kp) in kept[..n].iter().enumerate() {
-            out_kps[i] = Keypoint { x: kp.x, y: kp.y, response: kp.response, octave: kp.octave };
+            out_kps[i] = Keypoint { x: kp.x + x0 as f32, y: kp.y + y0 as f32, response: kp.response, octave: kp.octave };
             out_desc[i].copy_from_slice(&bytes[i * 32..i * 32 + 32]);
         }
         Ok(n)

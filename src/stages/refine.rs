@@ -83,9 +83,17 @@ pub struct RefineConfig {
     /// Forward–backward disagreement above this (px): the point is dropped.
     pub fb_max_px: f32,
     /// Mean absolute patch difference (gray levels, after the gain fit) above
-    /// this: dropped. 0 = not checked (LK then skips computing it; the
-    /// forward–backward check and the LM's robust kernel catch what it would).
+    /// this: dropped. 0 = no absolute limit.
     pub max_patch_error: f32,
+    /// The per-track photometric check: a point whose final patch difference
+    /// (as above) exceeds this many times the frame's median over its points
+    /// is dropped. A window the arm or a glare covers in part still
+    /// converges somewhere, pulled by the occluder's edge: it is these biased
+    /// tracks the check removes (the LM's robust kernel cannot tell a 0.2 px
+    /// bias from noise). Relative to the median, so the frame's own noise
+    /// and blur set the scale. 0 = off (LK then skips computing the error,
+    /// unless `max_patch_error` is set).
+    pub patch_error_factor: f32,
     /// Box size (px, odd) of the high-pass against glare and vignetting: the
     /// local mean is subtracted from reference and frame; 0 = off.
     pub highpass_px: i32,
@@ -120,9 +128,9 @@ pub struct RefineConfig {
     pub seed_max_sigma_deg: f64,
     pub seed_min_inliers: usize,
     /// ORB features per keyframe when refining; 0 = `[orb] max_features`.
-    /// A seed needs fewer than a measurement would: 300 seed as well to
-    /// within a few 0.0001° and save ~1.5 ms, but the screened matches
-    /// (eval's good-match ratio) get fewer and a little less clean.
+    /// A seed needs fewer than a measurement would: 300 (against 600)
+    /// refine to within a few 0.0001° of the same RMS and save ~0.6 ms of
+    /// ORB and matching.
     pub seed_features: usize,
     /// ORB's FAST threshold for the seed when refining (stronger corners
     /// only: fewer candidates to score); 0 = `[orb] fast_threshold`.
@@ -152,6 +160,7 @@ impl Default for RefineConfig {
             fb_auto_inlier_share: 0.95,
             fb_max_px: 0.25,
             max_patch_error: 0.0,
+            patch_error_factor: 2.0,
             highpass_px: 0,
             local_photometry: true,
             min_points: 60,
@@ -164,7 +173,7 @@ impl Default for RefineConfig {
             passes: 1,
             seed_max_sigma_deg: 0.5,
             seed_min_inliers: 12,
-            seed_features: 0,
+            seed_features: 300,
             seed_fast_threshold: 20,
             envelope_tilt_deg: 12.0,
             envelope_yaw_deg: 3.0,
@@ -246,6 +255,9 @@ impl RefineConfig {
                 self.envelope_tilt_deg, self.envelope_yaw_deg, self.envelope_margin_px
             ));
         }
+        if !(self.patch_error_factor == 0.0 || self.patch_error_factor >= 1.0) || !(self.max_patch_error >= 0.0) {
+            return Err(format!("refine: patch_error_factor = {} (use 0 = off, or at least 1) and max_patch_error = {} (0 = off) ", self.patch_error_factor, self.max_patch_error));
+        }
         if !(0.0..=1.0).contains(&self.fb_auto_inlier_share) {
             return Err(format!("refine.fb_auto_inlier_share = {}: a share, 0..=1", self.fb_auto_inlier_share));
         }
@@ -266,11 +278,190 @@ pub struct RefineStats {
     /// The forward–backward check ran, and what it dropped.
     pub fb_checked: bool,
     pub fb_rejected: usize,
+    /// Dropped by the photometric check (`patch_error_factor`, `max_patch_error`).
+    pub patch_rejected: usize,
+    /// The frame's median patch difference over its tracked points (gray levels; 0 when not computed).
+    pub median_patch_error: f32,
     /// The frame's photometry against the warped reference: frame ≈ gain·ref + offset.
     pub gain: f64,
     pub offset: f64,
     /// The view does not look like the platform (flat, or an implausible gain): nothing tracked.
     pub lost: bool,
+}
+
+/// What became of a keyframe's sub-pixel refinement.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum RefineVerdict {
+    /// Refinement is off (or the frame was tracked, not a keyframe).
+    #[default]
+    Off,
+    /// The ORB measurement was invalid: there was no pose to refine from.
+    NoSeed,
+    /// The measurement comes from the refined pairs.
+    Refined,
+    /// Where the seed pose puts the platform, the view does not look like it
+    /// (flat, implausible gain): the platform is hidden.
+    Lost,
+    /// Fewer points than `refine.min_points` survived: the platform is hidden.
+    TooFewPoints,
+    /// Fewer than `refine.min_coverage` of the attempted points survived
+    /// (much of the platform hidden or unrecognisable).
+    LowCoverage,
+    /// The refined solve was invalid: ORB's measurement kept.
+    SolveInvalid,
+    /// The refined tilt moved more than `refine.max_change_deg` from ORB's: ORB's kept.
+    Disagrees,
+}
+
+impl RefineVerdict {
+    /// The verdicts that say too little of the platform is visible where
+    /// the seed pose puts it: the keyframe is invalid
+    /// (`InvalidReason::PlatformHidden`), not measured from ORB alone.
+    pub fn platform_hidden(self) -> bool {
+        matches!(self, RefineVerdict::Lost | RefineVerdict::TooFewPoints | RefineVerdict::LowCoverage)
+    }
+}
+
+/// One keyframe's refinement from its seed (`KeyframeRefinement::run`).
+#[derive(Debug, Clone, Copy)]
+pub struct RefinedKeyframe {
+    pub verdict: RefineVerdict,
+    /// The last refinement pass's counts and photometry.
+    pub stats: RefineStats,
+    /// With `Refined`: the refined measurement (held to `[pose]` with the
+    /// refined pairs' Huber width) and its pose.
+    pub outcome: Option<(crate::stages::pose::PoseOutcome, Se3)>,
+    /// CPU time of this thread in the refiner (warp, gain fit, LK) and in the LM, µs.
+    pub refine_us: f64,
+    pub lm_us: f64,
+}
+
+/// The whole keyframe refinement for a stage to own: the refiner, the LM on
+/// the refined pairs, and their buffers. One call per keyframe (`run`):
+/// rectified frame and seed pose in, refined pairs and measurement out.
+pub struct KeyframeRefinement {
+    refiner: KeyframeRefiner,
+    solver: crate::stages::pose::PoseSolver,
+    /// The pairs of the last good pass, and the spare a later pass writes
+    /// into (a failed pass must not spoil the good one's pairs).
+    pairs: Vec<Correspondence>,
+    spare: Vec<Correspondence>,
+    len: usize,
+    mask: Vec<bool>,
+}
+
+impl KeyframeRefinement {
+    /// `pose` is the `[pose]` the refined measurement is held to (its Huber
+    /// width and inlier limit replaced by `cfg`'s).
+    pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, cfg: &RefineConfig, pose: &crate::stages::pose::PoseConfig) -> Result<Self> {
+        let refiner = KeyframeRefiner::new(reference, cam, cfg)?;
+        let pc = crate::stages::pose::PoseConfig { huber_px: cfg.huber_px, inlier_px: cfg.inlier_px, ..pose.clone() };
+        let solver = crate::stages::pose::PoseSolver::new(&pc, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
+        Ok(KeyframeRefinement {
+            refiner,
+            solver,
+            pairs: vec![Correspondence::default(); MAX_CORRESPONDENCES],
+            spare: vec![Correspondence::default(); MAX_CORRESPONDENCES],
+            len: 0,
+            mask: vec![false; MAX_CORRESPONDENCES],
+        })
+    }
+
+    pub fn refiner(&self) -> &KeyframeRefiner {
+        &self.refiner
+    }
+
+    /// Refine one keyframe: `rect` the rectified frame, `seed` its pose from
+    /// ORB (RANSAC + LM), `seed_tilt` that pose's tilt (degrees, x and y; a
+    /// refined tilt farther than `max_change_deg` from it is refused), `seq`
+    /// the frame's number. Each pass: LK from the reference warped by the
+    /// pose → enough of the platform left? → LM from the pose on the
+    /// refined pairs (and, with `fb_check = "auto"`, when they look
+    /// contaminated: the backward check, then LM again). With `Refined`,
+    /// `pairs()` and `inlier_mask()` are the measurement's; otherwise they
+    /// are empty.
+    pub fn run(&mut self, rect: &[u8], seed: &Se3, seed_tilt: (f64, f64), seq: u64) -> Result<RefinedKeyframe> {
+        let cfg = &self.refiner.cfg;
+        let (passes, max_change, min_points, min_coverage) = (cfg.passes, cfg.max_change_deg, cfg.min_points, cfg.min_coverage);
+        let auto_fb = (cfg.fb_check == FbCheck::Auto).then_some(cfg.fb_auto_inlier_share);
+        // Enough of the platform's points survived to trust the pairs?
+        let hidden = |st: &RefineStats| {
+            if st.lost || st.tracked < min_points {
+                Some(if st.lost { RefineVerdict::Lost } else { RefineVerdict::TooFewPoints })
+            } else if (st.tracked as f64) < min_coverage * st.attempted as f64 {
+                Some(RefineVerdict::LowCoverage)
+            } else {
+                None
+            }
+        };
+        self.len = 0;
+        let mut result = RefinedKeyframe { verdict: RefineVerdict::Refined, stats: RefineStats::default(), outcome: None, refine_us: 0.0, lm_us: 0.0 };
+        let clock = crate::rt::thread::current_thread_cpu_time_ns;
+        let mut t = clock();
+        // CPU µs since `t` into `acc`; `t` moves to now.
+        let lap = |t: &mut u64, acc: &mut f64| {
+            let now = clock();
+            *acc += now.saturating_sub(*t) as f64 / 1e3;
+            *t = now;
+        };
+        let mut pose = *seed;
+        for _ in 0..passes {
+            let mut st = self.refiner.refine(rect, &pose, &mut self.spare)?;
+            lap(&mut t, &mut result.refine_us);
+            result.stats = st;
+            if let Some(v) = hidden(&st) {
+                result.verdict = v;
+                break;
+            }
+            // LM starts from the pose the template was warped with.
+            self.solver.last_pose = Some(pose);
+            let mut o = self.solver.solve(&self.spare[..st.tracked], true, seq);
+            lap(&mut t, &mut result.lm_us);
+            if let Some(share) = auto_fb {
+                if !o.valid || (o.inliers as f64) < share * st.tracked as f64 {
+                    // The forward tracks look contaminated (an occluder, glare): check them backward.
+                    st = self.refiner.check_backward(rect, &mut self.spare)?;
+                    lap(&mut t, &mut result.refine_us);
+                    result.stats = st;
+                    if let Some(v) = hidden(&st) {
+                        result.verdict = v;
+                        break;
+                    }
+                    self.solver.last_pose = Some(pose);
+                    o = self.solver.solve(&self.spare[..st.tracked], true, seq);
+                    lap(&mut t, &mut result.lm_us);
+                }
+            }
+            if !o.valid {
+                result.verdict = RefineVerdict::SolveInvalid;
+                break;
+            }
+            if (o.tilt_x_deg - seed_tilt.0).abs() > max_change || (o.tilt_y_deg - seed_tilt.1).abs() > max_change {
+                result.verdict = RefineVerdict::Disagrees;
+                break;
+            }
+            pose = self.solver.last_pose.expect("a valid solve sets the pose");
+            std::mem::swap(&mut self.pairs, &mut self.spare);
+            self.len = st.tracked;
+            self.mask[..st.tracked].copy_from_slice(&self.solver.inlier_mask()[..st.tracked]);
+            result.outcome = Some((o, pose));
+        }
+        // A later pass that failed falls back to the last good one.
+        if result.outcome.is_some() {
+            result.verdict = RefineVerdict::Refined;
+        }
+        Ok(result)
+    }
+
+    /// The refined pairs of the last `run` that was `Refined` (else empty).
+    pub fn pairs(&self) -> &[Correspondence] {
+        &self.pairs[..self.len]
+    }
+
+    /// The LM inlier mask of `pairs()`.
+    pub fn inlier_mask(&self) -> &[bool] {
+        &self.mask[..self.len]
+    }
 }
 
 /// Pixels around each tile's LK window: the template's derivatives, and the
@@ -547,7 +738,7 @@ impl KeyframeRefiner {
             self.p1.push(self.pred[j]);
         }
         let crit = self.criteria()?;
-        if self.cfg.max_patch_error > 0.0 {
+        if self.patch_errors() {
             video::calc_optical_flow_pyr_lk(&self.tmpl_pyr, &self.frame_pyr, &self.centre, &mut self.p1, &mut self.st, &mut self.er, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
         } else {
             video::calc_optical_flow_pyr_lk(&self.tmpl_pyr, &self.frame_pyr, &self.centre, &mut self.p1, &mut self.st, &mut core::no_array(), win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
@@ -586,6 +777,11 @@ impl KeyframeRefiner {
         Ok(stats)
     }
 
+    /// LK reports each point's final patch difference (for the photometric check).
+    fn patch_errors(&self) -> bool {
+        self.cfg.max_patch_error > 0.0 || self.cfg.patch_error_factor > 0.0
+    }
+
     fn criteria(&self) -> Result<TermCriteria> {
         Ok(TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, self.cfg.max_iterations, self.cfg.epsilon_px)?)
     }
@@ -605,9 +801,26 @@ impl KeyframeRefiner {
 
     /// The surviving tracks of the last LK passes as 2D–3D pairs into `out`;
     /// sets `stats.tracked` (and `fb_rejected` when checked).
-    fn write_pairs(&self, stats: &mut RefineStats, out: &mut [Correspondence]) -> Result<()> {
+    fn write_pairs(&mut self, stats: &mut RefineStats, out: &mut [Correspondence]) -> Result<()> {
         let fb = stats.fb_checked;
-        let check_error = self.cfg.max_patch_error > 0.0;
+        let check_error = self.patch_errors();
+        // The photometric limit: the absolute one, and the factor times the median over the tracked points.
+        let mut max_err = if self.cfg.max_patch_error > 0.0 { self.cfg.max_patch_error } else { f32::INFINITY };
+        stats.patch_rejected = 0;
+        stats.median_patch_error = 0.0;
+        if check_error && self.cfg.patch_error_factor > 0.0 {
+            self.scratch.clear();
+            for j in 0..self.idx.len() {
+                if self.st.get(j)? == 1 {
+                    self.scratch.push(self.er.get(j)?);
+                }
+            }
+            if !self.scratch.is_empty() {
+                let med = median(&mut self.scratch);
+                stats.median_patch_error = med;
+                max_err = max_err.min(self.cfg.patch_error_factor * med.max(0.5));
+            }
+        }
         let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
         let m = (self.cfg.window_px / 2 + 2) as f32;
         let (wf, hf) = (self.width as f32, self.height as f32);
@@ -625,7 +838,11 @@ impl KeyframeRefiner {
             }
             let b = self.p1.get(j)?;
             let err = if check_error { self.er.get(j)? } else { 0.0 };
-            if (check_error && err > self.cfg.max_patch_error) || !(b.x >= m && b.y >= m && b.x < wf - m && b.y < hf - m) {
+            if !(b.x >= m && b.y >= m && b.x < wf - m && b.y < hf - m) {
+                continue;
+            }
+            if err > max_err {
+                stats.patch_rejected += 1;
                 continue;
             }
             if n < out.len() {
