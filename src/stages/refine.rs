@@ -897,9 +897,7 @@ impl KeyframeRefiner {
                 // the perspective's curvature moves a sample by < 0.001 px.
                 let (ua, va) = to_ref(x0, fy);
                 let (ub, vb) = to_ref(x1, fy);
-                if inside {
-                    sample_row_fixed(img, w, dst, (ua, va), (ub, vb), gain, offset);
-                } else {
+                if !(inside && sample_row_fixed(img, w, dst, (ua, va), (ub, vb), gain, offset)) {
                     sample_row_clamped(img, w, dst, (ua, va), (ub, vb), (umax, vmax), gain, offset);
                 }
             }
@@ -994,25 +992,49 @@ const COORD_BITS: u32 = 16;
 const WEIGHT_BITS: u32 = 10;
 const W_ONE: i32 = 1 << WEIGHT_BITS;
 
+/// Round to the nearest integer (half away from zero) without libm's `round`
+/// (a call per use on baseline x86-64).
+#[inline(always)]
+fn round_i32(x: f64) -> i32 {
+    if x >= 0.0 {
+        (x + 0.5) as i32
+    } else {
+        (x - 0.5) as i32
+    }
+}
+
 /// One tile row, bilinear from `img` (row stride `w`) along the segment
-/// `a → b` (reference pixels, every sample's 2x2 neighbourhood inside the
-/// image), into `dst` as `gain · sample + offset`. Integer arithmetic, no
-/// float conversion per sample.
-fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32, f32), gain: f32, offset: f32) {
+/// `a → b` (reference pixels), into `dst` as `gain · sample + offset`.
+/// Integer arithmetic, no float conversion per sample. Returns false, and
+/// writes nothing, when a sample's 2x2 neighbourhood would leave the image
+/// (the caller then takes `sample_row_clamped`).
+fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32, f32), gain: f32, offset: f32) -> bool {
     let scale = (1u32 << COORD_BITS) as f64;
-    let steps = (dst.len().max(2) - 1) as f64;
-    let (mut u, mut v) = ((a.0 as f64 * scale).round() as i32, (a.1 as f64 * scale).round() as i32);
-    let du = ((b.0 - a.0) as f64 * scale / steps).round() as i32;
-    let dv = ((b.1 - a.1) as f64 * scale / steps).round() as i32;
+    let n = dst.len();
+    let steps = (n.max(2) - 1) as f64;
+    let (u0, v0) = (round_i32(a.0 as f64 * scale), round_i32(a.1 as f64 * scale));
+    let du = round_i32((b.0 - a.0) as f64 * scale / steps);
+    let dv = round_i32((b.1 - a.1) as f64 * scale / steps);
+    // The samples lie on a line: its two ends bound them all.
+    let h = img.len() / w;
+    let (u1, v1) = (u0 as i64 + du as i64 * (n as i64 - 1), v0 as i64 + dv as i64 * (n as i64 - 1));
+    let ok = |c: i64, size: usize| c >= 0 && (c >> COORD_BITS) + 1 < size as i64;
+    if !(ok(u0 as i64, w) && ok(u1, w) && ok(v0 as i64, h) && ok(v1, h)) {
+        return false;
+    }
     // out = (value·1024 · g + o) >> 20 with value·1024 < 2^18 and g < 2^12: fits i32.
-    let g = (gain * W_ONE as f32).round() as i32;
-    let o = ((offset + 0.5) * (1 << (2 * WEIGHT_BITS)) as f32).round() as i32;
+    let g = round_i32((gain * W_ONE as f32) as f64);
+    let o = round_i32(((offset + 0.5) * (1 << (2 * WEIGHT_BITS)) as f32) as f64);
     let frac = |c: i32| (c >> (COORD_BITS - WEIGHT_BITS)) & (W_ONE - 1);
+    let (mut u, mut v) = (u0, v0);
+    let px = img.as_ptr();
     for d in dst.iter_mut() {
         let (ui, vi) = ((u >> COORD_BITS) as usize, (v >> COORD_BITS) as usize);
         let (fu, fv) = (frac(u), frac(v));
         let k = vi * w + ui;
-        let (p00, p01, p10, p11) = (img[k] as i32, img[k + 1] as i32, img[k + w] as i32, img[k + w + 1] as i32);
+        // SAFETY: 0 <= ui, ui + 1 < w and 0 <= vi, vi + 1 < h for both ends of
+        // the line, hence for every sample on it: k + w + 1 < img.len().
+        let (p00, p01, p10, p11) = unsafe { (*px.add(k) as i32, *px.add(k + 1) as i32, *px.add(k + w) as i32, *px.add(k + w + 1) as i32) };
         let top = p00 * (W_ONE - fu) + p01 * fu;
         let bot = p10 * (W_ONE - fu) + p11 * fu;
         let value = (top * (W_ONE - fv) + bot * fv) >> WEIGHT_BITS;
@@ -1020,6 +1042,7 @@ fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32
         u += du;
         v += dv;
     }
+    true
 }
 
 /// `sample_row_fixed` for a row that leaves the reference (or had a
