@@ -135,6 +135,11 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
             // Only the ORB measurement may stand, as it would without refinement.
             assert!(r.refine.seed.valid, "frame {i}: refinement promoted an invalid ORB measurement");
         }
+        if r.refine.verdict.platform_hidden() {
+            // The refinement saw the platform hidden: that is the reason the PLC gets.
+            assert!(!r.outcome.valid, "frame {i}: a hidden platform measured valid");
+            assert_eq!(r.outcome.reason, tiltcam::measurement::InvalidReason::PlatformHidden.code(), "frame {i}");
+        }
         verdicts.push(r.refine.verdict);
         let (rot, t) = renderer.pose(&tilt);
         let st = refiner.refine(chain.rectified(), &Se3::new(rot, t), &mut out).unwrap();
@@ -158,4 +163,40 @@ fn flat_frames_have_nothing_to_refine() {
         assert!(!r.outcome.valid, "a flat {level} frame must be invalid");
         assert_eq!(r.refine.verdict, RefineVerdict::NoSeed);
     }
+}
+
+#[test]
+fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_good_matches() {
+    use tiltcam::stages::matcher::Matcher;
+    use tiltcam::stages::messages::MAX_FEATURES;
+    use tiltcam::stages::refine::RefineConfig;
+    let cam = CameraModel::study();
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
+    let vision = VisionConfig::default();
+    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let env = RefineConfig::default().envelope().expect("on by default");
+    let guided = Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(Some(&env), &reference);
+    let all = reference.len() as f64;
+    eprintln!("candidates per frame feature: {:.1} of {all}", guided.mean_candidates());
+    assert!(guided.mean_candidates() < 0.2 * all, "{} of {all} reference features per frame feature", guided.mean_candidates());
+    // Guided and brute-force chains measure the same frames alike, and the guided one keeps cleaner matches.
+    let brute = RefineConfig { envelope_tilt_deg: 0.0, ..RefineConfig::default() };
+    let mut g = Chain::new(&cam, reference.clone(), &vision).unwrap();
+    let mut b = Chain::with_refine(&cam, reference.clone(), &vision, &brute).unwrap();
+    assert!(g.search_bounds().is_some() && b.search_bounds().is_none());
+    let k = cam.intrinsics();
+    let (mut good, mut pairs) = ([0usize; 2], [0usize; 2]);
+    for (i, (tilt, img)) in rendered_frames(&renderer, 12, 515).iter().enumerate() {
+        let (rot, t) = renderer.pose(tilt);
+        for (c, chain) in [&mut g, &mut b].into_iter().enumerate() {
+            let r = chain.measure(img, i as u64).unwrap();
+            assert!(r.outcome.valid, "frame {i} chain {c}: invalid ({})", r.outcome.reason);
+            assert!((r.outcome.tilt_x_deg - tilt.tilt_x_deg).abs() < 0.02 && (r.outcome.tilt_y_deg - tilt.tilt_y_deg).abs() < 0.02, "frame {i} chain {c}");
+            pairs[c] += chain.last_pairs().len();
+            good[c] += chain.last_pairs().iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count();
+        }
+    }
+    let ratio = |c: usize| good[c] as f64 / pairs[c].max(1) as f64;
+    eprintln!("good-match ratio guided {:.3} ({} pairs), brute force {:.3} ({} pairs)", ratio(0), pairs[0], ratio(1), pairs[1]);
+    assert!(ratio(0) >= 0.98 && ratio(0) >= ratio(1), "guided {:.3}, brute force {:.3}", ratio(0), ratio(1));
 }

@@ -36,12 +36,15 @@ fn synth_then_eval_measures_every_image_within_a_tenth_of_a_degree() {
     assert_eq!(v["valid_but_wrong"], 0);
     assert!(v["valid"].as_u64().unwrap() >= 38, "{v}");
     for axis in ["tilt_x", "tilt_y"] {
-        assert!(v["rms_deg"][axis].as_f64().unwrap() <= 0.1, "{v}");
+        // Refined keyframes (the default): the 0.005° with a margin for 40 images.
+        assert!(v["rms_deg"][axis].as_f64().unwrap() <= 0.008, "{v}");
         assert!(v["mean_abs_deg"][axis].as_f64().unwrap() <= v["rms_deg"][axis].as_f64().unwrap());
     }
-    assert!(v["good_match_ratio"].as_f64().unwrap() > 0.9, "{v}");
+    // Screening guided by the motion envelope keeps nearly only good matches.
+    assert!(v["good_match_ratio"].as_f64().unwrap() >= 0.97, "{v}");
     for k in ["median", "p99", "max"] {
         assert!(v["time_ms"][k].as_f64().unwrap() > 0.0);
+        assert!(v["wall_ms"][k].as_f64().unwrap() > 0.0);
     }
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -195,6 +198,8 @@ fn hard_and_refuse_sets_have_well_formed_truth_and_every_refused_frame_is_scored
         assert_eq!(c["expect_invalid"], 1, "{name}");
         assert_eq!(c["valid_but_wrong"], c["valid"], "{name}");
     }
+    // Refused for what it is: most of the platform is not seen.
+    assert_eq!(cases["occluded_60"]["invalid_reasons"]["platform_hidden"], 1, "occluded_60: {}", cases["occluded_60"]);
     let v = eval_json(&hard);
     eprintln!("hard: {v}");
     assert_eq!((v["images"].as_u64(), v["expect_invalid"].as_u64()), (Some(HARD_CASES.len() as u64), Some(0)));
