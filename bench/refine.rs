@@ -7,10 +7,13 @@
 //! Each variant is a chain built from `[orb]` and `[refine]` settings given
 //! as inline TOML (`max_features = 300, levels = 1`; empty = defaults);
 //! without `--variant` a built-in list runs: ORB alone (refine off), the
-//! refined chain, and cheaper ORB seeds under refinement. Per variant and
+//! refined chain (defaults), and the refined chain without each of its
+//! savings and checks (brute-force matching, a 600-feature seed, no
+//! photometric check, the backward check always). Per variant and
 //! dataset: valid / invalid / valid_but_wrong, RMS and max error per axis
 //! (the errors of `tiltcam eval`), how many keyframes used the refined pairs,
-//! and the median time of every step. OpenCV runs on one thread, as in the
+//! and the median CPU time of every step (und orb match pose: the seed; lk:
+//! warp, gain fit, LK and the checks; lm2: LM on the refined pairs). OpenCV runs on one thread, as in the
 //! appliance's stage threads. Then criterion times one refinement call and
 //! the whole keyframe, unrefined and refined, on one rendered frame.
 
@@ -48,9 +51,9 @@ fn default_variants() -> Vec<Variant> {
         variant("ORB alone (refine off)", "", "enabled = false"),
         variant("ORB 8 levels 1000, off", "max_features = 1000, levels = 8", "enabled = false"),
         variant("refine (defaults)", "", ""),
-        variant("refine, seed FAST 8 ([orb])", "", "seed_fast_threshold = 0"),
-        variant("refine, seed 300", "", "seed_features = 300"),
-        variant("refine, seed 300, [orb] FAST 20", "fast_threshold = 20", "seed_features = 300"),
+        variant("refine, brute-force matching", "", "envelope_tilt_deg = 0"),
+        variant("refine, seed 600 ([orb])", "", "seed_features = 0"),
+        variant("refine, no photometric check", "", "patch_error_factor = 0"),
         variant("refine, fb always", "", "fb_check = \"always\""),
     ]
 }

@@ -1,5 +1,6 @@
 //! Per-stage benchmarks on rendered frames of the study's camera (704x396):
-//! undistort, ORB, match/NMS, pose (RANSAC + LM), and the whole chain.
+//! undistort, ORB, match/NMS (brute force and in the motion envelope), pose
+//! (RANSAC + LM), and the whole chain (refined keyframe, the defaults).
 //!
 //!     cargo bench --bench stages
 //!
@@ -46,6 +47,10 @@ fn stages(c: &mut Criterion) {
     let mut pairs = vec![Correspondence::default(); MAX_CORRESPONDENCES];
     c.bench_function("match brute-force hamming + ratio + NMS", |b| b.iter(|| matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs)));
     let np = matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs).screened;
+    // Guided by the platform's range of motion, as keyframes are matched by default ([refine] envelope_*).
+    let env = tiltcam::stages::refine::RefineConfig::default().envelope();
+    let mut guided = Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(env.as_ref(), &reference);
+    c.bench_function("match in the motion envelope + ratio + NMS", |b| b.iter(|| guided.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs)));
 
     let mut solver = PoseSolver::new(&vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
     c.bench_function("pose ransac + LM + tilt sigma", |b| b.iter(|| solver.solve(black_box(&pairs[..np]), false, 7)));

@@ -23,7 +23,15 @@
 //!    prior is within a pixel or two), and, always or when the caller's LM
 //!    finds the tracks contaminated (`fb_check`), back again: a point whose
 //!    backward track misses its start is dropped;
-//! 4. write every surviving point as a 2D–3D pair for the LM solver.
+//! 4. drop the points whose patch, where LK ended, does not look like the
+//!    reference's (`patch_error_factor` times the frame's median difference:
+//!    a window an arm or a glare covers in part converges, but biased), and
+//!    write every surviving point as a 2D–3D pair for the LM solver.
+//!
+//! `KeyframeRefinement::run` is the whole step for a stage to call: the
+//! passes above, the share of the platform's points that survive (too few:
+//! the platform is hidden, `RefineVerdict::platform_hidden`), and the LM on
+//! the refined pairs.
 //!
 //! Every buffer is allocated at construction or on the first call (OpenCV
 //! reuses a Mat whose size and type do not change), so a stage thread can own
