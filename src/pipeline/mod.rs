@@ -113,6 +113,8 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
     let links = Links::new(spec.instance.clone());
     let policy = spec.rt_policy;
     let mut threads = Vec::new();
+    // The keyframe matcher (built here: the ORB stage needs its search bounds).
+    let matcher = stages::keyframe::matcher(&spec.vision, &reference);
 
     let spawn = |name: &str, ts: &ThreadSpec, f: Box<dyn FnOnce() -> Result<StageOutput> + Send>| -> Result<StageThread<Result<StageOutput>>> {
         spawn_stage(name, ts, policy, f).map_err(|e| anyhow!("{e}"))
@@ -127,21 +129,22 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         }))?);
     }
     {
-        let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
-        let (cfg, w, h) = (spec.vision.orb.clone(), spec.camera.width, spec.camera.height);
-        threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, w, h, &b).map(StageOutput::Stage)))?);
+        let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
+        let (cfg, w, h) = (stages::keyframe::orb_config(&spec.vision), spec.camera.width, spec.camera.height);
+        let bounds = matcher.search_bounds();
+        threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, bounds, w, h, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
-        let cfg = spec.vision.matching.clone();
-        threads.push(spawn("match", &spec.threads.matcher, Box::new(move || stages::matcher::run(&sh, &ln, &cfg, r, &ho, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn("match", &spec.threads.matcher, Box::new(move || stages::matcher::run(&sh, &ln, matcher, r, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
         let cam = spec.camera;
         let mut solver = PoseSolver::new(&spec.vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, crate::stages::messages::MAX_CORRESPONDENCES);
         let tracking = spec.vision.tracking.clone();
-        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, &tracking, &ho, &b).map(StageOutput::Stage)))?);
+        let keyframes = stages::keyframe::KeyframeMeasurer::new(&reference, &cam, &spec.vision)?;
+        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, keyframes, &tracking, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
@@ -250,7 +253,9 @@ impl ReferenceControl {
         if (new.width, new.height) != (self.camera.width, self.camera.height) {
             return Err(InstallError::WrongSize { got_w: new.width, got_h: new.height, want_w: self.camera.width, want_h: self.camera.height });
         }
-        let matcher = crate::stages::matcher::Matcher::new(&self.vision.matching, &new, crate::stages::messages::MAX_FEATURES);
+        let matcher = crate::stages::keyframe::matcher(&self.vision, &new);
+        let bounds = matcher.search_bounds();
+        let keyframes = crate::stages::keyframe::KeyframeMeasurer::new(&new, &self.camera, &self.vision).map_err(InstallError::Build)?;
         // Without tracking the track stage gets no frames and would never take its part.
         let tracker = match self.vision.tracking.enabled {
             true => Some(crate::stages::track::Tracker::new(&self.vision.tracking, &new, &self.camera).map_err(InstallError::Build)?),
@@ -258,7 +263,8 @@ impl ReferenceControl {
         };
         let epoch = self.shared.reference_epoch.load(Ordering::Acquire) + 1;
         // The slots are empty (checked above, and only this thread offers).
-        let offered = self.handoffs.level.offer(epoch, new.plane.r_ref).is_ok()
+        let offered = self.handoffs.pose.offer(epoch, crate::stages::PoseReference { level: new.plane.r_ref, keyframes }).is_ok()
+            && self.handoffs.orb_bounds.offer(epoch, bounds).is_ok()
             && tracker.is_none_or(|t| self.handoffs.tracker.offer(epoch, t).is_ok())
             && self.handoffs.matcher.offer(epoch, (new.clone(), matcher)).is_ok();
         if !offered {

@@ -388,20 +388,19 @@ pub const MIN_PAIRS: usize = 8;
 pub fn run(
     shared: &super::Shared,
     links: &crate::rt::channel::Links,
-    cfg: &MatchConfig,
+    matcher: Matcher,
     reference: std::sync::Arc<ReferenceKeyframe>,
     handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> anyhow::Result<super::StageReport> {
-    use super::messages::{DropReason, Features, MatchSet, MAX_FEATURES, STAGE_MATCH, STAGE_ORB};
+    use super::messages::{DropReason, Features, MatchSet, STAGE_MATCH, STAGE_ORB};
     let (_node, rx, tx) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("match")?;
         let rx = links.rx::<Features>(&node, "features")?;
         let tx = links.merged_tx::<MatchSet>(&node, "matches")?;
         Ok((node, rx, tx))
     })?;
-    let mut reference = reference;
-    let mut matcher = Matcher::new(cfg, &reference, MAX_FEATURES);
+    let (mut reference, mut matcher) = (reference, matcher);
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let mut report = super::StageReport::new(STAGE_MATCH);
     while let Some(input) = super::next_input(&rx, shared, STAGE_MATCH, STAGE_ORB)? {

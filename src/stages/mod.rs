@@ -5,6 +5,7 @@
 
 pub mod capture;
 pub mod chain;
+pub mod keyframe;
 pub mod matcher;
 pub mod messages;
 pub mod orb;
@@ -101,28 +102,39 @@ pub struct ReferenceHandoffs {
     pub matcher: crate::rt::handoff::Handoff<(std::sync::Arc<crate::reference::ReferenceKeyframe>, matcher::Matcher)>,
     /// The track stage: a tracker with the new reference image as its template.
     pub tracker: crate::rt::handoff::Handoff<track::Tracker>,
-    /// The pose stage: the level rotation tilt is measured from.
-    pub level: crate::rt::handoff::Handoff<nalgebra::Rotation3<f64>>,
+    /// The pose stage: the level and the keyframe measurer (its refiner's grid).
+    pub pose: crate::rt::handoff::Handoff<PoseReference>,
+    /// The ORB stage: where keyframe features can match.
+    pub orb_bounds: crate::rt::handoff::Handoff<Option<[u32; 4]>>,
+}
+
+/// What the pose stage holds of a reference.
+pub struct PoseReference {
+    /// The level rotation tilt is measured from.
+    pub level: nalgebra::Rotation3<f64>,
+    pub keyframes: keyframe::KeyframeMeasurer,
 }
 
 impl ReferenceHandoffs {
     /// Is a swap still being taken up by some stage?
     pub fn pending(&self) -> bool {
-        self.matcher.pending() || self.tracker.pending() || self.level.pending()
+        self.matcher.pending() || self.tracker.pending() || self.pose.pending() || self.orb_bounds.pending()
     }
 
     /// Drop what the stages retired (on the caller's thread).
     pub fn collect(&self) {
         self.matcher.collect();
         self.tracker.collect();
-        self.level.collect();
+        self.pose.collect();
+        self.orb_bounds.collect();
     }
 
     /// Take back offers no stage took (an abandoned swap).
     pub fn withdraw(&self) {
         self.matcher.withdraw();
         self.tracker.withdraw();
-        self.level.withdraw();
+        self.pose.withdraw();
+        self.orb_bounds.withdraw();
     }
 }
 

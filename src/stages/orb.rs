@@ -259,22 +259,43 @@ impl OrbExtractor {
 }
 
 /// The ORB stage loop: rect → features.
-pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cfg: &OrbConfig, width: u32, height: u32, barrier: &std::sync::Barrier) -> Result<super::StageReport> {
+/// `bounds`: where keyframe features can match at all (the keyframe
+/// matcher's `search_bounds()`; None: the whole image).
+pub fn run(
+    shared: &super::Shared,
+    links: &crate::rt::channel::Links,
+    cfg: &OrbConfig,
+    bounds: Option<[u32; 4]>,
+    width: u32,
+    height: u32,
+    handoffs: &super::ReferenceHandoffs,
+    barrier: &std::sync::Barrier,
+) -> Result<super::StageReport> {
     use super::messages::{DropReason, Features, MatchSet, STAGE_ORB, STAGE_UNDISTORT};
     let (_node, rx, tx, mut orb) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("orb")?;
         let rx = links.frames_rx(&node, "rect")?;
         let tx = links.tx::<Features>(&node, "features")?;
         let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
-        Ok((node, rx, (tx, drops), OrbExtractor::new(cfg)?))
+        let mut orb = OrbExtractor::new(cfg)?;
+        orb.set_search_bounds(bounds);
+        Ok((node, rx, (tx, drops), orb))
     })?;
     let (tx, drops) = tx;
+    let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let mut report = super::StageReport::new(STAGE_ORB);
     let len = (width * height) as usize;
     while let Some(input) = super::next_input(&rx, shared, STAGE_ORB, STAGE_UNDISTORT)? {
         let mut hdr = *input.user_header();
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let t_in = report.arrive(&mut hdr, STAGE_UNDISTORT);
+        // A new reference has its own search bounds.
+        if hdr.ref_epoch != epoch {
+            if let Some(b) = handoffs.orb_bounds.take(hdr.ref_epoch) {
+                orb.set_search_bounds(b);
+                epoch = hdr.ref_epoch;
+            }
+        }
         if let Some(why) = super::unusable_image(shared, STAGE_ORB, &hdr, t_in, input.payload().len(), len) {
             super::forward_drop(&drops, shared, &hdr, why)?;
             continue;

@@ -186,6 +186,7 @@ pub fn run(
     shared: &super::Shared,
     links: &crate::rt::channel::Links,
     solver: &mut PoseSolver,
+    keyframes: super::keyframe::KeyframeMeasurer,
     tracking: &crate::stages::track::TrackingConfig,
     handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
@@ -201,6 +202,7 @@ pub fn run(
         Ok((node, rx, (seed_tx, images)))
     })?;
     let (seed_tx, mut images) = seed_tx;
+    let mut keyframes = keyframes;
     let mut report = super::StageReport::new(STAGE_POSE);
     // The reference epoch the level rotation belongs to, and the newest
     // epoch measured validly (told to `Shared::measured_epoch` on change).
@@ -214,8 +216,10 @@ pub fn run(
         let t_in = report.arrive(&mut hdr, if tracked { STAGE_TRACK } else { STAGE_MATCH });
         // The first frame of a new reference epoch brings its level (built off this thread).
         if hdr.ref_epoch > epoch {
-            if let Some(r_ref) = handoffs.level.take(hdr.ref_epoch) {
-                solver.set_level(r_ref);
+            if let Some(new) = handoffs.pose.take(hdr.ref_epoch) {
+                solver.set_level(new.level);
+                let old = std::mem::replace(&mut keyframes, new.keyframes);
+                handoffs.pose.retire(super::PoseReference { level: new.level, keyframes: old });
                 epoch = hdr.ref_epoch;
             }
         }
@@ -246,19 +250,22 @@ pub fn run(
             continue;
         }
         let n = set.count as usize;
-        let outcome = solver.solve(&set.pairs[..n], tracked, hdr.seq);
+        // A keyframe's image, read in place (every keyframe: older ones queued are let go).
+        let image = if tracked { None } else { images.find(hdr.seq)? };
+        let outcome = if tracked {
+            solver.solve(&set.pairs[..n], true, hdr.seq)
+        } else {
+            keyframes.measure(solver, &set.pairs[..n], image.as_ref().map(|s| s.payload()), hdr.seq)?.outcome
+        };
         report.depart(&mut hdr);
         let mut m = Measurement { seq: hdr.seq, t_capture_ns: hdr.t_capture_ns, t_measured_ns: hdr.stamps.t_out[STAGE_POSE], truth: hdr.truth, kind: hdr.kind, ref_epoch: epoch, ..Default::default() };
         outcome.write_into(&mut m);
-        if !tracked {
-            // The keyframe's image (every keyframe: older ones queued are let go).
-            let image = images.find(hdr.seq)?;
-            if shared.snapshot.wanted() {
-                // Teaching the reference live: this keyframe's image and pose.
-                let pose = if outcome.valid { solver.last_pose } else { None };
-                shared.snapshot.offer(hdr.seq, image.as_ref().map(|s| s.payload()), pose, (outcome.tilt_x_deg, outcome.tilt_y_deg));
-            }
+        if !tracked && shared.snapshot.wanted() {
+            // Teaching the reference live: this keyframe's image and pose.
+            let pose = if outcome.valid { solver.last_pose } else { None };
+            shared.snapshot.offer(hdr.seq, image.as_ref().map(|s| s.payload()), pose, (outcome.tilt_x_deg, outcome.tilt_y_deg));
         }
+        drop(image);
         if m.is_valid() {
             shared.accounting.measured();
             if epoch != measured_epoch {
@@ -292,9 +299,11 @@ pub fn run(
                     seed.t[i] = pose.t[i];
                 }
                 if !tracked {
+                    // The new tracks: the pairs the keyframe was measured from (the refined ones when refined).
+                    let (pairs, mask) = keyframes.used(solver, &set.pairs[..n]);
                     let mut c = 0usize;
-                    for (p, &inl) in set.pairs[..n].iter().zip(solver.inlier_mask()) {
-                        if inl {
+                    for (p, &inl) in pairs.iter().zip(mask) {
+                        if inl && c < seed.pairs.len() {
                             seed.pairs[c] = *p;
                             c += 1;
                         }

@@ -1,0 +1,198 @@
+//! Measuring one keyframe from its screened ORB matches: the same steps in
+//! the pose stage (threaded appliance) and in the single-threaded chain
+//! (`tiltcam eval`), so both measure alike.
+//!
+//! Without `[refine]`: RANSAC + LM on the matches, judged by `[pose]`.
+//!
+//! With it: RANSAC + LM give only the *seed*, held to looser limits
+//! (`[refine] seed_*`: it only has to land LK within reach); the keyframe's
+//! rectified image is then measured again against the reference with
+//! sub-pixel LK (`refine.rs`), and the refined pairs' LM is the measurement,
+//! judged by `[pose]` in full. When the refinement cannot be trusted (the
+//! refined solve invalid, or far from the seed) the keyframe keeps its ORB
+//! measurement, judged by `[pose]`; when it finds too little of the platform
+//! where the seed puts it, the keyframe is invalid (`platform_hidden`).
+//!
+//! Also here: how the keyframe path is built from `VisionConfig` (the ORB
+//! settings of a seed, the matcher guided by the motion envelope), for every
+//! place that builds one.
+
+use super::chain::{RefineReport, VisionConfig};
+use super::matcher::Matcher;
+use super::messages::{MAX_CORRESPONDENCES, MAX_FEATURES};
+use super::orb::OrbConfig;
+use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
+use super::refine::{KeyframeRefinement, RefineVerdict};
+use crate::camera::CameraModel;
+use crate::geometry::pnp::Correspondence;
+use crate::measurement::InvalidReason;
+use crate::reference::{PlanePose, ReferenceKeyframe};
+use anyhow::Result;
+
+/// The ORB settings keyframes are extracted with (a seed needs fewer
+/// features when the refinement does the accuracy).
+pub fn orb_config(vision: &VisionConfig) -> OrbConfig {
+    vision.refine.seed_orb(&vision.orb)
+}
+
+/// The keyframe matcher against `reference`, guided by the motion envelope
+/// of `[refine]` when it has one. Its `search_bounds()` are where ORB needs to look.
+pub fn matcher(vision: &VisionConfig, reference: &ReferenceKeyframe) -> Matcher {
+    Matcher::new(&vision.matching, reference, MAX_FEATURES).with_envelope(vision.refine.envelope().as_ref(), reference)
+}
+
+/// One keyframe's measurement.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct KeyframeResult {
+    pub outcome: PoseOutcome,
+    /// What the refinement did (`Off` without one).
+    pub refine: RefineReport,
+    /// CPU µs of this thread: RANSAC + LM on the matches, the refiner, the refined LM.
+    pub seed_us: f64,
+    pub refine_us: f64,
+    pub refine_lm_us: f64,
+}
+
+/// Everything a keyframe's measurement needs besides the solver that carries
+/// the pose on to tracked frames. Sized once: measuring allocates nothing.
+pub struct KeyframeMeasurer {
+    /// With refinement: the seed's solver (looser limits).
+    seed_solver: Option<PoseSolver>,
+    /// `[pose]`: what an ORB measurement is held to.
+    strict: PoseConfig,
+    refinement: Option<KeyframeRefinement>,
+    plane: PlanePose,
+    /// The last measurement came from the refined pairs.
+    refined: bool,
+}
+
+impl KeyframeMeasurer {
+    pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, vision: &VisionConfig) -> Result<Self> {
+        let refine = &vision.refine;
+        let refinement = if refine.enabled { Some(KeyframeRefinement::new(reference, cam, refine, &vision.pose)?) } else { None };
+        let seed_cfg = PoseConfig {
+            max_sigma_deg: refine.seed_max_sigma_deg.max(vision.pose.max_sigma_deg),
+            min_inliers: refine.seed_min_inliers.min(vision.pose.min_inliers),
+            min_spread: 0.0,
+            ..vision.pose.clone()
+        };
+        let seed_solver = refine.enabled.then(|| PoseSolver::new(&seed_cfg, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES));
+        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, refined: false })
+    }
+
+    pub fn refinement(&self) -> Option<&KeyframeRefinement> {
+        self.refinement.as_ref()
+    }
+
+    /// Measure a keyframe: `pairs` its screened ORB matches, `rect` its
+    /// rectified image (None: not at hand, measured from ORB alone), `seq`
+    /// its number. `solver` is the one that carries the pose on: its
+    /// `last_pose` is the keyframe's pose afterwards (None when invalid).
+    pub fn measure(&mut self, solver: &mut PoseSolver, pairs: &[Correspondence], rect: Option<&[u8]>, seq: u64) -> Result<KeyframeResult> {
+        let clock = crate::rt::thread::current_thread_cpu_time_ns;
+        let t0 = clock();
+        self.refined = false;
+        let (Some(seed_solver), Some(refinement)) = (self.seed_solver.as_mut(), self.refinement.as_mut()) else {
+            let outcome = solver.solve(pairs, false, seq);
+            return Ok(KeyframeResult { outcome, refine: RefineReport { seed: outcome, ..Default::default() }, seed_us: us(t0, clock()), ..Default::default() });
+        };
+        let seed = seed_solver.solve(pairs, false, seq);
+        let seed_pose = seed_solver.last_pose;
+        let seed_us = us(t0, clock());
+        // The seed solver relaxed the inlier count, the spread and the σ
+        // limit: the ORB measurement's own verdict on those.
+        let mut orb = seed;
+        if seed.valid {
+            let sigma = seed.sigma_x_deg.max(seed.sigma_y_deg);
+            let reason = if seed.inliers < self.strict.min_inliers {
+                InvalidReason::TooFewInliers
+            } else if seed.spread < self.strict.min_spread {
+                InvalidReason::PoorSpread
+            } else if !(sigma.is_finite() && sigma <= self.strict.max_sigma_deg) {
+                InvalidReason::HighSigma
+            } else {
+                InvalidReason::None
+            };
+            orb.valid = reason == InvalidReason::None;
+            orb.reason = reason.code();
+        }
+        let mut result = KeyframeResult { outcome: orb, refine: RefineReport { seed: orb, ..Default::default() }, seed_us, ..Default::default() };
+        let (true, Some(orb_pose)) = (seed.valid, seed_pose) else {
+            result.refine.verdict = RefineVerdict::NoSeed;
+            solver.last_pose = None;
+            // A pose was solved but not trusted (too few inliers, poor spread,
+            // high σ): if its inliers lie on a small part of the platform, the
+            // rest of it is not seen, and that is the reason to give.
+            let solved = [InvalidReason::TooFewInliers, InvalidReason::PoorSpread, InvalidReason::HighReprojection, InvalidReason::HighSigma].map(InvalidReason::code).contains(&orb.reason);
+            if solved {
+                let mask = &seed_solver.inlier_mask()[..pairs.len().min(MAX_CORRESPONDENCES)];
+                if platform_coverage(pairs, mask, &self.plane).is_some_and(|c| c < refinement.refiner().config().min_coverage) {
+                    result.outcome.reason = InvalidReason::PlatformHidden.code();
+                }
+            }
+            return Ok(result);
+        };
+        let Some(rect) = rect else {
+            // No image to refine on: the ORB measurement, judged by `[pose]`.
+            solver.last_pose = orb.valid.then_some(orb_pose);
+            return Ok(result);
+        };
+        let r = refinement.run(rect, &orb_pose, (seed.tilt_x_deg, seed.tilt_y_deg), seq)?;
+        result.refine_us = r.refine_us;
+        result.refine_lm_us = r.lm_us;
+        result.refine.verdict = r.verdict;
+        result.refine.stats = r.stats;
+        match r.outcome {
+            Some((o, pose)) => {
+                self.refined = true;
+                solver.last_pose = Some(pose);
+                result.outcome = o;
+            }
+            None if r.verdict.platform_hidden() => {
+                // Too little of the platform is where the seed pose puts it:
+                // not a measurement, whatever ORB's few matches say.
+                solver.last_pose = None;
+                result.outcome = PoseOutcome { valid: false, reason: InvalidReason::PlatformHidden.code(), ..orb };
+            }
+            None => {
+                solver.last_pose = orb.valid.then_some(orb_pose);
+            }
+        }
+        Ok(result)
+    }
+
+    /// Did the last measurement come from the refined pairs?
+    pub fn refined(&self) -> bool {
+        self.refined
+    }
+
+    /// The pairs the last measurement was solved from and their LM inlier
+    /// mask (the new tracks come from these): the refined pairs when the
+    /// refinement was used, else the ORB `pairs` given to `measure`.
+    pub fn used<'a>(&'a self, solver: &'a PoseSolver, pairs: &'a [Correspondence]) -> (&'a [Correspondence], &'a [bool]) {
+        let n = pairs.len().min(MAX_CORRESPONDENCES);
+        match (&self.refinement, &self.seed_solver) {
+            (Some(r), _) if self.refined => (r.pairs(), r.inlier_mask()),
+            (_, Some(s)) => (&pairs[..n], &s.inlier_mask()[..n]),
+            _ => (&pairs[..n], &solver.inlier_mask()[..n]),
+        }
+    }
+}
+
+fn us(t0: u64, t1: u64) -> f64 {
+    t1.saturating_sub(t0) as f64 / 1e3
+}
+
+/// Share of a 3x3 grid over the platform extent holding inliers (None
+/// without an extent): where the seed's inliers lie on the platform.
+pub fn platform_coverage(pairs: &[Correspondence], mask: &[bool], plane: &PlanePose) -> Option<f64> {
+    let [x0, x1, y0, y1] = plane.extent?;
+    const N: usize = 3;
+    let mut cells = [false; N * N];
+    for (p, _) in pairs.iter().zip(mask).filter(|(_, &m)| m) {
+        let cx = (((p.x as f64 - x0) / (x1 - x0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
+        let cy = (((p.y as f64 - y0) / (y1 - y0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
+        cells[cy * N + cx] = true;
+    }
+    Some(cells.iter().filter(|&&c| c).count() as f64 / (N * N) as f64)
+}
