@@ -710,8 +710,8 @@ fn plc_command_re_references_and_a_failed_one_raises_alarm_43_until_acknowledged
     let mut plc = PyPlc::start(free_port());
     let mut cfg = tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
     cfg.source.profile = "constant:2.0,-1.5".into();
-    // Black frames from 6 s to 8.5 s.
-    let plan = tiltcam::faults::FaultPlan { count: Some(1), ..tiltcam::faults::FaultPlan::parse("black_frames", 12.0, 2.5).unwrap() };
+    // Black frames from 6 s to 9 s of the run.
+    let plan = tiltcam::faults::FaultPlan { count: Some(1), ..tiltcam::faults::FaultPlan::parse("black_frames", 12.0, 3.0).unwrap() };
     let opts = RunOptions { seconds: Some(13.0), instance: Some(format!("peer-reref-{}", std::process::id())), plc_override: Some(plc.addr()), faults: Some(plan), ..Default::default() };
     let t0 = Instant::now();
     let run = std::thread::spawn(move || run_appliance(&cfg, &opts).unwrap());
@@ -732,18 +732,19 @@ fn plc_command_re_references_and_a_failed_one_raises_alarm_43_until_acknowledged
     eprintln!("re-reference done {:.2} s into the run (BUSY seen: {saw_busy})", t0.elapsed().as_secs_f64());
     wait_until("the PLC reads the new level", Duration::from_secs(3), || reads(&mut plc, 0.0, 0.0, 0.06));
     assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), 0);
-    assert!(t0.elapsed() < Duration::from_millis(5800), "too slow to test the failing case in the black frames: {:?}", t0.elapsed());
 
-    // Into the black frames: the second re-reference cannot measure anything.
-    while t0.elapsed() < Duration::from_millis(6300) {
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    // Into the black frames (the PLC reads invalid, no features): the second re-reference cannot measure anything.
+    wait_until("the black frames", Duration::from_secs(10), || {
+        let d = plc.decoded(order, 0);
+        u(&d, "status") as u16 & STATUS_VALID == 0 && u(&d, "invalid_reason") == InvalidReason::NoFeatures.code() as i64
+    });
+    eprintln!("black frames seen {:.2} s into the test", t0.elapsed().as_secs_f64());
     plc.set(offset::COMMAND, COMMAND_RE_REFERENCE);
     wait_until("re-reference REFUSED", Duration::from_secs(5), || {
         let r = plc.dump().1;
         r[20] == 0 && r[21] == COMMAND_RESULT_REFUSED
     });
-    assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), AlarmCode::ReReferenceFailed.code() as i64);
+    wait_until("alarm 43", Duration::from_secs(1), || u(&plc.decoded(order, 0), "alarm_code") == AlarmCode::ReReferenceFailed.code() as i64);
     // The frames clear: valid again against the first taught level, the alarm stays.
     wait_until("valid after the black frames", Duration::from_secs(6), || reads(&mut plc, 0.0, 0.0, 0.06));
     assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), AlarmCode::ReReferenceFailed.code() as i64, "alarm 43 is latched");

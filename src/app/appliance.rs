@@ -472,7 +472,12 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
                     writer_shared.complete_command(COMMAND_RESULT_DONE);
                 }
                 COMMAND_ACK_ALARMS => {
+                    // The latched alarm goes, in the next block if it is the one shown.
+                    let latched = running.shared().latched_alarm.load(Ordering::Acquire);
                     running.shared().acknowledge_alarms();
+                    if latched != 0 && writer_shared.alarm_code() == latched {
+                        writer_shared.set_alarm(crate::plc::registers::AlarmCode::None);
+                    }
                     writer_shared.complete_command(COMMAND_RESULT_DONE);
                 }
                 COMMAND_RE_REFERENCE => rereference.ask(super::rereference::Asker::Plc, super::rereference::Request::Teach),

@@ -306,7 +306,14 @@ impl Desk {
                 self.ctl.shared().clear_alarm(crate::plc::registers::AlarmCode::ReReferenceFailed);
             } else {
                 eprintln!("tiltcam: {message}");
-                self.ctl.shared().latch_alarm(crate::plc::registers::AlarmCode::ReReferenceFailed);
+                let alarm = crate::plc::registers::AlarmCode::ReReferenceFailed;
+                self.ctl.shared().latch_alarm(alarm);
+                // Into the next block at once (the supervisor would show it
+                // within its tick), unless a worse alarm is up: the PLC reads
+                // the alarm no later than the refusal.
+                if self.writer.alarm_code() == 0 {
+                    self.writer.set_alarm(alarm);
+                }
             }
             self.records.push(Record {
                 asked_by,

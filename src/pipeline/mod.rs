@@ -141,15 +141,17 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
     {
         let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
         let cam = spec.camera;
-        let mut solver = PoseSolver::new(&spec.vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, crate::stages::messages::MAX_CORRESPONDENCES);
+        // Solves tracked frames (keyframes have their own solvers in the measurer) and carries the pose on.
+        let tracked_pose = stages::track::tracked_pose_config(&spec.vision.tracking, &spec.vision.refine, &spec.vision.pose);
+        let mut solver = PoseSolver::new(&tracked_pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, crate::stages::messages::MAX_CORRESPONDENCES);
         let tracking = spec.vision.tracking.clone();
         let keyframes = stages::keyframe::KeyframeMeasurer::new(&reference, &cam, &spec.vision)?;
         threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, keyframes, &tracking, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
-        let (tracking, cam) = (spec.vision.tracking.clone(), spec.camera);
-        threads.push(spawn("track", &spec.threads.track, Box::new(move || stages::track::run(&sh, &ln, &tracking, &r, &cam, &ho, &b).map(StageOutput::Stage)))?);
+        let (tracking, refine, cam) = (spec.vision.tracking.clone(), spec.vision.refine.clone(), spec.camera);
+        threads.push(spawn("track", &spec.threads.track, Box::new(move || stages::track::run(&sh, &ln, &tracking, &refine, &r, &cam, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
@@ -258,7 +260,7 @@ impl ReferenceControl {
         let keyframes = crate::stages::keyframe::KeyframeMeasurer::new(&new, &self.camera, &self.vision).map_err(InstallError::Build)?;
         // Without tracking the track stage gets no frames and would never take its part.
         let tracker = match self.vision.tracking.enabled {
-            true => Some(crate::stages::track::Tracker::new(&self.vision.tracking, &new, &self.camera).map_err(InstallError::Build)?),
+            true => Some(crate::stages::track::Follower::new(&self.vision.tracking, &self.vision.refine, &new, &self.camera).map_err(InstallError::Build)?),
             false => None,
         };
         let epoch = self.shared.reference_epoch.load(Ordering::Acquire) + 1;

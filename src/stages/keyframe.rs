@@ -56,8 +56,9 @@ pub struct KeyframeResult {
 /// Everything a keyframe's measurement needs besides the solver that carries
 /// the pose on to tracked frames. Sized once: measuring allocates nothing.
 pub struct KeyframeMeasurer {
-    /// With refinement: the seed's solver (looser limits).
-    seed_solver: Option<PoseSolver>,
+    /// RANSAC + LM on the ORB matches: with refinement the seed's solver
+    /// (looser limits), else the measurement's (`[pose]`).
+    seed_solver: PoseSolver,
     /// `[pose]`: what an ORB measurement is held to.
     strict: PoseConfig,
     refinement: Option<KeyframeRefinement>,
@@ -76,7 +77,7 @@ impl KeyframeMeasurer {
             min_spread: 0.0,
             ..vision.pose.clone()
         };
-        let seed_solver = refine.enabled.then(|| PoseSolver::new(&seed_cfg, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES));
+        let seed_solver = PoseSolver::new(if refine.enabled { &seed_cfg } else { &vision.pose }, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
         Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, refined: false })
     }
 
@@ -86,18 +87,20 @@ impl KeyframeMeasurer {
 
     /// Measure a keyframe: `pairs` its screened ORB matches, `rect` its
     /// rectified image (None: not at hand, measured from ORB alone), `seq`
-    /// its number. `solver` is the one that carries the pose on: its
-    /// `last_pose` is the keyframe's pose afterwards (None when invalid).
+    /// its number. `solver` is the one that carries the pose on to tracked
+    /// frames (it does not solve here): its `last_pose` is the keyframe's
+    /// pose afterwards (None when invalid).
     pub fn measure(&mut self, solver: &mut PoseSolver, pairs: &[Correspondence], rect: Option<&[u8]>, seq: u64) -> Result<KeyframeResult> {
         let clock = crate::rt::thread::current_thread_cpu_time_ns;
         let t0 = clock();
         self.refined = false;
-        let (Some(seed_solver), Some(refinement)) = (self.seed_solver.as_mut(), self.refinement.as_mut()) else {
-            let outcome = solver.solve(pairs, false, seq);
-            return Ok(KeyframeResult { outcome, refine: RefineReport { seed: outcome, ..Default::default() }, seed_us: us(t0, clock()), ..Default::default() });
-        };
+        let seed_solver = &mut self.seed_solver;
         let seed = seed_solver.solve(pairs, false, seq);
         let seed_pose = seed_solver.last_pose;
+        let Some(refinement) = self.refinement.as_mut() else {
+            solver.last_pose = seed_pose;
+            return Ok(KeyframeResult { outcome: seed, refine: RefineReport { seed, ..Default::default() }, seed_us: us(t0, clock()), ..Default::default() });
+        };
         let seed_us = us(t0, clock());
         // The seed solver relaxed the inlier count, the spread and the σ
         // limit: the ORB measurement's own verdict on those.
@@ -169,12 +172,11 @@ impl KeyframeMeasurer {
     /// The pairs the last measurement was solved from and their LM inlier
     /// mask (the new tracks come from these): the refined pairs when the
     /// refinement was used, else the ORB `pairs` given to `measure`.
-    pub fn used<'a>(&'a self, solver: &'a PoseSolver, pairs: &'a [Correspondence]) -> (&'a [Correspondence], &'a [bool]) {
+    pub fn used<'a>(&'a self, pairs: &'a [Correspondence]) -> (&'a [Correspondence], &'a [bool]) {
         let n = pairs.len().min(MAX_CORRESPONDENCES);
-        match (&self.refinement, &self.seed_solver) {
-            (Some(r), _) if self.refined => (r.pairs(), r.inlier_mask()),
-            (_, Some(s)) => (&pairs[..n], &s.inlier_mask()[..n]),
-            _ => (&pairs[..n], &solver.inlier_mask()[..n]),
+        match &self.refinement {
+            Some(r) if self.refined => (r.pairs(), r.inlier_mask()),
+            _ => (&pairs[..n], &self.seed_solver.inlier_mask()[..n]),
         }
     }
 }

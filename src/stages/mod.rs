@@ -100,8 +100,8 @@ pub struct Shared {
 pub struct ReferenceHandoffs {
     /// The match stage: the reference and a matcher over its descriptors.
     pub matcher: crate::rt::handoff::Handoff<(std::sync::Arc<crate::reference::ReferenceKeyframe>, matcher::Matcher)>,
-    /// The track stage: a tracker with the new reference image as its template.
-    pub tracker: crate::rt::handoff::Handoff<track::Tracker>,
+    /// The track stage: what follows the platform on the new reference.
+    pub tracker: crate::rt::handoff::Handoff<track::Follower>,
     /// The pose stage: the level and the keyframe measurer (its refiner's grid).
     pub pose: crate::rt::handoff::Handoff<PoseReference>,
     /// The ORB stage: where keyframe features can match.

@@ -300,7 +300,7 @@ pub fn run(
                 }
                 if !tracked {
                     // The new tracks: the pairs the keyframe was measured from (the refined ones when refined).
-                    let (pairs, mask) = keyframes.used(solver, &set.pairs[..n]);
+                    let (pairs, mask) = keyframes.used(&set.pairs[..n]);
                     let mut c = 0usize;
                     for (p, &inl) in pairs.iter().zip(mask) {
                         if inl && c < seed.pairs.len() {

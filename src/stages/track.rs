@@ -23,7 +23,7 @@ use crate::camera::{CameraModel, Intrinsics};
 use crate::geometry::{Correspondence, Se3};
 use crate::reference::ReferenceKeyframe;
 use crate::stages::messages::MAX_CORRESPONDENCES;
-use crate::stages::pose::PoseOutcome;
+use crate::stages::pose::{PoseConfig, PoseOutcome};
 use anyhow::{ensure, Context, Result};
 use nalgebra::{Matrix3, Vector3};
 use opencv::core::{self, Mat, Point2f, Size, TermCriteria, Vector};
@@ -40,12 +40,31 @@ pub enum TrackMode {
     Frame,
 }
 
+/// How the track stage measures a tracked frame (`[tracking] method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrackMethod {
+    /// The keyframe refiner from the last pose: its grid of good-to-track
+    /// points on the reference, the reference warped by the last pose tile by
+    /// tile, gain and offset per point, LK at full resolution, the
+    /// photometric check; the pose stage's LM with the refinement's tight
+    /// kernel. Nothing to seed: every frame is measured against the reference.
+    Refine,
+    /// LK of the keyframe's inliers (`max_tracks`, `window_px`, `pyramid_levels`, …), seeded per keyframe.
+    Tracks,
+}
+
 /// `[tracking]` of rt-config: the track stage and the keyframe policy.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrackingConfig {
     /// false: every frame is a keyframe (ORB + matching on every frame).
     pub enabled: bool,
+    pub method: TrackMethod,
+    /// method = "refine": the refiner's grid points per tracked frame (the
+    /// keyframe's `[refine] points` are for the keyframe's accuracy; a
+    /// tracked frame starts from a pose within a fraction of a pixel).
+    pub refine_points: usize,
     pub mode: TrackMode,
     /// reference mode: warp the reference into the frame by the predicted pose first.
     pub prewarp: bool,
@@ -82,9 +101,11 @@ impl Default for TrackingConfig {
     fn default() -> Self {
         TrackingConfig {
             enabled: true,
+            method: TrackMethod::Refine,
+            refine_points: 120,
             mode: TrackMode::Reference,
             prewarp: false,
-            sensor_frames: true,
+            sensor_frames: false,
             max_interval_frames: 30,
             min_tracks: 40,
             min_spread: 0.5,
@@ -118,6 +139,12 @@ impl TrackingConfig {
         }
         if !(0..=5).contains(&self.pyramid_levels) {
             return Err(format!("tracking.pyramid_levels = {}: use 0..=5", self.pyramid_levels));
+        }
+        if self.method == TrackMethod::Refine && self.sensor_frames {
+            return Err("tracking.method = \"refine\" measures rectified frames: set sensor_frames = false (or method = \"tracks\")".into());
+        }
+        if self.method == TrackMethod::Refine && !(8..=MAX_CORRESPONDENCES).contains(&self.refine_points) {
+            return Err(format!("tracking.refine_points = {}: use 8..={MAX_CORRESPONDENCES}", self.refine_points));
         }
         if self.sensor_frames && self.prewarp {
             return Err("tracking: prewarp works on rectified frames: set sensor_frames = false with prewarp = true".into());
@@ -539,6 +566,77 @@ fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &Vector<Point2f>, frame: &impl
     Ok((gain, mf - gain * mt, flat))
 }
 
+/// What measures the track stage's frames, by `[tracking] method`; built
+/// from a reference (again on re-reference, off the stage's thread).
+pub enum Follower {
+    Refine(Box<crate::stages::refine::KeyframeRefiner>),
+    Tracks(Box<Tracker>),
+}
+
+impl Follower {
+    /// `refine`: the `[refine]` settings (its grid size replaced by `refine_points`).
+    pub fn new(cfg: &TrackingConfig, refine: &crate::stages::refine::RefineConfig, reference: &ReferenceKeyframe, cam: &CameraModel) -> Result<Self> {
+        Ok(match cfg.method {
+            TrackMethod::Refine => Follower::Refine(Box::new(crate::stages::refine::KeyframeRefiner::new(reference, cam, &tracked_refine_config(cfg, refine))?)),
+            TrackMethod::Tracks => Follower::Tracks(Box::new(Tracker::new(cfg, reference, cam)?)),
+        })
+    }
+
+    /// A keyframe's seed (only the tracks method keeps the keyframe's points).
+    pub fn seed(&mut self, pairs: &[Correspondence], pose: &Se3) -> Result<()> {
+        if let Follower::Tracks(t) = self {
+            let all = [true; MAX_CORRESPONDENCES];
+            t.seed(pairs, &all[..pairs.len().min(MAX_CORRESPONDENCES)], pose, None)?;
+        }
+        Ok(())
+    }
+
+    /// Is there something to follow the platform with? (The refiner always has its grid.)
+    pub fn is_seeded(&self) -> bool {
+        match self {
+            Follower::Refine(_) => true,
+            Follower::Tracks(t) => t.is_seeded(),
+        }
+    }
+
+    /// Measure `frame` from the predicted pose: 2D–3D pairs into `out`.
+    pub fn follow(&mut self, frame: &[u8], pred: &Se3, out: &mut [Correspondence]) -> Result<TrackStats> {
+        match self {
+            Follower::Tracks(t) => t.track(frame, pred, out),
+            Follower::Refine(r) => {
+                let st = r.refine(frame, pred, out)?;
+                let cfg = r.config();
+                // Too little of the platform where the prediction puts it: lost (a keyframe must find it).
+                let hidden = st.tracked < cfg.min_points || (st.tracked as f64) < cfg.min_coverage * st.attempted as f64;
+                Ok(TrackStats { attempted: st.attempted, tracked: if st.lost || hidden { 0 } else { st.tracked }, gain: st.gain, offset: st.offset, lost: st.lost || hidden })
+            }
+        }
+    }
+}
+
+/// The refiner's settings for tracked frames: `[refine]` with `refine_points`
+/// points and no backward check on its own (the pose stage's robust LM and
+/// the photometric check stand in; "auto" needs an LM in the loop).
+pub fn tracked_refine_config(cfg: &TrackingConfig, refine: &crate::stages::refine::RefineConfig) -> crate::stages::refine::RefineConfig {
+    let mut r = refine.clone();
+    r.points = cfg.refine_points;
+    r.min_points = r.min_points.min(cfg.refine_points / 2).max(8);
+    if r.fb_check == crate::stages::refine::FbCheck::Auto {
+        r.fb_check = crate::stages::refine::FbCheck::Never;
+    }
+    r
+}
+
+/// The pose stage's `[pose]` for tracked frames: with method = "refine" the
+/// pairs are LK-precise, so the refinement's tight Huber kernel and inlier
+/// limit replace `[pose]`'s (sized for ORB's pixel-level noise).
+pub fn tracked_pose_config(cfg: &TrackingConfig, refine: &crate::stages::refine::RefineConfig, pose: &PoseConfig) -> PoseConfig {
+    match cfg.method {
+        TrackMethod::Refine => PoseConfig { huber_px: refine.huber_px, inlier_px: refine.inlier_px, ..pose.clone() },
+        TrackMethod::Tracks => pose.clone(),
+    }
+}
+
 /// The track stage loop: tracked frames ("rect_track") → tracked 2D–3D pairs
 /// ("matches", merged with the match stage's) for the pose stage. Seeds and
 /// poses come back from the pose stage ("seed"), taken without waiting
@@ -549,6 +647,7 @@ pub fn run(
     shared: &super::Shared,
     links: &crate::rt::channel::Links,
     cfg: &TrackingConfig,
+    refine: &crate::stages::refine::RefineConfig,
     reference: &ReferenceKeyframe,
     cam: &CameraModel,
     handoffs: &super::ReferenceHandoffs,
@@ -561,7 +660,7 @@ pub fn run(
         let rx = links.frames_rx(&node, "rect_track")?;
         let seeds = links.rx::<Seed>(&node, "seed")?;
         let tx = links.merged_tx::<MatchSet>(&node, "matches")?;
-        let tracker = Tracker::new(cfg, reference, cam)?;
+        let tracker = Follower::new(cfg, refine, reference, cam)?;
         Ok((node, rx, seeds, tx, tracker))
     })?;
     let mut report = super::StageReport::new(STAGE_TRACK);
@@ -600,9 +699,7 @@ pub fn run(
                 pose = Some((seed.seq, p));
             }
             if seed.count > 0 && seed.seq > seeded_from {
-                let n = seed.count as usize;
-                let all = [true; MAX_CORRESPONDENCES];
-                tracker.seed(&seed.pairs[..n], &all[..n], &p, None)?;
+                tracker.seed(&seed.pairs[..seed.count as usize], &p)?;
                 seeded_from = seed.seq;
             }
         }
@@ -614,7 +711,8 @@ pub fn run(
         let mut out = tx.loan_zeroed()?;
         let set: &mut MatchSet = out.payload_mut();
         let stats = match pose {
-            Some((_, p)) => tracker.track(input.payload(), &p, &mut set.pairs)?,
+            Some((_, p)) if tracker.is_seeded() => tracker.follow(input.payload(), &p, &mut set.pairs)?,
+            Some(_) => TrackStats { lost: true, ..Default::default() },
             None => TrackStats { lost: true, ..Default::default() },
         };
         drop(input);
