@@ -1043,9 +1043,10 @@ fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32
         // SAFETY: 0 <= ui, ui + 1 < w and 0 <= vi, vi + 1 < h for both ends of
         // the line, hence for every sample on it: k + w + 1 < img.len().
         let (p00, p01, p10, p11) = unsafe { (*px.add(k) as i32, *px.add(k + 1) as i32, *px.add(k + w) as i32, *px.add(k + w + 1) as i32) };
-        let top = p00 * (W_ONE - fu) + p01 * fu;
-        let bot = p10 * (W_ONE - fu) + p11 * fu;
-        let value = (top * (W_ONE - fv) + bot * fv) >> WEIGHT_BITS;
+        // p00·(1−f) + p01·f written as p00 + (p01 − p00)·f: the same integers, half the multiplies.
+        let top = (p00 << WEIGHT_BITS) + (p01 - p00) * fu;
+        let bot = (p10 << WEIGHT_BITS) + (p11 - p10) * fu;
+        let value = ((top << WEIGHT_BITS) + (bot - top) * fv) >> WEIGHT_BITS;
         *d = ((value * g + o) >> (2 * WEIGHT_BITS)).clamp(0, 255) as u8;
         u += du;
         v += dv;
