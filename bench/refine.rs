@@ -14,7 +14,8 @@
 //! (the errors of `tiltcam eval`), how many keyframes used the refined pairs,
 //! and the median CPU time of every step (und orb match pose: the seed; lk:
 //! warp, gain fit, LK and the checks; lm2: LM on the refined pairs). OpenCV runs on one thread, as in the
-//! appliance's stage threads. Then criterion times one refinement call and
+//! appliance's stage threads. `REFINE_BENCH_VERBOSE=1` prints every image's
+//! error and what the refinement kept. Then criterion times one refinement call and
 //! the whole keyframe, unrefined and refined, on one rendered frame.
 
 use criterion::{black_box, Criterion};
@@ -164,6 +165,13 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
                 Expect::Invalid => wrong += o.valid as usize,
                 Expect::Valid if o.valid => {
                     let (ex, ey) = (o.tilt_x_deg - t.tilt.tilt_x_deg, o.tilt_y_deg - t.tilt.tilt_y_deg);
+                    if std::env::var_os("REFINE_BENCH_VERBOSE").is_some() {
+                        let st = r.refine.stats;
+                        eprintln!(
+                            "  {}: error {ex:+.4} / {ey:+.4}, {:?}, tracked {}/{} (photometric -{}, fb -{}{}), median patch error {:.1}, LM inliers {}, σ {:.4} / {:.4}",
+                            e.file, r.refine.verdict, st.tracked, st.attempted, st.patch_rejected, st.fb_rejected, if st.fb_checked { "" } else { " unchecked" }, st.median_patch_error, o.inliers, o.sigma_x_deg, o.sigma_y_deg
+                        );
+                    }
                     errors.add(ex, ey);
                     wrong += (ex.abs() > WRONG_DEG || ey.abs() > WRONG_DEG) as usize;
                 }
