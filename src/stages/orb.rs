@@ -26,11 +26,17 @@ pub struct OrbConfig {
     /// Features taken from the reference image (more than per frame, so
     /// every frame feature finds its partner).
     pub reference_features: usize,
+    /// Rank the FAST corners by FAST's own score instead of the Harris
+    /// response: ORB then skips computing Harris on twice the candidates
+    /// (~0.3 ms of a keyframe), and on the rendered sets as many or more
+    /// matches survive screening. The reference and the frames must be
+    /// ranked alike (both take this `[orb]`).
+    pub fast_score: bool,
 }
 
 impl Default for OrbConfig {
     fn default() -> Self {
-        OrbConfig { max_features: 600, levels: 1, scale_factor: 1.2, fast_threshold: 8, grid_cols: 8, grid_rows: 5, oversample: 3, reference_features: 1000 }
+        OrbConfig { max_features: 600, levels: 1, scale_factor: 1.2, fast_threshold: 8, grid_cols: 8, grid_rows: 5, oversample: 3, reference_features: 1000, fast_score: true }
     }
 }
 
@@ -117,7 +123,7 @@ impl OrbExtractor {
             31,
             0,
             2,
-            ORB_ScoreType::HARRIS_SCORE,
+            if cfg.fast_score { ORB_ScoreType::FAST_SCORE } else { ORB_ScoreType::HARRIS_SCORE },
             31,
             cfg.fast_threshold,
         )

@@ -158,7 +158,7 @@ impl Default for RefineConfig {
     fn default() -> Self {
         RefineConfig {
             enabled: true,
-            points: 400,
+            points: 280,
             min_quality: 0.02,
             window_px: 15,
             levels: 0,
