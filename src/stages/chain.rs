@@ -15,7 +15,7 @@ use super::matcher::{MatchConfig, MatchStats, Matcher};
 use super::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use super::orb::{OrbConfig, OrbExtractor};
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
-use super::refine::{KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineStats};
+use super::refine::{platform_coverage, KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineStats};
 use super::track::{TrackStats, Tracker, TrackingConfig};
 use super::undistort::Undistorter;
 use crate::camera::CameraModel;
@@ -128,21 +128,6 @@ pub struct Chain {
     /// Frames since the last keyframe, and whether the next one must be a keyframe.
     since_key: u32,
     want_key: bool,
-}
-
-/// Share of the platform where `pairs` (those of `mask`) have their points:
-/// the platform extent cut into 3 x 3 cells, the share of cells holding at
-/// least one. None without a platform extent.
-fn platform_coverage(pairs: &[Correspondence], mask: &[bool], plane: &PlanePose) -> Option<f64> {
-    let [x0, x1, y0, y1] = plane.extent?;
-    const N: usize = 3;
-    let mut cells = [false; N * N];
-    for (p, _) in pairs.iter().zip(mask).filter(|(_, &m)| m) {
-        let cx = (((p.x as f64 - x0) / (x1 - x0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
-        let cy = (((p.y as f64 - y0) / (y1 - y0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
-        cells[cy * N + cx] = true;
-    }
-    Some(cells.iter().filter(|&&c| c).count() as f64 / (N * N) as f64)
 }
 
 /// Commissioning on the synthetic cell: the level platform rendered under

@@ -472,6 +472,23 @@ impl KeyframeRefinement {
     }
 }
 
+/// Share of the platform where `pairs` (those of `mask`) have their points:
+/// the platform extent cut into 3 x 3 cells, the share of cells holding at
+/// least one. None without a platform extent. For a seed pose that was
+/// solved but not trusted: below `min_coverage` the keyframe is
+/// `platform_hidden` rather than, say, `high_sigma`.
+pub fn platform_coverage(pairs: &[Correspondence], mask: &[bool], plane: &crate::reference::PlanePose) -> Option<f64> {
+    let [x0, x1, y0, y1] = plane.extent?;
+    const N: usize = 3;
+    let mut cells = [false; N * N];
+    for (p, _) in pairs.iter().zip(mask).filter(|(_, &m)| m) {
+        let cx = (((p.x as f64 - x0) / (x1 - x0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
+        let cy = (((p.y as f64 - y0) / (y1 - y0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
+        cells[cy * N + cx] = true;
+    }
+    Some(cells.iter().filter(|&&c| c).count() as f64 / (N * N) as f64)
+}
+
 /// Pixels around each tile's LK window: the template's derivatives, and the
 /// backward pass's reads while it is within a pixel of home, stay inside the
 /// tile (a backward track that wanders farther fails the check anyway).
