@@ -143,6 +143,9 @@ pub struct RefineConfig {
     /// ORB's FAST threshold for the seed when refining (stronger corners
     /// only: fewer candidates to score); 0 = `[orb] fast_threshold`.
     pub seed_fast_threshold: i32,
+    /// ORB's candidates per seed feature before grid spreading (ORB orients
+    /// every candidate); 0 = `[orb] oversample`.
+    pub seed_oversample: usize,
     /// Keyframe matching guided by the platform's range of motion
     /// (`matcher::MotionEnvelope`): tilt up to this about either axis
     /// (degrees), yaw up to `envelope_yaw_deg`, widened by
@@ -183,6 +186,7 @@ impl Default for RefineConfig {
             seed_min_inliers: 12,
             seed_features: 300,
             seed_fast_threshold: 20,
+            seed_oversample: 2,
             envelope_tilt_deg: 12.0,
             envelope_yaw_deg: 3.0,
             envelope_margin_px: 12.0,
@@ -192,7 +196,7 @@ impl Default for RefineConfig {
 
 impl RefineConfig {
     /// The `[orb]` settings keyframes are seeded with: `orb` with
-    /// `seed_features` and `seed_fast_threshold` when refining (the
+    /// `seed_features`, `seed_fast_threshold` and `seed_oversample` when refining (the
     /// reference keeps `orb`'s). The threaded pipeline's ORB stage must be
     /// built with the same, so both paths measure alike.
     pub fn seed_orb(&self, orb: &OrbConfig) -> OrbConfig {
@@ -203,6 +207,9 @@ impl RefineConfig {
             }
             if self.seed_fast_threshold > 0 {
                 o.fast_threshold = self.seed_fast_threshold;
+            }
+            if self.seed_oversample > 0 {
+                o.oversample = self.seed_oversample;
             }
         }
         o
@@ -253,6 +260,9 @@ impl RefineConfig {
         }
         if !(0..=100).contains(&self.seed_fast_threshold) {
             return Err(format!("refine.seed_fast_threshold = {}: use 0 ([orb] fast_threshold) or 1..=100", self.seed_fast_threshold));
+        }
+        if self.seed_oversample > 10 {
+            return Err(format!("refine.seed_oversample = {}: use 0 ([orb] oversample) or 1..=10", self.seed_oversample));
         }
         if self.seed_features != 0 && self.seed_features < 50 {
             return Err(format!("refine.seed_features = {}: use 0 ([orb] max_features) or at least 50", self.seed_features));
