@@ -40,15 +40,20 @@ fn stages(c: &mut Criterion) {
     let mut orb = OrbExtractor::new(&vision.orb).unwrap();
     let mut kps = vec![Keypoint::default(); MAX_FEATURES];
     let mut desc = vec![[0u8; 32]; MAX_FEATURES];
-    c.bench_function("orb detect+spread+describe", |b| b.iter(|| orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap()));
+    c.bench_function("orb detect+spread+describe ([orb]: 600, FAST 8, whole image)", |b| b.iter(|| orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap()));
+    // The keyframe seed as the refined chain detects it ([refine] seed_*), in the envelope's search box.
+    let env = tiltcam::stages::refine::RefineConfig::default();
+    let mut seed_orb = OrbExtractor::new(&env.seed_orb(&vision.orb)).unwrap();
+    seed_orb.set_search_bounds(Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(env.envelope().as_ref(), &reference).search_bounds());
+    c.bench_function("orb seed (300, FAST 20, search box)", |b| b.iter(|| seed_orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap()));
     let nf = orb.extract(&rect, cam.width, cam.height, &mut kps, &mut desc).unwrap();
 
     let mut matcher = Matcher::new(&vision.matching, &reference, MAX_FEATURES);
+    let env = env.envelope();
     let mut pairs = vec![Correspondence::default(); MAX_CORRESPONDENCES];
     c.bench_function("match brute-force hamming + ratio + NMS", |b| b.iter(|| matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs)));
     let np = matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs).screened;
     // Guided by the platform's range of motion, as keyframes are matched by default ([refine] envelope_*).
-    let env = tiltcam::stages::refine::RefineConfig::default().envelope();
     let mut guided = Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(env.as_ref(), &reference);
     c.bench_function("match in the motion envelope + ratio + NMS", |b| b.iter(|| guided.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs)));
 
