@@ -143,6 +143,9 @@ pub struct RefineConfig {
     /// ORB's FAST threshold for the seed when refining (stronger corners
     /// only: fewer candidates to score); 0 = `[orb] fast_threshold`.
     pub seed_fast_threshold: i32,
+    /// ORB's candidates per seed feature before grid spreading (ORB orients
+    /// every candidate); 0 = `[orb] oversample`.
+    pub seed_oversample: usize,
     /// Keyframe matching guided by the platform's range of motion
     /// (`matcher::MotionEnvelope`): tilt up to this about either axis
     /// (degrees), yaw up to `envelope_yaw_deg`, widened by
@@ -158,7 +161,7 @@ impl Default for RefineConfig {
     fn default() -> Self {
         RefineConfig {
             enabled: true,
-            points: 400,
+            points: 280,
             min_quality: 0.02,
             window_px: 15,
             levels: 0,
@@ -183,6 +186,7 @@ impl Default for RefineConfig {
             seed_min_inliers: 12,
             seed_features: 300,
             seed_fast_threshold: 20,
+            seed_oversample: 2,
             envelope_tilt_deg: 12.0,
             envelope_yaw_deg: 3.0,
             envelope_margin_px: 12.0,
@@ -192,7 +196,7 @@ impl Default for RefineConfig {
 
 impl RefineConfig {
     /// The `[orb]` settings keyframes are seeded with: `orb` with
-    /// `seed_features` and `seed_fast_threshold` when refining (the
+    /// `seed_features`, `seed_fast_threshold` and `seed_oversample` when refining (the
     /// reference keeps `orb`'s). The threaded pipeline's ORB stage must be
     /// built with the same, so both paths measure alike.
     pub fn seed_orb(&self, orb: &OrbConfig) -> OrbConfig {
@@ -203,6 +207,9 @@ impl RefineConfig {
             }
             if self.seed_fast_threshold > 0 {
                 o.fast_threshold = self.seed_fast_threshold;
+            }
+            if self.seed_oversample > 0 {
+                o.oversample = self.seed_oversample;
             }
         }
         o
@@ -253,6 +260,9 @@ impl RefineConfig {
         }
         if !(0..=100).contains(&self.seed_fast_threshold) {
             return Err(format!("refine.seed_fast_threshold = {}: use 0 ([orb] fast_threshold) or 1..=100", self.seed_fast_threshold));
+        }
+        if self.seed_oversample > 10 {
+            return Err(format!("refine.seed_oversample = {}: use 0 ([orb] oversample) or 1..=10", self.seed_oversample));
         }
         if self.seed_features != 0 && self.seed_features < 50 {
             return Err(format!("refine.seed_features = {}: use 0 ([orb] max_features) or at least 50", self.seed_features));
@@ -470,6 +480,23 @@ impl KeyframeRefinement {
     pub fn inlier_mask(&self) -> &[bool] {
         &self.mask[..self.len]
     }
+}
+
+/// Share of the platform where `pairs` (those of `mask`) have their points:
+/// the platform extent cut into 3 x 3 cells, the share of cells holding at
+/// least one. None without a platform extent. For a seed pose that was
+/// solved but not trusted: below `min_coverage` the keyframe is
+/// `platform_hidden` rather than, say, `high_sigma`.
+pub fn platform_coverage(pairs: &[Correspondence], mask: &[bool], plane: &crate::reference::PlanePose) -> Option<f64> {
+    let [x0, x1, y0, y1] = plane.extent?;
+    const N: usize = 3;
+    let mut cells = [false; N * N];
+    for (p, _) in pairs.iter().zip(mask).filter(|(_, &m)| m) {
+        let cx = (((p.x as f64 - x0) / (x1 - x0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
+        let cy = (((p.y as f64 - y0) / (y1 - y0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
+        cells[cy * N + cx] = true;
+    }
+    Some(cells.iter().filter(|&&c| c).count() as f64 / (N * N) as f64)
 }
 
 /// Pixels around each tile's LK window: the template's derivatives, and the
@@ -1043,9 +1070,10 @@ fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32
         // SAFETY: 0 <= ui, ui + 1 < w and 0 <= vi, vi + 1 < h for both ends of
         // the line, hence for every sample on it: k + w + 1 < img.len().
         let (p00, p01, p10, p11) = unsafe { (*px.add(k) as i32, *px.add(k + 1) as i32, *px.add(k + w) as i32, *px.add(k + w + 1) as i32) };
-        let top = p00 * (W_ONE - fu) + p01 * fu;
-        let bot = p10 * (W_ONE - fu) + p11 * fu;
-        let value = (top * (W_ONE - fv) + bot * fv) >> WEIGHT_BITS;
+        // p00·(1−f) + p01·f written as p00 + (p01 − p00)·f: the same integers, half the multiplies.
+        let top = (p00 << WEIGHT_BITS) + (p01 - p00) * fu;
+        let bot = (p10 << WEIGHT_BITS) + (p11 - p10) * fu;
+        let value = ((top << WEIGHT_BITS) + (bot - top) * fv) >> WEIGHT_BITS;
         *d = ((value * g + o) >> (2 * WEIGHT_BITS)).clamp(0, 255) as u8;
         u += du;
         v += dv;
