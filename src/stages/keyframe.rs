@@ -22,7 +22,7 @@ use super::matcher::Matcher;
 use super::messages::{MAX_CORRESPONDENCES, MAX_FEATURES};
 use super::orb::OrbConfig;
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
-use super::refine::{KeyframeRefinement, RefineVerdict};
+use super::refine::{platform_coverage, KeyframeRefinement, RefineVerdict};
 use crate::camera::CameraModel;
 use crate::geometry::pnp::Correspondence;
 use crate::measurement::InvalidReason;
@@ -183,18 +183,4 @@ impl KeyframeMeasurer {
 
 fn us(t0: u64, t1: u64) -> f64 {
     t1.saturating_sub(t0) as f64 / 1e3
-}
-
-/// Share of a 3x3 grid over the platform extent holding inliers (None
-/// without an extent): where the seed's inliers lie on the platform.
-pub fn platform_coverage(pairs: &[Correspondence], mask: &[bool], plane: &PlanePose) -> Option<f64> {
-    let [x0, x1, y0, y1] = plane.extent?;
-    const N: usize = 3;
-    let mut cells = [false; N * N];
-    for (p, _) in pairs.iter().zip(mask).filter(|(_, &m)| m) {
-        let cx = (((p.x as f64 - x0) / (x1 - x0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
-        let cy = (((p.y as f64 - y0) / (y1 - y0) * N as f64).floor() as isize).clamp(0, N as isize - 1) as usize;
-        cells[cy * N + cx] = true;
-    }
-    Some(cells.iter().filter(|&&c| c).count() as f64 / (N * N) as f64)
 }
