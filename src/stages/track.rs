@@ -105,7 +105,7 @@ impl Default for TrackingConfig {
             refine_points: 120,
             mode: TrackMode::Reference,
             prewarp: false,
-            sensor_frames: false,
+            sensor_frames: true,
             max_interval_frames: 30,
             min_tracks: 40,
             min_spread: 0.5,
@@ -139,9 +139,6 @@ impl TrackingConfig {
         }
         if !(0..=5).contains(&self.pyramid_levels) {
             return Err(format!("tracking.pyramid_levels = {}: use 0..=5", self.pyramid_levels));
-        }
-        if self.method == TrackMethod::Refine && self.sensor_frames {
-            return Err("tracking.method = \"refine\" measures rectified frames: set sensor_frames = false (or method = \"tracks\")".into());
         }
         if self.method == TrackMethod::Refine && !(8..=MAX_CORRESPONDENCES).contains(&self.refine_points) {
             return Err(format!("tracking.refine_points = {}: use 8..={MAX_CORRESPONDENCES}", self.refine_points));
@@ -569,15 +566,41 @@ fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &Vector<Point2f>, frame: &impl
 /// What measures the track stage's frames, by `[tracking] method`; built
 /// from a reference (again on re-reference, off the stage's thread).
 pub enum Follower {
-    Refine(Box<crate::stages::refine::KeyframeRefiner>),
+    Refine(Box<RefineFollower>),
     Tracks(Box<Tracker>),
 }
+
+/// method = "refine": the refiner, and (with `sensor_frames`) the rectifier
+/// of just the windows it reads, into a frame-sized buffer of its own.
+pub struct RefineFollower {
+    refiner: crate::stages::refine::KeyframeRefiner,
+    sensor: Option<(crate::stages::undistort::RegionRectifier, Vec<u8>)>,
+    k: Intrinsics,
+    /// Half side (px) of the box rectified around each point's prediction:
+    /// the LK window, its derivatives' border, and room to move.
+    half_box: i32,
+}
+
+/// Pixels beyond the LK window's half that a point's box covers (the
+/// derivative kernel's border and LK's steps from the prediction).
+const BOX_MARGIN_PX: i32 = 6;
 
 impl Follower {
     /// `refine`: the `[refine]` settings (its grid size replaced by `refine_points`).
     pub fn new(cfg: &TrackingConfig, refine: &crate::stages::refine::RefineConfig, reference: &ReferenceKeyframe, cam: &CameraModel) -> Result<Self> {
         Ok(match cfg.method {
-            TrackMethod::Refine => Follower::Refine(Box::new(crate::stages::refine::KeyframeRefiner::new(reference, cam, &tracked_refine_config(cfg, refine))?)),
+            TrackMethod::Refine => {
+                let rc = tracked_refine_config(cfg, refine);
+                let sensor = match cfg.sensor_frames {
+                    true => {
+                        let und = crate::stages::undistort::Undistorter::new(cam)?;
+                        Some((crate::stages::undistort::RegionRectifier::new(&und)?, vec![0u8; und.pixels()]))
+                    }
+                    false => None,
+                };
+                let refiner = crate::stages::refine::KeyframeRefiner::new(reference, cam, &rc)?;
+                Follower::Refine(Box::new(RefineFollower { refiner, sensor, k: cam.intrinsics(), half_box: rc.window_px / 2 + BOX_MARGIN_PX }))
+            }
             TrackMethod::Tracks => Follower::Tracks(Box::new(Tracker::new(cfg, reference, cam)?)),
         })
     }
@@ -603,8 +626,24 @@ impl Follower {
     pub fn follow(&mut self, frame: &[u8], pred: &Se3, out: &mut [Correspondence]) -> Result<TrackStats> {
         match self {
             Follower::Tracks(t) => t.track(frame, pred, out),
-            Follower::Refine(r) => {
-                let st = r.refine(frame, pred, out)?;
+            Follower::Refine(f) => {
+                let rect: &[u8] = match &mut f.sensor {
+                    None => frame,
+                    Some((rectifier, buf)) => {
+                        // Only the windows the refiner reads, around where the prediction puts its points.
+                        let h = f.half_box;
+                        for (_, p) in f.refiner.reference_points() {
+                            let c = pred.rot * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + pred.t;
+                            if let Some(q) = f.k.project(&c) {
+                                let (u, v) = (q.x.round() as i32, q.y.round() as i32);
+                                rectifier.apply_box(frame, buf, u - h, v - h, u + h + 1, v + h + 1);
+                            }
+                        }
+                        buf
+                    }
+                };
+                let r = &mut f.refiner;
+                let st = r.refine(rect, pred, out)?;
                 let cfg = r.config();
                 // Too little of the platform where the prediction puts it: lost (a keyframe must find it).
                 let hidden = st.tracked < cfg.min_points || (st.tracked as f64) < cfg.min_coverage * st.attempted as f64;

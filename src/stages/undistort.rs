@@ -58,6 +58,66 @@ impl Undistorter {
     }
 }
 
+/// Rectifying only parts of a frame, from the same fixed-point table as
+/// `Undistorter` (OpenCV's CV_16SC2 source pixel + 5-bit sub-pixel index),
+/// in plain Rust: a tracked frame measured by the refiner reads only the
+/// windows around its points, a small share of the image, so remapping the
+/// whole frame (the undistort stage's biggest cost) is not needed.
+/// Bilinear like remap's INTER_LINEAR with a constant 0 border; results agree
+/// with remap to one gray level (rounding of the weights).
+pub struct RegionRectifier {
+    /// Per output pixel: source x, y (integer part) and sub-pixel index fy·32 + fx.
+    src_xy: Vec<[i16; 2]>,
+    frac: Vec<u16>,
+    width: usize,
+    height: usize,
+}
+
+impl RegionRectifier {
+    pub fn new(und: &Undistorter) -> Result<Self> {
+        let n = und.pixels();
+        let xy: &[core::Vec2s] = und.map1.data_typed().context("undistort map1 (CV_16SC2)")?;
+        let frac: &[u16] = und.map2.data_typed().context("undistort map2 (CV_16UC1)")?;
+        ensure!(xy.len() == n && frac.len() == n, "undistort maps of unexpected size");
+        Ok(RegionRectifier { src_xy: xy.iter().map(|v| [v[0], v[1]]).collect(), frac: frac.to_vec(), width: und.width as usize, height: und.height as usize })
+    }
+
+    /// Rectify the rows `y0..y1` and columns `x0..x1` of `dst` from the sensor
+    /// frame `src` (both `width*height` bytes; the box is clipped to the image).
+    pub fn apply_box(&self, src: &[u8], dst: &mut [u8], x0: i32, y0: i32, x1: i32, y1: i32) {
+        let (w, h) = (self.width as i32, self.height as i32);
+        let (x0, x1, y0, y1) = (x0.clamp(0, w) as usize, x1.clamp(0, w) as usize, y0.clamp(0, h) as usize, y1.clamp(0, h) as usize);
+        if src.len() < self.width * self.height || dst.len() < self.width * self.height {
+            return;
+        }
+        let at = |x: i32, y: i32| -> u32 {
+            if x >= 0 && y >= 0 && x < w && y < h {
+                src[y as usize * self.width + x as usize] as u32
+            } else {
+                0
+            }
+        };
+        for y in y0..y1 {
+            let row = y * self.width;
+            for x in x0..x1 {
+                let i = row + x;
+                let [sx, sy] = self.src_xy[i];
+                let (sx, sy) = (sx as i32, sy as i32);
+                let f = self.frac[i] as u32;
+                let (fx, fy) = (f & 31, f >> 5);
+                let v = if sx >= 0 && sy >= 0 && sx + 1 < w && sy + 1 < h {
+                    let p = sy as usize * self.width + sx as usize;
+                    let (a, b, c, d) = (src[p] as u32, src[p + 1] as u32, src[p + self.width] as u32, src[p + self.width + 1] as u32);
+                    (a * (32 - fx) * (32 - fy) + b * fx * (32 - fy) + c * (32 - fx) * fy + d * fx * fy + 512) >> 10
+                } else {
+                    (at(sx, sy) * (32 - fx) * (32 - fy) + at(sx + 1, sy) * fx * (32 - fy) + at(sx, sy + 1) * (32 - fx) * fy + at(sx + 1, sy + 1) * fx * fy + 512) >> 10
+                };
+                dst[i] = v as u8;
+            }
+        }
+    }
+}
+
 /// The undistort stage loop: raw → rect (keyframes, to ORB) and raw →
 /// rect_track (tracked frames, to the track stage). With `sensor_tracked`
 /// the tracked frames are passed on as the sensor delivered them (the track
@@ -107,4 +167,31 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
     }
     super::finish(shared, STAGE_UNDISTORT);
     Ok(report.closed())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn region_rectifier_agrees_with_remap() {
+        let cam = CameraModel::study();
+        let und = Undistorter::new(&cam).unwrap();
+        let n = und.pixels();
+        // A textured sensor frame (values that vary in both directions).
+        let src: Vec<u8> = (0..n).map(|i| ((i % 704) as u32 * 7 + (i / 704) as u32 * 13 + ((i * 2654435761) >> 24) as u32) as u8).collect();
+        let mut want = vec![0u8; n];
+        und.apply(&src, &mut want).unwrap();
+        let rr = RegionRectifier::new(&und).unwrap();
+        let mut got = vec![0u8; n];
+        rr.apply_box(&src, &mut got, -5, -5, 800, 500); // clipped to the image
+        let worst = want.iter().zip(&got).map(|(a, b)| (*a as i32 - *b as i32).abs()).max().unwrap();
+        assert!(worst <= 1, "differs from remap by {worst} gray levels");
+        // A box writes only inside itself.
+        let mut part = vec![7u8; n];
+        rr.apply_box(&src, &mut part, 100, 50, 120, 60);
+        assert_eq!(part[49 * 704 + 110], 7);
+        assert_eq!(part[55 * 704 + 99], 7);
+        assert!((part[55 * 704 + 110] as i32 - want[55 * 704 + 110] as i32).abs() <= 1);
+    }
 }
