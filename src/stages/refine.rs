@@ -1184,7 +1184,28 @@ mod tests {
         assert!(bad.check().unwrap_err().contains("refine.window_px"));
         let bad = RefineConfig { points: 2000, ..RefineConfig::default() };
         assert!(bad.check().unwrap_err().contains("refine.points"));
+        let bad = RefineConfig { patch_error_factor: 0.5, ..RefineConfig::default() };
+        assert!(bad.check().unwrap_err().contains("patch_error_factor"));
+        let bad = RefineConfig { envelope_tilt_deg: 90.0, ..RefineConfig::default() };
+        assert!(bad.check().unwrap_err().contains("envelope_tilt_deg"));
+        let bad = RefineConfig { seed_oversample: 50, ..RefineConfig::default() };
+        assert!(bad.check().unwrap_err().contains("refine.seed_oversample"));
         assert!(RefineConfig::default().check().is_ok());
+        // 0 turns the envelope off: brute-force matching.
+        assert!(RefineConfig { envelope_tilt_deg: 0.0, ..RefineConfig::default() }.envelope().is_none());
+    }
+
+    #[test]
+    fn platform_coverage_counts_the_cells_of_the_extent_holding_inliers() {
+        use crate::reference::PlanePose;
+        let plane = PlanePose::from_rvec_tvec([0.0; 3], [0.0, 0.0, 1.0], [0.0; 3], Some([-0.3, 0.3, -0.3, 0.3]));
+        let at = |x: f32, y: f32| Correspondence { x, y, ..Correspondence::default() };
+        // Two points in the left column's middle and top cells, one outlier in the right column.
+        let pairs = [at(-0.25, 0.0), at(-0.25, 0.25), at(0.25, 0.0)];
+        assert_eq!(platform_coverage(&pairs, &[true, true, false], &plane), Some(2.0 / 9.0));
+        assert_eq!(platform_coverage(&pairs, &[true, true, true], &plane), Some(3.0 / 9.0));
+        let whole = PlanePose { extent: None, ..plane };
+        assert_eq!(platform_coverage(&pairs, &[true; 3], &whole), None);
     }
 
     #[test]
