@@ -2,14 +2,18 @@
 //! eval`, the reference builder and the tests use. The same structs the stage
 //! threads use, so both paths measure the same way.
 //!
-//! A keyframe: undistort → ORB → match/NMS → RANSAC + LM (the seed pose) →
-//! sub-pixel refinement against the reference (`refine.rs`) → LM again on
-//! the refined pairs. The seed is held to looser limits than a measurement
-//! (`[refine] seed_*`); the refined measurement to `[pose]` in full. When
-//! the refinement cannot be trusted (too few points or too little of the
-//! platform survive, the refined solve is invalid or disagrees with the
-//! seed) the keyframe keeps its ORB measurement, judged by `[pose]`, and
-//! `ChainResult::refine` says why.
+//! A keyframe: undistort → ORB (the seed's features, in the box where the
+//! platform can be) → match/NMS in the motion envelope → RANSAC + LM (the
+//! seed pose) → sub-pixel refinement against the reference (`refine.rs`,
+//! `KeyframeRefinement::run`) → LM again on the refined pairs. The seed is
+//! held to looser limits than a measurement (`[refine] seed_*`, any spread);
+//! the refined measurement to `[pose]` in full. When too little of the
+//! platform is found where the seed puts it (too few or too small a share of
+//! the refinement points survive, or the untrusted seed's inliers cover too
+//! little of the platform) the keyframe is invalid as `platform_hidden`.
+//! When the refined solve is invalid or disagrees with the seed, the
+//! keyframe keeps its ORB measurement, judged by `[pose]`.
+//! `ChainResult::refine` says which.
 
 use super::matcher::{MatchConfig, MatchStats, Matcher};
 use super::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};

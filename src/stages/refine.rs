@@ -109,11 +109,13 @@ pub struct RefineConfig {
     /// pair for the frame: follows glare and uneven light that a global fit
     /// leaves in the windows; a window too flat for its own fit uses the frame's.
     pub local_photometry: bool,
-    /// Fewer surviving points than this: the keyframe keeps its ORB measurement.
+    /// Fewer surviving points than this: the platform is hidden (the keyframe
+    /// is invalid, `platform_hidden`).
     pub min_points: usize,
     /// Fewer than this share of the attempted points surviving (the rest of
-    /// the platform hidden or unrecognisable): the keyframe keeps its ORB
-    /// measurement.
+    /// the platform hidden or unrecognisable): the platform is hidden (the
+    /// keyframe is invalid, `platform_hidden`). The hard set's arms hide up
+    /// to half the platform and leave ≥ 0.56; `occluded_60` leaves ≤ 0.36.
     pub min_coverage: f64,
     /// The frame's gain against the reference outside this range: the view is
     /// not the platform, nothing is refined.
