@@ -115,7 +115,7 @@ pub struct RefineConfig {
     /// Fewer than this share of the attempted points surviving (the rest of
     /// the platform hidden or unrecognisable): the platform is hidden (the
     /// keyframe is invalid, `platform_hidden`). The hard set's arms hide up
-    /// to half the platform and leave ≥ 0.56; `occluded_60` leaves ≤ 0.36.
+    /// to half the platform and leave ≥ 0.58; `occluded_60` leaves ≤ 0.37.
     pub min_coverage: f64,
     /// The frame's gain against the reference outside this range: the view is
     /// not the platform, nothing is refined.
