@@ -109,11 +109,13 @@ pub struct RefineConfig {
     /// pair for the frame: follows glare and uneven light that a global fit
     /// leaves in the windows; a window too flat for its own fit uses the frame's.
     pub local_photometry: bool,
-    /// Fewer surviving points than this: the keyframe keeps its ORB measurement.
+    /// Fewer surviving points than this: the platform is hidden (the keyframe
+    /// is invalid, `platform_hidden`).
     pub min_points: usize,
     /// Fewer than this share of the attempted points surviving (the rest of
-    /// the platform hidden or unrecognisable): the keyframe keeps its ORB
-    /// measurement.
+    /// the platform hidden or unrecognisable): the platform is hidden (the
+    /// keyframe is invalid, `platform_hidden`). The hard set's arms hide up
+    /// to half the platform and leave ≥ 0.58; `occluded_60` leaves ≤ 0.37.
     pub min_coverage: f64,
     /// The frame's gain against the reference outside this range: the view is
     /// not the platform, nothing is refined.
@@ -1184,7 +1186,28 @@ mod tests {
         assert!(bad.check().unwrap_err().contains("refine.window_px"));
         let bad = RefineConfig { points: 2000, ..RefineConfig::default() };
         assert!(bad.check().unwrap_err().contains("refine.points"));
+        let bad = RefineConfig { patch_error_factor: 0.5, ..RefineConfig::default() };
+        assert!(bad.check().unwrap_err().contains("patch_error_factor"));
+        let bad = RefineConfig { envelope_tilt_deg: 90.0, ..RefineConfig::default() };
+        assert!(bad.check().unwrap_err().contains("envelope_tilt_deg"));
+        let bad = RefineConfig { seed_oversample: 50, ..RefineConfig::default() };
+        assert!(bad.check().unwrap_err().contains("refine.seed_oversample"));
         assert!(RefineConfig::default().check().is_ok());
+        // 0 turns the envelope off: brute-force matching.
+        assert!(RefineConfig { envelope_tilt_deg: 0.0, ..RefineConfig::default() }.envelope().is_none());
+    }
+
+    #[test]
+    fn platform_coverage_counts_the_cells_of_the_extent_holding_inliers() {
+        use crate::reference::PlanePose;
+        let plane = PlanePose::from_rvec_tvec([0.0; 3], [0.0, 0.0, 1.0], [0.0; 3], Some([-0.3, 0.3, -0.3, 0.3]));
+        let at = |x: f32, y: f32| Correspondence { x, y, ..Correspondence::default() };
+        // Two points in the left column's middle and top cells, one outlier in the right column.
+        let pairs = [at(-0.25, 0.0), at(-0.25, 0.25), at(0.25, 0.0)];
+        assert_eq!(platform_coverage(&pairs, &[true, true, false], &plane), Some(2.0 / 9.0));
+        assert_eq!(platform_coverage(&pairs, &[true, true, true], &plane), Some(3.0 / 9.0));
+        let whole = PlanePose { extent: None, ..plane };
+        assert_eq!(platform_coverage(&pairs, &[true; 3], &whole), None);
     }
 
     #[test]
