@@ -13,14 +13,17 @@
 //! little of the platform) the keyframe is invalid as `platform_hidden`.
 //! When the refined solve is invalid or disagrees with the seed, the
 //! keyframe keeps its ORB measurement, judged by `[pose]`.
-//! `ChainResult::refine` says which.
+//! `ChainResult::refine` says which. The keyframe's measurement is
+//! `keyframe::KeyframeMeasurer` and a tracked frame's `track::Follower`, the
+//! very code of the pose and track stages.
 
 use super::matcher::{MatchConfig, MatchStats, Matcher};
 use super::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use super::orb::{OrbConfig, OrbExtractor};
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
-use super::refine::{platform_coverage, KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineStats};
-use super::track::{TrackStats, Tracker, TrackingConfig};
+use super::keyframe::{self, KeyframeMeasurer};
+use super::refine::{KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineStats};
+use super::track::{tracked_pose_config, Follower, TrackStats, TrackingConfig};
 use super::undistort::Undistorter;
 use crate::camera::CameraModel;
 use crate::geometry::pnp::Correspondence;
@@ -107,28 +110,18 @@ pub struct Chain {
     undistorter: Undistorter,
     orb: OrbExtractor,
     matcher: Matcher,
+    /// Solves tracked frames and carries the pose on (as the pose stage's).
     solver: PoseSolver,
-    /// Refining: solves the ORB seed, with `[refine] seed_max_sigma_deg` and
-    /// `seed_min_inliers` instead of `[pose] max_sigma_deg` and `min_inliers`,
-    /// and any spread (the refinement judges how much of the platform is seen).
-    seed_solver: Option<PoseSolver>,
-    /// `[pose]`: what the ORB measurement is held to when the refinement is not used.
-    strict: PoseConfig,
+    /// Keyframes: the seed from ORB, the refinement, the verdict (as in the pose stage).
+    keyframes: KeyframeMeasurer,
     rect: Vec<u8>,
     kps: Vec<Keypoint>,
     desc: Vec<[u8; 32]>,
     pairs: Vec<Correspondence>,
     pairs_len: usize,
-    /// Built at construction when `[refine] enabled`.
-    refinement: Option<KeyframeRefinement>,
-    /// The last keyframe's measurement came from the refined pairs (else from `pairs`).
-    used_refined: bool,
-    /// The LM inlier mask of the pairs the last keyframe's measurement used
-    /// (the solver's own mask is overwritten when a refined solve is refused).
-    used_mask: Vec<bool>,
-    tracking: TrackingConfig,
+    vision: VisionConfig,
     /// Built on first use of `measure_next` with tracking enabled.
-    tracker: Option<Tracker>,
+    follower: Option<Follower>,
     /// Frames since the last keyframe, and whether the next one must be a keyframe.
     since_key: u32,
     want_key: bool,
@@ -162,38 +155,27 @@ impl Chain {
 
     /// The chain with the given `[refine]` in place of `cfg.refine`.
     pub fn with_refine(cam: &CameraModel, reference: Arc<ReferenceKeyframe>, cfg: &VisionConfig, refine: &RefineConfig) -> Result<Self> {
-        let refinement = if refine.enabled { Some(KeyframeRefinement::new(&reference, cam, refine, &cfg.pose)?) } else { None };
-        let new_solver = |pose: &PoseConfig| PoseSolver::new(pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
-        let seed_pose = PoseConfig {
-            max_sigma_deg: refine.seed_max_sigma_deg.max(cfg.pose.max_sigma_deg),
-            min_inliers: refine.seed_min_inliers.min(cfg.pose.min_inliers),
-            min_spread: 0.0,
-            ..cfg.pose.clone()
-        };
-        let seed_solver = refine.enabled.then(|| new_solver(&seed_pose));
+        let vision = VisionConfig { refine: refine.clone(), ..cfg.clone() };
+        let tracked_pose = tracked_pose_config(&vision.tracking, &vision.refine, &vision.pose);
         // With a motion envelope, ORB looks only where the platform's features can be.
-        let matcher = Matcher::new(&cfg.matching, &reference, MAX_FEATURES).with_envelope(refine.envelope().as_ref(), &reference);
-        let mut orb = OrbExtractor::new(&refine.seed_orb(&cfg.orb))?;
+        let matcher = keyframe::matcher(&vision, &reference);
+        let mut orb = OrbExtractor::new(&keyframe::orb_config(&vision))?;
         orb.set_search_bounds(matcher.search_bounds());
         Ok(Chain {
             cam: *cam,
             undistorter: Undistorter::new(cam)?,
             orb,
             matcher,
-            solver: new_solver(&cfg.pose),
-            seed_solver,
-            strict: cfg.pose.clone(),
+            solver: PoseSolver::new(&tracked_pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES),
+            keyframes: KeyframeMeasurer::new(&reference, cam, &vision)?,
             reference,
             rect: vec![0; (cam.width * cam.height) as usize],
             kps: vec![Keypoint::default(); MAX_FEATURES],
             desc: vec![[0; 32]; MAX_FEATURES],
             pairs: vec![Correspondence::default(); MAX_CORRESPONDENCES],
             pairs_len: 0,
-            refinement,
-            used_refined: false,
-            used_mask: vec![false; MAX_CORRESPONDENCES],
-            tracking: cfg.tracking.clone(),
-            tracker: None,
+            vision,
+            follower: None,
             since_key: 0,
             want_key: true,
         })
@@ -205,29 +187,26 @@ impl Chain {
     /// `[tracking]`. `force_keyframe` is the PLC's command.
     pub fn measure_next(&mut self, distorted: &[u8], seq: u64, force_keyframe: bool) -> Result<ChainResult> {
         use crate::measurement::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
-        let cfg = &self.tracking;
+        let cfg = &self.vision.tracking;
         let due = self.since_key + 1 >= cfg.max_interval_frames;
         let keyframe = !cfg.enabled || self.want_key || force_keyframe || due || self.solver.last_pose.is_none();
         if keyframe {
             let mut r = self.measure(distorted, seq)?;
             self.since_key = 0;
             r.kind = FRAME_KIND_KEYFRAME;
-            if self.tracking.enabled {
-                if self.tracker.is_none() {
-                    self.tracker = Some(Tracker::new(&self.tracking, &self.reference, &self.cam)?);
+            if self.vision.tracking.enabled {
+                if self.follower.is_none() {
+                    self.follower = Some(Follower::new(&self.vision.tracking, &self.vision.refine, &self.reference, &self.cam)?);
                 }
-                let tracker = self.tracker.as_mut().expect("built above");
+                let follower = self.follower.as_mut().expect("built above");
                 match (r.outcome.valid, self.solver.last_pose) {
                     (true, Some(pose)) => {
-                        let (pairs, mask) = match (&self.refinement, self.used_refined) {
-                            (Some(r), true) => (r.pairs(), r.inlier_mask()),
-                            _ => (&self.pairs[..self.pairs_len], &self.used_mask[..self.pairs_len]),
-                        };
-                        tracker.seed(pairs, mask, &pose, Some(&self.rect))?;
-                        self.want_key = !tracker.is_seeded();
+                        let (pairs, mask) = self.keyframes.used(&self.pairs[..self.pairs_len]);
+                        follower.seed(pairs, mask, &pose, Some(&self.rect))?;
+                        self.want_key = !follower.is_seeded();
                     }
                     _ => {
-                        tracker.reset();
+                        follower.reset();
                         self.want_key = true;
                     }
                 }
@@ -236,18 +215,18 @@ impl Chain {
         }
         self.since_key += 1;
         let pred = self.solver.last_pose.expect("checked above");
-        let tracker = self.tracker.as_mut().expect("a keyframe seeded it");
-        let ts = if self.tracking.sensor_frames {
-            // Tracked in the sensor image as it is: no undistortion of the frame.
-            tracker.track(distorted, &pred, &mut self.pairs)?
+        let follower = self.follower.as_mut().expect("a keyframe built it");
+        let ts = if self.vision.tracking.sensor_frames {
+            // The sensor image as it is: no full undistortion of the frame.
+            follower.follow(distorted, &pred, &mut self.pairs)?
         } else {
             self.undistorter.apply(distorted, &mut self.rect)?;
-            tracker.track(&self.rect, &pred, &mut self.pairs)?
+            follower.follow(&self.rect, &pred, &mut self.pairs)?
         };
         self.pairs_len = ts.tracked;
-        self.used_refined = false;
         let outcome = self.solver.solve(&self.pairs[..ts.tracked], true, seq);
-        self.want_key = ts.lost || ts.tracked < self.tracking.min_tracks || self.tracking.degraded(&outcome);
+        let cfg = &self.vision.tracking;
+        self.want_key = ts.lost || ts.tracked < cfg.min_tracks || cfg.degraded(&outcome);
         Ok(ChainResult {
             outcome,
             matches: MatchStats { raw: ts.attempted, screened: ts.tracked },
@@ -259,7 +238,8 @@ impl Chain {
         })
     }
 
-    /// Measure one distorted gray image (as the camera delivers it): a keyframe.
+    /// Measure one distorted gray image (as the camera delivers it): a keyframe,
+    /// measured exactly as the pose stage does (`keyframe.rs`).
     pub fn measure(&mut self, distorted: &[u8], seed: u64) -> Result<ChainResult> {
         let mut times = ChainTimes::default();
         let mut t = cpu_now();
@@ -270,96 +250,11 @@ impl Chain {
         let stats = self.matcher.match_frame(&self.reference, &self.kps[..n], &self.desc[..n], &mut self.pairs);
         self.pairs_len = stats.screened;
         times.match_us = us_since(&mut t);
-        let pairs = &self.pairs[..stats.screened];
-        let (seed_outcome, seed_pose, mask) = match self.seed_solver.as_mut() {
-            Some(s) => {
-                let o = s.solve(pairs, false, seed);
-                (o, s.last_pose, s.inlier_mask())
-            }
-            None => {
-                let o = self.solver.solve(pairs, false, seed);
-                (o, self.solver.last_pose, self.solver.inlier_mask())
-            }
-        };
-        times.pose_us = us_since(&mut t);
-        self.used_refined = false;
-        let np = self.pairs_len;
-        self.used_mask[..np].copy_from_slice(&mask[..np]);
-        let (outcome, refine) = self.refine_keyframe(seed_outcome, seed_pose, seed, &mut times)?;
-        Ok(ChainResult { outcome, matches: stats, features: n, kind: crate::measurement::FRAME_KIND_KEYFRAME, track: TrackStats::default(), refine, times })
-    }
-
-    /// Refine the keyframe just solved from ORB's matches (`self.rect`,
-    /// `seed_pose`; `refine.rs`, `KeyframeRefinement::run`). A platform the
-    /// refinement finds mostly hidden makes the keyframe invalid
-    /// (`platform_hidden`); any other failure keeps ORB's measurement (judged
-    /// by `[pose]` in full), pose and inlier mask.
-    fn refine_keyframe(&mut self, seed_outcome: PoseOutcome, seed_pose: Option<crate::geometry::Se3>, seed: u64, times: &mut ChainTimes) -> Result<(PoseOutcome, RefineReport)> {
-        use crate::measurement::InvalidReason;
-        let Some(refinement) = self.refinement.as_mut() else {
-            return Ok((seed_outcome, RefineReport { seed: seed_outcome, ..RefineReport::default() }));
-        };
-        // The seed solver relaxed the inlier count, the spread and the σ
-        // limit: the ORB measurement's own verdict on those.
-        let mut orb_outcome = seed_outcome;
-        if seed_outcome.valid {
-            let sigma = seed_outcome.sigma_x_deg.max(seed_outcome.sigma_y_deg);
-            let reason = if seed_outcome.inliers < self.strict.min_inliers {
-                InvalidReason::TooFewInliers
-            } else if seed_outcome.spread < self.strict.min_spread {
-                InvalidReason::PoorSpread
-            } else if !(sigma.is_finite() && sigma <= self.strict.max_sigma_deg) {
-                InvalidReason::HighSigma
-            } else {
-                InvalidReason::None
-            };
-            orb_outcome.valid = reason == InvalidReason::None;
-            orb_outcome.reason = reason.code();
-        }
-        let mut report = RefineReport { seed: orb_outcome, ..RefineReport::default() };
-        let (true, Some(orb_pose)) = (seed_outcome.valid, seed_pose) else {
-            report.verdict = RefineVerdict::NoSeed;
-            self.solver.last_pose = None;
-            // A pose was solved but not trusted (too few inliers, poor spread,
-            // high σ): if its inliers lie on a small part of the platform, the
-            // rest of it is not seen, and that is the reason to give.
-            let solved = [InvalidReason::TooFewInliers, InvalidReason::PoorSpread, InvalidReason::HighReprojection, InvalidReason::HighSigma].map(InvalidReason::code).contains(&orb_outcome.reason);
-            if solved {
-                let min_coverage = refinement.refiner().config().min_coverage;
-                let mask = &self.used_mask[..self.pairs_len];
-                if let Some(c) = platform_coverage(&self.pairs[..self.pairs_len], mask, &self.reference.plane) {
-                    if c < min_coverage {
-                        orb_outcome.reason = InvalidReason::PlatformHidden.code();
-                    }
-                }
-            }
-            return Ok((orb_outcome, report));
-        };
-        let r = refinement.run(&self.rect, &orb_pose, (seed_outcome.tilt_x_deg, seed_outcome.tilt_y_deg), seed)?;
-        times.refine_us = r.refine_us;
-        times.refine_pose_us = r.lm_us;
-        report.verdict = r.verdict;
-        report.stats = r.stats;
-        // The chain's own solver carries the pose on (tracked frames start from it).
-        let outcome = match r.outcome {
-            Some((o, pose)) => {
-                self.used_refined = true;
-                self.solver.last_pose = Some(pose);
-                o
-            }
-            None if r.verdict.platform_hidden() => {
-                // Too little of the platform is where the seed pose puts it:
-                // not a measurement, whatever ORB's few matches say.
-                self.solver.last_pose = None;
-                PoseOutcome { valid: false, reason: InvalidReason::PlatformHidden.code(), ..orb_outcome }
-            }
-            None => {
-                // `used_mask` still holds ORB's mask.
-                self.solver.last_pose = orb_outcome.valid.then_some(orb_pose);
-                orb_outcome
-            }
-        };
-        Ok((outcome, report))
+        let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(&self.rect), seed)?;
+        times.pose_us = k.seed_us;
+        times.refine_us = k.refine_us;
+        times.refine_pose_us = k.refine_lm_us;
+        Ok(ChainResult { outcome: k.outcome, matches: stats, features: n, kind: crate::measurement::FRAME_KIND_KEYFRAME, track: TrackStats::default(), refine: k.refine, times })
     }
 
     /// The screened ORB pairs of the last `measure` (tracked frames: the tracks).
@@ -370,8 +265,8 @@ impl Chain {
     /// The pairs the last measurement was solved from: the refined ones when
     /// the refinement was used, else `last_pairs`.
     pub fn solved_pairs(&self) -> &[Correspondence] {
-        match (&self.refinement, self.used_refined) {
-            (Some(r), true) => r.pairs(),
+        match self.keyframes.refinement() {
+            Some(r) if self.keyframes.refined() => r.pairs(),
             _ => self.last_pairs(),
         }
     }
@@ -388,7 +283,7 @@ impl Chain {
 
     /// The sub-pixel refiner, when `[refine] enabled`.
     pub fn refiner(&self) -> Option<&KeyframeRefiner> {
-        self.refinement.as_ref().map(KeyframeRefinement::refiner)
+        self.keyframes.refinement().map(KeyframeRefinement::refiner)
     }
 
     pub fn rectified(&self) -> &[u8] {

@@ -581,9 +581,11 @@ pub struct RefineFollower {
     half_box: i32,
 }
 
-/// Pixels beyond the LK window's half that a point's box covers (the
-/// derivative kernel's border and LK's steps from the prediction).
-const BOX_MARGIN_PX: i32 = 6;
+/// Pixels beyond the LK window's half that a point's box covers: LK's
+/// steps from the prediction (a tracked frame starts within a pixel or two)
+/// and the bilinear sample's neighbour. 120 boxes of 23x23 px cost about
+/// half a full-frame remap (measured 0.25–0.3 ms against 0.5 ms, one thread).
+const BOX_MARGIN_PX: i32 = 4;
 
 impl Follower {
     /// `refine`: the `[refine]` settings (its grid size replaced by `refine_points`).
@@ -605,13 +607,20 @@ impl Follower {
         })
     }
 
-    /// A keyframe's seed (only the tracks method keeps the keyframe's points).
-    pub fn seed(&mut self, pairs: &[Correspondence], pose: &Se3) -> Result<()> {
-        if let Follower::Tracks(t) = self {
-            let all = [true; MAX_CORRESPONDENCES];
-            t.seed(pairs, &all[..pairs.len().min(MAX_CORRESPONDENCES)], pose, None)?;
+    /// A keyframe's seed: its pairs, their LM inlier mask, its pose and (frame
+    /// mode) its rectified image. Only the tracks method keeps the points.
+    pub fn seed(&mut self, pairs: &[Correspondence], inliers: &[bool], pose: &Se3, image: Option<&[u8]>) -> Result<()> {
+        match self {
+            Follower::Tracks(t) => t.seed(pairs, inliers, pose, image),
+            Follower::Refine(_) => Ok(()),
         }
-        Ok(())
+    }
+
+    /// Forget the keyframe's points (tracks method).
+    pub fn reset(&mut self) {
+        if let Follower::Tracks(t) = self {
+            t.reset();
+        }
     }
 
     /// Is there something to follow the platform with? (The refiner always has its grid.)
@@ -738,7 +747,9 @@ pub fn run(
                 pose = Some((seed.seq, p));
             }
             if seed.count > 0 && seed.seq > seeded_from {
-                tracker.seed(&seed.pairs[..seed.count as usize], &p)?;
+                let all = [true; MAX_CORRESPONDENCES];
+                let n = (seed.count as usize).min(MAX_CORRESPONDENCES);
+                tracker.seed(&seed.pairs[..n], &all[..n], &p, None)?;
                 seeded_from = seed.seq;
             }
         }

@@ -97,22 +97,28 @@ impl RegionRectifier {
                 0
             }
         };
+        if x0 >= x1 {
+            return;
+        }
+        let stride = self.width;
         for y in y0..y1 {
-            let row = y * self.width;
-            for x in x0..x1 {
-                let i = row + x;
-                let [sx, sy] = self.src_xy[i];
-                let (sx, sy) = (sx as i32, sy as i32);
-                let f = self.frac[i] as u32;
+            let (a, b) = (y * stride + x0, y * stride + x1);
+            for ((out, &[sx, sy]), &f) in dst[a..b].iter_mut().zip(&self.src_xy[a..b]).zip(&self.frac[a..b]) {
+                let (sx, sy, f) = (sx as i32, sy as i32, f as u32);
                 let (fx, fy) = (f & 31, f >> 5);
                 let v = if sx >= 0 && sy >= 0 && sx + 1 < w && sy + 1 < h {
-                    let p = sy as usize * self.width + sx as usize;
-                    let (a, b, c, d) = (src[p] as u32, src[p + 1] as u32, src[p + self.width] as u32, src[p + self.width + 1] as u32);
-                    (a * (32 - fx) * (32 - fy) + b * fx * (32 - fy) + c * (32 - fx) * fy + d * fx * fy + 512) >> 10
+                    let p = sy as usize * stride + sx as usize;
+                    // SAFETY: 0 <= sx < w-1 and 0 <= sy < h-1, so p + stride + 1 < w*h <= src.len() (checked above).
+                    let (a, b, c, d) = unsafe {
+                        (*src.get_unchecked(p) as u32, *src.get_unchecked(p + 1) as u32, *src.get_unchecked(p + stride) as u32, *src.get_unchecked(p + stride + 1) as u32)
+                    };
+                    let top = a * (32 - fx) + b * fx;
+                    let bottom = c * (32 - fx) + d * fx;
+                    (top * (32 - fy) + bottom * fy + 512) >> 10
                 } else {
                     (at(sx, sy) * (32 - fx) * (32 - fy) + at(sx + 1, sy) * fx * (32 - fy) + at(sx, sy + 1) * (32 - fx) * fy + at(sx + 1, sy + 1) * fx * fy + 512) >> 10
                 };
-                dst[i] = v as u8;
+                *out = v as u8;
             }
         }
     }
