@@ -4,12 +4,15 @@
 //!
 //!     cargo bench --bench tracking                 # modes and LK window / pyramid sweep, 20 s of frames
 //!     cargo bench --bench tracking -- --frames 900
+//!     cargo bench --bench tracking -- --fps 60      # the same motion sampled at 60 fps
+//!     cargo bench --bench tracking -- --only default   # configurations whose name contains this
 //!     cargo bench --bench tracking -- --drift 18000   # the 10-minute no-drift run (streams frames)
 //!
 //! Prints, per configuration: RMS / max error over valid frames (all, keyframes,
-//! tracked), invalid frames, keyframes, and thread CPU per frame by kind
-//! (undistort + ORB + match + pose for keyframes; undistort + LK + pose for
-//! tracked frames; rendering excluded).
+//! tracked), invalid frames, keyframes, tracked frames LK had to retry with the
+//! whole pyramid, and thread CPU per frame by kind (undistort + ORB + match +
+//! pose for keyframes; LK + pose for tracked frames; rendering excluded):
+//! mean and median for tracked frames.
 
 use std::sync::Arc;
 use tiltcam::camera::CameraModel;
@@ -29,8 +32,11 @@ struct Row {
     key: ErrorStats,
     trk: ErrorStats,
     invalid: u64,
+    retried: u64,
     frames: [u64; 2],
     cpu_ns: [u64; 2],
+    /// CPU of each tracked frame, ns (for the median).
+    trk_cpu: Vec<u64>,
     /// Error over the first and the last tenth of the run (drift).
     first: ErrorStats,
     last: ErrorStats,
@@ -38,22 +44,27 @@ struct Row {
 
 impl Row {
     fn new(name: String) -> Self {
-        Row { name, all: ErrorStats::default(), key: ErrorStats::default(), trk: ErrorStats::default(), invalid: 0, frames: [0; 2], cpu_ns: [0; 2], first: ErrorStats::default(), last: ErrorStats::default() }
+        Row { name, all: ErrorStats::default(), key: ErrorStats::default(), trk: ErrorStats::default(), invalid: 0, retried: 0, frames: [0; 2], cpu_ns: [0; 2], trk_cpu: Vec::new(), first: ErrorStats::default(), last: ErrorStats::default() }
     }
     fn cpu_ms(&self, k: usize) -> f64 {
         self.cpu_ns[k] as f64 / 1e6 / self.frames[k].max(1) as f64
+    }
+    fn median_trk_cpu_ms(&self) -> f64 {
+        let mut v = self.trk_cpu.clone();
+        v.sort_unstable();
+        v.get(v.len() / 2).map_or(0.0, |&ns| ns as f64 / 1e6)
     }
     fn mean_cpu_ms(&self) -> f64 {
         (self.cpu_ns[0] + self.cpu_ns[1]) as f64 / 1e6 / (self.frames[0] + self.frames[1]).max(1) as f64
     }
     fn print_header() {
-        println!("{:<34} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7} {:>7}", "config", "rms_x", "rms_y", "max_x", "max_y", "trk_rmsx", "trk_rmsy", "invalid", "keys", "cpu_key", "cpu_trk", "cpu_all");
+        println!("{:<36} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7}", "config", "rms_x", "rms_y", "max_x", "max_y", "trk_rmsx", "trk_rmsy", "invalid", "keys", "retried", "cpu_key", "cpu_trk", "trk_p50", "cpu_all");
     }
     fn print(&self) {
         let (r, m, t) = (self.all.rms(), self.all.max_abs(), self.trk.rms());
         println!(
-            "{:<34} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>7} {:>6} {:>7.2} {:>7.2} {:>7.2}",
-            self.name, r.tilt_x, r.tilt_y, m.tilt_x, m.tilt_y, t.tilt_x, t.tilt_y, self.invalid, self.frames[0], self.cpu_ms(0), self.cpu_ms(1), self.mean_cpu_ms()
+            "{:<36} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>7} {:>6} {:>7} {:>7.2} {:>7.2} {:>7.2} {:>7.2}",
+            self.name, r.tilt_x, r.tilt_y, m.tilt_x, m.tilt_y, t.tilt_x, t.tilt_y, self.invalid, self.frames[0], self.retried, self.cpu_ms(0), self.cpu_ms(1), self.median_trk_cpu_ms(), self.mean_cpu_ms()
         );
     }
 }
@@ -68,6 +79,10 @@ fn run(chain: &mut Chain, name: String, n: usize, mut frame: impl FnMut(usize) -
         let k = (r.kind == FRAME_KIND_TRACKED) as usize;
         row.frames[k] += 1;
         row.cpu_ns[k] += dt;
+        if k == 1 {
+            row.trk_cpu.push(dt);
+            row.retried += r.track.retried as u64;
+        }
         if !r.outcome.valid {
             row.invalid += 1;
             continue;
@@ -88,6 +103,7 @@ fn main() {
     opencv::core::set_num_threads(1).unwrap();
     let args: Vec<String> = std::env::args().collect();
     let arg = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse::<usize>().ok());
+    let only: Option<String> = args.iter().position(|a| a == "--only").and_then(|i| args.get(i + 1)).cloned();
     let cam = CameraModel::study();
     let scene = SceneConfig::default();
     let renderer = Arc::new(Renderer::new(&cam, &scene));
@@ -95,7 +111,8 @@ fn main() {
     let base = VisionConfig::default();
     let reference = Arc::new(synthetic_reference(&renderer, &base.orb).unwrap());
     let profile = TiltProfile::demo();
-    let (fps, noise, seed) = (30.0, 2.0, 1u64);
+    let fps = arg("--fps").unwrap_or(30) as f64;
+    let (noise, seed) = (2.0, 1u64);
     let render = |i: usize, out: &mut Vec<u8>| -> Tilt {
         let t = i as f64 / fps;
         let tilt = profile.at(t);
@@ -109,7 +126,7 @@ fn main() {
     };
 
     if let Some(n) = arg("--drift") {
-        println!("no-drift run: {n} frames ({:.1} min at 30 fps) of the demo profile, rendered on the fly", n as f64 / fps / 60.0);
+        println!("no-drift run: {n} frames ({:.1} min at {fps} fps) of the demo profile, rendered on the fly", n as f64 / fps / 60.0);
         Row::print_header();
         let configs: Vec<(String, VisionConfig)> = vec![
             ("reference, keyframe every 30".into(), base.clone()),
@@ -135,7 +152,7 @@ fn main() {
     }
 
     let n = arg("--frames").unwrap_or(600);
-    println!("rendering {n} frames of the demo profile ({:.0} s at 30 fps)...", n as f64 / fps);
+    println!("rendering {n} frames of the demo profile ({:.0} s at {fps} fps)...", n as f64 / fps);
     let frames: Vec<(Vec<u8>, Tilt)> = (0..n)
         .map(|i| {
             let mut b = vec![0u8; npx];
@@ -145,25 +162,42 @@ fn main() {
         .collect();
     let mut configs: Vec<(String, VisionConfig)> = vec![
         ("orb+match every frame".into(), vision(&|t| t.enabled = false)),
-        ("ref sensor w11 L2 (default)".into(), base.clone()),
-        ("ref rectified w11 L2".into(), vision(&|t| t.sensor_frames = false)),
-        ("ref rectified prewarp w11 L2".into(), vision(&|t| {
+        ("ref sensor w8 L2, first L0 (default)".into(), base.clone()),
+        ("ref sensor w8 L2, whole pyramid always".into(), vision(&|t| t.first_levels = t.pyramid_levels)),
+        ("ref sensor w8 L2, first L1".into(), vision(&|t| t.first_levels = 1)),
+        ("ref rectified w8 L2".into(), vision(&|t| t.sensor_frames = false)),
+        ("ref rectified w9 L2".into(), vision(&|t| {
+            t.sensor_frames = false;
+            t.window_px = 9;
+        })),
+        ("ref rectified prewarp w8 L2".into(), vision(&|t| {
             t.sensor_frames = false;
             t.prewarp = true;
         })),
-        ("frame-to-frame rectified w11 L2".into(), vision(&|t| {
+        ("frame-to-frame rectified w8 L2".into(), vision(&|t| {
             t.sensor_frames = false;
             t.mode = TrackMode::Frame;
         })),
     ];
-    for (w, l) in [(7, 1), (7, 2), (9, 1), (9, 2), (11, 1), (11, 3), (15, 1), (15, 2), (21, 2)] {
-        configs.push((format!("ref sensor w{w} L{l}"), vision(&|t| {
+    // Window and pyramid (the first attempt at full resolution, the pyramid for retries).
+    for (w, l) in [(7, 2), (9, 2), (10, 2), (11, 2), (12, 2), (15, 2), (16, 2), (8, 1), (8, 3)] {
+        configs.push((format!("ref sensor w{w} L{l}, first L0"), vision(&|t| {
             t.window_px = w;
             t.pyramid_levels = l;
         })));
     }
+    configs.push(("ref sensor w9 L2, whole pyramid always".into(), vision(&|t| {
+        t.window_px = 9;
+        t.first_levels = t.pyramid_levels;
+    })));
+    for share in [0.3, 0.7] {
+        configs.push((format!("ref sensor w8 L2, retry below {share}"), vision(&|t| t.retry_share = share)));
+    }
     for m in [60usize, 200] {
-        configs.push((format!("ref sensor w11 L2 {m} tracks"), vision(&|t| t.max_tracks = m)));
+        configs.push((format!("ref sensor w8 L2 {m} tracks"), vision(&|t| t.max_tracks = m)));
+    }
+    if let Some(o) = &only {
+        configs.retain(|(name, _)| name.contains(o.as_str()));
     }
     Row::print_header();
     for (name, v) in configs {

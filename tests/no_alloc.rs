@@ -120,3 +120,68 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
         assert_eq!(per_call, 0.0, "{fb:?}: {per_call} Rust heap allocations per refinement");
     }
 }
+
+/// Tracked frames (LK against the reference, then LM from the last pose)
+/// allocate nothing either — the full-resolution pass and the retry with
+/// the whole pyramid (a 9° jump from the prediction) both.
+#[test]
+fn tracked_frames_allocate_nothing() {
+    use tiltcam::geometry::{Correspondence, Se3};
+    use tiltcam::measurement::FRAME_KIND_TRACKED;
+    use tiltcam::source::synthetic::profile::TiltProfile;
+    use tiltcam::stages::messages::MAX_CORRESPONDENCES;
+    use tiltcam::stages::track::Tracker;
+    let (renderer, mut chain, n) = synthetic_chain();
+    let profile = TiltProfile::demo();
+    let frames: Vec<Vec<u8>> = (0..50u64)
+        .map(|i| {
+            let t = 6.0 + i as f64 / 60.0; // a ramp of the demo profile at 60 fps
+            let mut f = vec![0u8; n];
+            renderer.render(&renderer.frame_params(profile.at(t), t, i, 2.0, 1), &mut f);
+            f
+        })
+        .collect();
+    for (i, f) in frames[..10].iter().enumerate() {
+        chain.measure_next(f, i as u64, false).unwrap(); // warm-up: a keyframe seeds, tracked frames follow
+    }
+    let before = allocations();
+    let mut tracked = 0;
+    for (i, f) in frames[10..].iter().enumerate() {
+        let r = chain.measure_next(f, 10 + i as u64, false).unwrap();
+        tracked += (r.kind == FRAME_KIND_TRACKED && r.outcome.valid) as usize;
+    }
+    let per_frame = (allocations() - before) as f64 / 40.0;
+    assert!(tracked >= 30, "the sequence must be tracked for the count to mean anything ({tracked} valid tracked frames)");
+    assert_eq!(per_frame, 0.0, "{per_frame} Rust heap allocations per frame of a tracked sequence");
+
+    // The tracker alone, through its retry.
+    let cam = CameraModel::study();
+    let v = VisionConfig::default();
+    let reference = synthetic_reference(&renderer, &v.orb).unwrap();
+    let mut tr = Tracker::new(&v.tracking, &reference, &cam).unwrap();
+    let pose = |x: f64| {
+        let (r, t) = renderer.pose(&Tilt { tilt_x_deg: x, tilt_y_deg: 0.0, yaw_deg: 0.0 });
+        Se3::new(r, t)
+    };
+    let pairs: Vec<Correspondence> = reference.pixels.iter().zip(&reference.points).map(|(px, p)| Correspondence { u: px[0], v: px[1], x: p[0], y: p[1], z: p[2], score: 1.0 }).collect();
+    tr.seed(&pairs, &vec![true; pairs.len()], &pose(0.0), None).unwrap();
+    let render = |x: f64| {
+        let mut f = vec![0u8; n];
+        renderer.render(&renderer.frame_params(Tilt { tilt_x_deg: x, tilt_y_deg: 0.0, yaw_deg: 0.0 }, 0.0, 3, 2.0, 1), &mut f);
+        f
+    };
+    let (near, far) = (render(0.5), render(9.0));
+    let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
+    for f in [&near, &far] {
+        tr.track(f, &pose(0.0), &mut out).unwrap(); // warm-up of both paths
+    }
+    let before = allocations();
+    let mut retried = 0;
+    for _ in 0..3 {
+        for f in [&near, &far] {
+            retried += tr.track(f, &pose(0.0), &mut out).unwrap().retried as usize;
+        }
+    }
+    assert_eq!(retried, 3, "the 9° jump must take the retry");
+    assert_eq!(allocations() - before, 0, "Rust heap allocations in Tracker::track");
+}

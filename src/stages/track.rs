@@ -26,7 +26,7 @@ use crate::stages::messages::MAX_CORRESPONDENCES;
 use crate::stages::pose::PoseOutcome;
 use anyhow::{ensure, Context, Result};
 use nalgebra::{Matrix3, Vector3};
-use opencv::core::{self, Mat, Point2f, Size, TermCriteria, Vector};
+use opencv::core::{self, DataType, Mat, Point2f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 use opencv::{imgproc, video};
 use serde::{Deserialize, Serialize};
@@ -63,10 +63,19 @@ pub struct TrackingConfig {
     pub max_rms_px: f64,
     /// Most points tracked (taken from the keyframe's inliers, spread over the image).
     pub max_tracks: usize,
-    /// LK window, pixels (odd).
+    /// LK window, pixels.
     pub window_px: i32,
-    /// LK pyramid levels above full resolution (0 = full resolution only).
+    /// LK pyramid levels above full resolution (0 = full resolution only):
+    /// the reach for large motions (a step, a jolt).
     pub pyramid_levels: i32,
+    /// Levels of the first LK attempt against the reference (0: full
+    /// resolution only). Each level costs about as much as full resolution;
+    /// the prediction from the last pose is usually close enough without them.
+    pub first_levels: i32,
+    /// When fewer than this share of the tried points pass the
+    /// forward–backward check at `first_levels`, the frame is tracked again
+    /// with `pyramid_levels`.
+    pub retry_share: f64,
     pub max_iterations: i32,
     pub epsilon_px: f64,
     /// Forward–backward disagreement above this (px): the track is dropped.
@@ -90,8 +99,10 @@ impl Default for TrackingConfig {
             min_spread: 0.5,
             max_rms_px: 1.0,
             max_tracks: 120,
-            window_px: 9,
+            window_px: 8,
             pyramid_levels: 2,
+            first_levels: 0,
+            retry_share: 0.5,
             max_iterations: 20,
             epsilon_px: 0.01,
             fb_max_px: 0.5,
@@ -113,11 +124,18 @@ impl TrackingConfig {
         if self.max_interval_frames == 0 {
             return Err("tracking.max_interval_frames must be at least 1".into());
         }
-        if self.window_px < 5 || self.window_px % 2 == 0 {
-            return Err(format!("tracking.window_px = {}: use an odd size of at least 5", self.window_px));
+        // Even sizes work too (LK centres the window between pixels); 8 and 16 fill OpenCV's 8-pixel SIMD rows exactly.
+        if !(5..=31).contains(&self.window_px) {
+            return Err(format!("tracking.window_px = {}: use 5..=31", self.window_px));
         }
         if !(0..=5).contains(&self.pyramid_levels) {
             return Err(format!("tracking.pyramid_levels = {}: use 0..=5", self.pyramid_levels));
+        }
+        if !(0..=self.pyramid_levels).contains(&self.first_levels) {
+            return Err(format!("tracking.first_levels = {}: use 0..=pyramid_levels ({})", self.first_levels, self.pyramid_levels));
+        }
+        if !(0.0..=1.0).contains(&self.retry_share) {
+            return Err(format!("tracking.retry_share = {}: use a share between 0 and 1", self.retry_share));
         }
         if self.sensor_frames && self.prewarp {
             return Err("tracking: prewarp works on rectified frames: set sensor_frames = false with prewarp = true".into());
@@ -142,13 +160,128 @@ pub struct TrackStats {
     /// The view does not look like the platform (flat, or an implausible
     /// gain): nothing was tracked.
     pub lost: bool,
+    /// Full resolution alone did not hold the tracks: tracked again with the whole pyramid.
+    pub retried: bool,
 }
 
 /// Grid for spreading the seeded points.
 const SEED_GRID: (usize, usize) = (8, 6);
 
+/// Per-point values that OpenCV reads and writes in place: a buffer
+/// allocated once (`MAX_CORRESPONDENCES` elements) with an n×1 `Mat` header
+/// over its first `len` elements. LK gets the header, the tracker reads and
+/// writes the slice: no per-point FFI call, and no new header per frame (the
+/// header is rebuilt only when the number of points changes, at a seed).
+struct PointBuf<T: DataType + Default> {
+    /// From `Box::into_raw`; every access goes through this pointer.
+    ptr: *mut T,
+    cap: usize,
+    len: usize,
+    /// `len`×1 over `ptr` (an empty Mat when `len` is 0).
+    mat: Mat,
+}
+
+// SAFETY: the buffer is owned by this struct alone (OpenCV only sees it
+// during calls made through `&self.mat` / `&mut self.mat`).
+unsafe impl<T: DataType + Default + Send> Send for PointBuf<T> {}
+
+impl<T: DataType + Default> PointBuf<T> {
+    fn new(cap: usize) -> Self {
+        let b: Box<[T]> = vec![T::default(); cap].into_boxed_slice();
+        PointBuf { ptr: Box::into_raw(b).cast::<T>(), cap, len: 0, mat: Mat::default() }
+    }
+
+    /// Use the first `n` elements (rebuilds the header if `n` changed).
+    fn set_len(&mut self, n: usize) -> Result<()> {
+        ensure!(n <= self.cap, "{n} points do not fit a buffer of {}", self.cap);
+        if n == self.len {
+            return Ok(());
+        }
+        self.mat = if n == 0 {
+            Mat::default()
+        } else {
+            // SAFETY: `ptr` holds `cap` >= n elements for the life of self; the header does not own them.
+            unsafe { Mat::new_rows_cols_with_data_unsafe(n as i32, 1, T::opencv_type(), self.ptr.cast(), core::Mat_AUTO_STEP)? }
+        };
+        self.len = n;
+        Ok(())
+    }
+
+    fn as_slice(&self) -> &[T] {
+        // SAFETY: `len` <= `cap` initialised elements; no OpenCV call runs while the slice lives (borrowck: it borrows self).
+        unsafe { std::slice::from_raw_parts(self.ptr, self.len) }
+    }
+
+    fn as_mut_slice(&mut self) -> &mut [T] {
+        // SAFETY: as above, exclusively.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr, self.len) }
+    }
+
+    /// An output LK wrote: fail loudly if OpenCV reallocated it instead of
+    /// writing in place (then the buffer would not hold the results).
+    fn ensure_in_place(&self, what: &str) -> Result<()> {
+        ensure!(self.len == 0 || self.mat.data() == self.ptr.cast::<u8>().cast_const(), "track: LK reallocated its {what} output instead of writing in place");
+        Ok(())
+    }
+}
+
+impl<T: DataType + Default> Drop for PointBuf<T> {
+    fn drop(&mut self) {
+        self.mat = Mat::default();
+        // SAFETY: `ptr`/`cap` come from `Box::into_raw` of a boxed slice of `cap` elements.
+        unsafe { drop(Box::from_raw(std::ptr::slice_from_raw_parts_mut(self.ptr, self.cap))) };
+    }
+}
+
+/// The frame at full resolution only, as LK's "pyramid" with one level: the
+/// frame (photometry adjusted) written into the interior of a zero-bordered
+/// buffer, and the Scharr derivatives LK's backward pass needs, computed
+/// only in the windows it reads. Passing these as 1- and 2-element
+/// pyramids makes LK run at full resolution without building (or
+/// allocating) anything.
+struct FullRes {
+    /// The frame: a `w`×`h` view into a buffer with a `border`-px zero border.
+    img: Mat,
+    /// Scharr derivatives (dx, dy as i16 pairs, CV_16SC2), same layout.
+    deriv: Mat,
+    /// `[img]`: the frame as LK's next image.
+    next: Vector<Mat>,
+    /// `[img, deriv]`: the frame as LK's template (the backward pass).
+    prev: Vector<Mat>,
+}
+
+/// A `w`×`h` view into a new zero-filled buffer of type `typ` with a `b`-px
+/// border on every side (as OpenCV lays out its pyramid levels). The view
+/// keeps the buffer alive (reference count) and is marked a submatrix, so
+/// buildOpticalFlowPyramid can take it as its level 0 without a copy.
+fn bordered(w: i32, h: i32, b: i32, typ: i32) -> Result<Mat> {
+    let mut m = Mat::new_rows_cols_with_default(h + 2 * b, w + 2 * b, typ, core::Scalar::all(0.0))?;
+    let mut roi = Mat::roi_mut(&mut m, core::Rect::new(b, b, w, h))?;
+    Ok(roi.adjust_roi(0, 0, 0, 0)?)
+}
+
+/// Another header on `m`'s data (no copy): adjustROI by nothing returns a
+/// copy of the header, sharing the buffer and its reference count.
+fn shared_header(m: &mut Mat) -> Result<Mat> {
+    Ok(m.adjust_roi(0, 0, 0, 0)?)
+}
+
+impl FullRes {
+    fn new(w: i32, h: i32, border: i32) -> Result<Self> {
+        let mut img = bordered(w, h, border, core::CV_8UC1)?;
+        let mut deriv = bordered(w, h, border, core::CV_16SC2)?;
+        let mut next = Vector::new();
+        next.push(shared_header(&mut img)?);
+        let mut prev = Vector::new();
+        prev.push(shared_header(&mut img)?);
+        prev.push(shared_header(&mut deriv)?);
+        Ok(FullRes { img, deriv, next, prev })
+    }
+}
+
 /// The tracker: all buffers allocated once (OpenCV reuses a Mat whose size
-/// and type do not change), so a tracked frame allocates nothing on our side.
+/// and type do not change), so a tracked frame allocates nothing on our side
+/// and little inside OpenCV (tests/opencv_alloc.rs counts it).
 pub struct Tracker {
     cfg: TrackingConfig,
     k: Intrinsics,
@@ -160,28 +293,37 @@ pub struct Tracker {
     width: i32,
     height: i32,
     reference: Mat,
-    /// Pyramid of the reference itself (reference mode without prewarp).
+    /// Pyramid of the reference itself, with derivatives (reference mode without prewarp).
     ref_pyr: Vector<Mat>,
     warped: Mat,
     adjusted: Mat,
     warp_m: Mat,
+    /// prewarp: the warped, adjusted reference's pyramid (with derivatives).
     tmpl_pyr: Vector<Mat>,
+    /// The frame's pyramid with derivatives, when more than full resolution is tracked.
     frame_pyr: Vector<Mat>,
-    /// frame mode: the previous frame's pyramid.
+    /// frame mode: the previous frame's pyramid (with derivatives).
     prev_pyr: Vector<Mat>,
+    /// The frame at full resolution (the first LK attempt reads only this).
+    full: FullRes,
+    /// One LK object for every call (calcOpticalFlowPyrLK would create one per call).
+    lk: opencv::core::Ptr<video::SparsePyrLKOpticalFlow>,
     /// 3D points of the seeded tracks, their reference pixels, and (frame mode) last positions.
     points: Vec<[f32; 3]>,
     ref_px: Vec<[f32; 2]>,
     last_px: Vec<[f32; 2]>,
-    /// Index into `points` of each LK point of the current call.
-    idx: Vec<u16>,
-    p0: Vector<Point2f>,
-    p1: Vector<Point2f>,
-    pb: Vector<Point2f>,
-    st: Vector<u8>,
-    stb: Vector<u8>,
-    er: Vector<f32>,
-    erb: Vector<f32>,
+    /// Per point of the current frame: where the prediction puts it, and
+    /// whether it is inside the image (only those are tried and kept).
+    pred_px: Vec<Point2f>,
+    live: Vec<bool>,
+    /// Template positions, forward results, backward results.
+    p0: PointBuf<Point2f>,
+    p1: PointBuf<Point2f>,
+    pb: PointBuf<Point2f>,
+    st: PointBuf<u8>,
+    stb: PointBuf<u8>,
+    er: PointBuf<f32>,
+    erb: PointBuf<f32>,
     taken: Vec<bool>,
     seeded: bool,
 }
@@ -207,6 +349,8 @@ impl Tracker {
             Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?
         };
         let n = MAX_CORRESPONDENCES;
+        let win = Size::new(cfg.window_px, cfg.window_px);
+        let crit = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, cfg.max_iterations, cfg.epsilon_px)?;
         let mut t = Tracker {
             cfg: cfg.clone(),
             k,
@@ -224,17 +368,21 @@ impl Tracker {
             tmpl_pyr: Vector::new(),
             frame_pyr: Vector::new(),
             prev_pyr: Vector::new(),
+            // LK reads up to a window (and one pixel) beyond the image at the borders.
+            full: FullRes::new(w, h, cfg.window_px + 1)?,
+            lk: video::SparsePyrLKOpticalFlow::create(win, cfg.pyramid_levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?,
             points: Vec::with_capacity(n),
             ref_px: Vec::with_capacity(n),
             last_px: Vec::with_capacity(n),
-            idx: Vec::with_capacity(n),
-            p0: Vector::with_capacity(n),
-            p1: Vector::with_capacity(n),
-            pb: Vector::with_capacity(n),
-            st: Vector::with_capacity(n),
-            stb: Vector::with_capacity(n),
-            er: Vector::with_capacity(n),
-            erb: Vector::with_capacity(n),
+            pred_px: vec![Point2f::default(); n],
+            live: vec![false; n],
+            p0: PointBuf::new(n),
+            p1: PointBuf::new(n),
+            pb: PointBuf::new(n),
+            st: PointBuf::new(n),
+            stb: PointBuf::new(n),
+            er: PointBuf::new(n),
+            erb: PointBuf::new(n),
             taken: vec![false; n],
             seeded: false,
         };
@@ -286,6 +434,17 @@ impl Tracker {
     fn inside(&self, q: [f32; 2]) -> bool {
         let m = (self.cfg.window_px / 2 + 1) as f32;
         q[0] >= m && q[1] >= m && q[0] < self.width as f32 - m && q[1] < self.height as f32 - m
+    }
+
+    /// The per-point buffers hold `n` points (their headers change only here).
+    fn set_point_count(&mut self, n: usize) -> Result<()> {
+        self.p0.set_len(n)?;
+        self.p1.set_len(n)?;
+        self.pb.set_len(n)?;
+        self.st.set_len(n)?;
+        self.stb.set_len(n)?;
+        self.er.set_len(n)?;
+        self.erb.set_len(n)
     }
 
     /// Seed from a keyframe: its refined pose, its pairs and the LM inlier
@@ -340,8 +499,10 @@ impl Tracker {
             let img = image.context("frame-to-frame tracking needs the keyframe's image")?;
             let m = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, img)?;
             let win = self.win();
-            video::build_optical_flow_pyramid(&m, &mut self.prev_pyr, win, self.cfg.pyramid_levels, false, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
+            // With derivatives: it is the next frame's template.
+            video::build_optical_flow_pyramid(&m, &mut self.prev_pyr, win, self.cfg.pyramid_levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, false)?;
         }
+        self.set_point_count(self.points.len())?;
         self.seeded = !self.points.is_empty();
         Ok(())
     }
@@ -352,9 +513,18 @@ impl Tracker {
         self.seeded = false;
     }
 
-    /// Track the seeded points into `frame` (rectified, `width*height`
-    /// bytes); `pred` is the predicted pose (the last one measured). Writes
-    /// the good tracks as 2D–3D pairs into `out`.
+    /// Track the seeded points into `frame` (`width*height` bytes: the
+    /// sensor image with `sensor_frames`, else rectified); `pred` is the
+    /// predicted pose (the last one measured). Writes the good tracks as
+    /// 2D–3D pairs into `out`.
+    ///
+    /// Against the reference, LK first runs at full resolution only
+    /// (`first_levels`, 0 by default): the prediction from the last pose is
+    /// then within a pixel or two, inside LK's reach, and the coarse levels
+    /// would cost as much as the fine one each. When fewer than
+    /// `retry_share` of the tried points pass the forward–backward check (a
+    /// step, a jolt), the frame is tracked again with the whole pyramid
+    /// (`pyramid_levels`).
     pub fn track(&mut self, frame: &[u8], pred: &Se3, out: &mut [Correspondence]) -> Result<TrackStats> {
         ensure!(frame.len() == (self.width * self.height) as usize, "track: frame size mismatch");
         let mut stats = TrackStats { gain: 1.0, ..Default::default() };
@@ -362,102 +532,95 @@ impl Tracker {
             stats.lost = true;
             return Ok(stats);
         }
-        let frame_mat = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, frame)?;
-        self.idx.clear();
-        self.p0.clear();
-        self.p1.clear();
-        self.pb.clear();
         let reference_mode = self.cfg.mode == TrackMode::Reference;
-        for i in 0..self.points.len() {
+        let prewarp = reference_mode && self.cfg.prewarp;
+        let n = self.points.len();
+        debug_assert_eq!(self.p0.len, n);
+        // Every seeded point goes to LK (the buffers' headers stay as they
+        // are); those the prediction puts outside the image are not kept.
+        let mut attempted = 0usize;
+        for i in 0..n {
             let q = if reference_mode { self.project(pred, &self.points[i]) } else { Some(self.last_px[i]) };
-            let Some(q) = q.filter(|&q| self.inside(q)) else { continue };
-            let p0 = if !reference_mode || self.cfg.prewarp { q } else { self.ref_px[i] };
-            self.idx.push(i as u16);
-            self.p0.push(Point2f::new(p0[0], p0[1]));
-            self.p1.push(Point2f::new(q[0], q[1]));
-            // Backward starts from the forward result moved back by the predicted displacement (set below).
-            self.pb.push(Point2f::new(p0[0], p0[1]));
+            let live = q.is_some_and(|q| self.inside(q));
+            let q = q.unwrap_or(self.ref_px[i]);
+            let q = Point2f::new(q[0], q[1]);
+            // The template position: the reference pixel, unless the template was moved to the prediction (prewarp, frame mode).
+            let a = if reference_mode && !prewarp { Point2f::new(self.ref_px[i][0], self.ref_px[i][1]) } else { q };
+            self.pred_px[i] = q;
+            self.live[i] = live;
+            self.p0.as_mut_slice()[i] = a;
+            self.p1.as_mut_slice()[i] = q;
+            attempted += live as usize;
         }
-        stats.attempted = self.idx.len();
-        if stats.attempted == 0 {
+        stats.attempted = attempted;
+        if attempted == 0 {
             stats.lost = true;
             return Ok(stats);
         }
-        let win = self.win();
-        let levels = self.cfg.pyramid_levels;
+        let (w, h) = (self.width, self.height);
+        let frame_mat = Mat::new_rows_cols_with_data::<u8>(h, w, frame)?;
         if reference_mode {
-            let (template, tmpl_pts): (&Mat, &Vector<Point2f>) = if self.cfg.prewarp {
+            if prewarp {
                 let m = plane_homography(&self.k_mat, pred) * self.h_ref_inv;
                 for r in 0..3 {
                     for c in 0..3 {
                         *self.warp_m.at_2d_mut::<f64>(r as i32, c as i32)? = m[(r, c)];
                     }
                 }
-                imgproc::warp_perspective(&self.reference, &mut self.warped, &self.warp_m, Size::new(self.width, self.height), imgproc::INTER_LINEAR, core::BORDER_REPLICATE, core::Scalar::all(0.0))?;
-                (&self.warped, &self.p0)
-            } else {
-                (&self.reference, &self.p0)
-            };
+                imgproc::warp_perspective(&self.reference, &mut self.warped, &self.warp_m, Size::new(w, h), imgproc::INTER_LINEAR, core::BORDER_REPLICATE, core::Scalar::all(0.0))?;
+            }
             // Gain and offset of the frame against the template, from the
             // moments of small patches at the points (robust to the
             // prediction being a few pixels off).
-            let (gain, offset, flat) = fit_gain_offset(template, tmpl_pts, &frame_mat, &self.p1)?;
+            let template = if prewarp { &self.warped } else { &self.reference };
+            let (gain, offset, flat) = fit_gain_offset(template, self.p0.as_slice(), frame, w as usize, self.p1.as_slice(), &self.live[..n])?;
             stats.gain = gain;
             stats.offset = offset;
             if flat || !(self.cfg.min_gain..=self.cfg.max_gain).contains(&gain) {
                 stats.lost = true;
                 return Ok(stats);
             }
-            if self.cfg.prewarp {
+            if prewarp {
                 self.warped.convert_to(&mut self.adjusted, core::CV_8U, gain, offset)?;
-                video::build_optical_flow_pyramid(&self.adjusted, &mut self.tmpl_pyr, win, levels, false, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
-                video::build_optical_flow_pyramid(&frame_mat, &mut self.frame_pyr, win, levels, false, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
+                let win = self.win();
+                video::build_optical_flow_pyramid(&self.adjusted, &mut self.tmpl_pyr, win, self.cfg.pyramid_levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
+                frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0, 0.0)?;
             } else {
                 // The reference pyramid is fixed: bring the frame to the reference's photometry instead.
-                frame_mat.convert_to(&mut self.adjusted, core::CV_8U, 1.0 / gain, -offset / gain)?;
-                video::build_optical_flow_pyramid(&self.adjusted, &mut self.frame_pyr, win, levels, false, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
+                frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0 / gain, -offset / gain)?;
             }
         } else {
-            video::build_optical_flow_pyramid(&frame_mat, &mut self.frame_pyr, win, levels, false, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
+            frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0, 0.0)?;
         }
-        let tmpl: &Vector<Mat> = match (reference_mode, self.cfg.prewarp) {
-            (true, true) => &self.tmpl_pyr,
-            (true, false) => &self.ref_pyr,
-            (false, _) => &self.prev_pyr,
-        };
-        let crit = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, self.cfg.max_iterations, self.cfg.epsilon_px)?;
-        video::calc_optical_flow_pyr_lk(tmpl, &self.frame_pyr, &self.p0, &mut self.p1, &mut self.st, &mut self.er, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
-        // Backward: from the forward result, minus the displacement the prediction assumed.
-        for j in 0..self.idx.len() {
-            let (a, b) = (self.p0.get(j)?, self.p1.get(j)?);
-            let guess = if reference_mode && !self.cfg.prewarp {
-                let q = self.project(pred, &self.points[self.idx[j] as usize]).unwrap_or([b.x, b.y]);
-                Point2f::new(b.x - (q[0] - a.x), b.y - (q[1] - a.y))
-            } else {
-                b
-            };
-            self.pb.set(j, guess)?;
+        ensure!(self.full.img.rows() == h && self.full.img.is_submatrix(), "track: the frame buffer was reallocated");
+        drop(frame_mat);
+
+        // The first attempt, and the whole pyramid when it fails.
+        let full_levels = self.cfg.pyramid_levels;
+        let first = if reference_mode && !prewarp { self.cfg.first_levels.min(full_levels) } else { full_levels };
+        let mut good = self.lk_pass(first)?;
+        if first < full_levels && (good as f64) < self.cfg.retry_share * attempted as f64 {
+            for i in 0..n {
+                self.p1.as_mut_slice()[i] = self.pred_px[i];
+            }
+            good = self.lk_pass(full_levels)?;
+            stats.retried = true;
         }
-        video::calc_optical_flow_pyr_lk(&self.frame_pyr, tmpl, &self.p1, &mut self.pb, &mut self.stb, &mut self.erb, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
+        let _ = good;
+
         let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
-        let mut n = 0usize;
+        let mut nout = 0usize;
         let mut keep = 0usize;
-        for j in 0..self.idx.len() {
-            let i = self.idx[j] as usize;
-            let (a, b, c) = (self.p0.get(j)?, self.p1.get(j)?, self.pb.get(j)?);
-            let ok = self.st.get(j)? == 1
-                && self.stb.get(j)? == 1
-                && (c.x - a.x).powi(2) + (c.y - a.y).powi(2) <= fb2
-                && self.er.get(j)? <= self.cfg.max_patch_error
-                && self.inside([b.x, b.y]);
-            if !ok {
+        for i in 0..n {
+            if !self.track_ok(i, fb2) {
                 continue;
             }
-            if n < out.len() {
+            let b = self.p1.as_slice()[i];
+            if nout < out.len() {
                 let p = self.points[i];
                 let [u, v] = self.rectified(b.x, b.y);
-                out[n] = Correspondence { u, v, x: p[0], y: p[1], z: p[2], score: 1.0 };
-                n += 1;
+                out[nout] = Correspondence { u, v, x: p[0], y: p[1], z: p[2], score: 1.0 };
+                nout += 1;
             }
             if !reference_mode {
                 // Frame mode keeps only the tracks that survived, at their new positions.
@@ -471,12 +634,133 @@ impl Tracker {
             self.points.truncate(keep);
             self.ref_px.truncate(keep);
             self.last_px.truncate(keep);
+            // This frame is the next one's template (a baseline mode: its point count changes, and so do the headers).
             std::mem::swap(&mut self.prev_pyr, &mut self.frame_pyr);
+            self.set_point_count(keep)?;
             self.seeded = keep > 0;
         }
-        stats.tracked = n;
+        stats.tracked = nout;
         Ok(stats)
     }
+
+    /// Is point `i` a good track after `lk_pass`: inside the image before
+    /// and after, found both ways, back within `fb_max_px` of where it
+    /// started (squared: `fb2`), and its patch close to the template's?
+    fn track_ok(&self, i: usize, fb2: f32) -> bool {
+        let (a, b, c) = (self.p0.as_slice()[i], self.p1.as_slice()[i], self.pb.as_slice()[i]);
+        self.live[i]
+            && self.st.as_slice()[i] == 1
+            && self.stb.as_slice()[i] == 1
+            && (c.x - a.x).powi(2) + (c.y - a.y).powi(2) <= fb2
+            && self.er.as_slice()[i] <= self.cfg.max_patch_error
+            && self.inside([b.x, b.y])
+    }
+
+    /// LK forward (template → frame, from the predictions in `p1`) and
+    /// backward (frame → template, from the forward result moved back by the
+    /// displacement the prediction assumed) with `levels` pyramid levels
+    /// above full resolution. Returns the number of good tracks.
+    fn lk_pass(&mut self, levels: i32) -> Result<usize> {
+        let n = self.points.len();
+        let reference_mode = self.cfg.mode == TrackMode::Reference;
+        if levels > 0 {
+            // Frame mode keeps this pyramid as the next template: it must not share the frame buffer.
+            let (reuse, win) = (reference_mode, self.win());
+            video::build_optical_flow_pyramid(&self.full.img, &mut self.frame_pyr, win, levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, reuse)?;
+        }
+        let tmpl: &Vector<Mat> = match (reference_mode, self.cfg.prewarp) {
+            (true, true) => &self.tmpl_pyr,
+            (true, false) => &self.ref_pyr,
+            (false, _) => &self.prev_pyr,
+        };
+        let frame_fwd = if levels > 0 { &self.frame_pyr } else { &self.full.next };
+        self.lk.calc(tmpl, frame_fwd, &self.p0.mat, &mut self.p1.mat, &mut self.st.mat, &mut self.er.mat)?;
+        self.p1.ensure_in_place("points")?;
+        self.st.ensure_in_place("status")?;
+        self.er.ensure_in_place("error")?;
+        {
+            let (p0, p1, pb) = (self.p0.as_slice(), self.p1.as_slice(), self.pb.as_mut_slice());
+            for i in 0..n {
+                let (a, b, q) = (p0[i], p1[i], self.pred_px[i]);
+                pb[i] = Point2f::new(b.x - (q.x - a.x), b.y - (q.y - a.y));
+            }
+        }
+        let frame_bwd = if levels > 0 {
+            &self.frame_pyr
+        } else {
+            // The backward template is the frame: its derivatives, only where LK reads them.
+            scharr_windows(&self.full.img, &mut self.full.deriv, self.p1.as_slice(), self.cfg.window_px)?;
+            &self.full.prev
+        };
+        self.lk.calc(frame_bwd, tmpl, &self.p1.mat, &mut self.pb.mat, &mut self.stb.mat, &mut self.erb.mat)?;
+        self.pb.ensure_in_place("points")?;
+        self.stb.ensure_in_place("status")?;
+        self.erb.ensure_in_place("error")?;
+        let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
+        Ok((0..n).filter(|&i| self.track_ok(i, fb2)).count())
+    }
+}
+
+/// Scharr derivatives of `img` (a `w`×`h` CV_8UC1 view) into `deriv` (the
+/// same size, CV_16SC2: dx, dy) in the window LK reads around each point of
+/// `pts` (window `win`, plus one pixel for its interpolation and one for
+/// rounding): the very values OpenCV's calcScharrDeriv gives there
+/// (vertical 3·10·3 smoothing then a horizontal difference for dx, and the
+/// transpose for dy; reflect-101 at the image edges), for a few thousand
+/// pixels instead of the whole frame. Pixels outside the image are left as
+/// they are (the zero border).
+fn scharr_windows(img: &Mat, deriv: &mut Mat, pts: &[Point2f], win: i32) -> Result<()> {
+    let (w, h) = (img.cols(), img.rows());
+    ensure!(w >= 2 && h >= 2 && deriv.cols() == w && deriv.rows() == h && deriv.typ() == core::CV_16SC2 && img.typ() == core::CV_8UC1, "scharr_windows: image and derivative buffers do not match");
+    let (s, ds) = (img.step1(0)?, deriv.step1(0)?);
+    // SAFETY: both are views into live buffers whose rows 0..h span
+    // (h-1)*step + width elements from the view's first element.
+    let src = unsafe { std::slice::from_raw_parts(img.data(), (h as usize - 1) * s + w as usize) };
+    let dst = unsafe { std::slice::from_raw_parts_mut(deriv.data_mut().cast::<i16>(), (h as usize - 1) * ds + 2 * w as usize) };
+    let reflect = |i: i32, n: i32| if i < 0 { 1 } else if i >= n { n - 2 } else { i };
+    let half = (win - 1) as f32 * 0.5;
+    // One window row: vertical smoothing (t0) and difference (t1) of the
+    // columns x0-1 ..= x1, then the horizontal passes.
+    const MAX_W: usize = 31 + 3 + 2;
+    let (mut t0, mut t1) = ([0i32; MAX_W], [0i32; MAX_W]);
+    for p in pts {
+        if !(p.x.is_finite() && p.y.is_finite()) {
+            continue;
+        }
+        // LK reads the window from floor(p - half) on, win + 1 pixels wide (bilinear).
+        let (x0, y0) = ((p.x - half).floor() as i32 - 1, (p.y - half).floor() as i32 - 1);
+        let (x1, y1) = ((x0 + win + 3).min(w), (y0 + win + 3).min(h));
+        let (x0, y0) = (x0.max(0), y0.max(0));
+        if x0 >= x1 || y0 >= y1 {
+            continue;
+        }
+        let n = (x1 - x0) as usize;
+        for y in y0..y1 {
+            let (r0, r1, r2) = (reflect(y - 1, h) as usize * s, y as usize * s, reflect(y + 1, h) as usize * s);
+            if x0 >= 1 && x1 < w {
+                // Inside the image: the columns x0-1 ..= x1 straight from the rows.
+                let c = (x0 - 1) as usize;
+                let (a, b, d) = (&src[r0 + c..r0 + c + n + 2], &src[r1 + c..r1 + c + n + 2], &src[r2 + c..r2 + c + n + 2]);
+                for k in 0..n + 2 {
+                    t0[k] = 3 * (a[k] as i32 + d[k] as i32) + 10 * b[k] as i32;
+                    t1[k] = d[k] as i32 - a[k] as i32;
+                }
+            } else {
+                // At the left or right edge: reflect-101 columns.
+                for k in 0..n + 2 {
+                    let x = reflect(x0 - 1 + k as i32, w) as usize;
+                    t0[k] = 3 * (src[r0 + x] as i32 + src[r2 + x] as i32) + 10 * src[r1 + x] as i32;
+                    t1[k] = src[r2 + x] as i32 - src[r0 + x] as i32;
+                }
+            }
+            let row = &mut dst[y as usize * ds + 2 * x0 as usize..y as usize * ds + 2 * x1 as usize];
+            for k in 0..n {
+                row[2 * k] = (t0[k + 2] - t0[k]) as i16;
+                row[2 * k + 1] = (3 * (t1[k] + t1[k + 2]) + 10 * t1[k + 1]) as i16;
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The rectified reference image distorted back into the sensor's geometry:
@@ -500,25 +784,31 @@ fn redistort(rect: &[u8], cam: &CameraModel) -> Result<Mat> {
 
 /// Gain and offset mapping the template's photometry onto the frame's
 /// (frame ≈ gain · template + offset), by matching mean and standard
-/// deviation over 9x9 patches (every other pixel) around the points. `flat`:
-/// the frame has no texture there (a covered lens, a blank view).
-fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &Vector<Point2f>, frame: &impl MatTraitConst, fp: &Vector<Point2f>) -> Result<(f64, f64, bool)> {
+/// deviation over 9x9 patches (every other pixel) around the points that
+/// are `live` (template position `tp`, frame position `fp`; the frame is
+/// `frame`, rows of `fstride` bytes). `flat`: the frame has no texture
+/// there (a covered lens, a blank view).
+fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &[Point2f], frame: &[u8], fstride: usize, fp: &[Point2f], live: &[bool]) -> Result<(f64, f64, bool)> {
     let (w, h) = (tmpl.cols(), tmpl.rows());
+    let fh = (frame.len() / fstride.max(1)) as i32;
+    let fw = fstride as i32;
     let tb = tmpl.data_bytes()?;
-    let fb = frame.data_bytes()?;
-    let (ts, fs) = (tmpl.step1(0)?, frame.step1(0)?);
+    let ts = tmpl.step1(0)?;
     let (mut n, mut st, mut st2, mut sf, mut sf2) = (0f64, 0f64, 0f64, 0f64, 0f64);
-    for j in 0..tp.len().min(fp.len()) {
-        let (a, b) = (tp.get(j)?, fp.get(j)?);
+    for j in 0..tp.len().min(fp.len()).min(live.len()) {
+        if !live[j] {
+            continue;
+        }
+        let (a, b) = (tp[j], fp[j]);
         let (ax, ay, bx, by) = (a.x.round() as i32, a.y.round() as i32, b.x.round() as i32, b.y.round() as i32);
         for dy in (-4..=4).step_by(2) {
             for dx in (-4..=4).step_by(2) {
                 let (x0, y0, x1, y1) = (ax + dx, ay + dy, bx + dx, by + dy);
-                if x0 < 0 || y0 < 0 || x0 >= w || y0 >= h || x1 < 0 || y1 < 0 || x1 >= w || y1 >= h {
+                if x0 < 0 || y0 < 0 || x0 >= w || y0 >= h || x1 < 0 || y1 < 0 || x1 >= fw || y1 >= fh {
                     continue;
                 }
                 let t = tb[y0 as usize * ts + x0 as usize] as f64;
-                let f = fb[y1 as usize * fs + x1 as usize] as f64;
+                let f = frame[y1 as usize * fstride + x1 as usize] as f64;
                 n += 1.0;
                 st += t;
                 st2 += t * t;
@@ -620,4 +910,131 @@ pub fn run(
     }
     super::finish(shared, STAGE_TRACK);
     Ok(report.closed())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The windowed Scharr derivatives are exactly OpenCV's (buildOpticalFlowPyramid's level-0 derivatives), edges included.
+    #[test]
+    fn scharr_windows_match_opencv() {
+        let (w, h, win) = (67i32, 41i32, 9i32);
+        let mut img = vec![0u8; (w * h) as usize];
+        let mut s = 12345u32;
+        for v in img.iter_mut() {
+            s = s.wrapping_mul(1_103_515_245).wrapping_add(12345);
+            *v = (s >> 16) as u8;
+        }
+        let m = Mat::new_rows_cols_with_data::<u8>(h, w, &img).unwrap();
+        let mut pyr: Vector<Mat> = Vector::new();
+        video::build_optical_flow_pyramid(&m, &mut pyr, Size::new(win, win), 0, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, false).unwrap();
+        let want = pyr.get(1).unwrap();
+        let mut full = FullRes::new(w, h, win + 1).unwrap();
+        m.copy_to(&mut full.img).unwrap();
+        // Windows at the corners, the edges and inside; a sentinel marks what is not written.
+        let pts = [Point2f::new(0.2, 0.7), Point2f::new(66.5, 40.9), Point2f::new(33.3, 20.1), Point2f::new(5.0, 39.5), Point2f::new(60.7, 1.2)];
+        let sentinel = core::Vec2s::from([i16::MIN, i16::MIN]);
+        full.deriv.set_to(&core::Scalar::all(i16::MIN as f64), &core::no_array()).unwrap();
+        scharr_windows(&full.img, &mut full.deriv, &pts, win).unwrap();
+        let mut compared = 0;
+        for y in 0..h {
+            for x in 0..w {
+                let got = *full.deriv.at_2d::<core::Vec2s>(y, x).unwrap();
+                if got != sentinel {
+                    assert_eq!(got, *want.at_2d::<core::Vec2s>(y, x).unwrap(), "at ({x}, {y})");
+                    compared += 1;
+                }
+            }
+        }
+        // Every pixel LK reads for each point (its window and one more for the interpolation) was written.
+        let half = (win - 1) as f32 * 0.5;
+        for p in &pts {
+            let (x0, y0) = ((p.x - half).floor() as i32, (p.y - half).floor() as i32);
+            for y in y0.max(0)..(y0 + win + 1).min(h) {
+                for x in x0.max(0)..(x0 + win + 1).min(w) {
+                    assert_ne!(*full.deriv.at_2d::<core::Vec2s>(y, x).unwrap(), sentinel, "({x}, {y}) of the window at {p:?} not written");
+                }
+            }
+        }
+        assert!(compared >= 3 * 81, "{compared} pixels compared");
+        // The border of the derivative buffer stays zero.
+        let mut whole = shared_header(&mut full.deriv).unwrap();
+        let _ = whole.adjust_roi(win + 1, win + 1, win + 1, win + 1).unwrap();
+        assert_eq!(*whole.at_2d::<core::Vec2s>(0, 0).unwrap(), core::Vec2s::default());
+    }
+
+    /// Point buffers: OpenCV writes LK's results into them in place, and the header follows the count.
+    #[test]
+    fn point_buffers_are_written_in_place() {
+        let mut b: PointBuf<f32> = PointBuf::new(8);
+        b.set_len(5).unwrap();
+        assert_eq!((b.mat.rows(), b.mat.cols(), b.mat.typ()), (5, 1, core::CV_32FC1));
+        b.as_mut_slice().copy_from_slice(&[1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(*b.mat.at::<f32>(3).unwrap(), 4.0);
+        b.ensure_in_place("test").unwrap();
+        b.set_len(0).unwrap();
+        assert!(b.as_slice().is_empty());
+    }
+
+    /// The first attempt at full resolution holds ordinary motion; a jump
+    /// beyond its reach (9° from the prediction) is tracked again with the
+    /// whole pyramid and found where the true pose puts the points.
+    #[test]
+    fn a_jump_beyond_full_resolution_is_tracked_with_the_pyramid() {
+        use crate::geometry::tilt::Tilt;
+        use crate::source::synthetic::render::Renderer;
+        use crate::source::synthetic::SceneConfig;
+        use crate::stages::chain::synthetic_reference;
+        let cam = CameraModel::study();
+        let renderer = Renderer::new(&cam, &SceneConfig::default());
+        let cfg = TrackingConfig::default();
+        let reference = synthetic_reference(&renderer, &crate::stages::orb::OrbConfig::default()).unwrap();
+        let pose = |x: f64, y: f64| {
+            let (r, t) = renderer.pose(&Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 });
+            Se3::new(r, t)
+        };
+        // Seed with the reference's own features at the level pose.
+        let pairs: Vec<Correspondence> = reference.pixels.iter().zip(&reference.points).map(|(px, p)| Correspondence { u: px[0], v: px[1], x: p[0], y: p[1], z: p[2], score: 1.0 }).collect();
+        let mask = vec![true; pairs.len()];
+        let frame_at = |x: f64, y: f64| {
+            let mut f = vec![0u8; (cam.width * cam.height) as usize];
+            renderer.render(&renderer.frame_params(Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 }, 0.0, 7, 2.0, 1), &mut f);
+            f
+        };
+        let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
+        // Tracked pairs within `tol` px (rectified) of where `truth` projects their points.
+        let near_truth = |out: &[Correspondence], n: usize, truth: &Se3, tol: f64| {
+            out[..n]
+                .iter()
+                .filter(|c| {
+                    let q = cam.intrinsics().project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64))).unwrap();
+                    (q.x - c.u as f64).hypot(q.y - c.v as f64) < tol
+                })
+                .count()
+        };
+        let mut tr = Tracker::new(&cfg, &reference, &cam).unwrap();
+        tr.seed(&pairs, &mask, &pose(0.0, 0.0), None).unwrap();
+        assert_eq!(tr.seeded_points(), cfg.max_tracks);
+
+        // 0.6° from the prediction: full resolution is enough.
+        let st = tr.track(&frame_at(0.6, -0.3), &pose(0.0, 0.0), &mut out).unwrap();
+        assert!(!st.retried && !st.lost, "{st:?}");
+        assert!(st.tracked >= 100, "{st:?}");
+        assert!(near_truth(&out, st.tracked, &pose(0.6, -0.3), 0.5) * 10 >= st.tracked * 9, "{st:?}");
+
+        // 9° away: most points are beyond a window's reach at full resolution.
+        let far = frame_at(9.0, 0.0);
+        let st = tr.track(&far, &pose(0.0, 0.0), &mut out).unwrap();
+        assert!(st.retried, "{st:?}");
+        assert!(st.tracked >= cfg.min_tracks, "{st:?}");
+        assert!(near_truth(&out, st.tracked, &pose(9.0, 0.0), 0.5) * 10 >= st.tracked * 9, "{st:?}");
+
+        // Without the full-resolution attempt: the same jump, tracked in one pass, no retry.
+        let whole = TrackingConfig { first_levels: cfg.pyramid_levels, ..cfg.clone() };
+        let mut tr = Tracker::new(&whole, &reference, &cam).unwrap();
+        tr.seed(&pairs, &mask, &pose(0.0, 0.0), None).unwrap();
+        let st = tr.track(&far, &pose(0.0, 0.0), &mut out).unwrap();
+        assert!(!st.retried && st.tracked >= cfg.min_tracks, "{st:?}");
+    }
 }
