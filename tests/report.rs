@@ -235,6 +235,125 @@ fn reporter_writes_periodic_reports_and_a_final_one_that_adds_up() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The run's hand-over points and the report thread together, as the
+/// appliance uses them: two stage threads and an end-to-end thread take
+/// their recorders from one `RunIntervals` and record through
+/// `record_wait` / `record_service` / `record` (no heap allocation on their
+/// side, counted), while `LiveReport`'s own thread writes a report every
+/// 100 ms with the accounting of the moment (frames in flight). `finish`
+/// stops it and writes the final report: complete, exact, and the interval
+/// log adds up to the cumulative histograms.
+#[test]
+fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
+    use tiltcam::stages::messages::{STAGE_CAPTURE, STAGE_TRACK};
+    use tiltcam::supervisor::FrameCounts;
+    use tiltcam::telemetry::interval::RunIntervals;
+    use tiltcam::telemetry::report::ReportPlan;
+    let dir = tmpdir("live");
+    let intervals = Arc::new(RunIntervals::new(monotonic_ns()));
+    let run_for = Duration::from_millis(700);
+    let captured = Arc::new(AtomicU64::new(0));
+    let measured = Arc::new(AtomicU64::new(0));
+    let mut threads = Vec::new();
+    for (stage, base) in [(STAGE_CAPTURE, 40u64), (STAGE_TRACK, 600)] {
+        let mut rec = intervals.take_stage_recorder(stage).unwrap();
+        let (captured, measured) = (captured.clone(), measured.clone());
+        threads.push(std::thread::spawn(move || {
+            let (mut service, mut wait) = (new_histogram(), new_histogram());
+            rec.record_service(base, monotonic_ns()); // warm-up, outside the counted window
+            service.saturating_record(base);
+            COUNT_THIS_THREAD.with(|c| c.set(true));
+            let before = ALLOCATIONS.load(Ordering::Relaxed);
+            let t0 = Instant::now();
+            let mut i = 0u64;
+            while t0.elapsed() < run_for {
+                let (sv, w) = (base + i % 89, 2 + i % 7);
+                service.saturating_record(sv);
+                wait.saturating_record(w);
+                rec.record_wait(w);
+                rec.record_service(sv, monotonic_ns());
+                if stage == STAGE_CAPTURE {
+                    captured.fetch_add(1, Ordering::Relaxed);
+                } else {
+                    measured.fetch_add(1, Ordering::Relaxed);
+                }
+                i += 1;
+                std::thread::sleep(Duration::from_micros(500));
+            }
+            let allocs = ALLOCATIONS.load(Ordering::Relaxed) - before;
+            COUNT_THIS_THREAD.with(|c| c.set(false));
+            (StageHistograms { name: tiltcam::stages::messages::STAGE_NAMES[stage].to_string(), service_us: service, wait_us: wait }, allocs)
+        }));
+    }
+    let mut e2e_rec = intervals.take_e2e_recorder().unwrap();
+    let e2e_thread = std::thread::spawn(move || {
+        let mut total = new_histogram();
+        let t0 = Instant::now();
+        let mut i = 0u64;
+        while t0.elapsed() < run_for {
+            total.saturating_record(1_500 + i % 400);
+            e2e_rec.record(1_500 + i % 400, monotonic_ns());
+            i += 1;
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        total
+    });
+    let plan = ReportPlan { dir: dir.clone(), every: Some(Duration::from_millis(100)) };
+    let (c2, m2) = (captured.clone(), measured.clone());
+    let live = tiltcam::app::report_cmd::start_live_report(&plan, intervals.take_collectors(), move || Snapshot {
+        source: "live report test".into(),
+        frames: FrameCounts { captured: c2.load(Ordering::Relaxed), measured: m2.load(Ordering::Relaxed).min(c2.load(Ordering::Relaxed)), ..Default::default() },
+        ..Default::default()
+    })
+    .unwrap();
+    // While the run goes on: periodic reports, marked as such.
+    let t0 = Instant::now();
+    let mut periodic = None;
+    while t0.elapsed() < run_for && periodic.is_none() {
+        std::thread::sleep(Duration::from_millis(20));
+        if let Ok(text) = std::fs::read_to_string(dir.join(JSON_FILE)) {
+            let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+            if v["stages"]["track"]["count"].as_u64().unwrap_or(0) > 0 {
+                periodic = Some(v);
+            }
+        }
+    }
+    let v = periodic.expect("a periodic report while the stages ran");
+    assert_eq!(v["complete"], false, "{v}");
+    assert!(std::fs::read_to_string(dir.join(TEXT_FILE)).unwrap().contains("periodic"));
+    let results: Vec<(StageHistograms, u64)> = threads.into_iter().map(|t| t.join().unwrap()).collect();
+    for (h, allocs) in &results {
+        assert_eq!(*allocs, 0, "{}: the stage side allocated {allocs} times", h.name);
+    }
+    let fin = RunHistograms { stages: results.into_iter().map(|r| r.0).collect(), e2e_us: Some(e2e_thread.join().unwrap()) };
+    let n = captured.load(Ordering::Relaxed);
+    let snap = Snapshot { source: "live report test".into(), frames: FrameCounts { captured: n, measured: n, ..Default::default() }, ..Default::default() };
+    let meta = live.finish(&snap, &fin).unwrap();
+    assert!(meta.complete && meta.frames.accounting_exact, "{meta:?}");
+    let log = Hlog::read(&dir.join(HLOG_FILE)).unwrap();
+    let back = RunHistograms::from_hlog(&log).unwrap();
+    for b in &fin.stages {
+        let a = back.stages.iter().find(|a| a.name == b.name).unwrap();
+        assert_eq!(a.service_us, b.service_us, "{}: the intervals add up to the final histogram", b.name);
+        assert_eq!(a.wait_us, b.wait_us, "{}.wait", b.name);
+        let k = log.intervals.iter().filter(|i| i.tag.as_deref() == Some(b.name.as_str())).count();
+        assert!(k >= 3, "{}: {k} intervals in the log", b.name);
+    }
+    assert_eq!(back.e2e_us, fin.e2e_us);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// rt-config/demo60.toml is demo.toml at 60 fps, and it loads.
+#[test]
+fn the_60_fps_demo_config_loads() {
+    use tiltcam::app::config::AppConfig;
+    let p = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/demo60.toml"));
+    let cfg = AppConfig::load(p).unwrap();
+    assert_eq!(cfg.source.fps, 60.0);
+    assert!(cfg.tracking.enabled);
+    assert_eq!(cfg.tracking.max_interval_frames, 60, "a keyframe at least every second, as in demo.toml");
+}
+
 // ---------------------------------------------------------------------------
 // Through the binary, on a real 3-second demo run
 // ---------------------------------------------------------------------------

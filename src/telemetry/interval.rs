@@ -21,42 +21,28 @@
 //! the stage simply keeps recording into its active set (that interval gets
 //! longer). The interval boundaries are the stage's own swap times.
 //!
-//! # Wiring (not done yet: src/stages and src/plc belong to other work)
+//! # One run's hand-over points: [`RunIntervals`]
 //!
-//! 1. `StageReport` (src/stages/mod.rs) gets
-//!    `pub interval: Option<IntervalRecorder<StageInterval>>`, set by
-//!    `pipeline::start` from [`stage_interval_pair`]`(monotonic_ns())` before
-//!    the thread is spawned; the [`IntervalCollector`]s go into `Running`
-//!    (e.g. `Running::interval_collectors() -> Vec<(&str, IntervalCollector<_>)>`).
-//! 2. `StageReport::arrive` records the wait into `interval.data().wait_us`
-//!    too, `depart` the service time into `interval.data().service_us` and
-//!    `frames += 1`, then calls `interval.poll(now)`: the cumulative
-//!    histograms stay as they are (the summary and the final report use
-//!    them), the interval set is recorded in addition (one more
-//!    `saturating_record`, no allocation).
-//! 3. `next_input` calls `poll(monotonic_ns())` next to `shared.beat(stage)`
-//!    so an idle stage still hands over within `IDLE_WAIT`.
-//! 4. The PLC writer (src/plc/client.rs) does the same with an
-//!    `interval_pair(hist, hist, now)` of plain histograms next to
-//!    `WriterStats.e2e_us`; its collector goes to [`Reporter::set_e2e`].
-//! 5. `run_appliance`'s main loop (it wakes every 50 ms) creates a
-//!    [`Reporter`] when `--report DIR` is given, `add_stage`s every collector,
-//!    calls `reporter.tick_if_due(now, &snapshot)` with
-//!    `Snapshot { frames: running.shared().accounting.snapshot(), .. }`, and
-//!    at the end `reporter.finish(now, &snapshot, &RunHistograms::from_stage_reports(..))`
-//!    instead of `report::write_final`. `finish` logs what the cumulative
-//!    histograms hold beyond the intervals as the last interval, so the log
-//!    always adds up to the final figures; it fails loudly if an interval
-//!    holds a value the cumulative histogram lacks (a stage that records
-//!    into the interval set only).
+//! A pipeline makes one [`RunIntervals`] when it starts (it lives in
+//! `stages::Shared`): a recorder/collector pair per stage and one for end to
+//! end, all allocated then. Each stage thread takes its recorder once, before
+//! its loop ([`RunIntervals::take_stage_recorder`]), the PLC writer takes the
+//! end-to-end one, and the report thread takes the collectors
+//! ([`RunIntervals::take_collectors`], then `Reporter::add_collectors`). The
+//! mutex inside guards those one-time takes only; the loops never touch it.
 //!
-//! [`Reporter`]: super::report::Reporter
-//! [`Reporter::set_e2e`]: super::report::Reporter::set_e2e
+//! In the stage loop: [`IntervalRecorder::record_wait`] next to the
+//! cumulative queue-wait record, [`IntervalRecorder::record_service`] next to
+//! the cumulative service-time record (it also hands the interval over when
+//! asked). The cumulative histograms stay as they are: the summary and the
+//! final report use them, and the final report logs what they hold beyond
+//! the handed-over intervals as the last interval, so the log adds up.
 
 use hdrhistogram::Histogram;
+use crate::stages::messages::STAGE_COUNT;
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicU8, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// What one interval holds. `reset` must keep the memory (no deallocation).
@@ -214,6 +200,86 @@ impl<T: IntervalData> IntervalCollector<T> {
     }
 }
 
+impl IntervalRecorder<StageInterval> {
+    /// A queue wait (µs) into the current interval.
+    #[inline]
+    pub fn record_wait(&mut self, us: u64) {
+        self.active.wait_us.saturating_record(us);
+    }
+
+    /// A frame's service time (µs) into the current interval, then the
+    /// hand-over if the reporter asked for it (`now_ns`: the departure).
+    #[inline]
+    pub fn record_service(&mut self, us: u64, now_ns: u64) {
+        self.active.service_us.saturating_record(us);
+        self.active.frames += 1;
+        self.poll(now_ns);
+    }
+}
+
+impl IntervalRecorder<Histogram<u64>> {
+    /// An end-to-end latency (µs) into the current interval, then the
+    /// hand-over if the reporter asked for it.
+    #[inline]
+    pub fn record(&mut self, us: u64, now_ns: u64) {
+        self.active.saturating_record(us);
+        self.poll(now_ns);
+    }
+}
+
+type Pair<T> = (Option<IntervalRecorder<T>>, Option<IntervalCollector<T>>);
+
+/// The interval hand-over points of one pipeline run (see the module docs):
+/// one pair per stage (`STAGE_*` index) and one for end to end.
+pub struct RunIntervals {
+    stages: Mutex<Vec<Pair<StageInterval>>>,
+    e2e: Mutex<Pair<Histogram<u64>>>,
+}
+
+impl RunIntervals {
+    /// All pairs, allocated now; `now_ns` (monotonic) starts every first interval.
+    pub fn new(now_ns: u64) -> Self {
+        let stages = (0..STAGE_COUNT)
+            .map(|_| {
+                let (r, c) = stage_interval_pair(now_ns);
+                (Some(r), Some(c))
+            })
+            .collect();
+        let (r, c) = interval_pair(crate::stages::new_histogram(), crate::stages::new_histogram(), now_ns);
+        RunIntervals { stages: Mutex::new(stages), e2e: Mutex::new((Some(r), Some(c))) }
+    }
+
+    /// Stage `stage`'s recorder, for its thread (once; None afterwards or
+    /// for an unknown stage).
+    pub fn take_stage_recorder(&self, stage: usize) -> Option<IntervalRecorder<StageInterval>> {
+        self.stages.lock().unwrap_or_else(|e| e.into_inner()).get_mut(stage).and_then(|p| p.0.take())
+    }
+
+    /// The end-to-end recorder, for the PLC writer (once).
+    pub fn take_e2e_recorder(&self) -> Option<IntervalRecorder<Histogram<u64>>> {
+        self.e2e.lock().unwrap_or_else(|e| e.into_inner()).0.take()
+    }
+
+    /// The collectors whose recorders were taken, for the reporter (once):
+    /// `(stage index, collector)` per stage, and end to end. Call it after
+    /// the stages started (they take their recorders before they report
+    /// ready); a stage that records nothing would only make every report
+    /// wait for it.
+    pub fn take_collectors(&self) -> (Vec<(usize, IntervalCollector<StageInterval>)>, Option<IntervalCollector<Histogram<u64>>>) {
+        let stages = self
+            .stages
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter_mut()
+            .enumerate()
+            .filter_map(|(i, p)| if p.0.is_none() { p.1.take().map(|c| (i, c)) } else { None })
+            .collect();
+        let mut e2e = self.e2e.lock().unwrap_or_else(|e| e.into_inner());
+        let e2e = if e2e.0.is_none() { e2e.1.take() } else { None };
+        (stages, e2e)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -307,5 +373,29 @@ mod tests {
         for w in intervals.windows(2) {
             assert_eq!(w[0].1, w[1].0, "intervals must tile: {:?}", w);
         }
+    }
+
+    #[test]
+    fn run_intervals_hand_each_side_out_once() {
+        let t = RunIntervals::new(5);
+        let mut rec = t.take_stage_recorder(2).expect("stage 2's recorder");
+        assert!(t.take_stage_recorder(2).is_none(), "a recorder is handed out once");
+        assert!(t.take_stage_recorder(STAGE_COUNT).is_none());
+        let mut e2e = t.take_e2e_recorder().unwrap();
+        assert!(t.take_e2e_recorder().is_none());
+        let (cols, e2e_col) = t.take_collectors();
+        assert_eq!(cols.iter().map(|c| c.0).collect::<Vec<_>>(), [2], "only the stages that took their recorders");
+        assert!(t.take_collectors().0.is_empty() && t.take_collectors().1.is_none());
+        let (_, col) = cols.into_iter().find(|c| c.0 == 2).unwrap();
+        let e2e_col = e2e_col.unwrap();
+        rec.record_wait(3);
+        rec.record_service(40, 10);
+        col.request();
+        e2e_col.request();
+        rec.record_service(50, 20); // hands over (40, 50) and the wait
+        e2e.record(900, 30);
+        let got = col.take(|d, s, e| (d.frames, d.service_us.len(), d.wait_us.len(), s, e)).unwrap();
+        assert_eq!(got, (2, 2, 1, 5, 20));
+        assert_eq!(e2e_col.take(|d, s, e| (d.len(), d.max(), s, e)).unwrap(), (1, 900, 5, 30));
     }
 }

@@ -229,7 +229,13 @@ pub fn render_text(meta: &ReportJson, h: &RunHistograms) -> String {
         f.captured,
         f.measured,
         f.dropped_total,
-        if f.accounting_exact { "exact (captured = measured + Σ dropped)" } else { "MISMATCH" }
+        if f.accounting_exact {
+            "exact (captured = measured + Σ dropped)".to_string()
+        } else if !meta.complete && f.captured >= f.measured + f.dropped_total {
+            format!("{} in flight (the run is still going)", f.captured - f.measured - f.dropped_total)
+        } else {
+            "MISMATCH".to_string()
+        }
     );
     for (why, n) in &f.dropped {
         let _ = writeln!(s, "            dropped {why}: {n}");
@@ -526,6 +532,18 @@ impl Reporter {
         self.e2e = Some(collector);
     }
 
+    /// Everything `RunIntervals::take_collectors` handed out: each stage by
+    /// its pipeline name, and end to end.
+    pub fn add_collectors(&mut self, (stages, e2e): (Vec<(usize, IntervalCollector<StageInterval>)>, Option<IntervalCollector<Histogram<u64>>>)) {
+        for (i, c) in stages {
+            let name = STAGE_NAMES.get(i).copied().unwrap_or("stage");
+            self.add_stage(name, Some(c));
+        }
+        if let Some(c) = e2e {
+            self.set_e2e(c);
+        }
+    }
+
     /// Periodic reports written so far.
     pub fn ticks(&self) -> u64 {
         self.ticks
@@ -677,6 +695,75 @@ impl Reporter {
         let meta = report_json(snap, fin, true, self.offset(now_ns).as_secs_f64(), self.start_wall);
         write_files(&self.dir, &meta, fin)?;
         Ok(meta)
+    }
+}
+
+/// `--report DIR` while a run goes on: where, and how often.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportPlan {
+    pub dir: PathBuf,
+    /// Period of the periodic reports (None or zero: only the one at exit).
+    pub every: Option<Duration>,
+}
+
+/// The default period of `--report`'s periodic reports.
+pub const DEFAULT_REPORT_EVERY: Duration = Duration::from_secs(10);
+
+/// The periodic reports of a running pipeline, written by a thread of
+/// their own (ordinary priority, unpinned: file I/O and rendering never run
+/// on a stage thread): every `every` it asks the stages for their interval
+/// histograms (they hand them over at their next frame, without waiting or
+/// allocating), appends them to `report.hlog` and rewrites the other files
+/// from everything logged so far, with the frame accounting of that moment.
+/// [`LiveReport::finish`] stops it and writes the end-of-run report.
+pub struct LiveReport {
+    dir: PathBuf,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<Reporter>,
+}
+
+impl LiveReport {
+    /// Create the report directory and start the thread. `reporter` has its
+    /// collectors added; `snapshot()` gives what a report says besides the
+    /// histograms (called on the report thread at each tick).
+    pub fn start(reporter: Reporter, snapshot: impl Fn() -> Snapshot + Send + 'static) -> Result<LiveReport> {
+        use std::sync::atomic::Ordering;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (s2, dir) = (stop.clone(), reporter.dir().to_path_buf());
+        let thread = std::thread::Builder::new()
+            .name("report".into())
+            .spawn(move || {
+                let mut reporter = reporter;
+                let mut warned = false;
+                while !s2.load(Ordering::Acquire) {
+                    let now = crate::rt::clock::monotonic_ns();
+                    if reporter.due(now) {
+                        // A report that cannot be written (disk full) must not stop the appliance: say so once, try again next time.
+                        if let Err(e) = reporter.tick(now, &snapshot()) {
+                            if !warned {
+                                tracing::warn!("periodic latency report in {}: {e:#}", reporter.dir().display());
+                                warned = true;
+                            }
+                        }
+                    }
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                reporter
+            })
+            .context("starting the report thread")?;
+        Ok(LiveReport { dir, stop, thread })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Stop the thread (after the tick it may be writing) and write the
+    /// end-of-run report from the run's cumulative histograms.
+    pub fn finish(self, snap: &Snapshot, fin: &RunHistograms) -> Result<ReportJson> {
+        self.stop.store(true, std::sync::atomic::Ordering::Release);
+        let reporter = self.thread.join().map_err(|_| anyhow!("the report thread panicked"))?;
+        reporter.finish(crate::rt::clock::monotonic_ns(), snap, fin)
     }
 }
 
