@@ -300,7 +300,8 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
     });
     let plan = ReportPlan { dir: dir.clone(), every: Some(Duration::from_millis(100)) };
     let (c2, m2) = (captured.clone(), measured.clone());
-    let live = tiltcam::app::report_cmd::start_live_report(&plan, intervals.take_collectors(), move || Snapshot {
+    let stages = intervals.take_stage_collectors(&[STAGE_CAPTURE, STAGE_TRACK]);
+    let live = tiltcam::app::report_cmd::start_live_report(&plan, stages, intervals.take_e2e_collector(), move || Snapshot {
         source: "live report test".into(),
         frames: FrameCounts { captured: c2.load(Ordering::Relaxed), measured: m2.load(Ordering::Relaxed).min(c2.load(Ordering::Relaxed)), ..Default::default() },
         ..Default::default()

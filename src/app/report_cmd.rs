@@ -298,17 +298,19 @@ pub fn rerender(dir: &Path) -> Result<ExitCode> {
 /// Start the periodic reports of `tiltcam run/demo --report DIR` for a
 /// pipeline whose stages have started: the directory is created now, a
 /// report is written every `plan.every` (from the interval histograms the
-/// `collectors` receive: `RunIntervals::take_collectors`), and
+/// collectors receive: `RunIntervals::take_stage_collectors` and
+/// `take_e2e_collector`), and
 /// [`finish_live_report`] writes the last one at exit. `snapshot()` says
 /// what a report holds besides the histograms (source, the frame
 /// accounting of the moment, real-time grants); it runs on the report thread.
 pub fn start_live_report(
     plan: &ReportPlan,
-    collectors: (Vec<(usize, IntervalCollector<StageInterval>)>, Option<IntervalCollector<Histogram<u64>>>),
+    stages: Vec<(usize, IntervalCollector<StageInterval>)>,
+    e2e: Option<IntervalCollector<Histogram<u64>>>,
     snapshot: impl Fn() -> Snapshot + Send + 'static,
 ) -> Result<LiveReport> {
     let mut reporter = report::Reporter::create(&plan.dir, std::time::SystemTime::now(), crate::rt::clock::monotonic_ns(), plan.every)?;
-    reporter.add_collectors(collectors);
+    reporter.add_collectors(stages, e2e);
     LiveReport::start(reporter, snapshot)
 }
 

@@ -27,8 +27,9 @@
 //! `stages::Shared`): a recorder/collector pair per stage and one for end to
 //! end, all allocated then. Each stage thread takes its recorder once, before
 //! its loop ([`RunIntervals::take_stage_recorder`]), the PLC writer takes the
-//! end-to-end one, and the report thread takes the collectors
-//! ([`RunIntervals::take_collectors`], then `Reporter::add_collectors`). The
+//! end-to-end one, and the report thread takes the collectors of the
+//! stages that run ([`RunIntervals::take_stage_collectors`],
+//! [`RunIntervals::take_e2e_collector`], then `Reporter::add_collectors`). The
 //! mutex inside guards those one-time takes only; the loops never touch it.
 //!
 //! In the stage loop: [`IntervalRecorder::record_wait`] next to the
@@ -260,23 +261,18 @@ impl RunIntervals {
         self.e2e.lock().unwrap_or_else(|e| e.into_inner()).0.take()
     }
 
-    /// The collectors whose recorders were taken, for the reporter (once):
-    /// `(stage index, collector)` per stage, and end to end. Call it after
-    /// the stages started (they take their recorders before they report
-    /// ready); a stage that records nothing would only make every report
-    /// wait for it.
-    pub fn take_collectors(&self) -> (Vec<(usize, IntervalCollector<StageInterval>)>, Option<IntervalCollector<Histogram<u64>>>) {
-        let stages = self
-            .stages
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .iter_mut()
-            .enumerate()
-            .filter_map(|(i, p)| if p.0.is_none() { p.1.take().map(|c| (i, c)) } else { None })
-            .collect();
-        let mut e2e = self.e2e.lock().unwrap_or_else(|e| e.into_inner());
-        let e2e = if e2e.0.is_none() { e2e.1.take() } else { None };
-        (stages, e2e)
+    /// The collectors of `stages` (`STAGE_*` indices, the stages the
+    /// pipeline runs), for the reporter (each once). Their recorders may
+    /// be taken before or after: a stage thread takes its own when it
+    /// starts.
+    pub fn take_stage_collectors(&self, stages: &[usize]) -> Vec<(usize, IntervalCollector<StageInterval>)> {
+        let mut t = self.stages.lock().unwrap_or_else(|e| e.into_inner());
+        stages.iter().filter_map(|&i| t.get_mut(i).and_then(|p| p.1.take()).map(|c| (i, c))).collect()
+    }
+
+    /// The end-to-end collector, for the reporter (once).
+    pub fn take_e2e_collector(&self) -> Option<IntervalCollector<Histogram<u64>>> {
+        self.e2e.lock().unwrap_or_else(|e| e.into_inner()).1.take()
     }
 }
 
@@ -383,9 +379,11 @@ mod tests {
         assert!(t.take_stage_recorder(STAGE_COUNT).is_none());
         let mut e2e = t.take_e2e_recorder().unwrap();
         assert!(t.take_e2e_recorder().is_none());
-        let (cols, e2e_col) = t.take_collectors();
-        assert_eq!(cols.iter().map(|c| c.0).collect::<Vec<_>>(), [2], "only the stages that took their recorders");
-        assert!(t.take_collectors().0.is_empty() && t.take_collectors().1.is_none());
+        let cols = t.take_stage_collectors(&[0, 2, STAGE_COUNT + 1]);
+        assert_eq!(cols.iter().map(|c| c.0).collect::<Vec<_>>(), [0, 2], "the stages asked for (an unknown one is left out)");
+        assert!(t.take_stage_collectors(&[2]).is_empty(), "a collector is handed out once");
+        let e2e_col = t.take_e2e_collector();
+        assert!(t.take_e2e_collector().is_none());
         let (_, col) = cols.into_iter().find(|c| c.0 == 2).unwrap();
         let e2e_col = e2e_col.unwrap();
         rec.record_wait(3);

@@ -532,9 +532,9 @@ impl Reporter {
         self.e2e = Some(collector);
     }
 
-    /// Everything `RunIntervals::take_collectors` handed out: each stage by
-    /// its pipeline name, and end to end.
-    pub fn add_collectors(&mut self, (stages, e2e): (Vec<(usize, IntervalCollector<StageInterval>)>, Option<IntervalCollector<Histogram<u64>>>)) {
+    /// What `RunIntervals::take_stage_collectors` / `take_e2e_collector`
+    /// handed out: each stage by its pipeline name, and end to end.
+    pub fn add_collectors(&mut self, stages: Vec<(usize, IntervalCollector<StageInterval>)>, e2e: Option<IntervalCollector<Histogram<u64>>>) {
         for (i, c) in stages {
             let name = STAGE_NAMES.get(i).copied().unwrap_or("stage");
             self.add_stage(name, Some(c));
