@@ -131,6 +131,19 @@ pub fn stage_interval_pair(now_ns: u64) -> (IntervalRecorder<StageInterval>, Int
     interval_pair(StageInterval::new(), StageInterval::new(), now_ns)
 }
 
+// Debug without the histograms (they are large): where the interval stands.
+impl<T> std::fmt::Debug for IntervalRecorder<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IntervalRecorder").field("interval_start_ns", &self.start_ns).field("state", &self.x.state.load(Ordering::Relaxed)).finish()
+    }
+}
+
+impl<T> std::fmt::Debug for IntervalCollector<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IntervalCollector").field("state", &self.x.state.load(Ordering::Relaxed)).finish()
+    }
+}
+
 impl<T: IntervalData> IntervalRecorder<T> {
     /// The current interval's data, to record into.
     #[inline]
