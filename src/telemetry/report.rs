@@ -597,7 +597,9 @@ impl Reporter {
             let logged = &mut s.logged;
             let name = &s.name;
             let r = c.take(|d, t0, t1| -> Result<u64> {
-                let (a, len) = (Duration::from_nanos(t0.saturating_sub(start_ns)), Duration::from_nanos(t1.saturating_sub(t0)));
+                // An interval begun before the reporter (the pipeline starts first) is logged from the report's start.
+                let t0 = t0.max(start_ns);
+                let (a, len) = (Duration::from_nanos(t0 - start_ns), Duration::from_nanos(t1.saturating_sub(t0)));
                 if !d.service_us.is_empty() {
                     hlog::append_interval(out, name, &d.service_us, a, len)?;
                 }
@@ -617,7 +619,8 @@ impl Reporter {
             let logged = &mut self.e2e_logged;
             let r = c.take(|d, t0, t1| -> Result<u64> {
                 if !d.is_empty() {
-                    hlog::append_interval(out, E2E_TAG, d, Duration::from_nanos(t0.saturating_sub(start_ns)), Duration::from_nanos(t1.saturating_sub(t0)))?;
+                    let t0 = t0.max(start_ns);
+                    hlog::append_interval(out, E2E_TAG, d, Duration::from_nanos(t0 - start_ns), Duration::from_nanos(t1.saturating_sub(t0)))?;
                 }
                 logged.add(d).map_err(|e| anyhow!("e2e: {e:?}"))?;
                 Ok(t1)
