@@ -58,13 +58,14 @@ impl Row {
         (self.cpu_ns[0] + self.cpu_ns[1]) as f64 / 1e6 / (self.frames[0] + self.frames[1]).max(1) as f64
     }
     fn print_header() {
-        println!("{:<36} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7}", "config", "rms_x", "rms_y", "max_x", "max_y", "trk_rmsx", "trk_rmsy", "invalid", "keys", "retried", "cpu_key", "cpu_trk", "trk_p50", "cpu_all");
+        // The last eleven columns keep their order: bench/python/compare_table.py reads them from the end.
+        println!("{:<38} {:>7} {:>7} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7} {:>7}", "config", "retried", "trk_p50", "rms_x", "rms_y", "max_x", "max_y", "trk_rmsx", "trk_rmsy", "invalid", "keys", "cpu_key", "cpu_trk", "cpu_all");
     }
     fn print(&self) {
         let (r, m, t) = (self.all.rms(), self.all.max_abs(), self.trk.rms());
         println!(
-            "{:<36} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>7} {:>6} {:>7} {:>7.2} {:>7.2} {:>7.2} {:>7.2}",
-            self.name, r.tilt_x, r.tilt_y, m.tilt_x, m.tilt_y, t.tilt_x, t.tilt_y, self.invalid, self.frames[0], self.retried, self.cpu_ms(0), self.cpu_ms(1), self.median_trk_cpu_ms(), self.mean_cpu_ms()
+            "{:<38} {:>7} {:>7.2} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>7} {:>6} {:>7.2} {:>7.2} {:>7.2}",
+            self.name, self.retried, self.median_trk_cpu_ms(), r.tilt_x, r.tilt_y, m.tilt_x, m.tilt_y, t.tilt_x, t.tilt_y, self.invalid, self.frames[0], self.cpu_ms(0), self.cpu_ms(1), self.mean_cpu_ms()
         );
     }
 }
