@@ -49,7 +49,7 @@ enum Command {
         /// Print a live row every N frames (0: no live rows).
         #[arg(long, default_value_t = 15)]
         every: u64,
-        /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory at the end.
+        /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory every 10 s and at the end.
         #[arg(long, value_name = "DIR")]
         report: Option<PathBuf>,
         /// ORB + matching on every frame, no tracking between keyframes (for comparison).
@@ -75,7 +75,7 @@ enum Command {
         /// Print a live row every N frames (0: none).
         #[arg(long, default_value_t = 0)]
         every: u64,
-        /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory at the end.
+        /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory every 10 s and at the end.
         #[arg(long, value_name = "DIR")]
         report: Option<PathBuf>,
         /// Listen for `tiltcam ctl` on this Unix socket (instead of `[control] socket`).

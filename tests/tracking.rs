@@ -81,6 +81,27 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
     assert_eq!(plc.errors + plc.timeouts, 0, "{plc:?}");
 }
 
+/// `[tracking] method = "refine"`: the tracked frames measured by the
+/// keyframe refiner from the last pose, on sensor frames (only the windows it
+/// reads rectified), through the threaded pipeline: every frame accounted,
+/// and the tracked frames as accurate as refined keyframes.
+#[test]
+fn tracked_frames_by_the_refiner_are_as_accurate_as_refined_keyframes() {
+    let mut cfg = demo_config();
+    cfg.tracking.method = tiltcam::stages::track::TrackMethod::Refine;
+    cfg.tracking.sensor_frames = true;
+    let opts = RunOptions { seconds: Some(4.0), instance: Some(format!("test-tracking-refine-{}", std::process::id())), ..Default::default() };
+    let s = run_appliance(&cfg, &opts).unwrap();
+    let f = &s.frames;
+    eprintln!("{f:?} rms {:?} kinds {:?} cpu {:?}", s.rms_deg, s.frame_kinds, s.cpu_ms_per_frame);
+    assert!(f.balanced(), "{f:?}");
+    let trk = &s.frame_kinds["tracked"];
+    assert!(trk.valid as f64 >= 0.9 * trk.captured as f64 && trk.captured as f64 >= 0.8 * f.captured as f64, "{trk:?}");
+    assert_eq!(s.valid_but_wrong, 0);
+    // The demo profile moves (steps, ramps, vibration); ~0.0045° measured here, 0.008° with method = "tracks".
+    assert!(trk.rms_deg.tilt_x <= 0.01 && trk.rms_deg.tilt_y <= 0.01, "tracked rms {:?}", trk.rms_deg);
+}
+
 #[test]
 fn after_a_one_second_occlusion_valid_measurements_return_within_two_frames() {
     let cfg = demo_config();

@@ -42,6 +42,8 @@ pub struct RunOptions {
     pub faults: Option<crate::faults::FaultPlan>,
     /// Listen for `tiltcam ctl` here (instead of `[control] socket`).
     pub control: Option<std::path::PathBuf>,
+    /// `--report DIR`: latency reports periodically while running and at the end.
+    pub report: Option<crate::telemetry::report::ReportPlan>,
 }
 
 /// `tiltcam ctl status`: the reference epoch and the newest measurement.
@@ -361,6 +363,11 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
     let writer_shared = WriterShared::new();
     let writer_stop = Arc::new(AtomicBool::new(false));
     let writer_grant = Arc::new(std::sync::Mutex::new(None));
+    if opts.report.is_some() {
+        if let Some(r) = running.shared().intervals.take_e2e_recorder() {
+            writer_shared.set_e2e_interval(r);
+        }
+    }
     let writer = match &plc.client {
         Some(c) => {
             let (ts, pol, g) = (cfg.threads.plc_writer.clone(), cfg.rt.policy, writer_grant.clone());
@@ -370,6 +377,32 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
                 })
                 .context("starting the PLC writer")?,
             )
+        }
+        None => None,
+    };
+
+    // Periodic latency reports (`--report DIR`): the stages hand their interval
+    // histograms to a report thread of its own (no file I/O on a stage thread).
+    let live_report = match &opts.report {
+        Some(plan) => {
+            use crate::stages::messages::*;
+            let mut stages = vec![STAGE_CAPTURE, STAGE_UNDISTORT, STAGE_ORB, STAGE_MATCH, STAGE_POSE];
+            if cfg.vision().tracking.enabled {
+                stages.push(STAGE_TRACK);
+            }
+            let sh = running.shared().clone();
+            let e2e = if plc.client.is_some() { sh.intervals.take_e2e_collector() } else { None };
+            let grants: Vec<(String, crate::rt::thread::RtGrant)> = running.grants();
+            let best_effort = grants.iter().any(|(_, g)| g.degraded) || (cfg.rt.lock_memory && !locked);
+            let rt_grants: BTreeMap<String, String> = grants.into_iter().map(|(n, g)| (n, g.detail)).collect();
+            let source = source_name.clone();
+            let stage_collectors = sh.intervals.take_stage_collectors(&stages);
+            Some(super::report_cmd::start_live_report(plan, stage_collectors, e2e, move || crate::telemetry::report::Snapshot {
+                source: source.clone(),
+                frames: sh.accounting.snapshot(),
+                best_effort,
+                rt_grants: rt_grants.clone(),
+            })?)
         }
         None => None,
     };
@@ -615,7 +648,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         }),
         _ => None,
     };
-    Ok(Summary {
+    let summary = Summary {
         source: source_name,
         seconds: elapsed_s,
         source_skipped: report.source_events.source_skipped,
@@ -660,7 +693,11 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         rereferences,
         valid_after_rereference: after_rereference,
         histograms: crate::telemetry::report::RunHistograms::from_stage_reports(&report.stages, writer_stats.as_ref().map(|w| &w.e2e_us)),
-    })
+    };
+    if let Some(l) = live_report {
+        super::report_cmd::finish_live_report(l, &summary)?;
+    }
+    Ok(summary)
 }
 
 impl Summary {

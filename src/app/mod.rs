@@ -53,8 +53,8 @@ fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Resu
         std::fs::write(p, serde_json::to_string_pretty(summary)? + "\n").with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
         eprintln!("summary written to {}", p.display());
     }
+    // The latency report itself was written by the appliance (periodically, and at the end).
     if let Some(dir) = report {
-        report_cmd::write_run_report(dir, summary)?;
         if let Some(f) = &summary.faults {
             let p = dir.join("faults.json");
             std::fs::write(&p, serde_json::to_string_pretty(f)? + "\n").with_context(|| format!("{}: cannot write the fault report", p.display()))?;
@@ -65,6 +65,11 @@ fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Resu
     Ok(if summary.frames.balanced() && faults_ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
+/// `--report DIR`: a report every `DEFAULT_REPORT_EVERY` while running, and at the end.
+fn report_plan(dir: Option<&Path>) -> Option<crate::telemetry::report::ReportPlan> {
+    dir.map(|d| crate::telemetry::report::ReportPlan { dir: d.to_path_buf(), every: Some(crate::telemetry::report::DEFAULT_REPORT_EVERY) })
+}
+
 pub fn demo(o: DemoOptions) -> Result<ExitCode> {
     let mut cfg = AppConfig::parse(DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?;
     cfg.path = None;
@@ -73,14 +78,14 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
         cfg.tracking.enabled = false;
     }
     let faults = o.faults.plan()?;
-    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None, serve: o.serve, faults, control: o.control })?;
+    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None, serve: o.serve, faults, control: o.control, report: report_plan(o.report.as_deref()) })?;
     finish(&summary, o.json.as_deref(), o.report.as_deref())
 }
 
 pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u64, report: Option<PathBuf>, control: Option<PathBuf>, faults: &crate::faults::FaultArgs) -> Result<ExitCode> {
     let cfg = AppConfig::load(config)?;
     let faults = faults.plan()?;
-    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None, serve: None, faults, control })?;
+    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None, serve: None, faults, control, report: report_plan(report.as_deref()) })?;
     finish(&summary, json.as_deref(), report.as_deref())
 }
 

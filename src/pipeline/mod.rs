@@ -181,6 +181,11 @@ impl Running {
         &self.references
     }
 
+    /// What each stage thread was granted (pinning, SCHED_FIFO), by thread name.
+    pub fn grants(&self) -> Vec<(String, RtGrant)> {
+        self.threads.iter().map(|t| (t.name().to_string(), t.grant().clone())).collect()
+    }
+
     /// Ask the capture stage to stop; the others drain what is in flight.
     pub fn stop(&self) {
         self.shared.stop.store(true, Ordering::SeqCst);

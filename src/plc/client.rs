@@ -256,9 +256,16 @@ pub struct WriterShared {
     wake_server: tokio::sync::Notify,
     command_pending: AtomicU16,
     command_done: AtomicU32,
+    /// The end-to-end interval recorder for the periodic reports, taken by the writer when it starts.
+    e2e_interval: std::sync::Mutex<Option<crate::telemetry::interval::IntervalRecorder<Histogram<u64>>>>,
 }
 
 impl WriterShared {
+    /// Hand the writer its end-to-end interval recorder (before it is spawned).
+    pub fn set_e2e_interval(&self, r: crate::telemetry::interval::IntervalRecorder<Histogram<u64>>) {
+        *self.e2e_interval.lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+    }
+
     pub fn new() -> Arc<Self> {
         Arc::new(WriterShared::default())
     }
@@ -538,12 +545,15 @@ struct WriterTask {
     /// `WriterShared::supervision_version` the last block written carried.
     written_supervision: u64,
     words: [u16; BLOCK_LEN],
+    e2e_interval: Option<crate::telemetry::interval::IntervalRecorder<Histogram<u64>>>,
 }
 
 impl WriterTask {
     fn new(cfg: PlcClientConfig, source: Arc<Latest<Measurement>>, shared: Arc<WriterShared>, shutdown: Arc<AtomicBool>) -> Self {
         let now = Instant::now();
+        let e2e_interval = shared.e2e_interval.lock().unwrap_or_else(|e| e.into_inner()).take();
         WriterTask {
+            e2e_interval,
             backoff: cfg.backoff_min,
             cmd_poll_enabled: cfg.command_poll_interval.is_some(),
             cfg,
@@ -758,6 +768,9 @@ impl WriterTask {
             if m.t_capture_ns != 0 {
                 let e2e = ack_ns.saturating_sub(m.t_capture_ns) / 1000;
                 self.st.e2e_us.saturating_record(e2e);
+                if let Some(r) = &mut self.e2e_interval {
+                    r.record(e2e, ack_ns);
+                }
                 self.shared.last_acked.store(((m.seq & 0xFF_FFFF_FFFF) << 24) | e2e.min(0xFF_FFFF), Ordering::Relaxed);
             }
         } else {

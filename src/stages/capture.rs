@@ -34,7 +34,7 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
         let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
         Ok((node, tx, drops))
     })?;
-    let mut report = StageReport::new(STAGE_CAPTURE);
+    let mut report = StageReport::new(STAGE_CAPTURE).with_intervals(shared);
     let mut events = SourceEvents::default();
     let mut seq: u64 = 0;
     let mut last_source_seq: Option<u64> = None;
@@ -84,8 +84,7 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
                 let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind, key_seq: last_key, ref_epoch: epoch, ..Default::default() };
                 hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
                 hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
-                report.service_us.saturating_record(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000);
-                report.frames += 1;
+                report.record_service(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000, hdr.stamps.t_out[STAGE_CAPTURE]);
                 report.charge(kind, cpu0);
                 *sample.user_header_mut() = hdr;
                 let sent = match tx.delivered(sample.send()) {

@@ -402,7 +402,7 @@ pub fn run(
     })?;
     let (mut reference, mut matcher) = (reference, matcher);
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
-    let mut report = super::StageReport::new(STAGE_MATCH);
+    let mut report = super::StageReport::new(STAGE_MATCH).with_intervals(shared);
     while let Some(input) = super::next_input(&rx, shared, STAGE_MATCH, STAGE_ORB)? {
         let f: &Features = &input;
         let mut hdr = f.hdr;

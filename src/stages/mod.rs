@@ -32,7 +32,9 @@ use std::time::Duration;
 
 /// How long a stage waits on its input before it looks at the stop flags and
 /// beats its heartbeat.
-pub const IDLE_WAIT: Duration = Duration::from_millis(20);
+/// Well under the watchdog's shortest stall limit (max(1.5 frame periods,
+/// 25 ms): 25 ms at 60 fps), so an idle stage is never taken for a stalled one.
+pub const IDLE_WAIT: Duration = Duration::from_millis(5);
 
 /// Frame-age budgets: a frame older than `stale_after_us[stage]` (capture →
 /// arrival at that stage) is dropped as stale instead of processed late.
@@ -91,6 +93,9 @@ pub struct Shared {
     /// acknowledges alarms (command 2), e.g. a failed re-reference; the
     /// supervisor shows it while the watchdog has nothing worse. 0 = none.
     pub latched_alarm: std::sync::atomic::AtomicU16,
+    /// Interval histograms for the periodic reports: each stage takes its
+    /// recorder once (`StageReport::with_intervals`), the reporter the collectors.
+    pub intervals: crate::telemetry::interval::RunIntervals,
 }
 
 /// Where the stages find their state for a new reference (re-reference while
@@ -163,6 +168,7 @@ impl Shared {
             measured_epoch: Default::default(),
             latched_alarm: Default::default(),
             snapshot: Default::default(),
+            intervals: crate::telemetry::interval::RunIntervals::new(monotonic_ns()),
         }
     }
 
@@ -225,6 +231,8 @@ pub struct StageReport {
     /// Frames handled and thread CPU spent on them, by FRAME_KIND_* (keyframe, tracked).
     pub frames_by_kind: [u64; 2],
     pub cpu_by_kind_ns: [u64; 2],
+    /// The same values for the periodic reports, handed over per interval.
+    pub interval: Option<crate::telemetry::interval::IntervalRecorder<crate::telemetry::interval::StageInterval>>,
 }
 
 pub fn new_histogram() -> Histogram<u64> {
@@ -233,7 +241,22 @@ pub fn new_histogram() -> Histogram<u64> {
 
 impl StageReport {
     pub fn new(stage: usize) -> Self {
-        StageReport { stage, service_us: new_histogram(), wait_us: new_histogram(), frames: 0, cpu_ns: 0, frames_by_kind: [0; 2], cpu_by_kind_ns: [0; 2] }
+        StageReport { stage, service_us: new_histogram(), wait_us: new_histogram(), frames: 0, cpu_ns: 0, frames_by_kind: [0; 2], cpu_by_kind_ns: [0; 2], interval: None }
+    }
+
+    /// Also record into this run's interval histograms (periodic reports).
+    pub fn with_intervals(mut self, shared: &Shared) -> Self {
+        self.interval = shared.intervals.take_stage_recorder(self.stage);
+        self
+    }
+
+    /// A frame's service time (µs), departing at `now_ns`.
+    pub fn record_service(&mut self, us: u64, now_ns: u64) {
+        self.service_us.saturating_record(us);
+        self.frames += 1;
+        if let Some(i) = &mut self.interval {
+            i.record_service(us, now_ns);
+        }
     }
 
     /// Attribute the thread CPU since `cpu0_ns` (`current_thread_cpu_time_ns()`
@@ -256,7 +279,11 @@ impl StageReport {
         hdr.stamps.t_in[self.stage] = now;
         let sent = hdr.stamps.t_out[prev];
         if sent != 0 {
-            self.wait_us.saturating_record(now.saturating_sub(sent) / 1000);
+            let us = now.saturating_sub(sent) / 1000;
+            self.wait_us.saturating_record(us);
+            if let Some(i) = &mut self.interval {
+                i.record_wait(us);
+            }
         }
         now
     }
@@ -265,8 +292,7 @@ impl StageReport {
     pub fn depart(&mut self, hdr: &mut FrameHeader) {
         let now = monotonic_ns();
         hdr.stamps.t_out[self.stage] = now;
-        self.service_us.saturating_record(now.saturating_sub(hdr.stamps.t_in[self.stage]) / 1000);
-        self.frames += 1;
+        self.record_service(now.saturating_sub(hdr.stamps.t_in[self.stage]) / 1000, now);
     }
 }
 

@@ -289,7 +289,7 @@ pub fn run(
     })?;
     let (tx, drops) = tx;
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
-    let mut report = super::StageReport::new(STAGE_ORB);
+    let mut report = super::StageReport::new(STAGE_ORB).with_intervals(shared);
     let len = (width * height) as usize;
     while let Some(input) = super::next_input(&rx, shared, STAGE_ORB, STAGE_UNDISTORT)? {
         let mut hdr = *input.user_header();

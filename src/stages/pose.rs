@@ -203,7 +203,7 @@ pub fn run(
     })?;
     let (seed_tx, mut images) = seed_tx;
     let mut keyframes = keyframes;
-    let mut report = super::StageReport::new(STAGE_POSE);
+    let mut report = super::StageReport::new(STAGE_POSE).with_intervals(shared);
     // The reference epoch the level rotation belongs to, and the newest
     // epoch measured validly (told to `Shared::measured_epoch` on change).
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);

@@ -110,7 +110,7 @@ impl Default for TrackingConfig {
     fn default() -> Self {
         TrackingConfig {
             enabled: true,
-            method: TrackMethod::Refine,
+            method: TrackMethod::Tracks,
             refine_points: 120,
             mode: TrackMode::Reference,
             prewarp: false,
@@ -1001,7 +1001,7 @@ pub fn run(
         let tracker = Follower::new(cfg, refine, reference, cam)?;
         Ok((node, rx, seeds, tx, tracker))
     })?;
-    let mut report = super::StageReport::new(STAGE_TRACK);
+    let mut report = super::StageReport::new(STAGE_TRACK).with_intervals(shared);
     let len = (reference.width * reference.height) as usize;
     // The newest pose measured, and the seq it belongs to.
     let mut pose: Option<(u64, Se3)> = None;

@@ -141,7 +141,7 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         Ok((node, rx, (tx, tx_track, drops), Undistorter::new(cam)?))
     })?;
     let (tx, tx_track, drops) = tx;
-    let mut report = super::StageReport::new(STAGE_UNDISTORT);
+    let mut report = super::StageReport::new(STAGE_UNDISTORT).with_intervals(shared);
     while let Some(input) = super::next_input(&rx, shared, STAGE_UNDISTORT, STAGE_CAPTURE)? {
         let mut hdr = *input.user_header();
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
