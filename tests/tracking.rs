@@ -102,6 +102,23 @@ fn tracked_frames_by_the_refiner_are_as_accurate_as_refined_keyframes() {
     assert!(trk.rms_deg.tilt_x <= 0.01 && trk.rms_deg.tilt_y <= 0.01, "tracked rms {:?}", trk.rms_deg);
 }
 
+/// The temporal filter (`[pose] filter_window_s = 0.5`) on a static,
+/// level platform, tracked frames by the refiner: RMS ≤ 0.002° per axis (the
+/// accuracy issue's target), where the unfiltered frames are ~0.0026°.
+#[test]
+fn the_half_second_filter_on_a_static_platform_reaches_two_thousandths_of_a_degree() {
+    let mut cfg = demo_config();
+    cfg.source.profile = "level".into();
+    cfg.tracking.method = tiltcam::stages::track::TrackMethod::Refine;
+    cfg.pose.filter_window_s = 0.5;
+    let opts = RunOptions { seconds: Some(5.0), instance: Some(format!("test-tracking-filter-{}", std::process::id())), ..Default::default() };
+    let s = run_appliance(&cfg, &opts).unwrap();
+    eprintln!("{:?} rms {:?} max {:?}", s.frames, s.rms_deg, s.max_abs_deg);
+    assert!(s.frames.balanced(), "{:?}", s.frames);
+    assert!(s.valid_with_truth as f64 >= 0.9 * s.frames.captured as f64, "{} valid of {}", s.valid_with_truth, s.frames.captured);
+    assert!(s.rms_deg.tilt_x <= 0.002 && s.rms_deg.tilt_y <= 0.002, "filtered rms {:?}", s.rms_deg);
+}
+
 #[test]
 fn after_a_one_second_occlusion_valid_measurements_return_within_two_frames() {
     let cfg = demo_config();

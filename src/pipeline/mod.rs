@@ -146,7 +146,8 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         let mut solver = PoseSolver::new(&tracked_pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, crate::stages::messages::MAX_CORRESPONDENCES);
         let tracking = spec.vision.tracking.clone();
         let keyframes = stages::keyframe::KeyframeMeasurer::new(&reference, &cam, &spec.vision)?;
-        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, keyframes, &tracking, &ho, &b).map(StageOutput::Stage)))?);
+        let filter = stages::filter::TemporalFilter::new(spec.vision.pose.filter_window_s);
+        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, keyframes, filter, &tracking, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());

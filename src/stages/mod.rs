@@ -5,6 +5,7 @@
 
 pub mod capture;
 pub mod chain;
+pub mod filter;
 pub mod keyframe;
 pub mod matcher;
 pub mod messages;

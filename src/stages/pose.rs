@@ -27,6 +27,10 @@ pub struct PoseConfig {
     pub huber_px: f64,
     /// A pair counts as an LM inlier under this residual (pixels).
     pub inlier_px: f64,
+    /// The temporal filter's window (seconds; 0 = off): the published tilt
+    /// is the mean of the last `filter_window_s` of valid measurements, at a
+    /// lag of half the window (`filter.rs`). Off for step-response tests.
+    pub filter_window_s: f64,
 }
 
 impl Default for PoseConfig {
@@ -40,6 +44,7 @@ impl Default for PoseConfig {
             ransac_iterations: 300,
             huber_px: 1.5,
             inlier_px: 3.0,
+            filter_window_s: 0.0,
         }
     }
 }
@@ -187,6 +192,7 @@ pub fn run(
     links: &crate::rt::channel::Links,
     solver: &mut PoseSolver,
     keyframes: super::keyframe::KeyframeMeasurer,
+    mut filter: super::filter::TemporalFilter,
     tracking: &crate::stages::track::TrackingConfig,
     handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
@@ -246,6 +252,8 @@ pub fn run(
                 ref_epoch: hdr.ref_epoch,
                 ..Default::default()
             };
+            let mut m = m;
+            filter.apply(&mut m);
             publish(shared, m);
             continue;
         }
@@ -266,6 +274,7 @@ pub fn run(
             shared.snapshot.offer(hdr.seq, image.as_ref().map(|s| s.payload()), pose, (outcome.tilt_x_deg, outcome.tilt_y_deg));
         }
         drop(image);
+        filter.apply(&mut m);
         if m.is_valid() {
             shared.accounting.measured();
             if epoch != measured_epoch {
