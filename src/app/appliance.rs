@@ -280,8 +280,8 @@ pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource
             let scene = SceneConfig::default();
             let renderer = Arc::new(Renderer::new(&cam, &scene));
             // The commissioned reference when one is given, else the cell's level image.
-            let reference = match &cfg.reference.file {
-                Some(f) => super::commission::load_reference_file(cfg, &cfg.resolve(f), &cam)?,
+            let reference = match super::commission::commissioned_reference(cfg, &cam)? {
+                Some(r) => r,
                 None => synthetic_reference(&renderer, &vision.orb)?,
             };
             let opts = SyntheticOptions { fps: cfg.source.fps, noise_sigma: cfg.source.noise, seed: cfg.source.seed, ..Default::default() };
@@ -290,12 +290,8 @@ pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource
         }
         SourceKind::Replay => {
             let dir = cfg.resolve(cfg.source.dir.as_ref().expect("checked at load"));
-            let (cam, src, reference) = super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb)?;
             // A recording measured against the commissioned reference, when one is given.
-            match &cfg.reference.file {
-                Some(f) => Ok((cam, src, super::commission::load_reference_file(cfg, &cfg.resolve(f), &cam)?)),
-                None => Ok((cam, src, reference)),
-            }
+            super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb, |cam| super::commission::commissioned_reference(cfg, cam))
         }
         SourceKind::V4l2 => super::commission::v4l2_source(cfg),
     }

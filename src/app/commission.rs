@@ -499,14 +499,18 @@ fn direction_in_image(cam: &CameraModel, plane: &PlanePose) -> String {
 /// `[reference] file`, checked against the camera calibration.
 pub fn v4l2_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource>, ReferenceKeyframe)> {
     let cam = cfg.camera_model()?;
-    let file = cfg.reference.file.as_ref().ok_or_else(|| {
+    let kf = commissioned_reference(cfg, &cam)?.ok_or_else(|| {
         anyhow!("source.kind = \"v4l2\" needs the level reference made at commissioning: add [reference] file = \"…/reference.tkf\" (written by `tiltcam reference`)")
     })?;
-    let kf = load_reference_file(cfg, &cfg.resolve(file), &cam)?;
     let device = cfg.source.device.clone().unwrap_or_else(|| PathBuf::from("/dev/video0"));
     let fps = cfg.source.fps.round().max(1.0) as u32;
     let src = V4l2Source::open(&V4l2Config::new(&device, cam.width, cam.height, fps)).map_err(|e| anyhow!("{e}"))?;
     Ok((cam, Box::new(src), kf))
+}
+
+/// `[reference] file`'s keyframe for `cam`, if the config names one.
+pub fn commissioned_reference(cfg: &AppConfig, cam: &CameraModel) -> Result<Option<ReferenceKeyframe>> {
+    cfg.reference.file.as_ref().map(|f| load_reference_file(cfg, &cfg.resolve(f), cam)).transpose()
 }
 
 /// The reference keyframe of `[reference] file`, checked against the camera

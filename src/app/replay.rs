@@ -79,10 +79,20 @@ impl FrameSource for ReplaySource {
     }
 }
 
-/// A replay source and the dataset's reference keyframe.
-pub fn open(dir: &Path, fps: f64, looping: bool, orb: &OrbConfig) -> Result<(CameraModel, Box<dyn FrameSource>, ReferenceKeyframe)> {
+/// A replay source and the reference keyframe it is measured against: the
+/// one `commissioned` gives for the dataset's camera (`[reference] file`),
+/// else the dataset's own (built only then).
+pub fn open(
+    dir: &Path,
+    fps: f64,
+    looping: bool,
+    orb: &OrbConfig,
+    commissioned: impl FnOnce(&CameraModel) -> Result<Option<ReferenceKeyframe>>,
+) -> Result<(CameraModel, Box<dyn FrameSource>, ReferenceKeyframe)> {
     let (src, ds) = ReplaySource::open(dir, fps)?;
-    let vision = VisionConfig { orb: orb.clone(), ..VisionConfig::default() };
-    let reference = super::eval::dataset_reference(&ds, &vision)?;
+    let reference = match commissioned(&ds.camera)? {
+        Some(r) => r,
+        None => super::eval::dataset_reference(&ds, &VisionConfig { orb: orb.clone(), ..VisionConfig::default() })?,
+    };
     Ok((ds.camera, Box::new(src.looping(looping)), reference))
 }

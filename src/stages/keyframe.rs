@@ -103,19 +103,10 @@ impl KeyframeMeasurer {
         };
         let seed_us = us(t0, clock());
         // The seed solver relaxed the inlier count, the spread and the σ
-        // limit: the ORB measurement's own verdict on those.
+        // limit: the ORB measurement's own verdict is by `[pose]`.
         let mut orb = seed;
         if seed.valid {
-            let sigma = seed.sigma_x_deg.max(seed.sigma_y_deg);
-            let reason = if seed.inliers < self.strict.min_inliers {
-                InvalidReason::TooFewInliers
-            } else if seed.spread < self.strict.min_spread {
-                InvalidReason::PoorSpread
-            } else if !(sigma.is_finite() && sigma <= self.strict.max_sigma_deg) {
-                InvalidReason::HighSigma
-            } else {
-                InvalidReason::None
-            };
+            let reason = self.strict.verdict(&seed);
             orb.valid = reason == InvalidReason::None;
             orb.reason = reason.code();
         }

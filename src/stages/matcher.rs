@@ -203,37 +203,13 @@ fn hamming(a: &[u64; 4], b: &[u64; 4]) -> u32 {
     (a[0] ^ b[0]).count_ones() + (a[1] ^ b[1]).count_ones() + (a[2] ^ b[2]).count_ones() + (a[3] ^ b[3]).count_ones()
 }
 
-/// Best and second-best distance of one descriptor over the reference.
+/// Best and second-best distance of one descriptor over `candidates`
+/// (reference index, descriptor), and the best one's index.
 #[inline(always)]
-fn best_two(q: &[u64; 4], refs: &[[u64; 4]]) -> (u32, u32, u32) {
+fn best_two_in<'a>(q: &[u64; 4], candidates: impl Iterator<Item = (u32, &'a [u64; 4])>) -> (u32, u32, u32) {
     let (mut best, mut second, mut at) = (u32::MAX, u32::MAX, 0u32);
-    for (j, r) in refs.iter().enumerate() {
+    for (j, r) in candidates {
         let d = hamming(q, r);
-        if d < second {
-            if d < best {
-                second = best;
-                best = d;
-                at = j as u32;
-            } else {
-                second = d;
-            }
-        }
-    }
-    (best, second, at)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "popcnt")]
-unsafe fn best_two_popcnt(q: &[u64; 4], refs: &[[u64; 4]]) -> (u32, u32, u32) {
-    best_two(q, refs)
-}
-
-/// `best_two` over the reference features `idx` only; `at` is an index into `refs`.
-#[inline(always)]
-fn best_two_of(q: &[u64; 4], refs: &[[u64; 4]], idx: &[u32]) -> (u32, u32, u32) {
-    let (mut best, mut second, mut at) = (u32::MAX, u32::MAX, 0u32);
-    for &j in idx {
-        let d = hamming(q, &refs[j as usize]);
         if d < second {
             if d < best {
                 second = best;
@@ -245,6 +221,24 @@ fn best_two_of(q: &[u64; 4], refs: &[[u64; 4]], idx: &[u32]) -> (u32, u32, u32) 
         }
     }
     (best, second, at)
+}
+
+/// Best and second-best distance of one descriptor over the reference.
+#[inline(always)]
+fn best_two(q: &[u64; 4], refs: &[[u64; 4]]) -> (u32, u32, u32) {
+    best_two_in(q, refs.iter().enumerate().map(|(j, r)| (j as u32, r)))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "popcnt")]
+unsafe fn best_two_popcnt(q: &[u64; 4], refs: &[[u64; 4]]) -> (u32, u32, u32) {
+    best_two(q, refs)
+}
+
+/// `best_two` over the reference features `idx` only; `at` is an index into `refs`.
+#[inline(always)]
+fn best_two_of(q: &[u64; 4], refs: &[[u64; 4]], idx: &[u32]) -> (u32, u32, u32) {
+    best_two_in(q, idx.iter().map(|&j| (j, &refs[j as usize])))
 }
 
 #[cfg(target_arch = "x86_64")]

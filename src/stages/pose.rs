@@ -33,6 +33,25 @@ pub struct PoseConfig {
     pub filter_window_s: f64,
 }
 
+impl PoseConfig {
+    /// The verdict on a solved pose by these limits: the first one it
+    /// misses (inliers, spread, reprojection RMS, σ), or None.
+    pub fn verdict(&self, o: &PoseOutcome) -> InvalidReason {
+        let (sx, sy) = (o.sigma_x_deg, o.sigma_y_deg);
+        if o.inliers < self.min_inliers {
+            InvalidReason::TooFewInliers
+        } else if o.spread < self.min_spread {
+            InvalidReason::PoorSpread
+        } else if o.rms_px > self.max_rms_px {
+            InvalidReason::HighReprojection
+        } else if !(sx.is_finite() && sy.is_finite()) || sx.max(sy) > self.max_sigma_deg {
+            InvalidReason::HighSigma
+        } else {
+            InvalidReason::None
+        }
+    }
+}
+
 impl Default for PoseConfig {
     fn default() -> Self {
         PoseConfig {
@@ -134,19 +153,8 @@ impl PoseSolver {
         out.sigma_y_deg = sy;
         out.rms_px = est.rms_px;
         out.inliers = est.inliers;
-        let spread = grid_spread(pairs, mask, self.width, self.height);
-        out.spread = spread;
-        let reason = if est.inliers < self.cfg.min_inliers {
-            InvalidReason::TooFewInliers
-        } else if spread < self.cfg.min_spread {
-            InvalidReason::PoorSpread
-        } else if est.rms_px > self.cfg.max_rms_px {
-            InvalidReason::HighReprojection
-        } else if !(sx.is_finite() && sy.is_finite()) || sx.max(sy) > self.cfg.max_sigma_deg {
-            InvalidReason::HighSigma
-        } else {
-            InvalidReason::None
-        };
+        out.spread = grid_spread(pairs, mask, self.width, self.height);
+        let reason = self.cfg.verdict(&out);
         out.valid = reason == InvalidReason::None;
         out.reason = reason.code();
         self.last_pose = if out.valid { Some(est.pose) } else { None };
@@ -191,7 +199,7 @@ pub fn run(
     shared: &super::Shared,
     links: &crate::rt::channel::Links,
     solver: &mut PoseSolver,
-    keyframes: super::keyframe::KeyframeMeasurer,
+    mut keyframes: super::keyframe::KeyframeMeasurer,
     mut filter: super::filter::TemporalFilter,
     tracking: &crate::stages::track::TrackingConfig,
     handoffs: &super::ReferenceHandoffs,
@@ -208,7 +216,6 @@ pub fn run(
         Ok((node, rx, (seed_tx, images)))
     })?;
     let (seed_tx, mut images) = seed_tx;
-    let mut keyframes = keyframes;
     let mut report = super::StageReport::new(STAGE_POSE).with_intervals(shared);
     // The reference epoch the level rotation belongs to, and the newest
     // epoch measured validly (told to `Shared::measured_epoch` on change).
@@ -242,7 +249,7 @@ pub fn run(
                 shared.snapshot.offer(hdr.seq, None, None, (0.0, 0.0));
             }
             shared.accounting.dropped(why);
-            let m = Measurement {
+            let mut m = Measurement {
                 seq: hdr.seq,
                 t_capture_ns: hdr.t_capture_ns,
                 t_measured_ns: crate::rt::clock::monotonic_ns(),
@@ -252,7 +259,6 @@ pub fn run(
                 ref_epoch: hdr.ref_epoch,
                 ..Default::default()
             };
-            let mut m = m;
             filter.apply(&mut m);
             publish(shared, m);
             continue;

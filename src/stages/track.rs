@@ -622,15 +622,14 @@ impl Tracker {
         // The first attempt, and the whole pyramid when it fails.
         let full_levels = self.cfg.pyramid_levels;
         let first = if reference_mode && !prewarp { self.cfg.first_levels.min(full_levels) } else { full_levels };
-        let mut good = self.lk_pass(first)?;
+        let good = self.lk_pass(first)?;
         if first < full_levels && (good as f64) < self.cfg.retry_share * attempted as f64 {
             for i in 0..n {
                 self.p1.as_mut_slice()[i] = self.pred_px[i];
             }
-            good = self.lk_pass(full_levels)?;
+            self.lk_pass(full_levels)?;
             stats.retried = true;
         }
-        let _ = good;
 
         let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
         let mut nout = 0usize;
