@@ -21,3 +21,11 @@ pub mod source;
 pub mod stages;
 pub mod supervisor;
 pub mod telemetry;
+
+/// The checkout unit tests run from, read when the test runs (cargo sets
+/// `CARGO_MANIFEST_DIR` for test processes): a warm target directory shared
+/// between clones must not point the tests at the clone that built them.
+#[cfg(test)]
+pub(crate) fn repo_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map(std::path::PathBuf::from).unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+}

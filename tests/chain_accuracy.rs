@@ -200,3 +200,62 @@ fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_goo
     eprintln!("good-match ratio guided {:.3} ({} pairs), brute force {:.3} ({} pairs)", ratio(0), pairs[0], ratio(1), pairs[1]);
     assert!(ratio(0) >= 0.98 && ratio(0) >= ratio(1), "guided {:.3}, brute force {:.3}", ratio(0), ratio(1));
 }
+
+#[test]
+fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_too_few() {
+    use tiltcam::geometry::se3::Se3;
+    use tiltcam::stages::keyframe;
+    use tiltcam::stages::messages::{Keypoint, MAX_FEATURES};
+    use tiltcam::stages::orb::OrbExtractor;
+    use tiltcam::stages::undistort::Undistorter;
+    let cam = CameraModel::study();
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
+    let vision = VisionConfig::default();
+    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let mut matcher = keyframe::matcher(&vision, &reference);
+    assert!(matcher.guides_by_prior(), "on by default");
+    let und = Undistorter::new(&cam).unwrap();
+    let mut orb = OrbExtractor::new(&keyframe::orb_config(&vision)).unwrap();
+    orb.set_search_bounds(matcher.search_bounds());
+    let k = cam.intrinsics();
+    let mut rect = vec![0u8; (cam.width * cam.height) as usize];
+    let (mut kps, mut desc) = (vec![Keypoint::default(); MAX_FEATURES], vec![[0u8; 32]; MAX_FEATURES]);
+    let mut pairs = vec![Default::default(); 512];
+    // Per search: compared, screened, good (within 3 px of the truth).
+    let (mut compared, mut screened, mut good) = ([0usize; 2], [0usize; 2], [0usize; 2]);
+    let mut wrong_prior_pairs = Vec::new();
+    for (i, (tilt, img)) in rendered_frames(&renderer, 10, 717).iter().enumerate() {
+        und.apply(img, &mut rect).unwrap();
+        let n = orb.extract(&rect, cam.width, cam.height, &mut kps, &mut desc).unwrap();
+        let (rot, t) = renderer.pose(tilt);
+        // The appliance's prior: the last tracked pose, within ~0.05° of the frame's.
+        let near_tilt = Tilt { tilt_x_deg: tilt.tilt_x_deg + 0.05, tilt_y_deg: tilt.tilt_y_deg - 0.05, ..*tilt };
+        let (pr, pt) = renderer.pose(&near_tilt);
+        for c in 0..2 {
+            let s = if c == 0 { matcher.match_frame_near(&reference, &kps[..n], &desc[..n], &mut pairs, &Se3::new(pr, pt)) } else { matcher.match_frame(&reference, &kps[..n], &desc[..n], &mut pairs) };
+            assert_eq!(s.guided, c == 0);
+            compared[c] += s.compared;
+            screened[c] += s.screened;
+            good[c] += pairs[..s.screened].iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count();
+        }
+        // A prior 20° off (~25 px here; a step the tracker missed) finds too
+        // few pairs, so the stage matches again without it; the few it finds are still right.
+        let off = Tilt { tilt_x_deg: tilt.tilt_x_deg + 20.0, tilt_y_deg: tilt.tilt_y_deg + 20.0, ..*tilt };
+        let (or, ot) = renderer.pose(&off);
+        let s = matcher.match_frame_near(&reference, &kps[..n], &desc[..n], &mut pairs, &Se3::new(or, ot)).screened;
+        let g = pairs[..s].iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count();
+        wrong_prior_pairs.push((s, g));
+    }
+    let ratio = |c: usize| good[c] as f64 / screened[c].max(1) as f64;
+    eprintln!(
+        "near the prior: {} comparisons, {} pairs, good {:.3}; in the envelope: {} comparisons, {} pairs, good {:.3}; a 20° wrong prior: {wrong_prior_pairs:?} (pairs, good)",
+        compared[0], screened[0], ratio(0), compared[1], screened[1], ratio(1)
+    );
+    assert!(compared[0] * 5 <= compared[1], "guided {} vs envelope {} comparisons", compared[0], compared[1]);
+    assert!(screened[0] * 10 >= screened[1] * 9, "guided keeps as many pairs: {} vs {}", screened[0], screened[1]);
+    assert!(ratio(0) >= 0.98 && ratio(0) >= ratio(1), "good-match ratio guided {:.3}, envelope {:.3}", ratio(0), ratio(1));
+    let min = vision.matching.prior_min_pairs;
+    assert!(wrong_prior_pairs.iter().all(|&(p, _)| p < min), "a 20° wrong prior must find fewer than {min} pairs: {wrong_prior_pairs:?}");
+    let (p, g) = wrong_prior_pairs.iter().fold((0, 0), |a, &(p, g)| (a.0 + p, a.1 + g));
+    assert!(g * 10 >= p * 9, "what a wrong prior finds is still mostly right: {g} good of {p}");
+}

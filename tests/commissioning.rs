@@ -3,6 +3,8 @@
 //! and `tiltcam reference` (given pose and chessboard) on the rendered cell,
 //! through the binary as a technician runs it.
 
+mod support;
+
 use nalgebra::{Rotation3, Vector3};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -34,7 +36,7 @@ fn temp(name: &str) -> PathBuf {
 
 /// ../shared/data/NAME beside the clone (CI), else /work/shared/data/NAME.
 fn shared_data(name: &str) -> Option<PathBuf> {
-    let a = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(name);
+    let a = support::repo().join("../shared/data").join(name);
     let b = Path::new("/work/shared/data").join(name);
     [a, b].into_iter().find(|p| p.is_dir())
 }

@@ -2,15 +2,15 @@
 //! systemd unit (checked by `systemd-analyze verify`), the udev rule, and the
 //! Debian package metadata (cargo-deb is not needed: its assets are checked).
 
+mod support;
+
 use std::collections::BTreeMap;
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-const ROOT: &str = env!("CARGO_MANIFEST_DIR");
-
 fn repo(p: &str) -> PathBuf {
-    Path::new(ROOT).join(p)
+    support::repo_file(p)
 }
 
 fn tmpdir(name: &str) -> PathBuf {

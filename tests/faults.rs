@@ -6,6 +6,8 @@
 //! the PLC's return, and the frame accounting stays exact. The 10-minute soak
 //! is the same campaign run longer (README, "Fault injection").
 
+mod support;
+
 use std::path::Path;
 use std::process::Command;
 use tiltcam::app::appliance::{run_appliance, RunOptions};
@@ -66,7 +68,7 @@ fn run_with_injected_faults_writes_the_fault_report_and_exits_0() {
     let dir = std::env::temp_dir().join(format!("tiltcam-faults-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let out = Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-        .args(["run", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/demo.toml"), "--seconds", "6.5"])
+        .args(["run", "--config"]).arg(support::repo_file("rt-config/demo.toml")).args(["--seconds", "6.5"])
         .args(["--inject-faults", "camera_stall,black_frames", "--fault-every", "2.5", "--fault-duration", "0.8"])
         .arg("--report")
         .arg(&dir)
@@ -85,7 +87,7 @@ fn run_with_injected_faults_writes_the_fault_report_and_exits_0() {
 #[test]
 fn an_unknown_fault_is_refused_before_anything_starts() {
     let out = Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-        .args(["run", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/demo.toml"), "--seconds", "5", "--inject-faults", "camera_stall,meteor"])
+        .args(["run", "--config"]).arg(support::repo_file("rt-config/demo.toml")).args(["--seconds", "5", "--inject-faults", "camera_stall,meteor"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

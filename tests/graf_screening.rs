@@ -8,6 +8,8 @@
 //! the full screening (ratio, one-to-one, NMS, cap). OpenCV's own recipe of
 //! REFERENCE.md is rerun too, to show the data and homographies are read right.
 
+mod support;
+
 use nalgebra::{Matrix3, Vector3};
 use opencv::core::{self, DMatch, KeyPoint, Mat, Vector};
 use opencv::features2d::{BFMatcher, ORB};
@@ -24,7 +26,7 @@ use tiltcam::stages::orb::{OrbConfig, OrbExtractor};
 const GOOD_PX: f64 = 3.0;
 
 fn graf() -> Option<PathBuf> {
-    let a = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/graf");
+    let a = support::repo().join("../shared/data/graf");
     let b = Path::new("/work/shared/data/graf");
     [a, b.to_path_buf()].into_iter().find(|p| p.join("img1.png").exists())
 }

@@ -19,6 +19,8 @@
 //! `TILTCAM_MALLOC_TRACE=STAGE` to also get a backtrace of every allocation of
 //! one call of that stage (on stderr), to find the call sites.
 
+mod support;
+
 use opencv::core::{self, KeyPoint, Mat, Point2f, Scalar, Size, TermCriteria, ToInputArray, Vector};
 use opencv::features2d::{ORB_ScoreType, ORB};
 use opencv::prelude::*;
@@ -348,6 +350,9 @@ fn child_stages(config: &str) {
     let und = Undistorter::new(&s.cam).unwrap();
     let mut rect = vec![0u8; npx];
     m.measure("undistort", WARM, n, |i| und.apply(&s.frames[i], &mut rect).unwrap());
+    // A keyframe near a prior pose: only the platform's box (about its size here).
+    // SAFETY: rect has w*h bytes, exclusively borrowed for the call.
+    m.measure("undistort box (keyframe near a prior)", WARM, n, |i| unsafe { und.apply_box_raw(&s.frames[i], rect.as_mut_ptr(), [48, 0, 656, h]) }.unwrap());
     let rects: Vec<Vec<u8>> = s
         .frames
         .iter()
@@ -644,7 +649,7 @@ fn child() {
 fn counter_library() -> PathBuf {
     static LIB: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     LIB.get_or_init(|| {
-        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/malloc_counter.c");
+        let src = support::repo_file("tests/support/malloc_counter.c");
         let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("libtiltcam_malloc_counter.so");
         let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
         let o = Command::new(&cc).args(["-shared", "-fPIC", "-O2", "-Wall", "-o"]).arg(&out).arg(&src).output().unwrap_or_else(|e| panic!("running {cc}: {e} (the test needs a C compiler)"));
@@ -727,7 +732,7 @@ fn opencv_allocations_per_stage() {
         let s: Vec<String> = r.sizes.iter().map(|(b, c)| format!("<{}: {c:.1}", fmt_bytes(*b as f64))).collect();
         println!("  {:<76} {}", r.stage, s.join("  "));
     }
-    let stages = ["undistort", "orb", "track", "chain keyframe (measure)", "chain tracked frame (measure_next)", "chain keyframe (measure_next)"];
+    let stages = ["undistort", "undistort box (keyframe near a prior)", "orb", "track", "chain keyframe (measure)", "chain tracked frame (measure_next)", "chain keyframe (measure_next)"];
     println!("\nper stage and configuration: allocations / minor page faults per call, steady state / minor faults over the 10 warm-up calls");
     print!("{:<36}", "stage");
     for c in configs {

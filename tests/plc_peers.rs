@@ -7,6 +7,8 @@
 //! installed by `tests/peers/setup-peers.sh`; without them these tests fail
 //! (they never skip). `TILTCAM_PEER_PYTHON` overrides the Python interpreter.
 
+mod support;
+
 use serde_json::Value;
 use std::io::{BufRead, BufReader, Write};
 use std::net::{SocketAddr, TcpListener};
@@ -28,7 +30,7 @@ use tiltcam::rt::latest::Latest;
 const SETUP_HINT: &str = "run tests/peers/setup-peers.sh (creates .venv-peers with pymodbus==3.16.1 and installs mbpoll)";
 
 fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    support::repo()
 }
 
 fn peer_python() -> PathBuf {

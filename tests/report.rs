@@ -6,6 +6,8 @@
 //! is rendered with rsvg-convert. Both peers are installed by
 //! tests/peers/setup-peers.sh (tests/run.sh runs it); these tests never skip.
 
+mod support;
+
 use hdrhistogram::Histogram;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -71,9 +73,9 @@ fn tmpdir(name: &str) -> PathBuf {
 /// Per tag: (intervals, total count, max) as HdrHistogram's Java HistogramLogReader reads the log.
 fn java_read(hlog: &Path) -> BTreeMap<String, (u64, u64, u64)> {
     assert!(Path::new(HDR_JAR).exists(), "{HDR_JAR} missing: {SETUP_HINT}");
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/peers/HlogCheck.java");
+    let script = support::repo_file("tests/peers/HlogCheck.java");
     let out = Command::new("java")
-        .args(["-cp", HDR_JAR, script])
+        .args(["-cp", HDR_JAR]).arg(&script)
         .arg(hlog)
         .output()
         .unwrap_or_else(|e| panic!("cannot run java: {e}; {SETUP_HINT}"));
@@ -208,7 +210,7 @@ fn reporter_writes_periodic_reports_and_a_final_one_that_adds_up() {
         std::thread::sleep(Duration::from_millis(5));
     }
     assert!(reporter.ticks() >= 3, "only {} periodic reports in 0.8 s every 150 ms", reporter.ticks());
-    let fin = RunHistograms { stages: threads.into_iter().map(|t| t.join().unwrap()).collect(), e2e_us: Some(e2e_thread.join().unwrap()) };
+    let fin = RunHistograms { stages: threads.into_iter().map(|t| t.join().unwrap()).collect(), e2e_us: Some(e2e_thread.join().unwrap()), ..Default::default() };
     let meta = reporter.finish(monotonic_ns(), &snap, &fin).unwrap();
     assert!(meta.complete);
     assert_eq!(meta.stages["orb"].count, fin.stages[1].service_us.len());
@@ -326,7 +328,7 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
     for (h, allocs) in &results {
         assert_eq!(*allocs, 0, "{}: the stage side allocated {allocs} times", h.name);
     }
-    let fin = RunHistograms { stages: results.into_iter().map(|r| r.0).collect(), e2e_us: Some(e2e_thread.join().unwrap()) };
+    let fin = RunHistograms { stages: results.into_iter().map(|r| r.0).collect(), e2e_us: Some(e2e_thread.join().unwrap()), ..Default::default() };
     let n = captured.load(Ordering::Relaxed);
     let snap = Snapshot { source: "live report test".into(), frames: FrameCounts { captured: n, measured: n, ..Default::default() }, ..Default::default() };
     let meta = live.finish(&snap, &fin).unwrap();
@@ -349,8 +351,8 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
 #[test]
 fn the_60_fps_demo_config_loads() {
     use tiltcam::app::config::AppConfig;
-    let p = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/demo60.toml"));
-    let cfg = AppConfig::load(p).unwrap();
+    let p = support::repo_file("rt-config/demo60.toml");
+    let cfg = AppConfig::load(&p).unwrap();
     assert_eq!(cfg.source.fps, 60.0);
     assert!(cfg.tracking.enabled);
     assert_eq!(cfg.tracking.max_interval_frames, 120, "a keyframe at least every 2 s");
@@ -506,8 +508,8 @@ fn accept_passes_when_every_budget_holds_and_names_each_failure() {
     let (code, text) = accept(&["--budget".into(), file.display().to_string()]);
     assert_eq!(code, Some(0), "{text}");
     // the shipped example asks for 10 minutes of frames: a 3 s run fails it, by name
-    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/budget-example.toml");
-    let (code, text) = accept(&["--budget".into(), example.into()]);
+    let example = support::repo_file("rt-config/budget-example.toml");
+    let (code, text) = accept(&["--budget".into(), example.display().to_string()]);
     assert_eq!(code, Some(1), "{text}");
     assert!(text.lines().any(|l| l.contains("FAIL") && l.contains("frames min_captured ≥ 36000")), "{text}");
     // a malformed budget file is an error (exit 2) naming file and line
@@ -525,8 +527,8 @@ fn accept_passes_when_every_budget_holds_and_names_each_failure() {
 fn run_with_a_config_writes_the_report_too() {
     let dir = tmpdir("run");
     let report = dir.join("report");
-    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/demo.toml");
-    let out = tiltcam().args(["run", "--config", cfg, "--seconds", "2", "--report"]).arg(&report).output().unwrap();
+    let cfg = support::repo_file("rt-config/demo.toml");
+    let out = tiltcam().args(["run", "--config"]).arg(&cfg).args(["--seconds", "2", "--report"]).arg(&report).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v = json(&report);
     assert!(v["frames"]["captured"].as_u64().unwrap() > 0 && v["e2e"]["count"].as_u64().unwrap() > 0, "{v}");

@@ -5,6 +5,8 @@
 //! file` (the previous one kept), and reloading the saved file gives the
 //! same level again.
 
+mod support;
+
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -115,7 +117,7 @@ fn ctl_re_reference_teaches_the_level_saves_it_and_reloads_it() {
     let original = std::fs::read(&tkf).unwrap();
 
     // The cell: the platform held at 2.0° / -1.5°, measured against that reference.
-    let demo = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/demo.toml")).unwrap();
+    let demo = std::fs::read_to_string(support::repo_file("rt-config/demo.toml")).unwrap();
     let cfg_text = demo.replace("profile = \"demo\"", "profile = \"constant:2.0,-1.5\"") + &format!("\n[reference]\nfile = \"{}\"\n", tkf.display());
     assert!(cfg_text.contains("constant:2.0,-1.5"), "demo.toml's profile line changed: update this test");
     let cfg = dir.join("cell.toml");

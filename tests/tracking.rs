@@ -77,6 +77,11 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
     // A tracked frame costs less than a keyframe (undistort + ORB + matching + RANSAC).
     let c = s.cpu_ms_per_frame;
     assert!(c.tracked > 0.0 && c.tracked < c.keyframe, "{c:?}");
+    // The same per measured frame over its stages (medians).
+    assert!(c.tracked_median > 0.0 && c.tracked_median < c.keyframe_median && c.keyframe_median <= c.keyframe_p99, "{c:?}");
+    // Periodic keyframes are matched near the pose of the frame before (the
+    // first one and those after a lost track have no fresh prior).
+    assert!(s.keyframes_matched >= key.valid && s.keyframes_matched_near_prior * 2 >= s.keyframes_matched, "{} of {} keyframes near the prior", s.keyframes_matched_near_prior, s.keyframes_matched);
     let plc = s.plc.expect("the simulator link ran");
     assert_eq!(plc.errors + plc.timeouts, 0, "{plc:?}");
 }

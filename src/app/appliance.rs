@@ -64,7 +64,10 @@ pub struct StageSummary {
     pub max_us: u64,
     pub count: u64,
     pub wait_p99_us: u64,
+    /// The thread's CPU over the run, and its mean per frame of each kind it handled (µs).
     pub cpu_ms: f64,
+    pub cpu_us_per_keyframe: f64,
+    pub cpu_us_per_tracked: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -112,12 +115,14 @@ pub struct Summary {
     pub best_effort: bool,
     pub rt_grants: BTreeMap<String, String>,
     pub stages: BTreeMap<String, StageSummary>,
-    /// Thread CPU per frame of all pipeline stage threads: `mean` over every
-    /// captured frame (the whole run's stage-thread CPU, idle loops included),
-    /// `keyframe` / `tracked` the per-frame work attributed to each kind.
+    /// Thread CPU per frame of all pipeline stage threads (see `CpuPerFrame`).
     pub cpu_ms_per_frame: CpuPerFrame,
     /// Tracking between keyframes on (`[tracking] enabled`; `--no-tracking` turns it off).
     pub tracking: bool,
+    /// Keyframes the match stage matched, and those matched near a prior
+    /// pose (the last measurement's; `[matching] prior_radius_px`).
+    pub keyframes_matched: u64,
+    pub keyframes_matched_near_prior: u64,
     /// Frames by kind: the capture stage's decision, and the measurements (valid or not) of each kind.
     pub frame_kinds: BTreeMap<String, KindSummary>,
     pub plc: Option<PlcSummary>,
@@ -137,11 +142,20 @@ pub struct Summary {
     pub histograms: crate::telemetry::report::RunHistograms,
 }
 
+/// Thread CPU time per frame, ms.
 #[derive(Debug, Clone, Copy, Serialize, Default)]
 pub struct CpuPerFrame {
+    /// Every stage thread's CPU over the whole run (idle loops included) / captured frames.
     pub mean: f64,
+    /// The stage work attributed to each kind / frames of that kind (means).
     pub keyframe: f64,
     pub tracked: f64,
+    /// Per measured frame, the CPU its stages spent on it (`FrameHeader::cpu_ns`):
+    /// median and p99 by kind. What a frame costs, unmoved by a few slow ones.
+    pub keyframe_median: f64,
+    pub keyframe_p99: f64,
+    pub tracked_median: f64,
+    pub tracked_p99: f64,
 }
 
 /// One frame kind (keyframe / tracked) in the summary.
@@ -156,7 +170,9 @@ pub struct KindSummary {
     pub max_abs_deg: Axes,
     /// Capture → pose stage done, µs.
     pub pipeline_us: Percentiles,
+    /// Mean stage CPU per frame of this kind, and the median per measured frame.
     pub cpu_ms_per_frame: f64,
+    pub cpu_ms_median: f64,
 }
 
 /// Per-kind accumulators of the run's measurements.
@@ -625,10 +641,24 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         }
         stages.insert(
             STAGE_NAMES[r.stage].to_string(),
-            StageSummary { p50_us: p.p50, p99_us: p.p99, p999_us: p.p999, max_us: p.max, count: p.count, wait_p99_us: Percentiles::of(&r.wait_us).p99, cpu_ms: r.cpu_ns as f64 / 1e6 },
+            StageSummary {
+                p50_us: p.p50,
+                p99_us: p.p99,
+                p999_us: p.p999,
+                max_us: p.max,
+                count: p.count,
+                wait_p99_us: Percentiles::of(&r.wait_us).p99,
+                cpu_ms: r.cpu_ns as f64 / 1e6,
+                cpu_us_per_keyframe: r.cpu_by_kind_ns[0] as f64 / 1e3 / r.frames_by_kind[0].max(1) as f64,
+                cpu_us_per_tracked: r.cpu_by_kind_ns[1] as f64 / 1e3 / r.frames_by_kind[1].max(1) as f64,
+            },
         );
     }
     let frames = report.frames;
+    // CPU per measured frame over its stages, by kind (ms): median and p99.
+    let frame_cpu_ms = |k: usize, q: f64| {
+        report.stages.iter().filter_map(|r| r.frame_cpu_us.as_ref()).map(|h| &h[k]).find(|h| !h.is_empty()).map_or(0.0, |h| h.value_at_quantile(q) as f64 / 1e3)
+    };
     let plc_summary = match (&plc.client, &writer_stats) {
         (Some(c), Some(w)) => Some(PlcSummary {
             mode: plc.mode.clone(),
@@ -660,8 +690,14 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             mean: cpu_total_ns as f64 / 1e6 / frames.captured.max(1) as f64,
             keyframe: cpu_kind_ns[0] as f64 / 1e6 / captured_kind[0].max(1) as f64,
             tracked: cpu_kind_ns[1] as f64 / 1e6 / captured_kind[1].max(1) as f64,
+            keyframe_median: frame_cpu_ms(0, 0.5),
+            keyframe_p99: frame_cpu_ms(0, 0.99),
+            tracked_median: frame_cpu_ms(1, 0.5),
+            tracked_p99: frame_cpu_ms(1, 0.99),
         },
         tracking: cfg.tracking.enabled,
+        keyframes_matched: report.stages.iter().map(|r| r.keyframes_measured).sum(),
+        keyframes_matched_near_prior: report.stages.iter().map(|r| r.keyframes_guided).sum(),
         frame_kinds: ["keyframe", "tracked"]
             .iter()
             .enumerate()
@@ -675,6 +711,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
                     max_abs_deg: st.errors.max_abs(),
                     pipeline_us: Percentiles::of(&st.latency),
                     cpu_ms_per_frame: cpu_kind_ns[k] as f64 / 1e6 / captured_kind[k].max(1) as f64,
+                    cpu_ms_median: frame_cpu_ms(k, 0.5),
                 })
             })
             .collect(),
@@ -719,15 +756,23 @@ impl Summary {
         let p = &self.pipeline_us;
         println!("          capture→pose     p50 {} µs  p99 {} µs  max {} µs", p.p50, p.p99, p.max);
         for (name, s) in &self.stages {
-            println!("  {:<10} p50 {:>6} µs  p99 {:>6} µs  max {:>6} µs  queue p99 {:>6} µs  cpu {:>8.1} ms", name, s.p50_us, s.p99_us, s.max_us, s.wait_p99_us, s.cpu_ms);
+            println!(
+                "  {:<10} p50 {:>6} µs  p99 {:>6} µs  max {:>6} µs  queue p99 {:>6} µs  cpu {:>8.1} ms  per keyframe {:>6.0} µs  per tracked {:>5.0} µs",
+                name, s.p50_us, s.p99_us, s.max_us, s.wait_p99_us, s.cpu_ms, s.cpu_us_per_keyframe, s.cpu_us_per_tracked
+            );
         }
         let c = &self.cpu_ms_per_frame;
         println!("rate      {:.1} fps, {:.2} ms CPU per frame (pipeline threads; keyframe {:.2} ms, tracked {:.2} ms)", self.fps, c.mean, c.keyframe, c.tracked);
+        println!(
+            "cpu       per measured frame over its stages: keyframe median {:.2} ms (p99 {:.2}), tracked median {:.2} ms (p99 {:.2})",
+            c.keyframe_median, c.keyframe_p99, c.tracked_median, c.tracked_p99
+        );
         println!("kinds     tracking {}", if self.tracking { "on" } else { "off (ORB + matching on every frame)" });
+        println!("          {} of {} keyframes matched near the prior pose, the rest in the motion envelope", self.keyframes_matched_near_prior, self.keyframes_matched);
         for (name, k) in &self.frame_kinds {
             println!(
-                "  {:<9} captured {:>6}  measured {:>6} valid {:>6}  rms x {:.4}° y {:.4}°  capture→pose p50 {} µs p99 {} µs  cpu {:.2} ms/frame",
-                name, k.captured, k.measurements, k.valid, k.rms_deg.tilt_x, k.rms_deg.tilt_y, k.pipeline_us.p50, k.pipeline_us.p99, k.cpu_ms_per_frame
+                "  {:<9} captured {:>6}  measured {:>6} valid {:>6}  rms x {:.4}° y {:.4}°  capture→pose p50 {} µs p99 {} µs  cpu {:.2} ms/frame (median {:.2})",
+                name, k.captured, k.measurements, k.valid, k.rms_deg.tilt_x, k.rms_deg.tilt_y, k.pipeline_us.p50, k.pipeline_us.p99, k.cpu_ms_per_frame, k.cpu_ms_median
             );
         }
         if let Some(plc) = &self.plc {

@@ -186,6 +186,7 @@ impl AppConfig {
             SourceKind::Replay if self.source.dir.is_none() => bail!("source.kind = \"replay\" needs source.dir = \"DATASET-DIR\""),
             _ => {}
         }
+        self.matching.check().map_err(|e| anyhow!("{e}"))?;
         self.tracking.check().map_err(|e| anyhow!("{e}"))?;
         self.refine.check().map_err(|e| anyhow!("{e}"))?;
         if self.camera.model.is_some() && self.camera.file.is_some() {
@@ -224,7 +225,7 @@ mod tests {
     #[test]
     fn the_shipped_configs_parse() {
         for f in ["rt-config/demo.toml", "rt-config/plant-cell.toml"] {
-            let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(f);
+            let p = crate::repo_dir().join(f);
             AppConfig::load(&p).unwrap_or_else(|e| panic!("{f}: {e:#}"));
         }
     }

@@ -17,6 +17,10 @@
 //! min_captured = 1000
 //! [frames.max_dropped_by_reason]
 //! stale = 0
+//! [cpu_per_frame.keyframe]       # thread CPU of one frame over all stages, µs
+//! p50_us = 5000
+//! [cpu_per_frame.tracked]
+//! p50_us = 1500
 //! ```
 //!
 //! Latency keys: `p50_us`, `p90_us`, `p99_us`, `p999_us`, `p9999_us`,
@@ -93,6 +97,9 @@ pub struct Budget {
     pub stages: BTreeMap<String, LatencyLimits>,
     #[serde(default)]
     pub frames: FrameLimits,
+    /// By frame kind (`keyframe`, `tracked`): the CPU one measured frame cost over all stages.
+    #[serde(default)]
+    pub cpu_per_frame: BTreeMap<String, LatencyLimits>,
 }
 
 impl Budget {
@@ -113,6 +120,7 @@ impl Budget {
             && self.e2e.iter().next().is_none()
             && self.stages.values().all(|l| l.iter().next().is_none())
             && self.frames == FrameLimits::default()
+            && self.cpu_per_frame.values().all(|l| l.iter().next().is_none())
     }
 }
 
@@ -125,6 +133,9 @@ pub struct CliBudgets {
     pub max_stage_p99_us: Vec<String>,
     pub max_dropped: Option<u64>,
     pub require_realtime: bool,
+    /// Median CPU per keyframe / tracked frame over all stages, µs.
+    pub max_keyframe_cpu_p50_us: Option<u64>,
+    pub max_tracked_cpu_p50_us: Option<u64>,
 }
 
 impl CliBudgets {
@@ -144,6 +155,11 @@ impl CliBudgets {
             b.frames.max_dropped = Some(v);
         }
         b.require_realtime |= self.require_realtime;
+        for (kind, v) in [("keyframe", self.max_keyframe_cpu_p50_us), ("tracked", self.max_tracked_cpu_p50_us)] {
+            if let Some(v) = v {
+                b.cpu_per_frame.entry(kind.to_string()).or_default().set("p50_us", v);
+            }
+        }
         Ok(())
     }
 }
@@ -210,6 +226,14 @@ pub fn check(r: &ReportJson, b: &Budget) -> Vec<Verdict> {
         }
         check_latency(&mut out, &what, r.stages.get(stage), limits);
     }
+    for (kind, limits) in &b.cpu_per_frame {
+        let what = format!("cpu_per_frame.{kind}");
+        if !crate::telemetry::report::FRAME_KIND_NAMES.contains(&kind.as_str()) {
+            out.push(Verdict { ok: false, budget: what, detail: format!("no frame kind {kind:?} (keyframe, tracked)") });
+            continue;
+        }
+        check_latency(&mut out, &what, r.cpu_per_frame.get(kind), limits);
+    }
     out
 }
 
@@ -237,6 +261,12 @@ pub struct AcceptArgs {
     /// Fail when the run was best-effort.
     #[arg(long)]
     pub require_realtime: bool,
+    /// Median CPU per keyframe over all stages (thread CPU time), µs.
+    #[arg(long, value_name = "US")]
+    pub max_keyframe_cpu_p50_us: Option<u64>,
+    /// Median CPU per tracked frame over all stages, µs.
+    #[arg(long, value_name = "US")]
+    pub max_tracked_cpu_p50_us: Option<u64>,
 }
 
 pub fn accept_command(a: &AcceptArgs) -> Result<ExitCode> {
@@ -246,6 +276,8 @@ pub fn accept_command(a: &AcceptArgs) -> Result<ExitCode> {
         max_stage_p99_us: a.max_stage_p99_us.clone(),
         max_dropped: a.max_dropped,
         require_realtime: a.require_realtime,
+        max_keyframe_cpu_p50_us: a.max_keyframe_cpu_p50_us,
+        max_tracked_cpu_p50_us: a.max_tracked_cpu_p50_us,
     };
     accept(&a.report, a.budget.as_deref(), &cli)
 }
@@ -355,7 +387,7 @@ mod tests {
 
     #[test]
     fn budget_file_parses_and_names_a_bad_line() {
-        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rt-config/budget-example.toml")).unwrap();
+        let text = std::fs::read_to_string(crate::repo_dir().join("rt-config/budget-example.toml")).unwrap();
         let b = Budget::parse(&text, Path::new("budget-example.toml")).unwrap();
         assert!(b.require_realtime && b.e2e.p99_us.is_some() && !b.stages.is_empty() && b.frames.max_dropped.is_some(), "{b:?}");
         let e = Budget::parse("[e2e]\np99_us = 10\np98_us = 3\n", Path::new("b.toml")).unwrap_err().to_string();

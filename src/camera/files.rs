@@ -914,8 +914,8 @@ distortion_coefficients: !!opencv-matrix
 
     #[test]
     fn reads_the_real_opencv_calibration_file() {
-        let p = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/chessboard/opencv_calibration.yaml"));
-        let p = if p.exists() { p.to_path_buf() } else { Path::new("/work/shared/data/chessboard/opencv_calibration.yaml").to_path_buf() };
+        let p = crate::repo_dir().join("../shared/data/chessboard/opencv_calibration.yaml");
+        let p = if p.exists() { p } else { Path::new("/work/shared/data/chessboard/opencv_calibration.yaml").to_path_buf() };
         if !p.exists() {
             eprintln!("skipped: {} not present", p.display());
             return;

@@ -115,6 +115,10 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
     let mut threads = Vec::new();
     // The keyframe matcher (built here: the ORB stage needs its search bounds).
     let matcher = stages::keyframe::matcher(&spec.vision, &reference);
+    if let Some([x0, y0, x1, y1]) = matcher.search_bounds() {
+        let share = ((x1 - x0) * (y1 - y0)) as f64 / (spec.camera.width * spec.camera.height) as f64;
+        tracing::info!("keyframes: ORB searches x {x0}..{x1}, y {y0}..{y1} ({:.0} % of the image: where the motion envelope can put the platform)", share * 100.0);
+    }
 
     let spawn = |name: &str, ts: &ThreadSpec, f: Box<dyn FnOnce() -> Result<StageOutput> + Send>| -> Result<StageThread<Result<StageOutput>>> {
         spawn_stage(name, ts, policy, f).map_err(|e| anyhow!("{e}"))
@@ -124,8 +128,11 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
         let cam = spec.camera;
         let sensor_tracked = spec.vision.tracking.sensor_frames;
+        // Keyframes near a prior pose: only with tracking (else no pose is a frame old) and a prior radius.
+        let m = &spec.vision.matching;
+        let prior_max_age = (spec.vision.tracking.enabled && m.prior_radius_px > 0.0).then_some(m.prior_max_age_frames);
         threads.push(spawn("undistort", &spec.threads.undistort, Box::new(move || {
-            stages::undistort::run(&sh, &ln, &cam, sensor_tracked, &b).map(StageOutput::Stage)
+            stages::undistort::run(&sh, &ln, &cam, sensor_tracked, prior_max_age, &b).map(StageOutput::Stage)
         }))?);
     }
     {

@@ -85,6 +85,7 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
                 hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
                 hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
                 report.record_service(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000, hdr.stamps.t_out[STAGE_CAPTURE]);
+                hdr.cpu_ns = crate::rt::thread::current_thread_cpu_time_ns().saturating_sub(cpu0);
                 report.charge(kind, cpu0);
                 *sample.user_header_mut() = hdr;
                 let sent = match tx.delivered(sample.send()) {

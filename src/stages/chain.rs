@@ -229,7 +229,7 @@ impl Chain {
         self.want_key = ts.lost || ts.tracked < cfg.min_tracks || cfg.degraded(&outcome);
         Ok(ChainResult {
             outcome,
-            matches: MatchStats { raw: ts.attempted, screened: ts.tracked },
+            matches: MatchStats { raw: ts.attempted, screened: ts.tracked, ..Default::default() },
             features: 0,
             kind: FRAME_KIND_TRACKED,
             track: ts,

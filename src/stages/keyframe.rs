@@ -63,6 +63,9 @@ pub struct KeyframeMeasurer {
     strict: PoseConfig,
     refinement: Option<KeyframeRefinement>,
     plane: PlanePose,
+    /// The rectified camera, for the platform's box at a pose.
+    k: crate::camera::Intrinsics,
+    size: (u32, u32),
     /// The last measurement came from the refined pairs.
     refined: bool,
 }
@@ -78,7 +81,15 @@ impl KeyframeMeasurer {
             ..vision.pose.clone()
         };
         let seed_solver = PoseSolver::new(if refine.enabled { &seed_cfg } else { &vision.pose }, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
-        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, refined: false })
+        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, k: cam.intrinsics(), size: (cam.width, cam.height), refined: false })
+    }
+
+    /// `pose`, measured on frame `seq` against reference `epoch`, as the
+    /// prior for the keyframes upstream (with the platform's box at it).
+    pub fn prior(&self, seq: u64, epoch: u32, pose: &crate::geometry::se3::Se3) -> super::prior::PriorPose {
+        let (w, h) = self.size;
+        let b = super::prior::platform_box(pose, &self.plane, &self.k, w, h, super::prior::PLATFORM_BOX_MARGIN_PX).unwrap_or([0, 0, w, h]);
+        super::prior::PriorPose::new(seq, epoch, pose, b)
     }
 
     pub fn refinement(&self) -> Option<&KeyframeRefinement> {

@@ -12,6 +12,12 @@
 //! features whose box holds it only: a few dozen instead of all, which is
 //! cheaper and keeps most wrong partners from ever being candidates.
 //! Without one, every frame feature is compared with every reference feature.
+//!
+//! With a prior pose (`match_frame_near`: the appliance's last measured pose,
+//! a frame or two old, on its periodic keyframes), each reference feature is
+//! searched only within `prior_radius_px` of where that pose projects it:
+//! a handful of candidates per frame feature, and a wrong partner has to be
+//! both similar and in the right place to be taken.
 
 use crate::geometry::pnp::Correspondence;
 use crate::reference::ReferenceKeyframe;
@@ -29,11 +35,38 @@ pub struct MatchConfig {
     pub nms_cell_px: f32,
     /// Most pairs handed to the solver.
     pub max_pairs: usize,
+    /// Guided by a prior pose: a reference feature is a candidate only
+    /// within this many pixels (either axis) of where the prior pose
+    /// projects it. Covers the motion since the prior and its error:
+    /// tracked poses are within ~0.01°, and a degree of tilt moves the
+    /// platform's points by ~1.2 px here, so 6 px holds a prior ~4° off;
+    /// a prior farther off finds few pairs (`prior_min_pairs`). 0 = never
+    /// guided by a prior.
+    pub prior_radius_px: f32,
+    /// A prior older than this many frames is not used (the keyframe is
+    /// matched in the motion envelope instead).
+    pub prior_max_age_frames: u64,
+    /// Fewer screened pairs than this from the guided search: the prior is
+    /// taken to be wrong and the frame is matched again without it.
+    pub prior_min_pairs: usize,
 }
 
 impl Default for MatchConfig {
     fn default() -> Self {
-        MatchConfig { ratio: 0.8, max_distance: 64, nms_cell_px: 8.0, max_pairs: 400 }
+        MatchConfig { ratio: 0.8, max_distance: 64, nms_cell_px: 8.0, max_pairs: 400, prior_radius_px: 6.0, prior_max_age_frames: 6, prior_min_pairs: 40 }
+    }
+}
+
+impl MatchConfig {
+    /// Checks the values, naming the field (for the config loader).
+    pub fn check(&self) -> std::result::Result<(), String> {
+        if !(0.0..=200.0).contains(&self.prior_radius_px) {
+            return Err(format!("matching: prior_radius_px = {} (use 0..=200 pixels; 0 = never guided by a prior)", self.prior_radius_px));
+        }
+        if !(self.ratio > 0.0 && self.ratio <= 1.0) {
+            return Err(format!("matching: ratio = {} (use a value in (0, 1])", self.ratio));
+        }
+        Ok(())
     }
 }
 
@@ -164,6 +197,10 @@ pub struct MatchStats {
     pub raw: usize,
     /// Pairs written out after screening.
     pub screened: usize,
+    /// Descriptor comparisons made (the search's cost).
+    pub compared: usize,
+    /// Guided by a prior pose (`match_frame_near`).
+    pub guided: bool,
 }
 
 #[derive(Clone, Copy, Default)]
@@ -187,6 +224,8 @@ pub struct Matcher {
     reference_descriptors_words: Vec<[u64; 4]>,
     /// None: brute force over every reference feature.
     envelope: Option<Envelope>,
+    /// For `match_frame_near` (None with `prior_radius_px = 0`).
+    near: Option<NearGrid>,
 }
 
 #[inline]
@@ -204,11 +243,12 @@ fn hamming(a: &[u64; 4], b: &[u64; 4]) -> u32 {
 }
 
 /// Best and second-best distance of one descriptor over `candidates`
-/// (reference index, descriptor), and the best one's index.
+/// (reference index, descriptor), the best one's index, and how many were compared.
 #[inline(always)]
-fn best_two_in<'a>(q: &[u64; 4], candidates: impl Iterator<Item = (u32, &'a [u64; 4])>) -> (u32, u32, u32) {
-    let (mut best, mut second, mut at) = (u32::MAX, u32::MAX, 0u32);
+fn best_two_in<'a>(q: &[u64; 4], candidates: impl Iterator<Item = (u32, &'a [u64; 4])>) -> (u32, u32, u32, u32) {
+    let (mut best, mut second, mut at, mut n) = (u32::MAX, u32::MAX, 0u32, 0u32);
     for (j, r) in candidates {
+        n += 1;
         let d = hamming(q, r);
         if d < second {
             if d < best {
@@ -220,31 +260,119 @@ fn best_two_in<'a>(q: &[u64; 4], candidates: impl Iterator<Item = (u32, &'a [u64
             }
         }
     }
-    (best, second, at)
+    (best, second, at, n)
 }
 
-/// Best and second-best distance of one descriptor over the reference.
+/// Where a frame feature's partner is searched for.
+#[derive(Clone, Copy)]
+enum Search<'a> {
+    /// Every reference feature.
+    All,
+    /// The reference features the motion envelope allows at the feature's pixel.
+    Envelope(&'a Envelope),
+    /// The reference features the prior pose projects near the feature.
+    Near(&'a NearGrid),
+}
+
+/// `best_two_in` over the reference features `search` allows at (x, y);
+/// `at` is an index into `refs`.
 #[inline(always)]
-fn best_two(q: &[u64; 4], refs: &[[u64; 4]]) -> (u32, u32, u32) {
-    best_two_in(q, refs.iter().enumerate().map(|(j, r)| (j as u32, r)))
+fn best_two(q: &[u64; 4], refs: &[[u64; 4]], search: Search<'_>, x: f32, y: f32) -> (u32, u32, u32, u32) {
+    match search {
+        Search::All => best_two_in(q, refs.iter().enumerate().map(|(j, r)| (j as u32, r))),
+        Search::Envelope(env) => best_two_in(q, env.candidates(x, y).iter().map(|&j| (j, &refs[j as usize]))),
+        Search::Near(near) => best_two_in(q, near.around(x, y).map(|j| (j, &refs[j as usize]))),
+    }
 }
 
+/// `best_two` compiled with the popcnt instruction (one per 64 bits).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "popcnt")]
-unsafe fn best_two_popcnt(q: &[u64; 4], refs: &[[u64; 4]]) -> (u32, u32, u32) {
-    best_two(q, refs)
+unsafe fn best_two_popcnt(q: &[u64; 4], refs: &[[u64; 4]], search: Search<'_>, x: f32, y: f32) -> (u32, u32, u32, u32) {
+    best_two(q, refs, search, x, y)
 }
 
-/// `best_two` over the reference features `idx` only; `at` is an index into `refs`.
-#[inline(always)]
-fn best_two_of(q: &[u64; 4], refs: &[[u64; 4]], idx: &[u32]) -> (u32, u32, u32) {
-    best_two_in(q, idx.iter().map(|&j| (j, &refs[j as usize])))
+/// Where the prior pose projects each reference feature, bucketed by image
+/// cell (side `radius`, so a ±radius box spans at most 3 × 3 cells);
+/// rebuilt per guided keyframe into buffers sized once.
+struct NearGrid {
+    radius: f32,
+    cell: f32,
+    cells_x: usize,
+    cells_y: usize,
+    /// Compressed rows: the features projected into cell c are `order[start[c]..start[c + 1]]`.
+    start: Vec<u32>,
+    order: Vec<u32>,
+    /// Per reference feature: its projected pixel, and its cell (u32::MAX: not in view).
+    uv: Vec<[f32; 2]>,
+    cell_of: Vec<u32>,
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "popcnt")]
-unsafe fn best_two_of_popcnt(q: &[u64; 4], refs: &[[u64; 4]], idx: &[u32]) -> (u32, u32, u32) {
-    best_two_of(q, refs, idx)
+impl NearGrid {
+    fn new(radius: f32, reference: &ReferenceKeyframe) -> Self {
+        let cell = radius.max(4.0);
+        let cells_x = (reference.width as f32 / cell).ceil() as usize;
+        let cells_y = (reference.height as f32 / cell).ceil() as usize;
+        let n = reference.len();
+        NearGrid { radius, cell, cells_x, cells_y, start: vec![0; cells_x * cells_y + 1], order: vec![0; n], uv: vec![[0.0; 2]; n], cell_of: vec![u32::MAX; n] }
+    }
+
+    /// Project every reference feature through `pose` and bucket them.
+    fn project(&mut self, reference: &ReferenceKeyframe, pose: &crate::geometry::se3::Se3) {
+        let k = &reference.intrinsics;
+        let (r, t) = (pose.rot.matrix(), &pose.t);
+        let (w, h) = (self.cells_x as f32 * self.cell, self.cells_y as f32 * self.cell);
+        self.start.iter_mut().for_each(|c| *c = 0);
+        for (j, p) in reference.points.iter().enumerate() {
+            let x = nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let c = r * x + t;
+            self.cell_of[j] = u32::MAX;
+            if let Some(q) = k.project(&c) {
+                let (u, v) = (q.x as f32, q.y as f32);
+                if u >= 0.0 && v >= 0.0 && u < w && v < h {
+                    let cell = (v / self.cell) as usize * self.cells_x + (u / self.cell) as usize;
+                    self.uv[j] = [u, v];
+                    self.cell_of[j] = cell as u32;
+                    self.start[cell + 1] += 1;
+                }
+            }
+        }
+        for c in 1..self.start.len() {
+            self.start[c] += self.start[c - 1];
+        }
+        // Fill each cell from its end backwards (start[c + 1] counts down to start[c]).
+        for j in (0..self.cell_of.len()).rev() {
+            let c = self.cell_of[j];
+            if c != u32::MAX {
+                let slot = &mut self.start[c as usize + 1];
+                *slot -= 1;
+                self.order[*slot as usize] = j as u32;
+            }
+        }
+        // start[c + 1] now holds cell c's first index: shift back to CSR form.
+        for c in 0..self.start.len() - 1 {
+            self.start[c] = self.start[c + 1];
+        }
+        let last = self.start.len() - 1;
+        self.start[last] = self.cell_of.iter().filter(|&&c| c != u32::MAX).count() as u32;
+    }
+
+    /// The reference features projected within `radius` (either axis) of (x, y).
+    #[inline(always)]
+    fn around(&self, x: f32, y: f32) -> impl Iterator<Item = u32> + '_ {
+        let r = self.radius;
+        let span = |v: f32, n: usize| (((v - r) / self.cell).floor().max(0.0) as usize, (((v + r) / self.cell).floor().max(0.0) as usize).min(n - 1));
+        let (cx0, cx1) = span(x, self.cells_x);
+        let (cy0, cy1) = span(y, self.cells_y);
+        (cy0..=cy1).flat_map(move |cy| {
+            let row = cy * self.cells_x;
+            self.order[self.start[row + cx0] as usize..self.start[row + cx1 + 1] as usize].iter().copied()
+        })
+        .filter(move |&j| {
+            let [u, v] = self.uv[j as usize];
+            (u - x).abs() <= r && (v - y).abs() <= r
+        })
+    }
 }
 
 impl Matcher {
@@ -262,7 +390,17 @@ impl Matcher {
             cells_y,
             reference_descriptors_words: reference.descriptors.iter().map(words).collect(),
             envelope: None,
+            near: (cfg.prior_radius_px > 0.0).then(|| NearGrid::new(cfg.prior_radius_px, reference)),
         }
+    }
+
+    /// Can `match_frame_near` use a prior (`prior_radius_px` > 0)?
+    pub fn guides_by_prior(&self) -> bool {
+        self.near.is_some()
+    }
+
+    pub fn config(&self) -> &MatchConfig {
+        &self.cfg
     }
 
     /// Guide the matching by the platform's range of motion (see the module
@@ -285,36 +423,50 @@ impl Matcher {
         self.envelope.as_ref().map_or(self.reference_descriptors_words.len() as f64, Envelope::mean_candidates)
     }
 
-    /// Match `n` frame features against the reference and write the screened
+    /// Match `n` frame features against the reference (in the motion
+    /// envelope when there is one, else brute force) and write the screened
     /// pairs into `out`.
     pub fn match_frame(&mut self, reference: &ReferenceKeyframe, kps: &[Keypoint], desc: &[[u8; 32]], out: &mut [Correspondence]) -> MatchStats {
+        let envelope = self.envelope.take();
+        let search = envelope.as_ref().map_or(Search::All, Search::Envelope);
+        let stats = self.screen(reference, kps, desc, out, search);
+        self.envelope = envelope;
+        stats
+    }
+
+    /// Match guided by a prior pose: each reference feature is searched only
+    /// within `prior_radius_px` of where `prior` projects it. Without a
+    /// prior radius configured, as `match_frame`.
+    pub fn match_frame_near(&mut self, reference: &ReferenceKeyframe, kps: &[Keypoint], desc: &[[u8; 32]], out: &mut [Correspondence], prior: &crate::geometry::se3::Se3) -> MatchStats {
+        let Some(mut near) = self.near.take() else {
+            return self.match_frame(reference, kps, desc, out);
+        };
+        near.project(reference, prior);
+        let mut stats = self.screen(reference, kps, desc, out, Search::Near(&near));
+        stats.guided = true;
+        self.near = Some(near);
+        stats
+    }
+
+    /// Ratio test, one frame feature per reference feature, NMS and the cap,
+    /// over the candidates `search` gives each frame feature.
+    fn screen(&mut self, reference: &ReferenceKeyframe, kps: &[Keypoint], desc: &[[u8; 32]], out: &mut [Correspondence], search: Search<'_>) -> MatchStats {
         debug_assert_eq!(self.ref_best.len(), reference.len());
         let refs = &self.reference_descriptors_words;
         self.candidates.clear();
         self.ref_best.iter_mut().for_each(|b| *b = 0);
         #[cfg(target_arch = "x86_64")]
         let have_popcnt = std::arch::is_x86_feature_detected!("popcnt");
+        let mut compared = 0usize;
         for (i, d) in desc.iter().enumerate().take(kps.len()) {
             let q = words(d);
-            let (best, second, at) = match &self.envelope {
-                Some(env) => {
-                    let idx = env.candidates(kps[i].x, kps[i].y);
-                    #[cfg(target_arch = "x86_64")]
-                    // SAFETY: only called when the CPU has popcnt.
-                    let r = if have_popcnt { unsafe { best_two_of_popcnt(&q, refs, idx) } } else { best_two_of(&q, refs, idx) };
-                    #[cfg(not(target_arch = "x86_64"))]
-                    let r = best_two_of(&q, refs, idx);
-                    r
-                }
-                None => {
-                    #[cfg(target_arch = "x86_64")]
-                    // SAFETY: only called when the CPU has popcnt.
-                    let r = if have_popcnt { unsafe { best_two_popcnt(&q, refs) } } else { best_two(&q, refs) };
-                    #[cfg(not(target_arch = "x86_64"))]
-                    let r = best_two(&q, refs);
-                    r
-                }
-            };
+            let (x, y) = (kps[i].x, kps[i].y);
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: only called when the CPU has popcnt.
+            let (best, second, at, n) = if have_popcnt { unsafe { best_two_popcnt(&q, refs, search, x, y) } } else { best_two(&q, refs, search, x, y) };
+            #[cfg(not(target_arch = "x86_64"))]
+            let (best, second, at, n) = best_two(&q, refs, search, x, y);
+            compared += n as usize;
             if best > self.cfg.max_distance || (best as f32) >= self.cfg.ratio * second as f32 {
                 continue;
             }
@@ -371,7 +523,7 @@ impl Matcher {
             let p = reference.points[c.reference as usize];
             *o = Correspondence { u: kp.x, v: kp.y, x: p[0], y: p[1], z: p[2], score: 1.0 - c.distance as f32 / 256.0 };
         }
-        MatchStats { raw, screened: self.candidates.len() }
+        MatchStats { raw, screened: self.candidates.len(), compared, guided: false }
     }
 }
 
@@ -387,6 +539,9 @@ pub fn run(
     handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> anyhow::Result<super::StageReport> {
+    // A keyframe the undistort stage rectified around a prior pose
+    // (`hdr.prior_seq`) is matched near the newest prior still fresh; when
+    // that finds too few pairs (the prior was off), again in the envelope.
     use super::messages::{DropReason, Features, MatchSet, STAGE_MATCH, STAGE_ORB};
     let (_node, rx, tx) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("match")?;
@@ -427,7 +582,23 @@ pub fn run(
         let mut out = tx.loan_zeroed()?;
         let set: &mut MatchSet = out.payload_mut();
         let n = f.count as usize;
-        let stats = matcher.match_frame(&reference, &f.keypoints[..n], &f.descriptors[..n], &mut set.pairs);
+        let (kps, desc) = (&f.keypoints[..n], &f.descriptors[..n]);
+        let cfg = matcher.config();
+        let prior = shared.prior.newer_than(0).map(|(_, p)| p).filter(|p| hdr.prior_seq != 0 && p.usable_for(hdr.seq, hdr.ref_epoch, cfg.prior_max_age_frames));
+        let min_guided = cfg.prior_min_pairs;
+        let stats = match prior {
+            Some(p) => {
+                let near = matcher.match_frame_near(&reference, kps, desc, &mut set.pairs, &p.pose());
+                if near.screened >= min_guided {
+                    near
+                } else {
+                    let again = matcher.match_frame(&reference, kps, desc, &mut set.pairs);
+                    MatchStats { compared: near.compared + again.compared, ..again }
+                }
+            }
+            None => matcher.match_frame(&reference, kps, desc, &mut set.pairs),
+        };
+        report.count_keyframe(stats.guided);
         drop(input);
         if stats.screened < MIN_PAIRS {
             // A keyframe that found nothing (the next frame tries again).

@@ -113,9 +113,24 @@ pub struct FrameHeader {
     /// when it was captured): a re-reference takes effect from one frame on,
     /// in every stage alike.
     pub ref_epoch: u32,
+    /// Thread CPU time (ns) the stages have spent on this frame so far, added
+    /// by each stage as the frame departs (`StageReport::depart`): the pose
+    /// stage records the sum per frame kind (median CPU per keyframe / tracked frame).
+    pub cpu_ns: u64,
+    /// A keyframe guided by a prior pose (`prior.rs`): the prior's frame
+    /// (0: not guided), and the box (x0, y0, x1, y1) the undistort stage
+    /// rectified and ORB searches: the platform at the prior pose.
+    pub prior_seq: u64,
+    pub search_box: [u16; 4],
 }
 
 impl FrameHeader {
+    /// The guided keyframe's search box, if it has one.
+    pub fn search_box(&self) -> Option<[u32; 4]> {
+        let [x0, y0, x1, y1] = self.search_box.map(u32::from);
+        (self.prior_seq != 0 && x1 > x0 && y1 > y0).then_some([x0, y0, x1, y1])
+    }
+
     pub fn dropped(&self) -> Option<DropReason> {
         (self.drop_reason != 0).then(|| DropReason::from_u8(self.drop_reason))
     }

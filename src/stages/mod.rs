@@ -11,6 +11,7 @@ pub mod matcher;
 pub mod messages;
 pub mod orb;
 pub mod pose;
+pub mod prior;
 pub mod refine;
 pub mod track;
 pub mod undistort;
@@ -97,6 +98,9 @@ pub struct Shared {
     /// Interval histograms for the periodic reports: each stage takes its
     /// recorder once (`StageReport::with_intervals`), the reporter the collectors.
     pub intervals: crate::telemetry::interval::RunIntervals,
+    /// The newest valid pose, from the pose stage to the keyframe stages
+    /// upstream (`prior.rs`): never waits, never allocates.
+    pub prior: Latest<prior::PriorPose>,
 }
 
 /// Where the stages find their state for a new reference (re-reference while
@@ -170,6 +174,7 @@ impl Shared {
             latched_alarm: Default::default(),
             snapshot: Default::default(),
             intervals: crate::telemetry::interval::RunIntervals::new(monotonic_ns()),
+            prior: Latest::new(prior::PriorPose::default()),
         }
     }
 
@@ -234,6 +239,15 @@ pub struct StageReport {
     pub cpu_by_kind_ns: [u64; 2],
     /// The same values for the periodic reports, handed over per interval.
     pub interval: Option<crate::telemetry::interval::IntervalRecorder<crate::telemetry::interval::StageInterval>>,
+    /// Thread CPU time when the frame in hand arrived (`arrive`), ns.
+    cpu_mark_ns: u64,
+    /// The last stage only (`with_frame_cpu`): each measured frame's CPU
+    /// time over every stage (µs), by FRAME_KIND_* — what a frame costs,
+    /// where `cpu_by_kind_ns` / frames is only a mean.
+    pub frame_cpu_us: Option<[Histogram<u64>; 2]>,
+    /// The match stage: keyframes matched, and those matched near a prior pose.
+    pub keyframes_measured: u64,
+    pub keyframes_guided: u64,
 }
 
 pub fn new_histogram() -> Histogram<u64> {
@@ -242,7 +256,39 @@ pub fn new_histogram() -> Histogram<u64> {
 
 impl StageReport {
     pub fn new(stage: usize) -> Self {
-        StageReport { stage, service_us: new_histogram(), wait_us: new_histogram(), frames: 0, cpu_ns: 0, frames_by_kind: [0; 2], cpu_by_kind_ns: [0; 2], interval: None }
+        StageReport {
+            stage,
+            service_us: new_histogram(),
+            wait_us: new_histogram(),
+            frames: 0,
+            cpu_ns: 0,
+            frames_by_kind: [0; 2],
+            cpu_by_kind_ns: [0; 2],
+            interval: None,
+            cpu_mark_ns: 0,
+            frame_cpu_us: None,
+            keyframes_measured: 0,
+            keyframes_guided: 0,
+        }
+    }
+
+    /// A keyframe matched (by the match stage); `guided`: near a prior pose.
+    pub fn count_keyframe(&mut self, guided: bool) {
+        self.keyframes_measured += 1;
+        self.keyframes_guided += guided as u64;
+    }
+
+    /// Also record each frame's CPU over all stages (the pose stage, where frames end).
+    pub fn with_frame_cpu(mut self) -> Self {
+        self.frame_cpu_us = Some([new_histogram(), new_histogram()]);
+        self
+    }
+
+    /// Record a finished frame's CPU over all stages (`FrameHeader::cpu_ns`).
+    pub fn record_frame_cpu(&mut self, hdr: &FrameHeader) {
+        if let Some(h) = &mut self.frame_cpu_us {
+            h[(hdr.kind as usize).min(1)].saturating_record((hdr.cpu_ns / 1000).max(1));
+        }
     }
 
     /// Also record into this run's interval histograms (periodic reports).
@@ -276,6 +322,7 @@ impl StageReport {
 
     /// Stamp arrival; returns the arrival time. `prev` = upstream stage index.
     pub fn arrive(&mut self, hdr: &mut FrameHeader, prev: usize) -> u64 {
+        self.cpu_mark_ns = crate::rt::thread::current_thread_cpu_time_ns();
         let now = monotonic_ns();
         hdr.stamps.t_in[self.stage] = now;
         let sent = hdr.stamps.t_out[prev];
@@ -291,6 +338,7 @@ impl StageReport {
 
     /// Stamp departure.
     pub fn depart(&mut self, hdr: &mut FrameHeader) {
+        hdr.cpu_ns += crate::rt::thread::current_thread_cpu_time_ns().saturating_sub(self.cpu_mark_ns);
         let now = monotonic_ns();
         hdr.stamps.t_out[self.stage] = now;
         self.record_service(now.saturating_sub(hdr.stamps.t_in[self.stage]) / 1000, now);

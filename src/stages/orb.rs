@@ -61,7 +61,7 @@ pub struct OrbExtractor {
 /// Pixels ORB needs around a keypoint (its patch and FAST's ring): the
 /// search box is widened by this, so a feature inside it is described from
 /// real pixels.
-const ORB_BORDER: u32 = 32;
+pub const ORB_BORDER: u32 = 32;
 
 /// `cv::KeyPoint` as OpenCV 4 lays it out (Point2f pt; float size, angle,
 /// response; int octave, class_id). The opencv crate boxes every KeyPoint it
@@ -264,6 +264,19 @@ impl OrbExtractor {
     }
 }
 
+/// The common part of two optional boxes (x0, y0, x1, y1); None = everywhere.
+pub fn intersect(a: Option<[u32; 4]>, b: Option<[u32; 4]>) -> Option<[u32; 4]> {
+    match (a, b) {
+        (Some(a), Some(b)) => {
+            let c = [a[0].max(b[0]), a[1].max(b[1]), a[2].min(b[2]), a[3].min(b[3])];
+            // Disjoint: an empty box (nothing to search), not "everywhere".
+            Some(if c[2] > c[0] && c[3] > c[1] { c } else { [c[0], c[1], c[0], c[1]] })
+        }
+        (a, None) => a,
+        (None, b) => b,
+    }
+}
+
 /// The ORB stage loop: rect → features.
 /// `bounds`: where keyframe features can match at all (the keyframe
 /// matcher's `search_bounds()`; None: the whole image).
@@ -283,11 +296,11 @@ pub fn run(
         let rx = links.frames_rx(&node, "rect")?;
         let tx = links.tx::<Features>(&node, "features")?;
         let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
-        let mut orb = OrbExtractor::new(cfg)?;
-        orb.set_search_bounds(bounds);
-        Ok((node, rx, (tx, drops), orb))
+        Ok((node, rx, (tx, drops), OrbExtractor::new(cfg)?))
     })?;
     let (tx, drops) = tx;
+    // Where keyframe features can match at all (this reference's envelope).
+    let mut bounds = bounds;
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let mut report = super::StageReport::new(STAGE_ORB).with_intervals(shared);
     let len = (width * height) as usize;
@@ -298,10 +311,12 @@ pub fn run(
         // A new reference has its own search bounds.
         if hdr.ref_epoch != epoch {
             if let Some(b) = handoffs.orb_bounds.take(hdr.ref_epoch) {
-                orb.set_search_bounds(b);
+                bounds = b;
                 epoch = hdr.ref_epoch;
             }
         }
+        // A keyframe guided by a prior pose was rectified only around the platform: search there.
+        orb.set_search_bounds(intersect(bounds, hdr.search_box()));
         if let Some(why) = super::unusable_image(shared, STAGE_ORB, &hdr, t_in, input.payload().len(), len) {
             super::forward_drop(&drops, shared, &hdr, why)?;
             continue;

@@ -216,11 +216,13 @@ pub fn run(
         Ok((node, rx, (seed_tx, images)))
     })?;
     let (seed_tx, mut images) = seed_tx;
-    let mut report = super::StageReport::new(STAGE_POSE).with_intervals(shared);
+    let mut report = super::StageReport::new(STAGE_POSE).with_intervals(shared).with_frame_cpu();
     // The reference epoch the level rotation belongs to, and the newest
     // epoch measured validly (told to `Shared::measured_epoch` on change).
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let mut measured_epoch = 0u32;
+    // Whether the keyframes upstream may be guided by the newest pose.
+    let mut prior_gate = super::prior::PriorGate::default();
     while let Some(input) = super::next_input_from(&rx, shared, STAGE_POSE, &[STAGE_MATCH, STAGE_TRACK])? {
         let set: &MatchSet = &input;
         let mut hdr = set.hdr;
@@ -272,6 +274,7 @@ pub fn run(
             keyframes.measure(solver, &set.pairs[..n], image.as_ref().map(|s| s.payload()), hdr.seq)?.outcome
         };
         report.depart(&mut hdr);
+        report.record_frame_cpu(&hdr);
         let mut m = Measurement { seq: hdr.seq, t_capture_ns: hdr.t_capture_ns, t_measured_ns: hdr.stamps.t_out[STAGE_POSE], truth: hdr.truth, kind: hdr.kind, ref_epoch: epoch, ..Default::default() };
         outcome.write_into(&mut m);
         if !tracked && shared.snapshot.wanted() {
@@ -280,6 +283,20 @@ pub fn run(
             shared.snapshot.offer(hdr.seq, image.as_ref().map(|s| s.payload()), pose, (outcome.tilt_x_deg, outcome.tilt_y_deg));
         }
         drop(image);
+        // The prior pose for the keyframes upstream: every valid pose, unless
+        // a keyframe guided by one just failed (then none until one without succeeds).
+        if !tracked {
+            let was_open = prior_gate.open();
+            prior_gate.keyframe(hdr.prior_seq != 0, outcome.valid);
+            if was_open && !prior_gate.open() {
+                shared.prior.publish(super::prior::PriorPose::default());
+            }
+        }
+        if outcome.valid && prior_gate.open() {
+            if let Some(pose) = solver.last_pose {
+                shared.prior.publish(keyframes.prior(hdr.seq, epoch, &pose));
+            }
+        }
         filter.apply(&mut m);
         if m.is_valid() {
             shared.accounting.measured();

@@ -56,6 +56,43 @@ impl Undistorter {
         debug_assert_eq!(dst_mat.data() as *const u8, dst as *const u8, "remap reallocated its output");
         Ok(())
     }
+
+    /// Rectify only the box `b` (x0, y0, x1, y1, exclusive ends; clipped to
+    /// the image) into raw memory, and set every other pixel to 0: a
+    /// keyframe guided by a prior pose is only looked at where the platform is.
+    ///
+    /// # Safety
+    /// As `apply_raw`.
+    pub unsafe fn apply_box_raw(&self, src: &[u8], dst: *mut u8, b: [u32; 4]) -> Result<()> {
+        ensure!(src.len() == self.pixels(), "undistort: frame has {} bytes, expected {}", src.len(), self.pixels());
+        let (w, h) = (self.width as usize, self.height as usize);
+        let [x0, y0, x1, y1] = [b[0].min(w as u32), b[1].min(h as u32), b[2].min(w as u32), b[3].min(h as u32)].map(|v| v as usize);
+        if x1 <= x0 || y1 <= y0 {
+            // SAFETY: dst has w*h writable bytes (the caller's promise).
+            unsafe { std::ptr::write_bytes(dst, 0, w * h) };
+            return Ok(());
+        }
+        let src_mat = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, src)?;
+        let mut dst_mat = Mat::new_rows_cols_with_data_unsafe(self.height, self.width, core::CV_8UC1, dst.cast(), core::Mat_AUTO_STEP)?;
+        let rect = core::Rect::new(x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32);
+        {
+            let mut dst_box = Mat::roi_mut(&mut dst_mat, rect)?;
+            let (m1, m2) = (Mat::roi(&self.map1, rect)?, Mat::roi(&self.map2, rect)?);
+            // The maps hold absolute source coordinates: the box's pixels read the whole frame as they must.
+            imgproc::remap(&src_mat, &mut dst_box, &m1, &m2, imgproc::INTER_LINEAR, core::BORDER_CONSTANT, Scalar::all(0.0))?;
+        }
+        debug_assert_eq!(dst_mat.data() as *const u8, dst as *const u8, "remap reallocated its output");
+        // SAFETY: every range below lies inside the w*h bytes of dst.
+        unsafe {
+            std::ptr::write_bytes(dst, 0, y0 * w);
+            for y in y0..y1 {
+                std::ptr::write_bytes(dst.add(y * w), 0, x0);
+                std::ptr::write_bytes(dst.add(y * w + x1), 0, w - x1);
+            }
+            std::ptr::write_bytes(dst.add(y1 * w), 0, (h - y1) * w);
+        }
+        Ok(())
+    }
 }
 
 /// Rectifying only parts of a frame, from the same fixed-point table as
@@ -128,7 +165,18 @@ impl RegionRectifier {
 /// rect_track (tracked frames, to the track stage). With `sensor_tracked`
 /// the tracked frames are passed on as the sensor delivered them (the track
 /// stage undistorts only its points): a copy instead of a remap.
-pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &CameraModel, sensor_tracked: bool, barrier: &std::sync::Barrier) -> Result<super::StageReport> {
+///
+/// `prior_max_age`: keyframes with a prior pose at most this many frames
+/// old (`prior.rs`) are rectified only in the platform's box at that pose,
+/// widened by what ORB reads around its search box; None: always whole.
+pub fn run(
+    shared: &super::Shared,
+    links: &crate::rt::channel::Links,
+    cam: &CameraModel,
+    sensor_tracked: bool,
+    prior_max_age: Option<u64>,
+    barrier: &std::sync::Barrier,
+) -> Result<super::StageReport> {
     use super::messages::{DropReason, MatchSet, STAGE_CAPTURE, STAGE_UNDISTORT};
     let len = (cam.width * cam.height) as usize;
     let (_node, rx, tx, und) = super::start_together(shared, barrier, || {
@@ -155,9 +203,20 @@ pub fn run(shared: &super::Shared, links: &crate::rt::channel::Links, cam: &Came
         let mut out = tx.publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("undistort: loan: {e:?}"))?;
         // SAFETY: the loaned slice has `len` bytes, exclusively ours until sent;
         // remap writes every one of them.
+        // A keyframe with a fresh prior pose: only the platform's box at it.
+        let prior = match (tracked, prior_max_age) {
+            (false, Some(age)) => shared.prior.newer_than(0).map(|(_, p)| p).filter(|p| p.usable_for(hdr.seq, hdr.ref_epoch, age)),
+            _ => None,
+        };
         if tracked && sensor_tracked {
             // SAFETY: both are `len` bytes (checked above), distinct samples.
             unsafe { std::ptr::copy_nonoverlapping(input.payload().as_ptr(), out.payload_mut().as_mut_ptr().cast::<u8>(), len) };
+        } else if let Some(p) = prior {
+            let [x0, y0, x1, y1] = p.platform_box;
+            hdr.prior_seq = p.seq;
+            hdr.search_box = [x0, y0, x1, y1].map(|v| v.min(u16::MAX as u32) as u16);
+            let b = super::orb::ORB_BORDER;
+            unsafe { und.apply_box_raw(input.payload(), out.payload_mut().as_mut_ptr().cast(), [x0.saturating_sub(b), y0.saturating_sub(b), x1 + b, y1 + b])? };
         } else {
             unsafe { und.apply_raw(input.payload(), out.payload_mut().as_mut_ptr().cast())? };
         }

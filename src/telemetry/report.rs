@@ -36,6 +36,10 @@ pub const PLOT_FILE: &str = "report.svg";
 pub const E2E_TAG: &str = "e2e";
 /// Queue-wait tags are `STAGE.wait`.
 pub const WAIT_SUFFIX: &str = ".wait";
+/// CPU per frame over all stages: tags `cpu.keyframe`, `cpu.tracked`.
+pub const CPU_PREFIX: &str = "cpu.";
+/// The frame kinds CPU per frame is reported for, by FRAME_KIND_*.
+pub const FRAME_KIND_NAMES: [&str; 2] = ["keyframe", "tracked"];
 
 /// One latency distribution in report.json, µs.
 #[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
@@ -111,6 +115,10 @@ pub struct ReportJson {
     pub queue_wait: BTreeMap<String, LatencyJson>,
     /// Capture → registers acknowledged by the PLC (count 0 without a PLC link).
     pub e2e: LatencyJson,
+    /// Thread CPU time of each measured frame over every stage, µs, by frame
+    /// kind (`keyframe`, `tracked`). In the end-of-run report only.
+    #[serde(default)]
+    pub cpu_per_frame: BTreeMap<String, LatencyJson>,
 }
 
 /// What a report says besides the histograms.
@@ -135,6 +143,8 @@ pub struct StageHistograms {
 pub struct RunHistograms {
     pub stages: Vec<StageHistograms>,
     pub e2e_us: Option<Histogram<u64>>,
+    /// CPU per measured frame over all stages (µs), by frame kind name.
+    pub frame_cpu_us: BTreeMap<String, Histogram<u64>>,
 }
 
 /// Pipeline position of a stage name (unknown names after the known ones).
@@ -150,7 +160,13 @@ impl RunHistograms {
             .map(|r| StageHistograms { name: STAGE_NAMES[r.stage].to_string(), service_us: r.service_us.clone(), wait_us: r.wait_us.clone() })
             .collect();
         stages.sort_by_key(|s| stage_rank(&s.name));
-        RunHistograms { stages, e2e_us: e2e_us.cloned() }
+        let mut frame_cpu_us = BTreeMap::new();
+        for h in reports.iter().filter_map(|r| r.frame_cpu_us.as_ref()) {
+            for (name, h) in FRAME_KIND_NAMES.iter().zip(h).filter(|(_, h)| !h.is_empty()) {
+                frame_cpu_us.insert(name.to_string(), h.clone());
+            }
+        }
+        RunHistograms { stages, e2e_us: e2e_us.cloned(), frame_cpu_us }
     }
 
     /// Every tag of an interval log added up: `STAGE` service, `STAGE.wait`, `e2e`.
@@ -159,6 +175,10 @@ impl RunHistograms {
         for (tag, h) in log.merged()? {
             if tag == E2E_TAG {
                 out.e2e_us = Some(h);
+                continue;
+            }
+            if let Some(kind) = tag.strip_prefix(CPU_PREFIX) {
+                out.frame_cpu_us.insert(kind.to_string(), h);
                 continue;
             }
             let (name, wait) = match tag.strip_suffix(WAIT_SUFFIX) {
@@ -203,6 +223,7 @@ pub fn report_json(snap: &Snapshot, h: &RunHistograms, complete: bool, seconds: 
         stages: h.stages.iter().map(|s| (s.name.clone(), LatencyJson::of(&s.service_us))).collect(),
         queue_wait: h.stages.iter().filter(|s| !s.wait_us.is_empty()).map(|s| (s.name.clone(), LatencyJson::of(&s.wait_us))).collect(),
         e2e: h.e2e_us.as_ref().map(LatencyJson::of).unwrap_or_default(),
+        cpu_per_frame: h.frame_cpu_us.iter().map(|(k, h)| (k.clone(), LatencyJson::of(h))).collect(),
     }
 }
 
@@ -261,6 +282,12 @@ pub fn render_text(meta: &ReportJson, h: &RunHistograms) -> String {
         Some(e) => row(&mut s, E2E_TAG, e),
         None => {
             let _ = writeln!(s, "  (no PLC acknowledgements: no PLC link in this run)");
+        }
+    }
+    if !h.frame_cpu_us.is_empty() {
+        let _ = writeln!(s, "CPU per frame, all stages (thread CPU time, µs)");
+        for (kind, h) in &h.frame_cpu_us {
+            row(&mut s, kind, h);
         }
     }
     if !meta.rt_grants.is_empty() {
@@ -694,6 +721,10 @@ impl Reporter {
                 hlog::append_interval(&mut out, E2E_TAG, &rest, a, Duration::from_nanos(now_ns.saturating_sub(self.e2e_logged_until_ns)))?;
             }
         }
+        // CPU per frame goes into the log once, over the whole run (only the final report has it).
+        for (kind, h) in &fin.frame_cpu_us {
+            hlog::append_interval(&mut out, &format!("{CPU_PREFIX}{kind}"), h, Duration::ZERO, Duration::from_nanos(now_ns.saturating_sub(self.start_ns)))?;
+        }
         self.append(&out)?;
         let meta = report_json(snap, fin, true, self.offset(now_ns).as_secs_f64(), self.start_wall);
         write_files(&self.dir, &meta, fin)?;
@@ -807,6 +838,7 @@ mod tests {
                 StageHistograms { name: "orb".into(), service_us: hist((0..1000).map(|i| 8000 + i)), wait_us: hist((0..1000).map(|i| 5 + i % 3)) },
             ],
             e2e_us: Some(hist((0..990).map(|i| 13_000 + 3 * i))),
+            frame_cpu_us: [("keyframe".to_string(), hist((0..90).map(|i| 4000 + i))), ("tracked".to_string(), hist((0..900).map(|i| 700 + i % 50)))].into(),
         }
     }
 
@@ -837,11 +869,15 @@ mod tests {
         assert_eq!(back.stages[1].service_us, run().stages[1].service_us);
         assert_eq!(back.stages[1].wait_us, run().stages[1].wait_us);
         assert_eq!(back.e2e_us, run().e2e_us);
+        assert_eq!(back.frame_cpu_us, run().frame_cpu_us);
+        assert_eq!(v["cpu_per_frame"]["keyframe"]["count"], 90);
+        assert_eq!(v["cpu_per_frame"]["tracked"]["p50_us"], hist([724]).value_at_quantile(0.5));
         assert!(log.intervals.iter().all(|i| (i.length.as_secs_f64() - 33.3).abs() < 0.01), "one whole-run interval each");
         // text: every percentile column and the accounting
         let text = std::fs::read_to_string(dir.join(TEXT_FILE)).unwrap();
         assert!(text.contains("p99.99") && text.contains("accounting exact") && text.contains("BEST-EFFORT") && text.contains("dropped stale: 4"), "{text}");
         let orb_row = text.lines().find(|l| l.trim_start().starts_with("orb ")).unwrap();
+        assert!(text.contains("CPU per frame") && text.lines().any(|l| l.trim_start().starts_with("keyframe") && l.contains(" 90 ")), "{text}");
         assert!(orb_row.split_whitespace().nth(1) == Some("1000"), "{orb_row}");
         // re-rendering from json + hlog gives the same files
         let svg = std::fs::read_to_string(dir.join(PLOT_FILE)).unwrap();
