@@ -36,6 +36,9 @@ fn stages(c: &mut Criterion) {
     let mut rect = vec![0u8; n];
     c.bench_function("undistort remap 704x396", |b| b.iter(|| und.apply(black_box(&frame), &mut rect).unwrap()));
     und.apply(&frame, &mut rect).unwrap();
+    let rr = tiltcam::stages::undistort::RegionRectifier::new(&und).unwrap();
+    let mut rect2 = vec![0u8; n];
+    c.bench_function("undistort in Rust (RegionRectifier, whole frame)", |b| b.iter(|| rr.apply_box(black_box(&frame), &mut rect2, 0, 0, cam.width as i32, cam.height as i32)));
 
     let mut orb = OrbExtractor::new(&vision.orb).unwrap();
     let mut kps = vec![Keypoint::default(); MAX_FEATURES];
