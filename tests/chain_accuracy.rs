@@ -224,7 +224,7 @@ fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_
     // Per search: compared, screened, good (within 3 px of the truth).
     let (mut compared, mut screened, mut good) = ([0usize; 2], [0usize; 2], [0usize; 2]);
     let mut wrong_prior_pairs = Vec::new();
-    for (i, (tilt, img)) in rendered_frames(&renderer, 10, 717).iter().enumerate() {
+    for (tilt, img) in rendered_frames(&renderer, 10, 717).iter() {
         und.apply(img, &mut rect).unwrap();
         let n = orb.extract(&rect, cam.width, cam.height, &mut kps, &mut desc).unwrap();
         let (rot, t) = renderer.pose(tilt);

@@ -124,7 +124,7 @@ fn screening_raises_the_good_match_ratio_on_the_real_graf_scene() {
     let orb_cfg = OrbConfig::default();
     let r = extract(&mut OrbExtractor::for_reference(&orb_cfg).unwrap(), &img1, w, hgt);
     let kf = keyframe_of(&r, w, hgt);
-    let ratio_only = MatchConfig { ratio: MatchConfig::default().ratio, max_distance: 256, nms_cell_px: 1.0, max_pairs: 100_000 };
+    let ratio_only = MatchConfig { max_distance: 256, nms_cell_px: 1.0, max_pairs: 100_000, ..MatchConfig::default() };
     eprintln!("pair  | OpenCV recipe xcheck good/n ratio | tiltcam ORB ({} ref / frame feats): xcheck good/n ratio | ratio+1:1 good/n ratio | full screening good/n ratio", r.kps.len());
     let mut ratios = Vec::new();
     for k in [2, 3] {
