@@ -59,6 +59,11 @@ fn stages(c: &mut Criterion) {
     // Guided by the platform's range of motion, as keyframes are matched by default ([refine] envelope_*).
     let mut guided = Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(env.as_ref(), &reference);
     c.bench_function("match in the motion envelope + ratio + NMS", |b| b.iter(|| guided.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs)));
+    // Near a prior pose, as the appliance's periodic keyframes are ([matching] prior_radius_px):
+    // the last pose, a frame old, here the frame's own 0.05° off.
+    let (pr, pt) = renderer.pose(&Tilt { tilt_x_deg: tilt.tilt_x_deg + 0.05, ..tilt });
+    let prior = tiltcam::geometry::se3::Se3::new(pr, pt);
+    c.bench_function("match near a prior pose + ratio + NMS", |b| b.iter(|| guided.match_frame_near(&reference, &kps[..nf], &desc[..nf], &mut pairs, black_box(&prior))));
 
     let mut solver = PoseSolver::new(&vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
     c.bench_function("pose ransac + LM + tilt sigma", |b| b.iter(|| solver.solve(black_box(&pairs[..np]), false, 7)));

@@ -111,9 +111,14 @@ enum Command {
         /// Seed of everything that varies per image; the same seed renders the same set.
         #[arg(long, default_value_t = 7)]
         seed: u64,
-        /// Sensor noise σ, gray levels (continuous, classes21 and the reference image; hard and refuse draw their own).
+        /// Sensor noise σ, gray levels (continuous, classes21 and the reference image's frames; hard and refuse draw their own).
         #[arg(long, default_value_t = 2.0)]
         noise: f64,
+        /// The reference image is the mean of this many frames of the level
+        /// platform (as `tiltcam reference --image A --image B …` averages
+        /// them at commissioning); 1: a single frame.
+        #[arg(long, default_value_t = tiltcam::dataset::synth::DEFAULT_REFERENCE_FRAMES)]
+        reference_frames: u32,
         /// Another platform and floor: the seed of their textures (the reference is rendered from them too).
         #[arg(long)]
         texture_seed: Option<u64>,
@@ -154,8 +159,8 @@ enum Command {
         /// Seed of the rendered sets (as `tiltcam synth --seed`).
         #[arg(long, default_value_t = 7)]
         seed: u64,
-        /// Comma-separated sets: continuous, classes21, hard, refuse.
-        #[arg(long, default_value = "continuous,classes21,hard,refuse")]
+        /// Comma-separated sets: continuous, classes21, hard, refuse; continuous-sN / classes21-sN at noise σ N.
+        #[arg(long, default_value = "continuous,continuous-s3,classes21,hard,refuse")]
         sets: String,
         /// Comma-separated methods: pnp, homography, epipolar, each optionally with -unscreened.
         #[arg(long, default_value = "pnp,pnp-unscreened,homography,epipolar")]
@@ -200,7 +205,9 @@ fn main() -> ExitCode {
             };
             tiltcam::app::ctl(&socket, r)
         }
-        Command::Synth { out, kind, count, seed, noise, texture_seed, force } => tiltcam::app::synth(&out, &kind, count, seed, noise, texture_seed, force),
+        Command::Synth { out, kind, count, seed, noise, reference_frames, texture_seed, force } => {
+            tiltcam::app::synth(&out, &kind, count, seed, tiltcam::app::eval::SynthNoise { sigma: noise, reference_frames }, texture_seed, force)
+        }
         Command::Eval { dataset, json, config, method, no_screening } => tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening),
         Command::EvalTable { out, json, count, seed, sets, methods, config, keep } => {
             tiltcam::app::eval_table(tiltcam::app::EvalTableArgs { out, json, count, seed, sets, methods, config, keep })

@@ -338,7 +338,7 @@ fn reference_from_a_chessboard_on_the_rendered_platform() {
     let scene = SceneConfig::default();
     let renderer = Renderer::new(&cam, &scene);
     let mut level = vec![0u8; (cam.width * cam.height) as usize];
-    renderer.render_reference(2.0, 77, &mut level);
+    renderer.render_reference(2.0, 77, 1, &mut level);
     let board = Board::new(BoardSize { cols: 9, rows: 6 }, 0.03);
     let r_ref = Rotation3::new(Vector3::from(scene.plane_rvec));
     let t_ref = Vector3::from(scene.plane_tvec);
@@ -462,16 +462,22 @@ fn a_v4l2_run_loads_the_keyframe_and_says_what_is_missing() {
     assert!(e.contains("[reference] file") && e.contains("tiltcam reference"), "{e}");
     let e = err(&format!("{base}[reference]\nfile = \"nothere.tkf\"\n"));
     assert!(e.contains("nothere.tkf: file not found"), "{e}");
-    // a real keyframe: the reference is accepted, then the missing camera is named
-    let mut level = vec![0u8; (cam.width * cam.height) as usize];
-    Renderer::new(&cam, &SceneConfig::default()).render_reference(0.0, 1, &mut level);
+    // a real keyframe, taught from two frames of the still platform (averaged):
+    // the reference is accepted, then the missing camera is named
+    let (mut level, mut level2) = (vec![0u8; (cam.width * cam.height) as usize], vec![0u8; (cam.width * cam.height) as usize]);
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
+    renderer.render_reference(2.0, 1, 1, &mut level);
+    renderer.render_reference(2.0, 2, 1, &mut level2);
     write_png_gray(&work.join("level.png"), cam.width, cam.height, &level).unwrap();
+    write_png_gray(&work.join("level2.png"), cam.width, cam.height, &level2).unwrap();
     let s = SceneConfig::default();
     let o = tiltcam()
         .args(["reference", "--camera"])
         .arg(work.join("camera.yaml"))
         .arg("--image")
         .arg(work.join("level.png"))
+        .arg("--image")
+        .arg(work.join("level2.png"))
         .arg(format!("--plane-rvec={}", list(&s.plane_rvec)))
         .arg(format!("--plane-tvec={}", list(&s.plane_tvec)))
         .arg(format!("--extent={}", list(&s.platform_extent)))
@@ -480,6 +486,8 @@ fn a_v4l2_run_loads_the_keyframe_and_says_what_is_missing() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, _, taught) = tiltcam::dataset::read_png_gray(&work.join("ref/images/reference.png")).unwrap();
+    assert!(taught.iter().zip(level.iter().zip(&level2)).all(|(&t, (&a, &b))| t == ((a as u32 + b as u32 + 1) / 2) as u8), "reference.png is the frames' rounded mean");
     let with_ref = format!("{base}[reference]\nfile = \"ref/reference.tkf\"\n");
     let e = err(&with_ref);
     assert!(e.contains("/dev/video-tiltcam-none") && e.contains("no such device"), "{e}");

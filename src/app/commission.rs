@@ -297,8 +297,11 @@ pub struct ReferenceArgs {
     #[arg(long)]
     pub camera: PathBuf,
     /// Image of the level platform, as the camera delivers it (distorted).
-    #[arg(long)]
-    pub image: PathBuf,
+    /// Give it several times (frames of the still platform, same exposure):
+    /// they are averaged, which divides the reference's sensor noise by
+    /// √N — and every later measurement compares a frame with this image.
+    #[arg(long, required = true)]
+    pub image: Vec<PathBuf>,
     /// Inner corners WxH of a chessboard lying flat on the level platform.
     #[arg(long, requires = "square", conflicts_with_all = ["plane_rvec", "plane_tvec"], required_unless_present = "plane_rvec")]
     pub board: Option<BoardSize>,
@@ -344,7 +347,7 @@ pub fn teach(cam: &CameraModel, image: &[u8], board_img: Option<&[u8]>, a: &Refe
     let mean = image.iter().map(|&v| v as f64).sum::<f64>() / n;
     let sd = (image.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
     if sd < 2.0 {
-        bail!("{}: the image is blank (mean {mean:.0}, contrast σ {sd:.1} gray levels): lens cap, lights, exposure or the wrong camera?", a.image.display());
+        bail!("{}: the image is blank (mean {mean:.0}, contrast σ {sd:.1} gray levels): lens cap, lights, exposure or the wrong camera?", a.first_image().display());
     }
     let (plane, board) = match (a.board, a.plane_rvec, a.plane_tvec) {
         (Some(bs), _, _) => {
@@ -355,7 +358,7 @@ pub fn teach(cam: &CameraModel, image: &[u8], board_img: Option<&[u8]>, a: &Refe
             let board = Board::new(bs, square / 1000.0);
             let src = board_img.unwrap_or(image);
             let g = crate::camera::chessboard::GrayImage { width: cam.width, height: cam.height, pixels: src.to_vec() };
-            let which = a.board_image.as_ref().unwrap_or(&a.image);
+            let which = a.board_image.as_deref().unwrap_or(a.first_image());
             let corners = find_corners(&g, bs, false)?.ok_or_else(|| {
                 anyhow!(
                     "{}: no {bs} board found — --board counts the INNER corners (10x7 squares = 9x6); the whole board must be in view, flat on the platform, sharp and evenly lit",
@@ -377,7 +380,7 @@ pub fn teach(cam: &CameraModel, image: &[u8], board_img: Option<&[u8]>, a: &Refe
         // OrbExtractor::extract fails inside OpenCV (an empty descriptor Mat)
         // when the image has no corner at all: say what that means.
         if format!("{e:#}").contains("Mat is not continuous") {
-            anyhow!("{}: ORB found no corners at all — 0 features on the platform (need {MIN_REFERENCE_FEATURES}): the surface is too plain, dark or out of focus", a.image.display())
+            anyhow!("{}: ORB found no corners at all — 0 features on the platform (need {MIN_REFERENCE_FEATURES}): the surface is too plain, dark or out of focus", a.first_image().display())
         } else {
             e
         }
@@ -387,11 +390,31 @@ pub fn teach(cam: &CameraModel, image: &[u8], board_img: Option<&[u8]>, a: &Refe
         if a.board_image.is_none() {
             dropped = drop_board_features(&mut kf, board, bp);
             if kf.len() < MIN_REFERENCE_FEATURES {
-                bail!("{}: without the board's own features only {} remain on the platform (need {MIN_REFERENCE_FEATURES}): the board hides the texture — photograph the platform again without the board and pass the board photo as --board-image", a.image.display(), kf.len());
+                bail!("{}: without the board's own features only {} remain on the platform (need {MIN_REFERENCE_FEATURES}): the board hides the texture — photograph the platform again without the board and pass the board photo as --board-image", a.first_image().display(), kf.len());
             }
         }
     }
     Ok(Taught { plane, keyframe: kf, board_features_dropped: dropped, board_rms_px: board.map(|(_, bp)| bp.rms_px) })
+}
+
+impl ReferenceArgs {
+    /// The first `--image` (the one errors name).
+    pub fn first_image(&self) -> &Path {
+        &self.image[0]
+    }
+}
+
+/// The mean of the `--image` frames of the still platform (rounded), each
+/// checked against the calibration's size.
+fn load_averaged(paths: &[PathBuf], cam: &CameraModel) -> Result<Vec<u8>> {
+    let mut sum = vec![0u32; (cam.width * cam.height) as usize];
+    for p in paths {
+        for (s, &v) in sum.iter_mut().zip(&load_image(p, cam)?) {
+            *s += v as u32;
+        }
+    }
+    let n = paths.len().max(1) as u32;
+    Ok(sum.iter().map(|&s| ((s + n / 2) / n) as u8).collect())
 }
 
 fn load_image(path: &Path, cam: &CameraModel) -> Result<Vec<u8>> {
@@ -412,7 +435,7 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
         Some(p) => AppConfig::load(p)?.vision(),
         None => AppConfig::parse(super::DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?.vision(),
     };
-    let image = load_image(&a.image, &cam)?;
+    let image = load_averaged(&a.image, &cam)?;
     let board_img = a.board_image.as_ref().map(|p| load_image(p, &cam)).transpose()?;
     let t = teach(&cam, &image, board_img.as_deref(), a, &vision)?;
     let tex = check_texture(&t.keyframe);

@@ -21,9 +21,18 @@ pub const WRONG_DEG: f64 = 0.5;
 /// A screened match is good when the ground-truth pose puts its 3D point this close (px).
 pub const GOOD_MATCH_PX: f64 = 3.0;
 
-pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, texture_seed: Option<u64>, overwrite: bool) -> Result<()> {
+/// `tiltcam synth`'s sensor noise: σ of the frames (gray levels), and how
+/// many such frames the reference image is the mean of.
+#[derive(Debug, Clone, Copy)]
+pub struct SynthNoise {
+    pub sigma: f64,
+    pub reference_frames: u32,
+}
+
+pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: SynthNoise, texture_seed: Option<u64>, overwrite: bool) -> Result<()> {
     let kind: SynthKind = kind.parse().map_err(|e: String| anyhow!("--kind: {e}"))?;
-    let mut opts = SynthOptions { count, seed, noise_sigma: noise, overwrite, ..SynthOptions::default() };
+    anyhow::ensure!(noise.reference_frames >= 1, "--reference-frames {}: the reference is the mean of at least 1 frame", noise.reference_frames);
+    let mut opts = SynthOptions { count, seed, noise_sigma: noise.sigma, reference_frames: noise.reference_frames, overwrite, ..SynthOptions::default() };
     if let Some(t) = texture_seed {
         opts.scene.texture_seed = t;
     }
@@ -433,11 +442,47 @@ impl std::str::FromStr for MethodRun {
     }
 }
 
+/// One set of the accuracy table: a kind of `tiltcam synth` at a nominal
+/// sensor noise (`continuous-s3`: continuous at σ 3; the hard and refuse
+/// kinds draw their own noise).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TableSet {
+    pub kind: SynthKind,
+    pub noise: f64,
+}
+
+impl TableSet {
+    /// `kind`, or `kind-sN` at another noise than synth's default.
+    pub fn name(&self) -> String {
+        if self.noise == SynthOptions::default().noise_sigma {
+            self.kind.to_string()
+        } else {
+            format!("{}-s{}", self.kind, self.noise)
+        }
+    }
+}
+
+impl std::str::FromStr for TableSet {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (kind, noise) = match s.split_once("-s") {
+            Some((k, n)) => (k, Some(n.parse::<f64>().map_err(|_| format!("'{s}': write KIND-sN with N the noise σ in gray levels, e.g. continuous-s3"))?)),
+            None => (s, None),
+        };
+        let kind: SynthKind = kind.parse()?;
+        match (kind, noise) {
+            (SynthKind::Hard | SynthKind::Refuse, Some(_)) => Err(format!("'{s}': {kind} draws its own noise; -sN applies to continuous and classes21")),
+            (_, Some(n)) if !(n.is_finite() && n >= 0.0) => Err(format!("'{s}': the noise σ must be ≥ 0")),
+            (_, n) => Ok(TableSet { kind, noise: n.unwrap_or(SynthOptions::default().noise_sigma) }),
+        }
+    }
+}
+
 /// What `tiltcam eval-table` measures.
 #[derive(Debug, Clone)]
 pub struct TableOptions {
     /// Sets to render, in table order.
-    pub sets: Vec<SynthKind>,
+    pub sets: Vec<TableSet>,
     /// Images per set (classes21, hard and refuse: rounded to whole classes / cases, at least one each).
     pub count: usize,
     pub seed: u64,
@@ -488,22 +533,23 @@ pub fn accuracy_table(opts: &TableOptions) -> Result<AccuracyTable> {
     }
     let result = (|| {
         let mut table = AccuracyTable { command: opts.command.clone(), seed: opts.seed, sets: Vec::new(), runs: Vec::new(), seconds: 0.0, load_average: load_average() };
-        for &kind in &opts.sets {
-            let dir = root.join(kind.to_string());
+        for set in &opts.sets {
+            let (kind, name) = (set.kind, set.name());
+            let dir = root.join(&name);
             let per_group = (opts.count as f64 / kind.groups() as f64).round().max(1.0) as usize;
-            let so = SynthOptions { count: Some(per_group), seed: opts.seed, overwrite: true, progress: false, ..SynthOptions::default() };
+            let so = SynthOptions { count: Some(per_group), seed: opts.seed, noise_sigma: set.noise, overwrite: true, progress: false, ..SynthOptions::default() };
             let summary = write_synthetic_dataset(&dir, kind, &so).with_context(|| format!("eval-table: rendering the {kind} set into {}", dir.display()))?;
             if opts.progress {
                 eprintln!("eval-table: {summary}");
             }
-            table.sets.push((kind.to_string(), per_group, summary.images, summary.seconds));
+            table.sets.push((name.clone(), per_group, summary.images, summary.seconds));
             for m in &opts.methods {
                 let t = Instant::now();
                 let report = evaluate(&dir, &opts.vision, m.method, m.screening)?;
                 if opts.progress {
-                    eprintln!("eval-table: {kind} × {}: {} valid, {} invalid, {} valid_but_wrong ({:.1} s)", m.name(), report.valid, report.invalid, report.valid_but_wrong, t.elapsed().as_secs_f64());
+                    eprintln!("eval-table: {name} × {}: {} valid, {} invalid, {} valid_but_wrong ({:.1} s)", m.name(), report.valid, report.invalid, report.valid_but_wrong, t.elapsed().as_secs_f64());
                 }
-                table.runs.push((kind.to_string(), m.name(), report));
+                table.runs.push((name.clone(), m.name(), report));
             }
         }
         table.seconds = t0.elapsed().as_secs_f64();
@@ -515,14 +561,21 @@ pub fn accuracy_table(opts: &TableOptions) -> Result<AccuracyTable> {
     result
 }
 
-fn set_description(kind: &str) -> &'static str {
-    match kind {
-        "continuous" => "tilts uniform in ±10° on both axes, yaw ±1°, gain 0.85–1.15, offset ±8, noise σ 1.5–2.5 gray levels",
+fn set_description(set: &str) -> String {
+    if let Ok(TableSet { kind, noise }) = set.parse::<TableSet>() {
+        if set != kind.to_string() {
+            let (lo, hi) = (0.75 * noise, 1.25 * noise);
+            return format!("as `{kind}`, at noise σ {lo}–{hi} gray levels (nominal {noise}; the reference the mean of 16 such frames)");
+        }
+    }
+    match set {
+        "continuous" => "tilts uniform in ±10° on both axes, yaw ±1°, gain 0.85–1.15, offset ±8, noise σ 1.5–2.5 gray levels (nominal 2); the reference image the mean of 16 frames at that noise, as commissioning takes it",
         "classes21" => "the study's 21 classes (0°, x+1..x+10, y+1..y+10), yaw ±0.5°, light and noise as continuous",
         "hard" => "tilts as continuous; gain 0.6–1.4, offset ±20, extra vignetting ≤ 40 %, light gradient ±20 %, noise σ 1–5, and per case: light only, defocus (disc r 0.7–2 px), motion blur (1.5–5 px), vibration (0.05–0.3° during the exposure), a robot arm over 5–40 % of the view hiding at most half the platform, glare (saturated core), all combined (arm ≤ 25 %, glare, 1–3 px blur); all expect=valid",
         "refuse" => "all expect=invalid: covered lens, black frame, saturated (15–40x overexposed), another scene (other textures), no platform (floor only), a robot arm hiding 60–80 % of the platform",
         _ => "",
     }
+    .to_string()
 }
 
 fn fmt_axes(a: &Axes, digits: usize) -> String {

@@ -107,7 +107,7 @@ pub fn ctl(socket: &Path, request: control::ControlRequest) -> Result<ExitCode> 
     }
 }
 
-pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: f64, texture_seed: Option<u64>, force: bool) -> Result<ExitCode> {
+pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: eval::SynthNoise, texture_seed: Option<u64>, force: bool) -> Result<ExitCode> {
     eval::synth(out, kind, count, seed, noise, texture_seed, force)?;
     Ok(ExitCode::SUCCESS)
 }
@@ -145,7 +145,7 @@ pub struct EvalTableArgs {
 
 pub fn eval_table(a: EvalTableArgs) -> Result<ExitCode> {
     let list = |s: &str| s.split(',').map(str::trim).filter(|x| !x.is_empty()).map(String::from).collect::<Vec<_>>();
-    let sets = list(&a.sets).iter().map(|k| k.parse()).collect::<Result<Vec<crate::dataset::SynthKind>, String>>().map_err(|e| anyhow::anyhow!("--sets: {e}"))?;
+    let sets = list(&a.sets).iter().map(|k| k.parse()).collect::<Result<Vec<eval::TableSet>, String>>().map_err(|e| anyhow::anyhow!("--sets: {e}"))?;
     let methods = list(&a.methods).iter().map(|m| m.parse()).collect::<Result<Vec<eval::MethodRun>, String>>().map_err(|e| anyhow::anyhow!("--methods: {e} (add -unscreened for no screening)"))?;
     // the command as given, so the document says how to make it again
     let command = std::iter::once("tiltcam".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");

@@ -92,6 +92,10 @@ pub fn classes21() -> Vec<(String, Tilt)> {
 }
 
 /// How to render a dataset.
+/// Frames averaged into a synthetic reference image by default: what
+/// commissioning is told to take (README, "Commissioning").
+pub const DEFAULT_REFERENCE_FRAMES: u32 = 16;
+
 #[derive(Debug, Clone)]
 pub struct SynthOptions {
     /// Continuous: number of images (default 200). Classes21: images *per
@@ -103,8 +107,12 @@ pub struct SynthOptions {
     pub seed: u64,
     /// Nominal sensor noise, gray levels (one sigma); images vary it ±25 %.
     /// Hard and refuse sets draw their own (1–5 and 1–3 gray levels); the
-    /// reference image has this one.
+    /// reference image's frames have this one.
     pub noise_sigma: f64,
+    /// The reference image is the mean of this many frames of the level
+    /// platform, as commissioning takes it (`tiltcam reference --image` given
+    /// several frames); 1 = a single frame, with the frames' full noise.
+    pub reference_frames: u32,
     pub camera: CameraModel,
     pub scene: SceneConfig,
     /// Continuous: tilts are uniform in ±max_tilt_deg on both axes.
@@ -122,6 +130,7 @@ impl Default for SynthOptions {
             count: None,
             seed: 1,
             noise_sigma: 2.0,
+            reference_frames: DEFAULT_REFERENCE_FRAMES,
             camera: CameraModel::study(),
             scene: SceneConfig::default(),
             max_tilt_deg: 10.0,
@@ -280,7 +289,7 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
         pivot: opts.scene.pivot,
         platform_extent: Some(opts.scene.platform_extent),
     };
-    renderer.render_reference(opts.noise_sigma, opts.seed, &mut buf);
+    renderer.render_reference(opts.noise_sigma, opts.seed, opts.reference_frames, &mut buf);
     write_png_gray(&out.join(&reference.image), w, h, &buf)?;
     write_reference_yaml(&out.join(REFERENCE_FILE), &reference)?;
 

@@ -67,11 +67,19 @@ fn classes21_dataset_writes_opens_and_matches_the_renderer() {
         assert_eq!(loader.load_gray(&e.path, &mut img).unwrap(), (176, 99));
         assert!(img == want, "{} differs from its rendering", e.file);
     }
-    // the reference image is the level platform
+    // the reference image is the level platform, the mean of opts.reference_frames exposures
     let (w, h, refimg) = read_png_gray(&ds.reference_image_path()).unwrap();
     assert_eq!((w, h), (176, 99));
-    renderer.render(&FrameParams { noise_sigma: 2.0, noise_seed: frame_seed(11, u64::MAX), ..FrameParams::clean(Default::default()) }, &mut want);
+    renderer.render_reference(2.0, 11, opts.reference_frames, &mut want);
     assert!(refimg == want);
+    // ... whose noise is σ/√N: against the noise-free level platform
+    let mut clean = vec![0u8; want.len()];
+    renderer.render(&FrameParams::clean(Default::default()), &mut clean);
+    let mut one = vec![0u8; want.len()];
+    renderer.render_reference(2.0, 11, 1, &mut one);
+    let rms = |a: &[u8]| (a.iter().zip(&clean).map(|(&x, &c)| (x as f64 - c as f64).powi(2)).sum::<f64>() / a.len() as f64).sqrt();
+    let (n1, nn) = (rms(&one), rms(&refimg));
+    assert!(opts.reference_frames >= 4 && nn < 0.5 * n1, "one frame σ {n1:.2}, the mean of {} σ {nn:.2}", opts.reference_frames);
     // a second run into the same directory is refused unless asked for
     let e = write_synthetic_dataset(&d.0, SynthKind::Classes21, &opts).unwrap_err().to_string();
     assert!(e.contains("already holds a dataset"), "{e}");

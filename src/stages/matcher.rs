@@ -293,8 +293,9 @@ unsafe fn best_two_popcnt(q: &[u64; 4], refs: &[[u64; 4]], search: Search<'_>, x
 }
 
 /// Where the prior pose projects each reference feature, bucketed by image
-/// cell (side `radius`, so a ±radius box spans at most 3 × 3 cells);
-/// rebuilt per guided keyframe into buffers sized once.
+/// cell (side 2·radius, so a ±radius box spans at most 2 × 2 cells: few
+/// cells to clear and sum per keyframe, few to visit per feature); rebuilt
+/// per guided keyframe into buffers sized once.
 struct NearGrid {
     radius: f32,
     cell: f32,
@@ -310,7 +311,7 @@ struct NearGrid {
 
 impl NearGrid {
     fn new(radius: f32, reference: &ReferenceKeyframe) -> Self {
-        let cell = radius.max(4.0);
+        let cell = (2.0 * radius).max(8.0);
         let cells_x = (reference.width as f32 / cell).ceil() as usize;
         let cells_y = (reference.height as f32 / cell).ceil() as usize;
         let n = reference.len();

@@ -170,11 +170,19 @@ impl Renderer {
         FrameParams { tilt, gain, offset, noise_sigma, noise_seed: frame_seed(seed, index) }
     }
 
-    /// The level platform under nominal light (gain 1, offset 0), as the
-    /// camera sees it with `noise_sigma` of sensor noise: a reference image.
-    pub fn render_reference(&self, noise_sigma: f64, seed: u64, out: &mut [u8]) {
-        let p = FrameParams { tilt: Tilt::default(), gain: 1.0, offset: 0.0, noise_sigma, noise_seed: frame_seed(seed, u64::MAX) };
-        self.render(&p, out);
+    /// The level platform under nominal light (gain 1, offset 0) as
+    /// commissioning records it: the mean of `frames` exposures, each with
+    /// `noise_sigma` of sensor noise (`tiltcam reference --image …` averages
+    /// the frames it is given the same way; the mean's noise is σ/√frames).
+    pub fn render_reference(&self, noise_sigma: f64, seed: u64, frames: u32, out: &mut [u8]) {
+        let frames = frames.max(1);
+        let mut sum = vec![0u32; out.len()];
+        for k in 0..frames as u64 {
+            let p = FrameParams { tilt: Tilt::default(), gain: 1.0, offset: 0.0, noise_sigma, noise_seed: frame_seed(seed, u64::MAX - k) };
+            self.render(&p, out);
+            sum.iter_mut().zip(out.iter()).for_each(|(s, &v)| *s += v as u32);
+        }
+        out.iter_mut().zip(&sum).for_each(|(o, &s)| *o = ((s + frames / 2) / frames) as u8);
     }
 
     /// Share of the image covered by the platform's top face at `tilt`.
