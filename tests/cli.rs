@@ -1,10 +1,9 @@
 //! The `tiltcam` binary as a user runs it.
 
-use std::process::Command;
+mod support;
 
-fn tiltcam() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-}
+
+use support::tiltcam;
 
 #[test]
 fn demo_writes_the_summary_json_with_the_documented_keys() {

@@ -7,7 +7,6 @@ mod support;
 
 use nalgebra::{Rotation3, Vector3};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::Arc;
 use tiltcam::app::appliance::build_source;
 use tiltcam::app::commission::{collect_live_views, views_of_folder, KEYFRAME_FILE};
@@ -23,15 +22,10 @@ use tiltcam::source::synthetic::{Renderer, SceneConfig};
 use tiltcam::source::{FrameMeta, FrameSource, SourceError};
 use tiltcam::stages::chain::Chain;
 
-fn tiltcam() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-}
+use support::tiltcam;
 
 fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("tiltcam-comm-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    support::fresh_dir(&format!("comm-{name}"))
 }
 
 /// ../shared/data/NAME beside the clone (CI), else /work/shared/data/NAME.

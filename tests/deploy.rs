@@ -14,10 +14,7 @@ fn repo(p: &str) -> PathBuf {
 }
 
 fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("tiltcam-test-deploy-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    support::fresh_dir(&format!("test-deploy-{name}"))
 }
 
 fn install(args: &[&str]) -> (Option<i32>, String, String) {

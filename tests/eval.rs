@@ -1,16 +1,15 @@
 //! `tiltcam synth` → `tiltcam eval` as a user runs them, and the replay source
 //! through the real pipeline.
 
+mod support;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use tiltcam::app::appliance::{run_appliance, RunOptions};
 use tiltcam::app::config::{AppConfig, PlcMode, SourceKind};
 use tiltcam::app::DEMO_CONFIG;
 use tiltcam::dataset::{write_synthetic_dataset, SynthKind, SynthOptions};
 
-fn tiltcam() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-}
+use support::tiltcam;
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("tiltcam-{name}-{}", std::process::id()));

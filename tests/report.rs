@@ -64,10 +64,7 @@ const HDR_JAR: &str = "/usr/share/java/hdrhistogram.jar";
 const SETUP_HINT: &str = "run `bash tests/peers/setup-peers.sh` (tests/run.sh does)";
 
 fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("tiltcam-test-report-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    support::fresh_dir(&format!("test-report-{name}"))
 }
 
 /// Per tag: (intervals, total count, max) as HdrHistogram's Java HistogramLogReader reads the log.
@@ -362,9 +359,7 @@ fn the_60_fps_demo_config_loads() {
 // Through the binary, on a real 3-second demo run
 // ---------------------------------------------------------------------------
 
-fn tiltcam() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-}
+use support::tiltcam;
 
 /// One `tiltcam demo --seconds 3 --every 0 --report DIR` for every test here.
 fn demo_report() -> &'static Path {

@@ -9,21 +9,16 @@ mod support;
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Output, Stdio};
 use std::time::{Duration, Instant};
 use tiltcam::app::commission::KEYFRAME_FILE;
 use tiltcam::dataset::{write_synthetic_dataset, Dataset, SynthKind, SynthOptions};
 use tiltcam::reference::file::read_keyframe;
 
-fn tiltcam() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-}
+use support::tiltcam;
 
 fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("tiltcam-reref-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    support::fresh_dir(&format!("reref-{name}"))
 }
 
 fn list(v: &[f64]) -> String {

@@ -15,3 +15,19 @@ pub fn repo() -> PathBuf {
 pub fn repo_file(rel: &str) -> PathBuf {
     repo().join(rel)
 }
+
+/// The tiltcam binary cargo built for these tests.
+#[allow(dead_code)]
+pub fn tiltcam() -> std::process::Command {
+    std::process::Command::new(env!("CARGO_BIN_EXE_tiltcam"))
+}
+
+/// A fresh, empty directory for one test, `tiltcam-{name}-{pid}` in the
+/// temp directory (whatever an earlier run left there is removed first).
+#[allow(dead_code)]
+pub fn fresh_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("tiltcam-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
