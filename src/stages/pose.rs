@@ -249,6 +249,12 @@ pub fn run(
             }
             if !tracked {
                 shared.snapshot.offer(hdr.seq, None, None, (0.0, 0.0));
+                // A keyframe near a prior that found no features or too few
+                // matches failed as much as one measured invalid (a stale or
+                // overrun one says nothing about the prior).
+                if matches!(why, DropReason::NoFeatures | DropReason::TooFewMatches) {
+                    update_prior_gate(shared, &mut prior_gate, hdr.prior_seq != 0, false);
+                }
             }
             shared.accounting.dropped(why);
             let mut m = Measurement {
@@ -286,11 +292,7 @@ pub fn run(
         // The prior pose for the keyframes upstream: every valid pose, unless
         // a keyframe guided by one just failed (then none until one without succeeds).
         if !tracked {
-            let was_open = prior_gate.open();
-            prior_gate.keyframe(hdr.prior_seq != 0, outcome.valid);
-            if was_open && !prior_gate.open() {
-                shared.prior.publish(super::prior::PriorPose::default());
-            }
+            update_prior_gate(shared, &mut prior_gate, hdr.prior_seq != 0, outcome.valid);
         }
         if outcome.valid && prior_gate.open() {
             if let Some(pose) = solver.last_pose {
@@ -354,6 +356,16 @@ pub fn run(
     }
     super::finish(shared, STAGE_POSE);
     Ok(report.closed())
+}
+
+/// A keyframe's outcome to the prior gate; when it closes (a keyframe near
+/// a prior failed), the prior upstream is withdrawn at once.
+fn update_prior_gate(shared: &super::Shared, gate: &mut super::prior::PriorGate, guided: bool, valid: bool) {
+    let was_open = gate.open();
+    gate.keyframe(guided, valid);
+    if was_open && !gate.open() {
+        shared.prior.publish(super::prior::PriorPose::default());
+    }
 }
 
 /// Hand a measurement to the PLC writer (newest value) and the optional tap.
