@@ -48,6 +48,23 @@ fn tilts_within_ten_degrees_are_measured_to_a_tenth_of_a_degree() {
     assert!(rms.tilt_x <= 0.1 && rms.tilt_y <= 0.1, "rms {rms:?}");
 }
 
+/// The study's camera, the default scene, the default vision settings and
+/// the scene's reference keyframe.
+fn scene() -> (CameraModel, Renderer, VisionConfig, Arc<tiltcam::reference::ReferenceKeyframe>) {
+    let cam = CameraModel::study();
+    let renderer = Renderer::new(&cam, &SceneConfig::default());
+    let vision = VisionConfig::default();
+    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    (cam, renderer, vision, reference)
+}
+
+/// How many of `pairs` are good matches: the true pose (`rot`, `t`) puts
+/// their 3D point within 3 px of their pixel.
+fn good_pairs(cam: &CameraModel, rot: &nalgebra::Rotation3<f64>, t: &nalgebra::Vector3<f64>, pairs: &[tiltcam::geometry::Correspondence]) -> usize {
+    let k = cam.intrinsics();
+    pairs.iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count()
+}
+
 /// The rendered frames of the refinement tests: tilts uniform in ±10°, small
 /// yaw, sensor noise σ 3 gray levels (the target conditions).
 fn rendered_frames(renderer: &Renderer, n: usize, seed: u64) -> Vec<(Tilt, Vec<u8>)> {
@@ -73,10 +90,7 @@ fn rendered_frames(renderer: &Renderer, n: usize, seed: u64) -> Vec<(Tilt, Vec<u
 fn refined_keyframes_are_at_least_five_times_more_accurate_than_orb_alone() {
     use tiltcam::stages::chain::RefineVerdict;
     use tiltcam::stages::refine::RefineConfig;
-    let cam = CameraModel::study();
-    let renderer = Renderer::new(&cam, &SceneConfig::default());
-    let vision = VisionConfig::default();
-    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let (cam, renderer, vision, reference) = scene();
     let mut refined = Chain::new(&cam, reference.clone(), &vision).unwrap();
     let off = RefineConfig { enabled: false, ..RefineConfig::default() };
     let mut orb_only = Chain::with_refine(&cam, reference, &vision, &off).unwrap();
@@ -109,10 +123,7 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
     use tiltcam::stages::chain::RefineVerdict;
     use tiltcam::stages::messages::MAX_CORRESPONDENCES;
     use tiltcam::stages::refine::{KeyframeRefiner, RefineConfig};
-    let cam = CameraModel::study();
-    let renderer = Renderer::new(&cam, &SceneConfig::default());
-    let vision = VisionConfig::default();
-    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let (cam, renderer, vision, reference) = scene();
     let mut chain = Chain::new(&cam, reference.clone(), &vision).unwrap();
     // Seeded with the true pose, the refiner itself must see how little of the platform is left.
     let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig::default()).unwrap();
@@ -153,10 +164,7 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
 #[test]
 fn flat_frames_have_nothing_to_refine() {
     use tiltcam::stages::chain::RefineVerdict;
-    let cam = CameraModel::study();
-    let renderer = Renderer::new(&cam, &SceneConfig::default());
-    let vision = VisionConfig::default();
-    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let (cam, _, vision, reference) = scene();
     let mut chain = Chain::new(&cam, reference, &vision).unwrap();
     for level in [0u8, 128, 255] {
         let r = chain.measure(&vec![level; (cam.width * cam.height) as usize], 1).unwrap();
@@ -170,10 +178,7 @@ fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_goo
     use tiltcam::stages::matcher::Matcher;
     use tiltcam::stages::messages::MAX_FEATURES;
     use tiltcam::stages::refine::RefineConfig;
-    let cam = CameraModel::study();
-    let renderer = Renderer::new(&cam, &SceneConfig::default());
-    let vision = VisionConfig::default();
-    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let (cam, renderer, vision, reference) = scene();
     let env = RefineConfig::default().envelope().expect("on by default");
     let guided = Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(Some(&env), &reference);
     let all = reference.len() as f64;
@@ -184,7 +189,6 @@ fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_goo
     let mut g = Chain::new(&cam, reference.clone(), &vision).unwrap();
     let mut b = Chain::with_refine(&cam, reference.clone(), &vision, &brute).unwrap();
     assert!(g.search_bounds().is_some() && b.search_bounds().is_none());
-    let k = cam.intrinsics();
     let (mut good, mut pairs) = ([0usize; 2], [0usize; 2]);
     for (i, (tilt, img)) in rendered_frames(&renderer, 12, 515).iter().enumerate() {
         let (rot, t) = renderer.pose(tilt);
@@ -193,7 +197,7 @@ fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_goo
             assert!(r.outcome.valid, "frame {i} chain {c}: invalid ({})", r.outcome.reason);
             assert!((r.outcome.tilt_x_deg - tilt.tilt_x_deg).abs() < 0.02 && (r.outcome.tilt_y_deg - tilt.tilt_y_deg).abs() < 0.02, "frame {i} chain {c}");
             pairs[c] += chain.last_pairs().len();
-            good[c] += chain.last_pairs().iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count();
+            good[c] += good_pairs(&cam, &rot, &t, chain.last_pairs());
         }
     }
     let ratio = |c: usize| good[c] as f64 / pairs[c].max(1) as f64;
@@ -208,16 +212,12 @@ fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_
     use tiltcam::stages::messages::{Keypoint, MAX_FEATURES};
     use tiltcam::stages::orb::OrbExtractor;
     use tiltcam::stages::undistort::Undistorter;
-    let cam = CameraModel::study();
-    let renderer = Renderer::new(&cam, &SceneConfig::default());
-    let vision = VisionConfig::default();
-    let reference = Arc::new(synthetic_reference(&renderer, &vision.orb).unwrap());
+    let (cam, renderer, vision, reference) = scene();
     let mut matcher = keyframe::matcher(&vision, &reference);
     assert!(matcher.guides_by_prior(), "on by default");
     let und = Undistorter::new(&cam).unwrap();
     let mut orb = OrbExtractor::new(&keyframe::orb_config(&vision)).unwrap();
     orb.set_search_bounds(matcher.search_bounds());
-    let k = cam.intrinsics();
     let mut rect = vec![0u8; (cam.width * cam.height) as usize];
     let (mut kps, mut desc) = (vec![Keypoint::default(); MAX_FEATURES], vec![[0u8; 32]; MAX_FEATURES]);
     let mut pairs = vec![Default::default(); 512];
@@ -236,14 +236,14 @@ fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_
             assert_eq!(s.guided, c == 0);
             compared[c] += s.compared;
             screened[c] += s.screened;
-            good[c] += pairs[..s.screened].iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count();
+            good[c] += good_pairs(&cam, &rot, &t, &pairs[..s.screened]);
         }
         // A prior 20° off (~25 px here; a step the tracker missed) finds too
         // few pairs, so the stage matches again without it; the few it finds are still right.
         let off = Tilt { tilt_x_deg: tilt.tilt_x_deg + 20.0, tilt_y_deg: tilt.tilt_y_deg + 20.0, ..*tilt };
         let (or, ot) = renderer.pose(&off);
         let s = matcher.match_frame_near(&reference, &kps[..n], &desc[..n], &mut pairs, &Se3::new(or, ot)).screened;
-        let g = pairs[..s].iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count();
+        let g = good_pairs(&cam, &rot, &t, &pairs[..s]);
         wrong_prior_pairs.push((s, g));
     }
     let ratio = |c: usize| good[c] as f64 / screened[c].max(1) as f64;

@@ -249,9 +249,7 @@ fn live_view_selection_on_rendered_frames_recovers_the_camera() {
 // tiltcam reference
 // ---------------------------------------------------------------------------
 
-fn list(v: &[f64]) -> String {
-    v.iter().map(|x| format!("{x:.17}")).collect::<Vec<_>>().join(",")
-}
+use support::csv as list;
 
 /// Measure every image of a dataset against a keyframe: (tilt x, tilt y, valid, inliers) per image.
 fn measure_all(ds: &Dataset, kf: Arc<tiltcam::reference::ReferenceKeyframe>) -> Vec<(f64, f64, bool, u32)> {
@@ -277,18 +275,7 @@ fn reference_from_a_given_pose_loads_and_measures_exactly_like_the_built_one() {
     let r = &ds.reference;
     let out = temp("ref-pose-out");
     let ext = r.platform_extent.unwrap();
-    let o = tiltcam()
-        .args(["reference", "--camera"])
-        .arg(ds_dir.join("camera.yaml"))
-        .arg("--image")
-        .arg(ds.reference_image_path())
-        .arg(format!("--plane-rvec={}", list(&r.plane_rvec)))
-        .arg(format!("--plane-tvec={}", list(&r.plane_tvec)))
-        .arg(format!("--extent={}", list(&ext)))
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = support::reference_with_pose(&ds_dir.join("camera.yaml"), &[ds.reference_image_path()], &r.plane_rvec, &r.plane_tvec, &ext, &out).output().unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
     eprintln!("{stdout}");
@@ -465,20 +452,8 @@ fn a_v4l2_run_loads_the_keyframe_and_says_what_is_missing() {
     write_png_gray(&work.join("level.png"), cam.width, cam.height, &level).unwrap();
     write_png_gray(&work.join("level2.png"), cam.width, cam.height, &level2).unwrap();
     let s = SceneConfig::default();
-    let o = tiltcam()
-        .args(["reference", "--camera"])
-        .arg(work.join("camera.yaml"))
-        .arg("--image")
-        .arg(work.join("level.png"))
-        .arg("--image")
-        .arg(work.join("level2.png"))
-        .arg(format!("--plane-rvec={}", list(&s.plane_rvec)))
-        .arg(format!("--plane-tvec={}", list(&s.plane_tvec)))
-        .arg(format!("--extent={}", list(&s.platform_extent)))
-        .arg("--out")
-        .arg(work.join("ref"))
-        .output()
-        .unwrap();
+    let frames = [work.join("level.png"), work.join("level2.png")];
+    let o = support::reference_with_pose(&work.join("camera.yaml"), &frames, &s.plane_rvec, &s.plane_tvec, &s.platform_extent, &work.join("ref")).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let (_, _, taught) = tiltcam::dataset::read_png_gray(&work.join("ref/images/reference.png")).unwrap();
     assert!(taught.iter().zip(level.iter().zip(&level2)).all(|(&t, (&a, &b))| t == ((a as u32 + b as u32 + 1) / 2) as u8), "reference.png is the frames' rounded mean");

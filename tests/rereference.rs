@@ -21,9 +21,6 @@ fn temp(name: &str) -> PathBuf {
     support::fresh_dir(&format!("reref-{name}"))
 }
 
-fn list(v: &[f64]) -> String {
-    v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().join(",")
-}
 
 fn ctl(sock: &Path, args: &[&str]) -> Output {
     tiltcam().arg("ctl").arg("--socket").arg(sock).args(args).output().unwrap()
@@ -95,18 +92,7 @@ fn ctl_re_reference_teaches_the_level_saves_it_and_reloads_it() {
     let ds = Dataset::open(&ds_dir).unwrap();
     let r = &ds.reference;
     let ref_dir = dir.join("reference");
-    let o = tiltcam()
-        .args(["reference", "--camera"])
-        .arg(ds_dir.join("camera.yaml"))
-        .arg("--image")
-        .arg(ds.reference_image_path())
-        .arg(format!("--plane-rvec={}", list(&r.plane_rvec)))
-        .arg(format!("--plane-tvec={}", list(&r.plane_tvec)))
-        .arg(format!("--extent={}", list(&r.platform_extent.unwrap())))
-        .arg("--out")
-        .arg(&ref_dir)
-        .output()
-        .unwrap();
+    let o = support::reference_with_pose(&ds_dir.join("camera.yaml"), &[ds.reference_image_path()], &r.plane_rvec, &r.plane_tvec, &r.platform_extent.unwrap(), &ref_dir).output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let tkf = ref_dir.join(KEYFRAME_FILE);
     let original = std::fs::read(&tkf).unwrap();

@@ -655,9 +655,10 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         );
     }
     let frames = report.frames;
+    let histograms = crate::telemetry::report::RunHistograms::from_stage_reports(&report.stages, writer_stats.as_ref().map(|w| &w.e2e_us));
     // CPU per measured frame over its stages, by kind (ms): median and p99.
     let frame_cpu_ms = |k: usize, q: f64| {
-        report.stages.iter().filter_map(|r| r.frame_cpu_us.as_ref()).map(|h| &h[k]).find(|h| !h.is_empty()).map_or(0.0, |h| h.value_at_quantile(q) as f64 / 1e3)
+        histograms.frame_cpu_us.get(crate::telemetry::report::FRAME_KIND_NAMES[k]).map_or(0.0, |h| h.value_at_quantile(q) as f64 / 1e3)
     };
     let plc_summary = match (&plc.client, &writer_stats) {
         (Some(c), Some(w)) => Some(PlcSummary {
@@ -725,7 +726,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         faults: fault_report,
         rereferences,
         valid_after_rereference: after_rereference,
-        histograms: crate::telemetry::report::RunHistograms::from_stage_reports(&report.stages, writer_stats.as_ref().map(|w| &w.e2e_us)),
+        histograms,
     };
     if let Some(l) = live_report {
         super::report_cmd::finish_live_report(l, &summary)?;

@@ -334,28 +334,25 @@ impl NearGrid {
                     let cell = (v / self.cell) as usize * self.cells_x + (u / self.cell) as usize;
                     self.uv[j] = [u, v];
                     self.cell_of[j] = cell as u32;
-                    self.start[cell + 1] += 1;
+                    self.start[cell] += 1;
                 }
             }
         }
-        for c in 1..self.start.len() {
-            self.start[c] += self.start[c - 1];
+        // Counts to running ends (start[c] = one past cell c's last slot; the
+        // extra last entry, count 0, becomes the total), then each cell filled
+        // from its end backwards: start[c] comes down to the cell's first slot.
+        let mut end = 0;
+        for s in self.start.iter_mut() {
+            end += *s;
+            *s = end;
         }
-        // Fill each cell from its end backwards (start[c + 1] counts down to start[c]).
         for j in (0..self.cell_of.len()).rev() {
             let c = self.cell_of[j];
             if c != u32::MAX {
-                let slot = &mut self.start[c as usize + 1];
-                *slot -= 1;
-                self.order[*slot as usize] = j as u32;
+                self.start[c as usize] -= 1;
+                self.order[self.start[c as usize] as usize] = j as u32;
             }
         }
-        // start[c + 1] now holds cell c's first index: shift back to CSR form.
-        for c in 0..self.start.len() - 1 {
-            self.start[c] = self.start[c + 1];
-        }
-        let last = self.start.len() - 1;
-        self.start[last] = self.cell_of.iter().filter(|&&c| c != u32::MAX).count() as u32;
     }
 
     /// The reference features projected within `radius` (either axis) of (x, y).
@@ -585,7 +582,7 @@ pub fn run(
         let n = f.count as usize;
         let (kps, desc) = (&f.keypoints[..n], &f.descriptors[..n]);
         let cfg = matcher.config();
-        let prior = shared.prior.newer_than(0).map(|(_, p)| p).filter(|p| hdr.prior_seq != 0 && p.usable_for(hdr.seq, hdr.ref_epoch, cfg.prior_max_age_frames));
+        let prior = if hdr.prior_seq != 0 { shared.prior_for(&hdr, cfg.prior_max_age_frames) } else { None };
         let min_guided = cfg.prior_min_pairs;
         let stats = match prior {
             Some(p) => {

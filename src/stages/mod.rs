@@ -178,6 +178,12 @@ impl Shared {
         }
     }
 
+    /// The newest prior pose, if frame `hdr` may be guided by it (fresh:
+    /// at most `max_age_frames` older, the same reference epoch).
+    pub fn prior_for(&self, hdr: &messages::FrameHeader, max_age_frames: u64) -> Option<prior::PriorPose> {
+        self.prior.newer_than(0).map(|(_, p)| p).filter(|p| p.usable_for(hdr.seq, hdr.ref_epoch, max_age_frames))
+    }
+
     /// Tracking cannot go on after frame `seq`: a later frame must be a keyframe.
     pub fn want_keyframe_after(&self, seq: u64) {
         self.keyframe_wanted.fetch_max(seq + 1, Ordering::AcqRel);

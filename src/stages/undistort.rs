@@ -205,7 +205,7 @@ pub fn run(
         // remap writes every one of them.
         // A keyframe with a fresh prior pose: only the platform's box at it.
         let prior = match (tracked, prior_max_age) {
-            (false, Some(age)) => shared.prior.newer_than(0).map(|(_, p)| p).filter(|p| p.usable_for(hdr.seq, hdr.ref_epoch, age)),
+            (false, Some(age)) => shared.prior_for(&hdr, age),
             _ => None,
         };
         if tracked && sensor_tracked {

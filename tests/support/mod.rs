@@ -31,3 +31,24 @@ pub fn fresh_dir(name: &str) -> PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     d
 }
+
+/// Numbers as the command line takes them (`1.5,-2,0.25`), exactly: Rust's
+/// shortest form of an f64 parses back to the same value.
+#[allow(dead_code)]
+pub fn csv(v: &[f64]) -> String {
+    v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().join(",")
+}
+
+/// `tiltcam reference` teaching a known plane pose (no board) from the
+/// level frames `images` (averaged when several): the command, to run or
+/// to add to.
+#[allow(dead_code)]
+pub fn reference_with_pose(camera: &std::path::Path, images: &[PathBuf], rvec: &[f64; 3], tvec: &[f64; 3], extent: &[f64; 4], out: &std::path::Path) -> std::process::Command {
+    let mut c = tiltcam();
+    c.args(["reference", "--camera"]).arg(camera);
+    for i in images {
+        c.arg("--image").arg(i);
+    }
+    c.arg(format!("--plane-rvec={}", csv(rvec))).arg(format!("--plane-tvec={}", csv(tvec))).arg(format!("--extent={}", csv(extent))).arg("--out").arg(out);
+    c
+}
