@@ -81,6 +81,7 @@ fn keyframe_of(r: &Feats, w: u32, h: u32) -> ReferenceKeyframe {
         points: r.kps.iter().map(|k| [k.x, k.y, 0.0]).collect(),
         descriptors: r.desc.clone(),
         image: Vec::new(),
+        sensor_image: Vec::new(),
     }
 }
 

@@ -556,7 +556,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             c.note_measurement(&m);
         }
         tally.note(&m);
-        if opts.every > 0 && seen % opts.every == 1 {
+        if opts.every > 0 && (seen - 1) % opts.every == 0 {
             if let Some(p) = pending_row.take() {
                 print_row(&p, None);
             }

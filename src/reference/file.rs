@@ -344,6 +344,7 @@ pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
         points: Vec::with_capacity(n),
         descriptors: Vec::with_capacity(n),
         image: Vec::new(),
+        sensor_image: Vec::new(),
     };
     for i in 0..n {
         let what = format!("feature {i}");
@@ -412,6 +413,7 @@ mod tests {
             points: (0..n).map(|i| [i as f32 * 0.001 - 0.02, 0.05, 0.0]).collect(),
             descriptors: (0..n).map(|i| [i as u8; 32]).collect(),
             image: (0..camera.width * camera.height).map(|i| (i % 251) as u8).collect(),
+            sensor_image: Vec::new(),
         };
         KeyframeFile { camera, orb: OrbSettings::of(&OrbConfig::default()), created: 1_700_000_000, note: "test ✓".into(), keyframe: kf }
     }

@@ -77,6 +77,11 @@ pub struct ReferenceKeyframe {
     /// The undistorted reference image itself (`width*height` gray bytes):
     /// the template the track stage follows the platform with.
     pub image: Vec<u8>,
+    /// The same image as the sensor delivered it (lens distortion in it),
+    /// when it is at hand (empty otherwise): the template for tracking sensor
+    /// frames. Rectifying and distorting back would resample it twice, and the
+    /// remap table's 1/32-pixel steps would not cancel against a raw frame.
+    pub sensor_image: Vec<u8>,
 }
 
 /// At least this many platform features make a usable reference.
@@ -97,6 +102,7 @@ impl ReferenceKeyframe {
             points: Vec::with_capacity(n),
             descriptors: Vec::with_capacity(n),
             image: undistorted.to_vec(),
+            sensor_image: Vec::new(),
         };
         for i in 0..n {
             let Some(p) = plane.back_project(k, kps[i].x as f64, kps[i].y as f64) else { continue };

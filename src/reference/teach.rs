@@ -196,6 +196,7 @@ mod tests {
             points,
             descriptors: vec![[0; 32]; n],
             image: Vec::new(),
+            sensor_image: Vec::new(),
         }
     }
 

@@ -144,7 +144,9 @@ pub fn build_reference(cam: &CameraModel, distorted: &[u8], plane: PlanePose, or
     let mut rect = vec![0u8; und.pixels()];
     und.apply(distorted, &mut rect)?;
     let mut ex = OrbExtractor::for_reference(orb)?;
-    ReferenceKeyframe::build(&rect, cam.width, cam.height, &cam.intrinsics(), plane, &mut ex)
+    let mut kf = ReferenceKeyframe::build(&rect, cam.width, cam.height, &cam.intrinsics(), plane, &mut ex)?;
+    kf.sensor_image = distorted.to_vec();
+    Ok(kf)
 }
 
 impl Chain {

@@ -366,8 +366,11 @@ impl Tracker {
         let k_mat = k.matrix();
         let ref_pose = Se3::new(reference.plane.r_ref, reference.plane.t_ref);
         let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
-        let reference_mat = if cfg.sensor_frames {
-            // The template in the sensor's geometry: the rectified reference distorted back.
+        let reference_mat = if cfg.sensor_frames && reference.sensor_image.len() == reference.image.len() {
+            // The template in the sensor's geometry: the reference as the sensor delivered it.
+            Mat::new_rows_cols_with_data::<u8>(h, w, &reference.sensor_image)?.try_clone()?
+        } else if cfg.sensor_frames {
+            // Only the rectified reference is at hand (a re-reference): distort it back.
             redistort(&reference.image, cam)?
         } else {
             Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?
