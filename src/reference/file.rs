@@ -10,7 +10,7 @@
 //! offset  size  field
 //!      0     8  magic "TILTCAMK"
 //!      8     4  u32 format version (1)
-//!     12     4  u32 header bytes that follow (H; 337 in version 1)
+//!     12     4  u32 header bytes that follow (H; 341, or 337 in the first files)
 //!     16     H  header:
 //!                 camera  u32 width, u32 height, f64 fx fy cx cy, f64 k1 k2 p1 p2 k3
 //!                 plane   f64 R[9] (row-major, platform → camera), tvec[3], pivot[3],
@@ -19,8 +19,10 @@
 //!                         u32 reference_features, u32 grid_cols, u32 grid_rows
 //!                 u32 feature count N, u32 image bytes I (= width·height),
 //!                 u64 created (unix seconds), [u8; 64] note (UTF-8, zero padded)
+//!                 u32 sensor image bytes S (0 or I; absent in 337-byte headers: 0)
 //!   16+H  52·N  features: f32 u, v (undistorted pixel), f32 x, y, z (platform frame), [u8; 32] descriptor
 //!      …     I  the undistorted reference image, row-major 8-bit gray
+//!      …     S  the same image as the sensor delivered it (the template for tracking sensor frames)
 //!      …     4  u32 CRC-32 (IEEE) of every byte before it
 //! ```
 //!
@@ -37,6 +39,8 @@ use std::path::Path;
 pub const MAGIC: &[u8; 8] = b"TILTCAMK";
 pub const VERSION: u32 = 1;
 const HEADER_V1: usize = 8 + 4 * 8 + 5 * 8 + 15 * 8 + 1 + 4 * 8 + 6 * 4 + 4 + 4 + 8 + 64;
+/// The header written now: version 1's first fields and the sensor image's size.
+const HEADER_WRITTEN: usize = HEADER_V1 + 4;
 const FEATURE_BYTES: usize = 5 * 4 + 32;
 /// More features than this is not a file tiltcam wrote.
 pub const MAX_FILE_FEATURES: usize = 1 << 20;
@@ -135,10 +139,12 @@ impl W {
 /// Serialize a keyframe file.
 pub fn to_bytes(f: &KeyframeFile) -> Vec<u8> {
     let k = &f.keyframe;
-    let mut w = W(Vec::with_capacity(16 + HEADER_V1 + k.len() * FEATURE_BYTES + k.image.len() + 4));
+    // The sensor image only when it is the image's size (a re-reference has none).
+    let sensor: &[u8] = if k.sensor_image.len() == k.image.len() { &k.sensor_image } else { &[] };
+    let mut w = W(Vec::with_capacity(16 + HEADER_WRITTEN + k.len() * FEATURE_BYTES + k.image.len() + sensor.len() + 4));
     w.0.extend_from_slice(MAGIC);
     w.u32(VERSION);
-    w.u32(HEADER_V1 as u32);
+    w.u32(HEADER_WRITTEN as u32);
     let c = &f.camera;
     w.u32(c.width);
     w.u32(c.height);
@@ -181,7 +187,8 @@ pub fn to_bytes(f: &KeyframeFile) -> Vec<u8> {
     }
     note[..n].copy_from_slice(&nb[..n]);
     w.0.extend_from_slice(&note);
-    debug_assert_eq!(w.0.len(), 16 + HEADER_V1);
+    w.u32(sensor.len() as u32);
+    debug_assert_eq!(w.0.len(), 16 + HEADER_WRITTEN);
     for i in 0..k.len() {
         w.f32(k.pixels[i][0]);
         w.f32(k.pixels[i][1]);
@@ -191,6 +198,7 @@ pub fn to_bytes(f: &KeyframeFile) -> Vec<u8> {
         w.0.extend_from_slice(&k.descriptors[i]);
     }
     w.0.extend_from_slice(&k.image);
+    w.0.extend_from_slice(sensor);
     let crc = crc32(&w.0);
     w.u32(crc);
     w.0
@@ -300,13 +308,14 @@ pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
     let created = r.u64("created")?;
     let note_b = r.take(64, "the note")?;
     let note = String::from_utf8_lossy(&note_b[..note_b.iter().position(|&c| c == 0).unwrap_or(64)]).into_owned();
+    let sensor_len = if header_len >= HEADER_WRITTEN { r.u32("the sensor image size")? as usize } else { 0 };
     if header_end > b.len() {
         return Err(r.err(format!("truncated: the header says {header_len} bytes but the file has {}", b.len())));
     }
     r.at = header_end;
-    let expect = header_end + n.saturating_mul(FEATURE_BYTES) + image_len + 4;
-    if n > MAX_FILE_FEATURES || b.len() != expect {
-        return Err(r.err(format!("{} bytes, but its header ({n} features, a {image_len}-byte image) says {expect} — the file is truncated or damaged: copy it again or re-run `tiltcam reference`", b.len())));
+    let expect = header_end + n.saturating_mul(FEATURE_BYTES) + image_len + sensor_len + 4;
+    if n > MAX_FILE_FEATURES || sensor_len > image_len || b.len() != expect {
+        return Err(r.err(format!("{} bytes, but its header ({n} features, a {image_len}-byte image, a {sensor_len}-byte sensor image) says {expect} — the file is truncated or damaged: copy it again or re-run `tiltcam reference`", b.len())));
     }
     let crc = crc32(&b[..b.len() - 4]);
     if crc != stored {
@@ -314,6 +323,9 @@ pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
     }
     if width == 0 || height == 0 || image_len != width as usize * height as usize {
         return Err(r.err(format!("image of {image_len} bytes does not fit the camera's {width}x{height}")));
+    }
+    if sensor_len != 0 && sensor_len != image_len {
+        return Err(r.err(format!("sensor image of {sensor_len} bytes does not fit the camera's {width}x{height}")));
     }
     if !(fx > 0.0 && fy > 0.0) {
         return Err(r.err(format!("focal lengths must be > 0, found fx {fx}, fy {fy}")));
@@ -356,6 +368,7 @@ pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
         kf.descriptors.push(d);
     }
     kf.image = r.take(image_len, "the reference image")?.to_vec();
+    kf.sensor_image = r.take(sensor_len, "the sensor image")?.to_vec();
     Ok(KeyframeFile { camera, orb, created, note, keyframe: kf })
 }
 
@@ -413,7 +426,7 @@ mod tests {
             points: (0..n).map(|i| [i as f32 * 0.001 - 0.02, 0.05, 0.0]).collect(),
             descriptors: (0..n).map(|i| [i as u8; 32]).collect(),
             image: (0..camera.width * camera.height).map(|i| (i % 251) as u8).collect(),
-            sensor_image: Vec::new(),
+            sensor_image: (0..camera.width * camera.height).map(|i| (i % 241) as u8).collect(),
         };
         KeyframeFile { camera, orb: OrbSettings::of(&OrbConfig::default()), created: 1_700_000_000, note: "test ✓".into(), keyframe: kf }
     }
@@ -435,11 +448,28 @@ mod tests {
         let (a, k) = (&f.keyframe, &g.keyframe);
         assert_eq!((k.pixels.clone(), k.points.clone(), k.descriptors.clone()), (a.pixels.clone(), a.points.clone(), a.descriptors.clone()));
         assert_eq!(k.image, a.image);
+        assert_eq!(k.sensor_image, a.sensor_image);
         assert_eq!(k.plane.t_ref, a.plane.t_ref);
         assert_eq!(k.plane.extent, a.plane.extent);
         assert_eq!(k.plane.r_ref, a.plane.r_ref);
         assert_eq!(k.intrinsics, a.intrinsics);
         g.check_camera(&CameraModel::study(), "reference.tkf").unwrap();
+    }
+
+    #[test]
+    fn first_files_without_a_sensor_image_still_read() {
+        let mut f = sample();
+        f.keyframe.sensor_image.clear();
+        let mut b = to_bytes(&f);
+        // The first files: a 337-byte header without the sensor image's size.
+        b.drain(16 + HEADER_V1..16 + HEADER_WRITTEN);
+        b[12..16].copy_from_slice(&(HEADER_V1 as u32).to_le_bytes());
+        let n = b.len() - 4;
+        let crc = crc32(&b[..n]);
+        b[n..].copy_from_slice(&crc.to_le_bytes());
+        let g = from_bytes(&b, "old.tkf").unwrap();
+        assert_eq!(g.keyframe.image, f.keyframe.image);
+        assert!(g.keyframe.sensor_image.is_empty());
     }
 
     #[test]
