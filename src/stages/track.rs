@@ -370,7 +370,9 @@ impl Tracker {
             // The template in the sensor's geometry: the reference as the sensor delivered it.
             Mat::new_rows_cols_with_data::<u8>(h, w, &reference.sensor_image)?.try_clone()?
         } else if cfg.sensor_frames {
-            // Only the rectified reference is at hand (a re-reference): distort it back.
+            // Only the rectified reference is at hand (a re-reference, or a reference.tkf of
+            // the first format): distort it back, at the cost of resampling it twice.
+            tracing::info!("tracking sensor frames against the rectified reference distorted back (no sensor image in this reference); `tiltcam reference` writes one");
             redistort(&reference.image, cam)?
         } else {
             Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?
