@@ -230,7 +230,7 @@ fn baseline_tilt(method: Method, pairs: &[Correspondence], cam: &CameraModel, pl
 pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bool) -> Result<EvalReport> {
     // One thread, as in the appliance's stage threads: the CPU time of this
     // thread is then the whole cost of an image.
-    opencv::core::set_num_threads(1).context("opencv set_num_threads(1)")?;
+    crate::rt::opencv::single_threaded()?;
     let ds = Dataset::open(dir)?;
     let reference = Arc::new(dataset_reference(&ds, vision)?);
     let plane = reference.plane;

@@ -266,6 +266,7 @@ pub fn radial_fold_radius(dist: &[f64; 5], limit: f64) -> Option<f64> {
 
 /// Calibrate from the views that show the whole board.
 pub fn calibrate(views: &[View], board: &Board, width: u32, height: u32, opts: &CalibrateOptions) -> Result<Calibration> {
+    crate::rt::opencv::single_threaded()?;
     if views.len() < MIN_VIEWS {
         bail!(
             "only {} view{} with the whole board: calibration needs at least {MIN_VIEWS} (10–20 are usual), from different angles and positions",

@@ -99,6 +99,7 @@ impl GrayImage {
 /// way OpenCV's calibration samples do: `imread` in colour, then
 /// `cvtColor(BGR2GRAY)` (not libjpeg's own gray decoding).
 pub fn read_gray(path: &Path) -> Result<GrayImage> {
+    crate::rt::opencv::single_threaded()?;
     if !path.exists() {
         bail!("{}: file not found", path.display());
     }
@@ -137,6 +138,7 @@ pub fn min_spacing(corners: &[[f32; 2]], size: BoardSize) -> f32 {
 /// adds `CALIB_CB_FAST_CHECK` (quick refusal of frames without a board, for
 /// live video). None when the board is not (fully) in the image.
 pub fn find_corners(img: &GrayImage, size: BoardSize, fast: bool) -> Result<Option<Vec<[f32; 2]>>> {
+    crate::rt::opencv::single_threaded()?;
     let mat = img.mat()?;
     let mut corners: Vector<Point2f> = Vector::new();
     let mut flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE;

@@ -102,9 +102,7 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
     if spec.vision.tracking.enabled && spec.vision.tracking.mode != crate::stages::track::TrackMode::Reference {
         return Err(anyhow!("tracking.mode = \"frame\" is an offline baseline (cargo bench --bench tracking); the appliance tracks against the reference: use mode = \"reference\""));
     }
-    // OpenCV's own worker pool would run remap / warps / pyramids on threads
-    // that are neither pinned nor accounted: every stage does its work on its own thread.
-    opencv::core::set_num_threads(1).map_err(|e| anyhow!("opencv set_num_threads: {e}"))?;
+    crate::rt::opencv::single_threaded()?;
     channel::cleanup_dead_nodes();
     let shared = Arc::new(Shared::new(spec.budgets, tap));
     shared.snapshot.reserve((spec.camera.width * spec.camera.height) as usize);

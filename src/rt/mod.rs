@@ -5,4 +5,5 @@ pub mod latest;
 pub mod channel;
 pub mod memory;
 pub mod notify;
+pub mod opencv;
 pub mod thread;

@@ -115,6 +115,7 @@ fn check_keypoint_layout() -> Result<()> {
 
 impl OrbExtractor {
     pub fn new(cfg: &OrbConfig) -> Result<Self> {
+        crate::rt::opencv::single_threaded()?;
         check_keypoint_layout()?;
         let orb = ORB::create(
             (cfg.max_features * cfg.oversample.max(1)) as i32,

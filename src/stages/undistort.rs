@@ -18,6 +18,7 @@ pub struct Undistorter {
 
 impl Undistorter {
     pub fn new(cam: &CameraModel) -> Result<Self> {
+        crate::rt::opencv::single_threaded()?;
         let k = Mat::from_slice_2d(&[
             [cam.fx, 0.0, cam.cx],
             [0.0, cam.fy, cam.cy],
