@@ -236,7 +236,8 @@ fn criterion_benches() {
     // The refinement call alone, from the unrefined chain's pose.
     unrefined.measure(&frame, 3).unwrap();
     let pose = unrefined.last_pose().expect("the rendered frame is measured");
-    let rect = unrefined.rectified().to_vec();
+    let mut rect = vec![0u8; n];
+    tiltcam::stages::undistort::Undistorter::new(&cam).unwrap().apply(&frame, &mut rect).unwrap();
     let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig::default()).unwrap();
     let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
     c.bench_function("refine call (warp, gain fit, forward LK)", |b| b.iter(|| refiner.refine(black_box(&rect), &pose, &mut out).unwrap()));

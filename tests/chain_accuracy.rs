@@ -129,6 +129,8 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
     let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig::default()).unwrap();
     let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
     let w = cam.width as usize;
+    let und = tiltcam::stages::undistort::Undistorter::new(&cam).unwrap();
+    let mut rect = vec![0u8; w * cam.height as usize];
     let mut verdicts = Vec::new();
     for (i, (tilt, mut img)) in rendered_frames(&renderer, 8, 77).into_iter().enumerate() {
         // A cover over the left 65 % of the view (most of the platform):
@@ -153,8 +155,9 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
         }
         verdicts.push(r.refine.verdict);
         let (rot, t) = renderer.pose(&tilt);
-        let st = refiner.refine(chain.rectified(), &Se3::new(rot, t), &mut out).unwrap();
-        let st = if st.lost || st.fb_checked { st } else { refiner.check_backward(chain.rectified(), &mut out).unwrap() };
+        und.apply(&img, &mut rect).unwrap();
+        let st = refiner.refine(&rect, &Se3::new(rot, t), &mut out).unwrap();
+        let st = if st.lost || st.fb_checked { st } else { refiner.check_backward(&rect, &mut out).unwrap() };
         let share = st.tracked as f64 / st.attempted.max(1) as f64;
         assert!(st.lost || share < RefineConfig::default().min_coverage, "frame {i}: {share:.2} of the points found with 65 % of the view hidden ({st:?})");
     }
@@ -258,4 +261,34 @@ fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_
     assert!(wrong_prior_pairs.iter().all(|&(p, _)| p < min), "a 20° wrong prior must find fewer than {min} pairs: {wrong_prior_pairs:?}");
     let (p, g) = wrong_prior_pairs.iter().fold((0, 0), |a, &(p, g)| (a.0 + p, a.1 + g));
     assert!(g * 10 >= p * 9, "what a wrong prior finds is still mostly right: {g} good of {p}");
+}
+
+#[test]
+fn keyframes_on_sensor_frames_match_and_measure_as_well_as_rectified_ones() {
+    // `[orb] sensor_frames`: ORB on the sensor image with its keypoints
+    // undistorted, the refinement on rectified windows only; against the
+    // whole frame rectified first, on the same frames.
+    let (cam, renderer, vision, reference) = scene();
+    assert!(vision.orb.sensor_frames, "on by default");
+    let rectified = VisionConfig { orb: tiltcam::stages::orb::OrbConfig { sensor_frames: false, ..vision.orb.clone() }, ..vision.clone() };
+    let mut chains = [Chain::new(&cam, reference.clone(), &vision).unwrap(), Chain::new(&cam, reference.clone(), &rectified).unwrap()];
+    let (mut good, mut pairs, mut errs) = ([0usize; 2], [0usize; 2], [ErrorStats::default(), ErrorStats::default()]);
+    for (i, (tilt, img)) in rendered_frames(&renderer, 24, 9090).iter().enumerate() {
+        let (rot, t) = renderer.pose(tilt);
+        for (c, chain) in chains.iter_mut().enumerate() {
+            let r = chain.measure(img, i as u64).unwrap();
+            assert!(r.outcome.valid, "frame {i} chain {c}: invalid ({}, refinement {:?})", r.outcome.reason, r.refine.verdict);
+            let (ex, ey) = (r.outcome.tilt_x_deg - tilt.tilt_x_deg, r.outcome.tilt_y_deg - tilt.tilt_y_deg);
+            assert!(ex.abs() < 0.02 && ey.abs() < 0.02, "frame {i} chain {c}: {tilt:?} measured ({}, {})", r.outcome.tilt_x_deg, r.outcome.tilt_y_deg);
+            errs[c].add(ex, ey);
+            pairs[c] += chain.last_pairs().len();
+            good[c] += good_pairs(&cam, &rot, &t, chain.last_pairs());
+        }
+    }
+    let ratio = |c: usize| good[c] as f64 / pairs[c].max(1) as f64;
+    let (rs, rr) = (errs[0].rms(), errs[1].rms());
+    eprintln!("sensor frames: {} pairs, good {:.3}, rms {rs:?}; rectified: {} pairs, good {:.3}, rms {rr:?}", pairs[0], ratio(0), pairs[1], ratio(1));
+    assert!(ratio(0) >= 0.97, "good-match ratio on sensor frames {:.3}", ratio(0));
+    assert!(pairs[0] * 10 >= pairs[1] * 7, "sensor frames keep most pairs: {} vs {}", pairs[0], pairs[1]);
+    assert!(rs.tilt_x <= 1.3 * rr.tilt_x + 0.0005 && rs.tilt_y <= 1.3 * rr.tilt_y + 0.0005, "rms on sensor frames {rs:?} vs rectified {rr:?}");
 }

@@ -96,13 +96,17 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
     // Seeds (rectified frame, ORB pose) from the unrefined chain.
     let mut chain = Chain::with_refine(&cam, reference.clone(), &v, &RefineConfig { enabled: false, ..RefineConfig::default() }).unwrap();
     let n = (cam.width * cam.height) as usize;
+    // The chain may run on sensor frames (`[orb] sensor_frames`): the refiner wants the whole rectified frame.
+    let und = tiltcam::stages::undistort::Undistorter::new(&cam).unwrap();
     let seeds: Vec<(Vec<u8>, tiltcam::geometry::Se3)> = (0..10u64)
         .map(|i| {
             let t = Tilt { tilt_x_deg: (i as f64 * 0.9).sin() * 9.0, tilt_y_deg: (i as f64 * 0.5).cos() * 7.0, yaw_deg: -0.2 };
             let mut f = vec![0u8; n];
             renderer.render(&renderer.frame_params(t, i as f64 / 30.0, i, 3.0, 2), &mut f);
             assert!(chain.measure(&f, i).unwrap().outcome.valid, "seed frame {i} must be measured");
-            (chain.rectified().to_vec(), chain.last_pose().unwrap())
+            let mut rect = vec![0u8; n];
+            und.apply(&f, &mut rect).unwrap();
+            (rect, chain.last_pose().unwrap())
         })
         .collect();
     for fb in [FbCheck::Auto, FbCheck::Always] {

@@ -153,7 +153,8 @@ pub fn run(request: Request, ctl: &ReferenceControl, file: Option<&Path>, timeou
     })
 }
 
-/// One keyframe's rectified image and its valid pose: force a keyframe and
+/// One keyframe's image (rectified, or the sensor's with `[orb]
+/// sensor_frames`) and its valid pose: force a keyframe and
 /// take it, trying again when it is not measured validly.
 fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPose)> {
     let sh = ctl.shared();
@@ -192,7 +193,18 @@ pub fn teach(ctl: &ReferenceControl, previous: &ReferenceKeyframe, image: &[u8],
     let plane = PlanePose { r_ref: pose.rot, t_ref: pose.t, pivot: previous.plane.pivot, extent: previous.plane.extent };
     let cam = ctl.camera();
     let mut orb = OrbExtractor::for_reference(&ctl.vision().orb)?;
-    ReferenceKeyframe::build(image, cam.width, cam.height, &cam.intrinsics(), plane, &mut orb)
+    if !ctl.vision().orb.sensor_frames {
+        return ReferenceKeyframe::build(image, cam.width, cam.height, &cam.intrinsics(), plane, &mut orb);
+    }
+    // Keyframes on sensor frames: the snapshot is the sensor image. Rectified
+    // here, off the stage threads; the sensor image stays with the reference
+    // (what tracking on sensor frames follows).
+    let und = crate::stages::undistort::Undistorter::new(cam)?;
+    let mut rect = vec![0u8; und.pixels()];
+    und.apply(image, &mut rect).context("rectifying the keyframe to teach from")?;
+    let mut kf = ReferenceKeyframe::build(&rect, cam.width, cam.height, &cam.intrinsics(), plane, &mut orb)?;
+    kf.sensor_image = image.to_vec();
+    Ok(kf)
 }
 
 /// Has a valid measurement against `epoch` come out within `timeout`?

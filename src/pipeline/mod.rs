@@ -128,18 +128,19 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
         let cam = spec.camera;
         let sensor_tracked = spec.vision.tracking.sensor_frames;
+        let sensor_keyframes = spec.vision.orb.sensor_frames;
         // Keyframes near a prior pose: only with tracking (else no pose is a frame old) and a prior radius.
         let m = &spec.vision.matching;
         let prior_max_age = (spec.vision.tracking.enabled && m.prior_radius_px > 0.0).then_some(m.prior_max_age_frames);
         threads.push(spawn("undistort", &spec.threads.undistort, Box::new(move || {
-            stages::undistort::run(&sh, &ln, &cam, sensor_tracked, prior_max_age, &b).map(StageOutput::Stage)
+            stages::undistort::run(&sh, &ln, &cam, sensor_tracked, sensor_keyframes, prior_max_age, &b).map(StageOutput::Stage)
         }))?);
     }
     {
         let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
-        let (cfg, w, h) = (stages::keyframe::orb_config(&spec.vision), spec.camera.width, spec.camera.height);
+        let (cfg, cam) = (stages::keyframe::orb_config(&spec.vision), spec.camera);
         let bounds = matcher.search_bounds();
-        threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, bounds, w, h, &ho, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, bounds, &cam, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());

@@ -11,8 +11,10 @@
 //! changes.
 //!
 //! The pipeline helps with one one-shot hook, idle unless a snapshot is
-//! asked for: the pose stage, which reads each keyframe's rectified image
-//! from shared memory, copies the next keyframe's image and its measured pose
+//! asked for: the pose stage, which reads each keyframe's image from shared
+//! memory (rectified, or as the sensor delivered it with `[orb]
+//! sensor_frames`: then the teach step rectifies it, off the stage threads),
+//! copies the next keyframe's image and its measured pose
 //! into a buffer sized at start. Everything else (ORB on the image, the new
 //! keyframe, the stages' new state) is built on the caller's thread, never on
 //! a stage's.

@@ -161,7 +161,7 @@ impl Chain {
         let tracked_pose = tracked_pose_config(&vision.tracking, &vision.refine, &vision.pose);
         // With a motion envelope, ORB looks only where the platform's features can be.
         let matcher = keyframe::matcher(&vision, &reference);
-        let mut orb = OrbExtractor::new(&keyframe::orb_config(&vision))?;
+        let mut orb = OrbExtractor::for_keyframes(&keyframe::orb_config(&vision), cam)?;
         orb.set_search_bounds(matcher.search_bounds());
         Ok(Chain {
             cam: *cam,
@@ -203,6 +203,10 @@ impl Chain {
                 let follower = self.follower.as_mut().expect("built above");
                 match (r.outcome.valid, self.solver.last_pose) {
                     (true, Some(pose)) => {
+                        if self.vision.orb.sensor_frames && self.vision.tracking.mode == super::track::TrackMode::Frame {
+                            // The frame-to-frame baseline starts from the keyframe's whole rectified image.
+                            self.undistorter.apply(distorted, &mut self.rect)?;
+                        }
                         let (pairs, mask) = self.keyframes.used(&self.pairs[..self.pairs_len]);
                         follower.seed(pairs, mask, &pose, Some(&self.rect))?;
                         self.want_key = !follower.is_seeded();
@@ -241,18 +245,27 @@ impl Chain {
     }
 
     /// Measure one distorted gray image (as the camera delivers it): a keyframe,
-    /// measured exactly as the pose stage does (`keyframe.rs`).
+    /// measured exactly as the pose stage does (`keyframe.rs`). With `[orb]
+    /// sensor_frames`, as the appliance: ORB on the sensor image, its
+    /// keypoints undistorted, the refinement's windows rectified (that is
+    /// `times.undistort_us` then).
     pub fn measure(&mut self, distorted: &[u8], seed: u64) -> Result<ChainResult> {
         let mut times = ChainTimes::default();
         let mut t = cpu_now();
-        self.undistorter.apply(distorted, &mut self.rect)?;
+        let sensor = self.vision.orb.sensor_frames;
+        if !sensor {
+            self.undistorter.apply(distorted, &mut self.rect)?;
+        }
         times.undistort_us = us_since(&mut t);
-        let n = self.orb.extract(&self.rect, self.cam.width, self.cam.height, &mut self.kps, &mut self.desc)?;
+        let image: &[u8] = if sensor { distorted } else { &self.rect };
+        let n = self.orb.extract(image, self.cam.width, self.cam.height, &mut self.kps, &mut self.desc)?;
         times.orb_us = us_since(&mut t);
         let stats = self.matcher.match_frame(&self.reference, &self.kps[..n], &self.desc[..n], &mut self.pairs);
         self.pairs_len = stats.screened;
         times.match_us = us_since(&mut t);
-        let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(&self.rect), seed)?;
+        let image: &[u8] = if sensor { distorted } else { &self.rect };
+        let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed)?;
+        times.undistort_us += k.rectify_us;
         times.pose_us = k.seed_us;
         times.refine_us = k.refine_us;
         times.refine_pose_us = k.refine_lm_us;
@@ -288,7 +301,10 @@ impl Chain {
         self.keyframes.refinement().map(KeyframeRefinement::refiner)
     }
 
+    /// The last keyframe's rectified image; with `[orb] sensor_frames` only
+    /// the windows its refinement read are (the rest is stale): use
+    /// `Undistorter` for a whole one.
     pub fn rectified(&self) -> &[u8] {
-        &self.rect
+        self.keyframes.rectified_windows().unwrap_or(&self.rect)
     }
 }

@@ -49,6 +49,8 @@ pub struct KeyframeResult {
     pub refine: RefineReport,
     /// CPU µs of this thread: RANSAC + LM on the matches, the refiner, the refined LM.
     pub seed_us: f64,
+    /// On sensor frames: rectifying the windows the refinement reads.
+    pub rectify_us: f64,
     pub refine_us: f64,
     pub refine_lm_us: f64,
 }
@@ -68,7 +70,18 @@ pub struct KeyframeMeasurer {
     size: (u32, u32),
     /// The last measurement came from the refined pairs.
     refined: bool,
+    /// `[orb] sensor_frames`: keyframes come as the sensor delivered them,
+    /// and only the refinement's windows are rectified, around where the
+    /// seed pose puts its points.
+    sensor: Option<super::undistort::WindowRectifier>,
 }
+
+/// Pixels beyond the LK window's half that a keyframe's rectified window
+/// covers around the seed pose's prediction: LK's steps (a valid ORB seed
+/// puts the points within a few tenths of a pixel: a degree of tilt moves
+/// the platform ~1.2 px here) and the bilinear sample's neighbour. 2 px
+/// rectify a third fewer pixels than the tracked frames' 4.
+pub const KEYFRAME_BOX_MARGIN_PX: i32 = 2;
 
 impl KeyframeMeasurer {
     pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, vision: &VisionConfig) -> Result<Self> {
@@ -81,7 +94,11 @@ impl KeyframeMeasurer {
             ..vision.pose.clone()
         };
         let seed_solver = PoseSolver::new(if refine.enabled { &seed_cfg } else { &vision.pose }, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
-        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, k: cam.intrinsics(), size: (cam.width, cam.height), refined: false })
+        let sensor = match (vision.orb.sensor_frames, &refinement) {
+            (true, Some(_)) => Some(super::undistort::WindowRectifier::new(cam, refine.window_px / 2 + KEYFRAME_BOX_MARGIN_PX)?),
+            _ => None,
+        };
+        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, k: cam.intrinsics(), size: (cam.width, cam.height), refined: false, sensor })
     }
 
     /// `pose`, measured on frame `seq` against reference `epoch`, as the
@@ -97,7 +114,8 @@ impl KeyframeMeasurer {
     }
 
     /// Measure a keyframe: `pairs` its screened ORB matches, `rect` its
-    /// rectified image (None: not at hand, measured from ORB alone), `seq`
+    /// image (None: not at hand, measured from ORB alone) — rectified, or as
+    /// the sensor delivered it with `[orb] sensor_frames`, `seq`
     /// its number. `solver` is the one that carries the pose on to tracked
     /// frames (it does not solve here): its `last_pose` is the keyframe's
     /// pose afterwards (None when invalid).
@@ -142,6 +160,16 @@ impl KeyframeMeasurer {
             solver.last_pose = orb.valid.then_some(orb_pose);
             return Ok(result);
         };
+        let rect = match &mut self.sensor {
+            None => rect,
+            Some(windows) => {
+                // Only the windows the refiner reads, around where the seed puts its points.
+                let t = clock();
+                let r = windows.around(rect, &orb_pose, refinement.refiner().reference_points().map(|(_, p)| p));
+                result.rectify_us = us(t, clock());
+                r
+            }
+        };
         let r = refinement.run(rect, &orb_pose, (seed.tilt_x_deg, seed.tilt_y_deg), seq)?;
         result.refine_us = r.refine_us;
         result.refine_lm_us = r.lm_us;
@@ -169,6 +197,12 @@ impl KeyframeMeasurer {
     /// Did the last measurement come from the refined pairs?
     pub fn refined(&self) -> bool {
         self.refined
+    }
+
+    /// With `[orb] sensor_frames`: the last refined keyframe's rectified
+    /// windows (the rest of the buffer is stale). None on rectified frames.
+    pub fn rectified_windows(&self) -> Option<&[u8]> {
+        self.sensor.as_ref().map(|w| w.rectified())
     }
 
     /// The pairs the last measurement was solved from and their LM inlier

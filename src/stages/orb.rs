@@ -32,11 +32,18 @@ pub struct OrbConfig {
     /// matches survive screening. The reference and the frames must be
     /// ranked alike (both take this `[orb]`).
     pub fast_score: bool,
+    /// Keyframes on sensor frames: ORB runs on the image as the sensor
+    /// delivered it, in the sensor box that holds the rectified search box,
+    /// and only its keypoints are undistorted (matching, RANSAC and
+    /// everything after see rectified pixels as before); the refinement
+    /// rectifies only the windows it reads. Saves the keyframe's remap.
+    /// The reference is extracted from the rectified reference either way.
+    pub sensor_frames: bool,
 }
 
 impl Default for OrbConfig {
     fn default() -> Self {
-        OrbConfig { max_features: 600, levels: 1, scale_factor: 1.2, fast_threshold: 8, grid_cols: 8, grid_rows: 5, oversample: 3, reference_features: 1000, fast_score: true }
+        OrbConfig { max_features: 600, levels: 1, scale_factor: 1.2, fast_threshold: 8, grid_cols: 8, grid_rows: 5, oversample: 3, reference_features: 1000, fast_score: true, sensor_frames: true }
     }
 }
 
@@ -56,6 +63,9 @@ pub struct OrbExtractor {
     at: Vec<u32>,
     /// Detect only inside this box (x0, y0, x1, y1, exclusive ends), when set.
     roi: Option<[u32; 4]>,
+    /// Keyframes on sensor frames (`sensor_frames`): the lens, to map the
+    /// search box into the sensor image and the keypoints out of it.
+    sensor: Option<crate::stages::undistort::SensorGeometry>,
 }
 
 /// Pixels ORB needs around a keypoint (its patch and FAST's ring): the
@@ -141,14 +151,29 @@ impl OrbExtractor {
             pos: Vec::with_capacity(n * 2),
             at: Vec::with_capacity(n * 2),
             roi: None,
+            sensor: None,
         })
+    }
+
+    /// The extractor for keyframes: `cfg`, on sensor frames of `cam` when
+    /// `cfg.sensor_frames` (the images given to `extract` are then as the
+    /// sensor delivered them, the keypoints coming out rectified).
+    pub fn for_keyframes(cfg: &OrbConfig, cam: &crate::camera::CameraModel) -> Result<Self> {
+        let mut ex = Self::new(cfg)?;
+        ex.sensor = cfg.sensor_frames.then(|| crate::stages::undistort::SensorGeometry::new(cam));
+        Ok(ex)
     }
 
     /// Detect only where a feature can matter: `bounds` (x0, y0, x1, y1,
     /// exclusive ends; e.g. `Matcher::search_bounds`, where the platform can
     /// be), widened by ORB's own border. FAST, scoring and spreading then
     /// skip the rest of the image. None: the whole image.
+    /// On sensor frames `bounds` are rectified pixels, searched in the sensor box that holds them.
     pub fn set_search_bounds(&mut self, bounds: Option<[u32; 4]>) {
+        let bounds = match (&self.sensor, bounds) {
+            (Some(g), Some(b)) if b[2] > b[0] && b[3] > b[1] => Some(g.sensor_box(b)),
+            _ => bounds,
+        };
         self.roi = bounds.map(|[x0, y0, x1, y1]| [x0.saturating_sub(ORB_BORDER), y0.saturating_sub(ORB_BORDER), x1 + ORB_BORDER, y1 + ORB_BORDER]);
     }
 
@@ -190,11 +215,23 @@ impl OrbExtractor {
             return Ok(0);
         }
         let bytes = self.descriptors.data_bytes()?;
+        let (wf, hf) = (width as f32, height as f32);
+        let mut m = 0;
         for (i, kp) in kept[..n].iter().enumerate() {
-            out_kps[i] = Keypoint { x: kp.x + x0 as f32, y: kp.y + y0 as f32, response: kp.response, octave: kp.octave };
-            out_desc[i].copy_from_slice(&bytes[i * 32..i * 32 + 32]);
+            let (mut x, mut y) = (kp.x + x0 as f32, kp.y + y0 as f32);
+            if let Some(g) = &self.sensor {
+                // A sensor pixel: where it is in the rectified image (a corner
+                // the rectified image does not show is of no use).
+                (x, y) = g.rectify_pixel(x, y);
+                if !(x >= 0.0 && y >= 0.0 && x < wf && y < hf) {
+                    continue;
+                }
+            }
+            out_kps[m] = Keypoint { x, y, response: kp.response, octave: kp.octave };
+            out_desc[m].copy_from_slice(&bytes[i * 32..i * 32 + 32]);
+            m += 1;
         }
-        Ok(n)
+        Ok(m)
     }
 
     /// Keep the strongest candidates, but at most a fair share per grid cell
@@ -277,7 +314,8 @@ pub fn intersect(a: Option<[u32; 4]>, b: Option<[u32; 4]>) -> Option<[u32; 4]> {
     }
 }
 
-/// The ORB stage loop: rect → features.
+/// The ORB stage loop: rect → features (with `cfg.sensor_frames` the
+/// keyframes arrive as the sensor delivered them, `OrbExtractor::for_keyframes`).
 /// `bounds`: where keyframe features can match at all (the keyframe
 /// matcher's `search_bounds()`; None: the whole image).
 pub fn run(
@@ -285,8 +323,7 @@ pub fn run(
     links: &crate::rt::channel::Links,
     cfg: &OrbConfig,
     bounds: Option<[u32; 4]>,
-    width: u32,
-    height: u32,
+    cam: &crate::camera::CameraModel,
     handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> Result<super::StageReport> {
@@ -296,13 +333,14 @@ pub fn run(
         let rx = links.frames_rx(&node, "rect")?;
         let tx = links.tx::<Features>(&node, "features")?;
         let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
-        Ok((node, rx, (tx, drops), OrbExtractor::new(cfg)?))
+        Ok((node, rx, (tx, drops), OrbExtractor::for_keyframes(cfg, cam)?))
     })?;
     let (tx, drops) = tx;
     // Where keyframe features can match at all (this reference's envelope).
     let mut bounds = bounds;
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let mut report = super::StageReport::new(STAGE_ORB).with_intervals(shared);
+    let (width, height) = (cam.width, cam.height);
     let len = (width * height) as usize;
     while let Some(input) = super::next_input(&rx, shared, STAGE_ORB, STAGE_UNDISTORT)? {
         let mut hdr = *input.user_header();

@@ -866,11 +866,9 @@ pub enum Follower {
 /// of just the windows it reads, into a frame-sized buffer of its own.
 pub struct RefineFollower {
     refiner: crate::stages::refine::KeyframeRefiner,
-    sensor: Option<(crate::stages::undistort::RegionRectifier, Vec<u8>)>,
-    k: Intrinsics,
-    /// Half side (px) of the box rectified around each point's prediction:
-    /// the LK window, its derivatives' border, and room to move.
-    half_box: i32,
+    /// The boxes rectified around each point's prediction: the LK window,
+    /// its derivatives' border, and room to move.
+    sensor: Option<crate::stages::undistort::WindowRectifier>,
 }
 
 /// Pixels beyond the LK window's half that a point's box covers: LK's
@@ -886,14 +884,11 @@ impl Follower {
             TrackMethod::Refine => {
                 let rc = tracked_refine_config(cfg, refine);
                 let sensor = match cfg.sensor_frames {
-                    true => {
-                        let und = crate::stages::undistort::Undistorter::new(cam)?;
-                        Some((crate::stages::undistort::RegionRectifier::new(&und)?, vec![0u8; und.pixels()]))
-                    }
+                    true => Some(crate::stages::undistort::WindowRectifier::new(cam, rc.window_px / 2 + BOX_MARGIN_PX)?),
                     false => None,
                 };
                 let refiner = crate::stages::refine::KeyframeRefiner::new(reference, cam, &rc)?;
-                Follower::Refine(Box::new(RefineFollower { refiner, sensor, k: cam.intrinsics(), half_box: rc.window_px / 2 + BOX_MARGIN_PX }))
+                Follower::Refine(Box::new(RefineFollower { refiner, sensor }))
             }
             TrackMethod::Tracks => Follower::Tracks(Box::new(Tracker::new(cfg, reference, cam)?)),
         })
@@ -930,18 +925,8 @@ impl Follower {
             Follower::Refine(f) => {
                 let rect: &[u8] = match &mut f.sensor {
                     None => frame,
-                    Some((rectifier, buf)) => {
-                        // Only the windows the refiner reads, around where the prediction puts its points.
-                        let h = f.half_box;
-                        for (_, p) in f.refiner.reference_points() {
-                            let c = pred.rot * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + pred.t;
-                            if let Some(q) = f.k.project(&c) {
-                                let (u, v) = (q.x.round() as i32, q.y.round() as i32);
-                                rectifier.apply_box(frame, buf, u - h, v - h, u + h + 1, v + h + 1);
-                            }
-                        }
-                        buf
-                    }
+                    // Only the windows the refiner reads, around where the prediction puts its points.
+                    Some(windows) => windows.around(frame, pred, f.refiner.reference_points().map(|(_, p)| p)),
                 };
                 let r = &mut f.refiner;
                 let st = r.refine(rect, pred, out)?;

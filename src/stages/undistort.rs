@@ -106,9 +106,17 @@ pub struct RegionRectifier {
     /// Per output pixel: source x, y (integer part) and sub-pixel index fy·32 + fx.
     src_xy: Vec<[i16; 2]>,
     frac: Vec<u16>,
+    /// Per output pixel: the offset of its source pixel's 2x2 neighbourhood
+    /// in the frame, or `BORDER` when the neighbourhood leaves the frame.
+    offset: Vec<u32>,
+    /// The four bilinear weights (sum 1024) of each sub-pixel index, as remap's table.
+    weights: Vec<[u16; 4]>,
     width: usize,
     height: usize,
 }
+
+/// `RegionRectifier::offset` of a pixel sampled partly outside the frame.
+const BORDER: u32 = u32::MAX;
 
 impl RegionRectifier {
     pub fn new(und: &Undistorter) -> Result<Self> {
@@ -116,7 +124,30 @@ impl RegionRectifier {
         let xy: &[core::Vec2s] = und.map1.data_typed().context("undistort map1 (CV_16SC2)")?;
         let frac: &[u16] = und.map2.data_typed().context("undistort map2 (CV_16UC1)")?;
         ensure!(xy.len() == n && frac.len() == n, "undistort maps of unexpected size");
-        Ok(RegionRectifier { src_xy: xy.iter().map(|v| [v[0], v[1]]).collect(), frac: frac.to_vec(), width: und.width as usize, height: und.height as usize })
+        let (w, h) = (und.width, und.height);
+        let offset = xy
+            .iter()
+            .map(|v| {
+                let (sx, sy) = (v[0] as i32, v[1] as i32);
+                if sx >= 0 && sy >= 0 && sx + 1 < w && sy + 1 < h {
+                    (sy * w + sx) as u32
+                } else {
+                    BORDER
+                }
+            })
+            .collect();
+        let weights = (0..1024u16).map(|f| {
+            let (fx, fy) = (f & 31, f >> 5);
+            [(32 - fx) * (32 - fy), fx * (32 - fy), (32 - fx) * fy, fx * fy]
+        });
+        Ok(RegionRectifier {
+            src_xy: xy.iter().map(|v| [v[0], v[1]]).collect(),
+            frac: frac.to_vec(),
+            offset,
+            weights: weights.collect(),
+            width: w as usize,
+            height: h as usize,
+        })
     }
 
     /// Rectify the rows `y0..y1` and columns `x0..x1` of `dst` from the sensor
@@ -138,22 +169,22 @@ impl RegionRectifier {
             return;
         }
         let stride = self.width;
+        let weights = &self.weights[..1024];
         for y in y0..y1 {
             let (a, b) = (y * stride + x0, y * stride + x1);
-            for ((out, &[sx, sy]), &f) in dst[a..b].iter_mut().zip(&self.src_xy[a..b]).zip(&self.frac[a..b]) {
-                let (sx, sy, f) = (sx as i32, sy as i32, f as u32);
-                let (fx, fy) = (f & 31, f >> 5);
-                let v = if sx >= 0 && sy >= 0 && sx + 1 < w && sy + 1 < h {
-                    let p = sy as usize * stride + sx as usize;
-                    // SAFETY: 0 <= sx < w-1 and 0 <= sy < h-1, so p + stride + 1 < w*h <= src.len() (checked above).
+            for (i, (out, (&o, &f))) in dst[a..b].iter_mut().zip(self.offset[a..b].iter().zip(&self.frac[a..b])).enumerate() {
+                // The same integer sum as remap's INTER_LINEAR (5-bit weights).
+                let [w0, w1, w2, w3] = weights[(f & 1023) as usize].map(u32::from);
+                let v = if o != BORDER {
+                    let p = o as usize;
+                    // SAFETY: `offset` holds only neighbourhoods inside the frame (built in `new`), so p + stride + 1 < w*h <= src.len() (checked above).
                     let (a, b, c, d) = unsafe {
                         (*src.get_unchecked(p) as u32, *src.get_unchecked(p + 1) as u32, *src.get_unchecked(p + stride) as u32, *src.get_unchecked(p + stride + 1) as u32)
                     };
-                    let top = a * (32 - fx) + b * fx;
-                    let bottom = c * (32 - fx) + d * fx;
-                    (top * (32 - fy) + bottom * fy + 512) >> 10
+                    (a * w0 + b * w1 + c * w2 + d * w3 + 512) >> 10
                 } else {
-                    (at(sx, sy) * (32 - fx) * (32 - fy) + at(sx + 1, sy) * fx * (32 - fy) + at(sx, sy + 1) * (32 - fx) * fy + at(sx + 1, sy + 1) * fx * fy + 512) >> 10
+                    let [sx, sy] = self.src_xy[a + i].map(i32::from);
+                    (at(sx, sy) * w0 + at(sx + 1, sy) * w1 + at(sx, sy + 1) * w2 + at(sx + 1, sy + 1) * w3 + 512) >> 10
                 };
                 *out = v as u8;
             }
@@ -161,10 +192,111 @@ impl RegionRectifier {
     }
 }
 
+/// The lens geometry between the sensor image and the rectified one, for
+/// stages that work on sensor frames and rectify only what they use: a box
+/// of the rectified image as the sensor box that holds it, and sensor
+/// pixels (keypoints) as rectified pixels. Plain arithmetic, no table.
+#[derive(Debug, Clone, Copy)]
+pub struct SensorGeometry {
+    cam: CameraModel,
+}
+
+impl SensorGeometry {
+    pub fn new(cam: &CameraModel) -> Self {
+        SensorGeometry { cam: *cam }
+    }
+
+    /// The sensor pixel a rectified pixel is sampled from (as the undistort table has it).
+    pub fn distort_pixel(&self, u: f64, v: f64) -> (f64, f64) {
+        let c = &self.cam;
+        let (x, y) = c.distort_normalized((u - c.cx) / c.fx, (v - c.cy) / c.fy);
+        (c.fx * x + c.cx, c.fy * y + c.cy)
+    }
+
+    /// A sensor pixel as a rectified pixel (Newton on the distortion: a few
+    /// steps, ~0.1 µs a point).
+    pub fn rectify_pixel(&self, u: f32, v: f32) -> (f32, f32) {
+        let c = &self.cam;
+        let r = c.ray_of_distorted_pixel(u as f64, v as f64);
+        ((c.fx * r.x + c.cx) as f32, (c.fy * r.y + c.cy) as f32)
+    }
+
+    /// The sensor box (x0, y0, x1, y1, exclusive ends, clipped to the image)
+    /// that holds every pixel the rectified box `b` is sampled from. The lens
+    /// maps the box's outline onto the outline of its image, so the outline,
+    /// sampled every 4 px, bounds it; +2 px for the bilinear neighbour and
+    /// the sampling's chords.
+    pub fn sensor_box(&self, b: [u32; 4]) -> [u32; 4] {
+        let [x0, y0, x1, y1] = b.map(|v| v as f64);
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        let mut add = |u: f64, v: f64| {
+            let (x, y) = self.distort_pixel(u, v);
+            lo = [lo[0].min(x), lo[1].min(y)];
+            hi = [hi[0].max(x), hi[1].max(y)];
+        };
+        let steps = |a: f64, b: f64| ((b - a) / 4.0).ceil().max(1.0) as usize;
+        let (nx, ny) = (steps(x0, x1), steps(y0, y1));
+        for i in 0..=nx {
+            let u = x0 + (x1 - x0) * i as f64 / nx as f64;
+            add(u, y0);
+            add(u, y1);
+        }
+        for i in 0..=ny {
+            let v = y0 + (y1 - y0) * i as f64 / ny as f64;
+            add(x0, v);
+            add(x1, v);
+        }
+        let (w, h) = (self.cam.width as f64, self.cam.height as f64);
+        let clip = |v: f64, n: f64| v.clamp(0.0, n) as u32;
+        [clip((lo[0] - 2.0).floor(), w), clip((lo[1] - 2.0).floor(), h), clip((hi[0] + 2.0).ceil(), w), clip((hi[1] + 2.0).ceil(), h)]
+    }
+}
+
+/// Rectifying only the windows around where a pose puts some platform
+/// points, into a frame-sized buffer of its own: the refiner on a sensor
+/// frame (tracked frames with `[tracking] method = "refine"`, keyframes with
+/// `[orb] sensor_frames`) reads just these. Pixels outside the windows keep
+/// whatever an earlier frame left there; the refiner reads none of them.
+pub struct WindowRectifier {
+    rectifier: RegionRectifier,
+    buf: Vec<u8>,
+    k: crate::camera::Intrinsics,
+    /// Half side (px) of the box rectified around each point's projection.
+    half_box: i32,
+}
+
+impl WindowRectifier {
+    pub fn new(cam: &CameraModel, half_box: i32) -> Result<Self> {
+        let und = Undistorter::new(cam)?;
+        Ok(WindowRectifier { rectifier: RegionRectifier::new(&und)?, buf: vec![0u8; und.pixels()], k: cam.intrinsics(), half_box })
+    }
+
+    /// Rectify the boxes around where `pose` projects each of `points`
+    /// (platform frame) from the sensor frame `frame`; the rectified buffer.
+    pub fn around(&mut self, frame: &[u8], pose: &crate::geometry::Se3, points: impl Iterator<Item = [f32; 3]>) -> &[u8] {
+        let h = self.half_box;
+        for p in points {
+            let c = pose.rot * nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + pose.t;
+            if let Some(q) = self.k.project(&c) {
+                let (u, v) = (q.x.round() as i32, q.y.round() as i32);
+                self.rectifier.apply_box(frame, &mut self.buf, u - h, v - h, u + h + 1, v + h + 1);
+            }
+        }
+        &self.buf
+    }
+
+    /// The buffer as the last `around` left it.
+    pub fn rectified(&self) -> &[u8] {
+        &self.buf
+    }
+}
+
 /// The undistort stage loop: raw → rect (keyframes, to ORB) and raw →
 /// rect_track (tracked frames, to the track stage). With `sensor_tracked`
 /// the tracked frames are passed on as the sensor delivered them (the track
-/// stage undistorts only its points): a copy instead of a remap.
+/// stage undistorts only its points): a copy instead of a remap; with
+/// `sensor_keyframes` (`[orb] sensor_frames`) the keyframes too (ORB
+/// undistorts its keypoints, the pose stage's refinement only its windows).
 ///
 /// `prior_max_age`: keyframes with a prior pose at most this many frames
 /// old (`prior.rs`) are rectified only in the platform's box at that pose,
@@ -174,6 +306,7 @@ pub fn run(
     links: &crate::rt::channel::Links,
     cam: &CameraModel,
     sensor_tracked: bool,
+    sensor_keyframes: bool,
     prior_max_age: Option<u64>,
     barrier: &std::sync::Barrier,
 ) -> Result<super::StageReport> {
@@ -208,13 +341,17 @@ pub fn run(
             (false, Some(age)) => shared.prior_for(&hdr, age),
             _ => None,
         };
-        if tracked && sensor_tracked {
+        if let Some(p) = prior {
+            // ORB searches the platform's box at the prior (rectified pixels either way).
+            let [x0, y0, x1, y1] = p.platform_box;
+            hdr.prior_seq = p.seq;
+            hdr.search_box = [x0, y0, x1, y1].map(|v| v.min(u16::MAX as u32) as u16);
+        }
+        if (tracked && sensor_tracked) || (!tracked && sensor_keyframes) {
             // SAFETY: both are `len` bytes (checked above), distinct samples.
             unsafe { std::ptr::copy_nonoverlapping(input.payload().as_ptr(), out.payload_mut().as_mut_ptr().cast::<u8>(), len) };
         } else if let Some(p) = prior {
             let [x0, y0, x1, y1] = p.platform_box;
-            hdr.prior_seq = p.seq;
-            hdr.search_box = [x0, y0, x1, y1].map(|v| v.min(u16::MAX as u32) as u16);
             let b = super::orb::ORB_BORDER;
             unsafe { und.apply_box_raw(input.payload(), out.payload_mut().as_mut_ptr().cast(), [x0.saturating_sub(b), y0.saturating_sub(b), x1 + b, y1 + b])? };
         } else {
