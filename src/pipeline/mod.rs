@@ -114,6 +114,7 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
     let policy = spec.rt_policy;
     let mut threads = Vec::new();
     // The keyframe matcher (built here: the ORB stage needs its search bounds).
+    let reference = stages::keyframe::reference_for_keyframes(&spec.vision, &spec.camera, reference)?;
     let matcher = stages::keyframe::matcher(&spec.vision, &reference);
     if let Some([x0, y0, x1, y1]) = matcher.search_bounds() {
         let share = ((x1 - x0) * (y1 - y0)) as f64 / (spec.camera.width * spec.camera.height) as f64;
@@ -269,6 +270,7 @@ impl ReferenceControl {
         if (new.width, new.height) != (self.camera.width, self.camera.height) {
             return Err(InstallError::WrongSize { got_w: new.width, got_h: new.height, want_w: self.camera.width, want_h: self.camera.height });
         }
+        let new = crate::stages::keyframe::reference_for_keyframes(&self.vision, &self.camera, new).map_err(InstallError::Build)?;
         let matcher = crate::stages::keyframe::matcher(&self.vision, &new);
         let bounds = matcher.search_bounds();
         let keyframes = crate::stages::keyframe::KeyframeMeasurer::new(&new, &self.camera, &self.vision).map_err(InstallError::Build)?;

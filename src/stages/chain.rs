@@ -158,6 +158,7 @@ impl Chain {
     /// The chain with the given `[refine]` in place of `cfg.refine`.
     pub fn with_refine(cam: &CameraModel, reference: Arc<ReferenceKeyframe>, cfg: &VisionConfig, refine: &RefineConfig) -> Result<Self> {
         let vision = VisionConfig { refine: refine.clone(), ..cfg.clone() };
+        let reference = keyframe::reference_for_keyframes(&vision, cam, reference)?;
         let tracked_pose = tracked_pose_config(&vision.tracking, &vision.refine, &vision.pose);
         // With a motion envelope, ORB looks only where the platform's features can be.
         let matcher = keyframe::matcher(&vision, &reference);

@@ -41,6 +41,21 @@ pub fn matcher(vision: &VisionConfig, reference: &ReferenceKeyframe) -> Matcher 
     Matcher::new(&vision.matching, reference, MAX_FEATURES).with_envelope(vision.refine.envelope().as_ref(), reference)
 }
 
+/// The reference as keyframes are matched against it. With `[orb]
+/// sensor_frames` and the reference's sensor image at hand, its features
+/// are extracted from that image (keypoints undistorted), as the keyframes'
+/// are: descriptors of the sensor image against descriptors of the rectified
+/// one lose a fifth of the pairs where the lens stretches the patches (the
+/// platform's corners). Else (a reference file, or rectified keyframes) the
+/// reference as it is.
+pub fn reference_for_keyframes(vision: &VisionConfig, cam: &CameraModel, reference: std::sync::Arc<ReferenceKeyframe>) -> Result<std::sync::Arc<ReferenceKeyframe>> {
+    if !vision.orb.sensor_frames {
+        return Ok(reference);
+    }
+    let mut orb = super::orb::OrbExtractor::for_reference(&vision.orb)?.on_sensor_frames(cam);
+    Ok(reference.with_sensor_features(&mut orb)?.map_or(reference, std::sync::Arc::new))
+}
+
 /// One keyframe's measurement.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct KeyframeResult {

@@ -159,9 +159,15 @@ impl OrbExtractor {
     /// `cfg.sensor_frames` (the images given to `extract` are then as the
     /// sensor delivered them, the keypoints coming out rectified).
     pub fn for_keyframes(cfg: &OrbConfig, cam: &crate::camera::CameraModel) -> Result<Self> {
-        let mut ex = Self::new(cfg)?;
-        ex.sensor = cfg.sensor_frames.then(|| crate::stages::undistort::SensorGeometry::new(cam));
-        Ok(ex)
+        let ex = Self::new(cfg)?;
+        Ok(if cfg.sensor_frames { ex.on_sensor_frames(cam) } else { ex })
+    }
+
+    /// This extractor on sensor frames of `cam`: `extract` takes images as
+    /// the sensor delivered them and gives undistorted keypoints.
+    pub fn on_sensor_frames(mut self, cam: &crate::camera::CameraModel) -> Self {
+        self.sensor = Some(crate::stages::undistort::SensorGeometry::new(cam));
+        self
     }
 
     /// Detect only where a feature can matter: `bounds` (x0, y0, x1, y1,
