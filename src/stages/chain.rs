@@ -265,7 +265,8 @@ impl Chain {
         self.pairs_len = stats.screened;
         times.match_us = us_since(&mut t);
         let image: &[u8] = if sensor { distorted } else { &self.rect };
-        let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed)?;
+        // Every image on its own, as a keyframe without a prior (the appliance's first one).
+        let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed, false)?;
         times.undistort_us += k.rectify_us;
         times.pose_us = k.seed_us;
         times.refine_us = k.refine_us;

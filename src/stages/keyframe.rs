@@ -79,6 +79,11 @@ pub struct KeyframeMeasurer {
     /// `[pose]`: what an ORB measurement is held to.
     strict: PoseConfig,
     refinement: Option<KeyframeRefinement>,
+    /// `[refine] prior_points`: the lighter refinement of keyframes near a
+    /// fresh prior pose (None: those take `refinement` too).
+    near_prior: Option<KeyframeRefinement>,
+    /// The last `measure` used `near_prior`.
+    light: bool,
     plane: PlanePose,
     /// The rectified camera, for the platform's box at a pose.
     k: crate::camera::Intrinsics,
@@ -102,6 +107,10 @@ impl KeyframeMeasurer {
     pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, vision: &VisionConfig) -> Result<Self> {
         let refine = &vision.refine;
         let refinement = if refine.enabled { Some(KeyframeRefinement::new(reference, cam, refine, &vision.pose)?) } else { None };
+        let near_prior = match refine.prior_refine() {
+            Some(light) if refine.enabled => Some(KeyframeRefinement::new(reference, cam, &light, &vision.pose)?),
+            _ => None,
+        };
         let seed_cfg = PoseConfig {
             max_sigma_deg: refine.seed_max_sigma_deg.max(vision.pose.max_sigma_deg),
             min_inliers: refine.seed_min_inliers.min(vision.pose.min_inliers),
@@ -113,7 +122,7 @@ impl KeyframeMeasurer {
             (true, Some(_)) => Some(super::undistort::WindowRectifier::new(cam, refine.window_px / 2 + KEYFRAME_BOX_MARGIN_PX)?),
             _ => None,
         };
-        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, k: cam.intrinsics(), size: (cam.width, cam.height), refined: false, sensor })
+        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, k: cam.intrinsics(), size: (cam.width, cam.height), refined: false, sensor, near_prior, light: false })
     }
 
     /// `pose`, measured on frame `seq` against reference `epoch`, as the
@@ -124,8 +133,10 @@ impl KeyframeMeasurer {
         super::prior::PriorPose::new(seq, epoch, pose, b)
     }
 
+    /// The refinement of keyframes without a prior pose (that of the last
+    /// `measure`, with `near_prior`).
     pub fn refinement(&self) -> Option<&KeyframeRefinement> {
-        self.refinement.as_ref()
+        if self.light { self.near_prior.as_ref() } else { self.refinement.as_ref() }
     }
 
     /// Measure a keyframe: `pairs` its screened ORB matches, `rect` its
@@ -133,15 +144,20 @@ impl KeyframeMeasurer {
     /// the sensor delivered it with `[orb] sensor_frames`, `seq`
     /// its number. `solver` is the one that carries the pose on to tracked
     /// frames (it does not solve here): its `last_pose` is the keyframe's
-    /// pose afterwards (None when invalid).
-    pub fn measure(&mut self, solver: &mut PoseSolver, pairs: &[Correspondence], rect: Option<&[u8]>, seq: u64) -> Result<KeyframeResult> {
+    /// pose afterwards (None when invalid). `near_prior`: the keyframe came
+    /// with a fresh prior pose (`FrameHeader::prior_seq`): a periodic
+    /// keyframe while the platform is followed, refined with `[refine]
+    /// prior_points`.
+    pub fn measure(&mut self, solver: &mut PoseSolver, pairs: &[Correspondence], rect: Option<&[u8]>, seq: u64, near_prior: bool) -> Result<KeyframeResult> {
         let clock = crate::rt::thread::current_thread_cpu_time_ns;
         let t0 = clock();
         self.refined = false;
         let seed_solver = &mut self.seed_solver;
         let seed = seed_solver.solve(pairs, false, seq);
         let seed_pose = seed_solver.last_pose;
-        let Some(refinement) = self.refinement.as_mut() else {
+        self.light = near_prior && self.near_prior.is_some();
+        let refinement = if self.light { self.near_prior.as_mut() } else { self.refinement.as_mut() };
+        let Some(refinement) = refinement else {
             solver.last_pose = seed_pose;
             return Ok(KeyframeResult { outcome: seed, refine: RefineReport { seed, ..Default::default() }, seed_us: us(t0, clock()), ..Default::default() });
         };
@@ -225,7 +241,7 @@ impl KeyframeMeasurer {
     /// refinement was used, else the ORB `pairs` given to `measure`.
     pub fn used<'a>(&'a self, pairs: &'a [Correspondence]) -> (&'a [Correspondence], &'a [bool]) {
         let n = pairs.len().min(MAX_CORRESPONDENCES);
-        match &self.refinement {
+        match self.refinement() {
             Some(r) if self.refined => (r.pairs(), r.inlier_mask()),
             _ => (&pairs[..n], &self.seed_solver.inlier_mask()[..n]),
         }

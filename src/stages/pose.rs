@@ -277,7 +277,10 @@ pub fn run(
         let outcome = if tracked {
             solver.solve(&set.pairs[..n], true, hdr.seq)
         } else {
-            keyframes.measure(solver, &set.pairs[..n], image.as_ref().map(|s| s.payload()), hdr.seq)?.outcome
+            // A periodic keyframe near a fresh prior takes the lighter refinement,
+            // unless it is the one a re-reference teaches the new level from.
+            let light = hdr.prior_seq != 0 && !shared.snapshot.wanted();
+            keyframes.measure(solver, &set.pairs[..n], image.as_ref().map(|s| s.payload()), hdr.seq, light)?.outcome
         };
         report.depart(&mut hdr);
         report.record_frame_cpu(&hdr);

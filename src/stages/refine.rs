@@ -142,6 +142,13 @@ pub struct RefineConfig {
     /// refine to within a few 0.0001° of the same RMS and save ~0.6 ms of
     /// ORB and matching.
     pub seed_features: usize,
+    /// Refinement points of a keyframe that comes with a fresh prior pose
+    /// (`[matching] prior_*`: a periodic keyframe while tracking follows the
+    /// platform, the tracked frames carrying the accuracy between keyframes);
+    /// 0 = `points`. Keyframes without a prior (the first, after a lost
+    /// platform or a failed keyframe, every image of `tiltcam eval`) take
+    /// `points`.
+    pub prior_points: usize,
     /// ORB's FAST threshold for the seed when refining (stronger corners
     /// only: fewer candidates to score); 0 = `[orb] fast_threshold`.
     pub seed_fast_threshold: i32,
@@ -187,6 +194,7 @@ impl Default for RefineConfig {
             seed_max_sigma_deg: 0.5,
             seed_min_inliers: 12,
             seed_features: 300,
+            prior_points: 140,
             seed_fast_threshold: 20,
             seed_oversample: 2,
             envelope_tilt_deg: 12.0,
@@ -215,6 +223,15 @@ impl RefineConfig {
             }
         }
         o
+    }
+
+    /// The refinement of keyframes near a prior pose (`prior_points`), if lighter than `points`.
+    pub fn prior_refine(&self) -> Option<RefineConfig> {
+        (self.prior_points > 0 && self.prior_points < self.points).then(|| RefineConfig {
+            points: self.prior_points,
+            min_points: self.min_points.min(self.prior_points / 2).max(8),
+            ..self.clone()
+        })
     }
 
     /// The motion envelope keyframe matching is guided by (None: brute force).
@@ -265,6 +282,9 @@ impl RefineConfig {
         }
         if self.seed_oversample > 10 {
             return Err(format!("refine.seed_oversample = {}: use 0 ([orb] oversample) or 1..=10", self.seed_oversample));
+        }
+        if self.prior_points != 0 && self.prior_points < 16 {
+            return Err(format!("refine.prior_points = {}: use 0 (refine.points) or at least 16", self.prior_points));
         }
         if self.seed_features != 0 && self.seed_features < 50 {
             return Err(format!("refine.seed_features = {}: use 0 ([orb] max_features) or at least 50", self.seed_features));
@@ -1192,7 +1212,14 @@ mod tests {
         assert!(bad.check().unwrap_err().contains("envelope_tilt_deg"));
         let bad = RefineConfig { seed_oversample: 50, ..RefineConfig::default() };
         assert!(bad.check().unwrap_err().contains("refine.seed_oversample"));
+        let bad = RefineConfig { prior_points: 4, ..RefineConfig::default() };
+        assert!(bad.check().unwrap_err().contains("refine.prior_points"));
         assert!(RefineConfig::default().check().is_ok());
+        // Keyframes near a prior: fewer points, the hidden-platform floor scaled with them.
+        let light = RefineConfig::default().prior_refine().expect("lighter by default");
+        assert_eq!((light.points, light.min_points), (140, 60));
+        assert!(RefineConfig { prior_points: 0, ..RefineConfig::default() }.prior_refine().is_none());
+        assert!(RefineConfig { prior_points: 400, ..RefineConfig::default() }.prior_refine().is_none());
         // 0 turns the envelope off: brute-force matching.
         assert!(RefineConfig { envelope_tilt_deg: 0.0, ..RefineConfig::default() }.envelope().is_none());
     }
