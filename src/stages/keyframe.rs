@@ -133,8 +133,8 @@ impl KeyframeMeasurer {
         super::prior::PriorPose::new(seq, epoch, pose, b)
     }
 
-    /// The refinement of keyframes without a prior pose (that of the last
-    /// `measure`, with `near_prior`).
+    /// The refinement the last `measure` used (the lighter one for a
+    /// keyframe near a prior pose), or the full one before any.
     pub fn refinement(&self) -> Option<&KeyframeRefinement> {
         if self.light { self.near_prior.as_ref() } else { self.refinement.as_ref() }
     }

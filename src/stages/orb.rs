@@ -36,8 +36,9 @@ pub struct OrbConfig {
     /// delivered it, in the sensor box that holds the rectified search box,
     /// and only its keypoints are undistorted (matching, RANSAC and
     /// everything after see rectified pixels as before); the refinement
-    /// rectifies only the windows it reads. Saves the keyframe's remap.
-    /// The reference is extracted from the rectified reference either way.
+    /// rectifies only the windows it reads. Saves the keyframe's remap. The
+    /// reference's features are then described from its sensor image, when
+    /// it has one (`keyframe::reference_for_keyframes`).
     pub sensor_frames: bool,
 }
 

@@ -376,6 +376,31 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_sensor_box_holds_every_source_pixel_and_keypoints_come_back_rectified() {
+        let cam = CameraModel::study();
+        let g = SensorGeometry::new(&cam);
+        let und = Undistorter::new(&cam).unwrap();
+        let xy: &[core::Vec2s] = und.map1.data_typed().unwrap();
+        for b in [[80u32, 0, 624, 396], [150, 60, 550, 330], [0, 0, 704, 396], [300, 150, 320, 170]] {
+            let s = g.sensor_box(b);
+            // Every rectified pixel of the box reads its 2x2 source neighbourhood inside the sensor box (or off the sensor).
+            for v in b[1]..b[3] {
+                for u in b[0]..b[2] {
+                    let p = xy[(v * cam.width + u) as usize];
+                    let (sx, sy) = (p[0] as i32, p[1] as i32);
+                    let on_sensor = sx >= 0 && sy >= 0 && sx + 1 < cam.width as i32 && sy + 1 < cam.height as i32;
+                    assert!(!on_sensor || (sx >= s[0] as i32 && sy >= s[1] as i32 && sx + 1 < s[2] as i32 && sy + 1 < s[3] as i32), "box {b:?} -> {s:?} misses ({u},{v}) <- ({sx},{sy})");
+                }
+            }
+        }
+        for (u, v) in [(10.0, 10.0), (352.0, 198.0), (640.0, 380.0), (100.5, 300.25)] {
+            let (x, y) = g.distort_pixel(u, v);
+            let (ru, rv) = g.rectify_pixel(x as f32, y as f32);
+            assert!((ru as f64 - u).abs() < 1e-3 && (rv as f64 - v).abs() < 1e-3, "({u},{v}) -> ({x},{y}) -> ({ru},{rv})");
+        }
+    }
+
+    #[test]
     fn region_rectifier_agrees_with_remap() {
         let cam = CameraModel::study();
         let und = Undistorter::new(&cam).unwrap();
