@@ -112,6 +112,7 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
     let policy = spec.rt_policy;
     let mut threads = Vec::new();
     // The keyframe matcher (built here: the ORB stage needs its search bounds).
+    let reference = stages::keyframe::reference_for_keyframes(&spec.vision, &spec.camera, reference)?;
     let matcher = stages::keyframe::matcher(&spec.vision, &reference);
     if let Some([x0, y0, x1, y1]) = matcher.search_bounds() {
         let share = ((x1 - x0) * (y1 - y0)) as f64 / (spec.camera.width * spec.camera.height) as f64;
@@ -126,18 +127,19 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
         let cam = spec.camera;
         let sensor_tracked = spec.vision.tracking.sensor_frames;
+        let sensor_keyframes = spec.vision.orb.sensor_frames;
         // Keyframes near a prior pose: only with tracking (else no pose is a frame old) and a prior radius.
         let m = &spec.vision.matching;
         let prior_max_age = (spec.vision.tracking.enabled && m.prior_radius_px > 0.0).then_some(m.prior_max_age_frames);
         threads.push(spawn("undistort", &spec.threads.undistort, Box::new(move || {
-            stages::undistort::run(&sh, &ln, &cam, sensor_tracked, prior_max_age, &b).map(StageOutput::Stage)
+            stages::undistort::run(&sh, &ln, &cam, sensor_tracked, sensor_keyframes, prior_max_age, &b).map(StageOutput::Stage)
         }))?);
     }
     {
         let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
-        let (cfg, w, h) = (stages::keyframe::orb_config(&spec.vision), spec.camera.width, spec.camera.height);
+        let (cfg, cam) = (stages::keyframe::orb_config(&spec.vision), spec.camera);
         let bounds = matcher.search_bounds();
-        threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, bounds, w, h, &ho, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, bounds, &cam, &ho, &b).map(StageOutput::Stage)))?);
     }
     {
         let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
@@ -266,6 +268,7 @@ impl ReferenceControl {
         if (new.width, new.height) != (self.camera.width, self.camera.height) {
             return Err(InstallError::WrongSize { got_w: new.width, got_h: new.height, want_w: self.camera.width, want_h: self.camera.height });
         }
+        let new = crate::stages::keyframe::reference_for_keyframes(&self.vision, &self.camera, new).map_err(InstallError::Build)?;
         let matcher = crate::stages::keyframe::matcher(&self.vision, &new);
         let bounds = matcher.search_bounds();
         let keyframes = crate::stages::keyframe::KeyframeMeasurer::new(&new, &self.camera, &self.vision).map_err(InstallError::Build)?;

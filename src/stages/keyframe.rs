@@ -41,6 +41,21 @@ pub fn matcher(vision: &VisionConfig, reference: &ReferenceKeyframe) -> Matcher 
     Matcher::new(&vision.matching, reference, MAX_FEATURES).with_envelope(vision.refine.envelope().as_ref(), reference)
 }
 
+/// The reference as keyframes are matched against it. With `[orb]
+/// sensor_frames` and the reference's sensor image at hand, its features
+/// are extracted from that image (keypoints undistorted), as the keyframes'
+/// are: descriptors of the sensor image against descriptors of the rectified
+/// one lose a fifth of the pairs where the lens stretches the patches (the
+/// platform's corners). Else (a reference file, or rectified keyframes) the
+/// reference as it is.
+pub fn reference_for_keyframes(vision: &VisionConfig, cam: &CameraModel, reference: std::sync::Arc<ReferenceKeyframe>) -> Result<std::sync::Arc<ReferenceKeyframe>> {
+    if !vision.orb.sensor_frames {
+        return Ok(reference);
+    }
+    let mut orb = super::orb::OrbExtractor::for_reference(&vision.orb)?.on_sensor_frames(cam);
+    Ok(reference.with_sensor_features(&mut orb)?.map_or(reference, std::sync::Arc::new))
+}
+
 /// One keyframe's measurement.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct KeyframeResult {
@@ -49,6 +64,8 @@ pub struct KeyframeResult {
     pub refine: RefineReport,
     /// CPU µs of this thread: RANSAC + LM on the matches, the refiner, the refined LM.
     pub seed_us: f64,
+    /// On sensor frames: rectifying the windows the refinement reads.
+    pub rectify_us: f64,
     pub refine_us: f64,
     pub refine_lm_us: f64,
 }
@@ -62,18 +79,38 @@ pub struct KeyframeMeasurer {
     /// `[pose]`: what an ORB measurement is held to.
     strict: PoseConfig,
     refinement: Option<KeyframeRefinement>,
+    /// `[refine] prior_points`: the lighter refinement of keyframes near a
+    /// fresh prior pose (None: those take `refinement` too).
+    near_prior: Option<KeyframeRefinement>,
+    /// The last `measure` used `near_prior`.
+    light: bool,
     plane: PlanePose,
     /// The rectified camera, for the platform's box at a pose.
     k: crate::camera::Intrinsics,
     size: (u32, u32),
     /// The last measurement came from the refined pairs.
     refined: bool,
+    /// `[orb] sensor_frames`: keyframes come as the sensor delivered them,
+    /// and only the refinement's windows are rectified, around where the
+    /// seed pose puts its points.
+    sensor: Option<super::undistort::WindowRectifier>,
 }
+
+/// Pixels beyond the LK window's half that a keyframe's rectified window
+/// covers around the seed pose's prediction: LK's steps (a valid ORB seed
+/// puts the points within a few tenths of a pixel: a degree of tilt moves
+/// the platform ~1.2 px here) and the bilinear sample's neighbour. 2 px
+/// rectify a third fewer pixels than the tracked frames' 4.
+pub const KEYFRAME_BOX_MARGIN_PX: i32 = 2;
 
 impl KeyframeMeasurer {
     pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, vision: &VisionConfig) -> Result<Self> {
         let refine = &vision.refine;
         let refinement = if refine.enabled { Some(KeyframeRefinement::new(reference, cam, refine, &vision.pose)?) } else { None };
+        let near_prior = match refine.prior_refine() {
+            Some(light) if refine.enabled => Some(KeyframeRefinement::new(reference, cam, &light, &vision.pose)?),
+            _ => None,
+        };
         let seed_cfg = PoseConfig {
             max_sigma_deg: refine.seed_max_sigma_deg.max(vision.pose.max_sigma_deg),
             min_inliers: refine.seed_min_inliers.min(vision.pose.min_inliers),
@@ -81,7 +118,11 @@ impl KeyframeMeasurer {
             ..vision.pose.clone()
         };
         let seed_solver = PoseSolver::new(if refine.enabled { &seed_cfg } else { &vision.pose }, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
-        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, k: cam.intrinsics(), size: (cam.width, cam.height), refined: false })
+        let sensor = match (vision.orb.sensor_frames, &refinement) {
+            (true, Some(_)) => Some(super::undistort::WindowRectifier::new(cam, refine.window_px / 2 + KEYFRAME_BOX_MARGIN_PX)?),
+            _ => None,
+        };
+        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, k: cam.intrinsics(), size: (cam.width, cam.height), refined: false, sensor, near_prior, light: false })
     }
 
     /// `pose`, measured on frame `seq` against reference `epoch`, as the
@@ -92,23 +133,31 @@ impl KeyframeMeasurer {
         super::prior::PriorPose::new(seq, epoch, pose, b)
     }
 
+    /// The refinement the last `measure` used (the lighter one for a
+    /// keyframe near a prior pose), or the full one before any.
     pub fn refinement(&self) -> Option<&KeyframeRefinement> {
-        self.refinement.as_ref()
+        if self.light { self.near_prior.as_ref() } else { self.refinement.as_ref() }
     }
 
     /// Measure a keyframe: `pairs` its screened ORB matches, `rect` its
-    /// rectified image (None: not at hand, measured from ORB alone), `seq`
+    /// image (None: not at hand, measured from ORB alone) — rectified, or as
+    /// the sensor delivered it with `[orb] sensor_frames`, `seq`
     /// its number. `solver` is the one that carries the pose on to tracked
     /// frames (it does not solve here): its `last_pose` is the keyframe's
-    /// pose afterwards (None when invalid).
-    pub fn measure(&mut self, solver: &mut PoseSolver, pairs: &[Correspondence], rect: Option<&[u8]>, seq: u64) -> Result<KeyframeResult> {
+    /// pose afterwards (None when invalid). `near_prior`: the keyframe came
+    /// with a fresh prior pose (`FrameHeader::prior_seq`): a periodic
+    /// keyframe while the platform is followed, refined with `[refine]
+    /// prior_points`.
+    pub fn measure(&mut self, solver: &mut PoseSolver, pairs: &[Correspondence], rect: Option<&[u8]>, seq: u64, near_prior: bool) -> Result<KeyframeResult> {
         let clock = crate::rt::thread::current_thread_cpu_time_ns;
         let t0 = clock();
         self.refined = false;
         let seed_solver = &mut self.seed_solver;
         let seed = seed_solver.solve(pairs, false, seq);
         let seed_pose = seed_solver.last_pose;
-        let Some(refinement) = self.refinement.as_mut() else {
+        self.light = near_prior && self.near_prior.is_some();
+        let refinement = if self.light { self.near_prior.as_mut() } else { self.refinement.as_mut() };
+        let Some(refinement) = refinement else {
             solver.last_pose = seed_pose;
             return Ok(KeyframeResult { outcome: seed, refine: RefineReport { seed, ..Default::default() }, seed_us: us(t0, clock()), ..Default::default() });
         };
@@ -142,6 +191,16 @@ impl KeyframeMeasurer {
             solver.last_pose = orb.valid.then_some(orb_pose);
             return Ok(result);
         };
+        let rect = match &mut self.sensor {
+            None => rect,
+            Some(windows) => {
+                // Only the windows the refiner reads, around where the seed puts its points.
+                let t = clock();
+                let r = windows.around(rect, &orb_pose, refinement.refiner().reference_points().map(|(_, p)| p));
+                result.rectify_us = us(t, clock());
+                r
+            }
+        };
         let r = refinement.run(rect, &orb_pose, (seed.tilt_x_deg, seed.tilt_y_deg), seq)?;
         result.refine_us = r.refine_us;
         result.refine_lm_us = r.lm_us;
@@ -171,12 +230,18 @@ impl KeyframeMeasurer {
         self.refined
     }
 
+    /// With `[orb] sensor_frames`: the last refined keyframe's rectified
+    /// windows (the rest of the buffer is stale). None on rectified frames.
+    pub fn rectified_windows(&self) -> Option<&[u8]> {
+        self.sensor.as_ref().map(|w| w.rectified())
+    }
+
     /// The pairs the last measurement was solved from and their LM inlier
     /// mask (the new tracks come from these): the refined pairs when the
     /// refinement was used, else the ORB `pairs` given to `measure`.
     pub fn used<'a>(&'a self, pairs: &'a [Correspondence]) -> (&'a [Correspondence], &'a [bool]) {
         let n = pairs.len().min(MAX_CORRESPONDENCES);
-        match &self.refinement {
+        match self.refinement() {
             Some(r) if self.refined => (r.pairs(), r.inlier_mask()),
             _ => (&pairs[..n], &self.seed_solver.inlier_mask()[..n]),
         }
