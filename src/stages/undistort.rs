@@ -106,9 +106,16 @@ pub struct RegionRectifier {
     /// Per output pixel: source x, y (integer part) and sub-pixel index fy·32 + fx.
     src_xy: Vec<[i16; 2]>,
     frac: Vec<u16>,
+    /// Per output pixel: the index of its source pixel when the 2x2 it
+    /// reads is inside the frame (nearly all), else `EDGE`: the inner loop
+    /// then does one load and one compare instead of four bounds checks.
+    offset: Vec<u32>,
     width: usize,
     height: usize,
 }
+
+/// `RegionRectifier::offset` of a pixel whose bilinear neighbourhood leaves the frame.
+const EDGE: u32 = u32::MAX;
 
 impl RegionRectifier {
     pub fn new(und: &Undistorter) -> Result<Self> {
@@ -116,7 +123,19 @@ impl RegionRectifier {
         let xy: &[core::Vec2s] = und.map1.data_typed().context("undistort map1 (CV_16SC2)")?;
         let frac: &[u16] = und.map2.data_typed().context("undistort map2 (CV_16UC1)")?;
         ensure!(xy.len() == n && frac.len() == n, "undistort maps of unexpected size");
-        Ok(RegionRectifier { src_xy: xy.iter().map(|v| [v[0], v[1]]).collect(), frac: frac.to_vec(), width: und.width as usize, height: und.height as usize })
+        let (w, h) = (und.width as i32, und.height as i32);
+        let offset = xy
+            .iter()
+            .map(|v| {
+                let (sx, sy) = (v[0] as i32, v[1] as i32);
+                if sx >= 0 && sy >= 0 && sx + 1 < w && sy + 1 < h {
+                    (sy * w + sx) as u32
+                } else {
+                    EDGE
+                }
+            })
+            .collect();
+        Ok(RegionRectifier { src_xy: xy.iter().map(|v| [v[0], v[1]]).collect(), frac: frac.to_vec(), offset, width: und.width as usize, height: und.height as usize })
     }
 
     /// Rectify the rows `y0..y1` and columns `x0..x1` of `dst` from the sensor
@@ -140,12 +159,12 @@ impl RegionRectifier {
         let stride = self.width;
         for y in y0..y1 {
             let (a, b) = (y * stride + x0, y * stride + x1);
-            for ((out, &[sx, sy]), &f) in dst[a..b].iter_mut().zip(&self.src_xy[a..b]).zip(&self.frac[a..b]) {
-                let (sx, sy, f) = (sx as i32, sy as i32, f as u32);
+            for (((out, &o), &f), &[sx, sy]) in dst[a..b].iter_mut().zip(&self.offset[a..b]).zip(&self.frac[a..b]).zip(&self.src_xy[a..b]) {
+                let f = f as u32;
                 let (fx, fy) = (f & 31, f >> 5);
-                let v = if sx >= 0 && sy >= 0 && sx + 1 < w && sy + 1 < h {
-                    let p = sy as usize * stride + sx as usize;
-                    // SAFETY: 0 <= sx < w-1 and 0 <= sy < h-1, so p + stride + 1 < w*h <= src.len() (checked above).
+                let v = if o != EDGE {
+                    let p = o as usize;
+                    // SAFETY: `offset` is sy·w + sx only for 0 <= sx < w-1 and 0 <= sy < h-1, so p + stride + 1 < w*h <= src.len() (checked above).
                     let (a, b, c, d) = unsafe {
                         (*src.get_unchecked(p) as u32, *src.get_unchecked(p + 1) as u32, *src.get_unchecked(p + stride) as u32, *src.get_unchecked(p + stride + 1) as u32)
                     };
@@ -153,6 +172,7 @@ impl RegionRectifier {
                     let bottom = c * (32 - fx) + d * fx;
                     (top * (32 - fy) + bottom * fy + 512) >> 10
                 } else {
+                    let (sx, sy) = (sx as i32, sy as i32);
                     (at(sx, sy) * (32 - fx) * (32 - fy) + at(sx + 1, sy) * fx * (32 - fy) + at(sx, sy + 1) * (32 - fx) * fy + at(sx + 1, sy + 1) * fx * fy + 512) >> 10
                 };
                 *out = v as u8;
