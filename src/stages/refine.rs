@@ -1045,7 +1045,7 @@ fn round_i32(x: f64) -> i32 {
 /// Integer arithmetic, no float conversion per sample. Returns false, and
 /// writes nothing, when a sample's 2x2 neighbourhood would leave the image
 /// (the caller then takes `sample_row_clamped`).
-fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32, f32), gain: f32, offset: f32) -> bool {
+pub(crate) fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32, f32), gain: f32, offset: f32) -> bool {
     let scale = (1u32 << COORD_BITS) as f64;
     let n = dst.len();
     let steps = (n.max(2) - 1) as f64;
@@ -1086,7 +1086,7 @@ fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32
 /// `sample_row_fixed` for a row that leaves the reference (or had a
 /// non-finite end): every sample clamped into it, as a replicated border.
 #[allow(clippy::too_many_arguments)]
-fn sample_row_clamped(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32, f32), max: (f32, f32), gain: f32, offset: f32) {
+pub(crate) fn sample_row_clamped(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32, f32), max: (f32, f32), gain: f32, offset: f32) {
     let steps = (dst.len().max(2) - 1) as f32;
     for (i, d) in dst.iter_mut().enumerate() {
         let f = i as f32 / steps;

@@ -72,6 +72,13 @@ pub struct TrackingConfig {
     /// the raw reference image) and undistort only the tracked points: the
     /// tracked frames skip the undistort remap. Not with `prewarp`.
     pub sensor_frames: bool,
+    /// With sensor_frames (method = "tracks"): rectify only the boxes LK
+    /// reads around the predictions (`undistort::RegionRectifier`, the whole
+    /// frame for a pyramid retry) and track in rectified geometry against
+    /// the rectified reference, as keyframes are measured. Measured on the
+    /// demo profile, tracking in the sensor geometry keeps a tilt bias of
+    /// ~0.005° that the rectified geometry does not have.
+    pub rectify_windows: bool,
     /// A keyframe at least every this many frames.
     pub max_interval_frames: u32,
     /// Fewer good tracks (or pose inliers on a tracked frame) than this: the next frame is a keyframe.
@@ -84,6 +91,14 @@ pub struct TrackingConfig {
     pub max_tracks: usize,
     /// LK window, pixels.
     pub window_px: i32,
+    /// Reference mode without prewarp: each track's template is the
+    /// reference around its point warped by the local affine map of the
+    /// predicted motion (reference → frame, lens distortion included), one
+    /// small tile per track in a frame-sized mosaic. LK's translation-only
+    /// model then has no tilt-induced shear or scale left to absorb. Full
+    /// resolution passes only (the pyramid retry reads the plain reference
+    /// and is polished at full resolution from there).
+    pub warp_templates: bool,
     /// LK pyramid levels above full resolution (0 = full resolution only):
     /// the reach for large motions (a step, a jolt).
     pub pyramid_levels: i32,
@@ -97,10 +112,19 @@ pub struct TrackingConfig {
     pub retry_share: f64,
     pub max_iterations: i32,
     pub epsilon_px: f64,
+    /// Track every point back too (forward–backward check). Off: the
+    /// patch error (`max_patch_error`) and the pose stage's robust LM alone
+    /// screen the tracks, as on the refiner's tracked frames; half the LK cost.
+    pub fb_check: bool,
     /// Forward–backward disagreement above this (px): the track is dropped.
     pub fb_max_px: f32,
     /// Mean absolute patch difference (gray levels, after the gain fit) above this: dropped.
     pub max_patch_error: f32,
+    /// A track whose patch difference exceeds this many times the frame's
+    /// median over its good tracks is dropped (as `[refine]
+    /// patch_error_factor`: a window an occluder or glare covers in part
+    /// converges, but biased); 0 = off.
+    pub patch_error_factor: f32,
     /// The frame's gain against the reference outside this range: the view is not the platform (lost).
     pub min_gain: f64,
     pub max_gain: f64,
@@ -115,19 +139,23 @@ impl Default for TrackingConfig {
             mode: TrackMode::Reference,
             prewarp: false,
             sensor_frames: true,
+            rectify_windows: false,
             max_interval_frames: 30,
             min_tracks: 40,
             min_spread: 0.5,
             max_rms_px: 1.0,
             max_tracks: 120,
             window_px: 8,
+            warp_templates: false,
             pyramid_levels: 2,
             first_levels: 0,
             retry_share: 0.5,
             max_iterations: 20,
             epsilon_px: 0.01,
+            fb_check: true,
             fb_max_px: 0.5,
             max_patch_error: 16.0,
+            patch_error_factor: 0.0,
             min_gain: 0.5,
             max_gain: 2.0,
         }
@@ -310,6 +338,10 @@ pub struct Tracker {
     cfg: TrackingConfig,
     k: Intrinsics,
     cam: CameraModel,
+    /// Points are tracked in the sensor geometry (sensor_frames without rectify_windows).
+    sensor_geometry: bool,
+    /// rectify_windows: the rectifier and the frame-sized buffer it writes the boxes into.
+    rectifier: Option<(crate::stages::undistort::RegionRectifier, Vec<u8>)>,
     ref_pose: Se3,
     k_mat: Matrix3<f64>,
     /// Reference image pixel → level plane (the inverse plane homography).
@@ -330,6 +362,23 @@ pub struct Tracker {
     prev_pyr: Vector<Mat>,
     /// The frame at full resolution (the first LK attempt reads only this).
     full: FullRes,
+    /// warp_templates: the template mosaic (one tile per track, and its
+    /// derivatives in the windows LK reads), the tile side and tiles per row.
+    mosaic: FullRes,
+    tile: i32,
+    tiles_per_row: i32,
+    /// Track j's template point in the mosaic.
+    centres: Vec<Point2f>,
+    /// Per track: d(reference pixel)/d(platform x, y) (fixed per seed), and
+    /// this frame's frame → reference affine (2x2, row-major).
+    ref_jac: Vec<[f64; 4]>,
+    affine: Vec<[f32; 4]>,
+    /// The affine each tile was last warped with (NaN: not warped for this
+    /// seed), and the centres of the tiles warped this frame.
+    tile_affine: Vec<[f32; 4]>,
+    rewarped: Vec<Point2f>,
+    /// The tracks' reference pixels as LK points (the gain fit's template positions).
+    ref_pt: Vec<Point2f>,
     /// One LK object for every call (calcOpticalFlowPyrLK would create one per call).
     lk: opencv::core::Ptr<video::SparsePyrLKOpticalFlow>,
     /// 3D points of the seeded tracks, their reference pixels, and (frame mode) last positions.
@@ -349,6 +398,8 @@ pub struct Tracker {
     er: PointBuf<f32>,
     erb: PointBuf<f32>,
     taken: Vec<bool>,
+    /// The good tracks' patch errors (the relative photometric check's median).
+    errs: Vec<f32>,
     seeded: bool,
 }
 
@@ -356,6 +407,20 @@ fn plane_homography(k: &Matrix3<f64>, pose: &Se3) -> Matrix3<f64> {
     let r = pose.rot.matrix();
     k * Matrix3::from_columns(&[r.column(0).into_owned(), r.column(1).into_owned(), pose.t])
 }
+
+/// Platform step (metres) of the numerical Jacobians: a fraction of a pixel here.
+const JAC_STEP_M: f64 = 1e-4;
+
+/// A tile is warped again when an element of its affine moved by more than
+/// this since: 0.002 shifts a window's edge by ~0.01 px (symmetrically, no
+/// bias), about half a degree of tilt here; a static platform's tiles are
+/// warped once per seed, a ramp's every few frames.
+const TILE_REWARP: f32 = 0.002;
+
+/// Pixels a template tile holds beyond the LK window on each side: the
+/// bilinear neighbour and the Scharr derivatives' one pixel, and room for
+/// the backward track to come home (one that wanders farther fails anyway).
+const TILE_MARGIN_PX: i32 = 3;
 
 impl Tracker {
     pub fn new(cfg: &TrackingConfig, reference: &ReferenceKeyframe, cam: &CameraModel) -> Result<Self> {
@@ -366,10 +431,18 @@ impl Tracker {
         let k_mat = k.matrix();
         let ref_pose = Se3::new(reference.plane.r_ref, reference.plane.t_ref);
         let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
-        let reference_mat = if cfg.sensor_frames && reference.sensor_image.len() == reference.image.len() {
+        let sensor_geometry = cfg.sensor_frames && !cfg.rectify_windows;
+        let rectifier = match cfg.sensor_frames && cfg.rectify_windows {
+            true => {
+                let und = crate::stages::undistort::Undistorter::new(cam)?;
+                Some((crate::stages::undistort::RegionRectifier::new(&und)?, vec![0u8; und.pixels()]))
+            }
+            false => None,
+        };
+        let reference_mat = if sensor_geometry && reference.sensor_image.len() == reference.image.len() {
             // The template in the sensor's geometry: the reference as the sensor delivered it.
             Mat::new_rows_cols_with_data::<u8>(h, w, &reference.sensor_image)?.try_clone()?
-        } else if cfg.sensor_frames {
+        } else if sensor_geometry {
             // Only the rectified reference is at hand (a re-reference): distort it back.
             redistort(&reference.image, cam)?
         } else {
@@ -382,6 +455,8 @@ impl Tracker {
             cfg: cfg.clone(),
             k,
             cam: *cam,
+            sensor_geometry,
+            rectifier,
             ref_pose,
             k_mat,
             h_ref_inv,
@@ -397,6 +472,15 @@ impl Tracker {
             prev_pyr: Vector::new(),
             // LK reads up to a window (and one pixel) beyond the image at the borders.
             full: FullRes::new(w, h, cfg.window_px + 1)?,
+            mosaic: FullRes::new(if cfg.warp_templates { w } else { 1 }, if cfg.warp_templates { h } else { 1 }, cfg.window_px + 1)?,
+            tile: cfg.window_px + 2 * TILE_MARGIN_PX,
+            tiles_per_row: w / (cfg.window_px + 2 * TILE_MARGIN_PX),
+            centres: Vec::with_capacity(n),
+            ref_jac: Vec::with_capacity(n),
+            affine: vec![[0.0; 4]; n],
+            tile_affine: vec![[f32::NAN; 4]; n],
+            rewarped: Vec::with_capacity(n),
+            ref_pt: Vec::with_capacity(n),
             lk: video::SparsePyrLKOpticalFlow::create(win, cfg.pyramid_levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?,
             points: Vec::with_capacity(n),
             ref_px: Vec::with_capacity(n),
@@ -411,10 +495,38 @@ impl Tracker {
             er: PointBuf::new(n),
             erb: PointBuf::new(n),
             taken: vec![false; n],
+            errs: Vec::with_capacity(n),
             seeded: false,
         };
+        if cfg.warp_templates {
+            let capacity = (t.tiles_per_row * (h / t.tile)) as usize;
+            ensure!(cfg.max_tracks <= capacity, "tracking: {} tracks of {}x{} px template tiles do not fit a {w}x{h} mosaic ({capacity} do): lower max_tracks or window_px", cfg.max_tracks, t.tile, t.tile);
+        }
+        // LK samples the template at p0 − (window − 1)/2 + k: the tile's
+        // middle (a half-pixel one for even windows, whose tiles are even)
+        // puts those on the tile's pixels, so the template is interpolated
+        // once, as the frame is, not twice (a texture-dependent shift).
+        let (tile, per_row) = (t.tile, t.tiles_per_row.max(1));
+        let c = (tile - 1) as f32 * 0.5;
+        t.centres.extend((0..n as i32).map(|j| Point2f::new(((j % per_row) * tile) as f32 + c, ((j / per_row) * tile) as f32 + c)));
         t.build_pyr_ref()?;
         Ok(t)
+    }
+
+    /// d(tracked-image pixel)/d(platform x, y) at `p` under `pose`, row-major
+    /// (du/dx, du/dy, dv/dx, dv/dy), by forward differences.
+    fn jacobian(&self, pose: &Se3, p: &[f32; 3]) -> Option<[f64; 4]> {
+        let at = |dx: f64, dy: f64| {
+            let c = pose.transform(&Vector3::new(p[0] as f64 + dx, p[1] as f64 + dy, p[2] as f64));
+            if self.sensor_geometry {
+                self.cam.project_distorted(&c)
+            } else {
+                self.k.project(&c)
+            }
+        };
+        let (q, qx, qy) = (at(0.0, 0.0)?, at(JAC_STEP_M, 0.0)?, at(0.0, JAC_STEP_M)?);
+        let s = 1.0 / JAC_STEP_M;
+        Some([(qx.x - q.x) * s, (qy.x - q.x) * s, (qx.y - q.y) * s, (qy.y - q.y) * s])
     }
 
     fn win(&self) -> Size {
@@ -445,13 +557,13 @@ impl Tracker {
     /// lens distortion when tracking sensor frames).
     fn project(&self, pose: &Se3, p: &[f32; 3]) -> Option<[f32; 2]> {
         let c = pose.transform(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
-        let q = if self.cfg.sensor_frames { self.cam.project_distorted(&c)? } else { self.k.project(&c)? };
+        let q = if self.sensor_geometry { self.cam.project_distorted(&c)? } else { self.k.project(&c)? };
         Some([q.x as f32, q.y as f32])
     }
 
     /// A tracked-image pixel as an undistorted (rectified) pixel.
     fn rectified(&self, u: f32, v: f32) -> [f32; 2] {
-        if !self.cfg.sensor_frames {
+        if !self.sensor_geometry {
             return [u, v];
         }
         let (x, y) = self.cam.undistort_normalized((u as f64 - self.k.cx) / self.k.fx, (v as f64 - self.k.cy) / self.k.fy);
@@ -481,6 +593,8 @@ impl Tracker {
         self.points.clear();
         self.ref_px.clear();
         self.last_px.clear();
+        self.ref_jac.clear();
+        self.ref_pt.clear();
         self.seeded = false;
         let n = pairs.len().min(inliers.len()).min(self.taken.len());
         let (gc, gr) = SEED_GRID;
@@ -512,10 +626,13 @@ impl Tracker {
                 }
                 // The reference pixel of the point: where the level pose puts it.
                 let Some(rp) = self.project(&self.ref_pose, &p) else { continue };
+                let Some(jr) = self.jacobian(&self.ref_pose, &p) else { continue };
                 *cell += 1;
                 self.taken[i] = true;
                 self.points.push(p);
                 self.ref_px.push(rp);
+                self.ref_jac.push(jr);
+                self.ref_pt.push(Point2f::new(rp[0], rp[1]));
                 self.last_px.push(q);
             }
             if self.points.len() == before {
@@ -530,6 +647,8 @@ impl Tracker {
             video::build_optical_flow_pyramid(&m, &mut self.prev_pyr, win, self.cfg.pyramid_levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, false)?;
         }
         self.set_point_count(self.points.len())?;
+        // Tile j now belongs to another track.
+        self.tile_affine.fill([f32::NAN; 4]);
         self.seeded = !self.points.is_empty();
         Ok(())
     }
@@ -553,7 +672,17 @@ impl Tracker {
     /// step, a jolt), the frame is tracked again with the whole pyramid
     /// (`pyramid_levels`).
     pub fn track(&mut self, frame: &[u8], pred: &Se3, out: &mut [Correspondence]) -> Result<TrackStats> {
+        // The rectifier is taken out for the call (a move, no allocation) and put back.
+        let mut rect = self.rectifier.take();
+        let r = self.track_with(frame, rect.as_mut(), pred, out);
+        self.rectifier = rect;
+        r
+    }
+
+    /// `track`, with `rect` the rectifier of rectify_windows (`frame` is then the sensor image).
+    fn track_with(&mut self, frame: &[u8], mut rect: Option<&mut (crate::stages::undistort::RegionRectifier, Vec<u8>)>, pred: &Se3, out: &mut [Correspondence]) -> Result<TrackStats> {
         ensure!(frame.len() == (self.width * self.height) as usize, "track: frame size mismatch");
+        let sensor = frame;
         let mut stats = TrackStats { gain: 1.0, ..Default::default() };
         if !self.seeded {
             stats.lost = true;
@@ -561,6 +690,7 @@ impl Tracker {
         }
         let reference_mode = self.cfg.mode == TrackMode::Reference;
         let prewarp = reference_mode && self.cfg.prewarp;
+        let warp = reference_mode && !prewarp && self.cfg.warp_templates;
         let n = self.points.len();
         debug_assert_eq!(self.p0.len, n);
         // Every seeded point goes to LK (the buffers' headers stay as they
@@ -568,11 +698,33 @@ impl Tracker {
         let mut attempted = 0usize;
         for i in 0..n {
             let q = if reference_mode { self.project(pred, &self.points[i]) } else { Some(self.last_px[i]) };
-            let live = q.is_some_and(|q| self.inside(q));
+            let mut live = q.is_some_and(|q| self.inside(q));
+            if warp && live {
+                // Frame → reference near the point: d(ref)/d(plane) · (d(frame)/d(plane))⁻¹.
+                match self.jacobian(pred, &self.points[i]) {
+                    Some([a, b, c, d]) if (a * d - b * c).abs() > 1e-9 => {
+                        let (det, r) = (a * d - b * c, self.ref_jac[i]);
+                        let inv = [d / det, -b / det, -c / det, a / det];
+                        self.affine[i] = [
+                            (r[0] * inv[0] + r[1] * inv[2]) as f32,
+                            (r[0] * inv[1] + r[1] * inv[3]) as f32,
+                            (r[2] * inv[0] + r[3] * inv[2]) as f32,
+                            (r[2] * inv[1] + r[3] * inv[3]) as f32,
+                        ];
+                    }
+                    _ => live = false,
+                }
+            }
             let q = q.unwrap_or(self.ref_px[i]);
             let q = Point2f::new(q[0], q[1]);
-            // The template position: the reference pixel, unless the template was moved to the prediction (prewarp, frame mode).
-            let a = if reference_mode && !prewarp { Point2f::new(self.ref_px[i][0], self.ref_px[i][1]) } else { q };
+            // The template position: its tile (warp), the reference pixel, or the prediction (prewarp, frame mode).
+            let a = if warp {
+                self.centres[i]
+            } else if reference_mode && !prewarp {
+                self.ref_pt[i]
+            } else {
+                q
+            };
             self.pred_px[i] = q;
             self.live[i] = live;
             self.p0.as_mut_slice()[i] = a;
@@ -585,6 +737,18 @@ impl Tracker {
             return Ok(stats);
         }
         let (w, h) = (self.width, self.height);
+        let frame: &[u8] = match rect.as_deref_mut() {
+            None => frame,
+            Some((rr, buf)) => {
+                // The boxes LK reads (its window, the bilinear and Scharr neighbours, room to move).
+                let half = self.cfg.window_px / 2 + BOX_MARGIN_PX;
+                for i in (0..n).filter(|&i| self.live[i]) {
+                    let (u, v) = (self.pred_px[i].x.round() as i32, self.pred_px[i].y.round() as i32);
+                    rr.apply_box(frame, buf, u - half, v - half, u + half + 1, v + half + 1);
+                }
+                buf
+            }
+        };
         let frame_mat = Mat::new_rows_cols_with_data::<u8>(h, w, frame)?;
         if reference_mode {
             if prewarp {
@@ -600,7 +764,8 @@ impl Tracker {
             // moments of small patches at the points (robust to the
             // prediction being a few pixels off).
             let template = if prewarp { &self.warped } else { &self.reference };
-            let (gain, offset, flat) = fit_gain_offset(template, self.p0.as_slice(), frame, w as usize, self.p1.as_slice(), &self.live[..n])?;
+            let tp = if prewarp { self.p0.as_slice() } else { &self.ref_pt[..n] };
+            let (gain, offset, flat) = fit_gain_offset(template, tp, frame, w as usize, self.p1.as_slice(), &self.live[..n])?;
             stats.gain = gain;
             stats.offset = offset;
             if flat || !(self.cfg.min_gain..=self.cfg.max_gain).contains(&gain) {
@@ -621,24 +786,69 @@ impl Tracker {
         }
         ensure!(self.full.img.rows() == h && self.full.img.is_submatrix(), "track: the frame buffer was reallocated");
         drop(frame_mat);
+        if warp {
+            self.warp_tiles()?;
+        }
 
         // The first attempt, and the whole pyramid when it fails.
         let full_levels = self.cfg.pyramid_levels;
         let first = if reference_mode && !prewarp { self.cfg.first_levels.min(full_levels) } else { full_levels };
-        let good = self.lk_pass(first)?;
+        let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
+        // The warped tiles serve full-resolution passes only; a pyramid pass reads the plain reference.
+        let warped_first = warp && first == 0;
+        if warp && !warped_first {
+            self.set_template_points(false);
+        }
+        let good = self.lk_pass(first, warped_first)?;
+        let mut polish = warp && !warped_first;
         if first < full_levels && (good as f64) < self.cfg.retry_share * attempted as f64 {
             for i in 0..n {
                 self.p1.as_mut_slice()[i] = self.pred_px[i];
             }
-            self.lk_pass(full_levels)?;
+            if warp {
+                self.set_template_points(false);
+            }
+            if let Some((rr, buf)) = rect.as_deref_mut() {
+                // The pyramid reads far beyond the boxes: the whole frame rectified.
+                rr.apply_box(sensor, buf, 0, 0, w, h);
+                let m = Mat::new_rows_cols_with_data::<u8>(h, w, &buf[..])?;
+                m.convert_to(&mut self.full.img, core::CV_8U, 1.0 / stats.gain, -stats.offset / stats.gain)?;
+            }
+            self.lk_pass(full_levels, false)?;
             stats.retried = true;
+            polish = warp;
+        }
+        if polish {
+            // From where the pyramid found each point, once more against its warped tile.
+            for i in 0..n {
+                if self.track_ok(i, fb2) {
+                    self.pred_px[i] = self.p1.as_slice()[i];
+                }
+                self.p1.as_mut_slice()[i] = self.pred_px[i];
+            }
+            self.set_template_points(true);
+            self.lk_pass(0, true)?;
         }
 
-        let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
+        let mut max_err = f32::INFINITY;
+        if self.cfg.patch_error_factor > 0.0 {
+            self.errs.clear();
+            for i in 0..n {
+                if self.track_ok(i, fb2) {
+                    let e = self.er.as_slice()[i];
+                    self.errs.push(e);
+                }
+            }
+            if !self.errs.is_empty() {
+                let mid = self.errs.len() / 2;
+                let med = *self.errs.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
+                max_err = self.cfg.patch_error_factor * med.max(0.5);
+            }
+        }
         let mut nout = 0usize;
         let mut keep = 0usize;
         for i in 0..n {
-            if !self.track_ok(i, fb2) {
+            if !self.track_ok(i, fb2) || self.er.as_slice()[i] > max_err {
                 continue;
             }
             let b = self.p1.as_slice()[i];
@@ -669,6 +879,52 @@ impl Tracker {
         Ok(stats)
     }
 
+    /// LK's template points: the tiles' centres (`warped`) or the reference pixels.
+    fn set_template_points(&mut self, warped: bool) {
+        let n = self.points.len();
+        let src = if warped { &self.centres[..n] } else { &self.ref_pt[..n] };
+        self.p0.as_mut_slice().copy_from_slice(src);
+    }
+
+    /// The template mosaic: track j's tile holds the reference around its
+    /// reference pixel through this frame's affine (tile offset d ↔
+    /// reference pixel ref + A·d), and the tile's derivatives where LK
+    /// reads them. Affine over a tile: the lens and the perspective bend it
+    /// by far less than LK resolves.
+    fn warp_tiles(&mut self) -> Result<()> {
+        let n = self.points.len();
+        let (w, h) = (self.width as usize, self.height as usize);
+        let (umax, vmax) = ((w - 2) as f32 + 0.999, (h - 2) as f32 + 0.999);
+        let t = self.tile as usize;
+        // Tile pixel k (0..t) is offset k − half from the tile's centre.
+        let half = (self.tile - 1) as f32 * 0.5;
+        let (dx0, dx1) = (-half, (t - 1) as f32 - half);
+        let img = self.reference.data_bytes()?;
+        let step = self.mosaic.img.step1(0)?;
+        // SAFETY: a view into a live buffer whose rows 0..h span (h-1)*step + w bytes from its first element.
+        let dst = unsafe { std::slice::from_raw_parts_mut(self.mosaic.img.data_mut(), (h - 1) * step + w) };
+        self.rewarped.clear();
+        for j in 0..n {
+            let (c, r, a) = (self.centres[j], self.ref_px[j], self.affine[j]);
+            // A tile is warped again only when its affine moved (`!(<=)`: NaN, never warped, too).
+            if !self.live[j] || self.tile_affine[j].iter().zip(&a).all(|(o, n)| (o - n).abs() <= TILE_REWARP) {
+                continue;
+            }
+            self.tile_affine[j] = a;
+            self.rewarped.push(c);
+            let (ox, oy) = ((c.x - half).round() as usize, (c.y - half).round() as usize);
+            for y in 0..t {
+                let dy = y as f32 - half;
+                let ends = ((r[0] + a[0] * dx0 + a[1] * dy, r[1] + a[2] * dx0 + a[3] * dy), (r[0] + a[0] * dx1 + a[1] * dy, r[1] + a[2] * dx1 + a[3] * dy));
+                let row = &mut dst[(oy + y) * step + ox..(oy + y) * step + ox + t];
+                if !crate::stages::refine::sample_row_fixed(img, w, row, ends.0, ends.1, 1.0, 0.0) {
+                    crate::stages::refine::sample_row_clamped(img, w, row, ends.0, ends.1, (umax, vmax), 1.0, 0.0);
+                }
+            }
+        }
+        scharr_windows(&self.mosaic.img, &mut self.mosaic.deriv, &self.rewarped, self.cfg.window_px)
+    }
+
     /// Is point `i` a good track after `lk_pass`: inside the image before
     /// and after, found both ways, back within `fb_max_px` of where it
     /// started (squared: `fb2`), and its patch close to the template's?
@@ -685,8 +941,10 @@ impl Tracker {
     /// LK forward (template → frame, from the predictions in `p1`) and
     /// backward (frame → template, from the forward result moved back by the
     /// displacement the prediction assumed) with `levels` pyramid levels
-    /// above full resolution. Returns the number of good tracks.
-    fn lk_pass(&mut self, levels: i32) -> Result<usize> {
+    /// above full resolution; `warped`: against the tiles of the template
+    /// mosaic (full resolution only). Returns the number of good tracks.
+    fn lk_pass(&mut self, levels: i32, warped: bool) -> Result<usize> {
+        debug_assert!(!warped || levels == 0);
         let n = self.points.len();
         let reference_mode = self.cfg.mode == TrackMode::Reference;
         if levels > 0 {
@@ -695,15 +953,25 @@ impl Tracker {
             video::build_optical_flow_pyramid(&self.full.img, &mut self.frame_pyr, win, levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, reuse)?;
         }
         let tmpl: &Vector<Mat> = match (reference_mode, self.cfg.prewarp) {
+            _ if warped => &self.mosaic.prev,
             (true, true) => &self.tmpl_pyr,
             (true, false) => &self.ref_pyr,
             (false, _) => &self.prev_pyr,
         };
+        // The backward pass reads the template as its next image (no derivatives needed).
+        let tmpl_next: &Vector<Mat> = if warped { &self.mosaic.next } else { tmpl };
         let frame_fwd = if levels > 0 { &self.frame_pyr } else { &self.full.next };
         self.lk.calc(tmpl, frame_fwd, &self.p0.mat, &mut self.p1.mat, &mut self.st.mat, &mut self.er.mat)?;
         self.p1.ensure_in_place("points")?;
         self.st.ensure_in_place("status")?;
         self.er.ensure_in_place("error")?;
+        let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
+        if !self.cfg.fb_check {
+            // No backward pass: every track "comes home" (track_ok then reads the forward pass alone).
+            self.pb.as_mut_slice().copy_from_slice(self.p0.as_slice());
+            self.stb.as_mut_slice().fill(1);
+            return Ok((0..n).filter(|&i| self.track_ok(i, fb2)).count());
+        }
         {
             let (p0, p1, pb) = (self.p0.as_slice(), self.p1.as_slice(), self.pb.as_mut_slice());
             for i in 0..n {
@@ -718,11 +986,10 @@ impl Tracker {
             scharr_windows(&self.full.img, &mut self.full.deriv, self.p1.as_slice(), self.cfg.window_px)?;
             &self.full.prev
         };
-        self.lk.calc(frame_bwd, tmpl, &self.p1.mat, &mut self.pb.mat, &mut self.stb.mat, &mut self.erb.mat)?;
+        self.lk.calc(frame_bwd, tmpl_next, &self.p1.mat, &mut self.pb.mat, &mut self.stb.mat, &mut self.erb.mat)?;
         self.pb.ensure_in_place("points")?;
         self.stb.ensure_in_place("status")?;
         self.erb.ensure_in_place("error")?;
-        let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
         Ok((0..n).filter(|&i| self.track_ok(i, fb2)).count())
     }
 }
