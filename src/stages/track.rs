@@ -342,6 +342,8 @@ pub struct Tracker {
     sensor_geometry: bool,
     /// rectify_windows: the rectifier and the frame-sized buffer it writes the boxes into.
     rectifier: Option<(crate::stages::undistort::RegionRectifier, Vec<u8>)>,
+    /// rectify_windows: per image row, a bit per pixel of the boxes to rectify (all clear between frames).
+    box_rows: Vec<u64>,
     ref_pose: Se3,
     k_mat: Matrix3<f64>,
     /// Reference image pixel → level plane (the inverse plane homography).
@@ -456,6 +458,7 @@ impl Tracker {
             k,
             cam: *cam,
             sensor_geometry,
+            box_rows: vec![0u64; if rectifier.is_some() { (w as usize).div_ceil(64) * h as usize } else { 0 }],
             rectifier,
             ref_pose,
             k_mat,
@@ -740,11 +743,24 @@ impl Tracker {
         let frame: &[u8] = match rect.as_deref_mut() {
             None => frame,
             Some((rr, buf)) => {
-                // The boxes LK reads (its window, the bilinear and Scharr neighbours, room to move).
-                let half = self.cfg.window_px / 2 + BOX_MARGIN_PX;
+                // The boxes LK reads: its window, the bilinear neighbour, room to
+                // move, and (backward pass) the Scharr derivatives' pixel.
+                let half = self.cfg.window_px / 2 + BOX_MARGIN_PX - (!self.cfg.fb_check) as i32;
+                // Neighbouring boxes overlap: their union, row by row, is rectified once.
+                let words = (w as usize).div_ceil(64);
+                let (mut y_lo, mut y_hi) = (h, 0);
                 for i in (0..n).filter(|&i| self.live[i]) {
                     let (u, v) = (self.pred_px[i].x.round() as i32, self.pred_px[i].y.round() as i32);
-                    rr.apply_box(frame, buf, u - half, v - half, u + half + 1, v + half + 1);
+                    let (x0, x1, y0, y1) = ((u - half).clamp(0, w) as usize, (u + half + 1).clamp(0, w) as usize, (v - half).clamp(0, h), (v + half + 1).clamp(0, h));
+                    (y_lo, y_hi) = (y_lo.min(y0), y_hi.max(y1));
+                    for y in y0 as usize..y1 as usize {
+                        set_bits(&mut self.box_rows[y * words..(y + 1) * words], x0, x1);
+                    }
+                }
+                for y in y_lo..y_hi {
+                    let row = &mut self.box_rows[y as usize * words..(y as usize + 1) * words];
+                    for_runs(row, w as usize, |x0, x1| rr.apply_box(frame, buf, x0 as i32, y, x1 as i32, y + 1));
+                    row.fill(0);
                 }
                 buf
             }
@@ -991,6 +1007,42 @@ impl Tracker {
         self.stb.ensure_in_place("status")?;
         self.erb.ensure_in_place("error")?;
         Ok((0..n).filter(|&i| self.track_ok(i, fb2)).count())
+    }
+}
+
+/// Set bits `x0..x1` of a row bitmap (64 pixels a word).
+fn set_bits(row: &mut [u64], x0: usize, x1: usize) {
+    if x0 >= x1 {
+        return;
+    }
+    for k in x0 / 64..=(x1 - 1) / 64 {
+        let (lo, hi) = (x0.max(k * 64) - k * 64, x1.min(k * 64 + 64) - k * 64);
+        let upto = if hi == 64 { u64::MAX } else { (1u64 << hi) - 1 };
+        row[k] |= upto & !((1u64 << lo) - 1);
+    }
+}
+
+/// Call `f(x0, x1)` for every run of set bits of a row bitmap (`width` pixels).
+fn for_runs(row: &[u64], width: usize, mut f: impl FnMut(usize, usize)) {
+    let mut start: Option<usize> = None;
+    for (k, &word) in row.iter().enumerate() {
+        let base = k * 64;
+        let mut b = 0u32;
+        // Jump from edge to edge of the runs: the next set bit, then the next clear one.
+        while b < 64 {
+            let rest = if start.is_none() { word >> b } else { !word >> b };
+            if rest == 0 {
+                break;
+            }
+            b += rest.trailing_zeros();
+            match start.take() {
+                None => start = Some(base + b as usize),
+                Some(s) => f(s, base + b as usize),
+            }
+        }
+    }
+    if let Some(s) = start {
+        f(s, width.min(row.len() * 64));
     }
 }
 
@@ -1396,6 +1448,24 @@ mod tests {
         let mut whole = shared_header(&mut full.deriv).unwrap();
         let _ = whole.adjust_roi(win + 1, win + 1, win + 1, win + 1).unwrap();
         assert_eq!(*whole.at_2d::<core::Vec2s>(0, 0).unwrap(), core::Vec2s::default());
+    }
+
+    /// The box bitmap's runs are the union of the boxes, row by row.
+    #[test]
+    fn box_rows_give_the_union_of_the_boxes() {
+        let mut row = [0u64; 3];
+        set_bits(&mut row, 10, 30);
+        set_bits(&mut row, 25, 70);
+        set_bits(&mut row, 128, 150);
+        set_bits(&mut row, 170, 180);
+        let mut runs = Vec::new();
+        for_runs(&row, 180, |a, b| runs.push((a, b)));
+        assert_eq!(runs, vec![(10, 70), (128, 150), (170, 180)]);
+        let mut row = [u64::MAX, 0];
+        set_bits(&mut row, 64, 128);
+        let mut runs = Vec::new();
+        for_runs(&row, 128, |a, b| runs.push((a, b)));
+        assert_eq!(runs, vec![(0, 128)]);
     }
 
     /// Point buffers: OpenCV writes LK's results into them in place, and the header follows the count.
