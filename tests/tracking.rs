@@ -73,7 +73,8 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
     assert!(trk.valid as f64 >= 0.9 * trk.captured as f64, "{trk:?}");
     assert_eq!(s.valid_but_wrong, 0);
     assert!(s.rms_deg.tilt_x <= 0.05 && s.rms_deg.tilt_y <= 0.05, "rms {:?}", s.rms_deg);
-    assert!(trk.rms_deg.tilt_x <= 0.05 && trk.rms_deg.tilt_y <= 0.05, "tracked rms {:?}", trk.rms_deg);
+    // Warped templates in rectified windows: ~0.004° over the 30 s demo (0.008° before them).
+    assert!(trk.rms_deg.tilt_x <= 0.01 && trk.rms_deg.tilt_y <= 0.01, "tracked rms {:?}", trk.rms_deg);
     // A tracked frame costs less than a keyframe (undistort + ORB + matching + RANSAC).
     let c = s.cpu_ms_per_frame;
     assert!(c.tracked > 0.0 && c.tracked < c.keyframe, "{c:?}");
@@ -103,7 +104,7 @@ fn tracked_frames_by_the_refiner_are_as_accurate_as_refined_keyframes() {
     let trk = &s.frame_kinds["tracked"];
     assert!(trk.valid as f64 >= 0.9 * trk.captured as f64 && trk.captured as f64 >= 0.8 * f.captured as f64, "{trk:?}");
     assert_eq!(s.valid_but_wrong, 0);
-    // The demo profile moves (steps, ramps, vibration); ~0.0045° measured here, 0.008° with method = "tracks".
+    // The demo profile moves (steps, ramps, vibration); ~0.0045° measured here, ~0.004° with method = "tracks" (demo.toml).
     assert!(trk.rms_deg.tilt_x <= 0.01 && trk.rms_deg.tilt_y <= 0.01, "tracked rms {:?}", trk.rms_deg);
 }
 
