@@ -264,7 +264,6 @@ impl Chain {
         let stats = self.matcher.match_frame(&self.reference, &self.kps[..n], &self.desc[..n], &mut self.pairs);
         self.pairs_len = stats.screened;
         times.match_us = us_since(&mut t);
-        let image: &[u8] = if sensor { distorted } else { &self.rect };
         // Every image on its own, as a keyframe without a prior (the appliance's first one).
         let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed, false)?;
         times.undistort_us += k.rectify_us;

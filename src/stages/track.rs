@@ -340,10 +340,8 @@ pub struct Tracker {
     cam: CameraModel,
     /// Points are tracked in the sensor geometry (sensor_frames without rectify_windows).
     sensor_geometry: bool,
-    /// rectify_windows: the rectifier and the frame-sized buffer it writes the boxes into.
-    rectifier: Option<(crate::stages::undistort::RegionRectifier, Vec<u8>)>,
-    /// rectify_windows: per image row, a bit per pixel of the boxes to rectify (all clear between frames).
-    box_rows: Vec<u64>,
+    /// rectify_windows: the boxes LK reads of each sensor frame, rectified.
+    rectifier: Option<crate::stages::undistort::WindowRectifier>,
     ref_pose: Se3,
     k_mat: Matrix3<f64>,
     /// Reference image pixel → level plane (the inverse plane homography).
@@ -435,10 +433,9 @@ impl Tracker {
         let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
         let sensor_geometry = cfg.sensor_frames && !cfg.rectify_windows;
         let rectifier = match cfg.sensor_frames && cfg.rectify_windows {
-            true => {
-                let und = crate::stages::undistort::Undistorter::new(cam)?;
-                Some((crate::stages::undistort::RegionRectifier::new(&und)?, vec![0u8; und.pixels()]))
-            }
+            // The boxes LK reads: its window, the bilinear neighbour, room to
+            // move, and (backward pass) the Scharr derivatives' pixel.
+            true => Some(crate::stages::undistort::WindowRectifier::new(cam, cfg.window_px / 2 + BOX_MARGIN_PX - (!cfg.fb_check) as i32)?),
             false => None,
         };
         let reference_mat = if sensor_geometry && reference.sensor_image.len() == reference.image.len() {
@@ -460,7 +457,6 @@ impl Tracker {
             k,
             cam: *cam,
             sensor_geometry,
-            box_rows: vec![0u64; if rectifier.is_some() { (w as usize).div_ceil(64) * h as usize } else { 0 }],
             rectifier,
             ref_pose,
             k_mat,
@@ -685,7 +681,7 @@ impl Tracker {
     }
 
     /// `track`, with `rect` the rectifier of rectify_windows (`frame` is then the sensor image).
-    fn track_with(&mut self, frame: &[u8], mut rect: Option<&mut (crate::stages::undistort::RegionRectifier, Vec<u8>)>, pred: &Se3, out: &mut [Correspondence]) -> Result<TrackStats> {
+    fn track_with(&mut self, frame: &[u8], mut rect: Option<&mut crate::stages::undistort::WindowRectifier>, pred: &Se3, out: &mut [Correspondence]) -> Result<TrackStats> {
         ensure!(frame.len() == (self.width * self.height) as usize, "track: frame size mismatch");
         let sensor = frame;
         let mut stats = TrackStats { gain: 1.0, ..Default::default() };
@@ -744,27 +740,9 @@ impl Tracker {
         let (w, h) = (self.width, self.height);
         let frame: &[u8] = match rect.as_deref_mut() {
             None => frame,
-            Some((rr, buf)) => {
-                // The boxes LK reads: its window, the bilinear neighbour, room to
-                // move, and (backward pass) the Scharr derivatives' pixel.
-                let half = self.cfg.window_px / 2 + BOX_MARGIN_PX - (!self.cfg.fb_check) as i32;
-                // Neighbouring boxes overlap: their union, row by row, is rectified once.
-                let words = (w as usize).div_ceil(64);
-                let (mut y_lo, mut y_hi) = (h, 0);
-                for i in (0..n).filter(|&i| self.live[i]) {
-                    let (u, v) = (self.pred_px[i].x.round() as i32, self.pred_px[i].y.round() as i32);
-                    let (x0, x1, y0, y1) = ((u - half).clamp(0, w) as usize, (u + half + 1).clamp(0, w) as usize, (v - half).clamp(0, h), (v + half + 1).clamp(0, h));
-                    (y_lo, y_hi) = (y_lo.min(y0), y_hi.max(y1));
-                    for y in y0 as usize..y1 as usize {
-                        set_bits(&mut self.box_rows[y * words..(y + 1) * words], x0, x1);
-                    }
-                }
-                for y in y_lo..y_hi {
-                    let row = &mut self.box_rows[y as usize * words..(y as usize + 1) * words];
-                    for_runs(row, w as usize, |x0, x1| rr.apply_box(frame, buf, x0 as i32, y, x1 as i32, y + 1));
-                    row.fill(0);
-                }
-                buf
+            Some(wr) => {
+                let (live, pred_px) = (&self.live[..n], &self.pred_px[..n]);
+                wr.at(frame, (0..n).filter(|&i| live[i]).map(|i| (pred_px[i].x.round() as i32, pred_px[i].y.round() as i32)))
             }
         };
         let frame_mat = Mat::new_rows_cols_with_data::<u8>(h, w, frame)?;
@@ -826,10 +804,9 @@ impl Tracker {
             if warp {
                 self.set_template_points(false);
             }
-            if let Some((rr, buf)) = rect.as_deref_mut() {
+            if let Some(wr) = rect.as_deref_mut() {
                 // The pyramid reads far beyond the boxes: the whole frame rectified.
-                rr.apply_box(sensor, buf, 0, 0, w, h);
-                let m = Mat::new_rows_cols_with_data::<u8>(h, w, &buf[..])?;
+                let m = Mat::new_rows_cols_with_data::<u8>(h, w, wr.whole(sensor))?;
                 m.convert_to(&mut self.full.img, core::CV_8U, 1.0 / stats.gain, -stats.offset / stats.gain)?;
             }
             self.lk_pass(full_levels, false)?;
@@ -1009,42 +986,6 @@ impl Tracker {
         self.stb.ensure_in_place("status")?;
         self.erb.ensure_in_place("error")?;
         Ok((0..n).filter(|&i| self.track_ok(i, fb2)).count())
-    }
-}
-
-/// Set bits `x0..x1` of a row bitmap (64 pixels a word).
-fn set_bits(row: &mut [u64], x0: usize, x1: usize) {
-    if x0 >= x1 {
-        return;
-    }
-    for k in x0 / 64..=(x1 - 1) / 64 {
-        let (lo, hi) = (x0.max(k * 64) - k * 64, x1.min(k * 64 + 64) - k * 64);
-        let upto = if hi == 64 { u64::MAX } else { (1u64 << hi) - 1 };
-        row[k] |= upto & !((1u64 << lo) - 1);
-    }
-}
-
-/// Call `f(x0, x1)` for every run of set bits of a row bitmap (`width` pixels).
-fn for_runs(row: &[u64], width: usize, mut f: impl FnMut(usize, usize)) {
-    let mut start: Option<usize> = None;
-    for (k, &word) in row.iter().enumerate() {
-        let base = k * 64;
-        let mut b = 0u32;
-        // Jump from edge to edge of the runs: the next set bit, then the next clear one.
-        while b < 64 {
-            let rest = if start.is_none() { word >> b } else { !word >> b };
-            if rest == 0 {
-                break;
-            }
-            b += rest.trailing_zeros();
-            match start.take() {
-                None => start = Some(base + b as usize),
-                Some(s) => f(s, base + b as usize),
-            }
-        }
-    }
-    if let Some(s) = start {
-        f(s, width.min(row.len() * 64));
     }
 }
 
@@ -1438,22 +1379,6 @@ mod tests {
     }
 
     /// The box bitmap's runs are the union of the boxes, row by row.
-    #[test]
-    fn box_rows_give_the_union_of_the_boxes() {
-        let mut row = [0u64; 3];
-        set_bits(&mut row, 10, 30);
-        set_bits(&mut row, 25, 70);
-        set_bits(&mut row, 128, 150);
-        set_bits(&mut row, 170, 180);
-        let mut runs = Vec::new();
-        for_runs(&row, 180, |a, b| runs.push((a, b)));
-        assert_eq!(runs, vec![(10, 70), (128, 150), (170, 180)]);
-        let mut row = [u64::MAX, 0];
-        set_bits(&mut row, 64, 128);
-        let mut runs = Vec::new();
-        for_runs(&row, 128, |a, b| runs.push((a, b)));
-        assert_eq!(runs, vec![(0, 128)]);
-    }
 
     /// Point buffers: OpenCV writes LK's results into them in place, and the header follows the count.
     #[test]

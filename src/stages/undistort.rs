@@ -264,31 +264,97 @@ pub struct WindowRectifier {
     k: crate::camera::Intrinsics,
     /// Half side (px) of the box rectified around each point's projection.
     half_box: i32,
+    /// Per image row, a bit per pixel of the boxes to rectify (all clear between calls).
+    box_rows: Vec<u64>,
 }
 
 impl WindowRectifier {
     pub fn new(cam: &CameraModel, half_box: i32) -> Result<Self> {
         let und = Undistorter::new(cam)?;
-        Ok(WindowRectifier { rectifier: RegionRectifier::new(&und)?, buf: vec![0u8; und.pixels()], k: cam.intrinsics(), half_box })
+        let words = (cam.width as usize).div_ceil(64) * cam.height as usize;
+        Ok(WindowRectifier { rectifier: RegionRectifier::new(&und)?, buf: vec![0u8; und.pixels()], k: cam.intrinsics(), half_box, box_rows: vec![0u64; words] })
     }
 
     /// Rectify the boxes around where `pose` projects each of `points`
     /// (platform frame) from the sensor frame `frame`; the rectified buffer.
     pub fn around(&mut self, frame: &[u8], pose: &crate::geometry::Se3, points: impl Iterator<Item = [f32; 3]>) -> &[u8] {
-        let h = self.half_box;
-        for p in points {
+        let k = self.k;
+        let centres = points.filter_map(move |p| {
             let c = pose.rot * nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + pose.t;
-            if let Some(q) = self.k.project(&c) {
-                let (u, v) = (q.x.round() as i32, q.y.round() as i32);
-                self.rectifier.apply_box(frame, &mut self.buf, u - h, v - h, u + h + 1, v + h + 1);
+            k.project(&c).map(|q| (q.x.round() as i32, q.y.round() as i32))
+        });
+        self.at(frame, centres)
+    }
+
+    /// Rectify the boxes around the rectified pixels `centres` from the
+    /// sensor frame `frame`; the rectified buffer. Neighbouring boxes
+    /// overlap: their union, row by row, is rectified once.
+    pub fn at(&mut self, frame: &[u8], centres: impl Iterator<Item = (i32, i32)>) -> &[u8] {
+        let (w, h) = (self.rectifier.width as i32, self.rectifier.height as i32);
+        let (half, words) = (self.half_box, (w as usize).div_ceil(64));
+        let (mut y_lo, mut y_hi) = (h, 0);
+        for (u, v) in centres {
+            let (x0, x1, y0, y1) = ((u - half).clamp(0, w) as usize, (u + half + 1).clamp(0, w) as usize, (v - half).clamp(0, h), (v + half + 1).clamp(0, h));
+            (y_lo, y_hi) = (y_lo.min(y0), y_hi.max(y1));
+            for y in y0 as usize..y1 as usize {
+                set_bits(&mut self.box_rows[y * words..(y + 1) * words], x0, x1);
             }
         }
+        for y in y_lo..y_hi {
+            let row = &mut self.box_rows[y as usize * words..(y as usize + 1) * words];
+            let (rectifier, buf) = (&self.rectifier, &mut self.buf);
+            for_runs(row, w as usize, |x0, x1| rectifier.apply_box(frame, buf, x0 as i32, y, x1 as i32, y + 1));
+            row.fill(0);
+        }
+        &self.buf
+    }
+
+    /// Rectify the whole sensor frame `frame` (a search that reads far beyond any box).
+    pub fn whole(&mut self, frame: &[u8]) -> &[u8] {
+        let (w, h) = (self.rectifier.width as i32, self.rectifier.height as i32);
+        self.rectifier.apply_box(frame, &mut self.buf, 0, 0, w, h);
         &self.buf
     }
 
     /// The buffer as the last `around` left it.
     pub fn rectified(&self) -> &[u8] {
         &self.buf
+    }
+}
+
+/// Set bits `x0..x1` of a row bitmap (64 pixels a word).
+fn set_bits(row: &mut [u64], x0: usize, x1: usize) {
+    if x0 >= x1 {
+        return;
+    }
+    for k in x0 / 64..=(x1 - 1) / 64 {
+        let (lo, hi) = (x0.max(k * 64) - k * 64, x1.min(k * 64 + 64) - k * 64);
+        let upto = if hi == 64 { u64::MAX } else { (1u64 << hi) - 1 };
+        row[k] |= upto & !((1u64 << lo) - 1);
+    }
+}
+
+/// Call `f(x0, x1)` for every run of set bits of a row bitmap (`width` pixels).
+fn for_runs(row: &[u64], width: usize, mut f: impl FnMut(usize, usize)) {
+    let mut start: Option<usize> = None;
+    for (k, &word) in row.iter().enumerate() {
+        let base = k * 64;
+        let mut b = 0u32;
+        // Jump from edge to edge of the runs: the next set bit, then the next clear one.
+        while b < 64 {
+            let rest = if start.is_none() { word >> b } else { !word >> b };
+            if rest == 0 {
+                break;
+            }
+            b += rest.trailing_zeros();
+            match start.take() {
+                None => start = Some(base + b as usize),
+                Some(s) => f(s, base + b as usize),
+            }
+        }
+    }
+    if let Some(s) = start {
+        f(s, width.min(row.len() * 64));
     }
 }
 
@@ -399,6 +465,23 @@ mod tests {
             let (ru, rv) = g.rectify_pixel(x as f32, y as f32);
             assert!((ru as f64 - u).abs() < 1e-3 && (rv as f64 - v).abs() < 1e-3, "({u},{v}) -> ({x},{y}) -> ({ru},{rv})");
         }
+    }
+
+    #[test]
+    fn box_rows_give_the_union_of_the_boxes() {
+        let mut row = [0u64; 3];
+        set_bits(&mut row, 10, 30);
+        set_bits(&mut row, 25, 70);
+        set_bits(&mut row, 128, 150);
+        set_bits(&mut row, 170, 180);
+        let mut runs = Vec::new();
+        for_runs(&row, 180, |a, b| runs.push((a, b)));
+        assert_eq!(runs, vec![(10, 70), (128, 150), (170, 180)]);
+        let mut row = [u64::MAX, 0];
+        set_bits(&mut row, 64, 128);
+        let mut runs = Vec::new();
+        for_runs(&row, 128, |a, b| runs.push((a, b)));
+        assert_eq!(runs, vec![(0, 128)]);
     }
 
     #[test]
