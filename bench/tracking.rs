@@ -5,8 +5,15 @@
 //!     cargo bench --bench tracking                 # modes and LK window / pyramid sweep, 20 s of frames
 //!     cargo bench --bench tracking -- --frames 900
 //!     cargo bench --bench tracking -- --fps 60      # the same motion sampled at 60 fps
+//!     cargo bench --bench tracking -- --repeat 3     # every configuration 3 times, round robin (CPU: take the minimum)
+//!     cargo bench --bench tracking -- --dump /tmp/trk  # also each row's per-frame errors, /tmp/trk/rowNN.csv
+//!     cargo bench --bench tracking -- --noise 0     # sensor noise (gray levels, 1 sigma; the demo's 2 by default)
 //!     cargo bench --bench tracking -- --only default   # configurations whose name contains this
 //!     cargo bench --bench tracking -- --drift 18000   # the 10-minute no-drift run (streams frames)
+//!     cargo bench --bench tracking -- --config rt-config/demo.toml   # the sweeps from that file's vision settings
+//!     cargo bench --bench tracking -- --config rt-config/demo.toml --row "tracking.max_tracks=250 tracking.window_px=15" --row ...
+//!                                                   # only these rows (rt-config keys set on top of the file), beside
+//!                                                   # ORB on every frame and the file as it is
 //!
 //! Prints, per configuration: RMS / max error over valid frames (all, keyframes,
 //! tracked), invalid frames, keyframes, tracked frames LK had to retry with the
@@ -40,11 +47,13 @@ struct Row {
     /// Error over the first and the last tenth of the run (drift).
     first: ErrorStats,
     last: ErrorStats,
+    /// Per frame: kind (0 keyframe, 1 tracked, -1 invalid), true tilt x, y, error x, y (`--dump`).
+    series: Vec<(i8, f64, f64, f64, f64)>,
 }
 
 impl Row {
     fn new(name: String) -> Self {
-        Row { name, all: ErrorStats::default(), key: ErrorStats::default(), trk: ErrorStats::default(), invalid: 0, retried: 0, frames: [0; 2], cpu_ns: [0; 2], trk_cpu: Vec::new(), first: ErrorStats::default(), last: ErrorStats::default() }
+        Row { name, all: ErrorStats::default(), key: ErrorStats::default(), trk: ErrorStats::default(), invalid: 0, retried: 0, frames: [0; 2], cpu_ns: [0; 2], trk_cpu: Vec::new(), first: ErrorStats::default(), last: ErrorStats::default(), series: Vec::new() }
     }
     fn cpu_ms(&self, k: usize) -> f64 {
         self.cpu_ns[k] as f64 / 1e6 / self.frames[k].max(1) as f64
@@ -86,9 +95,11 @@ fn run(chain: &mut Chain, name: String, n: usize, mut frame: impl FnMut(usize) -
         }
         if !r.outcome.valid {
             row.invalid += 1;
+            row.series.push((-1, truth.tilt_x_deg, truth.tilt_y_deg, f64::NAN, f64::NAN));
             continue;
         }
         let (ex, ey) = (r.outcome.tilt_x_deg - truth.tilt_x_deg, r.outcome.tilt_y_deg - truth.tilt_y_deg);
+        row.series.push((k as i8, truth.tilt_x_deg, truth.tilt_y_deg, ex, ey));
         row.all.add(ex, ey);
         if k == 1 { &mut row.trk } else { &mut row.key }.add(ex, ey);
         if i < n / 10 {
@@ -100,6 +111,20 @@ fn run(chain: &mut Chain, name: String, n: usize, mut frame: impl FnMut(usize) -
     row
 }
 
+/// The rt-config file at `path` with `settings` ("section.key=value ...", values in TOML) set on top.
+fn with_settings(path: &str, settings: &str) -> tiltcam::app::config::AppConfig {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("--config {path}: {e}"));
+    let mut table: toml::Table = toml::from_str(&text).unwrap_or_else(|e| panic!("--config {path}: {e}"));
+    for kv in settings.split_whitespace() {
+        let (key, value) = kv.split_once('=').unwrap_or_else(|| panic!("--row {kv:?}: give section.key=value"));
+        let (section, field) = key.split_once('.').unwrap_or_else(|| panic!("--row {kv:?}: give section.key=value"));
+        let value: toml::Table = toml::from_str(&format!("v = {value}")).unwrap_or_else(|e| panic!("--row {kv:?}: {e}"));
+        let sec = table.entry(section).or_insert_with(|| toml::Value::Table(Default::default()));
+        sec.as_table_mut().unwrap_or_else(|| panic!("--row {kv:?}: {section} is not a table")).insert(field.into(), value["v"].clone());
+    }
+    tiltcam::app::config::AppConfig::parse(&toml::to_string(&table).unwrap(), std::path::Path::new(path)).unwrap_or_else(|e| panic!("{e:#}"))
+}
+
 fn main() {
     opencv::core::set_num_threads(1).unwrap();
     let args: Vec<String> = std::env::args().collect();
@@ -109,11 +134,18 @@ fn main() {
     let scene = SceneConfig::default();
     let renderer = Arc::new(Renderer::new(&cam, &scene));
     let npx = (cam.width * cam.height) as usize;
-    let base = VisionConfig::default();
+    // The configuration every row varies: an rt-config's vision sections, or the built-in defaults.
+    let config_path = args.iter().position(|a| a == "--config").and_then(|i| args.get(i + 1)).cloned();
+    let base = match &config_path {
+        Some(path) => with_settings(path, "").vision(),
+        None => VisionConfig::default(),
+    };
+    let rows: Vec<String> = args.windows(2).filter(|w| w[0] == "--row").map(|w| w[1].clone()).collect();
     let reference = Arc::new(synthetic_reference(&renderer, &base.orb).unwrap());
     let profile = TiltProfile::demo();
     let fps = arg("--fps").unwrap_or(30) as f64;
-    let (noise, seed) = (2.0, 1u64);
+    let noise = args.iter().position(|a| a == "--noise").and_then(|i| args.get(i + 1)).map_or(2.0, |v| v.parse::<f64>().expect("--noise SIGMA"));
+    let seed = 1u64;
     let render = |i: usize, out: &mut Vec<u8>| -> Tilt {
         let t = i as f64 / fps;
         let tilt = profile.at(t);
@@ -129,8 +161,8 @@ fn main() {
     if let Some(n) = arg("--drift") {
         println!("no-drift run: {n} frames ({:.1} min at {fps} fps) of the demo profile, rendered on the fly", n as f64 / fps / 60.0);
         Row::print_header();
-        let configs: Vec<(String, VisionConfig)> = vec![
-            ("reference, keyframe every 30".into(), base.clone()),
+        let mut configs: Vec<(String, VisionConfig)> = vec![
+            (format!("reference, keyframe every {}", base.tracking.max_interval_frames), base.clone()),
             ("reference, no periodic keyframe".into(), vision(&|t| t.max_interval_frames = u32::MAX)),
             ("frame-to-frame, no periodic keyframe".into(), vision(&|t| {
                 t.mode = TrackMode::Frame;
@@ -138,6 +170,9 @@ fn main() {
                 t.max_interval_frames = u32::MAX;
             })),
         ];
+        if let Some(o) = &only {
+            configs.retain(|(name, _)| name.contains(o.as_str()));
+        }
         for (name, v) in configs {
             let mut chain = Chain::new(&cam, reference.clone(), &v).unwrap();
             let mut buf = vec![0u8; npx];
@@ -197,12 +232,33 @@ fn main() {
     for m in [60usize, 200] {
         configs.push((format!("ref sensor w8 L2 {m} tracks"), vision(&|t| t.max_tracks = m)));
     }
+    if !rows.is_empty() {
+        let path = config_path.as_deref().expect("--row needs --config FILE");
+        configs.truncate(2);
+        configs.extend(rows.iter().map(|r| (r.clone(), with_settings(path, r).vision())));
+    }
     if let Some(o) = &only {
         configs.retain(|(name, _)| name.contains(o.as_str()));
     }
     Row::print_header();
-    for (name, v) in configs {
+    let dump = args.iter().position(|a| a == "--dump").and_then(|i| args.get(i + 1)).cloned();
+    // --repeat N: the whole list N times over, round robin, so that a slow
+    // minute of a shared machine hits every configuration alike (compare
+    // the CPU columns by their minimum over the rounds).
+    let repeat = arg("--repeat").unwrap_or(1).max(1);
+    let configs: Vec<(String, VisionConfig)> = (0..repeat).flat_map(|_| configs.iter().cloned()).collect();
+    for (index, (name, v)) in configs.into_iter().enumerate() {
         let mut chain = Chain::new(&cam, reference.clone(), &v).unwrap();
-        run(&mut chain, name, n, |i| frames[i].clone()).print();
+        let row = run(&mut chain, name, n, |i| frames[i].clone());
+        row.print();
+        if let Some(dir) = &dump {
+            // One CSV per row, for plotting the errors against the motion.
+            let file = std::path::Path::new(dir).join(format!("row{index:02}.csv"));
+            let mut text = format!("# {}\nframe,kind,true_x,true_y,err_x,err_y\n", row.name);
+            for (i, (k, tx, ty, ex, ey)) in row.series.iter().enumerate() {
+                text += &format!("{i},{k},{tx:.5},{ty:.5},{ex:.6},{ey:.6}\n");
+            }
+            std::fs::create_dir_all(dir).and_then(|_| std::fs::write(&file, text)).unwrap_or_else(|e| panic!("--dump {}: {e}", file.display()));
+        }
     }
 }

@@ -398,9 +398,13 @@ fn child_stages(config: &str) {
     m.measure("chain keyframe (measure)", WARM, nk, |i| valid += chain.measure(&s.frames[i], i as u64).unwrap().outcome.valid as usize);
     assert_eq!(valid, WARM + nk, "every keyframe must be measured");
     // … and the sequence with tracking (Chain::measure_next), split by kind.
+    // The warm-up ends on a forced keyframe: one near a fresh prior pose,
+    // whose lighter refinement (`[refine] prior_points`) allocates its
+    // buffers on first use, as the first frames do theirs.
+    let warm_force = |i: usize| i == WARM - 1;
     let mut chain = Chain::new(&s.cam, s.reference.clone(), &s.vision).unwrap();
     for (i, f) in s.frames[..WARM].iter().enumerate() {
-        chain.measure_next(f, i as u64, false).unwrap();
+        chain.measure_next(f, i as u64, warm_force(i)).unwrap();
     }
     let mut kinds = vec![0u8; s.frames.len()];
     // Measured twice over the same frames by kind: once to learn each
@@ -408,7 +412,7 @@ fn child_stages(config: &str) {
     {
         let mut c2 = Chain::new(&s.cam, s.reference.clone(), &s.vision).unwrap();
         for (i, f) in s.frames.iter().enumerate() {
-            kinds[i] = c2.measure_next(f, i as u64, false).unwrap().kind;
+            kinds[i] = c2.measure_next(f, i as u64, warm_force(i)).unwrap().kind;
         }
     }
     let tracked: Vec<usize> = (WARM..s.frames.len()).filter(|&i| kinds[i] == FRAME_KIND_TRACKED).collect();

@@ -125,6 +125,8 @@ pub struct Chain {
     /// Frames since the last keyframe, and whether the next one must be a keyframe.
     since_key: u32,
     want_key: bool,
+    /// Seq of the last valid measurement of `measure_next` (0: none yet).
+    last_valid_seq: u64,
 }
 
 /// Commissioning on the synthetic cell: the level platform rendered under
@@ -181,6 +183,7 @@ impl Chain {
             follower: None,
             since_key: 0,
             want_key: true,
+            last_valid_seq: 0,
         })
     }
 
@@ -194,7 +197,15 @@ impl Chain {
         let due = self.since_key + 1 >= cfg.max_interval_frames;
         let keyframe = !cfg.enabled || self.want_key || force_keyframe || due || self.solver.last_pose.is_none();
         if keyframe {
-            let mut r = self.measure(distorted, seq)?;
+            // As the appliance: while tracking follows the platform, a
+            // keyframe with a fresh prior pose (the last valid measurement at
+            // most `prior_max_age_frames` old) is refined on `[refine] prior_points`.
+            let m = &self.vision.matching;
+            let near_prior = cfg.enabled && m.prior_radius_px > 0.0 && self.last_valid_seq != 0 && seq <= self.last_valid_seq + m.prior_max_age_frames;
+            let mut r = self.measure_keyframe(distorted, seq, near_prior)?;
+            if r.outcome.valid {
+                self.last_valid_seq = seq;
+            }
             self.since_key = 0;
             r.kind = FRAME_KIND_KEYFRAME;
             if self.vision.tracking.enabled {
@@ -234,6 +245,9 @@ impl Chain {
         let outcome = self.solver.solve(&self.pairs[..ts.tracked], true, seq);
         let cfg = &self.vision.tracking;
         self.want_key = ts.lost || ts.tracked < cfg.min_tracks || cfg.degraded(&outcome);
+        if outcome.valid {
+            self.last_valid_seq = seq;
+        }
         Ok(ChainResult {
             outcome,
             matches: MatchStats { raw: ts.attempted, screened: ts.tracked, ..Default::default() },
@@ -251,6 +265,11 @@ impl Chain {
     /// keypoints undistorted, the refinement's windows rectified (that is
     /// `times.undistort_us` then).
     pub fn measure(&mut self, distorted: &[u8], seed: u64) -> Result<ChainResult> {
+        self.measure_keyframe(distorted, seed, false)
+    }
+
+    /// `measure`; `near_prior`: refined as a keyframe with a fresh prior pose (`[refine] prior_points`).
+    fn measure_keyframe(&mut self, distorted: &[u8], seed: u64, near_prior: bool) -> Result<ChainResult> {
         let mut times = ChainTimes::default();
         let mut t = cpu_now();
         let sensor = self.vision.orb.sensor_frames;
@@ -264,8 +283,7 @@ impl Chain {
         let stats = self.matcher.match_frame(&self.reference, &self.kps[..n], &self.desc[..n], &mut self.pairs);
         self.pairs_len = stats.screened;
         times.match_us = us_since(&mut t);
-        // Every image on its own, as a keyframe without a prior (the appliance's first one).
-        let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed, false)?;
+        let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed, near_prior)?;
         times.undistort_us += k.rectify_us;
         times.pose_us = k.seed_us;
         times.refine_us = k.refine_us;
