@@ -67,13 +67,13 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
     assert!(f.measured as f64 >= 0.9 * f.captured as f64, "{f:?}");
     let (key, trk) = (&s.frame_kinds["keyframe"], &s.frame_kinds["tracked"]);
     assert_eq!(key.captured + trk.captured, f.captured, "every captured frame has a kind");
-    // At least one keyframe per 30 frames, most frames tracked.
-    assert!(key.captured >= f.captured / 30, "{key:?}");
+    // At least one keyframe per max_interval_frames, most frames tracked.
+    assert!(key.captured >= f.captured / cfg.tracking.max_interval_frames as u64, "{key:?}");
     assert!(trk.captured as f64 >= 0.8 * f.captured as f64, "{trk:?}");
     assert!(trk.valid as f64 >= 0.9 * trk.captured as f64, "{trk:?}");
     assert_eq!(s.valid_but_wrong, 0);
     assert!(s.rms_deg.tilt_x <= 0.05 && s.rms_deg.tilt_y <= 0.05, "rms {:?}", s.rms_deg);
-    // Warped templates in rectified windows: ~0.004° over the 30 s demo (0.008° before them).
+    // Warped templates in rectified windows, 250 grid tracks: ~0.0034° over the 30 s demo (0.008° before the templates were warped).
     assert!(trk.rms_deg.tilt_x <= 0.01 && trk.rms_deg.tilt_y <= 0.01, "tracked rms {:?}", trk.rms_deg);
     // A tracked frame costs less than a keyframe (undistort + ORB + matching + RANSAC).
     let c = s.cpu_ms_per_frame;

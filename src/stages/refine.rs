@@ -619,7 +619,7 @@ impl KeyframeRefiner {
         let ref_pose = Se3::new(reference.plane.r_ref, reference.plane.t_ref);
         let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
         let rect = Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?;
-        let (ref_px, points) = pick_points(&rect, reference, cfg)?;
+        let (ref_px, points) = pick_points(&rect, reference, cfg.points, cfg.window_px / 2 + 3 + cfg.highpass_px / 2, cfg.min_quality)?;
         ensure!(
             ref_px.len() >= cfg.min_points,
             "refine: only {} good-to-track points on the reference platform (need {}): check the platform extent, the lighting and the focus, or lower refine.min_points (refine.enabled = false measures from ORB alone)",
@@ -1124,14 +1124,15 @@ pub(crate) fn sample_row_clamped(img: &[u8], w: usize, dst: &mut [u8], a: (f32, 
 }
 
 /// Reference pixels and platform points of the picked points.
-type PickedPoints = (Vec<[f64; 2]>, Vec<[f32; 3]>);
+pub(crate) type PickedPoints = (Vec<[f64; 2]>, Vec<[f32; 3]>);
 
-/// The good-to-track points of the reference platform: the image is cut into
-/// square cells about as many as `cfg.points` over the platform, and each
-/// cell gives its strongest minimum-eigenvalue corner, if strong enough. Only
-/// pixels whose whole LK window (at full resolution, plus a margin) lies on
-/// the platform are candidates, so no window straddles the platform's edge.
-fn pick_points(rect: &Mat, reference: &ReferenceKeyframe, cfg: &RefineConfig) -> Result<PickedPoints> {
+/// The good-to-track points of the reference platform (`rect`, its rectified
+/// image): the image is cut into square cells about as many as `points` over
+/// the platform, and each cell gives its strongest minimum-eigenvalue corner,
+/// if at least `min_quality` of the strongest cell's. Only pixels at least
+/// `margin` px inside the platform are candidates (an LK window's half and
+/// a margin), so no window straddles the platform's edge.
+pub(crate) fn pick_points(rect: &Mat, reference: &ReferenceKeyframe, points: usize, margin: i32, min_quality: f64) -> Result<PickedPoints> {
     let (w, h) = (rect.cols(), rect.rows());
     let k = reference.intrinsics;
     let plane = &reference.plane;
@@ -1143,9 +1144,8 @@ fn pick_points(rect: &Mat, reference: &ReferenceKeyframe, cfg: &RefineConfig) ->
             }
         }
     }
-    // With the high-pass, a window's local mean must not reach the floor
-    // either: the floor does not move with the platform.
-    let margin = cfg.window_px / 2 + 3 + cfg.highpass_px / 2;
+    // (With the high-pass, the caller's margin keeps a window's local mean
+    // off the floor too: the floor does not move with the platform.)
     let kernel = imgproc::get_structuring_element(imgproc::MORPH_RECT, Size::new(2 * margin + 1, 2 * margin + 1), Point::new(-1, -1))?;
     let mut mask = Mat::default();
     // Constant 0 border: the image edge counts as off the platform.
@@ -1158,7 +1158,7 @@ fn pick_points(rect: &Mat, reference: &ReferenceKeyframe, cfg: &RefineConfig) ->
     let eb = eig.data_typed::<f32>()?;
     let (wu, hu) = (w as usize, h as usize);
     // Grow the cell until the cells touching the platform are no more than asked for.
-    let mut cell = (area / cfg.points as f64).sqrt().max(4.0);
+    let mut cell = (area / points as f64).sqrt().max(4.0);
     let mut best: Vec<(f32, usize)>;
     loop {
         let c = cell.ceil() as usize;
@@ -1176,13 +1176,13 @@ fn pick_points(rect: &Mat, reference: &ReferenceKeyframe, cfg: &RefineConfig) ->
                 }
             }
         }
-        if best.iter().filter(|b| b.1 != usize::MAX).count() <= cfg.points {
+        if best.iter().filter(|b| b.1 != usize::MAX).count() <= points {
             break;
         }
         cell *= 1.01;
     }
     let strongest = best.iter().filter(|b| b.1 != usize::MAX).map(|b| b.0).fold(0.0f32, f32::max);
-    let floor = strongest * cfg.min_quality as f32;
+    let floor = strongest * min_quality as f32;
     let (mut px, mut pts) = (Vec::new(), Vec::new());
     for &(e, i) in &best {
         if i == usize::MAX || e < floor || e <= 0.0 {

@@ -40,6 +40,22 @@ pub enum TrackMode {
     Frame,
 }
 
+/// Which platform points the tracks follow (`[tracking] seed_points`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SeedPoints {
+    /// The tracker's own grid of good-to-track reference points (`max_tracks`
+    /// minimum-eigenvalue corners, one per cell over the platform, their
+    /// windows clear of its edges), picked once per reference and placed by
+    /// each keyframe's pose. As many tracks as asked for, whatever the
+    /// keyframe refined: a periodic keyframe near a prior refines only
+    /// `[refine] prior_points`.
+    Grid,
+    /// The keyframe's pairs that its LM kept (refined ones when refined),
+    /// at most `max_tracks`, spread over an 8x6 grid.
+    KeyframeInliers,
+}
+
 /// How the track stage measures a tracked frame (`[tracking] method`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -50,7 +66,8 @@ pub enum TrackMethod {
     /// photometric check; the pose stage's LM with the refinement's tight
     /// kernel. Nothing to seed: every frame is measured against the reference.
     Refine,
-    /// LK of the keyframe's inliers (`max_tracks`, `window_px`, `pyramid_levels`, …), seeded per keyframe.
+    /// LK of up to `max_tracks` platform points (`seed_points`, `window_px`,
+    /// `pyramid_levels`, …), placed by each keyframe.
     Tracks,
 }
 
@@ -87,8 +104,9 @@ pub struct TrackingConfig {
     pub min_spread: f64,
     /// Reprojection RMS (px) above this on a tracked frame: next frame keyframe.
     pub max_rms_px: f64,
-    /// Most points tracked (taken from the keyframe's inliers, spread over the image).
+    /// Most points tracked (`seed_points`: the tracker's grid, or the keyframe's inliers).
     pub max_tracks: usize,
+    pub seed_points: SeedPoints,
     /// LK window, pixels.
     pub window_px: i32,
     /// Reference mode without prewarp: each track's template is the
@@ -145,6 +163,7 @@ impl Default for TrackingConfig {
             min_spread: 0.5,
             max_rms_px: 1.0,
             max_tracks: 120,
+            seed_points: SeedPoints::KeyframeInliers,
             window_px: 8,
             warp_templates: false,
             pyramid_levels: 2,
@@ -398,6 +417,10 @@ pub struct Tracker {
     er: PointBuf<f32>,
     erb: PointBuf<f32>,
     taken: Vec<bool>,
+    /// seed_points = "grid": the platform points to track (picked once from
+    /// the reference; u, v their reference pixels), all usable.
+    grid: Vec<Correspondence>,
+    grid_mask: Vec<bool>,
     /// The good tracks' patch errors (the relative photometric check's median).
     errs: Vec<f32>,
     seeded: bool,
@@ -412,15 +435,38 @@ fn plane_homography(k: &Matrix3<f64>, pose: &Se3) -> Matrix3<f64> {
 const JAC_STEP_M: f64 = 1e-4;
 
 /// A tile is warped again when an element of its affine moved by more than
-/// this since: 0.002 shifts a window's edge by ~0.01 px (symmetrically, no
-/// bias), about half a degree of tilt here; a static platform's tiles are
-/// warped once per seed, a ramp's every few frames.
-const TILE_REWARP: f32 = 0.002;
+/// this since: 0.005 shifts a window's edge by ~0.03 px (symmetrically, no
+/// bias), about a degree of tilt here; a static platform's tiles are warped
+/// once per seed, a ramp's every few frames. Measured on the demo profile
+/// (bench/tracking.rs, 250 grid tracks): 0.002 → 0.005 halves the tile
+/// warps' CPU and leaves the RMS as it was (0.01 costs 0.0001° in x).
+const TILE_REWARP: f32 = 0.005;
 
 /// Pixels a template tile holds beyond the LK window on each side: the
 /// bilinear neighbour and the Scharr derivatives' one pixel, and room for
 /// the backward track to come home (one that wanders farther fails anyway).
 const TILE_MARGIN_PX: i32 = 3;
+
+/// Pixels beyond the LK window's half that a track's rectified box covers
+/// around its prediction: the bilinear sample's neighbour and a pixel of
+/// motion (the prediction is the last pose). A track that moved farther
+/// reads pixels outside its box: its patch no longer looks like the
+/// template and the patch checks drop it; a step fails the first pass as a
+/// whole and is tracked again with the pyramid, on the whole frame
+/// rectified. 3 rectified 25 % more pixels for the same RMS on the demo
+/// profile (so did 1: the margin is for the unforeseen jolt).
+const TRACK_BOX_MARGIN_PX: i32 = 2;
+
+/// seed_points = "grid", the grid picked as the keyframe refiner's default
+/// one: at least GRID_PICK cells (their strongest corners, if at least
+/// GRID_MIN_QUALITY of the strongest cell's), every point at least
+/// GRID_MARGIN_PX inside the platform's edge, then `max_tracks` of them
+/// spread over the image. Measured on the demo profile (bench/tracking.rs,
+/// 250 tracks): 0.0033° / 0.0035°, against 0.0037° / 0.0035° for a grid of
+/// just `max_tracks` cells 9 px inside the edge.
+const GRID_MARGIN_PX: i32 = 10;
+const GRID_PICK: usize = 280;
+const GRID_MIN_QUALITY: f64 = 0.02;
 
 impl Tracker {
     pub fn new(cfg: &TrackingConfig, reference: &ReferenceKeyframe, cam: &CameraModel) -> Result<Self> {
@@ -433,9 +479,9 @@ impl Tracker {
         let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
         let sensor_geometry = cfg.sensor_frames && !cfg.rectify_windows;
         let rectifier = match cfg.sensor_frames && cfg.rectify_windows {
-            // The boxes LK reads: its window, the bilinear neighbour, room to
-            // move, and (backward pass) the Scharr derivatives' pixel.
-            true => Some(crate::stages::undistort::WindowRectifier::new(cam, cfg.window_px / 2 + BOX_MARGIN_PX - (!cfg.fb_check) as i32)?),
+            // The boxes LK reads (`TRACK_BOX_MARGIN_PX`), and with the
+            // backward pass the Scharr derivatives' pixel.
+            true => Some(crate::stages::undistort::WindowRectifier::new(cam, cfg.window_px / 2 + TRACK_BOX_MARGIN_PX + cfg.fb_check as i32)?),
             false => None,
         };
         let reference_mat = if sensor_geometry && reference.sensor_image.len() == reference.image.len() {
@@ -496,6 +542,8 @@ impl Tracker {
             er: PointBuf::new(n),
             erb: PointBuf::new(n),
             taken: vec![false; n],
+            grid: Vec::new(),
+            grid_mask: Vec::new(),
             errs: Vec::with_capacity(n),
             seeded: false,
         };
@@ -511,6 +559,18 @@ impl Tracker {
         let c = (tile - 1) as f32 * 0.5;
         t.centres.extend((0..n as i32).map(|j| Point2f::new(((j % per_row) * tile) as f32 + c, ((j / per_row) * tile) as f32 + c)));
         t.build_pyr_ref()?;
+        if cfg.seed_points == SeedPoints::Grid {
+            let rect = Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?;
+            let (px, points) = crate::stages::refine::pick_points(&rect, reference, cfg.max_tracks.max(GRID_PICK), GRID_MARGIN_PX, GRID_MIN_QUALITY)?;
+            ensure!(
+                points.len() >= cfg.min_tracks,
+                "tracking: only {} good-to-track points on the reference platform for seed_points = \"grid\" (min_tracks = {}): check the platform extent, the lighting and the focus",
+                points.len(),
+                cfg.min_tracks
+            );
+            t.grid = px.iter().zip(&points).map(|(q, p)| Correspondence { u: q[0] as f32, v: q[1] as f32, x: p[0], y: p[1], z: p[2], score: 1.0 }).collect();
+            t.grid_mask = vec![true; t.grid.len()];
+        }
         Ok(t)
     }
 
@@ -589,7 +649,9 @@ impl Tracker {
 
     /// Seed from a keyframe: its refined pose, its pairs and the LM inlier
     /// mask; `image` is the keyframe's rectified image (needed in frame mode).
-    /// Takes at most `max_tracks` inliers, spread over a grid.
+    /// `seed_points = "grid"`: the tracker's grid points the pose puts in the
+    /// image (the pairs are not needed); else at most `max_tracks` inliers,
+    /// spread over an 8x6 grid.
     pub fn seed(&mut self, pairs: &[Correspondence], inliers: &[bool], pose: &Se3, image: Option<&[u8]>) -> Result<()> {
         self.points.clear();
         self.ref_px.clear();
@@ -597,11 +659,18 @@ impl Tracker {
         self.ref_jac.clear();
         self.ref_pt.clear();
         self.seeded = false;
-        let n = pairs.len().min(inliers.len()).min(self.taken.len());
         let (gc, gr) = SEED_GRID;
         let mut cells = [0u16; SEED_GRID.0 * SEED_GRID.1];
-        self.taken[..n].fill(false);
         let cap = self.cfg.max_tracks;
+        // seed_points = "grid": the tracker's own points, placed by the keyframe's pose
+        // (taken out of self for the loop, a move, and put back).
+        let (grid, grid_mask) = (std::mem::take(&mut self.grid), std::mem::take(&mut self.grid_mask));
+        let (pairs, inliers) = match self.cfg.seed_points {
+            SeedPoints::Grid => (&grid[..], &grid_mask[..]),
+            SeedPoints::KeyframeInliers => (pairs, inliers),
+        };
+        let n = pairs.len().min(inliers.len()).min(self.taken.len());
+        self.taken[..n].fill(false);
         // Round robin over the grid cells: the r-th point of every cell before the (r+1)-th of any.
         'rounds: for round in 0..cap as u16 {
             let before = self.points.len();
@@ -619,27 +688,16 @@ impl Tracker {
                 if *cell != round {
                     continue;
                 }
-                let p = [c.x, c.y, c.z];
-                // The keyframe's refined position: where its pose puts the point.
-                let Some(q) = self.project(pose, &p) else { continue };
-                if !self.inside(q) {
-                    continue;
+                if self.push_track(pose, [c.x, c.y, c.z]) {
+                    *cell += 1;
+                    self.taken[i] = true;
                 }
-                // The reference pixel of the point: where the level pose puts it.
-                let Some(rp) = self.project(&self.ref_pose, &p) else { continue };
-                let Some(jr) = self.jacobian(&self.ref_pose, &p) else { continue };
-                *cell += 1;
-                self.taken[i] = true;
-                self.points.push(p);
-                self.ref_px.push(rp);
-                self.ref_jac.push(jr);
-                self.ref_pt.push(Point2f::new(rp[0], rp[1]));
-                self.last_px.push(q);
             }
             if self.points.len() == before {
                 break;
             }
         }
+        (self.grid, self.grid_mask) = (grid, grid_mask);
         if self.cfg.mode == TrackMode::Frame {
             let img = image.context("frame-to-frame tracking needs the keyframe's image")?;
             let m = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, img)?;
@@ -652,6 +710,25 @@ impl Tracker {
         self.tile_affine.fill([f32::NAN; 4]);
         self.seeded = !self.points.is_empty();
         Ok(())
+    }
+
+    /// Add platform point `p` as a track if the keyframe's `pose` puts it
+    /// inside the image; false if it does not.
+    fn push_track(&mut self, pose: &Se3, p: [f32; 3]) -> bool {
+        // The keyframe's position of the point: where its pose puts it.
+        let Some(q) = self.project(pose, &p) else { return false };
+        if !self.inside(q) {
+            return false;
+        }
+        // The reference pixel of the point: where the level pose puts it.
+        let Some(rp) = self.project(&self.ref_pose, &p) else { return false };
+        let Some(jr) = self.jacobian(&self.ref_pose, &p) else { return false };
+        self.points.push(p);
+        self.ref_px.push(rp);
+        self.ref_jac.push(jr);
+        self.ref_pt.push(Point2f::new(rp[0], rp[1]));
+        self.last_px.push(q);
+        true
     }
 
     /// Forget the seed (the next frames cannot be tracked until a keyframe seeds again).
@@ -738,11 +815,12 @@ impl Tracker {
             return Ok(stats);
         }
         let (w, h) = (self.width, self.height);
-        let frame: &[u8] = match rect.as_deref_mut() {
-            None => frame,
+        let (frame, runs): (&[u8], Option<&[[u16; 3]]>) = match rect.as_deref_mut() {
+            None => (frame, None),
             Some(wr) => {
                 let (live, pred_px) = (&self.live[..n], &self.pred_px[..n]);
-                wr.at(frame, (0..n).filter(|&i| live[i]).map(|i| (pred_px[i].x.round() as i32, pred_px[i].y.round() as i32)))
+                wr.at(frame, (0..n).filter(|&i| live[i]).map(|i| (pred_px[i].x.round() as i32, pred_px[i].y.round() as i32)));
+                (wr.rectified(), Some(wr.runs()))
             }
         };
         let frame_mat = Mat::new_rows_cols_with_data::<u8>(h, w, frame)?;
@@ -773,6 +851,9 @@ impl Tracker {
                 let win = self.win();
                 video::build_optical_flow_pyramid(&self.adjusted, &mut self.tmpl_pyr, win, self.cfg.pyramid_levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
                 frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0, 0.0)?;
+            } else if let Some(runs) = runs {
+                // Only the rectified boxes are this frame's (and all LK reads).
+                self.adjust_runs(frame, runs, 1.0 / gain, -offset / gain)?;
             } else {
                 // The reference pyramid is fixed: bring the frame to the reference's photometry instead.
                 frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0 / gain, -offset / gain)?;
@@ -872,6 +953,30 @@ impl Tracker {
         }
         stats.tracked = nout;
         Ok(stats)
+    }
+
+    /// `frame` (rectified, `width` px rows) into the LK buffer through
+    /// `alpha`·v + `beta` (as convert_to: rounded, saturated), on `runs`
+    /// (row, x0, x1) only: a 256-entry table, then a lookup per pixel.
+    fn adjust_runs(&mut self, frame: &[u8], runs: &[[u16; 3]], alpha: f64, beta: f64) -> Result<()> {
+        let mut lut = [0u8; 256];
+        for (v, out) in lut.iter_mut().enumerate() {
+            *out = (v as f64 * alpha + beta).round_ties_even().clamp(0.0, 255.0) as u8;
+        }
+        let (w, h) = (self.width as usize, self.height as usize);
+        let step = self.full.img.step1(0)?;
+        // SAFETY: a view into a live buffer whose rows 0..h span (h-1)*step + w bytes from its first element.
+        let dst = unsafe { std::slice::from_raw_parts_mut(self.full.img.data_mut(), (h - 1) * step + w) };
+        for &[y, x0, x1] in runs {
+            let (y, x0, x1) = (y as usize, x0 as usize, (x1 as usize).min(w));
+            if y >= h || x0 >= x1 {
+                continue;
+            }
+            for (d, &v) in dst[y * step + x0..y * step + x1].iter_mut().zip(&frame[y * w + x0..y * w + x1]) {
+                *d = lut[v as usize];
+            }
+        }
+        Ok(())
     }
 
     /// LK's template points: the tiles' centres (`warped`) or the reference pixels.
@@ -1070,6 +1175,12 @@ fn redistort(rect: &[u8], cam: &CameraModel) -> Result<Mat> {
     Ok(out)
 }
 
+/// Tracks whose patches the gain fit reads (every k-th of them): the fit is
+/// one pair for the frame, and reading all 250 tracks' patches was ~6 % of
+/// the track stage's CPU in the demo (perf); with 64 the demo's RMS is as
+/// with all (bench/tracking.rs).
+const GAIN_FIT_POINTS: usize = 64;
+
 /// Gain and offset mapping the template's photometry onto the frame's
 /// (frame ≈ gain · template + offset), by matching mean and standard
 /// deviation over 9x9 patches (every other pixel) around the points that
@@ -1083,7 +1194,10 @@ fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &[Point2f], frame: &[u8], fstr
     let tb = tmpl.data_bytes()?;
     let ts = tmpl.step1(0)?;
     let (mut n, mut st, mut st2, mut sf, mut sf2) = (0f64, 0f64, 0f64, 0f64, 0f64);
-    for j in 0..tp.len().min(fp.len()).min(live.len()) {
+    // One frame-wide pair: GAIN_FIT_POINTS patches spread over the tracks are plenty.
+    let m = tp.len().min(fp.len()).min(live.len());
+    let stride = m.div_ceil(GAIN_FIT_POINTS).max(1);
+    for j in (0..m).step_by(stride) {
         if !live[j] {
             continue;
         }
@@ -1378,8 +1492,6 @@ mod tests {
         assert_eq!(*whole.at_2d::<core::Vec2s>(0, 0).unwrap(), core::Vec2s::default());
     }
 
-    /// The box bitmap's runs are the union of the boxes, row by row.
-
     /// Point buffers: OpenCV writes LK's results into them in place, and the header follows the count.
     #[test]
     fn point_buffers_are_written_in_place() {
@@ -1452,5 +1564,55 @@ mod tests {
         tr.seed(&pairs, &mask, &pose(0.0, 0.0), None).unwrap();
         let st = tr.track(&far, &pose(0.0, 0.0), &mut out).unwrap();
         assert!(!st.retried && st.tracked >= cfg.min_tracks, "{st:?}");
+    }
+
+    /// seed_points = "grid": the tracks are the tracker's own reference
+    /// points, about as many as asked for whatever pairs the keyframe brings
+    /// (none here), placed by the keyframe's pose; the demo's tracking settings
+    /// (warped templates in rectified boxes) find them where the true pose
+    /// puts them.
+    #[test]
+    fn grid_seeds_give_max_tracks_points_tracked_to_the_truth() {
+        use crate::geometry::tilt::Tilt;
+        use crate::source::synthetic::render::Renderer;
+        use crate::source::synthetic::SceneConfig;
+        use crate::stages::chain::synthetic_reference;
+        let cam = CameraModel::study();
+        let renderer = Renderer::new(&cam, &SceneConfig::default());
+        let cfg = TrackingConfig {
+            seed_points: SeedPoints::Grid,
+            max_tracks: 250,
+            window_px: 13,
+            warp_templates: true,
+            rectify_windows: true,
+            fb_check: false,
+            patch_error_factor: 2.0,
+            ..TrackingConfig::default()
+        };
+        let reference = synthetic_reference(&renderer, &crate::stages::orb::OrbConfig::default()).unwrap();
+        let pose = |x: f64, y: f64| {
+            let (r, t) = renderer.pose(&Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 });
+            Se3::new(r, t)
+        };
+        let mut tr = Tracker::new(&cfg, &reference, &cam).unwrap();
+        assert!(!tr.is_seeded());
+        tr.seed(&[], &[], &pose(1.0, 0.5), None).unwrap();
+        // Weak cells are left out of the grid: a few less than asked for.
+        assert!(tr.grid.len() * 10 >= cfg.max_tracks * 9, "the grid holds {} points", tr.grid.len());
+        assert_eq!(tr.seeded_points(), tr.grid.len().min(cfg.max_tracks));
+        let mut frame = vec![0u8; (cam.width * cam.height) as usize];
+        let truth = pose(1.2, 0.4);
+        renderer.render(&renderer.frame_params(Tilt { tilt_x_deg: 1.2, tilt_y_deg: 0.4, yaw_deg: 0.0 }, 0.0, 3, 2.0, 1), &mut frame);
+        let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
+        let st = tr.track(&frame, &pose(1.0, 0.5), &mut out).unwrap();
+        assert!(!st.lost && st.tracked * 10 >= tr.seeded_points() * 9, "{st:?}");
+        let near = out[..st.tracked]
+            .iter()
+            .filter(|c| {
+                let q = cam.intrinsics().project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64))).unwrap();
+                (q.x - c.u as f64).hypot(q.y - c.v as f64) < 0.2
+            })
+            .count();
+        assert!(near * 100 >= st.tracked * 95, "{near} of {} within 0.2 px of the truth", st.tracked);
     }
 }

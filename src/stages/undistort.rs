@@ -104,20 +104,25 @@ impl Undistorter {
 /// Bilinear like remap's INTER_LINEAR with a constant 0 border; results agree
 /// with remap to one gray level (rounding of the weights).
 pub struct RegionRectifier {
-    /// Per output pixel: source x, y (integer part) and sub-pixel index fy·32 + fx.
+    /// Per output pixel: source x, y (integer part), for pixels sampled partly outside the frame.
     src_xy: Vec<[i16; 2]>,
-    frac: Vec<u16>,
-    /// Per output pixel: the offset of its source pixel's 2x2 neighbourhood
-    /// in the frame, or `BORDER` when the neighbourhood leaves the frame.
-    offset: Vec<u32>,
+    /// Per output pixel, one word: the offset of its source pixel's 2x2
+    /// neighbourhood in the frame (`BORDER` when the neighbourhood leaves
+    /// the frame) above the 10-bit sub-pixel index fy·32 + fx. One load per
+    /// pixel, 4 bytes instead of 6: the boxes of a tracked frame read ~70 000
+    /// of them from a table bigger than the L2 cache.
+    packed: Vec<u32>,
     /// The four bilinear weights (sum 1024) of each sub-pixel index, as remap's table.
     weights: Vec<[u16; 4]>,
     width: usize,
     height: usize,
 }
 
-/// `RegionRectifier::offset` of a pixel sampled partly outside the frame.
-const BORDER: u32 = u32::MAX;
+/// Bits of `RegionRectifier::packed` holding the sub-pixel index.
+const FRAC_BITS: u32 = 10;
+
+/// The offset field of a pixel sampled partly outside the frame.
+const BORDER: u32 = u32::MAX >> FRAC_BITS;
 
 impl RegionRectifier {
     pub fn new(und: &Undistorter) -> Result<Self> {
@@ -126,15 +131,14 @@ impl RegionRectifier {
         let frac: &[u16] = und.map2.data_typed().context("undistort map2 (CV_16UC1)")?;
         ensure!(xy.len() == n && frac.len() == n, "undistort maps of unexpected size");
         let (w, h) = (und.width, und.height);
-        let offset = xy
+        ensure!((n as u64) < BORDER as u64, "undistort: {w}x{h} is too large for the region rectifier's table");
+        let packed = xy
             .iter()
-            .map(|v| {
+            .zip(frac)
+            .map(|(v, &f)| {
                 let (sx, sy) = (v[0] as i32, v[1] as i32);
-                if sx >= 0 && sy >= 0 && sx + 1 < w && sy + 1 < h {
-                    (sy * w + sx) as u32
-                } else {
-                    BORDER
-                }
+                let offset = if sx >= 0 && sy >= 0 && sx + 1 < w && sy + 1 < h { (sy * w + sx) as u32 } else { BORDER };
+                (offset << FRAC_BITS) | (f as u32 & ((1 << FRAC_BITS) - 1))
             })
             .collect();
         let weights = (0..1024u16).map(|f| {
@@ -143,8 +147,7 @@ impl RegionRectifier {
         });
         Ok(RegionRectifier {
             src_xy: xy.iter().map(|v| [v[0], v[1]]).collect(),
-            frac: frac.to_vec(),
-            offset,
+            packed,
             weights: weights.collect(),
             width: w as usize,
             height: h as usize,
@@ -173,12 +176,13 @@ impl RegionRectifier {
         let weights = &self.weights[..1024];
         for y in y0..y1 {
             let (a, b) = (y * stride + x0, y * stride + x1);
-            for (i, (out, (&o, &f))) in dst[a..b].iter_mut().zip(self.offset[a..b].iter().zip(&self.frac[a..b])).enumerate() {
+            for (i, (out, &word)) in dst[a..b].iter_mut().zip(&self.packed[a..b]).enumerate() {
                 // The same integer sum as remap's INTER_LINEAR (5-bit weights).
-                let [w0, w1, w2, w3] = weights[(f & 1023) as usize].map(u32::from);
+                let [w0, w1, w2, w3] = weights[(word & ((1 << FRAC_BITS) - 1)) as usize].map(u32::from);
+                let o = word >> FRAC_BITS;
                 let v = if o != BORDER {
                     let p = o as usize;
-                    // SAFETY: `offset` holds only neighbourhoods inside the frame (built in `new`), so p + stride + 1 < w*h <= src.len() (checked above).
+                    // SAFETY: `packed` holds only neighbourhoods inside the frame besides BORDER (built in `new`), so p + stride + 1 < w*h <= src.len() (checked above).
                     let (a, b, c, d) = unsafe {
                         (*src.get_unchecked(p) as u32, *src.get_unchecked(p + 1) as u32, *src.get_unchecked(p + stride) as u32, *src.get_unchecked(p + stride + 1) as u32)
                     };
@@ -266,13 +270,17 @@ pub struct WindowRectifier {
     half_box: i32,
     /// Per image row, a bit per pixel of the boxes to rectify (all clear between calls).
     box_rows: Vec<u64>,
+    /// The runs the last `at` rectified: row, first and one-past-last column.
+    runs: Vec<[u16; 3]>,
 }
 
 impl WindowRectifier {
     pub fn new(cam: &CameraModel, half_box: i32) -> Result<Self> {
         let und = Undistorter::new(cam)?;
         let words = (cam.width as usize).div_ceil(64) * cam.height as usize;
-        Ok(WindowRectifier { rectifier: RegionRectifier::new(&und)?, buf: vec![0u8; und.pixels()], k: cam.intrinsics(), half_box, box_rows: vec![0u64; words] })
+        // Runs of one row are a box wide at least and a pixel apart: capacity for every row full of them.
+        let runs = Vec::with_capacity(cam.height as usize * (cam.width as usize / (2 * half_box.max(0) as usize + 2) + 2));
+        Ok(WindowRectifier { rectifier: RegionRectifier::new(&und)?, buf: vec![0u8; und.pixels()], k: cam.intrinsics(), half_box, box_rows: vec![0u64; words], runs })
     }
 
     /// Rectify the boxes around where `pose` projects each of `points`
@@ -300,13 +308,23 @@ impl WindowRectifier {
                 set_bits(&mut self.box_rows[y * words..(y + 1) * words], x0, x1);
             }
         }
+        self.runs.clear();
         for y in y_lo..y_hi {
             let row = &mut self.box_rows[y as usize * words..(y as usize + 1) * words];
-            let (rectifier, buf) = (&self.rectifier, &mut self.buf);
-            for_runs(row, w as usize, |x0, x1| rectifier.apply_box(frame, buf, x0 as i32, y, x1 as i32, y + 1));
+            let (rectifier, buf, runs) = (&self.rectifier, &mut self.buf, &mut self.runs);
+            for_runs(row, w as usize, |x0, x1| {
+                rectifier.apply_box(frame, buf, x0 as i32, y, x1 as i32, y + 1);
+                runs.push([y as u16, x0 as u16, x1 as u16]);
+            });
             row.fill(0);
         }
         &self.buf
+    }
+
+    /// The runs of pixels (row, first column, one past the last) that the
+    /// last `at` rectified; only these of `rectified()` are this frame's.
+    pub fn runs(&self) -> &[[u16; 3]] {
+        &self.runs
     }
 
     /// Rectify the whole sensor frame `frame` (a search that reads far beyond any box).
