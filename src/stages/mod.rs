@@ -32,11 +32,13 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Barrier;
 use std::time::Duration;
 
-/// How long a stage waits on its input before it looks at the stop flags and
-/// beats its heartbeat.
-/// Well under the watchdog's shortest stall limit (max(1.5 frame periods,
-/// 25 ms): 25 ms at 60 fps), so an idle stage is never taken for a stalled one.
-pub const IDLE_WAIT: Duration = Duration::from_millis(5);
+/// How long a stage waits on its input before it looks at the stop flags
+/// again. While it waits its `Shared::waiting` flag is up: an idle stage is
+/// not a stalled one, so the watchdog does not need a heartbeat from it and
+/// the wait can be long. (Waking every 5 ms to beat cost an idle stage ~3 ms
+/// of CPU a second: the orb and match stages between keyframes, 30 fps demo.)
+/// It bounds how long a stage takes to see that its upstream stopped.
+pub const IDLE_WAIT: Duration = Duration::from_millis(100);
 
 /// Frame-age budgets: a frame older than `stale_after_us[stage]` (capture →
 /// arrival at that stage) is dropped as stale instead of processed late.
@@ -62,6 +64,8 @@ pub struct Shared {
     pub failed: AtomicBool,
     /// Last time (monotonic ns) each stage's loop came round.
     pub heartbeat_ns: [AtomicU64; STAGE_COUNT],
+    /// The stage is blocked on an empty input (`next_input`): idle, not stalled.
+    pub waiting: [AtomicBool; STAGE_COUNT],
     pub accounting: Accounting,
     /// Newest measurement, for the PLC writer.
     pub latest: std::sync::Arc<Latest<Measurement>>,
@@ -160,6 +164,7 @@ impl Shared {
             done: Default::default(),
             failed: AtomicBool::new(false),
             heartbeat_ns: Default::default(),
+            waiting: Default::default(),
             accounting: Accounting::default(),
             latest: std::sync::Arc::new(Latest::new(Measurement::default())),
             tap,
@@ -418,7 +423,12 @@ where
     loop {
         stall_if_injected(shared, stage);
         shared.beat(stage);
-        if let Some(s) = rx.recv(IDLE_WAIT)? {
+        shared.waiting[stage].store(true, Ordering::Release);
+        let got = rx.recv(IDLE_WAIT);
+        // Beat before the flag drops: the watchdog never sees a busy stage with an old beat.
+        shared.beat(stage);
+        shared.waiting[stage].store(false, Ordering::Release);
+        if let Some(s) = got? {
             return Ok(Some(s));
         }
         if upstreams.iter().all(|&u| shared.done[u].load(Ordering::Acquire)) || shared.failed.load(Ordering::Relaxed) {

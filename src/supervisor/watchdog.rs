@@ -51,8 +51,9 @@ pub struct Watchdog {
 
 impl Watchdog {
     /// `period_ns`: the camera's frame period; faults are raised after
-    /// `periods` of them (`SILENT_PERIODS` in the appliance), but never sooner than `floor_ns` (a
-    /// stage waiting on an empty input beats every 20 ms).
+    /// `periods` of them (`SILENT_PERIODS` in the appliance), but never sooner than `floor_ns`
+    /// (a stage's loop between beats). A stage waiting on an empty input
+    /// (`Shared::waiting`) is never stalled.
     pub fn new(period_ns: u64, periods: f64, floor_ns: u64, watched: [bool; STAGE_COUNT], now_ns: u64) -> Self {
         Watchdog {
             limit_ns: ((period_ns as f64 * periods) as u64).max(floor_ns),
@@ -75,6 +76,10 @@ impl Watchdog {
         }
         for s in 0..STAGE_COUNT {
             if !self.watched[s] || s == STAGE_CAPTURE || s == STAGE_WRITER || shared.done[s].load(Ordering::Acquire) {
+                continue;
+            }
+            // A stage blocked on an empty input is idle: its beat may be old.
+            if shared.waiting[s].load(Ordering::Acquire) {
                 continue;
             }
             let beat = shared.heartbeat_ns[s].load(Ordering::Relaxed);
@@ -175,6 +180,21 @@ mod tests {
         assert!(w.check(&sh, 500 * MS).healthy(), "no alarm while the first frame is on its way");
         beat_all(&sh, STARTUP_GRACE_NS + MS);
         assert_eq!(w.check(&sh, STARTUP_GRACE_NS + MS).alarm, AlarmCode::CameraStalled);
+    }
+
+    #[test]
+    fn a_stage_waiting_on_an_empty_input_is_idle_not_stalled() {
+        let sh = Shared::new(Budgets::default(), None);
+        let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
+        sh.accounting.captured();
+        beat_all(&sh, 100 * MS);
+        // ORB's last beat is 90 ms old, but it is blocked on its input: healthy.
+        sh.heartbeat_ns[STAGE_ORB].store(10 * MS, Ordering::Relaxed);
+        sh.waiting[STAGE_ORB].store(true, Ordering::Release);
+        assert!(w.check(&sh, 100 * MS).healthy());
+        // The same old beat while it works (not waiting): stalled.
+        sh.waiting[STAGE_ORB].store(false, Ordering::Release);
+        assert_eq!(w.check(&sh, 100 * MS).stalled_stage, Some(STAGE_ORB));
     }
 
     #[test]
