@@ -448,14 +448,13 @@ const TILE_REWARP: f32 = 0.005;
 const TILE_MARGIN_PX: i32 = 3;
 
 /// Pixels beyond the LK window's half that a track's rectified box covers
-/// around its prediction: the bilinear sample's neighbour and a pixel of
-/// motion (the prediction is the last pose). A track that moved farther
-/// reads pixels outside its box: its patch no longer looks like the
-/// template and the patch checks drop it; a step fails the first pass as a
-/// whole and is tracked again with the pyramid, on the whole frame
-/// rectified. 3 rectified 25 % more pixels for the same RMS on the demo
-/// profile (so did 1: the margin is for the unforeseen jolt).
-const TRACK_BOX_MARGIN_PX: i32 = 2;
+/// around its prediction: the bilinear sample's neighbour and room to move
+/// from the prediction (the last pose). A track that moves farther reads
+/// pixels outside its box; a step fails the first pass as a whole and is
+/// tracked again with the pyramid, on the whole frame rectified. 2 measured
+/// the same RMS on the demo profile but 0.007° against 0.005° on
+/// bench/compare.sh's steps set (1° steps): the margin is for the jolt.
+const TRACK_BOX_MARGIN_PX: i32 = 3;
 
 /// seed_points = "grid", the grid picked as the keyframe refiner's default
 /// one: at least GRID_PICK cells (their strongest corners, if at least
