@@ -126,16 +126,18 @@ fn with_settings(path: &str, settings: &str) -> tiltcam::app::config::AppConfig 
 }
 
 fn main() {
-    opencv::core::set_num_threads(1).unwrap();
+    tiltcam::rt::opencv::single_threaded().unwrap();
     let args: Vec<String> = std::env::args().collect();
-    let arg = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse::<usize>().ok());
-    let only: Option<String> = args.iter().position(|a| a == "--only").and_then(|i| args.get(i + 1)).cloned();
+    // The value after option `name`, if given.
+    let value = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
+    let arg = |name: &str| value(name).and_then(|v| v.parse::<usize>().ok());
+    let only = value("--only");
     let cam = CameraModel::study();
     let scene = SceneConfig::default();
     let renderer = Arc::new(Renderer::new(&cam, &scene));
     let npx = (cam.width * cam.height) as usize;
     // The configuration every row varies: an rt-config's vision sections, or the built-in defaults.
-    let config_path = args.iter().position(|a| a == "--config").and_then(|i| args.get(i + 1)).cloned();
+    let config_path = value("--config");
     let base = match &config_path {
         Some(path) => with_settings(path, "").vision(),
         None => VisionConfig::default(),
@@ -144,7 +146,7 @@ fn main() {
     let reference = Arc::new(synthetic_reference(&renderer, &base.orb).unwrap());
     let profile = TiltProfile::demo();
     let fps = arg("--fps").unwrap_or(30) as f64;
-    let noise = args.iter().position(|a| a == "--noise").and_then(|i| args.get(i + 1)).map_or(2.0, |v| v.parse::<f64>().expect("--noise SIGMA"));
+    let noise = value("--noise").map_or(2.0, |v| v.parse::<f64>().expect("--noise SIGMA"));
     let seed = 1u64;
     let render = |i: usize, out: &mut Vec<u8>| -> Tilt {
         let t = i as f64 / fps;
@@ -241,7 +243,7 @@ fn main() {
         configs.retain(|(name, _)| name.contains(o.as_str()));
     }
     Row::print_header();
-    let dump = args.iter().position(|a| a == "--dump").and_then(|i| args.get(i + 1)).cloned();
+    let dump = value("--dump");
     // --repeat N: the whole list N times over, round robin, so that a slow
     // minute of a shared machine hits every configuration alike (compare
     // the CPU columns by their minimum over the rounds).

@@ -192,19 +192,14 @@ pub fn teach(ctl: &ReferenceControl, previous: &ReferenceKeyframe, image: &[u8],
     let pose = sp.pose.ok_or_else(|| anyhow!("keyframe {} has no valid pose", sp.seq))?;
     let plane = PlanePose { r_ref: pose.rot, t_ref: pose.t, pivot: previous.plane.pivot, extent: previous.plane.extent };
     let cam = ctl.camera();
-    let mut orb = OrbExtractor::for_reference(&ctl.vision().orb)?;
     if !ctl.vision().orb.sensor_frames {
+        let mut orb = OrbExtractor::for_reference(&ctl.vision().orb)?;
         return ReferenceKeyframe::build(image, cam.width, cam.height, &cam.intrinsics(), plane, &mut orb);
     }
-    // Keyframes on sensor frames: the snapshot is the sensor image. Rectified
-    // here, off the stage threads; the sensor image stays with the reference
-    // (what tracking on sensor frames follows).
-    let und = crate::stages::undistort::Undistorter::new(cam)?;
-    let mut rect = vec![0u8; und.pixels()];
-    und.apply(image, &mut rect).context("rectifying the keyframe to teach from")?;
-    let mut kf = ReferenceKeyframe::build(&rect, cam.width, cam.height, &cam.intrinsics(), plane, &mut orb)?;
-    kf.sensor_image = image.to_vec();
-    Ok(kf)
+    // Keyframes on sensor frames: the snapshot is the sensor image, rectified
+    // here (off the stage threads) as commissioning does; the sensor image
+    // stays with the reference (what tracking on sensor frames follows).
+    crate::stages::chain::build_reference(cam, image, plane, &ctl.vision().orb).context("building the reference from the keyframe to teach from")
 }
 
 /// Has a valid measurement against `epoch` come out within `timeout`?

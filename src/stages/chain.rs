@@ -201,7 +201,7 @@ impl Chain {
             // keyframe with a fresh prior pose (the last valid measurement at
             // most `prior_max_age_frames` old) is refined on `[refine] prior_points`.
             let m = &self.vision.matching;
-            let near_prior = cfg.enabled && m.prior_radius_px > 0.0 && self.last_valid_seq != 0 && seq <= self.last_valid_seq + m.prior_max_age_frames;
+            let near_prior = cfg.enabled && m.prior_radius_px > 0.0 && super::prior::fresh(self.last_valid_seq, seq, m.prior_max_age_frames);
             let mut r = self.measure_keyframe(distorted, seq, near_prior)?;
             if r.outcome.valid {
                 self.last_valid_seq = seq;

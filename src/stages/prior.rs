@@ -59,8 +59,14 @@ impl PriorPose {
 
     /// May frame `seq` of reference epoch `epoch` be guided by this prior?
     pub fn usable_for(&self, seq: u64, epoch: u32, max_age_frames: u64) -> bool {
-        self.valid && self.seq != 0 && self.ref_epoch == epoch && seq > self.seq && seq - self.seq <= max_age_frames
+        self.valid && self.ref_epoch == epoch && fresh(self.seq, seq, max_age_frames)
     }
+}
+
+/// Is a measurement of frame `measured` (0: none) a fresh prior for frame
+/// `seq`: earlier, and at most `max_age_frames` before it?
+pub fn fresh(measured: u64, seq: u64, max_age_frames: u64) -> bool {
+    measured != 0 && seq > measured && seq - measured <= max_age_frames
 }
 
 /// The platform's box in a `width` × `height` image at `pose`: its extent's

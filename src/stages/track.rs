@@ -44,12 +44,12 @@ pub enum TrackMode {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SeedPoints {
-    /// The tracker's own grid of good-to-track reference points (`max_tracks`
-    /// minimum-eigenvalue corners, one per cell over the platform, their
-    /// windows clear of its edges), picked once per reference and placed by
-    /// each keyframe's pose. As many tracks as asked for, whatever the
-    /// keyframe refined: a periodic keyframe near a prior refines only
-    /// `[refine] prior_points`.
+    /// The tracker's own grid of good-to-track reference points
+    /// (minimum-eigenvalue corners, one per cell over the platform, clear of
+    /// its edges: `GRID_*`), picked once per reference; each keyframe's pose
+    /// places them, and `max_tracks` of them are spread over the image. As
+    /// many tracks as asked for, whatever the keyframe refined: a periodic
+    /// keyframe near a prior refines only `[refine] prior_points`.
     Grid,
     /// The keyframe's pairs that its LM kept (refined ones when refined),
     /// at most `max_tracks`, spread over an 8x6 grid.
@@ -90,7 +90,7 @@ pub struct TrackingConfig {
     /// tracked frames skip the undistort remap. Not with `prewarp`.
     pub sensor_frames: bool,
     /// With sensor_frames (method = "tracks"): rectify only the boxes LK
-    /// reads around the predictions (`undistort::RegionRectifier`, the whole
+    /// reads around the predictions (`undistort::WindowRectifier`, the whole
     /// frame for a pyramid retry) and track in rectified geometry against
     /// the rectified reference, as keyframes are measured. Measured on the
     /// demo profile, tracking in the sensor geometry keeps a tilt bias of
@@ -321,6 +321,17 @@ struct FullRes {
     prev: Vector<Mat>,
 }
 
+/// Rows 0..`h` of the `w`-px wide 8-bit view `m` (the interior of a
+/// `bordered` buffer) as one mutable slice, and its row step: pixel (x, y)
+/// is element y·step + x.
+fn view_rows_mut(m: &mut Mat, w: usize, h: usize) -> Result<(&mut [u8], usize)> {
+    ensure!(m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0, "a {w}x{h} 8-bit view expected");
+    let step = m.step1(0)?;
+    // SAFETY: a view into a live buffer whose rows 0..h span (h-1)*step + w bytes from its first element.
+    let rows = unsafe { std::slice::from_raw_parts_mut(m.data_mut(), (h - 1) * step + w) };
+    Ok((rows, step))
+}
+
 /// A `w`×`h` view into a new zero-filled buffer of type `typ` with a `b`-px
 /// border on every side (as OpenCV lays out its pyramid levels). The view
 /// keeps the buffer alive (reference count) and is marked a submatrix, so
@@ -396,13 +407,14 @@ pub struct Tracker {
     /// seed), and the centres of the tiles warped this frame.
     tile_affine: Vec<[f32; 4]>,
     rewarped: Vec<Point2f>,
-    /// The tracks' reference pixels as LK points (the gain fit's template positions).
+    /// The tracks' reference pixels (where the level pose puts their
+    /// points), as LK points: the template positions without warped tiles,
+    /// the gain fit's, the tiles' sampling centres.
     ref_pt: Vec<Point2f>,
     /// One LK object for every call (calcOpticalFlowPyrLK would create one per call).
     lk: opencv::core::Ptr<video::SparsePyrLKOpticalFlow>,
-    /// 3D points of the seeded tracks, their reference pixels, and (frame mode) last positions.
+    /// 3D points of the seeded tracks and (frame mode) their last positions.
     points: Vec<[f32; 3]>,
-    ref_px: Vec<[f32; 2]>,
     last_px: Vec<[f32; 2]>,
     /// Per point of the current frame: where the prediction puts it, and
     /// whether it is inside the image (only those are tried and kept).
@@ -529,7 +541,6 @@ impl Tracker {
             ref_pt: Vec::with_capacity(n),
             lk: video::SparsePyrLKOpticalFlow::create(win, cfg.pyramid_levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?,
             points: Vec::with_capacity(n),
-            ref_px: Vec::with_capacity(n),
             last_px: Vec::with_capacity(n),
             pred_px: vec![Point2f::default(); n],
             live: vec![false; n],
@@ -626,8 +637,9 @@ impl Tracker {
         if !self.sensor_geometry {
             return [u, v];
         }
-        let (x, y) = self.cam.undistort_normalized((u as f64 - self.k.cx) / self.k.fx, (v as f64 - self.k.cy) / self.k.fy);
-        [(self.k.fx * x + self.k.cx) as f32, (self.k.fy * y + self.k.cy) as f32]
+        // The inverse of `project`'s lens, as ORB's keypoints are undistorted.
+        let (x, y) = crate::stages::undistort::SensorGeometry::new(&self.cam).rectify_pixel(u, v);
+        [x, y]
     }
 
     fn inside(&self, q: [f32; 2]) -> bool {
@@ -653,7 +665,6 @@ impl Tracker {
     /// spread over an 8x6 grid.
     pub fn seed(&mut self, pairs: &[Correspondence], inliers: &[bool], pose: &Se3, image: Option<&[u8]>) -> Result<()> {
         self.points.clear();
-        self.ref_px.clear();
         self.last_px.clear();
         self.ref_jac.clear();
         self.ref_pt.clear();
@@ -723,7 +734,6 @@ impl Tracker {
         let Some(rp) = self.project(&self.ref_pose, &p) else { return false };
         let Some(jr) = self.jacobian(&self.ref_pose, &p) else { return false };
         self.points.push(p);
-        self.ref_px.push(rp);
         self.ref_jac.push(jr);
         self.ref_pt.push(Point2f::new(rp[0], rp[1]));
         self.last_px.push(q);
@@ -792,8 +802,7 @@ impl Tracker {
                     _ => live = false,
                 }
             }
-            let q = q.unwrap_or(self.ref_px[i]);
-            let q = Point2f::new(q[0], q[1]);
+            let q = q.map_or(self.ref_pt[i], |q| Point2f::new(q[0], q[1]));
             // The template position: its tile (warp), the reference pixel, or the prediction (prewarp, frame mode).
             let a = if warp {
                 self.centres[i]
@@ -936,14 +945,16 @@ impl Tracker {
             if !reference_mode {
                 // Frame mode keeps only the tracks that survived, at their new positions.
                 self.points[keep] = self.points[i];
-                self.ref_px[keep] = self.ref_px[i];
+                self.ref_pt[keep] = self.ref_pt[i];
+                self.ref_jac[keep] = self.ref_jac[i];
                 self.last_px[keep] = [b.x, b.y];
                 keep += 1;
             }
         }
         if !reference_mode {
             self.points.truncate(keep);
-            self.ref_px.truncate(keep);
+            self.ref_pt.truncate(keep);
+            self.ref_jac.truncate(keep);
             self.last_px.truncate(keep);
             // This frame is the next one's template (a baseline mode: its point count changes, and so do the headers).
             std::mem::swap(&mut self.prev_pyr, &mut self.frame_pyr);
@@ -963,9 +974,7 @@ impl Tracker {
             *out = (v as f64 * alpha + beta).round_ties_even().clamp(0.0, 255.0) as u8;
         }
         let (w, h) = (self.width as usize, self.height as usize);
-        let step = self.full.img.step1(0)?;
-        // SAFETY: a view into a live buffer whose rows 0..h span (h-1)*step + w bytes from its first element.
-        let dst = unsafe { std::slice::from_raw_parts_mut(self.full.img.data_mut(), (h - 1) * step + w) };
+        let (dst, step) = view_rows_mut(&mut self.full.img, w, h)?;
         for &[y, x0, x1] in runs {
             let (y, x0, x1) = (y as usize, x0 as usize, (x1 as usize).min(w));
             if y >= h || x0 >= x1 {
@@ -999,12 +1008,10 @@ impl Tracker {
         let half = (self.tile - 1) as f32 * 0.5;
         let (dx0, dx1) = (-half, (t - 1) as f32 - half);
         let img = self.reference.data_bytes()?;
-        let step = self.mosaic.img.step1(0)?;
-        // SAFETY: a view into a live buffer whose rows 0..h span (h-1)*step + w bytes from its first element.
-        let dst = unsafe { std::slice::from_raw_parts_mut(self.mosaic.img.data_mut(), (h - 1) * step + w) };
+        let (dst, step) = view_rows_mut(&mut self.mosaic.img, w, h)?;
         self.rewarped.clear();
         for j in 0..n {
-            let (c, r, a) = (self.centres[j], self.ref_px[j], self.affine[j]);
+            let (c, r, a) = (self.centres[j], self.ref_pt[j], self.affine[j]);
             // A tile is warped again only when its affine moved (`!(<=)`: NaN, never warped, too).
             if !self.live[j] || self.tile_affine[j].iter().zip(&a).all(|(o, n)| (o - n).abs() <= TILE_REWARP) {
                 continue;
@@ -1014,7 +1021,7 @@ impl Tracker {
             let (ox, oy) = ((c.x - half).round() as usize, (c.y - half).round() as usize);
             for y in 0..t {
                 let dy = y as f32 - half;
-                let ends = ((r[0] + a[0] * dx0 + a[1] * dy, r[1] + a[2] * dx0 + a[3] * dy), (r[0] + a[0] * dx1 + a[1] * dy, r[1] + a[2] * dx1 + a[3] * dy));
+                let ends = ((r.x + a[0] * dx0 + a[1] * dy, r.y + a[2] * dx0 + a[3] * dy), (r.x + a[0] * dx1 + a[1] * dy, r.y + a[2] * dx1 + a[3] * dy));
                 let row = &mut dst[(oy + y) * step + ox..(oy + y) * step + ox + t];
                 if !crate::stages::refine::sample_row_fixed(img, w, row, ends.0, ends.1, 1.0, 0.0) {
                     crate::stages::refine::sample_row_clamped(img, w, row, ends.0, ends.1, (umax, vmax), 1.0, 0.0);

@@ -334,7 +334,7 @@ impl WindowRectifier {
         &self.buf
     }
 
-    /// The buffer as the last `around` left it.
+    /// The buffer as the last `around`, `at` or `whole` left it.
     pub fn rectified(&self) -> &[u8] {
         &self.buf
     }
