@@ -7,6 +7,7 @@
 //!     cargo bench --bench tracking -- --fps 60      # the same motion sampled at 60 fps
 //!     cargo bench --bench tracking -- --repeat 3     # every configuration 3 times, round robin (CPU: take the minimum)
 //!     cargo bench --bench tracking -- --dump /tmp/trk  # also each row's per-frame errors, /tmp/trk/rowNN.csv
+//!     cargo bench --bench tracking -- --pace-ms 30  # sleep between frames, as the appliance idles between them (cold caches: CPU ~2x)
 //!     cargo bench --bench tracking -- --noise 0     # sensor noise (gray levels, 1 sigma; the demo's 2 by default)
 //!     cargo bench --bench tracking -- --only default   # configurations whose name contains this
 //!     cargo bench --bench tracking -- --drift 18000   # the 10-minute no-drift run (streams frames)
@@ -79,10 +80,13 @@ impl Row {
     }
 }
 
-fn run(chain: &mut Chain, name: String, n: usize, mut frame: impl FnMut(usize) -> (Vec<u8>, Tilt)) -> Row {
+fn run(chain: &mut Chain, name: String, n: usize, pace: Option<std::time::Duration>, mut frame: impl FnMut(usize) -> (Vec<u8>, Tilt)) -> Row {
     let mut row = Row::new(name);
     for i in 0..n {
         let (img, truth) = frame(i);
+        if let Some(d) = pace {
+            std::thread::sleep(d);
+        }
         let c0 = current_thread_cpu_time_ns();
         let r = chain.measure_next(&img, i as u64 + 1, false).expect("measure");
         let dt = current_thread_cpu_time_ns() - c0;
@@ -132,6 +136,7 @@ fn main() {
     let value = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
     let arg = |name: &str| value(name).and_then(|v| v.parse::<usize>().ok());
     let only = value("--only");
+    let pace = value("--pace-ms").map(|v| std::time::Duration::from_secs_f64(v.parse::<f64>().expect("--pace-ms MS") / 1e3));
     let cam = CameraModel::study();
     let scene = SceneConfig::default();
     let renderer = Arc::new(Renderer::new(&cam, &scene));
@@ -178,7 +183,7 @@ fn main() {
         for (name, v) in configs {
             let mut chain = Chain::new(&cam, reference.clone(), &v).unwrap();
             let mut buf = vec![0u8; npx];
-            let row = run(&mut chain, name, n, |i| {
+            let row = run(&mut chain, name, n, pace, |i| {
                 let t = render(i, &mut buf);
                 (buf.clone(), t)
             });
@@ -251,7 +256,7 @@ fn main() {
     let configs: Vec<(String, VisionConfig)> = (0..repeat).flat_map(|_| configs.iter().cloned()).collect();
     for (index, (name, v)) in configs.into_iter().enumerate() {
         let mut chain = Chain::new(&cam, reference.clone(), &v).unwrap();
-        let row = run(&mut chain, name, n, |i| frames[i].clone());
+        let row = run(&mut chain, name, n, pace, |i| frames[i].clone());
         row.print();
         if let Some(dir) = &dump {
             // One CSV per row, for plotting the errors against the motion.

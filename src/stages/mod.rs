@@ -7,6 +7,7 @@ pub mod capture;
 pub mod chain;
 pub mod filter;
 pub mod keyframe;
+pub mod lk;
 pub mod matcher;
 pub mod messages;
 pub mod orb;

@@ -208,6 +208,9 @@ impl TrackingConfig {
         if !(0.0..=1.0).contains(&self.retry_share) {
             return Err(format!("tracking.retry_share = {}: use a share between 0 and 1", self.retry_share));
         }
+        if self.warp_templates && self.fb_check {
+            return Err("tracking: warp_templates = true tracks the tiles forward only (the relative patch check, patch_error_factor, screens them): set fb_check = false".into());
+        }
         if self.sensor_frames && self.prewarp {
             return Err("tracking: prewarp works on rectified frames: set sensor_frames = false with prewarp = true".into());
         }
@@ -332,6 +335,15 @@ fn view_rows_mut(m: &mut Mat, w: usize, h: usize) -> Result<(&mut [u8], usize)> 
     Ok((rows, step))
 }
 
+/// `view_rows_mut`, read only.
+fn view_rows(m: &Mat, w: usize, h: usize) -> Result<(&[u8], usize)> {
+    ensure!(m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0, "a {w}x{h} 8-bit view expected");
+    let step = m.step1(0)?;
+    // SAFETY: as view_rows_mut.
+    let rows = unsafe { std::slice::from_raw_parts(m.data(), (h - 1) * step + w) };
+    Ok((rows, step))
+}
+
 /// A `w`×`h` view into a new zero-filled buffer of type `typ` with a `b`-px
 /// border on every side (as OpenCV lays out its pyramid levels). The view
 /// keeps the buffer alive (reference count) and is marked a submatrix, so
@@ -392,21 +404,18 @@ pub struct Tracker {
     prev_pyr: Vector<Mat>,
     /// The frame at full resolution (the first LK attempt reads only this).
     full: FullRes,
-    /// warp_templates: the template mosaic (one tile per track, and its
-    /// derivatives in the windows LK reads), the tile side and tiles per row.
-    mosaic: FullRes,
+    /// warp_templates: track j's template tile (`tile`×`tile` px, row-major,
+    /// at `tiles[j·tile²..]`) and its window's values, gradients and normal
+    /// matrix for our LK (`lk::TemplateWindows`).
+    tiles: Vec<u8>,
     tile: i32,
-    tiles_per_row: i32,
-    /// Track j's template point in the mosaic.
-    centres: Vec<Point2f>,
+    windows: crate::stages::lk::TemplateWindows,
     /// Per track: d(reference pixel)/d(platform x, y) (fixed per seed), and
     /// this frame's frame → reference affine (2x2, row-major).
     ref_jac: Vec<[f64; 4]>,
     affine: Vec<[f32; 4]>,
-    /// The affine each tile was last warped with (NaN: not warped for this
-    /// seed), and the centres of the tiles warped this frame.
+    /// The affine each tile was last warped with (NaN: not warped for this seed).
     tile_affine: Vec<[f32; 4]>,
-    rewarped: Vec<Point2f>,
     /// The tracks' reference pixels (where the level pose puts their
     /// points), as LK points: the template positions without warped tiles,
     /// the gain fit's, the tiles' sampling centres.
@@ -509,6 +518,7 @@ impl Tracker {
         let n = MAX_CORRESPONDENCES;
         let win = Size::new(cfg.window_px, cfg.window_px);
         let crit = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, cfg.max_iterations, cfg.epsilon_px)?;
+        let tile = cfg.window_px + 2 * TILE_MARGIN_PX;
         let mut t = Tracker {
             cfg: cfg.clone(),
             k,
@@ -530,14 +540,12 @@ impl Tracker {
             prev_pyr: Vector::new(),
             // LK reads up to a window (and one pixel) beyond the image at the borders.
             full: FullRes::new(w, h, cfg.window_px + 1)?,
-            mosaic: FullRes::new(if cfg.warp_templates { w } else { 1 }, if cfg.warp_templates { h } else { 1 }, cfg.window_px + 1)?,
-            tile: cfg.window_px + 2 * TILE_MARGIN_PX,
-            tiles_per_row: w / (cfg.window_px + 2 * TILE_MARGIN_PX),
-            centres: Vec::with_capacity(n),
+            tiles: vec![0u8; if cfg.warp_templates { n * (tile * tile) as usize } else { 0 }],
+            tile,
+            windows: crate::stages::lk::TemplateWindows::new(if cfg.warp_templates { n } else { 0 }, cfg.window_px as usize),
             ref_jac: Vec::with_capacity(n),
             affine: vec![[0.0; 4]; n],
             tile_affine: vec![[f32::NAN; 4]; n],
-            rewarped: Vec::with_capacity(n),
             ref_pt: Vec::with_capacity(n),
             lk: video::SparsePyrLKOpticalFlow::create(win, cfg.pyramid_levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?,
             points: Vec::with_capacity(n),
@@ -557,17 +565,6 @@ impl Tracker {
             errs: Vec::with_capacity(n),
             seeded: false,
         };
-        if cfg.warp_templates {
-            let capacity = (t.tiles_per_row * (h / t.tile)) as usize;
-            ensure!(cfg.max_tracks <= capacity, "tracking: {} tracks of {}x{} px template tiles do not fit a {w}x{h} mosaic ({capacity} do): lower max_tracks or window_px", cfg.max_tracks, t.tile, t.tile);
-        }
-        // LK samples the template at p0 − (window − 1)/2 + k: the tile's
-        // middle (a half-pixel one for even windows, whose tiles are even)
-        // puts those on the tile's pixels, so the template is interpolated
-        // once, as the frame is, not twice (a texture-dependent shift).
-        let (tile, per_row) = (t.tile, t.tiles_per_row.max(1));
-        let c = (tile - 1) as f32 * 0.5;
-        t.centres.extend((0..n as i32).map(|j| Point2f::new(((j % per_row) * tile) as f32 + c, ((j / per_row) * tile) as f32 + c)));
         t.build_pyr_ref()?;
         if cfg.seed_points == SeedPoints::Grid {
             let rect = Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?;
@@ -803,10 +800,8 @@ impl Tracker {
                 }
             }
             let q = q.map_or(self.ref_pt[i], |q| Point2f::new(q[0], q[1]));
-            // The template position: its tile (warp), the reference pixel, or the prediction (prewarp, frame mode).
-            let a = if warp {
-                self.centres[i]
-            } else if reference_mode && !prewarp {
+            // The template position: the reference pixel (its tile's, with warp), or the prediction (prewarp, frame mode).
+            let a = if reference_mode && !prewarp {
                 self.ref_pt[i]
             } else {
                 q
@@ -879,26 +874,20 @@ impl Tracker {
         let full_levels = self.cfg.pyramid_levels;
         let first = if reference_mode && !prewarp { self.cfg.first_levels.min(full_levels) } else { full_levels };
         let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
-        // The warped tiles serve full-resolution passes only; a pyramid pass reads the plain reference.
+        // The warped tiles serve full-resolution passes only (our LK); a pyramid pass reads the plain reference.
         let warped_first = warp && first == 0;
-        if warp && !warped_first {
-            self.set_template_points(false);
-        }
-        let good = self.lk_pass(first, warped_first)?;
+        let good = if warped_first { self.tile_pass()? } else { self.lk_pass(first)? };
         let mut polish = warp && !warped_first;
         if first < full_levels && (good as f64) < self.cfg.retry_share * attempted as f64 {
             for i in 0..n {
                 self.p1.as_mut_slice()[i] = self.pred_px[i];
-            }
-            if warp {
-                self.set_template_points(false);
             }
             if let Some(wr) = rect.as_deref_mut() {
                 // The pyramid reads far beyond the boxes: the whole frame rectified.
                 let m = Mat::new_rows_cols_with_data::<u8>(h, w, wr.whole(sensor))?;
                 m.convert_to(&mut self.full.img, core::CV_8U, 1.0 / stats.gain, -stats.offset / stats.gain)?;
             }
-            self.lk_pass(full_levels, false)?;
+            self.lk_pass(full_levels)?;
             stats.retried = true;
             polish = warp;
         }
@@ -910,10 +899,8 @@ impl Tracker {
                 }
                 self.p1.as_mut_slice()[i] = self.pred_px[i];
             }
-            self.set_template_points(true);
-            self.lk_pass(0, true)?;
+            self.tile_pass()?;
         }
-
         let mut max_err = f32::INFINITY;
         if self.cfg.patch_error_factor > 0.0 {
             self.errs.clear();
@@ -987,18 +974,11 @@ impl Tracker {
         Ok(())
     }
 
-    /// LK's template points: the tiles' centres (`warped`) or the reference pixels.
-    fn set_template_points(&mut self, warped: bool) {
-        let n = self.points.len();
-        let src = if warped { &self.centres[..n] } else { &self.ref_pt[..n] };
-        self.p0.as_mut_slice().copy_from_slice(src);
-    }
-
-    /// The template mosaic: track j's tile holds the reference around its
+    /// The template tiles: track j's tile holds the reference around its
     /// reference pixel through this frame's affine (tile offset d ↔
-    /// reference pixel ref + A·d), and the tile's derivatives where LK
-    /// reads them. Affine over a tile: the lens and the perspective bend it
-    /// by far less than LK resolves.
+    /// reference pixel ref + A·d), and its window is prepared for our LK.
+    /// Affine over a tile: the perspective bends it by far less than LK
+    /// resolves.
     fn warp_tiles(&mut self) -> Result<()> {
         let n = self.points.len();
         let (w, h) = (self.width as usize, self.height as usize);
@@ -1008,27 +988,25 @@ impl Tracker {
         let half = (self.tile - 1) as f32 * 0.5;
         let (dx0, dx1) = (-half, (t - 1) as f32 - half);
         let img = self.reference.data_bytes()?;
-        let (dst, step) = view_rows_mut(&mut self.mosaic.img, w, h)?;
-        self.rewarped.clear();
         for j in 0..n {
-            let (c, r, a) = (self.centres[j], self.ref_pt[j], self.affine[j]);
+            let (r, a) = (self.ref_pt[j], self.affine[j]);
             // A tile is warped again only when its affine moved (`!(<=)`: NaN, never warped, too).
             if !self.live[j] || self.tile_affine[j].iter().zip(&a).all(|(o, n)| (o - n).abs() <= TILE_REWARP) {
                 continue;
             }
             self.tile_affine[j] = a;
-            self.rewarped.push(c);
-            let (ox, oy) = ((c.x - half).round() as usize, (c.y - half).round() as usize);
+            let tile = &mut self.tiles[j * t * t..(j + 1) * t * t];
             for y in 0..t {
                 let dy = y as f32 - half;
                 let ends = ((r.x + a[0] * dx0 + a[1] * dy, r.y + a[2] * dx0 + a[3] * dy), (r.x + a[0] * dx1 + a[1] * dy, r.y + a[2] * dx1 + a[3] * dy));
-                let row = &mut dst[(oy + y) * step + ox..(oy + y) * step + ox + t];
+                let row = &mut tile[y * t..(y + 1) * t];
                 if !crate::stages::refine::sample_row_fixed(img, w, row, ends.0, ends.1, 1.0, 0.0) {
                     crate::stages::refine::sample_row_clamped(img, w, row, ends.0, ends.1, (umax, vmax), 1.0, 0.0);
                 }
             }
+            self.windows.set(j, tile, t);
         }
-        scharr_windows(&self.mosaic.img, &mut self.mosaic.deriv, &self.rewarped, self.cfg.window_px)
+        Ok(())
     }
 
     /// Is point `i` a good track after `lk_pass`: inside the image before
@@ -1044,13 +1022,39 @@ impl Tracker {
             && self.inside([b.x, b.y])
     }
 
-    /// LK forward (template → frame, from the predictions in `p1`) and
+    /// Our LK of every live track's template tile into the frame at full
+    /// resolution, from `p1` (forward only: warp_templates goes with the
+    /// relative patch check, `fb_check = false`). Returns the number of good tracks.
+    fn tile_pass(&mut self) -> Result<usize> {
+        let n = self.points.len();
+        let (w, h) = (self.width as usize, self.height as usize);
+        let (data, stride) = view_rows(&self.full.img, w, h)?;
+        let img = crate::stages::lk::GrayView { data, stride, width: w, height: h };
+        let (max_iter, eps) = (self.cfg.max_iterations.max(1) as usize, self.cfg.epsilon_px as f32);
+        let (p1, st, er) = (self.p1.as_mut_slice(), self.st.as_mut_slice(), self.er.as_mut_slice());
+        for i in 0..n {
+            st[i] = 0;
+            if !self.live[i] {
+                continue;
+            }
+            if let Some(f) = self.windows.track(i, img, [p1[i].x, p1[i].y], max_iter, eps) {
+                p1[i] = Point2f::new(f.at[0], f.at[1]);
+                st[i] = 1;
+                er[i] = f.error;
+            }
+        }
+        // No backward pass: every track "comes home" (track_ok then reads the forward pass alone).
+        self.pb.as_mut_slice().copy_from_slice(self.p0.as_slice());
+        self.stb.as_mut_slice().fill(1);
+        let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
+        Ok((0..n).filter(|&i| self.track_ok(i, fb2)).count())
+    }
+
+    /// OpenCV's LK forward (template → frame, from the predictions in `p1`) and
     /// backward (frame → template, from the forward result moved back by the
     /// displacement the prediction assumed) with `levels` pyramid levels
-    /// above full resolution; `warped`: against the tiles of the template
-    /// mosaic (full resolution only). Returns the number of good tracks.
-    fn lk_pass(&mut self, levels: i32, warped: bool) -> Result<usize> {
-        debug_assert!(!warped || levels == 0);
+    /// above full resolution. Returns the number of good tracks.
+    fn lk_pass(&mut self, levels: i32) -> Result<usize> {
         let n = self.points.len();
         let reference_mode = self.cfg.mode == TrackMode::Reference;
         if levels > 0 {
@@ -1059,13 +1063,12 @@ impl Tracker {
             video::build_optical_flow_pyramid(&self.full.img, &mut self.frame_pyr, win, levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, reuse)?;
         }
         let tmpl: &Vector<Mat> = match (reference_mode, self.cfg.prewarp) {
-            _ if warped => &self.mosaic.prev,
             (true, true) => &self.tmpl_pyr,
             (true, false) => &self.ref_pyr,
             (false, _) => &self.prev_pyr,
         };
         // The backward pass reads the template as its next image (no derivatives needed).
-        let tmpl_next: &Vector<Mat> = if warped { &self.mosaic.next } else { tmpl };
+        let tmpl_next: &Vector<Mat> = tmpl;
         let frame_fwd = if levels > 0 { &self.frame_pyr } else { &self.full.next };
         self.lk.calc(tmpl, frame_fwd, &self.p0.mat, &mut self.p1.mat, &mut self.st.mat, &mut self.er.mat)?;
         self.p1.ensure_in_place("points")?;
