@@ -31,6 +31,11 @@ const LANES: usize = 8;
 /// Widest window row, padded.
 const MAX_ROW: usize = 32;
 
+/// Bytes LK may read past a window's last row (its padded row and the
+/// bilinear neighbour): a buffer holding an image ends this much later
+/// and the last rows are read without a copy.
+pub const ROW_OVERREAD: usize = MAX_ROW + 1;
+
 /// The windows of up to `capacity` templates, `win`×`win` pixels each.
 pub struct TemplateWindows {
     win: usize,
@@ -48,13 +53,34 @@ pub struct TemplateWindows {
     inv: Vec<Option<[f32; 3]>>,
 }
 
+/// Why a template was not found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Lost {
+    /// Too flat to track (OpenCV's minimum eigenvalue test).
+    Flat,
+    /// The window left the image; where its centre was then (a caller
+    /// holding only a box of the frame can move the box there and go on).
+    Left([f32; 2]),
+}
+
 /// Where one template was found, and how well its patch matches there.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Found {
     /// The window centre in the image.
     pub at: [f32; 2],
-    /// Mean absolute difference, gray levels, at the last iteration's start.
+    /// Mean absolute difference, gray levels of the template, at the last iteration's start.
     pub error: f32,
+}
+
+/// The frame's photometry against the templates: frame ≈ gain · template + offset.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Photometry {
+    pub gain: f32,
+    pub offset: f32,
+}
+
+impl Photometry {
+    pub const SAME: Photometry = Photometry { gain: 1.0, offset: 0.0 };
 }
 
 impl TemplateWindows {
@@ -113,10 +139,13 @@ impl TemplateWindows {
     /// Track template `j` into `img` from `start` (the window centre's first
     /// guess): Gauss–Newton on the window's translation, at most `max_iter`
     /// steps, until a step is shorter than `eps` px or undoes the one before
-    /// (OpenCV's rules). None: the template is too flat, or the window left
-    /// the image.
-    pub fn track(&self, j: usize, img: GrayView, start: [f32; 2], max_iter: usize, eps: f32) -> Option<Found> {
-        let inv = self.inv[j]?;
+    /// (OpenCV's rules). The template is compared as `photometry` maps it
+    /// into the frame (instead of mapping the frame: nothing to write).
+    pub fn track(&self, j: usize, img: GrayView, start: [f32; 2], max_iter: usize, eps: f32, photometry: Photometry) -> Result<Found, Lost> {
+        let inv = self.inv[j].ok_or(Lost::Flat)?;
+        let gain = photometry.gain;
+        // The template's gradients scale with the gain, its normal matrix with its square.
+        let inv = inv.map(|v| v / gain);
         let win = self.win;
         let area = (win * win) as f32;
         let half = (win - 1) as f32 * 0.5;
@@ -128,10 +157,10 @@ impl TemplateWindows {
         for it in 0..max_iter.max(1) {
             let (fx, fy) = (p[0].floor(), p[1].floor());
             if !(fx >= 0.0 && fy >= 0.0 && (fx as usize) + win < img.width && (fy as usize) + win < img.height) {
-                return None;
+                return Err(Lost::Left([p[0] + half, p[1] + half]));
             }
-            let [b1, b2, e] = self.sums(j, img, fx as usize, fy as usize, p[0] - fx, p[1] - fy);
-            error = e / area;
+            let [b1, b2, e] = self.sums(j, img, p, photometry);
+            error = e / (area * gain);
             let delta = [-(inv[0] * b1 + inv[1] * b2), -(inv[1] * b1 + inv[2] * b2)];
             p = [p[0] + delta[0], p[1] + delta[1]];
             if delta[0] * delta[0] + delta[1] * delta[1] <= eps2 {
@@ -144,43 +173,47 @@ impl TemplateWindows {
             }
             prev = delta;
         }
-        Some(Found { at: [p[0] + half, p[1] + half], error })
+        Ok(Found { at: [p[0] + half, p[1] + half], error })
     }
 
     /// Σ d·gx, Σ d·gy and Σ |d| over template `j`'s window, d the frame
-    /// (bilinear at (x0 + a, y0 + b) + the window offset) minus the template.
-    fn sums(&self, j: usize, img: GrayView, x0: usize, y0: usize, a: f32, b: f32) -> [f32; 3] {
+    /// (bilinear, the window's top-left sample at `corner`, inside `img`)
+    /// minus the template through `ph`.
+    fn sums(&self, j: usize, img: GrayView, corner: [f32; 2], ph: Photometry) -> [f32; 3] {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features the functions are compiled for.
             return unsafe {
                 match self.row {
-                    8 => self.sums_avx2::<8>(j, img, x0, y0, a, b),
-                    16 => self.sums_avx2::<16>(j, img, x0, y0, a, b),
-                    24 => self.sums_avx2::<24>(j, img, x0, y0, a, b),
-                    _ => self.sums_avx2::<MAX_ROW>(j, img, x0, y0, a, b),
+                    8 => self.sums_avx2::<8>(j, img, corner, ph),
+                    16 => self.sums_avx2::<16>(j, img, corner, ph),
+                    24 => self.sums_avx2::<24>(j, img, corner, ph),
+                    _ => self.sums_avx2::<MAX_ROW>(j, img, corner, ph),
                 }
             };
         }
         match self.row {
-            8 => self.sums_rows::<8>(j, img, x0, y0, a, b),
-            16 => self.sums_rows::<16>(j, img, x0, y0, a, b),
-            24 => self.sums_rows::<24>(j, img, x0, y0, a, b),
-            _ => self.sums_rows::<MAX_ROW>(j, img, x0, y0, a, b),
+            8 => self.sums_rows::<8>(j, img, corner, ph),
+            16 => self.sums_rows::<16>(j, img, corner, ph),
+            24 => self.sums_rows::<24>(j, img, corner, ph),
+            _ => self.sums_rows::<MAX_ROW>(j, img, corner, ph),
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn sums_avx2<const ROW: usize>(&self, j: usize, img: GrayView, x0: usize, y0: usize, a: f32, b: f32) -> [f32; 3] {
-        self.sums_rows::<ROW>(j, img, x0, y0, a, b)
+    unsafe fn sums_avx2<const ROW: usize>(&self, j: usize, img: GrayView, corner: [f32; 2], ph: Photometry) -> [f32; 3] {
+        self.sums_rows::<ROW>(j, img, corner, ph)
     }
 
     /// `sums` for window rows padded to `ROW` (= `self.row`).
     #[inline(always)]
-    fn sums_rows<const ROW: usize>(&self, j: usize, img: GrayView, x0: usize, y0: usize, a: f32, b: f32) -> [f32; 3] {
+    fn sums_rows<const ROW: usize>(&self, j: usize, img: GrayView, corner: [f32; 2], ph: Photometry) -> [f32; 3] {
         let win = self.win;
         assert_eq!(ROW, self.row);
+        let (x0, y0) = (corner[0].floor() as usize, corner[1].floor() as usize);
+        let (a, b) = (corner[0] - corner[0].floor(), corner[1] - corner[1].floor());
+        let Photometry { gain, offset } = ph;
         let block = self.block(j);
         let (vals, gx, gy, mask) = (&self.vals[block.clone()], &self.gx[block.clone()], &self.gy[block.clone()], &self.mask[block]);
         // Each frame row is interpolated horizontally once, then each window
@@ -193,7 +226,7 @@ impl TemplateWindows {
             let k = r * ROW;
             let (v, ix, iy, m) = (lane::<ROW>(vals, k), lane::<ROW>(gx, k), lane::<ROW>(gy, k), lane::<ROW>(mask, k));
             for c in 0..ROW {
-                let d = h0[c] + b * (h1[c] - h0[c]) - v[c];
+                let d = h0[c] + b * (h1[c] - h0[c]) - (gain * v[c] + offset);
                 s1[c] += d * ix[c];
                 s2[c] += d * iy[c];
                 se[c] += d.abs() * m[c];
@@ -266,7 +299,7 @@ mod tests {
         let view = GrayView { data: &frame, stride: w, width: w, height: h };
         for (j, &(x, y)) in centres.iter().enumerate() {
             // Start a pixel off the truth in both directions.
-            let f = t.track(j, view, [x as f32 + sx + 1.0, y as f32 + sy - 1.0], 20, 0.01).expect("tracked");
+            let f = t.track(j, view, [x as f32 + sx + 1.0, y as f32 + sy - 1.0], 20, 0.01, Photometry::SAME).expect("tracked");
             assert!((f.at[0] - (x as f32 + sx)).abs() < 0.03 && (f.at[1] - (y as f32 + sy)).abs() < 0.03, "template {j}: found {:?}, truth ({}, {})", f.at, x as f32 + sx, y as f32 + sy);
             assert!(f.error < 2.0, "template {j}: patch error {}", f.error);
         }
@@ -280,11 +313,29 @@ mod tests {
         t.set(0, &vec![100u8; side * side], side);
         let frame = render(w, h, 0.0, 0.0);
         let view = GrayView { data: &frame, stride: w, width: w, height: h };
-        assert_eq!(t.track(0, view, [32.0, 32.0], 20, 0.01), None, "flat template");
+        assert_eq!(t.track(0, view, [32.0, 32.0], 20, 0.01, Photometry::SAME), Err(Lost::Flat), "flat template");
         t.set(1, &tile_at(&frame, w, 32, 32, side), side);
-        assert!(t.track(1, view, [32.0, 32.0], 20, 0.01).is_some());
-        assert_eq!(t.track(1, view, [5.0, 32.0], 20, 0.01), None, "window off the left edge");
-        assert_eq!(t.track(1, view, [32.0, 58.5], 20, 0.01), None, "window off the bottom edge");
+        assert!(t.track(1, view, [32.0, 32.0], 20, 0.01, Photometry::SAME).is_ok());
+        assert_eq!(t.track(1, view, [5.0, 32.0], 20, 0.01, Photometry::SAME), Err(Lost::Left([5.0, 32.0])), "window off the left edge");
+        assert_eq!(t.track(1, view, [32.0, 58.5], 20, 0.01, Photometry::SAME), Err(Lost::Left([32.0, 58.5])), "window off the bottom edge");
+    }
+
+    #[test]
+    fn a_brighter_frame_is_tracked_with_its_photometry_and_the_error_is_in_template_gray_levels() {
+        let (w, h) = (96, 80);
+        let reference = render(w, h, 0.0, 0.0);
+        let (win, side) = (13, 19);
+        let mut t = TemplateWindows::new(1, win);
+        t.set(0, &tile_at(&reference, w, 48, 40, side), side);
+        // frame = 0.8 · reference(shifted) + 20
+        let frame: Vec<u8> = render(w, h, 0.3, 0.2).iter().map(|&v| (0.8 * v as f32 + 20.0).round() as u8).collect();
+        let view = GrayView { data: &frame, stride: w, width: w, height: h };
+        let f = t.track(0, view, [48.0, 40.0], 20, 0.01, Photometry { gain: 0.8, offset: 20.0 }).unwrap();
+        assert!((f.at[0] - 48.3).abs() < 0.03 && (f.at[1] - 40.2).abs() < 0.03, "found {:?}", f.at);
+        assert!(f.error < 1.0, "patch error {}", f.error);
+        // Unmodelled, the same photometry leaves a large patch error.
+        let plain = t.track(0, view, [48.0, 40.0], 20, 0.01, Photometry::SAME).unwrap();
+        assert!(plain.error > 5.0 * f.error, "with photometry {}, without {}", f.error, plain.error);
     }
 
     #[test]
@@ -298,7 +349,7 @@ mod tests {
         let mut t = TemplateWindows::new(1, win);
         let (cx, cy) = (48usize, 40usize);
         t.set(0, &tile_at(&reference, w, cx, cy, side), side);
-        let f = t.track(0, GrayView { data: &frame, stride: w, width: w, height: h }, [cx as f32, cy as f32], 20, 0.01).unwrap();
+        let f = t.track(0, GrayView { data: &frame, stride: w, width: w, height: h }, [cx as f32, cy as f32], 20, 0.01, Photometry::SAME).unwrap();
         let (a, b) = (Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &reference).unwrap(), Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &frame).unwrap());
         let p0: Vector<Point2f> = vec![Point2f::new(cx as f32, cy as f32)].into();
         let mut p1: Vector<Point2f> = p0.clone();

@@ -410,6 +410,13 @@ pub struct Tracker {
     tiles: Vec<u8>,
     tile: i32,
     windows: crate::stages::lk::TemplateWindows,
+    /// warp_templates with rectify_windows: each track's own box of the
+    /// rectified frame (`box_side`² px at `boxes[j·box_stride..]`, row-major)
+    /// and the box's top-left pixel in the frame. All our LK reads.
+    boxes: Vec<u8>,
+    box_side: usize,
+    box_stride: usize,
+    box_at: Vec<[usize; 2]>,
     /// Per track: d(reference pixel)/d(platform x, y) (fixed per seed), and
     /// this frame's frame → reference affine (2x2, row-major).
     ref_jac: Vec<[f64; 4]>,
@@ -477,6 +484,16 @@ const TILE_MARGIN_PX: i32 = 3;
 /// bench/compare.sh's steps set (1° steps): the margin is for the jolt.
 const TRACK_BOX_MARGIN_PX: i32 = 3;
 
+/// warp_templates with rectify_windows: pixels a track's window may move
+/// from its prediction, on every side, inside its rectified box. A window
+/// that moves farther (a jolt, a step) has its box rectified again around
+/// it, up to BOX_MOVES times a frame. 1 px keeps the box at 16x16 for the
+/// 13-px window (256 px, against 361 for the 19-px boxes of OpenCV's LK
+/// in one frame-sized buffer, where a window that moved beyond its box
+/// read pixels of older frames).
+const BOX_SLACK_PX: usize = 1;
+const BOX_MOVES: usize = 2;
+
 /// seed_points = "grid", the grid picked as the keyframe refiner's default
 /// one: at least GRID_PICK cells (their strongest corners, if at least
 /// GRID_MIN_QUALITY of the strongest cell's), every point at least
@@ -519,6 +536,12 @@ impl Tracker {
         let win = Size::new(cfg.window_px, cfg.window_px);
         let crit = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, cfg.max_iterations, cfg.epsilon_px)?;
         let tile = cfg.window_px + 2 * TILE_MARGIN_PX;
+        // A box holds the window (and its bilinear neighbour) with BOX_SLACK_PX to move on every side.
+        let boxed = cfg.warp_templates && rectifier.is_some();
+        let box_side = cfg.window_px as usize + 1 + 2 * BOX_SLACK_PX;
+        ensure!(box_side <= w as usize && box_side <= h as usize, "tracking: window_px = {} does not fit a {w}x{h} image", cfg.window_px);
+        // LK reads whole padded rows: room past the last row.
+        let box_stride = box_side * box_side + crate::stages::lk::ROW_OVERREAD;
         let mut t = Tracker {
             cfg: cfg.clone(),
             k,
@@ -543,6 +566,10 @@ impl Tracker {
             tiles: vec![0u8; if cfg.warp_templates { n * (tile * tile) as usize } else { 0 }],
             tile,
             windows: crate::stages::lk::TemplateWindows::new(if cfg.warp_templates { n } else { 0 }, cfg.window_px as usize),
+            boxes: vec![0u8; if boxed { n * box_stride } else { 0 }],
+            box_side,
+            box_stride,
+            box_at: vec![[0; 2]; n],
             ref_jac: Vec::with_capacity(n),
             affine: vec![[0.0; 4]; n],
             tile_affine: vec![[f32::NAN; 4]; n],
@@ -640,8 +667,7 @@ impl Tracker {
     }
 
     fn inside(&self, q: [f32; 2]) -> bool {
-        let m = (self.cfg.window_px / 2 + 1) as f32;
-        q[0] >= m && q[1] >= m && q[0] < self.width as f32 - m && q[1] < self.height as f32 - m
+        within_image(q, self.cfg.window_px, self.width, self.height)
     }
 
     /// The per-point buffers hold `n` points (their headers change only here).
@@ -818,8 +844,20 @@ impl Tracker {
             return Ok(stats);
         }
         let (w, h) = (self.width, self.height);
+        // Our LK in per-track boxes: each rectified around its prediction; the photometry goes into LK.
+        let boxed = warp && rect.is_some() && !self.boxes.is_empty();
         let (frame, runs): (&[u8], Option<&[[u16; 3]]>) = match rect.as_deref_mut() {
             None => (frame, None),
+            Some(wr) if boxed => {
+                for i in 0..n {
+                    if self.live[i] {
+                        let (side, stride) = (self.box_side, self.box_stride);
+                        let dst = &mut self.boxes[i * stride..(i + 1) * stride];
+                        self.box_at[i] = rectify_box(wr, sensor, dst, side, [self.pred_px[i].x, self.pred_px[i].y], self.cfg.window_px as usize);
+                    }
+                }
+                (frame, None)
+            }
             Some(wr) => {
                 let (live, pred_px) = (&self.live[..n], &self.pred_px[..n]);
                 wr.at(frame, (0..n).filter(|&i| live[i]).map(|i| (pred_px[i].x.round() as i32, pred_px[i].y.round() as i32)));
@@ -842,7 +880,18 @@ impl Tracker {
             // prediction being a few pixels off).
             let template = if prewarp { &self.warped } else { &self.reference };
             let tp = if prewarp { self.p0.as_slice() } else { &self.ref_pt[..n] };
-            let (gain, offset, flat) = fit_gain_offset(template, tp, frame, w as usize, self.p1.as_slice(), &self.live[..n])?;
+            let (gain, offset, flat) = if boxed {
+                let (boxes, at, side, stride) = (&self.boxes, &self.box_at, self.box_side, self.box_stride);
+                let frame_at = |j: usize, x: i32, y: i32| {
+                    let (bx, by) = (x - at[j][0] as i32, y - at[j][1] as i32);
+                    ((0..side as i32).contains(&bx) && (0..side as i32).contains(&by)).then(|| boxes[j * stride + by as usize * side + bx as usize])
+                };
+                fit_gain_offset(template, tp, frame_at, self.p1.as_slice(), &self.live[..n])?
+            } else {
+                let (fw, fh) = (w, h);
+                let frame_at = |_: usize, x: i32, y: i32| ((0..fw).contains(&x) && (0..fh).contains(&y)).then(|| frame[y as usize * fw as usize + x as usize]);
+                fit_gain_offset(template, tp, frame_at, self.p1.as_slice(), &self.live[..n])?
+            };
             stats.gain = gain;
             stats.offset = offset;
             if flat || !(self.cfg.min_gain..=self.cfg.max_gain).contains(&gain) {
@@ -854,6 +903,8 @@ impl Tracker {
                 let win = self.win();
                 video::build_optical_flow_pyramid(&self.adjusted, &mut self.tmpl_pyr, win, self.cfg.pyramid_levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
                 frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0, 0.0)?;
+            } else if boxed {
+                // Nothing to write: LK compares the templates through the photometry.
             } else if let Some(runs) = runs {
                 // Only the rectified boxes are this frame's (and all LK reads).
                 self.adjust_runs(frame, runs, 1.0 / gain, -offset / gain)?;
@@ -876,7 +927,12 @@ impl Tracker {
         let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
         // The warped tiles serve full-resolution passes only (our LK); a pyramid pass reads the plain reference.
         let warped_first = warp && first == 0;
-        let good = if warped_first { self.tile_pass()? } else { self.lk_pass(first)? };
+        let photometry = crate::stages::lk::Photometry { gain: stats.gain as f32, offset: stats.offset as f32 };
+        let good = match (warped_first, rect.as_deref()) {
+            (true, Some(wr)) if boxed => self.tile_pass(TileFrame::Boxes(wr, sensor), photometry)?,
+            (true, _) => self.tile_pass(TileFrame::Whole, crate::stages::lk::Photometry::SAME)?,
+            _ => self.lk_pass(first)?,
+        };
         let mut polish = warp && !warped_first;
         if first < full_levels && (good as f64) < self.cfg.retry_share * attempted as f64 {
             for i in 0..n {
@@ -899,7 +955,8 @@ impl Tracker {
                 }
                 self.p1.as_mut_slice()[i] = self.pred_px[i];
             }
-            self.tile_pass()?;
+            // The whole frame, rectified and brought to the reference's photometry by the retry.
+            self.tile_pass(TileFrame::Whole, crate::stages::lk::Photometry::SAME)?;
         }
         let mut max_err = f32::INFINITY;
         if self.cfg.patch_error_factor > 0.0 {
@@ -1024,20 +1081,49 @@ impl Tracker {
 
     /// Our LK of every live track's template tile into the frame at full
     /// resolution, from `p1` (forward only: warp_templates goes with the
-    /// relative patch check, `fb_check = false`). Returns the number of good tracks.
-    fn tile_pass(&mut self) -> Result<usize> {
+    /// relative patch check, `fb_check = false`), the templates through
+    /// `photometry`. Returns the number of good tracks.
+    fn tile_pass(&mut self, frame: TileFrame, photometry: crate::stages::lk::Photometry) -> Result<usize> {
+        use crate::stages::lk::{GrayView, Lost};
         let n = self.points.len();
         let (w, h) = (self.width as usize, self.height as usize);
         let (data, stride) = view_rows(&self.full.img, w, h)?;
-        let img = crate::stages::lk::GrayView { data, stride, width: w, height: h };
+        let whole = GrayView { data, stride, width: w, height: h };
         let (max_iter, eps) = (self.cfg.max_iterations.max(1) as usize, self.cfg.epsilon_px as f32);
         let (p1, st, er) = (self.p1.as_mut_slice(), self.st.as_mut_slice(), self.er.as_mut_slice());
+        let (side, bstride, win) = (self.box_side, self.box_stride, self.cfg.window_px as usize);
+        let (window, w_px, h_px) = (self.cfg.window_px, self.width, self.height);
+        let inside = move |q: [f32; 2]| within_image(q, window, w_px, h_px);
         for i in 0..n {
             st[i] = 0;
             if !self.live[i] {
                 continue;
             }
-            if let Some(f) = self.windows.track(i, img, [p1[i].x, p1[i].y], max_iter, eps) {
+            let start = [p1[i].x, p1[i].y];
+            let found = match frame {
+                TileFrame::Whole => self.windows.track(i, whole, start, max_iter, eps, photometry),
+                TileFrame::Boxes(wr, sensor) => {
+                    // In the track's box (box coordinates); a window that leaves it moves the box.
+                    let mut start = start;
+                    let mut moves = 0;
+                    loop {
+                        let o = self.box_at[i].map(|v| v as f32);
+                        let view = GrayView { data: &self.boxes[i * bstride..(i + 1) * bstride], stride: side, width: side, height: side };
+                        match self.windows.track(i, view, [start[0] - o[0], start[1] - o[1]], max_iter, eps, photometry) {
+                            Err(Lost::Left(at)) if moves < BOX_MOVES => {
+                                start = [at[0] + o[0], at[1] + o[1]];
+                                if !inside(start) {
+                                    break Err(Lost::Left(start));
+                                }
+                                self.box_at[i] = rectify_box(wr, sensor, &mut self.boxes[i * bstride..(i + 1) * bstride], side, start, win);
+                                moves += 1;
+                            }
+                            r => break r.map(|f| crate::stages::lk::Found { at: [f.at[0] + o[0], f.at[1] + o[1]], ..f }),
+                        }
+                    }
+                }
+            };
+            if let Ok(f) = found {
                 p1[i] = Point2f::new(f.at[0], f.at[1]);
                 st[i] = 1;
                 er[i] = f.error;
@@ -1101,6 +1187,35 @@ impl Tracker {
         self.erb.ensure_in_place("error")?;
         Ok((0..n).filter(|&i| self.track_ok(i, fb2)).count())
     }
+}
+
+/// Is a `window`-px LK window centred at `q` inside a `w`×`h` image, with
+/// a pixel to spare (the bilinear neighbour)?
+fn within_image(q: [f32; 2], window: i32, w: i32, h: i32) -> bool {
+    let m = (window / 2 + 1) as f32;
+    q[0] >= m && q[1] >= m && q[0] < w as f32 - m && q[1] < h as f32 - m
+}
+
+/// What `Tracker::tile_pass` tracks in.
+#[derive(Clone, Copy)]
+enum TileFrame<'a> {
+    /// `full.img`: the whole frame (after a pyramid retry, or without rectify_windows).
+    Whole,
+    /// Each track's own box (`boxes`), rectified from this sensor frame (moved when a window leaves it).
+    Boxes(&'a crate::stages::undistort::WindowRectifier, &'a [u8]),
+}
+
+/// Rectify the `side`×`side` box that centres a `win`-px LK window at
+/// `centre` (rectified pixels; the box kept inside the image) from the
+/// sensor frame `sensor` into `dst`; the box's top-left pixel.
+fn rectify_box(wr: &crate::stages::undistort::WindowRectifier, sensor: &[u8], dst: &mut [u8], side: usize, centre: [f32; 2], win: usize) -> [usize; 2] {
+    let (w, h) = wr.size();
+    let half = (win - 1) as f32 * 0.5;
+    let slack = ((side - win - 1) / 2) as f32;
+    let corner = |c: f32, n: usize| ((c - half).floor() - slack).clamp(0.0, (n - side) as f32) as usize;
+    let at = [corner(centre[0], w), corner(centre[1], h)];
+    wr.box_into(sensor, at[0], at[1], side, dst);
+    at
 }
 
 /// Scharr derivatives of `img` (a `w`×`h` CV_8UC1 view) into `deriv` (the
@@ -1193,13 +1308,12 @@ const GAIN_FIT_POINTS: usize = 64;
 /// Gain and offset mapping the template's photometry onto the frame's
 /// (frame ≈ gain · template + offset), by matching mean and standard
 /// deviation over 9x9 patches (every other pixel) around the points that
-/// are `live` (template position `tp`, frame position `fp`; the frame is
-/// `frame`, rows of `fstride` bytes). `flat`: the frame has no texture
-/// there (a covered lens, a blank view).
-fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &[Point2f], frame: &[u8], fstride: usize, fp: &[Point2f], live: &[bool]) -> Result<(f64, f64, bool)> {
+/// are `live` (template position `tp`, frame position `fp`; `frame_at(j,
+/// x, y)`: the frame's pixel (x, y) as seen for point j, None if not at
+/// hand). `flat`: the frame has no texture there (a covered lens, a blank
+/// view).
+fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &[Point2f], frame_at: impl Fn(usize, i32, i32) -> Option<u8>, fp: &[Point2f], live: &[bool]) -> Result<(f64, f64, bool)> {
     let (w, h) = (tmpl.cols(), tmpl.rows());
-    let fh = (frame.len() / fstride.max(1)) as i32;
-    let fw = fstride as i32;
     let tb = tmpl.data_bytes()?;
     let ts = tmpl.step1(0)?;
     let (mut n, mut st, mut st2, mut sf, mut sf2) = (0f64, 0f64, 0f64, 0f64, 0f64);
@@ -1214,12 +1328,12 @@ fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &[Point2f], frame: &[u8], fstr
         let (ax, ay, bx, by) = (a.x.round() as i32, a.y.round() as i32, b.x.round() as i32, b.y.round() as i32);
         for dy in (-4..=4).step_by(2) {
             for dx in (-4..=4).step_by(2) {
-                let (x0, y0, x1, y1) = (ax + dx, ay + dy, bx + dx, by + dy);
-                if x0 < 0 || y0 < 0 || x0 >= w || y0 >= h || x1 < 0 || y1 < 0 || x1 >= fw || y1 >= fh {
+                let (x0, y0) = (ax + dx, ay + dy);
+                if x0 < 0 || y0 < 0 || x0 >= w || y0 >= h {
                     continue;
                 }
-                let t = tb[y0 as usize * ts + x0 as usize] as f64;
-                let f = frame[y1 as usize * fstride + x1 as usize] as f64;
+                let Some(f) = frame_at(j, bx + dx, by + dy) else { continue };
+                let (t, f) = (tb[y0 as usize * ts + x0 as usize] as f64, f as f64);
                 n += 1.0;
                 st += t;
                 st2 += t * t;

@@ -159,9 +159,31 @@ impl RegionRectifier {
     pub fn apply_box(&self, src: &[u8], dst: &mut [u8], x0: i32, y0: i32, x1: i32, y1: i32) {
         let (w, h) = (self.width as i32, self.height as i32);
         let (x0, x1, y0, y1) = (x0.clamp(0, w) as usize, x1.clamp(0, w) as usize, y0.clamp(0, h) as usize, y1.clamp(0, h) as usize);
-        if src.len() < self.width * self.height || dst.len() < self.width * self.height {
+        if src.len() < self.width * self.height || dst.len() < self.width * self.height || x0 >= x1 {
             return;
         }
+        for y in y0..y1 {
+            let (a, b) = (y * self.width + x0, y * self.width + x1);
+            self.rectify_run(src, a, &mut dst[a..b]);
+        }
+    }
+
+    /// Rectify the `side`×`side` box with its top-left pixel at (x0, y0)
+    /// (inside the image) from the sensor frame `src` into `out`, row-major
+    /// with `side`-px rows: a track's own window box.
+    pub fn apply_box_compact(&self, src: &[u8], x0: usize, y0: usize, side: usize, out: &mut [u8]) {
+        assert!(x0 + side <= self.width && y0 + side <= self.height && out.len() >= side * side && src.len() >= self.width * self.height, "apply_box_compact: the box leaves the image");
+        for r in 0..side {
+            let a = (y0 + r) * self.width + x0;
+            self.rectify_run(src, a, &mut out[r * side..(r + 1) * side]);
+        }
+    }
+
+    /// The rectified pixels a .. a + dst.len() (row-major image indices, one
+    /// row) into `dst`; `src` holds a whole frame.
+    #[inline]
+    fn rectify_run(&self, src: &[u8], a: usize, dst: &mut [u8]) {
+        let (w, h) = (self.width as i32, self.height as i32);
         let at = |x: i32, y: i32| -> u32 {
             if x >= 0 && y >= 0 && x < w && y < h {
                 src[y as usize * self.width + x as usize] as u32
@@ -169,30 +191,25 @@ impl RegionRectifier {
                 0
             }
         };
-        if x0 >= x1 {
-            return;
-        }
         let stride = self.width;
         let weights = &self.weights[..1024];
-        for y in y0..y1 {
-            let (a, b) = (y * stride + x0, y * stride + x1);
-            for (i, (out, &word)) in dst[a..b].iter_mut().zip(&self.packed[a..b]).enumerate() {
-                // The same integer sum as remap's INTER_LINEAR (5-bit weights).
-                let [w0, w1, w2, w3] = weights[(word & ((1 << FRAC_BITS) - 1)) as usize].map(u32::from);
-                let o = word >> FRAC_BITS;
-                let v = if o != BORDER {
-                    let p = o as usize;
-                    // SAFETY: `packed` holds only neighbourhoods inside the frame besides BORDER (built in `new`), so p + stride + 1 < w*h <= src.len() (checked above).
-                    let (a, b, c, d) = unsafe {
-                        (*src.get_unchecked(p) as u32, *src.get_unchecked(p + 1) as u32, *src.get_unchecked(p + stride) as u32, *src.get_unchecked(p + stride + 1) as u32)
-                    };
-                    (a * w0 + b * w1 + c * w2 + d * w3 + 512) >> 10
-                } else {
-                    let [sx, sy] = self.src_xy[a + i].map(i32::from);
-                    (at(sx, sy) * w0 + at(sx + 1, sy) * w1 + at(sx, sy + 1) * w2 + at(sx + 1, sy + 1) * w3 + 512) >> 10
+        let b = a + dst.len();
+        for (i, (out, &word)) in dst.iter_mut().zip(&self.packed[a..b]).enumerate() {
+            // The same integer sum as remap's INTER_LINEAR (5-bit weights).
+            let [w0, w1, w2, w3] = weights[(word & ((1 << FRAC_BITS) - 1)) as usize].map(u32::from);
+            let o = word >> FRAC_BITS;
+            let v = if o != BORDER {
+                let p = o as usize;
+                // SAFETY: `packed` holds only neighbourhoods inside the frame besides BORDER (built in `new`), so p + stride + 1 < w*h <= src.len() (checked by the callers).
+                let (a, b, c, d) = unsafe {
+                    (*src.get_unchecked(p) as u32, *src.get_unchecked(p + 1) as u32, *src.get_unchecked(p + stride) as u32, *src.get_unchecked(p + stride + 1) as u32)
                 };
-                *out = v as u8;
-            }
+                (a * w0 + b * w1 + c * w2 + d * w3 + 512) >> 10
+            } else {
+                let [sx, sy] = self.src_xy[a + i].map(i32::from);
+                (at(sx, sy) * w0 + at(sx + 1, sy) * w1 + at(sx, sy + 1) * w2 + at(sx + 1, sy + 1) * w3 + 512) >> 10
+            };
+            *out = v as u8;
         }
     }
 }
@@ -337,6 +354,18 @@ impl WindowRectifier {
     /// The buffer as the last `around`, `at` or `whole` left it.
     pub fn rectified(&self) -> &[u8] {
         &self.buf
+    }
+
+    /// The rectified image's width and height.
+    pub fn size(&self) -> (usize, usize) {
+        (self.rectifier.width, self.rectifier.height)
+    }
+
+    /// Rectify one `side`×`side` box (top-left pixel (x0, y0), inside the
+    /// image) of the sensor frame `frame` into `out` (`side`-px rows), not
+    /// into the buffer: `RegionRectifier::apply_box_compact`.
+    pub fn box_into(&self, frame: &[u8], x0: usize, y0: usize, side: usize, out: &mut [u8]) {
+        self.rectifier.apply_box_compact(frame, x0, y0, side, out)
     }
 }
 
