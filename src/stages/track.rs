@@ -236,6 +236,8 @@ pub struct TrackStats {
     pub lost: bool,
     /// Full resolution alone did not hold the tracks: tracked again with the whole pyramid.
     pub retried: bool,
+    /// Tracks whose LK window left its rectified box and had the box moved (per-track boxes).
+    pub boxes_moved: usize,
 }
 
 /// Grid for spreading the seeded points.
@@ -929,8 +931,12 @@ impl Tracker {
         let warped_first = warp && first == 0;
         let photometry = crate::stages::lk::Photometry { gain: stats.gain as f32, offset: stats.offset as f32 };
         let good = match (warped_first, rect.as_deref()) {
-            (true, Some(wr)) if boxed => self.tile_pass(TileFrame::Boxes(wr, sensor), photometry)?,
-            (true, _) => self.tile_pass(TileFrame::Whole, crate::stages::lk::Photometry::SAME)?,
+            (true, Some(wr)) if boxed => {
+                let (good, moved) = self.tile_pass(TileFrame::Boxes(wr, sensor), photometry)?;
+                stats.boxes_moved = moved;
+                good
+            }
+            (true, _) => self.tile_pass(TileFrame::Whole, crate::stages::lk::Photometry::SAME)?.0,
             _ => self.lk_pass(first)?,
         };
         let mut polish = warp && !warped_first;
@@ -1082,8 +1088,8 @@ impl Tracker {
     /// Our LK of every live track's template tile into the frame at full
     /// resolution, from `p1` (forward only: warp_templates goes with the
     /// relative patch check, `fb_check = false`), the templates through
-    /// `photometry`. Returns the number of good tracks.
-    fn tile_pass(&mut self, frame: TileFrame, photometry: crate::stages::lk::Photometry) -> Result<usize> {
+    /// `photometry`. Returns the number of good tracks and of tracks whose box was moved.
+    fn tile_pass(&mut self, frame: TileFrame, photometry: crate::stages::lk::Photometry) -> Result<(usize, usize)> {
         use crate::stages::lk::{GrayView, Lost};
         let n = self.points.len();
         let (w, h) = (self.width as usize, self.height as usize);
@@ -1094,6 +1100,7 @@ impl Tracker {
         let (side, bstride, win) = (self.box_side, self.box_stride, self.cfg.window_px as usize);
         let (window, w_px, h_px) = (self.cfg.window_px, self.width, self.height);
         let inside = move |q: [f32; 2]| within_image(q, window, w_px, h_px);
+        let mut moved = 0;
         for i in 0..n {
             st[i] = 0;
             if !self.live[i] {
@@ -1116,6 +1123,7 @@ impl Tracker {
                                     break Err(Lost::Left(start));
                                 }
                                 self.box_at[i] = rectify_box(wr, sensor, &mut self.boxes[i * bstride..(i + 1) * bstride], side, start, win);
+                                moved += (moves == 0) as usize;
                                 moves += 1;
                             }
                             r => break r.map(|f| crate::stages::lk::Found { at: [f.at[0] + o[0], f.at[1] + o[1]], ..f }),
@@ -1133,7 +1141,7 @@ impl Tracker {
         self.pb.as_mut_slice().copy_from_slice(self.p0.as_slice());
         self.stb.as_mut_slice().fill(1);
         let fb2 = self.cfg.fb_max_px * self.cfg.fb_max_px;
-        Ok((0..n).filter(|&i| self.track_ok(i, fb2)).count())
+        Ok(((0..n).filter(|&i| self.track_ok(i, fb2)).count(), moved))
     }
 
     /// OpenCV's LK forward (template → frame, from the predictions in `p1`) and
@@ -1432,7 +1440,7 @@ impl Follower {
                 let cfg = r.config();
                 // Too little of the platform where the prediction puts it: lost (a keyframe must find it).
                 let hidden = st.tracked < cfg.min_points || (st.tracked as f64) < cfg.min_coverage * st.attempted as f64;
-                Ok(TrackStats { attempted: st.attempted, tracked: if st.lost || hidden { 0 } else { st.tracked }, gain: st.gain, offset: st.offset, lost: st.lost || hidden, retried: false })
+                Ok(TrackStats { attempted: st.attempted, tracked: if st.lost || hidden { 0 } else { st.tracked }, gain: st.gain, offset: st.offset, lost: st.lost || hidden, retried: false, boxes_moved: 0 })
             }
         }
     }
@@ -1737,5 +1745,30 @@ mod tests {
             })
             .count();
         assert!(near * 100 >= st.tracked * 95, "{near} of {} within 0.2 px of the truth", st.tracked);
+
+        // A prediction several pixels off: windows leave their 1-px-slack
+        // boxes, the boxes move with them, and the tracks still land on the
+        // truth at full resolution (no pyramid retry).
+        let (tx, ty) = (2.6, 0.4);
+        let truth = pose(tx, ty);
+        let pred = pose(1.0, 0.5);
+        let shift = tr.points.iter().map(|p| {
+            let (a, b) = (tr.project(&pred, p).unwrap(), tr.project(&truth, p).unwrap());
+            (a[0] - b[0]).hypot(a[1] - b[1])
+        });
+        let max_shift = shift.fold(0f32, f32::max);
+        assert!(max_shift > BOX_SLACK_PX as f32 + 1.5, "the test wants a prediction beyond the box slack: {max_shift} px");
+        renderer.render(&renderer.frame_params(Tilt { tilt_x_deg: tx, tilt_y_deg: ty, yaw_deg: 0.0 }, 0.0, 4, 2.0, 1), &mut frame);
+        let st = tr.track(&frame, &pred, &mut out).unwrap();
+        assert!(!st.lost && !st.retried && st.boxes_moved > 0, "{st:?}");
+        assert!(st.tracked * 10 >= tr.seeded_points() * 9, "{st:?}");
+        let near = out[..st.tracked]
+            .iter()
+            .filter(|c| {
+                let q = cam.intrinsics().project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64))).unwrap();
+                (q.x - c.u as f64).hypot(q.y - c.v as f64) < 0.2
+            })
+            .count();
+        assert!(near * 100 >= st.tracked * 95, "{near} of {} within 0.2 px of the truth after moving {} boxes (largest shift {max_shift} px)", st.tracked, st.boxes_moved);
     }
 }
