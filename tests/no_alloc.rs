@@ -41,11 +41,14 @@ fn allocations() -> u64 {
 
 /// The study camera on the synthetic cell, its reference, the chain; and the frame size.
 fn synthetic_chain() -> (Renderer, Chain, usize) {
+    synthetic_chain_with(&VisionConfig::default())
+}
+
+fn synthetic_chain_with(v: &VisionConfig) -> (Renderer, Chain, usize) {
     let cam = CameraModel::study();
     let renderer = Renderer::new(&cam, &SceneConfig::default());
-    let v = VisionConfig::default();
     let reference = Arc::new(synthetic_reference(&renderer, &v.orb).unwrap());
-    let chain = Chain::new(&cam, reference, &v).unwrap();
+    let chain = Chain::new(&cam, reference, v).unwrap();
     (renderer, chain, (cam.width * cam.height) as usize)
 }
 
@@ -135,28 +138,34 @@ fn tracked_frames_allocate_nothing() {
     use tiltcam::source::synthetic::profile::TiltProfile;
     use tiltcam::stages::messages::MAX_CORRESPONDENCES;
     use tiltcam::stages::track::Tracker;
-    let (renderer, mut chain, n) = synthetic_chain();
-    let profile = TiltProfile::demo();
-    let frames: Vec<Vec<u8>> = (0..50u64)
-        .map(|i| {
-            let t = 6.0 + i as f64 / 60.0; // a ramp of the demo profile at 60 fps
-            let mut f = vec![0u8; n];
-            renderer.render(&renderer.frame_params(profile.at(t), t, i, 2.0, 1), &mut f);
-            f
-        })
-        .collect();
-    for (i, f) in frames[..10].iter().enumerate() {
-        chain.measure_next(f, i as u64, false).unwrap(); // warm-up: a keyframe seeds, tracked frames follow
+    // The struct defaults (OpenCV's LK in the sensor image) and the demo's
+    // tracking (our LK of warped tiles in per-track rectified boxes).
+    let demo = tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("rt-config/demo.toml")).unwrap().vision();
+    for (name, v) in [("struct defaults", VisionConfig::default()), ("rt-config/demo.toml", demo)] {
+        let (renderer, mut chain, n) = synthetic_chain_with(&v);
+        let profile = TiltProfile::demo();
+        let frames: Vec<Vec<u8>> = (0..50u64)
+            .map(|i| {
+                let t = 6.0 + i as f64 / 60.0; // a ramp of the demo profile at 60 fps
+                let mut f = vec![0u8; n];
+                renderer.render(&renderer.frame_params(profile.at(t), t, i, 2.0, 1), &mut f);
+                f
+            })
+            .collect();
+        for (i, f) in frames[..10].iter().enumerate() {
+            chain.measure_next(f, i as u64, false).unwrap(); // warm-up: a keyframe seeds, tracked frames follow
+        }
+        let before = allocations();
+        let mut tracked = 0;
+        for (i, f) in frames[10..].iter().enumerate() {
+            let r = chain.measure_next(f, 10 + i as u64, false).unwrap();
+            tracked += (r.kind == FRAME_KIND_TRACKED && r.outcome.valid) as usize;
+        }
+        let per_frame = (allocations() - before) as f64 / 40.0;
+        assert!(tracked >= 30, "{name}: the sequence must be tracked for the count to mean anything ({tracked} valid tracked frames)");
+        assert_eq!(per_frame, 0.0, "{name}: {per_frame} Rust heap allocations per frame of a tracked sequence");
     }
-    let before = allocations();
-    let mut tracked = 0;
-    for (i, f) in frames[10..].iter().enumerate() {
-        let r = chain.measure_next(f, 10 + i as u64, false).unwrap();
-        tracked += (r.kind == FRAME_KIND_TRACKED && r.outcome.valid) as usize;
-    }
-    let per_frame = (allocations() - before) as f64 / 40.0;
-    assert!(tracked >= 30, "the sequence must be tracked for the count to mean anything ({tracked} valid tracked frames)");
-    assert_eq!(per_frame, 0.0, "{per_frame} Rust heap allocations per frame of a tracked sequence");
+    let (renderer, _, n) = synthetic_chain();
 
     // The tracker alone, through its retry.
     let cam = CameraModel::study();
