@@ -14,7 +14,15 @@
 //!   and each point starts where it was last found. Errors add up from frame
 //!   to frame until the next keyframe re-seeds the tracks.
 //!
-//! Both check each track forward–backward. The point set is seeded by every
+//! With `warp_templates` each track's template is a tile of the reference
+//! warped by the predicted motion, and the full-resolution passes run
+//! tiltcam's own LK over those tiles (`stages::lk`: their windows prepared
+//! once per warp); with `rectify_windows` too, each track reads only its
+//! own rectified box of the sensor frame. OpenCV's pyramidal LK is the
+//! retry for motions beyond a window's reach.
+//!
+//! Both modes check each track forward–backward (or, with
+//! `warp_templates`, by the relative patch error). The point set is seeded by every
 //! valid keyframe (its refined pose and its LM inliers, spread over a grid,
 //! at most `max_tracks`). The keyframe policy (when the next frame must be a
 //! keyframe) is in [`TrackingConfig`]; the capture stage applies it.
