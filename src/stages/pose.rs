@@ -140,7 +140,7 @@ impl PoseSolver {
             out.reason = InvalidReason::NoPose.code();
             return out;
         };
-        let lp = LmParams { huber_px: self.cfg.huber_px, inlier_px: self.cfg.inlier_px, ..LmParams::default() };
+        let lp = LmParams { huber_px: self.cfg.huber_px, inlier_px: self.cfg.inlier_px, min_step: LM_MIN_STEP, min_rel_cost_change: LM_MIN_REL_COST_CHANGE, ..LmParams::default() };
         let Some(est) = refine_lm(pairs, &self.k, &init, &lp, mask) else {
             out.reason = InvalidReason::NoPose.code();
             return out;
@@ -161,6 +161,16 @@ impl PoseSolver {
         out
     }
 }
+
+/// The pose stage's LM stops at a step below LM_MIN_STEP (rad and m: 1e-6
+/// rad is 0.00006° of tilt, fifty times below the demo's RMS error) or an
+/// accepted step that lowers the cost by less than a millionth. The
+/// solver's own defaults (1e-10, 1e-12) run on where nothing measurable
+/// changes: on the demo profile (bench/tracking.rs, rt-config/demo.toml)
+/// 6.65 → 4.83 LM iterations per solve from the last pose, ~100 → ~75 µs,
+/// and RMS and max error the same to 0.0001°.
+const LM_MIN_STEP: f64 = 1e-6;
+const LM_MIN_REL_COST_CHANGE: f64 = 1e-6;
 
 /// Share of the 4x4 image grid cells that hold at least one inlier.
 pub fn grid_spread(pairs: &[Correspondence], mask: &[bool], width: f64, height: f64) -> f64 {
