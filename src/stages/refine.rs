@@ -562,6 +562,11 @@ pub struct KeyframeRefiner {
     frame_hp: Mat,
     frame_lo: Mat,
     tmpl_pyr: Vector<Mat>,
+    /// levels = 0: the mosaic in a bordered buffer and its Scharr
+    /// derivatives computed only in the windows LK reads (`[img, deriv]`
+    /// as LK's one-level template pyramid), instead of a pyramid built
+    /// with the derivatives of the whole frame-sized mosaic (0.34 ms a keyframe).
+    tmpl_full: Option<crate::stages::track::FullRes>,
     frame_pyr: Vector<Mat>,
     /// The last `refine`'s stats, while its forward tracks may still be checked backward.
     last: Option<RefineStats>,
@@ -678,6 +683,7 @@ impl KeyframeRefiner {
             frame_hp: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             frame_lo: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             tmpl_pyr: Vector::new(),
+            tmpl_full: if cfg.levels == 0 { Some(crate::stages::track::FullRes::new(w, h, cfg.window_px + 1)?) } else { None },
             frame_pyr: Vector::new(),
             last: None,
             idx: Vec::with_capacity(n),
@@ -781,7 +787,9 @@ impl KeyframeRefiner {
         // With derivatives wherever a pyramid is LK's first image: LK then
         // uses them instead of computing them into a buffer of its own.
         let fb = self.cfg.fb_check == FbCheck::Always;
-        video::build_optical_flow_pyramid(&self.mosaic, &mut self.tmpl_pyr, win, levels, true, PYR_BORDER, DERIV_BORDER, true)?;
+        if self.tmpl_full.is_none() {
+            video::build_optical_flow_pyramid(&self.mosaic, &mut self.tmpl_pyr, win, levels, true, PYR_BORDER, DERIV_BORDER, true)?;
+        }
         if highpassed {
             video::build_optical_flow_pyramid(&self.frame_hp, &mut self.frame_pyr, win, levels, fb, PYR_BORDER, DERIV_BORDER, true)?;
         } else {
@@ -794,11 +802,15 @@ impl KeyframeRefiner {
             self.centre.push(c);
             self.p1.push(self.pred[j]);
         }
+        if let Some(full) = &mut self.tmpl_full {
+            crate::stages::track::scharr_windows(&full.img, &mut full.deriv, self.centre.as_slice(), self.cfg.window_px)?;
+        }
+        let tmpl = self.tmpl_full.as_ref().map_or(&self.tmpl_pyr, |f| &f.prev);
         let crit = self.criteria()?;
         if self.patch_errors() {
-            video::calc_optical_flow_pyr_lk(&self.tmpl_pyr, &self.frame_pyr, &self.centre, &mut self.p1, &mut self.st, &mut self.er, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
+            video::calc_optical_flow_pyr_lk(tmpl, &self.frame_pyr, &self.centre, &mut self.p1, &mut self.st, &mut self.er, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
         } else {
-            video::calc_optical_flow_pyr_lk(&self.tmpl_pyr, &self.frame_pyr, &self.centre, &mut self.p1, &mut self.st, &mut core::no_array(), win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
+            video::calc_optical_flow_pyr_lk(tmpl, &self.frame_pyr, &self.centre, &mut self.p1, &mut self.st, &mut core::no_array(), win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
         }
         if fb {
             self.track_backward()?;
@@ -852,7 +864,8 @@ impl KeyframeRefiner {
             self.pb.push(Point2f::new(c.x + b.x - q.x, c.y + b.y - q.y));
         }
         let (win, levels, crit) = (self.win(), self.cfg.levels, self.criteria()?);
-        video::calc_optical_flow_pyr_lk(&self.frame_pyr, &self.tmpl_pyr, &self.p1, &mut self.pb, &mut self.stb, &mut core::no_array(), win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
+        let tmpl = self.tmpl_full.as_ref().map_or(&self.tmpl_pyr, |f| &f.prev);
+        video::calc_optical_flow_pyr_lk(&self.frame_pyr, tmpl, &self.p1, &mut self.pb, &mut self.stb, &mut core::no_array(), win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
         Ok(())
     }
 
@@ -926,9 +939,12 @@ impl KeyframeRefiner {
         // Bilinear reads (u, v) .. (u+1, v+1): keep u, v below these.
         let (umax, vmax) = ((w - 2) as f32 + 0.999, (h - 2) as f32 + 0.999);
         let img = &self.reference[..];
-        let step = self.mosaic.step1(0)?;
         let per_row = self.tiles_per_row as usize;
-        let bytes = self.mosaic.data_bytes_mut()?;
+        let target = match &mut self.tmpl_full {
+            Some(full) => &mut full.img,
+            None => &mut self.mosaic,
+        };
+        let (bytes, step) = crate::stages::track::view_rows_mut(target, w, h)?;
         let to_ref = |x: f32, y: f32| {
             let iz = 1.0 / (g20 * x + g21 * y + g22);
             ((g00 * x + g01 * y + g02) * iz, (g10 * x + g11 * y + g12) * iz)

@@ -323,21 +323,21 @@ impl<T: DataType + Default> Drop for PointBuf<T> {
 /// only in the windows it reads. Passing these as 1- and 2-element
 /// pyramids makes LK run at full resolution without building (or
 /// allocating) anything.
-struct FullRes {
+pub(crate) struct FullRes {
     /// The frame: a `w`×`h` view into a buffer with a `border`-px zero border.
-    img: Mat,
+    pub(crate) img: Mat,
     /// Scharr derivatives (dx, dy as i16 pairs, CV_16SC2), same layout.
-    deriv: Mat,
+    pub(crate) deriv: Mat,
     /// `[img]`: the frame as LK's next image.
     next: Vector<Mat>,
     /// `[img, deriv]`: the frame as LK's template (the backward pass).
-    prev: Vector<Mat>,
+    pub(crate) prev: Vector<Mat>,
 }
 
 /// Rows 0..`h` of the `w`-px wide 8-bit view `m` (the interior of a
 /// `bordered` buffer) as one mutable slice, and its row step: pixel (x, y)
 /// is element y·step + x.
-fn view_rows_mut(m: &mut Mat, w: usize, h: usize) -> Result<(&mut [u8], usize)> {
+pub(crate) fn view_rows_mut(m: &mut Mat, w: usize, h: usize) -> Result<(&mut [u8], usize)> {
     ensure!(m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0, "a {w}x{h} 8-bit view expected");
     let step = m.step1(0)?;
     // SAFETY: a view into a live buffer whose rows 0..h span (h-1)*step + w bytes from its first element.
@@ -371,7 +371,7 @@ fn shared_header(m: &mut Mat) -> Result<Mat> {
 }
 
 impl FullRes {
-    fn new(w: i32, h: i32, border: i32) -> Result<Self> {
+    pub(crate) fn new(w: i32, h: i32, border: i32) -> Result<Self> {
         let mut img = bordered(w, h, border, core::CV_8UC1)?;
         let mut deriv = bordered(w, h, border, core::CV_16SC2)?;
         let mut next = Vector::new();
@@ -1242,7 +1242,7 @@ fn rectify_box(wr: &crate::stages::undistort::WindowRectifier, sensor: &[u8], ds
 /// transpose for dy; reflect-101 at the image edges), for a few thousand
 /// pixels instead of the whole frame. Pixels outside the image are left as
 /// they are (the zero border).
-fn scharr_windows(img: &Mat, deriv: &mut Mat, pts: &[Point2f], win: i32) -> Result<()> {
+pub(crate) fn scharr_windows(img: &Mat, deriv: &mut Mat, pts: &[Point2f], win: i32) -> Result<()> {
     let (w, h) = (img.cols(), img.rows());
     ensure!(w >= 2 && h >= 2 && deriv.cols() == w && deriv.rows() == h && deriv.typ() == core::CV_16SC2 && img.typ() == core::CV_8UC1, "scharr_windows: image and derivative buffers do not match");
     let (s, ds) = (img.step1(0)?, deriv.step1(0)?);
