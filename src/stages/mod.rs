@@ -8,6 +8,7 @@ pub mod chain;
 pub mod filter;
 pub mod keyframe;
 pub mod lk;
+pub mod lk_frame;
 pub mod matcher;
 pub mod messages;
 pub mod orb;

@@ -566,7 +566,7 @@ pub struct KeyframeRefiner {
     /// derivatives computed only in the windows LK reads (`[img, deriv]`
     /// as LK's one-level template pyramid), instead of a pyramid built
     /// with the derivatives of the whole frame-sized mosaic (0.34 ms a keyframe).
-    tmpl_full: Option<crate::stages::track::FullRes>,
+    tmpl_full: Option<crate::stages::lk_frame::FullRes>,
     frame_pyr: Vector<Mat>,
     /// The last `refine`'s stats, while its forward tracks may still be checked backward.
     last: Option<RefineStats>,
@@ -683,7 +683,7 @@ impl KeyframeRefiner {
             frame_hp: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             frame_lo: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             tmpl_pyr: Vector::new(),
-            tmpl_full: if cfg.levels == 0 { Some(crate::stages::track::FullRes::new(w, h, cfg.window_px + 1)?) } else { None },
+            tmpl_full: if cfg.levels == 0 { Some(crate::stages::lk_frame::FullRes::new(w, h, cfg.window_px + 1)?) } else { None },
             frame_pyr: Vector::new(),
             last: None,
             idx: Vec::with_capacity(n),
@@ -803,7 +803,7 @@ impl KeyframeRefiner {
             self.p1.push(self.pred[j]);
         }
         if let Some(full) = &mut self.tmpl_full {
-            crate::stages::track::scharr_windows(&full.img, &mut full.deriv, self.centre.as_slice(), self.cfg.window_px)?;
+            crate::stages::lk_frame::scharr_windows(&full.img, &mut full.deriv, self.centre.as_slice(), self.cfg.window_px)?;
         }
         let tmpl = self.tmpl_full.as_ref().map_or(&self.tmpl_pyr, |f| &f.prev);
         let crit = self.criteria()?;
@@ -944,7 +944,7 @@ impl KeyframeRefiner {
             Some(full) => &mut full.img,
             None => &mut self.mosaic,
         };
-        let (bytes, step) = crate::stages::track::view_rows_mut(target, w, h)?;
+        let (bytes, step) = crate::stages::lk_frame::view_rows_mut(target, w, h)?;
         let to_ref = |x: f32, y: f32| {
             let iz = 1.0 / (g20 * x + g21 * y + g22);
             ((g00 * x + g01 * y + g02) * iz, (g10 * x + g11 * y + g12) * iz)
