@@ -51,6 +51,8 @@ pub struct TemplateWindows {
     /// Per template: the inverse of its normal matrix (a11, a12, a22), or
     /// None when the window is too flat to track (OpenCV's status 0).
     inv: Vec<Option<[f32; 3]>>,
+    /// The CPU has AVX2 and FMA (detected once, here, not per sum).
+    avx2: bool,
 }
 
 /// Why a template was not found.
@@ -89,7 +91,11 @@ impl TemplateWindows {
         assert!((2..MAX_ROW).contains(&win), "LK window {win}: use 2..{MAX_ROW}");
         let row = win.div_ceil(LANES) * LANES;
         let size = capacity * win * row;
-        TemplateWindows { win, row, vals: vec![0.0; size], gx: vec![0.0; size], gy: vec![0.0; size], mask: vec![0.0; size], inv: vec![None; capacity] }
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        TemplateWindows { win, row, vals: vec![0.0; size], gx: vec![0.0; size], gy: vec![0.0; size], mask: vec![0.0; size], inv: vec![None; capacity], avx2 }
     }
 
     pub fn window(&self) -> usize {
@@ -181,8 +187,8 @@ impl TemplateWindows {
     /// minus the template through `ph`.
     fn sums(&self, j: usize, img: GrayView, corner: [f32; 2], ph: Photometry) -> [f32; 3] {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has the features the functions are compiled for.
+        if self.avx2 {
+            // SAFETY: the CPU has the features the functions are compiled for (`new`).
             return unsafe {
                 match self.row {
                     8 => self.sums_avx2::<8>(j, img, corner, ph),

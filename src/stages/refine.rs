@@ -556,7 +556,8 @@ pub struct KeyframeRefiner {
     /// Tile side (px) and tiles per mosaic row.
     tile: i32,
     tiles_per_row: i32,
-    /// The template: one tile per attempted point, frame-sized (LK wants both images of one size).
+    /// The template: one tile per attempted point, frame-sized (LK wants both
+    /// images of one size); levels > 0 only (levels = 0: `tmpl_full.img`).
     mosaic: Mat,
     /// The frame high-passed (only with `highpass_px`), and the blur it needs.
     frame_hp: Mat,
@@ -679,7 +680,8 @@ impl KeyframeRefiner {
             tile,
             tiles_per_row,
             ref_moments,
-            mosaic: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
+            // levels = 0 warps into `tmpl_full` instead.
+            mosaic: if cfg.levels == 0 { Mat::default() } else { Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))? },
             frame_hp: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             frame_lo: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             tmpl_pyr: Vector::new(),

@@ -349,10 +349,11 @@ pub struct Tracker {
     prev_pyr: Vector<Mat>,
     /// The frame at full resolution (the first LK attempt reads only this).
     full: FullRes,
-    /// warp_templates: track j's template tile (`tile`×`tile` px, row-major,
-    /// at `tiles[j·tile²..]`) and its window's values, gradients and normal
-    /// matrix for our LK (`lk::TemplateWindows`).
-    tiles: Vec<u8>,
+    /// warp_templates: the tile a track's template is warped into
+    /// (`tile`×`tile` px, row-major; scratch, only its window is kept) and
+    /// every track's window values, gradients and normal matrix for our LK
+    /// (`lk::TemplateWindows`).
+    tile_buf: Vec<u8>,
     tile: i32,
     windows: crate::stages::lk::TemplateWindows,
     /// warp_templates with rectify_windows: each track's own box of the
@@ -508,7 +509,7 @@ impl Tracker {
             prev_pyr: Vector::new(),
             // LK reads up to a window (and one pixel) beyond the image at the borders.
             full: FullRes::new(w, h, cfg.window_px + 1)?,
-            tiles: vec![0u8; if cfg.warp_templates { n * (tile * tile) as usize } else { 0 }],
+            tile_buf: vec![0u8; if cfg.warp_templates { (tile * tile) as usize } else { 0 }],
             tile,
             windows: crate::stages::lk::TemplateWindows::new(if cfg.warp_templates { n } else { 0 }, cfg.window_px as usize),
             boxes: vec![0u8; if boxed { n * box_stride } else { 0 }],
@@ -789,8 +790,8 @@ impl Tracker {
             return Ok(stats);
         }
         let (w, h) = (self.width, self.height);
-        // Our LK in per-track boxes: each rectified around its prediction; the photometry goes into LK.
-        let boxed = warp && rect.is_some() && !self.boxes.is_empty();
+        // Our LK in per-track boxes (allocated with the rectifier): each rectified around its prediction; the photometry goes into LK.
+        let boxed = warp && !self.boxes.is_empty();
         let (frame, runs): (&[u8], Option<&[[u16; 3]]>) = match rect.as_deref_mut() {
             None => (frame, None),
             Some(wr) if boxed => {
@@ -1001,7 +1002,7 @@ impl Tracker {
                 continue;
             }
             self.tile_affine[j] = a;
-            let tile = &mut self.tiles[j * t * t..(j + 1) * t * t];
+            let tile = &mut self.tile_buf[..t * t];
             for y in 0..t {
                 let dy = y as f32 - half;
                 let ends = ((r.x + a[0] * dx0 + a[1] * dy, r.y + a[2] * dx0 + a[3] * dy), (r.x + a[0] * dx1 + a[1] * dy, r.y + a[2] * dx1 + a[3] * dy));
@@ -1456,6 +1457,17 @@ pub fn run(
 mod tests {
     use super::*;
 
+    /// Tracked pairs within `tol` px (rectified) of where `truth` projects their points.
+    fn near_truth(cam: &CameraModel, pairs: &[Correspondence], truth: &Se3, tol: f64) -> usize {
+        pairs
+            .iter()
+            .filter(|c| {
+                let q = cam.intrinsics().project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64))).unwrap();
+                (q.x - c.u as f64).hypot(q.y - c.v as f64) < tol
+            })
+            .count()
+    }
+
     /// Point buffers: OpenCV writes LK's results into them in place, and the header follows the count.
     #[test]
     fn point_buffers_are_written_in_place() {
@@ -1495,16 +1507,6 @@ mod tests {
             f
         };
         let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
-        // Tracked pairs within `tol` px (rectified) of where `truth` projects their points.
-        let near_truth = |out: &[Correspondence], n: usize, truth: &Se3, tol: f64| {
-            out[..n]
-                .iter()
-                .filter(|c| {
-                    let q = cam.intrinsics().project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64))).unwrap();
-                    (q.x - c.u as f64).hypot(q.y - c.v as f64) < tol
-                })
-                .count()
-        };
         let mut tr = Tracker::new(&cfg, &reference, &cam).unwrap();
         tr.seed(&pairs, &mask, &pose(0.0, 0.0), None).unwrap();
         assert_eq!(tr.seeded_points(), cfg.max_tracks);
@@ -1513,14 +1515,14 @@ mod tests {
         let st = tr.track(&frame_at(0.6, -0.3), &pose(0.0, 0.0), &mut out).unwrap();
         assert!(!st.retried && !st.lost, "{st:?}");
         assert!(st.tracked >= 100, "{st:?}");
-        assert!(near_truth(&out, st.tracked, &pose(0.6, -0.3), 0.5) * 10 >= st.tracked * 9, "{st:?}");
+        assert!(near_truth(&cam, &out[..st.tracked], &pose(0.6, -0.3), 0.5) * 10 >= st.tracked * 9, "{st:?}");
 
         // 9° away: most points are beyond a window's reach at full resolution.
         let far = frame_at(9.0, 0.0);
         let st = tr.track(&far, &pose(0.0, 0.0), &mut out).unwrap();
         assert!(st.retried, "{st:?}");
         assert!(st.tracked >= cfg.min_tracks, "{st:?}");
-        assert!(near_truth(&out, st.tracked, &pose(9.0, 0.0), 0.5) * 10 >= st.tracked * 9, "{st:?}");
+        assert!(near_truth(&cam, &out[..st.tracked], &pose(9.0, 0.0), 0.5) * 10 >= st.tracked * 9, "{st:?}");
 
         // Without the full-resolution attempt: the same jump, tracked in one pass, no retry.
         let whole = TrackingConfig { first_levels: cfg.pyramid_levels, ..cfg.clone() };
@@ -1570,13 +1572,7 @@ mod tests {
         let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
         let st = tr.track(&frame, &pose(1.0, 0.5), &mut out).unwrap();
         assert!(!st.lost && st.tracked * 10 >= tr.seeded_points() * 9, "{st:?}");
-        let near = out[..st.tracked]
-            .iter()
-            .filter(|c| {
-                let q = cam.intrinsics().project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64))).unwrap();
-                (q.x - c.u as f64).hypot(q.y - c.v as f64) < 0.2
-            })
-            .count();
+        let near = near_truth(&cam, &out[..st.tracked], &truth, 0.2);
         assert!(near * 100 >= st.tracked * 95, "{near} of {} within 0.2 px of the truth", st.tracked);
 
         // A prediction several pixels off: windows leave their 1-px-slack
@@ -1595,13 +1591,7 @@ mod tests {
         let st = tr.track(&frame, &pred, &mut out).unwrap();
         assert!(!st.lost && !st.retried && st.boxes_moved > 0, "{st:?}");
         assert!(st.tracked * 10 >= tr.seeded_points() * 9, "{st:?}");
-        let near = out[..st.tracked]
-            .iter()
-            .filter(|c| {
-                let q = cam.intrinsics().project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64))).unwrap();
-                (q.x - c.u as f64).hypot(q.y - c.v as f64) < 0.2
-            })
-            .count();
+        let near = near_truth(&cam, &out[..st.tracked], &truth, 0.2);
         assert!(near * 100 >= st.tracked * 95, "{near} of {} within 0.2 px of the truth after moving {} boxes (largest shift {max_shift} px)", st.tracked, st.boxes_moved);
     }
 }
