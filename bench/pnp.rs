@@ -11,9 +11,9 @@
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::{Rotation3, Vector3};
+use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, Vector};
 use opencv::prelude::*;
-use opencv::calib3d;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use tiltcam::camera::{CameraModel, Intrinsics};
@@ -35,7 +35,11 @@ fn cases(n_cases: usize, n_points: usize, noise_px: f64, seed: u64) -> (Vec<Case
     let noise = Normal::new(0.0, noise_px).unwrap();
     let mut out = Vec::new();
     for _ in 0..n_cases {
-        let truth = Tilt { tilt_x_deg: rng.gen_range(-10.0..10.0), tilt_y_deg: rng.gen_range(-10.0..10.0), yaw_deg: rng.gen_range(-1.0..1.0) };
+        let truth = Tilt {
+            tilt_x_deg: rng.gen_range(-10.0..10.0),
+            tilt_y_deg: rng.gen_range(-10.0..10.0),
+            yaw_deg: rng.gen_range(-1.0..1.0),
+        };
         let (r, t) = tilted_pose(&r_ref, &t_ref, &pivot, &truth);
         let mut pairs = Vec::with_capacity(n_points);
         while pairs.len() < n_points {
@@ -76,7 +80,12 @@ fn opencv_solve(c: &Case, k: &Intrinsics, r_ref: &Rotation3<f64>, flags: i32) ->
 fn accuracy_table() {
     let (cs, r_ref, k) = cases(200, 300, 0.5, 42);
     let mut mask = vec![false; 300];
-    let solvers: [(&str, Option<i32>); 4] = [("tiltcam ransac+LM", None), ("opencv ITERATIVE", Some(calib3d::SOLVEPNP_ITERATIVE)), ("opencv SQPNP", Some(calib3d::SOLVEPNP_SQPNP)), ("opencv IPPE", Some(calib3d::SOLVEPNP_IPPE))];
+    let solvers: [(&str, Option<i32>); 4] = [
+        ("tiltcam ransac+LM", None),
+        ("opencv ITERATIVE", Some(calib3d::SOLVEPNP_ITERATIVE)),
+        ("opencv SQPNP", Some(calib3d::SOLVEPNP_SQPNP)),
+        ("opencv IPPE", Some(calib3d::SOLVEPNP_IPPE)),
+    ];
     println!("\naccuracy over {} poses, {} points, σ = 0.5 px (tilt error, degrees)", cs.len(), 300);
     println!("{:<20} {:>10} {:>10} {:>10} {:>10} {:>7}", "solver", "rms x", "rms y", "max x", "max y", "failed");
     for (name, flags) in solvers {
@@ -98,7 +107,15 @@ fn accuracy_table() {
             n += 1;
         }
         let n = n.max(1) as f64;
-        println!("{:<20} {:>10.5} {:>10.5} {:>10.5} {:>10.5} {:>7}", name, (sx / n).sqrt(), (sy / n).sqrt(), mx, my, failed);
+        println!(
+            "{:<20} {:>10.5} {:>10.5} {:>10.5} {:>10.5} {:>7}",
+            name,
+            (sx / n).sqrt(),
+            (sy / n).sqrt(),
+            mx,
+            my,
+            failed
+        );
     }
     println!();
 }
@@ -109,11 +126,21 @@ fn timing(c: &mut Criterion) {
     let (cs, r_ref, k) = cases(1, 300, 0.5, 7);
     let case = &cs[0];
     let mut mask = vec![false; 300];
-    c.bench_function("pnp tiltcam ransac+LM+sigma (300 pts)", |b| b.iter(|| ours(black_box(case), &k, &r_ref, &mut mask)));
+    c.bench_function("pnp tiltcam ransac+LM+sigma (300 pts)", |b| {
+        b.iter(|| ours(black_box(case), &k, &r_ref, &mut mask))
+    });
     let (init, _) = ransac_planar_pose(&case.pairs, &k, &RansacParams::default(), &mut mask).unwrap();
-    c.bench_function("pnp tiltcam LM only from a prior (300 pts)", |b| b.iter(|| refine_lm(black_box(&case.pairs), &k, &init, &LmParams::default(), &mut mask)));
-    for (name, f) in [("ITERATIVE", calib3d::SOLVEPNP_ITERATIVE), ("SQPNP", calib3d::SOLVEPNP_SQPNP), ("IPPE", calib3d::SOLVEPNP_IPPE)] {
-        c.bench_function(&format!("pnp opencv {name} (300 pts)"), |b| b.iter(|| opencv_solve(black_box(case), &k, &r_ref, f)));
+    c.bench_function("pnp tiltcam LM only from a prior (300 pts)", |b| {
+        b.iter(|| refine_lm(black_box(&case.pairs), &k, &init, &LmParams::default(), &mut mask))
+    });
+    for (name, f) in [
+        ("ITERATIVE", calib3d::SOLVEPNP_ITERATIVE),
+        ("SQPNP", calib3d::SOLVEPNP_SQPNP),
+        ("IPPE", calib3d::SOLVEPNP_IPPE),
+    ] {
+        c.bench_function(&format!("pnp opencv {name} (300 pts)"), |b| {
+            b.iter(|| opencv_solve(black_box(case), &k, &r_ref, f))
+        });
     }
 }
 

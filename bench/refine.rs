@@ -42,8 +42,10 @@ struct Variant {
 }
 
 fn variant(name: &str, orb_toml: &str, refine_toml: &str) -> Variant {
-    let orb: OrbConfig = toml::from_str(&orb_toml.replace(',', "\n")).unwrap_or_else(|e| panic!("variant {name}: [orb] {orb_toml:?}: {e}"));
-    let refine: RefineConfig = toml::from_str(&refine_toml.replace(',', "\n")).unwrap_or_else(|e| panic!("variant {name}: [refine] {refine_toml:?}: {e}"));
+    let orb: OrbConfig = toml::from_str(&orb_toml.replace(',', "\n"))
+        .unwrap_or_else(|e| panic!("variant {name}: [orb] {orb_toml:?}: {e}"));
+    let refine: RefineConfig = toml::from_str(&refine_toml.replace(',', "\n"))
+        .unwrap_or_else(|e| panic!("variant {name}: [refine] {refine_toml:?}: {e}"));
     Variant { name: name.to_string(), vision: VisionConfig { orb, ..VisionConfig::default() }, refine }
 }
 
@@ -80,7 +82,23 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
     println!("\n{} ({} images)", dir.display(), ds.len());
     println!(
         "{:<30} {:>5} {:>4} {:>4} {:>7} {:>7} {:>7} {:>7} {:>6} | {:>6} {:>6} | {:>5} {:>5} {:>5} {:>5} {:>5} {:>5}",
-        "variant", "valid", "inv", "vbw", "rms_x", "rms_y", "max_x", "max_y", "refin", "med_ms", "p99_ms", "und", "orb", "match", "pose", "lk", "lm2"
+        "variant",
+        "valid",
+        "inv",
+        "vbw",
+        "rms_x",
+        "rms_y",
+        "max_x",
+        "max_y",
+        "refin",
+        "med_ms",
+        "p99_ms",
+        "und",
+        "orb",
+        "match",
+        "pose",
+        "lk",
+        "lm2"
     );
     let mut img = vec![0u8; ds.frame_len()];
     let mut loader = PngLoader::new();
@@ -88,7 +106,11 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
         let reference = Arc::new(dataset_reference(&ds, &v.vision).expect("the dataset's reference"));
         let mut chain = Chain::with_refine(&ds.camera, reference, &v.vision, &v.refine).expect("chain");
         if let Some(b) = chain.search_bounds() {
-            println!("{:<30} search box {b:?} ({:.0} % of the image)", v.name, 100.0 * ((b[2] - b[0]) * (b[3] - b[1])) as f64 / (ds.camera.width * ds.camera.height) as f64);
+            println!(
+                "{:<30} search box {b:?} ({:.0} % of the image)",
+                v.name,
+                100.0 * ((b[2] - b[0]) * (b[3] - b[1])) as f64 / (ds.camera.width * ds.camera.height) as f64
+            );
         }
         let name = match chain.refiner() {
             Some(r) => format!("{} [{} pts]", v.name, r.point_count()),
@@ -125,7 +147,9 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
             }
             if r.refine.verdict == RefineVerdict::NoSeed {
                 // Why ORB gave nothing to refine.
-                let why = tiltcam::measurement::InvalidReason::from_code(r.refine.seed.reason).map(|r| r.name()).unwrap_or("unknown");
+                let why = tiltcam::measurement::InvalidReason::from_code(r.refine.seed.reason)
+                    .map(|r| r.name())
+                    .unwrap_or("unknown");
                 *verdicts.entry(format!("NoSeed({why})")).or_default() += 1;
             } else if r.refine.verdict != RefineVerdict::Refined && r.refine.verdict != RefineVerdict::Off {
                 *verdicts.entry(format!("{:?}", r.refine.verdict)).or_default() += 1;
@@ -158,7 +182,9 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
                 good += chain
                     .last_pairs()
                     .iter()
-                    .filter(|p| k.project(&(rot * p.point() + tr)).is_some_and(|q| (q - p.pixel()).norm() <= GOOD_MATCH_PX))
+                    .filter(|p| {
+                        k.project(&(rot * p.point() + tr)).is_some_and(|q| (q - p.pixel()).norm() <= GOOD_MATCH_PX)
+                    })
                     .count();
             }
             match t.expect {
@@ -205,7 +231,12 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
             println!("{:<30} forward-backward checked on {fb_checked} keyframes; smallest surviving share of the attempted points on a refined keyframe: {min_share:.2}", "");
         }
         if screened > 0 {
-            println!("{:<30} good-match ratio of the screened ORB matches {:.3} ({:.0} per image)", "", good as f64 / screened as f64, screened as f64 / ds.len() as f64);
+            println!(
+                "{:<30} good-match ratio of the screened ORB matches {:.3} ({:.0} per image)",
+                "",
+                good as f64 / screened as f64,
+                screened as f64 / ds.len() as f64
+            );
         }
         for (case, (valid, images, e, lo, hi)) in &cases {
             let (rms, max) = (e.rms(), e.max_abs());
@@ -228,10 +259,20 @@ fn criterion_benches() {
     let mut frame = vec![0u8; n];
     renderer.render(&renderer.frame_params(tilt, 0.0, 1, 2.0, 5), &mut frame);
 
-    let mut unrefined = Chain::with_refine(&cam, reference.clone(), &vision, &RefineConfig { enabled: false, ..RefineConfig::default() }).unwrap();
-    c.bench_function("keyframe unrefined (undistort, orb, match, pose)", |b| b.iter(|| unrefined.measure(black_box(&frame), 3).unwrap()));
+    let mut unrefined = Chain::with_refine(
+        &cam,
+        reference.clone(),
+        &vision,
+        &RefineConfig { enabled: false, ..RefineConfig::default() },
+    )
+    .unwrap();
+    c.bench_function("keyframe unrefined (undistort, orb, match, pose)", |b| {
+        b.iter(|| unrefined.measure(black_box(&frame), 3).unwrap())
+    });
     let mut refined = Chain::new(&cam, reference.clone(), &vision).unwrap();
-    c.bench_function("keyframe refined (+ warp, gain fit, LK, LM)", |b| b.iter(|| refined.measure(black_box(&frame), 3).unwrap()));
+    c.bench_function("keyframe refined (+ warp, gain fit, LK, LM)", |b| {
+        b.iter(|| refined.measure(black_box(&frame), 3).unwrap())
+    });
 
     // The refinement call alone, from the unrefined chain's pose.
     unrefined.measure(&frame, 3).unwrap();
@@ -240,7 +281,9 @@ fn criterion_benches() {
     tiltcam::stages::undistort::Undistorter::new(&cam).unwrap().apply(&frame, &mut rect).unwrap();
     let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig::default()).unwrap();
     let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
-    c.bench_function("refine call (warp, gain fit, forward LK)", |b| b.iter(|| refiner.refine(black_box(&rect), &pose, &mut out).unwrap()));
+    c.bench_function("refine call (warp, gain fit, forward LK)", |b| {
+        b.iter(|| refiner.refine(black_box(&rect), &pose, &mut out).unwrap())
+    });
     c.final_summary();
 }
 
@@ -254,7 +297,11 @@ fn main() {
             "--variant" => {
                 let spec = args.next().expect("--variant 'NAME|ORB-TOML|REFINE-TOML'");
                 let parts: Vec<&str> = spec.split('|').collect();
-                assert_eq!(parts.len(), 3, "--variant {spec:?}: give NAME|ORB-TOML|REFINE-TOML (either TOML may be empty)");
+                assert_eq!(
+                    parts.len(),
+                    3,
+                    "--variant {spec:?}: give NAME|ORB-TOML|REFINE-TOML (either TOML may be empty)"
+                );
                 variants.push(variant(parts[0], parts[1], parts[2]));
             }
             "--no-criterion" => criterion = false,

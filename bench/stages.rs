@@ -38,34 +38,57 @@ fn stages(c: &mut Criterion) {
     und.apply(&frame, &mut rect).unwrap();
     let rr = tiltcam::stages::undistort::RegionRectifier::new(&und).unwrap();
     let mut rect2 = vec![0u8; n];
-    c.bench_function("undistort in Rust (RegionRectifier, whole frame)", |b| b.iter(|| rr.apply_box(black_box(&frame), &mut rect2, 0, 0, cam.width as i32, cam.height as i32)));
+    c.bench_function("undistort in Rust (RegionRectifier, whole frame)", |b| {
+        b.iter(|| rr.apply_box(black_box(&frame), &mut rect2, 0, 0, cam.width as i32, cam.height as i32))
+    });
 
     let mut orb = OrbExtractor::new(&vision.orb).unwrap();
     let mut kps = vec![Keypoint::default(); MAX_FEATURES];
     let mut desc = vec![[0u8; 32]; MAX_FEATURES];
-    c.bench_function("orb detect+spread+describe ([orb]: 600, FAST 8, whole image)", |b| b.iter(|| orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap()));
+    c.bench_function("orb detect+spread+describe ([orb]: 600, FAST 8, whole image)", |b| {
+        b.iter(|| orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap())
+    });
     // The keyframe seed as the refined chain detects it ([refine] seed_*), in the envelope's search box.
     let env = tiltcam::stages::refine::RefineConfig::default();
     let mut seed_orb = OrbExtractor::new(&env.seed_orb(&vision.orb)).unwrap();
-    seed_orb.set_search_bounds(Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(env.envelope().as_ref(), &reference).search_bounds());
-    c.bench_function("orb seed (300, FAST 20, search box)", |b| b.iter(|| seed_orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap()));
+    seed_orb.set_search_bounds(
+        Matcher::new(&vision.matching, &reference, MAX_FEATURES)
+            .with_envelope(env.envelope().as_ref(), &reference)
+            .search_bounds(),
+    );
+    c.bench_function("orb seed (300, FAST 20, search box)", |b| {
+        b.iter(|| seed_orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap())
+    });
     let nf = orb.extract(&rect, cam.width, cam.height, &mut kps, &mut desc).unwrap();
 
     let mut matcher = Matcher::new(&vision.matching, &reference, MAX_FEATURES);
     let env = env.envelope();
     let mut pairs = vec![Correspondence::default(); MAX_CORRESPONDENCES];
-    c.bench_function("match brute-force hamming + ratio + NMS", |b| b.iter(|| matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs)));
+    c.bench_function("match brute-force hamming + ratio + NMS", |b| {
+        b.iter(|| matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs))
+    });
     let np = matcher.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs).screened;
     // Guided by the platform's range of motion, as keyframes are matched by default ([refine] envelope_*).
     let mut guided = Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(env.as_ref(), &reference);
-    c.bench_function("match in the motion envelope + ratio + NMS", |b| b.iter(|| guided.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs)));
+    c.bench_function("match in the motion envelope + ratio + NMS", |b| {
+        b.iter(|| guided.match_frame(&reference, &kps[..nf], &desc[..nf], &mut pairs))
+    });
     // Near a prior pose, as the appliance's periodic keyframes are ([matching] prior_radius_px):
     // the last pose, a frame old, here the frame's own 0.05° off.
     let (pr, pt) = renderer.pose(&Tilt { tilt_x_deg: tilt.tilt_x_deg + 0.05, ..tilt });
     let prior = tiltcam::geometry::se3::Se3::new(pr, pt);
-    c.bench_function("match near a prior pose + ratio + NMS", |b| b.iter(|| guided.match_frame_near(&reference, &kps[..nf], &desc[..nf], &mut pairs, black_box(&prior))));
+    c.bench_function("match near a prior pose + ratio + NMS", |b| {
+        b.iter(|| guided.match_frame_near(&reference, &kps[..nf], &desc[..nf], &mut pairs, black_box(&prior)))
+    });
 
-    let mut solver = PoseSolver::new(&vision.pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
+    let mut solver = PoseSolver::new(
+        &vision.pose,
+        cam.intrinsics(),
+        reference.plane.r_ref,
+        cam.width,
+        cam.height,
+        MAX_CORRESPONDENCES,
+    );
     c.bench_function("pose ransac + LM + tilt sigma", |b| b.iter(|| solver.solve(black_box(&pairs[..np]), false, 7)));
 
     let mut chain = Chain::new(&cam, reference.clone(), &vision).unwrap();

@@ -54,7 +54,20 @@ struct Row {
 
 impl Row {
     fn new(name: String) -> Self {
-        Row { name, all: ErrorStats::default(), key: ErrorStats::default(), trk: ErrorStats::default(), invalid: 0, retried: 0, frames: [0; 2], cpu_ns: [0; 2], trk_cpu: Vec::new(), first: ErrorStats::default(), last: ErrorStats::default(), series: Vec::new() }
+        Row {
+            name,
+            all: ErrorStats::default(),
+            key: ErrorStats::default(),
+            trk: ErrorStats::default(),
+            invalid: 0,
+            retried: 0,
+            frames: [0; 2],
+            cpu_ns: [0; 2],
+            trk_cpu: Vec::new(),
+            first: ErrorStats::default(),
+            last: ErrorStats::default(),
+            series: Vec::new(),
+        }
     }
     fn cpu_ms(&self, k: usize) -> f64 {
         self.cpu_ns[k] as f64 / 1e6 / self.frames[k].max(1) as f64
@@ -69,18 +82,53 @@ impl Row {
     }
     fn print_header() {
         // The last eleven columns keep their order: bench/python/compare_table.py reads them from the end.
-        println!("{:<38} {:>7} {:>7} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7} {:>7}", "config", "retried", "trk_p50", "rms_x", "rms_y", "max_x", "max_y", "trk_rmsx", "trk_rmsy", "invalid", "keys", "cpu_key", "cpu_trk", "cpu_all");
+        println!(
+            "{:<38} {:>7} {:>7} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7} {:>7}",
+            "config",
+            "retried",
+            "trk_p50",
+            "rms_x",
+            "rms_y",
+            "max_x",
+            "max_y",
+            "trk_rmsx",
+            "trk_rmsy",
+            "invalid",
+            "keys",
+            "cpu_key",
+            "cpu_trk",
+            "cpu_all"
+        );
     }
     fn print(&self) {
         let (r, m, t) = (self.all.rms(), self.all.max_abs(), self.trk.rms());
         println!(
             "{:<38} {:>7} {:>7.2} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>7} {:>6} {:>7.2} {:>7.2} {:>7.2}",
-            self.name, self.retried, self.median_trk_cpu_ms(), r.tilt_x, r.tilt_y, m.tilt_x, m.tilt_y, t.tilt_x, t.tilt_y, self.invalid, self.frames[0], self.cpu_ms(0), self.cpu_ms(1), self.mean_cpu_ms()
+            self.name,
+            self.retried,
+            self.median_trk_cpu_ms(),
+            r.tilt_x,
+            r.tilt_y,
+            m.tilt_x,
+            m.tilt_y,
+            t.tilt_x,
+            t.tilt_y,
+            self.invalid,
+            self.frames[0],
+            self.cpu_ms(0),
+            self.cpu_ms(1),
+            self.mean_cpu_ms()
         );
     }
 }
 
-fn run(chain: &mut Chain, name: String, n: usize, pace: Option<std::time::Duration>, mut frame: impl FnMut(usize) -> (Vec<u8>, Tilt)) -> Row {
+fn run(
+    chain: &mut Chain,
+    name: String,
+    n: usize,
+    pace: Option<std::time::Duration>,
+    mut frame: impl FnMut(usize) -> (Vec<u8>, Tilt),
+) -> Row {
     let mut row = Row::new(name);
     for i in 0..n {
         let (img, truth) = frame(i);
@@ -122,11 +170,15 @@ fn with_settings(path: &str, settings: &str) -> tiltcam::app::config::AppConfig 
     for kv in settings.split_whitespace() {
         let (key, value) = kv.split_once('=').unwrap_or_else(|| panic!("--row {kv:?}: give section.key=value"));
         let (section, field) = key.split_once('.').unwrap_or_else(|| panic!("--row {kv:?}: give section.key=value"));
-        let value: toml::Table = toml::from_str(&format!("v = {value}")).unwrap_or_else(|e| panic!("--row {kv:?}: {e}"));
+        let value: toml::Table =
+            toml::from_str(&format!("v = {value}")).unwrap_or_else(|e| panic!("--row {kv:?}: {e}"));
         let sec = table.entry(section).or_insert_with(|| toml::Value::Table(Default::default()));
-        sec.as_table_mut().unwrap_or_else(|| panic!("--row {kv:?}: {section} is not a table")).insert(field.into(), value["v"].clone());
+        sec.as_table_mut()
+            .unwrap_or_else(|| panic!("--row {kv:?}: {section} is not a table"))
+            .insert(field.into(), value["v"].clone());
     }
-    tiltcam::app::config::AppConfig::parse(&toml::to_string(&table).unwrap(), std::path::Path::new(path)).unwrap_or_else(|e| panic!("{e:#}"))
+    tiltcam::app::config::AppConfig::parse(&toml::to_string(&table).unwrap(), std::path::Path::new(path))
+        .unwrap_or_else(|e| panic!("{e:#}"))
 }
 
 fn main() {
@@ -136,7 +188,8 @@ fn main() {
     let value = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
     let arg = |name: &str| value(name).and_then(|v| v.parse::<usize>().ok());
     let only = value("--only");
-    let pace = value("--pace-ms").map(|v| std::time::Duration::from_secs_f64(v.parse::<f64>().expect("--pace-ms MS") / 1e3));
+    let pace =
+        value("--pace-ms").map(|v| std::time::Duration::from_secs_f64(v.parse::<f64>().expect("--pace-ms MS") / 1e3));
     let cam = CameraModel::study();
     let scene = SceneConfig::default();
     let renderer = Arc::new(Renderer::new(&cam, &scene));
@@ -166,16 +219,22 @@ fn main() {
     };
 
     if let Some(n) = arg("--drift") {
-        println!("no-drift run: {n} frames ({:.1} min at {fps} fps) of the demo profile, rendered on the fly", n as f64 / fps / 60.0);
+        println!(
+            "no-drift run: {n} frames ({:.1} min at {fps} fps) of the demo profile, rendered on the fly",
+            n as f64 / fps / 60.0
+        );
         Row::print_header();
         let mut configs: Vec<(String, VisionConfig)> = vec![
             (format!("reference, keyframe every {}", base.tracking.max_interval_frames), base.clone()),
             ("reference, no periodic keyframe".into(), vision(&|t| t.max_interval_frames = u32::MAX)),
-            ("frame-to-frame, no periodic keyframe".into(), vision(&|t| {
-                t.mode = TrackMode::Frame;
-                t.sensor_frames = false;
-                t.max_interval_frames = u32::MAX;
-            })),
+            (
+                "frame-to-frame, no periodic keyframe".into(),
+                vision(&|t| {
+                    t.mode = TrackMode::Frame;
+                    t.sensor_frames = false;
+                    t.max_interval_frames = u32::MAX;
+                }),
+            ),
         ];
         if let Some(o) = &only {
             configs.retain(|(name, _)| name.contains(o.as_str()));
@@ -189,7 +248,15 @@ fn main() {
             });
             row.print();
             let (f, l) = (row.first.rms(), row.last.rms());
-            println!("    first tenth rms x {:.4} y {:.4} ({} valid)   last tenth rms x {:.4} y {:.4} ({} valid)", f.tilt_x, f.tilt_y, row.first.count(), l.tilt_x, l.tilt_y, row.last.count());
+            println!(
+                "    first tenth rms x {:.4} y {:.4} ({} valid)   last tenth rms x {:.4} y {:.4} ({} valid)",
+                f.tilt_x,
+                f.tilt_y,
+                row.first.count(),
+                l.tilt_x,
+                l.tilt_y,
+                row.last.count()
+            );
         }
         return;
     }
@@ -209,30 +276,45 @@ fn main() {
         ("ref sensor w8 L2, whole pyramid always".into(), vision(&|t| t.first_levels = t.pyramid_levels)),
         ("ref sensor w8 L2, first L1".into(), vision(&|t| t.first_levels = 1)),
         ("ref rectified w8 L2".into(), vision(&|t| t.sensor_frames = false)),
-        ("ref rectified w9 L2".into(), vision(&|t| {
-            t.sensor_frames = false;
-            t.window_px = 9;
-        })),
-        ("ref rectified prewarp w8 L2".into(), vision(&|t| {
-            t.sensor_frames = false;
-            t.prewarp = true;
-        })),
-        ("frame-to-frame rectified w8 L2".into(), vision(&|t| {
-            t.sensor_frames = false;
-            t.mode = TrackMode::Frame;
-        })),
+        (
+            "ref rectified w9 L2".into(),
+            vision(&|t| {
+                t.sensor_frames = false;
+                t.window_px = 9;
+            }),
+        ),
+        (
+            "ref rectified prewarp w8 L2".into(),
+            vision(&|t| {
+                t.sensor_frames = false;
+                t.prewarp = true;
+            }),
+        ),
+        (
+            "frame-to-frame rectified w8 L2".into(),
+            vision(&|t| {
+                t.sensor_frames = false;
+                t.mode = TrackMode::Frame;
+            }),
+        ),
     ];
     // Window and pyramid (the first attempt at full resolution, the pyramid for retries).
     for (w, l) in [(7, 2), (9, 2), (10, 2), (11, 2), (12, 2), (15, 2), (16, 2), (8, 1), (8, 3)] {
-        configs.push((format!("ref sensor w{w} L{l}, first L0"), vision(&|t| {
-            t.window_px = w;
-            t.pyramid_levels = l;
-        })));
+        configs.push((
+            format!("ref sensor w{w} L{l}, first L0"),
+            vision(&|t| {
+                t.window_px = w;
+                t.pyramid_levels = l;
+            }),
+        ));
     }
-    configs.push(("ref sensor w9 L2, whole pyramid always".into(), vision(&|t| {
-        t.window_px = 9;
-        t.first_levels = t.pyramid_levels;
-    })));
+    configs.push((
+        "ref sensor w9 L2, whole pyramid always".into(),
+        vision(&|t| {
+            t.window_px = 9;
+            t.first_levels = t.pyramid_levels;
+        }),
+    ));
     for share in [0.3, 0.7] {
         configs.push((format!("ref sensor w8 L2, retry below {share}"), vision(&|t| t.retry_share = share)));
     }
@@ -265,7 +347,9 @@ fn main() {
             for (i, (k, tx, ty, ex, ey)) in row.series.iter().enumerate() {
                 text += &format!("{i},{k},{tx:.5},{ty:.5},{ex:.6},{ey:.6}\n");
             }
-            std::fs::create_dir_all(dir).and_then(|_| std::fs::write(&file, text)).unwrap_or_else(|e| panic!("--dump {}: {e}", file.display()));
+            std::fs::create_dir_all(dir)
+                .and_then(|_| std::fs::write(&file, text))
+                .unwrap_or_else(|e| panic!("--dump {}: {e}", file.display()));
         }
     }
 }

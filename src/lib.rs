@@ -6,16 +6,15 @@
 //! measurement to the cell's PLC over Modbus TCP. See DESIGN.md in the shared
 //! folder and the README for the whole picture.
 
-
 pub mod app;
 pub mod camera;
-pub mod pipeline;
-pub mod reference;
 pub mod dataset;
 pub mod faults;
 pub mod geometry;
 pub mod measurement;
+pub mod pipeline;
 pub mod plc;
+pub mod reference;
 pub mod rt;
 pub mod source;
 pub mod stages;
@@ -27,5 +26,7 @@ pub mod telemetry;
 /// between clones must not point the tests at the clone that built them.
 #[cfg(test)]
 pub(crate) fn repo_dir() -> std::path::PathBuf {
-    std::env::var_os("CARGO_MANIFEST_DIR").map(std::path::PathBuf::from).unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
 }

@@ -7,7 +7,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "tiltcam", version, about = "Vision inclinometer for assembly platforms: camera -> tilt -> PLC (Modbus TCP)")]
+#[command(
+    name = "tiltcam",
+    version,
+    about = "Vision inclinometer for assembly platforms: camera -> tilt -> PLC (Modbus TCP)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -193,9 +197,22 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo { seconds, json, plc, fps, every, report, no_tracking, serve, control, faults } => {
-            tiltcam::app::demo(tiltcam::app::DemoOptions { seconds, json, plc, fps, every, report, no_tracking, serve, control: Some(control), faults })
+            tiltcam::app::demo(tiltcam::app::DemoOptions {
+                seconds,
+                json,
+                plc,
+                fps,
+                every,
+                report,
+                no_tracking,
+                serve,
+                control: Some(control),
+                faults,
+            })
         }
-        Command::Run { config, seconds, json, every, report, control, faults } => tiltcam::app::run(&config, seconds, json, every, report, control, &faults),
+        Command::Run { config, seconds, json, every, report, control, faults } => {
+            tiltcam::app::run(&config, seconds, json, every, report, control, &faults)
+        }
         Command::Ctl { socket, request } => {
             use tiltcam::app::control::ControlRequest;
             let r = match request {
@@ -205,12 +222,29 @@ fn main() -> ExitCode {
             };
             tiltcam::app::ctl(&socket, r)
         }
-        Command::Synth { out, kind, count, seed, noise, reference_frames, texture_seed, force } => {
-            tiltcam::app::synth(&out, &kind, count, seed, tiltcam::app::eval::SynthNoise { sigma: noise, reference_frames }, texture_seed, force)
+        Command::Synth { out, kind, count, seed, noise, reference_frames, texture_seed, force } => tiltcam::app::synth(
+            &out,
+            &kind,
+            count,
+            seed,
+            tiltcam::app::eval::SynthNoise { sigma: noise, reference_frames },
+            texture_seed,
+            force,
+        ),
+        Command::Eval { dataset, json, config, method, no_screening } => {
+            tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening)
         }
-        Command::Eval { dataset, json, config, method, no_screening } => tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening),
         Command::EvalTable { out, json, count, seed, sets, methods, config, keep } => {
-            tiltcam::app::eval_table(tiltcam::app::EvalTableArgs { out, json, count, seed, sets, methods, config, keep })
+            tiltcam::app::eval_table(tiltcam::app::EvalTableArgs {
+                out,
+                json,
+                count,
+                seed,
+                sets,
+                methods,
+                config,
+                keep,
+            })
         }
         Command::Calibrate(a) => tiltcam::app::commission::calibrate_command(&a),
         Command::Reference(a) => tiltcam::app::commission::reference_command(&a),

@@ -3,13 +3,13 @@
 //! the refinement cuts them several times, no wrong angle is valid, and a
 //! mostly hidden platform is never made valid by the refinement.
 
+use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
 use tiltcam::stages::chain::{synthetic_reference, Chain, VisionConfig};
 use tiltcam::telemetry::ErrorStats;
-use std::sync::Arc;
 
 #[test]
 fn tilts_within_ten_degrees_are_measured_to_a_tenth_of_a_degree() {
@@ -39,7 +39,12 @@ fn tilts_within_ten_degrees_are_measured_to_a_tenth_of_a_degree() {
             continue;
         }
         let (ex, ey) = (r.outcome.tilt_x_deg - tilt.tilt_x_deg, r.outcome.tilt_y_deg - tilt.tilt_y_deg);
-        assert!(ex.abs() < 0.5 && ey.abs() < 0.5, "frame {i}: valid but wrong: {tilt:?} measured ({}, {})", r.outcome.tilt_x_deg, r.outcome.tilt_y_deg);
+        assert!(
+            ex.abs() < 0.5 && ey.abs() < 0.5,
+            "frame {i}: valid but wrong: {tilt:?} measured ({}, {})",
+            r.outcome.tilt_x_deg,
+            r.outcome.tilt_y_deg
+        );
         stats.add(ex, ey);
     }
     let rms = stats.rms();
@@ -60,7 +65,12 @@ fn scene() -> (CameraModel, Renderer, VisionConfig, Arc<tiltcam::reference::Refe
 
 /// How many of `pairs` are good matches: the true pose (`rot`, `t`) puts
 /// their 3D point within 3 px of their pixel.
-fn good_pairs(cam: &CameraModel, rot: &nalgebra::Rotation3<f64>, t: &nalgebra::Vector3<f64>, pairs: &[tiltcam::geometry::Correspondence]) -> usize {
+fn good_pairs(
+    cam: &CameraModel,
+    rot: &nalgebra::Rotation3<f64>,
+    t: &nalgebra::Vector3<f64>,
+    pairs: &[tiltcam::geometry::Correspondence],
+) -> usize {
     let k = cam.intrinsics();
     pairs.iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count()
 }
@@ -98,9 +108,18 @@ fn refined_keyframes_are_at_least_five_times_more_accurate_than_orb_alone() {
     let mut used = 0;
     for (i, (tilt, img)) in rendered_frames(&renderer, 30, 4242).iter().enumerate() {
         let r = refined.measure(img, i as u64).unwrap();
-        assert!(r.outcome.valid, "frame {i} {tilt:?}: refined keyframe invalid (reason {}, refinement {:?})", r.outcome.reason, r.refine.verdict);
+        assert!(
+            r.outcome.valid,
+            "frame {i} {tilt:?}: refined keyframe invalid (reason {}, refinement {:?})",
+            r.outcome.reason, r.refine.verdict
+        );
         let (ex, ey) = (r.outcome.tilt_x_deg - tilt.tilt_x_deg, r.outcome.tilt_y_deg - tilt.tilt_y_deg);
-        assert!(ex.abs() < 0.5 && ey.abs() < 0.5, "frame {i}: valid but wrong: {tilt:?} measured ({}, {})", r.outcome.tilt_x_deg, r.outcome.tilt_y_deg);
+        assert!(
+            ex.abs() < 0.5 && ey.abs() < 0.5,
+            "frame {i}: valid but wrong: {tilt:?} measured ({}, {})",
+            r.outcome.tilt_x_deg,
+            r.outcome.tilt_y_deg
+        );
         fine.add(ex, ey);
         used += (r.refine.verdict == RefineVerdict::Refined) as usize;
         assert!(r.refine.stats.tracked <= r.refine.stats.attempted);
@@ -114,7 +133,10 @@ fn refined_keyframes_are_at_least_five_times_more_accurate_than_orb_alone() {
     eprintln!("refined: rms {rf:?} max {:?} ({used}/30 refined); ORB alone: rms {rc:?}", fine.max_abs());
     assert!(used >= 28, "only {used} of 30 keyframes used their refined pairs");
     assert!(rf.tilt_x <= 0.01 && rf.tilt_y <= 0.01, "refined rms {rf:?}");
-    assert!(rf.tilt_x * 5.0 <= rc.tilt_x && rf.tilt_y * 5.0 <= rc.tilt_y, "refined rms {rf:?} is not well below ORB's {rc:?}");
+    assert!(
+        rf.tilt_x * 5.0 <= rc.tilt_x && rf.tilt_y * 5.0 <= rc.tilt_y,
+        "refined rms {rf:?} is not well below ORB's {rc:?}"
+    );
 }
 
 #[test]
@@ -139,11 +161,20 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
             let (x, y) = (k % w, k / w);
             if x < w * 65 / 100 {
                 let block = ((x / 3) * 7919 + (y / 3) * 104729) as u64;
-                *p = if i % 2 == 0 { 90 + (k % 5) as u8 } else { 30 + (block.wrapping_mul(2654435761) >> 7 & 0xbf) as u8 };
+                *p = if i % 2 == 0 {
+                    90 + (k % 5) as u8
+                } else {
+                    30 + (block.wrapping_mul(2654435761) >> 7 & 0xbf) as u8
+                };
             }
         }
         let r = chain.measure(&img, i as u64).unwrap();
-        assert_ne!(r.refine.verdict, RefineVerdict::Refined, "frame {i} {tilt:?}: refined pairs used with 65 % of the view hidden ({:?})", r.refine.stats);
+        assert_ne!(
+            r.refine.verdict,
+            RefineVerdict::Refined,
+            "frame {i} {tilt:?}: refined pairs used with 65 % of the view hidden ({:?})",
+            r.refine.stats
+        );
         if r.outcome.valid {
             // Only the ORB measurement may stand, as it would without refinement.
             assert!(r.refine.seed.valid, "frame {i}: refinement promoted an invalid ORB measurement");
@@ -159,7 +190,10 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
         let st = refiner.refine(&rect, &Se3::new(rot, t), &mut out).unwrap();
         let st = if st.lost || st.fb_checked { st } else { refiner.check_backward(&rect, &mut out).unwrap() };
         let share = st.tracked as f64 / st.attempted.max(1) as f64;
-        assert!(st.lost || share < RefineConfig::default().min_coverage, "frame {i}: {share:.2} of the points found with 65 % of the view hidden ({st:?})");
+        assert!(
+            st.lost || share < RefineConfig::default().min_coverage,
+            "frame {i}: {share:.2} of the points found with 65 % of the view hidden ({st:?})"
+        );
     }
     eprintln!("hidden platform: {verdicts:?}");
 }
@@ -186,7 +220,11 @@ fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_goo
     let guided = Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(Some(&env), &reference);
     let all = reference.len() as f64;
     eprintln!("candidates per frame feature: {:.1} of {all}", guided.mean_candidates());
-    assert!(guided.mean_candidates() < 0.2 * all, "{} of {all} reference features per frame feature", guided.mean_candidates());
+    assert!(
+        guided.mean_candidates() < 0.2 * all,
+        "{} of {all} reference features per frame feature",
+        guided.mean_candidates()
+    );
     // Guided and brute-force chains measure the same frames alike, and the guided one keeps cleaner matches.
     let brute = RefineConfig { envelope_tilt_deg: 0.0, ..RefineConfig::default() };
     let mut g = Chain::new(&cam, reference.clone(), &vision).unwrap();
@@ -198,13 +236,23 @@ fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_goo
         for (c, chain) in [&mut g, &mut b].into_iter().enumerate() {
             let r = chain.measure(img, i as u64).unwrap();
             assert!(r.outcome.valid, "frame {i} chain {c}: invalid ({})", r.outcome.reason);
-            assert!((r.outcome.tilt_x_deg - tilt.tilt_x_deg).abs() < 0.02 && (r.outcome.tilt_y_deg - tilt.tilt_y_deg).abs() < 0.02, "frame {i} chain {c}");
+            assert!(
+                (r.outcome.tilt_x_deg - tilt.tilt_x_deg).abs() < 0.02
+                    && (r.outcome.tilt_y_deg - tilt.tilt_y_deg).abs() < 0.02,
+                "frame {i} chain {c}"
+            );
             pairs[c] += chain.last_pairs().len();
             good[c] += good_pairs(&cam, &rot, &t, chain.last_pairs());
         }
     }
     let ratio = |c: usize| good[c] as f64 / pairs[c].max(1) as f64;
-    eprintln!("good-match ratio guided {:.3} ({} pairs), brute force {:.3} ({} pairs)", ratio(0), pairs[0], ratio(1), pairs[1]);
+    eprintln!(
+        "good-match ratio guided {:.3} ({} pairs), brute force {:.3} ({} pairs)",
+        ratio(0),
+        pairs[0],
+        ratio(1),
+        pairs[1]
+    );
     assert!(ratio(0) >= 0.98 && ratio(0) >= ratio(1), "guided {:.3}, brute force {:.3}", ratio(0), ratio(1));
 }
 
@@ -235,7 +283,11 @@ fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_
         let near_tilt = Tilt { tilt_x_deg: tilt.tilt_x_deg + 0.05, tilt_y_deg: tilt.tilt_y_deg - 0.05, ..*tilt };
         let (pr, pt) = renderer.pose(&near_tilt);
         for c in 0..2 {
-            let s = if c == 0 { matcher.match_frame_near(&reference, &kps[..n], &desc[..n], &mut pairs, &Se3::new(pr, pt)) } else { matcher.match_frame(&reference, &kps[..n], &desc[..n], &mut pairs) };
+            let s = if c == 0 {
+                matcher.match_frame_near(&reference, &kps[..n], &desc[..n], &mut pairs, &Se3::new(pr, pt))
+            } else {
+                matcher.match_frame(&reference, &kps[..n], &desc[..n], &mut pairs)
+            };
             assert_eq!(s.guided, c == 0);
             compared[c] += s.compared;
             screened[c] += s.screened;
@@ -256,9 +308,17 @@ fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_
     );
     assert!(compared[0] * 5 <= compared[1], "guided {} vs envelope {} comparisons", compared[0], compared[1]);
     assert!(screened[0] * 10 >= screened[1] * 9, "guided keeps as many pairs: {} vs {}", screened[0], screened[1]);
-    assert!(ratio(0) >= 0.98 && ratio(0) >= ratio(1), "good-match ratio guided {:.3}, envelope {:.3}", ratio(0), ratio(1));
+    assert!(
+        ratio(0) >= 0.98 && ratio(0) >= ratio(1),
+        "good-match ratio guided {:.3}, envelope {:.3}",
+        ratio(0),
+        ratio(1)
+    );
     let min = vision.matching.prior_min_pairs;
-    assert!(wrong_prior_pairs.iter().all(|&(p, _)| p < min), "a 20° wrong prior must find fewer than {min} pairs: {wrong_prior_pairs:?}");
+    assert!(
+        wrong_prior_pairs.iter().all(|&(p, _)| p < min),
+        "a 20° wrong prior must find fewer than {min} pairs: {wrong_prior_pairs:?}"
+    );
     let (p, g) = wrong_prior_pairs.iter().fold((0, 0), |a, &(p, g)| (a.0 + p, a.1 + g));
     assert!(g * 10 >= p * 9, "what a wrong prior finds is still mostly right: {g} good of {p}");
 }
@@ -270,16 +330,31 @@ fn keyframes_on_sensor_frames_match_and_measure_as_well_as_rectified_ones() {
     // whole frame rectified first, on the same frames.
     let (cam, renderer, vision, reference) = scene();
     assert!(vision.orb.sensor_frames, "on by default");
-    let rectified = VisionConfig { orb: tiltcam::stages::orb::OrbConfig { sensor_frames: false, ..vision.orb.clone() }, ..vision.clone() };
-    let mut chains = [Chain::new(&cam, reference.clone(), &vision).unwrap(), Chain::new(&cam, reference.clone(), &rectified).unwrap()];
+    let rectified = VisionConfig {
+        orb: tiltcam::stages::orb::OrbConfig { sensor_frames: false, ..vision.orb.clone() },
+        ..vision.clone()
+    };
+    let mut chains = [
+        Chain::new(&cam, reference.clone(), &vision).unwrap(),
+        Chain::new(&cam, reference.clone(), &rectified).unwrap(),
+    ];
     let (mut good, mut pairs, mut errs) = ([0usize; 2], [0usize; 2], [ErrorStats::default(), ErrorStats::default()]);
     for (i, (tilt, img)) in rendered_frames(&renderer, 24, 9090).iter().enumerate() {
         let (rot, t) = renderer.pose(tilt);
         for (c, chain) in chains.iter_mut().enumerate() {
             let r = chain.measure(img, i as u64).unwrap();
-            assert!(r.outcome.valid, "frame {i} chain {c}: invalid ({}, refinement {:?})", r.outcome.reason, r.refine.verdict);
+            assert!(
+                r.outcome.valid,
+                "frame {i} chain {c}: invalid ({}, refinement {:?})",
+                r.outcome.reason, r.refine.verdict
+            );
             let (ex, ey) = (r.outcome.tilt_x_deg - tilt.tilt_x_deg, r.outcome.tilt_y_deg - tilt.tilt_y_deg);
-            assert!(ex.abs() < 0.02 && ey.abs() < 0.02, "frame {i} chain {c}: {tilt:?} measured ({}, {})", r.outcome.tilt_x_deg, r.outcome.tilt_y_deg);
+            assert!(
+                ex.abs() < 0.02 && ey.abs() < 0.02,
+                "frame {i} chain {c}: {tilt:?} measured ({}, {})",
+                r.outcome.tilt_x_deg,
+                r.outcome.tilt_y_deg
+            );
             errs[c].add(ex, ey);
             pairs[c] += chain.last_pairs().len();
             good[c] += good_pairs(&cam, &rot, &t, chain.last_pairs());
@@ -287,8 +362,17 @@ fn keyframes_on_sensor_frames_match_and_measure_as_well_as_rectified_ones() {
     }
     let ratio = |c: usize| good[c] as f64 / pairs[c].max(1) as f64;
     let (rs, rr) = (errs[0].rms(), errs[1].rms());
-    eprintln!("sensor frames: {} pairs, good {:.3}, rms {rs:?}; rectified: {} pairs, good {:.3}, rms {rr:?}", pairs[0], ratio(0), pairs[1], ratio(1));
+    eprintln!(
+        "sensor frames: {} pairs, good {:.3}, rms {rs:?}; rectified: {} pairs, good {:.3}, rms {rr:?}",
+        pairs[0],
+        ratio(0),
+        pairs[1],
+        ratio(1)
+    );
     assert!(ratio(0) >= 0.97, "good-match ratio on sensor frames {:.3}", ratio(0));
     assert!(pairs[0] * 10 >= pairs[1] * 7, "sensor frames keep most pairs: {} vs {}", pairs[0], pairs[1]);
-    assert!(rs.tilt_x <= 1.3 * rr.tilt_x + 0.0005 && rs.tilt_y <= 1.3 * rr.tilt_y + 0.0005, "rms on sensor frames {rs:?} vs rectified {rr:?}");
+    assert!(
+        rs.tilt_x <= 1.3 * rr.tilt_x + 0.0005 && rs.tilt_y <= 1.3 * rr.tilt_y + 0.0005,
+        "rms on sensor frames {rs:?} vs rectified {rr:?}"
+    );
 }

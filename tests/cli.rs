@@ -2,7 +2,6 @@
 
 mod support;
 
-
 use support::tiltcam;
 
 #[test]
@@ -52,14 +51,22 @@ fn a_malformed_register_map_is_refused_naming_the_file_and_field_and_nothing_sta
     let dir = std::env::temp_dir().join(format!("tiltcam-cli-map-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let head = "[source]\nkind = \"synthetic\"\n[plc]\nmode = \"client\"\n[plc.client]\naddr = \"127.0.0.1:1502\"\n[plc.client.map]\n";
-    for (body, field) in [("word_order = \"dcba\"\n", "word_order"), ("base = 65530\n", "base"), ("version = 2\n", "version"), ("bsae = 0\n", "bsae")] {
+    for (body, field) in [
+        ("word_order = \"dcba\"\n", "word_order"),
+        ("base = 65530\n", "base"),
+        ("version = 2\n", "version"),
+        ("bsae = 0\n", "bsae"),
+    ] {
         let cfg = dir.join("cell.toml");
         std::fs::write(&cfg, format!("{head}{body}")).unwrap();
         let t0 = std::time::Instant::now();
         let out = tiltcam().args(["run", "--config"]).arg(&cfg).args(["--seconds", "5"]).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{body}: {err}");
-        assert!(err.contains("cell.toml") && err.contains(field), "{body}: the error must name the file and {field}: {err}");
+        assert!(
+            err.contains("cell.toml") && err.contains(field),
+            "{body}: the error must name the file and {field}: {err}"
+        );
         assert!(!String::from_utf8_lossy(&out.stdout).contains("summary"), "{body}: nothing may start");
         assert!(t0.elapsed() < std::time::Duration::from_secs(5), "{body}: refused only after {:?}", t0.elapsed());
     }

@@ -16,7 +16,9 @@ use tiltcam::camera::chessboard::{Board, BoardRenderer, BoardSize};
 use tiltcam::camera::files::{fsyaml, read_camera_yaml, write_camera_yaml};
 use tiltcam::camera::live::LiveConfig;
 use tiltcam::camera::CameraModel;
-use tiltcam::dataset::{read_reference_yaml, write_png_gray, write_synthetic_dataset, Dataset, PngLoader, SynthKind, SynthOptions};
+use tiltcam::dataset::{
+    read_reference_yaml, write_png_gray, write_synthetic_dataset, Dataset, PngLoader, SynthKind, SynthOptions,
+};
 use tiltcam::reference::file::read_keyframe;
 use tiltcam::source::synthetic::{Renderer, SceneConfig};
 use tiltcam::source::{FrameMeta, FrameSource, SourceError};
@@ -92,7 +94,15 @@ fn calibrate_command_writes_opencv_and_ros_files_that_read_back() {
     };
     let out = temp("cal-cli");
     let (yaml, ros) = (out.join("camera.yaml"), out.join("camera_info.yaml"));
-    let o = tiltcam().args(["calibrate", "--board", "9x6", "--square", "24", "--images"]).arg(&dir).arg("--out").arg(&yaml).arg("--ros-out").arg(&ros).output().unwrap();
+    let o = tiltcam()
+        .args(["calibrate", "--board", "9x6", "--square", "24", "--images"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(&yaml)
+        .arg("--ros-out")
+        .arg(&ros)
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}\n{}", stdout, String::from_utf8_lossy(&o.stderr));
     eprintln!("{stdout}");
@@ -103,11 +113,20 @@ fn calibrate_command_writes_opencv_and_ros_files_that_read_back() {
     let cv = read_camera_yaml(&dir.join("opencv_calibration.yaml")).unwrap();
     assert!(rel(a.fx, cv.fx) < 0.005 && rel(a.cy, cv.cy) < 0.005);
     let text = std::fs::read_to_string(&yaml).unwrap();
-    assert!(text.starts_with("%YAML:1.0\n---\nimage_width: 720\n") && text.contains("per_view_reprojection_errors: [ "), "{text}");
+    assert!(
+        text.starts_with("%YAML:1.0\n---\nimage_width: 720\n") && text.contains("per_view_reprojection_errors: [ "),
+        "{text}"
+    );
 
     // --fix-k3 gives OpenCV's CALIB_FIX_K3 result (opencv_calibration_fix_k3.yaml)
     let k3 = out.join("k3.yaml");
-    let o = tiltcam().args(["calibrate", "--board", "9x6", "--fix-k3", "--images"]).arg(&dir).arg("--out").arg(&k3).output().unwrap();
+    let o = tiltcam()
+        .args(["calibrate", "--board", "9x6", "--fix-k3", "--images"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(&k3)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let c = read_camera_yaml(&k3).unwrap();
     let cvk = read_camera_yaml(&dir.join("opencv_calibration_fix_k3.yaml")).unwrap();
@@ -129,10 +148,19 @@ fn a_folder_without_a_usable_board_fails_plainly() {
     let o = tiltcam().args(["calibrate", "--images"]).arg(&dir).arg("--out").arg(out.join("c.yaml")).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("no image shows the whole 4x6 board (14 images looked at)") && err.contains("INNER corners"), "{err}");
+    assert!(
+        err.contains("no image shows the whole 4x6 board (14 images looked at)") && err.contains("INNER corners"),
+        "{err}"
+    );
     assert!(!out.join("c.yaml").exists());
     // a folder without images
-    let o = tiltcam().args(["calibrate", "--board", "9x6", "--images"]).arg(&out).arg("--out").arg(out.join("c.yaml")).output().unwrap();
+    let o = tiltcam()
+        .args(["calibrate", "--board", "9x6", "--images"])
+        .arg(&out)
+        .arg("--out")
+        .arg(out.join("c.yaml"))
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("no images (looked for jpg"), "{err}");
     std::fs::remove_dir_all(&out).ok();
@@ -141,10 +169,17 @@ fn a_folder_without_a_usable_board_fails_plainly() {
 #[test]
 fn live_calibration_without_a_camera_says_so() {
     let out = temp("live-nocam");
-    let o = tiltcam().args(["calibrate", "--live", "--device", "/dev/video-tiltcam-none", "--board", "9x6", "--out"]).arg(out.join("c.yaml")).output().unwrap();
+    let o = tiltcam()
+        .args(["calibrate", "--live", "--device", "/dev/video-tiltcam-none", "--board", "9x6", "--out"])
+        .arg(out.join("c.yaml"))
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
-    assert!(err.contains("/dev/video-tiltcam-none") && err.contains("no such device") && err.contains("plugged in"), "{err}");
+    assert!(
+        err.contains("/dev/video-tiltcam-none") && err.contains("no such device") && err.contains("plugged in"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&out).ok();
 }
 
@@ -234,7 +269,13 @@ fn live_view_selection_on_rendered_frames_recovers_the_camera() {
     cfg.target_coverage = 0.75;
     let session = collect_live_views(&mut src, board.size(), cfg, 600.0, false).unwrap();
     let views = session.views();
-    eprintln!("{} views from {} frames, coverage {:.2}\n{}", views.len(), session.frames(), session.selector.coverage().fraction(), session.selector.coverage().map());
+    eprintln!(
+        "{} views from {} frames, coverage {:.2}\n{}",
+        views.len(),
+        session.frames(),
+        session.selector.coverage().fraction(),
+        session.selector.coverage().map()
+    );
     assert!(views.len() >= 12 && session.selector.coverage().fraction() >= 0.75);
     let cal = calibrate(&views, &board, cam.width, cam.height, &CalibrateOptions::default()).unwrap();
     let g = cal.camera;
@@ -270,12 +311,26 @@ fn measure_all(ds: &Dataset, kf: Arc<tiltcam::reference::ReferenceKeyframe>) -> 
 #[test]
 fn reference_from_a_given_pose_loads_and_measures_exactly_like_the_built_one() {
     let ds_dir = temp("ref-pose-ds");
-    write_synthetic_dataset(&ds_dir, SynthKind::Continuous, &SynthOptions { count: Some(8), seed: 5, progress: false, ..SynthOptions::default() }).unwrap();
+    write_synthetic_dataset(
+        &ds_dir,
+        SynthKind::Continuous,
+        &SynthOptions { count: Some(8), seed: 5, progress: false, ..SynthOptions::default() },
+    )
+    .unwrap();
     let ds = Dataset::open(&ds_dir).unwrap();
     let r = &ds.reference;
     let out = temp("ref-pose-out");
     let ext = r.platform_extent.unwrap();
-    let o = support::reference_with_pose(&ds_dir.join("camera.yaml"), &[ds.reference_image_path()], &r.plane_rvec, &r.plane_tvec, &ext, &out).output().unwrap();
+    let o = support::reference_with_pose(
+        &ds_dir.join("camera.yaml"),
+        &[ds.reference_image_path()],
+        &r.plane_rvec,
+        &r.plane_tvec,
+        &ext,
+        &out,
+    )
+    .output()
+    .unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
     eprintln!("{stdout}");
@@ -284,7 +339,9 @@ fn reference_from_a_given_pose_loads_and_measures_exactly_like_the_built_one() {
     // reference.yaml says the same pose; the folder is a dataset's head (camera.yaml + reference.yaml + image)
     let ry = read_reference_yaml(&out.join("reference.yaml")).unwrap();
     for i in 0..3 {
-        assert!((ry.plane_rvec[i] - r.plane_rvec[i]).abs() < 1e-12 && (ry.plane_tvec[i] - r.plane_tvec[i]).abs() < 1e-12);
+        assert!(
+            (ry.plane_rvec[i] - r.plane_rvec[i]).abs() < 1e-12 && (ry.plane_tvec[i] - r.plane_tvec[i]).abs() < 1e-12
+        );
     }
     assert_eq!(ry.platform_extent, r.platform_extent);
     assert_eq!(read_camera_yaml(&out.join("camera.yaml")).unwrap(), ds.camera);
@@ -313,7 +370,12 @@ fn reference_from_a_given_pose_loads_and_measures_exactly_like_the_built_one() {
 fn reference_from_a_chessboard_on_the_rendered_platform() {
     // The rendered cell's level platform, and the same with a 9x6 board (30 mm squares) laid at its centre, aligned with it.
     let ds_dir = temp("ref-board-ds");
-    write_synthetic_dataset(&ds_dir, SynthKind::Continuous, &SynthOptions { count: Some(12), seed: 9, progress: false, ..SynthOptions::default() }).unwrap();
+    write_synthetic_dataset(
+        &ds_dir,
+        SynthKind::Continuous,
+        &SynthOptions { count: Some(12), seed: 9, progress: false, ..SynthOptions::default() },
+    )
+    .unwrap();
     let ds = Dataset::open(&ds_dir).unwrap();
     let cam = ds.camera;
     let scene = SceneConfig::default();
@@ -337,7 +399,10 @@ fn reference_from_a_chessboard_on_the_rendered_platform() {
     let ext = scene.platform_extent;
     let teach = |image: &str, board_image: Option<&str>, out: &Path| {
         let mut c = tiltcam();
-        c.args(["reference", "--board", "9x6", "--square", "30", "--camera"]).arg(work.join("camera.yaml")).arg("--image").arg(work.join(image));
+        c.args(["reference", "--board", "9x6", "--square", "30", "--camera"])
+            .arg(work.join("camera.yaml"))
+            .arg("--image")
+            .arg(work.join(image));
         if let Some(b) = board_image {
             c.arg("--board-image").arg(work.join(b));
         }
@@ -377,7 +442,12 @@ fn reference_from_a_chessboard_on_the_rendered_platform() {
         }
     }
     let (rx, ry_) = ((se.0 / se.2 as f64).sqrt(), (se.1 / se.2 as f64).sqrt());
-    eprintln!("{} keyframe features; {}/{} valid; tilt RMS x {rx:.4}° y {ry_:.4}° against the board-made reference", n_kf, se.2, m.len());
+    eprintln!(
+        "{} keyframe features; {}/{} valid; tilt RMS x {rx:.4}° y {ry_:.4}° against the board-made reference",
+        n_kf,
+        se.2,
+        m.len()
+    );
     assert!(se.2 >= 11, "{m:?}");
     assert!(rx < 0.15 && ry_ < 0.15, "{rx} {ry_}");
     std::fs::remove_dir_all(&ds_dir).ok();
@@ -390,9 +460,18 @@ fn reference_refuses_bad_input_plainly() {
     let cam = CameraModel::study();
     write_camera_yaml(&work.join("camera.yaml"), &cam).unwrap();
     // a plain gray image: no board
-    write_png_gray(&work.join("plain.png"), cam.width, cam.height, &vec![128u8; (cam.width * cam.height) as usize]).unwrap();
+    write_png_gray(&work.join("plain.png"), cam.width, cam.height, &vec![128u8; (cam.width * cam.height) as usize])
+        .unwrap();
     let run = |args: &[&str]| {
-        let o = tiltcam().arg("reference").arg("--camera").arg(work.join("camera.yaml")).arg("--out").arg(work.join("out")).args(args).output().unwrap();
+        let o = tiltcam()
+            .arg("reference")
+            .arg("--camera")
+            .arg(work.join("camera.yaml"))
+            .arg("--out")
+            .arg(work.join("out"))
+            .args(args)
+            .output()
+            .unwrap();
         assert!(!o.status.success());
         String::from_utf8_lossy(&o.stderr).into_owned()
     };
@@ -407,11 +486,17 @@ fn reference_refuses_bad_input_plainly() {
         }
     }
     write_png_gray(&work.join("spot.png"), cam.width, cam.height, &spot).unwrap();
-    let e = run(&["--image", &work.join("spot.png").display().to_string(), "--plane-rvec=2.7,0,0", "--plane-tvec=0,0,0.9"]);
+    let e =
+        run(&["--image", &work.join("spot.png").display().to_string(), "--plane-rvec=2.7,0,0", "--plane-tvec=0,0,0.9"]);
     assert!(e.contains("features on the platform (need 40)"), "{e}");
     let e = run(&["--image", &work.join("spot.png").display().to_string(), "--board", "9x6", "--square", "30"]);
     assert!(e.contains("no 9x6 board found") && e.contains("INNER corners"), "{e}");
-    let e = run(&["--image", &work.join("spot.png").display().to_string(), "--plane-rvec=2.7,0,0", "--plane-tvec=0,0,-0.9"]);
+    let e = run(&[
+        "--image",
+        &work.join("spot.png").display().to_string(),
+        "--plane-rvec=2.7,0,0",
+        "--plane-tvec=0,0,-0.9",
+    ]);
     assert!(e.contains("in front of the camera"), "{e}");
     let e = run(&["--image", &plain, "--plane-rvec=2.7,0", "--plane-tvec=0,0,0.9"]);
     assert!(e.contains("expected 3 comma-separated numbers"), "{e}");
@@ -419,7 +504,12 @@ fn reference_refuses_bad_input_plainly() {
     assert!(e.contains("--board") || e.contains("--plane-rvec"), "{e}");
     // an image of another size than the calibration
     write_png_gray(&work.join("small.png"), 320, 240, &vec![128u8; 320 * 240]).unwrap();
-    let e = run(&["--image", &work.join("small.png").display().to_string(), "--plane-rvec=2.7,0,0", "--plane-tvec=0,0,0.9"]);
+    let e = run(&[
+        "--image",
+        &work.join("small.png").display().to_string(),
+        "--plane-rvec=2.7,0,0",
+        "--plane-tvec=0,0,0.9",
+    ]);
     assert!(e.contains("320x240, but the camera calibration is for 704x396"), "{e}");
     std::fs::remove_dir_all(&work).ok();
 }
@@ -445,7 +535,8 @@ fn a_v4l2_run_loads_the_keyframe_and_says_what_is_missing() {
     assert!(e.contains("nothere.tkf: file not found"), "{e}");
     // a real keyframe, taught from two frames of the still platform (averaged):
     // the reference is accepted, then the missing camera is named
-    let (mut level, mut level2) = (vec![0u8; (cam.width * cam.height) as usize], vec![0u8; (cam.width * cam.height) as usize]);
+    let (mut level, mut level2) =
+        (vec![0u8; (cam.width * cam.height) as usize], vec![0u8; (cam.width * cam.height) as usize]);
     let renderer = Renderer::new(&cam, &SceneConfig::default());
     renderer.render_reference(2.0, 1, 1, &mut level);
     renderer.render_reference(2.0, 2, 1, &mut level2);
@@ -453,10 +544,22 @@ fn a_v4l2_run_loads_the_keyframe_and_says_what_is_missing() {
     write_png_gray(&work.join("level2.png"), cam.width, cam.height, &level2).unwrap();
     let s = SceneConfig::default();
     let frames = [work.join("level.png"), work.join("level2.png")];
-    let o = support::reference_with_pose(&work.join("camera.yaml"), &frames, &s.plane_rvec, &s.plane_tvec, &s.platform_extent, &work.join("ref")).output().unwrap();
+    let o = support::reference_with_pose(
+        &work.join("camera.yaml"),
+        &frames,
+        &s.plane_rvec,
+        &s.plane_tvec,
+        &s.platform_extent,
+        &work.join("ref"),
+    )
+    .output()
+    .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let (_, _, taught) = tiltcam::dataset::read_png_gray(&work.join("ref/images/reference.png")).unwrap();
-    assert!(taught.iter().zip(level.iter().zip(&level2)).all(|(&t, (&a, &b))| t == ((a as u32 + b as u32 + 1) / 2) as u8), "reference.png is the frames' rounded mean");
+    assert!(
+        taught.iter().zip(level.iter().zip(&level2)).all(|(&t, (&a, &b))| t == ((a as u32 + b as u32 + 1) / 2) as u8),
+        "reference.png is the frames' rounded mean"
+    );
     let with_ref = format!("{base}[reference]\nfile = \"ref/reference.tkf\"\n");
     let e = err(&with_ref);
     assert!(e.contains("/dev/video-tiltcam-none") && e.contains("no such device"), "{e}");

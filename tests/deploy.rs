@@ -18,17 +18,29 @@ fn tmpdir(name: &str) -> PathBuf {
 }
 
 fn install(args: &[&str]) -> (Option<i32>, String, String) {
-    let out = Command::new("bash").arg(repo("deploy/install.sh")).args(["--binary", env!("CARGO_BIN_EXE_tiltcam")]).args(args).output().unwrap();
+    let out = Command::new("bash")
+        .arg(repo("deploy/install.sh"))
+        .args(["--binary", env!("CARGO_BIN_EXE_tiltcam")])
+        .args(args)
+        .output()
+        .unwrap();
     (out.status.code(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
 /// What the system has of tiltcam's installed pieces.
 fn system_state() -> Vec<(String, bool)> {
     let user = Command::new("getent").args(["passwd", "tiltcam"]).output().map(|o| o.status.success()).unwrap_or(false);
-    let mut v: Vec<(String, bool)> = ["/usr/bin/tiltcam", "/etc/tiltcam", "/var/lib/tiltcam", "/etc/systemd/system/tiltcam.service", "/etc/udev/rules.d/99-tiltcam-camera.rules", "/usr/share/doc/tiltcam"]
-        .iter()
-        .map(|p| (p.to_string(), Path::new(p).exists()))
-        .collect();
+    let mut v: Vec<(String, bool)> = [
+        "/usr/bin/tiltcam",
+        "/etc/tiltcam",
+        "/var/lib/tiltcam",
+        "/etc/systemd/system/tiltcam.service",
+        "/etc/udev/rules.d/99-tiltcam-camera.rules",
+        "/usr/share/doc/tiltcam",
+    ]
+    .iter()
+    .map(|p| (p.to_string(), Path::new(p).exists()))
+    .collect();
     v.push(("user tiltcam".into(), user));
     v
 }
@@ -53,7 +65,10 @@ fn install_dry_run_prints_every_step_and_changes_nothing() {
     ] {
         assert!(has(step), "no step with {step:?}:\n{out}");
     }
-    assert!(!cmds.iter().any(|c| c.contains("systemctl enable") || c.contains("systemctl start")), "it must not enable or start the service:\n{out}");
+    assert!(
+        !cmds.iter().any(|c| c.contains("systemctl enable") || c.contains("systemctl start")),
+        "it must not enable or start the service:\n{out}"
+    );
     assert!(out.contains("dry run: nothing changed"), "{out}");
     assert_eq!(system_state(), before, "the dry run changed the system");
     // a wrong option is an error
@@ -67,7 +82,9 @@ fn install_into_a_staging_root_lays_out_the_files_and_keeps_an_existing_config()
     let root = tmpdir("root");
     let (code, out, err) = install(&["--root", root.to_str().unwrap()]);
     assert_eq!(code, Some(0), "{out}{err}");
-    let mode = |p: &str| std::fs::metadata(root.join(p)).unwrap_or_else(|e| panic!("{p}: {e}\n{out}")).permissions().mode() & 0o7777;
+    let mode = |p: &str| {
+        std::fs::metadata(root.join(p)).unwrap_or_else(|e| panic!("{p}: {e}\n{out}")).permissions().mode() & 0o7777
+    };
     assert_eq!(mode("usr/bin/tiltcam"), 0o755);
     assert_eq!(mode("etc/tiltcam"), 0o750);
     assert_eq!(mode("etc/tiltcam/cell.toml"), 0o640);
@@ -77,14 +94,18 @@ fn install_into_a_staging_root_lays_out_the_files_and_keeps_an_existing_config()
     for doc in ["RT-TUNING.md", "README.md", "budget-example.toml"] {
         assert!(root.join("usr/share/doc/tiltcam").join(doc).is_file(), "{doc}");
     }
-    assert_eq!(std::fs::read(root.join("usr/bin/tiltcam")).unwrap(), std::fs::read(env!("CARGO_BIN_EXE_tiltcam")).unwrap());
+    assert_eq!(
+        std::fs::read(root.join("usr/bin/tiltcam")).unwrap(),
+        std::fs::read(env!("CARGO_BIN_EXE_tiltcam")).unwrap()
+    );
     let plant = std::fs::read_to_string(repo("rt-config/plant-cell.toml")).unwrap();
     assert_eq!(std::fs::read_to_string(root.join("etc/tiltcam/cell.toml")).unwrap(), plant);
     // the installed binary runs
     let v = Command::new(root.join("usr/bin/tiltcam")).arg("--version").output().unwrap();
     assert!(String::from_utf8_lossy(&v.stdout).starts_with("tiltcam "), "{v:?}");
     // a second install with another config keeps the cell's own
-    let (code, out, err) = install(&["--root", root.to_str().unwrap(), "--config", repo("rt-config/demo.toml").to_str().unwrap()]);
+    let (code, out, err) =
+        install(&["--root", root.to_str().unwrap(), "--config", repo("rt-config/demo.toml").to_str().unwrap()]);
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains("keeping the existing"), "{out}");
     assert_eq!(std::fs::read_to_string(root.join("etc/tiltcam/cell.toml")).unwrap(), plant);
@@ -104,9 +125,13 @@ fn unit_settings() -> BTreeMap<String, Vec<String>> {
 #[test]
 fn the_unit_has_the_appliance_settings_and_systemd_accepts_it() {
     let u = unit_settings();
-    let one = |k: &str| u.get(k).and_then(|v| v.last()).unwrap_or_else(|| panic!("{k}= missing in tiltcam.service")).as_str();
+    let one =
+        |k: &str| u.get(k).and_then(|v| v.last()).unwrap_or_else(|| panic!("{k}= missing in tiltcam.service")).as_str();
     assert_eq!(one("Type"), "notify");
-    assert_eq!(one("ExecStart"), "/usr/bin/tiltcam run --config /etc/tiltcam/cell.toml --report /var/lib/tiltcam/report");
+    assert_eq!(
+        one("ExecStart"),
+        "/usr/bin/tiltcam run --config /etc/tiltcam/cell.toml --report /var/lib/tiltcam/report"
+    );
     assert_eq!(one("User"), "tiltcam");
     assert_eq!(one("LimitMEMLOCK"), "infinity");
     assert_eq!(one("NoNewPrivileges"), "yes");
@@ -120,9 +145,15 @@ fn the_unit_has_the_appliance_settings_and_systemd_accepts_it() {
     // at the built binary, since /usr/bin/tiltcam is not installed here)
     let dir = tmpdir("unit");
     let unit = dir.join("tiltcam.service");
-    let text = std::fs::read_to_string(repo("deploy/tiltcam.service")).unwrap().replace("ExecStart=/usr/bin/tiltcam", &format!("ExecStart={}", env!("CARGO_BIN_EXE_tiltcam")));
+    let text = std::fs::read_to_string(repo("deploy/tiltcam.service"))
+        .unwrap()
+        .replace("ExecStart=/usr/bin/tiltcam", &format!("ExecStart={}", env!("CARGO_BIN_EXE_tiltcam")));
     std::fs::write(&unit, text).unwrap();
-    let out = Command::new("systemd-analyze").arg("verify").arg(&unit).output().expect("systemd-analyze (package systemd) is needed for this test");
+    let out = Command::new("systemd-analyze")
+        .arg("verify")
+        .arg(&unit)
+        .output()
+        .expect("systemd-analyze (package systemd) is needed for this test");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success() && err.trim().is_empty(), "systemd-analyze verify:\n{err}");
     // the check does catch a typo
@@ -140,7 +171,10 @@ fn the_udev_rule_sets_the_group_mode_and_the_stable_name() {
     // every field is KEY op "value", with == for matches and = / += for assignments
     let mut fields = BTreeMap::new();
     for f in rules[0].split(", ") {
-        let (k, op, v) = ["==", "+=", "="].iter().find_map(|op| f.split_once(op).map(|(k, v)| (k, *op, v))).unwrap_or_else(|| panic!("bad field {f:?}"));
+        let (k, op, v) = ["==", "+=", "="]
+            .iter()
+            .find_map(|op| f.split_once(op).map(|(k, v)| (k, *op, v)))
+            .unwrap_or_else(|| panic!("bad field {f:?}"));
         assert!(v.starts_with('"') && v.ends_with('"') && v.len() >= 2, "value not quoted: {f:?}");
         fields.insert(k.to_string(), (op, v.trim_matches('"').to_string()));
     }
@@ -167,7 +201,12 @@ fn the_debian_package_metadata_names_files_that_exist() {
         assert!(u32::from_str_radix(mode, 8).is_ok(), "{mode}");
         dests.push(dest.to_string());
     }
-    for d in ["usr/bin/", "lib/systemd/system/tiltcam.service", "lib/udev/rules.d/99-tiltcam-camera.rules", "etc/tiltcam/cell.toml"] {
+    for d in [
+        "usr/bin/",
+        "lib/systemd/system/tiltcam.service",
+        "lib/udev/rules.d/99-tiltcam-camera.rules",
+        "etc/tiltcam/cell.toml",
+    ] {
         assert!(dests.iter().any(|x| x == d), "no asset installed at {d}");
     }
     let scripts = repo(deb["maintainer-scripts"].as_str().unwrap());

@@ -25,7 +25,11 @@ fn small_set(dir: &Path, kind: SynthKind, count: usize) {
 #[test]
 fn synth_then_eval_measures_every_image_within_a_tenth_of_a_degree() {
     let dir = temp("eval-cont");
-    let out = tiltcam().args(["synth", "--kind", "continuous", "--count", "40", "--seed", "11", "--out"]).arg(&dir).output().unwrap();
+    let out = tiltcam()
+        .args(["synth", "--kind", "continuous", "--count", "40", "--seed", "11", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let out = tiltcam().args(["eval", "--json", "--dataset"]).arg(&dir).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -82,7 +86,15 @@ fn replay_through_the_pipeline_accounts_every_image() {
     cfg.source.looping = false;
     cfg.source.fps = 20.0;
     cfg.plc.mode = PlcMode::Off;
-    let s = run_appliance(&cfg, &RunOptions { seconds: Some(30.0), instance: Some(format!("test-replay-{}", std::process::id())), ..Default::default() }).unwrap();
+    let s = run_appliance(
+        &cfg,
+        &RunOptions {
+            seconds: Some(30.0),
+            instance: Some(format!("test-replay-{}", std::process::id())),
+            ..Default::default()
+        },
+    )
+    .unwrap();
     assert_eq!(s.frames.captured, 42, "{:?}", s.frames);
     assert!(s.frames.balanced(), "{:?}", s.frames);
     assert!(s.frames.measured >= 40, "{:?}", s.frames);
@@ -103,13 +115,26 @@ fn pnp_beats_the_baselines_and_screening_raises_the_good_match_ratio() {
     let hom = evaluate(&dir, &v, Method::Homography, true).unwrap();
     let raw = evaluate(&dir, &v, Method::Pnp, false).unwrap();
     eprintln!("pnp {:?} epipolar {:?} homography {:?}", pnp.rms_deg, epi.rms_deg, hom.rms_deg);
-    eprintln!("good-match ratio: screened {:.3}, unscreened {:.3}", pnp.good_match_ratio, pnp.good_match_ratio_unscreened);
+    eprintln!(
+        "good-match ratio: screened {:.3}, unscreened {:.3}",
+        pnp.good_match_ratio, pnp.good_match_ratio_unscreened
+    );
     // The study: PnP + LM had 90% lower error than the epipolar method.
     let worse = |a: f64, b: f64| a <= 0.1 * b;
-    assert!(worse(pnp.rms_deg.tilt_x, epi.rms_deg.tilt_x) && worse(pnp.rms_deg.tilt_y, epi.rms_deg.tilt_y), "pnp {:?} vs epipolar {:?}", pnp.rms_deg, epi.rms_deg);
+    assert!(
+        worse(pnp.rms_deg.tilt_x, epi.rms_deg.tilt_x) && worse(pnp.rms_deg.tilt_y, epi.rms_deg.tilt_y),
+        "pnp {:?} vs epipolar {:?}",
+        pnp.rms_deg,
+        epi.rms_deg
+    );
     assert!(pnp.rms_deg.tilt_x < hom.rms_deg.tilt_x && pnp.rms_deg.tilt_y < hom.rms_deg.tilt_y);
     // Screening (ratio test + NMS) raises the share of good matches.
-    assert!(pnp.good_match_ratio > pnp.good_match_ratio_unscreened + 0.1, "{} vs {}", pnp.good_match_ratio, pnp.good_match_ratio_unscreened);
+    assert!(
+        pnp.good_match_ratio > pnp.good_match_ratio_unscreened + 0.1,
+        "{} vs {}",
+        pnp.good_match_ratio,
+        pnp.good_match_ratio_unscreened
+    );
     assert!((raw.good_match_ratio - raw.good_match_ratio_unscreened).abs() < 1e-9);
     assert_eq!(pnp.valid_but_wrong, 0);
     std::fs::remove_dir_all(&dir).ok();
@@ -135,13 +160,18 @@ fn hard_and_refuse_sets_have_well_formed_truth_and_every_refused_frame_is_scored
     use tiltcam::dataset::{Dataset, Expect};
     let (hard, refuse) = (temp("hard"), temp("refuse"));
     for (kind, dir) in [("hard", &hard), ("refuse", &refuse)] {
-        let out = tiltcam().args(["synth", "--kind", kind, "--count", "1", "--seed", "5", "--out"]).arg(dir).output().unwrap();
+        let out = tiltcam()
+            .args(["synth", "--kind", kind, "--count", "1", "--seed", "5", "--out"])
+            .arg(dir)
+            .output()
+            .unwrap();
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         assert!(String::from_utf8_lossy(&out.stdout).contains("cases"), "{}", String::from_utf8_lossy(&out.stdout));
     }
 
     // the ground truth: one row per image, the cases in turn, expect as the preset says
-    for (dir, cases, expect) in [(&hard, &HARD_CASES[..], Expect::Valid), (&refuse, &REFUSE_CASES[..], Expect::Invalid)] {
+    for (dir, cases, expect) in [(&hard, &HARD_CASES[..], Expect::Valid), (&refuse, &REFUSE_CASES[..], Expect::Invalid)]
+    {
         let ds = Dataset::open(dir).unwrap();
         assert_eq!(ds.len(), cases.len());
         for (i, e) in ds.iter().enumerate() {
@@ -151,14 +181,26 @@ fn hard_and_refuse_sets_have_well_formed_truth_and_every_refused_frame_is_scored
             assert!(t.tilt.tilt_x_deg.abs() <= 10.0 && t.tilt.tilt_y_deg.abs() <= 10.0, "{}: {:?}", e.file, t.tilt);
         }
     }
-    let num = |r: &std::collections::HashMap<String, String>, k: &str| r[k].parse::<f64>().unwrap_or_else(|_| panic!("{k}: '{}' is not a number", r[k]));
+    let num = |r: &std::collections::HashMap<String, String>, k: &str| {
+        r[k].parse::<f64>().unwrap_or_else(|_| panic!("{k}: '{}' is not a number", r[k]))
+    };
     let rows = truth_rows(&hard);
     assert!(rows.iter().all(|r| !r.contains_key("expect")), "a hard set is all expect=valid: no expect column");
     for r in &rows {
-        assert!((0.6..=1.4).contains(&num(r, "gain")) && (1.0..=5.0).contains(&num(r, "noise_sigma")) && num(r, "offset").abs() <= 20.0, "{r:?}");
+        assert!(
+            (0.6..=1.4).contains(&num(r, "gain"))
+                && (1.0..=5.0).contains(&num(r, "noise_sigma"))
+                && num(r, "offset").abs() <= 20.0,
+            "{r:?}"
+        );
         match r["case"].as_str() {
-            "occluder" => assert!((0.04..=0.41).contains(&num(r, "occlusion")) && num(r, "platform_hidden") <= 0.51, "{r:?}"),
-            "combined" => assert!(num(r, "occlusion") <= 0.26 && num(r, "glare_peak") >= 250.0 && num(r, "motion_px") >= 1.0, "{r:?}"),
+            "occluder" => {
+                assert!((0.04..=0.41).contains(&num(r, "occlusion")) && num(r, "platform_hidden") <= 0.51, "{r:?}")
+            }
+            "combined" => assert!(
+                num(r, "occlusion") <= 0.26 && num(r, "glare_peak") >= 250.0 && num(r, "motion_px") >= 1.0,
+                "{r:?}"
+            ),
             "defocus" => assert!((0.7..=2.0).contains(&num(r, "defocus_px")), "{r:?}"),
             "vibration" => assert!((0.05..=0.3).contains(&num(r, "vibration_deg")), "{r:?}"),
             _ => {}
@@ -171,11 +213,18 @@ fn hard_and_refuse_sets_have_well_formed_truth_and_every_refused_frame_is_scored
 
     // deterministic by --seed
     let again = temp("hard-again");
-    let out = tiltcam().args(["synth", "--kind", "hard", "--count", "1", "--seed", "5", "--out"]).arg(&again).output().unwrap();
+    let out = tiltcam()
+        .args(["synth", "--kind", "hard", "--count", "1", "--seed", "5", "--out"])
+        .arg(&again)
+        .output()
+        .unwrap();
     assert!(out.status.success());
     for i in 0..HARD_CASES.len() {
         let f = format!("images/{i:06}.png");
-        assert!(std::fs::read(hard.join(&f)).unwrap() == std::fs::read(again.join(&f)).unwrap(), "{f} differs between two runs with seed 5");
+        assert!(
+            std::fs::read(hard.join(&f)).unwrap() == std::fs::read(again.join(&f)).unwrap(),
+            "{f} differs between two runs with seed 5"
+        );
     }
     assert_eq!(std::fs::read(hard.join("truth.csv")).unwrap(), std::fs::read(again.join("truth.csv")).unwrap());
 
@@ -230,7 +279,8 @@ fn a_frame_marked_expect_invalid_but_measured_valid_is_valid_but_wrong() {
     assert_eq!(v["valid"], 6, "these are ordinary frames: {v}");
     assert_eq!(v["valid_but_wrong"], 3);
     assert_eq!(v["error_images"], 3);
-    let wrong: Vec<&str> = v["valid_but_wrong_images"].as_array().unwrap().iter().map(|w| w["file"].as_str().unwrap()).collect();
+    let wrong: Vec<&str> =
+        v["valid_but_wrong_images"].as_array().unwrap().iter().map(|w| w["file"].as_str().unwrap()).collect();
     assert_eq!(wrong, ["images/000001.png", "images/000003.png", "images/000005.png"]);
     std::fs::remove_dir_all(&dir).ok();
 }

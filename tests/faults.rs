@@ -26,7 +26,12 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
     // All eight faults, one every 2.5 s, 0.8 s each (the PLC stays away 1.25 s).
     let plan = FaultPlan::parse("all", 2.5, 0.8).unwrap();
     let seconds = plan.first_after.as_secs_f64() + plan.every.as_secs_f64() * plan.faults.len() as f64;
-    let opts = RunOptions { seconds: Some(seconds), instance: Some(format!("test-faults-{}", std::process::id())), faults: Some(plan), ..Default::default() };
+    let opts = RunOptions {
+        seconds: Some(seconds),
+        instance: Some(format!("test-faults-{}", std::process::id())),
+        faults: Some(plan),
+        ..Default::default()
+    };
     let s = run_appliance(&cfg, &opts).unwrap();
     let report = s.faults.as_ref().expect("a fault report");
     report.print();
@@ -39,7 +44,9 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
     for r in &report.faults {
         assert!(r.skipped.is_none(), "{r:?}");
         if r.fault.must_be_visible() {
-            let p = r.visible_after_periods.unwrap_or_else(|| panic!("{} never showed in the registers: {r:?}", r.fault.name()));
+            let p = r
+                .visible_after_periods
+                .unwrap_or_else(|| panic!("{} never showed in the registers: {r:?}", r.fault.name()));
             assert!(p <= 2.0, "{} showed after {p:.2} frame periods: {r:?}", r.fault.name());
         }
         assert_eq!(r.valid_measurements_of_faulty_frames, 0, "{r:?}");
@@ -68,7 +75,9 @@ fn run_with_injected_faults_writes_the_fault_report_and_exits_0() {
     let dir = std::env::temp_dir().join(format!("tiltcam-faults-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let out = Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-        .args(["run", "--config"]).arg(support::repo_file("rt-config/demo.toml")).args(["--seconds", "6.5"])
+        .args(["run", "--config"])
+        .arg(support::repo_file("rt-config/demo.toml"))
+        .args(["--seconds", "6.5"])
         .args(["--inject-faults", "camera_stall,black_frames", "--fault-every", "2.5", "--fault-duration", "0.8"])
         .arg("--report")
         .arg(&dir)
@@ -77,9 +86,13 @@ fn run_with_injected_faults_writes_the_fault_report_and_exits_0() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "exit {:?}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("fault injection") && stdout.contains("passed 2/2"), "{stdout}");
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("faults.json")).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("faults.json")).unwrap()).unwrap();
     let faults = v["faults"].as_array().unwrap();
-    assert_eq!(faults.iter().map(|f| f["fault"].as_str().unwrap()).collect::<Vec<_>>(), ["camera_stall", "black_frames"]);
+    assert_eq!(
+        faults.iter().map(|f| f["fault"].as_str().unwrap()).collect::<Vec<_>>(),
+        ["camera_stall", "black_frames"]
+    );
     assert!(faults.iter().all(|f| f["ok"] == true && f["visible_after_ms"].as_f64().is_some()), "{v}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -87,7 +100,9 @@ fn run_with_injected_faults_writes_the_fault_report_and_exits_0() {
 #[test]
 fn an_unknown_fault_is_refused_before_anything_starts() {
     let out = Command::new(env!("CARGO_BIN_EXE_tiltcam"))
-        .args(["run", "--config"]).arg(support::repo_file("rt-config/demo.toml")).args(["--seconds", "5", "--inject-faults", "camera_stall,meteor"])
+        .args(["run", "--config"])
+        .arg(support::repo_file("rt-config/demo.toml"))
+        .args(["--seconds", "5", "--inject-faults", "camera_stall,meteor"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

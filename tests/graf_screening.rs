@@ -62,16 +62,28 @@ fn hamming(a: &[u8; 32], b: &[u8; 32]) -> u32 {
 
 /// Mutual nearest neighbours (OpenCV's BFMatcher crossCheck) over tiltcam's features.
 fn cross_checked(r: &Feats, f: &Feats) -> Vec<(usize, usize)> {
-    let nearest = |q: &[u8; 32], set: &[[u8; 32]]| set.iter().enumerate().min_by_key(|(_, d)| hamming(q, d)).map(|(j, _)| j).unwrap();
-    (0..f.desc.len()).filter_map(|i| {
-        let j = nearest(&f.desc[i], &r.desc);
-        (nearest(&r.desc[j], &f.desc) == i).then_some((j, i))
-    }).collect()
+    let nearest = |q: &[u8; 32], set: &[[u8; 32]]| {
+        set.iter().enumerate().min_by_key(|(_, d)| hamming(q, d)).map(|(j, _)| j).unwrap()
+    };
+    (0..f.desc.len())
+        .filter_map(|i| {
+            let j = nearest(&f.desc[i], &r.desc);
+            (nearest(&r.desc[j], &f.desc) == i).then_some((j, i))
+        })
+        .collect()
 }
 
 /// The keyframe of img1: its features, with the pixel itself as the "plane point".
 fn keyframe_of(r: &Feats, w: u32, h: u32) -> ReferenceKeyframe {
-    let cam = CameraModel { width: w, height: h, fx: 1000.0, fy: 1000.0, cx: w as f64 / 2.0, cy: h as f64 / 2.0, dist: [0.0; 5] };
+    let cam = CameraModel {
+        width: w,
+        height: h,
+        fx: 1000.0,
+        fy: 1000.0,
+        cx: w as f64 / 2.0,
+        cy: h as f64 / 2.0,
+        dist: [0.0; 5],
+    };
     ReferenceKeyframe {
         plane: PlanePose::from_rvec_tvec([0.0; 3], [0.0, 0.0, 1.0], [0.0; 3], None),
         intrinsics: cam.intrinsics(),
@@ -106,10 +118,13 @@ fn opencv_recipe(pa: &Path, pb: &Path, h: &Matrix3<f64>) -> (usize, usize) {
     let bf = BFMatcher::create(core::NORM_HAMMING, true).unwrap();
     let mut ms = Vector::<DMatch>::new();
     bf.train_match(&da, &db, &mut ms, &core::no_array()).unwrap();
-    let g = ms.iter().filter(|m| {
-        let (p, q) = (ka.get(m.query_idx as usize).unwrap().pt(), kb.get(m.train_idx as usize).unwrap().pt());
-        good(h, p.x as f64, p.y as f64, q.x as f64, q.y as f64)
-    }).count();
+    let g = ms
+        .iter()
+        .filter(|m| {
+            let (p, q) = (ka.get(m.query_idx as usize).unwrap().pt(), kb.get(m.train_idx as usize).unwrap().pt());
+            good(h, p.x as f64, p.y as f64, q.x as f64, q.y as f64)
+        })
+        .count();
     (ms.len(), g)
 }
 
@@ -121,7 +136,11 @@ fn screening_raises_the_good_match_ratio_on_the_real_graf_scene() {
     };
     let (w, hgt, img1) = read_png_gray(&dir.join("img1.png")).unwrap();
     let cv1 = tiltcam::camera::chessboard::read_gray(&dir.join("img1.png")).unwrap();
-    eprintln!("png loader vs imread+cvtColor: {} of {} pixels differ", cv1.pixels.iter().zip(&img1).filter(|(a, b)| a != b).count(), img1.len());
+    eprintln!(
+        "png loader vs imread+cvtColor: {} of {} pixels differ",
+        cv1.pixels.iter().zip(&img1).filter(|(a, b)| a != b).count(),
+        img1.len()
+    );
     let orb_cfg = OrbConfig::default();
     let r = extract(&mut OrbExtractor::for_reference(&orb_cfg).unwrap(), &img1, w, hgt);
     let kf = keyframe_of(&r, w, hgt);
@@ -134,7 +153,10 @@ fn screening_raises_the_good_match_ratio_on_the_real_graf_scene() {
         let f = extract(&mut OrbExtractor::new(&orb_cfg).unwrap(), &imgk, w, hgt);
         let (cv_n, cv_g) = opencv_recipe(&dir.join("img1.png"), &dir.join(format!("img{k}.png")), &h);
         let xc = cross_checked(&r, &f);
-        let xc_g = xc.iter().filter(|(j, i)| good(&h, r.kps[*j].x as f64, r.kps[*j].y as f64, f.kps[*i].x as f64, f.kps[*i].y as f64)).count();
+        let xc_g = xc
+            .iter()
+            .filter(|(j, i)| good(&h, r.kps[*j].x as f64, r.kps[*j].y as f64, f.kps[*i].x as f64, f.kps[*i].y as f64))
+            .count();
         let (_, ro_n, ro_g) = screened(&kf, &f, &ratio_only, &h);
         let (_, sc_n, sc_g) = screened(&kf, &f, &MatchConfig::default(), &h);
         let q = |g: usize, n: usize| g as f64 / n.max(1) as f64;

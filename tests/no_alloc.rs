@@ -57,7 +57,11 @@ fn the_measurement_chain_allocates_nothing_per_frame() {
     let (renderer, mut chain, n) = synthetic_chain();
     let frames: Vec<Vec<u8>> = (0..12u64)
         .map(|i| {
-            let t = Tilt { tilt_x_deg: (i as f64 * 0.7).sin() * 8.0, tilt_y_deg: (i as f64 * 0.4).cos() * 6.0, yaw_deg: 0.1 };
+            let t = Tilt {
+                tilt_x_deg: (i as f64 * 0.7).sin() * 8.0,
+                tilt_y_deg: (i as f64 * 0.4).cos() * 6.0,
+                yaw_deg: 0.1,
+            };
             let mut f = vec![0u8; n];
             renderer.render(&renderer.frame_params(t, i as f64 / 30.0, i, 2.0, 1), &mut f);
             f
@@ -97,13 +101,19 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
     let v = VisionConfig::default();
     let reference = Arc::new(synthetic_reference(&renderer, &v.orb).unwrap());
     // Seeds (rectified frame, ORB pose) from the unrefined chain.
-    let mut chain = Chain::with_refine(&cam, reference.clone(), &v, &RefineConfig { enabled: false, ..RefineConfig::default() }).unwrap();
+    let mut chain =
+        Chain::with_refine(&cam, reference.clone(), &v, &RefineConfig { enabled: false, ..RefineConfig::default() })
+            .unwrap();
     let n = (cam.width * cam.height) as usize;
     // The chain may run on sensor frames (`[orb] sensor_frames`): the refiner wants the whole rectified frame.
     let und = tiltcam::stages::undistort::Undistorter::new(&cam).unwrap();
     let seeds: Vec<(Vec<u8>, tiltcam::geometry::Se3)> = (0..10u64)
         .map(|i| {
-            let t = Tilt { tilt_x_deg: (i as f64 * 0.9).sin() * 9.0, tilt_y_deg: (i as f64 * 0.5).cos() * 7.0, yaw_deg: -0.2 };
+            let t = Tilt {
+                tilt_x_deg: (i as f64 * 0.9).sin() * 9.0,
+                tilt_y_deg: (i as f64 * 0.5).cos() * 7.0,
+                yaw_deg: -0.2,
+            };
             let mut f = vec![0u8; n];
             renderer.render(&renderer.frame_params(t, i as f64 / 30.0, i, 3.0, 2), &mut f);
             assert!(chain.measure(&f, i).unwrap().outcome.valid, "seed frame {i} must be measured");
@@ -113,7 +123,8 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
         })
         .collect();
     for fb in [FbCheck::Auto, FbCheck::Always] {
-        let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig { fb_check: fb, ..RefineConfig::default() }).unwrap();
+        let mut refiner =
+            KeyframeRefiner::new(&reference, &cam, &RefineConfig { fb_check: fb, ..RefineConfig::default() }).unwrap();
         let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
         let mut run = |(rect, pose): &(Vec<u8>, tiltcam::geometry::Se3)| {
             let st = refiner.refine(rect, pose, &mut out).unwrap();
@@ -140,7 +151,10 @@ fn tracked_frames_allocate_nothing() {
     use tiltcam::stages::track::Tracker;
     // The struct defaults (OpenCV's LK in the sensor image) and the demo's
     // tracking (our LK of warped tiles in per-track rectified boxes).
-    let demo = tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("rt-config/demo.toml")).unwrap().vision();
+    let demo =
+        tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("rt-config/demo.toml"))
+            .unwrap()
+            .vision();
     for (name, v) in [("struct defaults", VisionConfig::default()), ("rt-config/demo.toml", demo)] {
         let (renderer, mut chain, n) = synthetic_chain_with(&v);
         let profile = TiltProfile::demo();
@@ -162,7 +176,10 @@ fn tracked_frames_allocate_nothing() {
             tracked += (r.kind == FRAME_KIND_TRACKED && r.outcome.valid) as usize;
         }
         let per_frame = (allocations() - before) as f64 / 40.0;
-        assert!(tracked >= 30, "{name}: the sequence must be tracked for the count to mean anything ({tracked} valid tracked frames)");
+        assert!(
+            tracked >= 30,
+            "{name}: the sequence must be tracked for the count to mean anything ({tracked} valid tracked frames)"
+        );
         assert_eq!(per_frame, 0.0, "{name}: {per_frame} Rust heap allocations per frame of a tracked sequence");
     }
     let (renderer, _, n) = synthetic_chain();
@@ -176,11 +193,19 @@ fn tracked_frames_allocate_nothing() {
         let (r, t) = renderer.pose(&Tilt { tilt_x_deg: x, tilt_y_deg: 0.0, yaw_deg: 0.0 });
         Se3::new(r, t)
     };
-    let pairs: Vec<Correspondence> = reference.pixels.iter().zip(&reference.points).map(|(px, p)| Correspondence { u: px[0], v: px[1], x: p[0], y: p[1], z: p[2], score: 1.0 }).collect();
+    let pairs: Vec<Correspondence> = reference
+        .pixels
+        .iter()
+        .zip(&reference.points)
+        .map(|(px, p)| Correspondence { u: px[0], v: px[1], x: p[0], y: p[1], z: p[2], score: 1.0 })
+        .collect();
     tr.seed(&pairs, &vec![true; pairs.len()], &pose(0.0), None).unwrap();
     let render = |x: f64| {
         let mut f = vec![0u8; n];
-        renderer.render(&renderer.frame_params(Tilt { tilt_x_deg: x, tilt_y_deg: 0.0, yaw_deg: 0.0 }, 0.0, 3, 2.0, 1), &mut f);
+        renderer.render(
+            &renderer.frame_params(Tilt { tilt_x_deg: x, tilt_y_deg: 0.0, yaw_deg: 0.0 }, 0.0, 3, 2.0, 1),
+            &mut f,
+        );
         f
     };
     let (near, far) = (render(0.5), render(9.0));

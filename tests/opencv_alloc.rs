@@ -137,7 +137,13 @@ fn snap(read: CountsFn) -> Snap {
         read(&mut c);
         libc::getrusage(libc::RUSAGE_SELF, &mut ru);
     }
-    Snap { c, rust_allocs: RUST_ALLOCS.with(|c| c.get()), rust_frees: RUST_FREES.with(|c| c.get()), minflt: ru.ru_minflt, majflt: ru.ru_majflt }
+    Snap {
+        c,
+        rust_allocs: RUST_ALLOCS.with(|c| c.get()),
+        rust_frees: RUST_FREES.with(|c| c.get()),
+        minflt: ru.ru_minflt,
+        majflt: ru.ru_majflt,
+    }
 }
 
 /// One window's difference, C/C++ only (Rust's own calls subtracted).
@@ -298,7 +304,9 @@ fn apply_config(config: &str) {
             // tiltcam's helper (src/rt/memory.rs): no trim, no mmap, 64 MiB of heap touched.
             "prefault" => tiltcam::rt::memory::prefault_heap(64 << 20),
             // As the appliance with `lock_memory = true`.
-            "mlock" => assert_eq!(unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) }, 0, "mlockall refused"),
+            "mlock" => {
+                assert_eq!(unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) }, 0, "mlockall refused")
+            }
             other => panic!("unknown configuration part '{other}'"),
         }
     }
@@ -352,7 +360,9 @@ fn child_stages(config: &str) {
     m.measure("undistort", WARM, n, |i| und.apply(&s.frames[i], &mut rect).unwrap());
     // A keyframe near a prior pose: only the platform's box (about its size here).
     // SAFETY: rect has w*h bytes, exclusively borrowed for the call.
-    m.measure("undistort box (keyframe near a prior)", WARM, n, |i| unsafe { und.apply_box_raw(&s.frames[i], rect.as_mut_ptr(), [48, 0, 656, h]) }.unwrap());
+    m.measure("undistort box (keyframe near a prior)", WARM, n, |i| {
+        unsafe { und.apply_box_raw(&s.frames[i], rect.as_mut_ptr(), [48, 0, 656, h]) }.unwrap()
+    });
     let rects: Vec<Vec<u8>> = s
         .frames
         .iter()
@@ -390,12 +400,17 @@ fn child_stages(config: &str) {
         let st = tracker.track(&s.frames[j], &s.poses[j - 1], &mut out).unwrap();
         tracked_ok += (st.tracked >= s.vision.tracking.min_tracks) as usize;
     });
-    assert!(tracked_ok * 10 >= n * 9, "the tracker must really track for its count to mean anything ({tracked_ok}/{n})");
+    assert!(
+        tracked_ok * 10 >= n * 9,
+        "the tracker must really track for its count to mean anything ({tracked_ok}/{n})"
+    );
 
     // The whole chain: every frame a keyframe (Chain::measure, what eval runs) …
     let mut chain = Chain::new(&s.cam, s.reference.clone(), &s.vision).unwrap();
     let mut valid = 0usize;
-    m.measure("chain keyframe (measure)", WARM, nk, |i| valid += chain.measure(&s.frames[i], i as u64).unwrap().outcome.valid as usize);
+    m.measure("chain keyframe (measure)", WARM, nk, |i| {
+        valid += chain.measure(&s.frames[i], i as u64).unwrap().outcome.valid as usize
+    });
     assert_eq!(valid, WARM + nk, "every keyframe must be measured");
     // … and the sequence with tracking (Chain::measure_next), split by kind.
     // The warm-up ends on a forced keyframe: one near a fresh prior pose,
@@ -417,7 +432,12 @@ fn child_stages(config: &str) {
     }
     let tracked: Vec<usize> = (WARM..s.frames.len()).filter(|&i| kinds[i] == FRAME_KIND_TRACKED).collect();
     let keyed: Vec<usize> = (WARM..s.frames.len()).filter(|&i| kinds[i] != FRAME_KIND_TRACKED).collect();
-    assert!(tracked.len() > n / 2 && !keyed.is_empty(), "the sequence must hold keyframes and tracked frames ({} / {})", keyed.len(), tracked.len());
+    assert!(
+        tracked.len() > n / 2 && !keyed.is_empty(),
+        "the sequence must hold keyframes and tracked frames ({} / {})",
+        keyed.len(),
+        tracked.len()
+    );
     let mut per_frame: Vec<Delta> = Vec::with_capacity(s.frames.len());
     let read = m.read;
     for i in WARM..s.frames.len() {
@@ -454,25 +474,77 @@ fn child_stages(config: &str) {
     let k = Mat::from_slice_2d(&[[s.cam.fx, 0.0, s.cam.cx], [0.0, s.cam.fy, s.cam.cy], [0.0, 0.0, 1.0]]).unwrap();
     let dist = Mat::from_slice(&s.cam.dist).unwrap();
     let (mut map1, mut map2) = (Mat::default(), Mat::default());
-    opencv::calib3d::init_undistort_rectify_map(&k, &dist, &core::no_array(), &k, Size::new(w as i32, h as i32), core::CV_16SC2, &mut map1, &mut map2).unwrap();
-    let srcs: Vec<_> = s.frames.iter().map(|f| Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, f).unwrap()).collect();
+    opencv::calib3d::init_undistort_rectify_map(
+        &k,
+        &dist,
+        &core::no_array(),
+        &k,
+        Size::new(w as i32, h as i32),
+        core::CV_16SC2,
+        &mut map1,
+        &mut map2,
+    )
+    .unwrap();
+    let srcs: Vec<_> =
+        s.frames.iter().map(|f| Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, f).unwrap()).collect();
     let mut rect_buf = vec![0u8; npx];
     // SAFETY: rect_buf outlives the header and is not otherwise used meanwhile.
-    let mut dst = unsafe { Mat::new_rows_cols_with_data_unsafe(h as i32, w as i32, core::CV_8UC1, rect_buf.as_mut_ptr().cast(), core::Mat_AUTO_STEP).unwrap() };
+    let mut dst = unsafe {
+        Mat::new_rows_cols_with_data_unsafe(
+            h as i32,
+            w as i32,
+            core::CV_8UC1,
+            rect_buf.as_mut_ptr().cast(),
+            core::Mat_AUTO_STEP,
+        )
+        .unwrap()
+    };
     m.measure("cv::remap (16SC2 map, headers held)", WARM, n, |i| {
-        imgproc::remap(&srcs[i], &mut dst, &map1, &map2, imgproc::INTER_LINEAR, core::BORDER_CONSTANT, Scalar::all(0.0)).unwrap();
+        imgproc::remap(
+            &srcs[i],
+            &mut dst,
+            &map1,
+            &map2,
+            imgproc::INTER_LINEAR,
+            core::BORDER_CONSTANT,
+            Scalar::all(0.0),
+        )
+        .unwrap();
     });
     let (mut fx, mut fy) = (Mat::default(), Mat::default());
-    opencv::calib3d::init_undistort_rectify_map(&k, &dist, &core::no_array(), &k, Size::new(w as i32, h as i32), core::CV_32FC1, &mut fx, &mut fy).unwrap();
+    opencv::calib3d::init_undistort_rectify_map(
+        &k,
+        &dist,
+        &core::no_array(),
+        &k,
+        Size::new(w as i32, h as i32),
+        core::CV_32FC1,
+        &mut fx,
+        &mut fy,
+    )
+    .unwrap();
     m.measure("cv::remap (32FC1 maps, headers held)", WARM, n, |i| {
-        imgproc::remap(&srcs[i], &mut dst, &fx, &fy, imgproc::INTER_LINEAR, core::BORDER_CONSTANT, Scalar::all(0.0)).unwrap();
+        imgproc::remap(&srcs[i], &mut dst, &fx, &fy, imgproc::INTER_LINEAR, core::BORDER_CONSTANT, Scalar::all(0.0))
+            .unwrap();
     });
     drop(dst);
 
     // ORB as OrbExtractor builds it: 1800 candidates, 1 level, Harris.
     let oc = &s.vision.orb;
-    let mut det = ORB::create((oc.max_features * oc.oversample) as i32, oc.scale_factor, oc.levels, 31, 0, 2, ORB_ScoreType::HARRIS_SCORE, 31, oc.fast_threshold).unwrap();
-    let rect_mats: Vec<_> = rects.iter().map(|r| Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, r).unwrap()).collect();
+    let mut det = ORB::create(
+        (oc.max_features * oc.oversample) as i32,
+        oc.scale_factor,
+        oc.levels,
+        31,
+        0,
+        2,
+        ORB_ScoreType::HARRIS_SCORE,
+        31,
+        oc.fast_threshold,
+    )
+    .unwrap();
+    let rect_mats: Vec<_> =
+        rects.iter().map(|r| Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, r).unwrap()).collect();
     let mut cands: Vector<KeyPoint> = Vector::with_capacity(4096);
     let mut kept: Vector<KeyPoint> = Vector::with_capacity(oc.max_features);
     let mut descriptors = Mat::default();
@@ -488,7 +560,18 @@ fn child_stages(config: &str) {
     m.measure("cv::ORB::compute (600 keypoints)", WARM, nk, |i| {
         det.compute(&rect_mats[i], &mut kept, &mut descriptors).unwrap();
     });
-    let mut one = ORB::create(oc.max_features as i32, oc.scale_factor, oc.levels, 31, 0, 2, ORB_ScoreType::HARRIS_SCORE, 31, oc.fast_threshold).unwrap();
+    let mut one = ORB::create(
+        oc.max_features as i32,
+        oc.scale_factor,
+        oc.levels,
+        31,
+        0,
+        2,
+        ORB_ScoreType::HARRIS_SCORE,
+        31,
+        oc.fast_threshold,
+    )
+    .unwrap();
     m.measure("cv::ORB::detectAndCompute (600, 1 level, one call)", WARM, nk, |i| {
         cands.clear();
         one.detect_and_compute(&rect_mats[i], &core::no_array(), &mut cands, &mut descriptors, false).unwrap();
@@ -505,18 +588,48 @@ fn child_stages(config: &str) {
     let levels = tc.pyramid_levels;
     let ref_mat = Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &s.reference.image).unwrap();
     let mut ref_pyr: Vector<Mat> = Vector::new();
-    video::build_optical_flow_pyramid(&ref_mat, &mut ref_pyr, win, levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true).unwrap();
+    video::build_optical_flow_pyramid(
+        &ref_mat,
+        &mut ref_pyr,
+        win,
+        levels,
+        true,
+        core::BORDER_REFLECT_101,
+        core::BORDER_CONSTANT,
+        true,
+    )
+    .unwrap();
     let mut adjusted = Mat::default();
     m.measure("cv::Mat::convertTo (gain/offset, into a held Mat)", WARM, n, |i| {
         rect_mats[i].convert_to(&mut adjusted, core::CV_8U, 1.0 / 1.05, -2.0).unwrap();
     });
     let mut frame_pyr: Vector<Mat> = Vector::new();
     m.measure("cv::buildOpticalFlowPyramid (frame, no derivatives, held vector)", WARM, n, |i| {
-        video::build_optical_flow_pyramid(&rect_mats[i], &mut frame_pyr, win, levels, false, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true).unwrap();
+        video::build_optical_flow_pyramid(
+            &rect_mats[i],
+            &mut frame_pyr,
+            win,
+            levels,
+            false,
+            core::BORDER_REFLECT_101,
+            core::BORDER_CONSTANT,
+            true,
+        )
+        .unwrap();
     });
     let mut frame_pyr_d: Vector<Mat> = Vector::new();
     m.measure("cv::buildOpticalFlowPyramid (frame, with derivatives)", WARM, n, |i| {
-        video::build_optical_flow_pyramid(&rect_mats[i], &mut frame_pyr_d, win, levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true).unwrap();
+        video::build_optical_flow_pyramid(
+            &rect_mats[i],
+            &mut frame_pyr_d,
+            win,
+            levels,
+            true,
+            core::BORDER_REFLECT_101,
+            core::BORDER_CONSTANT,
+            true,
+        )
+        .unwrap();
     });
     let npts = tc.max_tracks.min(s.reference.pixels.len());
     let mut p0: Vector<Point2f> = Vector::with_capacity(npts);
@@ -532,41 +645,144 @@ fn child_stages(config: &str) {
     }
     let (mut st, mut stb): (Vector<u8>, Vector<u8>) = (Vector::with_capacity(npts), Vector::with_capacity(npts));
     let (mut er, mut erb): (Vector<f32>, Vector<f32>) = (Vector::with_capacity(npts), Vector::with_capacity(npts));
-    let crit = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, tc.max_iterations, tc.epsilon_px).unwrap();
-    video::build_optical_flow_pyramid(&rect_mats[1], &mut frame_pyr, win, levels, false, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true).unwrap();
-    video::build_optical_flow_pyramid(&rect_mats[1], &mut frame_pyr_d, win, levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true).unwrap();
+    let crit =
+        TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, tc.max_iterations, tc.epsilon_px).unwrap();
+    video::build_optical_flow_pyramid(
+        &rect_mats[1],
+        &mut frame_pyr,
+        win,
+        levels,
+        false,
+        core::BORDER_REFLECT_101,
+        core::BORDER_CONSTANT,
+        true,
+    )
+    .unwrap();
+    video::build_optical_flow_pyramid(
+        &rect_mats[1],
+        &mut frame_pyr_d,
+        win,
+        levels,
+        true,
+        core::BORDER_REFLECT_101,
+        core::BORDER_CONSTANT,
+        true,
+    )
+    .unwrap();
     m.measure("cv::calcOpticalFlowPyrLK forward (template pyramid with derivatives)", WARM, n, |_| {
         copy_points(&p0, &mut p1);
-        video::calc_optical_flow_pyr_lk(&ref_pyr, &frame_pyr, &p0, &mut p1, &mut st, &mut er, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
+        video::calc_optical_flow_pyr_lk(
+            &ref_pyr,
+            &frame_pyr,
+            &p0,
+            &mut p1,
+            &mut st,
+            &mut er,
+            win,
+            levels,
+            crit,
+            video::OPTFLOW_USE_INITIAL_FLOW,
+            1e-4,
+        )
+        .unwrap();
     });
     // With derivatives in the frame's pyramid, the forward pass takes it as its next image as well.
     m.measure("cv::calcOpticalFlowPyrLK forward (next = frame pyramid with derivatives)", WARM, n, |_| {
         copy_points(&p0, &mut p1);
-        video::calc_optical_flow_pyr_lk(&ref_pyr, &frame_pyr_d, &p0, &mut p1, &mut st, &mut er, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
+        video::calc_optical_flow_pyr_lk(
+            &ref_pyr,
+            &frame_pyr_d,
+            &p0,
+            &mut p1,
+            &mut st,
+            &mut er,
+            win,
+            levels,
+            crit,
+            video::OPTFLOW_USE_INITIAL_FLOW,
+            1e-4,
+        )
+        .unwrap();
     });
     // Same tracks either way (the proposal changes allocations, not results).
     let mut q1 = p0.clone();
     let (mut qs, mut qe): (Vector<u8>, Vector<f32>) = (Vector::new(), Vector::new());
-    video::calc_optical_flow_pyr_lk(&ref_pyr, &frame_pyr, &p0, &mut q1, &mut qs, &mut qe, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
+    video::calc_optical_flow_pyr_lk(
+        &ref_pyr,
+        &frame_pyr,
+        &p0,
+        &mut q1,
+        &mut qs,
+        &mut qe,
+        win,
+        levels,
+        crit,
+        video::OPTFLOW_USE_INITIAL_FLOW,
+        1e-4,
+    )
+    .unwrap();
     copy_points(&p0, &mut p1);
-    video::calc_optical_flow_pyr_lk(&ref_pyr, &frame_pyr_d, &p0, &mut p1, &mut st, &mut er, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
+    video::calc_optical_flow_pyr_lk(
+        &ref_pyr,
+        &frame_pyr_d,
+        &p0,
+        &mut p1,
+        &mut st,
+        &mut er,
+        win,
+        levels,
+        crit,
+        video::OPTFLOW_USE_INITIAL_FLOW,
+        1e-4,
+    )
+    .unwrap();
     for j in 0..p0.len() {
         let (a, b) = (q1.get(j).unwrap(), p1.get(j).unwrap());
-        assert!(qs.get(j).unwrap() == st.get(j).unwrap() && (a.x - b.x).abs() < 1e-3 && (a.y - b.y).abs() < 1e-3, "LK differs with derivatives in the next pyramid at point {j}");
+        assert!(
+            qs.get(j).unwrap() == st.get(j).unwrap() && (a.x - b.x).abs() < 1e-3 && (a.y - b.y).abs() < 1e-3,
+            "LK differs with derivatives in the next pyramid at point {j}"
+        );
     }
     // The object calcOpticalFlowPyrLK creates on every call, held instead.
-    let mut lk = video::SparsePyrLKOpticalFlow::create(win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
+    let mut lk =
+        video::SparsePyrLKOpticalFlow::create(win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
     m.measure("cv::SparsePyrLKOpticalFlow::calc forward (object held)", WARM, n, |_| {
         copy_points(&p0, &mut p1);
         lk.calc(&ref_pyr, &frame_pyr, &p0, &mut p1, &mut st, &mut er).unwrap();
     });
     m.measure("cv::calcOpticalFlowPyrLK backward (template = frame pyramid, no derivatives)", WARM, n, |_| {
         copy_points(&p0, &mut pb);
-        video::calc_optical_flow_pyr_lk(&frame_pyr, &ref_pyr, &p1, &mut pb, &mut stb, &mut erb, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
+        video::calc_optical_flow_pyr_lk(
+            &frame_pyr,
+            &ref_pyr,
+            &p1,
+            &mut pb,
+            &mut stb,
+            &mut erb,
+            win,
+            levels,
+            crit,
+            video::OPTFLOW_USE_INITIAL_FLOW,
+            1e-4,
+        )
+        .unwrap();
     });
     m.measure("cv::calcOpticalFlowPyrLK backward (frame pyramid with derivatives)", WARM, n, |_| {
         copy_points(&p0, &mut pb);
-        video::calc_optical_flow_pyr_lk(&frame_pyr_d, &ref_pyr, &p1, &mut pb, &mut stb, &mut erb, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
+        video::calc_optical_flow_pyr_lk(
+            &frame_pyr_d,
+            &ref_pyr,
+            &p1,
+            &mut pb,
+            &mut stb,
+            &mut erb,
+            win,
+            levels,
+            crit,
+            video::OPTFLOW_USE_INITIAL_FLOW,
+            1e-4,
+        )
+        .unwrap();
     });
 }
 
@@ -609,7 +825,12 @@ fn child_selfcheck() {
     let b = snap(read);
     let d = delta(&a, &b);
     println!("SELFCHECK vector_reserve allocs={} bytes={} rust={}", d.allocs, d.bytes, d.rust_allocs);
-    assert!(d.allocs >= 1 && d.bytes >= 1000 * std::mem::size_of::<KeyPoint>() as u64, "operator new (std::vector<KeyPoint>::reserve) not counted: {} allocs {} bytes", d.allocs, d.bytes);
+    assert!(
+        d.allocs >= 1 && d.bytes >= 1000 * std::mem::size_of::<KeyPoint>() as u64,
+        "operator new (std::vector<KeyPoint>::reserve) not counted: {} allocs {} bytes",
+        d.allocs,
+        d.bytes
+    );
     assert_eq!(d.rust_allocs, 0);
     drop(v);
     // cv::Mat data → cv::fastMalloc → posix_memalign.
@@ -617,8 +838,18 @@ fn child_selfcheck() {
     let mat = Mat::new_rows_cols_with_default(1000, 1000, core::CV_8U, Scalar::all(0.0)).unwrap();
     let b = snap(read);
     let d = delta(&a, &b);
-    println!("SELFCHECK mat_1000x1000 allocs={} bytes={} largest_bucket_hit={}", d.allocs, d.bytes, b.c.by_size[20] > a.c.by_size[20]);
-    assert!(d.allocs >= 1 && d.bytes >= 1_000_000, "cv::fastMalloc (posix_memalign) not counted: {} allocs {} bytes", d.allocs, d.bytes);
+    println!(
+        "SELFCHECK mat_1000x1000 allocs={} bytes={} largest_bucket_hit={}",
+        d.allocs,
+        d.bytes,
+        b.c.by_size[20] > a.c.by_size[20]
+    );
+    assert!(
+        d.allocs >= 1 && d.bytes >= 1_000_000,
+        "cv::fastMalloc (posix_memalign) not counted: {} allocs {} bytes",
+        d.allocs,
+        d.bytes
+    );
     drop(mat);
     let a = snap(read);
     // Rust's own allocation goes through malloc too: counted by both, subtracted.
@@ -626,7 +857,12 @@ fn child_selfcheck() {
     let b = snap(read);
     std::hint::black_box(&r);
     let d = delta(&a, &b);
-    println!("SELFCHECK rust_vec c_allocs={} rust_allocs={} c_raw={}", d.allocs, d.rust_allocs, b.c.allocs - a.c.allocs);
+    println!(
+        "SELFCHECK rust_vec c_allocs={} rust_allocs={} c_raw={}",
+        d.allocs,
+        d.rust_allocs,
+        b.c.allocs - a.c.allocs
+    );
     assert_eq!(d.rust_allocs, 1);
     assert_eq!(b.c.allocs - a.c.allocs, 1, "Rust's System allocator must reach the preloaded malloc");
     assert_eq!(d.allocs, 0, "after subtracting Rust's own call nothing is left");
@@ -656,7 +892,12 @@ fn counter_library() -> PathBuf {
         let src = support::repo_file("tests/support/malloc_counter.c");
         let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("libtiltcam_malloc_counter.so");
         let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
-        let o = Command::new(&cc).args(["-shared", "-fPIC", "-O2", "-Wall", "-o"]).arg(&out).arg(&src).output().unwrap_or_else(|e| panic!("running {cc}: {e} (the test needs a C compiler)"));
+        let o = Command::new(&cc)
+            .args(["-shared", "-fPIC", "-O2", "-Wall", "-o"])
+            .arg(&out)
+            .arg(&src)
+            .output()
+            .unwrap_or_else(|e| panic!("running {cc}: {e} (the test needs a C compiler)"));
         assert!(o.status.success(), "compiling {}: {}", src.display(), String::from_utf8_lossy(&o.stderr));
         out
     })
@@ -679,7 +920,10 @@ fn run_child(mode: &str, preload: bool) -> String {
 
 fn rows(text: &str) -> Vec<Row> {
     // The harness may print "test child ... " on the line the first row starts.
-    text.lines().filter_map(|l| l.find("ALLOC {").map(|i| &l[i + 6..])).map(|j| serde_json::from_str(j).unwrap()).collect()
+    text.lines()
+        .filter_map(|l| l.find("ALLOC {").map(|i| &l[i + 6..]))
+        .map(|j| serde_json::from_str(j).unwrap())
+        .collect()
 }
 
 #[test]
@@ -709,21 +953,37 @@ fn fmt_bytes(b: f64) -> String {
 /// OpenCV's allocations where they are known to happen.
 #[test]
 fn opencv_allocations_per_stage() {
-    let configs = ["threads1", "default", "threads0", "threads1+nooptim", "threads1+mallopt", "threads1+prefault", "threads1+mlock", "threads1+mlock+prefault"];
+    let configs = [
+        "threads1",
+        "default",
+        "threads0",
+        "threads1+nooptim",
+        "threads1+mallopt",
+        "threads1+prefault",
+        "threads1+mlock",
+        "threads1+mlock+prefault",
+    ];
     let mut all: BTreeMap<String, Vec<Row>> = BTreeMap::new();
     for c in configs {
         all.insert(c.to_string(), rows(&run_child(c, true)));
     }
     let main = &all["threads1"];
     println!("\nOpenCV (C/C++) allocations per call, steady state, set_num_threads(1) as in the appliance:");
-    println!("{:<78} {:>6} {:>10} {:>8} {:>12} {:>11} {:>9} {:>9}", "call", "calls", "allocs", "frees", "bytes", "largest", "minflt", "cpu_us");
+    println!(
+        "{:<78} {:>6} {:>10} {:>8} {:>12} {:>11} {:>9} {:>9}",
+        "call", "calls", "allocs", "frees", "bytes", "largest", "minflt", "cpu_us"
+    );
     for r in main {
         println!(
             "{:<78} {:>6} {:>5.1} {:>4} {:>8.1} {:>12} {:>11} {:>9.1} {:>9}",
             r.stage,
             r.calls,
             r.allocs_mean,
-            if r.allocs_min == r.allocs_max { format!("={}", r.allocs_min) } else { format!("{}-{}", r.allocs_min, r.allocs_max) },
+            if r.allocs_min == r.allocs_max {
+                format!("={}", r.allocs_min)
+            } else {
+                format!("{}-{}", r.allocs_min, r.allocs_max)
+            },
             r.frees_mean,
             fmt_bytes(r.bytes_mean),
             if r.largest > 0 { fmt_bytes(r.largest as f64) } else { "-".into() },
@@ -736,7 +996,15 @@ fn opencv_allocations_per_stage() {
         let s: Vec<String> = r.sizes.iter().map(|(b, c)| format!("<{}: {c:.1}", fmt_bytes(*b as f64))).collect();
         println!("  {:<76} {}", r.stage, s.join("  "));
     }
-    let stages = ["undistort", "undistort box (keyframe near a prior)", "orb", "track", "chain keyframe (measure)", "chain tracked frame (measure_next)", "chain keyframe (measure_next)"];
+    let stages = [
+        "undistort",
+        "undistort box (keyframe near a prior)",
+        "orb",
+        "track",
+        "chain keyframe (measure)",
+        "chain tracked frame (measure_next)",
+        "chain keyframe (measure_next)",
+    ];
     println!("\nper stage and configuration: allocations / minor page faults per call, steady state / minor faults over the 10 warm-up calls");
     print!("{:<36}", "stage");
     for c in configs {
@@ -757,7 +1025,11 @@ fn opencv_allocations_per_stage() {
             assert!(rs.iter().any(|r| r.stage == st), "{c}: stage {st} not measured");
         }
         for r in rs {
-            assert_eq!(r.rust_allocs, 0, "{c}: {}: the Rust side allocated {} times: the window is not all OpenCV", r.stage, r.rust_allocs);
+            assert_eq!(
+                r.rust_allocs, 0,
+                "{c}: {}: the Rust side allocated {} times: the window is not all OpenCV",
+                r.stage, r.rust_allocs
+            );
             assert!(r.calls > 0);
         }
     }
@@ -768,10 +1040,19 @@ fn opencv_allocations_per_stage() {
     let (orb, detect) = (get("orb"), get("cv::ORB::detect (1800, 1 level)"));
     assert!(detect.allocs_min >= 1 && detect.largest >= 700 * 396, "ORB's per-call pyramid not seen: {detect:?}");
     assert!(orb.allocs_mean >= detect.allocs_mean, "the ORB stage runs detect and more");
-    assert!(get("glue: Mat::new_rows_cols_with_data (a header on our bytes)").allocs_min >= 1, "a cv::Mat header is a C++ allocation");
+    assert!(
+        get("glue: Mat::new_rows_cols_with_data (a header on our bytes)").allocs_min >= 1,
+        "a cv::Mat header is a C++ allocation"
+    );
     assert!(get("chain keyframe (measure)").allocs_mean >= orb.allocs_mean, "the keyframe chain runs the ORB stage");
     // Frees balance allocations in steady state (nothing grows per frame).
     for r in main {
-        assert!((r.allocs_mean - r.frees_mean).abs() <= 1.0, "{}: {} allocs vs {} frees per call: something accumulates", r.stage, r.allocs_mean, r.frees_mean);
+        assert!(
+            (r.allocs_mean - r.frees_mean).abs() <= 1.0,
+            "{}: {} allocs vs {} frees per call: something accumulates",
+            r.stage,
+            r.allocs_mean,
+            r.frees_mean
+        );
     }
 }

@@ -11,7 +11,11 @@ use tiltcam::app::DEMO_CONFIG;
 #[test]
 fn synthetic_run_accounts_every_frame_and_measures_the_tilt() {
     let cfg = AppConfig::parse(DEMO_CONFIG, Path::new("demo.toml")).unwrap();
-    let opts = RunOptions { seconds: Some(4.0), instance: Some(format!("test-pipeline-{}", std::process::id())), ..Default::default() };
+    let opts = RunOptions {
+        seconds: Some(4.0),
+        instance: Some(format!("test-pipeline-{}", std::process::id())),
+        ..Default::default()
+    };
     let s = run_appliance(&cfg, &opts).unwrap();
     let f = &s.frames;
     eprintln!("{:?} rms {:?} max {:?} e2e {:?}", f, s.rms_deg, s.max_abs_deg, s.e2e_us);

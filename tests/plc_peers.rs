@@ -23,11 +23,14 @@ use tiltcam::plc::registers::{
     self, offset, AlarmCode, BlockInput, RegisterMapConfig, WordOrder, BLOCK_LEN, COMMAND_FORCE_KEYFRAME,
     COMMAND_RESULT_BUSY, COMMAND_RESULT_DONE, STATUS_KEYFRAME, STATUS_TRACKING, STATUS_VALID,
 };
-use tiltcam::plc::{LinkState, PlcClientConfig, PlcServer, PlcSimulator, PlcWriter, RegisterBank, WriterShared, WriterStats};
+use tiltcam::plc::{
+    LinkState, PlcClientConfig, PlcServer, PlcSimulator, PlcWriter, RegisterBank, WriterShared, WriterStats,
+};
 use tiltcam::rt::clock::monotonic_ns;
 use tiltcam::rt::latest::Latest;
 
-const SETUP_HINT: &str = "run tests/peers/setup-peers.sh (creates .venv-peers with pymodbus==3.16.1 and installs mbpoll)";
+const SETUP_HINT: &str =
+    "run tests/peers/setup-peers.sh (creates .venv-peers with pymodbus==3.16.1 and installs mbpoll)";
 
 fn repo() -> PathBuf {
     support::repo()
@@ -406,7 +409,10 @@ fn writer_survives_pymodbus_plc_going_away_and_coming_back() {
 #[test]
 fn writer_recovers_from_a_hung_pymodbus_plc() {
     let mut plc = PyPlc::start(free_port());
-    let cfg = PlcClientConfig { request_timeout: Duration::from_millis(100), ..test_cfg(plc.addr(), RegisterMapConfig::default()) };
+    let cfg = PlcClientConfig {
+        request_timeout: Duration::from_millis(100),
+        ..test_cfg(plc.addr(), RegisterMapConfig::default())
+    };
     let w = Running::start(cfg);
     w.src.publish(meas(1, 1.0, 1.0, FRAME_KIND_KEYFRAME, None));
     wait_until("first write", Duration::from_secs(10), || u(&plc.decoded(WordOrder::Abcd, 0), "frame_seq") == 1);
@@ -475,7 +481,13 @@ fn mbpoll_polls_tiltcam_server_mode() {
     let m = meas(77_000_123, -3.21, 8.765, FRAME_KIND_TRACKED, None);
     let mut block = [0u16; BLOCK_LEN];
     registers::encode(
-        &BlockInput { measurement: m, heartbeat: 40_000, latency_us: 12_345, alarm_code: AlarmCode::RealtimeUnavailable.code(), ..Default::default() },
+        &BlockInput {
+            measurement: m,
+            heartbeat: 40_000,
+            latency_us: 12_345,
+            alarm_code: AlarmCode::RealtimeUnavailable.code(),
+            ..Default::default()
+        },
         &map,
         &mut block,
     );
@@ -519,7 +531,10 @@ fn mbpoll_polls_tiltcam_server_mode() {
 fn mbpoll_reads_the_demo_simulator_fed_by_the_writer() {
     let sim = PlcSimulator::start("127.0.0.1:0").unwrap();
     let port = sim.local_addr().port();
-    let w = Running::start(PlcClientConfig { max_quiet_period: Duration::from_secs(5), ..test_cfg(sim.local_addr(), RegisterMapConfig::default()) });
+    let w = Running::start(PlcClientConfig {
+        max_quiet_period: Duration::from_secs(5),
+        ..test_cfg(sim.local_addr(), RegisterMapConfig::default())
+    });
     let m = meas(4242, 0.37, -2.5, FRAME_KIND_KEYFRAME, None);
     w.src.publish(m);
     wait_until("seq 4242 in the simulator", Duration::from_secs(10), || sim.decoded().frame_seq == 4242);
@@ -549,13 +564,29 @@ fn server_mode_serves_measurements_and_commands_to_mbpoll() {
     use tiltcam::plc::server::PlcServerConfig;
     let latest = Arc::new(Latest::new(Measurement::default()));
     let shared = WriterShared::new();
-    let cfg = ServeConfig { stale_after: Duration::from_secs(30), ..ServeConfig::new(PlcServerConfig { bind: "127.0.0.1:0".into(), ..Default::default() }) };
+    let cfg = ServeConfig {
+        stale_after: Duration::from_secs(30),
+        ..ServeConfig::new(PlcServerConfig { bind: "127.0.0.1:0".into(), ..Default::default() })
+    };
     let serve = ServerMode::start(cfg, latest.clone(), shared.clone()).unwrap();
     let port = serve.local_addr().port();
-    let m = Measurement { seq: 4242, t_capture_ns: monotonic_ns(), tilt_x_deg: -3.21, tilt_y_deg: 7.5, sigma_x_deg: 0.004, sigma_y_deg: 0.005, inliers: 180, valid: 1, kind: FRAME_KIND_KEYFRAME, ..Default::default() };
+    let m = Measurement {
+        seq: 4242,
+        t_capture_ns: monotonic_ns(),
+        tilt_x_deg: -3.21,
+        tilt_y_deg: 7.5,
+        sigma_x_deg: 0.004,
+        sigma_y_deg: 0.005,
+        inliers: 180,
+        valid: 1,
+        kind: FRAME_KIND_KEYFRAME,
+        ..Default::default()
+    };
     latest.publish(m);
     wait_until("the block is served", Duration::from_secs(5), || {
-        mbpoll_values(&["-r", "0", "-c", "22", "-t", "4"], port).map(|v| as_u16s(&v)[12..14] == [0, 4242]).unwrap_or(false)
+        mbpoll_values(&["-r", "0", "-c", "22", "-t", "4"], port)
+            .map(|v| as_u16s(&v)[12..14] == [0, 4242])
+            .unwrap_or(false)
     });
     let words = as_u16s(&mbpoll_values(&["-r", "0", "-c", "22", "-t", "4"], port).unwrap());
     let b = tiltcam::plc::registers::decode(&words, tiltcam::plc::registers::WordOrder::Abcd).unwrap();
@@ -570,7 +601,11 @@ fn server_mode_serves_measurements_and_commands_to_mbpoll() {
     // The PLC writes command 3 (force keyframe): the application gets it once, BUSY meanwhile, DONE after.
     mbpoll_values(&["-r", "20", "-t", "4", "--write", "3"], port).unwrap();
     wait_until("the command reaches the application", Duration::from_secs(5), || shared.take_command() == Some(3));
-    assert_eq!(as_u16s(&mbpoll_values(&["-r", "21", "-c", "1", "-t", "4"], port).unwrap())[0], 3, "command_result BUSY");
+    assert_eq!(
+        as_u16s(&mbpoll_values(&["-r", "21", "-c", "1", "-t", "4"], port).unwrap())[0],
+        3,
+        "command_result BUSY"
+    );
     shared.complete_command(1);
     wait_until("the command word is cleared", Duration::from_secs(5), || {
         mbpoll_values(&["-r", "20", "-c", "2", "-t", "4"], port).map(|v| as_u16s(&v) == [0, 1]).unwrap_or(false)
@@ -588,13 +623,15 @@ fn server_mode_enforces_its_allowlist_connection_limit_and_idle_timeout() {
     use tiltcam::plc::server::PlcServerConfig;
     let latest = Arc::new(Latest::new(Measurement::default()));
     // Only 127.0.0.2 may connect: mbpoll from 127.0.0.1 is refused.
-    let only_other = PlcServerConfig { bind: "127.0.0.1:0".into(), allow: vec!["127.0.0.2".parse().unwrap()], ..Default::default() };
+    let only_other =
+        PlcServerConfig { bind: "127.0.0.1:0".into(), allow: vec!["127.0.0.2".parse().unwrap()], ..Default::default() };
     let serve = ServerMode::start(ServeConfig::new(only_other), latest.clone(), WriterShared::new()).unwrap();
     assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], serve.local_addr().port()).is_err());
     assert!(serve.server().refused_connections() >= 1);
     serve.stop();
     // One connection at most, idle ones closed after 300 ms.
-    let limited = PlcServerConfig { bind: "127.0.0.1:0".into(), max_connections: 1, idle_timeout_ms: 300, ..Default::default() };
+    let limited =
+        PlcServerConfig { bind: "127.0.0.1:0".into(), max_connections: 1, idle_timeout_ms: 300, ..Default::default() };
     let serve = ServerMode::start(ServeConfig::new(limited), latest, WriterShared::new()).unwrap();
     let port = serve.local_addr().port();
     let mut idle = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
@@ -621,9 +658,18 @@ fn appliance_with_faults(
     adjust: impl FnOnce(&mut tiltcam::app::config::AppConfig, &mut tiltcam::app::appliance::RunOptions),
 ) -> std::thread::JoinHandle<tiltcam::app::appliance::Summary> {
     use tiltcam::app::appliance::{run_appliance, RunOptions};
-    let mut cfg = tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
-    let plan = tiltcam::faults::FaultPlan { count: Some(plan.split(',').count()), ..tiltcam::faults::FaultPlan::parse(plan, 2.5, 0.8).unwrap() };
-    let mut opts = RunOptions { seconds: Some(seconds), instance: Some(format!("peer-{name}-{}", std::process::id())), faults: Some(plan), ..Default::default() };
+    let mut cfg =
+        tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
+    let plan = tiltcam::faults::FaultPlan {
+        count: Some(plan.split(',').count()),
+        ..tiltcam::faults::FaultPlan::parse(plan, 2.5, 0.8).unwrap()
+    };
+    let mut opts = RunOptions {
+        seconds: Some(seconds),
+        instance: Some(format!("peer-{name}-{}", std::process::id())),
+        faults: Some(plan),
+        ..Default::default()
+    };
     adjust(&mut cfg, &mut opts);
     std::thread::spawn(move || run_appliance(&cfg, &opts).unwrap())
 }
@@ -651,12 +697,15 @@ fn injected_faults_reach_the_pymodbus_plc_and_writes_resume_after_it_returns() {
     let plc = PyPlc::start(port);
     let addr = plc.addr();
     // Faults at 1.25, 3.75 and 6.25 s; the PLC goes away at 9 s, back at 11 s.
-    let run = appliance_with_faults("pymodbus", "camera_stall,black_frames,stage_stall", 14.0, |_, o| o.plc_override = Some(addr));
+    let run = appliance_with_faults("pymodbus", "camera_stall,black_frames,stage_stall", 14.0, |_, o| {
+        o.plc_override = Some(addr)
+    });
     std::thread::sleep(Duration::from_secs(9));
     plc.kill();
     std::thread::sleep(Duration::from_secs(2));
     let mut plc = PyPlc::start(port);
-    let resumed = wait_until("the writer's first block in the restarted PLC", Duration::from_secs(5), || plc.dump().0 > 0);
+    let resumed =
+        wait_until("the writer's first block in the restarted PLC", Duration::from_secs(5), || plc.dump().0 > 0);
     eprintln!("writes resumed {} ms after the pymodbus PLC came back", resumed.as_millis());
     assert!(resumed <= Duration::from_secs(1), "writes resumed only after {resumed:?}");
     let s = run.join().unwrap();
@@ -710,17 +759,29 @@ fn plc_command_re_references_and_a_failed_one_raises_alarm_43_until_acknowledged
     use tiltcam::plc::registers::{COMMAND_ACK_ALARMS, COMMAND_RESULT_REFUSED, COMMAND_RE_REFERENCE};
     let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
     let mut plc = PyPlc::start(free_port());
-    let mut cfg = tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
+    let mut cfg =
+        tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
     cfg.source.profile = "constant:2.0,-1.5".into();
     // Black frames from 6 s to 9 s of the run.
-    let plan = tiltcam::faults::FaultPlan { count: Some(1), ..tiltcam::faults::FaultPlan::parse("black_frames", 12.0, 3.0).unwrap() };
-    let opts = RunOptions { seconds: Some(13.0), instance: Some(format!("peer-reref-{}", std::process::id())), plc_override: Some(plc.addr()), faults: Some(plan), ..Default::default() };
+    let plan = tiltcam::faults::FaultPlan {
+        count: Some(1),
+        ..tiltcam::faults::FaultPlan::parse("black_frames", 12.0, 3.0).unwrap()
+    };
+    let opts = RunOptions {
+        seconds: Some(13.0),
+        instance: Some(format!("peer-reref-{}", std::process::id())),
+        plc_override: Some(plc.addr()),
+        faults: Some(plan),
+        ..Default::default()
+    };
     let t0 = Instant::now();
     let run = std::thread::spawn(move || run_appliance(&cfg, &opts).unwrap());
     let order = WordOrder::Abcd;
     let reads = |plc: &mut PyPlc, x: f64, y: f64, tol: f64| {
         let d = plc.decoded(order, 0);
-        u(&d, "status") as u16 & STATUS_VALID != 0 && (f(&d, "tilt_x_real") - x).abs() < tol && (f(&d, "tilt_y_real") - y).abs() < tol
+        u(&d, "status") as u16 & STATUS_VALID != 0
+            && (f(&d, "tilt_x_real") - x).abs() < tol
+            && (f(&d, "tilt_y_real") - y).abs() < tol
     };
     wait_until("the PLC reads the tilted platform", Duration::from_secs(5), || reads(&mut plc, 2.0, -1.5, 0.1));
 
@@ -746,10 +807,16 @@ fn plc_command_re_references_and_a_failed_one_raises_alarm_43_until_acknowledged
         let r = plc.dump().1;
         r[20] == 0 && r[21] == COMMAND_RESULT_REFUSED
     });
-    wait_until("alarm 43", Duration::from_secs(1), || u(&plc.decoded(order, 0), "alarm_code") == AlarmCode::ReReferenceFailed.code() as i64);
+    wait_until("alarm 43", Duration::from_secs(1), || {
+        u(&plc.decoded(order, 0), "alarm_code") == AlarmCode::ReReferenceFailed.code() as i64
+    });
     // The frames clear: valid again against the first taught level, the alarm stays.
     wait_until("valid after the black frames", Duration::from_secs(6), || reads(&mut plc, 0.0, 0.0, 0.06));
-    assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), AlarmCode::ReReferenceFailed.code() as i64, "alarm 43 is latched");
+    assert_eq!(
+        u(&plc.decoded(order, 0), "alarm_code"),
+        AlarmCode::ReReferenceFailed.code() as i64,
+        "alarm 43 is latched"
+    );
     plc.set(offset::COMMAND, COMMAND_ACK_ALARMS);
     wait_until("alarms acknowledged", Duration::from_secs(3), || {
         let d = plc.decoded(order, 0);

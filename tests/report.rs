@@ -72,17 +72,24 @@ fn java_read(hlog: &Path) -> BTreeMap<String, (u64, u64, u64)> {
     assert!(Path::new(HDR_JAR).exists(), "{HDR_JAR} missing: {SETUP_HINT}");
     let script = support::repo_file("tests/peers/HlogCheck.java");
     let out = Command::new("java")
-        .args(["-cp", HDR_JAR]).arg(&script)
+        .args(["-cp", HDR_JAR])
+        .arg(&script)
         .arg(hlog)
         .output()
         .unwrap_or_else(|e| panic!("cannot run java: {e}; {SETUP_HINT}"));
     let text = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(out.status.success(), "Java HistogramLogReader failed on {}:\n{text}{}", hlog.display(), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "Java HistogramLogReader failed on {}:\n{text}{}",
+        hlog.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
     let mut m = BTreeMap::new();
     for l in text.lines().skip(1) {
         let mut it = l.split_whitespace();
         let tag = it.next().unwrap().to_string();
-        let kv: BTreeMap<&str, u64> = it.map(|f| f.split_once('=').unwrap()).map(|(k, v)| (k, v.parse().unwrap())).collect();
+        let kv: BTreeMap<&str, u64> =
+            it.map(|f| f.split_once('=').unwrap()).map(|(k, v)| (k, v.parse().unwrap())).collect();
         m.insert(tag, (kv["intervals"], kv["count"], kv["max"]));
     }
     m
@@ -199,7 +206,8 @@ fn reporter_writes_periodic_reports_and_a_final_one_that_adds_up() {
     let mut saw_periodic = false;
     while !threads.iter().all(|t| t.is_finished()) || !e2e_thread.is_finished() {
         if reporter.tick_if_due(monotonic_ns(), &snap).unwrap() && !saw_periodic {
-            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join(JSON_FILE)).unwrap()).unwrap();
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(dir.join(JSON_FILE)).unwrap()).unwrap();
             assert_eq!(v["complete"], false, "{v}");
             assert!(dir.join(TEXT_FILE).exists() && dir.join(PLOT_FILE).exists());
             saw_periodic = true;
@@ -207,7 +215,11 @@ fn reporter_writes_periodic_reports_and_a_final_one_that_adds_up() {
         std::thread::sleep(Duration::from_millis(5));
     }
     assert!(reporter.ticks() >= 3, "only {} periodic reports in 0.8 s every 150 ms", reporter.ticks());
-    let fin = RunHistograms { stages: threads.into_iter().map(|t| t.join().unwrap()).collect(), e2e_us: Some(e2e_thread.join().unwrap()), ..Default::default() };
+    let fin = RunHistograms {
+        stages: threads.into_iter().map(|t| t.join().unwrap()).collect(),
+        e2e_us: Some(e2e_thread.join().unwrap()),
+        ..Default::default()
+    };
     let meta = reporter.finish(monotonic_ns(), &snap, &fin).unwrap();
     assert!(meta.complete);
     assert_eq!(meta.stages["orb"].count, fin.stages[1].service_us.len());
@@ -281,7 +293,14 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
             }
             let allocs = ALLOCATIONS.load(Ordering::Relaxed) - before;
             COUNT_THIS_THREAD.with(|c| c.set(false));
-            (StageHistograms { name: tiltcam::stages::messages::STAGE_NAMES[stage].to_string(), service_us: service, wait_us: wait }, allocs)
+            (
+                StageHistograms {
+                    name: tiltcam::stages::messages::STAGE_NAMES[stage].to_string(),
+                    service_us: service,
+                    wait_us: wait,
+                },
+                allocs,
+            )
         }));
     }
     let mut e2e_rec = intervals.take_e2e_recorder().unwrap();
@@ -300,12 +319,17 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
     let plan = ReportPlan { dir: dir.clone(), every: Some(Duration::from_millis(100)) };
     let (c2, m2) = (captured.clone(), measured.clone());
     let stages = intervals.take_stage_collectors(&[STAGE_CAPTURE, STAGE_TRACK]);
-    let live = tiltcam::app::report_cmd::start_live_report(&plan, stages, intervals.take_e2e_collector(), move || Snapshot {
-        source: "live report test".into(),
-        frames: FrameCounts { captured: c2.load(Ordering::Relaxed), measured: m2.load(Ordering::Relaxed).min(c2.load(Ordering::Relaxed)), ..Default::default() },
-        ..Default::default()
-    })
-    .unwrap();
+    let live =
+        tiltcam::app::report_cmd::start_live_report(&plan, stages, intervals.take_e2e_collector(), move || Snapshot {
+            source: "live report test".into(),
+            frames: FrameCounts {
+                captured: c2.load(Ordering::Relaxed),
+                measured: m2.load(Ordering::Relaxed).min(c2.load(Ordering::Relaxed)),
+                ..Default::default()
+            },
+            ..Default::default()
+        })
+        .unwrap();
     // While the run goes on: periodic reports, marked as such.
     let t0 = Instant::now();
     let mut periodic = None;
@@ -325,9 +349,17 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
     for (h, allocs) in &results {
         assert_eq!(*allocs, 0, "{}: the stage side allocated {allocs} times", h.name);
     }
-    let fin = RunHistograms { stages: results.into_iter().map(|r| r.0).collect(), e2e_us: Some(e2e_thread.join().unwrap()), ..Default::default() };
+    let fin = RunHistograms {
+        stages: results.into_iter().map(|r| r.0).collect(),
+        e2e_us: Some(e2e_thread.join().unwrap()),
+        ..Default::default()
+    };
     let n = captured.load(Ordering::Relaxed);
-    let snap = Snapshot { source: "live report test".into(), frames: FrameCounts { captured: n, measured: n, ..Default::default() }, ..Default::default() };
+    let snap = Snapshot {
+        source: "live report test".into(),
+        frames: FrameCounts { captured: n, measured: n, ..Default::default() },
+        ..Default::default()
+    };
     let meta = live.finish(&snap, &fin).unwrap();
     assert!(meta.complete && meta.frames.accounting_exact, "{meta:?}");
     let log = Hlog::read(&dir.join(HLOG_FILE)).unwrap();
@@ -367,7 +399,12 @@ fn demo_report() -> &'static Path {
     DIR.get_or_init(|| {
         let dir = tmpdir("demo");
         let out = tiltcam().args(["demo", "--seconds", "3", "--every", "0", "--report"]).arg(&dir).output().unwrap();
-        assert!(out.status.success(), "demo --report failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "demo --report failed:\n{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
         dir
     })
 }
@@ -412,7 +449,14 @@ fn demo_report_has_every_file_and_the_documented_keys() {
     for label in ["p50", "p90", "p99", "p99.9", "p99.99", "max", "accounting exact"] {
         assert!(text.contains(label), "{label} missing:\n{text}");
     }
-    let e2e_row: Vec<u64> = text.lines().find(|l| l.trim_start().starts_with("e2e ")).unwrap().split_whitespace().skip(1).map(|x| x.parse().unwrap()).collect();
+    let e2e_row: Vec<u64> = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("e2e "))
+        .unwrap()
+        .split_whitespace()
+        .skip(1)
+        .map(|x| x.parse().unwrap())
+        .collect();
     assert_eq!(e2e_row, [p("count"), p("p50_us"), p("p90_us"), p("p99_us"), p("p999_us"), p("p9999_us"), p("max_us")]);
 }
 
@@ -433,7 +477,10 @@ fn demo_hlog_reads_back_with_the_crate_and_the_java_reader() {
         assert_eq!(h.value_at_quantile(0.99), s["p99_us"].as_u64().unwrap(), "{stage}");
         assert_eq!(java[stage.as_str()].1, count, "{stage}: Java reader count");
         assert_eq!(java[stage.as_str()].2, s["max_us"].as_u64().unwrap(), "{stage}: Java reader max");
-        assert!(java.contains_key(&format!("{stage}.wait")) || stage == "capture", "{stage}.wait tag missing: {java:?}");
+        assert!(
+            java.contains_key(&format!("{stage}.wait")) || stage == "capture",
+            "{stage}.wait tag missing: {java:?}"
+        );
     }
     assert_eq!(java["e2e"].1, v["e2e"]["count"].as_u64().unwrap());
     assert_eq!(java["e2e"].2, v["e2e"]["max_us"].as_u64().unwrap());
@@ -442,7 +489,8 @@ fn demo_hlog_reads_back_with_the_crate_and_the_java_reader() {
 #[test]
 fn report_command_renders_the_same_text_and_plot_again_and_the_plot_renders() {
     let dir = copy_report("rerender");
-    let (text, svg) = (std::fs::read_to_string(dir.join(TEXT_FILE)).unwrap(), std::fs::read_to_string(dir.join(PLOT_FILE)).unwrap());
+    let (text, svg) =
+        (std::fs::read_to_string(dir.join(TEXT_FILE)).unwrap(), std::fs::read_to_string(dir.join(PLOT_FILE)).unwrap());
     std::fs::remove_file(dir.join(TEXT_FILE)).unwrap();
     std::fs::remove_file(dir.join(PLOT_FILE)).unwrap();
     let out = tiltcam().arg("report").arg(&dir).output().unwrap();
@@ -452,11 +500,17 @@ fn report_command_renders_the_same_text_and_plot_again_and_the_plot_renders() {
     assert_eq!(std::fs::read_to_string(dir.join(PLOT_FILE)).unwrap(), svg);
     // rsvg-convert renders it: a PNG of the SVG's size
     let png = dir.join("plot.png");
-    let r = Command::new("rsvg-convert").arg("-o").arg(&png).arg(dir.join(PLOT_FILE)).output().unwrap_or_else(|e| panic!("rsvg-convert: {e}; {SETUP_HINT}"));
+    let r = Command::new("rsvg-convert")
+        .arg("-o")
+        .arg(&png)
+        .arg(dir.join(PLOT_FILE))
+        .output()
+        .unwrap_or_else(|e| panic!("rsvg-convert: {e}; {SETUP_HINT}"));
     assert!(r.status.success(), "rsvg-convert rejected the plot: {}", String::from_utf8_lossy(&r.stderr));
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
-    let (w, h) = (u32::from_be_bytes(bytes[16..20].try_into().unwrap()), u32::from_be_bytes(bytes[20..24].try_into().unwrap()));
+    let (w, h) =
+        (u32::from_be_bytes(bytes[16..20].try_into().unwrap()), u32::from_be_bytes(bytes[20..24].try_into().unwrap()));
     assert!(w >= 800 && h >= 400, "{w}x{h}");
     // a directory without a report is an error (exit 2), naming the file
     let empty = tmpdir("empty");
@@ -490,9 +544,20 @@ fn accept_passes_when_every_budget_holds_and_names_each_failure() {
     assert_eq!(code, Some(0), "{text}");
     assert!(text.contains("ACCEPTED"), "{text}");
     // one below: each failing budget is named
-    let (code, text) = accept(&["--max-e2e-p99-us".into(), (e2e_p99 - 1).to_string(), "--max-stage-p99-us".into(), format!("orb={}", orb_p99 - 1), "--max-stage-p99-us".into(), "nosuchstage=5".into()]);
+    let (code, text) = accept(&[
+        "--max-e2e-p99-us".into(),
+        (e2e_p99 - 1).to_string(),
+        "--max-stage-p99-us".into(),
+        format!("orb={}", orb_p99 - 1),
+        "--max-stage-p99-us".into(),
+        "nosuchstage=5".into(),
+    ]);
     assert_eq!(code, Some(1), "{text}");
-    for name in [format!("e2e p99_us ≤ {}", e2e_p99 - 1), format!("stages.orb p99_us ≤ {}", orb_p99 - 1), "stages.nosuchstage".to_string()] {
+    for name in [
+        format!("e2e p99_us ≤ {}", e2e_p99 - 1),
+        format!("stages.orb p99_us ≤ {}", orb_p99 - 1),
+        "stages.nosuchstage".to_string(),
+    ] {
         assert!(text.lines().any(|l| l.contains("FAIL") && l.contains(&name)), "{name} not named as failed:\n{text}");
     }
     assert!(text.contains("REJECTED: 3 of"), "{text}");
@@ -523,7 +588,13 @@ fn run_with_a_config_writes_the_report_too() {
     let dir = tmpdir("run");
     let report = dir.join("report");
     let cfg = support::repo_file("rt-config/demo.toml");
-    let out = tiltcam().args(["run", "--config"]).arg(&cfg).args(["--seconds", "2", "--report"]).arg(&report).output().unwrap();
+    let out = tiltcam()
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .args(["--seconds", "2", "--report"])
+        .arg(&report)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v = json(&report);
     assert!(v["frames"]["captured"].as_u64().unwrap() > 0 && v["e2e"]["count"].as_u64().unwrap() > 0, "{v}");
@@ -540,10 +611,22 @@ fn run_with_a_config_writes_the_report_too() {
 #[test]
 fn check_system_reports_the_facts_of_this_machine() {
     let out = tiltcam().args(["check-system", "--json"]).output().unwrap();
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
     let checks = v["checks"].as_array().unwrap();
     let by_name = |n: &str| checks.iter().find(|c| c["name"] == n).unwrap_or_else(|| panic!("no {n} check: {v}"));
-    for n in ["rt_scheduling", "rt_limits", "rt_throttling", "memlock", "shared_memory", "isolated_cores", "cpu_governor", "smt", "kernel", "v4l2"] {
+    for n in [
+        "rt_scheduling",
+        "rt_limits",
+        "rt_throttling",
+        "memlock",
+        "shared_memory",
+        "isolated_cores",
+        "cpu_governor",
+        "smt",
+        "kernel",
+        "v4l2",
+    ] {
         let c = by_name(n);
         assert!(["ok", "warn", "fail"].contains(&c["verdict"].as_str().unwrap()), "{c}");
         assert!(!c["fact"].as_str().unwrap().is_empty(), "{c}");
@@ -552,28 +635,52 @@ fn check_system_reports_the_facts_of_this_machine() {
     // exit 1 exactly when some check fails
     let any_fail = checks.iter().any(|c| c["verdict"] == "fail");
     assert_eq!(out.status.code(), Some(if any_fail { 1 } else { 0 }), "{v}");
-    assert_eq!(v["verdict"], if any_fail { "fail" } else if checks.iter().any(|c| c["verdict"] == "warn") { "warn" } else { "ok" });
+    assert_eq!(
+        v["verdict"],
+        if any_fail {
+            "fail"
+        } else if checks.iter().any(|c| c["verdict"] == "warn") {
+            "warn"
+        } else {
+            "ok"
+        }
+    );
     // the facts are this machine's
     let read = |p: &str| std::fs::read_to_string(p).map(|s| s.trim().to_string()).ok();
     assert_eq!(v["online_cpus"].as_str(), read("/sys/devices/system/cpu/online").as_deref());
     let runtime = read("/proc/sys/kernel/sched_rt_runtime_us").unwrap();
     let thr = by_name("rt_throttling")["fact"].as_str().unwrap().to_string();
-    assert!(thr.contains(&runtime) || (runtime == "-1" && thr.contains("-1")), "{thr} vs sched_rt_runtime_us {runtime}");
+    assert!(
+        thr.contains(&runtime) || (runtime == "-1" && thr.contains("-1")),
+        "{thr} vs sched_rt_runtime_us {runtime}"
+    );
     let isolated = read("/sys/devices/system/cpu/isolated").unwrap_or_default();
     let iso = by_name("isolated_cores");
     assert_eq!(iso["verdict"] == "ok", !isolated.is_empty(), "{iso}");
-    let governors = std::fs::read_dir("/sys/devices/system/cpu").unwrap().flatten().filter(|e| e.path().join("cpufreq/scaling_governor").exists()).count();
+    let governors = std::fs::read_dir("/sys/devices/system/cpu")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().join("cpufreq/scaling_governor").exists())
+        .count();
     assert_eq!(by_name("cpu_governor")["fact"].as_str().unwrap().contains("no cpufreq interface"), governors == 0);
     let uname_v = String::from_utf8(Command::new("uname").arg("-v").output().unwrap().stdout).unwrap();
     assert!(v["kernel"].as_str().unwrap().contains(uname_v.trim()), "{} vs uname -v {uname_v}", v["kernel"]);
     let realtime = read("/sys/kernel/realtime").as_deref() == Some("1") || uname_v.contains("PREEMPT_RT");
     assert_eq!(by_name("kernel")["verdict"] == "ok", realtime);
-    let videos = std::fs::read_dir("/dev").unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with("video")).count();
+    let videos = std::fs::read_dir("/dev")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with("video"))
+        .count();
     assert_eq!(v["v4l2_devices"].as_array().unwrap().len(), videos);
     // the probe thread's verdict agrees with a SCHED_FIFO request made here
     let here = {
         let param = libc::sched_param { sched_priority: 80 };
-        std::thread::spawn(move || unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) } == 0).join().unwrap()
+        std::thread::spawn(
+            move || unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) } == 0,
+        )
+        .join()
+        .unwrap()
     };
     assert_eq!(by_name("rt_scheduling")["verdict"] == "ok", here, "{}", by_name("rt_scheduling"));
     // the table form says the same

@@ -21,7 +21,6 @@ fn temp(name: &str) -> PathBuf {
     support::fresh_dir(&format!("reref-{name}"))
 }
 
-
 fn ctl(sock: &Path, args: &[&str]) -> Output {
     tiltcam().arg("ctl").arg("--socket").arg(sock).args(args).output().unwrap()
 }
@@ -39,7 +38,8 @@ fn status(sock: &Path) -> Option<(u32, Option<(f64, f64)>)> {
     let s = String::from_utf8_lossy(&o.stdout).to_string();
     let epoch = s.strip_prefix("reference epoch ")?.split(';').next()?.trim().parse().ok()?;
     let tilt = s.contains("valid").then(|| {
-        let num = |after: &str| -> f64 { s.split(after).nth(1).unwrap().split('°').next().unwrap().trim().parse().unwrap() };
+        let num =
+            |after: &str| -> f64 { s.split(after).nth(1).unwrap().split('°').next().unwrap().trim().parse().unwrap() };
         (num("tilt x "), num(" y "))
     });
     Some((epoch, tilt.filter(|_| !s.contains("invalid"))))
@@ -88,18 +88,33 @@ fn ctl_re_reference_teaches_the_level_saves_it_and_reloads_it() {
     let dir = temp("cell");
     // The commissioned reference of the synthetic cell, made the way a technician would.
     let ds_dir = dir.join("ds");
-    write_synthetic_dataset(&ds_dir, SynthKind::Continuous, &SynthOptions { count: Some(1), seed: 5, progress: false, ..SynthOptions::default() }).unwrap();
+    write_synthetic_dataset(
+        &ds_dir,
+        SynthKind::Continuous,
+        &SynthOptions { count: Some(1), seed: 5, progress: false, ..SynthOptions::default() },
+    )
+    .unwrap();
     let ds = Dataset::open(&ds_dir).unwrap();
     let r = &ds.reference;
     let ref_dir = dir.join("reference");
-    let o = support::reference_with_pose(&ds_dir.join("camera.yaml"), &[ds.reference_image_path()], &r.plane_rvec, &r.plane_tvec, &r.platform_extent.unwrap(), &ref_dir).output().unwrap();
+    let o = support::reference_with_pose(
+        &ds_dir.join("camera.yaml"),
+        &[ds.reference_image_path()],
+        &r.plane_rvec,
+        &r.plane_tvec,
+        &r.platform_extent.unwrap(),
+        &ref_dir,
+    )
+    .output()
+    .unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let tkf = ref_dir.join(KEYFRAME_FILE);
     let original = std::fs::read(&tkf).unwrap();
 
     // The cell: the platform held at 2.0° / -1.5°, measured against that reference.
     let demo = std::fs::read_to_string(support::repo_file("rt-config/demo.toml")).unwrap();
-    let cfg_text = demo.replace("profile = \"demo\"", "profile = \"constant:2.0,-1.5\"") + &format!("\n[reference]\nfile = \"{}\"\n", tkf.display());
+    let cfg_text = demo.replace("profile = \"demo\"", "profile = \"constant:2.0,-1.5\"")
+        + &format!("\n[reference]\nfile = \"{}\"\n", tkf.display());
     assert!(cfg_text.contains("constant:2.0,-1.5"), "demo.toml's profile line changed: update this test");
     let cfg = dir.join("cell.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
@@ -133,7 +148,11 @@ fn ctl_re_reference_teaches_the_level_saves_it_and_reloads_it() {
     settles_at(&sock, 2, (0.0, 0.0), 0.06);
     let saved = read_keyframe(&tkf).unwrap();
     assert!(saved.note.contains("re-referenced live"), "{}", saved.note);
-    assert_eq!(std::fs::read(format!("{}.prev", tkf.display())).unwrap(), original, "the previous reference is kept beside");
+    assert_eq!(
+        std::fs::read(format!("{}.prev", tkf.display())).unwrap(),
+        original,
+        "the previous reference is kept beside"
+    );
     // Its level is the tilted platform: 2° about x from the commissioned one (within the measurement).
     let old = read_keyframe(&PathBuf::from(format!("{}.prev", tkf.display()))).unwrap();
     let angle = (old.keyframe.plane.r_ref.transpose() * saved.keyframe.plane.r_ref).angle().to_degrees();

@@ -95,7 +95,9 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     // the stages' first use of the new state happen here, not in the window).
     std::thread::sleep(Duration::from_secs(2));
     let ctl = running.references().clone();
-    let job = std::thread::spawn(move || tiltcam::app::rereference::run(tiltcam::app::rereference::Request::Teach, &ctl, None, Default::default()));
+    let job = std::thread::spawn(move || {
+        tiltcam::app::rereference::run(tiltcam::app::rereference::Request::Teach, &ctl, None, Default::default())
+    });
     job.join().unwrap().expect("the re-reference of the warm-up");
     std::thread::sleep(Duration::from_secs(2));
 
@@ -112,7 +114,12 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     assert!(keyframes >= 4, "the window must see keyframes as well as tracked frames");
     let mut per_stage = Vec::new();
     for s in 0..STAGE_COUNT {
-        per_stage.push(format!("{} {} (largest {} B)", STAGE_NAMES[s], after[s] - before[s], LARGEST[s].load(Ordering::Relaxed)));
+        per_stage.push(format!(
+            "{} {} (largest {} B)",
+            STAGE_NAMES[s],
+            after[s] - before[s],
+            LARGEST[s].load(Ordering::Relaxed)
+        ));
     }
     eprintln!("allocations in the window: {}", per_stage.join(", "));
     // The counter counts stage threads at all (their start-up allocates: ports, buffers).
@@ -121,9 +128,17 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     // its output or a drop marker), a few frames' slack at the window's edges.
     for s in 0..STAGE_COUNT {
         let n = after[s] - before[s];
-        assert!(n <= frames + 3, "the {} stage allocated {n} times in {frames} frames: more than iceoryx2's one per loaned sample", STAGE_NAMES[s]);
+        assert!(
+            n <= frames + 3,
+            "the {} stage allocated {n} times in {frames} frames: more than iceoryx2's one per loaned sample",
+            STAGE_NAMES[s]
+        );
         let largest = LARGEST[s].load(Ordering::Relaxed);
-        assert!(largest <= 16 * 1024, "the {} stage allocated a block of {largest} bytes: larger than iceoryx2's per-loan Rc (~14 KB)", STAGE_NAMES[s]);
+        assert!(
+            largest <= 16 * 1024,
+            "the {} stage allocated a block of {largest} bytes: larger than iceoryx2's per-loan Rc (~14 KB)",
+            STAGE_NAMES[s]
+        );
     }
     // The stages that send on every frame do allocate (iceoryx2's loan): if this
     // fails, iceoryx2 stopped allocating per loan — update this test and the README.

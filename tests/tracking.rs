@@ -30,7 +30,13 @@ fn scene_reference(_cam: &CameraModel, renderer: &Renderer, vision: &VisionConfi
 
 /// Run the threaded pipeline on a finite synthetic sequence (every frame
 /// delivered, so capture seq = frame index + 1); all measurements, in seq order.
-fn run_pipeline(cfg: &AppConfig, profile: TiltProfile, opts: SyntheticOptions, name: &str, during: impl FnOnce(&pipeline::Running)) -> (Vec<Measurement>, pipeline::PipelineReport) {
+fn run_pipeline(
+    cfg: &AppConfig,
+    profile: TiltProfile,
+    opts: SyntheticOptions,
+    name: &str,
+    during: impl FnOnce(&pipeline::Running),
+) -> (Vec<Measurement>, pipeline::PipelineReport) {
     let cam = cfg.camera_model().unwrap();
     let renderer = Arc::new(Renderer::new(&cam, &SceneConfig::default()));
     let reference = Arc::new(scene_reference(&cam, &renderer, &cfg.vision()));
@@ -59,7 +65,11 @@ fn run_pipeline(cfg: &AppConfig, profile: TiltProfile, opts: SyntheticOptions, n
 fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurate() {
     let cfg = demo_config();
     assert!(cfg.tracking.enabled, "the demo tracks between keyframes");
-    let opts = RunOptions { seconds: Some(4.0), instance: Some(format!("test-tracking-{}", std::process::id())), ..Default::default() };
+    let opts = RunOptions {
+        seconds: Some(4.0),
+        instance: Some(format!("test-tracking-{}", std::process::id())),
+        ..Default::default()
+    };
     let s = run_appliance(&cfg, &opts).unwrap();
     let f = &s.frames;
     eprintln!("{f:?} rms {:?} kinds {:?} cpu {:?}", s.rms_deg, s.frame_kinds, s.cpu_ms_per_frame);
@@ -79,10 +89,18 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
     let c = s.cpu_ms_per_frame;
     assert!(c.tracked > 0.0 && c.tracked < c.keyframe, "{c:?}");
     // The same per measured frame over its stages (medians).
-    assert!(c.tracked_median > 0.0 && c.tracked_median < c.keyframe_median && c.keyframe_median <= c.keyframe_p99, "{c:?}");
+    assert!(
+        c.tracked_median > 0.0 && c.tracked_median < c.keyframe_median && c.keyframe_median <= c.keyframe_p99,
+        "{c:?}"
+    );
     // Periodic keyframes are matched near the pose of the frame before (the
     // first one and those after a lost track have no fresh prior).
-    assert!(s.keyframes_matched >= key.valid && s.keyframes_matched_near_prior * 2 >= s.keyframes_matched, "{} of {} keyframes near the prior", s.keyframes_matched_near_prior, s.keyframes_matched);
+    assert!(
+        s.keyframes_matched >= key.valid && s.keyframes_matched_near_prior * 2 >= s.keyframes_matched,
+        "{} of {} keyframes near the prior",
+        s.keyframes_matched_near_prior,
+        s.keyframes_matched
+    );
     let plc = s.plc.expect("the simulator link ran");
     assert_eq!(plc.errors + plc.timeouts, 0, "{plc:?}");
 }
@@ -96,7 +114,11 @@ fn tracked_frames_by_the_refiner_are_as_accurate_as_refined_keyframes() {
     let mut cfg = demo_config();
     cfg.tracking.method = tiltcam::stages::track::TrackMethod::Refine;
     cfg.tracking.sensor_frames = true;
-    let opts = RunOptions { seconds: Some(4.0), instance: Some(format!("test-tracking-refine-{}", std::process::id())), ..Default::default() };
+    let opts = RunOptions {
+        seconds: Some(4.0),
+        instance: Some(format!("test-tracking-refine-{}", std::process::id())),
+        ..Default::default()
+    };
     let s = run_appliance(&cfg, &opts).unwrap();
     let f = &s.frames;
     eprintln!("{f:?} rms {:?} kinds {:?} cpu {:?}", s.rms_deg, s.frame_kinds, s.cpu_ms_per_frame);
@@ -117,11 +139,20 @@ fn the_half_second_filter_on_a_static_platform_reaches_two_thousandths_of_a_degr
     cfg.source.profile = "level".into();
     cfg.tracking.method = tiltcam::stages::track::TrackMethod::Refine;
     cfg.pose.filter_window_s = 0.5;
-    let opts = RunOptions { seconds: Some(5.0), instance: Some(format!("test-tracking-filter-{}", std::process::id())), ..Default::default() };
+    let opts = RunOptions {
+        seconds: Some(5.0),
+        instance: Some(format!("test-tracking-filter-{}", std::process::id())),
+        ..Default::default()
+    };
     let s = run_appliance(&cfg, &opts).unwrap();
     eprintln!("{:?} rms {:?} max {:?}", s.frames, s.rms_deg, s.max_abs_deg);
     assert!(s.frames.balanced(), "{:?}", s.frames);
-    assert!(s.valid_with_truth as f64 >= 0.9 * s.frames.captured as f64, "{} valid of {}", s.valid_with_truth, s.frames.captured);
+    assert!(
+        s.valid_with_truth as f64 >= 0.9 * s.frames.captured as f64,
+        "{} valid of {}",
+        s.valid_with_truth,
+        s.frames.captured
+    );
     assert!(s.rms_deg.tilt_x <= 0.002 && s.rms_deg.tilt_y <= 0.002, "filtered rms {:?}", s.rms_deg);
 }
 
@@ -131,7 +162,13 @@ fn after_a_one_second_occlusion_valid_measurements_return_within_two_frames() {
     let fps = 30.0;
     // Frames 0..150 (5 s of the demo profile); the lens is covered from 2.0 s to 3.0 s.
     let (t0, t1) = (2.0, 3.0);
-    let opts = SyntheticOptions { fps, frame_limit: Some(150), late_policy: LatePolicy::DeliverAll, occlusions: vec![(t0, t1)], ..SyntheticOptions::default() };
+    let opts = SyntheticOptions {
+        fps,
+        frame_limit: Some(150),
+        late_policy: LatePolicy::DeliverAll,
+        occlusions: vec![(t0, t1)],
+        ..SyntheticOptions::default()
+    };
     let (ms, report) = run_pipeline(&cfg, TiltProfile::demo(), opts, "occlusion", |_| {});
     let f = &report.frames;
     eprintln!("{f:?}");
@@ -150,7 +187,12 @@ fn after_a_one_second_occlusion_valid_measurements_return_within_two_frames() {
     let n_covered = (1..=150u64).filter(|&s| covered(s)).count() as u64;
     assert!(n_covered >= 29, "{n_covered}");
     let overruns = f.dropped.get("overrun").copied().unwrap_or(0);
-    assert!(ms.len() as u64 + overruns >= f.captured, "{} measurements for {} frames ({overruns} overruns)", ms.len(), f.captured);
+    assert!(
+        ms.len() as u64 + overruns >= f.captured,
+        "{} measurements for {} frames ({overruns} overruns)",
+        ms.len(),
+        f.captured
+    );
     // Every covered frame ended as dropped or invalid: none counts as measured.
     let valid_outside = ms.iter().filter(|m| m.is_valid() && !covered(m.seq)).count() as u64;
     assert_eq!(f.measured, valid_outside, "{f:?}");
@@ -158,9 +200,13 @@ fn after_a_one_second_occlusion_valid_measurements_return_within_two_frames() {
     let first_valid = ms.iter().find(|m| m.seq >= first_clear && m.is_valid()).map(|m| m.seq);
     eprintln!("first clear frame {first_clear}, first valid after it {first_valid:?}");
     let first_valid = first_valid.expect("measurements come back after the occlusion");
-    assert!(first_valid < first_clear + 2, "valid again only at frame {first_valid}, the view cleared at frame {first_clear}");
+    assert!(
+        first_valid < first_clear + 2,
+        "valid again only at frame {first_valid}, the view cleared at frame {first_clear}"
+    );
     // And tracking resumes after it: tracked, valid frames follow.
-    let tracked_after = ms.iter().filter(|m| m.seq > first_valid && m.kind == FRAME_KIND_TRACKED && m.is_valid()).count();
+    let tracked_after =
+        ms.iter().filter(|m| m.seq > first_valid && m.kind == FRAME_KIND_TRACKED && m.is_valid()).count();
     assert!(tracked_after >= 20, "only {tracked_after} tracked valid frames after recovery");
     // Before the occlusion, tracking ran too.
     assert!(ms.iter().any(|m| m.seq < 60 && m.kind == FRAME_KIND_TRACKED && m.is_valid()));
@@ -170,7 +216,12 @@ fn after_a_one_second_occlusion_valid_measurements_return_within_two_frames() {
 fn a_forced_keyframe_comes_with_the_next_frame() {
     let mut cfg = demo_config();
     cfg.tracking.max_interval_frames = 100_000; // no periodic keyframes: only the first and the forced one
-    let opts = SyntheticOptions { fps: 30.0, frame_limit: Some(75), late_policy: LatePolicy::DeliverAll, ..SyntheticOptions::default() };
+    let opts = SyntheticOptions {
+        fps: 30.0,
+        frame_limit: Some(75),
+        late_policy: LatePolicy::DeliverAll,
+        ..SyntheticOptions::default()
+    };
     let forced_after = std::cell::Cell::new(0u64);
     let (ms, report) = run_pipeline(&cfg, TiltProfile::static_level(), opts, "force", |running| {
         std::thread::sleep(Duration::from_millis(1300));
@@ -195,7 +246,11 @@ fn a_forced_keyframe_comes_with_the_next_frame() {
 }
 
 /// Render the demo profile at 30 fps and measure it with the tracking chain.
-fn chain_run(vision: &VisionConfig, frames: usize, mut each: impl FnMut(usize, &tiltcam::stages::chain::ChainResult, Tilt)) {
+fn chain_run(
+    vision: &VisionConfig,
+    frames: usize,
+    mut each: impl FnMut(usize, &tiltcam::stages::chain::ChainResult, Tilt),
+) {
     let cam = CameraModel::study();
     let renderer = Renderer::new(&cam, &SceneConfig::default());
     let reference = Arc::new(scene_reference(&cam, &renderer, vision));
@@ -230,7 +285,10 @@ fn keyframe_policy_interval_and_degradation_triggers() {
     // Each degradation trigger alone: every tracked frame degrades, so the next is a keyframe.
     let alternating: Vec<u8> = (0..12).map(|i| if i % 2 == 0 { K } else { T }).collect();
     for (what, f) in [
-        ("min_tracks", Box::new(|t: &mut tiltcam::stages::track::TrackingConfig| t.min_tracks = 10_000) as Box<dyn Fn(&mut _)>),
+        (
+            "min_tracks",
+            Box::new(|t: &mut tiltcam::stages::track::TrackingConfig| t.min_tracks = 10_000) as Box<dyn Fn(&mut _)>,
+        ),
         ("min_spread", Box::new(|t: &mut tiltcam::stages::track::TrackingConfig| t.min_spread = 1.01)),
         ("max_rms_px", Box::new(|t: &mut tiltcam::stages::track::TrackingConfig| t.max_rms_px = 0.0)),
     ] {

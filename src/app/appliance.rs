@@ -11,8 +11,8 @@ use crate::plc::registers::{decode, DecodedBlock};
 use crate::plc::server::PlcSimulator;
 use crate::reference::ReferenceKeyframe;
 use crate::rt::clock::monotonic_ns;
-use crate::source::synthetic::render::Renderer;
 use crate::source::synthetic::profile::TiltProfile;
+use crate::source::synthetic::render::Renderer;
 use crate::source::synthetic::{SceneConfig, SyntheticOptions, SyntheticSource};
 use crate::source::FrameSource;
 use crate::stages::chain::synthetic_reference;
@@ -51,7 +51,10 @@ fn status_line(shared: &crate::stages::Shared, m: Option<&Measurement>) -> Strin
     let epoch = shared.reference_epoch.load(Ordering::Acquire);
     match m {
         None => format!("reference epoch {epoch}; no measurement yet"),
-        Some(m) if m.is_valid() => format!("reference epoch {epoch}; frame {} tilt x {:+.4}° y {:+.4}° (σ {:.4}° / {:.4}°), valid", m.seq, m.tilt_x_deg, m.tilt_y_deg, m.sigma_x_deg, m.sigma_y_deg),
+        Some(m) if m.is_valid() => format!(
+            "reference epoch {epoch}; frame {} tilt x {:+.4}° y {:+.4}° (σ {:.4}° / {:.4}°), valid",
+            m.seq, m.tilt_x_deg, m.tilt_y_deg, m.sigma_x_deg, m.sigma_y_deg
+        ),
         Some(m) => format!("reference epoch {epoch}; frame {} invalid ({})", m.seq, m.reason().name()),
     }
 }
@@ -232,7 +235,9 @@ fn install_signal_handlers() {
 }
 
 fn profile_named(name: &str) -> Result<TiltProfile> {
-    let usage = || anyhow!("source.profile = {name:?}: use \"demo\", \"level\" or \"constant:X,Y\" (a platform held at tilt X, Y degrees)");
+    let usage = || {
+        anyhow!("source.profile = {name:?}: use \"demo\", \"level\" or \"constant:X,Y\" (a platform held at tilt X, Y degrees)")
+    };
     match name {
         "demo" => Ok(TiltProfile::demo()),
         "level" => Ok(TiltProfile::static_level()),
@@ -262,7 +267,13 @@ struct Tally {
 
 impl Tally {
     fn new() -> Self {
-        Tally { errors: ErrorStats::default(), valid_but_wrong: 0, pipeline_us: crate::stages::new_histogram(), kinds: [KindStats::new(), KindStats::new()], after_rereference: 0 }
+        Tally {
+            errors: ErrorStats::default(),
+            valid_but_wrong: 0,
+            pipeline_us: crate::stages::new_histogram(),
+            kinds: [KindStats::new(), KindStats::new()],
+            after_rereference: 0,
+        }
     }
 
     fn note(&mut self, m: &Measurement) {
@@ -300,14 +311,22 @@ pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource
                 Some(r) => r,
                 None => synthetic_reference(&renderer, &vision.orb)?,
             };
-            let opts = SyntheticOptions { fps: cfg.source.fps, noise_sigma: cfg.source.noise, seed: cfg.source.seed, ..Default::default() };
-            let src = SyntheticSource::with_renderer(renderer, profile_named(&cfg.source.profile)?, opts).map_err(|e| anyhow!("{e}"))?;
+            let opts = SyntheticOptions {
+                fps: cfg.source.fps,
+                noise_sigma: cfg.source.noise,
+                seed: cfg.source.seed,
+                ..Default::default()
+            };
+            let src = SyntheticSource::with_renderer(renderer, profile_named(&cfg.source.profile)?, opts)
+                .map_err(|e| anyhow!("{e}"))?;
             Ok((cam, Box::new(src), reference))
         }
         SourceKind::Replay => {
             let dir = cfg.resolve(cfg.source.dir.as_ref().expect("checked at load"));
             // A recording measured against the commissioned reference, when one is given.
-            super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb, |cam| super::commission::commissioned_reference(cfg, cam))
+            super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb, |cam| {
+                super::commission::commissioned_reference(cfg, cam)
+            })
         }
         SourceKind::V4l2 => super::commission::v4l2_source(cfg),
     }
@@ -358,7 +377,11 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
     let source_name = source.describe();
     let reference = Arc::new(reference);
     eprintln!("tiltcam: {source_name}; reference keyframe: {} platform features", reference.len());
-    let locked = if cfg.rt.lock_memory { crate::rt::memory::lock_memory(cfg.rt.policy).map_err(|e| anyhow!("{e}"))? } else { false };
+    let locked = if cfg.rt.lock_memory {
+        crate::rt::memory::lock_memory(cfg.rt.policy).map_err(|e| anyhow!("{e}"))?
+    } else {
+        false
+    };
     let mut plc = plc_setup(cfg, opts)?;
 
     let spec = PipelineSpec {
@@ -384,9 +407,15 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         Some(c) => {
             let (ts, pol, g) = (cfg.threads.plc_writer.clone(), cfg.rt.policy, writer_grant.clone());
             Some(
-                PlcWriter::spawn_with(c.clone(), running.shared().latest.clone(), writer_shared.clone(), writer_stop.clone(), move || {
-                    *g.lock().unwrap() = Some(crate::rt::thread::apply_current("plc_writer", &ts, pol));
-                })
+                PlcWriter::spawn_with(
+                    c.clone(),
+                    running.shared().latest.clone(),
+                    writer_shared.clone(),
+                    writer_stop.clone(),
+                    move || {
+                        *g.lock().unwrap() = Some(crate::rt::thread::apply_current("plc_writer", &ts, pol));
+                    },
+                )
                 .context("starting the PLC writer")?,
             )
         }
@@ -409,11 +438,13 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             let rt_grants: BTreeMap<String, String> = grants.into_iter().map(|(n, g)| (n, g.detail)).collect();
             let source = source_name.clone();
             let stage_collectors = sh.intervals.take_stage_collectors(&stages);
-            Some(super::report_cmd::start_live_report(plan, stage_collectors, e2e, move || crate::telemetry::report::Snapshot {
-                source: source.clone(),
-                frames: sh.accounting.snapshot(),
-                best_effort,
-                rt_grants: rt_grants.clone(),
+            Some(super::report_cmd::start_live_report(plan, stage_collectors, e2e, move || {
+                crate::telemetry::report::Snapshot {
+                    source: source.clone(),
+                    frames: sh.accounting.snapshot(),
+                    best_effort,
+                    rt_grants: rt_grants.clone(),
+                }
             })?)
         }
         None => None,
@@ -421,7 +452,9 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
 
     // Server mode: the PLC's MB_CLIENT polls tiltcam (rt-config [plc.server] or --serve).
     let server_cfg = match (opts.serve, &cfg.plc.server) {
-        (Some(addr), c) => Some(crate::plc::server::PlcServerConfig { bind: addr.to_string(), ..c.clone().unwrap_or_default() }),
+        (Some(addr), c) => {
+            Some(crate::plc::server::PlcServerConfig { bind: addr.to_string(), ..c.clone().unwrap_or_default() })
+        }
         (None, c) => c.clone(),
     };
     let server_mode = match server_cfg {
@@ -431,7 +464,9 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
                 serve_cfg.map = c.map;
                 serve_cfg.stale_after = c.stale_after;
             }
-            let sm = crate::plc::serve::ServerMode::start(serve_cfg, running.shared().latest.clone(), writer_shared.clone()).context("starting server mode")?;
+            let sm =
+                crate::plc::serve::ServerMode::start(serve_cfg, running.shared().latest.clone(), writer_shared.clone())
+                    .context("starting server mode")?;
             eprintln!("tiltcam: serving the registers (Modbus TCP server mode) on {}", sm.local_addr());
             Some(sm)
         }
@@ -447,8 +482,20 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             watched[s] = true;
         }
         watched[STAGE_TRACK] = cfg.vision().tracking.enabled;
-        let spec = crate::supervisor::SupervisorSpec { frame_period_ns: (1e9 / cfg.source.fps) as u64, base_status: 0, thread: cfg.threads.supervisor.clone(), rt_policy: cfg.rt.policy };
-        crate::supervisor::spawn(spec, running.shared().clone(), writer_shared.clone(), supervisor_stop.clone(), watched).context("starting the supervisor")?
+        let spec = crate::supervisor::SupervisorSpec {
+            frame_period_ns: (1e9 / cfg.source.fps) as u64,
+            base_status: 0,
+            thread: cfg.threads.supervisor.clone(),
+            rt_policy: cfg.rt.policy,
+        };
+        crate::supervisor::spawn(
+            spec,
+            running.shared().clone(),
+            writer_shared.clone(),
+            supervisor_stop.clone(),
+            watched,
+        )
+        .context("starting the supervisor")?
     };
 
     // Fault injection: the register observer reads what the PLC sees; the
@@ -458,9 +505,12 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             let (addr, map) = match (&plc.client, &server_mode) {
                 (Some(c), _) => (c.addr, c.map),
                 (None, Some(sm)) => (sm.local_addr(), plc.client.as_ref().map(|c| c.map).unwrap_or_default()),
-                (None, None) => bail!("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve"),
+                (None, None) => bail!(
+                    "--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve"
+                ),
             };
-            let observer = crate::faults::observer::Observer::spawn(addr, map, Duration::from_millis(2)).context("starting the register observer")?;
+            let observer = crate::faults::observer::Observer::spawn(addr, map, Duration::from_millis(2))
+                .context("starting the register observer")?;
             let setup = crate::faults::campaign::CampaignSetup {
                 plan: plan.clone(),
                 switch: fault_switch.clone(),
@@ -476,11 +526,16 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
 
     // Re-reference (PLC command 1, `tiltcam ctl re-reference`) and the control socket.
     let reference_file = cfg.reference.file.as_ref().map(|f| cfg.resolve(f));
-    let mut rereference = super::rereference::Desk::new(running.references().clone(), writer_shared.clone(), reference_file);
+    let mut rereference =
+        super::rereference::Desk::new(running.references().clone(), writer_shared.clone(), reference_file);
     let control = match opts.control.clone().or_else(|| cfg.control.socket.clone().map(|p| cfg.resolve(&p))) {
         Some(path) => match super::control::ControlSocket::bind(&path) {
             Ok(c) => {
-                eprintln!("tiltcam: control socket {} (tiltcam ctl --socket {} re-reference | force-keyframe | status)", path.display(), path.display());
+                eprintln!(
+                    "tiltcam: control socket {} (tiltcam ctl --socket {} re-reference | force-keyframe | status)",
+                    path.display(),
+                    path.display()
+                );
                 Some(c)
             }
             Err(e) => {
@@ -497,7 +552,10 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
     let mut seen = 0u64;
     let mut pending_row: Option<Measurement> = None;
     if opts.every > 0 {
-        println!("{:>7} {:>8} {:>8}  {:>8} {:>8}  {:>7} {:>7}  {:>6} {:>5} {:>7}", "seq", "true_x", "true_y", "meas_x", "meas_y", "err_x", "err_y", "valid", "inl", "e2e_ms");
+        println!(
+            "{:>7} {:>8} {:>8}  {:>8} {:>8}  {:>7} {:>7}  {:>6} {:>5} {:>7}",
+            "seq", "true_x", "true_y", "meas_x", "meas_y", "err_x", "err_y", "valid", "inl", "e2e_ms"
+        );
     }
     loop {
         let now = monotonic_ns();
@@ -510,7 +568,10 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         // stays until acknowledged); 1 re-references: the writer shows BUSY
         // until the job answers. Any other value is refused and logged, never acted on.
         if let Some(cmd) = writer_shared.take_command() {
-            use crate::plc::registers::{COMMAND_ACK_ALARMS, COMMAND_FORCE_KEYFRAME, COMMAND_RESULT_DONE, COMMAND_RESULT_REFUSED, COMMAND_RE_REFERENCE};
+            use crate::plc::registers::{
+                COMMAND_ACK_ALARMS, COMMAND_FORCE_KEYFRAME, COMMAND_RESULT_DONE, COMMAND_RESULT_REFUSED,
+                COMMAND_RE_REFERENCE,
+            };
             match cmd {
                 COMMAND_FORCE_KEYFRAME => {
                     running.shared().force_keyframe.store(true, Ordering::Release);
@@ -525,7 +586,9 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
                     }
                     writer_shared.complete_command(COMMAND_RESULT_DONE);
                 }
-                COMMAND_RE_REFERENCE => rereference.ask(super::rereference::Asker::Plc, super::rereference::Request::Teach),
+                COMMAND_RE_REFERENCE => {
+                    rereference.ask(super::rereference::Asker::Plc, super::rereference::Request::Teach)
+                }
                 other => {
                     tracing::warn!(command = other, "PLC command refused (unknown)");
                     writer_shared.complete_command(COMMAND_RESULT_REFUSED);
@@ -536,7 +599,8 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             use super::control::ControlRequest;
             match p.request {
                 ControlRequest::ReReference { reload } => {
-                    let what = if reload { super::rereference::Request::Reload } else { super::rereference::Request::Teach };
+                    let what =
+                        if reload { super::rereference::Request::Reload } else { super::rereference::Request::Teach };
                     rereference.ask(super::rereference::Asker::Socket(p), what);
                 }
                 ControlRequest::ForceKeyframe => {
@@ -602,7 +666,8 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         Some(h) => Some(h.join().map_err(|_| anyhow!("the PLC writer thread panicked"))?),
         None => None,
     };
-    let mut grants: BTreeMap<String, String> = report.grants.iter().map(|(n, g)| (n.clone(), g.detail.clone())).collect();
+    let mut grants: BTreeMap<String, String> =
+        report.grants.iter().map(|(n, g)| (n.clone(), g.detail.clone())).collect();
     let mut best_effort = report.best_effort || (cfg.rt.lock_memory && !locked);
     if let Some(g) = writer_grant.lock().unwrap().take() {
         match g {
@@ -614,13 +679,24 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         }
     }
     if cfg.rt.lock_memory {
-        grants.insert("memory".into(), if locked { "mlockall granted".into() } else { "mlockall refused: running best-effort".into() });
+        grants.insert(
+            "memory".into(),
+            if locked { "mlockall granted".into() } else { "mlockall refused: running best-effort".into() },
+        );
     }
 
     let received = plc.sim.as_ref().map(|sim| -> Result<ReceivedBlock> {
         let words = sim.snapshot();
-        let b: DecodedBlock = decode(&words, plc.client.as_ref().map(|c| c.map.word_order).unwrap_or_default()).map_err(|e| anyhow!("the PLC simulator holds a block that does not decode: {e:?}"))?;
-        Ok(ReceivedBlock { writes_received: sim.writes_received(), heartbeat: b.heartbeat, frame_seq: b.frame_seq, tilt_x_deg: b.tilt_x_real as f64, tilt_y_deg: b.tilt_y_real as f64, valid: b.valid() })
+        let b: DecodedBlock = decode(&words, plc.client.as_ref().map(|c| c.map.word_order).unwrap_or_default())
+            .map_err(|e| anyhow!("the PLC simulator holds a block that does not decode: {e:?}"))?;
+        Ok(ReceivedBlock {
+            writes_received: sim.writes_received(),
+            heartbeat: b.heartbeat,
+            frame_seq: b.frame_seq,
+            tilt_x_deg: b.tilt_x_real as f64,
+            tilt_y_deg: b.tilt_y_real as f64,
+            valid: b.valid(),
+        })
     });
     let received = received.transpose()?;
     if let Some(sim) = plc.sim {
@@ -655,10 +731,16 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         );
     }
     let frames = report.frames;
-    let histograms = crate::telemetry::report::RunHistograms::from_stage_reports(&report.stages, writer_stats.as_ref().map(|w| &w.e2e_us));
+    let histograms = crate::telemetry::report::RunHistograms::from_stage_reports(
+        &report.stages,
+        writer_stats.as_ref().map(|w| &w.e2e_us),
+    );
     // CPU per measured frame over its stages, by kind (ms): median and p99.
     let frame_cpu_ms = |k: usize, q: f64| {
-        histograms.frame_cpu_us.get(crate::telemetry::report::FRAME_KIND_NAMES[k]).map_or(0.0, |h| h.value_at_quantile(q) as f64 / 1e3)
+        histograms
+            .frame_cpu_us
+            .get(crate::telemetry::report::FRAME_KIND_NAMES[k])
+            .map_or(0.0, |h| h.value_at_quantile(q) as f64 / 1e3)
     };
     let plc_summary = match (&plc.client, &writer_stats) {
         (Some(c), Some(w)) => Some(PlcSummary {
@@ -704,16 +786,19 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             .enumerate()
             .map(|(k, name)| {
                 let st = &kinds[k];
-                (name.to_string(), KindSummary {
-                    captured: captured_kind[k],
-                    measurements: st.measurements,
-                    valid: st.valid,
-                    rms_deg: st.errors.rms(),
-                    max_abs_deg: st.errors.max_abs(),
-                    pipeline_us: Percentiles::of(&st.latency),
-                    cpu_ms_per_frame: cpu_kind_ns[k] as f64 / 1e6 / captured_kind[k].max(1) as f64,
-                    cpu_ms_median: frame_cpu_ms(k, 0.5),
-                })
+                (
+                    name.to_string(),
+                    KindSummary {
+                        captured: captured_kind[k],
+                        measurements: st.measurements,
+                        valid: st.valid,
+                        rms_deg: st.errors.rms(),
+                        max_abs_deg: st.errors.max_abs(),
+                        pipeline_us: Percentiles::of(&st.latency),
+                        cpu_ms_per_frame: cpu_kind_ns[k] as f64 / 1e6 / captured_kind[k].max(1) as f64,
+                        cpu_ms_median: frame_cpu_ms(k, 0.5),
+                    },
+                )
             })
             .collect(),
         frames,
@@ -740,7 +825,14 @@ impl Summary {
         let f = &self.frames;
         println!();
         println!("== tiltcam summary: {} for {:.1} s", self.source, self.seconds);
-        println!("frames    captured {}  measured {}  dropped {} {:?}  (accounted: {})", f.captured, f.measured, f.dropped_total(), f.dropped, if f.balanced() { "exact" } else { "MISMATCH" });
+        println!(
+            "frames    captured {}  measured {}  dropped {} {:?}  (accounted: {})",
+            f.captured,
+            f.measured,
+            f.dropped_total(),
+            f.dropped,
+            if f.balanced() { "exact" } else { "MISMATCH" }
+        );
         if self.source_skipped > 0 {
             println!("          the source skipped {} frames before capture (we were late)", self.source_skipped);
         }
@@ -750,10 +842,19 @@ impl Summary {
             println!("          {} valid frames after a re-reference are not compared with the truth (it stays against the scene's level)", self.valid_after_rereference);
         }
         for r in &self.rereferences {
-            println!("reference {} ({}, asked by {}): {}", if r.ok { "re-referenced" } else { "NOT re-referenced" }, r.request, r.asked_by, r.message);
+            println!(
+                "reference {} ({}, asked by {}): {}",
+                if r.ok { "re-referenced" } else { "NOT re-referenced" },
+                r.request,
+                r.asked_by,
+                r.message
+            );
         }
         let e = &self.e2e_us;
-        println!("latency   capture→PLC ack  p50 {} µs  p99 {} µs  p99.9 {} µs  max {} µs ({} writes)", e.p50, e.p99, e.p999, e.max, e.count);
+        println!(
+            "latency   capture→PLC ack  p50 {} µs  p99 {} µs  p99.9 {} µs  max {} µs ({} writes)",
+            e.p50, e.p99, e.p999, e.max, e.count
+        );
         let p = &self.pipeline_us;
         println!("          capture→pose     p50 {} µs  p99 {} µs  max {} µs", p.p50, p.p99, p.max);
         for (name, s) in &self.stages {
@@ -763,13 +864,19 @@ impl Summary {
             );
         }
         let c = &self.cpu_ms_per_frame;
-        println!("rate      {:.1} fps, {:.2} ms CPU per frame (pipeline threads; keyframe {:.2} ms, tracked {:.2} ms)", self.fps, c.mean, c.keyframe, c.tracked);
+        println!(
+            "rate      {:.1} fps, {:.2} ms CPU per frame (pipeline threads; keyframe {:.2} ms, tracked {:.2} ms)",
+            self.fps, c.mean, c.keyframe, c.tracked
+        );
         println!(
             "cpu       per measured frame over its stages: keyframe median {:.2} ms (p99 {:.2}), tracked median {:.2} ms (p99 {:.2})",
             c.keyframe_median, c.keyframe_p99, c.tracked_median, c.tracked_p99
         );
         println!("kinds     tracking {}", if self.tracking { "on" } else { "off (ORB + matching on every frame)" });
-        println!("          {} of {} keyframes matched near the prior pose, the rest in the motion envelope", self.keyframes_matched_near_prior, self.keyframes_matched);
+        println!(
+            "          {} of {} keyframes matched near the prior pose, the rest in the motion envelope",
+            self.keyframes_matched_near_prior, self.keyframes_matched
+        );
         for (name, k) in &self.frame_kinds {
             println!(
                 "  {:<9} captured {:>6}  measured {:>6} valid {:>6}  rms x {:.4}° y {:.4}°  capture→pose p50 {} µs p99 {} µs  cpu {:.2} ms/frame (median {:.2})",
@@ -777,11 +884,24 @@ impl Summary {
             );
         }
         if let Some(plc) = &self.plc {
-            println!("plc       {} {}: {} writes, {} timeouts, {} errors, {} reconnects, heartbeat {}", plc.mode, plc.addr, plc.writes, plc.timeouts, plc.errors, plc.reconnects, plc.last_heartbeat);
+            println!(
+                "plc       {} {}: {} writes, {} timeouts, {} errors, {} reconnects, heartbeat {}",
+                plc.mode, plc.addr, plc.writes, plc.timeouts, plc.errors, plc.reconnects, plc.last_heartbeat
+            );
             if let Some(r) = &plc.received {
-                println!("          the PLC holds frame {} tilt ({:.3}°, {:.3}°) valid={} heartbeat {} after {} writes", r.frame_seq, r.tilt_x_deg, r.tilt_y_deg, r.valid, r.heartbeat, r.writes_received);
+                println!(
+                    "          the PLC holds frame {} tilt ({:.3}°, {:.3}°) valid={} heartbeat {} after {} writes",
+                    r.frame_seq, r.tilt_x_deg, r.tilt_y_deg, r.valid, r.heartbeat, r.writes_received
+                );
             }
         }
-        println!("real-time {}", if self.best_effort { "BEST-EFFORT (some request refused, see rt_grants)" } else { "granted as configured" });
+        println!(
+            "real-time {}",
+            if self.best_effort {
+                "BEST-EFFORT (some request refused, see rt_grants)"
+            } else {
+                "granted as configured"
+            }
+        );
     }
 }

@@ -66,7 +66,9 @@ fn check(name: &'static str, verdict: Level, fact: impl Into<String>, advice: im
 /// Effective capabilities of this process (CapEff of /proc/self/status).
 fn cap_eff() -> u64 {
     read("/proc/self/status")
-        .and_then(|s| s.lines().find(|l| l.starts_with("CapEff:")).and_then(|l| u64::from_str_radix(l[7..].trim(), 16).ok()))
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("CapEff:")).and_then(|l| u64::from_str_radix(l[7..].trim(), 16).ok())
+        })
         .unwrap_or(0)
 }
 const CAP_IPC_LOCK: u32 = 14;
@@ -106,7 +108,12 @@ fn cmdline_param(cmdline: &str, key: &str) -> Option<String> {
 
 fn rt_checks(out: &mut Vec<Check>) {
     // A throwaway thread asks for SCHED_FIFO and reads back what it got.
-    let probe = spawn_stage("rt-probe", &ThreadSpec { core: None, priority: Some(PROBE_PRIORITY) }, RtPolicy::BestEffort, || ());
+    let probe = spawn_stage(
+        "rt-probe",
+        &ThreadSpec { core: None, priority: Some(PROBE_PRIORITY) },
+        RtPolicy::BestEffort,
+        || (),
+    );
     match probe {
         Ok(t) => {
             let g = t.grant().clone();
@@ -118,7 +125,12 @@ fn rt_checks(out: &mut Vec<Check>) {
                 "give tiltcam CAP_SYS_NICE or LimitRTPRIO=99 (deploy/tiltcam.service does both), or run with policy = \"best_effort\" and accept the report saying so",
             ));
         }
-        Err(e) => out.push(check("rt_scheduling", Level::Fail, format!("the probe thread could not start: {e}"), "see the error")),
+        Err(e) => out.push(check(
+            "rt_scheduling",
+            Level::Fail,
+            format!("the probe thread could not start: {e}"),
+            "see the error",
+        )),
     }
     let (soft, hard) = rlimit(libc::RLIMIT_RTPRIO);
     let nice = has_cap(CAP_SYS_NICE);
@@ -178,8 +190,18 @@ fn memory_checks(out: &mut Vec<Check>) {
     };
     out.push(check(
         "shared_memory",
-        if writable && free.is_some_and(|f| f >= 64 << 20) { Level::Ok } else if writable { Level::Warn } else { Level::Fail },
-        format!("/dev/shm {}, {} free", if writable { "writable" } else { "NOT writable" }, free.map(|f| format!("{} MiB", f >> 20)).unwrap_or_else(|| "?".into())),
+        if writable && free.is_some_and(|f| f >= 64 << 20) {
+            Level::Ok
+        } else if writable {
+            Level::Warn
+        } else {
+            Level::Fail
+        },
+        format!(
+            "/dev/shm {}, {} free",
+            if writable { "writable" } else { "NOT writable" },
+            free.map(|f| format!("{} MiB", f >> 20)).unwrap_or_else(|| "?".into())
+        ),
         "the iceoryx2 links live in /dev/shm: it must be a writable tmpfs with room for the frame queues (tens of MiB)",
     ));
 }
@@ -229,7 +251,12 @@ fn cpu_checks(out: &mut Vec<Check>, cmdline: &str) {
     let smt = read("/sys/devices/system/cpu/smt/active");
     out.push(match smt.as_deref() {
         Some("0") => check("smt", Level::Ok, "SMT (hyper-threading) off", ""),
-        Some("1") => check("smt", Level::Warn, "SMT (hyper-threading) on", "a sibling thread shares the core's execution units with a stage: switch SMT off in the BIOS or with nosmt"),
+        Some("1") => check(
+            "smt",
+            Level::Warn,
+            "SMT (hyper-threading) on",
+            "a sibling thread shares the core's execution units with a stage: switch SMT off in the BIOS or with nosmt",
+        ),
         _ => check("smt", Level::Ok, "no SMT control (/sys/devices/system/cpu/smt absent: not supported here)", ""),
     });
 }
@@ -259,7 +286,11 @@ fn camera_check(out: &mut Vec<Check>, devices: &[DeviceInfo]) {
     let fact = if devices.is_empty() {
         "no /dev/video* nodes".to_string()
     } else {
-        format!("{} V4L2 node(s), usable cameras: {}", devices.len(), if usable.is_empty() { "none".into() } else { usable.join(", ") })
+        format!(
+            "{} V4L2 node(s), usable cameras: {}",
+            devices.len(),
+            if usable.is_empty() { "none".into() } else { usable.join(", ") }
+        )
     };
     out.push(check(
         "v4l2",
@@ -306,19 +337,38 @@ impl SystemReport {
             println!();
             println!("V4L2 devices");
             for d in &self.v4l2_devices {
-                println!("  {}  {} [{}] {}{}", d.path.display(), d.card, d.driver, d.bus, if d.capture { "" } else { "  (no streaming capture)" });
+                println!(
+                    "  {}  {} [{}] {}{}",
+                    d.path.display(),
+                    d.card,
+                    d.driver,
+                    d.bus,
+                    if d.capture { "" } else { "  (no streaming capture)" }
+                );
                 if let Some(e) = &d.error {
                     println!("      error: {e}");
                 }
                 for f in &d.formats {
                     let sizes: Vec<String> = f.sizes.iter().map(|s| s.to_string()).collect();
-                    println!("      {} {:<24} {}{}", f.fourcc, f.description, if f.usable { "usable  " } else { "unusable" }, if sizes.is_empty() { String::new() } else { format!("  {}", sizes.join(", ")) });
+                    println!(
+                        "      {} {:<24} {}{}",
+                        f.fourcc,
+                        f.description,
+                        if f.usable { "usable  " } else { "unusable" },
+                        if sizes.is_empty() { String::new() } else { format!("  {}", sizes.join(", ")) }
+                    );
                 }
             }
         }
         let n = |l: Level| self.checks.iter().filter(|c| c.verdict == l).count();
         println!();
-        println!("verdict {} ({} ok, {} warn, {} fail)", self.verdict.word(), n(Level::Ok), n(Level::Warn), n(Level::Fail));
+        println!(
+            "verdict {} ({} ok, {} warn, {} fail)",
+            self.verdict.word(),
+            n(Level::Ok),
+            n(Level::Warn),
+            n(Level::Fail)
+        );
     }
 }
 

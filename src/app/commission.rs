@@ -28,7 +28,11 @@ pub const KEYFRAME_FILE: &str = "reference.tkf";
 pub const REFERENCE_IMAGE: &str = "images/reference.png";
 
 fn parse_list<const N: usize>(s: &str, what: &str) -> Result<[f64; N], String> {
-    let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| format!("{what}: '{s}' is not {N} comma-separated numbers"))?;
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("{what}: '{s}' is not {N} comma-separated numbers"))?;
     if v.len() != N || v.iter().any(|x| !x.is_finite()) {
         return Err(format!("{what}: expected {N} comma-separated numbers, found '{s}'"));
     }
@@ -41,7 +45,9 @@ fn vec3(s: &str) -> Result<[f64; 3], String> {
 fn extent4(s: &str) -> Result<[f64; 4], String> {
     let e = parse_list::<4>(s, "--extent")?;
     if !(e[0] < e[1] && e[2] < e[3]) {
-        return Err(format!("--extent {s}: expected xmin,xmax,ymin,ymax with xmin < xmax and ymin < ymax (metres on the platform)"));
+        return Err(format!(
+            "--extent {s}: expected xmin,xmax,ymin,ymax with xmin < xmax and ymin < ymax (metres on the platform)"
+        ));
     }
     Ok(e)
 }
@@ -92,7 +98,10 @@ pub struct CalibrateArgs {
 
 fn parse_size(s: &str) -> Result<(u32, u32), String> {
     let (a, b) = s.split_once(['x', 'X']).ok_or_else(|| format!("'{s}' is not WxH"))?;
-    let (w, h) = (a.parse::<u32>().map_err(|_| format!("'{s}' is not WxH"))?, b.parse::<u32>().map_err(|_| format!("'{s}' is not WxH"))?);
+    let (w, h) = (
+        a.parse::<u32>().map_err(|_| format!("'{s}' is not WxH"))?,
+        b.parse::<u32>().map_err(|_| format!("'{s}' is not WxH"))?,
+    );
     if w == 0 || h == 0 {
         return Err(format!("'{s}': width and height must be > 0"));
     }
@@ -116,7 +125,12 @@ pub fn views_of_folder(dir: &Path, board: BoardSize, progress: bool) -> Result<F
     let mut files: Vec<PathBuf> = rd
         .filter_map(|e| e.ok())
         .map(|e| e.path())
-        .filter(|p| p.is_file() && p.extension().and_then(|e| e.to_str()).is_some_and(|e| IMAGE_EXTS.contains(&e.to_ascii_lowercase().as_str())))
+        .filter(|p| {
+            p.is_file()
+                && p.extension()
+                    .and_then(|e| e.to_str())
+                    .is_some_and(|e| IMAGE_EXTS.contains(&e.to_ascii_lowercase().as_str()))
+        })
         .collect();
     files.sort();
     if files.is_empty() {
@@ -138,7 +152,14 @@ pub fn views_of_folder(dir: &Path, board: BoardSize, progress: bool) -> Result<F
         if out.width == 0 {
             (out.width, out.height) = (img.width, img.height);
         } else if (img.width, img.height) != (out.width, out.height) {
-            bail!("{}: {}x{}, but the images before it are {}x{} — calibrate one camera at one resolution per run", f.display(), img.width, img.height, out.width, out.height);
+            bail!(
+                "{}: {}x{}, but the images before it are {}x{} — calibrate one camera at one resolution per run",
+                f.display(),
+                img.width,
+                img.height,
+                out.width,
+                out.height
+            );
         }
         match find_corners(&img, board, false)? {
             Some(c) => out.views.push(View { name, corners: c }),
@@ -202,7 +223,8 @@ pub fn calibrate_command(a: &CalibrateArgs) -> Result<ExitCode> {
             fv.no_board.len() + fv.unreadable.len()
         );
     }
-    let cal = calibrate(&fv.views, &board, fv.width, fv.height, &opts).with_context(|| format!("{}: calibration", dir.display()))?;
+    let cal = calibrate(&fv.views, &board, fv.width, fv.height, &opts)
+        .with_context(|| format!("{}: calibration", dir.display()))?;
     write_outputs(&cal, a)?;
     if a.json {
         let j = CalibrationJson {
@@ -224,18 +246,34 @@ pub fn calibrate_command(a: &CalibrateArgs) -> Result<ExitCode> {
         };
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
-        println!("calibrated from {} of {} images (board {} inner corners, {} mm squares)", cal.views.len(), cal.views.len() + cal.dropped.len() + fv.no_board.len() + fv.unreadable.len(), a.board, a.square);
+        println!(
+            "calibrated from {} of {} images (board {} inner corners, {} mm squares)",
+            cal.views.len(),
+            cal.views.len() + cal.dropped.len() + fv.no_board.len() + fv.unreadable.len(),
+            a.board,
+            a.square
+        );
         for n in &fv.no_board {
             println!("  {n:<24} no {} board found (not used)", a.board);
         }
         print!("{}", cal.report());
-        println!("wrote {}{}", a.out.display(), a.ros_out.as_ref().map(|r| format!(" and {}", r.display())).unwrap_or_default());
+        println!(
+            "wrote {}{}",
+            a.out.display(),
+            a.ros_out.as_ref().map(|r| format!(" and {}", r.display())).unwrap_or_default()
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
 
 /// Take views from any frame source until the selector has enough; progress on stderr.
-pub fn collect_live_views(src: &mut dyn FrameSource, board: BoardSize, cfg: LiveConfig, timeout_s: f64, progress: bool) -> Result<LiveSession> {
+pub fn collect_live_views(
+    src: &mut dyn FrameSource,
+    board: BoardSize,
+    cfg: LiveConfig,
+    timeout_s: f64,
+    progress: bool,
+) -> Result<LiveSession> {
     let (w, h) = (src.width(), src.height());
     let mut session = LiveSession::new(w, h, board, cfg);
     let mut buf = vec![0u8; (w * h) as usize];
@@ -278,7 +316,8 @@ pub fn collect_live_views(src: &mut dyn FrameSource, board: BoardSize, cfg: Live
 
 fn calibrate_live(a: &CalibrateArgs, board: &Board, opts: &CalibrateOptions) -> Result<ExitCode> {
     let (w, h) = a.size;
-    let mut src = V4l2Source::open(&V4l2Config::new(&a.device, w, h, a.fps)).map_err(|e| anyhow!("calibrate --live: {e}"))?;
+    let mut src =
+        V4l2Source::open(&V4l2Config::new(&a.device, w, h, a.fps)).map_err(|e| anyhow!("calibrate --live: {e}"))?;
     eprintln!("calibrate --live: {} — show the {} board: hold it still in one place at a time, over the whole image and at different angles", src.describe(), a.board);
     let cfg = LiveConfig::for_image(w, h);
     let session = collect_live_views(&mut src, a.board, cfg, a.timeout, true)?;
@@ -341,7 +380,13 @@ pub struct Taught {
 }
 
 /// Build the reference keyframe of a level platform image, from a board or a given pose.
-pub fn teach(cam: &CameraModel, image: &[u8], board_img: Option<&[u8]>, a: &ReferenceArgs, vision: &VisionConfig) -> Result<Taught> {
+pub fn teach(
+    cam: &CameraModel,
+    image: &[u8],
+    board_img: Option<&[u8]>,
+    a: &ReferenceArgs,
+    vision: &VisionConfig,
+) -> Result<Taught> {
     // A covered lens, lights off or a wrong exposure: say so before anything else.
     let n = image.len().max(1) as f64;
     let mean = image.iter().map(|&v| v as f64).sum::<f64>() / n;
@@ -420,7 +465,14 @@ fn load_averaged(paths: &[PathBuf], cam: &CameraModel) -> Result<Vec<u8>> {
 fn load_image(path: &Path, cam: &CameraModel) -> Result<Vec<u8>> {
     let g = read_gray(path)?;
     if (g.width, g.height) != (cam.width, cam.height) {
-        bail!("{}: {}x{}, but the camera calibration is for {}x{}", path.display(), g.width, g.height, cam.width, cam.height);
+        bail!(
+            "{}: {}x{}, but the camera calibration is for {}x{}",
+            path.display(),
+            g.width,
+            g.height,
+            cam.width,
+            cam.height
+        );
     }
     Ok(g.pixels)
 }
@@ -440,7 +492,8 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
     let t = teach(&cam, &image, board_img.as_deref(), a, &vision)?;
     let tex = check_texture(&t.keyframe);
 
-    std::fs::create_dir_all(a.out.join(IMAGES_DIR)).with_context(|| format!("{}: cannot create the folder", a.out.display()))?;
+    std::fs::create_dir_all(a.out.join(IMAGES_DIR))
+        .with_context(|| format!("{}: cannot create the folder", a.out.display()))?;
     write_png_gray(&a.out.join(REFERENCE_IMAGE), cam.width, cam.height, &image)?;
     let rvec = t.plane.r_ref.scaled_axis();
     let r = Reference {
@@ -452,7 +505,13 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
     };
     write_reference_yaml(&a.out.join(REFERENCE_FILE), &r)?;
     write_camera_yaml(&a.out.join(crate::dataset::CAMERA_FILE), &cam)?;
-    let kff = KeyframeFile { camera: cam, orb: OrbSettings::of(&vision.orb), created: now_unix(), note: format!("tiltcam {} reference", env!("CARGO_PKG_VERSION")), keyframe: t.keyframe };
+    let kff = KeyframeFile {
+        camera: cam,
+        orb: OrbSettings::of(&vision.orb),
+        created: now_unix(),
+        note: format!("tiltcam {} reference", env!("CARGO_PKG_VERSION")),
+        keyframe: t.keyframe,
+    };
     let kpath = a.out.join(KEYFRAME_FILE);
     write_keyframe(&kpath, &kff)?;
 
@@ -462,19 +521,43 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
     let m = chain.measure(&image, 0)?;
     let o = &m.outcome;
 
-    println!("plane     rvec [{:.6}, {:.6}, {:.6}]  tvec [{:.4}, {:.4}, {:.4}] m{}", r.plane_rvec[0], r.plane_rvec[1], r.plane_rvec[2], r.plane_tvec[0], r.plane_tvec[1], r.plane_tvec[2], match t.board_rms_px {
-        Some(e) => format!("  (from the board, corner reprojection {e:.3} px)"),
-        None => " (as given)".into(),
-    });
+    println!(
+        "plane     rvec [{:.6}, {:.6}, {:.6}]  tvec [{:.4}, {:.4}, {:.4}] m{}",
+        r.plane_rvec[0],
+        r.plane_rvec[1],
+        r.plane_rvec[2],
+        r.plane_tvec[0],
+        r.plane_tvec[1],
+        r.plane_tvec[2],
+        match t.board_rms_px {
+            Some(e) => format!("  (from the board, corner reprojection {e:.3} px)"),
+            None => " (as given)".into(),
+        }
+    );
     let n = t.plane.r_ref * nalgebra::Vector3::z();
-    println!("          the platform normal is {:.1}° off the optical axis; x_p points {} in the image", (-n.z).clamp(-1.0, 1.0).acos().to_degrees(), direction_in_image(&cam, &t.plane));
+    println!(
+        "          the platform normal is {:.1}° off the optical axis; x_p points {} in the image",
+        (-n.z).clamp(-1.0, 1.0).acos().to_degrees(),
+        direction_in_image(&cam, &t.plane)
+    );
     if t.board_features_dropped > 0 {
-        println!("          {} features on the board's paper left out (the board is taken away before the cell runs)", t.board_features_dropped);
+        println!(
+            "          {} features on the board's paper left out (the board is taken away before the cell runs)",
+            t.board_features_dropped
+        );
     }
     if a.extent.is_none() {
         println!("note      no --extent: every feature in the image counts as platform; if the floor or fixtures are in view, give --extent xmin,xmax,ymin,ymax (metres, origin {})", if a.board.is_some() { "at the board's centre" } else { "of the given pose" });
     }
-    println!("features  {} on the platform, in {} of {} parts ({}x{} grid over the {}):", tex.features, tex.occupied, tex.per_cell.len(), tex.grid_cols, tex.grid_rows, if a.extent.is_some() { "platform" } else { "image" });
+    println!(
+        "features  {} on the platform, in {} of {} parts ({}x{} grid over the {}):",
+        tex.features,
+        tex.occupied,
+        tex.per_cell.len(),
+        tex.grid_cols,
+        tex.grid_rows,
+        if a.extent.is_some() { "platform" } else { "image" }
+    );
     print!("{}", tex.map());
     for adv in &tex.advice {
         println!("advice    {adv}");
@@ -484,9 +567,23 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
         o.tilt_x_deg,
         o.tilt_y_deg,
         o.inliers,
-        if o.valid { "valid".to_string() } else { format!("INVALID ({})", crate::measurement::InvalidReason::from_code(o.reason).map(|r| r.name()).unwrap_or("unknown")) }
+        if o.valid {
+            "valid".to_string()
+        } else {
+            format!(
+                "INVALID ({})",
+                crate::measurement::InvalidReason::from_code(o.reason).map(|r| r.name()).unwrap_or("unknown")
+            )
+        }
     );
-    println!("wrote     {} ({} features), {}, {}, {}", kpath.display(), kf.len(), a.out.join(REFERENCE_FILE).display(), a.out.join(REFERENCE_IMAGE).display(), a.out.join(crate::dataset::CAMERA_FILE).display());
+    println!(
+        "wrote     {} ({} features), {}, {}, {}",
+        kpath.display(),
+        kf.len(),
+        a.out.join(REFERENCE_FILE).display(),
+        a.out.join(REFERENCE_IMAGE).display(),
+        a.out.join(crate::dataset::CAMERA_FILE).display()
+    );
     println!("use it    [reference] file = \"{}\" in the rt-config", kpath.display());
     if !o.valid {
         bail!("the reference does not measure its own image as valid: see the advice above");

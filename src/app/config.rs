@@ -73,7 +73,16 @@ pub struct SourceSection {
 
 impl Default for SourceSection {
     fn default() -> Self {
-        SourceSection { kind: SourceKind::Synthetic, fps: 30.0, noise: 2.0, seed: 1, profile: "demo".into(), dir: None, looping: true, device: None }
+        SourceSection {
+            kind: SourceKind::Synthetic,
+            fps: 30.0,
+            noise: 2.0,
+            seed: 1,
+            profile: "demo".into(),
+            dir: None,
+            looping: true,
+            device: None,
+        }
     }
 }
 
@@ -155,7 +164,8 @@ pub struct PlcSection {
 impl AppConfig {
     /// Read and check an rt-config file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the rt-config file", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read the rt-config file", path.display()))?;
         Self::parse(&text, path)
     }
 
@@ -183,7 +193,9 @@ impl AppConfig {
             bail!("plc.mode = \"client\" needs a [plc.client] table with at least addr = \"IP:PORT\"");
         }
         match self.source.kind {
-            SourceKind::Replay if self.source.dir.is_none() => bail!("source.kind = \"replay\" needs source.dir = \"DATASET-DIR\""),
+            SourceKind::Replay if self.source.dir.is_none() => {
+                bail!("source.kind = \"replay\" needs source.dir = \"DATASET-DIR\"")
+            }
             _ => {}
         }
         self.matching.check().map_err(|e| anyhow!("{e}"))?;
@@ -204,7 +216,13 @@ impl AppConfig {
     }
 
     pub fn vision(&self) -> VisionConfig {
-        VisionConfig { orb: self.orb.clone(), matching: self.matching.clone(), pose: self.pose.clone(), tracking: self.tracking.clone(), refine: self.refine.clone() }
+        VisionConfig {
+            orb: self.orb.clone(),
+            matching: self.matching.clone(),
+            pose: self.pose.clone(),
+            tracking: self.tracking.clone(),
+            refine: self.refine.clone(),
+        }
     }
 
     pub fn camera_model(&self) -> Result<CameraModel> {

@@ -84,12 +84,15 @@ impl ControlSocket {
             if UnixStream::connect(path).is_ok() {
                 bail!("{}: another tiltcam is listening there (give this one another --control path)", path.display());
             }
-            std::fs::remove_file(path).with_context(|| format!("{}: removing the stale control socket", path.display()))?;
+            std::fs::remove_file(path)
+                .with_context(|| format!("{}: removing the stale control socket", path.display()))?;
         }
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("{}: creating the control socket's folder", dir.display()))?;
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("{}: creating the control socket's folder", dir.display()))?;
         }
-        let listener = UnixListener::bind(path).with_context(|| format!("{}: cannot listen for `tiltcam ctl`", path.display()))?;
+        let listener =
+            UnixListener::bind(path).with_context(|| format!("{}: cannot listen for `tiltcam ctl`", path.display()))?;
         let (tx, rx) = bounded::<Pending>(4);
         std::thread::Builder::new()
             .name("control".into())
@@ -137,7 +140,9 @@ fn serve_one(conn: UnixStream, tx: &Sender<Pending>) {
             if tx.try_send(Pending { request, reply }).is_err() {
                 Err("busy: too many requests waiting".into())
             } else {
-                answer.recv_timeout(REPLY_TIMEOUT).unwrap_or_else(|_| Err("no answer from the appliance in time".into()))
+                answer
+                    .recv_timeout(REPLY_TIMEOUT)
+                    .unwrap_or_else(|_| Err("no answer from the appliance in time".into()))
             }
         }
     };
@@ -151,7 +156,9 @@ fn serve_one(conn: UnixStream, tx: &Sender<Pending>) {
 
 /// `tiltcam ctl`: send one request, return the appliance's answer (Err on `error …`).
 pub fn send(path: &Path, request: ControlRequest) -> Result<String> {
-    let mut conn = UnixStream::connect(path).map_err(|e| anyhow!("{}: {e}: is the appliance running (tiltcam run / demo), with this control socket?", path.display()))?;
+    let mut conn = UnixStream::connect(path).map_err(|e| {
+        anyhow!("{}: {e}: is the appliance running (tiltcam run / demo), with this control socket?", path.display())
+    })?;
     conn.set_read_timeout(Some(REPLY_TIMEOUT + Duration::from_secs(2)))?;
     conn.write_all(format!("{}\n", request.line()).as_bytes())?;
     let mut line = String::new();
@@ -171,7 +178,12 @@ mod tests {
 
     #[test]
     fn requests_parse_and_print_the_same() {
-        for r in [ControlRequest::ReReference { reload: false }, ControlRequest::ReReference { reload: true }, ControlRequest::ForceKeyframe, ControlRequest::Status] {
+        for r in [
+            ControlRequest::ReReference { reload: false },
+            ControlRequest::ReReference { reload: true },
+            ControlRequest::ForceKeyframe,
+            ControlRequest::Status,
+        ] {
             assert_eq!(ControlRequest::parse(r.line()), Ok(r));
         }
         assert!(ControlRequest::parse("reboot").unwrap_err().contains("unknown request"));

@@ -29,10 +29,29 @@ pub struct SynthNoise {
     pub reference_frames: u32,
 }
 
-pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: SynthNoise, texture_seed: Option<u64>, overwrite: bool) -> Result<()> {
+pub fn synth(
+    out: &Path,
+    kind: &str,
+    count: Option<usize>,
+    seed: u64,
+    noise: SynthNoise,
+    texture_seed: Option<u64>,
+    overwrite: bool,
+) -> Result<()> {
     let kind: SynthKind = kind.parse().map_err(|e: String| anyhow!("--kind: {e}"))?;
-    anyhow::ensure!(noise.reference_frames >= 1, "--reference-frames {}: the reference is the mean of at least 1 frame", noise.reference_frames);
-    let mut opts = SynthOptions { count, seed, noise_sigma: noise.sigma, reference_frames: noise.reference_frames, overwrite, ..SynthOptions::default() };
+    anyhow::ensure!(
+        noise.reference_frames >= 1,
+        "--reference-frames {}: the reference is the mean of at least 1 frame",
+        noise.reference_frames
+    );
+    let mut opts = SynthOptions {
+        count,
+        seed,
+        noise_sigma: noise.sigma,
+        reference_frames: noise.reference_frames,
+        overwrite,
+        ..SynthOptions::default()
+    };
     if let Some(t) = texture_seed {
         opts.scene.texture_seed = t;
     }
@@ -169,17 +188,24 @@ pub fn dataset_reference(ds: &Dataset, vision: &VisionConfig) -> Result<Referenc
     let mut img = vec![0u8; ds.frame_len()];
     PngLoader::new().load_gray(&ds.reference_image_path(), &mut img)?;
     let plane = PlanePose::from_rvec_tvec(r.plane_rvec, r.plane_tvec, r.pivot, r.platform_extent);
-    build_reference(&ds.camera, &img, plane, &vision.orb).with_context(|| format!("{}: the reference image", ds.reference_image_path().display()))
+    build_reference(&ds.camera, &img, plane, &vision.orb)
+        .with_context(|| format!("{}: the reference image", ds.reference_image_path().display()))
 }
 
-fn good_matches(pairs: &[Correspondence], cam: &CameraModel, plane: &PlanePose, truth: &crate::geometry::tilt::Tilt) -> usize {
+fn good_matches(
+    pairs: &[Correspondence],
+    cam: &CameraModel,
+    plane: &PlanePose,
+    truth: &crate::geometry::tilt::Tilt,
+) -> usize {
     let (r, t) = tilted_pose(&plane.r_ref, &plane.t_ref, &plane.pivot, truth);
     let k = cam.intrinsics();
     pairs
         .iter()
         .filter(|p| {
             let x = r * nalgebra::Vector3::new(p.x as f64, p.y as f64, p.z as f64) + t;
-            k.project(&x).is_some_and(|px| ((px.x - p.u as f64).powi(2) + (px.y - p.v as f64).powi(2)).sqrt() <= GOOD_MATCH_PX)
+            k.project(&x)
+                .is_some_and(|px| ((px.x - p.u as f64).powi(2) + (px.y - p.v as f64).powi(2)).sqrt() <= GOOD_MATCH_PX)
         })
         .count()
 }
@@ -192,7 +218,14 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 }
 
 /// The baselines' verdict on one frame: tilt from the same screened pairs.
-fn baseline_tilt(method: Method, pairs: &[Correspondence], cam: &CameraModel, plane: &PlanePose, min_inliers: usize, mask: &mut [bool]) -> Result<Option<(f64, f64)>> {
+fn baseline_tilt(
+    method: Method,
+    pairs: &[Correspondence],
+    cam: &CameraModel,
+    plane: &PlanePose,
+    min_inliers: usize,
+    mask: &mut [bool],
+) -> Result<Option<(f64, f64)>> {
     let k = cam.intrinsics();
     let r = match method {
         Method::Pnp => unreachable!("pnp is the chain's own result"),
@@ -352,7 +385,11 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
     let summary = |v: &[f64]| {
         let mut sorted = v.to_vec();
         sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        TimeMs { median: quantile(&sorted, 0.5), p99: quantile(&sorted, 0.99), max: sorted.last().copied().unwrap_or(0.0) }
+        TimeMs {
+            median: quantile(&sorted, 0.5),
+            p99: quantile(&sorted, 0.99),
+            max: sorted.last().copied().unwrap_or(0.0),
+        }
     };
     Ok(EvalReport {
         dataset: dir.display().to_string(),
@@ -383,26 +420,53 @@ impl EvalReport {
     pub fn print_table(&self) {
         println!("dataset           {}", self.dataset);
         println!("method            {:?}{}", self.method, if self.screening { "" } else { " (no screening)" });
-        println!("images            {}  valid {}  invalid {} {:?}", self.images, self.valid, self.invalid, self.invalid_reasons);
+        println!(
+            "images            {}  valid {}  invalid {} {:?}",
+            self.images, self.valid, self.invalid, self.invalid_reasons
+        );
         println!("rms error         x {:.4}°  y {:.4}°", self.rms_deg.tilt_x, self.rms_deg.tilt_y);
         println!("mean |error|      x {:.4}°  y {:.4}°", self.mean_abs_deg.tilt_x, self.mean_abs_deg.tilt_y);
         println!("max |error|       x {:.4}°  y {:.4}°", self.max_abs_deg.tilt_x, self.max_abs_deg.tilt_y);
-        println!("valid but wrong   {}   (error > {WRONG_DEG}° or should have been refused; {} rows expect=invalid)", self.valid_but_wrong, self.expect_invalid);
+        println!(
+            "valid but wrong   {}   (error > {WRONG_DEG}° or should have been refused; {} rows expect=invalid)",
+            self.valid_but_wrong, self.expect_invalid
+        );
         for w in &self.valid_but_wrong_images {
             let why = match &w.error_deg {
                 Some(e) => format!("error x {:+.3}° y {:+.3}°", e.tilt_x, e.tilt_y),
                 None => "should have been refused".to_string(),
             };
-            println!("  {}{}: measured x {:.3}° y {:.3}°, {why} ({} inliers, rms {:.2} px, σ {:.3}°/{:.3}°, spread {:.2})", w.file, w.case.as_ref().map(|c| format!(" [{c}]")).unwrap_or_default(), w.tilt_x_deg, w.tilt_y_deg, w.inliers, w.rms_px, w.sigma_deg.tilt_x, w.sigma_deg.tilt_y, w.spread);
+            println!(
+                "  {}{}: measured x {:.3}° y {:.3}°, {why} ({} inliers, rms {:.2} px, σ {:.3}°/{:.3}°, spread {:.2})",
+                w.file,
+                w.case.as_ref().map(|c| format!(" [{c}]")).unwrap_or_default(),
+                w.tilt_x_deg,
+                w.tilt_y_deg,
+                w.inliers,
+                w.rms_px,
+                w.sigma_deg.tilt_x,
+                w.sigma_deg.tilt_y,
+                w.spread
+            );
         }
         if !self.cases.is_empty() {
             println!("by case           images  valid  invalid  wrong   rms x / y (°)      reasons");
             for (name, c) in &self.cases {
-                let rms = if c.errors.count() > 0 { format!("{:.4} / {:.4}", c.rms_deg.tilt_x, c.rms_deg.tilt_y) } else { "—".to_string() };
-                println!("  {name:<15} {:>6} {:>6} {:>8} {:>6}   {rms:<18} {:?}", c.images, c.valid, c.invalid, c.valid_but_wrong, c.invalid_reasons);
+                let rms = if c.errors.count() > 0 {
+                    format!("{:.4} / {:.4}", c.rms_deg.tilt_x, c.rms_deg.tilt_y)
+                } else {
+                    "—".to_string()
+                };
+                println!(
+                    "  {name:<15} {:>6} {:>6} {:>8} {:>6}   {rms:<18} {:?}",
+                    c.images, c.valid, c.invalid, c.valid_but_wrong, c.invalid_reasons
+                );
             }
         }
-        println!("good-match ratio  {:.3} used ({:.0} pairs per image), {:.3} before screening", self.good_match_ratio, self.pairs_mean, self.good_match_ratio_unscreened);
+        println!(
+            "good-match ratio  {:.3} used ({:.0} pairs per image), {:.3} before screening",
+            self.good_match_ratio, self.pairs_mean, self.good_match_ratio_unscreened
+        );
         println!("frame kinds       {:?}", self.frame_kinds);
         println!("time per image    median {:.2} ms  p99 {:.2} ms  max {:.2} ms CPU (one thread, decode excluded); wall median {:.2} ms", self.time_ms.median, self.time_ms.p99, self.time_ms.max, self.wall_ms.median);
     }
@@ -466,12 +530,19 @@ impl std::str::FromStr for TableSet {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
         let (kind, noise) = match s.split_once("-s") {
-            Some((k, n)) => (k, Some(n.parse::<f64>().map_err(|_| format!("'{s}': write KIND-sN with N the noise σ in gray levels, e.g. continuous-s3"))?)),
+            Some((k, n)) => (
+                k,
+                Some(n.parse::<f64>().map_err(|_| {
+                    format!("'{s}': write KIND-sN with N the noise σ in gray levels, e.g. continuous-s3")
+                })?),
+            ),
             None => (s, None),
         };
         let kind: SynthKind = kind.parse()?;
         match (kind, noise) {
-            (SynthKind::Hard | SynthKind::Refuse, Some(_)) => Err(format!("'{s}': {kind} draws its own noise; -sN applies to continuous and classes21")),
+            (SynthKind::Hard | SynthKind::Refuse, Some(_)) => {
+                Err(format!("'{s}': {kind} draws its own noise; -sN applies to continuous and classes21"))
+            }
             (_, Some(n)) if !(n.is_finite() && n >= 0.0) => Err(format!("'{s}': the noise σ must be ≥ 0")),
             (_, n) => Ok(TableSet { kind, noise: n.unwrap_or(SynthOptions::default().noise_sigma) }),
         }
@@ -532,13 +603,28 @@ pub fn accuracy_table(opts: &TableOptions) -> Result<AccuracyTable> {
         let _ = std::fs::remove_dir_all(&root);
     }
     let result = (|| {
-        let mut table = AccuracyTable { command: opts.command.clone(), seed: opts.seed, sets: Vec::new(), runs: Vec::new(), seconds: 0.0, load_average: load_average() };
+        let mut table = AccuracyTable {
+            command: opts.command.clone(),
+            seed: opts.seed,
+            sets: Vec::new(),
+            runs: Vec::new(),
+            seconds: 0.0,
+            load_average: load_average(),
+        };
         for set in &opts.sets {
             let (kind, name) = (set.kind, set.name());
             let dir = root.join(&name);
             let per_group = (opts.count as f64 / kind.groups() as f64).round().max(1.0) as usize;
-            let so = SynthOptions { count: Some(per_group), seed: opts.seed, noise_sigma: set.noise, overwrite: true, progress: false, ..SynthOptions::default() };
-            let summary = write_synthetic_dataset(&dir, kind, &so).with_context(|| format!("eval-table: rendering the {kind} set into {}", dir.display()))?;
+            let so = SynthOptions {
+                count: Some(per_group),
+                seed: opts.seed,
+                noise_sigma: set.noise,
+                overwrite: true,
+                progress: false,
+                ..SynthOptions::default()
+            };
+            let summary = write_synthetic_dataset(&dir, kind, &so)
+                .with_context(|| format!("eval-table: rendering the {kind} set into {}", dir.display()))?;
             if opts.progress {
                 eprintln!("eval-table: {summary}");
             }
@@ -547,7 +633,14 @@ pub fn accuracy_table(opts: &TableOptions) -> Result<AccuracyTable> {
                 let t = Instant::now();
                 let report = evaluate(&dir, &opts.vision, m.method, m.screening)?;
                 if opts.progress {
-                    eprintln!("eval-table: {name} × {}: {} valid, {} invalid, {} valid_but_wrong ({:.1} s)", m.name(), report.valid, report.invalid, report.valid_but_wrong, t.elapsed().as_secs_f64());
+                    eprintln!(
+                        "eval-table: {name} × {}: {} valid, {} invalid, {} valid_but_wrong ({:.1} s)",
+                        m.name(),
+                        report.valid,
+                        report.invalid,
+                        report.valid_but_wrong,
+                        t.elapsed().as_secs_f64()
+                    );
                 }
                 table.runs.push((name.clone(), m.name(), report));
             }
@@ -595,7 +688,12 @@ impl AccuracyTable {
         let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
         let _ = writeln!(s, "# Accuracy: tiltcam against the study's baselines\n");
         let load = self.load_average.map(|l| format!(", load average {l:.1} at the start")).unwrap_or_default();
-        let _ = writeln!(s, "Made by one command (tiltcam {}, {} s on a machine with {cpus} logical CPUs{load}):\n", env!("CARGO_PKG_VERSION"), self.seconds.round());
+        let _ = writeln!(
+            s,
+            "Made by one command (tiltcam {}, {} s on a machine with {cpus} logical CPUs{load}):\n",
+            env!("CARGO_PKG_VERSION"),
+            self.seconds.round()
+        );
         let _ = writeln!(s, "```sh\n{}\n```\n", self.command);
         let _ = writeln!(
             s,
@@ -623,7 +721,11 @@ impl AccuracyTable {
         let _ = writeln!(s, "| set | method | valid | invalid | valid_but_wrong | RMS x / y (°) | max x / y (°) | good | CPU time median / p99 (ms) |");
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
         for (set, method, r) in &self.runs {
-            let (rms, max) = if r.error_images > 0 { (fmt_axes(&r.rms_deg, 4), fmt_axes(&r.max_abs_deg, 3)) } else { ("—".into(), "—".into()) };
+            let (rms, max) = if r.error_images > 0 {
+                (fmt_axes(&r.rms_deg, 4), fmt_axes(&r.max_abs_deg, 3))
+            } else {
+                ("—".into(), "—".into())
+            };
             let good = if r.images > r.expect_invalid { format!("{:.3}", r.good_match_ratio) } else { "—".into() };
             let _ = writeln!(
                 s,
@@ -640,19 +742,35 @@ impl AccuracyTable {
             let _ = writeln!(s, "| case | images | valid | invalid (reasons) | valid_but_wrong | RMS x / y (°) | max x / y (°) |\n|---|---|---|---|---|---|---|");
             for (name, c) in &r.cases {
                 let reasons: Vec<String> = c.invalid_reasons.iter().map(|(k, v)| format!("{k} {v}")).collect();
-                let (rms, max) = if c.errors.count() > 0 { (fmt_axes(&c.rms_deg, 4), fmt_axes(&c.max_abs_deg, 3)) } else { ("—".into(), "—".into()) };
+                let (rms, max) = if c.errors.count() > 0 {
+                    (fmt_axes(&c.rms_deg, 4), fmt_axes(&c.max_abs_deg, 3))
+                } else {
+                    ("—".into(), "—".into())
+                };
                 let reasons = if reasons.is_empty() { String::new() } else { format!(" ({})", reasons.join(", ")) };
-                let _ = writeln!(s, "| `{name}` | {} | {} | {}{reasons} | **{}** | {rms} | {max} |", c.images, c.valid, c.invalid, c.valid_but_wrong);
+                let _ = writeln!(
+                    s,
+                    "| `{name}` | {} | {} | {}{reasons} | **{}** | {rms} | {max} |",
+                    c.images, c.valid, c.invalid, c.valid_but_wrong
+                );
             }
         }
-        let wrong: Vec<(&String, &WrongImage)> = self.runs.iter().filter(|(_, m, _)| m == "pnp").flat_map(|(set, _, r)| r.valid_but_wrong_images.iter().map(move |w| (set, w))).collect();
+        let wrong: Vec<(&String, &WrongImage)> = self
+            .runs
+            .iter()
+            .filter(|(_, m, _)| m == "pnp")
+            .flat_map(|(set, _, r)| r.valid_but_wrong_images.iter().map(move |w| (set, w)))
+            .collect();
         let _ = writeln!(s, "\n## Valid but wrong (`pnp`)\n");
         if wrong.is_empty() {
             let _ = writeln!(s, "None: tiltcam reported no wrong angle as valid on these sets.");
         } else {
             let _ = writeln!(s, "| set | image | case | expect | measured x / y (°) | error x / y (°) | inliers | reproj. RMS (px) | σ x / y (°) | spread |\n|---|---|---|---|---|---|---|---|---|---|");
             for (set, w) in wrong {
-                let err = w.error_deg.map(|e| format!("{:+.3} / {:+.3}", e.tilt_x, e.tilt_y)).unwrap_or_else(|| "must be refused".into());
+                let err = w
+                    .error_deg
+                    .map(|e| format!("{:+.3} / {:+.3}", e.tilt_x, e.tilt_y))
+                    .unwrap_or_else(|| "must be refused".into());
                 let _ = writeln!(
                     s,
                     "| `{set}` | `{}` | {} | {} | {:.3} / {:.3} | {err} | {} | {:.2} | {:.4} / {:.4} | {:.2} |",

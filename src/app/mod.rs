@@ -18,7 +18,8 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 pub fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("TILTCAM_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let filter = tracing_subscriber::EnvFilter::try_from_env("TILTCAM_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
@@ -50,14 +51,16 @@ fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Resu
         f.print();
     }
     if let Some(p) = json {
-        std::fs::write(p, serde_json::to_string_pretty(summary)? + "\n").with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(summary)? + "\n")
+            .with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
         eprintln!("summary written to {}", p.display());
     }
     // The latency report itself was written by the appliance (periodically, and at the end).
     if let Some(dir) = report {
         if let Some(f) = &summary.faults {
             let p = dir.join("faults.json");
-            std::fs::write(&p, serde_json::to_string_pretty(f)? + "\n").with_context(|| format!("{}: cannot write the fault report", p.display()))?;
+            std::fs::write(&p, serde_json::to_string_pretty(f)? + "\n")
+                .with_context(|| format!("{}: cannot write the fault report", p.display()))?;
             eprintln!("fault report written to {}", p.display());
         }
     }
@@ -67,7 +70,10 @@ fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Resu
 
 /// `--report DIR`: a report every `DEFAULT_REPORT_EVERY` while running, and at the end.
 fn report_plan(dir: Option<&Path>) -> Option<crate::telemetry::report::ReportPlan> {
-    dir.map(|d| crate::telemetry::report::ReportPlan { dir: d.to_path_buf(), every: Some(crate::telemetry::report::DEFAULT_REPORT_EVERY) })
+    dir.map(|d| crate::telemetry::report::ReportPlan {
+        dir: d.to_path_buf(),
+        every: Some(crate::telemetry::report::DEFAULT_REPORT_EVERY),
+    })
 }
 
 pub fn demo(o: DemoOptions) -> Result<ExitCode> {
@@ -78,14 +84,46 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
         cfg.tracking.enabled = false;
     }
     let faults = o.faults.plan()?;
-    let summary = run_appliance(&cfg, &RunOptions { seconds: o.seconds, every: o.every, plc_override: o.plc, instance: None, serve: o.serve, faults, control: o.control, report: report_plan(o.report.as_deref()) })?;
+    let summary = run_appliance(
+        &cfg,
+        &RunOptions {
+            seconds: o.seconds,
+            every: o.every,
+            plc_override: o.plc,
+            instance: None,
+            serve: o.serve,
+            faults,
+            control: o.control,
+            report: report_plan(o.report.as_deref()),
+        },
+    )?;
     finish(&summary, o.json.as_deref(), o.report.as_deref())
 }
 
-pub fn run(config: &Path, seconds: Option<f64>, json: Option<PathBuf>, every: u64, report: Option<PathBuf>, control: Option<PathBuf>, faults: &crate::faults::FaultArgs) -> Result<ExitCode> {
+pub fn run(
+    config: &Path,
+    seconds: Option<f64>,
+    json: Option<PathBuf>,
+    every: u64,
+    report: Option<PathBuf>,
+    control: Option<PathBuf>,
+    faults: &crate::faults::FaultArgs,
+) -> Result<ExitCode> {
     let cfg = AppConfig::load(config)?;
     let faults = faults.plan()?;
-    let summary = run_appliance(&cfg, &RunOptions { seconds, every, plc_override: None, instance: None, serve: None, faults, control, report: report_plan(report.as_deref()) })?;
+    let summary = run_appliance(
+        &cfg,
+        &RunOptions {
+            seconds,
+            every,
+            plc_override: None,
+            instance: None,
+            serve: None,
+            faults,
+            control,
+            report: report_plan(report.as_deref()),
+        },
+    )?;
     finish(&summary, json.as_deref(), report.as_deref())
 }
 
@@ -107,7 +145,15 @@ pub fn ctl(socket: &Path, request: control::ControlRequest) -> Result<ExitCode> 
     }
 }
 
-pub fn synth(out: &Path, kind: &str, count: Option<usize>, seed: u64, noise: eval::SynthNoise, texture_seed: Option<u64>, force: bool) -> Result<ExitCode> {
+pub fn synth(
+    out: &Path,
+    kind: &str,
+    count: Option<usize>,
+    seed: u64,
+    noise: eval::SynthNoise,
+    texture_seed: Option<u64>,
+    force: bool,
+) -> Result<ExitCode> {
     eval::synth(out, kind, count, seed, noise, texture_seed, force)?;
     Ok(ExitCode::SUCCESS)
 }
@@ -145,11 +191,28 @@ pub struct EvalTableArgs {
 
 pub fn eval_table(a: EvalTableArgs) -> Result<ExitCode> {
     let list = |s: &str| s.split(',').map(str::trim).filter(|x| !x.is_empty()).map(String::from).collect::<Vec<_>>();
-    let sets = list(&a.sets).iter().map(|k| k.parse()).collect::<Result<Vec<eval::TableSet>, String>>().map_err(|e| anyhow::anyhow!("--sets: {e}"))?;
-    let methods = list(&a.methods).iter().map(|m| m.parse()).collect::<Result<Vec<eval::MethodRun>, String>>().map_err(|e| anyhow::anyhow!("--methods: {e} (add -unscreened for no screening)"))?;
+    let sets = list(&a.sets)
+        .iter()
+        .map(|k| k.parse())
+        .collect::<Result<Vec<eval::TableSet>, String>>()
+        .map_err(|e| anyhow::anyhow!("--sets: {e}"))?;
+    let methods = list(&a.methods)
+        .iter()
+        .map(|m| m.parse())
+        .collect::<Result<Vec<eval::MethodRun>, String>>()
+        .map_err(|e| anyhow::anyhow!("--methods: {e} (add -unscreened for no screening)"))?;
     // the command as given, so the document says how to make it again
     let command = std::iter::once("tiltcam".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
-    let opts = eval::TableOptions { sets, count: a.count, seed: a.seed, methods, vision: eval_vision(a.config.as_deref())?, keep: a.keep, command, progress: true };
+    let opts = eval::TableOptions {
+        sets,
+        count: a.count,
+        seed: a.seed,
+        methods,
+        vision: eval_vision(a.config.as_deref())?,
+        keep: a.keep,
+        command,
+        progress: true,
+    };
     let table = eval::accuracy_table(&opts)?;
     let md = table.markdown();
     match &a.out {
@@ -163,7 +226,8 @@ pub fn eval_table(a: EvalTableArgs) -> Result<ExitCode> {
         None => print!("{md}"),
     }
     if let Some(p) = &a.json {
-        std::fs::write(p, serde_json::to_string_pretty(&table)? + "\n").with_context(|| format!("--json: cannot write {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&table)? + "\n")
+            .with_context(|| format!("--json: cannot write {}", p.display()))?;
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -35,7 +35,16 @@ impl ReplaySource {
             loader.load_gray(&e.path, &mut buf)?;
             frames.push((buf, e.truth.as_ref().map(|t| t.truth()).unwrap_or_default()));
         }
-        let src = ReplaySource { dir: dir.to_path_buf(), camera: ds.camera, frames, period_ns: (1e9 / fps).round() as u64, looping: false, next: 0, index: 0, t0_ns: None };
+        let src = ReplaySource {
+            dir: dir.to_path_buf(),
+            camera: ds.camera,
+            frames,
+            period_ns: (1e9 / fps).round() as u64,
+            looping: false,
+            next: 0,
+            index: 0,
+            t0_ns: None,
+        };
         Ok((src, ds))
     }
 
@@ -75,7 +84,13 @@ impl FrameSource for ReplaySource {
         Ok(meta)
     }
     fn describe(&self) -> String {
-        format!("replay {} ({} images, {:.1} fps{})", self.dir.display(), self.frames.len(), 1e9 / self.period_ns as f64, if self.looping { ", looping" } else { "" })
+        format!(
+            "replay {} ({} images, {:.1} fps{})",
+            self.dir.display(),
+            self.frames.len(),
+            1e9 / self.period_ns as f64,
+            if self.looping { ", looping" } else { "" }
+        )
     }
 }
 

@@ -29,9 +29,11 @@
 
 use super::appliance::Summary;
 use crate::telemetry::interval::{IntervalCollector, StageInterval};
-use crate::telemetry::report::{self, fmt_us, LatencyJson, LiveReport, ReportJson, ReportPlan, RunHistograms, Snapshot};
-use hdrhistogram::Histogram;
+use crate::telemetry::report::{
+    self, fmt_us, LatencyJson, LiveReport, ReportJson, ReportPlan, RunHistograms, Snapshot,
+};
 use anyhow::{anyhow, bail, Context, Result};
+use hdrhistogram::Histogram;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -111,7 +113,8 @@ impl Budget {
     }
 
     pub fn load(path: &Path) -> Result<Budget> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the budget file", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read the budget file", path.display()))?;
         Self::parse(&text, path)
     }
 
@@ -147,8 +150,13 @@ impl CliBudgets {
             b.e2e.set("p9999_us", v);
         }
         for s in &self.max_stage_p99_us {
-            let (name, v) = s.split_once('=').ok_or_else(|| anyhow!("--max-stage-p99-us {s:?}: write STAGE=MICROSECONDS, e.g. orb=5000"))?;
-            let v: u64 = v.trim().parse().map_err(|_| anyhow!("--max-stage-p99-us {s:?}: {v:?} is not a whole number of microseconds"))?;
+            let (name, v) = s
+                .split_once('=')
+                .ok_or_else(|| anyhow!("--max-stage-p99-us {s:?}: write STAGE=MICROSECONDS, e.g. orb=5000"))?;
+            let v: u64 = v
+                .trim()
+                .parse()
+                .map_err(|_| anyhow!("--max-stage-p99-us {s:?}: {v:?} is not a whole number of microseconds"))?;
             b.stages.entry(name.trim().to_string()).or_default().set("p99_us", v);
         }
         if let Some(v) = self.max_dropped {
@@ -180,7 +188,11 @@ fn check_latency(out: &mut Vec<Verdict>, what: &str, l: Option<&LatencyJson>, li
             None => out.push(Verdict { ok: false, budget, detail: format!("the report has no {what} samples") }),
             Some(l) => {
                 let v = l.get(key).expect("known key");
-                out.push(Verdict { ok: v <= limit, budget, detail: format!("measured {v} µs ({}) over {} samples", fmt_us(v), l.count) });
+                out.push(Verdict {
+                    ok: v <= limit,
+                    budget,
+                    detail: format!("measured {v} µs ({}) over {} samples", fmt_us(v), l.count),
+                });
             }
         }
     }
@@ -194,34 +206,63 @@ pub fn check(r: &ReportJson, b: &Budget) -> Vec<Verdict> {
     out.push(Verdict {
         ok: exact,
         budget: "frames accounting exact".into(),
-        detail: format!("captured {} = measured {} + dropped {}", f.captured, f.measured, f.dropped.values().sum::<u64>()),
+        detail: format!(
+            "captured {} = measured {} + dropped {}",
+            f.captured,
+            f.measured,
+            f.dropped.values().sum::<u64>()
+        ),
     });
     if !r.complete {
-        out.push(Verdict { ok: false, budget: "report complete".into(), detail: "a periodic report of a run still going: accept the end-of-run report".into() });
+        out.push(Verdict {
+            ok: false,
+            budget: "report complete".into(),
+            detail: "a periodic report of a run still going: accept the end-of-run report".into(),
+        });
     }
     if b.require_realtime {
         out.push(Verdict {
             ok: !r.best_effort,
             budget: "require_realtime".into(),
-            detail: if r.best_effort { "the run was best-effort (see rt_grants in report.json)".into() } else { "real-time granted as configured".into() },
+            detail: if r.best_effort {
+                "the run was best-effort (see rt_grants in report.json)".into()
+            } else {
+                "real-time granted as configured".into()
+            },
         });
     }
     if let Some(m) = b.frames.min_captured {
-        out.push(Verdict { ok: f.captured >= m, budget: format!("frames min_captured ≥ {m}"), detail: format!("captured {}", f.captured) });
+        out.push(Verdict {
+            ok: f.captured >= m,
+            budget: format!("frames min_captured ≥ {m}"),
+            detail: format!("captured {}", f.captured),
+        });
     }
     if let Some(m) = b.frames.max_dropped {
-        out.push(Verdict { ok: f.dropped_total <= m, budget: format!("frames max_dropped ≤ {m}"), detail: format!("dropped {} {:?}", f.dropped_total, f.dropped) });
+        out.push(Verdict {
+            ok: f.dropped_total <= m,
+            budget: format!("frames max_dropped ≤ {m}"),
+            detail: format!("dropped {} {:?}", f.dropped_total, f.dropped),
+        });
     }
     for (why, m) in &b.frames.max_dropped_by_reason {
         let n = f.dropped.get(why).copied().unwrap_or(0);
-        out.push(Verdict { ok: n <= *m, budget: format!("frames dropped {why} ≤ {m}"), detail: format!("dropped {why}: {n}") });
+        out.push(Verdict {
+            ok: n <= *m,
+            budget: format!("frames dropped {why} ≤ {m}"),
+            detail: format!("dropped {why}: {n}"),
+        });
     }
     check_latency(&mut out, "e2e", Some(&r.e2e), &b.e2e);
     for (stage, limits) in &b.stages {
         let what = format!("stages.{stage}");
         if !r.stages.contains_key(stage) && limits.iter().next().is_some() {
             let known: Vec<&str> = r.stages.keys().map(|s| s.as_str()).collect();
-            out.push(Verdict { ok: false, budget: what, detail: format!("no stage {stage:?} in the report (it has {})", known.join(", ")) });
+            out.push(Verdict {
+                ok: false,
+                budget: what,
+                detail: format!("no stage {stage:?} in the report (it has {})", known.join(", ")),
+            });
             continue;
         }
         check_latency(&mut out, &what, r.stages.get(stage), limits);
@@ -229,7 +270,11 @@ pub fn check(r: &ReportJson, b: &Budget) -> Vec<Verdict> {
     for (kind, limits) in &b.cpu_per_frame {
         let what = format!("cpu_per_frame.{kind}");
         if !crate::telemetry::report::FRAME_KIND_NAMES.contains(&kind.as_str()) {
-            out.push(Verdict { ok: false, budget: what, detail: format!("no frame kind {kind:?} (keyframe, tracked)") });
+            out.push(Verdict {
+                ok: false,
+                budget: what,
+                detail: format!("no frame kind {kind:?} (keyframe, tracked)"),
+            });
             continue;
         }
         check_latency(&mut out, &what, r.cpu_per_frame.get(kind), limits);
@@ -314,7 +359,11 @@ pub fn accept(dir: &Path, budget_file: Option<&Path>, cli: &CliBudgets) -> Resul
         println!("ACCEPTED: all {} budgets hold", verdicts.len());
         Ok(ExitCode::SUCCESS)
     } else {
-        println!("REJECTED: {failed} of {} budgets failed: {}", verdicts.len(), verdicts.iter().filter(|v| !v.ok).map(|v| v.budget.as_str()).collect::<Vec<_>>().join("; "));
+        println!(
+            "REJECTED: {failed} of {} budgets failed: {}",
+            verdicts.len(),
+            verdicts.iter().filter(|v| !v.ok).map(|v| v.budget.as_str()).collect::<Vec<_>>().join("; ")
+        );
         Ok(ExitCode::from(1))
     }
 }
@@ -341,17 +390,34 @@ pub fn start_live_report(
     e2e: Option<IntervalCollector<Histogram<u64>>>,
     snapshot: impl Fn() -> Snapshot + Send + 'static,
 ) -> Result<LiveReport> {
-    let mut reporter = report::Reporter::create(&plan.dir, std::time::SystemTime::now(), crate::rt::clock::monotonic_ns(), plan.every)?;
+    let mut reporter = report::Reporter::create(
+        &plan.dir,
+        std::time::SystemTime::now(),
+        crate::rt::clock::monotonic_ns(),
+        plan.every,
+    )?;
     reporter.add_collectors(stages, e2e);
     LiveReport::start(reporter, snapshot)
 }
 
 fn run_snapshot(s: &Summary) -> Snapshot {
-    Snapshot { source: s.source.clone(), frames: s.frames.clone(), best_effort: s.best_effort, rt_grants: s.rt_grants.clone() }
+    Snapshot {
+        source: s.source.clone(),
+        frames: s.frames.clone(),
+        best_effort: s.best_effort,
+        rt_grants: s.rt_grants.clone(),
+    }
 }
 
 fn written(dir: &Path) {
-    eprintln!("latency report written to {} ({}, {}, {}, {})", dir.display(), report::TEXT_FILE, report::JSON_FILE, crate::telemetry::hlog::HLOG_FILE, report::PLOT_FILE);
+    eprintln!(
+        "latency report written to {} ({}, {}, {}, {})",
+        dir.display(),
+        report::TEXT_FILE,
+        report::JSON_FILE,
+        crate::telemetry::hlog::HLOG_FILE,
+        report::PLOT_FILE
+    );
 }
 
 /// The end-of-run report after periodic ones ([`start_live_report`]): the
@@ -379,9 +445,34 @@ mod tests {
 
     fn report() -> ReportJson {
         let mut r = ReportJson { complete: true, ..Default::default() };
-        r.frames = FramesJson { captured: 100, measured: 97, dropped: [("stale".to_string(), 3)].into(), dropped_total: 3, accounting_exact: true };
-        r.e2e = LatencyJson { count: 97, p50_us: 9000, p90_us: 10000, p99_us: 12000, p999_us: 14000, p9999_us: 14000, max_us: 14000 };
-        r.stages.insert("orb".into(), LatencyJson { count: 100, p50_us: 4000, p90_us: 4500, p99_us: 5200, p999_us: 6000, p9999_us: 6000, max_us: 6000 });
+        r.frames = FramesJson {
+            captured: 100,
+            measured: 97,
+            dropped: [("stale".to_string(), 3)].into(),
+            dropped_total: 3,
+            accounting_exact: true,
+        };
+        r.e2e = LatencyJson {
+            count: 97,
+            p50_us: 9000,
+            p90_us: 10000,
+            p99_us: 12000,
+            p999_us: 14000,
+            p9999_us: 14000,
+            max_us: 14000,
+        };
+        r.stages.insert(
+            "orb".into(),
+            LatencyJson {
+                count: 100,
+                p50_us: 4000,
+                p90_us: 4500,
+                p99_us: 5200,
+                p999_us: 6000,
+                p9999_us: 6000,
+                max_us: 6000,
+            },
+        );
         r
     }
 
@@ -389,7 +480,10 @@ mod tests {
     fn budget_file_parses_and_names_a_bad_line() {
         let text = std::fs::read_to_string(crate::repo_dir().join("rt-config/budget-example.toml")).unwrap();
         let b = Budget::parse(&text, Path::new("budget-example.toml")).unwrap();
-        assert!(b.require_realtime && b.e2e.p99_us.is_some() && !b.stages.is_empty() && b.frames.max_dropped.is_some(), "{b:?}");
+        assert!(
+            b.require_realtime && b.e2e.p99_us.is_some() && !b.stages.is_empty() && b.frames.max_dropped.is_some(),
+            "{b:?}"
+        );
         let e = Budget::parse("[e2e]\np99_us = 10\np98_us = 3\n", Path::new("b.toml")).unwrap_err().to_string();
         assert!(e.contains("b.toml:3") && e.contains("p98_us"), "{e}");
     }
@@ -397,9 +491,14 @@ mod tests {
     #[test]
     fn verdicts_name_each_failed_budget() {
         let mut b = Budget::default();
-        CliBudgets { max_e2e_p99_us: Some(11_000), max_stage_p99_us: vec!["orb=6000".into(), "pose=100".into()], max_dropped: Some(0), ..Default::default() }
-            .apply(&mut b)
-            .unwrap();
+        CliBudgets {
+            max_e2e_p99_us: Some(11_000),
+            max_stage_p99_us: vec!["orb=6000".into(), "pose=100".into()],
+            max_dropped: Some(0),
+            ..Default::default()
+        }
+        .apply(&mut b)
+        .unwrap();
         b.frames.max_dropped_by_reason.insert("stale".into(), 5);
         let v = check(&report(), &b);
         let failed: Vec<&str> = v.iter().filter(|v| !v.ok).map(|v| v.budget.as_str()).collect();
@@ -429,9 +528,15 @@ mod tests {
     #[test]
     fn bad_cli_budgets_are_errors() {
         let mut b = Budget::default();
-        let e = CliBudgets { max_stage_p99_us: vec!["orb".into()], ..Default::default() }.apply(&mut b).unwrap_err().to_string();
+        let e = CliBudgets { max_stage_p99_us: vec!["orb".into()], ..Default::default() }
+            .apply(&mut b)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("STAGE=MICROSECONDS"), "{e}");
-        let e = CliBudgets { max_stage_p99_us: vec!["orb=5ms".into()], ..Default::default() }.apply(&mut b).unwrap_err().to_string();
+        let e = CliBudgets { max_stage_p99_us: vec!["orb=5ms".into()], ..Default::default() }
+            .apply(&mut b)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("5ms"), "{e}");
     }
 }

@@ -24,7 +24,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-const NOTHING_TO_RELOAD: &str = "nothing to reload: this appliance has no [reference] file (the synthetic cell's reference is made at start)";
+const NOTHING_TO_RELOAD: &str =
+    "nothing to reload: this appliance has no [reference] file (the synthetic cell's reference is made at start)";
 
 /// What to re-reference from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -54,9 +55,16 @@ pub struct Outcome {
 impl Outcome {
     /// One line for the log and `tiltcam ctl`.
     pub fn describe(&self) -> String {
-        let mut s = format!("reference epoch {}: {} platform features, spread {:.0} %", self.epoch, self.features, self.spread * 100.0);
+        let mut s = format!(
+            "reference epoch {}: {} platform features, spread {:.0} %",
+            self.epoch,
+            self.features,
+            self.spread * 100.0
+        );
         if let (Some(seq), Some((x, y))) = (self.keyframe_seq, self.previous_tilt) {
-            s += &format!(", taught from keyframe {seq}, which the previous level measured at tilt x {x:+.4}° y {y:+.4}° (now 0)");
+            s += &format!(
+                ", taught from keyframe {seq}, which the previous level measured at tilt x {x:+.4}° y {y:+.4}° (now 0)"
+            );
         }
         match &self.saved {
             Some(p) => s += &format!(", saved to {}", p.display()),
@@ -90,7 +98,12 @@ pub struct Job {
 }
 
 impl Job {
-    pub fn start(request: Request, ctl: Arc<ReferenceControl>, file: Option<PathBuf>, timeouts: Timeouts) -> Result<Job> {
+    pub fn start(
+        request: Request,
+        ctl: Arc<ReferenceControl>,
+        file: Option<PathBuf>,
+        timeouts: Timeouts,
+    ) -> Result<Job> {
         let handle = std::thread::Builder::new()
             .name("re-reference".into())
             .spawn(move || run(request, &ctl, file.as_deref(), timeouts))
@@ -130,8 +143,14 @@ pub fn run(request: Request, ctl: &ReferenceControl, file: Option<&Path>, timeou
     let new = Arc::new(new);
     let epoch = ctl.install(new.clone())?;
     if !wait_measured(ctl, epoch, timeouts.first_valid) {
-        let back = ctl.install(previous.clone()).map(|e| format!("the previous reference is back (epoch {e})")).unwrap_or_else(|e| format!("putting the previous reference back failed too: {e}"));
-        bail!("no valid measurement against the new reference within {:.1} s: {back}", timeouts.first_valid.as_secs_f64());
+        let back = ctl
+            .install(previous.clone())
+            .map(|e| format!("the previous reference is back (epoch {e})"))
+            .unwrap_or_else(|e| format!("putting the previous reference back failed too: {e}"));
+        bail!(
+            "no valid measurement against the new reference within {:.1} s: {back}",
+            timeouts.first_valid.as_secs_f64()
+        );
     }
     ctl.collect_retired();
     let saved = match (request, file) {
@@ -188,9 +207,15 @@ fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPos
 /// new level; the keyframe's features, back-projected through it, are the
 /// new reference features (in the platform's own frame, as before: the
 /// platform extent and pivot carry over).
-pub fn teach(ctl: &ReferenceControl, previous: &ReferenceKeyframe, image: &[u8], sp: &SnapshotPose) -> Result<ReferenceKeyframe> {
+pub fn teach(
+    ctl: &ReferenceControl,
+    previous: &ReferenceKeyframe,
+    image: &[u8],
+    sp: &SnapshotPose,
+) -> Result<ReferenceKeyframe> {
     let pose = sp.pose.ok_or_else(|| anyhow!("keyframe {} has no valid pose", sp.seq))?;
-    let plane = PlanePose { r_ref: pose.rot, t_ref: pose.t, pivot: previous.plane.pivot, extent: previous.plane.extent };
+    let plane =
+        PlanePose { r_ref: pose.rot, t_ref: pose.t, pivot: previous.plane.pivot, extent: previous.plane.extent };
     let cam = ctl.camera();
     if !ctl.vision().orb.sensor_frames {
         let mut orb = OrbExtractor::for_reference(&ctl.vision().orb)?;
@@ -199,7 +224,8 @@ pub fn teach(ctl: &ReferenceControl, previous: &ReferenceKeyframe, image: &[u8],
     // Keyframes on sensor frames: the snapshot is the sensor image, rectified
     // here (off the stage threads) as commissioning does; the sensor image
     // stays with the reference (what tracking on sensor frames follows).
-    crate::stages::chain::build_reference(cam, image, plane, &ctl.vision().orb).context("building the reference from the keyframe to teach from")
+    crate::stages::chain::build_reference(cam, image, plane, &ctl.vision().orb)
+        .context("building the reference from the keyframe to teach from")
 }
 
 /// Has a valid measurement against `epoch` come out within `timeout`?
@@ -268,7 +294,11 @@ pub struct Desk {
 }
 
 impl Desk {
-    pub fn new(ctl: Arc<ReferenceControl>, writer: Arc<crate::plc::client::WriterShared>, file: Option<PathBuf>) -> Self {
+    pub fn new(
+        ctl: Arc<ReferenceControl>,
+        writer: Arc<crate::plc::client::WriterShared>,
+        file: Option<PathBuf>,
+    ) -> Self {
         Desk { ctl, writer, file, timeouts: Timeouts::default(), job: None, records: Vec::new() }
     }
 

@@ -95,7 +95,12 @@ impl Coverage {
         let mut a = Vec::new();
         let frac = self.fraction();
         let corners = self.image_corners_covered();
-        let missing: Vec<&str> = ["top-left", "top-right", "bottom-left", "bottom-right"].iter().zip(corners).filter(|(_, c)| !c).map(|(n, _)| *n).collect();
+        let missing: Vec<&str> = ["top-left", "top-right", "bottom-left", "bottom-right"]
+            .iter()
+            .zip(corners)
+            .filter(|(_, c)| !c)
+            .map(|(n, _)| *n)
+            .collect();
         if frac < 0.7 {
             a.push(format!(
                 "the board covered only {:.0} % of the image: the lens distortion is known only where the board has been — \
@@ -196,9 +201,26 @@ fn fit(views: &[&View], board: &Board, width: u32, height: u32, flags: i32) -> R
     let mut tvecs: Vector<Mat> = Vector::new();
     let (mut sd_in, mut sd_ex, mut per_view) = (Mat::default(), Mat::default(), Mat::default());
     // calibrateCamera's own default criteria
-    let crit = TermCriteria::new(core::TermCriteria_Type::COUNT as i32 + core::TermCriteria_Type::EPS as i32, 30, f64::EPSILON)?;
-    let rms = calib3d::calibrate_camera_extended(&obj, &img, Size::new(width as i32, height as i32), &mut k, &mut d, &mut rvecs, &mut tvecs, &mut sd_in, &mut sd_ex, &mut per_view, flags, crit)
-        .context("OpenCV calibrateCamera")?;
+    let crit = TermCriteria::new(
+        core::TermCriteria_Type::COUNT as i32 + core::TermCriteria_Type::EPS as i32,
+        30,
+        f64::EPSILON,
+    )?;
+    let rms = calib3d::calibrate_camera_extended(
+        &obj,
+        &img,
+        Size::new(width as i32, height as i32),
+        &mut k,
+        &mut d,
+        &mut rvecs,
+        &mut tvecs,
+        &mut sd_in,
+        &mut sd_ex,
+        &mut per_view,
+        flags,
+        crit,
+    )
+    .context("OpenCV calibrateCamera")?;
     let kv = mat_f64(&k)?;
     let dv = mat_f64(&d)?;
     let mut dist = [0.0; 5];
@@ -265,7 +287,13 @@ pub fn radial_fold_radius(dist: &[f64; 5], limit: f64) -> Option<f64> {
 }
 
 /// Calibrate from the views that show the whole board.
-pub fn calibrate(views: &[View], board: &Board, width: u32, height: u32, opts: &CalibrateOptions) -> Result<Calibration> {
+pub fn calibrate(
+    views: &[View],
+    board: &Board,
+    width: u32,
+    height: u32,
+    opts: &CalibrateOptions,
+) -> Result<Calibration> {
     crate::rt::opencv::single_threaded()?;
     if views.len() < MIN_VIEWS {
         bail!(
@@ -278,7 +306,10 @@ pub fn calibrate(views: &[View], board: &Board, width: u32, height: u32, opts: &
     let all: Vec<&View> = views.iter().collect();
     let first = fit(&all, board, width, height, flags)?;
     let first_fits = fits_of(&first, &all);
-    let (used, f, fits, dropped) = if opts.drop_outliers && first_fits.iter().any(|v| v.outlier) && views.len() - first_fits.iter().filter(|v| v.outlier).count() >= MIN_VIEWS {
+    let (used, f, fits, dropped) = if opts.drop_outliers
+        && first_fits.iter().any(|v| v.outlier)
+        && views.len() - first_fits.iter().filter(|v| v.outlier).count() >= MIN_VIEWS
+    {
         let kept: Vec<&View> = all.iter().zip(&first_fits).filter(|(_, f)| !f.outlier).map(|(v, _)| *v).collect();
         let dropped: Vec<ViewFit> = first_fits.iter().filter(|f| f.outlier).cloned().collect();
         let f = fit(&kept, board, width, height, flags)?;
@@ -295,7 +326,11 @@ pub fn calibrate(views: &[View], board: &Board, width: u32, height: u32, opts: &
     let mut advice = coverage.advice();
     let cam = f.camera;
     // How far from the centre the board reached, and where the model folds.
-    let reach_px = used.iter().flat_map(|v| v.corners.iter()).map(|p| ((p[0] as f64 - cam.cx).powi(2) + (p[1] as f64 - cam.cy).powi(2)).sqrt()).fold(0.0, f64::max);
+    let reach_px = used
+        .iter()
+        .flat_map(|v| v.corners.iter())
+        .map(|p| ((p[0] as f64 - cam.cx).powi(2) + (p[1] as f64 - cam.cy).powi(2)).sqrt())
+        .fold(0.0, f64::max);
     let corner_px = [(0.0, 0.0), (width as f64, 0.0), (0.0, height as f64), (width as f64, height as f64)]
         .iter()
         .map(|(x, y)| ((x - cam.cx).powi(2) + (y - cam.cy).powi(2)).sqrt())
@@ -319,12 +354,25 @@ pub fn calibrate(views: &[View], board: &Board, width: u32, height: u32, opts: &
     }
     let rel = f.std_dev[0] / cam.fx;
     if rel > 0.01 {
-        advice.push(format!("fx is known only to ±{:.1} % (one σ): add views (more angles, the whole image)", rel * 100.0));
+        advice.push(format!(
+            "fx is known only to ±{:.1} % (one σ): add views (more angles, the whole image)",
+            rel * 100.0
+        ));
     }
     if f.rms > 1.0 {
         advice.push(format!("the overall reprojection error {:.2} px is high (a good calibration is well below 0.5 px): check focus, motion blur, and that the board is flat", f.rms));
     }
-    Ok(Calibration { camera: cam, rms_px: f.rms, views: fits, dropped, std_dev: f.std_dev, coverage, board: *board, flags, advice })
+    Ok(Calibration {
+        camera: cam,
+        rms_px: f.rms,
+        views: fits,
+        dropped,
+        std_dev: f.std_dev,
+        coverage,
+        board: *board,
+        flags,
+        advice,
+    })
 }
 
 impl Calibration {
@@ -356,17 +404,40 @@ impl Calibration {
         let c = &self.camera;
         let sd = &self.std_dev;
         let mut s = String::new();
-        s.push_str(&format!("camera    {}x{}  fx {:.3} ±{:.2}  fy {:.3} ±{:.2}  cx {:.3} ±{:.2}  cy {:.3} ±{:.2}\n", c.width, c.height, c.fx, sd[0], c.fy, sd[1], c.cx, sd[2], c.cy, sd[3]));
-        s.push_str(&format!("distortion k1 {:.6}  k2 {:.6}  p1 {:.6}  p2 {:.6}  k3 {:.6}{}\n", c.dist[0], c.dist[1], c.dist[2], c.dist[3], c.dist[4], if self.flags & calib3d::CALIB_FIX_K3 != 0 { " (fixed)" } else { "" }));
+        s.push_str(&format!(
+            "camera    {}x{}  fx {:.3} ±{:.2}  fy {:.3} ±{:.2}  cx {:.3} ±{:.2}  cy {:.3} ±{:.2}\n",
+            c.width, c.height, c.fx, sd[0], c.fy, sd[1], c.cx, sd[2], c.cy, sd[3]
+        ));
+        s.push_str(&format!(
+            "distortion k1 {:.6}  k2 {:.6}  p1 {:.6}  p2 {:.6}  k3 {:.6}{}\n",
+            c.dist[0],
+            c.dist[1],
+            c.dist[2],
+            c.dist[3],
+            c.dist[4],
+            if self.flags & calib3d::CALIB_FIX_K3 != 0 { " (fixed)" } else { "" }
+        ));
         s.push_str(&format!("RMS       {:.4} px over {} views\n", self.rms_px, self.views.len()));
         s.push_str("per view  (RMS px, board tilt to the camera, distance)\n");
         for v in &self.views {
-            s.push_str(&format!("  {:<24} {:.4} px  {:>4.0}°  {:.3} m{}\n", v.name, v.rms_px, v.board_tilt_deg, v.distance_m, if v.outlier { "  OUTLIER" } else { "" }));
+            s.push_str(&format!(
+                "  {:<24} {:.4} px  {:>4.0}°  {:.3} m{}\n",
+                v.name,
+                v.rms_px,
+                v.board_tilt_deg,
+                v.distance_m,
+                if v.outlier { "  OUTLIER" } else { "" }
+            ));
         }
         for v in &self.dropped {
             s.push_str(&format!("  {:<24} {:.4} px  dropped as an outlier (more than {OUTLIER_FACTOR}x the median; blur, a moved board or a wrong corner order)\n", v.name, v.rms_px));
         }
-        s.push_str(&format!("coverage  {:.0} % of the image ({}x{} grid; # = the board was there)\n", self.coverage.fraction() * 100.0, self.coverage.cols, self.coverage.rows));
+        s.push_str(&format!(
+            "coverage  {:.0} % of the image ({}x{} grid; # = the board was there)\n",
+            self.coverage.fraction() * 100.0,
+            self.coverage.cols,
+            self.coverage.rows
+        ));
         s.push_str(&self.coverage.map());
         for a in &self.advice {
             s.push_str(&format!("advice    {a}\n"));

@@ -33,7 +33,9 @@ pub struct BoardSize {
 impl FromStr for BoardSize {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let bad = || format!("'{s}' is not a board size: give the inner corners as WxH, e.g. 9x6 (a board of 10x7 squares has 9x6 inner corners)");
+        let bad = || {
+            format!("'{s}' is not a board size: give the inner corners as WxH, e.g. 9x6 (a board of 10x7 squares has 9x6 inner corners)")
+        };
         let (a, b) = s.split_once(['x', 'X']).ok_or_else(bad)?;
         let cols: u32 = a.trim().parse().map_err(|_| bad())?;
         let rows: u32 = b.trim().parse().map_err(|_| bad())?;
@@ -41,7 +43,9 @@ impl FromStr for BoardSize {
             return Err(format!("board {cols}x{rows}: a chessboard needs at least 2x2 inner corners"));
         }
         if cols > 64 || rows > 64 {
-            return Err(format!("board {cols}x{rows}: more than 64 inner corners per side is not a board tiltcam can use"));
+            return Err(format!(
+                "board {cols}x{rows}: more than 64 inner corners per side is not a board tiltcam can use"
+            ));
         }
         Ok(BoardSize { cols, rows })
     }
@@ -70,10 +74,12 @@ impl Board {
         [i as f64 * self.square_m, j as f64 * self.square_m, 0.0]
     }
     pub fn object_points_cv(&self) -> Vector<Point3f> {
-        (0..self.corners()).map(|k| {
-            let p = self.object_point(k);
-            Point3f::new(p[0] as f32, p[1] as f32, p[2] as f32)
-        }).collect()
+        (0..self.corners())
+            .map(|k| {
+                let p = self.object_point(k);
+                Point3f::new(p[0] as f32, p[1] as f32, p[2] as f32)
+            })
+            .collect()
     }
     /// Centre of the inner-corner grid, board frame.
     pub fn centre(&self) -> [f64; 3] {
@@ -103,14 +109,16 @@ pub fn read_gray(path: &Path) -> Result<GrayImage> {
     if !path.exists() {
         bail!("{}: file not found", path.display());
     }
-    let bgr = opencv::imgcodecs::imread(path.as_os_str(), opencv::imgcodecs::IMREAD_COLOR).with_context(|| format!("{}: cannot read", path.display()))?;
+    let bgr = opencv::imgcodecs::imread(path.as_os_str(), opencv::imgcodecs::IMREAD_COLOR)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
     if bgr.empty() {
         bail!("{}: not an image OpenCV can decode", path.display());
     }
     let mut gray = Mat::default();
     imgproc::cvt_color_def(&bgr, &mut gray, imgproc::COLOR_BGR2GRAY)?;
     let (w, h) = (gray.cols() as u32, gray.rows() as u32);
-    let pixels = if gray.is_continuous() { gray.data_bytes()?.to_vec() } else { gray.try_clone()?.data_bytes()?.to_vec() };
+    let pixels =
+        if gray.is_continuous() { gray.data_bytes()?.to_vec() } else { gray.try_clone()?.data_bytes()?.to_vec() };
     Ok(GrayImage { width: w, height: h, pixels })
 }
 
@@ -145,7 +153,8 @@ pub fn find_corners(img: &GrayImage, size: BoardSize, fast: bool) -> Result<Opti
     if fast {
         flags |= calib3d::CALIB_CB_FAST_CHECK;
     }
-    let found = calib3d::find_chessboard_corners(&mat, Size::new(size.cols as i32, size.rows as i32), &mut corners, flags)?;
+    let found =
+        calib3d::find_chessboard_corners(&mat, Size::new(size.cols as i32, size.rows as i32), &mut corners, flags)?;
     if !found || corners.len() != (size.cols * size.rows) as usize {
         return Ok(None);
     }
@@ -154,7 +163,8 @@ pub fn find_corners(img: &GrayImage, size: BoardSize, fast: bool) -> Result<Opti
     // imaged smaller than that, no more than the corner spacing less a pixel,
     // so the window never reaches past the neighbouring corners.
     let half = ((min_spacing(&raw, size).floor() as i32) - 1).clamp(2, 11);
-    let crit = TermCriteria::new(core::TermCriteria_Type::COUNT as i32 + core::TermCriteria_Type::EPS as i32, 30, 0.001)?;
+    let crit =
+        TermCriteria::new(core::TermCriteria_Type::COUNT as i32 + core::TermCriteria_Type::EPS as i32, 30, 0.001)?;
     imgproc::corner_sub_pix(&mat, &mut corners, Size::new(half, half), Size::new(-1, -1), crit)?;
     Ok(Some(corners.iter().map(|p| [p.x, p.y]).collect()))
 }
@@ -162,7 +172,11 @@ pub fn find_corners(img: &GrayImage, size: BoardSize, fast: bool) -> Result<Opti
 /// The board's pose (board frame → camera) from its corners in a
 /// *distorted* image, by OpenCV's `solvePnP` (iterative, planar start);
 /// with the reprojection RMS in pixels.
-pub fn board_pose(cam: &CameraModel, board: &Board, corners: &[[f32; 2]]) -> Result<(Rotation3<f64>, Vector3<f64>, f64)> {
+pub fn board_pose(
+    cam: &CameraModel,
+    board: &Board,
+    corners: &[[f32; 2]],
+) -> Result<(Rotation3<f64>, Vector3<f64>, f64)> {
     let obj = board.object_points_cv();
     let img: Vector<Point2f> = corners.iter().map(|p| Point2f::new(p[0], p[1])).collect();
     let k = Mat::from_slice_2d(&[[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])?;
@@ -298,10 +312,12 @@ mod tests {
         // OpenCV may start from either end of a board; compare in the order that fits.
         let err = |rev: bool| {
             let n = truth.len();
-            (0..n).map(|k| {
-                let f = found[if rev { n - 1 - k } else { k }];
-                ((f[0] as f64 - truth[k][0]).powi(2) + (f[1] as f64 - truth[k][1]).powi(2)).sqrt()
-            }).fold(0.0f64, f64::max)
+            (0..n)
+                .map(|k| {
+                    let f = found[if rev { n - 1 - k } else { k }];
+                    ((f[0] as f64 - truth[k][0]).powi(2) + (f[1] as f64 - truth[k][1]).powi(2)).sqrt()
+                })
+                .fold(0.0f64, f64::max)
         };
         let (e0, e1) = (err(false), err(true));
         let e = e0.min(e1);

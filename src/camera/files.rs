@@ -60,7 +60,10 @@ pub mod fsyaml {
     #[derive(Debug, Clone, PartialEq)]
     pub enum Kind {
         /// A scalar as written (quotes removed); `quoted` tells it was a string.
-        Scalar { text: String, quoted: bool },
+        Scalar {
+            text: String,
+            quoted: bool,
+        },
         Seq(Vec<Node>),
         Map(Vec<(String, Node)>),
     }
@@ -166,7 +169,9 @@ pub mod fsyaml {
             let indent = body.len() - trimmed.len();
             // directives (%YAML:1.0, %YAML 1.2), document markers (a tag such
             // as "--- !!map" on the marker line is ignored)
-            if indent == 0 && (trimmed.starts_with('%') || trimmed == "---" || trimmed.starts_with("--- ") || trimmed == "...") {
+            if indent == 0
+                && (trimmed.starts_with('%') || trimmed == "---" || trimmed.starts_with("--- ") || trimmed == "...")
+            {
                 continue;
             }
             lines.push(Line { no, indent, text: trimmed.to_string() });
@@ -219,7 +224,11 @@ pub mod fsyaml {
                         let ni = self.lines[self.pos].indent;
                         items.push(self.block(ni)?);
                     } else {
-                        items.push(Node { kind: Kind::Scalar { text: String::new(), quoted: false }, line: no, tag: None });
+                        items.push(Node {
+                            kind: Kind::Scalar { text: String::new(), quoted: false },
+                            line: no,
+                            tag: None,
+                        });
                     }
                 } else if is_map_entry(&rest) {
                     // "- key: value": a mapping whose first line is this one
@@ -344,7 +353,8 @@ pub mod fsyaml {
     }
 
     fn is_map_entry(s: &str) -> bool {
-        !(s.starts_with('[') || s.starts_with('{') || s.starts_with('"') || s.starts_with('\'')) && split_key(s).is_some()
+        !(s.starts_with('[') || s.starts_with('{') || s.starts_with('"') || s.starts_with('\''))
+            && split_key(s).is_some()
     }
 
     /// "key: rest" → (key, rest). The colon must be followed by a blank or
@@ -583,7 +593,12 @@ pub mod fsyaml {
         match &n.kind {
             Kind::Scalar { text, quoted: false } => parse_number(text)
                 .ok_or_else(|| FileError::new(file, Some(n.line), Some(field), format!("'{text}' is not a number"))),
-            Kind::Scalar { text, quoted: true } => Err(FileError::new(file, Some(n.line), Some(field), format!("expected a number, found the string \"{text}\""))),
+            Kind::Scalar { text, quoted: true } => Err(FileError::new(
+                file,
+                Some(n.line),
+                Some(field),
+                format!("expected a number, found the string \"{text}\""),
+            )),
             _ => Err(FileError::new(file, Some(n.line), Some(field), "expected a number")),
         }
     }
@@ -601,7 +616,12 @@ pub mod fsyaml {
     pub fn integer(n: &Node, file: &str, field: &str) -> Result<u64, FileError> {
         let v = number(n, file, field)?;
         if !(v.is_finite() && v >= 0.0 && v.fract() == 0.0 && v < 1e15) {
-            return Err(FileError::new(file, Some(n.line), Some(field), format!("expected a whole number >= 0, found {}", n.as_scalar().unwrap_or("?"))));
+            return Err(FileError::new(
+                file,
+                Some(n.line),
+                Some(field),
+                format!("expected a whole number >= 0, found {}", n.as_scalar().unwrap_or("?")),
+            ));
         }
         Ok(v as u64)
     }
@@ -626,17 +646,31 @@ pub mod fsyaml {
             s.iter()
                 .enumerate()
                 .map(|(i, x)| match &x.kind {
-                    Kind::Scalar { text, quoted: false } => parse_number(text).filter(|v| v.is_finite()).ok_or_else(|| {
-                        FileError::new(file, Some(x.line), Some(field), format!("element {} '{}' is not a finite number", i + 1, text))
-                    }),
-                    _ => Err(FileError::new(file, Some(x.line), Some(field), format!("element {} is not a number", i + 1))),
+                    Kind::Scalar { text, quoted: false } => {
+                        parse_number(text).filter(|v| v.is_finite()).ok_or_else(|| {
+                            FileError::new(
+                                file,
+                                Some(x.line),
+                                Some(field),
+                                format!("element {} '{}' is not a finite number", i + 1, text),
+                            )
+                        })
+                    }
+                    _ => Err(FileError::new(
+                        file,
+                        Some(x.line),
+                        Some(field),
+                        format!("element {} is not a number", i + 1),
+                    )),
                 })
                 .collect()
         };
         match &n.kind {
             Kind::Seq(s) => Ok((seq_numbers(s)?, None, n.line)),
             Kind::Map(_) => {
-                let data = n.get("data").ok_or_else(|| FileError::new(file, Some(n.line), Some(field), "matrix has no 'data'"))?;
+                let data = n
+                    .get("data")
+                    .ok_or_else(|| FileError::new(file, Some(n.line), Some(field), "matrix has no 'data'"))?;
                 let Kind::Seq(s) = &data.kind else {
                     return Err(FileError::new(file, Some(data.line), Some(field), "'data' must be a list [ ... ]"));
                 };
@@ -646,7 +680,12 @@ pub mod fsyaml {
                 if let Some(dt) = n.get("dt") {
                     let d = dt.as_scalar().unwrap_or("");
                     if !matches!(d, "d" | "f" | "i" | "u" | "s" | "c" | "w") {
-                        return Err(FileError::new(file, Some(dt.line), Some(field), format!("unknown matrix type dt: '{d}'")));
+                        return Err(FileError::new(
+                            file,
+                            Some(dt.line),
+                            Some(field),
+                            format!("unknown matrix type dt: '{d}'"),
+                        ));
                     }
                 }
                 let shape = match (rows, cols) {
@@ -665,7 +704,9 @@ pub mod fsyaml {
                 };
                 Ok((vals, shape, data.line))
             }
-            Kind::Scalar { .. } => Err(FileError::new(file, Some(n.line), Some(field), "expected a list of numbers or a matrix")),
+            Kind::Scalar { .. } => {
+                Err(FileError::new(file, Some(n.line), Some(field), "expected a list of numbers or a matrix"))
+            }
         }
     }
 
@@ -675,9 +716,17 @@ pub mod fsyaml {
         if x.is_nan() {
             ".Nan".into()
         } else if x.is_infinite() {
-            if x > 0.0 { ".Inf".into() } else { "-.Inf".into() }
+            if x > 0.0 {
+                ".Inf".into()
+            } else {
+                "-.Inf".into()
+            }
         } else if x == x.trunc() && x.abs() < 1e15 {
-            if x == 0.0 { "0.".into() } else { format!("{}.", x as i64) }
+            if x == 0.0 {
+                "0.".into()
+            } else {
+                format!("{}.", x as i64)
+            }
         } else {
             format!("{x:?}")
         }
@@ -743,29 +792,59 @@ pub fn parse_camera_yaml(text: &str, file: &str) -> Result<CameraModel, FileErro
     let km = req("camera_matrix")?;
     let (k, shape, kline) = fsyaml::numbers(km, file, "camera_matrix")?;
     if k.len() != 9 {
-        return Err(FileError::new(file, Some(kline), Some("camera_matrix"), format!("expected 9 numbers, found {}", k.len())));
+        return Err(FileError::new(
+            file,
+            Some(kline),
+            Some("camera_matrix"),
+            format!("expected 9 numbers, found {}", k.len()),
+        ));
     }
     if let Some((r, c)) = shape {
         if (r, c) != (3, 3) {
-            return Err(FileError::new(file, Some(km.line), Some("camera_matrix"), format!("expected a 3x3 matrix, found {r}x{c}")));
+            return Err(FileError::new(
+                file,
+                Some(km.line),
+                Some("camera_matrix"),
+                format!("expected a 3x3 matrix, found {r}x{c}"),
+            ));
         }
     }
     let (fx, skew, cx, z1, fy, cy, z2, z3, one) = (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]);
     if !(fx > 0.0 && fy > 0.0) {
-        return Err(FileError::new(file, Some(kline), Some("camera_matrix"), format!("focal lengths must be > 0, found fx {fx}, fy {fy}")));
+        return Err(FileError::new(
+            file,
+            Some(kline),
+            Some("camera_matrix"),
+            format!("focal lengths must be > 0, found fx {fx}, fy {fy}"),
+        ));
     }
     if z1 != 0.0 || z2 != 0.0 || z3 != 0.0 || (one - 1.0).abs() > 1e-12 {
-        return Err(FileError::new(file, Some(kline), Some("camera_matrix"), "not a camera matrix: expected [ fx, 0, cx, 0, fy, cy, 0, 0, 1 ]"));
+        return Err(FileError::new(
+            file,
+            Some(kline),
+            Some("camera_matrix"),
+            "not a camera matrix: expected [ fx, 0, cx, 0, fy, cy, 0, 0, 1 ]",
+        ));
     }
     if skew.abs() > 1e-9 * fx {
-        return Err(FileError::new(file, Some(kline), Some("camera_matrix"), format!("skew {skew} is not supported (element 2 must be 0)")));
+        return Err(FileError::new(
+            file,
+            Some(kline),
+            Some("camera_matrix"),
+            format!("skew {skew} is not supported (element 2 must be 0)"),
+        ));
     }
 
     let model = root.get("distortion_model").map(|m| m.as_scalar().unwrap_or("").to_string());
     if let Some(m) = &model {
         if !matches!(m.as_str(), "plumb_bob" | "rational_polynomial" | "") {
             let line = root.get("distortion_model").map(|n| n.line);
-            return Err(FileError::new(file, line, Some("distortion_model"), format!("'{m}' is not supported (use plumb_bob: k1 k2 p1 p2 k3)")));
+            return Err(FileError::new(
+                file,
+                line,
+                Some("distortion_model"),
+                format!("'{m}' is not supported (use plumb_bob: k1 k2 p1 p2 k3)"),
+            ));
         }
     }
     let (dkey, dn) = ["distortion_coefficients", "dist_coeffs", "distortion_coeffs"]
@@ -779,11 +858,26 @@ pub fn parse_camera_yaml(text: &str, file: &str) -> Result<CameraModel, FileErro
         4 | 5 => dist[..d.len()].copy_from_slice(&d),
         8 | 12 | 14 => {
             if d[5..].iter().any(|&x| x != 0.0) {
-                return Err(FileError::new(file, Some(dline), Some(dkey), format!("{} coefficients with rational/prism/tilt terms are not supported (only k1 k2 p1 p2 k3)", d.len())));
+                return Err(FileError::new(
+                    file,
+                    Some(dline),
+                    Some(dkey),
+                    format!(
+                        "{} coefficients with rational/prism/tilt terms are not supported (only k1 k2 p1 p2 k3)",
+                        d.len()
+                    ),
+                ));
             }
             dist.copy_from_slice(&d[..5]);
         }
-        n => return Err(FileError::new(file, Some(dline), Some(dkey), format!("expected 4 or 5 numbers (k1 k2 p1 p2 [k3]), found {n}"))),
+        n => {
+            return Err(FileError::new(
+                file,
+                Some(dline),
+                Some(dkey),
+                format!("expected 4 or 5 numbers (k1 k2 p1 p2 [k3]), found {n}"),
+            ))
+        }
     }
     Ok(CameraModel { width: width as u32, height: height as u32, fx, fy, cx, cy, dist })
 }
@@ -803,7 +897,8 @@ pub fn camera_yaml_string(cam: &CameraModel) -> String {
 
 /// Write camera.yaml (OpenCV FileStorage YAML).
 pub fn write_camera_yaml(path: &Path, cam: &CameraModel) -> Result<(), FileError> {
-    std::fs::write(path, camera_yaml_string(cam)).map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
+    std::fs::write(path, camera_yaml_string(cam))
+        .map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
 }
 
 /// A number as YAML 1.1 (PyYAML, rospy) reads it as a float: always with a
@@ -850,7 +945,8 @@ pub fn ros_camera_info_string(cam: &CameraModel, camera_name: &str) -> String {
 
 /// Write ROS camera_info YAML.
 pub fn write_ros_camera_info(path: &Path, cam: &CameraModel, camera_name: &str) -> Result<(), FileError> {
-    std::fs::write(path, ros_camera_info_string(cam, camera_name)).map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
+    std::fs::write(path, ros_camera_info_string(cam, camera_name))
+        .map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
 }
 
 #[cfg(test)]
@@ -859,7 +955,15 @@ mod ros_writer_tests {
 
     #[test]
     fn ros_camera_info_round_trips_and_is_yaml11_safe() {
-        let cam = CameraModel { width: 720, height: 480, fx: 1087.741910162058, fy: 1087.8491069326187, cx: 364.39985766766665, cy: 240.58796822091008, dist: [-0.087222752500863837, 1.1577861744543154, 1e-20, 0.007313352736858611, -46.300752493472658] };
+        let cam = CameraModel {
+            width: 720,
+            height: 480,
+            fx: 1087.741910162058,
+            fy: 1087.8491069326187,
+            cx: 364.39985766766665,
+            cy: 240.58796822091008,
+            dist: [-0.087222752500863837, 1.1577861744543154, 1e-20, 0.007313352736858611, -46.300752493472658],
+        };
         let text = ros_camera_info_string(&cam, "cell 3 camera");
         assert!(text.contains("distortion_model: plumb_bob\n"), "{text}");
         assert!(text.contains("camera_name: \"cell 3 camera\"\n"), "{text}");
@@ -901,7 +1005,21 @@ distortion_coefficients: !!opencv-matrix
 
     #[test]
     fn camera_yaml_round_trip_is_exact() {
-        let cam = CameraModel { width: 1280, height: 720, fx: 1087.741910162058, fy: 1087.8491069326187, cx: 364.39985766766665, cy: 240.58796822091008, dist: [-0.087222752500863837, 1.1577861744543154, 0.0016784024803369183, 0.007313352736858611, -46.300752493472658] };
+        let cam = CameraModel {
+            width: 1280,
+            height: 720,
+            fx: 1087.741910162058,
+            fy: 1087.8491069326187,
+            cx: 364.39985766766665,
+            cy: 240.58796822091008,
+            dist: [
+                -0.087222752500863837,
+                1.1577861744543154,
+                0.0016784024803369183,
+                0.007313352736858611,
+                -46.300752493472658,
+            ],
+        };
         let back = parse_camera_yaml(&camera_yaml_string(&cam), "camera.yaml").unwrap();
         assert_eq!(back, cam);
         let dir = std::env::temp_dir().join(format!("tiltcam-camfile-{}", std::process::id()));
@@ -915,7 +1033,11 @@ distortion_coefficients: !!opencv-matrix
     #[test]
     fn reads_the_real_opencv_calibration_file() {
         let p = crate::repo_dir().join("../shared/data/chessboard/opencv_calibration.yaml");
-        let p = if p.exists() { p } else { Path::new("/work/shared/data/chessboard/opencv_calibration.yaml").to_path_buf() };
+        let p = if p.exists() {
+            p
+        } else {
+            Path::new("/work/shared/data/chessboard/opencv_calibration.yaml").to_path_buf()
+        };
         if !p.exists() {
             eprintln!("skipped: {} not present", p.display());
             return;
@@ -926,7 +1048,16 @@ distortion_coefficients: !!opencv-matrix
         assert_eq!(cam.fy, 1087.8491069326187);
         assert_eq!(cam.cx, 364.39985766766665);
         assert_eq!(cam.cy, 240.58796822091008);
-        assert_eq!(cam.dist, [-0.087222752500863837, 1.1577861744543154, 0.0016784024803369183, 0.007313352736858611, -46.300752493472658]);
+        assert_eq!(
+            cam.dist,
+            [
+                -0.087222752500863837,
+                1.1577861744543154,
+                0.0016784024803369183,
+                0.007313352736858611,
+                -46.300752493472658
+            ]
+        );
         // the OpenCV 4.6 file (%YAML:1.0, exponent notation) reads too
         let p46 = p.with_file_name("opencv_calibration_opencv460.yaml");
         if p46.exists() {
@@ -981,7 +1112,10 @@ projection_matrix:
         let e = parse_camera_yaml(bad, "camera.yaml").unwrap_err().to_string();
         assert_eq!(e, "camera.yaml:5: camera_matrix: expected 9 numbers, found 8");
         // a non-number on a continuation line names that line
-        let bad = DATASET_MD_EXAMPLE.replace("data: [ 811.17, 0., 352.18, 0., 811.26, 197.85, 0., 0., 1. ]", "data: [ 811.17, 0., 352.18,\n       0., 81x.26, 197.85, 0., 0., 1. ]");
+        let bad = DATASET_MD_EXAMPLE.replace(
+            "data: [ 811.17, 0., 352.18, 0., 811.26, 197.85, 0., 0., 1. ]",
+            "data: [ 811.17, 0., 352.18,\n       0., 81x.26, 197.85, 0., 0., 1. ]",
+        );
         let e = parse_camera_yaml(&bad, "camera.yaml").unwrap_err().to_string();
         assert_eq!(e, "camera.yaml:10: camera_matrix: element 5 '81x.26' is not a finite number");
         let bad = DATASET_MD_EXAMPLE.replace("image_height: 396\n", "");

@@ -32,7 +32,14 @@ impl LiveConfig {
     /// Defaults for an image of this size (novelty: 5 % of the diagonal).
     pub fn for_image(width: u32, height: u32) -> Self {
         let diag = ((width * width + height * height) as f32).sqrt();
-        LiveConfig { steady_frames: 5, steady_px: 0.75, novel_px: 0.05 * diag, min_views: 12, target_coverage: 0.8, max_views: 40 }
+        LiveConfig {
+            steady_frames: 5,
+            steady_px: 0.75,
+            novel_px: 0.05 * diag,
+            min_views: 12,
+            target_coverage: 0.8,
+            max_views: 40,
+        }
     }
 }
 
@@ -72,7 +79,8 @@ fn mean_distance(a: &[[f32; 2]], b: &[[f32; 2]]) -> f32 {
     // OpenCV may number the same board from the other end: take the nearer ordering.
     let n = a.len();
     let fwd: f32 = a.iter().zip(b).map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()).sum();
-    let rev: f32 = a.iter().zip(b.iter().rev()).map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()).sum();
+    let rev: f32 =
+        a.iter().zip(b.iter().rev()).map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()).sum();
     fwd.min(rev) / n.max(1) as f32
 }
 
@@ -91,11 +99,20 @@ fn shape_distance(a: &[[f32; 2]], b: &[[f32; 2]]) -> f32 {
 
 impl ViewSelector {
     pub fn new(width: u32, height: u32, board: BoardSize, cfg: LiveConfig) -> Self {
-        ViewSelector { cfg, board, previous: None, steady: 0, judged: false, views: Vec::new(), coverage: Coverage::new(width, height) }
+        ViewSelector {
+            cfg,
+            board,
+            previous: None,
+            steady: 0,
+            judged: false,
+            views: Vec::new(),
+            coverage: Coverage::new(width, height),
+        }
     }
 
     pub fn done(&self) -> bool {
-        self.views.len() >= self.cfg.max_views || (self.views.len() >= self.cfg.min_views && self.coverage.fraction() >= self.cfg.target_coverage)
+        self.views.len() >= self.cfg.max_views
+            || (self.views.len() >= self.cfg.min_views && self.coverage.fraction() >= self.cfg.target_coverage)
     }
 
     /// Decide on one frame: its board corners, or None when no board was found.
@@ -131,10 +148,14 @@ impl ViewSelector {
             return Step::AlreadyHave;
         }
         self.judged = true;
-        let new_cells = self.coverage.cells_of(c, self.board.cols, self.board.rows).into_iter().any(|i| self.coverage.hits[i] == 0);
+        let new_cells =
+            self.coverage.cells_of(c, self.board.cols, self.board.rows).into_iter().any(|i| self.coverage.hits[i] == 0);
         // new when elsewhere in the image, or when its shape (the board's
         // tilt to the camera) differs from that of every view nearby
-        let far = self.views.iter().all(|v| mean_distance(v, c) >= self.cfg.novel_px || shape_distance(v, c) >= 0.5 * self.cfg.novel_px);
+        let far = self
+            .views
+            .iter()
+            .all(|v| mean_distance(v, c) >= self.cfg.novel_px || shape_distance(v, c) >= 0.5 * self.cfg.novel_px);
         if !(new_cells || far) {
             return Step::AlreadyHave;
         }
@@ -174,7 +195,11 @@ impl LiveSession {
     /// Detect the board in one frame (`width*height` gray bytes) and decide.
     pub fn feed(&mut self, gray: &[u8]) -> Result<Step> {
         self.frames += 1;
-        let img = GrayImage { width: self.width, height: self.height, pixels: gray[..(self.width * self.height) as usize].to_vec() };
+        let img = GrayImage {
+            width: self.width,
+            height: self.height,
+            pixels: gray[..(self.width * self.height) as usize].to_vec(),
+        };
         let corners = find_corners(&img, self.board, true)?;
         Ok(self.selector.offer(corners.as_deref()))
     }
@@ -185,18 +210,31 @@ impl LiveSession {
 
     /// The views taken so far, named by their order.
     pub fn views(&self) -> Vec<View> {
-        self.selector.views().iter().enumerate().map(|(i, c)| View { name: format!("live{:02}", i + 1), corners: c.clone() }).collect()
+        self.selector
+            .views()
+            .iter()
+            .enumerate()
+            .map(|(i, c)| View { name: format!("live{:02}", i + 1), corners: c.clone() })
+            .collect()
     }
 
     /// One progress line for a step.
     pub fn progress(&self, step: &Step) -> String {
         let s = &self.selector;
-        let have = format!("{} views, coverage {:.0} % (target {} views, {:.0} %)", s.views().len(), s.coverage().fraction() * 100.0, s.config().min_views, s.config().target_coverage * 100.0);
+        let have = format!(
+            "{} views, coverage {:.0} % (target {} views, {:.0} %)",
+            s.views().len(),
+            s.coverage().fraction() * 100.0,
+            s.config().min_views,
+            s.config().target_coverage * 100.0
+        );
         match step {
             Step::NoBoard => format!("no board in view — hold the whole board in the image · {have}"),
             Step::Moving { px } => format!("board moving ({px:.1} px/frame) — hold it still · {have}"),
             Step::Steadying { frames, needed } => format!("holding still {frames}/{needed} · {have}"),
-            Step::AlreadyHave => format!("already have a view like this — move the board to a new place or angle · {have}"),
+            Step::AlreadyHave => {
+                format!("already have a view like this — move the board to a new place or angle · {have}")
+            }
             Step::Taken { .. } => format!("view taken · {have}"),
             Step::Done => format!("done · {have}"),
         }
@@ -221,7 +259,14 @@ mod tests {
     }
 
     fn cfg() -> LiveConfig {
-        LiveConfig { steady_frames: 3, steady_px: 0.5, novel_px: 30.0, min_views: 3, target_coverage: 0.4, max_views: 10 }
+        LiveConfig {
+            steady_frames: 3,
+            steady_px: 0.5,
+            novel_px: 30.0,
+            min_views: 3,
+            target_coverage: 0.4,
+            max_views: 10,
+        }
     }
 
     #[test]
@@ -275,7 +320,8 @@ mod tests {
         assert!(matches!(hold(&mut s, &board_at(10.0, 250.0)), Step::Taken { views: 4, .. }));
         assert!(!s.done(), "4 views but coverage {:.2} < 0.4", s.coverage().fraction());
         // a big board reaching the image's corners completes the coverage
-        let big: Vec<[f32; 2]> = vec![[0.0, 0.0], [300.0, 0.0], [600.0, 0.0], [0.0, 400.0], [300.0, 400.0], [600.0, 400.0]];
+        let big: Vec<[f32; 2]> =
+            vec![[0.0, 0.0], [300.0, 0.0], [600.0, 0.0], [0.0, 400.0], [300.0, 400.0], [600.0, 400.0]];
         assert_eq!(hold(&mut s, &big), Step::Done);
         assert!(s.done());
         assert_eq!(s.offer(Some(&big)), Step::Done);

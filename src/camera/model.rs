@@ -130,8 +130,10 @@ mod tests {
             for u in (0..cam.width).step_by(41) {
                 let ray = cam.ray_of_distorted_pixel(u as f64, v as f64);
                 let back = cam.project_distorted(&ray).unwrap();
-                assert!((back.x - u as f64).abs() < 1e-6 && (back.y - v as f64).abs() < 1e-6,
-                    "pixel ({u},{v}) came back as {back:?}");
+                assert!(
+                    (back.x - u as f64).abs() < 1e-6 && (back.y - v as f64).abs() < 1e-6,
+                    "pixel ({u},{v}) came back as {back:?}"
+                );
             }
         }
     }

@@ -98,7 +98,13 @@ fn col(name: &str, v: f64) -> (String, String) {
 }
 
 /// Plan image `index` of a `hard` set (case `HARD_CASES[index % 7]`).
-pub fn plan_hard(index: usize, rng: &mut SmallRng, renderer: &Renderer, max_tilt_deg: f64, noise_seed: u64) -> HardPlan {
+pub fn plan_hard(
+    index: usize,
+    rng: &mut SmallRng,
+    renderer: &Renderer,
+    max_tilt_deg: f64,
+    noise_seed: u64,
+) -> HardPlan {
     let case = HARD_CASES[index % HARD_CASES.len()];
     let (w, h) = (renderer.width() as usize, renderer.height() as usize);
     let tilt = random_tilt(rng, max_tilt_deg);
@@ -109,7 +115,14 @@ pub fn plan_hard(index: usize, rng: &mut SmallRng, renderer: &Renderer, max_tilt
         gradient: [round4(rng.gen_range(-0.2..=0.2)), round4(rng.gen_range(-0.2..=0.2))],
     };
     let sensor = Sensor { noise_sigma: round4(rng.gen_range(1.0..=5.0)), noise_seed };
-    let mut frame = HardFrame { content: Content::Platform(vec![tilt]), glare: None, arm: None, exposure, optics: Optics::default(), sensor };
+    let mut frame = HardFrame {
+        content: Content::Platform(vec![tilt]),
+        glare: None,
+        arm: None,
+        exposure,
+        optics: Optics::default(),
+        sensor,
+    };
     let mut extra = vec![
         col("noise_sigma", sensor.noise_sigma),
         col("gain", exposure.gain),
@@ -158,7 +171,11 @@ pub fn plan_hard(index: usize, rng: &mut SmallRng, renderer: &Renderer, max_tilt
         g
     };
     let streak = |rng: &mut SmallRng, lo: f64, hi: f64, extra: &mut Vec<(String, String)>| {
-        let o = Optics { motion_px: round4(rng.gen_range(lo..=hi)), motion_angle_deg: round4(rng.gen_range(0.0..180.0)), ..Optics::default() };
+        let o = Optics {
+            motion_px: round4(rng.gen_range(lo..=hi)),
+            motion_angle_deg: round4(rng.gen_range(0.0..180.0)),
+            ..Optics::default()
+        };
         extra.push(col("motion_px", o.motion_px));
         o
     };
@@ -200,10 +217,17 @@ fn vibrating(rng: &mut SmallRng, mean: Tilt) -> (Vec<Tilt>, f64) {
         .map(|k| {
             let t = EXPOSURE_S * (k as f64 + 0.5) / SUB as f64;
             let ph = std::f64::consts::TAU * f * t;
-            Tilt { tilt_x_deg: mean.tilt_x_deg + ax * (ph + px).sin(), tilt_y_deg: mean.tilt_y_deg + ay * (ph + py).sin(), yaw_deg: mean.yaw_deg }
+            Tilt {
+                tilt_x_deg: mean.tilt_x_deg + ax * (ph + px).sin(),
+                tilt_y_deg: mean.tilt_y_deg + ay * (ph + py).sin(),
+                yaw_deg: mean.yaw_deg,
+            }
         })
         .collect();
-    let (mx, my) = (tilts.iter().map(|t| t.tilt_x_deg).sum::<f64>() / SUB as f64, tilts.iter().map(|t| t.tilt_y_deg).sum::<f64>() / SUB as f64);
+    let (mx, my) = (
+        tilts.iter().map(|t| t.tilt_x_deg).sum::<f64>() / SUB as f64,
+        tilts.iter().map(|t| t.tilt_y_deg).sum::<f64>() / SUB as f64,
+    );
     for t in &mut tilts {
         t.tilt_x_deg += mean.tilt_x_deg - mx;
         t.tilt_y_deg += mean.tilt_y_deg - my;
@@ -212,22 +236,43 @@ fn vibrating(rng: &mut SmallRng, mean: Tilt) -> (Vec<Tilt>, f64) {
 }
 
 /// Plan image `index` of a `refuse` set (case `REFUSE_CASES[index % 6]`).
-pub fn plan_refuse(index: usize, rng: &mut SmallRng, renderer: &Renderer, max_tilt_deg: f64, noise_seed: u64) -> HardPlan {
+pub fn plan_refuse(
+    index: usize,
+    rng: &mut SmallRng,
+    renderer: &Renderer,
+    max_tilt_deg: f64,
+    noise_seed: u64,
+) -> HardPlan {
     let case = REFUSE_CASES[index % REFUSE_CASES.len()];
     let (w, h) = (renderer.width() as usize, renderer.height() as usize);
     let tilt = random_tilt(rng, max_tilt_deg);
     // ordinary light and noise: these frames are refused for what they
     // show, not for how they are exposed (but saturated and covered)
-    let exposure = Exposure { gain: round4(rng.gen_range(0.85..=1.15)), offset: round4(rng.gen_range(-8.0..=8.0)), ..Exposure::default() };
+    let exposure = Exposure {
+        gain: round4(rng.gen_range(0.85..=1.15)),
+        offset: round4(rng.gen_range(-8.0..=8.0)),
+        ..Exposure::default()
+    };
     let sensor = Sensor { noise_sigma: round4(rng.gen_range(1.0..=3.0)), noise_seed };
-    let mut frame = HardFrame { content: Content::Platform(vec![tilt]), glare: None, arm: None, exposure, optics: Optics::default(), sensor };
+    let mut frame = HardFrame {
+        content: Content::Platform(vec![tilt]),
+        glare: None,
+        arm: None,
+        exposure,
+        optics: Optics::default(),
+        sensor,
+    };
     let mut scene = SceneChoice::Own;
     let mut extra = Vec::new();
     match case {
         "covered_lens" => {
             // auto-exposure opens up on the dark frame: gain goes up
             frame.exposure = Exposure { gain: round4(rng.gen_range(1.0..=3.0)), ..Exposure::default() };
-            frame.content = Content::CoveredLens { level: round4(rng.gen_range(2.0..=10.0)), leak: round4(rng.gen_range(0.0..=15.0)), seed: rng.gen() };
+            frame.content = Content::CoveredLens {
+                level: round4(rng.gen_range(2.0..=10.0)),
+                leak: round4(rng.gen_range(0.0..=15.0)),
+                seed: rng.gen(),
+            };
             frame.optics.defocus_px = 2.0;
         }
         "black" => frame.content = Content::Black,

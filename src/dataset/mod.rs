@@ -22,8 +22,8 @@ use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-pub use crate::camera::files::FileError;
 use crate::camera::files::read_camera_yaml;
+pub use crate::camera::files::FileError;
 use crate::camera::CameraModel;
 pub use reference::{read_reference_yaml, write_reference_yaml, Reference};
 pub use synth::{write_synthetic_dataset, Summary, SynthKind, SynthOptions};
@@ -61,16 +61,25 @@ impl Dataset {
     /// truth.csv when present, and that every image exists and is a PNG of
     /// the camera's size.
     pub fn open(dir: &Path) -> Result<Dataset, FileError> {
-        let md = std::fs::metadata(dir).map_err(|e| FileError::new(dir.display().to_string(), None, None, format!("dataset directory: {}", io_reason(&e))))?;
+        let md = std::fs::metadata(dir).map_err(|e| {
+            FileError::new(dir.display().to_string(), None, None, format!("dataset directory: {}", io_reason(&e)))
+        })?;
         if !md.is_dir() {
-            return Err(FileError::new(dir.display().to_string(), None, None, "not a directory (a dataset is a directory with camera.yaml, reference.yaml, truth.csv, images/)"));
+            return Err(FileError::new(
+                dir.display().to_string(),
+                None,
+                None,
+                "not a directory (a dataset is a directory with camera.yaml, reference.yaml, truth.csv, images/)",
+            ));
         }
         let camera = read_camera_yaml(&dir.join(CAMERA_FILE))?;
         let ref_path = dir.join(REFERENCE_FILE);
         let reference = read_reference_yaml(&ref_path)?;
         let ref_img = dir.join(&reference.image);
         check_image(&ref_img, &camera).map_err(|m| {
-            let line = std::fs::read_to_string(&ref_path).ok().and_then(|t| t.lines().position(|l| l.trim_start().starts_with("image:")).map(|i| i + 1));
+            let line = std::fs::read_to_string(&ref_path)
+                .ok()
+                .and_then(|t| t.lines().position(|l| l.trim_start().starts_with("image:")).map(|i| i + 1));
             FileError::new(ref_path.display().to_string(), line, Some("image"), format!("{}: {m}", reference.image))
         })?;
 
@@ -80,14 +89,27 @@ impl Dataset {
             let mut entries = Vec::with_capacity(rows.len());
             for r in rows {
                 let path = dir.join(&r.file);
-                check_image(&path, &camera).map_err(|m| FileError::new(truth_path.display().to_string(), Some(r.line), Some("file"), format!("{}: {m}", r.file)))?;
+                check_image(&path, &camera).map_err(|m| {
+                    FileError::new(
+                        truth_path.display().to_string(),
+                        Some(r.line),
+                        Some("file"),
+                        format!("{}: {m}", r.file),
+                    )
+                })?;
                 entries.push(Entry { file: r.file.clone(), path, truth: Some(r) });
             }
             (entries, true)
         } else {
             let img_dir = dir.join(IMAGES_DIR);
-            let rd = std::fs::read_dir(&img_dir)
-                .map_err(|e| FileError::new(img_dir.display().to_string(), None, None, format!("cannot list the images: {} (and there is no {TRUTH_FILE})", io_reason(&e))))?;
+            let rd = std::fs::read_dir(&img_dir).map_err(|e| {
+                FileError::new(
+                    img_dir.display().to_string(),
+                    None,
+                    None,
+                    format!("cannot list the images: {} (and there is no {TRUTH_FILE})", io_reason(&e)),
+                )
+            })?;
             let mut names: Vec<String> = rd
                 .filter_map(|e| e.ok())
                 .map(|e| e.file_name().to_string_lossy().into_owned())
@@ -185,7 +207,12 @@ impl PngLoader {
         let (w, h) = r.info().size();
         let n = w as usize * h as usize;
         if out.len() < n {
-            return Err(FileError::new(path.display().to_string(), None, None, format!("image is {w}x{h} ({n} bytes) but the buffer holds {}", out.len())));
+            return Err(FileError::new(
+                path.display().to_string(),
+                None,
+                None,
+                format!("image is {w}x{h} ({n} bytes) but the buffer holds {}", out.len()),
+            ));
         }
         let (ct, _) = r.output_color_type();
         let size = r.output_buffer_size();
@@ -230,7 +257,9 @@ pub fn read_png_gray(path: &Path) -> Result<(u32, u32, Vec<u8>), FileError> {
 
 /// Write 8-bit gray pixels as a PNG.
 pub fn write_png_gray(path: &Path, width: u32, height: u32, pixels: &[u8]) -> Result<(), FileError> {
-    let err = |e: &dyn std::fmt::Display| FileError::new(path.display().to_string(), None, None, format!("cannot write PNG: {e}"));
+    let err = |e: &dyn std::fmt::Display| {
+        FileError::new(path.display().to_string(), None, None, format!("cannot write PNG: {e}"))
+    };
     let n = width as usize * height as usize;
     if pixels.len() < n {
         return Err(err(&format!("{} bytes given for {width}x{height}", pixels.len())));

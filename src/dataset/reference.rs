@@ -64,7 +64,12 @@ pub fn parse_reference_yaml(text: &str, file: &str) -> Result<Reference, FileErr
     let pivot = vec3(&root, "pivot", file)?.unwrap_or([0.0; 3]);
     if plane_tvec[2] <= 0.0 {
         let line = root.get("plane_tvec").map(|n| n.line);
-        return Err(FileError::new(file, line, Some("plane_tvec"), format!("the platform must be in front of the camera (tz > 0), found tz = {}", plane_tvec[2])));
+        return Err(FileError::new(
+            file,
+            line,
+            Some("plane_tvec"),
+            format!("the platform must be in front of the camera (tz > 0), found tz = {}", plane_tvec[2]),
+        ));
     }
     let platform_extent = match root.get("platform_extent") {
         None => None,
@@ -72,10 +77,20 @@ pub fn parse_reference_yaml(text: &str, file: &str) -> Result<Reference, FileErr
         Some(n) => {
             let (v, _, line) = fsyaml::numbers(n, file, "platform_extent")?;
             if v.len() != 4 {
-                return Err(FileError::new(file, Some(line), Some("platform_extent"), format!("expected 4 numbers (xmin, xmax, ymin, ymax), found {}", v.len())));
+                return Err(FileError::new(
+                    file,
+                    Some(line),
+                    Some("platform_extent"),
+                    format!("expected 4 numbers (xmin, xmax, ymin, ymax), found {}", v.len()),
+                ));
             }
             if !(v[0] < v[1] && v[2] < v[3]) {
-                return Err(FileError::new(file, Some(line), Some("platform_extent"), format!("expected xmin < xmax and ymin < ymax, found [ {}, {}, {}, {} ]", v[0], v[1], v[2], v[3])));
+                return Err(FileError::new(
+                    file,
+                    Some(line),
+                    Some("platform_extent"),
+                    format!("expected xmin < xmax and ymin < ymax, found [ {}, {}, {}, {} ]", v[0], v[1], v[2], v[3]),
+                ));
             }
             Some([v[0], v[1], v[2], v[3]])
         }
@@ -104,7 +119,8 @@ pub fn reference_yaml_string(r: &Reference) -> String {
 }
 
 pub fn write_reference_yaml(path: &Path, r: &Reference) -> Result<(), FileError> {
-    std::fs::write(path, reference_yaml_string(r)).map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
+    std::fs::write(path, reference_yaml_string(r))
+        .map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
 }
 
 #[cfg(test)]

@@ -232,14 +232,20 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
         bail!("count must be at least 1");
     }
     if (out.join(TRUTH_FILE).exists() || out.join(CAMERA_FILE).exists()) && !opts.overwrite {
-        bail!("{} already holds a dataset ({} or {} exists): choose a new directory, or overwrite it on purpose", out.display(), TRUTH_FILE, CAMERA_FILE);
+        bail!(
+            "{} already holds a dataset ({} or {} exists): choose a new directory, or overwrite it on purpose",
+            out.display(),
+            TRUTH_FILE,
+            CAMERA_FILE
+        );
     }
     let img_dir = out.join(IMAGES_DIR);
     std::fs::create_dir_all(&img_dir).with_context(|| format!("cannot create {}", img_dir.display()))?;
     if opts.overwrite {
         for e in std::fs::read_dir(&img_dir).with_context(|| format!("cannot list {}", img_dir.display()))?.flatten() {
             if e.file_name().to_string_lossy().to_ascii_lowercase().ends_with(".png") {
-                std::fs::remove_file(e.path()).with_context(|| format!("cannot remove the old {}", e.path().display()))?;
+                std::fs::remove_file(e.path())
+                    .with_context(|| format!("cannot remove the old {}", e.path().display()))?;
             }
         }
     }
@@ -247,7 +253,13 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
     // plan the images: (file, class, tilt, gain, offset, sigma)
     let mut rng = SmallRng::seed_from_u64(frame_seed(opts.seed, 0x0515_74e7));
     let mut plan: Vec<(Option<String>, Tilt, f64, f64, f64)> = Vec::new();
-    let vary = |rng: &mut SmallRng| (round4(rng.gen_range(0.85..1.15)), round4(rng.gen_range(-8.0..8.0)), round4(opts.noise_sigma * rng.gen_range(0.75..1.25)));
+    let vary = |rng: &mut SmallRng| {
+        (
+            round4(rng.gen_range(0.85..1.15)),
+            round4(rng.gen_range(-8.0..8.0)),
+            round4(opts.noise_sigma * rng.gen_range(0.75..1.25)),
+        )
+    };
     let classes = match kind {
         SynthKind::Classes21 => {
             let cl = classes21();
@@ -297,7 +309,13 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
         SynthKind::Hard | SynthKind::Refuse => count * kind.groups(),
         _ => plan.len(),
     };
-    let mut progress = Progress { on: opts.progress, tty: std::io::stderr().is_terminal(), total, last_pct: 0, last_t: Instant::now() };
+    let mut progress = Progress {
+        on: opts.progress,
+        tty: std::io::stderr().is_terminal(),
+        total,
+        last_pct: 0,
+        last_t: Instant::now(),
+    };
     let mut rows = Vec::with_capacity(total);
     let mut render_s = 0.0;
     if matches!(kind, SynthKind::Hard | SynthKind::Refuse) {
@@ -305,14 +323,24 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
     }
     for (i, (class, tilt, gain, offset, sigma)) in plan.iter().enumerate() {
         let file = format!("{IMAGES_DIR}/{i:06}.png");
-        let p = FrameParams { tilt: *tilt, gain: *gain, offset: *offset, noise_sigma: *sigma, noise_seed: frame_seed(opts.seed, i as u64) };
+        let p = FrameParams {
+            tilt: *tilt,
+            gain: *gain,
+            offset: *offset,
+            noise_sigma: *sigma,
+            noise_seed: frame_seed(opts.seed, i as u64),
+        };
         let t0 = Instant::now();
         renderer.render(&p, &mut buf);
         render_s += t0.elapsed().as_secs_f64();
         write_png_gray(&out.join(&file), w, h, &buf)?;
         let mut row = TruthRow::new(file, *tilt);
         row.class = class.clone();
-        row.extra = vec![("noise_sigma".into(), format!("{sigma}")), ("gain".into(), format!("{gain}")), ("offset".into(), format!("{offset}"))];
+        row.extra = vec![
+            ("noise_sigma".into(), format!("{sigma}")),
+            ("gain".into(), format!("{gain}")),
+            ("offset".into(), format!("{offset}")),
+        ];
         rows.push(row);
         progress.tick(i + 1);
     }
@@ -340,7 +368,16 @@ pub const OTHER_SCENE_TEXTURE_SALT: u64 = 0x0dd5_ce4e_5eed_0001;
 /// Render the images of a hard or refuse set, in case order, into `rows`;
 /// returns the render time (s).
 #[allow(clippy::too_many_arguments)]
-fn render_hard_images(out: &Path, kind: SynthKind, total: usize, opts: &SynthOptions, renderer: &Renderer, buf: &mut [u8], rows: &mut Vec<TruthRow>, progress: &mut Progress) -> anyhow::Result<f64> {
+fn render_hard_images(
+    out: &Path,
+    kind: SynthKind,
+    total: usize,
+    opts: &SynthOptions,
+    renderer: &Renderer,
+    buf: &mut [u8],
+    rows: &mut Vec<TruthRow>,
+    progress: &mut Progress,
+) -> anyhow::Result<f64> {
     let cam = &opts.camera;
     let mut ws = Workspace::new(cam.width, cam.height);
     let mut other: Option<Renderer> = None;
@@ -357,7 +394,10 @@ fn render_hard_images(out: &Path, kind: SynthKind, total: usize, opts: &SynthOpt
             SceneChoice::Own => renderer,
             SceneChoice::Other => {
                 if other.is_none() {
-                    let scene = SceneConfig { texture_seed: opts.scene.texture_seed ^ OTHER_SCENE_TEXTURE_SALT, ..opts.scene.clone() };
+                    let scene = SceneConfig {
+                        texture_seed: opts.scene.texture_seed ^ OTHER_SCENE_TEXTURE_SALT,
+                        ..opts.scene.clone()
+                    };
                     other = Some(Renderer::try_new(cam, &scene).map_err(anyhow::Error::msg)?);
                 }
                 other.as_ref().expect("built above")

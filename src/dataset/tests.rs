@@ -8,7 +8,11 @@ impl TempDir {
     fn new(tag: &str) -> Self {
         use std::sync::atomic::{AtomicU32, Ordering};
         static N: AtomicU32 = AtomicU32::new(0);
-        let p = std::env::temp_dir().join(format!("tiltcam-ds-{tag}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+        let p = std::env::temp_dir().join(format!(
+            "tiltcam-ds-{tag}-{}-{}",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        ));
         let _ = std::fs::remove_dir_all(&p);
         std::fs::create_dir_all(&p).unwrap();
         TempDir(p)
@@ -23,7 +27,15 @@ impl Drop for TempDir {
 fn small_opts(seed: u64) -> SynthOptions {
     let c = CameraModel::study();
     let s = 0.25;
-    let camera = CameraModel { width: 176, height: 99, fx: c.fx * s, fy: c.fy * s, cx: (c.cx + 0.5) * s - 0.5, cy: (c.cy + 0.5) * s - 0.5, dist: c.dist };
+    let camera = CameraModel {
+        width: 176,
+        height: 99,
+        fx: c.fx * s,
+        fy: c.fy * s,
+        cx: (c.cx + 0.5) * s - 0.5,
+        cy: (c.cy + 0.5) * s - 0.5,
+        dist: c.dist,
+    };
     SynthOptions {
         count: Some(1),
         seed,
@@ -62,7 +74,13 @@ fn classes21_dataset_writes_opens_and_matches_the_renderer() {
     for (i, e) in ds.iter().enumerate().step_by(7) {
         let t = e.truth.as_ref().unwrap();
         let num = |k: &str| t.extra(k).unwrap().parse::<f64>().unwrap();
-        let p = FrameParams { tilt: t.tilt, gain: num("gain"), offset: num("offset"), noise_sigma: num("noise_sigma"), noise_seed: frame_seed(11, i as u64) };
+        let p = FrameParams {
+            tilt: t.tilt,
+            gain: num("gain"),
+            offset: num("offset"),
+            noise_sigma: num("noise_sigma"),
+            noise_seed: frame_seed(11, i as u64),
+        };
         renderer.render(&p, &mut want);
         assert_eq!(loader.load_gray(&e.path, &mut img).unwrap(), (176, 99));
         assert!(img == want, "{} differs from its rendering", e.file);
@@ -77,14 +95,23 @@ fn classes21_dataset_writes_opens_and_matches_the_renderer() {
     renderer.render(&FrameParams::clean(Default::default()), &mut clean);
     let mut one = vec![0u8; want.len()];
     renderer.render_reference(2.0, 11, 1, &mut one);
-    let rms = |a: &[u8]| (a.iter().zip(&clean).map(|(&x, &c)| (x as f64 - c as f64).powi(2)).sum::<f64>() / a.len() as f64).sqrt();
+    let rms = |a: &[u8]| {
+        (a.iter().zip(&clean).map(|(&x, &c)| (x as f64 - c as f64).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+    };
     let (n1, nn) = (rms(&one), rms(&refimg));
-    assert!(opts.reference_frames >= 4 && nn < 0.5 * n1, "one frame σ {n1:.2}, the mean of {} σ {nn:.2}", opts.reference_frames);
+    assert!(
+        opts.reference_frames >= 4 && nn < 0.5 * n1,
+        "one frame σ {n1:.2}, the mean of {} σ {nn:.2}",
+        opts.reference_frames
+    );
     // a second run into the same directory is refused unless asked for
     let e = write_synthetic_dataset(&d.0, SynthKind::Classes21, &opts).unwrap_err().to_string();
     assert!(e.contains("already holds a dataset"), "{e}");
     let again = SynthOptions { overwrite: true, ..opts };
-    assert_eq!(write_synthetic_dataset(&d.0, SynthKind::Continuous, &SynthOptions { count: Some(3), ..again }).unwrap().images, 3);
+    assert_eq!(
+        write_synthetic_dataset(&d.0, SynthKind::Continuous, &SynthOptions { count: Some(3), ..again }).unwrap().images,
+        3
+    );
     assert_eq!(Dataset::open(&d.0).unwrap().len(), 3);
     assert_eq!(std::fs::read_dir(d.0.join("images")).unwrap().count(), 4, "old images were not cleared");
 }
@@ -108,13 +135,23 @@ fn tiny_dataset(dir: &Path) -> CameraModel {
     let cam = CameraModel { width: 8, height: 6, fx: 10.0, fy: 10.0, cx: 4.0, cy: 3.0, dist: [0.0; 5] };
     std::fs::create_dir_all(dir.join("images")).unwrap();
     crate::camera::files::write_camera_yaml(&dir.join("camera.yaml"), &cam).unwrap();
-    let r = Reference { image: "images/reference.png".into(), plane_rvec: [3.1, 0.0, 0.0], plane_tvec: [0.0, 0.0, 0.8], pivot: [0.0; 3], platform_extent: None };
+    let r = Reference {
+        image: "images/reference.png".into(),
+        plane_rvec: [3.1, 0.0, 0.0],
+        plane_tvec: [0.0, 0.0, 0.8],
+        pivot: [0.0; 3],
+        platform_extent: None,
+    };
     write_reference_yaml(&dir.join("reference.yaml"), &r).unwrap();
     let px = [100u8; 48];
     for n in ["reference", "000000", "000001"] {
         write_png_gray(&dir.join(format!("images/{n}.png")), 8, 6, &px).unwrap();
     }
-    std::fs::write(dir.join("truth.csv"), "file,tilt_x_deg,tilt_y_deg,yaw_deg\nimages/000000.png,1,2,0\nimages/000001.png,-1,0.5,0\n").unwrap();
+    std::fs::write(
+        dir.join("truth.csv"),
+        "file,tilt_x_deg,tilt_y_deg,yaw_deg\nimages/000000.png,1,2,0\nimages/000001.png,-1,0.5,0\n",
+    )
+    .unwrap();
     cam
 }
 
@@ -129,17 +166,32 @@ fn dataset_open_validates_and_names_what_is_wrong() {
     let err = |dir: &Path| Dataset::open(dir).unwrap_err().to_string();
 
     // a bad row
-    std::fs::write(dir.join("truth.csv"), "file,tilt_x_deg,tilt_y_deg,yaw_deg\nimages/000000.png,1,2,0\nimages/000001.png,abc,0.5,0\n").unwrap();
+    std::fs::write(
+        dir.join("truth.csv"),
+        "file,tilt_x_deg,tilt_y_deg,yaw_deg\nimages/000000.png,1,2,0\nimages/000001.png,abc,0.5,0\n",
+    )
+    .unwrap();
     assert_eq!(err(dir), format!("{}:3: tilt_x_deg: 'abc' is not a number", f("truth.csv")));
     // a row naming a missing image
-    std::fs::write(dir.join("truth.csv"), "file,tilt_x_deg,tilt_y_deg,yaw_deg\nimages/000000.png,1,2,0\nimages/000009.png,1,0.5,0\n").unwrap();
+    std::fs::write(
+        dir.join("truth.csv"),
+        "file,tilt_x_deg,tilt_y_deg,yaw_deg\nimages/000000.png,1,2,0\nimages/000009.png,1,0.5,0\n",
+    )
+    .unwrap();
     assert_eq!(err(dir), format!("{}:3: file: images/000009.png: file not found", f("truth.csv")));
     // an image of the wrong size
     write_png_gray(&dir.join("images/000009.png"), 4, 3, &[0u8; 12]).unwrap();
-    assert_eq!(err(dir), format!("{}:3: file: images/000009.png: image is 4x3 but camera.yaml says 8x6", f("truth.csv")));
+    assert_eq!(
+        err(dir),
+        format!("{}:3: file: images/000009.png: image is 4x3 but camera.yaml says 8x6", f("truth.csv"))
+    );
     // a file that is not a PNG
     std::fs::write(dir.join("images/000009.png"), b"not a png").unwrap();
-    assert!(err(dir).starts_with(&format!("{}:3: file: images/000009.png: not a readable PNG", f("truth.csv"))), "{}", err(dir));
+    assert!(
+        err(dir).starts_with(&format!("{}:3: file: images/000009.png: not a readable PNG", f("truth.csv"))),
+        "{}",
+        err(dir)
+    );
     std::fs::remove_file(dir.join("images/000009.png")).unwrap();
 
     // without truth.csv the images are listed (reference excluded)
@@ -214,7 +266,9 @@ fn synth_kind_parses() {
 #[test]
 fn hard_and_refuse_sets_are_the_same_for_a_seed_and_cycle_their_cases() {
     use super::hard::{HARD_CASES, REFUSE_CASES};
-    for (kind, cases, expect) in [(SynthKind::Hard, &HARD_CASES[..], Expect::Valid), (SynthKind::Refuse, &REFUSE_CASES[..], Expect::Invalid)] {
+    for (kind, cases, expect) in
+        [(SynthKind::Hard, &HARD_CASES[..], Expect::Valid), (SynthKind::Refuse, &REFUSE_CASES[..], Expect::Invalid)]
+    {
         let (a, b, c) = (TempDir::new("hard-a"), TempDir::new("hard-b"), TempDir::new("hard-c"));
         let opts = small_opts(4);
         let sum = write_synthetic_dataset(&a.0, kind, &opts).unwrap();

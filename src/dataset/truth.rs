@@ -85,7 +85,11 @@ fn split_record(line: &str) -> Result<Vec<String>, String> {
         } else {
             match c {
                 ',' => {
-                    out.push(if was_quoted { std::mem::take(&mut cur) } else { std::mem::take(&mut cur).trim().to_string() });
+                    out.push(if was_quoted {
+                        std::mem::take(&mut cur)
+                    } else {
+                        std::mem::take(&mut cur).trim().to_string()
+                    });
                     was_quoted = false;
                 }
                 '"' if cur.trim().is_empty() => {
@@ -131,9 +135,15 @@ fn fmt_f64(x: f64) -> String {
 /// Parse truth.csv text; `file` names it in errors.
 pub fn parse_truth_csv(text: &str, file: &str) -> Result<Vec<TruthRow>, FileError> {
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
-    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim_end_matches('\r'))).filter(|(_, l)| !l.trim().is_empty());
+    let mut lines =
+        text.lines().enumerate().map(|(i, l)| (i + 1, l.trim_end_matches('\r'))).filter(|(_, l)| !l.trim().is_empty());
     let Some((hline, header)) = lines.next() else {
-        return Err(FileError::new(file, None, None, "empty file (expected a header: file,tilt_x_deg,tilt_y_deg,yaw_deg)"));
+        return Err(FileError::new(
+            file,
+            None,
+            None,
+            "empty file (expected a header: file,tilt_x_deg,tilt_y_deg,yaw_deg)",
+        ));
     };
     let cols = split_record(header).map_err(|m| FileError::new(file, Some(hline), Some("header"), m))?;
     let cols: Vec<String> = cols.iter().map(|c| c.trim().to_ascii_lowercase()).collect();
@@ -146,7 +156,16 @@ pub fn parse_truth_csv(text: &str, file: &str) -> Result<Vec<TruthRow>, FileErro
         }
     }
     let idx = |name: &str| cols.iter().position(|c| c == name);
-    let need = |name: &str| idx(name).ok_or_else(|| FileError::new(file, Some(hline), Some("header"), format!("missing column '{name}' (need file, tilt_x_deg, tilt_y_deg)")));
+    let need = |name: &str| {
+        idx(name).ok_or_else(|| {
+            FileError::new(
+                file,
+                Some(hline),
+                Some("header"),
+                format!("missing column '{name}' (need file, tilt_x_deg, tilt_y_deg)"),
+            )
+        })
+    };
     let (i_file, i_x, i_y) = (need("file")?, need("tilt_x_deg")?, need("tilt_y_deg")?);
     let (i_yaw, i_class, i_expect) = (idx("yaw_deg"), idx("class"), idx("expect"));
     let known = [Some(i_file), Some(i_x), Some(i_y), i_yaw, i_class, i_expect];
@@ -156,21 +175,36 @@ pub fn parse_truth_csv(text: &str, file: &str) -> Result<Vec<TruthRow>, FileErro
     for (no, line) in lines {
         let f = split_record(line).map_err(|m| FileError::new(file, Some(no), None, m))?;
         if f.len() != cols.len() {
-            return Err(FileError::new(file, Some(no), None, format!("expected {} fields ({}), found {}", cols.len(), cols.join(","), f.len())));
+            return Err(FileError::new(
+                file,
+                Some(no),
+                None,
+                format!("expected {} fields ({}), found {}", cols.len(), cols.join(","), f.len()),
+            ));
         }
         let name = &f[i_file];
         if name.is_empty() {
             return Err(FileError::new(file, Some(no), Some("file"), "is empty"));
         }
         if let Some(first) = seen.insert(name.clone(), no) {
-            return Err(FileError::new(file, Some(no), Some("file"), format!("'{name}' is listed twice (first on line {first})")));
+            return Err(FileError::new(
+                file,
+                Some(no),
+                Some("file"),
+                format!("'{name}' is listed twice (first on line {first})"),
+            ));
         }
         let expect = match i_expect.map(|i| f[i].to_ascii_lowercase()) {
             None => Expect::Valid,
             Some(e) if e.is_empty() || e == "valid" => Expect::Valid,
             Some(e) if e == "invalid" => Expect::Invalid,
             Some(_) => {
-                return Err(FileError::new(file, Some(no), Some("expect"), format!("'{}' must be 'valid' or 'invalid'", f[i_expect.unwrap()])));
+                return Err(FileError::new(
+                    file,
+                    Some(no),
+                    Some("expect"),
+                    format!("'{}' must be 'valid' or 'invalid'", f[i_expect.unwrap()]),
+                ));
             }
         };
         let num = |i: usize, col: &str, required: bool| -> Result<f64, FileError> {
@@ -195,7 +229,8 @@ pub fn parse_truth_csv(text: &str, file: &str) -> Result<Vec<TruthRow>, FileErro
             },
         };
         let class = i_class.map(|i| f[i].clone()).filter(|c| !c.is_empty());
-        let extra = (0..cols.len()).filter(|i| !known.contains(&Some(*i))).map(|i| (cols[i].clone(), f[i].clone())).collect();
+        let extra =
+            (0..cols.len()).filter(|i| !known.contains(&Some(*i))).map(|i| (cols[i].clone(), f[i].clone())).collect();
         rows.push(TruthRow { line: no, file: name.clone(), tilt, class, expect, extra });
     }
     Ok(rows)
@@ -256,7 +291,8 @@ pub fn truth_csv_string(rows: &[TruthRow]) -> String {
 }
 
 pub fn write_truth_csv(path: &Path, rows: &[TruthRow]) -> Result<(), FileError> {
-    std::fs::write(path, truth_csv_string(rows)).map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
+    std::fs::write(path, truth_csv_string(rows))
+        .map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
 }
 
 #[cfg(test)]
@@ -292,11 +328,19 @@ mod tests {
 
     #[test]
     fn reads_the_dataset_md_example_and_variants() {
-        let r = parse_truth_csv("file,tilt_x_deg,tilt_y_deg,yaw_deg,class\nimages/000123.png,3.2500,-0.1250,0.0100,x+3\n", "truth.csv").unwrap();
+        let r = parse_truth_csv(
+            "file,tilt_x_deg,tilt_y_deg,yaw_deg,class\nimages/000123.png,3.2500,-0.1250,0.0100,x+3\n",
+            "truth.csv",
+        )
+        .unwrap();
         assert_eq!(r[0].tilt, t(3.25, -0.125, 0.01));
         assert_eq!(r[0].class.as_deref(), Some("x+3"));
         // any column order, no yaw, CRLF, BOM, blank lines, extra columns
-        let r = parse_truth_csv("\u{feff}tilt_y_deg,file,occlusion,tilt_x_deg,expect\r\n\r\n1.5,a.png,0.3,-2,\r\n,b.png,0.9,,invalid\r\n", "truth.csv").unwrap();
+        let r = parse_truth_csv(
+            "\u{feff}tilt_y_deg,file,occlusion,tilt_x_deg,expect\r\n\r\n1.5,a.png,0.3,-2,\r\n,b.png,0.9,,invalid\r\n",
+            "truth.csv",
+        )
+        .unwrap();
         assert_eq!((r[0].tilt, r[0].expect, r[0].extra("occlusion")), (t(-2.0, 1.5, 0.0), Expect::Valid, Some("0.3")));
         assert_eq!((r[1].file.as_str(), r[1].expect, r[1].line), ("b.png", Expect::Invalid, 4));
     }
@@ -311,12 +355,24 @@ mod tests {
         let cases = [
             (format!("{body}images/x.png,abc,2,0\n"), "truth.csv:12: tilt_x_deg: 'abc' is not a number"),
             (format!("{body}images/x.png,1,,0\n"), "truth.csv:12: tilt_y_deg: is empty"),
-            (format!("{body}images/x.png,1,2\n"), "truth.csv:12: expected 4 fields (file,tilt_x_deg,tilt_y_deg,yaw_deg), found 3"),
-            (format!("{body}images/000003.png,1,2,0\n"), "truth.csv:12: file: 'images/000003.png' is listed twice (first on line 5)"),
+            (
+                format!("{body}images/x.png,1,2\n"),
+                "truth.csv:12: expected 4 fields (file,tilt_x_deg,tilt_y_deg,yaw_deg), found 3",
+            ),
+            (
+                format!("{body}images/000003.png,1,2,0\n"),
+                "truth.csv:12: file: 'images/000003.png' is listed twice (first on line 5)",
+            ),
             (format!("{body}images/x.png,1,2,inf\n"), "truth.csv:12: yaw_deg: 'inf' is not a number"),
             (format!("{body}\"images/x.png,1,2,0\n"), "truth.csv:12: unterminated quote in field 1"),
-            ("file,tilt_x_deg,yaw_deg\na.png,1,2\n".to_string(), "truth.csv:1: header: missing column 'tilt_y_deg' (need file, tilt_x_deg, tilt_y_deg)"),
-            ("file,tilt_x_deg,tilt_y_deg,expect\na.png,1,2,maybe\n".to_string(), "truth.csv:2: expect: 'maybe' must be 'valid' or 'invalid'"),
+            (
+                "file,tilt_x_deg,yaw_deg\na.png,1,2\n".to_string(),
+                "truth.csv:1: header: missing column 'tilt_y_deg' (need file, tilt_x_deg, tilt_y_deg)",
+            ),
+            (
+                "file,tilt_x_deg,tilt_y_deg,expect\na.png,1,2,maybe\n".to_string(),
+                "truth.csv:2: expect: 'maybe' must be 'valid' or 'invalid'",
+            ),
             (String::new(), "truth.csv: empty file (expected a header: file,tilt_x_deg,tilt_y_deg,yaw_deg)"),
         ];
         for (text, want) in cases {

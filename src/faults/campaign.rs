@@ -101,15 +101,29 @@ impl CampaignReport {
     }
 
     pub fn print(&self) {
-        println!("fault injection ({} faults, one every {:.1} s, {:.1} s each):", self.injected, self.plan.every.as_secs_f64(), self.plan.duration.as_secs_f64());
-        println!("  {:<17} {:>8} {:>18} {:>13} {:>11} {:>10} {:>6}", "fault", "at_s", "visible_ms (per.)", "recovered_ms", "valid_bad", "resumed_ms", "ok");
+        println!(
+            "fault injection ({} faults, one every {:.1} s, {:.1} s each):",
+            self.injected,
+            self.plan.every.as_secs_f64(),
+            self.plan.duration.as_secs_f64()
+        );
+        println!(
+            "  {:<17} {:>8} {:>18} {:>13} {:>11} {:>10} {:>6}",
+            "fault", "at_s", "visible_ms (per.)", "recovered_ms", "valid_bad", "resumed_ms", "ok"
+        );
         let ms = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
         for r in &self.faults {
             let vis = match (r.visible_after_ms, r.visible_after_periods) {
                 (Some(m), Some(p)) => format!("{m:.1} ({p:.2})"),
                 _ => "-".into(),
             };
-            let ok = if r.skipped.is_some() { "skip" } else if r.ok { "yes" } else { "NO" };
+            let ok = if r.skipped.is_some() {
+                "skip"
+            } else if r.ok {
+                "yes"
+            } else {
+                "NO"
+            };
             println!(
                 "  {:<17} {:>8.1} {:>18} {:>13} {:>11} {:>10} {:>6}",
                 r.fault.name(),
@@ -161,7 +175,8 @@ impl Campaign {
         let (plan, period) = (setup.plan.clone(), setup.frame_period_ns);
         let st = stop.clone();
         let t0_ns = monotonic_ns();
-        let thread = std::thread::Builder::new().name("fault-injector".into()).spawn(move || inject(setup, st, t0_ns))?;
+        let thread =
+            std::thread::Builder::new().name("fault-injector".into()).spawn(move || inject(setup, st, t0_ns))?;
         Ok(Campaign { stop, thread, plan, frame_period_ns: period, t0_ns, measured: Vec::with_capacity(1 << 16) })
     }
 
@@ -174,8 +189,11 @@ impl Campaign {
     pub fn finish(self, seen: &[Seen]) -> CampaignEnd {
         self.stop.store(true, Ordering::SeqCst);
         let (windows, sim, rss) = self.thread.join().unwrap_or_else(|_| (Vec::new(), None, Vec::new()));
-        let faults: Vec<FaultRecord> = windows.iter().map(|w| judge(w, seen, &self.measured, self.frame_period_ns, self.t0_ns)).collect();
-        let worst = |f: fn(&FaultRecord) -> Option<f64>| faults.iter().filter_map(f).fold(None, |a: Option<f64>, x| Some(a.map_or(x, |a| a.max(x))));
+        let faults: Vec<FaultRecord> =
+            windows.iter().map(|w| judge(w, seen, &self.measured, self.frame_period_ns, self.t0_ns)).collect();
+        let worst = |f: fn(&FaultRecord) -> Option<f64>| {
+            faults.iter().filter_map(f).fold(None, |a: Option<f64>, x| Some(a.map_or(x, |a| a.max(x))))
+        };
         let report = CampaignReport {
             plan: self.plan,
             frame_period_ms: self.frame_period_ns as f64 / 1e6,
@@ -198,7 +216,10 @@ impl Campaign {
 /// Resident set size of this process, kB (/proc/self/statm; 0 if unreadable).
 pub fn rss_kb() -> u64 {
     let page_kb = 4; // x86_64 and aarch64 Debian kernels: 4 KiB pages
-    std::fs::read_to_string("/proc/self/statm").ok().and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<u64>().ok())).map_or(0, |p| p * page_kb)
+    std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<u64>().ok()))
+        .map_or(0, |p| p * page_kb)
 }
 
 /// Sleep until `t_ns` or until asked to stop; false when stopped.
@@ -229,7 +250,15 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
         }
         rss.push(rss_kb());
         let injected_ns = monotonic_ns();
-        let mut w = Window { fault, injected_ns, onset_ns: injected_ns, cleared_ns: 0, plc_back_ns: 0, plc_written_ns: 0, skipped: None };
+        let mut w = Window {
+            fault,
+            injected_ns,
+            onset_ns: injected_ns,
+            cleared_ns: 0,
+            plc_back_ns: 0,
+            plc_written_ns: 0,
+            skipped: None,
+        };
         tracing::warn!("fault injection: {} for {:.1} s", fault.name(), plan.duration.as_secs_f64());
         let end = injected_ns + plan.duration.as_nanos() as u64;
         match fault {
@@ -322,17 +351,22 @@ fn restart_simulator(addr: std::net::SocketAddr) -> (Option<PlcSimulator>, u64) 
 /// Hold one fault against the registers and the measurements.
 fn judge(w: &Window, seen: &[Seen], measured: &[(u64, bool, bool)], period_ns: u64, t0_ns: u64) -> FaultRecord {
     let ms = |ns: u64| ns as f64 / 1e6;
-    let visible = w.fault.must_be_visible().then(|| seen.iter().find(|s| s.t_ns >= w.onset_ns && s.shows_fault())).flatten();
+    let visible =
+        w.fault.must_be_visible().then(|| seen.iter().find(|s| s.t_ns >= w.onset_ns && s.shows_fault())).flatten();
     let visible_after = visible.map(|v| v.t_ns.saturating_sub(w.onset_ns));
     // Recovery: the first healthy block after the fault cleared.
     let recovered = seen.iter().find(|s| s.t_ns >= w.cleared_ns && s.healthy()).map(|s| s.t_ns - w.cleared_ns);
     let valid_blocks_while_shown = match visible {
-        Some(v) => seen.iter().filter(|s| s.t_ns > v.t_ns && s.t_ns < w.cleared_ns && s.reachable && s.valid).count() as u64,
+        Some(v) => {
+            seen.iter().filter(|s| s.t_ns > v.t_ns && s.t_ns < w.cleared_ns && s.reachable && s.valid).count() as u64
+        }
         None => 0,
     };
-    let during: Vec<&(u64, bool, bool)> = measured.iter().filter(|(t, _, _)| *t >= w.onset_ns && *t < w.cleared_ns).collect();
+    let during: Vec<&(u64, bool, bool)> =
+        measured.iter().filter(|(t, _, _)| *t >= w.onset_ns && *t < w.cleared_ns).collect();
     let valid_bad = during.iter().filter(|(_, valid, spoilt)| *valid && *spoilt).count() as u64;
-    let writes_resumed = (w.fault == FaultKind::PlcAway && w.plc_written_ns != 0).then(|| ms(w.plc_written_ns.saturating_sub(w.plc_back_ns)));
+    let writes_resumed = (w.fault == FaultKind::PlcAway && w.plc_written_ns != 0)
+        .then(|| ms(w.plc_written_ns.saturating_sub(w.plc_back_ns)));
     let visible_ok = !w.fault.must_be_visible() || visible_after.is_some_and(|v| v <= 2 * period_ns);
     let resumed_ok = w.fault != FaultKind::PlcAway || writes_resumed.is_some_and(|m| m <= 1000.0);
     FaultRecord {
@@ -347,7 +381,12 @@ fn judge(w: &Window, seen: &[Seen], measured: &[(u64, bool, bool)], period_ns: u
         measurements: during.len() as u64,
         valid: during.iter().filter(|(_, v, _)| *v).count() as u64,
         writes_resumed_after_ms: writes_resumed,
-        ok: w.skipped.is_none() && visible_ok && resumed_ok && recovered.is_some() && valid_bad == 0 && valid_blocks_while_shown == 0,
+        ok: w.skipped.is_none()
+            && visible_ok
+            && resumed_ok
+            && recovered.is_some()
+            && valid_bad == 0
+            && valid_blocks_while_shown == 0,
         skipped: w.skipped.clone(),
     }
 }
@@ -359,11 +398,27 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn block(t_ms: u64, valid: bool, alarm: u16) -> Seen {
-        Seen { t_ns: t_ms * MS, reachable: true, valid, alarm, reason: if valid { 0 } else { 8 }, heartbeat: t_ms as u16, frame_seq: t_ms as u32 }
+        Seen {
+            t_ns: t_ms * MS,
+            reachable: true,
+            valid,
+            alarm,
+            reason: if valid { 0 } else { 8 },
+            heartbeat: t_ms as u16,
+            frame_seq: t_ms as u32,
+        }
     }
 
     fn window(fault: FaultKind, onset_ms: u64, cleared_ms: u64) -> Window {
-        Window { fault, injected_ns: onset_ms * MS, onset_ns: onset_ms * MS, cleared_ns: cleared_ms * MS, plc_back_ns: 0, plc_written_ns: 0, skipped: None }
+        Window {
+            fault,
+            injected_ns: onset_ms * MS,
+            onset_ns: onset_ms * MS,
+            cleared_ns: cleared_ms * MS,
+            plc_back_ns: 0,
+            plc_written_ns: 0,
+            skipped: None,
+        }
     }
 
     #[test]
@@ -382,7 +437,13 @@ mod tests {
         assert_eq!(r.valid_blocks_while_shown, 1);
         assert!(!r.ok);
         // A valid measurement of a spoilt frame: fails.
-        let r = judge(&window(FaultKind::BlackFrames, 1000, 2000), &seen, &[(1500 * MS, true, true), (1600 * MS, false, true)], 33 * MS, 0);
+        let r = judge(
+            &window(FaultKind::BlackFrames, 1000, 2000),
+            &seen,
+            &[(1500 * MS, true, true), (1600 * MS, false, true)],
+            33 * MS,
+            0,
+        );
         assert_eq!((r.valid_measurements_of_faulty_frames, r.measurements, r.valid), (1, 2, 1));
         assert!(!r.ok);
     }

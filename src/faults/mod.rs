@@ -79,7 +79,14 @@ impl FaultKind {
 
     /// Handled by the camera wrapper.
     pub fn is_camera(self) -> bool {
-        matches!(self, FaultKind::CameraStall | FaultKind::CameraVanish | FaultKind::CorruptFrames | FaultKind::BlackFrames | FaultKind::SaturatedFrames)
+        matches!(
+            self,
+            FaultKind::CameraStall
+                | FaultKind::CameraVanish
+                | FaultKind::CorruptFrames
+                | FaultKind::BlackFrames
+                | FaultKind::SaturatedFrames
+        )
     }
 
     fn code(self) -> u8 {
@@ -174,7 +181,11 @@ pub struct FaultArgs {
 
 impl FaultArgs {
     pub fn plan(&self) -> Result<Option<FaultPlan>> {
-        let plan = self.inject_faults.as_deref().map(|spec| FaultPlan::parse(spec, self.fault_every, self.fault_duration)).transpose()?;
+        let plan = self
+            .inject_faults
+            .as_deref()
+            .map(|spec| FaultPlan::parse(spec, self.fault_every, self.fault_duration))
+            .transpose()?;
         Ok(plan.map(|p| FaultPlan { count: self.fault_count, ..p }))
     }
 }

@@ -88,8 +88,19 @@ async fn observe(addr: SocketAddr, map: RegisterMapConfig, every: Duration, stop
         match timeout(request_timeout, c.read_holding_registers(map.base, BLOCK_LEN as u16)).await {
             Ok(Ok(Ok(words))) => {
                 if let Ok(b) = decode(&words, map.word_order) {
-                    let s = Seen { t_ns: monotonic_ns(), reachable: true, valid: b.valid(), alarm: b.alarm_code, reason: b.invalid_reason, heartbeat: b.heartbeat, frame_seq: b.frame_seq };
-                    let changed = seen.last().is_none_or(|l| (l.reachable, l.valid, l.alarm, l.reason, l.heartbeat, l.frame_seq) != (s.reachable, s.valid, s.alarm, s.reason, s.heartbeat, s.frame_seq));
+                    let s = Seen {
+                        t_ns: monotonic_ns(),
+                        reachable: true,
+                        valid: b.valid(),
+                        alarm: b.alarm_code,
+                        reason: b.invalid_reason,
+                        heartbeat: b.heartbeat,
+                        frame_seq: b.frame_seq,
+                    };
+                    let changed = seen.last().is_none_or(|l| {
+                        (l.reachable, l.valid, l.alarm, l.reason, l.heartbeat, l.frame_seq)
+                            != (s.reachable, s.valid, s.alarm, s.reason, s.heartbeat, s.frame_seq)
+                    });
                     if changed {
                         seen.push(s);
                     }
@@ -108,7 +119,15 @@ async fn observe(addr: SocketAddr, map: RegisterMapConfig, every: Duration, stop
 
 fn note_unreachable(seen: &mut Vec<Seen>) {
     if seen.last().is_none_or(|l| l.reachable) {
-        seen.push(Seen { t_ns: monotonic_ns(), reachable: false, valid: false, alarm: 0, reason: 0, heartbeat: 0, frame_seq: 0 });
+        seen.push(Seen {
+            t_ns: monotonic_ns(),
+            reachable: false,
+            valid: false,
+            alarm: 0,
+            reason: 0,
+            heartbeat: 0,
+            frame_seq: 0,
+        });
     }
 }
 
@@ -125,9 +144,26 @@ mod tests {
         let obs = Observer::spawn(addr, RegisterMapConfig::default(), Duration::from_millis(2)).unwrap();
         let mut words = [0u16; BLOCK_LEN];
         let mut put = |hb: u16, valid: bool, alarm: u16| {
-            let mut m = crate::measurement::Measurement { seq: hb as u64, valid: valid as u8, t_capture_ns: 1, ..Default::default() };
+            let mut m = crate::measurement::Measurement {
+                seq: hb as u64,
+                valid: valid as u8,
+                t_capture_ns: 1,
+                ..Default::default()
+            };
             m.invalid_reason = if valid { 0 } else { 8 };
-            encode(&BlockInput { measurement: m, last_valid: None, heartbeat: hb, extra_status: 0, alarm_code: alarm, latency_us: 0, command_result: 0 }, &RegisterMapConfig::default(), &mut words);
+            encode(
+                &BlockInput {
+                    measurement: m,
+                    last_valid: None,
+                    heartbeat: hb,
+                    extra_status: 0,
+                    alarm_code: alarm,
+                    latency_us: 0,
+                    command_result: 0,
+                },
+                &RegisterMapConfig::default(),
+                &mut words,
+            );
             sim.bank().store_data(0, &words);
             std::thread::sleep(Duration::from_millis(60));
         };

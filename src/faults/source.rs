@@ -39,7 +39,8 @@ impl FrameSource for FaultySource {
             Some(FaultKind::CameraStall) => {
                 // A stalled driver: the wait for the next buffer times out.
                 self.switch.note_onset(monotonic_ns());
-                let wait = Duration::from_nanos(self.inner.period_ns().max(1_000_000) * 3).min(Duration::from_millis(100));
+                let wait =
+                    Duration::from_nanos(self.inner.period_ns().max(1_000_000) * 3).min(Duration::from_millis(100));
                 std::thread::sleep(wait);
                 return Err(SourceError::Timeout(wait.as_millis() as u64));
             }
@@ -54,7 +55,11 @@ impl FrameSource for FaultySource {
         match self.switch.camera() {
             Some(FaultKind::CorruptFrames) => {
                 self.switch.note_onset(meta.t_capture_ns);
-                Err(SourceError::Corrupt(format!("fault injection: a buffer of {} bytes, expected {}", out.len() / 2, out.len())))
+                Err(SourceError::Corrupt(format!(
+                    "fault injection: a buffer of {} bytes, expected {}",
+                    out.len() / 2,
+                    out.len()
+                )))
             }
             Some(k @ (FaultKind::BlackFrames | FaultKind::SaturatedFrames)) => {
                 self.switch.note_onset(meta.t_capture_ns);

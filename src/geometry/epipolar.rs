@@ -9,14 +9,19 @@
 use crate::camera::Intrinsics;
 use anyhow::Result;
 use nalgebra::{Matrix3, Rotation3};
+use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Vector};
 use opencv::prelude::*;
-use opencv::calib3d;
 
 /// Rotation `R_c` taking reference-camera coordinates to frame-camera
 /// coordinates (`X_t = R_c X_ref + t_c`) from pixel pairs of the undistorted
 /// images, and the number of pairs that passed the cheirality check.
-pub fn relative_rotation(reference_px: &[[f32; 2]], frame_px: &[[f32; 2]], k: &Intrinsics, threshold_px: f64) -> Result<Option<(Rotation3<f64>, usize)>> {
+pub fn relative_rotation(
+    reference_px: &[[f32; 2]],
+    frame_px: &[[f32; 2]],
+    k: &Intrinsics,
+    threshold_px: f64,
+) -> Result<Option<(Rotation3<f64>, usize)>> {
     crate::rt::opencv::single_threaded()?;
     if reference_px.len() < 5 || reference_px.len() != frame_px.len() {
         return Ok(None);

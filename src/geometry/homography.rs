@@ -57,16 +57,9 @@ fn hartley<I: Iterator<Item = (Point2<f64>, f64)> + Clone>(it: I) -> Option<(Mat
     let tr = cxx + cyy;
     let disc = ((cxx - cyy) * (cxx - cyy) + 4.0 * cxy * cxy).sqrt();
     let (l_max, l_min) = (0.5 * (tr + disc), 0.5 * (tr - disc));
-    let ratio = if l_max > 0.0 {
-        (l_min / l_max).max(0.0)
-    } else {
-        0.0
-    };
+    let ratio = if l_max > 0.0 { (l_min / l_max).max(0.0) } else { 0.0 };
     let s = std::f64::consts::SQRT_2 / mean_dist;
-    Some((
-        Matrix3::new(s, 0.0, -s * cx, 0.0, s, -s * cy, 0.0, 0.0, 1.0),
-        ratio,
-    ))
+    Some((Matrix3::new(s, 0.0, -s * cx, 0.0, s, -s * cy, 0.0, 0.0, 1.0), ratio))
 }
 
 #[inline]
@@ -78,17 +71,7 @@ fn apply(t: &Matrix3<f64>, p: &Point2<f64>) -> Point2<f64> {
 #[inline]
 fn similarity_inverse(t: &Matrix3<f64>) -> Matrix3<f64> {
     let s = t[(0, 0)];
-    Matrix3::new(
-        1.0 / s,
-        0.0,
-        -t[(0, 2)] / s,
-        0.0,
-        1.0 / s,
-        -t[(1, 2)] / s,
-        0.0,
-        0.0,
-        1.0,
-    )
+    Matrix3::new(1.0 / s, 0.0, -t[(0, 2)] / s, 0.0, 1.0 / s, -t[(1, 2)] / s, 0.0, 0.0, 1.0)
 }
 
 /// Map a point through a homography (None at infinity).
@@ -110,9 +93,7 @@ pub fn fit_homography_iter<I>(pairs: I) -> Option<Matrix3<f64>>
 where
     I: Iterator<Item = (Point2<f64>, Point2<f64>, f64)> + Clone,
 {
-    let used = pairs
-        .clone()
-        .filter(|(s, d, w)| *w > 0.0 && w.is_finite() && finite(s) && finite(d));
+    let used = pairs.clone().filter(|(s, d, w)| *w > 0.0 && w.is_finite() && finite(s) && finite(d));
     if used.clone().count() < 4 {
         return None;
     }
@@ -128,28 +109,8 @@ where
         // The two DLT rows of (x, y, 1) -> (u, v, 1):
         //   [0 0 0  -x -y -1   v x  v y  v]
         //   [x y 1   0  0  0  -u x -u y -u]
-        let a1 = SMatrix::<f64, 9, 1>::from_column_slice(&[
-            0.0,
-            0.0,
-            0.0,
-            -s.x,
-            -s.y,
-            -1.0,
-            d.y * s.x,
-            d.y * s.y,
-            d.y,
-        ]);
-        let a2 = SMatrix::<f64, 9, 1>::from_column_slice(&[
-            s.x,
-            s.y,
-            1.0,
-            0.0,
-            0.0,
-            0.0,
-            -d.x * s.x,
-            -d.x * s.y,
-            -d.x,
-        ]);
+        let a1 = SMatrix::<f64, 9, 1>::from_column_slice(&[0.0, 0.0, 0.0, -s.x, -s.y, -1.0, d.y * s.x, d.y * s.y, d.y]);
+        let a2 = SMatrix::<f64, 9, 1>::from_column_slice(&[s.x, s.y, 1.0, 0.0, 0.0, 0.0, -d.x * s.x, -d.x * s.y, -d.x]);
         ata.syger(w, &a1, &a1, 1.0);
         ata.syger(w, &a2, &a2, 1.0);
     }
@@ -165,13 +126,8 @@ where
         l_max = l_max.max(l);
     }
     // A second (near-)null direction means the fit is not unique.
-    let l_second = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| *i != i_min)
-        .map(|(_, &l)| l)
-        .fold(f64::INFINITY, f64::min);
+    let l_second =
+        eig.eigenvalues.iter().enumerate().filter(|(i, _)| *i != i_min).map(|(_, &l)| l).fold(f64::INFINITY, f64::min);
     if !positive_finite(l_max) || l_second < 1e-12 * l_max {
         return None;
     }
@@ -191,21 +147,12 @@ fn finite(p: &Point2<f64>) -> bool {
 }
 
 /// Slice form of [`fit_homography_iter`]; `weights` (same length) optional.
-pub fn fit_homography(
-    src: &[Point2<f64>],
-    dst: &[Point2<f64>],
-    weights: Option<&[f64]>,
-) -> Option<Matrix3<f64>> {
+pub fn fit_homography(src: &[Point2<f64>], dst: &[Point2<f64>], weights: Option<&[f64]>) -> Option<Matrix3<f64>> {
     if src.len() != dst.len() || weights.is_some_and(|w| w.len() != src.len()) {
         return None;
     }
     let w = |i: usize| weights.map_or(1.0, |w| w[i]);
-    fit_homography_iter(
-        src.iter()
-            .zip(dst.iter())
-            .enumerate()
-            .map(move |(i, (s, d))| (*s, *d, w(i))),
-    )
+    fit_homography_iter(src.iter().zip(dst.iter()).enumerate().map(move |(i, (s, d))| (*s, *d, w(i))))
 }
 
 /// True when no three of the four points are (nearly) collinear.
@@ -232,25 +179,18 @@ pub(crate) fn quad_is_generic(p: &[Point2<f64>; 4]) -> bool {
 pub(crate) fn quads_orientation_consistent(a: &[Point2<f64>; 4], b: &[Point2<f64>; 4]) -> bool {
     const T: [(usize, usize, usize); 4] = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)];
     let s0 = cross2(&a[0], &a[1], &a[2]) * cross2(&b[0], &b[1], &b[2]);
-    T.iter()
-        .all(|&(i, j, k)| (cross2(&a[i], &a[j], &a[k]) * cross2(&b[i], &b[j], &b[k])) * s0 > 0.0)
+    T.iter().all(|&(i, j, k)| (cross2(&a[i], &a[j], &a[k]) * cross2(&b[i], &b[j], &b[k])) * s0 > 0.0)
 }
 
 /// The homography taking the canonical projective basis
 /// (e1, e2, e3, e1+e2+e3) to the four points.
 fn projective_basis(p: &[Point2<f64>; 4]) -> Option<Matrix3<f64>> {
-    let m = Matrix3::new(
-        p[0].x, p[1].x, p[2].x, p[0].y, p[1].y, p[2].y, 1.0, 1.0, 1.0,
-    );
+    let m = Matrix3::new(p[0].x, p[1].x, p[2].x, p[0].y, p[1].y, p[2].y, 1.0, 1.0, 1.0);
     let l = m.lu().solve(&Vector3::new(p[3].x, p[3].y, 1.0))?;
     if l.iter().any(|v| v.abs() < 1e-12 || !v.is_finite()) {
         return None;
     }
-    Some(Matrix3::from_columns(&[
-        m.column(0) * l.x,
-        m.column(1) * l.y,
-        m.column(2) * l.z,
-    ]))
+    Some(Matrix3::from_columns(&[m.column(0) * l.x, m.column(1) * l.y, m.column(2) * l.z]))
 }
 
 /// Exact homography of four pairs (`dst_i ~ H·src_i`), unit Frobenius norm.
@@ -298,9 +238,7 @@ pub fn pose_from_plane_homography(h: &Matrix3<f64>) -> Option<Se3> {
     if r.determinant() < 0.0 {
         // Reflection: flip the axis of the smallest singular value.
         let mut u2 = u;
-        let j = (0..3)
-            .min_by(|&a, &b| svd.singular_values[a].total_cmp(&svd.singular_values[b]))
-            .unwrap_or(2);
+        let j = (0..3).min_by(|&a, &b| svd.singular_values[a].total_cmp(&svd.singular_values[b])).unwrap_or(2);
         u2.column_mut(j).neg_mut();
         r = u2 * vt;
     }
@@ -308,10 +246,7 @@ pub fn pose_from_plane_homography(h: &Matrix3<f64>) -> Option<Se3> {
     if !t.iter().all(|v| v.is_finite()) || !r.iter().all(|v| v.is_finite()) {
         return None;
     }
-    Some(Se3 {
-        rot: nalgebra::Rotation3::from_matrix_unchecked(r),
-        t,
-    })
+    Some(Se3 { rot: nalgebra::Rotation3::from_matrix_unchecked(r), t })
 }
 
 #[cfg(test)]
@@ -324,9 +259,7 @@ mod tests {
     }
 
     fn grid() -> impl Iterator<Item = Point2<f64>> + Clone {
-        (0..7).flat_map(|i| {
-            (0..5).map(move |j| Point2::new(-0.25 + 0.08 * i as f64, -0.2 + 0.1 * j as f64))
-        })
+        (0..7).flat_map(|i| (0..5).map(move |j| Point2::new(-0.25 + 0.08 * i as f64, -0.2 + 0.1 * j as f64)))
     }
 
     fn same_up_to_scale(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
@@ -363,12 +296,7 @@ mod tests {
     #[test]
     fn four_point_solver_is_exact() {
         let h = some_h();
-        let src = [
-            Point2::new(-0.2, -0.1),
-            Point2::new(0.22, -0.15),
-            Point2::new(0.18, 0.19),
-            Point2::new(-0.1, 0.12),
-        ];
+        let src = [Point2::new(-0.2, -0.1), Point2::new(0.22, -0.15), Point2::new(0.18, 0.19), Point2::new(-0.1, 0.12)];
         let dst = src.map(|p| transfer(&h, &p).unwrap());
         let est = homography_4pt(&src, &dst).unwrap();
         assert!(same_up_to_scale(&est, &h) < 1e-12);
@@ -381,28 +309,13 @@ mod tests {
     #[test]
     fn degenerate_configurations_are_refused() {
         // Three of four collinear.
-        let src = [
-            Point2::new(0.0, 0.0),
-            Point2::new(1.0, 1.0),
-            Point2::new(2.0, 2.0),
-            Point2::new(0.0, 1.0),
-        ];
-        let dst = [
-            Point2::new(0.0, 0.0),
-            Point2::new(1.0, 0.0),
-            Point2::new(1.0, 1.0),
-            Point2::new(0.0, 1.0),
-        ];
+        let src = [Point2::new(0.0, 0.0), Point2::new(1.0, 1.0), Point2::new(2.0, 2.0), Point2::new(0.0, 1.0)];
+        let dst = [Point2::new(0.0, 0.0), Point2::new(1.0, 0.0), Point2::new(1.0, 1.0), Point2::new(0.0, 1.0)];
         assert!(homography_4pt(&src, &dst).is_none());
         assert!(homography_4pt(&dst, &src).is_none());
         // All on a line, many points.
-        let line: Vec<Point2<f64>> = (0..20)
-            .map(|i| Point2::new(i as f64 * 0.01, 0.5 - i as f64 * 0.02))
-            .collect();
-        let img: Vec<Point2<f64>> = line
-            .iter()
-            .map(|p| transfer(&some_h(), p).unwrap())
-            .collect();
+        let line: Vec<Point2<f64>> = (0..20).map(|i| Point2::new(i as f64 * 0.01, 0.5 - i as f64 * 0.02)).collect();
+        let img: Vec<Point2<f64>> = line.iter().map(|p| transfer(&some_h(), p).unwrap()).collect();
         assert!(fit_homography(&line, &img, None).is_none());
         // Too few, and all the same point.
         assert!(fit_homography(&line[..3], &img[..3], None).is_none());
@@ -416,11 +329,7 @@ mod tests {
     fn pose_from_an_exact_plane_homography() {
         let r = so3_exp(&Vector3::new(2.6, 0.2, -0.1));
         let t = Vector3::new(0.02, -0.05, 0.85);
-        let h = Matrix3::from_columns(&[
-            r.matrix().column(0).into_owned(),
-            r.matrix().column(1).into_owned(),
-            t,
-        ]);
+        let h = Matrix3::from_columns(&[r.matrix().column(0).into_owned(), r.matrix().column(1).into_owned(), t]);
         for scale in [3.7, -0.02] {
             let pose = pose_from_plane_homography(&(h * scale)).unwrap();
             assert!((pose.rot.matrix() - r.matrix()).abs().max() < 1e-12);

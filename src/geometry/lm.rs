@@ -74,11 +74,7 @@ pub struct PoseEstimate {
 /// Residual (projection − observation, px) and its 2×6 Jacobian w.r.t. the
 /// left perturbation. None when the point is (nearly) behind the camera.
 #[inline]
-fn residual_and_jacobian<C: PointPair>(
-    c: &C,
-    k: &Intrinsics,
-    pose: &Se3,
-) -> Option<(Vector2<f64>, Matrix2x6<f64>)> {
+fn residual_and_jacobian<C: PointPair>(c: &C, k: &Intrinsics, pose: &Se3) -> Option<(Vector2<f64>, Matrix2x6<f64>)> {
     let p = pose.transform(&c.point());
     if p.z <= 1e-6 {
         return None;
@@ -91,8 +87,7 @@ fn residual_and_jacobian<C: PointPair>(
     let (a, b) = (k.fx * iz, k.fy * iz);
     let dpi = nalgebra::Matrix2x3::new(a, 0.0, -a * xn, 0.0, b, -b * yn);
     let mut j = Matrix2x6::zeros();
-    j.fixed_view_mut::<2, 3>(0, 0)
-        .copy_from(&(dpi * (-so3_hat(&p))));
+    j.fixed_view_mut::<2, 3>(0, 0).copy_from(&(dpi * (-so3_hat(&p))));
     j.fixed_view_mut::<2, 3>(0, 3).copy_from(&dpi);
     Some((r, j))
 }
@@ -159,10 +154,7 @@ fn well_conditioned(h: &Matrix6<f64>) -> bool {
     }
     let hs = Matrix6::from_fn(|i, j| h[(i, j)] * d[i] * d[j]);
     let eig = SymmetricEigen::new(hs);
-    let (mn, mx) = eig
-        .eigenvalues
-        .iter()
-        .fold((f64::INFINITY, 0.0f64), |(a, b), &l| (a.min(l), b.max(l)));
+    let (mn, mx) = eig.eigenvalues.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &l| (a.min(l), b.max(l)));
     mn > 1e-12 * mx
 }
 
@@ -245,11 +237,7 @@ pub fn refine_lm<C: PointPair>(
             let predicted = -(delta.dot(&g) + 0.5 * delta.dot(&(h * delta)));
             let actual = cost - new_cost;
             if new_cost.is_finite() && actual > 0.0 {
-                let rho = if predicted > 0.0 {
-                    actual / predicted
-                } else {
-                    1.0
-                };
+                let rho = if predicted > 0.0 { actual / predicted } else { 1.0 };
                 lambda *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
                 lambda = lambda.max(1e-15);
                 nu = 2.0;
@@ -297,23 +285,12 @@ pub fn refine_lm<C: PointPair>(
             cnt += 1;
         }
     }
-    let rms_px = if cnt > 0 {
-        (s / cnt as f64).sqrt()
-    } else {
-        f64::INFINITY
-    };
+    let rms_px = if cnt > 0 { (s / cnt as f64).sqrt() } else { f64::INFINITY };
     if !cov.iter().all(|v| v.is_finite()) || !pose.t.iter().all(|v| v.is_finite()) {
         inliers.fill(false);
         return None;
     }
-    Some(PoseEstimate {
-        pose,
-        rms_px,
-        inliers: cnt,
-        cov,
-        iterations,
-        converged,
-    })
+    Some(PoseEstimate { pose, rms_px, inliers: cnt, cov, iterations, converged })
 }
 
 /// Tilt of the estimate against the level reference `r_ref` (DATASET.md

@@ -119,12 +119,7 @@ pub fn reprojection_error_sq<C: PointPair>(c: &C, k: &Intrinsics, pose: &Se3) ->
 
 /// RMS reprojection error (px) over the pairs where `mask` is true (all when
 /// None). +∞ when no pair is selected, or a selected point is behind the camera.
-pub fn reprojection_rms<C: PointPair>(
-    corrs: &[C],
-    k: &Intrinsics,
-    pose: &Se3,
-    mask: Option<&[bool]>,
-) -> f64 {
+pub fn reprojection_rms<C: PointPair>(corrs: &[C], k: &Intrinsics, pose: &Se3, mask: Option<&[bool]>) -> f64 {
     let (mut s, mut n) = (0.0, 0usize);
     for (i, c) in corrs.iter().enumerate() {
         if mask.is_none_or(|m| m.get(i).copied().unwrap_or(false)) {
@@ -149,11 +144,7 @@ pub fn fit_plane_homography<C: PointPair>(
     let it = corrs.iter().enumerate().map(move |(i, c)| {
         let on = mask.is_none_or(|m| m.get(i).copied().unwrap_or(false)) && on_plane(c);
         let x = c.point();
-        (
-            Point2::new(x.x, x.y),
-            k.normalize(&c.pixel()),
-            if on { 1.0 } else { 0.0 },
-        )
+        (Point2::new(x.x, x.y), k.normalize(&c.pixel()), if on { 1.0 } else { 0.0 })
     });
     fit_homography_iter(it)
 }
@@ -213,13 +204,7 @@ impl Default for RansacParams {
         // 3 px: several σ of ORB keypoint noise, yet well below the motion of
         // a wrong match on this geometry. 500 hypotheses cover 50 % outliers
         // at 0.999 (≈ 110 needed) with room to spare.
-        RansacParams {
-            max_iterations: 500,
-            threshold_px: 3.0,
-            confidence: 0.999,
-            min_inliers: 12,
-            seed: 0x7117_CA11,
-        }
+        RansacParams { max_iterations: 500, threshold_px: 3.0, confidence: 0.999, min_inliers: 12, seed: 0x7117_CA11 }
     }
 }
 
@@ -327,8 +312,7 @@ pub fn ransac_planar_pose<C: PointPair>(
         if !quads_orientation_consistent(&src, &dst) {
             continue;
         }
-        let Some(pose) = homography_4pt(&src, &dst).and_then(|h| pose_from_plane_homography(&h))
-        else {
+        let Some(pose) = homography_4pt(&src, &dst).and_then(|h| pose_from_plane_homography(&h)) else {
             continue;
         };
         let (cnt, cost, cnt_plane) = score(corrs, k, &pose, thr2, None);
@@ -345,8 +329,7 @@ pub fn ransac_planar_pose<C: PointPair>(
     let (mut count, _, _) = score(corrs, k, &pose, thr2, Some(inliers));
     // Re-fit on all inliers: the minimal-sample pose carries the noise of 4 points.
     for _ in 0..2 {
-        let Some(refit) = fit_plane_homography(corrs, k, Some(inliers))
-            .and_then(|h| pose_from_plane_homography(&h))
+        let Some(refit) = fit_plane_homography(corrs, k, Some(inliers)).and_then(|h| pose_from_plane_homography(&h))
         else {
             break;
         };

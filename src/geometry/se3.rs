@@ -20,11 +20,7 @@ pub fn so3_hat(w: &Vector3<f64>) -> Matrix3<f64> {
 /// Inverse of `so3_hat` for the antisymmetric part of `m`.
 #[inline]
 fn so3_vee_antisym(m: &Matrix3<f64>) -> Vector3<f64> {
-    0.5 * Vector3::new(
-        m[(2, 1)] - m[(1, 2)],
-        m[(0, 2)] - m[(2, 0)],
-        m[(1, 0)] - m[(0, 1)],
-    )
+    0.5 * Vector3::new(m[(2, 1)] - m[(1, 2)], m[(0, 2)] - m[(2, 0)], m[(1, 0)] - m[(0, 1)])
 }
 
 /// `sin θ / θ`, `(1 − cos θ)/θ²` and `(θ − sin θ)/θ³`: the coefficients of
@@ -33,11 +29,7 @@ fn so3_vee_antisym(m: &Matrix3<f64>) -> Vector3<f64> {
 fn rodrigues_coeffs(theta: f64) -> (f64, f64, f64) {
     let t2 = theta * theta;
     if theta < SMALL_ANGLE {
-        (
-            1.0 - t2 / 6.0 + t2 * t2 / 120.0,
-            0.5 - t2 / 24.0 + t2 * t2 / 720.0,
-            1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0,
-        )
+        (1.0 - t2 / 6.0 + t2 * t2 / 120.0, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0)
     } else {
         let s = theta.sin();
         // 1 − cos θ = 2 sin²(θ/2): no cancellation for small θ (matters for V⁻¹ in `log`).
@@ -109,10 +101,7 @@ impl Default for Se3 {
 impl Se3 {
     #[inline]
     pub fn identity() -> Self {
-        Se3 {
-            rot: Rotation3::identity(),
-            t: Vector3::zeros(),
-        }
+        Se3 { rot: Rotation3::identity(), t: Vector3::zeros() }
     }
 
     #[inline]
@@ -157,19 +146,13 @@ impl Se3 {
     /// `self ∘ other`: apply `other` first, then `self`.
     #[inline]
     pub fn compose(&self, other: &Se3) -> Se3 {
-        Se3 {
-            rot: self.rot * other.rot,
-            t: self.rot * other.t + self.t,
-        }
+        Se3 { rot: self.rot * other.rot, t: self.rot * other.t + self.t }
     }
 
     #[inline]
     pub fn inverse(&self) -> Se3 {
         let rt = self.rot.inverse();
-        Se3 {
-            rot: rt,
-            t: -(rt * self.t),
-        }
+        Se3 { rot: rt, t: -(rt * self.t) }
     }
 
     #[inline]
@@ -187,10 +170,7 @@ impl Se3 {
 
     /// Re-orthonormalise the rotation (after many compositions rounding drifts).
     pub fn renormalized(&self) -> Se3 {
-        Se3 {
-            rot: so3_exp(&so3_log(&self.rot)),
-            t: self.t,
-        }
+        Se3 { rot: so3_exp(&so3_log(&self.rot)), t: self.t }
     }
 }
 
@@ -267,9 +247,7 @@ mod tests {
             }
         }
         // A rotation by π about x built by hand (trace = −1, antisymmetric part 0).
-        let r = Rotation3::from_matrix_unchecked(Matrix3::new(
-            1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0,
-        ));
+        let r = Rotation3::from_matrix_unchecked(Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0));
         let back = so3_log(&r);
         assert!((back.norm() - std::f64::consts::PI).abs() < 1e-15);
         assert!(rot_close(&so3_exp(&back), &r, 1e-15));

@@ -92,7 +92,12 @@ pub struct PipelineReport {
 
 /// Start every stage thread; returns when all of them have their ports and
 /// the capture stage is taking frames.
-pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: Arc<ReferenceKeyframe>, tap: Option<crossbeam::channel::Sender<crate::measurement::Measurement>>) -> Result<Running> {
+pub fn start(
+    spec: &PipelineSpec,
+    mut source: Box<dyn FrameSource>,
+    reference: Arc<ReferenceKeyframe>,
+    tap: Option<crossbeam::channel::Sender<crate::measurement::Measurement>>,
+) -> Result<Running> {
     if source.width() != spec.camera.width || source.height() != spec.camera.height {
         return Err(anyhow!(
             "the source {} delivers {}x{} but the camera calibration is for {}x{}: calibrate at the resolution you capture",
@@ -119,7 +124,10 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         tracing::info!("keyframes: ORB searches x {x0}..{x1}, y {y0}..{y1} ({:.0} % of the image: where the motion envelope can put the platform)", share * 100.0);
     }
 
-    let spawn = |name: &str, ts: &ThreadSpec, f: Box<dyn FnOnce() -> Result<StageOutput> + Send>| -> Result<StageThread<Result<StageOutput>>> {
+    let spawn = |name: &str,
+                 ts: &ThreadSpec,
+                 f: Box<dyn FnOnce() -> Result<StageOutput> + Send>|
+     -> Result<StageThread<Result<StageOutput>>> {
         spawn_stage(name, ts, policy, f).map_err(|e| anyhow!("{e}"))
     };
 
@@ -131,42 +139,79 @@ pub fn start(spec: &PipelineSpec, mut source: Box<dyn FrameSource>, reference: A
         // Keyframes near a prior pose: only with tracking (else no pose is a frame old) and a prior radius.
         let m = &spec.vision.matching;
         let prior_max_age = (spec.vision.tracking.enabled && m.prior_radius_px > 0.0).then_some(m.prior_max_age_frames);
-        threads.push(spawn("undistort", &spec.threads.undistort, Box::new(move || {
-            stages::undistort::run(&sh, &ln, &cam, sensor_tracked, sensor_keyframes, prior_max_age, &b).map(StageOutput::Stage)
-        }))?);
+        threads.push(spawn(
+            "undistort",
+            &spec.threads.undistort,
+            Box::new(move || {
+                stages::undistort::run(&sh, &ln, &cam, sensor_tracked, sensor_keyframes, prior_max_age, &b)
+                    .map(StageOutput::Stage)
+            }),
+        )?);
     }
     {
         let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
         let (cfg, cam) = (stages::keyframe::orb_config(&spec.vision), spec.camera);
         let bounds = matcher.search_bounds();
-        threads.push(spawn("orb", &spec.threads.orb, Box::new(move || stages::orb::run(&sh, &ln, &cfg, bounds, &cam, &ho, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn(
+            "orb",
+            &spec.threads.orb,
+            Box::new(move || stages::orb::run(&sh, &ln, &cfg, bounds, &cam, &ho, &b).map(StageOutput::Stage)),
+        )?);
     }
     {
         let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
-        threads.push(spawn("match", &spec.threads.matcher, Box::new(move || stages::matcher::run(&sh, &ln, matcher, r, &ho, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn(
+            "match",
+            &spec.threads.matcher,
+            Box::new(move || stages::matcher::run(&sh, &ln, matcher, r, &ho, &b).map(StageOutput::Stage)),
+        )?);
     }
     {
         let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
         let cam = spec.camera;
         // Solves tracked frames (keyframes have their own solvers in the measurer) and carries the pose on.
-        let tracked_pose = stages::track::tracked_pose_config(&spec.vision.tracking, &spec.vision.refine, &spec.vision.pose);
-        let mut solver = PoseSolver::new(&tracked_pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, crate::stages::messages::MAX_CORRESPONDENCES);
+        let tracked_pose =
+            stages::track::tracked_pose_config(&spec.vision.tracking, &spec.vision.refine, &spec.vision.pose);
+        let mut solver = PoseSolver::new(
+            &tracked_pose,
+            cam.intrinsics(),
+            reference.plane.r_ref,
+            cam.width,
+            cam.height,
+            crate::stages::messages::MAX_CORRESPONDENCES,
+        );
         let tracking = spec.vision.tracking.clone();
         let keyframes = stages::keyframe::KeyframeMeasurer::new(&reference, &cam, &spec.vision)?;
         let filter = stages::filter::TemporalFilter::new(spec.vision.pose.filter_window_s);
-        threads.push(spawn("pose", &spec.threads.pose, Box::new(move || stages::pose::run(&sh, &ln, &mut solver, keyframes, filter, &tracking, &ho, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn(
+            "pose",
+            &spec.threads.pose,
+            Box::new(move || {
+                stages::pose::run(&sh, &ln, &mut solver, keyframes, filter, &tracking, &ho, &b).map(StageOutput::Stage)
+            }),
+        )?);
     }
     {
         let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
         let (tracking, refine, cam) = (spec.vision.tracking.clone(), spec.vision.refine.clone(), spec.camera);
-        threads.push(spawn("track", &spec.threads.track, Box::new(move || stages::track::run(&sh, &ln, &tracking, &refine, &r, &cam, &ho, &b).map(StageOutput::Stage)))?);
+        threads.push(spawn(
+            "track",
+            &spec.threads.track,
+            Box::new(move || {
+                stages::track::run(&sh, &ln, &tracking, &refine, &r, &cam, &ho, &b).map(StageOutput::Stage)
+            }),
+        )?);
     }
     {
         let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
         let tracking = spec.vision.tracking.clone();
-        threads.push(spawn("capture", &spec.threads.capture, Box::new(move || {
-            stages::capture::run(&sh, &ln, source.as_mut(), &tracking, &b).map(|(r, e)| StageOutput::Capture(r, e))
-        }))?);
+        threads.push(spawn(
+            "capture",
+            &spec.threads.capture,
+            Box::new(move || {
+                stages::capture::run(&sh, &ln, source.as_mut(), &tracking, &b).map(|(r, e)| StageOutput::Capture(r, e))
+            }),
+        )?);
     }
     let references = Arc::new(ReferenceControl {
         shared: shared.clone(),
@@ -201,7 +246,8 @@ impl Running {
 
     /// Has the capture stage ended by itself (finite source, error)?
     pub fn capture_done(&self) -> bool {
-        self.shared.done[crate::stages::messages::STAGE_CAPTURE].load(Ordering::Acquire) || self.shared.failed.load(Ordering::Relaxed)
+        self.shared.done[crate::stages::messages::STAGE_CAPTURE].load(Ordering::Acquire)
+            || self.shared.failed.load(Ordering::Relaxed)
     }
 
     /// Stop (if not yet), wait for every stage to drain and end.
@@ -266,23 +312,34 @@ impl ReferenceControl {
             return Err(InstallError::Busy);
         }
         if (new.width, new.height) != (self.camera.width, self.camera.height) {
-            return Err(InstallError::WrongSize { got_w: new.width, got_h: new.height, want_w: self.camera.width, want_h: self.camera.height });
+            return Err(InstallError::WrongSize {
+                got_w: new.width,
+                got_h: new.height,
+                want_w: self.camera.width,
+                want_h: self.camera.height,
+            });
         }
-        let new = crate::stages::keyframe::reference_for_keyframes(&self.vision, &self.camera, new).map_err(InstallError::Build)?;
+        let new = crate::stages::keyframe::reference_for_keyframes(&self.vision, &self.camera, new)
+            .map_err(InstallError::Build)?;
         let matcher = crate::stages::keyframe::matcher(&self.vision, &new);
         let bounds = matcher.search_bounds();
-        let keyframes = crate::stages::keyframe::KeyframeMeasurer::new(&new, &self.camera, &self.vision).map_err(InstallError::Build)?;
+        let keyframes = crate::stages::keyframe::KeyframeMeasurer::new(&new, &self.camera, &self.vision)
+            .map_err(InstallError::Build)?;
         // Without tracking the track stage gets no frames and would never take its part.
         let tracker = match self.vision.tracking.enabled {
-            true => Some(crate::stages::track::Follower::new(&self.vision.tracking, &self.vision.refine, &new, &self.camera).map_err(InstallError::Build)?),
+            true => Some(
+                crate::stages::track::Follower::new(&self.vision.tracking, &self.vision.refine, &new, &self.camera)
+                    .map_err(InstallError::Build)?,
+            ),
             false => None,
         };
         let epoch = self.shared.reference_epoch.load(Ordering::Acquire) + 1;
         // The slots are empty (checked above, and only this thread offers).
-        let offered = self.handoffs.pose.offer(epoch, crate::stages::PoseReference { level: new.plane.r_ref, keyframes }).is_ok()
-            && self.handoffs.orb_bounds.offer(epoch, bounds).is_ok()
-            && tracker.is_none_or(|t| self.handoffs.tracker.offer(epoch, t).is_ok())
-            && self.handoffs.matcher.offer(epoch, (new.clone(), matcher)).is_ok();
+        let offered =
+            self.handoffs.pose.offer(epoch, crate::stages::PoseReference { level: new.plane.r_ref, keyframes }).is_ok()
+                && self.handoffs.orb_bounds.offer(epoch, bounds).is_ok()
+                && tracker.is_none_or(|t| self.handoffs.tracker.offer(epoch, t).is_ok())
+                && self.handoffs.matcher.offer(epoch, (new.clone(), matcher)).is_ok();
         if !offered {
             self.handoffs.withdraw();
             return Err(InstallError::Busy);
@@ -302,4 +359,3 @@ impl ReferenceControl {
 pub fn stage_name(stage: usize) -> &'static str {
     STAGE_NAMES[stage]
 }
-

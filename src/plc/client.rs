@@ -549,7 +549,12 @@ struct WriterTask {
 }
 
 impl WriterTask {
-    fn new(cfg: PlcClientConfig, source: Arc<Latest<Measurement>>, shared: Arc<WriterShared>, shutdown: Arc<AtomicBool>) -> Self {
+    fn new(
+        cfg: PlcClientConfig,
+        source: Arc<Latest<Measurement>>,
+        shared: Arc<WriterShared>,
+        shutdown: Arc<AtomicBool>,
+    ) -> Self {
         let now = Instant::now();
         let e2e_interval = shared.e2e_interval.lock().unwrap_or_else(|e| e.into_inner()).take();
         WriterTask {
@@ -837,7 +842,9 @@ impl WriterTask {
     }
 }
 
-fn check<T>(r: Result<Result<Result<T, ExceptionCode>, tokio_modbus::Error>, tokio::time::error::Elapsed>) -> Result<T, Failure> {
+fn check<T>(
+    r: Result<Result<Result<T, ExceptionCode>, tokio_modbus::Error>, tokio::time::error::Elapsed>,
+) -> Result<T, Failure> {
     match r {
         Ok(Ok(Ok(v))) => Ok(v),
         Ok(Ok(Err(exc))) => {
@@ -1010,7 +1017,8 @@ mod tests {
         let src = Arc::new(Latest::new(Measurement::default()));
         let shared = WriterShared::new();
         let stop = Arc::new(AtomicBool::new(false));
-        let cfg = PlcClientConfig { command_poll_interval: Some(Duration::from_millis(10)), ..fast_cfg(sim.local_addr()) };
+        let cfg =
+            PlcClientConfig { command_poll_interval: Some(Duration::from_millis(10)), ..fast_cfg(sim.local_addr()) };
         let h = PlcWriter::spawn(cfg, src.clone(), shared.clone(), stop.clone()).unwrap();
         wait_until("link", Duration::from_secs(5), || shared.link_up());
         sim.plc_write(offset::COMMAND, crate::plc::registers::COMMAND_FORCE_KEYFRAME);

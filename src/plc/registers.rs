@@ -188,7 +188,14 @@ impl AlarmCode {
     /// Alarms under which no measurement may go out valid: the pipeline or
     /// the camera is not working, so the newest value is not current.
     pub fn invalidates_measurements(self) -> bool {
-        matches!(self, AlarmCode::CameraStalled | AlarmCode::CameraLost | AlarmCode::CameraBadFrames | AlarmCode::StageStalled | AlarmCode::ReferenceMissing)
+        matches!(
+            self,
+            AlarmCode::CameraStalled
+                | AlarmCode::CameraLost
+                | AlarmCode::CameraBadFrames
+                | AlarmCode::StageStalled
+                | AlarmCode::ReferenceMissing
+        )
     }
 
     /// The status bits (besides bit 15) an active alarm implies, so the
@@ -270,7 +277,10 @@ impl RegisterMapConfig {
             ));
         }
         if self.base as usize + BLOCK_LEN > 0x1_0000 {
-            return Err(format!("plc.map.base = {}: the {BLOCK_LEN}-word block would run past address 65535", self.base));
+            return Err(format!(
+                "plc.map.base = {}: the {BLOCK_LEN}-word block would run past address 65535",
+                self.base
+            ));
         }
         Ok(())
     }
@@ -293,7 +303,12 @@ pub struct TiltValue {
 
 impl TiltValue {
     pub fn of(m: &Measurement) -> Self {
-        TiltValue { tilt_x_deg: m.tilt_x_deg, tilt_y_deg: m.tilt_y_deg, sigma_x_deg: m.sigma_x_deg, sigma_y_deg: m.sigma_y_deg }
+        TiltValue {
+            tilt_x_deg: m.tilt_x_deg,
+            tilt_y_deg: m.tilt_y_deg,
+            sigma_x_deg: m.sigma_x_deg,
+            sigma_y_deg: m.sigma_y_deg,
+        }
     }
 }
 
@@ -606,7 +621,10 @@ mod tests {
             kind: FRAME_KIND_TRACKED,
             ..Default::default()
         };
-        let w = enc(&BlockInput { measurement: bad, last_valid: Some(TiltValue::of(&good)), ..Default::default() }, WordOrder::Abcd);
+        let w = enc(
+            &BlockInput { measurement: bad, last_valid: Some(TiltValue::of(&good)), ..Default::default() },
+            WordOrder::Abcd,
+        );
         let d = decode(&w, WordOrder::Abcd).unwrap();
         assert!(!d.valid());
         assert_eq!(d.status & STATUS_TRACKING, STATUS_TRACKING);

@@ -6,7 +6,9 @@
 //! application through the same [`WriterShared`] handshake as client mode.
 
 use super::client::{latency_us, WriterShared};
-use super::registers::{encode, offset, AlarmCode, BlockInput, RegisterMapConfig, TiltValue, BLOCK_LEN, COMMAND_NONE, COMMAND_RESULT_BUSY};
+use super::registers::{
+    encode, offset, AlarmCode, BlockInput, RegisterMapConfig, TiltValue, BLOCK_LEN, COMMAND_NONE, COMMAND_RESULT_BUSY,
+};
 use super::server::{ConnectionPolicy, PlcServer, PlcServerConfig, RegisterBank};
 use crate::measurement::{InvalidReason, Measurement};
 use crate::rt::clock::monotonic_ns;
@@ -31,7 +33,12 @@ pub struct ServeConfig {
 
 impl ServeConfig {
     pub fn new(server: PlcServerConfig) -> Self {
-        ServeConfig { server, map: RegisterMapConfig::default(), stale_after: Duration::from_millis(500), quiet_period: Duration::from_millis(100) }
+        ServeConfig {
+            server,
+            map: RegisterMapConfig::default(),
+            stale_after: Duration::from_millis(500),
+            quiet_period: Duration::from_millis(100),
+        }
     }
 }
 
@@ -55,8 +62,9 @@ impl ServerMode {
     pub fn start(cfg: ServeConfig, latest: Arc<Latest<Measurement>>, shared: Arc<WriterShared>) -> io::Result<Self> {
         cfg.map.validate().map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e))?;
         let bank = Arc::new(RegisterBank::for_server_mode(&cfg.map));
-        let server = PlcServer::start_with_policy(cfg.server.bind.as_str(), bank.clone(), ConnectionPolicy::from(&cfg.server))
-            .map_err(|e| io::Error::new(e.kind(), format!("plc.server.bind = {:?}: {e}", cfg.server.bind)))?;
+        let server =
+            PlcServer::start_with_policy(cfg.server.bind.as_str(), bank.clone(), ConnectionPolicy::from(&cfg.server))
+                .map_err(|e| io::Error::new(e.kind(), format!("plc.server.bind = {:?}: {e}", cfg.server.bind)))?;
         let stop = Arc::new(AtomicBool::new(false));
         let st = stop.clone();
         let rt = tokio::runtime::Builder::new_current_thread().enable_time().build()?;
@@ -81,14 +89,22 @@ impl ServerMode {
     }
 }
 
-async fn publish(cfg: ServeConfig, bank: Arc<RegisterBank>, latest: Arc<Latest<Measurement>>, shared: Arc<WriterShared>, stop: Arc<AtomicBool>) -> ServeStats {
+async fn publish(
+    cfg: ServeConfig,
+    bank: Arc<RegisterBank>,
+    latest: Arc<Latest<Measurement>>,
+    shared: Arc<WriterShared>,
+    stop: Arc<AtomicBool>,
+) -> ServeStats {
     let mut st = ServeStats::default();
-    let (mut seen, mut current) = (0u64, Measurement { invalid_reason: InvalidReason::Dropped as u16, ..Default::default() });
+    let (mut seen, mut current) =
+        (0u64, Measurement { invalid_reason: InvalidReason::Dropped as u16, ..Default::default() });
     let mut last_valid: Option<TiltValue> = None;
     let mut heartbeat = 0u16;
     let mut latency = 0u32;
     let mut words = [0u16; BLOCK_LEN];
-    let (base, cmd_addr, result_addr) = (cfg.map.base, cfg.map.addr(offset::COMMAND), cfg.map.addr(offset::COMMAND_RESULT));
+    let (base, cmd_addr, result_addr) =
+        (cfg.map.base, cfg.map.addr(offset::COMMAND), cfg.map.addr(offset::COMMAND_RESULT));
     let mut command_pending = false;
     // The supervision state (alarm, status bits) the bank holds: a change is published at once.
     let mut published_supervision = 0u64;
@@ -123,7 +139,9 @@ async fn publish(cfg: ServeConfig, bank: Arc<RegisterBank>, latest: Arc<Latest<M
             }
         }
         let mut m = current;
-        let stale = seen == 0 || m.t_capture_ns == 0 || now_ns.saturating_sub(m.t_capture_ns) > cfg.stale_after.as_nanos() as u64;
+        let stale = seen == 0
+            || m.t_capture_ns == 0
+            || now_ns.saturating_sub(m.t_capture_ns) > cfg.stale_after.as_nanos() as u64;
         published_supervision = shared.supervision_version();
         let mut alarm = shared.alarm_code();
         // A fault the supervisor raised makes the newest measurement untrustworthy at once.
@@ -140,7 +158,15 @@ async fn publish(cfg: ServeConfig, bank: Arc<RegisterBank>, latest: Arc<Latest<M
             }
         }
         heartbeat = heartbeat.wrapping_add(1);
-        let input = BlockInput { measurement: m, last_valid, heartbeat, extra_status: shared.extra_status(), alarm_code: alarm, latency_us: latency, command_result: 0 };
+        let input = BlockInput {
+            measurement: m,
+            last_valid,
+            heartbeat,
+            extra_status: shared.extra_status(),
+            alarm_code: alarm,
+            latency_us: latency,
+            command_result: 0,
+        };
         encode(&input, &cfg.map, &mut words);
         // Offsets 0..=17 only: the command word and its result belong to the handshake.
         bank.store_data(base, &words);
@@ -153,7 +179,14 @@ async fn publish(cfg: ServeConfig, bank: Arc<RegisterBank>, latest: Arc<Latest<M
 
 /// The command handshake inside the bank: a command the PLC wrote goes to the
 /// application once (result BUSY meanwhile); its result clears the command.
-fn serve_commands(bank: &RegisterBank, shared: &WriterShared, cmd_addr: u16, result_addr: u16, pending: &mut bool, st: &mut ServeStats) {
+fn serve_commands(
+    bank: &RegisterBank,
+    shared: &WriterShared,
+    cmd_addr: u16,
+    result_addr: u16,
+    pending: &mut bool,
+    st: &mut ServeStats,
+) {
     if *pending {
         if let Some(result) = shared.take_completion() {
             bank.set(cmd_addr, COMMAND_NONE);

@@ -56,7 +56,10 @@ pub struct RegisterBank {
 
 impl RegisterBank {
     pub fn new(start: u16, len: u16, policy: WritePolicy) -> Self {
-        assert!(len > 0 && start as u32 + len as u32 <= 0x1_0000, "register bank {start}+{len} exceeds the address space");
+        assert!(
+            len > 0 && start as u32 + len as u32 <= 0x1_0000,
+            "register bank {start}+{len} exceeds the address space"
+        );
         RegisterBank {
             start,
             policy,
@@ -71,7 +74,11 @@ impl RegisterBank {
     /// The bank for tiltcam's server mode: exactly the v1 block at `map.base`,
     /// the PLC may write only the command word.
     pub fn for_server_mode(map: &RegisterMapConfig) -> Self {
-        let mut b = RegisterBank::new(map.base, BLOCK_LEN as u16, WritePolicy::Only { first: map.addr(offset::COMMAND), len: 1 });
+        let mut b = RegisterBank::new(
+            map.base,
+            BLOCK_LEN as u16,
+            WritePolicy::Only { first: map.addr(offset::COMMAND), len: 1 },
+        );
         b.regs.get_mut().unwrap()[0] = super::registers::MAP_VERSION;
         b
     }
@@ -338,7 +345,11 @@ pub struct ConnectionPolicy {
 
 impl From<&PlcServerConfig> for ConnectionPolicy {
     fn from(c: &PlcServerConfig) -> Self {
-        ConnectionPolicy { allow: c.allow.clone(), max_connections: c.max_connections, idle_timeout: (c.idle_timeout_ms > 0).then(|| Duration::from_millis(c.idle_timeout_ms)) }
+        ConnectionPolicy {
+            allow: c.allow.clone(),
+            max_connections: c.max_connections,
+            idle_timeout: (c.idle_timeout_ms > 0).then(|| Duration::from_millis(c.idle_timeout_ms)),
+        }
     }
 }
 
@@ -357,7 +368,11 @@ impl Drop for GuardedStream {
 }
 
 impl tokio::io::AsyncRead for GuardedStream {
-    fn poll_read(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &mut tokio::io::ReadBuf<'_>) -> std::task::Poll<io::Result<()>> {
+    fn poll_read(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<io::Result<()>> {
         use std::task::Poll;
         let before = buf.filled().len();
         match std::pin::Pin::new(&mut self.inner).poll_read(cx, buf) {
@@ -386,13 +401,23 @@ impl tokio::io::AsyncRead for GuardedStream {
 }
 
 impl tokio::io::AsyncWrite for GuardedStream {
-    fn poll_write(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &[u8]) -> std::task::Poll<io::Result<usize>> {
+    fn poll_write(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &[u8],
+    ) -> std::task::Poll<io::Result<usize>> {
         std::pin::Pin::new(&mut self.inner).poll_write(cx, buf)
     }
-    fn poll_flush(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<io::Result<()>> {
+    fn poll_flush(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<io::Result<()>> {
         std::pin::Pin::new(&mut self.inner).poll_flush(cx)
     }
-    fn poll_shutdown(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<io::Result<()>> {
+    fn poll_shutdown(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<io::Result<()>> {
         std::pin::Pin::new(&mut self.inner).poll_shutdown(cx)
     }
 }
@@ -417,7 +442,11 @@ impl PlcServer {
 
     /// As [`Self::start`], refusing peers outside `policy.allow`, beyond
     /// `policy.max_connections`, and closing connections idle past the timeout.
-    pub fn start_with_policy<A: ToSocketAddrs>(addr: A, bank: Arc<RegisterBank>, policy: ConnectionPolicy) -> io::Result<Self> {
+    pub fn start_with_policy<A: ToSocketAddrs>(
+        addr: A,
+        bank: Arc<RegisterBank>,
+        policy: ConnectionPolicy,
+    ) -> io::Result<Self> {
         let listener = std::net::TcpListener::bind(addr)?;
         listener.set_nonblocking(true)?;
         let local_addr = listener.local_addr()?;
@@ -609,8 +638,14 @@ mod tests {
     #[test]
     fn bank_handles_requests_and_exceptions() {
         let b = RegisterBank::new(10, 5, WritePolicy::Any);
-        assert_eq!(b.handle(&Request::WriteMultipleRegisters(11, Cow::Borrowed(&[1, 2, 3]))), Ok(Response::WriteMultipleRegisters(11, 3)));
-        assert_eq!(b.handle(&Request::ReadHoldingRegisters(10, 5)), Ok(Response::ReadHoldingRegisters(vec![0, 1, 2, 3, 0])));
+        assert_eq!(
+            b.handle(&Request::WriteMultipleRegisters(11, Cow::Borrowed(&[1, 2, 3]))),
+            Ok(Response::WriteMultipleRegisters(11, 3))
+        );
+        assert_eq!(
+            b.handle(&Request::ReadHoldingRegisters(10, 5)),
+            Ok(Response::ReadHoldingRegisters(vec![0, 1, 2, 3, 0]))
+        );
         assert_eq!(b.handle(&Request::ReadHoldingRegisters(9, 1)), Err(ExceptionCode::IllegalDataAddress));
         assert_eq!(b.handle(&Request::ReadHoldingRegisters(14, 2)), Err(ExceptionCode::IllegalDataAddress));
         assert_eq!(b.handle(&Request::ReadHoldingRegisters(65535, 2)), Err(ExceptionCode::IllegalDataAddress));
@@ -618,7 +653,10 @@ mod tests {
         assert_eq!(b.handle(&Request::WriteSingleRegister(15, 1)), Err(ExceptionCode::IllegalDataAddress));
         assert_eq!(b.handle(&Request::ReadCoils(10, 1)), Err(ExceptionCode::IllegalFunction));
         assert_eq!(b.handle(&Request::ReadInputRegisters(10, 1)), Err(ExceptionCode::IllegalFunction));
-        assert_eq!(b.handle(&Request::MaskWriteRegister(10, 0x00F0, 0x0005)), Ok(Response::MaskWriteRegister(10, 0x00F0, 0x0005)));
+        assert_eq!(
+            b.handle(&Request::MaskWriteRegister(10, 0x00F0, 0x0005)),
+            Ok(Response::MaskWriteRegister(10, 0x00F0, 0x0005))
+        );
         assert_eq!(b.get(10), Some(0x0005));
         assert_eq!(
             b.handle(&Request::ReadWriteMultipleRegisters(10, 2, 13, Cow::Borrowed(&[9]))),
@@ -637,7 +675,10 @@ mod tests {
         assert_eq!(b.get(100), Some(1));
         assert_eq!(b.handle(&Request::WriteSingleRegister(120, 2)), Ok(Response::WriteSingleRegister(120, 2)));
         assert_eq!(b.handle(&Request::WriteSingleRegister(103, 2)), Err(ExceptionCode::IllegalDataAddress));
-        assert_eq!(b.handle(&Request::WriteMultipleRegisters(120, Cow::Borrowed(&[1, 1]))), Err(ExceptionCode::IllegalDataAddress));
+        assert_eq!(
+            b.handle(&Request::WriteMultipleRegisters(120, Cow::Borrowed(&[1, 1]))),
+            Err(ExceptionCode::IllegalDataAddress)
+        );
         // tiltcam's block update leaves the PLC's command alone.
         let mut blk = [0u16; BLOCK_LEN];
         encode(&BlockInput { heartbeat: 5, command_result: 3, ..Default::default() }, &map, &mut blk);

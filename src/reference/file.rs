@@ -253,7 +253,14 @@ impl<'a> R<'a> {
 /// Parse a keyframe file's bytes; `file` names it in errors.
 pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
     let mut r = R { b, at: 0, file };
-    let magic = r.take(8, "the magic number").map_err(|_| FileError::new(file, None, None, format!("not a tiltcam reference keyframe ({} bytes; a keyframe starts with \"TILTCAMK\")", b.len())))?;
+    let magic = r.take(8, "the magic number").map_err(|_| {
+        FileError::new(
+            file,
+            None,
+            None,
+            format!("not a tiltcam reference keyframe ({} bytes; a keyframe starts with \"TILTCAMK\")", b.len()),
+        )
+    })?;
     if magic != MAGIC {
         return Err(r.err("not a tiltcam reference keyframe (it does not start with \"TILTCAMK\"): give the .tkf file `tiltcam reference` wrote, not the image or reference.yaml"));
     }
@@ -331,11 +338,15 @@ pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
         return Err(r.err(format!("focal lengths must be > 0, found fx {fx}, fy {fy}")));
     }
     if pose[2] <= 0.0 {
-        return Err(r.err(format!("plane_tvec: the platform must be in front of the camera (tz > 0), found {}", pose[2])));
+        return Err(
+            r.err(format!("plane_tvec: the platform must be in front of the camera (tz > 0), found {}", pose[2]))
+        );
     }
     let rot = nalgebra::Matrix3::from_row_slice(&rm);
     if (rot.transpose() * rot - nalgebra::Matrix3::identity()).abs().max() > 1e-9 || rot.determinant() < 0.0 {
-        return Err(r.err("the plane rotation is not a rotation matrix: the file is damaged — re-run `tiltcam reference`"));
+        return Err(
+            r.err("the plane rotation is not a rotation matrix: the file is damaged — re-run `tiltcam reference`")
+        );
     }
     if has_extent > 1 || (has_extent == 1 && !(extent[0] < extent[1] && extent[2] < extent[3])) {
         return Err(r.err(format!("platform_extent: expected xmin < xmax and ymin < ymax, found {extent:?}")));
@@ -390,10 +401,22 @@ impl KeyframeFile {
     pub fn check_camera(&self, cam: &CameraModel, file: &str) -> Result<(), FileError> {
         let c = &self.camera;
         if (c.width, c.height) != (cam.width, cam.height) {
-            return Err(FileError::new(file, None, None, format!("made for a {}x{} camera, but the camera is {}x{} — re-run `tiltcam reference` with this camera", c.width, c.height, cam.width, cam.height)));
+            return Err(FileError::new(
+                file,
+                None,
+                None,
+                format!(
+                    "made for a {}x{} camera, but the camera is {}x{} — re-run `tiltcam reference` with this camera",
+                    c.width, c.height, cam.width, cam.height
+                ),
+            ));
         }
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(b.abs()).max(1.0);
-        let same = close(c.fx, cam.fx) && close(c.fy, cam.fy) && close(c.cx, cam.cx) && close(c.cy, cam.cy) && c.dist.iter().zip(cam.dist).all(|(a, b)| close(*a, b));
+        let same = close(c.fx, cam.fx)
+            && close(c.fy, cam.fy)
+            && close(c.cx, cam.cx)
+            && close(c.cy, cam.cy)
+            && c.dist.iter().zip(cam.dist).all(|(a, b)| close(*a, b));
         if !same {
             return Err(FileError::new(
                 file,
@@ -415,7 +438,12 @@ mod tests {
 
     fn sample() -> KeyframeFile {
         let camera = CameraModel::study();
-        let plane = PlanePose::from_rvec_tvec([2.7, -0.01, -0.04], [0.0, 0.0, 0.9], [0.01, 0.0, 0.0], Some([-0.25, 0.25, -0.2, 0.2]));
+        let plane = PlanePose::from_rvec_tvec(
+            [2.7, -0.01, -0.04],
+            [0.0, 0.0, 0.9],
+            [0.01, 0.0, 0.0],
+            Some([-0.25, 0.25, -0.2, 0.2]),
+        );
         let n = 50;
         let kf = ReferenceKeyframe {
             plane,
@@ -428,7 +456,13 @@ mod tests {
             image: (0..camera.width * camera.height).map(|i| (i % 251) as u8).collect(),
             sensor_image: (0..camera.width * camera.height).map(|i| (i % 241) as u8).collect(),
         };
-        KeyframeFile { camera, orb: OrbSettings::of(&OrbConfig::default()), created: 1_700_000_000, note: "test ✓".into(), keyframe: kf }
+        KeyframeFile {
+            camera,
+            orb: OrbSettings::of(&OrbConfig::default()),
+            created: 1_700_000_000,
+            note: "test ✓".into(),
+            keyframe: kf,
+        }
     }
 
     #[test]
@@ -446,7 +480,10 @@ mod tests {
         assert_eq!(g.orb, f.orb);
         assert_eq!((g.created, g.note.as_str()), (f.created, "test ✓"));
         let (a, k) = (&f.keyframe, &g.keyframe);
-        assert_eq!((k.pixels.clone(), k.points.clone(), k.descriptors.clone()), (a.pixels.clone(), a.points.clone(), a.descriptors.clone()));
+        assert_eq!(
+            (k.pixels.clone(), k.points.clone(), k.descriptors.clone()),
+            (a.pixels.clone(), a.points.clone(), a.descriptors.clone())
+        );
         assert_eq!(k.image, a.image);
         assert_eq!(k.sensor_image, a.sensor_image);
         assert_eq!(k.plane.t_ref, a.plane.t_ref);

@@ -89,7 +89,14 @@ pub const MIN_REFERENCE_FEATURES: usize = 40;
 
 impl ReferenceKeyframe {
     /// Build from the undistorted image of the level platform.
-    pub fn build(undistorted: &[u8], width: u32, height: u32, k: &Intrinsics, plane: PlanePose, orb: &mut OrbExtractor) -> Result<Self> {
+    pub fn build(
+        undistorted: &[u8],
+        width: u32,
+        height: u32,
+        k: &Intrinsics,
+        plane: PlanePose,
+        orb: &mut OrbExtractor,
+    ) -> Result<Self> {
         Self::build_from(undistorted, undistorted, width, height, k, plane, orb)
     }
 
@@ -101,13 +108,29 @@ impl ReferenceKeyframe {
         if self.sensor_image.len() != self.image.len() {
             return Ok(None);
         }
-        let mut r = Self::build_from(&self.sensor_image, &self.image, self.width, self.height, &self.intrinsics, self.plane, orb)?;
+        let mut r = Self::build_from(
+            &self.sensor_image,
+            &self.image,
+            self.width,
+            self.height,
+            &self.intrinsics,
+            self.plane,
+            orb,
+        )?;
         r.sensor_image = self.sensor_image.clone();
         Ok(Some(r))
     }
 
     /// Features from `features_from` (keypoints in undistorted pixels), the image kept `undistorted`.
-    fn build_from(features_from: &[u8], undistorted: &[u8], width: u32, height: u32, k: &Intrinsics, plane: PlanePose, orb: &mut OrbExtractor) -> Result<Self> {
+    fn build_from(
+        features_from: &[u8],
+        undistorted: &[u8],
+        width: u32,
+        height: u32,
+        k: &Intrinsics,
+        plane: PlanePose,
+        orb: &mut OrbExtractor,
+    ) -> Result<Self> {
         let mut kps = vec![Keypoint::default(); MAX_FEATURES];
         let mut desc = vec![[0u8; 32]; MAX_FEATURES];
         let n = orb.extract(features_from, width, height, &mut kps, &mut desc)?;

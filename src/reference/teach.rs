@@ -55,7 +55,14 @@ pub fn plane_from_board(cam: &CameraModel, board: &Board, corners: &[[f32; 2]]) 
     }
     let r_ref = Rotation3::from_matrix_unchecked(best);
     let n = r_ref * Vector3::z();
-    Ok(BoardPlane { r_ref, t_ref: origin, r_board: r_b, t_board: t_b, rms_px: rms, view_angle_deg: (-n.z).clamp(-1.0, 1.0).acos().to_degrees() })
+    Ok(BoardPlane {
+        r_ref,
+        t_ref: origin,
+        r_board: r_b,
+        t_board: t_b,
+        rms_px: rms,
+        view_angle_deg: (-n.z).clamp(-1.0, 1.0).acos().to_degrees(),
+    })
 }
 
 /// Drop the keyframe features that lie on the board's paper (with a margin
@@ -204,19 +211,22 @@ mod tests {
     fn texture_check_names_bunched_and_sparse_features() {
         let ext = Some([-0.25, 0.25, -0.2, 0.2]);
         // 10 x 20 features evenly over the whole platform: fine
-        let even: Vec<[f32; 3]> = (0..200).map(|i| [-0.24 + 0.048 * (i % 10) as f32 + 0.001, -0.19 + 0.019 * (i / 10) as f32, 0.0]).collect();
+        let even: Vec<[f32; 3]> =
+            (0..200).map(|i| [-0.24 + 0.048 * (i % 10) as f32 + 0.001, -0.19 + 0.019 * (i / 10) as f32, 0.0]).collect();
         let r = check_texture(&kf_with(even, ext));
         assert_eq!((r.features, r.occupied), (200, 16), "{}", r.map());
         assert!(r.ok(), "{:?}", r.advice);
         // all in one corner: spread advice
-        let corner: Vec<[f32; 3]> = (0..200).map(|i| [-0.24 + 0.0005 * (i % 10) as f32, 0.15 + 0.001 * (i / 10) as f32, 0.0]).collect();
+        let corner: Vec<[f32; 3]> =
+            (0..200).map(|i| [-0.24 + 0.0005 * (i % 10) as f32, 0.15 + 0.001 * (i / 10) as f32, 0.0]).collect();
         let r = check_texture(&kf_with(corner, ext));
         assert_eq!(r.occupied, 1);
         assert_eq!(r.per_cell[0], 200, "row 0 is the far edge (y = ymax), column 0 is xmin:\n{}", r.map());
         assert_eq!(r.advice.len(), 1);
         assert!(r.advice[0].contains("cover only 1 of 16"), "{:?}", r.advice);
         // few features
-        let few: Vec<[f32; 3]> = (0..60).map(|i| [-0.24 + 0.048 * (i % 10) as f32, -0.19 + 0.07 * (i / 10) as f32, 0.0]).collect();
+        let few: Vec<[f32; 3]> =
+            (0..60).map(|i| [-0.24 + 0.048 * (i % 10) as f32, -0.19 + 0.07 * (i / 10) as f32, 0.0]).collect();
         let r = check_texture(&kf_with(few, ext));
         assert!(r.advice[0].starts_with("only 60 features on the platform"), "{:?}", r.advice);
         assert!(MAX_FEATURES >= GOOD_FEATURES);

@@ -10,11 +10,11 @@
 
 use crate::stages::messages::FrameHeader;
 use anyhow::{anyhow, Result};
-use iceoryx2::prelude::*;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use std::fmt::Debug;
 use std::time::Duration;
@@ -107,9 +107,7 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
             return Ok(None);
         }
         // Consume the wake-ups that came with samples already taken, then wait.
-        self.listener
-            .timed_wait(|_| {}, timeout)
-            .map_err(|e| anyhow!("waiting on link: {e:?}"))?;
+        self.listener.timed_wait(|_| {}, timeout).map_err(|e| anyhow!("waiting on link: {e:?}"))?;
         self.take()
     }
 }
@@ -120,7 +118,9 @@ pub trait Receive<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopy
     fn receive_one(&self) -> Result<Option<Sample<ipc::Service, P, H>>>;
 }
 
-impl<P: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> Receive<P, H> for Subscriber<ipc::Service, P, H> {
+impl<P: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> Receive<P, H>
+    for Subscriber<ipc::Service, P, H>
+{
     fn receive_one(&self) -> Result<Option<Sample<ipc::Service, P, H>>> {
         self.receive().map_err(|e| anyhow!("receive: {e:?}"))
     }
@@ -166,7 +166,11 @@ impl Links {
         ServiceName::new(&s).map_err(|e| anyhow!("service name {s}: {e:?}"))
     }
 
-    fn event_pair(&self, node: &Node<ipc::Service>, link: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
+    fn event_pair(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
         node.service_builder(&self.service_name(&format!("{link}/ready"))?)
             .event()
             .max_notifiers(MERGED_PUBLISHERS)
@@ -178,12 +182,18 @@ impl Links {
 
     /// The image service: a byte slice of pixels with a `FrameHeader`.
     fn frame_service(&self, node: &Node<ipc::Service>, link: &str) -> Result<PubSubFactory<[u8], FrameHeader>> {
-        let b = node.service_builder(&self.service_name(link)?).publish_subscribe::<[u8]>().user_header::<FrameHeader>();
+        let b =
+            node.service_builder(&self.service_name(link)?).publish_subscribe::<[u8]>().user_header::<FrameHeader>();
         link_settings(b).open_or_create().map_err(|e| anyhow!("image link {link}: {e:?}"))
     }
 
     /// A fixed-size message service (features, matches) with up to `publishers` senders.
-    fn message_service<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str, publishers: usize) -> Result<PubSubFactory<T, ()>> {
+    fn message_service<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+        publishers: usize,
+    ) -> Result<PubSubFactory<T, ()>> {
         let b = node.service_builder(&self.service_name(link)?).publish_subscribe::<T>();
         link_settings(b).max_publishers(publishers).open_or_create().map_err(|e| anyhow!("link {link}: {e:?}"))
     }
@@ -210,7 +220,11 @@ impl Links {
     }
 
     pub fn frames_rx(&self, node: &Node<ipc::Service>, link: &str) -> Result<FrameRx> {
-        let subscriber = self.frame_service(node, link)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+        let subscriber = self
+            .frame_service(node, link)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
         Ok(Rx { subscriber, listener: self.listener(node, link)? })
     }
 
@@ -218,7 +232,11 @@ impl Links {
     /// what is queued when something else tells it to (the pose stage reads
     /// a keyframe's image when the keyframe's matches arrive).
     pub fn frames_peek(&self, node: &Node<ipc::Service>, link: &str) -> Result<FramePeek> {
-        let subscriber = self.frame_service(node, link)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+        let subscriber = self
+            .frame_service(node, link)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
         Ok(FramePeek { subscriber, held: None })
     }
 
@@ -233,15 +251,28 @@ impl Links {
     /// A link several stages publish into and one stage receives from
     /// (match, track and the drop markers → pose): one queue per publisher,
     /// one wake-up event for all. Every port of the link must be made with these two.
-    pub fn merged_tx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Tx<T, ()>> {
+    pub fn merged_tx<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+    ) -> Result<Tx<T, ()>> {
         self.tx_of::<T>(node, link, MERGED_PUBLISHERS)
     }
 
-    pub fn merged_rx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Rx<T, ()>> {
+    pub fn merged_rx<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+    ) -> Result<Rx<T, ()>> {
         self.rx_of::<T>(node, link, MERGED_PUBLISHERS)
     }
 
-    fn tx_of<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str, publishers: usize) -> Result<Tx<T, ()>> {
+    fn tx_of<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+        publishers: usize,
+    ) -> Result<Tx<T, ()>> {
         let publisher = self
             .message_service::<T>(node, link, publishers)?
             .publisher_builder()
@@ -252,8 +283,17 @@ impl Links {
         Ok(Tx { publisher, notifier: self.notifier(node, link)? })
     }
 
-    fn rx_of<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str, publishers: usize) -> Result<Rx<T, ()>> {
-        let subscriber = self.message_service::<T>(node, link, publishers)?.subscriber_builder().create().map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+    fn rx_of<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+        publishers: usize,
+    ) -> Result<Rx<T, ()>> {
+        let subscriber = self
+            .message_service::<T>(node, link, publishers)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
         Ok(Rx { subscriber, listener: self.listener(node, link)? })
     }
 }

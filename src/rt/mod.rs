@@ -1,8 +1,8 @@
 //! Real-time plumbing: clock, threads, channels, latest-value handoff.
+pub mod channel;
 pub mod clock;
 pub mod handoff;
 pub mod latest;
-pub mod channel;
 pub mod memory;
 pub mod notify;
 pub mod opencv;

@@ -68,7 +68,11 @@ impl Notifier {
 /// (`$WATCHDOG_USEC`), when the watchdog is meant for this process
 /// (`$WATCHDOG_PID`, when set, is our pid). None: no watchdog.
 pub fn watchdog_interval() -> Option<Duration> {
-    parse_watchdog(std::env::var("WATCHDOG_USEC").ok().as_deref(), std::env::var("WATCHDOG_PID").ok().as_deref(), std::process::id())
+    parse_watchdog(
+        std::env::var("WATCHDOG_USEC").ok().as_deref(),
+        std::env::var("WATCHDOG_PID").ok().as_deref(),
+        std::process::id(),
+    )
 }
 
 fn parse_watchdog(usec: Option<&str>, pid: Option<&str>, my_pid: u32) -> Option<Duration> {

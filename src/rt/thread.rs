@@ -280,7 +280,8 @@ pub fn apply_current(name: &str, spec: &ThreadSpec, policy: RtPolicy) -> Result<
 /// that stands for the PLC, the register observer) when the system allows it,
 /// unpinned; refused quietly: these threads are not the pipeline's.
 pub fn prefer_realtime(name: &str, priority: i32) {
-    let applied = apply_to_current_thread(&ThreadSpec { core: None, priority: Some(priority) }, &StageOptions::default());
+    let applied =
+        apply_to_current_thread(&ThreadSpec { core: None, priority: Some(priority) }, &StageOptions::default());
     if !applied.refusals.is_empty() {
         tracing::debug!(thread = name, "stays SCHED_OTHER: {}", applied.refusals[0]);
     }

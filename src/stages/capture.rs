@@ -8,10 +8,10 @@
 use super::messages::{DropReason, FrameHeader, MatchSet, STAGE_CAPTURE};
 use super::{finish, forward_drop, start_together, Shared, StageReport};
 use crate::measurement::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
-use crate::stages::track::TrackingConfig;
 use crate::rt::channel::{self, Links};
 use crate::rt::clock::monotonic_ns;
 use crate::source::{FrameSource, SourceError};
+use crate::stages::track::TrackingConfig;
 use anyhow::{anyhow, Result};
 use std::sync::Barrier;
 
@@ -25,7 +25,13 @@ pub struct SourceEvents {
     pub source_skipped: u64,
 }
 
-pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, tracking: &TrackingConfig, barrier: &Barrier) -> Result<(StageReport, SourceEvents)> {
+pub fn run(
+    shared: &Shared,
+    links: &Links,
+    source: &mut dyn FrameSource,
+    tracking: &TrackingConfig,
+    barrier: &Barrier,
+) -> Result<(StageReport, SourceEvents)> {
     let (w, h) = (source.width(), source.height());
     let len = (w * h) as usize;
     let (_node, tx, drops) = start_together(shared, barrier, || {
@@ -75,16 +81,30 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
                 let epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
                 let new_epoch = epoch != last_epoch;
                 last_epoch = epoch;
-                let keyframe = !tracking.enabled || needed || new_epoch || since_keyframe + 1 >= tracking.max_interval_frames;
+                let keyframe =
+                    !tracking.enabled || needed || new_epoch || since_keyframe + 1 >= tracking.max_interval_frames;
                 let kind = if keyframe { FRAME_KIND_KEYFRAME } else { FRAME_KIND_TRACKED };
                 since_keyframe = if keyframe { 0 } else { since_keyframe + 1 };
                 if keyframe {
                     last_key = seq;
                 }
-                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind, key_seq: last_key, ref_epoch: epoch, ..Default::default() };
+                let mut hdr = FrameHeader {
+                    seq,
+                    t_capture_ns: meta.t_capture_ns,
+                    truth: meta.truth,
+                    width: w,
+                    height: h,
+                    kind,
+                    key_seq: last_key,
+                    ref_epoch: epoch,
+                    ..Default::default()
+                };
                 hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
                 hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
-                report.record_service(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000, hdr.stamps.t_out[STAGE_CAPTURE]);
+                report.record_service(
+                    hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000,
+                    hdr.stamps.t_out[STAGE_CAPTURE],
+                );
                 hdr.cpu_ns = crate::rt::thread::current_thread_cpu_time_ns().saturating_sub(cpu0);
                 report.charge(kind, cpu0);
                 *sample.user_header_mut() = hdr;
@@ -101,7 +121,16 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
             Err(SourceError::Corrupt(_)) => {
                 seq += 1;
                 shared.accounting.captured();
-                let hdr = FrameHeader { seq, t_capture_ns: monotonic_ns(), width: w, height: h, kind: FRAME_KIND_TRACKED, key_seq: last_key, ref_epoch: last_epoch, ..Default::default() };
+                let hdr = FrameHeader {
+                    seq,
+                    t_capture_ns: monotonic_ns(),
+                    width: w,
+                    height: h,
+                    kind: FRAME_KIND_TRACKED,
+                    key_seq: last_key,
+                    ref_epoch: last_epoch,
+                    ..Default::default()
+                };
                 if let Err(e) = forward_drop(&drops, shared, &hdr, DropReason::SourceError) {
                     break Err(e.context("capture"));
                 }

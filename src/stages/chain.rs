@@ -17,11 +17,11 @@
 //! `keyframe::KeyframeMeasurer` and a tracked frame's `track::Follower`, the
 //! very code of the pose and track stages.
 
+use super::keyframe::{self, KeyframeMeasurer};
 use super::matcher::{MatchConfig, MatchStats, Matcher};
 use super::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use super::orb::{OrbConfig, OrbExtractor};
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
-use super::keyframe::{self, KeyframeMeasurer};
 use super::refine::{KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineStats};
 use super::track::{tracked_pose_config, Follower, TrackStats, TrackingConfig};
 use super::undistort::Undistorter;
@@ -131,7 +131,10 @@ pub struct Chain {
 
 /// Commissioning on the synthetic cell: the level platform rendered under
 /// nominal light without noise, and its reference keyframe.
-pub fn synthetic_reference(renderer: &crate::source::synthetic::render::Renderer, orb: &OrbConfig) -> Result<ReferenceKeyframe> {
+pub fn synthetic_reference(
+    renderer: &crate::source::synthetic::render::Renderer,
+    orb: &OrbConfig,
+) -> Result<ReferenceKeyframe> {
     use crate::geometry::tilt::Tilt;
     use crate::source::synthetic::render::FrameParams;
     let cam = renderer.camera();
@@ -141,7 +144,12 @@ pub fn synthetic_reference(renderer: &crate::source::synthetic::render::Renderer
 }
 
 /// Undistort the level platform's image and build the reference keyframe.
-pub fn build_reference(cam: &CameraModel, distorted: &[u8], plane: PlanePose, orb: &OrbConfig) -> Result<ReferenceKeyframe> {
+pub fn build_reference(
+    cam: &CameraModel,
+    distorted: &[u8],
+    plane: PlanePose,
+    orb: &OrbConfig,
+) -> Result<ReferenceKeyframe> {
     let und = Undistorter::new(cam)?;
     let mut rect = vec![0u8; und.pixels()];
     und.apply(distorted, &mut rect)?;
@@ -158,7 +166,12 @@ impl Chain {
     }
 
     /// The chain with the given `[refine]` in place of `cfg.refine`.
-    pub fn with_refine(cam: &CameraModel, reference: Arc<ReferenceKeyframe>, cfg: &VisionConfig, refine: &RefineConfig) -> Result<Self> {
+    pub fn with_refine(
+        cam: &CameraModel,
+        reference: Arc<ReferenceKeyframe>,
+        cfg: &VisionConfig,
+        refine: &RefineConfig,
+    ) -> Result<Self> {
         let vision = VisionConfig { refine: refine.clone(), ..cfg.clone() };
         let reference = keyframe::reference_for_keyframes(&vision, cam, reference)?;
         let tracked_pose = tracked_pose_config(&vision.tracking, &vision.refine, &vision.pose);
@@ -171,7 +184,14 @@ impl Chain {
             undistorter: Undistorter::new(cam)?,
             orb,
             matcher,
-            solver: PoseSolver::new(&tracked_pose, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES),
+            solver: PoseSolver::new(
+                &tracked_pose,
+                cam.intrinsics(),
+                reference.plane.r_ref,
+                cam.width,
+                cam.height,
+                MAX_CORRESPONDENCES,
+            ),
             keyframes: KeyframeMeasurer::new(&reference, cam, &vision)?,
             reference,
             rect: vec![0; (cam.width * cam.height) as usize],
@@ -201,7 +221,9 @@ impl Chain {
             // keyframe with a fresh prior pose (the last valid measurement at
             // most `prior_max_age_frames` old) is refined on `[refine] prior_points`.
             let m = &self.vision.matching;
-            let near_prior = cfg.enabled && m.prior_radius_px > 0.0 && super::prior::fresh(self.last_valid_seq, seq, m.prior_max_age_frames);
+            let near_prior = cfg.enabled
+                && m.prior_radius_px > 0.0
+                && super::prior::fresh(self.last_valid_seq, seq, m.prior_max_age_frames);
             let mut r = self.measure_keyframe(distorted, seq, near_prior)?;
             if r.outcome.valid {
                 self.last_valid_seq = seq;
@@ -210,12 +232,14 @@ impl Chain {
             r.kind = FRAME_KIND_KEYFRAME;
             if self.vision.tracking.enabled {
                 if self.follower.is_none() {
-                    self.follower = Some(Follower::new(&self.vision.tracking, &self.vision.refine, &self.reference, &self.cam)?);
+                    self.follower =
+                        Some(Follower::new(&self.vision.tracking, &self.vision.refine, &self.reference, &self.cam)?);
                 }
                 let follower = self.follower.as_mut().expect("built above");
                 match (r.outcome.valid, self.solver.last_pose) {
                     (true, Some(pose)) => {
-                        if self.vision.orb.sensor_frames && self.vision.tracking.mode == super::track::TrackMode::Frame {
+                        if self.vision.orb.sensor_frames && self.vision.tracking.mode == super::track::TrackMode::Frame
+                        {
                             // The frame-to-frame baseline starts from the keyframe's whole rectified image.
                             self.undistorter.apply(distorted, &mut self.rect)?;
                         }
@@ -283,12 +307,21 @@ impl Chain {
         let stats = self.matcher.match_frame(&self.reference, &self.kps[..n], &self.desc[..n], &mut self.pairs);
         self.pairs_len = stats.screened;
         times.match_us = us_since(&mut t);
-        let k = self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed, near_prior)?;
+        let k =
+            self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed, near_prior)?;
         times.undistort_us += k.rectify_us;
         times.pose_us = k.seed_us;
         times.refine_us = k.refine_us;
         times.refine_pose_us = k.refine_lm_us;
-        Ok(ChainResult { outcome: k.outcome, matches: stats, features: n, kind: crate::measurement::FRAME_KIND_KEYFRAME, track: TrackStats::default(), refine: k.refine, times })
+        Ok(ChainResult {
+            outcome: k.outcome,
+            matches: stats,
+            features: n,
+            kind: crate::measurement::FRAME_KIND_KEYFRAME,
+            track: TrackStats::default(),
+            refine: k.refine,
+            times,
+        })
     }
 
     /// The screened ORB pairs of the last `measure` (tracked frames: the tracks).

@@ -72,7 +72,16 @@ mod tests {
     use super::*;
 
     fn meas(t_ms: u64, x: f64, valid: bool) -> Measurement {
-        Measurement { t_capture_ns: t_ms * 1_000_000, tilt_x_deg: x, tilt_y_deg: -x, sigma_x_deg: 0.01, sigma_y_deg: 0.01, valid: valid as u8, ref_epoch: 1, ..Default::default() }
+        Measurement {
+            t_capture_ns: t_ms * 1_000_000,
+            tilt_x_deg: x,
+            tilt_y_deg: -x,
+            sigma_x_deg: 0.01,
+            sigma_y_deg: 0.01,
+            valid: valid as u8,
+            ref_epoch: 1,
+            ..Default::default()
+        }
     }
 
     #[test]
@@ -91,7 +100,11 @@ mod tests {
         assert_eq!(bad.tilt_x_deg, 9.0, "an invalid measurement passes as it is");
         let mut m = meas(200, 5.0, true);
         f.apply(&mut m);
-        assert_eq!((m.tilt_x_deg, m.tilt_y_deg, m.sigma_x_deg), (5.0, -5.0, 0.01), "the window restarted after the gap");
+        assert_eq!(
+            (m.tilt_x_deg, m.tilt_y_deg, m.sigma_x_deg),
+            (5.0, -5.0, 0.01),
+            "the window restarted after the gap"
+        );
         let mut off = meas(0, 7.0, true);
         TemporalFilter::new(0.0).apply(&mut off);
         assert_eq!(off.tilt_x_deg, 7.0);

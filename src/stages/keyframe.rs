@@ -48,7 +48,11 @@ pub fn matcher(vision: &VisionConfig, reference: &ReferenceKeyframe) -> Matcher 
 /// one lose a fifth of the pairs where the lens stretches the patches (the
 /// platform's corners). Else (a reference file, or rectified keyframes) the
 /// reference as it is.
-pub fn reference_for_keyframes(vision: &VisionConfig, cam: &CameraModel, reference: std::sync::Arc<ReferenceKeyframe>) -> Result<std::sync::Arc<ReferenceKeyframe>> {
+pub fn reference_for_keyframes(
+    vision: &VisionConfig,
+    cam: &CameraModel,
+    reference: std::sync::Arc<ReferenceKeyframe>,
+) -> Result<std::sync::Arc<ReferenceKeyframe>> {
     if !vision.orb.sensor_frames {
         return Ok(reference);
     }
@@ -107,7 +111,8 @@ pub const KEYFRAME_BOX_MARGIN_PX: i32 = 2;
 impl KeyframeMeasurer {
     pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, vision: &VisionConfig) -> Result<Self> {
         let refine = &vision.refine;
-        let refinement = if refine.enabled { Some(KeyframeRefinement::new(reference, cam, refine, &vision.pose)?) } else { None };
+        let refinement =
+            if refine.enabled { Some(KeyframeRefinement::new(reference, cam, refine, &vision.pose)?) } else { None };
         let near_prior = match refine.prior_refine() {
             Some(light) if refine.enabled => Some(KeyframeRefinement::new(reference, cam, &light, &vision.pose)?),
             _ => None,
@@ -118,26 +123,51 @@ impl KeyframeMeasurer {
             min_spread: 0.0,
             ..vision.pose.clone()
         };
-        let seed_solver = PoseSolver::new(if refine.enabled { &seed_cfg } else { &vision.pose }, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
+        let seed_solver = PoseSolver::new(
+            if refine.enabled { &seed_cfg } else { &vision.pose },
+            cam.intrinsics(),
+            reference.plane.r_ref,
+            cam.width,
+            cam.height,
+            MAX_CORRESPONDENCES,
+        );
         let sensor = match (vision.orb.sensor_frames, &refinement) {
-            (true, Some(_)) => Some(super::undistort::WindowRectifier::new(cam, refine.window_px / 2 + KEYFRAME_BOX_MARGIN_PX)?),
+            (true, Some(_)) => {
+                Some(super::undistort::WindowRectifier::new(cam, refine.window_px / 2 + KEYFRAME_BOX_MARGIN_PX)?)
+            }
             _ => None,
         };
-        Ok(KeyframeMeasurer { seed_solver, strict: vision.pose.clone(), refinement, plane: reference.plane, k: cam.intrinsics(), size: (cam.width, cam.height), refined: false, sensor, near_prior, light: false })
+        Ok(KeyframeMeasurer {
+            seed_solver,
+            strict: vision.pose.clone(),
+            refinement,
+            plane: reference.plane,
+            k: cam.intrinsics(),
+            size: (cam.width, cam.height),
+            refined: false,
+            sensor,
+            near_prior,
+            light: false,
+        })
     }
 
     /// `pose`, measured on frame `seq` against reference `epoch`, as the
     /// prior for the keyframes upstream (with the platform's box at it).
     pub fn prior(&self, seq: u64, epoch: u32, pose: &crate::geometry::se3::Se3) -> super::prior::PriorPose {
         let (w, h) = self.size;
-        let b = super::prior::platform_box(pose, &self.plane, &self.k, w, h, super::prior::PLATFORM_BOX_MARGIN_PX).unwrap_or([0, 0, w, h]);
+        let b = super::prior::platform_box(pose, &self.plane, &self.k, w, h, super::prior::PLATFORM_BOX_MARGIN_PX)
+            .unwrap_or([0, 0, w, h]);
         super::prior::PriorPose::new(seq, epoch, pose, b)
     }
 
     /// The refinement the last `measure` used (the lighter one for a
     /// keyframe near a prior pose), or the full one before any.
     pub fn refinement(&self) -> Option<&KeyframeRefinement> {
-        if self.light { self.near_prior.as_ref() } else { self.refinement.as_ref() }
+        if self.light {
+            self.near_prior.as_ref()
+        } else {
+            self.refinement.as_ref()
+        }
     }
 
     /// Measure a keyframe: `pairs` its screened ORB matches, `rect` its
@@ -149,7 +179,14 @@ impl KeyframeMeasurer {
     /// with a fresh prior pose (`FrameHeader::prior_seq`): a periodic
     /// keyframe while the platform is followed, refined with `[refine]
     /// prior_points`.
-    pub fn measure(&mut self, solver: &mut PoseSolver, pairs: &[Correspondence], rect: Option<&[u8]>, seq: u64, near_prior: bool) -> Result<KeyframeResult> {
+    pub fn measure(
+        &mut self,
+        solver: &mut PoseSolver,
+        pairs: &[Correspondence],
+        rect: Option<&[u8]>,
+        seq: u64,
+        near_prior: bool,
+    ) -> Result<KeyframeResult> {
         let clock = crate::rt::thread::current_thread_cpu_time_ns;
         let t0 = clock();
         self.refined = false;
@@ -160,7 +197,12 @@ impl KeyframeMeasurer {
         let refinement = if self.light { self.near_prior.as_mut() } else { self.refinement.as_mut() };
         let Some(refinement) = refinement else {
             solver.last_pose = seed_pose;
-            return Ok(KeyframeResult { outcome: seed, refine: RefineReport { seed, ..Default::default() }, seed_us: us(t0, clock()), ..Default::default() });
+            return Ok(KeyframeResult {
+                outcome: seed,
+                refine: RefineReport { seed, ..Default::default() },
+                seed_us: us(t0, clock()),
+                ..Default::default()
+            });
         };
         let seed_us = us(t0, clock());
         // The seed solver relaxed the inlier count, the spread and the σ
@@ -171,17 +213,31 @@ impl KeyframeMeasurer {
             orb.valid = reason == InvalidReason::None;
             orb.reason = reason.code();
         }
-        let mut result = KeyframeResult { outcome: orb, refine: RefineReport { seed: orb, ..Default::default() }, seed_us, ..Default::default() };
+        let mut result = KeyframeResult {
+            outcome: orb,
+            refine: RefineReport { seed: orb, ..Default::default() },
+            seed_us,
+            ..Default::default()
+        };
         let (true, Some(orb_pose)) = (seed.valid, seed_pose) else {
             result.refine.verdict = RefineVerdict::NoSeed;
             solver.last_pose = None;
             // A pose was solved but not trusted (too few inliers, poor spread,
             // high σ): if its inliers lie on a small part of the platform, the
             // rest of it is not seen, and that is the reason to give.
-            let solved = [InvalidReason::TooFewInliers, InvalidReason::PoorSpread, InvalidReason::HighReprojection, InvalidReason::HighSigma].map(InvalidReason::code).contains(&orb.reason);
+            let solved = [
+                InvalidReason::TooFewInliers,
+                InvalidReason::PoorSpread,
+                InvalidReason::HighReprojection,
+                InvalidReason::HighSigma,
+            ]
+            .map(InvalidReason::code)
+            .contains(&orb.reason);
             if solved {
                 let mask = &seed_solver.inlier_mask()[..pairs.len().min(MAX_CORRESPONDENCES)];
-                if platform_coverage(pairs, mask, &self.plane).is_some_and(|c| c < refinement.refiner().config().min_coverage) {
+                if platform_coverage(pairs, mask, &self.plane)
+                    .is_some_and(|c| c < refinement.refiner().config().min_coverage)
+                {
                     result.outcome.reason = InvalidReason::PlatformHidden.code();
                 }
             }

@@ -95,7 +95,16 @@ impl TemplateWindows {
         let avx2 = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
         #[cfg(not(target_arch = "x86_64"))]
         let avx2 = false;
-        TemplateWindows { win, row, vals: vec![0.0; size], gx: vec![0.0; size], gy: vec![0.0; size], mask: vec![0.0; size], inv: vec![None; capacity], avx2 }
+        TemplateWindows {
+            win,
+            row,
+            vals: vec![0.0; size],
+            gx: vec![0.0; size],
+            gy: vec![0.0; size],
+            mask: vec![0.0; size],
+            inv: vec![None; capacity],
+            avx2,
+        }
     }
 
     pub fn window(&self) -> usize {
@@ -115,7 +124,12 @@ impl TemplateWindows {
         debug_assert!(side >= win + 2 && tile.len() >= side * side);
         let m = (side - win) / 2;
         let block = self.block(j);
-        let (vals, gx, gy, mask) = (&mut self.vals[block.clone()], &mut self.gx[block.clone()], &mut self.gy[block.clone()], &mut self.mask[block]);
+        let (vals, gx, gy, mask) = (
+            &mut self.vals[block.clone()],
+            &mut self.gx[block.clone()],
+            &mut self.gy[block.clone()],
+            &mut self.mask[block],
+        );
         let (mut a11, mut a12, mut a22) = (0f32, 0f32, 0f32);
         let p = |x: usize, y: usize| tile[y * side + x] as f32;
         for r in 0..win {
@@ -127,8 +141,10 @@ impl TemplateWindows {
                 }
                 let (x, y) = (m + c, m + r);
                 // Scharr (3, 10, 3) over 32: gray levels per pixel, as OpenCV's derivatives over their scale.
-                let dx = 3.0 * (p(x + 1, y - 1) - p(x - 1, y - 1) + p(x + 1, y + 1) - p(x - 1, y + 1)) + 10.0 * (p(x + 1, y) - p(x - 1, y));
-                let dy = 3.0 * (p(x - 1, y + 1) - p(x - 1, y - 1) + p(x + 1, y + 1) - p(x + 1, y - 1)) + 10.0 * (p(x, y + 1) - p(x, y - 1));
+                let dx = 3.0 * (p(x + 1, y - 1) - p(x - 1, y - 1) + p(x + 1, y + 1) - p(x - 1, y + 1))
+                    + 10.0 * (p(x + 1, y) - p(x - 1, y));
+                let dy = 3.0 * (p(x - 1, y + 1) - p(x - 1, y - 1) + p(x + 1, y + 1) - p(x + 1, y - 1))
+                    + 10.0 * (p(x, y + 1) - p(x, y - 1));
                 let (dx, dy) = (dx / 32.0, dy / 32.0);
                 (vals[k], gx[k], gy[k], mask[k]) = (p(x, y), dx, dy, 1.0);
                 a11 += dx * dx;
@@ -147,7 +163,15 @@ impl TemplateWindows {
     /// steps, until a step is shorter than `eps` px or undoes the one before
     /// (OpenCV's rules). The template is compared as `photometry` maps it
     /// into the frame (instead of mapping the frame: nothing to write).
-    pub fn track(&self, j: usize, img: GrayView, start: [f32; 2], max_iter: usize, eps: f32, photometry: Photometry) -> Result<Found, Lost> {
+    pub fn track(
+        &self,
+        j: usize,
+        img: GrayView,
+        start: [f32; 2],
+        max_iter: usize,
+        eps: f32,
+        photometry: Photometry,
+    ) -> Result<Found, Lost> {
         let inv = self.inv[j].ok_or(Lost::Flat)?;
         let gain = photometry.gain;
         // The template's gradients scale with the gain, its normal matrix with its square.
@@ -208,7 +232,13 @@ impl TemplateWindows {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn sums_avx2<const ROW: usize>(&self, j: usize, img: GrayView, corner: [f32; 2], ph: Photometry) -> [f32; 3] {
+    unsafe fn sums_avx2<const ROW: usize>(
+        &self,
+        j: usize,
+        img: GrayView,
+        corner: [f32; 2],
+        ph: Photometry,
+    ) -> [f32; 3] {
         self.sums_rows::<ROW>(j, img, corner, ph)
     }
 
@@ -221,7 +251,8 @@ impl TemplateWindows {
         let (a, b) = (corner[0] - corner[0].floor(), corner[1] - corner[1].floor());
         let Photometry { gain, offset } = ph;
         let block = self.block(j);
-        let (vals, gx, gy, mask) = (&self.vals[block.clone()], &self.gx[block.clone()], &self.gy[block.clone()], &self.mask[block]);
+        let (vals, gx, gy, mask) =
+            (&self.vals[block.clone()], &self.gx[block.clone()], &self.gy[block.clone()], &self.mask[block]);
         // Each frame row is interpolated horizontally once, then each window
         // row between two of them.
         let (mut h0, mut h1) = ([0f32; ROW], [0f32; ROW]);
@@ -278,7 +309,10 @@ mod tests {
     /// more (bilinear interpolation of finer texture shifts LK's answer
     /// with the sub-pixel phase, OpenCV's alike).
     fn texture(x: f64, y: f64) -> f64 {
-        128.0 + 40.0 * (0.27 * x + 0.7).sin() * (0.21 * y).cos() + 30.0 * (0.17 * x - 0.25 * y).sin() + 20.0 * (0.3 * y + 0.13 * x).cos()
+        128.0
+            + 40.0 * (0.27 * x + 0.7).sin() * (0.21 * y).cos()
+            + 30.0 * (0.17 * x - 0.25 * y).sin()
+            + 20.0 * (0.3 * y + 0.13 * x).cos()
     }
 
     fn render(w: usize, h: usize, dx: f64, dy: f64) -> Vec<u8> {
@@ -305,8 +339,16 @@ mod tests {
         let view = GrayView { data: &frame, stride: w, width: w, height: h };
         for (j, &(x, y)) in centres.iter().enumerate() {
             // Start a pixel off the truth in both directions.
-            let f = t.track(j, view, [x as f32 + sx + 1.0, y as f32 + sy - 1.0], 20, 0.01, Photometry::SAME).expect("tracked");
-            assert!((f.at[0] - (x as f32 + sx)).abs() < 0.03 && (f.at[1] - (y as f32 + sy)).abs() < 0.03, "template {j}: found {:?}, truth ({}, {})", f.at, x as f32 + sx, y as f32 + sy);
+            let f = t
+                .track(j, view, [x as f32 + sx + 1.0, y as f32 + sy - 1.0], 20, 0.01, Photometry::SAME)
+                .expect("tracked");
+            assert!(
+                (f.at[0] - (x as f32 + sx)).abs() < 0.03 && (f.at[1] - (y as f32 + sy)).abs() < 0.03,
+                "template {j}: found {:?}, truth ({}, {})",
+                f.at,
+                x as f32 + sx,
+                y as f32 + sy
+            );
             assert!(f.error < 2.0, "template {j}: patch error {}", f.error);
         }
     }
@@ -322,8 +364,16 @@ mod tests {
         assert_eq!(t.track(0, view, [32.0, 32.0], 20, 0.01, Photometry::SAME), Err(Lost::Flat), "flat template");
         t.set(1, &tile_at(&frame, w, 32, 32, side), side);
         assert!(t.track(1, view, [32.0, 32.0], 20, 0.01, Photometry::SAME).is_ok());
-        assert_eq!(t.track(1, view, [5.0, 32.0], 20, 0.01, Photometry::SAME), Err(Lost::Left([5.0, 32.0])), "window off the left edge");
-        assert_eq!(t.track(1, view, [32.0, 58.5], 20, 0.01, Photometry::SAME), Err(Lost::Left([32.0, 58.5])), "window off the bottom edge");
+        assert_eq!(
+            t.track(1, view, [5.0, 32.0], 20, 0.01, Photometry::SAME),
+            Err(Lost::Left([5.0, 32.0])),
+            "window off the left edge"
+        );
+        assert_eq!(
+            t.track(1, view, [32.0, 58.5], 20, 0.01, Photometry::SAME),
+            Err(Lost::Left([32.0, 58.5])),
+            "window off the bottom edge"
+        );
     }
 
     #[test]
@@ -355,19 +405,56 @@ mod tests {
         let mut t = TemplateWindows::new(1, win);
         let (cx, cy) = (48usize, 40usize);
         t.set(0, &tile_at(&reference, w, cx, cy, side), side);
-        let f = t.track(0, GrayView { data: &frame, stride: w, width: w, height: h }, [cx as f32, cy as f32], 20, 0.01, Photometry::SAME).unwrap();
-        let (a, b) = (Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &reference).unwrap(), Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &frame).unwrap());
+        let f = t
+            .track(
+                0,
+                GrayView { data: &frame, stride: w, width: w, height: h },
+                [cx as f32, cy as f32],
+                20,
+                0.01,
+                Photometry::SAME,
+            )
+            .unwrap();
+        let (a, b) = (
+            Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &reference).unwrap(),
+            Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &frame).unwrap(),
+        );
         let p0: Vector<Point2f> = vec![Point2f::new(cx as f32, cy as f32)].into();
         let mut p1: Vector<Point2f> = p0.clone();
         let (mut st, mut err) = (Vector::<u8>::new(), Vector::<f32>::new());
-        let crit = TermCriteria::new(opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS, 20, 0.01).unwrap();
-        opencv::video::calc_optical_flow_pyr_lk(&a, &b, &p0, &mut p1, &mut st, &mut err, Size::new(win as i32, win as i32), 0, crit, opencv::video::OPTFLOW_USE_INITIAL_FLOW, 1e-4).unwrap();
+        let crit =
+            TermCriteria::new(opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS, 20, 0.01).unwrap();
+        opencv::video::calc_optical_flow_pyr_lk(
+            &a,
+            &b,
+            &p0,
+            &mut p1,
+            &mut st,
+            &mut err,
+            Size::new(win as i32, win as i32),
+            0,
+            crit,
+            opencv::video::OPTFLOW_USE_INITIAL_FLOW,
+            1e-4,
+        )
+        .unwrap();
         assert_eq!(st.get(0).unwrap(), 1);
         let q = p1.get(0).unwrap();
         // OpenCV's 5-bit fixed point against floats: a few thousandths of a pixel apart.
-        assert!((q.x - f.at[0]).abs() < 0.01 && (q.y - f.at[1]).abs() < 0.01, "ours {:?}, OpenCV ({}, {})", f.at, q.x, q.y);
+        assert!(
+            (q.x - f.at[0]).abs() < 0.01 && (q.y - f.at[1]).abs() < 0.01,
+            "ours {:?}, OpenCV ({}, {})",
+            f.at,
+            q.x,
+            q.y
+        );
         let truth = [cx as f32 - 0.8, cy as f32 + 0.45];
         let off = |p: [f32; 2]| ((p[0] - truth[0]).powi(2) + (p[1] - truth[1]).powi(2)).sqrt();
-        assert!(off(f.at) <= off([q.x, q.y]) + 0.005, "ours {} px from the truth, OpenCV's {} px", off(f.at), off([q.x, q.y]));
+        assert!(
+            off(f.at) <= off([q.x, q.y]) + 0.005,
+            "ours {} px from the truth, OpenCV's {} px",
+            off(f.at),
+            off([q.x, q.y])
+        );
     }
 }

@@ -30,7 +30,10 @@ pub(crate) struct FullRes {
 /// `bordered` buffer) as one mutable slice, and its row step: pixel (x, y)
 /// is element y·step + x.
 pub(crate) fn view_rows_mut(m: &mut Mat, w: usize, h: usize) -> Result<(&mut [u8], usize)> {
-    ensure!(m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0, "a {w}x{h} 8-bit view expected");
+    ensure!(
+        m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0,
+        "a {w}x{h} 8-bit view expected"
+    );
     let step = m.step1(0)?;
     // SAFETY: a view into a live buffer whose rows 0..h span (h-1)*step + w bytes from its first element.
     let rows = unsafe { std::slice::from_raw_parts_mut(m.data_mut(), (h - 1) * step + w) };
@@ -39,7 +42,10 @@ pub(crate) fn view_rows_mut(m: &mut Mat, w: usize, h: usize) -> Result<(&mut [u8
 
 /// `view_rows_mut`, read only.
 pub(crate) fn view_rows(m: &Mat, w: usize, h: usize) -> Result<(&[u8], usize)> {
-    ensure!(m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0, "a {w}x{h} 8-bit view expected");
+    ensure!(
+        m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0,
+        "a {w}x{h} 8-bit view expected"
+    );
     let step = m.step1(0)?;
     // SAFETY: as view_rows_mut.
     let rows = unsafe { std::slice::from_raw_parts(m.data(), (h - 1) * step + w) };
@@ -85,13 +91,31 @@ impl FullRes {
 /// they are (the zero border).
 pub(crate) fn scharr_windows(img: &Mat, deriv: &mut Mat, pts: &[Point2f], win: i32) -> Result<()> {
     let (w, h) = (img.cols(), img.rows());
-    ensure!(w >= 2 && h >= 2 && deriv.cols() == w && deriv.rows() == h && deriv.typ() == core::CV_16SC2 && img.typ() == core::CV_8UC1, "scharr_windows: image and derivative buffers do not match");
+    ensure!(
+        w >= 2
+            && h >= 2
+            && deriv.cols() == w
+            && deriv.rows() == h
+            && deriv.typ() == core::CV_16SC2
+            && img.typ() == core::CV_8UC1,
+        "scharr_windows: image and derivative buffers do not match"
+    );
     let (s, ds) = (img.step1(0)?, deriv.step1(0)?);
     // SAFETY: both are views into live buffers whose rows 0..h span
     // (h-1)*step + width elements from the view's first element.
     let src = unsafe { std::slice::from_raw_parts(img.data(), (h as usize - 1) * s + w as usize) };
-    let dst = unsafe { std::slice::from_raw_parts_mut(deriv.data_mut().cast::<i16>(), (h as usize - 1) * ds + 2 * w as usize) };
-    let reflect = |i: i32, n: i32| if i < 0 { 1 } else if i >= n { n - 2 } else { i };
+    let dst = unsafe {
+        std::slice::from_raw_parts_mut(deriv.data_mut().cast::<i16>(), (h as usize - 1) * ds + 2 * w as usize)
+    };
+    let reflect = |i: i32, n: i32| {
+        if i < 0 {
+            1
+        } else if i >= n {
+            n - 2
+        } else {
+            i
+        }
+    };
     let half = (win - 1) as f32 * 0.5;
     // One window row: vertical smoothing (t0) and difference (t1) of the
     // columns x0-1 ..= x1, then the horizontal passes.
@@ -114,7 +138,8 @@ pub(crate) fn scharr_windows(img: &Mat, deriv: &mut Mat, pts: &[Point2f], win: i
             if x0 >= 1 && x1 < w {
                 // Inside the image: the columns x0-1 ..= x1 straight from the rows.
                 let c = (x0 - 1) as usize;
-                let (a, b, d) = (&src[r0 + c..r0 + c + n + 2], &src[r1 + c..r1 + c + n + 2], &src[r2 + c..r2 + c + n + 2]);
+                let (a, b, d) =
+                    (&src[r0 + c..r0 + c + n + 2], &src[r1 + c..r1 + c + n + 2], &src[r2 + c..r2 + c + n + 2]);
                 for k in 0..n + 2 {
                     t0[k] = 3 * (a[k] as i32 + d[k] as i32) + 10 * b[k] as i32;
                     t1[k] = d[k] as i32 - a[k] as i32;
@@ -155,12 +180,28 @@ mod tests {
         }
         let m = Mat::new_rows_cols_with_data::<u8>(h, w, &img).unwrap();
         let mut pyr: Vector<Mat> = Vector::new();
-        video::build_optical_flow_pyramid(&m, &mut pyr, Size::new(win, win), 0, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, false).unwrap();
+        video::build_optical_flow_pyramid(
+            &m,
+            &mut pyr,
+            Size::new(win, win),
+            0,
+            true,
+            core::BORDER_REFLECT_101,
+            core::BORDER_CONSTANT,
+            false,
+        )
+        .unwrap();
         let want = pyr.get(1).unwrap();
         let mut full = FullRes::new(w, h, win + 1).unwrap();
         m.copy_to(&mut full.img).unwrap();
         // Windows at the corners, the edges and inside; a sentinel marks what is not written.
-        let pts = [Point2f::new(0.2, 0.7), Point2f::new(66.5, 40.9), Point2f::new(33.3, 20.1), Point2f::new(5.0, 39.5), Point2f::new(60.7, 1.2)];
+        let pts = [
+            Point2f::new(0.2, 0.7),
+            Point2f::new(66.5, 40.9),
+            Point2f::new(33.3, 20.1),
+            Point2f::new(5.0, 39.5),
+            Point2f::new(60.7, 1.2),
+        ];
         let sentinel = core::Vec2s::from([i16::MIN, i16::MIN]);
         full.deriv.set_to(&core::Scalar::all(i16::MIN as f64), &core::no_array()).unwrap();
         scharr_windows(&full.img, &mut full.deriv, &pts, win).unwrap();
@@ -180,7 +221,11 @@ mod tests {
             let (x0, y0) = ((p.x - half).floor() as i32, (p.y - half).floor() as i32);
             for y in y0.max(0)..(y0 + win + 1).min(h) {
                 for x in x0.max(0)..(x0 + win + 1).min(w) {
-                    assert_ne!(*full.deriv.at_2d::<core::Vec2s>(y, x).unwrap(), sentinel, "({x}, {y}) of the window at {p:?} not written");
+                    assert_ne!(
+                        *full.deriv.at_2d::<core::Vec2s>(y, x).unwrap(),
+                        sentinel,
+                        "({x}, {y}) of the window at {p:?} not written"
+                    );
                 }
             }
         }
@@ -190,5 +235,4 @@ mod tests {
         let _ = whole.adjust_roi(win + 1, win + 1, win + 1, win + 1).unwrap();
         assert_eq!(*whole.at_2d::<core::Vec2s>(0, 0).unwrap(), core::Vec2s::default());
     }
-
 }

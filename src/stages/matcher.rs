@@ -53,7 +53,15 @@ pub struct MatchConfig {
 
 impl Default for MatchConfig {
     fn default() -> Self {
-        MatchConfig { ratio: 0.8, max_distance: 64, nms_cell_px: 8.0, max_pairs: 400, prior_radius_px: 6.0, prior_max_age_frames: 6, prior_min_pairs: 40 }
+        MatchConfig {
+            ratio: 0.8,
+            max_distance: 64,
+            nms_cell_px: 8.0,
+            max_pairs: 400,
+            prior_radius_px: 6.0,
+            prior_max_age_frames: 6,
+            prior_min_pairs: 40,
+        }
     }
 }
 
@@ -61,7 +69,10 @@ impl MatchConfig {
     /// Checks the values, naming the field (for the config loader).
     pub fn check(&self) -> std::result::Result<(), String> {
         if !(0.0..=200.0).contains(&self.prior_radius_px) {
-            return Err(format!("matching: prior_radius_px = {} (use 0..=200 pixels; 0 = never guided by a prior)", self.prior_radius_px));
+            return Err(format!(
+                "matching: prior_radius_px = {} (use 0..=200 pixels; 0 = never guided by a prior)",
+                self.prior_radius_px
+            ));
         }
         if !(self.ratio > 0.0 && self.ratio <= 1.0) {
             return Err(format!("matching: ratio = {} (use a value in (0, 1])", self.ratio));
@@ -111,7 +122,12 @@ impl Envelope {
         for tx in [-t, 0.0, t] {
             for ty in [-t, 0.0, t] {
                 for yaw in [-y, 0.0, y] {
-                    poses.push(tilted_pose(&plane.r_ref, &plane.t_ref, &plane.pivot, &Tilt { tilt_x_deg: tx, tilt_y_deg: ty, yaw_deg: yaw }));
+                    poses.push(tilted_pose(
+                        &plane.r_ref,
+                        &plane.t_ref,
+                        &plane.pivot,
+                        &Tilt { tilt_x_deg: tx, tilt_y_deg: ty, yaw_deg: yaw },
+                    ));
                 }
             }
         }
@@ -172,7 +188,12 @@ impl Envelope {
         let bounds = if b0[0] == usize::MAX {
             [0; 4]
         } else {
-            [(b0[0] * c) as u32, (b0[1] * c) as u32, ((b1[0] * c) as u32).min(reference.width), ((b1[1] * c) as u32).min(reference.height)]
+            [
+                (b0[0] * c) as u32,
+                (b0[1] * c) as u32,
+                ((b1[0] * c) as u32).min(reference.width),
+                ((b1[1] * c) as u32).min(reference.height),
+            ]
         };
         Envelope { cells_x, cells_y, start, refs, bounds }
     }
@@ -315,7 +336,16 @@ impl NearGrid {
         let cells_x = (reference.width as f32 / cell).ceil() as usize;
         let cells_y = (reference.height as f32 / cell).ceil() as usize;
         let n = reference.len();
-        NearGrid { radius, cell, cells_x, cells_y, start: vec![0; cells_x * cells_y + 1], order: vec![0; n], uv: vec![[0.0; 2]; n], cell_of: vec![u32::MAX; n] }
+        NearGrid {
+            radius,
+            cell,
+            cells_x,
+            cells_y,
+            start: vec![0; cells_x * cells_y + 1],
+            order: vec![0; n],
+            uv: vec![[0.0; 2]; n],
+            cell_of: vec![u32::MAX; n],
+        }
     }
 
     /// Project every reference feature through `pose` and bucket them.
@@ -359,17 +389,23 @@ impl NearGrid {
     #[inline(always)]
     fn around(&self, x: f32, y: f32) -> impl Iterator<Item = u32> + '_ {
         let r = self.radius;
-        let span = |v: f32, n: usize| (((v - r) / self.cell).floor().max(0.0) as usize, (((v + r) / self.cell).floor().max(0.0) as usize).min(n - 1));
+        let span = |v: f32, n: usize| {
+            (
+                ((v - r) / self.cell).floor().max(0.0) as usize,
+                (((v + r) / self.cell).floor().max(0.0) as usize).min(n - 1),
+            )
+        };
         let (cx0, cx1) = span(x, self.cells_x);
         let (cy0, cy1) = span(y, self.cells_y);
-        (cy0..=cy1).flat_map(move |cy| {
-            let row = cy * self.cells_x;
-            self.order[self.start[row + cx0] as usize..self.start[row + cx1 + 1] as usize].iter().copied()
-        })
-        .filter(move |&j| {
-            let [u, v] = self.uv[j as usize];
-            (u - x).abs() <= r && (v - y).abs() <= r
-        })
+        (cy0..=cy1)
+            .flat_map(move |cy| {
+                let row = cy * self.cells_x;
+                self.order[self.start[row + cx0] as usize..self.start[row + cx1 + 1] as usize].iter().copied()
+            })
+            .filter(move |&j| {
+                let [u, v] = self.uv[j as usize];
+                (u - x).abs() <= r && (v - y).abs() <= r
+            })
     }
 }
 
@@ -424,7 +460,13 @@ impl Matcher {
     /// Match `n` frame features against the reference (in the motion
     /// envelope when there is one, else brute force) and write the screened
     /// pairs into `out`.
-    pub fn match_frame(&mut self, reference: &ReferenceKeyframe, kps: &[Keypoint], desc: &[[u8; 32]], out: &mut [Correspondence]) -> MatchStats {
+    pub fn match_frame(
+        &mut self,
+        reference: &ReferenceKeyframe,
+        kps: &[Keypoint],
+        desc: &[[u8; 32]],
+        out: &mut [Correspondence],
+    ) -> MatchStats {
         let envelope = self.envelope.take();
         let search = envelope.as_ref().map_or(Search::All, Search::Envelope);
         let stats = self.screen(reference, kps, desc, out, search);
@@ -435,7 +477,14 @@ impl Matcher {
     /// Match guided by a prior pose: each reference feature is searched only
     /// within `prior_radius_px` of where `prior` projects it. Without a
     /// prior radius configured, as `match_frame`.
-    pub fn match_frame_near(&mut self, reference: &ReferenceKeyframe, kps: &[Keypoint], desc: &[[u8; 32]], out: &mut [Correspondence], prior: &crate::geometry::se3::Se3) -> MatchStats {
+    pub fn match_frame_near(
+        &mut self,
+        reference: &ReferenceKeyframe,
+        kps: &[Keypoint],
+        desc: &[[u8; 32]],
+        out: &mut [Correspondence],
+        prior: &crate::geometry::se3::Se3,
+    ) -> MatchStats {
         let Some(mut near) = self.near.take() else {
             return self.match_frame(reference, kps, desc, out);
         };
@@ -448,7 +497,14 @@ impl Matcher {
 
     /// Ratio test, one frame feature per reference feature, NMS and the cap,
     /// over the candidates `search` gives each frame feature.
-    fn screen(&mut self, reference: &ReferenceKeyframe, kps: &[Keypoint], desc: &[[u8; 32]], out: &mut [Correspondence], search: Search<'_>) -> MatchStats {
+    fn screen(
+        &mut self,
+        reference: &ReferenceKeyframe,
+        kps: &[Keypoint],
+        desc: &[[u8; 32]],
+        out: &mut [Correspondence],
+        search: Search<'_>,
+    ) -> MatchStats {
         debug_assert_eq!(self.ref_best.len(), reference.len());
         let refs = &self.reference_descriptors_words;
         self.candidates.clear();
@@ -461,7 +517,11 @@ impl Matcher {
             let (x, y) = (kps[i].x, kps[i].y);
             #[cfg(target_arch = "x86_64")]
             // SAFETY: only called when the CPU has popcnt.
-            let (best, second, at, n) = if have_popcnt { unsafe { best_two_popcnt(&q, refs, search, x, y) } } else { best_two(&q, refs, search, x, y) };
+            let (best, second, at, n) = if have_popcnt {
+                unsafe { best_two_popcnt(&q, refs, search, x, y) }
+            } else {
+                best_two(&q, refs, search, x, y)
+            };
             #[cfg(not(target_arch = "x86_64"))]
             let (best, second, at, n) = best_two(&q, refs, search, x, y);
             compared += n as usize;

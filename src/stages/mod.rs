@@ -19,14 +19,14 @@ pub mod track;
 pub mod undistort;
 
 use crate::measurement::Measurement;
-use crate::rt::clock::monotonic_ns;
 use crate::rt::channel::{Receive, Rx};
+use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
 use crate::supervisor::Accounting;
 use anyhow::Result;
 use hdrhistogram::Histogram;
-use iceoryx2::prelude::*;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use messages::{FrameHeader, STAGE_COUNT};
 use std::fmt::Debug;
@@ -198,7 +198,9 @@ impl Shared {
 
     /// A valid keyframe `seq` seeded the tracks: requests it satisfies are done.
     pub fn keyframe_done(&self, seq: u64) {
-        let _ = self.keyframe_wanted.fetch_update(Ordering::AcqRel, Ordering::Acquire, |w| (w != 0 && w <= seq).then_some(0));
+        let _ = self
+            .keyframe_wanted
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |w| (w != 0 && w <= seq).then_some(0));
     }
 
     /// Must frame `seq` be a keyframe (policy feedback or the PLC's command),
@@ -361,7 +363,14 @@ impl StageReport {
 /// Why an image arriving at `stage` must be dropped, if it must: older than
 /// the stage's budget, or not a whole frame of `want_len` bytes. The caller
 /// counts the reason and moves on to the next frame.
-pub fn unusable_image(shared: &Shared, stage: usize, hdr: &FrameHeader, now_ns: u64, got_len: usize, want_len: usize) -> Option<messages::DropReason> {
+pub fn unusable_image(
+    shared: &Shared,
+    stage: usize,
+    hdr: &FrameHeader,
+    now_ns: u64,
+    got_len: usize,
+    want_len: usize,
+) -> Option<messages::DropReason> {
     if is_stale(shared, stage, hdr, now_ns) {
         Some(messages::DropReason::Stale)
     } else if got_len != want_len {
@@ -380,7 +389,12 @@ pub const KEYFRAME_REISSUE_FRAMES: u64 = 30;
 /// measurement with the reason for this very frame instead of keeping the
 /// previous value. The pose stage counts it; a marker that finds the pose
 /// stage's queue full is counted here. A dropped keyframe asks for another.
-pub fn forward_drop(tx: &crate::rt::channel::Tx<messages::MatchSet, ()>, shared: &Shared, hdr: &FrameHeader, why: messages::DropReason) -> Result<()> {
+pub fn forward_drop(
+    tx: &crate::rt::channel::Tx<messages::MatchSet, ()>,
+    shared: &Shared,
+    hdr: &FrameHeader,
+    why: messages::DropReason,
+) -> Result<()> {
     if hdr.kind == crate::measurement::FRAME_KIND_KEYFRAME {
         shared.want_keyframe_after(hdr.seq);
     }

@@ -44,7 +44,18 @@ pub struct OrbConfig {
 
 impl Default for OrbConfig {
     fn default() -> Self {
-        OrbConfig { max_features: 600, levels: 1, scale_factor: 1.2, fast_threshold: 8, grid_cols: 8, grid_rows: 5, oversample: 3, reference_features: 1000, fast_score: true, sensor_frames: true }
+        OrbConfig {
+            max_features: 600,
+            levels: 1,
+            scale_factor: 1.2,
+            fast_threshold: 8,
+            grid_cols: 8,
+            grid_rows: 5,
+            oversample: 3,
+            reference_features: 1000,
+            fast_score: true,
+            sensor_frames: true,
+        }
     }
 }
 
@@ -115,7 +126,18 @@ fn check_keypoint_layout() -> Result<()> {
     }
     // SAFETY: this is the check; the slice is only compared, and v lives on.
     let got = unsafe { keypoints_in_place(&v) };
-    let want: Vec<RawKeyPoint> = probe.iter().map(|&(x, y, size, angle, response, octave, class_id)| RawKeyPoint { x, y, size, angle, response, octave, class_id }).collect();
+    let want: Vec<RawKeyPoint> = probe
+        .iter()
+        .map(|&(x, y, size, angle, response, octave, class_id)| RawKeyPoint {
+            x,
+            y,
+            size,
+            angle,
+            response,
+            octave,
+            class_id,
+        })
+        .collect();
     anyhow::ensure!(
         got == want.as_slice() && std::mem::size_of::<RawKeyPoint>() == 28,
         "this OpenCV build lays out std::vector<cv::KeyPoint> differently from what the ORB stage reads in place (got {got:?}); \
@@ -182,7 +204,9 @@ impl OrbExtractor {
             (Some(g), Some(b)) if b[2] > b[0] && b[3] > b[1] => Some(g.sensor_box(b)),
             _ => bounds,
         };
-        self.roi = bounds.map(|[x0, y0, x1, y1]| [x0.saturating_sub(ORB_BORDER), y0.saturating_sub(ORB_BORDER), x1 + ORB_BORDER, y1 + ORB_BORDER]);
+        self.roi = bounds.map(|[x0, y0, x1, y1]| {
+            [x0.saturating_sub(ORB_BORDER), y0.saturating_sub(ORB_BORDER), x1 + ORB_BORDER, y1 + ORB_BORDER]
+        });
     }
 
     pub fn config(&self) -> &OrbConfig {
@@ -198,10 +222,19 @@ impl OrbExtractor {
 
     /// Extract up to `min(max_features, out_kps.len())` features of a gray
     /// image; returns how many were written into `out_kps` / `out_desc`.
-    pub fn extract(&mut self, img: &[u8], width: u32, height: u32, out_kps: &mut [Keypoint], out_desc: &mut [[u8; 32]]) -> Result<usize> {
+    pub fn extract(
+        &mut self,
+        img: &[u8],
+        width: u32,
+        height: u32,
+        out_kps: &mut [Keypoint],
+        out_desc: &mut [[u8; 32]],
+    ) -> Result<usize> {
         let full = Mat::new_rows_cols_with_data::<u8>(height as i32, width as i32, img)?;
         // The search box, clipped to this image (keypoints come back relative to it).
-        let [x0, y0, x1, y1] = self.roi.map_or([0, 0, width, height], |[x0, y0, x1, y1]| [x0.min(width), y0.min(height), x1.min(width), y1.min(height)]);
+        let [x0, y0, x1, y1] = self.roi.map_or([0, 0, width, height], |[x0, y0, x1, y1]| {
+            [x0.min(width), y0.min(height), x1.min(width), y1.min(height)]
+        });
         let (w, h) = (x1.saturating_sub(x0), y1.saturating_sub(y0));
         if w <= 2 * ORB_BORDER || h <= 2 * ORB_BORDER {
             return Ok(0);
@@ -251,7 +284,9 @@ impl OrbExtractor {
         let n = cands.len();
         self.order.clear();
         self.order.extend(0..n as u32);
-        self.order.sort_unstable_by(|&a, &b| cands[b as usize].response.partial_cmp(&cands[a as usize].response).unwrap_or(std::cmp::Ordering::Equal));
+        self.order.sort_unstable_by(|&a, &b| {
+            cands[b as usize].response.partial_cmp(&cands[a as usize].response).unwrap_or(std::cmp::Ordering::Equal)
+        });
         let (gc, gr) = (self.cfg.grid_cols.max(1), self.cfg.grid_rows.max(1));
         let quota = cap.div_ceil(gc * gr).max(1) as u16;
         self.cell_count.iter_mut().for_each(|c| *c = 0);

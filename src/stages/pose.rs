@@ -96,8 +96,23 @@ pub struct PoseOutcome {
 }
 
 impl PoseSolver {
-    pub fn new(cfg: &PoseConfig, k: Intrinsics, r_ref: Rotation3<f64>, width: u32, height: u32, max_pairs: usize) -> Self {
-        PoseSolver { cfg: cfg.clone(), k, r_ref, width: width as f64, height: height as f64, mask: vec![false; max_pairs], last_pose: None }
+    pub fn new(
+        cfg: &PoseConfig,
+        k: Intrinsics,
+        r_ref: Rotation3<f64>,
+        width: u32,
+        height: u32,
+        max_pairs: usize,
+    ) -> Self {
+        PoseSolver {
+            cfg: cfg.clone(),
+            k,
+            r_ref,
+            width: width as f64,
+            height: height as f64,
+            mask: vec![false; max_pairs],
+            last_pose: None,
+        }
     }
 
     /// A new level (re-reference): tilt is measured from `r_ref` from now on,
@@ -140,7 +155,13 @@ impl PoseSolver {
             out.reason = InvalidReason::NoPose.code();
             return out;
         };
-        let lp = LmParams { huber_px: self.cfg.huber_px, inlier_px: self.cfg.inlier_px, min_step: LM_MIN_STEP, min_rel_cost_change: LM_MIN_REL_COST_CHANGE, ..LmParams::default() };
+        let lp = LmParams {
+            huber_px: self.cfg.huber_px,
+            inlier_px: self.cfg.inlier_px,
+            min_step: LM_MIN_STEP,
+            min_rel_cost_change: LM_MIN_REL_COST_CHANGE,
+            ..LmParams::default()
+        };
         let Some(est) = refine_lm(pairs, &self.k, &init, &lp, mask) else {
             out.reason = InvalidReason::NoPose.code();
             return out;
@@ -294,12 +315,25 @@ pub fn run(
         };
         report.depart(&mut hdr);
         report.record_frame_cpu(&hdr);
-        let mut m = Measurement { seq: hdr.seq, t_capture_ns: hdr.t_capture_ns, t_measured_ns: hdr.stamps.t_out[STAGE_POSE], truth: hdr.truth, kind: hdr.kind, ref_epoch: epoch, ..Default::default() };
+        let mut m = Measurement {
+            seq: hdr.seq,
+            t_capture_ns: hdr.t_capture_ns,
+            t_measured_ns: hdr.stamps.t_out[STAGE_POSE],
+            truth: hdr.truth,
+            kind: hdr.kind,
+            ref_epoch: epoch,
+            ..Default::default()
+        };
         outcome.write_into(&mut m);
         if !tracked && shared.snapshot.wanted() {
             // Teaching the reference live: this keyframe's image and pose.
             let pose = if outcome.valid { solver.last_pose } else { None };
-            shared.snapshot.offer(hdr.seq, image.as_ref().map(|s| s.payload()), pose, (outcome.tilt_x_deg, outcome.tilt_y_deg));
+            shared.snapshot.offer(
+                hdr.seq,
+                image.as_ref().map(|s| s.payload()),
+                pose,
+                (outcome.tilt_x_deg, outcome.tilt_y_deg),
+            );
         }
         drop(image);
         // The prior pose for the keyframes upstream: every valid pose, unless

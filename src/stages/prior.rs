@@ -73,7 +73,14 @@ pub fn fresh(measured: u64, seq: u64, max_age_frames: u64) -> bool {
 /// corners projected, widened by `margin` px, clipped to the image. None
 /// without an extent (the platform is the whole view) or when a corner is
 /// behind the camera.
-pub fn platform_box(pose: &Se3, plane: &PlanePose, k: &Intrinsics, width: u32, height: u32, margin: f64) -> Option<[u32; 4]> {
+pub fn platform_box(
+    pose: &Se3,
+    plane: &PlanePose,
+    k: &Intrinsics,
+    width: u32,
+    height: u32,
+    margin: f64,
+) -> Option<[u32; 4]> {
     let [x0, x1, y0, y1] = plane.extent?;
     let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     for (x, y) in [(x0, y0), (x1, y0), (x0, y1), (x1, y1)] {
@@ -82,7 +89,12 @@ pub fn platform_box(pose: &Se3, plane: &PlanePose, k: &Intrinsics, width: u32, h
         hi = [hi[0].max(q.x), hi[1].max(q.y)];
     }
     let clip = |v: f64, n: u32| v.clamp(0.0, n as f64) as u32;
-    let b = [clip(lo[0] - margin, width), clip(lo[1] - margin, height), clip((hi[0] + margin).ceil(), width), clip((hi[1] + margin).ceil(), height)];
+    let b = [
+        clip(lo[0] - margin, width),
+        clip(lo[1] - margin, height),
+        clip((hi[0] + margin).ceil(), width),
+        clip((hi[1] + margin).ceil(), height),
+    ];
     (b[2] > b[0] && b[3] > b[1]).then_some(b)
 }
 

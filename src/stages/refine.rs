@@ -238,7 +238,11 @@ impl RefineConfig {
     /// The threaded pipeline's match stage must use the same
     /// (`Matcher::with_envelope`), so both paths match alike.
     pub fn envelope(&self) -> Option<MotionEnvelope> {
-        (self.envelope_tilt_deg > 0.0).then_some(MotionEnvelope { tilt_deg: self.envelope_tilt_deg, yaw_deg: self.envelope_yaw_deg, margin_px: self.envelope_margin_px })
+        (self.envelope_tilt_deg > 0.0).then_some(MotionEnvelope {
+            tilt_deg: self.envelope_tilt_deg,
+            yaw_deg: self.envelope_yaw_deg,
+            margin_px: self.envelope_margin_px,
+        })
     }
 
     // `!(x > 0.0)` on purpose: a NaN must fail the checks too.
@@ -263,40 +267,64 @@ impl RefineConfig {
             return Err(format!("refine.min_coverage = {}: a share, 0..=1", self.min_coverage));
         }
         if !(self.min_gain > 0.0 && self.min_gain < self.max_gain) {
-            return Err(format!("refine: min_gain = {} must be positive and below max_gain = {}", self.min_gain, self.max_gain));
+            return Err(format!(
+                "refine: min_gain = {} must be positive and below max_gain = {}",
+                self.min_gain, self.max_gain
+            ));
         }
         if !(1..=3).contains(&self.passes) {
             return Err(format!("refine.passes = {}: use 1..=3", self.passes));
         }
         if !(self.huber_px > 0.0 && self.inlier_px >= self.huber_px) {
-            return Err(format!("refine: huber_px = {} must be positive and inlier_px = {} at least as large", self.huber_px, self.inlier_px));
+            return Err(format!(
+                "refine: huber_px = {} must be positive and inlier_px = {} at least as large",
+                self.huber_px, self.inlier_px
+            ));
         }
         if !(self.seed_max_sigma_deg > 0.0) {
             return Err(format!("refine.seed_max_sigma_deg = {}: must be positive", self.seed_max_sigma_deg));
         }
         if self.seed_min_inliers < 8 {
-            return Err(format!("refine.seed_min_inliers = {}: use at least 8 (a homography seed needs a margin over its 4 points)", self.seed_min_inliers));
+            return Err(format!(
+                "refine.seed_min_inliers = {}: use at least 8 (a homography seed needs a margin over its 4 points)",
+                self.seed_min_inliers
+            ));
         }
         if !(0..=100).contains(&self.seed_fast_threshold) {
-            return Err(format!("refine.seed_fast_threshold = {}: use 0 ([orb] fast_threshold) or 1..=100", self.seed_fast_threshold));
+            return Err(format!(
+                "refine.seed_fast_threshold = {}: use 0 ([orb] fast_threshold) or 1..=100",
+                self.seed_fast_threshold
+            ));
         }
         if self.seed_oversample > 10 {
-            return Err(format!("refine.seed_oversample = {}: use 0 ([orb] oversample) or 1..=10", self.seed_oversample));
+            return Err(format!(
+                "refine.seed_oversample = {}: use 0 ([orb] oversample) or 1..=10",
+                self.seed_oversample
+            ));
         }
         if self.prior_points != 0 && self.prior_points < 16 {
             return Err(format!("refine.prior_points = {}: use 0 (refine.points) or at least 16", self.prior_points));
         }
         if self.seed_features != 0 && self.seed_features < 50 {
-            return Err(format!("refine.seed_features = {}: use 0 ([orb] max_features) or at least 50", self.seed_features));
+            return Err(format!(
+                "refine.seed_features = {}: use 0 ([orb] max_features) or at least 50",
+                self.seed_features
+            ));
         }
-        if !(0.0..=45.0).contains(&self.envelope_tilt_deg) || !(0.0..=45.0).contains(&self.envelope_yaw_deg) || !(0.0..=200.0).contains(&self.envelope_margin_px) {
+        if !(0.0..=45.0).contains(&self.envelope_tilt_deg)
+            || !(0.0..=45.0).contains(&self.envelope_yaw_deg)
+            || !(0.0..=200.0).contains(&self.envelope_margin_px)
+        {
             return Err(format!(
                 "refine: envelope_tilt_deg = {}, envelope_yaw_deg = {} (use 0..=45, tilt 0 = brute-force matching) and envelope_margin_px = {} (use 0..=200)",
                 self.envelope_tilt_deg, self.envelope_yaw_deg, self.envelope_margin_px
             ));
         }
         if !(self.patch_error_factor == 0.0 || self.patch_error_factor >= 1.0) || !(self.max_patch_error >= 0.0) {
-            return Err(format!("refine: patch_error_factor = {} (use 0 = off, or at least 1) and max_patch_error = {} (0 = off) ", self.patch_error_factor, self.max_patch_error));
+            return Err(format!(
+                "refine: patch_error_factor = {} (use 0 = off, or at least 1) and max_patch_error = {} (0 = off) ",
+                self.patch_error_factor, self.max_patch_error
+            ));
         }
         if !(0.0..=1.0).contains(&self.fb_auto_inlier_share) {
             return Err(format!("refine.fb_auto_inlier_share = {}: a share, 0..=1", self.fb_auto_inlier_share));
@@ -393,10 +421,22 @@ pub struct KeyframeRefinement {
 impl KeyframeRefinement {
     /// `pose` is the `[pose]` the refined measurement is held to (its Huber
     /// width and inlier limit replaced by `cfg`'s).
-    pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, cfg: &RefineConfig, pose: &crate::stages::pose::PoseConfig) -> Result<Self> {
+    pub fn new(
+        reference: &ReferenceKeyframe,
+        cam: &CameraModel,
+        cfg: &RefineConfig,
+        pose: &crate::stages::pose::PoseConfig,
+    ) -> Result<Self> {
         let refiner = KeyframeRefiner::new(reference, cam, cfg)?;
         let pc = crate::stages::pose::PoseConfig { huber_px: cfg.huber_px, inlier_px: cfg.inlier_px, ..pose.clone() };
-        let solver = crate::stages::pose::PoseSolver::new(&pc, cam.intrinsics(), reference.plane.r_ref, cam.width, cam.height, MAX_CORRESPONDENCES);
+        let solver = crate::stages::pose::PoseSolver::new(
+            &pc,
+            cam.intrinsics(),
+            reference.plane.r_ref,
+            cam.width,
+            cam.height,
+            MAX_CORRESPONDENCES,
+        );
         Ok(KeyframeRefinement {
             refiner,
             solver,
@@ -422,7 +462,8 @@ impl KeyframeRefinement {
     /// are empty.
     pub fn run(&mut self, rect: &[u8], seed: &Se3, seed_tilt: (f64, f64), seq: u64) -> Result<RefinedKeyframe> {
         let cfg = &self.refiner.cfg;
-        let (passes, max_change, min_points, min_coverage) = (cfg.passes, cfg.max_change_deg, cfg.min_points, cfg.min_coverage);
+        let (passes, max_change, min_points, min_coverage) =
+            (cfg.passes, cfg.max_change_deg, cfg.min_points, cfg.min_coverage);
         let auto_fb = (cfg.fb_check == FbCheck::Auto).then_some(cfg.fb_auto_inlier_share);
         // Enough of the platform's points survived to trust the pairs?
         let hidden = |st: &RefineStats| {
@@ -435,7 +476,13 @@ impl KeyframeRefinement {
             }
         };
         self.len = 0;
-        let mut result = RefinedKeyframe { verdict: RefineVerdict::Refined, stats: RefineStats::default(), outcome: None, refine_us: 0.0, lm_us: 0.0 };
+        let mut result = RefinedKeyframe {
+            verdict: RefineVerdict::Refined,
+            stats: RefineStats::default(),
+            outcome: None,
+            refine_us: 0.0,
+            lm_us: 0.0,
+        };
         let clock = crate::rt::thread::current_thread_cpu_time_ns;
         let mut t = clock();
         // CPU µs since `t` into `acc`; `t` moves to now.
@@ -606,7 +653,10 @@ impl KeyframeRefiner {
     pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, cfg: &RefineConfig) -> Result<Self> {
         cfg.check().map_err(|e| anyhow::anyhow!("{e}"))?;
         let (w, h) = (reference.width as i32, reference.height as i32);
-        ensure!(reference.image.len() == (w * h) as usize, "the reference keyframe carries no image to refine against: build it again with `tiltcam reference`");
+        ensure!(
+            reference.image.len() == (w * h) as usize,
+            "the reference keyframe carries no image to refine against: build it again with `tiltcam reference`"
+        );
         ensure!(
             cam.width == reference.width && cam.height == reference.height,
             "refine: the camera is {}x{} but the reference image {}x{}: teach the reference again with this camera",
@@ -623,9 +673,11 @@ impl KeyframeRefiner {
         );
         let k_mat = k.matrix();
         let ref_pose = Se3::new(reference.plane.r_ref, reference.plane.t_ref);
-        let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
+        let h_ref_inv =
+            plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
         let rect = Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?;
-        let (ref_px, points) = pick_points(&rect, reference, cfg.points, cfg.window_px / 2 + 3 + cfg.highpass_px / 2, cfg.min_quality)?;
+        let (ref_px, points) =
+            pick_points(&rect, reference, cfg.points, cfg.window_px / 2 + 3 + cfg.highpass_px / 2, cfg.min_quality)?;
         ensure!(
             ref_px.len() >= cfg.min_points,
             "refine: only {} good-to-track points on the reference platform (need {}): check the platform extent, the lighting and the focus, or lower refine.min_points (refine.enabled = false measures from ORB alone)",
@@ -681,11 +733,19 @@ impl KeyframeRefiner {
             tiles_per_row,
             ref_moments,
             // levels = 0 warps into `tmpl_full` instead.
-            mosaic: if cfg.levels == 0 { Mat::default() } else { Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))? },
+            mosaic: if cfg.levels == 0 {
+                Mat::default()
+            } else {
+                Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?
+            },
             frame_hp: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             frame_lo: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             tmpl_pyr: Vector::new(),
-            tmpl_full: if cfg.levels == 0 { Some(crate::stages::lk_frame::FullRes::new(w, h, cfg.window_px + 1)?) } else { None },
+            tmpl_full: if cfg.levels == 0 {
+                Some(crate::stages::lk_frame::FullRes::new(w, h, cfg.window_px + 1)?)
+            } else {
+                None
+            },
             frame_pyr: Vector::new(),
             last: None,
             idx: Vec::with_capacity(n),
@@ -773,9 +833,29 @@ impl KeyframeRefiner {
         let (win_px, local) = (self.cfg.window_px, self.cfg.local_photometry);
         let (gain, offset, flat) = if highpassed {
             highpass(&frame_raw, &mut self.frame_lo, &mut self.frame_hp, self.cfg.highpass_px)?;
-            fit_photometry(&self.frame_hp, &self.idx, &self.pred, &self.ref_moments, win_px, local, &mut self.windows, &mut self.scratch, &mut self.photometry)?
+            fit_photometry(
+                &self.frame_hp,
+                &self.idx,
+                &self.pred,
+                &self.ref_moments,
+                win_px,
+                local,
+                &mut self.windows,
+                &mut self.scratch,
+                &mut self.photometry,
+            )?
         } else {
-            fit_photometry(&frame_raw, &self.idx, &self.pred, &self.ref_moments, win_px, local, &mut self.windows, &mut self.scratch, &mut self.photometry)?
+            fit_photometry(
+                &frame_raw,
+                &self.idx,
+                &self.pred,
+                &self.ref_moments,
+                win_px,
+                local,
+                &mut self.windows,
+                &mut self.scratch,
+                &mut self.photometry,
+            )?
         };
         stats.gain = gain;
         stats.offset = offset;
@@ -790,12 +870,39 @@ impl KeyframeRefiner {
         // uses them instead of computing them into a buffer of its own.
         let fb = self.cfg.fb_check == FbCheck::Always;
         if self.tmpl_full.is_none() {
-            video::build_optical_flow_pyramid(&self.mosaic, &mut self.tmpl_pyr, win, levels, true, PYR_BORDER, DERIV_BORDER, true)?;
+            video::build_optical_flow_pyramid(
+                &self.mosaic,
+                &mut self.tmpl_pyr,
+                win,
+                levels,
+                true,
+                PYR_BORDER,
+                DERIV_BORDER,
+                true,
+            )?;
         }
         if highpassed {
-            video::build_optical_flow_pyramid(&self.frame_hp, &mut self.frame_pyr, win, levels, fb, PYR_BORDER, DERIV_BORDER, true)?;
+            video::build_optical_flow_pyramid(
+                &self.frame_hp,
+                &mut self.frame_pyr,
+                win,
+                levels,
+                fb,
+                PYR_BORDER,
+                DERIV_BORDER,
+                true,
+            )?;
         } else {
-            video::build_optical_flow_pyramid(&frame_raw, &mut self.frame_pyr, win, levels, fb, PYR_BORDER, DERIV_BORDER, true)?;
+            video::build_optical_flow_pyramid(
+                &frame_raw,
+                &mut self.frame_pyr,
+                win,
+                levels,
+                fb,
+                PYR_BORDER,
+                DERIV_BORDER,
+                true,
+            )?;
         }
         self.centre.clear();
         self.p1.clear();
@@ -805,14 +912,43 @@ impl KeyframeRefiner {
             self.p1.push(self.pred[j]);
         }
         if let Some(full) = &mut self.tmpl_full {
-            crate::stages::lk_frame::scharr_windows(&full.img, &mut full.deriv, self.centre.as_slice(), self.cfg.window_px)?;
+            crate::stages::lk_frame::scharr_windows(
+                &full.img,
+                &mut full.deriv,
+                self.centre.as_slice(),
+                self.cfg.window_px,
+            )?;
         }
         let tmpl = self.tmpl_full.as_ref().map_or(&self.tmpl_pyr, |f| &f.prev);
         let crit = self.criteria()?;
         if self.patch_errors() {
-            video::calc_optical_flow_pyr_lk(tmpl, &self.frame_pyr, &self.centre, &mut self.p1, &mut self.st, &mut self.er, win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
+            video::calc_optical_flow_pyr_lk(
+                tmpl,
+                &self.frame_pyr,
+                &self.centre,
+                &mut self.p1,
+                &mut self.st,
+                &mut self.er,
+                win,
+                levels,
+                crit,
+                video::OPTFLOW_USE_INITIAL_FLOW,
+                1e-4,
+            )?;
         } else {
-            video::calc_optical_flow_pyr_lk(tmpl, &self.frame_pyr, &self.centre, &mut self.p1, &mut self.st, &mut core::no_array(), win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
+            video::calc_optical_flow_pyr_lk(
+                tmpl,
+                &self.frame_pyr,
+                &self.centre,
+                &mut self.p1,
+                &mut self.st,
+                &mut core::no_array(),
+                win,
+                levels,
+                crit,
+                video::OPTFLOW_USE_INITIAL_FLOW,
+                1e-4,
+            )?;
         }
         if fb {
             self.track_backward()?;
@@ -831,14 +967,35 @@ impl KeyframeRefiner {
         let Some(mut stats) = self.last.filter(|s| !s.fb_checked && !s.lost && s.attempted > 0) else {
             anyhow::bail!("refine: check_backward needs a refine call whose forward tracks were not checked yet");
         };
-        ensure!(rect_frame.len() == (self.width * self.height) as usize, "refine: check_backward got a frame of another size than refine's");
+        ensure!(
+            rect_frame.len() == (self.width * self.height) as usize,
+            "refine: check_backward got a frame of another size than refine's"
+        );
         // The frame's pyramid again, now with the derivatives the backward pass needs.
         let (win, levels) = (self.win(), self.cfg.levels);
         if self.cfg.highpass_px > 0 {
-            video::build_optical_flow_pyramid(&self.frame_hp, &mut self.frame_pyr, win, levels, true, PYR_BORDER, DERIV_BORDER, true)?;
+            video::build_optical_flow_pyramid(
+                &self.frame_hp,
+                &mut self.frame_pyr,
+                win,
+                levels,
+                true,
+                PYR_BORDER,
+                DERIV_BORDER,
+                true,
+            )?;
         } else {
             let frame = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, rect_frame)?;
-            video::build_optical_flow_pyramid(&frame, &mut self.frame_pyr, win, levels, true, PYR_BORDER, DERIV_BORDER, true)?;
+            video::build_optical_flow_pyramid(
+                &frame,
+                &mut self.frame_pyr,
+                win,
+                levels,
+                true,
+                PYR_BORDER,
+                DERIV_BORDER,
+                true,
+            )?;
         }
         self.track_backward()?;
         stats.fb_checked = true;
@@ -854,7 +1011,11 @@ impl KeyframeRefiner {
     }
 
     fn criteria(&self) -> Result<TermCriteria> {
-        Ok(TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, self.cfg.max_iterations, self.cfg.epsilon_px)?)
+        Ok(TermCriteria::new(
+            core::TermCriteria_COUNT + core::TermCriteria_EPS,
+            self.cfg.max_iterations,
+            self.cfg.epsilon_px,
+        )?)
     }
 
     /// Backward LK from where the forward pass ended (moved into the
@@ -867,7 +1028,19 @@ impl KeyframeRefiner {
         }
         let (win, levels, crit) = (self.win(), self.cfg.levels, self.criteria()?);
         let tmpl = self.tmpl_full.as_ref().map_or(&self.tmpl_pyr, |f| &f.prev);
-        video::calc_optical_flow_pyr_lk(&self.frame_pyr, tmpl, &self.p1, &mut self.pb, &mut self.stb, &mut core::no_array(), win, levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?;
+        video::calc_optical_flow_pyr_lk(
+            &self.frame_pyr,
+            tmpl,
+            &self.p1,
+            &mut self.pb,
+            &mut self.stb,
+            &mut core::no_array(),
+            win,
+            levels,
+            crit,
+            video::OPTFLOW_USE_INITIAL_FLOW,
+            1e-4,
+        )?;
         Ok(())
     }
 
@@ -934,7 +1107,8 @@ impl KeyframeRefiner {
     /// rather than the other way round: the frame's noise stays as it is.
     fn warp_tiles(&mut self, frame_to_ref: &Matrix3<f64>) -> Result<()> {
         let g = frame_to_ref.map(|v| v as f32);
-        let (g00, g01, g02, g10, g11, g12, g20, g21, g22) = (g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 0)], g[(1, 1)], g[(1, 2)], g[(2, 0)], g[(2, 1)], g[(2, 2)]);
+        let (g00, g01, g02, g10, g11, g12, g20, g21, g22) =
+            (g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 0)], g[(1, 1)], g[(1, 2)], g[(2, 0)], g[(2, 1)], g[(2, 2)]);
         let t = self.tile as usize;
         let half = (self.tile / 2) as f32;
         let (w, h) = (self.width as usize, self.height as usize);
@@ -1083,7 +1257,15 @@ fn round_i32(x: f64) -> i32 {
 /// Integer arithmetic, no float conversion per sample. Returns false, and
 /// writes nothing, when a sample's 2x2 neighbourhood would leave the image
 /// (the caller then takes `sample_row_clamped`).
-pub(crate) fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32, f32), gain: f32, offset: f32) -> bool {
+pub(crate) fn sample_row_fixed(
+    img: &[u8],
+    w: usize,
+    dst: &mut [u8],
+    a: (f32, f32),
+    b: (f32, f32),
+    gain: f32,
+    offset: f32,
+) -> bool {
     let scale = (1u32 << COORD_BITS) as f64;
     let n = dst.len();
     let steps = (n.max(2) - 1) as f64;
@@ -1109,7 +1291,8 @@ pub(crate) fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f3
         let k = vi * w + ui;
         // SAFETY: 0 <= ui, ui + 1 < w and 0 <= vi, vi + 1 < h for both ends of
         // the line, hence for every sample on it: k + w + 1 < img.len().
-        let (p00, p01, p10, p11) = unsafe { (*px.add(k) as i32, *px.add(k + 1) as i32, *px.add(k + w) as i32, *px.add(k + w + 1) as i32) };
+        let (p00, p01, p10, p11) =
+            unsafe { (*px.add(k) as i32, *px.add(k + 1) as i32, *px.add(k + w) as i32, *px.add(k + w + 1) as i32) };
         // p00·(1−f) + p01·f written as p00 + (p01 − p00)·f: the same integers, half the multiplies.
         let top = (p00 << WEIGHT_BITS) + (p01 - p00) * fu;
         let bot = (p10 << WEIGHT_BITS) + (p11 - p10) * fu;
@@ -1124,7 +1307,16 @@ pub(crate) fn sample_row_fixed(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f3
 /// `sample_row_fixed` for a row that leaves the reference (or had a
 /// non-finite end): every sample clamped into it, as a replicated border.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn sample_row_clamped(img: &[u8], w: usize, dst: &mut [u8], a: (f32, f32), b: (f32, f32), max: (f32, f32), gain: f32, offset: f32) {
+pub(crate) fn sample_row_clamped(
+    img: &[u8],
+    w: usize,
+    dst: &mut [u8],
+    a: (f32, f32),
+    b: (f32, f32),
+    max: (f32, f32),
+    gain: f32,
+    offset: f32,
+) {
     let steps = (dst.len().max(2) - 1) as f32;
     for (i, d) in dst.iter_mut().enumerate() {
         let f = i as f32 / steps;
@@ -1150,7 +1342,13 @@ pub(crate) type PickedPoints = (Vec<[f64; 2]>, Vec<[f32; 3]>);
 /// if at least `min_quality` of the strongest cell's. Only pixels at least
 /// `margin` px inside the platform are candidates (an LK window's half and
 /// a margin), so no window straddles the platform's edge.
-pub(crate) fn pick_points(rect: &Mat, reference: &ReferenceKeyframe, points: usize, margin: i32, min_quality: f64) -> Result<PickedPoints> {
+pub(crate) fn pick_points(
+    rect: &Mat,
+    reference: &ReferenceKeyframe,
+    points: usize,
+    margin: i32,
+    min_quality: f64,
+) -> Result<PickedPoints> {
     let (w, h) = (rect.cols(), rect.rows());
     let k = reference.intrinsics;
     let plane = &reference.plane;
@@ -1164,7 +1362,11 @@ pub(crate) fn pick_points(rect: &Mat, reference: &ReferenceKeyframe, points: usi
     }
     // (With the high-pass, the caller's margin keeps a window's local mean
     // off the floor too: the floor does not move with the platform.)
-    let kernel = imgproc::get_structuring_element(imgproc::MORPH_RECT, Size::new(2 * margin + 1, 2 * margin + 1), Point::new(-1, -1))?;
+    let kernel = imgproc::get_structuring_element(
+        imgproc::MORPH_RECT,
+        Size::new(2 * margin + 1, 2 * margin + 1),
+        Point::new(-1, -1),
+    )?;
     let mut mask = Mat::default();
     // Constant 0 border: the image edge counts as off the platform.
     imgproc::erode(&on_platform, &mut mask, &kernel, Point::new(-1, -1), 1, core::BORDER_CONSTANT, Scalar::all(0.0))?;

@@ -212,7 +212,10 @@ impl TrackingConfig {
             return Err(format!("tracking.refine_points = {}: use 8..={MAX_CORRESPONDENCES}", self.refine_points));
         }
         if !(0..=self.pyramid_levels).contains(&self.first_levels) {
-            return Err(format!("tracking.first_levels = {}: use 0..=pyramid_levels ({})", self.first_levels, self.pyramid_levels));
+            return Err(format!(
+                "tracking.first_levels = {}: use 0..=pyramid_levels ({})",
+                self.first_levels, self.pyramid_levels
+            ));
         }
         if !(0.0..=1.0).contains(&self.retry_share) {
             return Err(format!("tracking.retry_share = {}: use a share between 0 and 1", self.retry_share));
@@ -221,7 +224,9 @@ impl TrackingConfig {
             return Err("tracking: warp_templates = true tracks the tiles forward only (the relative patch check, patch_error_factor, screens them): set fb_check = false".into());
         }
         if self.sensor_frames && self.prewarp {
-            return Err("tracking: prewarp works on rectified frames: set sensor_frames = false with prewarp = true".into());
+            return Err(
+                "tracking: prewarp works on rectified frames: set sensor_frames = false with prewarp = true".into()
+            );
         }
         if self.max_tracks < 8 || self.max_tracks > MAX_CORRESPONDENCES {
             return Err(format!("tracking.max_tracks = {}: use 8..={MAX_CORRESPONDENCES}", self.max_tracks));
@@ -286,7 +291,15 @@ impl<T: DataType + Default> PointBuf<T> {
             Mat::default()
         } else {
             // SAFETY: `ptr` holds `cap` >= n elements for the life of self; the header does not own them.
-            unsafe { Mat::new_rows_cols_with_data_unsafe(n as i32, 1, T::opencv_type(), self.ptr.cast(), core::Mat_AUTO_STEP)? }
+            unsafe {
+                Mat::new_rows_cols_with_data_unsafe(
+                    n as i32,
+                    1,
+                    T::opencv_type(),
+                    self.ptr.cast(),
+                    core::Mat_AUTO_STEP,
+                )?
+            }
         };
         self.len = n;
         Ok(())
@@ -305,7 +318,10 @@ impl<T: DataType + Default> PointBuf<T> {
     /// An output LK wrote: fail loudly if OpenCV reallocated it instead of
     /// writing in place (then the buffer would not hold the results).
     fn ensure_in_place(&self, what: &str) -> Result<()> {
-        ensure!(self.len == 0 || self.mat.data() == self.ptr.cast::<u8>().cast_const(), "track: LK reallocated its {what} output instead of writing in place");
+        ensure!(
+            self.len == 0 || self.mat.data() == self.ptr.cast::<u8>().cast_const(),
+            "track: LK reallocated its {what} output instead of writing in place"
+        );
         Ok(())
     }
 }
@@ -459,12 +475,16 @@ impl Tracker {
         let k = reference.intrinsics;
         let k_mat = k.matrix();
         let ref_pose = Se3::new(reference.plane.r_ref, reference.plane.t_ref);
-        let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
+        let h_ref_inv =
+            plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
         let sensor_geometry = cfg.sensor_frames && !cfg.rectify_windows;
         let rectifier = match cfg.sensor_frames && cfg.rectify_windows {
             // The boxes LK reads (`TRACK_BOX_MARGIN_PX`), and with the
             // backward pass the Scharr derivatives' pixel.
-            true => Some(crate::stages::undistort::WindowRectifier::new(cam, cfg.window_px / 2 + TRACK_BOX_MARGIN_PX + cfg.fb_check as i32)?),
+            true => Some(crate::stages::undistort::WindowRectifier::new(
+                cam,
+                cfg.window_px / 2 + TRACK_BOX_MARGIN_PX + cfg.fb_check as i32,
+            )?),
             false => None,
         };
         let reference_mat = if sensor_geometry && reference.sensor_image.len() == reference.image.len() {
@@ -480,12 +500,17 @@ impl Tracker {
         };
         let n = MAX_CORRESPONDENCES;
         let win = Size::new(cfg.window_px, cfg.window_px);
-        let crit = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, cfg.max_iterations, cfg.epsilon_px)?;
+        let crit =
+            TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, cfg.max_iterations, cfg.epsilon_px)?;
         let tile = cfg.window_px + 2 * TILE_MARGIN_PX;
         // A box holds the window (and its bilinear neighbour) with BOX_SLACK_PX to move on every side.
         let boxed = cfg.warp_templates && rectifier.is_some();
         let box_side = cfg.window_px as usize + 1 + 2 * BOX_SLACK_PX;
-        ensure!(box_side <= w as usize && box_side <= h as usize, "tracking: window_px = {} does not fit a {w}x{h} image", cfg.window_px);
+        ensure!(
+            box_side <= w as usize && box_side <= h as usize,
+            "tracking: window_px = {} does not fit a {w}x{h} image",
+            cfg.window_px
+        );
         // LK reads whole padded rows: room past the last row.
         let box_stride = box_side * box_side + crate::stages::lk::ROW_OVERREAD;
         let mut t = Tracker {
@@ -511,7 +536,10 @@ impl Tracker {
             full: FullRes::new(w, h, cfg.window_px + 1)?,
             tile_buf: vec![0u8; if cfg.warp_templates { (tile * tile) as usize } else { 0 }],
             tile,
-            windows: crate::stages::lk::TemplateWindows::new(if cfg.warp_templates { n } else { 0 }, cfg.window_px as usize),
+            windows: crate::stages::lk::TemplateWindows::new(
+                if cfg.warp_templates { n } else { 0 },
+                cfg.window_px as usize,
+            ),
             boxes: vec![0u8; if boxed { n * box_stride } else { 0 }],
             box_side,
             box_stride,
@@ -520,7 +548,13 @@ impl Tracker {
             affine: vec![[0.0; 4]; n],
             tile_affine: vec![[f32::NAN; 4]; n],
             ref_pt: Vec::with_capacity(n),
-            lk: video::SparsePyrLKOpticalFlow::create(win, cfg.pyramid_levels, crit, video::OPTFLOW_USE_INITIAL_FLOW, 1e-4)?,
+            lk: video::SparsePyrLKOpticalFlow::create(
+                win,
+                cfg.pyramid_levels,
+                crit,
+                video::OPTFLOW_USE_INITIAL_FLOW,
+                1e-4,
+            )?,
             points: Vec::with_capacity(n),
             last_px: Vec::with_capacity(n),
             pred_px: vec![Point2f::default(); n],
@@ -541,14 +575,24 @@ impl Tracker {
         t.build_pyr_ref()?;
         if cfg.seed_points == SeedPoints::Grid {
             let rect = Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?;
-            let (px, points) = crate::stages::refine::pick_points(&rect, reference, cfg.max_tracks.max(GRID_PICK), GRID_MARGIN_PX, GRID_MIN_QUALITY)?;
+            let (px, points) = crate::stages::refine::pick_points(
+                &rect,
+                reference,
+                cfg.max_tracks.max(GRID_PICK),
+                GRID_MARGIN_PX,
+                GRID_MIN_QUALITY,
+            )?;
             ensure!(
                 points.len() >= cfg.min_tracks,
                 "tracking: only {} good-to-track points on the reference platform for seed_points = \"grid\" (min_tracks = {}): check the platform extent, the lighting and the focus",
                 points.len(),
                 cfg.min_tracks
             );
-            t.grid = px.iter().zip(&points).map(|(q, p)| Correspondence { u: q[0] as f32, v: q[1] as f32, x: p[0], y: p[1], z: p[2], score: 1.0 }).collect();
+            t.grid = px
+                .iter()
+                .zip(&points)
+                .map(|(q, p)| Correspondence { u: q[0] as f32, v: q[1] as f32, x: p[0], y: p[1], z: p[2], score: 1.0 })
+                .collect();
             t.grid_mask = vec![true; t.grid.len()];
         }
         Ok(t)
@@ -577,7 +621,16 @@ impl Tracker {
     fn build_pyr_ref(&mut self) -> Result<()> {
         let win = self.win();
         // With the derivatives: LK then does not recompute them for the fixed template every frame.
-        video::build_optical_flow_pyramid(&self.reference, &mut self.ref_pyr, win, self.cfg.pyramid_levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
+        video::build_optical_flow_pyramid(
+            &self.reference,
+            &mut self.ref_pyr,
+            win,
+            self.cfg.pyramid_levels,
+            true,
+            core::BORDER_REFLECT_101,
+            core::BORDER_CONSTANT,
+            true,
+        )?;
         Ok(())
     }
 
@@ -682,7 +735,16 @@ impl Tracker {
             let m = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, img)?;
             let win = self.win();
             // With derivatives: it is the next frame's template.
-            video::build_optical_flow_pyramid(&m, &mut self.prev_pyr, win, self.cfg.pyramid_levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, false)?;
+            video::build_optical_flow_pyramid(
+                &m,
+                &mut self.prev_pyr,
+                win,
+                self.cfg.pyramid_levels,
+                true,
+                core::BORDER_REFLECT_101,
+                core::BORDER_CONSTANT,
+                false,
+            )?;
         }
         self.set_point_count(self.points.len())?;
         // Tile j now belongs to another track.
@@ -736,7 +798,13 @@ impl Tracker {
     }
 
     /// `track`, with `rect` the rectifier of rectify_windows (`frame` is then the sensor image).
-    fn track_with(&mut self, frame: &[u8], mut rect: Option<&mut crate::stages::undistort::WindowRectifier>, pred: &Se3, out: &mut [Correspondence]) -> Result<TrackStats> {
+    fn track_with(
+        &mut self,
+        frame: &[u8],
+        mut rect: Option<&mut crate::stages::undistort::WindowRectifier>,
+        pred: &Se3,
+        out: &mut [Correspondence],
+    ) -> Result<TrackStats> {
         ensure!(frame.len() == (self.width * self.height) as usize, "track: frame size mismatch");
         let sensor = frame;
         let mut stats = TrackStats { gain: 1.0, ..Default::default() };
@@ -773,11 +841,7 @@ impl Tracker {
             }
             let q = q.map_or(self.ref_pt[i], |q| Point2f::new(q[0], q[1]));
             // The template position: the reference pixel (its tile's, with warp), or the prediction (prewarp, frame mode).
-            let a = if reference_mode && !prewarp {
-                self.ref_pt[i]
-            } else {
-                q
-            };
+            let a = if reference_mode && !prewarp { self.ref_pt[i] } else { q };
             self.pred_px[i] = q;
             self.live[i] = live;
             self.p0.as_mut_slice()[i] = a;
@@ -799,14 +863,24 @@ impl Tracker {
                     if self.live[i] {
                         let (side, stride) = (self.box_side, self.box_stride);
                         let dst = &mut self.boxes[i * stride..(i + 1) * stride];
-                        self.box_at[i] = rectify_box(wr, sensor, dst, side, [self.pred_px[i].x, self.pred_px[i].y], self.cfg.window_px as usize);
+                        self.box_at[i] = rectify_box(
+                            wr,
+                            sensor,
+                            dst,
+                            side,
+                            [self.pred_px[i].x, self.pred_px[i].y],
+                            self.cfg.window_px as usize,
+                        );
                     }
                 }
                 (frame, None)
             }
             Some(wr) => {
                 let (live, pred_px) = (&self.live[..n], &self.pred_px[..n]);
-                wr.at(frame, (0..n).filter(|&i| live[i]).map(|i| (pred_px[i].x.round() as i32, pred_px[i].y.round() as i32)));
+                wr.at(
+                    frame,
+                    (0..n).filter(|&i| live[i]).map(|i| (pred_px[i].x.round() as i32, pred_px[i].y.round() as i32)),
+                );
                 (wr.rectified(), Some(wr.runs()))
             }
         };
@@ -819,7 +893,15 @@ impl Tracker {
                         *self.warp_m.at_2d_mut::<f64>(r as i32, c as i32)? = m[(r, c)];
                     }
                 }
-                imgproc::warp_perspective(&self.reference, &mut self.warped, &self.warp_m, Size::new(w, h), imgproc::INTER_LINEAR, core::BORDER_REPLICATE, core::Scalar::all(0.0))?;
+                imgproc::warp_perspective(
+                    &self.reference,
+                    &mut self.warped,
+                    &self.warp_m,
+                    Size::new(w, h),
+                    imgproc::INTER_LINEAR,
+                    core::BORDER_REPLICATE,
+                    core::Scalar::all(0.0),
+                )?;
             }
             // Gain and offset of the frame against the template, from the
             // moments of small patches at the points (robust to the
@@ -830,12 +912,15 @@ impl Tracker {
                 let (boxes, at, side, stride) = (&self.boxes, &self.box_at, self.box_side, self.box_stride);
                 let frame_at = |j: usize, x: i32, y: i32| {
                     let (bx, by) = (x - at[j][0] as i32, y - at[j][1] as i32);
-                    ((0..side as i32).contains(&bx) && (0..side as i32).contains(&by)).then(|| boxes[j * stride + by as usize * side + bx as usize])
+                    ((0..side as i32).contains(&bx) && (0..side as i32).contains(&by))
+                        .then(|| boxes[j * stride + by as usize * side + bx as usize])
                 };
                 fit_gain_offset(template, tp, frame_at, self.p1.as_slice(), &self.live[..n])?
             } else {
                 let (fw, fh) = (w, h);
-                let frame_at = |_: usize, x: i32, y: i32| ((0..fw).contains(&x) && (0..fh).contains(&y)).then(|| frame[y as usize * fw as usize + x as usize]);
+                let frame_at = |_: usize, x: i32, y: i32| {
+                    ((0..fw).contains(&x) && (0..fh).contains(&y)).then(|| frame[y as usize * fw as usize + x as usize])
+                };
                 fit_gain_offset(template, tp, frame_at, self.p1.as_slice(), &self.live[..n])?
             };
             stats.gain = gain;
@@ -847,7 +932,16 @@ impl Tracker {
             if prewarp {
                 self.warped.convert_to(&mut self.adjusted, core::CV_8U, gain, offset)?;
                 let win = self.win();
-                video::build_optical_flow_pyramid(&self.adjusted, &mut self.tmpl_pyr, win, self.cfg.pyramid_levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, true)?;
+                video::build_optical_flow_pyramid(
+                    &self.adjusted,
+                    &mut self.tmpl_pyr,
+                    win,
+                    self.cfg.pyramid_levels,
+                    true,
+                    core::BORDER_REFLECT_101,
+                    core::BORDER_CONSTANT,
+                    true,
+                )?;
                 frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0, 0.0)?;
             } else if boxed {
                 // Nothing to write: LK compares the templates through the photometry.
@@ -1005,7 +1099,10 @@ impl Tracker {
             let tile = &mut self.tile_buf[..t * t];
             for y in 0..t {
                 let dy = y as f32 - half;
-                let ends = ((r.x + a[0] * dx0 + a[1] * dy, r.y + a[2] * dx0 + a[3] * dy), (r.x + a[0] * dx1 + a[1] * dy, r.y + a[2] * dx1 + a[3] * dy));
+                let ends = (
+                    (r.x + a[0] * dx0 + a[1] * dy, r.y + a[2] * dx0 + a[3] * dy),
+                    (r.x + a[0] * dx1 + a[1] * dy, r.y + a[2] * dx1 + a[3] * dy),
+                );
                 let row = &mut tile[y * t..(y + 1) * t];
                 if !crate::stages::refine::sample_row_fixed(img, w, row, ends.0, ends.1, 1.0, 0.0) {
                     crate::stages::refine::sample_row_clamped(img, w, row, ends.0, ends.1, (umax, vmax), 1.0, 0.0);
@@ -1059,18 +1156,33 @@ impl Tracker {
                     let mut moves = 0;
                     loop {
                         let o = self.box_at[i].map(|v| v as f32);
-                        let view = GrayView { data: &self.boxes[i * bstride..(i + 1) * bstride], stride: side, width: side, height: side };
-                        match self.windows.track(i, view, [start[0] - o[0], start[1] - o[1]], max_iter, eps, photometry) {
+                        let view = GrayView {
+                            data: &self.boxes[i * bstride..(i + 1) * bstride],
+                            stride: side,
+                            width: side,
+                            height: side,
+                        };
+                        match self.windows.track(i, view, [start[0] - o[0], start[1] - o[1]], max_iter, eps, photometry)
+                        {
                             Err(Lost::Left(at)) if moves < BOX_MOVES => {
                                 start = [at[0] + o[0], at[1] + o[1]];
                                 if !inside(start) {
                                     break Err(Lost::Left(start));
                                 }
-                                self.box_at[i] = rectify_box(wr, sensor, &mut self.boxes[i * bstride..(i + 1) * bstride], side, start, win);
+                                self.box_at[i] = rectify_box(
+                                    wr,
+                                    sensor,
+                                    &mut self.boxes[i * bstride..(i + 1) * bstride],
+                                    side,
+                                    start,
+                                    win,
+                                );
                                 moved += (moves == 0) as usize;
                                 moves += 1;
                             }
-                            r => break r.map(|f| crate::stages::lk::Found { at: [f.at[0] + o[0], f.at[1] + o[1]], ..f }),
+                            r => {
+                                break r.map(|f| crate::stages::lk::Found { at: [f.at[0] + o[0], f.at[1] + o[1]], ..f })
+                            }
                         }
                     }
                 }
@@ -1098,7 +1210,16 @@ impl Tracker {
         if levels > 0 {
             // Frame mode keeps this pyramid as the next template: it must not share the frame buffer.
             let (reuse, win) = (reference_mode, self.win());
-            video::build_optical_flow_pyramid(&self.full.img, &mut self.frame_pyr, win, levels, true, core::BORDER_REFLECT_101, core::BORDER_CONSTANT, reuse)?;
+            video::build_optical_flow_pyramid(
+                &self.full.img,
+                &mut self.frame_pyr,
+                win,
+                levels,
+                true,
+                core::BORDER_REFLECT_101,
+                core::BORDER_CONSTANT,
+                reuse,
+            )?;
         }
         let tmpl: &Vector<Mat> = match (reference_mode, self.cfg.prewarp) {
             (true, true) => &self.tmpl_pyr,
@@ -1160,7 +1281,14 @@ enum TileFrame<'a> {
 /// Rectify the `side`×`side` box that centres a `win`-px LK window at
 /// `centre` (rectified pixels; the box kept inside the image) from the
 /// sensor frame `sensor` into `dst`; the box's top-left pixel.
-fn rectify_box(wr: &crate::stages::undistort::WindowRectifier, sensor: &[u8], dst: &mut [u8], side: usize, centre: [f32; 2], win: usize) -> [usize; 2] {
+fn rectify_box(
+    wr: &crate::stages::undistort::WindowRectifier,
+    sensor: &[u8],
+    dst: &mut [u8],
+    side: usize,
+    centre: [f32; 2],
+    win: usize,
+) -> [usize; 2] {
     let (w, h) = wr.size();
     let half = (win - 1) as f32 * 0.5;
     let slack = ((side - win - 1) / 2) as f32;
@@ -1202,7 +1330,13 @@ const GAIN_FIT_POINTS: usize = 64;
 /// x, y)`: the frame's pixel (x, y) as seen for point j, None if not at
 /// hand). `flat`: the frame has no texture there (a covered lens, a blank
 /// view).
-fn fit_gain_offset(tmpl: &impl MatTraitConst, tp: &[Point2f], frame_at: impl Fn(usize, i32, i32) -> Option<u8>, fp: &[Point2f], live: &[bool]) -> Result<(f64, f64, bool)> {
+fn fit_gain_offset(
+    tmpl: &impl MatTraitConst,
+    tp: &[Point2f],
+    frame_at: impl Fn(usize, i32, i32) -> Option<u8>,
+    fp: &[Point2f],
+    live: &[bool],
+) -> Result<(f64, f64, bool)> {
     let (w, h) = (tmpl.cols(), tmpl.rows());
     let tb = tmpl.data_bytes()?;
     let ts = tmpl.step1(0)?;
@@ -1268,12 +1402,19 @@ const BOX_MARGIN_PX: i32 = 4;
 
 impl Follower {
     /// `refine`: the `[refine]` settings (its grid size replaced by `refine_points`).
-    pub fn new(cfg: &TrackingConfig, refine: &crate::stages::refine::RefineConfig, reference: &ReferenceKeyframe, cam: &CameraModel) -> Result<Self> {
+    pub fn new(
+        cfg: &TrackingConfig,
+        refine: &crate::stages::refine::RefineConfig,
+        reference: &ReferenceKeyframe,
+        cam: &CameraModel,
+    ) -> Result<Self> {
         Ok(match cfg.method {
             TrackMethod::Refine => {
                 let rc = tracked_refine_config(cfg, refine);
                 let sensor = match cfg.sensor_frames {
-                    true => Some(crate::stages::undistort::WindowRectifier::new(cam, rc.window_px / 2 + BOX_MARGIN_PX)?),
+                    true => {
+                        Some(crate::stages::undistort::WindowRectifier::new(cam, rc.window_px / 2 + BOX_MARGIN_PX)?)
+                    }
                     false => None,
                 };
                 let refiner = crate::stages::refine::KeyframeRefiner::new(reference, cam, &rc)?;
@@ -1321,8 +1462,17 @@ impl Follower {
                 let st = r.refine(rect, pred, out)?;
                 let cfg = r.config();
                 // Too little of the platform where the prediction puts it: lost (a keyframe must find it).
-                let hidden = st.tracked < cfg.min_points || (st.tracked as f64) < cfg.min_coverage * st.attempted as f64;
-                Ok(TrackStats { attempted: st.attempted, tracked: if st.lost || hidden { 0 } else { st.tracked }, gain: st.gain, offset: st.offset, lost: st.lost || hidden, retried: false, boxes_moved: 0 })
+                let hidden =
+                    st.tracked < cfg.min_points || (st.tracked as f64) < cfg.min_coverage * st.attempted as f64;
+                Ok(TrackStats {
+                    attempted: st.attempted,
+                    tracked: if st.lost || hidden { 0 } else { st.tracked },
+                    gain: st.gain,
+                    offset: st.offset,
+                    lost: st.lost || hidden,
+                    retried: false,
+                    boxes_moved: 0,
+                })
             }
         }
     }
@@ -1331,7 +1481,10 @@ impl Follower {
 /// The refiner's settings for tracked frames: `[refine]` with `refine_points`
 /// points and no backward check on its own (the pose stage's robust LM and
 /// the photometric check stand in; "auto" needs an LM in the loop).
-pub fn tracked_refine_config(cfg: &TrackingConfig, refine: &crate::stages::refine::RefineConfig) -> crate::stages::refine::RefineConfig {
+pub fn tracked_refine_config(
+    cfg: &TrackingConfig,
+    refine: &crate::stages::refine::RefineConfig,
+) -> crate::stages::refine::RefineConfig {
     let mut r = refine.clone();
     r.points = cfg.refine_points;
     r.min_points = r.min_points.min(cfg.refine_points / 2).max(8);
@@ -1344,7 +1497,11 @@ pub fn tracked_refine_config(cfg: &TrackingConfig, refine: &crate::stages::refin
 /// The pose stage's `[pose]` for tracked frames: with method = "refine" the
 /// pairs are LK-precise, so the refinement's tight Huber kernel and inlier
 /// limit replace `[pose]`'s (sized for ORB's pixel-level noise).
-pub fn tracked_pose_config(cfg: &TrackingConfig, refine: &crate::stages::refine::RefineConfig, pose: &PoseConfig) -> PoseConfig {
+pub fn tracked_pose_config(
+    cfg: &TrackingConfig,
+    refine: &crate::stages::refine::RefineConfig,
+    pose: &PoseConfig,
+) -> PoseConfig {
     match cfg.method {
         TrackMethod::Refine => PoseConfig { huber_px: refine.huber_px, inlier_px: refine.inlier_px, ..pose.clone() },
         TrackMethod::Tracks => pose.clone(),
@@ -1419,7 +1576,8 @@ pub fn run(
                 seeded_from = seed.seq;
             }
         }
-        let why = super::unusable_image(shared, STAGE_TRACK, &hdr, t_in, input.payload().len(), len).or((hdr.ref_epoch != epoch).then_some(DropReason::ReferenceSwap));
+        let why = super::unusable_image(shared, STAGE_TRACK, &hdr, t_in, input.payload().len(), len)
+            .or((hdr.ref_epoch != epoch).then_some(DropReason::ReferenceSwap));
         if let Some(why) = why {
             super::forward_drop(&tx, shared, &hdr, why)?;
             continue;
@@ -1462,7 +1620,10 @@ mod tests {
         pairs
             .iter()
             .filter(|c| {
-                let q = cam.intrinsics().project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64))).unwrap();
+                let q = cam
+                    .intrinsics()
+                    .project(&truth.transform(&Vector3::new(c.x as f64, c.y as f64, c.z as f64)))
+                    .unwrap();
                 (q.x - c.u as f64).hypot(q.y - c.v as f64) < tol
             })
             .count()
@@ -1499,11 +1660,19 @@ mod tests {
             Se3::new(r, t)
         };
         // Seed with the reference's own features at the level pose.
-        let pairs: Vec<Correspondence> = reference.pixels.iter().zip(&reference.points).map(|(px, p)| Correspondence { u: px[0], v: px[1], x: p[0], y: p[1], z: p[2], score: 1.0 }).collect();
+        let pairs: Vec<Correspondence> = reference
+            .pixels
+            .iter()
+            .zip(&reference.points)
+            .map(|(px, p)| Correspondence { u: px[0], v: px[1], x: p[0], y: p[1], z: p[2], score: 1.0 })
+            .collect();
         let mask = vec![true; pairs.len()];
         let frame_at = |x: f64, y: f64| {
             let mut f = vec![0u8; (cam.width * cam.height) as usize];
-            renderer.render(&renderer.frame_params(Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 }, 0.0, 7, 2.0, 1), &mut f);
+            renderer.render(
+                &renderer.frame_params(Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 }, 0.0, 7, 2.0, 1),
+                &mut f,
+            );
             f
         };
         let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
@@ -1568,7 +1737,10 @@ mod tests {
         assert_eq!(tr.seeded_points(), tr.grid.len().min(cfg.max_tracks));
         let mut frame = vec![0u8; (cam.width * cam.height) as usize];
         let truth = pose(1.2, 0.4);
-        renderer.render(&renderer.frame_params(Tilt { tilt_x_deg: 1.2, tilt_y_deg: 0.4, yaw_deg: 0.0 }, 0.0, 3, 2.0, 1), &mut frame);
+        renderer.render(
+            &renderer.frame_params(Tilt { tilt_x_deg: 1.2, tilt_y_deg: 0.4, yaw_deg: 0.0 }, 0.0, 3, 2.0, 1),
+            &mut frame,
+        );
         let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
         let st = tr.track(&frame, &pose(1.0, 0.5), &mut out).unwrap();
         assert!(!st.lost && st.tracked * 10 >= tr.seeded_points() * 9, "{st:?}");
@@ -1586,12 +1758,23 @@ mod tests {
             (a[0] - b[0]).hypot(a[1] - b[1])
         });
         let max_shift = shift.fold(0f32, f32::max);
-        assert!(max_shift > BOX_SLACK_PX as f32 + 1.5, "the test wants a prediction beyond the box slack: {max_shift} px");
-        renderer.render(&renderer.frame_params(Tilt { tilt_x_deg: tx, tilt_y_deg: ty, yaw_deg: 0.0 }, 0.0, 4, 2.0, 1), &mut frame);
+        assert!(
+            max_shift > BOX_SLACK_PX as f32 + 1.5,
+            "the test wants a prediction beyond the box slack: {max_shift} px"
+        );
+        renderer.render(
+            &renderer.frame_params(Tilt { tilt_x_deg: tx, tilt_y_deg: ty, yaw_deg: 0.0 }, 0.0, 4, 2.0, 1),
+            &mut frame,
+        );
         let st = tr.track(&frame, &pred, &mut out).unwrap();
         assert!(!st.lost && !st.retried && st.boxes_moved > 0, "{st:?}");
         assert!(st.tracked * 10 >= tr.seeded_points() * 9, "{st:?}");
         let near = near_truth(&cam, &out[..st.tracked], &truth, 0.2);
-        assert!(near * 100 >= st.tracked * 95, "{near} of {} within 0.2 px of the truth after moving {} boxes (largest shift {max_shift} px)", st.tracked, st.boxes_moved);
+        assert!(
+            near * 100 >= st.tracked * 95,
+            "{near} of {} within 0.2 px of the truth after moving {} boxes (largest shift {max_shift} px)",
+            st.tracked,
+            st.boxes_moved
+        );
     }
 }

@@ -19,11 +19,7 @@ pub struct Undistorter {
 impl Undistorter {
     pub fn new(cam: &CameraModel) -> Result<Self> {
         crate::rt::opencv::single_threaded()?;
-        let k = Mat::from_slice_2d(&[
-            [cam.fx, 0.0, cam.cx],
-            [0.0, cam.fy, cam.cy],
-            [0.0, 0.0, 1.0],
-        ])?;
+        let k = Mat::from_slice_2d(&[[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])?;
         let d = Mat::from_slice(&cam.dist)?;
         let (mut map1, mut map2) = (Mat::default(), Mat::default());
         let size = Size::new(cam.width as i32, cam.height as i32);
@@ -52,8 +48,22 @@ impl Undistorter {
     pub unsafe fn apply_raw(&self, src: &[u8], dst: *mut u8) -> Result<()> {
         ensure!(src.len() == self.pixels(), "undistort: frame has {} bytes, expected {}", src.len(), self.pixels());
         let src_mat = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, src)?;
-        let mut dst_mat = Mat::new_rows_cols_with_data_unsafe(self.height, self.width, core::CV_8UC1, dst.cast(), core::Mat_AUTO_STEP)?;
-        imgproc::remap(&src_mat, &mut dst_mat, &self.map1, &self.map2, imgproc::INTER_LINEAR, core::BORDER_CONSTANT, Scalar::all(0.0))?;
+        let mut dst_mat = Mat::new_rows_cols_with_data_unsafe(
+            self.height,
+            self.width,
+            core::CV_8UC1,
+            dst.cast(),
+            core::Mat_AUTO_STEP,
+        )?;
+        imgproc::remap(
+            &src_mat,
+            &mut dst_mat,
+            &self.map1,
+            &self.map2,
+            imgproc::INTER_LINEAR,
+            core::BORDER_CONSTANT,
+            Scalar::all(0.0),
+        )?;
         debug_assert_eq!(dst_mat.data() as *const u8, dst as *const u8, "remap reallocated its output");
         Ok(())
     }
@@ -67,20 +77,35 @@ impl Undistorter {
     pub unsafe fn apply_box_raw(&self, src: &[u8], dst: *mut u8, b: [u32; 4]) -> Result<()> {
         ensure!(src.len() == self.pixels(), "undistort: frame has {} bytes, expected {}", src.len(), self.pixels());
         let (w, h) = (self.width as usize, self.height as usize);
-        let [x0, y0, x1, y1] = [b[0].min(w as u32), b[1].min(h as u32), b[2].min(w as u32), b[3].min(h as u32)].map(|v| v as usize);
+        let [x0, y0, x1, y1] =
+            [b[0].min(w as u32), b[1].min(h as u32), b[2].min(w as u32), b[3].min(h as u32)].map(|v| v as usize);
         if x1 <= x0 || y1 <= y0 {
             // SAFETY: dst has w*h writable bytes (the caller's promise).
             unsafe { std::ptr::write_bytes(dst, 0, w * h) };
             return Ok(());
         }
         let src_mat = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, src)?;
-        let mut dst_mat = Mat::new_rows_cols_with_data_unsafe(self.height, self.width, core::CV_8UC1, dst.cast(), core::Mat_AUTO_STEP)?;
+        let mut dst_mat = Mat::new_rows_cols_with_data_unsafe(
+            self.height,
+            self.width,
+            core::CV_8UC1,
+            dst.cast(),
+            core::Mat_AUTO_STEP,
+        )?;
         let rect = core::Rect::new(x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32);
         {
             let mut dst_box = Mat::roi_mut(&mut dst_mat, rect)?;
             let (m1, m2) = (Mat::roi(&self.map1, rect)?, Mat::roi(&self.map2, rect)?);
             // The maps hold absolute source coordinates: the box's pixels read the whole frame as they must.
-            imgproc::remap(&src_mat, &mut dst_box, &m1, &m2, imgproc::INTER_LINEAR, core::BORDER_CONSTANT, Scalar::all(0.0))?;
+            imgproc::remap(
+                &src_mat,
+                &mut dst_box,
+                &m1,
+                &m2,
+                imgproc::INTER_LINEAR,
+                core::BORDER_CONSTANT,
+                Scalar::all(0.0),
+            )?;
         }
         debug_assert_eq!(dst_mat.data() as *const u8, dst as *const u8, "remap reallocated its output");
         // SAFETY: every range below lies inside the w*h bytes of dst.
@@ -158,7 +183,8 @@ impl RegionRectifier {
     /// frame `src` (both `width*height` bytes; the box is clipped to the image).
     pub fn apply_box(&self, src: &[u8], dst: &mut [u8], x0: i32, y0: i32, x1: i32, y1: i32) {
         let (w, h) = (self.width as i32, self.height as i32);
-        let (x0, x1, y0, y1) = (x0.clamp(0, w) as usize, x1.clamp(0, w) as usize, y0.clamp(0, h) as usize, y1.clamp(0, h) as usize);
+        let (x0, x1, y0, y1) =
+            (x0.clamp(0, w) as usize, x1.clamp(0, w) as usize, y0.clamp(0, h) as usize, y1.clamp(0, h) as usize);
         if src.len() < self.width * self.height || dst.len() < self.width * self.height || x0 >= x1 {
             return;
         }
@@ -172,7 +198,13 @@ impl RegionRectifier {
     /// (inside the image) from the sensor frame `src` into `out`, row-major
     /// with `side`-px rows: a track's own window box.
     pub fn apply_box_compact(&self, src: &[u8], x0: usize, y0: usize, side: usize, out: &mut [u8]) {
-        assert!(x0 + side <= self.width && y0 + side <= self.height && out.len() >= side * side && src.len() >= self.width * self.height, "apply_box_compact: the box leaves the image");
+        assert!(
+            x0 + side <= self.width
+                && y0 + side <= self.height
+                && out.len() >= side * side
+                && src.len() >= self.width * self.height,
+            "apply_box_compact: the box leaves the image"
+        );
         for r in 0..side {
             let a = (y0 + r) * self.width + x0;
             self.rectify_run(src, a, &mut out[r * side..(r + 1) * side]);
@@ -202,7 +234,12 @@ impl RegionRectifier {
                 let p = o as usize;
                 // SAFETY: `packed` holds only neighbourhoods inside the frame besides BORDER (built in `new`), so p + stride + 1 < w*h <= src.len() (checked by the callers).
                 let (a, b, c, d) = unsafe {
-                    (*src.get_unchecked(p) as u32, *src.get_unchecked(p + 1) as u32, *src.get_unchecked(p + stride) as u32, *src.get_unchecked(p + stride + 1) as u32)
+                    (
+                        *src.get_unchecked(p) as u32,
+                        *src.get_unchecked(p + 1) as u32,
+                        *src.get_unchecked(p + stride) as u32,
+                        *src.get_unchecked(p + stride + 1) as u32,
+                    )
                 };
                 (a * w0 + b * w1 + c * w2 + d * w3 + 512) >> 10
             } else {
@@ -270,7 +307,12 @@ impl SensorGeometry {
         }
         let (w, h) = (self.cam.width as f64, self.cam.height as f64);
         let clip = |v: f64, n: f64| v.clamp(0.0, n) as u32;
-        [clip((lo[0] - 2.0).floor(), w), clip((lo[1] - 2.0).floor(), h), clip((hi[0] + 2.0).ceil(), w), clip((hi[1] + 2.0).ceil(), h)]
+        [
+            clip((lo[0] - 2.0).floor(), w),
+            clip((lo[1] - 2.0).floor(), h),
+            clip((hi[0] + 2.0).ceil(), w),
+            clip((hi[1] + 2.0).ceil(), h),
+        ]
     }
 }
 
@@ -296,13 +338,26 @@ impl WindowRectifier {
         let und = Undistorter::new(cam)?;
         let words = (cam.width as usize).div_ceil(64) * cam.height as usize;
         // Runs of one row are a box wide at least and a pixel apart: capacity for every row full of them.
-        let runs = Vec::with_capacity(cam.height as usize * (cam.width as usize / (2 * half_box.max(0) as usize + 2) + 2));
-        Ok(WindowRectifier { rectifier: RegionRectifier::new(&und)?, buf: vec![0u8; und.pixels()], k: cam.intrinsics(), half_box, box_rows: vec![0u64; words], runs })
+        let runs =
+            Vec::with_capacity(cam.height as usize * (cam.width as usize / (2 * half_box.max(0) as usize + 2) + 2));
+        Ok(WindowRectifier {
+            rectifier: RegionRectifier::new(&und)?,
+            buf: vec![0u8; und.pixels()],
+            k: cam.intrinsics(),
+            half_box,
+            box_rows: vec![0u64; words],
+            runs,
+        })
     }
 
     /// Rectify the boxes around where `pose` projects each of `points`
     /// (platform frame) from the sensor frame `frame`; the rectified buffer.
-    pub fn around(&mut self, frame: &[u8], pose: &crate::geometry::Se3, points: impl Iterator<Item = [f32; 3]>) -> &[u8] {
+    pub fn around(
+        &mut self,
+        frame: &[u8],
+        pose: &crate::geometry::Se3,
+        points: impl Iterator<Item = [f32; 3]>,
+    ) -> &[u8] {
         let k = self.k;
         let centres = points.filter_map(move |p| {
             let c = pose.rot * nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + pose.t;
@@ -319,7 +374,12 @@ impl WindowRectifier {
         let (half, words) = (self.half_box, (w as usize).div_ceil(64));
         let (mut y_lo, mut y_hi) = (h, 0);
         for (u, v) in centres {
-            let (x0, x1, y0, y1) = ((u - half).clamp(0, w) as usize, (u + half + 1).clamp(0, w) as usize, (v - half).clamp(0, h), (v + half + 1).clamp(0, h));
+            let (x0, x1, y0, y1) = (
+                (u - half).clamp(0, w) as usize,
+                (u + half + 1).clamp(0, w) as usize,
+                (v - half).clamp(0, h),
+                (v + half + 1).clamp(0, h),
+            );
             (y_lo, y_hi) = (y_lo.min(y0), y_hi.max(y1));
             for y in y0 as usize..y1 as usize {
                 set_bits(&mut self.box_rows[y * words..(y + 1) * words], x0, x1);
@@ -463,11 +523,23 @@ pub fn run(
         }
         if (tracked && sensor_tracked) || (!tracked && sensor_keyframes) {
             // SAFETY: both are `len` bytes (checked above), distinct samples.
-            unsafe { std::ptr::copy_nonoverlapping(input.payload().as_ptr(), out.payload_mut().as_mut_ptr().cast::<u8>(), len) };
+            unsafe {
+                std::ptr::copy_nonoverlapping(
+                    input.payload().as_ptr(),
+                    out.payload_mut().as_mut_ptr().cast::<u8>(),
+                    len,
+                )
+            };
         } else if let Some(p) = prior {
             let [x0, y0, x1, y1] = p.platform_box;
             let b = super::orb::ORB_BORDER;
-            unsafe { und.apply_box_raw(input.payload(), out.payload_mut().as_mut_ptr().cast(), [x0.saturating_sub(b), y0.saturating_sub(b), x1 + b, y1 + b])? };
+            unsafe {
+                und.apply_box_raw(
+                    input.payload(),
+                    out.payload_mut().as_mut_ptr().cast(),
+                    [x0.saturating_sub(b), y0.saturating_sub(b), x1 + b, y1 + b],
+                )?
+            };
         } else {
             unsafe { und.apply_raw(input.payload(), out.payload_mut().as_mut_ptr().cast())? };
         }
@@ -503,14 +575,21 @@ mod tests {
                     let p = xy[(v * cam.width + u) as usize];
                     let (sx, sy) = (p[0] as i32, p[1] as i32);
                     let on_sensor = sx >= 0 && sy >= 0 && sx + 1 < cam.width as i32 && sy + 1 < cam.height as i32;
-                    assert!(!on_sensor || (sx >= s[0] as i32 && sy >= s[1] as i32 && sx + 1 < s[2] as i32 && sy + 1 < s[3] as i32), "box {b:?} -> {s:?} misses ({u},{v}) <- ({sx},{sy})");
+                    assert!(
+                        !on_sensor
+                            || (sx >= s[0] as i32 && sy >= s[1] as i32 && sx + 1 < s[2] as i32 && sy + 1 < s[3] as i32),
+                        "box {b:?} -> {s:?} misses ({u},{v}) <- ({sx},{sy})"
+                    );
                 }
             }
         }
         for (u, v) in [(10.0, 10.0), (352.0, 198.0), (640.0, 380.0), (100.5, 300.25)] {
             let (x, y) = g.distort_pixel(u, v);
             let (ru, rv) = g.rectify_pixel(x as f32, y as f32);
-            assert!((ru as f64 - u).abs() < 1e-3 && (rv as f64 - v).abs() < 1e-3, "({u},{v}) -> ({x},{y}) -> ({ru},{rv})");
+            assert!(
+                (ru as f64 - u).abs() < 1e-3 && (rv as f64 - v).abs() < 1e-3,
+                "({u},{v}) -> ({x},{y}) -> ({ru},{rv})"
+            );
         }
     }
 
@@ -537,7 +616,9 @@ mod tests {
         let und = Undistorter::new(&cam).unwrap();
         let n = und.pixels();
         // A textured sensor frame (values that vary in both directions).
-        let src: Vec<u8> = (0..n).map(|i| ((i % 704) as u32 * 7 + (i / 704) as u32 * 13 + ((i * 2654435761) >> 24) as u32) as u8).collect();
+        let src: Vec<u8> = (0..n)
+            .map(|i| ((i % 704) as u32 * 7 + (i / 704) as u32 * 13 + ((i * 2654435761) >> 24) as u32) as u8)
+            .collect();
         let mut want = vec![0u8; n];
         und.apply(&src, &mut want).unwrap();
         let rr = RegionRectifier::new(&und).unwrap();

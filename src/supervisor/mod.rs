@@ -45,7 +45,13 @@ pub struct SupervisorSpec {
 
 /// The supervisor thread: the watchdog every few ms, the alarm and status
 /// bits to the PLC writer, and systemd's watchdog fed only while healthy.
-pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared>, stop: Arc<AtomicBool>, watched: [bool; crate::stages::messages::STAGE_COUNT]) -> std::io::Result<JoinHandle<SupervisorStats>> {
+pub fn spawn(
+    spec: SupervisorSpec,
+    shared: Arc<Shared>,
+    writer: Arc<WriterShared>,
+    stop: Arc<AtomicBool>,
+    watched: [bool; crate::stages::messages::STAGE_COUNT],
+) -> std::io::Result<JoinHandle<SupervisorStats>> {
     std::thread::Builder::new().name("supervisor".into()).spawn(move || {
         let mut st = SupervisorStats::default();
         st.rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
@@ -86,7 +92,9 @@ pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared
                     tracing::warn!("watchdog: recovered from {}", current.describe());
                 }
                 if !current.healthy() {
-                    if let Some(f) = st.faults.iter_mut().rev().find(|f| f.cleared_ns == 0 && f.alarm == current.alarm.name()) {
+                    if let Some(f) =
+                        st.faults.iter_mut().rev().find(|f| f.cleared_ns == 0 && f.alarm == current.alarm.name())
+                    {
                         f.cleared_ns = now;
                     }
                 }

@@ -92,7 +92,10 @@ impl Watchdog {
         let camera_limit = if captured == 0 { self.limit_ns.max(STARTUP_GRACE_NS) } else { self.limit_ns };
         if now_ns.saturating_sub(self.last_capture_change_ns) > camera_limit {
             let gone = shared.source_state.load(Ordering::Relaxed) == crate::stages::SOURCE_DISCONNECTED;
-            return Health { alarm: if gone { AlarmCode::CameraLost } else { AlarmCode::CameraStalled }, stalled_stage: None };
+            return Health {
+                alarm: if gone { AlarmCode::CameraLost } else { AlarmCode::CameraStalled },
+                stalled_stage: None,
+            };
         }
         Health { alarm: AlarmCode::None, stalled_stage: None }
     }

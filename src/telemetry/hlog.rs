@@ -50,12 +50,19 @@ pub fn header(start: SystemTime, comments: &[&str]) -> String {
 
 /// Append one interval line for `tag` to `out`. `start` is the interval's
 /// offset from the log's BaseTime.
-pub fn append_interval(out: &mut Vec<u8>, tag: &str, h: &Histogram<u64>, start: Duration, length: Duration) -> Result<()> {
+pub fn append_interval(
+    out: &mut Vec<u8>,
+    tag: &str,
+    h: &Histogram<u64>,
+    start: Duration,
+    length: Duration,
+) -> Result<()> {
     let tag = Tag::new(tag).ok_or_else(|| anyhow!("{tag:?} cannot be an interval-log tag (no ',', ' ', CR or LF)"))?;
     let mut ser = V2DeflateSerializer::new();
     // An empty builder writes no header lines: only the interval.
     let mut w = IntervalLogWriterBuilder::new().begin_log_with(out, &mut ser)?;
-    w.write_histogram(h, start, length, Some(tag)).map_err(|e| anyhow!("writing the {} interval: {e}", tag.as_str()))?;
+    w.write_histogram(h, start, length, Some(tag))
+        .map_err(|e| anyhow!("writing the {} interval: {e}", tag.as_str()))?;
     Ok(())
 }
 
@@ -89,13 +96,27 @@ impl Hlog {
                 LogEntry::BaseTime(t) => log.base_time_s = Some(t.as_secs_f64()),
                 LogEntry::Interval(ilh) => {
                     let tag = ilh.tag().map(|t| t.as_str().to_string());
-                    let raw = base64::engine::general_purpose::STANDARD
-                        .decode(ilh.encoded_histogram())
-                        .map_err(|e| anyhow!("interval {} ({}): base64: {e}", log.intervals.len() + 1, tag.as_deref().unwrap_or("untagged")))?;
-                    let histogram: Histogram<u64> = de
-                        .deserialize(&mut &raw[..])
-                        .map_err(|e| anyhow!("interval {} ({}): histogram: {e:?}", log.intervals.len() + 1, tag.as_deref().unwrap_or("untagged")))?;
-                    log.intervals.push(Interval { tag, start: ilh.start_timestamp(), length: ilh.duration(), histogram });
+                    let raw =
+                        base64::engine::general_purpose::STANDARD.decode(ilh.encoded_histogram()).map_err(|e| {
+                            anyhow!(
+                                "interval {} ({}): base64: {e}",
+                                log.intervals.len() + 1,
+                                tag.as_deref().unwrap_or("untagged")
+                            )
+                        })?;
+                    let histogram: Histogram<u64> = de.deserialize(&mut &raw[..]).map_err(|e| {
+                        anyhow!(
+                            "interval {} ({}): histogram: {e:?}",
+                            log.intervals.len() + 1,
+                            tag.as_deref().unwrap_or("untagged")
+                        )
+                    })?;
+                    log.intervals.push(Interval {
+                        tag,
+                        start: ilh.start_timestamp(),
+                        length: ilh.duration(),
+                        histogram,
+                    });
                 }
             }
         }
@@ -114,7 +135,10 @@ impl Hlog {
             let key = iv.tag.clone().unwrap_or_default();
             let h = out.entry(key.clone()).or_insert_with(crate::stages::new_histogram);
             if let Err(e) = h.add(&iv.histogram) {
-                bail!("tag {key:?}: interval at {:.3} s does not fit the report's histogram range: {e:?}", iv.start.as_secs_f64());
+                bail!(
+                    "tag {key:?}: interval at {:.3} s does not fit the report's histogram range: {e:?}",
+                    iv.start.as_secs_f64()
+                );
             }
         }
         Ok(out)
@@ -137,7 +161,10 @@ mod tests {
         append_interval(&mut out, "orb.wait", &b, Duration::from_millis(0), Duration::from_millis(5000)).unwrap();
         append_interval(&mut out, "orb", &b, Duration::from_millis(5000), Duration::from_millis(2500)).unwrap();
         let text = String::from_utf8(out.clone()).unwrap();
-        assert!(text.starts_with("#tiltcam latency report\n#values in microseconds\n#[Histogram log format version 1.3]\n"), "{text}");
+        assert!(
+            text.starts_with("#tiltcam latency report\n#values in microseconds\n#[Histogram log format version 1.3]\n"),
+            "{text}"
+        );
         assert!(text.contains("\n\"StartTimestamp\",\"Interval_Length\""), "{text}");
         assert!(text.contains("\nTag=orb,5.000,2.500,"), "{text}");
         assert!(text.contains("\nTag=orb.wait,0.000,5.000,"), "{text}");

@@ -39,8 +39,8 @@
 //! final report use them, and the final report logs what they hold beyond
 //! the handed-over intervals as the last interval, so the log adds up.
 
-use hdrhistogram::Histogram;
 use crate::stages::messages::STAGE_COUNT;
+use hdrhistogram::Histogram;
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
@@ -120,9 +120,16 @@ pub struct IntervalCollector<T> {
 /// A recorder/collector pair; `active` and `spare` must be alike (same
 /// histogram bounds), both allocated now, never in the loop. `now_ns` starts
 /// the first interval.
-pub fn interval_pair<T: IntervalData>(active: T, mut spare: T, now_ns: u64) -> (IntervalRecorder<T>, IntervalCollector<T>) {
+pub fn interval_pair<T: IntervalData>(
+    active: T,
+    mut spare: T,
+    now_ns: u64,
+) -> (IntervalRecorder<T>, IntervalCollector<T>) {
     spare.reset();
-    let x = Arc::new(Exchange { state: AtomicU8::new(IDLE), slot: UnsafeCell::new(Slot { data: spare, start_ns: now_ns, end_ns: now_ns }) });
+    let x = Arc::new(Exchange {
+        state: AtomicU8::new(IDLE),
+        slot: UnsafeCell::new(Slot { data: spare, start_ns: now_ns, end_ns: now_ns }),
+    });
     (IntervalRecorder { active, start_ns: now_ns, x: x.clone() }, IntervalCollector { x })
 }
 
@@ -134,7 +141,10 @@ pub fn stage_interval_pair(now_ns: u64) -> (IntervalRecorder<StageInterval>, Int
 // Debug without the histograms (they are large): where the interval stands.
 impl<T> std::fmt::Debug for IntervalRecorder<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("IntervalRecorder").field("interval_start_ns", &self.start_ns).field("state", &self.x.state.load(Ordering::Relaxed)).finish()
+        f.debug_struct("IntervalRecorder")
+            .field("interval_start_ns", &self.start_ns)
+            .field("state", &self.x.state.load(Ordering::Relaxed))
+            .finish()
     }
 }
 
@@ -378,7 +388,11 @@ mod tests {
             expected.saturating_record(i % 5000 + 1);
         }
         assert_eq!(total, expected);
-        assert!(intervals.len() >= 2, "the reporter should have collected intervals while the stage ran: {}", intervals.len());
+        assert!(
+            intervals.len() >= 2,
+            "the reporter should have collected intervals while the stage ran: {}",
+            intervals.len()
+        );
         for w in intervals.windows(2) {
             assert_eq!(w[0].1, w[1].0, "intervals must tile: {:?}", w);
         }
@@ -393,7 +407,11 @@ mod tests {
         let mut e2e = t.take_e2e_recorder().unwrap();
         assert!(t.take_e2e_recorder().is_none());
         let cols = t.take_stage_collectors(&[0, 2, STAGE_COUNT + 1]);
-        assert_eq!(cols.iter().map(|c| c.0).collect::<Vec<_>>(), [0, 2], "the stages asked for (an unknown one is left out)");
+        assert_eq!(
+            cols.iter().map(|c| c.0).collect::<Vec<_>>(),
+            [0, 2],
+            "the stages asked for (an unknown one is left out)"
+        );
         assert!(t.take_stage_collectors(&[2]).is_empty(), "a collector is handed out once");
         let e2e_col = t.take_e2e_collector();
         assert!(t.take_e2e_collector().is_none());

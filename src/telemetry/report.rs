@@ -56,7 +56,15 @@ pub struct LatencyJson {
 impl LatencyJson {
     pub fn of(h: &Histogram<u64>) -> Self {
         let p = Percentiles::of(h);
-        LatencyJson { count: p.count, p50_us: p.p50, p90_us: p.p90, p99_us: p.p99, p999_us: p.p999, p9999_us: p.p9999, max_us: p.max }
+        LatencyJson {
+            count: p.count,
+            p50_us: p.p50,
+            p90_us: p.p90,
+            p99_us: p.p99,
+            p999_us: p.p999,
+            p9999_us: p.p9999,
+            max_us: p.max,
+        }
     }
 
     /// A figure by its report.json key (`p99_us`, …).
@@ -88,7 +96,13 @@ pub struct FramesJson {
 
 impl From<&FrameCounts> for FramesJson {
     fn from(f: &FrameCounts) -> Self {
-        FramesJson { captured: f.captured, measured: f.measured, dropped: f.dropped.clone(), dropped_total: f.dropped_total(), accounting_exact: f.balanced() }
+        FramesJson {
+            captured: f.captured,
+            measured: f.measured,
+            dropped: f.dropped.clone(),
+            dropped_total: f.dropped_total(),
+            accounting_exact: f.balanced(),
+        }
     }
 }
 
@@ -157,7 +171,11 @@ impl RunHistograms {
     pub fn from_stage_reports(reports: &[StageReport], e2e_us: Option<&Histogram<u64>>) -> Self {
         let mut stages: Vec<StageHistograms> = reports
             .iter()
-            .map(|r| StageHistograms { name: STAGE_NAMES[r.stage].to_string(), service_us: r.service_us.clone(), wait_us: r.wait_us.clone() })
+            .map(|r| StageHistograms {
+                name: STAGE_NAMES[r.stage].to_string(),
+                service_us: r.service_us.clone(),
+                wait_us: r.wait_us.clone(),
+            })
             .collect();
         stages.sort_by_key(|s| stage_rank(&s.name));
         let mut frame_cpu_us = BTreeMap::new();
@@ -200,7 +218,11 @@ impl RunHistograms {
         if let Some(i) = self.stages.iter().position(|s| s.name == name) {
             return &mut self.stages[i];
         }
-        self.stages.push(StageHistograms { name: name.to_string(), service_us: crate::stages::new_histogram(), wait_us: crate::stages::new_histogram() });
+        self.stages.push(StageHistograms {
+            name: name.to_string(),
+            service_us: crate::stages::new_histogram(),
+            wait_us: crate::stages::new_histogram(),
+        });
         self.stages.last_mut().unwrap()
     }
 }
@@ -221,7 +243,12 @@ pub fn report_json(snap: &Snapshot, h: &RunHistograms, complete: bool, seconds: 
         best_effort: snap.best_effort,
         rt_grants: snap.rt_grants.clone(),
         stages: h.stages.iter().map(|s| (s.name.clone(), LatencyJson::of(&s.service_us))).collect(),
-        queue_wait: h.stages.iter().filter(|s| !s.wait_us.is_empty()).map(|s| (s.name.clone(), LatencyJson::of(&s.wait_us))).collect(),
+        queue_wait: h
+            .stages
+            .iter()
+            .filter(|s| !s.wait_us.is_empty())
+            .map(|s| (s.name.clone(), LatencyJson::of(&s.wait_us)))
+            .collect(),
         e2e: h.e2e_us.as_ref().map(LatencyJson::of).unwrap_or_default(),
         cpu_per_frame: h.frame_cpu_us.iter().map(|(k, h)| (k.clone(), LatencyJson::of(h))).collect(),
     }
@@ -236,13 +263,21 @@ pub fn report_json(snap: &Snapshot, h: &RunHistograms, complete: bool, seconds: 
 pub fn render_text(meta: &ReportJson, h: &RunHistograms) -> String {
     let mut s = String::new();
     let f = &meta.frames;
-    let _ = writeln!(s, "tiltcam latency report — {}", if meta.complete { "end of run" } else { "periodic (the run is still going)" });
+    let _ = writeln!(
+        s,
+        "tiltcam latency report — {}",
+        if meta.complete { "end of run" } else { "periodic (the run is still going)" }
+    );
     let _ = writeln!(s, "source      {}", meta.source);
     let _ = writeln!(s, "duration    {:.1} s", meta.seconds);
     let _ = writeln!(
         s,
         "real-time   {}",
-        if meta.best_effort { "BEST-EFFORT: some real-time request was refused (see the grants below)" } else { "granted as configured" }
+        if meta.best_effort {
+            "BEST-EFFORT: some real-time request was refused (see the grants below)"
+        } else {
+            "granted as configured"
+        }
     );
     let _ = writeln!(
         s,
@@ -264,7 +299,11 @@ pub fn render_text(meta: &ReportJson, h: &RunHistograms) -> String {
     let _ = writeln!(s);
     let row = |s: &mut String, name: &str, h: &Histogram<u64>| {
         let p = LatencyJson::of(h);
-        let _ = writeln!(s, "  {:<14} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}", name, p.count, p.p50_us, p.p90_us, p.p99_us, p.p999_us, p.p9999_us, p.max_us);
+        let _ = writeln!(
+            s,
+            "  {:<14} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}",
+            name, p.count, p.p50_us, p.p90_us, p.p99_us, p.p999_us, p.p9999_us, p.max_us
+        );
     };
     let _ = writeln!(s, "latency, µs        count      p50      p90      p99    p99.9   p99.99      max");
     let _ = writeln!(s, "service time (stage in → out)");
@@ -337,7 +376,8 @@ pub fn fmt_us(v: u64) -> String {
     }
 }
 
-const COLORS: [&str; 10] = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"];
+const COLORS: [&str; 10] =
+    ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"];
 
 /// The percentile plot: x = percentile on the 1/(1−q) log scale (0 %, 90 %,
 /// 99 %, 99.9 %, …), y = latency on a log scale; service time per stage and
@@ -346,7 +386,8 @@ pub fn render_svg(meta: &ReportJson, h: &RunHistograms) -> String {
     let (w, ht) = (1060.0f64, 540.0f64);
     let (ml, mr, mt, mb) = (80.0, 330.0, 64.0, 56.0);
     let (pw, ph) = (w - ml - mr, ht - mt - mb);
-    let mut series: Vec<(String, &Histogram<u64>, bool)> = h.stages.iter().filter(|s| !s.service_us.is_empty()).map(|s| (s.name.clone(), &s.service_us, false)).collect();
+    let mut series: Vec<(String, &Histogram<u64>, bool)> =
+        h.stages.iter().filter(|s| !s.service_us.is_empty()).map(|s| (s.name.clone(), &s.service_us, false)).collect();
     if let Some(e) = h.e2e_us.as_ref().filter(|e| !e.is_empty()) {
         series.push(("e2e (capture → PLC ack)".to_string(), e, true));
     }
@@ -365,7 +406,10 @@ pub fn render_svg(meta: &ReportJson, h: &RunHistograms) -> String {
 
     let mut s = String::new();
     let _ = writeln!(s, r#"<?xml version="1.0" encoding="UTF-8"?>"#);
-    let _ = writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{ht}" viewBox="0 0 {w} {ht}" font-family="DejaVu Sans, Arial, sans-serif" font-size="12">"#);
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{ht}" viewBox="0 0 {w} {ht}" font-family="DejaVu Sans, Arial, sans-serif" font-size="12">"#
+    );
     let _ = writeln!(s, r#"<rect x="0" y="0" width="{w}" height="{ht}" fill="white"/>"#);
     let title = format!(
         "tiltcam latency by percentile — {:.1} s, {} frames captured, {}{}",
@@ -375,12 +419,17 @@ pub fn render_svg(meta: &ReportJson, h: &RunHistograms) -> String {
         if meta.complete { "" } else { " (periodic)" }
     );
     let _ = writeln!(s, r#"<text x="{ml}" y="24" font-size="16" font-weight="bold">{}</text>"#, xml_escape(&title));
-    let _ = writeln!(s, r##"<text x="{ml}" y="44" fill="#444">{}</text>"##, xml_escape(&format!("{} — service time per stage, end to end; both axes logarithmic", meta.source)));
+    let _ = writeln!(
+        s,
+        r##"<text x="{ml}" y="44" fill="#444">{}</text>"##,
+        xml_escape(&format!("{} — service time per stage, end to end; both axes logarithmic", meta.source))
+    );
     // grid and axes
     for d in 0..=xmax {
         let x = xp(d as f64);
         let _ = writeln!(s, r##"<line x1="{x:.1}" y1="{mt}" x2="{x:.1}" y2="{:.1}" stroke="#ddd"/>"##, mt + ph);
-        let _ = writeln!(s, r#"<text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"#, mt + ph + 18.0, pct_label(d));
+        let _ =
+            writeln!(s, r#"<text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"#, mt + ph + 18.0, pct_label(d));
     }
     for d in ylo..=yhi {
         let y = yp(10f64.powi(d));
@@ -388,10 +437,21 @@ pub fn render_svg(meta: &ReportJson, h: &RunHistograms) -> String {
         let _ = writeln!(s, r#"<text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"#, ml - 8.0, y + 4.0, us_label(d));
     }
     let _ = writeln!(s, r##"<rect x="{ml}" y="{mt}" width="{pw:.1}" height="{ph:.1}" fill="none" stroke="#333"/>"##);
-    let _ = writeln!(s, r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">percentile</text>"#, ml + pw / 2.0, ht - 12.0);
-    let _ = writeln!(s, r#"<text x="18" y="{:.1}" text-anchor="middle" transform="rotate(-90 18 {:.1})">latency</text>"#, mt + ph / 2.0, mt + ph / 2.0);
+    let _ =
+        writeln!(s, r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">percentile</text>"#, ml + pw / 2.0, ht - 12.0);
+    let _ = writeln!(
+        s,
+        r#"<text x="18" y="{:.1}" text-anchor="middle" transform="rotate(-90 18 {:.1})">latency</text>"#,
+        mt + ph / 2.0,
+        mt + ph / 2.0
+    );
     if series.is_empty() {
-        let _ = writeln!(s, r##"<text x="{:.1}" y="{:.1}" text-anchor="middle" fill="#a00">no latency samples yet</text>"##, ml + pw / 2.0, mt + ph / 2.0);
+        let _ = writeln!(
+            s,
+            r##"<text x="{:.1}" y="{:.1}" text-anchor="middle" fill="#a00">no latency samples yet</text>"##,
+            ml + pw / 2.0,
+            mt + ph / 2.0
+        );
     }
     // curves
     const STEPS: usize = 240;
@@ -415,7 +475,12 @@ pub fn render_svg(meta: &ReportJson, h: &RunHistograms) -> String {
         let ly = mt + 10.0 + 34.0 * i as f64;
         let lx = ml + pw + 16.0;
         let p = LatencyJson::of(hist);
-        let _ = writeln!(s, r#"<line x1="{lx:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{color}" stroke-width="{}"/>"#, lx + 24.0, if *e2e { 3 } else { 2 });
+        let _ = writeln!(
+            s,
+            r#"<line x1="{lx:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{color}" stroke-width="{}"/>"#,
+            lx + 24.0,
+            if *e2e { 3 } else { 2 }
+        );
         let _ = writeln!(s, r#"<text x="{:.1}" y="{:.1}">{}</text>"#, lx + 32.0, ly + 4.0, xml_escape(name));
         let _ = writeln!(
             s,
@@ -460,7 +525,9 @@ pub struct LoadedReport {
 
 pub fn load_json(dir: &Path) -> Result<ReportJson> {
     let p = dir.join(JSON_FILE);
-    let text = std::fs::read_to_string(&p).with_context(|| format!("{}: cannot read (is {} a report directory from `tiltcam run --report`?)", p.display(), dir.display()))?;
+    let text = std::fs::read_to_string(&p).with_context(|| {
+        format!("{}: cannot read (is {} a report directory from `tiltcam run --report`?)", p.display(), dir.display())
+    })?;
     serde_json::from_str(&text).map_err(|e| anyhow!("{}:{}: {}", p.display(), e.line(), e))
 }
 
@@ -523,12 +590,14 @@ impl Reporter {
     /// run's start on the monotonic clock, `start_wall` the same instant on the
     /// wall clock; `every`: period of the periodic reports (None: only at exit).
     pub fn create(dir: &Path, start_wall: SystemTime, start_ns: u64, every: Option<Duration>) -> Result<Reporter> {
-        std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the report directory", dir.display()))?;
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("{}: cannot create the report directory", dir.display()))?;
         for f in [JSON_FILE, TEXT_FILE, PLOT_FILE] {
             let _ = std::fs::remove_file(dir.join(f));
         }
         let head = hlog::header(start_wall, &[&format!("tiltcam {} latency report: one tag per stage (service time), STAGE.wait (queue wait), e2e (capture -> PLC ack); values in microseconds", env!("CARGO_PKG_VERSION"))]);
-        std::fs::write(dir.join(HLOG_FILE), head).with_context(|| format!("{}: cannot write", dir.join(HLOG_FILE).display()))?;
+        std::fs::write(dir.join(HLOG_FILE), head)
+            .with_context(|| format!("{}: cannot write", dir.join(HLOG_FILE).display()))?;
         let every_ns = every.filter(|d| !d.is_zero()).map(|d| d.as_nanos() as u64);
         Ok(Reporter {
             dir: dir.to_path_buf(),
@@ -551,7 +620,12 @@ impl Reporter {
     /// A stage whose intervals this reporter collects (`None`: a stage known
     /// only from its final histograms).
     pub fn add_stage(&mut self, name: &str, collector: Option<IntervalCollector<StageInterval>>) {
-        self.stages.push(StageSeries { name: name.to_string(), collector, logged: StageInterval::new(), logged_until_ns: self.start_ns });
+        self.stages.push(StageSeries {
+            name: name.to_string(),
+            collector,
+            logged: StageInterval::new(),
+            logged_until_ns: self.start_ns,
+        });
     }
 
     /// The end-to-end intervals (the PLC writer's side).
@@ -561,7 +635,11 @@ impl Reporter {
 
     /// What `RunIntervals::take_stage_collectors` / `take_e2e_collector`
     /// handed out: each stage by its pipeline name, and end to end.
-    pub fn add_collectors(&mut self, stages: Vec<(usize, IntervalCollector<StageInterval>)>, e2e: Option<IntervalCollector<Histogram<u64>>>) {
+    pub fn add_collectors(
+        &mut self,
+        stages: Vec<(usize, IntervalCollector<StageInterval>)>,
+        e2e: Option<IntervalCollector<Histogram<u64>>>,
+    ) {
         for (i, c) in stages {
             let name = STAGE_NAMES.get(i).copied().unwrap_or("stage");
             self.add_stage(name, Some(c));
@@ -596,7 +674,10 @@ impl Reporter {
 
     fn append(&self, bytes: &[u8]) -> Result<()> {
         let p = self.dir.join(HLOG_FILE);
-        let mut f = std::fs::OpenOptions::new().append(true).open(&p).with_context(|| format!("{}: cannot append", p.display()))?;
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&p)
+            .with_context(|| format!("{}: cannot append", p.display()))?;
         f.write_all(bytes).with_context(|| format!("{}: cannot append", p.display()))?;
         Ok(())
     }
@@ -613,7 +694,10 @@ impl Reporter {
                 c.request();
             }
             let t0 = std::time::Instant::now();
-            let all_ready = |r: &Reporter| r.stages.iter().all(|s| s.collector.as_ref().is_none_or(|c| c.is_ready())) && r.e2e.as_ref().is_none_or(|c| c.is_ready());
+            let all_ready = |r: &Reporter| {
+                r.stages.iter().all(|s| s.collector.as_ref().is_none_or(|c| c.is_ready()))
+                    && r.e2e.as_ref().is_none_or(|c| c.is_ready())
+            };
             while !all_ready(self) && t0.elapsed() < HANDOVER_WAIT {
                 std::thread::sleep(Duration::from_millis(1));
             }
@@ -647,7 +731,13 @@ impl Reporter {
             let r = c.take(|d, t0, t1| -> Result<u64> {
                 if !d.is_empty() {
                     let t0 = t0.max(start_ns);
-                    hlog::append_interval(out, E2E_TAG, d, Duration::from_nanos(t0 - start_ns), Duration::from_nanos(t1.saturating_sub(t0)))?;
+                    hlog::append_interval(
+                        out,
+                        E2E_TAG,
+                        d,
+                        Duration::from_nanos(t0 - start_ns),
+                        Duration::from_nanos(t1.saturating_sub(t0)),
+                    )?;
                 }
                 logged.add(d).map_err(|e| anyhow!("e2e: {e:?}"))?;
                 Ok(t1)
@@ -663,7 +753,11 @@ impl Reporter {
     fn logged(&self) -> RunHistograms {
         let mut h = RunHistograms::default();
         for s in &self.stages {
-            h.stages.push(StageHistograms { name: s.name.clone(), service_us: s.logged.service_us.clone(), wait_us: s.logged.wait_us.clone() });
+            h.stages.push(StageHistograms {
+                name: s.name.clone(),
+                service_us: s.logged.service_us.clone(),
+                wait_us: s.logged.wait_us.clone(),
+            });
         }
         h.stages.sort_by_key(|s| stage_rank(&s.name));
         h.e2e_us = self.e2e.as_ref().map(|_| self.e2e_logged.clone());
@@ -702,8 +796,12 @@ impl Reporter {
                 }
             };
             let s = &self.stages[i];
-            let (a, len) = (self.offset(s.logged_until_ns), Duration::from_nanos(now_ns.saturating_sub(s.logged_until_ns)));
-            for (tag, total, logged) in [(st.name.clone(), &st.service_us, &s.logged.service_us), (format!("{}{WAIT_SUFFIX}", st.name), &st.wait_us, &s.logged.wait_us)] {
+            let (a, len) =
+                (self.offset(s.logged_until_ns), Duration::from_nanos(now_ns.saturating_sub(s.logged_until_ns)));
+            for (tag, total, logged) in [
+                (st.name.clone(), &st.service_us, &s.logged.service_us),
+                (format!("{}{WAIT_SUFFIX}", st.name), &st.wait_us, &s.logged.wait_us),
+            ] {
                 let mut rest = total.clone();
                 rest.subtract(logged).map_err(|e| {
                     anyhow!("{tag}: the intervals handed over hold values the final histogram does not ({e:?}): a stage must record into both")
@@ -715,15 +813,28 @@ impl Reporter {
         }
         if let Some(total) = fin.e2e_us.as_ref() {
             let mut rest = total.clone();
-            rest.subtract(&self.e2e_logged).map_err(|e| anyhow!("e2e: the intervals hold values the final histogram does not ({e:?})"))?;
+            rest.subtract(&self.e2e_logged)
+                .map_err(|e| anyhow!("e2e: the intervals hold values the final histogram does not ({e:?})"))?;
             if !rest.is_empty() {
                 let a = self.offset(self.e2e_logged_until_ns);
-                hlog::append_interval(&mut out, E2E_TAG, &rest, a, Duration::from_nanos(now_ns.saturating_sub(self.e2e_logged_until_ns)))?;
+                hlog::append_interval(
+                    &mut out,
+                    E2E_TAG,
+                    &rest,
+                    a,
+                    Duration::from_nanos(now_ns.saturating_sub(self.e2e_logged_until_ns)),
+                )?;
             }
         }
         // CPU per frame goes into the log once, over the whole run (only the final report has it).
         for (kind, h) in &fin.frame_cpu_us {
-            hlog::append_interval(&mut out, &format!("{CPU_PREFIX}{kind}"), h, Duration::ZERO, Duration::from_nanos(now_ns.saturating_sub(self.start_ns)))?;
+            hlog::append_interval(
+                &mut out,
+                &format!("{CPU_PREFIX}{kind}"),
+                h,
+                Duration::ZERO,
+                Duration::from_nanos(now_ns.saturating_sub(self.start_ns)),
+            )?;
         }
         self.append(&out)?;
         let meta = report_json(snap, fin, true, self.offset(now_ns).as_secs_f64(), self.start_wall);
@@ -828,17 +939,34 @@ mod tests {
         let mut frames = FrameCounts { captured: 1000, measured: 990, ..Default::default() };
         frames.dropped.insert("stale".into(), 4);
         frames.dropped.insert("too_few_inliers".into(), 6);
-        Snapshot { source: "unit test".into(), frames, best_effort: true, rt_grants: [("orb".to_string(), "pinned to core 1".to_string())].into() }
+        Snapshot {
+            source: "unit test".into(),
+            frames,
+            best_effort: true,
+            rt_grants: [("orb".to_string(), "pinned to core 1".to_string())].into(),
+        }
     }
 
     fn run() -> RunHistograms {
         RunHistograms {
             stages: vec![
-                StageHistograms { name: "capture".into(), service_us: hist((0..1000).map(|i| 50 + i % 10)), wait_us: crate::stages::new_histogram() },
-                StageHistograms { name: "orb".into(), service_us: hist((0..1000).map(|i| 8000 + i)), wait_us: hist((0..1000).map(|i| 5 + i % 3)) },
+                StageHistograms {
+                    name: "capture".into(),
+                    service_us: hist((0..1000).map(|i| 50 + i % 10)),
+                    wait_us: crate::stages::new_histogram(),
+                },
+                StageHistograms {
+                    name: "orb".into(),
+                    service_us: hist((0..1000).map(|i| 8000 + i)),
+                    wait_us: hist((0..1000).map(|i| 5 + i % 3)),
+                },
             ],
             e2e_us: Some(hist((0..990).map(|i| 13_000 + 3 * i))),
-            frame_cpu_us: [("keyframe".to_string(), hist((0..90).map(|i| 4000 + i))), ("tracked".to_string(), hist((0..900).map(|i| 700 + i % 50)))].into(),
+            frame_cpu_us: [
+                ("keyframe".to_string(), hist((0..90).map(|i| 4000 + i))),
+                ("tracked".to_string(), hist((0..900).map(|i| 700 + i % 50))),
+            ]
+            .into(),
         }
     }
 
@@ -853,7 +981,8 @@ mod tests {
         assert_eq!(meta.frames.dropped_total, 10);
         assert!(meta.frames.accounting_exact);
         // report.json has the documented keys
-        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join(JSON_FILE)).unwrap()).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(JSON_FILE)).unwrap()).unwrap();
         for k in ["p50_us", "p99_us", "p999_us", "max_us", "count"] {
             assert!(v["stages"]["orb"][k].is_u64(), "stages.orb.{k}: {v}");
         }
@@ -872,12 +1001,25 @@ mod tests {
         assert_eq!(back.frame_cpu_us, run().frame_cpu_us);
         assert_eq!(v["cpu_per_frame"]["keyframe"]["count"], 90);
         assert_eq!(v["cpu_per_frame"]["tracked"]["p50_us"], hist([724]).value_at_quantile(0.5));
-        assert!(log.intervals.iter().all(|i| (i.length.as_secs_f64() - 33.3).abs() < 0.01), "one whole-run interval each");
+        assert!(
+            log.intervals.iter().all(|i| (i.length.as_secs_f64() - 33.3).abs() < 0.01),
+            "one whole-run interval each"
+        );
         // text: every percentile column and the accounting
         let text = std::fs::read_to_string(dir.join(TEXT_FILE)).unwrap();
-        assert!(text.contains("p99.99") && text.contains("accounting exact") && text.contains("BEST-EFFORT") && text.contains("dropped stale: 4"), "{text}");
+        assert!(
+            text.contains("p99.99")
+                && text.contains("accounting exact")
+                && text.contains("BEST-EFFORT")
+                && text.contains("dropped stale: 4"),
+            "{text}"
+        );
         let orb_row = text.lines().find(|l| l.trim_start().starts_with("orb ")).unwrap();
-        assert!(text.contains("CPU per frame") && text.lines().any(|l| l.trim_start().starts_with("keyframe") && l.contains(" 90 ")), "{text}");
+        assert!(
+            text.contains("CPU per frame")
+                && text.lines().any(|l| l.trim_start().starts_with("keyframe") && l.contains(" 90 ")),
+            "{text}"
+        );
         assert!(orb_row.split_whitespace().nth(1) == Some("1000"), "{orb_row}");
         // re-rendering from json + hlog gives the same files
         let svg = std::fs::read_to_string(dir.join(PLOT_FILE)).unwrap();

@@ -7,7 +7,9 @@ use std::path::PathBuf;
 /// compiled: a warm target directory shared between clones at different
 /// paths would otherwise point the tests at another checkout.
 pub fn repo() -> PathBuf {
-    std::env::var_os("CARGO_MANIFEST_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
 }
 
 /// A file of the checkout, by its path from the top.
@@ -43,12 +45,23 @@ pub fn csv(v: &[f64]) -> String {
 /// level frames `images` (averaged when several): the command, to run or
 /// to add to.
 #[allow(dead_code)]
-pub fn reference_with_pose(camera: &std::path::Path, images: &[PathBuf], rvec: &[f64; 3], tvec: &[f64; 3], extent: &[f64; 4], out: &std::path::Path) -> std::process::Command {
+pub fn reference_with_pose(
+    camera: &std::path::Path,
+    images: &[PathBuf],
+    rvec: &[f64; 3],
+    tvec: &[f64; 3],
+    extent: &[f64; 4],
+    out: &std::path::Path,
+) -> std::process::Command {
     let mut c = tiltcam();
     c.args(["reference", "--camera"]).arg(camera);
     for i in images {
         c.arg("--image").arg(i);
     }
-    c.arg(format!("--plane-rvec={}", csv(rvec))).arg(format!("--plane-tvec={}", csv(tvec))).arg(format!("--extent={}", csv(extent))).arg("--out").arg(out);
+    c.arg(format!("--plane-rvec={}", csv(rvec)))
+        .arg(format!("--plane-tvec={}", csv(tvec)))
+        .arg(format!("--extent={}", csv(extent)))
+        .arg("--out")
+        .arg(out);
     c
 }

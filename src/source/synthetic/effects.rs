@@ -292,7 +292,9 @@ impl RobotArm {
                 let p = &parts[k];
                 // round shading across a cylinder lit from above
                 let round = (1.0 - across * across).max(0.0).sqrt();
-                let mottle = 1.0 + 0.07 * fbm(uf / (0.6 * r), vf / (0.6 * r), 4, seed) + 0.05 * (vnoise(uf * 0.35, vf * 0.35, seed ^ 0x5eed) - 0.5);
+                let mottle = 1.0
+                    + 0.07 * fbm(uf / (0.6 * r), vf / (0.6 * r), 4, seed)
+                    + 0.05 * (vnoise(uf * 0.35, vf * 0.35, seed ^ 0x5eed) - 0.5);
                 let val = match p.look {
                     Look::Link => {
                         let mut s = paint * (0.5 + 0.5 * round) * mottle;
@@ -351,7 +353,14 @@ pub struct HardFrame {
 impl HardFrame {
     /// The platform still at `tilt`, nominal light, no blur, no noise.
     pub fn plain(tilt: Tilt) -> Self {
-        HardFrame { content: Content::Platform(vec![tilt]), glare: None, arm: None, exposure: Exposure::default(), optics: Optics::default(), sensor: Sensor::default() }
+        HardFrame {
+            content: Content::Platform(vec![tilt]),
+            glare: None,
+            arm: None,
+            exposure: Exposure::default(),
+            optics: Optics::default(),
+            sensor: Sensor::default(),
+        }
     }
 }
 
@@ -404,7 +413,9 @@ fn line_kernel(len: f64, angle_deg: f64) -> Kernel {
         let (x0, y0) = (x.floor(), y.floor());
         let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
         let (ix, iy) = (x0 as i32, y0 as i32);
-        for (du, dv, wt) in [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)] {
+        for (du, dv, wt) in
+            [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)]
+        {
             if wt > 0.0 {
                 *map.entry((ix + du, iy + dv)).or_insert(0.0) += wt;
             }
@@ -422,7 +433,8 @@ fn normalise(mut k: Kernel) -> Kernel {
 /// `dst = src ⊛ kernel`, edges clamped (the scene continues past the view).
 fn convolve(src: &[f32], dst: &mut [f32], w: usize, h: usize, kernel: &Kernel) {
     let reach = kernel.iter().map(|t| t.0.abs().max(t.1.abs())).max().unwrap_or(0) as usize;
-    let offsets: Vec<(isize, f32)> = kernel.iter().map(|&(du, dv, wt)| (dv as isize * w as isize + du as isize, wt)).collect();
+    let offsets: Vec<(isize, f32)> =
+        kernel.iter().map(|&(du, dv, wt)| (dv as isize * w as isize + du as isize, wt)).collect();
     for v in 0..h {
         let inner_v = v >= reach && v + reach < h;
         for u in 0..w {
@@ -474,7 +486,9 @@ pub fn render_hard(renderer: &Renderer, frame: &HardFrame, ws: &mut Workspace, o
             }
         }
         Content::FloorOnly => ws.rad.copy_from_slice(&renderer.floor_radiance()[..n]),
-        Content::CoveredLens { level, leak, seed } => covered_lens(&mut ws.rad, w, h, *level as f32, *leak as f32, *seed),
+        Content::CoveredLens { level, leak, seed } => {
+            covered_lens(&mut ws.rad, w, h, *level as f32, *leak as f32, *seed)
+        }
         Content::Black => unreachable!("handled above"),
     }
     // 2. what is in front of the platform (nothing reaches a covered lens)

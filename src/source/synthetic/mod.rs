@@ -167,28 +167,46 @@ impl SceneConfig {
         }
         let [x0, x1, y0, y1] = self.platform_extent;
         if !(x0 < x1 && y0 < y1) {
-            return Err(format!("scene.platform_extent: expected xmin < xmax and ymin < ymax, got {:?}", self.platform_extent));
+            return Err(format!(
+                "scene.platform_extent: expected xmin < xmax and ymin < ymax, got {:?}",
+                self.platform_extent
+            ));
         }
         if !(self.texel_m >= 1e-4 && self.texel_m <= 0.01) {
             return Err(format!("scene.texel_m: {} m is outside [0.0001, 0.01]", self.texel_m));
         }
         if (x1 - x0).max(y1 - y0) / self.texel_m > 8000.0 {
-            return Err(format!("scene: the platform is over 8000 texels across at texel_m {}; use a coarser texel", self.texel_m));
+            return Err(format!(
+                "scene: the platform is over 8000 texels across at texel_m {}; use a coarser texel",
+                self.texel_m
+            ));
         }
         if self.plane_tvec[2] <= 0.0 {
-            return Err(format!("scene.plane_tvec: the platform must be in front of the camera (tz > 0), got {}", self.plane_tvec[2]));
+            return Err(format!(
+                "scene.plane_tvec: the platform must be in front of the camera (tz > 0), got {}",
+                self.plane_tvec[2]
+            ));
         }
         if !(self.platform_thickness_m >= 0.0 && self.floor_depth_m > self.platform_thickness_m) {
-            return Err(format!("scene: need 0 <= platform_thickness_m ({}) < floor_depth_m ({})", self.platform_thickness_m, self.floor_depth_m));
+            return Err(format!(
+                "scene: need 0 <= platform_thickness_m ({}) < floor_depth_m ({})",
+                self.platform_thickness_m, self.floor_depth_m
+            ));
         }
         if !(self.texture_blur_m >= 0.0 && self.texture_blur_m <= 0.01) {
             return Err(format!("scene.texture_blur_m: {} m is outside [0, 0.01]", self.texture_blur_m));
         }
         let l = &self.lighting;
-        if !(l.gain > 0.0 && l.gain.is_finite() && l.offset.is_finite() && (0.0..1.0).contains(&l.vignetting) && (0.0..=1.0).contains(&l.ambient)) {
+        if !(l.gain > 0.0
+            && l.gain.is_finite()
+            && l.offset.is_finite()
+            && (0.0..1.0).contains(&l.vignetting)
+            && (0.0..=1.0).contains(&l.ambient))
+        {
             return Err("scene.lighting: need gain > 0, 0 <= vignetting < 1, 0 <= ambient <= 1".into());
         }
-        if !(l.gain_period_s > 0.0 && l.offset_period_s > 0.0 && l.gain_swing.abs() < 1.0 && l.offset_swing.is_finite()) {
+        if !(l.gain_period_s > 0.0 && l.offset_period_s > 0.0 && l.gain_swing.abs() < 1.0 && l.offset_swing.is_finite())
+        {
             return Err("scene.lighting: need periods > 0 and |gain_swing| < 1".into());
         }
         if l.light_dir.iter().all(|v| *v == 0.0) || l.light_dir.iter().any(|v| !v.is_finite()) {
@@ -213,7 +231,12 @@ impl SceneConfig {
 
 /// Level pose (rvec, tvec) of a camera looking at the platform origin; see
 /// [`SceneConfig::from_view`].
-pub fn level_pose_from_view(distance_m: f64, off_normal_deg: f64, azimuth_deg: f64, roll_deg: f64) -> ([f64; 3], [f64; 3]) {
+pub fn level_pose_from_view(
+    distance_m: f64,
+    off_normal_deg: f64,
+    azimuth_deg: f64,
+    roll_deg: f64,
+) -> ([f64; 3], [f64; 3]) {
     let (a, b, r) = (off_normal_deg.to_radians(), azimuth_deg.to_radians(), roll_deg.to_radians());
     // camera centre in the platform frame
     let c = Vector3::new(a.sin() * b.sin(), -a.sin() * b.cos(), a.cos()) * distance_m;
@@ -325,7 +348,11 @@ impl SyntheticSource {
     }
 
     /// A synthetic camera on an existing renderer (share one between sources).
-    pub fn with_renderer(renderer: Arc<Renderer>, profile: TiltProfile, opts: SyntheticOptions) -> Result<Self, SourceError> {
+    pub fn with_renderer(
+        renderer: Arc<Renderer>,
+        profile: TiltProfile,
+        opts: SyntheticOptions,
+    ) -> Result<Self, SourceError> {
         if !(opts.fps.is_finite() && opts.fps > 0.0 && opts.fps <= 10_000.0) {
             return Err(SourceError::Other(format!("synthetic: fps must be in (0, 10000], got {}", opts.fps)));
         }
@@ -360,7 +387,14 @@ impl SyntheticSource {
                         let p = renderer.frame_params(tl, t, index, sigma, seed);
                         renderer.render(&p, &mut pixels);
                     }
-                    let truth = Truth { known: 1, expect_invalid: covered as u8, _pad: [0; 6], tilt_x_deg: tl.tilt_x_deg, tilt_y_deg: tl.tilt_y_deg, yaw_deg: tl.yaw_deg };
+                    let truth = Truth {
+                        known: 1,
+                        expect_invalid: covered as u8,
+                        _pad: [0; 6],
+                        tilt_x_deg: tl.tilt_x_deg,
+                        tilt_y_deg: tl.tilt_y_deg,
+                        yaw_deg: tl.yaw_deg,
+                    };
                     if full_tx.send(Rendered { index, truth, pixels }).is_err() {
                         break;
                     }

@@ -26,7 +26,11 @@ fn lerp(a: Tilt, b: Tilt, s: f64) -> Tilt {
 #[inline]
 fn sines(amp: Tilt, w: f64, t: f64, phase_deg: [f64; 3]) -> Tilt {
     let p = phase_deg.map(f64::to_radians);
-    tilt(amp.tilt_x_deg * (w * t + p[0]).sin(), amp.tilt_y_deg * (w * t + p[1]).sin(), amp.yaw_deg * (w * t + p[2]).sin())
+    tilt(
+        amp.tilt_x_deg * (w * t + p[0]).sin(),
+        amp.tilt_y_deg * (w * t + p[1]).sin(),
+        amp.yaw_deg * (w * t + p[2]).sin(),
+    )
 }
 
 /// One piece of the script; it starts from the tilt the previous piece ended on.
@@ -72,7 +76,10 @@ impl Segment {
                 let w = std::f64::consts::TAU / period_s.max(1e-9);
                 let now = sines(amplitude, w, t, phase_deg);
                 let at0 = sines(amplitude, w, 0.0, phase_deg);
-                add(from, tilt(now.tilt_x_deg - at0.tilt_x_deg, now.tilt_y_deg - at0.tilt_y_deg, now.yaw_deg - at0.yaw_deg))
+                add(
+                    from,
+                    tilt(now.tilt_x_deg - at0.tilt_x_deg, now.tilt_y_deg - at0.tilt_y_deg, now.yaw_deg - at0.yaw_deg),
+                )
             }
             Segment::Vibration { amplitude, freq_hz, duration_s } => {
                 // x: sin, y: cos (90 deg apart), faded in and out over two
@@ -84,7 +91,14 @@ impl Segment {
                     x * x * (3.0 - 2.0 * x)
                 };
                 let env = s(t / ramp) * s((duration_s - t) / ramp);
-                add(from, tilt(env * amplitude.tilt_x_deg * wt.sin(), env * amplitude.tilt_y_deg * wt.cos(), env * amplitude.yaw_deg * wt.sin()))
+                add(
+                    from,
+                    tilt(
+                        env * amplitude.tilt_x_deg * wt.sin(),
+                        env * amplitude.tilt_y_deg * wt.cos(),
+                        env * amplitude.yaw_deg * wt.sin(),
+                    ),
+                )
             }
         }
     }
@@ -231,8 +245,20 @@ impl TiltProfile {
             .sine(tilt(5.0, 5.0, 0.0), 4.0, [0.0, 90.0, 0.0], 4.0) // – 27.5: a cone, 5° about level
             .ramp(z, 1.0) // – 28.5
             .vibration(tilt(0.03, 0.03, 0.0), 12.0, 1.5) // – 30.0
-            .overlay(Overlay { start_s: 8.5, end_s: 9.5, amplitude: tilt(0.02, 0.02, 0.0), freq_hz: 9.0, phase_deg: [0.0, 90.0, 0.0] })
-            .overlay(Overlay { start_s: 0.0, end_s: 30.0, amplitude: tilt(0.0, 0.0, 0.3), freq_hz: 1.0 / 30.0, phase_deg: [0.0; 3] })
+            .overlay(Overlay {
+                start_s: 8.5,
+                end_s: 9.5,
+                amplitude: tilt(0.02, 0.02, 0.0),
+                freq_hz: 9.0,
+                phase_deg: [0.0, 90.0, 0.0],
+            })
+            .overlay(Overlay {
+                start_s: 0.0,
+                end_s: 30.0,
+                amplitude: tilt(0.0, 0.0, 0.3),
+                freq_hz: 1.0 / 30.0,
+                phase_deg: [0.0; 3],
+            })
             .repeating(true)
     }
 }
@@ -242,7 +268,9 @@ mod tests {
     use super::*;
 
     fn close(a: Tilt, b: Tilt, tol: f64) -> bool {
-        (a.tilt_x_deg - b.tilt_x_deg).abs() < tol && (a.tilt_y_deg - b.tilt_y_deg).abs() < tol && (a.yaw_deg - b.yaw_deg).abs() < tol
+        (a.tilt_x_deg - b.tilt_x_deg).abs() < tol
+            && (a.tilt_y_deg - b.tilt_y_deg).abs() < tol
+            && (a.yaw_deg - b.yaw_deg).abs() < tol
     }
 
     #[test]

@@ -90,7 +90,12 @@ impl Renderer {
     /// As `new`, but an invalid scene or camera is an error naming the field.
     pub fn try_new(cam: &CameraModel, scene: &SceneConfig) -> Result<Renderer, String> {
         scene.validate()?;
-        if cam.width == 0 || cam.height == 0 || cam.width > 16384 || cam.height > 16384 || !(cam.fx > 0.0 && cam.fy > 0.0) {
+        if cam.width == 0
+            || cam.height == 0
+            || cam.width > 16384
+            || cam.height > 16384
+            || !(cam.fx > 0.0 && cam.fy > 0.0)
+        {
             return Err(format!("camera: unusable model {}x{} fx {} fy {}", cam.width, cam.height, cam.fx, cam.fy));
         }
         Ok(Self::build(cam, scene))
@@ -125,9 +130,8 @@ impl Renderer {
         let background = floor_radiance(cam, scene, &r_ref, &t_ref, &rays);
 
         // Unit-variance Gaussian by inverse CDF at the table's quantiles.
-        let mut gauss: Vec<f32> = (0..NOISE_TABLE)
-            .map(|i| inverse_normal_cdf((i as f64 + 0.5) / NOISE_TABLE as f64) as f32)
-            .collect();
+        let mut gauss: Vec<f32> =
+            (0..NOISE_TABLE).map(|i| inverse_normal_cdf((i as f64 + 0.5) / NOISE_TABLE as f64) as f32).collect();
         let var = gauss.iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>() / NOISE_TABLE as f64;
         let k = (1.0 / var.sqrt()) as f32;
         gauss.iter_mut().for_each(|g| *g *= k);
@@ -138,7 +142,21 @@ impl Renderer {
             .fold(1.0f64, f64::max);
         let vig_k = (scene.lighting.vignetting / rc2) as f32;
 
-        Renderer { cam: *cam, scene: scene.clone(), w, h, r_ref, t_ref, pivot, rays, background, top, side, gauss, vig_k }
+        Renderer {
+            cam: *cam,
+            scene: scene.clone(),
+            w,
+            h,
+            r_ref,
+            t_ref,
+            pivot,
+            rays,
+            background,
+            top,
+            side,
+            gauss,
+            vig_k,
+        }
     }
 
     pub fn width(&self) -> u32 {
@@ -178,7 +196,13 @@ impl Renderer {
         let frames = frames.max(1);
         let mut sum = vec![0u32; out.len()];
         for k in 0..frames as u64 {
-            let p = FrameParams { tilt: Tilt::default(), gain: 1.0, offset: 0.0, noise_sigma, noise_seed: frame_seed(seed, u64::MAX - k) };
+            let p = FrameParams {
+                tilt: Tilt::default(),
+                gain: 1.0,
+                offset: 0.0,
+                noise_sigma,
+                noise_seed: frame_seed(seed, u64::MAX - k),
+            };
             self.render(&p, out);
             sum.iter_mut().zip(out.iter()).for_each(|(s, &v)| *s += v as u32);
         }
@@ -312,7 +336,8 @@ impl Renderer {
                 let g = Matrix3::from_columns(&[along, c3, fixed * fv + t_t]);
                 let Some(hinv) = g.try_inverse() else { continue };
                 // eu = (sign*(q - origin) + off)/tau, ev = -z/tau
-                let tm = Matrix3::new(sign / tau, 0.0, (off - sign * origin) / tau, 0.0, -1.0 / tau, 0.0, 0.0, 0.0, 1.0);
+                let tm =
+                    Matrix3::new(sign / tau, 0.0, (off - sign * origin) / tau, 0.0, -1.0 / tau, 0.0, 0.0, 0.0, 1.0);
                 // pixel box of the face: its corners and edge midpoints,
                 // projected with distortion, grown for the lines' curvature
                 let mut bb = [f32::MAX, f32::MIN, f32::MAX, f32::MIN];
@@ -322,14 +347,23 @@ impl Renderer {
                         let pc = along * (origin + sign * q * len) + c3 * z + fixed * fv + t_t;
                         match self.cam.project_distorted(&pc) {
                             Some(px) => {
-                                bb = [bb[0].min(px.x as f32), bb[1].max(px.x as f32), bb[2].min(px.y as f32), bb[3].max(px.y as f32)];
+                                bb = [
+                                    bb[0].min(px.x as f32),
+                                    bb[1].max(px.x as f32),
+                                    bb[2].min(px.y as f32),
+                                    bb[3].max(px.y as f32),
+                                ];
                             }
                             None => all_in_front = false,
                         }
                     }
                 }
                 let grow = 6.0 + 0.05 * (bb[1] - bb[0]).max(bb[3] - bb[2]);
-                let bbox = if all_in_front { [bb[0] - grow, bb[1] + grow, bb[2] - grow, bb[3] + grow] } else { [f32::MIN, f32::MAX, f32::MIN, f32::MAX] };
+                let bbox = if all_in_front {
+                    [bb[0] - grow, bb[1] + grow, bb[2] - grow, bb[3] + grow]
+                } else {
+                    [f32::MIN, f32::MAX, f32::MIN, f32::MAX]
+                };
                 faces[nf] = Face {
                     bbox,
                     h: to_f32(&(tm * hinv)),
@@ -360,7 +394,8 @@ impl Renderer {
         // vignetting, noise), then the per-pixel shading pass.
         const B: usize = 64;
         let (mut exb, mut eyb, mut wzb, mut mulb, mut addb) = ([0f32; B], [0f32; B], [0f32; B], [0f32; B], [0f32; B]);
-        let ok = |ex: f32, ey: f32, wz: f32| wz > 0.0 && ex > margin && ex < tw - margin && ey > margin && ey < th - margin;
+        let ok =
+            |ex: f32, ey: f32, wz: f32| wz > 0.0 && ex > margin && ex < tw - margin && ey > margin && ey < th - margin;
         for v in 0..self.h {
             let dv = v as f32 - cy;
             let dv2 = dv * dv;
@@ -441,7 +476,18 @@ impl Renderer {
 
     #[allow(clippy::too_many_arguments)]
     #[cold]
-    fn edge_pixel(&self, i: usize, u: usize, v: usize, hm: &[f32; 9], ex: f32, ey: f32, iw: f32, shade: f32, faces: &[Face]) -> f32 {
+    fn edge_pixel(
+        &self,
+        i: usize,
+        u: usize,
+        v: usize,
+        hm: &[f32; 9],
+        ex: f32,
+        ey: f32,
+        iw: f32,
+        shade: f32,
+        faces: &[Face],
+    ) -> f32 {
         let (tw, th) = (self.top.width as f32, self.top.height as f32);
         let j = self.ray_jacobian(i, u, v);
         let gx = Self::grad_len(hm, 0, ex, iw, &j);
@@ -527,7 +573,13 @@ pub fn frame_seed(seed: u64, index: u64) -> u64 {
 }
 
 /// Static floor radiance per pixel, 2x2 supersampled.
-fn floor_radiance(cam: &CameraModel, scene: &SceneConfig, r_ref: &Rotation3<f64>, t_ref: &Vector3<f64>, rays: &[[f32; 2]]) -> Vec<f32> {
+fn floor_radiance(
+    cam: &CameraModel,
+    scene: &SceneConfig,
+    r_ref: &Rotation3<f64>,
+    t_ref: &Vector3<f64>,
+    rays: &[[f32; 2]],
+) -> Vec<f32> {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let c = -(r_ref.inverse() * t_ref);
     let rt = r_ref.inverse();
@@ -580,18 +632,40 @@ fn floor_radiance(cam: &CameraModel, scene: &SceneConfig, r_ref: &Rotation3<f64>
 /// relative error < 1.2e-9), for the noise table.
 #[allow(clippy::excessive_precision)]
 fn inverse_normal_cdf(p: f64) -> f64 {
-    const A: [f64; 6] = [-3.969683028665376e+01, 2.209460984245205e+02, -2.759285104469687e+02, 1.383577518672690e+02, -3.066479806614716e+01, 2.506628277459239e+00];
-    const B: [f64; 5] = [-5.447609879822406e+01, 1.615858368580409e+02, -1.556989798598866e+02, 6.680131188771972e+01, -1.328068155288572e+01];
-    const C: [f64; 6] = [-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e+00, -2.549732539343734e+00, 4.374664141464968e+00, 2.938163982698783e+00];
+    const A: [f64; 6] = [
+        -3.969683028665376e+01,
+        2.209460984245205e+02,
+        -2.759285104469687e+02,
+        1.383577518672690e+02,
+        -3.066479806614716e+01,
+        2.506628277459239e+00,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e+01,
+        1.615858368580409e+02,
+        -1.556989798598866e+02,
+        6.680131188771972e+01,
+        -1.328068155288572e+01,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-03,
+        -3.223964580411365e-01,
+        -2.400758277161838e+00,
+        -2.549732539343734e+00,
+        4.374664141464968e+00,
+        2.938163982698783e+00,
+    ];
     const D: [f64; 4] = [7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e+00, 3.754408661907416e+00];
     let pl = 0.02425;
     if p < pl {
         let q = (-2.0 * p.ln()).sqrt();
-        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5]) / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
     } else if p <= 1.0 - pl {
         let q = p - 0.5;
         let r = q * q;
-        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
     } else {
         -inverse_normal_cdf(1.0 - p)
     }

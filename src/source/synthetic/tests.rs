@@ -5,7 +5,15 @@ use crate::geometry::tilt::Tilt;
 fn small_camera() -> CameraModel {
     let c = CameraModel::study();
     let s = 0.25;
-    CameraModel { width: 176, height: 99, fx: c.fx * s, fy: c.fy * s, cx: (c.cx + 0.5) * s - 0.5, cy: (c.cy + 0.5) * s - 0.5, dist: c.dist }
+    CameraModel {
+        width: 176,
+        height: 99,
+        fx: c.fx * s,
+        fy: c.fy * s,
+        cx: (c.cx + 0.5) * s - 0.5,
+        cy: (c.cy + 0.5) * s - 0.5,
+        dist: c.dist,
+    }
 }
 
 fn coarse_scene() -> SceneConfig {
@@ -76,7 +84,10 @@ fn bolt_sockets_appear_where_the_distorted_camera_projects_them() {
             let centre = at(0, 0);
             // the head around the socket (about 3.5 mm = 3 px out) is bright
             let ring = [(3, 0), (-3, 0), (0, 3), (0, -3)].iter().map(|&(a, b)| at(a, b)).sum::<i32>() / 4;
-            assert!(centre < 80 && ring > centre + 40, "bolt ({bx},{by}) at tilt {t:?}: centre {centre}, ring {ring}, pixel ({u},{v})");
+            assert!(
+                centre < 80 && ring > centre + 40,
+                "bolt ({bx},{by}) at tilt {t:?}: centre {centre}, ring {ring}, pixel ({u},{v})"
+            );
             seen += 1;
         }
         assert!(seen >= 4, "only {seen} bolts in view");
@@ -110,7 +121,8 @@ fn noise_has_the_requested_sigma() {
     let p = FrameParams { tilt: Tilt::default(), gain: 1.0, offset: 0.0, noise_sigma: 0.0, noise_seed: 3 };
     r.render(&p, &mut a);
     r.render(&FrameParams { noise_sigma: 2.0, ..p }, &mut b);
-    let d: Vec<f64> = a.iter().zip(&b).filter(|(x, _)| **x > 10 && **x < 245).map(|(x, y)| *y as f64 - *x as f64).collect();
+    let d: Vec<f64> =
+        a.iter().zip(&b).filter(|(x, _)| **x > 10 && **x < 245).map(|(x, y)| *y as f64 - *x as f64).collect();
     let mean = d.iter().sum::<f64>() / d.len() as f64;
     let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
     // sigma 2 noise plus the rounding of both images (2 x 1/12 variance)
@@ -124,7 +136,13 @@ fn platform_fills_most_of_the_view_at_every_tilt() {
     let r = Renderer::new(&cam, &SceneConfig { texel_m: 0.002, ..SceneConfig::default() });
     let level = r.platform_fraction(&Tilt::default());
     assert!((0.5..0.85).contains(&level), "level platform covers {level}");
-    for t in [tilt(10.0, 0.0, 0.0), tilt(-10.0, 0.0, 0.0), tilt(0.0, 10.0, 0.0), tilt(0.0, -10.0, 0.0), tilt(10.0, 10.0, 0.0)] {
+    for t in [
+        tilt(10.0, 0.0, 0.0),
+        tilt(-10.0, 0.0, 0.0),
+        tilt(0.0, 10.0, 0.0),
+        tilt(0.0, -10.0, 0.0),
+        tilt(10.0, 10.0, 0.0),
+    ] {
         let f = r.platform_fraction(&t);
         assert!(f > 0.45, "tilt {t:?}: platform covers only {f}");
     }
@@ -205,7 +223,10 @@ fn synthetic_source_delivers_frames_with_truth_on_time() {
                 let want = profile.at(m.source_seq as f64 / fps);
                 assert_eq!(m.truth.known, 1);
                 assert_eq!(m.truth.expect_invalid, 0);
-                assert_eq!((m.truth.tilt_x_deg, m.truth.tilt_y_deg, m.truth.yaw_deg), (want.tilt_x_deg, want.tilt_y_deg, want.yaw_deg));
+                assert_eq!(
+                    (m.truth.tilt_x_deg, m.truth.tilt_y_deg, m.truth.yaw_deg),
+                    (want.tilt_x_deg, want.tilt_y_deg, want.yaw_deg)
+                );
                 if let Some(p) = last {
                     assert!(m.source_seq > p.source_seq, "sequence must increase");
                     assert!(m.t_capture_ns > p.t_capture_ns, "capture times must increase");
@@ -294,7 +315,11 @@ fn render_cost_report() {
         r.render(&p, &mut img);
         best = best.min(s.elapsed().as_secs_f64());
     }
-    eprintln!("render 704x396: mean {:.2} ms/frame, best {:.2} ms", t0.elapsed().as_secs_f64() * 1e3 / n as f64, best * 1e3);
+    eprintln!(
+        "render 704x396: mean {:.2} ms/frame, best {:.2} ms",
+        t0.elapsed().as_secs_f64() * 1e3 / n as f64,
+        best * 1e3
+    );
 }
 
 #[test]
@@ -304,7 +329,17 @@ fn invalid_scenes_are_refused_by_field() {
     assert!(e.starts_with("scene.texel_m"), "{e}");
     let bad = SceneConfig { platform_extent: [0.2, -0.2, -0.1, 0.1], ..SceneConfig::default() };
     assert!(bad.validate().unwrap_err().starts_with("scene.platform_extent"));
-    let e = SyntheticSource::new(CameraModel::study(), SceneConfig::default(), TiltProfile::static_level(), 0.0, 2.0, 1, None).err().unwrap();
+    let e = SyntheticSource::new(
+        CameraModel::study(),
+        SceneConfig::default(),
+        TiltProfile::static_level(),
+        0.0,
+        2.0,
+        1,
+        None,
+    )
+    .err()
+    .unwrap();
     assert!(e.to_string().contains("fps"), "{e}");
     assert!(SceneConfig::default().validate().is_ok());
 }
@@ -341,10 +376,18 @@ fn black_frame_is_black_and_saturated_frame_clips() {
     let r = Renderer::new(&cam, &coarse_scene());
     let mut ws = Workspace::new(176, 99);
     let mut img = vec![7u8; 176 * 99];
-    let black = HardFrame { content: Content::Black, sensor: Sensor { noise_sigma: 4.0, noise_seed: 1 }, ..HardFrame::plain(Tilt::default()) };
+    let black = HardFrame {
+        content: Content::Black,
+        sensor: Sensor { noise_sigma: 4.0, noise_seed: 1 },
+        ..HardFrame::plain(Tilt::default())
+    };
     render_hard(&r, &black, &mut ws, &mut img);
     assert!(img.iter().all(|&p| p == 0), "a black frame has a non-zero pixel");
-    let over = HardFrame { exposure: Exposure { gain: 15.0, ..Exposure::default() }, sensor: Sensor { noise_sigma: 2.0, noise_seed: 1 }, ..HardFrame::plain(Tilt::default()) };
+    let over = HardFrame {
+        exposure: Exposure { gain: 15.0, ..Exposure::default() },
+        sensor: Sensor { noise_sigma: 2.0, noise_seed: 1 },
+        ..HardFrame::plain(Tilt::default())
+    };
     render_hard(&r, &over, &mut ws, &mut img);
     let clipped = img.iter().filter(|&&p| p == 255).count() as f64 / img.len() as f64;
     assert!(clipped > 0.9, "15x overexposed: only {clipped:.3} of the pixels clip");
@@ -362,7 +405,12 @@ fn gain_and_offset_are_applied_to_the_radiance() {
     let f = HardFrame { exposure: Exposure { gain: 0.6, offset: 12.0, ..Exposure::default() }, ..HardFrame::plain(t) };
     render_hard(&r, &f, &mut ws, &mut b);
     // b = 0.6 a + 12 up to the rounding of both images (a is rounded once, b once)
-    let worst = a.iter().zip(&b).filter(|(x, _)| **x < 250).map(|(x, y)| (0.6 * *x as f64 + 12.0 - *y as f64).abs()).fold(0.0, f64::max);
+    let worst = a
+        .iter()
+        .zip(&b)
+        .filter(|(x, _)| **x < 250)
+        .map(|(x, y)| (0.6 * *x as f64 + 12.0 - *y as f64).abs())
+        .fold(0.0, f64::max);
     assert!(worst <= 0.5 * 0.6 + 0.5 + 1e-9, "gain 0.6 offset 12: worst deviation {worst} gray levels");
     // extra vignetting darkens the corners, not the principal point
     let v = HardFrame { exposure: Exposure { vignetting: 0.4, ..Exposure::default() }, ..HardFrame::plain(t) };
@@ -370,8 +418,12 @@ fn gain_and_offset_are_applied_to_the_radiance() {
     let (cu, cv) = (cam.cx.round() as usize, cam.cy.round() as usize);
     let centre = cv * 176 + cu;
     assert!((a[centre] as i32 - b[centre] as i32).abs() <= 1);
-    let corner_ratio = (b[0] as f64 + b[175] as f64 + b[98 * 176] as f64 + b[n - 1] as f64) / (a[0] as f64 + a[175] as f64 + a[98 * 176] as f64 + a[n - 1] as f64);
-    assert!((0.55..0.7).contains(&corner_ratio), "corners kept {corner_ratio} of their light with 40 % extra vignetting");
+    let corner_ratio = (b[0] as f64 + b[175] as f64 + b[98 * 176] as f64 + b[n - 1] as f64)
+        / (a[0] as f64 + a[175] as f64 + a[98 * 176] as f64 + a[n - 1] as f64);
+    assert!(
+        (0.55..0.7).contains(&corner_ratio),
+        "corners kept {corner_ratio} of their light with 40 % extra vignetting"
+    );
 }
 
 #[test]
@@ -401,7 +453,10 @@ fn robot_arm_covers_the_requested_share_and_only_that() {
     // sized on the platform instead: hides the requested share of it
     let mut arm = RobotArm::reaching(&mut SmallRng::seed_from_u64(9), w, h, [352.0, 200.0]);
     let hidden = arm.fit(0.6, w, h, Some(&mask));
-    assert!((hidden - 0.6).abs() < 0.01 && (arm.coverage(w, h, Some(&mask), 1) - hidden).abs() < 1e-9, "hidden {hidden}");
+    assert!(
+        (hidden - 0.6).abs() < 0.01 && (arm.coverage(w, h, Some(&mask), 1) - hidden).abs() < 1e-9,
+        "hidden {hidden}"
+    );
 }
 
 #[test]
@@ -412,18 +467,31 @@ fn blur_comes_before_the_noise_and_glare_saturates_through_it() {
     let n = 176 * 99;
     let t = Tilt::default();
     let (mut sharp, mut soft, mut noisy) = (vec![0u8; n], vec![0u8; n], vec![0u8; n]);
-    let blurred = HardFrame { optics: Optics { defocus_px: 2.0, motion_px: 3.0, motion_angle_deg: 30.0 }, ..HardFrame::plain(t) };
+    let blurred =
+        HardFrame { optics: Optics { defocus_px: 2.0, motion_px: 3.0, motion_angle_deg: 30.0 }, ..HardFrame::plain(t) };
     render_hard(&r, &HardFrame::plain(t), &mut ws, &mut sharp);
     render_hard(&r, &blurred, &mut ws, &mut soft);
-    let grad = |img: &[u8]| mean_sd((1..n).filter(|i| i % 176 != 0).map(|i| (img[i] as f64 - img[i - 1] as f64).abs())).0;
+    let grad =
+        |img: &[u8]| mean_sd((1..n).filter(|i| i % 176 != 0).map(|i| (img[i] as f64 - img[i - 1] as f64).abs())).0;
     assert!(grad(&soft) < 0.6 * grad(&sharp), "blur did not soften: {} vs {}", grad(&soft), grad(&sharp));
     // the noise added after the blur keeps its full sigma
-    render_hard(&r, &HardFrame { sensor: Sensor { noise_sigma: 3.0, noise_seed: 5 }, ..blurred.clone() }, &mut ws, &mut noisy);
-    let (m, sd) = mean_sd(soft.iter().zip(&noisy).filter(|(a, _)| **a > 12 && **a < 243).map(|(a, b)| *b as f64 - *a as f64));
+    render_hard(
+        &r,
+        &HardFrame { sensor: Sensor { noise_sigma: 3.0, noise_seed: 5 }, ..blurred.clone() },
+        &mut ws,
+        &mut noisy,
+    );
+    let (m, sd) =
+        mean_sd(soft.iter().zip(&noisy).filter(|(a, _)| **a > 12 && **a < 243).map(|(a, b)| *b as f64 - *a as f64));
     assert!(m.abs() < 0.1 && (sd - (9.0f64 + 2.0 / 12.0).sqrt()).abs() < 0.15, "noise after blur: mean {m}, sd {sd}");
     // a glare well above full scale stays saturated in its core through the blur
     let glare = Glare { centre: [88.0, 50.0], sigma_px: 4.0, aspect: 0.6, angle_deg: 20.0, peak: 500.0 };
-    render_hard(&r, &HardFrame { glare: Some(glare), sensor: Sensor { noise_sigma: 3.0, noise_seed: 5 }, ..blurred }, &mut ws, &mut noisy);
+    render_hard(
+        &r,
+        &HardFrame { glare: Some(glare), sensor: Sensor { noise_sigma: 3.0, noise_seed: 5 }, ..blurred },
+        &mut ws,
+        &mut noisy,
+    );
     assert!((-1i32..=1).all(|d| noisy[50 * 176 + (88 + d) as usize] == 255), "glare core is not saturated");
     assert!(noisy[50 * 176 + 88 + 40] < 250, "glare reaches 40 px out");
 }
@@ -442,22 +510,36 @@ fn vibration_averages_the_exposure_and_a_covered_lens_shows_nothing() {
     assert!(still.iter().zip(&same).all(|(a, b)| (*a as i32 - *b as i32).abs() <= 1));
     // vibrating +-1 deg about it blurs the platform but leaves the floor
     let sub = vec![tilt(4.0, 1.0, 0.0), tilt(2.0, 1.0, 0.0), tilt(3.0, 2.0, 0.0), tilt(3.0, 0.0, 0.0)];
-    render_hard(&r, &HardFrame { content: Content::Platform(sub.clone()), ..HardFrame::plain(t) }, &mut ws, &mut shaken);
+    render_hard(
+        &r,
+        &HardFrame { content: Content::Platform(sub.clone()), ..HardFrame::plain(t) },
+        &mut ws,
+        &mut shaken,
+    );
     // the floor: 6 px (past the slab's sides) from where the platform is at any sub-tilt
     let masks: Vec<Vec<bool>> = sub.iter().map(|s| r.platform_mask(s)).collect();
     let near = |i: usize| {
         let (u, v) = ((i % 176) as i64, (i / 176) as i64);
-        (-6i64..=6).any(|dv| (-6i64..=6).any(|du| {
-            let (uu, vv) = (u + du, v + dv);
-            (0..176).contains(&uu) && (0..99).contains(&vv) && masks.iter().any(|m| m[(vv * 176 + uu) as usize])
-        }))
+        (-6i64..=6).any(|dv| {
+            (-6i64..=6).any(|du| {
+                let (uu, vv) = (u + du, v + dv);
+                (0..176).contains(&uu) && (0..99).contains(&vv) && masks.iter().any(|m| m[(vv * 176 + uu) as usize])
+            })
+        })
     };
     let inside = r.platform_mask(&t);
     let on_platform = mean_sd((0..n).filter(|&i| inside[i]).map(|i| (still[i] as f64 - shaken[i] as f64).abs())).0;
     let floor_changed = (0..n).filter(|&i| !near(i)).filter(|&i| still[i] != shaken[i]).count();
-    assert!(on_platform > 0.3 && floor_changed == 0, "vibration changed the platform by {on_platform} gray levels on average and {floor_changed} floor pixels");
+    assert!(
+        on_platform > 0.3 && floor_changed == 0,
+        "vibration changed the platform by {on_platform} gray levels on average and {floor_changed} floor pixels"
+    );
     // a covered lens: dark, no edges, just noise
-    let cover = HardFrame { content: Content::CoveredLens { level: 8.0, leak: 10.0, seed: 3 }, sensor: Sensor { noise_sigma: 2.0, noise_seed: 2 }, ..HardFrame::plain(t) };
+    let cover = HardFrame {
+        content: Content::CoveredLens { level: 8.0, leak: 10.0, seed: 3 },
+        sensor: Sensor { noise_sigma: 2.0, noise_seed: 2 },
+        ..HardFrame::plain(t)
+    };
     render_hard(&r, &cover, &mut ws, &mut shaken);
     let (m, _) = mean_sd(shaken.iter().map(|&p| p as f64));
     let (_, sd_step) = mean_sd((1..n).filter(|i| i % 176 != 0).map(|i| shaken[i] as f64 - shaken[i - 1] as f64));

@@ -17,9 +17,8 @@ use rand::{Rng, SeedableRng};
 
 #[inline]
 fn hash2(ix: i32, iy: i32, seed: u32) -> u32 {
-    let mut h = (ix as u32).wrapping_mul(0x27d4_eb2d)
-        ^ (iy as u32).wrapping_mul(0x1656_67b1)
-        ^ seed.wrapping_mul(0x9e37_79b9);
+    let mut h =
+        (ix as u32).wrapping_mul(0x27d4_eb2d) ^ (iy as u32).wrapping_mul(0x1656_67b1) ^ seed.wrapping_mul(0x9e37_79b9);
     h ^= h >> 15;
     h = h.wrapping_mul(0x2c1b_3c6d);
     h ^= h >> 12;
@@ -38,10 +37,22 @@ const C8: f32 = 0.923_879_5; // cos(pi/8)
 const S8: f32 = 0.382_683_43; // sin(pi/8)
 const H: f32 = std::f32::consts::FRAC_1_SQRT_2;
 const GRAD: [(f32, f32); 16] = [
-    (1.0, 0.0), (C8, S8), (H, H), (S8, C8),
-    (0.0, 1.0), (-S8, C8), (-H, H), (-C8, S8),
-    (-1.0, 0.0), (-C8, -S8), (-H, -H), (-S8, -C8),
-    (0.0, -1.0), (S8, -C8), (H, -H), (C8, -S8),
+    (1.0, 0.0),
+    (C8, S8),
+    (H, H),
+    (S8, C8),
+    (0.0, 1.0),
+    (-S8, C8),
+    (-H, H),
+    (-C8, S8),
+    (-1.0, 0.0),
+    (-C8, -S8),
+    (-H, -H),
+    (-S8, -C8),
+    (0.0, -1.0),
+    (S8, -C8),
+    (H, -H),
+    (C8, -S8),
 ];
 
 /// 2-D gradient noise, roughly in [-1, 1], zero mean, one feature per unit.
@@ -207,7 +218,9 @@ pub fn cached(kind: &'static str, params: [f64; 4], seed: u64, make: impl FnOnce
     static CACHE: OnceLock<Cache> = OnceLock::new();
     let key: Key = (kind, params.map(f64::to_bits), seed);
     let cache = CACHE.get_or_init(|| Mutex::new(Vec::new()));
-    if let Some(t) = cache.lock().unwrap_or_else(|e| e.into_inner()).iter().find(|(k, _)| *k == key).map(|(_, t)| t.clone()) {
+    if let Some(t) =
+        cache.lock().unwrap_or_else(|e| e.into_inner()).iter().find(|(k, _)| *k == key).map(|(_, t)| t.clone())
+    {
         return t;
     }
     let t = Arc::new(make()); // generated outside the lock
@@ -373,7 +386,11 @@ fn paint(
 
 #[inline]
 fn in_rect(a: f32, b: f32, a0: f32, a1: f32, b0: f32, b1: f32) -> f32 {
-    if a >= a0 && a <= a1 && b >= b0 && b <= b1 { 1.0 } else { 0.0 }
+    if a >= a0 && a <= a1 && b >= b0 && b <= b1 {
+        1.0
+    } else {
+        0.0
+    }
 }
 
 fn text_cov(text: &str, cell: f32) -> impl Fn(f32, f32) -> f32 + '_ {
@@ -399,7 +416,11 @@ fn text_cov(text: &str, cell: f32) -> impl Fn(f32, f32) -> f32 + '_ {
         }
         // round dots of the ink-jet marker
         let (fu, fv) = (col.fract() - 0.5, v.fract() - 0.5);
-        if fu * fu + fv * fv < 0.23 { 1.0 } else { 0.0 }
+        if fu * fu + fv * fv < 0.23 {
+            1.0
+        } else {
+            0.0
+        }
     }
 }
 
@@ -472,8 +493,8 @@ pub fn platform_texture(w_m: f64, h_m: f64, texel_m: f64, seed: u64, blur_texels
         let seed_k = s ^ (0x9000 + k as u32);
         let ext = r * 1.6;
         cv.for_box(cx - ext, cy - ext, cx + ext, cy + ext, |_, val, x, y| {
-            let d = ((x - cx).powi(2) + (y - cy).powi(2)).sqrt() / r
-                + 0.45 * fbm(x / (r * 0.5), y / (r * 0.5), 3, seed_k);
+            let d =
+                ((x - cx).powi(2) + (y - cy).powi(2)).sqrt() / r + 0.45 * fbm(x / (r * 0.5), y / (r * 0.5), 3, seed_k);
             let m = 1.0 - smoothstep(0.75, 1.0, d);
             if m > 0.0 {
                 let inner = 0.7 + 0.3 * fbm(x / 1.5, y / 1.5, 2, seed_k ^ 0xabc);
@@ -496,7 +517,10 @@ pub fn platform_texture(w_m: f64, h_m: f64, texel_m: f64, seed: u64, blur_texels
         let margin = rad + 30.0;
         let mut best = (wmm * 0.5, hmm * 0.5);
         for _ in 0..60 {
-            let p = (rng.gen_range(margin..(wmm - margin).max(margin + 1.0)), rng.gen_range(margin..(hmm - margin).max(margin + 1.0)));
+            let p = (
+                rng.gen_range(margin..(wmm - margin).max(margin + 1.0)),
+                rng.gen_range(margin..(hmm - margin).max(margin + 1.0)),
+            );
             if placed.iter().all(|&(x, y, r)| (x - p.0).hypot(y - p.1) > r + rad + 4.0) {
                 best = p;
                 break;
@@ -536,38 +560,74 @@ pub fn platform_texture(w_m: f64, h_m: f64, texel_m: f64, seed: u64, blur_texels
         let (x, y) = if k == 0 { (wmm * 0.5, hmm * 0.5) } else { place(&mut rng, r + 3.0, &mut placed) };
         let ink = if k % 2 == 0 { 30.0 } else { 215.0 };
         let lw = 0.9f32;
-        paint(&mut cv, Frame2::new(x, y, 0.3 * k as f32), r + 4.0, ink, move |a, b| {
-            let d = a.hypot(b);
-            let ring = (d - r).abs() < lw;
-            let cross = (a.abs() < lw * 0.5 || b.abs() < lw * 0.5) && d < r + 3.5 && d > r * 0.35;
-            if ring || cross { 1.0 } else { 0.0 }
-        }, &opacity);
+        paint(
+            &mut cv,
+            Frame2::new(x, y, 0.3 * k as f32),
+            r + 4.0,
+            ink,
+            move |a, b| {
+                let d = a.hypot(b);
+                let ring = (d - r).abs() < lw;
+                let cross = (a.abs() < lw * 0.5 || b.abs() < lw * 0.5) && d < r + 3.5 && d > r * 0.35;
+                if ring || cross {
+                    1.0
+                } else {
+                    0.0
+                }
+            },
+            &opacity,
+        );
     }
     // arrows
     for _ in 0..3 {
         let l: f32 = rng.gen_range(25.0..45.0);
         let (x, y) = place(&mut rng, l * 0.55, &mut placed);
         let angle = rng.gen_range(0.0..std::f32::consts::TAU);
-        paint(&mut cv, Frame2::new(x, y, angle), l * 0.6, 215.0, move |a, b| {
-            let shaft = in_rect(a, b, -l * 0.5, l * 0.15, -l * 0.07, l * 0.07);
-            let t = (l * 0.5 - a) / (l * 0.35); // 0 at the tip, 1 at the head base
-            let head = if (0.0..=1.0).contains(&t) && b.abs() < t * l * 0.2 { 1.0 } else { 0.0 };
-            shaft.max(head)
-        }, &opacity);
+        paint(
+            &mut cv,
+            Frame2::new(x, y, angle),
+            l * 0.6,
+            215.0,
+            move |a, b| {
+                let shaft = in_rect(a, b, -l * 0.5, l * 0.15, -l * 0.07, l * 0.07);
+                let t = (l * 0.5 - a) / (l * 0.35); // 0 at the tip, 1 at the head base
+                let head = if (0.0..=1.0).contains(&t) && b.abs() < t * l * 0.2 { 1.0 } else { 0.0 };
+                shaft.max(head)
+            },
+            &opacity,
+        );
     }
     // hazard block (diagonal black/light stripes in a frame)
     {
         let (bw, bh) = (rng.gen_range(50.0..70.0f32), rng.gen_range(14.0..20.0f32));
         let (x, y) = place(&mut rng, bw * 0.55, &mut placed);
         let angle = rng.gen_range(-0.1..0.1);
-        paint(&mut cv, Frame2::new(x, y, angle), bw * 0.6, 200.0, move |a, b| in_rect(a, b, -bw / 2.0, bw / 2.0, -bh / 2.0, bh / 2.0), &opacity);
-        paint(&mut cv, Frame2::new(x, y, angle), bw * 0.6, 25.0, move |a, b| {
-            if in_rect(a, b, -bw / 2.0, bw / 2.0, -bh / 2.0, bh / 2.0) == 0.0 {
-                return 0.0;
-            }
-            let p = (a + b).rem_euclid(10.0);
-            if p < 5.0 { 1.0 } else { 0.0 }
-        }, &opacity);
+        paint(
+            &mut cv,
+            Frame2::new(x, y, angle),
+            bw * 0.6,
+            200.0,
+            move |a, b| in_rect(a, b, -bw / 2.0, bw / 2.0, -bh / 2.0, bh / 2.0),
+            &opacity,
+        );
+        paint(
+            &mut cv,
+            Frame2::new(x, y, angle),
+            bw * 0.6,
+            25.0,
+            move |a, b| {
+                if in_rect(a, b, -bw / 2.0, bw / 2.0, -bh / 2.0, bh / 2.0) == 0.0 {
+                    return 0.0;
+                }
+                let p = (a + b).rem_euclid(10.0);
+                if p < 5.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            },
+            &opacity,
+        );
     }
     // data-matrix-like codes
     for k in 0..2 {
@@ -588,20 +648,35 @@ pub fn platform_texture(w_m: f64, h_m: f64, texel_m: f64, seed: u64, blur_texels
             })
             .collect();
         let angle = rng.gen_range(-0.3..0.3) + k as f32 * 0.7;
-        paint(&mut cv, Frame2::new(x, y, angle), half * 1.5, 26.0, move |a, b| {
-            let (u, v) = ((a + half) / cell, (b + half) / cell);
-            if u < 0.0 || v < 0.0 || u >= n as f32 || v >= n as f32 {
-                return 0.0;
-            }
-            if bits[v as usize * n + u as usize] { 1.0 } else { 0.0 }
-        }, &|_, _, _| 0.95);
+        paint(
+            &mut cv,
+            Frame2::new(x, y, angle),
+            half * 1.5,
+            26.0,
+            move |a, b| {
+                let (u, v) = ((a + half) / cell, (b + half) / cell);
+                if u < 0.0 || v < 0.0 || u >= n as f32 || v >= n as f32 {
+                    return 0.0;
+                }
+                if bits[v as usize * n + u as usize] {
+                    1.0
+                } else {
+                    0.0
+                }
+            },
+            &|_, _, _| 0.95,
+        );
     }
 
     // 4. Scratches (through paint and print): thin, slightly curved.
     for k in 0..160 {
         let (x0, y0) = (rng.gen_range(0.0..wmm), rng.gen_range(0.0..hmm));
         let len: f32 = rng.gen_range(6.0..80.0);
-        let dir: f32 = if k % 3 == 0 { rng.gen_range(0.0..std::f32::consts::TAU) } else { brush_angle + rng.gen_range(-0.5..0.5) + if k % 2 == 0 { 0.0 } else { std::f32::consts::PI } };
+        let dir: f32 = if k % 3 == 0 {
+            rng.gen_range(0.0..std::f32::consts::TAU)
+        } else {
+            brush_angle + rng.gen_range(-0.5..0.5) + if k % 2 == 0 { 0.0 } else { std::f32::consts::PI }
+        };
         let bend: f32 = rng.gen_range(-0.25..0.25);
         let width: f32 = rng.gen_range(0.20..0.55);
         let amp: f32 = if k % 4 == 0 { -rng.gen_range(15.0..30.0) } else { rng.gen_range(15.0..50.0) };
@@ -747,7 +822,8 @@ pub struct FloorLayout {
 #[inline]
 pub fn floor_low(x: f32, y: f32, lay: &FloorLayout) -> f32 {
     let s = lay.seed;
-    let base = 82.0 + 14.0 * fbm_warp(x / 160.0, y / 160.0, 4, 1.4, s ^ 0x0f10) + 6.0 * fbm(x / 25.0, y / 25.0, 3, s ^ 0x0f11);
+    let base =
+        82.0 + 14.0 * fbm_warp(x / 160.0, y / 160.0, 4, 1.4, s ^ 0x0f10) + 6.0 * fbm(x / 25.0, y / 25.0, 3, s ^ 0x0f11);
     let stain = 22.0 * smoothstep(0.25, 0.7, fbm(x / 110.0 + 7.0, y / 110.0 - 3.0, 4, s ^ 0x0f12));
     // soft occlusion shadow under the platform and its fixture
     let [x0, x1, y0, y1] = lay.extent.map(|v| (v * 1000.0) as f32);
@@ -767,7 +843,8 @@ pub fn floor_high(x: f32, y: f32, low: f32, lay: &FloorLayout) -> f32 {
     // aggregate: small light and dark stones
     let a = vnoise(x / 3.2, y / 3.2, s ^ 0x0a01);
     let b = vnoise(x / 5.5 + 11.0, y / 5.5 - 4.0, s ^ 0x0a02);
-    let mut v = low + 26.0 * smoothstep(0.78, 0.9, a) - 22.0 * smoothstep(0.8, 0.92, b) + 5.0 * (vnoise(x, y, s ^ 0x0a03) - 0.5);
+    let mut v = low + 26.0 * smoothstep(0.78, 0.9, a) - 22.0 * smoothstep(0.8, 0.92, b)
+        + 5.0 * (vnoise(x, y, s ^ 0x0a03) - 0.5);
     // a worn painted safety line across the floor (along y), off to one side
     let line_x = -330.0f32;
     let lx = (x - line_x).abs();
@@ -781,7 +858,9 @@ pub fn floor_high(x: f32, y: f32, low: f32, lay: &FloorLayout) -> f32 {
     for (k, ry) in [y0 - 75.0, y1 + 75.0].into_iter().enumerate() {
         let dy = (y - ry).abs();
         if dy < 22.0 {
-            let rail = 150.0 + 12.0 * fbm(x / 50.0, y / 0.8, 3, s ^ (0x0b00 + k as u32)) + 8.0 * fbm(x / 4.0, y / 4.0, 2, s ^ 0x0b10);
+            let rail = 150.0
+                + 12.0 * fbm(x / 50.0, y / 0.8, 3, s ^ (0x0b00 + k as u32))
+                + 8.0 * fbm(x / 4.0, y / 4.0, 2, s ^ 0x0b10);
             v = if dy > 20.5 { 35.0 } else { rail };
             let bx = (x / 110.0).round() * 110.0;
             let d = (x - bx).hypot(y - ry);
