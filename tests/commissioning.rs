@@ -78,7 +78,7 @@ fn calibration_of_the_real_chessboard_photos_agrees_with_opencv() {
     for (name, a, b) in [("fx", c.fx, cv.fx), ("fy", c.fy, cv.fy), ("cx", c.cx, cv.cx), ("cy", c.cy, cv.cy)] {
         assert!(rel(a, b) < 0.005, "{name}: tiltcam {a} vs OpenCV {b}");
     }
-    assert!(rel(cal.rms_px, 0.073311986047376973) < 0.02, "RMS {} vs OpenCV 0.0733", cal.rms_px);
+    assert!(rel(cal.rms_px, 0.073_311_986_047_376_97) < 0.02, "RMS {} vs OpenCV 0.0733", cal.rms_px);
     assert!(cal.dropped.is_empty() && cal.views.iter().all(|v| !v.outlier));
     // These photos keep the board in the middle of the frame: the advice must say so.
     assert!(cal.coverage.fraction() < 0.6, "{}", cal.coverage.map());
@@ -557,7 +557,7 @@ fn a_v4l2_run_loads_the_keyframe_and_says_what_is_missing() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let (_, _, taught) = tiltcam::dataset::read_png_gray(&work.join("ref/images/reference.png")).unwrap();
     assert!(
-        taught.iter().zip(level.iter().zip(&level2)).all(|(&t, (&a, &b))| t == ((a as u32 + b as u32 + 1) / 2) as u8),
+        taught.iter().zip(level.iter().zip(&level2)).all(|(&t, (&a, &b))| t == (a as u32 + b as u32).div_ceil(2) as u8),
         "reference.png is the frames' rounded mean"
     );
     let with_ref = format!("{base}[reference]\nfile = \"ref/reference.tkf\"\n");

@@ -440,11 +440,11 @@ fn child_stages(config: &str) {
     );
     let mut per_frame: Vec<Delta> = Vec::with_capacity(s.frames.len());
     let read = m.read;
-    for i in WARM..s.frames.len() {
+    for (i, (frame, &kind)) in s.frames.iter().zip(&kinds).enumerate().skip(WARM) {
         let a = snap(read);
-        let r = chain.measure_next(&s.frames[i], i as u64, false).unwrap();
+        let r = chain.measure_next(frame, i as u64, false).unwrap();
         let b = snap(read);
-        assert_eq!(r.kind, kinds[i], "the chain must take the same path on the same frames");
+        assert_eq!(r.kind, kind, "the chain must take the same path on the same frames");
         per_frame.push(delta(&a, &b));
     }
     for (name, idx) in [("chain tracked frame (measure_next)", &tracked), ("chain keyframe (measure_next)", &keyed)] {

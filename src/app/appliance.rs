@@ -620,7 +620,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             c.note_measurement(&m);
         }
         tally.note(&m);
-        if opts.every > 0 && (seen - 1) % opts.every == 0 {
+        if opts.every > 0 && (seen - 1).is_multiple_of(opts.every) {
             if let Some(p) = pending_row.take() {
                 print_row(&p, None);
             }

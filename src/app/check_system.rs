@@ -82,7 +82,7 @@ fn rlimit(res: libc::__rlimit_resource_t) -> (Option<u64>, Option<u64>) {
     let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
     // SAFETY: getrlimit writes into the struct we own.
     unsafe { libc::getrlimit(res, &mut r) };
-    let f = |v: libc::rlim_t| if v == libc::RLIM_INFINITY { None } else { Some(v as u64) };
+    let f = |v: libc::rlim_t| if v == libc::RLIM_INFINITY { None } else { Some(v) };
     (f(r.rlim_cur), f(r.rlim_max))
 }
 

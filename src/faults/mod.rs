@@ -142,7 +142,10 @@ impl FaultPlan {
         if faults.is_empty() {
             bail!("--inject-faults: no fault named");
         }
-        if !(duration_s > 0.0) || !(every_s > duration_s) {
+        // Written so that NaN fails too.
+        if duration_s.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+            || every_s.partial_cmp(&duration_s) != Some(std::cmp::Ordering::Greater)
+        {
             bail!("--fault-every ({every_s} s) must be longer than --fault-duration ({duration_s} s), both > 0");
         }
         // The PLC stays away 5 s (the drill) unless the slot is shorter.

@@ -186,10 +186,12 @@ pub fn plane_pose(bp: &BoardPlane, pivot: [f64; 3], extent: Option<[f64; 4]>) ->
     PlanePose { r_ref: bp.r_ref, t_ref: bp.t_ref, pivot: Vector3::from(pivot), extent }
 }
 
+// The texture check asks for more good features than a keyframe can carry otherwise.
+const _: () = assert!(crate::stages::messages::MAX_FEATURES >= GOOD_FEATURES);
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stages::messages::MAX_FEATURES;
 
     fn kf_with(points: Vec<[f32; 3]>, extent: Option<[f64; 4]>) -> ReferenceKeyframe {
         let cam = CameraModel::study();
@@ -229,6 +231,5 @@ mod tests {
             (0..60).map(|i| [-0.24 + 0.048 * (i % 10) as f32, -0.19 + 0.07 * (i / 10) as f32, 0.0]).collect();
         let r = check_texture(&kf_with(few, ext));
         assert!(r.advice[0].starts_with("only 60 features on the platform"), "{:?}", r.advice);
-        assert!(MAX_FEATURES >= GOOD_FEATURES);
     }
 }

@@ -359,9 +359,8 @@ pub fn run(
         publish(shared, m);
         // The keyframe policy's feedback.
         if tracking.enabled {
-            if tracked && tracking.degraded(&outcome) {
-                shared.want_keyframe_after(hdr.seq);
-            } else if !tracked && !outcome.valid {
+            let degraded = if tracked { tracking.degraded(&outcome) } else { !outcome.valid };
+            if degraded {
                 shared.want_keyframe_after(hdr.seq);
             }
         }

@@ -982,7 +982,7 @@ impl Tracker {
             for i in 0..n {
                 self.p1.as_mut_slice()[i] = self.pred_px[i];
             }
-            if let Some(wr) = rect.as_deref_mut() {
+            if let Some(wr) = rect.as_mut() {
                 // The pyramid reads far beyond the boxes: the whole frame rectified.
                 let m = Mat::new_rows_cols_with_data::<u8>(h, w, wr.whole(sensor))?;
                 m.convert_to(&mut self.full.img, core::CV_8U, 1.0 / stats.gain, -stats.offset / stats.gain)?;

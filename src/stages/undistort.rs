@@ -64,7 +64,7 @@ impl Undistorter {
             core::BORDER_CONSTANT,
             Scalar::all(0.0),
         )?;
-        debug_assert_eq!(dst_mat.data() as *const u8, dst as *const u8, "remap reallocated its output");
+        debug_assert_eq!(dst_mat.data(), dst as *const u8, "remap reallocated its output");
         Ok(())
     }
 
@@ -107,7 +107,7 @@ impl Undistorter {
                 Scalar::all(0.0),
             )?;
         }
-        debug_assert_eq!(dst_mat.data() as *const u8, dst as *const u8, "remap reallocated its output");
+        debug_assert_eq!(dst_mat.data(), dst as *const u8, "remap reallocated its output");
         // SAFETY: every range below lies inside the w*h bytes of dst.
         unsafe {
             std::ptr::write_bytes(dst, 0, y0 * w);
@@ -434,10 +434,11 @@ fn set_bits(row: &mut [u64], x0: usize, x1: usize) {
     if x0 >= x1 {
         return;
     }
-    for k in x0 / 64..=(x1 - 1) / 64 {
+    let first = x0 / 64;
+    for (k, word) in row.iter_mut().enumerate().take((x1 - 1) / 64 + 1).skip(first) {
         let (lo, hi) = (x0.max(k * 64) - k * 64, x1.min(k * 64 + 64) - k * 64);
         let upto = if hi == 64 { u64::MAX } else { (1u64 << hi) - 1 };
-        row[k] |= upto & !((1u64 << lo) - 1);
+        *word |= upto & !((1u64 << lo) - 1);
     }
 }
 

@@ -53,8 +53,7 @@ pub fn spawn(
     watched: [bool; crate::stages::messages::STAGE_COUNT],
 ) -> std::io::Result<JoinHandle<SupervisorStats>> {
     std::thread::Builder::new().name("supervisor".into()).spawn(move || {
-        let mut st = SupervisorStats::default();
-        st.rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
+        let rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
             Ok(g) => g.detail,
             Err(e) => {
                 // Required real-time refused: the pipeline's own threads refuse the same way and stop the run.
@@ -62,6 +61,7 @@ pub fn spawn(
                 e.to_string()
             }
         };
+        let mut st = SupervisorStats { rt_grant, ..Default::default() };
         let notifier = Notifier::from_env();
         let ping_every = crate::rt::notify::watchdog_interval();
         let mut last_ping = 0u64;
