@@ -18,7 +18,8 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use tiltcam::camera::{CameraModel, Intrinsics};
 use tiltcam::geometry::tilt::{tilt_between, tilted_pose, Tilt};
-use tiltcam::geometry::{ransac_planar_pose, refine_lm, tilt_with_sigma, Correspondence, LmParams, RansacParams};
+use tiltcam::geometry::{ransac_planar_pose, refine_lm, tilt_with_sigma, LmParams, RansacParams};
+use tiltcam::messages::Correspondence;
 use tiltcam::source::synthetic::SceneConfig;
 
 struct Case {

@@ -26,11 +26,11 @@ use tiltcam::app::eval::{dataset_reference, GOOD_MATCH_PX, WRONG_DEG};
 use tiltcam::camera::CameraModel;
 use tiltcam::dataset::{Dataset, Expect, PngLoader};
 use tiltcam::geometry::tilt::Tilt;
-use tiltcam::geometry::Correspondence;
+use tiltcam::messages::Correspondence;
+use tiltcam::messages::MAX_CORRESPONDENCES;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
 use tiltcam::stages::chain::{synthetic_reference, Chain, ChainTimes, RefineVerdict, VisionConfig};
-use tiltcam::stages::messages::MAX_CORRESPONDENCES;
 use tiltcam::stages::orb::OrbConfig;
 use tiltcam::stages::refine::{KeyframeRefiner, RefineConfig};
 use tiltcam::telemetry::ErrorStats;
@@ -147,7 +147,7 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
             }
             if r.refine.verdict == RefineVerdict::NoSeed {
                 // Why ORB gave nothing to refine.
-                let why = tiltcam::measurement::InvalidReason::from_code(r.refine.seed.reason)
+                let why = tiltcam::messages::InvalidReason::from_code(r.refine.seed.reason)
                     .map(|r| r.name())
                     .unwrap_or("unknown");
                 *verdicts.entry(format!("NoSeed({why})")).or_default() += 1;

@@ -25,7 +25,7 @@
 use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
-use tiltcam::measurement::FRAME_KIND_TRACKED;
+use tiltcam::messages::FRAME_KIND_TRACKED;
 use tiltcam::rt::thread::current_thread_cpu_time_ns;
 use tiltcam::source::synthetic::profile::TiltProfile;
 use tiltcam::source::synthetic::render::Renderer;

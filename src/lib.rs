@@ -11,7 +11,7 @@ pub mod camera;
 pub mod dataset;
 pub mod faults;
 pub mod geometry;
-pub mod measurement;
+pub mod messages;
 pub mod pipeline;
 pub mod plc;
 pub mod reference;

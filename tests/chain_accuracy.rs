@@ -69,7 +69,7 @@ fn good_pairs(
     cam: &CameraModel,
     rot: &nalgebra::Rotation3<f64>,
     t: &nalgebra::Vector3<f64>,
-    pairs: &[tiltcam::geometry::Correspondence],
+    pairs: &[tiltcam::messages::Correspondence],
 ) -> usize {
     let k = cam.intrinsics();
     pairs.iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count()
@@ -141,9 +141,10 @@ fn refined_keyframes_are_at_least_five_times_more_accurate_than_orb_alone() {
 
 #[test]
 fn refinement_never_turns_a_mostly_hidden_platform_valid() {
-    use tiltcam::geometry::{Correspondence, Se3};
+    use tiltcam::geometry::Se3;
+    use tiltcam::messages::Correspondence;
+    use tiltcam::messages::MAX_CORRESPONDENCES;
     use tiltcam::stages::chain::RefineVerdict;
-    use tiltcam::stages::messages::MAX_CORRESPONDENCES;
     use tiltcam::stages::refine::{KeyframeRefiner, RefineConfig};
     let (cam, renderer, vision, reference) = scene();
     let mut chain = Chain::new(&cam, reference.clone(), &vision).unwrap();
@@ -182,7 +183,7 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
         if r.refine.verdict.platform_hidden() {
             // The refinement saw the platform hidden: that is the reason the PLC gets.
             assert!(!r.outcome.valid, "frame {i}: a hidden platform measured valid");
-            assert_eq!(r.outcome.reason, tiltcam::measurement::InvalidReason::PlatformHidden.code(), "frame {i}");
+            assert_eq!(r.outcome.reason, tiltcam::messages::InvalidReason::PlatformHidden.code(), "frame {i}");
         }
         verdicts.push(r.refine.verdict);
         let (rot, t) = renderer.pose(&tilt);
@@ -212,8 +213,8 @@ fn flat_frames_have_nothing_to_refine() {
 
 #[test]
 fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_good_matches() {
+    use tiltcam::messages::MAX_FEATURES;
     use tiltcam::stages::matcher::Matcher;
-    use tiltcam::stages::messages::MAX_FEATURES;
     use tiltcam::stages::refine::RefineConfig;
     let (cam, renderer, vision, reference) = scene();
     let env = RefineConfig::default().envelope().expect("on by default");
@@ -259,8 +260,8 @@ fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_goo
 #[test]
 fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_too_few() {
     use tiltcam::geometry::se3::Se3;
+    use tiltcam::messages::{Keypoint, MAX_FEATURES};
     use tiltcam::stages::keyframe;
-    use tiltcam::stages::messages::{Keypoint, MAX_FEATURES};
     use tiltcam::stages::orb::OrbExtractor;
     use tiltcam::stages::undistort::Undistorter;
     let (cam, renderer, vision, reference) = scene();

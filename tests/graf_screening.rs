@@ -17,10 +17,10 @@ use opencv::prelude::*;
 use std::path::{Path, PathBuf};
 use tiltcam::camera::CameraModel;
 use tiltcam::dataset::read_png_gray;
-use tiltcam::geometry::pnp::Correspondence;
+use tiltcam::messages::Correspondence;
+use tiltcam::messages::{Keypoint, MAX_FEATURES};
 use tiltcam::reference::{PlanePose, ReferenceKeyframe};
 use tiltcam::stages::matcher::{MatchConfig, Matcher};
-use tiltcam::stages::messages::{Keypoint, MAX_FEATURES};
 use tiltcam::stages::orb::{OrbConfig, OrbExtractor};
 
 const GOOD_PX: f64 = 3.0;

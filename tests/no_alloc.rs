@@ -93,8 +93,8 @@ fn black_and_saturated_frames_are_refused_not_fatal() {
 
 #[test]
 fn the_keyframe_refiner_allocates_nothing_per_call() {
-    use tiltcam::geometry::Correspondence;
-    use tiltcam::stages::messages::MAX_CORRESPONDENCES;
+    use tiltcam::messages::Correspondence;
+    use tiltcam::messages::MAX_CORRESPONDENCES;
     use tiltcam::stages::refine::{FbCheck, KeyframeRefiner, RefineConfig};
     let cam = CameraModel::study();
     let renderer = Renderer::new(&cam, &SceneConfig::default());
@@ -144,10 +144,11 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
 /// the whole pyramid (a 9° jump from the prediction) both.
 #[test]
 fn tracked_frames_allocate_nothing() {
-    use tiltcam::geometry::{Correspondence, Se3};
-    use tiltcam::measurement::FRAME_KIND_TRACKED;
+    use tiltcam::geometry::Se3;
+    use tiltcam::messages::Correspondence;
+    use tiltcam::messages::FRAME_KIND_TRACKED;
+    use tiltcam::messages::MAX_CORRESPONDENCES;
     use tiltcam::source::synthetic::profile::TiltProfile;
-    use tiltcam::stages::messages::MAX_CORRESPONDENCES;
     use tiltcam::stages::track::Tracker;
     // The struct defaults (OpenCV's LK in the sensor image) and the demo's
     // tracking (our LK of warped tiles in per-track rectified boxes).

@@ -18,10 +18,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tiltcam::measurement::{InvalidReason, Measurement, FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
+use tiltcam::messages::AlarmCode;
+use tiltcam::messages::{InvalidReason, Measurement, FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
 use tiltcam::plc::registers::{
-    self, offset, AlarmCode, BlockInput, RegisterMapConfig, WordOrder, BLOCK_LEN, COMMAND_FORCE_KEYFRAME,
-    COMMAND_RESULT_BUSY, COMMAND_RESULT_DONE, STATUS_KEYFRAME, STATUS_TRACKING, STATUS_VALID,
+    self, offset, BlockInput, RegisterMapConfig, WordOrder, BLOCK_LEN, COMMAND_FORCE_KEYFRAME, COMMAND_RESULT_BUSY,
+    COMMAND_RESULT_DONE, STATUS_KEYFRAME, STATUS_TRACKING, STATUS_VALID,
 };
 use tiltcam::plc::{
     LinkState, PlcClientConfig, PlcServer, PlcSimulator, PlcWriter, RegisterBank, WriterShared, WriterStats,

@@ -256,7 +256,7 @@ fn reporter_writes_periodic_reports_and_a_final_one_that_adds_up() {
 /// log adds up to the cumulative histograms.
 #[test]
 fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
-    use tiltcam::stages::messages::{STAGE_CAPTURE, STAGE_TRACK};
+    use tiltcam::messages::StageId;
     use tiltcam::supervisor::FrameCounts;
     use tiltcam::telemetry::interval::RunIntervals;
     use tiltcam::telemetry::report::ReportPlan;
@@ -266,7 +266,7 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
     let captured = Arc::new(AtomicU64::new(0));
     let measured = Arc::new(AtomicU64::new(0));
     let mut threads = Vec::new();
-    for (stage, base) in [(STAGE_CAPTURE, 40u64), (STAGE_TRACK, 600)] {
+    for (stage, base) in [(StageId::Capture, 40u64), (StageId::Track, 600)] {
         let mut rec = intervals.take_stage_recorder(stage).unwrap();
         let (captured, measured) = (captured.clone(), measured.clone());
         threads.push(std::thread::spawn(move || {
@@ -283,7 +283,7 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
                 wait.saturating_record(w);
                 rec.record_wait(w);
                 rec.record_service(sv, monotonic_ns());
-                if stage == STAGE_CAPTURE {
+                if stage == StageId::Capture {
                     captured.fetch_add(1, Ordering::Relaxed);
                 } else {
                     measured.fetch_add(1, Ordering::Relaxed);
@@ -295,7 +295,7 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
             COUNT_THIS_THREAD.with(|c| c.set(false));
             (
                 StageHistograms {
-                    name: tiltcam::stages::messages::STAGE_NAMES[stage].to_string(),
+                    name: tiltcam::messages::StageId::ALL[stage].name().to_string(),
                     service_us: service,
                     wait_us: wait,
                 },
@@ -318,7 +318,7 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
     });
     let plan = ReportPlan { dir: dir.clone(), every: Some(Duration::from_millis(100)) };
     let (c2, m2) = (captured.clone(), measured.clone());
-    let stages = intervals.take_stage_collectors(&[STAGE_CAPTURE, STAGE_TRACK]);
+    let stages = intervals.take_stage_collectors(&[StageId::Capture, StageId::Track]);
     let live =
         tiltcam::app::report_cmd::start_live_report(&plan, stages, intervals.take_e2e_collector(), move || Snapshot {
             source: "live report test".into(),

@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tiltcam::app::config::AppConfig;
-use tiltcam::stages::messages::{STAGE_COUNT, STAGE_NAMES};
+use tiltcam::messages::{StageId, STAGE_COUNT};
 
 static COUNTS: [AtomicU64; STAGE_COUNT] = [const { AtomicU64::new(0) }; STAGE_COUNT];
 /// The largest block each stage asked for, from the moment `WATCH_SIZES` is set.
@@ -40,7 +40,7 @@ fn stage_of_this_thread() -> Option<usize> {
     }
     let len = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
     let name = &buf[..len];
-    STAGE_NAMES.iter().position(|s| s.as_bytes() == name)
+    StageId::ALL.iter().position(|s| s.name().as_bytes() == name)
 }
 
 fn note(size: usize) {
@@ -108,7 +108,8 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     let report = running.join().unwrap();
 
     let frames = frames_after.captured - frames_before.captured;
-    let keyframes: u64 = report.stages.iter().find(|r| r.stage == 0).map(|r| r.frames_by_kind[0]).unwrap_or(0);
+    let keyframes: u64 =
+        report.stages.iter().find(|r| r.stage == StageId::Capture).map(|r| r.frames_by_kind[0]).unwrap_or(0);
     eprintln!("window: {frames} frames ({keyframes} keyframes over the whole run); {frames_after:?}");
     assert!(frames >= 60, "only {frames} frames in the 4 s window: the pipeline did not run");
     assert!(keyframes >= 4, "the window must see keyframes as well as tracked frames");
@@ -116,14 +117,14 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     for s in 0..STAGE_COUNT {
         per_stage.push(format!(
             "{} {} (largest {} B)",
-            STAGE_NAMES[s],
+            StageId::ALL[s].name(),
             after[s] - before[s],
             LARGEST[s].load(Ordering::Relaxed)
         ));
     }
     eprintln!("allocations in the window: {}", per_stage.join(", "));
     // The counter counts stage threads at all (their start-up allocates: ports, buffers).
-    assert!(before.iter().sum::<u64>() > 0, "the allocator saw no stage thread: are they named as STAGE_NAMES?");
+    assert!(before.iter().sum::<u64>() > 0, "the allocator saw no stage thread: are they named as StageId::name?");
     // At most one per frame (each stage loans at most one sample per frame:
     // its output or a drop marker), a few frames' slack at the window's edges.
     for s in 0..STAGE_COUNT {
@@ -131,13 +132,13 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
         assert!(
             n <= frames + 3,
             "the {} stage allocated {n} times in {frames} frames: more than iceoryx2's one per loaned sample",
-            STAGE_NAMES[s]
+            StageId::ALL[s].name()
         );
         let largest = LARGEST[s].load(Ordering::Relaxed);
         assert!(
             largest <= 16 * 1024,
             "the {} stage allocated a block of {largest} bytes: larger than iceoryx2's per-loan Rc (~14 KB)",
-            STAGE_NAMES[s]
+            StageId::ALL[s].name()
         );
     }
     // The stages that send on every frame do allocate (iceoryx2's loan): if this

@@ -11,7 +11,7 @@ use tiltcam::app::config::AppConfig;
 use tiltcam::app::DEMO_CONFIG;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
-use tiltcam::measurement::{Measurement, FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
+use tiltcam::messages::{Measurement, FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
 use tiltcam::pipeline::{self, PipelineSpec};
 use tiltcam::reference::ReferenceKeyframe;
 use tiltcam::source::synthetic::profile::TiltProfile;

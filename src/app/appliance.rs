@@ -4,7 +4,8 @@
 
 use super::config::{AppConfig, PlcMode, SourceKind};
 use crate::camera::CameraModel;
-use crate::measurement::Measurement;
+use crate::messages::Measurement;
+use crate::messages::StageId;
 use crate::pipeline::{self, PipelineSpec};
 use crate::plc::client::{PlcClientConfig, PlcWriter, WriterShared, WriterStats};
 use crate::plc::registers::{decode, DecodedBlock};
@@ -16,7 +17,6 @@ use crate::source::synthetic::render::Renderer;
 use crate::source::synthetic::{SceneConfig, SyntheticOptions, SyntheticSource};
 use crate::source::FrameSource;
 use crate::stages::chain::synthetic_reference;
-use crate::stages::messages::STAGE_NAMES;
 use crate::telemetry::{Axes, ErrorStats, Percentiles};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
@@ -426,10 +426,10 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
     // histograms to a report thread of its own (no file I/O on a stage thread).
     let live_report = match &opts.report {
         Some(plan) => {
-            use crate::stages::messages::*;
-            let mut stages = vec![STAGE_CAPTURE, STAGE_UNDISTORT, STAGE_ORB, STAGE_MATCH, STAGE_POSE];
+            use crate::messages::*;
+            let mut stages = vec![StageId::Capture, StageId::Undistort, StageId::Orb, StageId::Match, StageId::Pose];
             if cfg.vision().tracking.enabled {
-                stages.push(STAGE_TRACK);
+                stages.push(StageId::Track);
             }
             let sh = running.shared().clone();
             let e2e = if plc.client.is_some() { sh.intervals.take_e2e_collector() } else { None };
@@ -476,12 +476,12 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
     // The supervisor: watchdog over the stages and the camera, alarms to the PLC.
     let supervisor_stop = Arc::new(AtomicBool::new(false));
     let supervisor = {
-        use crate::stages::messages::*;
+        use crate::messages::*;
         let mut watched = [false; STAGE_COUNT];
-        for s in [STAGE_CAPTURE, STAGE_UNDISTORT, STAGE_ORB, STAGE_MATCH, STAGE_POSE] {
+        for s in [StageId::Capture, StageId::Undistort, StageId::Orb, StageId::Match, StageId::Pose] {
             watched[s] = true;
         }
-        watched[STAGE_TRACK] = cfg.vision().tracking.enabled;
+        watched[StageId::Track] = cfg.vision().tracking.enabled;
         let spec = crate::supervisor::SupervisorSpec {
             frame_period_ns: (1e9 / cfg.source.fps) as u64,
             base_status: 0,
@@ -582,7 +582,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
                     let latched = running.shared().latched_alarm.load(Ordering::Acquire);
                     running.shared().acknowledge_alarms();
                     if latched != 0 && writer_shared.alarm_code() == latched {
-                        writer_shared.set_alarm(crate::plc::registers::AlarmCode::None);
+                        writer_shared.set_alarm(crate::messages::AlarmCode::None);
                     }
                     writer_shared.complete_command(COMMAND_RESULT_DONE);
                 }
@@ -712,11 +712,11 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         cpu_total_ns += r.cpu_ns;
         cpu_kind_ns[0] += r.cpu_by_kind_ns[0];
         cpu_kind_ns[1] += r.cpu_by_kind_ns[1];
-        if r.stage == crate::stages::messages::STAGE_CAPTURE {
+        if r.stage == StageId::Capture {
             captured_kind = r.frames_by_kind;
         }
         stages.insert(
-            STAGE_NAMES[r.stage].to_string(),
+            r.stage.name().to_string(),
             StageSummary {
                 p50_us: p.p50,
                 p99_us: p.p99,

@@ -572,7 +572,7 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
         } else {
             format!(
                 "INVALID ({})",
-                crate::measurement::InvalidReason::from_code(o.reason).map(|r| r.name()).unwrap_or("unknown")
+                crate::messages::InvalidReason::from_code(o.reason).map(|r| r.name()).unwrap_or("unknown")
             )
         }
     );

@@ -3,11 +3,11 @@
 //! silently falls back to a default. Errors name the file, the line and the key.
 
 use crate::camera::CameraModel;
+use crate::messages::STAGE_COUNT;
 use crate::pipeline::ThreadsConfig;
 use crate::plc::client::PlcClientConfig;
 use crate::rt::thread::RtPolicy;
 use crate::stages::chain::VisionConfig;
-use crate::stages::messages::STAGE_COUNT;
 use crate::stages::Budgets;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Deserialize;

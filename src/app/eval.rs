@@ -4,8 +4,9 @@
 use crate::camera::CameraModel;
 use crate::dataset::{write_synthetic_dataset, Dataset, Expect, PngLoader, SynthKind, SynthOptions};
 use crate::geometry::tilt::tilted_pose;
-use crate::geometry::{epipolar, ransac_planar_pose, tilt_between, Correspondence, RansacParams};
-use crate::measurement::InvalidReason;
+use crate::geometry::{epipolar, ransac_planar_pose, tilt_between, RansacParams};
+use crate::messages::Correspondence;
+use crate::messages::InvalidReason;
 use crate::reference::{PlanePose, ReferenceKeyframe};
 use crate::stages::chain::{build_reference, Chain, VisionConfig};
 use crate::telemetry::{Axes, ErrorStats};
@@ -92,7 +93,7 @@ pub fn unscreened(v: &VisionConfig) -> VisionConfig {
     u.matching.ratio = 1.01;
     u.matching.max_distance = 256;
     u.matching.nms_cell_px = 1.0;
-    u.matching.max_pairs = crate::stages::messages::MAX_CORRESPONDENCES;
+    u.matching.max_pairs = crate::messages::MAX_CORRESPONDENCES;
     u.refine.envelope_tilt_deg = 0.0;
     u
 }
@@ -271,7 +272,7 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
     let mut chain = Chain::new(&ds.camera, reference.clone(), &used)?;
     let mut raw_chain = Chain::new(&ds.camera, reference, &unscreened(vision))?;
     let (mut good_raw, mut raw_pairs) = (0usize, 0usize);
-    let mut mask = vec![false; crate::stages::messages::MAX_CORRESPONDENCES];
+    let mut mask = vec![false; crate::messages::MAX_CORRESPONDENCES];
     let mut img = vec![0u8; ds.frame_len()];
     let mut loader = PngLoader::new();
     let mut errors = ErrorStats::default();

@@ -3,7 +3,7 @@
 
 use crate::camera::CameraModel;
 use crate::dataset::{Dataset, PngLoader};
-use crate::measurement::Truth;
+use crate::messages::Truth;
 use crate::reference::ReferenceKeyframe;
 use crate::rt::clock::{monotonic_ns, sleep_until_ns};
 use crate::source::{FrameMeta, FrameSource, SourceError};

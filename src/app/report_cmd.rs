@@ -386,7 +386,7 @@ pub fn rerender(dir: &Path) -> Result<ExitCode> {
 /// accounting of the moment, real-time grants); it runs on the report thread.
 pub fn start_live_report(
     plan: &ReportPlan,
-    stages: Vec<(usize, IntervalCollector<StageInterval>)>,
+    stages: Vec<(crate::messages::StageId, IntervalCollector<StageInterval>)>,
     e2e: Option<IntervalCollector<Histogram<u64>>>,
     snapshot: impl Fn() -> Snapshot + Send + 'static,
 ) -> Result<LiveReport> {

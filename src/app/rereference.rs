@@ -340,10 +340,10 @@ impl Desk {
             };
             if ok {
                 eprintln!("tiltcam: {message}");
-                self.ctl.shared().clear_alarm(crate::plc::registers::AlarmCode::ReReferenceFailed);
+                self.ctl.shared().clear_alarm(crate::messages::AlarmCode::ReReferenceFailed);
             } else {
                 eprintln!("tiltcam: {message}");
-                let alarm = crate::plc::registers::AlarmCode::ReReferenceFailed;
+                let alarm = crate::messages::AlarmCode::ReReferenceFailed;
                 self.ctl.shared().latch_alarm(alarm);
                 // Into the next block at once (the supervisor would show it
                 // within its tick), unless a worse alarm is up: the PLC reads

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use crate::camera::files::FileError;
 use crate::geometry::tilt::Tilt;
-use crate::measurement::Truth;
+use crate::messages::Truth;
 
 /// Should the frame be measured (valid) or refused (invalid)?
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]

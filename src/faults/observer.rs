@@ -144,7 +144,7 @@ mod tests {
         let obs = Observer::spawn(addr, RegisterMapConfig::default(), Duration::from_millis(2)).unwrap();
         let mut words = [0u16; BLOCK_LEN];
         let mut put = |hb: u16, valid: bool, alarm: u16| {
-            let mut m = crate::measurement::Measurement {
+            let mut m = crate::messages::Measurement {
                 seq: hb as u64,
                 valid: valid as u8,
                 t_capture_ns: 1,

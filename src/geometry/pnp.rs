@@ -11,21 +11,7 @@ use super::homography::{
 };
 use super::se3::Se3;
 use crate::camera::Intrinsics;
-
-/// One 2D–3D pair. u,v: pixel in the UNDISTORTED image (pinhole, camera matrix = Intrinsics);
-/// x,y,z: the reference feature's point in the platform frame, metres (z = 0 on the platform plane).
-/// `score` is the producer's quality figure (match distance, LK error…); the
-/// solvers here do not read it.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Correspondence {
-    pub u: f32,
-    pub v: f32,
-    pub x: f32,
-    pub y: f32,
-    pub z: f32,
-    pub score: f32,
-}
+use crate::messages::Correspondence;
 
 /// What the solvers read of a 2D–3D pair. The solvers are generic over it so
 /// that the f32 shared-memory [`Correspondence`] and the f64 [`Pair64`]

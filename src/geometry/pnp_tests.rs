@@ -5,10 +5,11 @@
 use nalgebra::{Rotation3, Vector3};
 
 use super::lm::{refine_lm, tilt_with_sigma, LmParams};
-use super::pnp::{ransac_planar_pose, reprojection_rms, Correspondence, Pair64, PointPair, RansacParams, SplitMix64};
+use super::pnp::{ransac_planar_pose, reprojection_rms, Pair64, PointPair, RansacParams, SplitMix64};
 use super::se3::Se3;
 use super::tilt::{tilt_between, tilted_pose, Tilt};
 use crate::camera::Intrinsics;
+use crate::messages::Correspondence;
 
 const W: f64 = 704.0;
 const H: f64 = 396.0;

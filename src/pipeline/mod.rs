@@ -2,13 +2,13 @@
 //! services, started together and drained in order on stop.
 
 use crate::camera::CameraModel;
+use crate::messages::StageId;
 use crate::reference::ReferenceKeyframe;
 use crate::rt::channel::{self, Links};
 use crate::rt::thread::{spawn_stage, RtGrant, RtPolicy, StageThread, ThreadSpec};
 use crate::source::FrameSource;
 use crate::stages::capture::SourceEvents;
 use crate::stages::chain::VisionConfig;
-use crate::stages::messages::STAGE_NAMES;
 use crate::stages::pose::PoseSolver;
 use crate::stages::{self, Budgets, ReferenceHandoffs, Shared, StageReport};
 use crate::supervisor::FrameCounts;
@@ -96,7 +96,7 @@ pub fn start(
     spec: &PipelineSpec,
     mut source: Box<dyn FrameSource>,
     reference: Arc<ReferenceKeyframe>,
-    tap: Option<crossbeam::channel::Sender<crate::measurement::Measurement>>,
+    tap: Option<crossbeam::channel::Sender<crate::messages::Measurement>>,
 ) -> Result<Running> {
     if source.width() != spec.camera.width || source.height() != spec.camera.height {
         return Err(anyhow!(
@@ -178,7 +178,7 @@ pub fn start(
             reference.plane.r_ref,
             cam.width,
             cam.height,
-            crate::stages::messages::MAX_CORRESPONDENCES,
+            crate::messages::MAX_CORRESPONDENCES,
         );
         let tracking = spec.vision.tracking.clone();
         let keyframes = stages::keyframe::KeyframeMeasurer::new(&reference, &cam, &spec.vision)?;
@@ -246,8 +246,7 @@ impl Running {
 
     /// Has the capture stage ended by itself (finite source, error)?
     pub fn capture_done(&self) -> bool {
-        self.shared.done[crate::stages::messages::STAGE_CAPTURE].load(Ordering::Acquire)
-            || self.shared.failed.load(Ordering::Relaxed)
+        self.shared.done[StageId::Capture].load(Ordering::Acquire) || self.shared.failed.load(Ordering::Relaxed)
     }
 
     /// Stop (if not yet), wait for every stage to drain and end.
@@ -353,9 +352,4 @@ impl ReferenceControl {
     pub fn collect_retired(&self) {
         self.handoffs.collect();
     }
-}
-
-/// Stage names in pipeline order, for reports.
-pub fn stage_name(stage: usize) -> &'static str {
-    STAGE_NAMES[stage]
 }

@@ -24,10 +24,11 @@
 //! never touches 20–21, so it can't wipe a command the PLC just placed.
 
 use super::registers::{
-    encode, offset, AlarmCode, BlockInput, RegisterMapConfig, TiltValue, BLOCK_LEN, COMMAND_NONE, COMMAND_RESULT_BUSY,
-    DATA_LEN,
+    encode, offset, BlockInput, RegisterMapConfig, TiltValue, BLOCK_LEN, COMMAND_NONE, COMMAND_RESULT_BUSY, DATA_LEN,
 };
-use crate::measurement::{InvalidReason, Measurement};
+
+use crate::messages::AlarmCode;
+use crate::messages::{InvalidReason, Measurement};
 use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
 use hdrhistogram::Histogram;
@@ -454,7 +455,7 @@ const NO_MEASUREMENT: Measurement = Measurement {
     sigma_x_deg: 0.0,
     sigma_y_deg: 0.0,
     reproj_rms_px: 0.0,
-    truth: crate::measurement::Truth {
+    truth: crate::messages::Truth {
         known: 0,
         expect_invalid: 0,
         _pad: [0; 6],
@@ -862,7 +863,7 @@ fn check<T>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::measurement::FRAME_KIND_TRACKED;
+    use crate::messages::FRAME_KIND_TRACKED;
     use crate::plc::registers::{STATUS_ALARM_ACTIVE, STATUS_DEGRADED, STATUS_VALID};
     use crate::plc::server::PlcSimulator;
 

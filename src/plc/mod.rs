@@ -8,7 +8,5 @@ pub mod serve;
 pub mod server;
 
 pub use client::{latency_us, LinkState, PlcClientConfig, PlcWriter, WriterCounters, WriterShared, WriterStats};
-pub use registers::{
-    decode, encode, AlarmCode, BlockInput, DecodedBlock, RegisterMapConfig, WordOrder, BLOCK_LEN, MAP_VERSION,
-};
+pub use registers::{decode, encode, BlockInput, DecodedBlock, RegisterMapConfig, WordOrder, BLOCK_LEN, MAP_VERSION};
 pub use server::{PlcServer, PlcServerConfig, PlcSimulator, RegisterBank, WritePolicy};

@@ -7,10 +7,11 @@
 
 use super::client::{latency_us, WriterShared};
 use super::registers::{
-    encode, offset, AlarmCode, BlockInput, RegisterMapConfig, TiltValue, BLOCK_LEN, COMMAND_NONE, COMMAND_RESULT_BUSY,
+    encode, offset, BlockInput, RegisterMapConfig, TiltValue, BLOCK_LEN, COMMAND_NONE, COMMAND_RESULT_BUSY,
 };
 use super::server::{ConnectionPolicy, PlcServer, PlcServerConfig, RegisterBank};
-use crate::measurement::{InvalidReason, Measurement};
+use crate::messages::AlarmCode;
+use crate::messages::{InvalidReason, Measurement};
 use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
 use std::io;

@@ -8,7 +8,7 @@ pub mod live;
 pub mod teach;
 
 use crate::camera::Intrinsics;
-use crate::stages::messages::{Keypoint, MAX_FEATURES};
+use crate::messages::{Keypoint, MAX_FEATURES};
 use crate::stages::orb::OrbExtractor;
 use anyhow::{bail, Result};
 use nalgebra::{Rotation3, Vector3};

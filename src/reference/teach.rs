@@ -187,7 +187,7 @@ pub fn plane_pose(bp: &BoardPlane, pivot: [f64; 3], extent: Option<[f64; 4]>) ->
 }
 
 // The texture check asks for more good features than a keyframe can carry otherwise.
-const _: () = assert!(crate::stages::messages::MAX_FEATURES >= GOOD_FEATURES);
+const _: () = assert!(crate::messages::MAX_FEATURES >= GOOD_FEATURES);
 
 #[cfg(test)]
 mod tests {

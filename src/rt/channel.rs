@@ -8,14 +8,17 @@
 //! frame reached nobody and accounts it as dropped (`overrun`) on the spot, so
 //! frame accounting stays exact without sequence-gap bookkeeping downstream.
 
-use crate::stages::messages::FrameHeader;
-use anyhow::{anyhow, Result};
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError};
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
+use iceoryx2::port::{LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::service_name::ServiceNameError;
 use std::fmt::Debug;
 use std::time::Duration;
 
@@ -26,15 +29,45 @@ pub const QUEUE_DEPTH: usize = 4;
 /// stages send their pairs, and capture, undistort and ORB their drop markers.
 pub const MERGED_PUBLISHERS: usize = 5;
 
+/// What went wrong on a link, with iceoryx2's own error kept (`source`).
+#[derive(Debug, thiserror::Error)]
+pub enum ChannelError {
+    #[error("iceoryx2 node name {name:?} is not valid")]
+    NodeName { name: String, source: SemanticStringError },
+    #[error("iceoryx2 service name {name:?} is not valid")]
+    ServiceName { name: String, source: ServiceNameError },
+    #[error("creating the iceoryx2 node {node:?} (is /dev/shm writable and not full?)")]
+    Node { node: String, source: NodeCreationFailure },
+    #[error("opening link {link:?} (another appliance with the same instance name, or leftovers of a crashed one?)")]
+    Service { link: String, source: PublishSubscribeOpenOrCreateError },
+    #[error("opening the wake-up event of link {link:?}")]
+    Event { link: String, source: EventOpenOrCreateError },
+    #[error("creating a publisher on link {link:?}")]
+    Publisher { link: String, source: PublisherCreateError },
+    #[error("creating a subscriber on link {link:?}")]
+    Subscriber { link: String, source: SubscriberCreateError },
+    #[error("creating a notifier on link {link:?}")]
+    Notifier { link: String, source: NotifierCreateError },
+    #[error("creating a listener on link {link:?}")]
+    Listener { link: String, source: ListenerCreateError },
+    #[error("loaning a sample")]
+    Loan(#[source] LoanError),
+    #[error("sending a sample")]
+    Send(#[source] SendError),
+    #[error("receiving a sample")]
+    Receive(#[source] ReceiveError),
+    #[error("waiting for a sample")]
+    Wait(#[source] ListenerWaitError),
+}
+
+pub type Result<T, E = ChannelError> = std::result::Result<T, E>;
+
 /// A name space for one running appliance: `tiltcam/<instance>/<link>`. Tests
 /// give each appliance its own instance so runs never see each other.
 #[derive(Clone, Debug)]
 pub struct Links {
     pub instance: String,
 }
-
-pub type FrameTx = Tx<[u8], FrameHeader>;
-pub type FrameRx = Rx<[u8], FrameHeader>;
 
 pub struct Tx<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
     pub publisher: Publisher<ipc::Service, P, H>,
@@ -57,7 +90,7 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
     /// then woken), false when its queue was full (the caller accounts the
     /// frame as an overrun).
     pub fn delivered(&self, sent: Result<usize, iceoryx2::port::SendError>) -> Result<bool> {
-        match sent.map_err(|e| anyhow!("send: {e:?}"))? {
+        match sent.map_err(ChannelError::Send)? {
             0 => Ok(false),
             _ => {
                 self.notify();
@@ -67,19 +100,11 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
     }
 }
 
-/// Message types for which all-zero bytes are a valid value (plain numbers
-/// and arrays of them), so a loaned sample can be zeroed and used in place.
-///
-/// # Safety
-/// Implement only for `#[repr(C)]` types made of integers, floats and arrays
-/// or structs of them.
-pub unsafe trait ZeroValid {}
-
-impl<T: Debug + ZeroCopySend + ZeroValid + 'static> Tx<T, ()> {
+impl<T: Debug + ZeroCopySend + bytemuck::Zeroable + 'static> Tx<T, ()> {
     /// Loan a sample, zeroed, ready to fill in place.
     pub fn loan_zeroed(&self) -> Result<iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>> {
-        let mut s = self.publisher.loan_uninit().map_err(|e| anyhow!("loan: {e:?}"))?;
-        // SAFETY: T: ZeroValid, so the zeroed memory holds a valid T.
+        let mut s = self.publisher.loan_uninit().map_err(ChannelError::Loan)?;
+        // SAFETY: T: Zeroable, so the zeroed memory holds a valid T.
         unsafe {
             std::ptr::write_bytes(s.payload_mut().as_mut_ptr(), 0, 1);
             Ok(s.assume_init())
@@ -107,7 +132,7 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
             return Ok(None);
         }
         // Consume the wake-ups that came with samples already taken, then wait.
-        self.listener.timed_wait(|_| {}, timeout).map_err(|e| anyhow!("waiting on link: {e:?}"))?;
+        self.listener.timed_wait(|_| {}, timeout).map_err(ChannelError::Wait)?;
         self.take()
     }
 }
@@ -122,25 +147,25 @@ impl<P: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> Recei
     for Subscriber<ipc::Service, P, H>
 {
     fn receive_one(&self) -> Result<Option<Sample<ipc::Service, P, H>>> {
-        self.receive().map_err(|e| anyhow!("receive: {e:?}"))
+        self.receive().map_err(ChannelError::Receive)
     }
 }
 
 impl<H: Debug + ZeroCopySend + 'static> Receive<[u8], H> for Subscriber<ipc::Service, [u8], H> {
     fn receive_one(&self) -> Result<Option<Sample<ipc::Service, [u8], H>>> {
-        self.receive().map_err(|e| anyhow!("receive: {e:?}"))
+        self.receive().map_err(ChannelError::Receive)
     }
 }
 
 /// One node per stage thread.
 pub fn node(stage: &str) -> Result<Node<ipc::Service>> {
-    let name = NodeName::new(stage).map_err(|e| anyhow!("node name {stage}: {e:?}"))?;
+    let name = NodeName::new(stage).map_err(|source| ChannelError::NodeName { name: stage.into(), source })?;
     NodeBuilder::new()
         .config(&quiet_config())
         .name(&name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| anyhow!("creating iceoryx2 node for {stage}: {e:?}"))
+        .map_err(|source| ChannelError::Node { node: stage.into(), source })
 }
 
 /// iceoryx2's defaults, given explicitly: without a config file it would
@@ -163,7 +188,7 @@ impl Links {
 
     fn service_name(&self, link: &str) -> Result<ServiceName> {
         let s = format!("tiltcam/{}/{}", self.instance, link);
-        ServiceName::new(&s).map_err(|e| anyhow!("service name {s}: {e:?}"))
+        ServiceName::new(&s).map_err(|source| ChannelError::ServiceName { name: s.clone(), source })
     }
 
     fn event_pair(
@@ -177,14 +202,17 @@ impl Links {
             .max_listeners(2)
             .max_nodes(8)
             .open_or_create()
-            .map_err(|e| anyhow!("event service {link}: {e:?}"))
+            .map_err(|source| ChannelError::Event { link: link.into(), source })
     }
 
-    /// The image service: a byte slice of pixels with a `FrameHeader`.
-    fn frame_service(&self, node: &Node<ipc::Service>, link: &str) -> Result<PubSubFactory<[u8], FrameHeader>> {
-        let b =
-            node.service_builder(&self.service_name(link)?).publish_subscribe::<[u8]>().user_header::<FrameHeader>();
-        link_settings(b).open_or_create().map_err(|e| anyhow!("image link {link}: {e:?}"))
+    /// The image service: a byte slice of pixels with a header `H`.
+    fn frame_service<H: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+    ) -> Result<PubSubFactory<[u8], H>> {
+        let b = node.service_builder(&self.service_name(link)?).publish_subscribe::<[u8]>().user_header::<H>();
+        link_settings(b).open_or_create().map_err(|source| ChannelError::Service { link: link.into(), source })
     }
 
     /// A fixed-size message service (features, matches) with up to `publishers` senders.
@@ -195,19 +223,33 @@ impl Links {
         publishers: usize,
     ) -> Result<PubSubFactory<T, ()>> {
         let b = node.service_builder(&self.service_name(link)?).publish_subscribe::<T>();
-        link_settings(b).max_publishers(publishers).open_or_create().map_err(|e| anyhow!("link {link}: {e:?}"))
+        link_settings(b)
+            .max_publishers(publishers)
+            .open_or_create()
+            .map_err(|source| ChannelError::Service { link: link.into(), source })
     }
 
     fn notifier(&self, node: &Node<ipc::Service>, link: &str) -> Result<Notifier<ipc::Service>> {
-        self.event_pair(node, link)?.notifier_builder().create().map_err(|e| anyhow!("notifier on {link}: {e:?}"))
+        self.event_pair(node, link)?
+            .notifier_builder()
+            .create()
+            .map_err(|source| ChannelError::Notifier { link: link.into(), source })
     }
 
     fn listener(&self, node: &Node<ipc::Service>, link: &str) -> Result<Listener<ipc::Service>> {
-        self.event_pair(node, link)?.listener_builder().create().map_err(|e| anyhow!("listener on {link}: {e:?}"))
+        self.event_pair(node, link)?
+            .listener_builder()
+            .create()
+            .map_err(|source| ChannelError::Listener { link: link.into(), source })
     }
 
     /// Image link sender; frames of up to `max_len` pixels.
-    pub fn frames_tx(&self, node: &Node<ipc::Service>, link: &str, max_len: usize) -> Result<FrameTx> {
+    pub fn frames_tx<H: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+        max_len: usize,
+    ) -> Result<Tx<[u8], H>> {
         let publisher = self
             .frame_service(node, link)?
             .publisher_builder()
@@ -215,29 +257,38 @@ impl Links {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .max_loaned_samples(2)
             .create()
-            .map_err(|e| anyhow!("publisher on {link}: {e:?}"))?;
+            .map_err(|source| ChannelError::Publisher { link: link.into(), source })?;
         Ok(Tx { publisher, notifier: self.notifier(node, link)? })
     }
 
-    pub fn frames_rx(&self, node: &Node<ipc::Service>, link: &str) -> Result<FrameRx> {
+    pub fn frames_rx<H: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+    ) -> Result<Rx<[u8], H>> {
         let subscriber = self
             .frame_service(node, link)?
             .subscriber_builder()
             .create()
-            .map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+            .map_err(|source| ChannelError::Subscriber { link: link.into(), source })?;
         Ok(Rx { subscriber, listener: self.listener(node, link)? })
     }
 
     /// A second reader of an image link that is never woken by it: it takes
     /// what is queued when something else tells it to (the pose stage reads
     /// a keyframe's image when the keyframe's matches arrive).
-    pub fn frames_peek(&self, node: &Node<ipc::Service>, link: &str) -> Result<FramePeek> {
+    pub fn frames_peek<H: Debug + ZeroCopySend + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        link: &str,
+        seq_of: fn(&H) -> u64,
+    ) -> Result<FramePeek<H>> {
         let subscriber = self
             .frame_service(node, link)?
             .subscriber_builder()
             .create()
-            .map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
-        Ok(FramePeek { subscriber, held: None })
+            .map_err(|source| ChannelError::Subscriber { link: link.into(), source })?;
+        Ok(FramePeek { subscriber, held: None, seq_of })
     }
 
     pub fn tx<T: Debug + ZeroCopySend + 'static>(&self, node: &Node<ipc::Service>, link: &str) -> Result<Tx<T, ()>> {
@@ -279,7 +330,7 @@ impl Links {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .max_loaned_samples(2)
             .create()
-            .map_err(|e| anyhow!("publisher on {link}: {e:?}"))?;
+            .map_err(|source| ChannelError::Publisher { link: link.into(), source })?;
         Ok(Tx { publisher, notifier: self.notifier(node, link)? })
     }
 
@@ -293,22 +344,24 @@ impl Links {
             .message_service::<T>(node, link, publishers)?
             .subscriber_builder()
             .create()
-            .map_err(|e| anyhow!("subscriber on {link}: {e:?}"))?;
+            .map_err(|source| ChannelError::Subscriber { link: link.into(), source })?;
         Ok(Rx { subscriber, listener: self.listener(node, link)? })
     }
 }
 
 /// An image link read by frame number: `Links::frames_peek`.
-pub struct FramePeek {
-    subscriber: Subscriber<ipc::Service, [u8], FrameHeader>,
+pub struct FramePeek<H: Debug + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, [u8], H>,
     /// A frame newer than the one last asked for, kept for the next ask.
-    held: Option<Sample<ipc::Service, [u8], FrameHeader>>,
+    held: Option<Sample<ipc::Service, [u8], H>>,
+    /// The frame number in a header.
+    seq_of: fn(&H) -> u64,
 }
 
-impl FramePeek {
+impl<H: Debug + ZeroCopySend + 'static> FramePeek<H> {
     /// The image of frame `seq` if it is queued; older ones are released on
     /// the way, a newer one is kept for later. Never waits, never copies.
-    pub fn find(&mut self, seq: u64) -> Result<Option<Sample<ipc::Service, [u8], FrameHeader>>> {
+    pub fn find(&mut self, seq: u64) -> Result<Option<Sample<ipc::Service, [u8], H>>> {
         loop {
             let s = match self.held.take() {
                 Some(s) => s,
@@ -317,7 +370,7 @@ impl FramePeek {
                     None => return Ok(None),
                 },
             };
-            let got = s.user_header().seq;
+            let got = (self.seq_of)(s.user_header());
             if got == seq {
                 return Ok(Some(s));
             }

@@ -4,7 +4,7 @@
 pub mod synthetic;
 pub mod v4l2;
 
-use crate::measurement::Truth;
+use crate::messages::Truth;
 
 /// What a source says about a frame besides its pixels.
 #[derive(Debug, Clone, Copy, Default)]

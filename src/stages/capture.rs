@@ -5,9 +5,9 @@
 //! — at least every `max_interval_frames`, at once when the track or pose
 //! stage says the tracks degraded, or when the PLC forces one.
 
-use super::messages::{DropReason, FrameHeader, MatchSet, STAGE_CAPTURE};
 use super::{finish, forward_drop, start_together, Shared, StageReport};
-use crate::measurement::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
+use crate::messages::{DropReason, FrameHeader, MatchSet, StageId};
+use crate::messages::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
 use crate::rt::channel::{self, Links};
 use crate::rt::clock::monotonic_ns;
 use crate::source::{FrameSource, SourceError};
@@ -40,7 +40,7 @@ pub fn run(
         let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
         Ok((node, tx, drops))
     })?;
-    let mut report = StageReport::new(STAGE_CAPTURE).with_intervals(shared);
+    let mut report = StageReport::new(StageId::Capture).with_intervals(shared);
     let mut events = SourceEvents::default();
     let mut seq: u64 = 0;
     let mut last_source_seq: Option<u64> = None;
@@ -50,7 +50,7 @@ pub fn run(
     // The reference epoch of the last frame (the first frame is a keyframe anyway).
     let mut last_epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let result = loop {
-        shared.beat(STAGE_CAPTURE);
+        shared.beat(StageId::Capture);
         if shared.should_stop() {
             break Ok(());
         }
@@ -99,11 +99,11 @@ pub fn run(
                     ref_epoch: epoch,
                     ..Default::default()
                 };
-                hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
-                hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
+                hdr.stamps.t_in[StageId::Capture] = meta.t_capture_ns;
+                hdr.stamps.t_out[StageId::Capture] = monotonic_ns();
                 report.record_service(
-                    hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000,
-                    hdr.stamps.t_out[STAGE_CAPTURE],
+                    hdr.stamps.t_out[StageId::Capture].saturating_sub(meta.t_capture_ns) / 1000,
+                    hdr.stamps.t_out[StageId::Capture],
                 );
                 hdr.cpu_ns = crate::rt::thread::current_thread_cpu_time_ns().saturating_sub(cpu0);
                 report.charge(kind, cpu0);
@@ -111,7 +111,7 @@ pub fn run(
                 let sent = match tx.delivered(sample.send()) {
                     Ok(true) => Ok(()),
                     Ok(false) => forward_drop(&drops, shared, &hdr, DropReason::Overrun),
-                    Err(e) => Err(e),
+                    Err(e) => Err(e.into()),
                 };
                 if let Err(e) = sent {
                     break Err(e.context("capture"));
@@ -144,6 +144,6 @@ pub fn run(
             Err(SourceError::Other(e)) => break Err(anyhow!("capture: {e}")),
         }
     };
-    finish(shared, STAGE_CAPTURE);
+    finish(shared, StageId::Capture);
     result.map(|_| (report.closed(), events))
 }

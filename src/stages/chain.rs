@@ -19,14 +19,14 @@
 
 use super::keyframe::{self, KeyframeMeasurer};
 use super::matcher::{MatchConfig, MatchStats, Matcher};
-use super::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use super::orb::{OrbConfig, OrbExtractor};
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
 use super::refine::{KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineStats};
 use super::track::{tracked_pose_config, Follower, TrackStats, TrackingConfig};
 use super::undistort::Undistorter;
 use crate::camera::CameraModel;
-use crate::geometry::pnp::Correspondence;
+use crate::messages::Correspondence;
+use crate::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use crate::reference::{PlanePose, ReferenceKeyframe};
 use anyhow::Result;
 use serde::Deserialize;
@@ -212,7 +212,7 @@ impl Chain {
     /// the seeded tracks, LM from the last pose), by the keyframe policy of
     /// `[tracking]`. `force_keyframe` is the PLC's command.
     pub fn measure_next(&mut self, distorted: &[u8], seq: u64, force_keyframe: bool) -> Result<ChainResult> {
-        use crate::measurement::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
+        use crate::messages::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
         let cfg = &self.vision.tracking;
         let due = self.since_key + 1 >= cfg.max_interval_frames;
         let keyframe = !cfg.enabled || self.want_key || force_keyframe || due || self.solver.last_pose.is_none();
@@ -317,7 +317,7 @@ impl Chain {
             outcome: k.outcome,
             matches: stats,
             features: n,
-            kind: crate::measurement::FRAME_KIND_KEYFRAME,
+            kind: crate::messages::FRAME_KIND_KEYFRAME,
             track: TrackStats::default(),
             refine: k.refine,
             times,

@@ -9,7 +9,7 @@
 //! empties the window: a filtered value never mixes a gap or two levels.
 //! σ is divided by √n (the frames' errors are mostly their own sensor noise).
 
-use crate::measurement::Measurement;
+use crate::messages::Measurement;
 use heapless::Deque;
 
 /// Most measurements the window holds (4 s at 60 fps); a longer window is cut to this many.

@@ -19,13 +19,13 @@
 
 use super::chain::{RefineReport, VisionConfig};
 use super::matcher::Matcher;
-use super::messages::{MAX_CORRESPONDENCES, MAX_FEATURES};
 use super::orb::OrbConfig;
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
 use super::refine::{platform_coverage, KeyframeRefinement, RefineVerdict};
 use crate::camera::CameraModel;
-use crate::geometry::pnp::Correspondence;
-use crate::measurement::InvalidReason;
+use crate::messages::Correspondence;
+use crate::messages::InvalidReason;
+use crate::messages::{MAX_CORRESPONDENCES, MAX_FEATURES};
 use crate::reference::{PlanePose, ReferenceKeyframe};
 use anyhow::Result;
 

@@ -19,9 +19,9 @@
 //! a handful of candidates per frame feature, and a wrong partner has to be
 //! both similar and in the right place to be taken.
 
-use crate::geometry::pnp::Correspondence;
+use crate::messages::Correspondence;
+use crate::messages::Keypoint;
 use crate::reference::ReferenceKeyframe;
-use crate::stages::messages::Keypoint;
 use serde::Deserialize;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -600,7 +600,7 @@ pub fn run(
     // A keyframe the undistort stage rectified around a prior pose
     // (`hdr.prior_seq`) is matched near the newest prior still fresh; when
     // that finds too few pairs (the prior was off), again in the envelope.
-    use super::messages::{DropReason, Features, MatchSet, STAGE_MATCH, STAGE_ORB};
+    use crate::messages::{DropReason, Features, MatchSet, StageId};
     let (_node, rx, tx) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("match")?;
         let rx = links.rx::<Features>(&node, "features")?;
@@ -609,12 +609,12 @@ pub fn run(
     })?;
     let (mut reference, mut matcher) = (reference, matcher);
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
-    let mut report = super::StageReport::new(STAGE_MATCH).with_intervals(shared);
-    while let Some(input) = super::next_input(&rx, shared, STAGE_MATCH, STAGE_ORB)? {
+    let mut report = super::StageReport::new(StageId::Match).with_intervals(shared);
+    while let Some(input) = super::next_input(&rx, shared, StageId::Match, StageId::Orb)? {
         let f: &Features = &input;
         let mut hdr = f.hdr;
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
-        let t_in = report.arrive(&mut hdr, STAGE_ORB);
+        let t_in = report.arrive(&mut hdr, StageId::Orb);
         // The first frame of a new reference epoch: change over to its
         // reference and matcher (built off this thread; the old ones are
         // handed back to be freed there).
@@ -626,7 +626,7 @@ pub fn run(
                 epoch = hdr.ref_epoch;
             }
         }
-        let why = if super::is_stale(shared, STAGE_MATCH, &hdr, t_in) {
+        let why = if super::is_stale(shared, StageId::Match, &hdr, t_in) {
             Some(DropReason::Stale)
         } else if hdr.ref_epoch != epoch {
             Some(DropReason::ReferenceSwap)
@@ -675,6 +675,6 @@ pub fn run(
         }
         report.charge(hdr.kind, cpu0);
     }
-    super::finish(shared, STAGE_MATCH);
+    super::finish(shared, StageId::Match);
     Ok(report.closed())
 }

@@ -10,7 +10,6 @@ pub mod keyframe;
 pub mod lk;
 pub mod lk_frame;
 pub mod matcher;
-pub mod messages;
 pub mod orb;
 pub mod pose;
 pub mod prior;
@@ -18,7 +17,8 @@ pub mod refine;
 pub mod track;
 pub mod undistort;
 
-use crate::measurement::Measurement;
+use crate::messages::Measurement;
+use crate::messages::{DropReason, FrameHeader, MatchSet, StageId, STAGE_COUNT};
 use crate::rt::channel::{Receive, Rx};
 use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
@@ -28,7 +28,6 @@ use hdrhistogram::Histogram;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use messages::{FrameHeader, STAGE_COUNT};
 use std::fmt::Debug;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Barrier;
@@ -187,7 +186,7 @@ impl Shared {
 
     /// The newest prior pose, if frame `hdr` may be guided by it (fresh:
     /// at most `max_age_frames` older, the same reference epoch).
-    pub fn prior_for(&self, hdr: &messages::FrameHeader, max_age_frames: u64) -> Option<prior::PriorPose> {
+    pub fn prior_for(&self, hdr: &FrameHeader, max_age_frames: u64) -> Option<prior::PriorPose> {
         self.prior.newer_than(0).map(|(_, p)| p).filter(|p| p.usable_for(hdr.seq, hdr.ref_epoch, max_age_frames))
     }
 
@@ -216,12 +215,12 @@ impl Shared {
     }
 
     /// Raise `alarm` until acknowledged.
-    pub fn latch_alarm(&self, alarm: crate::plc::registers::AlarmCode) {
+    pub fn latch_alarm(&self, alarm: crate::messages::AlarmCode) {
         self.latched_alarm.store(alarm.code(), Ordering::Release);
     }
 
     /// Clear `alarm` if it is the one latched.
-    pub fn clear_alarm(&self, alarm: crate::plc::registers::AlarmCode) {
+    pub fn clear_alarm(&self, alarm: crate::messages::AlarmCode) {
         let _ = self.latched_alarm.compare_exchange(alarm.code(), 0, Ordering::AcqRel, Ordering::Acquire);
     }
 
@@ -230,7 +229,7 @@ impl Shared {
         self.latched_alarm.store(0, Ordering::Release);
     }
 
-    pub fn beat(&self, stage: usize) {
+    pub fn beat(&self, stage: StageId) {
         self.heartbeat_ns[stage].store(monotonic_ns(), Ordering::Relaxed);
     }
 
@@ -243,7 +242,7 @@ impl Shared {
 /// stage out → this stage in), in µs. Histograms are created once; recording
 /// never allocates (values beyond the range saturate).
 pub struct StageReport {
-    pub stage: usize,
+    pub stage: StageId,
     pub service_us: Histogram<u64>,
     pub wait_us: Histogram<u64>,
     pub frames: u64,
@@ -270,7 +269,7 @@ pub fn new_histogram() -> Histogram<u64> {
 }
 
 impl StageReport {
-    pub fn new(stage: usize) -> Self {
+    pub fn new(stage: StageId) -> Self {
         StageReport {
             stage,
             service_us: new_histogram(),
@@ -336,7 +335,7 @@ impl StageReport {
     }
 
     /// Stamp arrival; returns the arrival time. `prev` = upstream stage index.
-    pub fn arrive(&mut self, hdr: &mut FrameHeader, prev: usize) -> u64 {
+    pub fn arrive(&mut self, hdr: &mut FrameHeader, prev: StageId) -> u64 {
         self.cpu_mark_ns = crate::rt::thread::current_thread_cpu_time_ns();
         let now = monotonic_ns();
         hdr.stamps.t_in[self.stage] = now;
@@ -365,16 +364,16 @@ impl StageReport {
 /// counts the reason and moves on to the next frame.
 pub fn unusable_image(
     shared: &Shared,
-    stage: usize,
+    stage: StageId,
     hdr: &FrameHeader,
     now_ns: u64,
     got_len: usize,
     want_len: usize,
-) -> Option<messages::DropReason> {
+) -> Option<DropReason> {
     if is_stale(shared, stage, hdr, now_ns) {
-        Some(messages::DropReason::Stale)
+        Some(DropReason::Stale)
     } else if got_len != want_len {
-        Some(messages::DropReason::SourceError)
+        Some(DropReason::SourceError)
     } else {
         None
     }
@@ -390,12 +389,12 @@ pub const KEYFRAME_REISSUE_FRAMES: u64 = 30;
 /// previous value. The pose stage counts it; a marker that finds the pose
 /// stage's queue full is counted here. A dropped keyframe asks for another.
 pub fn forward_drop(
-    tx: &crate::rt::channel::Tx<messages::MatchSet, ()>,
+    tx: &crate::rt::channel::Tx<MatchSet, ()>,
     shared: &Shared,
     hdr: &FrameHeader,
-    why: messages::DropReason,
+    why: DropReason,
 ) -> Result<()> {
-    if hdr.kind == crate::measurement::FRAME_KIND_KEYFRAME {
+    if hdr.kind == crate::messages::FRAME_KIND_KEYFRAME {
         shared.want_keyframe_after(hdr.seq);
     }
     let mut out = tx.loan_zeroed()?;
@@ -407,7 +406,7 @@ pub fn forward_drop(
 }
 
 /// Is this frame already too old for `stage`? (Counted by the caller.)
-pub fn is_stale(shared: &Shared, stage: usize, hdr: &FrameHeader, now_ns: u64) -> bool {
+pub fn is_stale(shared: &Shared, stage: StageId, hdr: &FrameHeader, now_ns: u64) -> bool {
     now_ns.saturating_sub(hdr.t_capture_ns) > shared.budgets.stale_after_us[stage] * 1000
 }
 
@@ -416,8 +415,8 @@ pub fn is_stale(shared: &Shared, stage: usize, hdr: &FrameHeader, now_ns: u64) -
 pub fn next_input<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static>(
     rx: &Rx<P, H>,
     shared: &Shared,
-    stage: usize,
-    upstream: usize,
+    stage: StageId,
+    upstream: StageId,
 ) -> Result<Option<Sample<ipc::Service, P, H>>>
 where
     Subscriber<ipc::Service, P, H>: Receive<P, H>,
@@ -430,8 +429,8 @@ where
 pub fn next_input_from<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static>(
     rx: &Rx<P, H>,
     shared: &Shared,
-    stage: usize,
-    upstreams: &[usize],
+    stage: StageId,
+    upstreams: &[StageId],
 ) -> Result<Option<Sample<ipc::Service, P, H>>>
 where
     Subscriber<ipc::Service, P, H>: Receive<P, H>,
@@ -449,13 +448,13 @@ where
         }
         if upstreams.iter().all(|&u| shared.done[u].load(Ordering::Acquire)) || shared.failed.load(Ordering::Relaxed) {
             // The upstream stage sent its last sample before raising its flag.
-            return rx.recv(Duration::ZERO);
+            return Ok(rx.recv(Duration::ZERO)?);
         }
     }
 }
 
 /// A stall injected by `--inject-faults`: sleep (without a heartbeat) until it ends.
-fn stall_if_injected(shared: &Shared, stage: usize) {
+fn stall_if_injected(shared: &Shared, stage: StageId) {
     let until = shared.stall_until_ns[stage].load(Ordering::Relaxed);
     while until != 0 && monotonic_ns() < until && !shared.should_stop() {
         std::thread::sleep(Duration::from_millis(2));
@@ -479,6 +478,6 @@ pub fn start_together<T>(shared: &Shared, barrier: &Barrier, setup: impl FnOnce(
 }
 
 /// Mark the stage finished (its last sample is sent).
-pub fn finish(shared: &Shared, stage: usize) {
+pub fn finish(shared: &Shared, stage: StageId) {
     shared.done[stage].store(true, Ordering::Release);
 }

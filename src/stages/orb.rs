@@ -2,7 +2,7 @@
 //! changes scale), spread over a grid so every part of the platform votes, then
 //! rBRIEF descriptors for the kept ones (OpenCV).
 
-use crate::stages::messages::Keypoint;
+use crate::messages::Keypoint;
 use anyhow::{Context, Result};
 use opencv::core::{self, KeyPoint, Mat, Ptr, Vector};
 use opencv::features2d::{ORB_ScoreType, ORB};
@@ -216,7 +216,7 @@ impl OrbExtractor {
     /// The extractor for the reference image: same detector, more features.
     pub fn for_reference(cfg: &OrbConfig) -> Result<Self> {
         let mut c = cfg.clone();
-        c.max_features = cfg.reference_features.min(crate::stages::messages::MAX_FEATURES);
+        c.max_features = cfg.reference_features.min(crate::messages::MAX_FEATURES);
         Self::new(&c)
     }
 
@@ -370,7 +370,7 @@ pub fn run(
     handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> Result<super::StageReport> {
-    use super::messages::{DropReason, Features, MatchSet, STAGE_ORB, STAGE_UNDISTORT};
+    use crate::messages::{DropReason, Features, MatchSet, StageId};
     let (_node, rx, tx, mut orb) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("orb")?;
         let rx = links.frames_rx(&node, "rect")?;
@@ -382,13 +382,13 @@ pub fn run(
     // Where keyframe features can match at all (this reference's envelope).
     let mut bounds = bounds;
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
-    let mut report = super::StageReport::new(STAGE_ORB).with_intervals(shared);
+    let mut report = super::StageReport::new(StageId::Orb).with_intervals(shared);
     let (width, height) = (cam.width, cam.height);
     let len = (width * height) as usize;
-    while let Some(input) = super::next_input(&rx, shared, STAGE_ORB, STAGE_UNDISTORT)? {
+    while let Some(input) = super::next_input(&rx, shared, StageId::Orb, StageId::Undistort)? {
         let mut hdr = *input.user_header();
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
-        let t_in = report.arrive(&mut hdr, STAGE_UNDISTORT);
+        let t_in = report.arrive(&mut hdr, StageId::Undistort);
         // A new reference has its own search bounds.
         if hdr.ref_epoch != epoch {
             if let Some(b) = handoffs.orb_bounds.take(hdr.ref_epoch) {
@@ -398,7 +398,7 @@ pub fn run(
         }
         // A keyframe guided by a prior pose was rectified only around the platform: search there.
         orb.set_search_bounds(intersect(bounds, hdr.search_box()));
-        if let Some(why) = super::unusable_image(shared, STAGE_ORB, &hdr, t_in, input.payload().len(), len) {
+        if let Some(why) = super::unusable_image(shared, StageId::Orb, &hdr, t_in, input.payload().len(), len) {
             super::forward_drop(&drops, shared, &hdr, why)?;
             continue;
         }
@@ -421,6 +421,6 @@ pub fn run(
         }
         report.charge(hdr.kind, cpu0);
     }
-    super::finish(shared, STAGE_ORB);
+    super::finish(shared, StageId::Orb);
     Ok(report.closed())
 }

@@ -4,8 +4,9 @@
 //! standard deviation, and the verdict: valid, or invalid with a reason.
 
 use crate::camera::Intrinsics;
-use crate::geometry::{ransac_planar_pose, refine_lm, tilt_with_sigma, Correspondence, LmParams, RansacParams, Se3};
-use crate::measurement::{InvalidReason, Measurement};
+use crate::geometry::{ransac_planar_pose, refine_lm, tilt_with_sigma, LmParams, RansacParams, Se3};
+use crate::messages::Correspondence;
+use crate::messages::{InvalidReason, Measurement};
 use nalgebra::Rotation3;
 use serde::Deserialize;
 
@@ -236,30 +237,30 @@ pub fn run(
     handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> anyhow::Result<super::StageReport> {
-    use super::messages::{DropReason, MatchSet, Seed, STAGE_MATCH, STAGE_POSE, STAGE_TRACK};
-    use crate::measurement::FRAME_KIND_TRACKED;
+    use crate::messages::FRAME_KIND_TRACKED;
+    use crate::messages::{DropReason, MatchSet, Seed, StageId};
     let (_node, rx, seed_tx) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("pose")?;
         let rx = links.merged_rx::<MatchSet>(&node, "matches")?;
         let seed_tx = links.tx::<Seed>(&node, "seed")?;
         // Keyframes' rectified images, read (in place) when their matches arrive.
-        let images = links.frames_peek(&node, "rect")?;
+        let images = links.frames_peek(&node, "rect", |h: &crate::messages::FrameHeader| h.seq)?;
         Ok((node, rx, (seed_tx, images)))
     })?;
     let (seed_tx, mut images) = seed_tx;
-    let mut report = super::StageReport::new(STAGE_POSE).with_intervals(shared).with_frame_cpu();
+    let mut report = super::StageReport::new(StageId::Pose).with_intervals(shared).with_frame_cpu();
     // The reference epoch the level rotation belongs to, and the newest
     // epoch measured validly (told to `Shared::measured_epoch` on change).
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let mut measured_epoch = 0u32;
     // Whether the keyframes upstream may be guided by the newest pose.
     let mut prior_gate = super::prior::PriorGate::default();
-    while let Some(input) = super::next_input_from(&rx, shared, STAGE_POSE, &[STAGE_MATCH, STAGE_TRACK])? {
+    while let Some(input) = super::next_input_from(&rx, shared, StageId::Pose, &[StageId::Match, StageId::Track])? {
         let set: &MatchSet = &input;
         let mut hdr = set.hdr;
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
         let tracked = hdr.kind == FRAME_KIND_TRACKED;
-        let t_in = report.arrive(&mut hdr, if tracked { STAGE_TRACK } else { STAGE_MATCH });
+        let t_in = report.arrive(&mut hdr, if tracked { StageId::Track } else { StageId::Match });
         // The first frame of a new reference epoch brings its level (built off this thread).
         if hdr.ref_epoch > epoch {
             if let Some(new) = handoffs.pose.take(hdr.ref_epoch) {
@@ -272,7 +273,7 @@ pub fn run(
         // A frame an earlier stage dropped (its marker), one too old now, or
         // one of a reference replaced while it was in flight: the PLC gets an
         // invalid measurement naming why, for this frame.
-        let stale = || super::is_stale(shared, STAGE_POSE, &hdr, t_in).then_some(DropReason::Stale);
+        let stale = || super::is_stale(shared, StageId::Pose, &hdr, t_in).then_some(DropReason::Stale);
         let swapped = || (hdr.ref_epoch != epoch).then_some(DropReason::ReferenceSwap);
         if let Some(why) = hdr.dropped().or_else(stale).or_else(swapped) {
             if hdr.drop_reason == 0 && !tracked {
@@ -318,7 +319,7 @@ pub fn run(
         let mut m = Measurement {
             seq: hdr.seq,
             t_capture_ns: hdr.t_capture_ns,
-            t_measured_ns: hdr.stamps.t_out[STAGE_POSE],
+            t_measured_ns: hdr.stamps.t_out[StageId::Pose],
             truth: hdr.truth,
             kind: hdr.kind,
             ref_epoch: epoch,
@@ -400,7 +401,7 @@ pub fn run(
         drop(input);
         report.charge(hdr.kind, cpu0);
     }
-    super::finish(shared, STAGE_POSE);
+    super::finish(shared, StageId::Pose);
     Ok(report.closed())
 }
 

@@ -38,10 +38,11 @@
 //! one refiner and call it per keyframe without touching the heap.
 
 use crate::camera::CameraModel;
-use crate::geometry::{Correspondence, Se3};
+use crate::geometry::Se3;
+use crate::messages::Correspondence;
+use crate::messages::MAX_CORRESPONDENCES;
 use crate::reference::ReferenceKeyframe;
 use crate::stages::matcher::MotionEnvelope;
-use crate::stages::messages::MAX_CORRESPONDENCES;
 use crate::stages::orb::OrbConfig;
 use anyhow::{ensure, Context, Result};
 use nalgebra::{Matrix3, Vector3};

@@ -28,10 +28,11 @@
 //! keyframe) is in [`TrackingConfig`]; the capture stage applies it.
 
 use crate::camera::{CameraModel, Intrinsics};
-use crate::geometry::{Correspondence, Se3};
+use crate::geometry::Se3;
+use crate::messages::Correspondence;
+use crate::messages::MAX_CORRESPONDENCES;
 use crate::reference::ReferenceKeyframe;
 use crate::stages::lk_frame::{scharr_windows, view_rows, view_rows_mut, FullRes};
-use crate::stages::messages::MAX_CORRESPONDENCES;
 use crate::stages::pose::{PoseConfig, PoseOutcome};
 use anyhow::{ensure, Context, Result};
 use nalgebra::{Matrix3, Vector3};
@@ -1524,7 +1525,7 @@ pub fn run(
     handoffs: &super::ReferenceHandoffs,
     barrier: &std::sync::Barrier,
 ) -> Result<super::StageReport> {
-    use super::messages::{DropReason, MatchSet, Seed, STAGE_TRACK, STAGE_UNDISTORT};
+    use crate::messages::{DropReason, MatchSet, Seed, StageId};
     use nalgebra::Rotation3;
     let (_node, rx, seeds, tx, mut tracker) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("track")?;
@@ -1534,7 +1535,7 @@ pub fn run(
         let tracker = Follower::new(cfg, refine, reference, cam)?;
         Ok((node, rx, seeds, tx, tracker))
     })?;
-    let mut report = super::StageReport::new(STAGE_TRACK).with_intervals(shared);
+    let mut report = super::StageReport::new(StageId::Track).with_intervals(shared);
     let len = (reference.width * reference.height) as usize;
     // The newest pose measured, and the seq it belongs to.
     let mut pose: Option<(u64, Se3)> = None;
@@ -1542,10 +1543,10 @@ pub fn run(
     let mut seeded_from: u64 = 0;
     // The reference epoch of the tracker's template and of its tracks.
     let mut epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
-    while let Some(input) = super::next_input(&rx, shared, STAGE_TRACK, STAGE_UNDISTORT)? {
+    while let Some(input) = super::next_input(&rx, shared, StageId::Track, StageId::Undistort)? {
         let mut hdr = *input.user_header();
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
-        let t_in = report.arrive(&mut hdr, STAGE_UNDISTORT);
+        let t_in = report.arrive(&mut hdr, StageId::Undistort);
         // The first frame of a new reference epoch: change over to a tracker
         // built on the new reference (off this thread). It has no tracks yet:
         // the epoch's first frame is a keyframe, whose seed brings them.
@@ -1576,7 +1577,7 @@ pub fn run(
                 seeded_from = seed.seq;
             }
         }
-        let why = super::unusable_image(shared, STAGE_TRACK, &hdr, t_in, input.payload().len(), len)
+        let why = super::unusable_image(shared, StageId::Track, &hdr, t_in, input.payload().len(), len)
             .or((hdr.ref_epoch != epoch).then_some(DropReason::ReferenceSwap));
         if let Some(why) = why {
             super::forward_drop(&tx, shared, &hdr, why)?;
@@ -1607,7 +1608,7 @@ pub fn run(
         }
         report.charge(hdr.kind, cpu0);
     }
-    super::finish(shared, STAGE_TRACK);
+    super::finish(shared, StageId::Track);
     Ok(report.closed())
 }
 

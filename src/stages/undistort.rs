@@ -485,7 +485,7 @@ pub fn run(
     prior_max_age: Option<u64>,
     barrier: &std::sync::Barrier,
 ) -> Result<super::StageReport> {
-    use super::messages::{DropReason, MatchSet, STAGE_CAPTURE, STAGE_UNDISTORT};
+    use crate::messages::{DropReason, MatchSet, StageId};
     let len = (cam.width * cam.height) as usize;
     let (_node, rx, tx, und) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("undistort")?;
@@ -497,14 +497,14 @@ pub fn run(
         Ok((node, rx, (tx, tx_track, drops), Undistorter::new(cam)?))
     })?;
     let (tx, tx_track, drops) = tx;
-    let mut report = super::StageReport::new(STAGE_UNDISTORT).with_intervals(shared);
-    while let Some(input) = super::next_input(&rx, shared, STAGE_UNDISTORT, STAGE_CAPTURE)? {
+    let mut report = super::StageReport::new(StageId::Undistort).with_intervals(shared);
+    while let Some(input) = super::next_input(&rx, shared, StageId::Undistort, StageId::Capture)? {
         let mut hdr = *input.user_header();
         let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
-        let t_in = report.arrive(&mut hdr, STAGE_CAPTURE);
-        let tracked = hdr.kind == crate::measurement::FRAME_KIND_TRACKED;
+        let t_in = report.arrive(&mut hdr, StageId::Capture);
+        let tracked = hdr.kind == crate::messages::FRAME_KIND_TRACKED;
         let tx = if tracked { &tx_track } else { &tx };
-        if let Some(why) = super::unusable_image(shared, STAGE_UNDISTORT, &hdr, t_in, input.payload().len(), len) {
+        if let Some(why) = super::unusable_image(shared, StageId::Undistort, &hdr, t_in, input.payload().len(), len) {
             super::forward_drop(&drops, shared, &hdr, why)?;
             continue;
         }
@@ -554,7 +554,7 @@ pub fn run(
         }
         report.charge(hdr.kind, cpu0);
     }
-    super::finish(shared, STAGE_UNDISTORT);
+    super::finish(shared, StageId::Undistort);
     Ok(report.closed())
 }
 

@@ -3,8 +3,8 @@
 //! source error, ...) or the pose stage's verdict (too few inliers, poor
 //! spread, ...). Counters are relaxed atomics: stages increment, nobody locks.
 
-use crate::measurement::InvalidReason;
-use crate::stages::messages::DropReason;
+use crate::messages::DropReason;
+use crate::messages::InvalidReason;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering::Relaxed};

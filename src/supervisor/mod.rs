@@ -4,8 +4,8 @@ pub mod watchdog;
 
 pub use accounting::{Accounting, FrameCounts};
 
+use crate::messages::AlarmCode;
 use crate::plc::client::WriterShared;
-use crate::plc::registers::AlarmCode;
 use crate::rt::clock::monotonic_ns;
 use crate::rt::notify::Notifier;
 use crate::stages::Shared;
@@ -50,7 +50,7 @@ pub fn spawn(
     shared: Arc<Shared>,
     writer: Arc<WriterShared>,
     stop: Arc<AtomicBool>,
-    watched: [bool; crate::stages::messages::STAGE_COUNT],
+    watched: [bool; crate::messages::STAGE_COUNT],
 ) -> std::io::Result<JoinHandle<SupervisorStats>> {
     std::thread::Builder::new().name("supervisor".into()).spawn(move || {
         let rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
@@ -100,7 +100,7 @@ pub fn spawn(
                 }
                 current = h;
                 writer.set_alarm(h.alarm);
-                writer.set_extra_status(spec.base_status | h.alarm.status_bits());
+                writer.set_extra_status(spec.base_status | crate::plc::registers::alarm_status_bits(h.alarm));
             }
             if pipeline.healthy() {
                 if let (Some(n), Some(every)) = (&notifier, ping_every) {

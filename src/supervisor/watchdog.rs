@@ -5,8 +5,8 @@
 //! measurement then goes stale, and the PLC writer sends it invalid. When the
 //! fault clears, the alarm clears by itself.
 
-use crate::plc::registers::AlarmCode;
-use crate::stages::messages::{STAGE_CAPTURE, STAGE_COUNT, STAGE_NAMES, STAGE_WRITER};
+use crate::messages::AlarmCode;
+use crate::messages::{StageId, STAGE_COUNT};
 use crate::stages::Shared;
 use std::sync::atomic::Ordering;
 
@@ -15,7 +15,7 @@ use std::sync::atomic::Ordering;
 pub struct Health {
     pub alarm: AlarmCode,
     /// The stage that stalled, when `alarm` is StageStalled.
-    pub stalled_stage: Option<usize>,
+    pub stalled_stage: Option<StageId>,
 }
 
 impl Health {
@@ -25,7 +25,7 @@ impl Health {
     pub fn describe(&self) -> String {
         match (self.alarm, self.stalled_stage) {
             (AlarmCode::None, _) => "healthy".into(),
-            (AlarmCode::StageStalled, Some(s)) => format!("stage {} stalled", STAGE_NAMES[s]),
+            (AlarmCode::StageStalled, Some(s)) => format!("stage {s} stalled"),
             (a, _) => a.name().replace('_', " "),
         }
     }
@@ -74,8 +74,12 @@ impl Watchdog {
             self.last_captured = captured;
             self.last_capture_change_ns = now_ns;
         }
-        for s in 0..STAGE_COUNT {
-            if !self.watched[s] || s == STAGE_CAPTURE || s == STAGE_WRITER || shared.done[s].load(Ordering::Acquire) {
+        for s in StageId::ALL {
+            if !self.watched[s]
+                || s == StageId::Capture
+                || s == StageId::Writer
+                || shared.done[s].load(Ordering::Acquire)
+            {
                 continue;
             }
             // A stage blocked on an empty input is idle: its beat may be old.
@@ -104,14 +108,14 @@ impl Watchdog {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stages::messages::{STAGE_MATCH, STAGE_ORB, STAGE_POSE, STAGE_UNDISTORT};
+    use crate::messages::StageId;
     use crate::stages::Budgets;
 
     const MS: u64 = 1_000_000;
 
     fn watched() -> [bool; STAGE_COUNT] {
         let mut w = [false; STAGE_COUNT];
-        for s in [STAGE_CAPTURE, STAGE_UNDISTORT, STAGE_ORB, STAGE_MATCH, STAGE_POSE] {
+        for s in [StageId::Capture, StageId::Undistort, StageId::Orb, StageId::Match, StageId::Pose] {
             w[s] = true;
         }
         w
@@ -142,12 +146,12 @@ mod tests {
             t += 33 * MS;
             sh.accounting.captured();
             beat_all(&sh, t);
-            sh.heartbeat_ns[STAGE_ORB].store(stuck, Ordering::Relaxed);
+            sh.heartbeat_ns[StageId::Orb].store(stuck, Ordering::Relaxed);
             let h = w.check(&sh, t);
             if k < 3 {
                 assert!(h.healthy(), "after {k} periods: {h:?}");
             } else {
-                assert_eq!(h, Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(STAGE_ORB) });
+                assert_eq!(h, Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(StageId::Orb) });
                 assert_eq!(h.describe(), "stage orb stalled");
             }
         }
@@ -192,12 +196,12 @@ mod tests {
         sh.accounting.captured();
         beat_all(&sh, 100 * MS);
         // ORB's last beat is 90 ms old, but it is blocked on its input: healthy.
-        sh.heartbeat_ns[STAGE_ORB].store(10 * MS, Ordering::Relaxed);
-        sh.waiting[STAGE_ORB].store(true, Ordering::Release);
+        sh.heartbeat_ns[StageId::Orb].store(10 * MS, Ordering::Relaxed);
+        sh.waiting[StageId::Orb].store(true, Ordering::Release);
         assert!(w.check(&sh, 100 * MS).healthy());
         // The same old beat while it works (not waiting): stalled.
-        sh.waiting[STAGE_ORB].store(false, Ordering::Release);
-        assert_eq!(w.check(&sh, 100 * MS).stalled_stage, Some(STAGE_ORB));
+        sh.waiting[StageId::Orb].store(false, Ordering::Release);
+        assert_eq!(w.check(&sh, 100 * MS).stalled_stage, Some(StageId::Orb));
     }
 
     #[test]
@@ -206,9 +210,9 @@ mod tests {
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
         sh.accounting.captured();
         beat_all(&sh, 100 * MS);
-        sh.heartbeat_ns[STAGE_POSE].store(1, Ordering::Relaxed);
-        sh.done[STAGE_POSE].store(true, Ordering::Release);
-        sh.heartbeat_ns[crate::stages::messages::STAGE_TRACK].store(1, Ordering::Relaxed);
+        sh.heartbeat_ns[StageId::Pose].store(1, Ordering::Relaxed);
+        sh.done[StageId::Pose].store(true, Ordering::Release);
+        sh.heartbeat_ns[StageId::Track].store(1, Ordering::Relaxed);
         assert!(w.check(&sh, 110 * MS).healthy());
     }
 }

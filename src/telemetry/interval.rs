@@ -39,7 +39,7 @@
 //! final report use them, and the final report logs what they hold beyond
 //! the handed-over intervals as the last interval, so the log adds up.
 
-use crate::stages::messages::STAGE_COUNT;
+use crate::messages::{StageId, STAGE_COUNT};
 use hdrhistogram::Histogram;
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -275,8 +275,8 @@ impl RunIntervals {
 
     /// Stage `stage`'s recorder, for its thread (once; None afterwards or
     /// for an unknown stage).
-    pub fn take_stage_recorder(&self, stage: usize) -> Option<IntervalRecorder<StageInterval>> {
-        self.stages.lock().unwrap_or_else(|e| e.into_inner()).get_mut(stage).and_then(|p| p.0.take())
+    pub fn take_stage_recorder(&self, stage: StageId) -> Option<IntervalRecorder<StageInterval>> {
+        self.stages.lock().unwrap_or_else(|e| e.into_inner()).get_mut(stage.index()).and_then(|p| p.0.take())
     }
 
     /// The end-to-end recorder, for the PLC writer (once).
@@ -284,13 +284,12 @@ impl RunIntervals {
         self.e2e.lock().unwrap_or_else(|e| e.into_inner()).0.take()
     }
 
-    /// The collectors of `stages` (`STAGE_*` indices, the stages the
-    /// pipeline runs), for the reporter (each once). Their recorders may
+    /// The collectors of `stages` (the stages the pipeline runs), for the reporter (each once). Their recorders may
     /// be taken before or after: a stage thread takes its own when it
     /// starts.
-    pub fn take_stage_collectors(&self, stages: &[usize]) -> Vec<(usize, IntervalCollector<StageInterval>)> {
+    pub fn take_stage_collectors(&self, stages: &[StageId]) -> Vec<(StageId, IntervalCollector<StageInterval>)> {
         let mut t = self.stages.lock().unwrap_or_else(|e| e.into_inner());
-        stages.iter().filter_map(|&i| t.get_mut(i).and_then(|p| p.1.take()).map(|c| (i, c))).collect()
+        stages.iter().filter_map(|&s| t.get_mut(s.index()).and_then(|p| p.1.take()).map(|c| (s, c))).collect()
     }
 
     /// The end-to-end collector, for the reporter (once).
@@ -401,21 +400,20 @@ mod tests {
     #[test]
     fn run_intervals_hand_each_side_out_once() {
         let t = RunIntervals::new(5);
-        let mut rec = t.take_stage_recorder(2).expect("stage 2's recorder");
-        assert!(t.take_stage_recorder(2).is_none(), "a recorder is handed out once");
-        assert!(t.take_stage_recorder(STAGE_COUNT).is_none());
+        let mut rec = t.take_stage_recorder(StageId::Orb).expect("the ORB stage's recorder");
+        assert!(t.take_stage_recorder(StageId::Orb).is_none(), "a recorder is handed out once");
         let mut e2e = t.take_e2e_recorder().unwrap();
         assert!(t.take_e2e_recorder().is_none());
-        let cols = t.take_stage_collectors(&[0, 2, STAGE_COUNT + 1]);
+        let cols = t.take_stage_collectors(&[StageId::Capture, StageId::Orb]);
         assert_eq!(
             cols.iter().map(|c| c.0).collect::<Vec<_>>(),
-            [0, 2],
-            "the stages asked for (an unknown one is left out)"
+            [StageId::Capture, StageId::Orb],
+            "the stages asked for"
         );
-        assert!(t.take_stage_collectors(&[2]).is_empty(), "a collector is handed out once");
+        assert!(t.take_stage_collectors(&[StageId::Orb]).is_empty(), "a collector is handed out once");
         let e2e_col = t.take_e2e_collector();
         assert!(t.take_e2e_collector().is_none());
-        let (_, col) = cols.into_iter().find(|c| c.0 == 2).unwrap();
+        let (_, col) = cols.into_iter().find(|c| c.0 == StageId::Orb).unwrap();
         let e2e_col = e2e_col.unwrap();
         rec.record_wait(3);
         rec.record_service(40, 10);

@@ -17,7 +17,7 @@
 use super::hlog::{self, Hlog, HLOG_FILE};
 use super::interval::{IntervalCollector, StageInterval};
 use super::Percentiles;
-use crate::stages::messages::STAGE_NAMES;
+use crate::messages::StageId;
 use crate::stages::StageReport;
 use crate::supervisor::FrameCounts;
 use anyhow::{anyhow, Context, Result};
@@ -163,7 +163,7 @@ pub struct RunHistograms {
 
 /// Pipeline position of a stage name (unknown names after the known ones).
 fn stage_rank(name: &str) -> (usize, String) {
-    (STAGE_NAMES.iter().position(|n| *n == name).unwrap_or(STAGE_NAMES.len()), name.to_string())
+    (StageId::from_name(name).map_or(StageId::ALL.len(), StageId::index), name.to_string())
 }
 
 impl RunHistograms {
@@ -172,7 +172,7 @@ impl RunHistograms {
         let mut stages: Vec<StageHistograms> = reports
             .iter()
             .map(|r| StageHistograms {
-                name: STAGE_NAMES[r.stage].to_string(),
+                name: r.stage.name().to_string(),
                 service_us: r.service_us.clone(),
                 wait_us: r.wait_us.clone(),
             })
@@ -637,12 +637,11 @@ impl Reporter {
     /// handed out: each stage by its pipeline name, and end to end.
     pub fn add_collectors(
         &mut self,
-        stages: Vec<(usize, IntervalCollector<StageInterval>)>,
+        stages: Vec<(StageId, IntervalCollector<StageInterval>)>,
         e2e: Option<IntervalCollector<Histogram<u64>>>,
     ) {
-        for (i, c) in stages {
-            let name = STAGE_NAMES.get(i).copied().unwrap_or("stage");
-            self.add_stage(name, Some(c));
+        for (stage, c) in stages {
+            self.add_stage(stage.name(), Some(c));
         }
         if let Some(c) = e2e {
             self.set_e2e(c);

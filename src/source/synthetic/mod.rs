@@ -34,7 +34,7 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::CameraModel;
-use crate::measurement::Truth;
+use crate::messages::Truth;
 use crate::rt::clock::{monotonic_ns, sleep_until_ns};
 use crate::source::{FrameMeta, FrameSource, SourceError};
 

@@ -2,6 +2,7 @@
 //! writer turns into registers. Plain `#[repr(C)]` data so it can travel through
 //! shared memory (iceoryx2) and through a latest-value slot unchanged.
 
+use bytemuck::Zeroable;
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Why a measurement is not valid. The numeric code is what the PLC sees in
@@ -63,12 +64,8 @@ impl InvalidReason {
     }
 }
 
-/// Keyframe (registered by ORB + matching) or tracked (LK between keyframes).
-pub const FRAME_KIND_KEYFRAME: u8 = 0;
-pub const FRAME_KIND_TRACKED: u8 = 1;
-
 /// Ground truth that travels with a synthetic or replayed frame.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Zeroable)]
 #[repr(C)]
 pub struct Truth {
     /// 1 when the fields below are meaningful.
@@ -82,7 +79,7 @@ pub struct Truth {
 }
 
 /// One frame's measurement.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Zeroable)]
 #[repr(C)]
 pub struct Measurement {
     pub seq: u64,
@@ -103,7 +100,7 @@ pub struct Measurement {
     pub invalid_reason: u16,
     /// 1 when the measurement may be used by the PLC.
     pub valid: u8,
-    /// FRAME_KIND_KEYFRAME or FRAME_KIND_TRACKED.
+    /// FRAME_KIND_KEYFRAME or FRAME_KIND_TRACKED (`frame.rs`).
     pub kind: u8,
     pub _pad: [u8; 2],
     /// The reference epoch it was measured against: 1 at start, +1 per

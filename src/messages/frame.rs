@@ -1,30 +1,18 @@
-//! What travels between the stages, in shared memory (iceoryx2). All plain
-//! `#[repr(C)]` data of fixed capacity: a stage loans a sample, writes it in
-//! place and sends it; the next stage reads the same memory.
+//! The header every message between the stages carries, and why a frame
+//! can end without a measurement.
 
-use crate::geometry::pnp::Correspondence;
-use crate::measurement::Truth;
+use super::measurement::Truth;
+use super::stage::{StageId, STAGE_COUNT};
+use bytemuck::Zeroable;
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Stage indices into `Stamps` (and names for reports).
-pub const STAGE_CAPTURE: usize = 0;
-pub const STAGE_UNDISTORT: usize = 1;
-pub const STAGE_ORB: usize = 2;
-pub const STAGE_MATCH: usize = 3;
-pub const STAGE_POSE: usize = 4;
-pub const STAGE_TRACK: usize = 5;
-pub const STAGE_WRITER: usize = 6;
-pub const STAGE_COUNT: usize = 7;
-pub const STAGE_NAMES: [&str; STAGE_COUNT] = ["capture", "undistort", "orb", "match", "pose", "track", "plc_writer"];
-
-/// Most ORB features one frame carries.
-pub const MAX_FEATURES: usize = 1024;
-/// Most screened 2D–3D pairs that reach the pose stage.
-pub const MAX_CORRESPONDENCES: usize = 512;
+/// Keyframe (registered by ORB + matching) or tracked (LK between keyframes).
+pub const FRAME_KIND_KEYFRAME: u8 = 0;
+pub const FRAME_KIND_TRACKED: u8 = 1;
 
 /// Why a frame was dropped before it was measured. The stage that drops a
 /// frame sends the pose stage a marker (`stages::forward_drop`), which counts
-/// it (crate::supervisor::Accounting) and publishes an invalid measurement;
+/// it (crate::telemetry::Accounting) and publishes an invalid measurement;
 /// a marker that cannot be delivered is counted by its sender. So every
 /// captured frame is accounted exactly once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -58,8 +46,8 @@ impl DropReason {
         Self::ALL.get(v as usize).copied().unwrap_or(DropReason::SourceError)
     }
     /// What the PLC is told (`invalid_reason`) about a frame dropped for this reason.
-    pub fn invalid_reason(self) -> crate::measurement::InvalidReason {
-        use crate::measurement::InvalidReason;
+    pub fn invalid_reason(self) -> crate::messages::InvalidReason {
+        use crate::messages::InvalidReason;
         match self {
             DropReason::NoFeatures | DropReason::TooFewMatches => InvalidReason::NoFeatures,
             _ => InvalidReason::Dropped,
@@ -80,15 +68,26 @@ impl DropReason {
 
 /// When each stage received (`t_in`) and finished with (`t_out`) the frame,
 /// CLOCK_MONOTONIC ns; 0 = the frame did not pass that stage.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, Zeroable)]
 #[repr(C)]
 pub struct Stamps {
     pub t_in: [u64; STAGE_COUNT],
     pub t_out: [u64; STAGE_COUNT],
 }
 
+impl Stamps {
+    /// When `stage` received the frame (0: it did not).
+    pub fn received(&self, stage: StageId) -> u64 {
+        self.t_in[stage.index()]
+    }
+    /// When `stage` was done with the frame (0: it did not pass it).
+    pub fn sent(&self, stage: StageId) -> u64 {
+        self.t_out[stage.index()]
+    }
+}
+
 /// Header of every message.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, Zeroable)]
 #[repr(C)]
 pub struct FrameHeader {
     /// Pipeline sequence number, +1 per captured frame, never reused.
@@ -135,70 +134,3 @@ impl FrameHeader {
         (self.drop_reason != 0).then(|| DropReason::from_u8(self.drop_reason))
     }
 }
-
-/// One ORB keypoint in the undistorted image.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
-#[repr(C)]
-pub struct Keypoint {
-    pub x: f32,
-    pub y: f32,
-    pub response: f32,
-    pub octave: i32,
-}
-
-/// orb → match: keypoints and their 256-bit descriptors.
-#[derive(Debug, ZeroCopySend)]
-#[repr(C)]
-pub struct Features {
-    pub hdr: FrameHeader,
-    pub count: u32,
-    pub _pad: u32,
-    pub keypoints: [Keypoint; MAX_FEATURES],
-    pub descriptors: [[u8; 32]; MAX_FEATURES],
-}
-
-/// `Correspondence` lives in geometry (no shared-memory concerns there); it is
-/// plain `#[repr(C)]` f32 data, so it is safe to send as it is.
-// SAFETY: Correspondence is #[repr(C)], Copy, holds only f32 fields: no pointers, no
-// process-local state, identical layout in every process of this binary.
-unsafe impl ZeroCopySend for Correspondence {}
-
-/// match → pose: the screened 2D–3D pairs.
-#[derive(Debug, ZeroCopySend)]
-#[repr(C)]
-pub struct MatchSet {
-    pub hdr: FrameHeader,
-    /// Pairs in `pairs` (after screening).
-    pub count: u32,
-    /// Matches that passed brute force + ratio test, before NMS screening.
-    pub raw_matches: u32,
-    pub features: u32,
-    pub _pad: u32,
-    pub pairs: [Correspondence; MAX_CORRESPONDENCES],
-}
-
-/// pose → track: after every valid measurement, its pose (the track stage's
-/// prediction for the next frame); after a valid keyframe also its LM inliers
-/// at their refined positions with their 3D points (the new tracks).
-#[derive(Debug, ZeroCopySend)]
-#[repr(C)]
-pub struct Seed {
-    pub seq: u64,
-    /// FRAME_KIND_* of the measured frame.
-    pub kind: u8,
-    pub _pad: [u8; 3],
-    /// Pairs in `pairs` (0: the pose only, keep the tracks).
-    pub count: u32,
-    /// The reference epoch of the measured frame (its 3D points and pose belong to it).
-    pub ref_epoch: u32,
-    pub _pad2: u32,
-    /// Platform → camera: rotation (row-major) and translation.
-    pub rot: [f64; 9],
-    pub t: [f64; 3],
-    pub pairs: [Correspondence; MAX_CORRESPONDENCES],
-}
-
-// SAFETY: all are #[repr(C)] structs of integers, floats and arrays of them.
-unsafe impl crate::rt::channel::ZeroValid for Features {}
-unsafe impl crate::rt::channel::ZeroValid for MatchSet {}
-unsafe impl crate::rt::channel::ZeroValid for Seed {}
