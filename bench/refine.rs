@@ -26,13 +26,14 @@ use tiltcam::app::eval::{dataset_reference, GOOD_MATCH_PX, WRONG_DEG};
 use tiltcam::camera::CameraModel;
 use tiltcam::dataset::{Dataset, Expect, PngLoader};
 use tiltcam::geometry::tilt::Tilt;
+use tiltcam::measure::chain::{Chain, ChainTimes, RefineVerdict, VisionConfig};
+use tiltcam::measure::orb::OrbConfig;
+use tiltcam::measure::reference::synthetic_reference;
+use tiltcam::measure::refine::{KeyframeRefiner, RefineConfig};
 use tiltcam::messages::Correspondence;
 use tiltcam::messages::MAX_CORRESPONDENCES;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
-use tiltcam::stages::chain::{synthetic_reference, Chain, ChainTimes, RefineVerdict, VisionConfig};
-use tiltcam::stages::orb::OrbConfig;
-use tiltcam::stages::refine::{KeyframeRefiner, RefineConfig};
 use tiltcam::telemetry::ErrorStats;
 
 struct Variant {
@@ -278,7 +279,7 @@ fn criterion_benches() {
     unrefined.measure(&frame, 3).unwrap();
     let pose = unrefined.last_pose().expect("the rendered frame is measured");
     let mut rect = vec![0u8; n];
-    tiltcam::stages::undistort::Undistorter::new(&cam).unwrap().apply(&frame, &mut rect).unwrap();
+    tiltcam::measure::undistort::Undistorter::new(&cam).unwrap().apply(&frame, &mut rect).unwrap();
     let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig::default()).unwrap();
     let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
     c.bench_function("refine call (warp, gain fit, forward LK)", |b| {

@@ -10,15 +10,16 @@ use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
+use tiltcam::measure::chain::{Chain, VisionConfig};
+use tiltcam::measure::matcher::Matcher;
+use tiltcam::measure::orb::OrbExtractor;
+use tiltcam::measure::pose::PoseSolver;
+use tiltcam::measure::reference::synthetic_reference;
+use tiltcam::measure::undistort::Undistorter;
 use tiltcam::messages::Correspondence;
 use tiltcam::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
-use tiltcam::stages::chain::{synthetic_reference, Chain, VisionConfig};
-use tiltcam::stages::matcher::Matcher;
-use tiltcam::stages::orb::OrbExtractor;
-use tiltcam::stages::pose::PoseSolver;
-use tiltcam::stages::undistort::Undistorter;
 
 fn stages(c: &mut Criterion) {
     opencv::core::set_num_threads(1).unwrap();
@@ -36,7 +37,7 @@ fn stages(c: &mut Criterion) {
     let mut rect = vec![0u8; n];
     c.bench_function("undistort remap 704x396", |b| b.iter(|| und.apply(black_box(&frame), &mut rect).unwrap()));
     und.apply(&frame, &mut rect).unwrap();
-    let rr = tiltcam::stages::undistort::RegionRectifier::new(&und).unwrap();
+    let rr = tiltcam::measure::undistort::RegionRectifier::new(&und).unwrap();
     let mut rect2 = vec![0u8; n];
     c.bench_function("undistort in Rust (RegionRectifier, whole frame)", |b| {
         b.iter(|| rr.apply_box(black_box(&frame), &mut rect2, 0, 0, cam.width as i32, cam.height as i32))
@@ -49,7 +50,7 @@ fn stages(c: &mut Criterion) {
         b.iter(|| orb.extract(black_box(&rect), cam.width, cam.height, &mut kps, &mut desc).unwrap())
     });
     // The keyframe seed as the refined chain detects it ([refine] seed_*), in the envelope's search box.
-    let env = tiltcam::stages::refine::RefineConfig::default();
+    let env = tiltcam::measure::refine::RefineConfig::default();
     let mut seed_orb = OrbExtractor::new(&env.seed_orb(&vision.orb)).unwrap();
     seed_orb.set_search_bounds(
         Matcher::new(&vision.matching, &reference, MAX_FEATURES)

@@ -25,13 +25,14 @@
 use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
+use tiltcam::measure::chain::{Chain, VisionConfig};
+use tiltcam::measure::reference::synthetic_reference;
+use tiltcam::measure::track::{TrackMode, TrackingConfig};
 use tiltcam::messages::FRAME_KIND_TRACKED;
 use tiltcam::rt::thread::current_thread_cpu_time_ns;
 use tiltcam::source::synthetic::profile::TiltProfile;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
-use tiltcam::stages::chain::{synthetic_reference, Chain, VisionConfig};
-use tiltcam::stages::track::{TrackMode, TrackingConfig};
 use tiltcam::telemetry::ErrorStats;
 
 struct Row {

@@ -11,6 +11,7 @@ pub mod camera;
 pub mod dataset;
 pub mod faults;
 pub mod geometry;
+pub mod measure;
 pub mod messages;
 pub mod pipeline;
 pub mod plc;

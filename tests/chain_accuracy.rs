@@ -6,9 +6,10 @@
 use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
+use tiltcam::measure::chain::{Chain, VisionConfig};
+use tiltcam::measure::reference::synthetic_reference;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
-use tiltcam::stages::chain::{synthetic_reference, Chain, VisionConfig};
 use tiltcam::telemetry::ErrorStats;
 
 #[test]
@@ -98,8 +99,8 @@ fn rendered_frames(renderer: &Renderer, n: usize, seed: u64) -> Vec<(Tilt, Vec<u
 
 #[test]
 fn refined_keyframes_are_at_least_five_times_more_accurate_than_orb_alone() {
-    use tiltcam::stages::chain::RefineVerdict;
-    use tiltcam::stages::refine::RefineConfig;
+    use tiltcam::measure::chain::RefineVerdict;
+    use tiltcam::measure::refine::RefineConfig;
     let (cam, renderer, vision, reference) = scene();
     let mut refined = Chain::new(&cam, reference.clone(), &vision).unwrap();
     let off = RefineConfig { enabled: false, ..RefineConfig::default() };
@@ -142,17 +143,17 @@ fn refined_keyframes_are_at_least_five_times_more_accurate_than_orb_alone() {
 #[test]
 fn refinement_never_turns_a_mostly_hidden_platform_valid() {
     use tiltcam::geometry::Se3;
+    use tiltcam::measure::chain::RefineVerdict;
+    use tiltcam::measure::refine::{KeyframeRefiner, RefineConfig};
     use tiltcam::messages::Correspondence;
     use tiltcam::messages::MAX_CORRESPONDENCES;
-    use tiltcam::stages::chain::RefineVerdict;
-    use tiltcam::stages::refine::{KeyframeRefiner, RefineConfig};
     let (cam, renderer, vision, reference) = scene();
     let mut chain = Chain::new(&cam, reference.clone(), &vision).unwrap();
     // Seeded with the true pose, the refiner itself must see how little of the platform is left.
     let mut refiner = KeyframeRefiner::new(&reference, &cam, &RefineConfig::default()).unwrap();
     let mut out = vec![Correspondence::default(); MAX_CORRESPONDENCES];
     let w = cam.width as usize;
-    let und = tiltcam::stages::undistort::Undistorter::new(&cam).unwrap();
+    let und = tiltcam::measure::undistort::Undistorter::new(&cam).unwrap();
     let mut rect = vec![0u8; w * cam.height as usize];
     let mut verdicts = Vec::new();
     for (i, (tilt, mut img)) in rendered_frames(&renderer, 8, 77).into_iter().enumerate() {
@@ -201,7 +202,7 @@ fn refinement_never_turns_a_mostly_hidden_platform_valid() {
 
 #[test]
 fn flat_frames_have_nothing_to_refine() {
-    use tiltcam::stages::chain::RefineVerdict;
+    use tiltcam::measure::chain::RefineVerdict;
     let (cam, _, vision, reference) = scene();
     let mut chain = Chain::new(&cam, reference, &vision).unwrap();
     for level in [0u8, 128, 255] {
@@ -213,9 +214,9 @@ fn flat_frames_have_nothing_to_refine() {
 
 #[test]
 fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_good_matches() {
+    use tiltcam::measure::matcher::Matcher;
+    use tiltcam::measure::refine::RefineConfig;
     use tiltcam::messages::MAX_FEATURES;
-    use tiltcam::stages::matcher::Matcher;
-    use tiltcam::stages::refine::RefineConfig;
     let (cam, renderer, vision, reference) = scene();
     let env = RefineConfig::default().envelope().expect("on by default");
     let guided = Matcher::new(&vision.matching, &reference, MAX_FEATURES).with_envelope(Some(&env), &reference);
@@ -260,10 +261,10 @@ fn matching_in_the_motion_envelope_compares_few_reference_features_and_keeps_goo
 #[test]
 fn matching_near_a_prior_pose_compares_a_few_candidates_and_a_wrong_prior_finds_too_few() {
     use tiltcam::geometry::se3::Se3;
+    use tiltcam::measure::keyframe;
+    use tiltcam::measure::orb::OrbExtractor;
+    use tiltcam::measure::undistort::Undistorter;
     use tiltcam::messages::{Keypoint, MAX_FEATURES};
-    use tiltcam::stages::keyframe;
-    use tiltcam::stages::orb::OrbExtractor;
-    use tiltcam::stages::undistort::Undistorter;
     let (cam, renderer, vision, reference) = scene();
     let mut matcher = keyframe::matcher(&vision, &reference);
     assert!(matcher.guides_by_prior(), "on by default");
@@ -332,7 +333,7 @@ fn keyframes_on_sensor_frames_match_and_measure_as_well_as_rectified_ones() {
     let (cam, renderer, vision, reference) = scene();
     assert!(vision.orb.sensor_frames, "on by default");
     let rectified = VisionConfig {
-        orb: tiltcam::stages::orb::OrbConfig { sensor_frames: false, ..vision.orb.clone() },
+        orb: tiltcam::measure::orb::OrbConfig { sensor_frames: false, ..vision.orb.clone() },
         ..vision.clone()
     };
     let mut chains = [

@@ -19,10 +19,10 @@ use tiltcam::camera::CameraModel;
 use tiltcam::dataset::{
     read_reference_yaml, write_png_gray, write_synthetic_dataset, Dataset, PngLoader, SynthKind, SynthOptions,
 };
+use tiltcam::measure::chain::Chain;
 use tiltcam::reference::file::read_keyframe;
 use tiltcam::source::synthetic::{Renderer, SceneConfig};
 use tiltcam::source::{FrameMeta, FrameSource, SourceError};
-use tiltcam::stages::chain::Chain;
 
 use support::tiltcam;
 

@@ -17,11 +17,11 @@ use opencv::prelude::*;
 use std::path::{Path, PathBuf};
 use tiltcam::camera::CameraModel;
 use tiltcam::dataset::read_png_gray;
+use tiltcam::measure::matcher::{MatchConfig, Matcher};
+use tiltcam::measure::orb::{OrbConfig, OrbExtractor};
 use tiltcam::messages::Correspondence;
 use tiltcam::messages::{Keypoint, MAX_FEATURES};
 use tiltcam::reference::{PlanePose, ReferenceKeyframe};
-use tiltcam::stages::matcher::{MatchConfig, Matcher};
-use tiltcam::stages::orb::{OrbConfig, OrbExtractor};
 
 const GOOD_PX: f64 = 3.0;
 

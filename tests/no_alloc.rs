@@ -8,9 +8,10 @@ use std::cell::Cell;
 use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
+use tiltcam::measure::chain::{Chain, VisionConfig};
+use tiltcam::measure::reference::synthetic_reference;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
-use tiltcam::stages::chain::{synthetic_reference, Chain, VisionConfig};
 
 struct Counting;
 
@@ -93,9 +94,9 @@ fn black_and_saturated_frames_are_refused_not_fatal() {
 
 #[test]
 fn the_keyframe_refiner_allocates_nothing_per_call() {
+    use tiltcam::measure::refine::{FbCheck, KeyframeRefiner, RefineConfig};
     use tiltcam::messages::Correspondence;
     use tiltcam::messages::MAX_CORRESPONDENCES;
-    use tiltcam::stages::refine::{FbCheck, KeyframeRefiner, RefineConfig};
     let cam = CameraModel::study();
     let renderer = Renderer::new(&cam, &SceneConfig::default());
     let v = VisionConfig::default();
@@ -106,7 +107,7 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
             .unwrap();
     let n = (cam.width * cam.height) as usize;
     // The chain may run on sensor frames (`[orb] sensor_frames`): the refiner wants the whole rectified frame.
-    let und = tiltcam::stages::undistort::Undistorter::new(&cam).unwrap();
+    let und = tiltcam::measure::undistort::Undistorter::new(&cam).unwrap();
     let seeds: Vec<(Vec<u8>, tiltcam::geometry::Se3)> = (0..10u64)
         .map(|i| {
             let t = Tilt {
@@ -145,11 +146,11 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
 #[test]
 fn tracked_frames_allocate_nothing() {
     use tiltcam::geometry::Se3;
+    use tiltcam::measure::track::Tracker;
     use tiltcam::messages::Correspondence;
     use tiltcam::messages::FRAME_KIND_TRACKED;
     use tiltcam::messages::MAX_CORRESPONDENCES;
     use tiltcam::source::synthetic::profile::TiltProfile;
-    use tiltcam::stages::track::Tracker;
     // The struct defaults (OpenCV's LK in the sensor image) and the demo's
     // tracking (our LK of warped tiles in per-track rectified boxes).
     let demo =

@@ -18,9 +18,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant, SystemTime};
 use tiltcam::rt::clock::monotonic_ns;
-use tiltcam::stages::new_histogram;
 use tiltcam::telemetry::hlog::{Hlog, HLOG_FILE};
 use tiltcam::telemetry::interval::{interval_pair, stage_interval_pair};
+use tiltcam::telemetry::new_histogram;
 use tiltcam::telemetry::report::{Reporter, RunHistograms, Snapshot, StageHistograms, JSON_FILE, PLOT_FILE, TEXT_FILE};
 
 // ---------------------------------------------------------------------------
@@ -257,9 +257,9 @@ fn reporter_writes_periodic_reports_and_a_final_one_that_adds_up() {
 #[test]
 fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
     use tiltcam::messages::StageId;
-    use tiltcam::supervisor::FrameCounts;
     use tiltcam::telemetry::interval::RunIntervals;
     use tiltcam::telemetry::report::ReportPlan;
+    use tiltcam::telemetry::FrameCounts;
     let dir = tmpdir("live");
     let intervals = Arc::new(RunIntervals::new(monotonic_ns()));
     let run_for = Duration::from_millis(700);

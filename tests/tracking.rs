@@ -11,13 +11,13 @@ use tiltcam::app::config::AppConfig;
 use tiltcam::app::DEMO_CONFIG;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
+use tiltcam::measure::chain::{Chain, VisionConfig};
 use tiltcam::messages::{Measurement, FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
 use tiltcam::pipeline::{self, PipelineSpec};
 use tiltcam::reference::ReferenceKeyframe;
 use tiltcam::source::synthetic::profile::TiltProfile;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::{LatePolicy, SceneConfig, SyntheticOptions, SyntheticSource};
-use tiltcam::stages::chain::{Chain, VisionConfig};
 use tiltcam::telemetry::ErrorStats;
 
 fn demo_config() -> AppConfig {
@@ -25,7 +25,7 @@ fn demo_config() -> AppConfig {
 }
 
 fn scene_reference(_cam: &CameraModel, renderer: &Renderer, vision: &VisionConfig) -> ReferenceKeyframe {
-    tiltcam::stages::chain::synthetic_reference(renderer, &vision.orb).unwrap()
+    tiltcam::measure::reference::synthetic_reference(renderer, &vision.orb).unwrap()
 }
 
 /// Run the threaded pipeline on a finite synthetic sequence (every frame
@@ -112,7 +112,7 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
 #[test]
 fn tracked_frames_by_the_refiner_are_as_accurate_as_refined_keyframes() {
     let mut cfg = demo_config();
-    cfg.tracking.method = tiltcam::stages::track::TrackMethod::Refine;
+    cfg.tracking.method = tiltcam::measure::track::TrackMethod::Refine;
     cfg.tracking.sensor_frames = true;
     let opts = RunOptions {
         seconds: Some(4.0),
@@ -137,7 +137,7 @@ fn tracked_frames_by_the_refiner_are_as_accurate_as_refined_keyframes() {
 fn the_half_second_filter_on_a_static_platform_reaches_two_thousandths_of_a_degree() {
     let mut cfg = demo_config();
     cfg.source.profile = "level".into();
-    cfg.tracking.method = tiltcam::stages::track::TrackMethod::Refine;
+    cfg.tracking.method = tiltcam::measure::track::TrackMethod::Refine;
     cfg.pose.filter_window_s = 0.5;
     let opts = RunOptions {
         seconds: Some(5.0),
@@ -227,8 +227,8 @@ fn a_forced_keyframe_comes_with_the_next_frame() {
         std::thread::sleep(Duration::from_millis(1300));
         let shared = running.shared();
         // The newest frame measured when the PLC's command arrives.
-        forced_after.set(shared.latest.newer_than(0).map(|(_, m)| m.seq).unwrap_or(0));
-        shared.force_keyframe.store(true, std::sync::atomic::Ordering::Release);
+        forced_after.set(shared.handoffs.latest.newer_than(0).map(|(_, m)| m.seq).unwrap_or(0));
+        shared.control.force_keyframe();
     });
     assert!(report.frames.balanced());
     let keys: Vec<u64> = ms.iter().filter(|m| m.kind == FRAME_KIND_KEYFRAME).map(|m| m.seq).collect();
@@ -249,7 +249,7 @@ fn a_forced_keyframe_comes_with_the_next_frame() {
 fn chain_run(
     vision: &VisionConfig,
     frames: usize,
-    mut each: impl FnMut(usize, &tiltcam::stages::chain::ChainResult, Tilt),
+    mut each: impl FnMut(usize, &tiltcam::measure::chain::ChainResult, Tilt),
 ) {
     let cam = CameraModel::study();
     let renderer = Renderer::new(&cam, &SceneConfig::default());
@@ -287,10 +287,10 @@ fn keyframe_policy_interval_and_degradation_triggers() {
     for (what, f) in [
         (
             "min_tracks",
-            Box::new(|t: &mut tiltcam::stages::track::TrackingConfig| t.min_tracks = 10_000) as Box<dyn Fn(&mut _)>,
+            Box::new(|t: &mut tiltcam::measure::track::TrackingConfig| t.min_tracks = 10_000) as Box<dyn Fn(&mut _)>,
         ),
-        ("min_spread", Box::new(|t: &mut tiltcam::stages::track::TrackingConfig| t.min_spread = 1.01)),
-        ("max_rms_px", Box::new(|t: &mut tiltcam::stages::track::TrackingConfig| t.max_rms_px = 0.0)),
+        ("min_spread", Box::new(|t: &mut tiltcam::measure::track::TrackingConfig| t.min_spread = 1.01)),
+        ("max_rms_px", Box::new(|t: &mut tiltcam::measure::track::TrackingConfig| t.max_rms_px = 0.0)),
     ] {
         let mut v = VisionConfig::default();
         v.tracking.max_interval_frames = 1000;

@@ -4,6 +4,7 @@
 
 use super::config::{AppConfig, PlcMode, SourceKind};
 use crate::camera::CameraModel;
+use crate::measure::reference::synthetic_reference;
 use crate::messages::Measurement;
 use crate::messages::StageId;
 use crate::pipeline::{self, PipelineSpec};
@@ -16,7 +17,6 @@ use crate::source::synthetic::profile::TiltProfile;
 use crate::source::synthetic::render::Renderer;
 use crate::source::synthetic::{SceneConfig, SyntheticOptions, SyntheticSource};
 use crate::source::FrameSource;
-use crate::stages::chain::synthetic_reference;
 use crate::telemetry::{Axes, ErrorStats, Percentiles};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
@@ -48,7 +48,7 @@ pub struct RunOptions {
 
 /// `tiltcam ctl status`: the reference epoch and the newest measurement.
 fn status_line(shared: &crate::stages::Shared, m: Option<&Measurement>) -> String {
-    let epoch = shared.reference_epoch.load(Ordering::Acquire);
+    let epoch = shared.control.reference_epoch.load(Ordering::Acquire);
     match m {
         None => format!("reference epoch {epoch}; no measurement yet"),
         Some(m) if m.is_valid() => format!(
@@ -103,7 +103,7 @@ pub struct ReceivedBlock {
 pub struct Summary {
     pub source: String,
     pub seconds: f64,
-    pub frames: crate::supervisor::FrameCounts,
+    pub frames: crate::telemetry::FrameCounts,
     pub source_skipped: u64,
     pub valid_with_truth: u64,
     pub rms_deg: Axes,
@@ -188,7 +188,12 @@ struct KindStats {
 
 impl KindStats {
     fn new() -> Self {
-        KindStats { errors: ErrorStats::default(), latency: crate::stages::new_histogram(), measurements: 0, valid: 0 }
+        KindStats {
+            errors: ErrorStats::default(),
+            latency: crate::telemetry::new_histogram(),
+            measurements: 0,
+            valid: 0,
+        }
     }
     fn add(&mut self, m: &Measurement, against_truth: bool) {
         self.measurements += 1;
@@ -270,7 +275,7 @@ impl Tally {
         Tally {
             errors: ErrorStats::default(),
             valid_but_wrong: 0,
-            pipeline_us: crate::stages::new_histogram(),
+            pipeline_us: crate::telemetry::new_histogram(),
             kinds: [KindStats::new(), KindStats::new()],
             after_rereference: 0,
         }
@@ -409,7 +414,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             Some(
                 PlcWriter::spawn_with(
                     c.clone(),
-                    running.shared().latest.clone(),
+                    running.shared().handoffs.latest.clone(),
                     writer_shared.clone(),
                     writer_stop.clone(),
                     move || {
@@ -464,9 +469,12 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
                 serve_cfg.map = c.map;
                 serve_cfg.stale_after = c.stale_after;
             }
-            let sm =
-                crate::plc::serve::ServerMode::start(serve_cfg, running.shared().latest.clone(), writer_shared.clone())
-                    .context("starting server mode")?;
+            let sm = crate::plc::serve::ServerMode::start(
+                serve_cfg,
+                running.shared().handoffs.latest.clone(),
+                writer_shared.clone(),
+            )
+            .context("starting server mode")?;
             eprintln!("tiltcam: serving the registers (Modbus TCP server mode) on {}", sm.local_addr());
             Some(sm)
         }
@@ -490,7 +498,9 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
         };
         crate::supervisor::spawn(
             spec,
-            running.shared().clone(),
+            running.shared().health.clone(),
+            running.shared().accounting.clone(),
+            running.shared().alarms.clone(),
             writer_shared.clone(),
             supervisor_stop.clone(),
             watched,
@@ -574,14 +584,14 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
             };
             match cmd {
                 COMMAND_FORCE_KEYFRAME => {
-                    running.shared().force_keyframe.store(true, Ordering::Release);
+                    running.shared().control.force_keyframe();
                     writer_shared.complete_command(COMMAND_RESULT_DONE);
                 }
                 COMMAND_ACK_ALARMS => {
                     // The latched alarm goes, in the next block if it is the one shown.
-                    let latched = running.shared().latched_alarm.load(Ordering::Acquire);
-                    running.shared().acknowledge_alarms();
-                    if latched != 0 && writer_shared.alarm_code() == latched {
+                    let latched = running.shared().alarms.current();
+                    running.shared().alarms.acknowledge();
+                    if latched != crate::messages::AlarmCode::None && writer_shared.alarm() == latched {
                         writer_shared.set_alarm(crate::messages::AlarmCode::None);
                     }
                     writer_shared.complete_command(COMMAND_RESULT_DONE);
@@ -604,11 +614,11 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<Summary> {
                     rereference.ask(super::rereference::Asker::Socket(p), what);
                 }
                 ControlRequest::ForceKeyframe => {
-                    running.shared().force_keyframe.store(true, Ordering::Release);
+                    running.shared().control.force_keyframe();
                     p.answer(Ok("the next frame is a keyframe".into()));
                 }
                 ControlRequest::Status => {
-                    let m = running.shared().latest.newer_than(0).map(|(_, m)| m);
+                    let m = running.shared().handoffs.latest.newer_than(0).map(|(_, m)| m);
                     p.answer(Ok(status_line(running.shared(), m.as_ref())));
                 }
             }

@@ -10,12 +10,13 @@ use crate::camera::files::{read_camera_yaml, write_camera_yaml, write_ros_camera
 use crate::camera::live::{LiveConfig, LiveSession, Step};
 use crate::camera::CameraModel;
 use crate::dataset::{write_png_gray, write_reference_yaml, Reference, IMAGES_DIR, REFERENCE_FILE};
-use crate::reference::file::{read_keyframe, write_keyframe, KeyframeFile, OrbSettings};
+use crate::measure::chain::{Chain, VisionConfig};
+use crate::measure::reference::build_reference;
+use crate::reference::file::{read_keyframe, write_keyframe, KeyframeFile};
 use crate::reference::teach::{check_texture, drop_board_features, plane_from_board, plane_pose};
 use crate::reference::{PlanePose, ReferenceKeyframe, MIN_REFERENCE_FEATURES};
 use crate::source::v4l2::{V4l2Config, V4l2Source};
 use crate::source::FrameSource;
-use crate::stages::chain::{build_reference, Chain, VisionConfig};
 use anyhow::{anyhow, bail, Context, Result};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -507,7 +508,7 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
     write_camera_yaml(&a.out.join(crate::dataset::CAMERA_FILE), &cam)?;
     let kff = KeyframeFile {
         camera: cam,
-        orb: OrbSettings::of(&vision.orb),
+        orb: vision.orb.settings(),
         created: now_unix(),
         note: format!("tiltcam {} reference", env!("CARGO_PKG_VERSION")),
         keyframe: t.keyframe,
@@ -638,7 +639,7 @@ pub fn commissioned_reference(cfg: &AppConfig, cam: &CameraModel) -> Result<Opti
 pub fn load_reference_file(cfg: &AppConfig, path: &Path, cam: &CameraModel) -> Result<ReferenceKeyframe> {
     let kff = read_keyframe(path)?;
     kff.check_camera(cam, &path.display().to_string())?;
-    for d in kff.orb.differences(&cfg.orb) {
+    for d in kff.orb.differences(&cfg.orb.settings()) {
         eprintln!("tiltcam: warning: {}: made with other ORB settings ({d}); re-run `tiltcam reference --config` with this rt-config", path.display());
     }
     Ok(kff.keyframe)

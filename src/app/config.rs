@@ -3,11 +3,11 @@
 //! silently falls back to a default. Errors name the file, the line and the key.
 
 use crate::camera::CameraModel;
+use crate::measure::chain::VisionConfig;
 use crate::messages::STAGE_COUNT;
 use crate::pipeline::ThreadsConfig;
 use crate::plc::client::PlcClientConfig;
 use crate::rt::thread::RtPolicy;
-use crate::stages::chain::VisionConfig;
 use crate::stages::Budgets;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Deserialize;
@@ -21,12 +21,12 @@ pub struct AppConfig {
     pub rt: RtSection,
     pub threads: ThreadsConfig,
     pub budgets: BudgetSection,
-    pub orb: crate::stages::orb::OrbConfig,
-    pub matching: crate::stages::matcher::MatchConfig,
-    pub pose: crate::stages::pose::PoseConfig,
-    pub tracking: crate::stages::track::TrackingConfig,
-    /// `[refine]`: the keyframes' sub-pixel refinement and seed (stages::refine::RefineConfig).
-    pub refine: crate::stages::refine::RefineConfig,
+    pub orb: crate::measure::orb::OrbConfig,
+    pub matching: crate::measure::matcher::MatchConfig,
+    pub pose: crate::measure::pose::PoseConfig,
+    pub tracking: crate::measure::track::TrackingConfig,
+    /// `[refine]`: the keyframes' sub-pixel refinement and seed (crate::measure::refine::RefineConfig).
+    pub refine: crate::measure::refine::RefineConfig,
     pub plc: PlcSection,
     pub reference: ReferenceSection,
     pub control: ControlSection,

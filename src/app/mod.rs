@@ -158,7 +158,7 @@ pub fn synth(
     Ok(ExitCode::SUCCESS)
 }
 
-fn eval_vision(config: Option<&Path>) -> Result<crate::stages::chain::VisionConfig> {
+fn eval_vision(config: Option<&Path>) -> Result<crate::measure::chain::VisionConfig> {
     Ok(match config {
         Some(p) => AppConfig::load(p)?.vision(),
         None => AppConfig::parse(DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?.vision(),

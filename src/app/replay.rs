@@ -3,12 +3,12 @@
 
 use crate::camera::CameraModel;
 use crate::dataset::{Dataset, PngLoader};
+use crate::measure::chain::VisionConfig;
+use crate::measure::orb::OrbConfig;
 use crate::messages::Truth;
 use crate::reference::ReferenceKeyframe;
 use crate::rt::clock::{monotonic_ns, sleep_until_ns};
 use crate::source::{FrameMeta, FrameSource, SourceError};
-use crate::stages::chain::VisionConfig;
-use crate::stages::orb::OrbConfig;
 use anyhow::Result;
 use std::path::{Path, PathBuf};
 

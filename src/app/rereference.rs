@@ -11,12 +11,12 @@
 //! is put back. On success the new reference is written to `[reference]
 //! file` (the previous file kept as `.prev`), so a restart keeps the new level.
 
+use crate::measure::orb::OrbExtractor;
 use crate::pipeline::ReferenceControl;
-use crate::reference::file::{write_keyframe, KeyframeFile, OrbSettings};
+use crate::reference::file::{write_keyframe, KeyframeFile};
 use crate::reference::live::SnapshotPose;
 use crate::reference::teach::check_texture;
 use crate::reference::{PlanePose, ReferenceKeyframe};
-use crate::stages::orb::OrbExtractor;
 use anyhow::{anyhow, bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -179,11 +179,11 @@ fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPos
     let sh = ctl.shared();
     let mut last = String::from("no keyframe came");
     for _ in 0..t.attempts.max(1) {
-        sh.snapshot.request();
-        sh.force_keyframe.store(true, Ordering::Release);
+        sh.handoffs.snapshot.request();
+        sh.control.force_keyframe();
         let until = Instant::now() + t.snapshot;
         let got = loop {
-            if let Some(s) = sh.snapshot.take() {
+            if let Some(s) = sh.handoffs.snapshot.take() {
                 break Some(s);
             }
             if Instant::now() >= until || sh.should_stop() {
@@ -195,7 +195,7 @@ fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPos
             Some((img, sp)) if sp.pose.is_some() => return Ok((img, sp)),
             Some((_, sp)) => last = format!("keyframe {} was not measured validly", sp.seq),
             None => {
-                sh.snapshot.cancel();
+                sh.handoffs.snapshot.cancel();
                 last = format!("no keyframe was measured within {:.1} s", t.snapshot.as_secs_f64());
             }
         }
@@ -219,12 +219,19 @@ pub fn teach(
     let cam = ctl.camera();
     if !ctl.vision().orb.sensor_frames {
         let mut orb = OrbExtractor::for_reference(&ctl.vision().orb)?;
-        return ReferenceKeyframe::build(image, cam.width, cam.height, &cam.intrinsics(), plane, &mut orb);
+        return crate::measure::reference::from_undistorted(
+            image,
+            cam.width,
+            cam.height,
+            &cam.intrinsics(),
+            plane,
+            &mut orb,
+        );
     }
     // Keyframes on sensor frames: the snapshot is the sensor image, rectified
     // here (off the stage threads) as commissioning does; the sensor image
     // stays with the reference (what tracking on sensor frames follows).
-    crate::stages::chain::build_reference(cam, image, plane, &ctl.vision().orb)
+    crate::measure::reference::build_reference(cam, image, plane, &ctl.vision().orb)
         .context("building the reference from the keyframe to teach from")
 }
 
@@ -232,12 +239,12 @@ pub fn teach(
 fn wait_measured(ctl: &ReferenceControl, epoch: u32, timeout: Duration) -> bool {
     let until = Instant::now() + timeout;
     while Instant::now() < until && !ctl.shared().should_stop() {
-        if ctl.shared().measured_epoch.load(Ordering::Acquire) >= epoch {
+        if ctl.shared().control.measured_epoch.load(Ordering::Acquire) >= epoch {
             return true;
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    ctl.shared().measured_epoch.load(Ordering::Acquire) >= epoch
+    ctl.shared().control.measured_epoch.load(Ordering::Acquire) >= epoch
 }
 
 /// Write the taught reference over `path`, keeping the previous file as `<path>.prev`.
@@ -248,7 +255,7 @@ fn save(path: &Path, ctl: &ReferenceControl, kf: &ReferenceKeyframe, taught: Opt
     };
     let f = KeyframeFile {
         camera: *ctl.camera(),
-        orb: OrbSettings::of(&ctl.vision().orb),
+        orb: ctl.vision().orb.settings(),
         created: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
         note,
         keyframe: kf.clone(),
@@ -333,18 +340,18 @@ impl Desk {
                 Asker::Plc => "plc",
                 Asker::Socket(_) => "ctl",
             };
-            let epoch = self.ctl.shared().reference_epoch.load(Ordering::Acquire);
+            let epoch = self.ctl.shared().control.reference_epoch.load(Ordering::Acquire);
             let (ok, message) = match &result {
                 Ok(o) => (true, o.describe()),
                 Err(e) => (false, format!("re-reference failed: {e:#}")),
             };
             if ok {
                 eprintln!("tiltcam: {message}");
-                self.ctl.shared().clear_alarm(crate::messages::AlarmCode::ReReferenceFailed);
+                self.ctl.shared().alarms.clear(crate::messages::AlarmCode::ReReferenceFailed);
             } else {
                 eprintln!("tiltcam: {message}");
                 let alarm = crate::messages::AlarmCode::ReReferenceFailed;
-                self.ctl.shared().latch_alarm(alarm);
+                self.ctl.shared().alarms.latch(alarm);
                 // Into the next block at once (the supervisor would show it
                 // within its tick), unless a worse alarm is up: the PLC reads
                 // the alarm no later than the refusal.

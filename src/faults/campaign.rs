@@ -269,13 +269,13 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
                 s.switch.set_camera(None);
             }
             FaultKind::StageStall => {
-                s.shared.stall_until_ns[StageId::Orb].store(end, Ordering::Relaxed);
+                s.shared.health.stall_until_ns[StageId::Orb].store(end, Ordering::Relaxed);
                 // The stage stops at the top of its loop, within one input wait:
                 // its last heartbeat is when it stopped making progress (the onset).
                 sleep_until(injected_ns + 2 * crate::stages::IDLE_WAIT.as_nanos() as u64, &stop);
-                w.onset_ns = s.shared.heartbeat_ns[StageId::Orb].load(Ordering::Relaxed).max(injected_ns);
+                w.onset_ns = s.shared.health.heartbeat_ns[StageId::Orb].load(Ordering::Relaxed).max(injected_ns);
                 sleep_until(end, &stop);
-                s.shared.stall_until_ns[StageId::Orb].store(0, Ordering::Relaxed);
+                s.shared.health.stall_until_ns[StageId::Orb].store(0, Ordering::Relaxed);
             }
             FaultKind::CpuHog => {
                 let hogs: Vec<_> = (0..available_cores()).map(|_| std::thread::spawn(move || spin_until(end))).collect();
@@ -318,7 +318,7 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
     }
     // Never leave a fault behind.
     s.switch.set_camera(None);
-    s.shared.stall_until_ns[StageId::Orb].store(0, Ordering::Relaxed);
+    s.shared.health.stall_until_ns[StageId::Orb].store(0, Ordering::Relaxed);
     rss.push(rss_kb());
     (windows, s.sim, rss)
 }

@@ -2,16 +2,16 @@
 //! services, started together and drained in order on stop.
 
 use crate::camera::CameraModel;
+use crate::measure::chain::VisionConfig;
+use crate::measure::pose::PoseSolver;
 use crate::messages::StageId;
 use crate::reference::ReferenceKeyframe;
 use crate::rt::channel::{self, Links};
 use crate::rt::thread::{spawn_stage, RtGrant, RtPolicy, StageThread, ThreadSpec};
 use crate::source::FrameSource;
 use crate::stages::capture::SourceEvents;
-use crate::stages::chain::VisionConfig;
-use crate::stages::pose::PoseSolver;
 use crate::stages::{self, Budgets, ReferenceHandoffs, Shared, StageReport};
-use crate::supervisor::FrameCounts;
+use crate::telemetry::FrameCounts;
 use anyhow::{anyhow, Result};
 use serde::Deserialize;
 use std::sync::atomic::Ordering;
@@ -104,21 +104,27 @@ pub fn start(
             source.describe(), source.width(), source.height(), spec.camera.width, spec.camera.height
         ));
     }
-    if spec.vision.tracking.enabled && spec.vision.tracking.mode != crate::stages::track::TrackMode::Reference {
+    if spec.vision.tracking.enabled && spec.vision.tracking.mode != crate::measure::track::TrackMode::Reference {
         return Err(anyhow!("tracking.mode = \"frame\" is an offline baseline (cargo bench --bench tracking); the appliance tracks against the reference: use mode = \"reference\""));
     }
     crate::rt::opencv::single_threaded()?;
     channel::cleanup_dead_nodes();
     let shared = Arc::new(Shared::new(spec.budgets, tap));
-    shared.snapshot.reserve((spec.camera.width * spec.camera.height) as usize);
+    shared.handoffs.snapshot.reserve((spec.camera.width * spec.camera.height) as usize);
     let handoffs = Arc::new(ReferenceHandoffs::default());
     let barrier = Arc::new(Barrier::new(6));
     let links = Links::new(spec.instance.clone());
+    let ctx = crate::stages::StageContext {
+        shared: shared.clone(),
+        links: links.clone(),
+        handoffs: handoffs.clone(),
+        barrier: barrier.clone(),
+    };
     let policy = spec.rt_policy;
     let mut threads = Vec::new();
     // The keyframe matcher (built here: the ORB stage needs its search bounds).
-    let reference = stages::keyframe::reference_for_keyframes(&spec.vision, &spec.camera, reference)?;
-    let matcher = stages::keyframe::matcher(&spec.vision, &reference);
+    let reference = crate::measure::keyframe::reference_for_keyframes(&spec.vision, &spec.camera, reference)?;
+    let matcher = crate::measure::keyframe::matcher(&spec.vision, &reference);
     if let Some([x0, y0, x1, y1]) = matcher.search_bounds() {
         let share = ((x1 - x0) * (y1 - y0)) as f64 / (spec.camera.width * spec.camera.height) as f64;
         tracing::info!("keyframes: ORB searches x {x0}..{x1}, y {y0}..{y1} ({:.0} % of the image: where the motion envelope can put the platform)", share * 100.0);
@@ -132,7 +138,7 @@ pub fn start(
     };
 
     {
-        let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
+        let ctx = ctx.clone();
         let cam = spec.camera;
         let sensor_tracked = spec.vision.tracking.sensor_frames;
         let sensor_keyframes = spec.vision.orb.sensor_frames;
@@ -143,35 +149,35 @@ pub fn start(
             "undistort",
             &spec.threads.undistort,
             Box::new(move || {
-                stages::undistort::run(&sh, &ln, &cam, sensor_tracked, sensor_keyframes, prior_max_age, &b)
+                crate::stages::undistort::run(&ctx, &cam, sensor_tracked, sensor_keyframes, prior_max_age)
                     .map(StageOutput::Stage)
             }),
         )?);
     }
     {
-        let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
-        let (cfg, cam) = (stages::keyframe::orb_config(&spec.vision), spec.camera);
+        let ctx = ctx.clone();
+        let (cfg, cam) = (crate::measure::keyframe::orb_config(&spec.vision), spec.camera);
         let bounds = matcher.search_bounds();
         threads.push(spawn(
             "orb",
             &spec.threads.orb,
-            Box::new(move || stages::orb::run(&sh, &ln, &cfg, bounds, &cam, &ho, &b).map(StageOutput::Stage)),
+            Box::new(move || crate::stages::orb::run(&ctx, &cfg, bounds, &cam).map(StageOutput::Stage)),
         )?);
     }
     {
-        let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
+        let (ctx, r) = (ctx.clone(), reference.clone());
         threads.push(spawn(
             "match",
             &spec.threads.matcher,
-            Box::new(move || stages::matcher::run(&sh, &ln, matcher, r, &ho, &b).map(StageOutput::Stage)),
+            Box::new(move || crate::stages::matcher::run(&ctx, matcher, r).map(StageOutput::Stage)),
         )?);
     }
     {
-        let (sh, ln, b, ho) = (shared.clone(), links.clone(), barrier.clone(), handoffs.clone());
+        let ctx = ctx.clone();
         let cam = spec.camera;
         // Solves tracked frames (keyframes have their own solvers in the measurer) and carries the pose on.
         let tracked_pose =
-            stages::track::tracked_pose_config(&spec.vision.tracking, &spec.vision.refine, &spec.vision.pose);
+            crate::measure::track::tracked_pose_config(&spec.vision.tracking, &spec.vision.refine, &spec.vision.pose);
         let mut solver = PoseSolver::new(
             &tracked_pose,
             cam.intrinsics(),
@@ -181,35 +187,33 @@ pub fn start(
             crate::messages::MAX_CORRESPONDENCES,
         );
         let tracking = spec.vision.tracking.clone();
-        let keyframes = stages::keyframe::KeyframeMeasurer::new(&reference, &cam, &spec.vision)?;
-        let filter = stages::filter::TemporalFilter::new(spec.vision.pose.filter_window_s);
+        let keyframes = crate::measure::keyframe::KeyframeMeasurer::new(&reference, &cam, &spec.vision)?;
+        let filter = crate::measure::filter::TemporalFilter::new(spec.vision.pose.filter_window_s);
         threads.push(spawn(
             "pose",
             &spec.threads.pose,
             Box::new(move || {
-                stages::pose::run(&sh, &ln, &mut solver, keyframes, filter, &tracking, &ho, &b).map(StageOutput::Stage)
+                crate::stages::pose::run(&ctx, &mut solver, keyframes, filter, &tracking).map(StageOutput::Stage)
             }),
         )?);
     }
     {
-        let (sh, ln, b, r, ho) = (shared.clone(), links.clone(), barrier.clone(), reference.clone(), handoffs.clone());
+        let (ctx, r) = (ctx.clone(), reference.clone());
         let (tracking, refine, cam) = (spec.vision.tracking.clone(), spec.vision.refine.clone(), spec.camera);
         threads.push(spawn(
             "track",
             &spec.threads.track,
-            Box::new(move || {
-                stages::track::run(&sh, &ln, &tracking, &refine, &r, &cam, &ho, &b).map(StageOutput::Stage)
-            }),
+            Box::new(move || crate::stages::track::run(&ctx, &tracking, &refine, &r, &cam).map(StageOutput::Stage)),
         )?);
     }
     {
-        let (sh, ln, b) = (shared.clone(), links.clone(), barrier.clone());
+        let ctx = ctx.clone();
         let tracking = spec.vision.tracking.clone();
         threads.push(spawn(
             "capture",
             &spec.threads.capture,
             Box::new(move || {
-                stages::capture::run(&sh, &ln, source.as_mut(), &tracking, &b).map(|(r, e)| StageOutput::Capture(r, e))
+                stages::capture::run(&ctx, source.as_mut(), &tracking).map(|(r, e)| StageOutput::Capture(r, e))
             }),
         )?);
     }
@@ -241,12 +245,13 @@ impl Running {
 
     /// Ask the capture stage to stop; the others drain what is in flight.
     pub fn stop(&self) {
-        self.shared.stop.store(true, Ordering::SeqCst);
+        self.shared.control.stop.store(true, Ordering::SeqCst);
     }
 
     /// Has the capture stage ended by itself (finite source, error)?
     pub fn capture_done(&self) -> bool {
-        self.shared.done[StageId::Capture].load(Ordering::Acquire) || self.shared.failed.load(Ordering::Relaxed)
+        self.shared.health.done[StageId::Capture].load(Ordering::Acquire)
+            || self.shared.health.failed.load(Ordering::Relaxed)
     }
 
     /// Stop (if not yet), wait for every stage to drain and end.
@@ -318,21 +323,21 @@ impl ReferenceControl {
                 want_h: self.camera.height,
             });
         }
-        let new = crate::stages::keyframe::reference_for_keyframes(&self.vision, &self.camera, new)
+        let new = crate::measure::keyframe::reference_for_keyframes(&self.vision, &self.camera, new)
             .map_err(InstallError::Build)?;
-        let matcher = crate::stages::keyframe::matcher(&self.vision, &new);
+        let matcher = crate::measure::keyframe::matcher(&self.vision, &new);
         let bounds = matcher.search_bounds();
-        let keyframes = crate::stages::keyframe::KeyframeMeasurer::new(&new, &self.camera, &self.vision)
+        let keyframes = crate::measure::keyframe::KeyframeMeasurer::new(&new, &self.camera, &self.vision)
             .map_err(InstallError::Build)?;
         // Without tracking the track stage gets no frames and would never take its part.
         let tracker = match self.vision.tracking.enabled {
             true => Some(
-                crate::stages::track::Follower::new(&self.vision.tracking, &self.vision.refine, &new, &self.camera)
+                crate::measure::track::Follower::new(&self.vision.tracking, &self.vision.refine, &new, &self.camera)
                     .map_err(InstallError::Build)?,
             ),
             false => None,
         };
-        let epoch = self.shared.reference_epoch.load(Ordering::Acquire) + 1;
+        let epoch = self.shared.control.reference_epoch.load(Ordering::Acquire) + 1;
         // The slots are empty (checked above, and only this thread offers).
         let offered =
             self.handoffs.pose.offer(epoch, crate::stages::PoseReference { level: new.plane.r_ref, keyframes }).is_ok()
@@ -344,7 +349,7 @@ impl ReferenceControl {
             return Err(InstallError::Busy);
         }
         *self.current.lock().unwrap_or_else(|e| e.into_inner()) = new;
-        self.shared.reference_epoch.store(epoch, Ordering::Release);
+        self.shared.control.reference_epoch.store(epoch, Ordering::Release);
         Ok(epoch)
     }
 

@@ -303,6 +303,11 @@ impl WriterShared {
         }
     }
 
+    /// The alarm the writer shows now.
+    pub fn alarm(&self) -> AlarmCode {
+        AlarmCode::from_code(self.alarm_code.load(Ordering::Acquire)).unwrap_or(AlarmCode::None)
+    }
+
     /// The alarm the next blocks carry; `AlarmCode::None` clears it.
     pub fn set_alarm(&self, alarm: AlarmCode) {
         if self.alarm_code.swap(alarm.code(), Ordering::AcqRel) != alarm.code() {

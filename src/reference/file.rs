@@ -32,7 +32,6 @@
 use super::{PlanePose, ReferenceKeyframe};
 use crate::camera::files::FileError;
 use crate::camera::CameraModel;
-use crate::stages::orb::OrbConfig;
 use nalgebra::{Rotation3, Vector3};
 use std::path::Path;
 
@@ -57,21 +56,9 @@ pub struct OrbSettings {
 }
 
 impl OrbSettings {
-    pub fn of(c: &OrbConfig) -> Self {
-        OrbSettings {
-            levels: c.levels.max(1) as u32,
-            scale_factor: c.scale_factor,
-            fast_threshold: c.fast_threshold,
-            reference_features: c.reference_features as u32,
-            grid_cols: c.grid_cols as u32,
-            grid_rows: c.grid_rows as u32,
-        }
-    }
-
     /// Differences to the runtime settings that change what ORB finds
     /// (empty: the same detector).
-    pub fn differences(&self, runtime: &OrbConfig) -> Vec<String> {
-        let r = OrbSettings::of(runtime);
+    pub fn differences(&self, r: &OrbSettings) -> Vec<String> {
         let mut d = Vec::new();
         if r.levels != self.levels {
             d.push(format!("orb.levels {} (keyframe) vs {} (rt-config)", self.levels, r.levels));
@@ -458,7 +445,14 @@ mod tests {
         };
         KeyframeFile {
             camera,
-            orb: OrbSettings::of(&OrbConfig::default()),
+            orb: OrbSettings {
+                levels: 1,
+                scale_factor: 1.2,
+                fast_threshold: 20,
+                reference_features: 1000,
+                grid_cols: 16,
+                grid_rows: 9,
+            },
             created: 1_700_000_000,
             note: "test ✓".into(),
             keyframe: kf,

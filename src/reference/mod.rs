@@ -8,9 +8,6 @@ pub mod live;
 pub mod teach;
 
 use crate::camera::Intrinsics;
-use crate::messages::{Keypoint, MAX_FEATURES};
-use crate::stages::orb::OrbExtractor;
-use anyhow::{bail, Result};
 use nalgebra::{Rotation3, Vector3};
 
 /// Pose of the level platform plane (platform → camera) and its extent.
@@ -31,11 +28,6 @@ impl PlanePose {
             pivot: Vector3::from(pivot),
             extent,
         }
-    }
-
-    /// The level plane of a synthetic scene.
-    pub fn of_scene(scene: &crate::source::synthetic::SceneConfig) -> Self {
-        Self::from_rvec_tvec(scene.plane_rvec, scene.plane_tvec, scene.pivot, Some(scene.platform_extent))
     }
 
     /// Intersect the ray of an undistorted pixel with the level plane; the
@@ -88,82 +80,6 @@ pub struct ReferenceKeyframe {
 pub const MIN_REFERENCE_FEATURES: usize = 40;
 
 impl ReferenceKeyframe {
-    /// Build from the undistorted image of the level platform.
-    pub fn build(
-        undistorted: &[u8],
-        width: u32,
-        height: u32,
-        k: &Intrinsics,
-        plane: PlanePose,
-        orb: &mut OrbExtractor,
-    ) -> Result<Self> {
-        Self::build_from(undistorted, undistorted, width, height, k, plane, orb)
-    }
-
-    /// The same reference with its features extracted from `sensor_image`
-    /// by `orb`, an extractor on sensor frames (`OrbExtractor::on_sensor_frames`:
-    /// keypoints come out undistorted), so their descriptors see the lens as
-    /// keyframes on sensor frames do. None without a sensor image.
-    pub fn with_sensor_features(&self, orb: &mut OrbExtractor) -> Result<Option<Self>> {
-        if self.sensor_image.len() != self.image.len() {
-            return Ok(None);
-        }
-        let mut r = Self::build_from(
-            &self.sensor_image,
-            &self.image,
-            self.width,
-            self.height,
-            &self.intrinsics,
-            self.plane,
-            orb,
-        )?;
-        r.sensor_image = self.sensor_image.clone();
-        Ok(Some(r))
-    }
-
-    /// Features from `features_from` (keypoints in undistorted pixels), the image kept `undistorted`.
-    fn build_from(
-        features_from: &[u8],
-        undistorted: &[u8],
-        width: u32,
-        height: u32,
-        k: &Intrinsics,
-        plane: PlanePose,
-        orb: &mut OrbExtractor,
-    ) -> Result<Self> {
-        let mut kps = vec![Keypoint::default(); MAX_FEATURES];
-        let mut desc = vec![[0u8; 32]; MAX_FEATURES];
-        let n = orb.extract(features_from, width, height, &mut kps, &mut desc)?;
-        let mut r = ReferenceKeyframe {
-            plane,
-            intrinsics: *k,
-            width,
-            height,
-            pixels: Vec::with_capacity(n),
-            points: Vec::with_capacity(n),
-            descriptors: Vec::with_capacity(n),
-            image: undistorted.to_vec(),
-            sensor_image: Vec::new(),
-        };
-        for i in 0..n {
-            let Some(p) = plane.back_project(k, kps[i].x as f64, kps[i].y as f64) else { continue };
-            if !plane.inside(&p) {
-                continue; // background: it does not tilt with the platform, it must not vote
-            }
-            r.pixels.push([kps[i].x, kps[i].y]);
-            r.points.push([p.x as f32, p.y as f32, 0.0]);
-            r.descriptors.push(desc[i]);
-        }
-        if r.len() < MIN_REFERENCE_FEATURES {
-            bail!(
-                "the reference image has only {} features on the platform (need {MIN_REFERENCE_FEATURES}): \
-                 check the platform extent in reference.yaml, the lighting and the focus",
-                r.len()
-            );
-        }
-        Ok(r)
-    }
-
     pub fn len(&self) -> usize {
         self.points.len()
     }

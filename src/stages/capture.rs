@@ -5,15 +5,14 @@
 //! — at least every `max_interval_frames`, at once when the track or pose
 //! stage says the tracks degraded, or when the PLC forces one.
 
-use super::{finish, forward_drop, start_together, Shared, StageReport};
+use super::{finish, forward_drop, start_together, StageContext, StageReport};
+use crate::measure::track::TrackingConfig;
 use crate::messages::{DropReason, FrameHeader, MatchSet, StageId};
 use crate::messages::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
-use crate::rt::channel::{self, Links};
+use crate::rt::channel;
 use crate::rt::clock::monotonic_ns;
 use crate::source::{FrameSource, SourceError};
-use crate::stages::track::TrackingConfig;
 use anyhow::{anyhow, Result};
-use std::sync::Barrier;
 
 /// Counts of source events that are not frames (for the report).
 #[derive(Debug, Default, Clone, Copy)]
@@ -26,12 +25,11 @@ pub struct SourceEvents {
 }
 
 pub fn run(
-    shared: &Shared,
-    links: &Links,
+    ctx: &StageContext,
     source: &mut dyn FrameSource,
     tracking: &TrackingConfig,
-    barrier: &Barrier,
 ) -> Result<(StageReport, SourceEvents)> {
+    let StageContext { shared, links, barrier, .. } = ctx;
     let (w, h) = (source.width(), source.height());
     let len = (w * h) as usize;
     let (_node, tx, drops) = start_together(shared, barrier, || {
@@ -40,7 +38,7 @@ pub fn run(
         let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
         Ok((node, tx, drops))
     })?;
-    let mut report = StageReport::new(StageId::Capture).with_intervals(shared);
+    let mut report = StageReport::new(StageId::Capture).with_intervals(&shared.intervals);
     let mut events = SourceEvents::default();
     let mut seq: u64 = 0;
     let mut last_source_seq: Option<u64> = None;
@@ -48,9 +46,9 @@ pub fn run(
     // Seq of the newest keyframe issued (0: none yet).
     let mut last_key: u64 = 0;
     // The reference epoch of the last frame (the first frame is a keyframe anyway).
-    let mut last_epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
+    let mut last_epoch = shared.control.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let result = loop {
-        shared.beat(StageId::Capture);
+        shared.health.beat(StageId::Capture);
         if shared.should_stop() {
             break Ok(());
         }
@@ -61,11 +59,11 @@ pub fn run(
         };
         let got = source.next_frame(sample.payload_mut());
         let state = match &got {
-            Err(SourceError::Timeout(_)) => super::SOURCE_TIMEOUT,
-            Err(SourceError::Disconnected(_)) => super::SOURCE_DISCONNECTED,
-            _ => super::SOURCE_OK,
+            Err(SourceError::Timeout(_)) => crate::supervisor::health::SOURCE_TIMEOUT,
+            Err(SourceError::Disconnected(_)) => crate::supervisor::health::SOURCE_DISCONNECTED,
+            _ => crate::supervisor::health::SOURCE_OK,
         };
-        shared.source_state.store(state, std::sync::atomic::Ordering::Relaxed);
+        shared.health.source_state.store(state, std::sync::atomic::Ordering::Relaxed);
         match got {
             Ok(meta) => {
                 if let Some(last) = last_source_seq {
@@ -76,9 +74,9 @@ pub fn run(
                 shared.accounting.captured();
                 let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
                 // The keyframe policy (the feedback flag also carries the PLC's force command).
-                let needed = shared.keyframe_needed(seq, last_key);
+                let needed = shared.control.keyframe_requested(seq, last_key);
                 // A new reference (re-reference) starts with a keyframe: the tracks belong to the old one.
-                let epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
+                let epoch = shared.control.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
                 let new_epoch = epoch != last_epoch;
                 last_epoch = epoch;
                 let keyframe =

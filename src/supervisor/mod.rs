@@ -1,14 +1,14 @@
-//! The supervisor's parts: frame accounting and the watchdog over stage heartbeats.
-pub mod accounting;
+//! The supervisor: the watchdog over the stages' heartbeats and the camera,
+//! the alarms and status bits it shows the PLC, and systemd's watchdog.
+pub mod health;
 pub mod watchdog;
-
-pub use accounting::{Accounting, FrameCounts};
 
 use crate::messages::AlarmCode;
 use crate::plc::client::WriterShared;
 use crate::rt::clock::monotonic_ns;
 use crate::rt::notify::Notifier;
-use crate::stages::Shared;
+use crate::supervisor::health::{LatchedAlarm, StageHealth};
+use crate::telemetry::accounting::Accounting;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -47,7 +47,9 @@ pub struct SupervisorSpec {
 /// bits to the PLC writer, and systemd's watchdog fed only while healthy.
 pub fn spawn(
     spec: SupervisorSpec,
-    shared: Arc<Shared>,
+    health: Arc<StageHealth>,
+    accounting: Arc<Accounting>,
+    latched: Arc<LatchedAlarm>,
     writer: Arc<WriterShared>,
     stop: Arc<AtomicBool>,
     watched: [bool; crate::messages::STAGE_COUNT],
@@ -75,12 +77,11 @@ pub fn spawn(
         while !stop.load(Ordering::Relaxed) {
             std::thread::sleep(tick);
             let now = monotonic_ns();
-            let pipeline = wd.check(&shared, now);
+            let pipeline = wd.check(&health, &accounting, now);
             // An application alarm (a failed re-reference) shows while the
             // watchdog has nothing worse; it does not starve systemd's watchdog.
-            let latched = shared.latched_alarm.load(Ordering::Acquire);
-            let h = match AlarmCode::from_code(latched) {
-                Some(a) if pipeline.healthy() && a != AlarmCode::None => Health { alarm: a, stalled_stage: None },
+            let h = match latched.current() {
+                a if pipeline.healthy() && a != AlarmCode::None => Health { alarm: a, stalled_stage: None },
                 _ => pipeline,
             };
             st.checks += 1;

@@ -7,7 +7,8 @@
 
 use crate::messages::AlarmCode;
 use crate::messages::{StageId, STAGE_COUNT};
-use crate::stages::Shared;
+use crate::supervisor::health::{StageHealth, SOURCE_DISCONNECTED};
+use crate::telemetry::accounting::Accounting;
 use std::sync::atomic::Ordering;
 
 /// The watchdog's verdict.
@@ -68,8 +69,8 @@ impl Watchdog {
     }
 
     /// One look at the pipeline.
-    pub fn check(&mut self, shared: &Shared, now_ns: u64) -> Health {
-        let captured = shared.accounting.snapshot_captured();
+    pub fn check(&mut self, health: &StageHealth, accounting: &Accounting, now_ns: u64) -> Health {
+        let captured = accounting.snapshot_captured();
         if captured != self.last_captured {
             self.last_captured = captured;
             self.last_capture_change_ns = now_ns;
@@ -78,15 +79,15 @@ impl Watchdog {
             if !self.watched[s]
                 || s == StageId::Capture
                 || s == StageId::Writer
-                || shared.done[s].load(Ordering::Acquire)
+                || health.done[s].load(Ordering::Acquire)
             {
                 continue;
             }
             // A stage blocked on an empty input is idle: its beat may be old.
-            if shared.waiting[s].load(Ordering::Acquire) {
+            if health.waiting[s].load(Ordering::Acquire) {
                 continue;
             }
-            let beat = shared.heartbeat_ns[s].load(Ordering::Relaxed);
+            let beat = health.heartbeat_ns[s].load(Ordering::Relaxed);
             if beat != 0 && now_ns.saturating_sub(beat) > self.limit_ns {
                 return Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(s) };
             }
@@ -95,7 +96,7 @@ impl Watchdog {
         // takes a moment to stream); after it, the same limit as the stages.
         let camera_limit = if captured == 0 { self.limit_ns.max(STARTUP_GRACE_NS) } else { self.limit_ns };
         if now_ns.saturating_sub(self.last_capture_change_ns) > camera_limit {
-            let gone = shared.source_state.load(Ordering::Relaxed) == crate::stages::SOURCE_DISCONNECTED;
+            let gone = health.source_state.load(Ordering::Relaxed) == SOURCE_DISCONNECTED;
             return Health {
                 alarm: if gone { AlarmCode::CameraLost } else { AlarmCode::CameraStalled },
                 stalled_stage: None,
@@ -108,8 +109,13 @@ impl Watchdog {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::messages::StageId;
-    use crate::stages::Budgets;
+
+    /// What the watchdog reads, as the stages and telemetry fill it.
+    #[derive(Default)]
+    struct Shared {
+        health: StageHealth,
+        accounting: Accounting,
+    }
 
     const MS: u64 = 1_000_000;
 
@@ -123,13 +129,13 @@ mod tests {
 
     fn beat_all(sh: &Shared, t: u64) {
         for s in 0..STAGE_COUNT {
-            sh.heartbeat_ns[s].store(t, Ordering::Relaxed);
+            sh.health.heartbeat_ns[s].store(t, Ordering::Relaxed);
         }
     }
 
     #[test]
     fn a_stalled_stage_is_named_within_two_periods_and_clears_by_itself() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let t0 = 1_000 * MS;
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), t0);
         assert_eq!(w.limit_ns(), 66 * MS);
@@ -138,7 +144,7 @@ mod tests {
             t += 33 * MS;
             sh.accounting.captured();
             beat_all(&sh, t);
-            assert!(w.check(&sh, t).healthy());
+            assert!(w.check(&sh.health, &sh.accounting, t).healthy());
         }
         // ORB stops beating; everything else goes on.
         let stuck = t;
@@ -146,8 +152,8 @@ mod tests {
             t += 33 * MS;
             sh.accounting.captured();
             beat_all(&sh, t);
-            sh.heartbeat_ns[StageId::Orb].store(stuck, Ordering::Relaxed);
-            let h = w.check(&sh, t);
+            sh.health.heartbeat_ns[StageId::Orb].store(stuck, Ordering::Relaxed);
+            let h = w.check(&sh.health, &sh.accounting, t);
             if k < 3 {
                 assert!(h.healthy(), "after {k} periods: {h:?}");
             } else {
@@ -158,61 +164,64 @@ mod tests {
         t += 33 * MS;
         sh.accounting.captured();
         beat_all(&sh, t);
-        assert!(w.check(&sh, t).healthy(), "recovers when the stage beats again");
+        assert!(w.check(&sh.health, &sh.accounting, t).healthy(), "recovers when the stage beats again");
     }
 
     #[test]
     fn a_silent_camera_raises_camera_stalled_and_recovers() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let t0 = 5 * MS;
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), t0);
         let mut t = t0;
         sh.accounting.captured();
         beat_all(&sh, t);
-        assert!(w.check(&sh, t).healthy());
+        assert!(w.check(&sh.health, &sh.accounting, t).healthy());
         for _ in 0..3 {
             t += 33 * MS;
             beat_all(&sh, t); // stages idle but alive; no new frame
         }
-        assert_eq!(w.check(&sh, t).alarm, AlarmCode::CameraStalled);
+        assert_eq!(w.check(&sh.health, &sh.accounting, t).alarm, AlarmCode::CameraStalled);
         sh.accounting.captured();
-        assert!(w.check(&sh, t + MS).healthy());
+        assert!(w.check(&sh.health, &sh.accounting, t + MS).healthy());
     }
 
     #[test]
     fn the_camera_gets_a_start_up_grace_before_its_first_frame() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
         beat_all(&sh, 500 * MS);
-        assert!(w.check(&sh, 500 * MS).healthy(), "no alarm while the first frame is on its way");
+        assert!(
+            w.check(&sh.health, &sh.accounting, 500 * MS).healthy(),
+            "no alarm while the first frame is on its way"
+        );
         beat_all(&sh, STARTUP_GRACE_NS + MS);
-        assert_eq!(w.check(&sh, STARTUP_GRACE_NS + MS).alarm, AlarmCode::CameraStalled);
+        assert_eq!(w.check(&sh.health, &sh.accounting, STARTUP_GRACE_NS + MS).alarm, AlarmCode::CameraStalled);
     }
 
     #[test]
     fn a_stage_waiting_on_an_empty_input_is_idle_not_stalled() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
         sh.accounting.captured();
         beat_all(&sh, 100 * MS);
         // ORB's last beat is 90 ms old, but it is blocked on its input: healthy.
-        sh.heartbeat_ns[StageId::Orb].store(10 * MS, Ordering::Relaxed);
-        sh.waiting[StageId::Orb].store(true, Ordering::Release);
-        assert!(w.check(&sh, 100 * MS).healthy());
+        sh.health.heartbeat_ns[StageId::Orb].store(10 * MS, Ordering::Relaxed);
+        sh.health.waiting[StageId::Orb].store(true, Ordering::Release);
+        assert!(w.check(&sh.health, &sh.accounting, 100 * MS).healthy());
         // The same old beat while it works (not waiting): stalled.
-        sh.waiting[StageId::Orb].store(false, Ordering::Release);
-        assert_eq!(w.check(&sh, 100 * MS).stalled_stage, Some(StageId::Orb));
+        sh.health.waiting[StageId::Orb].store(false, Ordering::Release);
+        assert_eq!(w.check(&sh.health, &sh.accounting, 100 * MS).stalled_stage, Some(StageId::Orb));
     }
 
     #[test]
     fn finished_stages_and_unused_ones_are_not_watched() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
         sh.accounting.captured();
         beat_all(&sh, 100 * MS);
-        sh.heartbeat_ns[StageId::Pose].store(1, Ordering::Relaxed);
-        sh.done[StageId::Pose].store(true, Ordering::Release);
-        sh.heartbeat_ns[StageId::Track].store(1, Ordering::Relaxed);
-        assert!(w.check(&sh, 110 * MS).healthy());
+        sh.health.heartbeat_ns[StageId::Pose].store(1, Ordering::Relaxed);
+        sh.health.done[StageId::Pose].store(true, Ordering::Release);
+        sh.health.heartbeat_ns[StageId::Track].store(1, Ordering::Relaxed);
+        assert!(w.check(&sh.health, &sh.accounting, 110 * MS).healthy());
     }
 }

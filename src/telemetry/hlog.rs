@@ -133,7 +133,7 @@ impl Hlog {
         let mut out: BTreeMap<String, Histogram<u64>> = BTreeMap::new();
         for iv in &self.intervals {
             let key = iv.tag.clone().unwrap_or_default();
-            let h = out.entry(key.clone()).or_insert_with(crate::stages::new_histogram);
+            let h = out.entry(key.clone()).or_insert_with(crate::telemetry::new_histogram);
             if let Err(e) = h.add(&iv.histogram) {
                 bail!(
                     "tag {key:?}: interval at {:.3} s does not fit the report's histogram range: {e:?}",

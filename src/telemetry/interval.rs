@@ -67,7 +67,11 @@ pub struct StageInterval {
 
 impl StageInterval {
     pub fn new() -> Self {
-        StageInterval { service_us: crate::stages::new_histogram(), wait_us: crate::stages::new_histogram(), frames: 0 }
+        StageInterval {
+            service_us: crate::telemetry::new_histogram(),
+            wait_us: crate::telemetry::new_histogram(),
+            frames: 0,
+        }
     }
 }
 
@@ -269,7 +273,7 @@ impl RunIntervals {
                 (Some(r), Some(c))
             })
             .collect();
-        let (r, c) = interval_pair(crate::stages::new_histogram(), crate::stages::new_histogram(), now_ns);
+        let (r, c) = interval_pair(crate::telemetry::new_histogram(), crate::telemetry::new_histogram(), now_ns);
         RunIntervals { stages: Mutex::new(stages), e2e: Mutex::new((Some(r), Some(c))) }
     }
 
@@ -350,7 +354,7 @@ mod tests {
         let reporter = {
             let stop = stop.clone();
             std::thread::spawn(move || {
-                let mut total = crate::stages::new_histogram();
+                let mut total = crate::telemetry::new_histogram();
                 let mut frames = 0u64;
                 let mut intervals: Vec<(u64, u64)> = Vec::new();
                 loop {
@@ -382,7 +386,7 @@ mod tests {
         total.add(&rec.data().service_us).unwrap();
         frames += rec.data().frames;
         assert_eq!(frames, N);
-        let mut expected = crate::stages::new_histogram();
+        let mut expected = crate::telemetry::new_histogram();
         for i in 1..=N {
             expected.saturating_record(i % 5000 + 1);
         }

@@ -1,8 +1,13 @@
 //! Latency and accuracy figures for reports: HDR histogram percentiles and
 //! error statistics, in the shapes the JSON summaries use.
+pub mod accounting;
 pub mod hlog;
 pub mod interval;
 pub mod report;
+pub mod stage_report;
+
+pub use accounting::{Accounting, FrameCounts};
+pub use stage_report::{new_histogram, StageReport};
 
 use hdrhistogram::Histogram;
 use serde::Serialize;
@@ -79,7 +84,7 @@ impl ErrorStats {
 /// A histogram holding `values` (for tests of the report code).
 #[cfg(test)]
 pub(crate) fn histogram_of(values: impl IntoIterator<Item = u64>) -> Histogram<u64> {
-    let mut h = crate::stages::new_histogram();
+    let mut h = crate::telemetry::new_histogram();
     for v in values {
         h.saturating_record(v);
     }
@@ -100,7 +105,7 @@ mod tests {
     }
     #[test]
     fn percentiles_of_a_histogram() {
-        let mut h = crate::stages::new_histogram();
+        let mut h = crate::telemetry::new_histogram();
         for v in 1..=1000u64 {
             h.record(v).unwrap();
         }

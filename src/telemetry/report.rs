@@ -18,8 +18,8 @@ use super::hlog::{self, Hlog, HLOG_FILE};
 use super::interval::{IntervalCollector, StageInterval};
 use super::Percentiles;
 use crate::messages::StageId;
-use crate::stages::StageReport;
-use crate::supervisor::FrameCounts;
+use crate::telemetry::FrameCounts;
+use crate::telemetry::StageReport;
 use anyhow::{anyhow, Context, Result};
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
@@ -220,8 +220,8 @@ impl RunHistograms {
         }
         self.stages.push(StageHistograms {
             name: name.to_string(),
-            service_us: crate::stages::new_histogram(),
-            wait_us: crate::stages::new_histogram(),
+            service_us: crate::telemetry::new_histogram(),
+            wait_us: crate::telemetry::new_histogram(),
         });
         self.stages.last_mut().unwrap()
     }
@@ -607,7 +607,7 @@ impl Reporter {
             next_due_ns: start_ns + every_ns.unwrap_or(0),
             stages: Vec::new(),
             e2e: None,
-            e2e_logged: crate::stages::new_histogram(),
+            e2e_logged: crate::telemetry::new_histogram(),
             e2e_logged_until_ns: start_ns,
             ticks: 0,
         })
@@ -952,7 +952,7 @@ mod tests {
                 StageHistograms {
                     name: "capture".into(),
                     service_us: hist((0..1000).map(|i| 50 + i % 10)),
-                    wait_us: crate::stages::new_histogram(),
+                    wait_us: crate::telemetry::new_histogram(),
                 },
                 StageHistograms {
                     name: "orb".into(),

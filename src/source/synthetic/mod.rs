@@ -137,6 +137,16 @@ impl Default for SceneConfig {
 }
 
 impl SceneConfig {
+    /// The level plane of this scene.
+    pub fn plane_pose(&self) -> crate::reference::PlanePose {
+        crate::reference::PlanePose::from_rvec_tvec(
+            self.plane_rvec,
+            self.plane_tvec,
+            self.pivot,
+            Some(self.platform_extent),
+        )
+    }
+
     /// A scene whose camera looks at the platform origin from `distance_m`,
     /// its optical axis `off_normal_deg` away from the platform normal,
     /// `azimuth_deg` round the normal from straight in front (-y_p), with

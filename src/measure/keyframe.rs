@@ -57,7 +57,7 @@ pub fn reference_for_keyframes(
         return Ok(reference);
     }
     let mut orb = super::orb::OrbExtractor::for_reference(&vision.orb)?.on_sensor_frames(cam);
-    Ok(reference.with_sensor_features(&mut orb)?.map_or(reference, std::sync::Arc::new))
+    Ok(super::reference::with_sensor_features(&reference, &mut orb)?.map_or(reference, std::sync::Arc::new))
 }
 
 /// One keyframe's measurement.

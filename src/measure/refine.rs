@@ -39,11 +39,11 @@
 
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
+use crate::measure::matcher::MotionEnvelope;
+use crate::measure::orb::OrbConfig;
 use crate::messages::Correspondence;
 use crate::messages::MAX_CORRESPONDENCES;
 use crate::reference::ReferenceKeyframe;
-use crate::stages::matcher::MotionEnvelope;
-use crate::stages::orb::OrbConfig;
 use anyhow::{ensure, Context, Result};
 use nalgebra::{Matrix3, Vector3};
 use opencv::core::{self, Mat, Point, Point2f, Scalar, Size, TermCriteria, Vector};
@@ -399,7 +399,7 @@ pub struct RefinedKeyframe {
     pub stats: RefineStats,
     /// With `Refined`: the refined measurement (held to `[pose]` with the
     /// refined pairs' Huber width) and its pose.
-    pub outcome: Option<(crate::stages::pose::PoseOutcome, Se3)>,
+    pub outcome: Option<(crate::measure::pose::PoseOutcome, Se3)>,
     /// CPU time of this thread in the refiner (warp, gain fit, LK) and in the LM, µs.
     pub refine_us: f64,
     pub lm_us: f64,
@@ -410,7 +410,7 @@ pub struct RefinedKeyframe {
 /// rectified frame and seed pose in, refined pairs and measurement out.
 pub struct KeyframeRefinement {
     refiner: KeyframeRefiner,
-    solver: crate::stages::pose::PoseSolver,
+    solver: crate::measure::pose::PoseSolver,
     /// The pairs of the last good pass, and the spare a later pass writes
     /// into (a failed pass must not spoil the good one's pairs).
     pairs: Vec<Correspondence>,
@@ -426,11 +426,11 @@ impl KeyframeRefinement {
         reference: &ReferenceKeyframe,
         cam: &CameraModel,
         cfg: &RefineConfig,
-        pose: &crate::stages::pose::PoseConfig,
+        pose: &crate::measure::pose::PoseConfig,
     ) -> Result<Self> {
         let refiner = KeyframeRefiner::new(reference, cam, cfg)?;
-        let pc = crate::stages::pose::PoseConfig { huber_px: cfg.huber_px, inlier_px: cfg.inlier_px, ..pose.clone() };
-        let solver = crate::stages::pose::PoseSolver::new(
+        let pc = crate::measure::pose::PoseConfig { huber_px: cfg.huber_px, inlier_px: cfg.inlier_px, ..pose.clone() };
+        let solver = crate::measure::pose::PoseSolver::new(
             &pc,
             cam.intrinsics(),
             reference.plane.r_ref,
@@ -615,7 +615,7 @@ pub struct KeyframeRefiner {
     /// derivatives computed only in the windows LK reads (`[img, deriv]`
     /// as LK's one-level template pyramid), instead of a pyramid built
     /// with the derivatives of the whole frame-sized mosaic (0.34 ms a keyframe).
-    tmpl_full: Option<crate::stages::lk_frame::FullRes>,
+    tmpl_full: Option<crate::measure::lk_frame::FullRes>,
     frame_pyr: Vector<Mat>,
     /// The last `refine`'s stats, while its forward tracks may still be checked backward.
     last: Option<RefineStats>,
@@ -743,7 +743,7 @@ impl KeyframeRefiner {
             frame_lo: Mat::new_rows_cols_with_default(h, w, core::CV_8U, Scalar::all(0.0))?,
             tmpl_pyr: Vector::new(),
             tmpl_full: if cfg.levels == 0 {
-                Some(crate::stages::lk_frame::FullRes::new(w, h, cfg.window_px + 1)?)
+                Some(crate::measure::lk_frame::FullRes::new(w, h, cfg.window_px + 1)?)
             } else {
                 None
             },
@@ -913,7 +913,7 @@ impl KeyframeRefiner {
             self.p1.push(self.pred[j]);
         }
         if let Some(full) = &mut self.tmpl_full {
-            crate::stages::lk_frame::scharr_windows(
+            crate::measure::lk_frame::scharr_windows(
                 &full.img,
                 &mut full.deriv,
                 self.centre.as_slice(),
@@ -1121,7 +1121,7 @@ impl KeyframeRefiner {
             Some(full) => &mut full.img,
             None => &mut self.mosaic,
         };
-        let (bytes, step) = crate::stages::lk_frame::view_rows_mut(target, w, h)?;
+        let (bytes, step) = crate::measure::lk_frame::view_rows_mut(target, w, h)?;
         let to_ref = |x: f32, y: f32| {
             let iz = 1.0 / (g20 * x + g21 * y + g22);
             ((g00 * x + g01 * y + g02) * iz, (g10 * x + g11 * y + g12) * iz)

@@ -27,7 +27,7 @@ use super::undistort::Undistorter;
 use crate::camera::CameraModel;
 use crate::messages::Correspondence;
 use crate::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
-use crate::reference::{PlanePose, ReferenceKeyframe};
+use crate::reference::ReferenceKeyframe;
 use anyhow::Result;
 use serde::Deserialize;
 use std::sync::Arc;
@@ -127,36 +127,6 @@ pub struct Chain {
     want_key: bool,
     /// Seq of the last valid measurement of `measure_next` (0: none yet).
     last_valid_seq: u64,
-}
-
-/// Commissioning on the synthetic cell: the level platform rendered under
-/// nominal light without noise, and its reference keyframe.
-pub fn synthetic_reference(
-    renderer: &crate::source::synthetic::render::Renderer,
-    orb: &OrbConfig,
-) -> Result<ReferenceKeyframe> {
-    use crate::geometry::tilt::Tilt;
-    use crate::source::synthetic::render::FrameParams;
-    let cam = renderer.camera();
-    let mut level = vec![0u8; (cam.width * cam.height) as usize];
-    renderer.render(&FrameParams::clean(Tilt::default()), &mut level);
-    build_reference(cam, &level, PlanePose::of_scene(renderer.scene()), orb)
-}
-
-/// Undistort the level platform's image and build the reference keyframe.
-pub fn build_reference(
-    cam: &CameraModel,
-    distorted: &[u8],
-    plane: PlanePose,
-    orb: &OrbConfig,
-) -> Result<ReferenceKeyframe> {
-    let und = Undistorter::new(cam)?;
-    let mut rect = vec![0u8; und.pixels()];
-    und.apply(distorted, &mut rect)?;
-    let mut ex = OrbExtractor::for_reference(orb)?;
-    let mut kf = ReferenceKeyframe::build(&rect, cam.width, cam.height, &cam.intrinsics(), plane, &mut ex)?;
-    kf.sensor_image = distorted.to_vec();
-    Ok(kf)
 }
 
 impl Chain {

@@ -1,0 +1,75 @@
+//! What the stages tell the supervisor about themselves, and the alarm the
+//! application latched: atomics only, written by the stage threads without
+//! waiting, read by the watchdog.
+
+use crate::messages::{AlarmCode, StageId, STAGE_COUNT};
+use crate::rt::clock::monotonic_ns;
+use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU64, AtomicU8, Ordering};
+
+/// What the camera last said (`StageHealth::source_state`).
+pub const SOURCE_OK: u8 = 0;
+/// The last read timed out.
+pub const SOURCE_TIMEOUT: u8 = 1;
+/// The device is gone.
+pub const SOURCE_DISCONNECTED: u8 = 2;
+
+/// Each stage's signs of life.
+#[derive(Default)]
+pub struct StageHealth {
+    /// Last time (monotonic ns) each stage's loop came round.
+    pub heartbeat_ns: [AtomicU64; STAGE_COUNT],
+    /// The stage is blocked on an empty input: idle, not stalled.
+    pub waiting: [AtomicBool; STAGE_COUNT],
+    /// The stage has sent its last message and ended.
+    pub done: [AtomicBool; STAGE_COUNT],
+    /// A stage failed to start or died; the others stop.
+    pub failed: AtomicBool,
+    /// Fault injection (`--inject-faults`): the stage stops, as if stuck,
+    /// until this monotonic time (ns; 0 = never). One load per loop.
+    pub stall_until_ns: [AtomicU64; STAGE_COUNT],
+    /// What the camera last said (`SOURCE_*`): the watchdog tells a silent
+    /// camera from one that is gone.
+    pub source_state: AtomicU8,
+}
+
+impl StageHealth {
+    pub fn beat(&self, stage: StageId) {
+        self.heartbeat_ns[stage].store(monotonic_ns(), Ordering::Relaxed);
+    }
+
+    pub fn finished(&self, stage: StageId) -> bool {
+        self.done[stage].load(Ordering::Acquire)
+    }
+
+    pub fn has_failed(&self) -> bool {
+        self.failed.load(Ordering::Relaxed)
+    }
+}
+
+/// An alarm the application raised that stays until the PLC acknowledges
+/// alarms (command 2), e.g. a failed re-reference. The supervisor shows it
+/// while the watchdog has nothing worse.
+#[derive(Default)]
+pub struct LatchedAlarm(AtomicU16);
+
+impl LatchedAlarm {
+    /// Raise `alarm` until acknowledged.
+    pub fn latch(&self, alarm: AlarmCode) {
+        self.0.store(alarm.code(), Ordering::Release);
+    }
+
+    /// Clear `alarm` if it is the one latched.
+    pub fn clear(&self, alarm: AlarmCode) {
+        let _ = self.0.compare_exchange(alarm.code(), 0, Ordering::AcqRel, Ordering::Acquire);
+    }
+
+    /// PLC command 2.
+    pub fn acknowledge(&self) {
+        self.0.store(0, Ordering::Release);
+    }
+
+    /// The alarm latched now (`AlarmCode::None`: none).
+    pub fn current(&self) -> AlarmCode {
+        AlarmCode::from_code(self.0.load(Ordering::Acquire)).unwrap_or(AlarmCode::None)
+    }
+}
