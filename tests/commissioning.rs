@@ -13,7 +13,8 @@ use tiltcam::app::commission::{collect_live_views, views_of_folder, KEYFRAME_FIL
 use tiltcam::app::config::AppConfig;
 use tiltcam::camera::calibration::{calibrate, CalibrateOptions};
 use tiltcam::camera::chessboard::{Board, BoardRenderer, BoardSize};
-use tiltcam::camera::files::{fsyaml, read_camera_yaml, write_camera_yaml};
+use tiltcam::camera::file_storage::FileStorageReader;
+use tiltcam::camera::files::{read_camera_yaml, write_camera_yaml};
 use tiltcam::camera::live::LiveConfig;
 use tiltcam::camera::CameraModel;
 use tiltcam::dataset::{
@@ -53,13 +54,13 @@ fn calibration_of_the_real_chessboard_photos_agrees_with_opencv() {
     assert_eq!((fv.width, fv.height), (720, 480));
 
     // Our refined corners against OpenCV 5.1's (chessboard_corners.yaml).
-    let text = std::fs::read_to_string(dir.join("chessboard_corners.yaml")).unwrap();
-    let root = fsyaml::parse(&text, "chessboard_corners.yaml").unwrap();
+    let corners = FileStorageReader::open(&dir.join("chessboard_corners.yaml")).unwrap();
     let mut worst = 0.0f64;
     for v in &fv.views {
         let key = v.name.trim_end_matches(".jpg");
-        let (vals, _, _) = fsyaml::numbers(root.get(key).unwrap(), "chessboard_corners.yaml", key).unwrap();
-        assert_eq!(vals.len(), 108);
+        let m = corners.matrix(key).unwrap().unwrap().value;
+        let vals = m.values;
+        assert_eq!((vals.len(), m.shape), (108, Some((54, 2))));
         for (k, c) in v.corners.iter().enumerate() {
             worst = worst.max(((c[0] as f64 - vals[2 * k]).powi(2) + (c[1] as f64 - vals[2 * k + 1]).powi(2)).sqrt());
         }

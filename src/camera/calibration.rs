@@ -5,7 +5,8 @@
 //! when the calibration is not to be trusted everywhere.
 
 use super::chessboard::Board;
-use super::files::{camera_yaml_string, fsyaml};
+use super::file_storage::{write_text, FileStorageWriter};
+use super::files::{write_camera_fields, FileError};
 use super::CameraModel;
 use anyhow::{bail, Context, Result};
 use opencv::calib3d;
@@ -376,27 +377,34 @@ pub fn calibrate(
 }
 
 impl Calibration {
-    /// camera.yaml (OpenCV FileStorage, DATASET.md keys first) with the
-    /// calibration's evidence appended as OpenCV's own sample writes it.
-    pub fn camera_yaml(&self) -> String {
-        let mut s = camera_yaml_string(&self.camera);
+    /// camera.yaml, written by OpenCV's FileStorage: the DATASET.md keys
+    /// first, then the calibration's evidence as OpenCV's own calibration
+    /// sample writes it.
+    pub fn camera_yaml(&self) -> Result<String, FileError> {
+        let mut w = FileStorageWriter::new("camera.yaml")?;
+        write_camera_fields(&mut w, &self.camera)?;
         let errs: Vec<f64> = self.views.iter().map(|v| v.rms_px).collect();
-        let names: Vec<String> = self.views.iter().map(|v| fsyaml::fmt_string(&v.name)).collect();
-        s.push_str(&format!("avg_reprojection_error: {}\n", fsyaml::fmt_number(self.rms_px)));
-        s.push_str(&format!("board_width: {}\nboard_height: {}\n", self.board.cols, self.board.rows));
-        s.push_str(&format!("square_size: {}\n", fsyaml::fmt_number(self.board.square_m)));
-        s.push_str(&format!("nr_of_frames: {}\nflags: {}\n", self.views.len(), self.flags));
-        s.push_str(&format!("std_dev_intrinsics: {}\n", fsyaml::fmt_list(&self.std_dev)));
-        s.push_str(&format!("per_view_reprojection_errors: {}\n", fsyaml::fmt_list(&errs)));
-        s.push_str(&format!("image_names: [ {} ]\n", names.join(", ")));
+        let names: Vec<String> = self.views.iter().map(|v| v.name.clone()).collect();
+        let count = |n: usize| i32::try_from(n).expect("counts fit in i32");
+        w.real("avg_reprojection_error", self.rms_px)?;
+        w.integer("board_width", count(self.board.cols as usize))?;
+        w.integer("board_height", count(self.board.rows as usize))?;
+        w.real("square_size", self.board.square_m)?;
+        w.integer("nr_of_frames", count(self.views.len()))?;
+        w.integer("flags", self.flags)?;
+        w.matrix("std_dev_intrinsics", 1, self.std_dev.len(), &self.std_dev)?;
+        w.matrix("per_view_reprojection_errors", 1, errs.len(), &errs)?;
+        w.strings("image_names", &names)?;
         if let Ok(v) = core::get_version_string() {
-            s.push_str(&format!("opencv_version: {}\n", fsyaml::fmt_string(&v)));
+            w.string("opencv_version", &v)?;
         }
-        s
+        w.finish()
     }
 
     pub fn write_camera_yaml(&self, path: &Path) -> Result<()> {
-        std::fs::write(path, self.camera_yaml()).with_context(|| format!("{}: cannot write", path.display()))
+        let text = self.camera_yaml().with_context(|| format!("{}: cannot write", path.display()))?;
+        write_text(path, &text)?;
+        Ok(())
     }
 
     /// The human report.
