@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs the third-party Modbus peers that tests/plc_peers.rs runs against:
 #   - a Python venv at $REPO/.venv-peers with pymodbus==3.16.1 (the PLC as a server)
+#   - opencv-python-headless, numpy, PyYAML in the same venv (they read camera.yaml, camera_info)
 #   - mbpoll (the PLC as a client), from Debian's packages if missing
 # Idempotent and quiet when everything is already there.
 set -euo pipefail
@@ -30,6 +31,21 @@ if ! have_pymodbus; then
     "$VENV/bin/python" -m pip install -q "pymodbus==$PYMODBUS_VERSION"
     printf "*\n" > "$VENV/.gitignore"
     have_pymodbus || { echo "setup-peers: pymodbus import failed in $VENV" >&2; exit 1; }
+fi
+
+# tests/calibration_files.rs, in the same venv: OpenCV's Python bindings read
+# the camera.yaml that `tiltcam calibrate` writes (cv2.FileStorage), PyYAML
+# (what rospy reads camera_info with) its ROS camera_info.
+OPENCV_PY_VERSION="5.1.0.95"
+NUMPY_VERSION="2.4.6"
+PYYAML_VERSION="6.0.3"
+have_file_peers() {
+    "$VENV/bin/python" -c "import cv2, numpy, yaml, sys; sys.exit(0 if (cv2.__version__, numpy.__version__, yaml.__version__) == ('${OPENCV_PY_VERSION%.*}', '$NUMPY_VERSION', '$PYYAML_VERSION') else 1)" 2>/dev/null
+}
+if ! have_file_peers; then
+    echo "setup-peers: installing opencv-python-headless==$OPENCV_PY_VERSION numpy==$NUMPY_VERSION PyYAML==$PYYAML_VERSION into $VENV"
+    "$VENV/bin/python" -m pip install -q "opencv-python-headless==$OPENCV_PY_VERSION" "numpy==$NUMPY_VERSION" "PyYAML==$PYYAML_VERSION"
+    have_file_peers || { echo "setup-peers: cv2/yaml import failed in $VENV" >&2; exit 1; }
 fi
 
 if ! command -v mbpoll >/dev/null; then
