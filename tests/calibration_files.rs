@@ -39,8 +39,21 @@ fn calibrated() -> Option<&'static (PathBuf, PathBuf)> {
             };
             let out = support::fresh_dir("calfiles");
             let (yaml, ros) = (out.join("camera.yaml"), out.join("camera_info.yaml"));
-            let o = support::tiltcam().args(["calibrate", "--board", "9x6", "--square", "24", "--images"]).arg(&dir).arg("--out").arg(&yaml).arg("--ros-out").arg(&ros).output().unwrap();
-            assert!(o.status.success(), "{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+            let o = support::tiltcam()
+                .args(["calibrate", "--board", "9x6", "--square", "24", "--images"])
+                .arg(&dir)
+                .arg("--out")
+                .arg(&yaml)
+                .arg("--ros-out")
+                .arg(&ros)
+                .output()
+                .unwrap();
+            assert!(
+                o.status.success(),
+                "{}\n{}",
+                String::from_utf8_lossy(&o.stdout),
+                String::from_utf8_lossy(&o.stderr)
+            );
             Some((yaml, ros))
         })
         .as_ref()
@@ -83,12 +96,21 @@ fn opencv_cpp_file_storage_reads_what_calibrate_writes() {
     assert_eq!(names.size().unwrap(), 14);
     assert_eq!(names.at(0).unwrap().string().unwrap(), "left01.jpg");
     assert_eq!(node("opencv_version").string().unwrap(), opencv::core::get_version_string().unwrap());
-    eprintln!("cv::FileStorage {}: fx {} fy {} cx {} cy {}", opencv::core::get_version_string().unwrap(), ours.fx, ours.fy, ours.cx, ours.cy);
+    eprintln!(
+        "cv::FileStorage {}: fx {} fy {} cx {} cy {}",
+        opencv::core::get_version_string().unwrap(),
+        ours.fx,
+        ours.fy,
+        ours.cx,
+        ours.cy
+    );
 }
 
 /// The peers' Python, or None (skipped) outside CI when it is not installed.
 fn peer_python() -> Option<PathBuf> {
-    let p = std::env::var_os("TILTCAM_PEER_PYTHON").map(PathBuf::from).unwrap_or_else(|| support::repo().join(".venv-peers/bin/python"));
+    let p = std::env::var_os("TILTCAM_PEER_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| support::repo().join(".venv-peers/bin/python"));
     if p.exists() {
         return Some(p);
     }
@@ -101,14 +123,22 @@ fn peer_python() -> Option<PathBuf> {
 /// Run `script` (which prints one JSON value) with the peers' Python.
 fn python_json(python: &Path, script: &str, args: &[&Path]) -> Value {
     let o = Command::new(python).arg("-c").arg(script).args(args).output().unwrap();
-    assert!(o.status.success(), "python failed: {}\n(run tests/peers/setup-peers.sh)", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "python failed: {}\n(run tests/peers/setup-peers.sh)",
+        String::from_utf8_lossy(&o.stderr)
+    );
     serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stdout)))
 }
 
 /// Numbers the scripts print as Python's repr strings: Rust parses those
 /// exactly (serde_json's own float parsing may miss by an ulp).
 fn numbers(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_str().unwrap_or_else(|| panic!("{x} is not a repr string")).parse().unwrap()).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_str().unwrap_or_else(|| panic!("{x} is not a repr string")).parse().unwrap())
+        .collect()
 }
 
 const CV2_READ: &str = r#"
@@ -174,7 +204,11 @@ fn the_holdout_sample_datasets_still_load() {
         eprintln!("SKIPPED: shared/data/holdout-sample not present");
         return;
     };
-    let mut sets: Vec<PathBuf> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().path()).filter(|p| p.join("camera.yaml").exists()).collect();
+    let mut sets: Vec<PathBuf> = std::fs::read_dir(&root)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.join("camera.yaml").exists())
+        .collect();
     sets.sort();
     assert_eq!(sets.len(), 5, "{sets:?}");
     for dir in sets {

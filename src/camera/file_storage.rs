@@ -114,11 +114,15 @@ impl FileStorageReader {
     /// Parse `text` (YAML with a `%YAML` directive); `file` names it in errors.
     pub fn from_text(text: &str, file: &str) -> Result<Self, FileError> {
         let keys = KeyLines::of(text);
-        let flags = FileStorage_Mode::READ as i32 | FileStorage_Mode::MEMORY as i32 | FileStorage_Mode::FORMAT_YAML as i32;
+        let flags =
+            FileStorage_Mode::READ as i32 | FileStorage_Mode::MEMORY as i32 | FileStorage_Mode::FORMAT_YAML as i32;
         let fs = FileStorage::new(text, flags, "").map_err(|e| match parse_error_line(&e.message) {
             Some((line, what)) => {
                 let key = keys.key_at(line);
-                let hint = key.and_then(|k| keys.unquoted_non_number(k, line)).map(|v| format!(" ('{v}' is text to OpenCV only in double quotes: write \"{v}\")")).unwrap_or_default();
+                let hint = key
+                    .and_then(|k| keys.unquoted_non_number(k, line))
+                    .map(|v| format!(" ('{v}' is text to OpenCV only in double quotes: write \"{v}\")"))
+                    .unwrap_or_default();
                 FileError::new(file, Some(line), key, format!("not valid OpenCV FileStorage YAML: {what}{hint}"))
             }
             None => cv_error(file, &e),
@@ -173,11 +177,14 @@ impl FileStorageReader {
         if self.cv(n.is_int())? {
             return Ok(Some(Field { value: self.cv(n.to_i32())? as i64, line }));
         }
-        Err(self.error(key, match self.cv(n.is_real())? {
-            true => format!("expected a whole number, found {}", self.cv(n.real())?),
-            false if self.cv(n.is_string())? => format!("'{}' is not a number", self.cv(n.string())?),
-            false => "expected a number".to_string(),
-        }))
+        let message = if self.cv(n.is_real())? {
+            format!("expected a whole number, found {}", self.cv(n.real())?)
+        } else if self.cv(n.is_string())? {
+            format!("'{}' is not a number", self.cv(n.string())?)
+        } else {
+            "expected a number".to_string()
+        };
+        Err(self.error(key, message))
     }
 
     /// A string.
@@ -252,8 +259,12 @@ impl FileStorageReader {
         } else {
             let dt = self.cv(dt.string())?;
             if !matches!(dt.as_str(), "d" | "f" | "i" | "u" | "s" | "c" | "w") {
-                return Err(self.error(key, format!("unknown matrix type dt: '{dt}' (tiltcam reads one-channel matrices: d, f, i, u, s, c, w)")));
+                return Err(self.error(
+                    key,
+                    format!("unknown matrix type dt: '{dt}' (tiltcam reads one-channel matrices: d, f, i, u, s, c, w)"),
+                ));
             }
+            // checked first: FileNode::mat only asserts on a wrong count
             Matrix::new(listed, shape).map_err(|m| self.error(key, m))?;
             let mat = self.cv_at(key, n.mat())?;
             self.mat_values(key, &mat)?
@@ -282,12 +293,20 @@ pub struct FileStorageWriter {
 impl FileStorageWriter {
     /// `file` names the file in errors.
     pub fn new(file: &str) -> Result<Self, FileError> {
-        let flags = FileStorage_Mode::WRITE as i32 | FileStorage_Mode::MEMORY as i32 | FileStorage_Mode::FORMAT_YAML as i32;
+        let flags =
+            FileStorage_Mode::WRITE as i32 | FileStorage_Mode::MEMORY as i32 | FileStorage_Mode::FORMAT_YAML as i32;
         let fs = FileStorage::new(".yaml", flags, "").map_err(|e| cv_error(file, &e))?;
         Ok(FileStorageWriter { fs, file: file.to_string() })
     }
     fn cv(&self, key: &str, r: opencv::Result<()>) -> Result<(), FileError> {
-        r.map_err(|e| FileError::new(&self.file, None, Some(key), format!("OpenCV FileStorage cannot write it: {}", e.message.trim())))
+        r.map_err(|e| {
+            FileError::new(
+                &self.file,
+                None,
+                Some(key),
+                format!("OpenCV FileStorage cannot write it: {}", e.message.trim()),
+            )
+        })
     }
     pub fn integer(&mut self, key: &str, value: i32) -> Result<(), FileError> {
         let r = self.fs.write_i32(key, value);
@@ -310,7 +329,9 @@ impl FileStorageWriter {
     /// An `!!opencv-matrix` of doubles (`dt: d`), row-major `data`.
     pub fn matrix(&mut self, key: &str, rows: usize, cols: usize, data: &[f64]) -> Result<(), FileError> {
         assert_eq!(rows * cols, data.len(), "{key}: {rows} x {cols} matrix from {} numbers", data.len());
-        let r = Mat::from_slice(data).and_then(|m| m.reshape(1, rows as i32)?.try_clone()).and_then(|m| self.fs.write_mat(key, &m));
+        let r = Mat::from_slice(data)
+            .and_then(|m| m.reshape(1, rows as i32)?.try_clone())
+            .and_then(|m| self.fs.write_mat(key, &m));
         self.cv(key, r)
     }
     /// A flow list of numbers, `key: [ a, b, c ]`.
@@ -333,7 +354,8 @@ impl FileStorageWriter {
 
 /// Write `text` to `path`; errors name the path.
 pub fn write_text(path: &Path, text: &str) -> Result<(), FileError> {
-    std::fs::write(path, text).map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
+    std::fs::write(path, text)
+        .map_err(|e| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}")))
 }
 
 #[cfg(test)]
@@ -343,7 +365,10 @@ mod tests {
     #[test]
     fn key_lines_and_parse_error_lines() {
         let k = KeyLines::of("%YAML:1.0\n---\n# a comment\nimage_width: 4\nm: !!opencv-matrix\n   rows: 1\n   data: [ 1,\n     2 ]\n\"q\": 1\n");
-        assert_eq!((k.line("image_width"), k.line("m"), k.line("q"), k.line("rows")), (Some(4), Some(5), Some(9), None));
+        assert_eq!(
+            (k.line("image_width"), k.line("m"), k.line("q"), k.line("rows")),
+            (Some(4), Some(5), Some(9), None)
+        );
         assert_eq!((k.key_at(8), k.key_at(3), k.key_at(9)), (Some("m"), None, Some("q")));
         let m4 = "OpenCV(4.6.0) ./modules/core/src/persistence_yml.cpp:764: error: (-212:Parsing error) parseValue in function '(7): Incorrect indentation'\n";
         let m5 = "OpenCV(5.1.0) /io/opencv/modules/core/src/persistence_yml.cpp:794: error: (-212:Parsing error) parseValue in function 'base.yaml(24): Incorrect indentation'";
@@ -355,21 +380,30 @@ mod tests {
     #[test]
     fn writer_and_reader_round_trip_exactly() {
         let mut w = FileStorageWriter::new("t.yaml").unwrap();
-        let k = [1087.741910162058, 0.0, 364.39985766766665, 0.0, 1087.8491069326187, 240.58796822091008, 0.0, 0.0, 1.0];
+        let k =
+            [1087.741910162058, 0.0, 364.39985766766665, 0.0, 1087.8491069326187, 240.58796822091008, 0.0, 0.0, 1.0];
         w.integer("n", 14).unwrap();
         w.matrix("k", 3, 3, &k).unwrap();
-        w.list("v", &[1e-20, -46.300752493472658, 0.0]).unwrap();
+        w.list("v", &[1e-20, -46.300_752_493_472_66, 0.0]).unwrap();
         w.real("r", 0.024).unwrap();
         w.string("s", "my images/ref 1.png").unwrap();
         w.strings("names", &["left01.jpg".into(), "a b.png".into()]).unwrap();
         let text = w.finish().unwrap();
-        assert!(text.starts_with("%YAML:1.0\n---\nn: 14\nk: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ "), "{text}");
+        assert!(
+            text.starts_with(
+                "%YAML:1.0\n---\nn: 14\nk: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ "
+            ),
+            "{text}"
+        );
         assert!(text.contains("\nv: [ "), "{text}");
         let r = FileStorageReader::from_text(&text, "t.yaml").unwrap();
         assert_eq!(r.integer("n").unwrap().unwrap(), Field { value: 14, line: Some(3) });
         assert_eq!(r.matrix("k").unwrap().unwrap().value, Matrix { values: k.to_vec(), shape: Some((3, 3)) });
-        assert_eq!(r.matrix("v").unwrap().unwrap().value.values, [1e-20, -46.300752493472658, 0.0]);
-        assert_eq!(r.matrix("r").unwrap_err().to_string(), format!("t.yaml:{}: r: expected a list of numbers [ ... ] or a matrix", r.line_of("r").unwrap()));
+        assert_eq!(r.matrix("v").unwrap().unwrap().value.values, [1e-20, -46.300_752_493_472_66, 0.0]);
+        assert_eq!(
+            r.matrix("r").unwrap_err().to_string(),
+            format!("t.yaml:{}: r: expected a list of numbers [ ... ] or a matrix", r.line_of("r").unwrap())
+        );
         assert_eq!(r.string("s").unwrap().unwrap().value, "my images/ref 1.png");
         assert_eq!((r.node("absent").unwrap().is_none(), r.integer("absent").unwrap()), (true, None));
     }

@@ -80,7 +80,8 @@ fn is_file_storage(text: &str) -> bool {
 
 /// Parse the text of a calibration file; `file` names it in errors.
 pub fn parse_camera_yaml(text: &str, file: &str) -> Result<CameraModel, FileError> {
-    let fields = if is_file_storage(text) { file_storage_fields(text, file)? } else { ros_camera_info::parse(text, file)? };
+    let fields =
+        if is_file_storage(text) { file_storage_fields(text, file)? } else { ros_camera_info::parse(text, file)? };
     camera_model(fields, file)
 }
 
@@ -104,7 +105,14 @@ fn file_storage_fields(text: &str, file: &str) -> Result<CalibrationFields, File
 
 /// Check the fields and make the camera model of them.
 fn camera_model(f: CalibrationFields, file: &str) -> Result<CameraModel, FileError> {
-    let missing = |k: &str| FileError::new(file, None, Some(k), "missing (a camera calibration needs image_width, image_height, camera_matrix, distortion_coefficients)");
+    let missing = |k: &str| {
+        FileError::new(
+            file,
+            None,
+            Some(k),
+            "missing (a camera calibration needs image_width, image_height, camera_matrix, distortion_coefficients)",
+        )
+    };
     let image_size = |key: &str, v: &Option<Field<i64>>| -> Result<u32, FileError> {
         let v = v.as_ref().ok_or_else(|| missing(key))?;
         match u32::try_from(v.value) {
@@ -134,8 +142,15 @@ fn camera_model(f: CalibrationFields, file: &str) -> Result<CameraModel, FileErr
         return Err(kerr(format!("skew {skew} is not supported (element 2 must be 0)")));
     }
 
-    if let Some(m) = f.distortion_model.as_ref().filter(|m| !matches!(m.value.as_str(), "plumb_bob" | "rational_polynomial" | "")) {
-        return Err(FileError::new(file, m.line, Some("distortion_model"), format!("'{}' is not supported (use plumb_bob: k1 k2 p1 p2 k3)", m.value)));
+    if let Some(m) =
+        f.distortion_model.as_ref().filter(|m| !matches!(m.value.as_str(), "plumb_bob" | "rational_polynomial" | ""))
+    {
+        return Err(FileError::new(
+            file,
+            m.line,
+            Some("distortion_model"),
+            format!("'{}' is not supported (use plumb_bob: k1 k2 p1 p2 k3)", m.value),
+        ));
     }
     let (dkey, dm) = f.distortion.ok_or_else(|| missing("distortion_coefficients"))?;
     let d = &dm.value.values;
@@ -145,7 +160,12 @@ fn camera_model(f: CalibrationFields, file: &str) -> Result<CameraModel, FileErr
         0 => {}
         4 | 5 => dist[..d.len()].copy_from_slice(d),
         8 | 12 | 14 if d[5..].iter().all(|&x| x == 0.0) => dist.copy_from_slice(&d[..5]),
-        8 | 12 | 14 => return Err(derr(format!("{} coefficients with rational/prism/tilt terms are not supported (only k1 k2 p1 p2 k3)", d.len()))),
+        8 | 12 | 14 => {
+            return Err(derr(format!(
+                "{} coefficients with rational/prism/tilt terms are not supported (only k1 k2 p1 p2 k3)",
+                d.len()
+            )))
+        }
         n => return Err(derr(format!("expected 4 or 5 numbers (k1 k2 p1 p2 [k3]), found {n}"))),
     }
     Ok(CameraModel { width, height, fx, fy, cx, cy, dist })

@@ -32,7 +32,21 @@ fn layout(text: &str) -> String {
 }
 
 fn precise() -> CameraModel {
-    CameraModel { width: 1280, height: 720, fx: 1087.741910162058, fy: 1087.8491069326187, cx: 364.39985766766665, cy: 240.58796822091008, dist: [-0.087222752500863837, 1.1577861744543154, 0.0016784024803369183, 0.007313352736858611, -46.300752493472658] }
+    CameraModel {
+        width: 1280,
+        height: 720,
+        fx: 1087.741910162058,
+        fy: 1087.8491069326187,
+        cx: 364.39985766766665,
+        cy: 240.58796822091008,
+        dist: [
+            -0.087222752500863837,
+            1.1577861744543154,
+            0.0016784024803369183,
+            0.007313352736858611,
+            -46.300752493472658,
+        ],
+    }
 }
 
 #[test]
@@ -61,7 +75,8 @@ fn camera_yaml_round_trip_is_exact() {
 #[test]
 fn reads_the_real_opencv_calibration_files() {
     let p = crate::repo_dir().join("../shared/data/chessboard/opencv_calibration.yaml");
-    let p = if p.exists() { p } else { Path::new("/work/shared/data/chessboard/opencv_calibration.yaml").to_path_buf() };
+    let p =
+        if p.exists() { p } else { Path::new("/work/shared/data/chessboard/opencv_calibration.yaml").to_path_buf() };
     if !p.exists() {
         eprintln!("skipped: {} not present", p.display());
         return;
@@ -73,7 +88,10 @@ fn reads_the_real_opencv_calibration_files() {
     assert_eq!(cam.fy, 1087.8491069326187);
     assert_eq!(cam.cx, 364.39985766766665);
     assert_eq!(cam.cy, 240.58796822091008);
-    assert_eq!(cam.dist, [-0.087222752500863837, 1.1577861744543154, 0.0016784024803369183, 0.007313352736858611, -46.300752493472658]);
+    assert_eq!(
+        cam.dist,
+        [-0.087222752500863837, 1.1577861744543154, 0.0016784024803369183, 0.007313352736858611, -46.300752493472658]
+    );
     // written by cv::FileStorage 4.6 (%YAML:1.0, exponent notation)
     let c = read_camera_yaml(&p.with_file_name("opencv_calibration_opencv460.yaml")).unwrap();
     assert_eq!(c.fx, 1.0877394187485681e+03);
@@ -111,13 +129,21 @@ fn reads_ros_camera_info() {
     let flow = "image_width: 640\nimage_height: 480\ncamera_matrix: {rows: 3, cols: 3, data: [500.5, 0, 320.25, 0, 501.5, 240.75, 0, 0, 1]}\ndistortion_model: plumb_bob\ndistortion_coefficients: {rows: 1, cols: 5, data: [-0.1, 0.02, 0.001, -0.002, 0]}\n";
     assert_eq!(parse_camera_yaml(flow, "f.yaml").unwrap(), c);
     // rational_polynomial with its extra terms zero is plumb_bob
-    let rational = ROS.replace("plumb_bob", "rational_polynomial").replace("cols: 5\n  data: [-0.1, 0.02, 0.001, -0.002, 0]", "cols: 8\n  data: [-0.1, 0.02, 0.001, -0.002, 0, 0, 0, 0]");
+    let rational = ROS.replace("plumb_bob", "rational_polynomial").replace(
+        "cols: 5\n  data: [-0.1, 0.02, 0.001, -0.002, 0]",
+        "cols: 8\n  data: [-0.1, 0.02, 0.001, -0.002, 0, 0, 0, 0]",
+    );
     assert_eq!(parse_camera_yaml(&rational, "left.yaml").unwrap(), c);
 }
 
 #[test]
 fn ros_camera_info_round_trips_and_is_yaml11_safe() {
-    let cam = CameraModel { width: 720, height: 480, dist: [-0.087222752500863837, 1.1577861744543154, 1e-20, 0.007313352736858611, -46.300752493472658], ..precise() };
+    let cam = CameraModel {
+        width: 720,
+        height: 480,
+        dist: [-0.087222752500863837, 1.1577861744543154, 1e-20, 0.007313352736858611, -46.300752493472658],
+        ..precise()
+    };
     let text = ros_camera_info_string(&cam, "cell 3 camera").unwrap();
     assert_eq!(parse_camera_yaml(&text, "camera_info.yaml").unwrap(), cam);
     assert_eq!(layout(&text), layout(ROS).replace("narrow_stereo", "cell 3 camera").replace("640", "720"), "{text}");
@@ -137,28 +163,64 @@ fn ros_camera_info_round_trips_and_is_yaml11_safe() {
 fn malformed_files_name_file_line_and_field() {
     let err = |text: &str| parse_camera_yaml(text, "camera.yaml").unwrap_err().to_string();
     let ex = DATASET_MD_EXAMPLE;
-    assert_eq!(err(&ex.replace("0., 0., 1. ]\ndist", "0., 1. ]\ndist")), "camera.yaml:5: camera_matrix: rows x cols = 3 x 3 = 9 but data has 8 numbers");
+    assert_eq!(
+        err(&ex.replace("0., 0., 1. ]\ndist", "0., 1. ]\ndist")),
+        "camera.yaml:5: camera_matrix: rows x cols = 3 x 3 = 9 but data has 8 numbers"
+    );
     // without rows/cols the count itself is checked
     let bad = "%YAML:1.0\n---\nimage_width: 704\nimage_height: 396\ncamera_matrix: [ 811.17, 0., 352.18, 0., 811.26, 197.85, 0., 1. ]\ndistortion_coefficients: [ 0, 0, 0, 0, 0 ]\n";
     assert_eq!(err(bad), "camera.yaml:5: camera_matrix: expected 9 numbers, found 8");
     // OpenCV's own parse errors keep their line, and name the field there
-    let bad = ex.replace("data: [ 811.17, 0., 352.18, 0., 811.26, 197.85, 0., 0., 1. ]", "data: [ 811.17, 0., 352.18,\n       0., 81x.26, 197.85, 0., 0., 1. ]");
-    assert_eq!(err(&bad), "camera.yaml:10: camera_matrix: not valid OpenCV FileStorage YAML: Missing , between the elements");
-    assert_eq!(err(&ex.replace("   cols: 3\n", "      cols: 3\n")), "camera.yaml:7: camera_matrix: not valid OpenCV FileStorage YAML: Incorrect indentation");
-    assert_eq!(err(&ex.replace("[ -0.25, 3.84, 0., 0., 0. ]", "[ -0.25, 3.84, 0., 0., 0.")), "camera.yaml:14: distortion_coefficients: not valid OpenCV FileStorage YAML: Missing , between the elements");
+    let bad = ex.replace(
+        "data: [ 811.17, 0., 352.18, 0., 811.26, 197.85, 0., 0., 1. ]",
+        "data: [ 811.17, 0., 352.18,\n       0., 81x.26, 197.85, 0., 0., 1. ]",
+    );
+    assert_eq!(
+        err(&bad),
+        "camera.yaml:10: camera_matrix: not valid OpenCV FileStorage YAML: Missing , between the elements"
+    );
+    assert_eq!(
+        err(&ex.replace("   cols: 3\n", "      cols: 3\n")),
+        "camera.yaml:7: camera_matrix: not valid OpenCV FileStorage YAML: Incorrect indentation"
+    );
+    assert_eq!(
+        err(&ex.replace("[ -0.25, 3.84, 0., 0., 0. ]", "[ -0.25, 3.84, 0., 0., 0.")),
+        "camera.yaml:14: distortion_coefficients: not valid OpenCV FileStorage YAML: Missing , between the elements"
+    );
     // what tiltcam calibrate used to write at the end (issue 16): the error says how to mend it
     let old = format!("{ex}opencv_version: 4.6.0\n");
     assert_eq!(err(&old), "camera.yaml:15: opencv_version: not valid OpenCV FileStorage YAML: Incorrect indentation ('4.6.0' is text to OpenCV only in double quotes: write \"4.6.0\")");
     assert_eq!(parse_camera_yaml(&old.replace("4.6.0", "\"4.6.0\""), "camera.yaml").unwrap(), CameraModel::study());
-    assert_eq!(err(&ex.replace("   data: [ 811.17", "   data: [ wide")), "camera.yaml:5: camera_matrix: element 1 'wide' is not a number");
+    assert_eq!(
+        err(&ex.replace("   data: [ 811.17", "   data: [ wide")),
+        "camera.yaml:5: camera_matrix: element 1 'wide' is not a number"
+    );
     assert!(err(&ex.replace("image_height: 396\n", "")).starts_with("camera.yaml: image_height: missing"));
-    assert_eq!(err(&ex.replace("image_width: 704", "image_width: wide")), "camera.yaml:3: image_width: 'wide' is not a number");
-    assert_eq!(err(&ex.replace("image_width: 704", "image_width: 704.5")), "camera.yaml:3: image_width: expected a whole number, found 704.5");
-    assert_eq!(err(&ex.replace("image_width: 704", "image_width: 0")), "camera.yaml:3: image_width: 0 is not a usable image size");
-    assert_eq!(err(&ex.replace("[ -0.25, 3.84, 0., 0., 0. ]", "[ -0.25, 3.84, 0. ]")), "camera.yaml:10: distortion_coefficients: rows x cols = 1 x 5 = 5 but data has 3 numbers");
+    assert_eq!(
+        err(&ex.replace("image_width: 704", "image_width: wide")),
+        "camera.yaml:3: image_width: 'wide' is not a number"
+    );
+    assert_eq!(
+        err(&ex.replace("image_width: 704", "image_width: 704.5")),
+        "camera.yaml:3: image_width: expected a whole number, found 704.5"
+    );
+    assert_eq!(
+        err(&ex.replace("image_width: 704", "image_width: 0")),
+        "camera.yaml:3: image_width: 0 is not a usable image size"
+    );
+    assert_eq!(
+        err(&ex.replace("[ -0.25, 3.84, 0., 0., 0. ]", "[ -0.25, 3.84, 0. ]")),
+        "camera.yaml:10: distortion_coefficients: rows x cols = 1 x 5 = 5 but data has 3 numbers"
+    );
     assert_eq!(err(&ex.replace("   dt: d\n   data: [ -0.25", "   dt: q\n   data: [ -0.25")), "camera.yaml:10: distortion_coefficients: unknown matrix type dt: 'q' (tiltcam reads one-channel matrices: d, f, i, u, s, c, w)");
-    assert_eq!(err(&ex.replace("811.26", "-811.26")), "camera.yaml:5: camera_matrix: focal lengths must be > 0, found fx 811.17, fy -811.26");
-    assert_eq!(err(&format!("{ex}image_width: 640\n")), "camera.yaml:15: image_width: duplicate key (remove one of the two)");
+    assert_eq!(
+        err(&ex.replace("811.26", "-811.26")),
+        "camera.yaml:5: camera_matrix: focal lengths must be > 0, found fx 811.17, fy -811.26"
+    );
+    assert_eq!(
+        err(&format!("{ex}image_width: 640\n")),
+        "camera.yaml:15: image_width: duplicate key (remove one of the two)"
+    );
     let e = read_camera_yaml(Path::new("/nonexistent/dir/camera.yaml")).unwrap_err().to_string();
     assert_eq!(e, "/nonexistent/dir/camera.yaml: file not found");
 }
@@ -166,11 +228,22 @@ fn malformed_files_name_file_line_and_field() {
 #[test]
 fn malformed_camera_info_names_file_line_and_field() {
     let err = |text: &str| parse_camera_yaml(text, "left.yaml").unwrap_err().to_string();
-    assert!(err(&ROS.replace("plumb_bob", "equidistant")).starts_with("left.yaml:8: distortion_model: 'equidistant' is not supported"));
+    assert!(err(&ROS.replace("plumb_bob", "equidistant"))
+        .starts_with("left.yaml:8: distortion_model: 'equidistant' is not supported"));
     assert_eq!(err(&ROS.replace("501.5", "50x.5")), "left.yaml:7: camera_matrix: invalid floating point (column 31)");
-    assert_eq!(err(&ROS.replace("1, 0]\n", "1, 0\n")), "left.yaml:20: projection_matrix: unclosed bracket '[' (column 9)");
-    assert_eq!(err(&ROS.replace("image_width: 640", "image_width: wide")), "left.yaml:1: image_width: invalid i64 (column 14)");
+    assert_eq!(
+        err(&ROS.replace("1, 0]\n", "1, 0\n")),
+        "left.yaml:20: projection_matrix: unclosed bracket '[' (column 9)"
+    );
+    assert_eq!(
+        err(&ROS.replace("image_width: 640", "image_width: wide")),
+        "left.yaml:1: image_width: invalid i64 (column 14)"
+    );
     assert!(err(&ROS.replace("image_height: 480\n", "")).starts_with("left.yaml: image_height: missing"));
-    assert_eq!(err(&ROS.replace("cols: 5\n  data: [-0.1, 0.02, 0.001, -0.002, 0]", "cols: 5\n  data: [-0.1, 0.02]")), "left.yaml:9: distortion_coefficients: rows x cols = 1 x 5 = 5 but data has 2 numbers");
-    assert!(err(&format!("{ROS}image_width: 5\n")).starts_with("left.yaml:21: image_width: duplicate mapping key: image_width"));
+    assert_eq!(
+        err(&ROS.replace("cols: 5\n  data: [-0.1, 0.02, 0.001, -0.002, 0]", "cols: 5\n  data: [-0.1, 0.02]")),
+        "left.yaml:9: distortion_coefficients: rows x cols = 1 x 5 = 5 but data has 2 numbers"
+    );
+    assert!(err(&format!("{ROS}image_width: 5\n"))
+        .starts_with("left.yaml:21: image_width: duplicate mapping key: image_width"));
 }

@@ -59,7 +59,8 @@ pub(crate) fn parse(text: &str, file: &str) -> Result<CalibrationFields, FileErr
     let keys = KeyLines::of(text);
     let field = |key: &str| keys.line(key);
     let matrix = |key: &'static str, m: MatrixIn| -> Result<Field<Matrix>, FileError> {
-        let value = Matrix::new(m.data, m.rows.zip(m.cols)).map_err(|msg| FileError::new(file, field(key), Some(key), msg))?;
+        let value =
+            Matrix::new(m.data, m.rows.zip(m.cols)).map_err(|msg| FileError::new(file, field(key), Some(key), msg))?;
         Ok(Field { value, line: field(key) })
     };
     let dkey = DISTORTION_KEYS.into_iter().find(|k| keys.line(k).is_some()).unwrap_or("distortion_coefficients");
@@ -100,5 +101,6 @@ pub(crate) fn to_string(cam: &CameraModel, camera_name: &str, file: &str) -> Res
         rectification_matrix: MatrixOut::new(3, 3, &r),
         projection_matrix: MatrixOut::new(3, 4, &p),
     };
-    serde_saphyr::to_string(&info).map_err(|e| FileError::new(file, None, None, format!("cannot write camera_info YAML: {e}")))
+    serde_saphyr::to_string(&info)
+        .map_err(|e| FileError::new(file, None, None, format!("cannot write camera_info YAML: {e}")))
 }

@@ -68,13 +68,23 @@ fn reference_of(r: &FileStorageReader) -> Result<Reference, FileError> {
     let plane_tvec = vec3(r, "plane_tvec")?.ok_or_else(|| missing("plane_tvec"))?;
     let pivot = vec3(r, "pivot")?.unwrap_or([0.0; 3]);
     if plane_tvec[2] <= 0.0 {
-        return Err(r.error("plane_tvec", format!("the platform must be in front of the camera (tz > 0), found tz = {}", plane_tvec[2])));
+        return Err(r.error(
+            "plane_tvec",
+            format!("the platform must be in front of the camera (tz > 0), found tz = {}", plane_tvec[2]),
+        ));
     }
     let platform_extent = match r.matrix("platform_extent")?.map(|m| m.value.values) {
         None => None,
-        Some(v) if v.len() != 4 => return Err(r.error("platform_extent", format!("expected 4 numbers (xmin, xmax, ymin, ymax), found {}", v.len()))),
+        Some(v) if v.len() != 4 => {
+            return Err(
+                r.error("platform_extent", format!("expected 4 numbers (xmin, xmax, ymin, ymax), found {}", v.len()))
+            )
+        }
         Some(v) if !(v[0] < v[1] && v[2] < v[3]) => {
-            return Err(r.error("platform_extent", format!("expected xmin < xmax and ymin < ymax, found [ {}, {}, {}, {} ]", v[0], v[1], v[2], v[3])))
+            return Err(r.error(
+                "platform_extent",
+                format!("expected xmin < xmax and ymin < ymax, found [ {}, {}, {}, {} ]", v[0], v[1], v[2], v[3]),
+            ))
         }
         Some(v) => Some([v[0], v[1], v[2], v[3]]),
     };
