@@ -62,9 +62,9 @@ export OPENCV_FOR_THREADS_NUM=1
 echo "== study chain (Python), continuous"
 "${pin[@]}" "$py" bench/python/study_chain.py --dataset "$out/continuous" > "$out/study.json"
 echo "== tuned chain (Python), continuous (keyframes)"
-"${pin[@]}" "$py" bench/python/tuned_chain.py --dataset "$out/continuous" > "$out/tuned_keyframes.json"
+"${pin[@]}" "$py" bench/python/tuned_chain.py --profile fast --dataset "$out/continuous" > "$out/tuned_keyframes.json"
 echo "== tuned chain (Python), steps (sequence, tracked)"
-"${pin[@]}" "$py" bench/python/tuned_chain.py --dataset "$out/steps" --sequence > "$out/tuned_sequence.json"
+"${pin[@]}" "$py" bench/python/tuned_chain.py --profile fast --dataset "$out/steps" --sequence > "$out/tuned_sequence.json"
 echo "== tiltcam eval, continuous"
 "${pin[@]}" "$bin" eval --dataset "$out/continuous" --json > "$out/tiltcam_eval.json"
 unset OPENCV_FOR_THREADS_NUM

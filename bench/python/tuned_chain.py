@@ -30,6 +30,7 @@ so each LK call builds both pyramids, and the template's derivatives, again.
 """
 
 import argparse
+import csv
 import os
 import sys
 
@@ -37,7 +38,8 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import Clock, Dataset, Errors, emit, one_thread, percentiles, pose_from_plane_homography, tilt_deg  # noqa: E402
+import accurate  # noqa: E402
+from common import Clock, Dataset, Errors, emit, one_thread, percentiles, pose_from_plane_homography, tilt_deg, undistort_points  # noqa: E402
 
 WRONG_DEG = 0.5
 
@@ -55,7 +57,7 @@ class Tuned:
         orb_ref = cv2.ORB_create(nfeatures=args.reference_features, nlevels=1, scoreType=cv2.ORB_HARRIS_SCORE, fastThreshold=args.fast)
         kps, desc = orb_ref.detectAndCompute(ref, mask)
         px = np.float32([k.pt for k in kps]).reshape(-1, 1, 2)
-        rect = cv2.undistortPoints(px, self.K, self.dist, P=self.K).reshape(-1, 2)
+        rect = undistort_points(px, self.K, self.dist, P=self.K).reshape(-1, 2)
         pts, on = ds.plane_points(rect)
         self.ref_desc, self.ref_rect = desc[on], rect[on]
         self.orb = cv2.ORB_create(nfeatures=args.features, nlevels=1, scoreType=cv2.ORB_HARRIS_SCORE, fastThreshold=args.fast)
@@ -79,7 +81,7 @@ class Tuned:
         # The LK grid: good-to-track reference points spread over the platform.
         corners = cv2.goodFeaturesToTrack(ref, maxCorners=args.tracks, qualityLevel=0.01, minDistance=args.min_distance, mask=mask, blockSize=7)
         gpx = corners.reshape(-1, 2).astype(np.float32)
-        grect = cv2.undistortPoints(gpx.reshape(-1, 1, 2), self.K, self.dist, P=self.K).reshape(-1, 2)
+        grect = undistort_points(gpx.reshape(-1, 1, 2), self.K, self.dist, P=self.K).reshape(-1, 2)
         gpts, gon = ds.plane_points(grect)
         self.grid_px = gpx[gon].reshape(-1, 1, 2).copy()
         self.grid_pts = gpts[gon].astype(np.float64)
@@ -167,7 +169,7 @@ class Tuned:
         if len(good) < 12:
             return None
         fpx = (np.float32([kps[m.queryIdx].pt for m in good]) + self.off).reshape(-1, 1, 2)
-        frect = cv2.undistortPoints(fpx, self.K, self.dist, P=self.K)
+        frect = undistort_points(fpx, self.K, self.dist, P=self.K)
         rrect = self.ref_rect[[m.trainIdx for m in good]].reshape(-1, 1, 2)
         hm, inl = cv2.findHomography(rrect, frect, cv2.RANSAC, 3.0)
         if hm is None or int(inl.sum()) < 12:
@@ -177,11 +179,17 @@ class Tuned:
     def valid(self, r):
         return r is not None and r[2] >= 30 and r[3] <= 1.5
 
+    def measure(self, frame, prior=None):
+        s = prior if prior is not None else self.seed(frame)
+        return self.refine(frame, *s) if s is not None else None
+
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--sequence", action="store_true", help="images in order: track between keyframes")
+    ap.add_argument("--profile", choices=["accurate", "fast"], default="accurate", help="accurate: the reference chain of issue 15 (bench/python/accurate.py); fast: the sensor-frame chain of issue 7, for CPU comparisons (the options below)")
+    ap.add_argument("--per-image", metavar="FILE.csv", help="write one row per image: file, truth, measured, error, valid, points")
     ap.add_argument("--features", type=int, default=300, help="ORB features per keyframe (1 level)")
     ap.add_argument("--reference-features", type=int, default=600)
     ap.add_argument("--fast", type=int, default=20, help="FAST threshold")
@@ -195,31 +203,30 @@ def main():
     ap.add_argument("--levels", type=int, default=2)
     ap.add_argument("--max-interval", type=int, default=30)
     ap.add_argument("--no-fb", dest="fb", action="store_false", help="skip the forward-backward check")
+    accurate.add_arguments(ap)
     args = ap.parse_args()
     one_thread()
     ds = Dataset(args.dataset)
-    ch = Tuned(ds, args)
+    ch = accurate.Accurate(ds, args) if args.profile == "accurate" else Tuned(ds, args)
 
     clocks = {"keyframe": Clock(), "tracked": Clock()}
     errors = {"keyframe": Errors(), "tracked": Errors(), "all": Errors()}
     counts = {k: {"frames": 0, "valid": 0} for k in clocks}
     wrong = 0
+    rows = []
     since_key, want_key = 0, True
     for img, (name, tx, ty, expect) in zip(ds.images, ds.rows):
         key = not args.sequence or want_key or ch.last is None or since_key + 1 >= args.max_interval
         kind = "keyframe" if key else "tracked"
         with clocks[kind]:
-            if key:
-                s = ch.seed(img)
-                r = ch.refine(img, *s) if s is not None else None
-            else:
-                r = ch.refine(img, *ch.last)
+            r = ch.measure(img, None if key else ch.last)
             ok = ch.valid(r)
             tilt = tilt_deg(ds.r_ref, r[0]) if ok else None
         since_key = 0 if key else since_key + 1
         counts[kind]["frames"] += 1
         if ok:
             ch.last = (r[0], r[1])
+        rows.append((name, tx, ty, tilt, ok, r[2] if r is not None else 0))
         # Degraded tracks: the next frame is a keyframe.
         want_key = not ok or r[2] < 40 or r[3] > 1.0
         if not ok:
@@ -233,8 +240,19 @@ def main():
         errors["all"].add(ex, ey)
         wrong += abs(ex) > WRONG_DEG or abs(ey) > WRONG_DEG
 
+    if args.per_image:
+        write_per_image(args.per_image, rows)
+    if args.profile == "accurate":
+        a = args
+        chain = ("accurate (OpenCV-Python): %s frames; keyframe ORB %d x 1 level + ratio + RANSAC homography seed; %d pass(es) of LK on %d good-to-track points, %d-px windows, %s, %s, %s; LM (solvePnP) with residual outliers dropped"
+                 % (a.geometry, a.seed_features, a.passes, len(ch.grid_pts), a.lk_window, "reference pre-warped" if a.prewarp else "no pre-warp",
+                    "high-pass sigma %g%s" % (a.highpass_sigma, " + local contrast" if a.local_contrast else "") if a.highpass_sigma > 0 else "global gain/offset fit",
+                    "forward-backward %g px" % a.fb_max if a.fb_check else "no forward-backward check"))
+    else:
+        chain = "tuned (OpenCV-Python): sensor frames; keyframe ORB %d x 1 level + ratio + homography seed, then LK refinement with gain/offset fit + solvePnPRefineLM; tracked frames: the refinement from the last pose" % args.features
     out = {
-        "chain": "tuned (OpenCV-Python): sensor frames; keyframe ORB %d x 1 level + ratio + homography seed, then LK refinement with gain/offset fit + solvePnPRefineLM; tracked frames: the refinement from the last pose" % args.features,
+        "chain": chain,
+        "profile": args.profile,
         "opencv": cv2.__version__,
         "dataset": os.path.abspath(args.dataset),
         "sequence": args.sequence,
@@ -247,6 +265,19 @@ def main():
     for k in clocks:
         out[k] = {**counts[k], **errors[k].summary(), "cpu_ms": percentiles(clocks[k].cpu), "wall_ms": percentiles(clocks[k].wall)}
     emit(out)
+
+
+def write_per_image(path, rows):
+    """The columns of `tiltcam eval --per-image` that this chain has."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["file", "tilt_x_deg", "tilt_y_deg", "meas_x_deg", "meas_y_deg", "err_x_deg", "err_y_deg", "valid", "inliers"])
+        for name, tx, ty, tilt, ok, n in rows:
+            mx, my = tilt if tilt is not None else ("", "")
+            ex = "%.6f" % (tilt[0] - tx) if ok and tx is not None else ""
+            ey = "%.6f" % (tilt[1] - ty) if ok and ty is not None else ""
+            fmt = lambda v: "%.6f" % v if isinstance(v, float) else ""  # noqa: E731
+            w.writerow([name, fmt(tx), fmt(ty), fmt(mx), fmt(my), ex, ey, int(ok), n])
 
 
 if __name__ == "__main__":
