@@ -146,6 +146,9 @@ enum Command {
         /// Use the matches unscreened (no ratio test, no NMS) to measure what screening brings.
         #[arg(long)]
         no_screening: bool,
+        /// Also write one CSV row per image here: truth, measured, error, σ, valid, reason, inliers.
+        #[arg(long, value_name = "FILE.csv")]
+        per_image: Option<PathBuf>,
     },
     /// The accuracy table (method × set → RMS, max, valid, invalid, valid_but_wrong, time):
     /// renders the sets into a temporary directory, measures each with each method, writes markdown.
@@ -231,8 +234,8 @@ fn main() -> ExitCode {
             texture_seed,
             force,
         ),
-        Command::Eval { dataset, json, config, method, no_screening } => {
-            tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening)
+        Command::Eval { dataset, json, config, method, no_screening, per_image } => {
+            tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening, per_image.as_deref())
         }
         Command::EvalTable { out, json, count, seed, sets, methods, config, keep } => {
             tiltcam::app::eval_table(tiltcam::app::EvalTableArgs {

@@ -8,6 +8,8 @@ use crate::geometry::{epipolar, ransac_planar_pose, tilt_between, Correspondence
 use crate::measurement::InvalidReason;
 use crate::reference::{PlanePose, ReferenceKeyframe};
 use crate::stages::chain::{build_reference, Chain, VisionConfig};
+use crate::telemetry::datasheet::Datasheet;
+use crate::telemetry::per_image::PerImage;
 use crate::telemetry::{Axes, ErrorStats};
 use anyhow::{anyhow, Context, Result};
 use serde::Serialize;
@@ -180,6 +182,13 @@ pub struct EvalReport {
     pub time_ms: TimeMs,
     /// The same, wall-clock (stretched by whatever else runs on the machine).
     pub wall_ms: TimeMs,
+    /// Offset, sensitivity and cross-axis error, non-linearity and
+    /// repeatability over the `expect=valid` images reported valid
+    /// (`telemetry::datasheet`).
+    pub datasheet: Datasheet,
+    /// One row per image, in dataset order (`--per-image`).
+    #[serde(skip)]
+    pub per_image: Vec<PerImage>,
 }
 
 /// The reference keyframe of a dataset: reference.yaml's plane and its image.
@@ -283,6 +292,7 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
     let mut wrong_images = Vec::new();
     let mut cases: BTreeMap<String, CaseReport> = BTreeMap::new();
     let mut expect_invalid = 0usize;
+    let mut per_image = Vec::with_capacity(ds.len());
     for (i, e) in ds.iter().enumerate() {
         loader.load_gray(&e.path, &mut img)?;
         let t0 = Instant::now();
@@ -313,6 +323,21 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
             invalid += 1;
             *reasons.entry(reason.to_string()).or_insert(0) += 1;
         }
+        let solved = o.valid || o.inliers > 0;
+        per_image.push(PerImage {
+            file: e.file.clone(),
+            truth_deg: e
+                .truth
+                .as_ref()
+                .filter(|t| t.expect == Expect::Valid)
+                .map(|t| [t.tilt.tilt_x_deg, t.tilt.tilt_y_deg]),
+            class: e.truth.as_ref().and_then(|t| t.class.clone()),
+            measured_deg: solved.then_some([o.tilt_x_deg, o.tilt_y_deg]),
+            sigma_deg: solved.then_some([o.sigma_x_deg, o.sigma_y_deg]),
+            valid: o.valid,
+            reason,
+            inliers: o.inliers,
+        });
         let Some(t) = &e.truth else { continue };
         let case_name = t.extra("case").filter(|c| !c.is_empty()).map(str::to_string);
         let mut case = case_name.as_ref().map(|c| cases.entry(c.clone()).or_default());
@@ -413,6 +438,8 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
         frame_kinds: BTreeMap::from([("keyframe".to_string(), ds.len()), ("tracked".to_string(), 0)]),
         time_ms: summary(&times),
         wall_ms: summary(&walls),
+        datasheet: Datasheet::of(&per_image.iter().filter_map(PerImage::sample).collect::<Vec<_>>()),
+        per_image,
     })
 }
 
@@ -468,6 +495,19 @@ impl EvalReport {
             self.good_match_ratio, self.pairs_mean, self.good_match_ratio_unscreened
         );
         println!("frame kinds       {:?}", self.frame_kinds);
+        let d = &self.datasheet;
+        let opt = |v: Option<f64>, digits: usize| v.map_or("—".to_string(), |v| format!("{v:+.digits$}"));
+        println!("datasheet         over {} images: bias (°), scale error, cross-axis, linearity (°), repeatability (°, 1σ within a class)", d.images);
+        for (axis, a) in [("x", &d.tilt_x), ("y", &d.tilt_y)] {
+            println!(
+                "  tilt {axis}            {:+.4}  {}  {}  {:.4}  {}",
+                a.bias_deg,
+                opt(a.scale_error, 5),
+                opt(a.cross_axis, 5),
+                a.linearity_deg,
+                a.repeatability_deg.map_or("—".to_string(), |v| format!("{v:.4}"))
+            );
+        }
         println!("time per image    median {:.2} ms  p99 {:.2} ms  max {:.2} ms CPU (one thread, decode excluded); wall median {:.2} ms", self.time_ms.median, self.time_ms.p99, self.time_ms.max, self.wall_ms.median);
     }
 }
@@ -733,6 +773,7 @@ impl AccuracyTable {
                 r.valid, r.images, r.invalid, r.valid_but_wrong, r.time_ms.median, r.time_ms.p99
             );
         }
+        s.push_str(&self.datasheet_section());
         for set in ["hard", "refuse"] {
             let Some(r) = self.report(set, "pnp") else { continue };
             if r.cases.is_empty() {
@@ -788,6 +829,40 @@ impl AccuracyTable {
             }
         }
         s.push_str(&self.epipolar_paragraph());
+        s
+    }
+
+    /// The datasheet figures of every set `pnp` measured (telemetry::datasheet).
+    fn datasheet_section(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::from("\n## Datasheet (`pnp`)\n\n");
+        s.push_str(
+            "Per axis, over the `expect=valid` images reported valid, the error fitted as bias + scale_error · own tilt + \
+             cross_axis · other tilt: `bias` is the error at level, `scale` and `cross` the slopes (° per °), `lin.` the \
+             largest residual after the fit, `rep.` the standard deviation within a class (classes sets only); — where \
+             the set cannot tell.\n\n",
+        );
+        let _ = writeln!(
+            s,
+            "| set | axis | bias (°) | scale | cross | lin. (°) | rep. (°) |\n|---|---|---|---|---|---|---|"
+        );
+        let opt = |v: Option<f64>, d: usize| v.map_or("—".to_string(), |v| format!("{v:+.d$}"));
+        for (set, method, r) in &self.runs {
+            if method != "pnp" || r.datasheet.images == 0 {
+                continue;
+            }
+            for (axis, a) in [("x", &r.datasheet.tilt_x), ("y", &r.datasheet.tilt_y)] {
+                let rep = a.repeatability_deg.map_or("—".to_string(), |v| format!("{v:.4}"));
+                let _ = writeln!(
+                    s,
+                    "| `{set}` | {axis} | {:+.4} | {} | {} | {:.4} | {rep} |",
+                    a.bias_deg,
+                    opt(a.scale_error, 5),
+                    opt(a.cross_axis, 5),
+                    a.linearity_deg
+                );
+            }
+        }
         s
     }
 

@@ -165,10 +165,20 @@ fn eval_vision(config: Option<&Path>) -> Result<crate::stages::chain::VisionConf
     })
 }
 
-pub fn eval(dataset: &Path, json: bool, config: Option<&Path>, method: &str, screening: bool) -> Result<ExitCode> {
+pub fn eval(
+    dataset: &Path,
+    json: bool,
+    config: Option<&Path>,
+    method: &str,
+    screening: bool,
+    per_image: Option<&Path>,
+) -> Result<ExitCode> {
     let method: eval::Method = method.parse().map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
     let vision = eval_vision(config)?;
     let report = eval::evaluate(dataset, &vision, method, screening)?;
+    if let Some(p) = per_image {
+        crate::telemetry::per_image::write_csv(p, &report.per_image)?;
+    }
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
