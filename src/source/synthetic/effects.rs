@@ -24,8 +24,8 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
+use super::noise::{fbm, vnoise};
 use super::render::Renderer;
-use super::texture::{fbm, vnoise};
 use crate::geometry::tilt::Tilt;
 
 /// What the camera looks at during the exposure.

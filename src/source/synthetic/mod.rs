@@ -20,6 +20,9 @@
 //! steel rails lies 0.15 m below it and never moves.
 
 pub mod effects;
+pub mod floor;
+mod markings;
+pub mod noise;
 pub mod profile;
 pub mod render;
 pub mod texture;

@@ -21,7 +21,8 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::rngs::SmallRng;
 use rand::{RngCore, SeedableRng};
 
-use super::texture::{self, FloorLayout, Texture};
+use super::floor;
+use super::texture::{self, Texture};
 use super::SceneConfig;
 use crate::camera::CameraModel;
 use crate::geometry::tilt::{relative_rotation, tilted_pose, Tilt};
@@ -127,11 +128,11 @@ impl Renderer {
             texture::side_texture(perimeter, thick, texel, scene.texture_seed, blur)
         });
 
-        let background = floor_radiance(cam, scene, &r_ref, &t_ref, &rays);
+        let background = floor::floor_radiance(cam, scene, &r_ref, &t_ref, &rays);
 
         // Unit-variance Gaussian by inverse CDF at the table's quantiles.
         let mut gauss: Vec<f32> =
-            (0..NOISE_TABLE).map(|i| inverse_normal_cdf((i as f64 + 0.5) / NOISE_TABLE as f64) as f32).collect();
+            (0..NOISE_TABLE).map(|i| super::noise::inverse_normal_cdf((i as f64 + 0.5) / NOISE_TABLE as f64) as f32).collect();
         let var = gauss.iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>() / NOISE_TABLE as f64;
         let k = (1.0 / var.sqrt()) as f32;
         gauss.iter_mut().for_each(|g| *g *= k);
@@ -572,101 +573,3 @@ pub fn frame_seed(seed: u64, index: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Static floor radiance per pixel, 2x2 supersampled.
-fn floor_radiance(
-    cam: &CameraModel,
-    scene: &SceneConfig,
-    r_ref: &Rotation3<f64>,
-    t_ref: &Vector3<f64>,
-    rays: &[[f32; 2]],
-) -> Vec<f32> {
-    let (w, h) = (cam.width as usize, cam.height as usize);
-    let c = -(r_ref.inverse() * t_ref);
-    let rt = r_ref.inverse();
-    let zf = -scene.floor_depth_m;
-    let lay = FloorLayout { extent: scene.platform_extent, seed: (scene.texture_seed as u32) ^ 0xf100_0000 };
-    // floor point (mm) of each pixel centre; None above the horizon
-    let pts: Vec<Option<[f64; 2]>> = rays
-        .iter()
-        .map(|&[x, y]| {
-            let d = rt * Vector3::new(x as f64, y as f64, 1.0);
-            if d.z >= -1e-9 {
-                return None;
-            }
-            let lam = (zf - c.z) / d.z;
-            if lam <= 0.0 {
-                return None;
-            }
-            Some([(c.x + lam * d.x) * 1000.0, (c.y + lam * d.y) * 1000.0])
-        })
-        .collect();
-    let mut bg = vec![0f32; w * h];
-    for v in 0..h {
-        for u in 0..w {
-            let i = v * w + u;
-            let Some(p) = pts[i] else {
-                bg[i] = 55.0; // far wall in shadow
-                continue;
-            };
-            let nb = |j: usize| pts[j].unwrap_or(p);
-            let (l, r) = (nb(if u > 0 { i - 1 } else { i }), nb(if u + 1 < w { i + 1 } else { i }));
-            let (t, b) = (nb(if v > 0 { i - w } else { i }), nb(if v + 1 < h { i + w } else { i }));
-            let su = if u > 0 && u + 1 < w { 0.5 } else { 1.0 };
-            let sv = if v > 0 && v + 1 < h { 0.5 } else { 1.0 };
-            let dpu = [(r[0] - l[0]) * su, (r[1] - l[1]) * su];
-            let dpv = [(b[0] - t[0]) * sv, (b[1] - t[1]) * sv];
-            let low = texture::floor_low(p[0] as f32, p[1] as f32, &lay);
-            let mut acc = 0.0;
-            for (a, bq) in [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)] {
-                let sx = p[0] + a * dpu[0] + bq * dpv[0];
-                let sy = p[1] + a * dpu[1] + bq * dpv[1];
-                acc += texture::floor_high(sx as f32, sy as f32, low, &lay);
-            }
-            bg[i] = acc * 0.25;
-        }
-    }
-    bg
-}
-
-/// Inverse of the standard normal CDF (Acklam's rational approximation,
-/// relative error < 1.2e-9), for the noise table.
-#[allow(clippy::excessive_precision)]
-fn inverse_normal_cdf(p: f64) -> f64 {
-    const A: [f64; 6] = [
-        -3.969683028665376e+01,
-        2.209460984245205e+02,
-        -2.759285104469687e+02,
-        1.383577518672690e+02,
-        -3.066479806614716e+01,
-        2.506628277459239e+00,
-    ];
-    const B: [f64; 5] = [
-        -5.447609879822406e+01,
-        1.615858368580409e+02,
-        -1.556989798598866e+02,
-        6.680131188771972e+01,
-        -1.328068155288572e+01,
-    ];
-    const C: [f64; 6] = [
-        -7.784894002430293e-03,
-        -3.223964580411365e-01,
-        -2.400758277161838e+00,
-        -2.549732539343734e+00,
-        4.374664141464968e+00,
-        2.938163982698783e+00,
-    ];
-    const D: [f64; 4] = [7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e+00, 3.754408661907416e+00];
-    let pl = 0.02425;
-    if p < pl {
-        let q = (-2.0 * p.ln()).sqrt();
-        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
-            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
-    } else if p <= 1.0 - pl {
-        let q = p - 0.5;
-        let r = q * q;
-        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
-            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
-    } else {
-        -inverse_normal_cdf(1.0 - p)
-    }
-}

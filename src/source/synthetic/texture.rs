@@ -3,9 +3,9 @@
 //! The platform is worn painted steel: mottled paint, chipped to brushed bare
 //! metal in irregular patches, dirt and rust spots, scratches, dot-matrix
 //! markings, targets, a hazard block, a data-matrix-like code, socket-head
-//! bolts and a chamfered rim. The floor around it is speckled concrete with a
-//! worn safety line and two bolted steel rails. Everything is generated from
-//! a seed (deterministic), in millimetres, and band-limited before use so the
+//! bolts and a chamfered rim (its markings in `markings.rs`, its noise in
+//! `noise.rs`; the floor is `floor.rs`). Everything is generated from a seed
+//! (deterministic), in millimetres, and band-limited before use so the
 //! renderer's bilinear sampling does not alias at the camera's ~1 mm/pixel.
 
 use std::sync::{Arc, Mutex, OnceLock};
@@ -13,119 +13,8 @@ use std::sync::{Arc, Mutex, OnceLock};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
-// ---------------------------------------------------------------- noise ---
-
-#[inline]
-fn hash2(ix: i32, iy: i32, seed: u32) -> u32 {
-    let mut h =
-        (ix as u32).wrapping_mul(0x27d4_eb2d) ^ (iy as u32).wrapping_mul(0x1656_67b1) ^ seed.wrapping_mul(0x9e37_79b9);
-    h ^= h >> 15;
-    h = h.wrapping_mul(0x2c1b_3c6d);
-    h ^= h >> 12;
-    h = h.wrapping_mul(0x297a_2d39);
-    h ^= h >> 15;
-    h
-}
-
-#[inline]
-fn fade(t: f32) -> f32 {
-    t * t * t * (t * (t * 6.0 - 15.0) + 10.0)
-}
-
-/// 16 unit gradient directions.
-const C8: f32 = 0.923_879_5; // cos(pi/8)
-const S8: f32 = 0.382_683_43; // sin(pi/8)
-const H: f32 = std::f32::consts::FRAC_1_SQRT_2;
-const GRAD: [(f32, f32); 16] = [
-    (1.0, 0.0),
-    (C8, S8),
-    (H, H),
-    (S8, C8),
-    (0.0, 1.0),
-    (-S8, C8),
-    (-H, H),
-    (-C8, S8),
-    (-1.0, 0.0),
-    (-C8, -S8),
-    (-H, -H),
-    (-S8, -C8),
-    (0.0, -1.0),
-    (S8, -C8),
-    (H, -H),
-    (C8, -S8),
-];
-
-/// 2-D gradient noise, roughly in [-1, 1], zero mean, one feature per unit.
-/// floor() without a libm call (inputs stay well inside i32).
-#[inline(always)]
-fn ffloor(x: f32) -> i32 {
-    let i = x as i32;
-    i - (x < i as f32) as i32
-}
-
-#[inline]
-pub fn gnoise(x: f32, y: f32, seed: u32) -> f32 {
-    let (ix, iy) = (ffloor(x), ffloor(y));
-    let (x0, y0) = (ix as f32, iy as f32);
-    let (fx, fy) = (x - x0, y - y0);
-    let dot = |gx: i32, gy: i32, dx: f32, dy: f32| {
-        let g = GRAD[(hash2(gx, gy, seed) & 15) as usize];
-        g.0 * dx + g.1 * dy
-    };
-    let n00 = dot(ix, iy, fx, fy);
-    let n10 = dot(ix + 1, iy, fx - 1.0, fy);
-    let n01 = dot(ix, iy + 1, fx, fy - 1.0);
-    let n11 = dot(ix + 1, iy + 1, fx - 1.0, fy - 1.0);
-    let (u, v) = (fade(fx), fade(fy));
-    let a = n00 + u * (n10 - n00);
-    let b = n01 + u * (n11 - n01);
-    1.4 * (a + v * (b - a))
-}
-
-/// Value noise in [0, 1] (cell values interpolated), used for speckle fields.
-#[inline]
-pub fn vnoise(x: f32, y: f32, seed: u32) -> f32 {
-    let (ix, iy) = (ffloor(x), ffloor(y));
-    let (x0, y0) = (ix as f32, iy as f32);
-    let (u, v) = (fade(x - x0), fade(y - y0));
-    let h = |gx, gy| (hash2(gx, gy, seed) >> 8) as f32 * (1.0 / 16_777_216.0);
-    let a = h(ix, iy) + u * (h(ix + 1, iy) - h(ix, iy));
-    let b = h(ix, iy + 1) + u * (h(ix + 1, iy + 1) - h(ix, iy + 1));
-    a + v * (b - a)
-}
-
-/// Fractal sum of gradient noise; octaves are rotated against each other so
-/// no grid direction shows. Roughly in [-1, 1].
-#[inline]
-pub fn fbm(x: f32, y: f32, octaves: u32, seed: u32) -> f32 {
-    let (c, s) = (0.8f32, 0.6f32); // rotation by ~36.87 deg per octave
-    let (mut px, mut py) = (x, y);
-    let (mut amp, mut sum, mut norm) = (1.0f32, 0.0f32, 0.0f32);
-    for o in 0..octaves {
-        sum += amp * gnoise(px, py, seed.wrapping_add(o * 1013));
-        norm += amp;
-        amp *= 0.5;
-        let nx = (c * px - s * py) * 2.03 + 17.3;
-        let ny = (s * px + c * py) * 2.03 - 7.1;
-        px = nx;
-        py = ny;
-    }
-    sum / norm * 1.6
-}
-
-/// fbm with domain warping: organic, non-repeating, edge-rich shapes.
-#[inline]
-pub fn fbm_warp(x: f32, y: f32, octaves: u32, warp: f32, seed: u32) -> f32 {
-    let qx = fbm(x * 0.8 + 3.1, y * 0.8 - 1.7, 3, seed ^ 0x51ed);
-    let qy = fbm(x * 0.8 - 4.2, y * 0.8 + 2.9, 3, seed ^ 0x2a9b);
-    fbm(x + warp * qx, y + warp * qy, octaves, seed)
-}
-
-#[inline]
-pub fn smoothstep(e0: f32, e1: f32, x: f32) -> f32 {
-    let t = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0);
-    t * t * (3.0 - 2.0 * t)
-}
+use super::markings::{in_rect, paint, text_cov, Frame2};
+pub use super::noise::{fbm, fbm_warp, gnoise, smoothstep, vnoise};
 
 // -------------------------------------------------------------- texture ---
 
@@ -235,10 +124,10 @@ pub fn cached(kind: &'static str, params: [f64; 4], seed: u64, make: impl FnOnce
 }
 
 /// A float canvas in millimetres: X to the right (columns), Y down (rows).
-struct Canvas {
+pub(super) struct Canvas {
     w: usize,
     h: usize,
-    mm: f32,
+    pub(super) mm: f32,
     v: Vec<f32>,
 }
 
@@ -251,7 +140,7 @@ impl Canvas {
         ((i as f32 + 0.5) * self.mm, (j as f32 + 0.5) * self.mm)
     }
     /// Visit texels whose centre lies in the mm box, giving (index, X, Y).
-    fn for_box(&mut self, x0: f32, y0: f32, x1: f32, y1: f32, mut f: impl FnMut(usize, &mut f32, f32, f32)) {
+    pub(super) fn for_box(&mut self, x0: f32, y0: f32, x1: f32, y1: f32, mut f: impl FnMut(usize, &mut f32, f32, f32)) {
         let i0 = ((x0 / self.mm).floor().max(0.0)) as usize;
         let j0 = ((y0 / self.mm).floor().max(0.0)) as usize;
         let i1 = ((x1 / self.mm).ceil().max(0.0) as usize).min(self.w);
@@ -300,127 +189,6 @@ impl Canvas {
     fn into_texture(self, texel_m: f64) -> Texture {
         let data = self.v.iter().map(|&x| (x + 0.5).clamp(0.0, 255.0) as u8).collect();
         Texture { width: self.w, height: self.h, texel_m, data }
-    }
-}
-
-// ------------------------------------------------------------- markings ---
-
-/// 5x7 dot-matrix glyphs (bit 4 = leftmost column), the subset the labels use.
-fn glyph(c: char) -> [u8; 7] {
-    match c {
-        '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E],
-        '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F],
-        '3' => [0x1E, 0x01, 0x01, 0x0E, 0x01, 0x01, 0x1E],
-        '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02],
-        '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E],
-        '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E],
-        '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
-        '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E],
-        '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C],
-        'A' => [0x0E, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
-        'B' => [0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E],
-        'C' => [0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E],
-        'D' => [0x1E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x1E],
-        'E' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F],
-        'F' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10],
-        'G' => [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F],
-        'H' => [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
-        'K' => [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11],
-        'L' => [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F],
-        'M' => [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11],
-        'N' => [0x11, 0x19, 0x15, 0x13, 0x11, 0x11, 0x11],
-        'P' => [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10],
-        'R' => [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11],
-        'S' => [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E],
-        'T' => [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04],
-        'X' => [0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11],
-        '-' => [0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00],
-        '/' => [0x01, 0x02, 0x02, 0x04, 0x08, 0x08, 0x10],
-        _ => [0; 7],
-    }
-}
-
-/// A local frame for a marking: centre, rotation, so shapes are written in
-/// their own (a, b) coordinates.
-#[derive(Clone, Copy)]
-struct Frame2 {
-    cx: f32,
-    cy: f32,
-    c: f32,
-    s: f32,
-}
-impl Frame2 {
-    fn new(cx: f32, cy: f32, angle: f32) -> Self {
-        Frame2 { cx, cy, c: angle.cos(), s: angle.sin() }
-    }
-    #[inline]
-    fn local(&self, x: f32, y: f32) -> (f32, f32) {
-        let (dx, dy) = (x - self.cx, y - self.cy);
-        (self.c * dx + self.s * dy, -self.s * dx + self.c * dy)
-    }
-}
-
-/// Paint `ink` into the canvas with coverage `cov(a, b)` (in the marking's
-/// local frame, 2x2 supersampled), attenuated by `opacity(index, X, Y)`.
-fn paint(
-    cv: &mut Canvas,
-    f: Frame2,
-    half_extent: f32,
-    ink: f32,
-    cov: impl Fn(f32, f32) -> f32,
-    opacity: &impl Fn(usize, f32, f32) -> f32,
-) {
-    let q = cv.mm * 0.25;
-    cv.for_box(f.cx - half_extent, f.cy - half_extent, f.cx + half_extent, f.cy + half_extent, |i, val, x, y| {
-        let mut c = 0.0;
-        for (ox, oy) in [(-q, -q), (q, -q), (-q, q), (q, q)] {
-            let (a, b) = f.local(x + ox, y + oy);
-            c += cov(a, b);
-        }
-        if c > 0.0 {
-            *val += (ink - *val) * (c * 0.25 * opacity(i, x, y)).clamp(0.0, 1.0);
-        }
-    });
-}
-
-#[inline]
-fn in_rect(a: f32, b: f32, a0: f32, a1: f32, b0: f32, b1: f32) -> f32 {
-    if a >= a0 && a <= a1 && b >= b0 && b <= b1 {
-        1.0
-    } else {
-        0.0
-    }
-}
-
-fn text_cov(text: &str, cell: f32) -> impl Fn(f32, f32) -> f32 + '_ {
-    let n = text.chars().count() as f32;
-    let width = n * 6.0 * cell - cell;
-    let height = 7.0 * cell;
-    move |a: f32, b: f32| {
-        let u = (a + width * 0.5) / cell;
-        let v = (b + height * 0.5) / cell;
-        if u < 0.0 || !(0.0..7.0).contains(&v) {
-            return 0.0;
-        }
-        let ci = (u / 6.0) as usize;
-        let col = u - ci as f32 * 6.0;
-        if col >= 5.0 {
-            return 0.0;
-        }
-        let Some(ch) = text.chars().nth(ci) else { return 0.0 };
-        let row = glyph(ch)[v as usize];
-        let bit = 4 - col as u32;
-        if (row >> bit) & 1 == 0 {
-            return 0.0;
-        }
-        // round dots of the ink-jet marker
-        let (fu, fv) = (col.fract() - 0.5, v.fract() - 0.5);
-        if fu * fu + fv * fv < 0.23 {
-            1.0
-        } else {
-            0.0
-        }
     }
 }
 
@@ -808,105 +576,6 @@ pub fn side_texture(len_m: f64, thick_m: f64, texel_m: f64, seed: u64, blur_texe
     cv.into_texture(texel_m)
 }
 
-// ---------------------------------------------------------------- floor ---
-
-/// Parameters of the static background (floor), in the level platform frame.
-#[derive(Debug, Clone, Copy)]
-pub struct FloorLayout {
-    pub extent: [f64; 4],
-    pub seed: u32,
-}
-
-/// Low-frequency part of the floor radiance at floor point (x, y) in mm
-/// (level platform frame): evaluated once per pixel.
-#[inline]
-pub fn floor_low(x: f32, y: f32, lay: &FloorLayout) -> f32 {
-    let s = lay.seed;
-    let base =
-        82.0 + 14.0 * fbm_warp(x / 160.0, y / 160.0, 4, 1.4, s ^ 0x0f10) + 6.0 * fbm(x / 25.0, y / 25.0, 3, s ^ 0x0f11);
-    let stain = 22.0 * smoothstep(0.25, 0.7, fbm(x / 110.0 + 7.0, y / 110.0 - 3.0, 4, s ^ 0x0f12));
-    // soft occlusion shadow under the platform and its fixture
-    let [x0, x1, y0, y1] = lay.extent.map(|v| (v * 1000.0) as f32);
-    let dx = (x0 - 15.0 - x).max(x - x1 - 15.0).max(0.0);
-    let dy = (y0 - 15.0 - y).max(y - y1 - 15.0).max(0.0);
-    let d = dx.hypot(dy);
-    let shadow = 1.0 - 0.55 * (1.0 - smoothstep(0.0, 90.0, d));
-    (base - stain) * shadow
-}
-
-/// High-frequency part (aggregate speckle, safety line, rails with bolts) on
-/// top of `low`: evaluated at 2x2 sub-samples per pixel and averaged.
-#[inline]
-pub fn floor_high(x: f32, y: f32, low: f32, lay: &FloorLayout) -> f32 {
-    let s = lay.seed;
-    let [_, _, y0, y1] = lay.extent.map(|v| (v * 1000.0) as f32);
-    // aggregate: small light and dark stones
-    let a = vnoise(x / 3.2, y / 3.2, s ^ 0x0a01);
-    let b = vnoise(x / 5.5 + 11.0, y / 5.5 - 4.0, s ^ 0x0a02);
-    let mut v = low + 26.0 * smoothstep(0.78, 0.9, a) - 22.0 * smoothstep(0.8, 0.92, b)
-        + 5.0 * (vnoise(x, y, s ^ 0x0a03) - 0.5);
-    // a worn painted safety line across the floor (along y), off to one side
-    let line_x = -330.0f32;
-    let lx = (x - line_x).abs();
-    if lx < 40.0 {
-        let edge = 1.0 - smoothstep(35.0, 40.0, lx + 3.0 * fbm(y / 6.0, x / 6.0, 2, s ^ 0x0a04));
-        let worn = smoothstep(-0.2, 0.25, fbm(x / 14.0, y / 14.0, 4, s ^ 0x0a05));
-        let w = edge * worn * 0.9;
-        v += (185.0 + 10.0 * fbm(x / 5.0, y / 5.0, 2, s ^ 0x0a06) - v) * w;
-    }
-    // two steel rails along x, beside the platform, bolted every 110 mm
-    for (k, ry) in [y0 - 75.0, y1 + 75.0].into_iter().enumerate() {
-        let dy = (y - ry).abs();
-        if dy < 22.0 {
-            let rail = 150.0
-                + 12.0 * fbm(x / 50.0, y / 0.8, 3, s ^ (0x0b00 + k as u32))
-                + 8.0 * fbm(x / 4.0, y / 4.0, 2, s ^ 0x0b10);
-            v = if dy > 20.5 { 35.0 } else { rail };
-            let bx = (x / 110.0).round() * 110.0;
-            let d = (x - bx).hypot(y - ry);
-            if d < 7.0 {
-                v = if d > 5.8 { 40.0 } else { 175.0 - 30.0 * ((x - bx) + (y - ry)) / 7.0 };
-            }
-        }
-    }
-    v
-}
-
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn noise_is_deterministic_and_bounded() {
-        let mut lo = f32::MAX;
-        let mut hi = f32::MIN;
-        for i in 0..2000 {
-            let (x, y) = (i as f32 * 0.137, i as f32 * 0.071 - 3.0);
-            let a = fbm(x, y, 5, 7);
-            assert_eq!(a, fbm(x, y, 5, 7));
-            lo = lo.min(a);
-            hi = hi.max(a);
-        }
-        assert!(lo > -2.0 && hi < 2.0 && hi - lo > 0.8, "fbm range {lo}..{hi}");
-    }
-
-    #[test]
-    fn platform_texture_has_contrast_everywhere() {
-        let t = platform_texture(0.2, 0.1, 0.001, 3, 1.0);
-        assert_eq!((t.width, t.height), (200, 100));
-        // every 20x20 mm block has real contrast (features for FAST/LK)
-        for by in 0..5 {
-            for bx in 0..10 {
-                let mut v: Vec<u8> = Vec::new();
-                for j in by * 20..by * 20 + 20 {
-                    for i in bx * 20..bx * 20 + 20 {
-                        v.push(t.data[j * t.width + i]);
-                    }
-                }
-                let mean = v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
-                let sd = (v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
-                assert!(sd > 4.0, "block ({bx},{by}) is flat: sd {sd}");
-            }
-        }
-    }
-}
+#[path = "texture_tests.rs"]
+mod tests;
