@@ -1,8 +1,10 @@
 //! Latency and accuracy figures for reports: HDR histogram percentiles and
 //! error statistics, in the shapes the JSON summaries use.
 pub mod accounting;
+pub mod datasheet;
 pub mod hlog;
 pub mod interval;
+pub mod per_image;
 pub mod report;
 pub mod stage_report;
 
