@@ -4,7 +4,7 @@
 //! see shows in the registers within two frame periods, no spoilt frame is
 //! measured valid, everything recovers, the PLC link resumes within 1 s of
 //! the PLC's return, and the frame accounting stays exact. The 10-minute soak
-//! is the same campaign run longer (README, "Fault injection").
+//! is the same campaign run longer (docs/reports.md, "Fault injection").
 
 mod support;
 

@@ -142,6 +142,6 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
         );
     }
     // The stages that send on every frame do allocate (iceoryx2's loan): if this
-    // fails, iceoryx2 stopped allocating per loan — update this test and the README.
+    // fails, iceoryx2 stopped allocating per loan — update this test and docs/testing.md.
     assert!(after[0] - before[0] >= frames / 2, "capture: {} allocations in {frames} frames", after[0] - before[0]);
 }

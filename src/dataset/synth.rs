@@ -93,7 +93,7 @@ pub fn classes21() -> Vec<(String, Tilt)> {
 
 /// How to render a dataset.
 /// Frames averaged into a synthetic reference image by default: what
-/// commissioning is told to take (README, "Commissioning").
+/// commissioning is told to take (README, "Commissioning", step 4).
 pub const DEFAULT_REFERENCE_FRAMES: u32 = 16;
 
 #[derive(Debug, Clone)]
