@@ -37,3 +37,56 @@ fn synthetic_run_accounts_every_frame_and_measures_the_tilt() {
     assert!(s.supervisor.faults.is_empty(), "{:?}", s.supervisor.faults);
     assert!(s.supervisor.checks > 100, "the supervisor looked only {} times", s.supervisor.checks);
 }
+
+/// A stage whose loop fails mid-run (here an injected error in each stage in
+/// turn) is loud and fast: it is named as the failed stage, the watchdog's
+/// verdict is stage_failed, every other stage stops, and the pipeline ends
+/// with the error (no hang) well within a second.
+#[test]
+fn a_stage_that_fails_mid_run_stops_the_pipeline_with_its_error() {
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+    use tiltcam::messages::{AlarmCode, StageId};
+    use tiltcam::pipeline::{self, PipelineSpec};
+    use tiltcam::source::synthetic::profile::TiltProfile;
+    use tiltcam::source::synthetic::render::Renderer;
+    use tiltcam::source::synthetic::{SceneConfig, SyntheticOptions, SyntheticSource};
+    use tiltcam::supervisor::watchdog::Watchdog;
+
+    let cfg = AppConfig::parse(DEMO_CONFIG, Path::new("demo.toml")).unwrap();
+    let cam = cfg.camera_model().unwrap();
+    let renderer = Arc::new(Renderer::new(&cam, &SceneConfig::default()));
+    let reference = Arc::new(tiltcam::measure::reference::synthetic_reference(&renderer, &cfg.vision().orb).unwrap());
+    for stage in [StageId::Undistort, StageId::Orb, StageId::Match, StageId::Track, StageId::Pose] {
+        let source =
+            SyntheticSource::with_renderer(renderer.clone(), TiltProfile::static_level(), SyntheticOptions::default())
+                .unwrap();
+        let spec = PipelineSpec {
+            instance: format!("test-fail-{}-{}", stage.name(), std::process::id()),
+            camera: cam,
+            vision: cfg.vision(),
+            threads: cfg.threads.clone(),
+            rt_policy: cfg.rt.policy,
+            budgets: cfg.budgets.budgets(),
+        };
+        let running = pipeline::start(&spec, Box::new(source), reference.clone(), None).unwrap();
+        std::thread::sleep(Duration::from_millis(800));
+        let health = running.shared().health.clone();
+        assert!(!health.has_failed(), "{stage}: failed before the fault");
+        health.inject_error[stage].store(true, std::sync::atomic::Ordering::Release);
+        let injected = Instant::now();
+        while !running.capture_done() && injected.elapsed() < Duration::from_secs(5) {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let Err(err) = running.join() else { panic!("{stage}: a failed stage must fail the run") };
+        let took = injected.elapsed();
+        eprintln!("{stage}: ended {took:?} after the fault: {err:#}");
+        assert!(took < Duration::from_secs(1), "{stage}: the pipeline took {took:?} to end");
+        assert_eq!(health.failed_stage(), Some(stage));
+        assert!(format!("{err:#}").contains(&format!("the {} stage", stage.name())), "{err:#}");
+        let mut wd = Watchdog::new(33_000_000, 2.0, 25_000_000, [true; tiltcam::messages::STAGE_COUNT], 0);
+        let verdict = wd.check(&health, &tiltcam::telemetry::Accounting::default(), 1);
+        assert_eq!(verdict.alarm, AlarmCode::StageFailed, "{stage}");
+        assert_eq!(verdict.stalled_stage, Some(stage));
+    }
+}

@@ -20,6 +20,9 @@ pub enum AlarmCode {
     DeadlineMissed = 21,
     /// Frames are being dropped (stale on arrival) beyond the configured rate.
     FramesDropped = 22,
+    /// A stage's loop failed (an error or a panic): the appliance stops and
+    /// exits non-zero, so that its service manager restarts it.
+    StageFailed = 23,
     /// The newest measurement is older than `stale_after`: nothing fresh to send.
     MeasurementStale = 30,
     /// Too many consecutive invalid measurements.
@@ -39,7 +42,7 @@ pub enum AlarmCode {
 }
 
 impl AlarmCode {
-    pub const ALL: [AlarmCode; 15] = [
+    pub const ALL: [AlarmCode; 16] = [
         AlarmCode::None,
         AlarmCode::CameraStalled,
         AlarmCode::CameraLost,
@@ -47,6 +50,7 @@ impl AlarmCode {
         AlarmCode::StageStalled,
         AlarmCode::DeadlineMissed,
         AlarmCode::FramesDropped,
+        AlarmCode::StageFailed,
         AlarmCode::MeasurementStale,
         AlarmCode::InvalidStreak,
         AlarmCode::ReferenceMissing,
@@ -75,6 +79,7 @@ impl AlarmCode {
             AlarmCode::StageStalled => "stage_stalled",
             AlarmCode::DeadlineMissed => "deadline_missed",
             AlarmCode::FramesDropped => "frames_dropped",
+            AlarmCode::StageFailed => "stage_failed",
             AlarmCode::MeasurementStale => "measurement_stale",
             AlarmCode::InvalidStreak => "invalid_streak",
             AlarmCode::ReferenceMissing => "reference_missing",
@@ -95,6 +100,7 @@ impl AlarmCode {
                 | AlarmCode::CameraLost
                 | AlarmCode::CameraBadFrames
                 | AlarmCode::StageStalled
+                | AlarmCode::StageFailed
                 | AlarmCode::ReferenceMissing
         )
     }

@@ -106,7 +106,7 @@ pub fn alarm_status_bits(alarm: AlarmCode) -> u16 {
     match alarm {
         AlarmCode::None => 0,
         AlarmCode::CameraStalled | AlarmCode::CameraLost | AlarmCode::CameraBadFrames => STATUS_CAMERA_FAULT,
-        AlarmCode::StageStalled => STATUS_STAGE_STALLED,
+        AlarmCode::StageStalled | AlarmCode::StageFailed => STATUS_STAGE_STALLED,
         AlarmCode::DeadlineMissed | AlarmCode::FramesDropped => STATUS_DEADLINE_MISSED,
         AlarmCode::MeasurementStale | AlarmCode::InvalidStreak => 0,
         AlarmCode::ReferenceMissing | AlarmCode::ReReferenceFailed => STATUS_REFERENCE_MISSING,
@@ -552,12 +552,13 @@ mod tests {
 
     #[test]
     fn alarm_codes_are_stable_and_unique() {
-        let expect: [(AlarmCode, u16); 15] = [
+        let expect: [(AlarmCode, u16); 16] = [
             (AlarmCode::None, 0),
             (AlarmCode::CameraStalled, 10),
             (AlarmCode::CameraLost, 11),
             (AlarmCode::CameraBadFrames, 12),
             (AlarmCode::StageStalled, 20),
+            (AlarmCode::StageFailed, 23),
             (AlarmCode::DeadlineMissed, 21),
             (AlarmCode::FramesDropped, 22),
             (AlarmCode::MeasurementStale, 30),

@@ -29,6 +29,14 @@ pub fn run(
     source: &mut dyn FrameSource,
     tracking: &TrackingConfig,
 ) -> Result<(StageReport, SourceEvents)> {
+    super::guarded(&ctx.shared, crate::messages::StageId::Capture, || run_loop(ctx, source, tracking))
+}
+
+fn run_loop(
+    ctx: &StageContext,
+    source: &mut dyn FrameSource,
+    tracking: &TrackingConfig,
+) -> Result<(StageReport, SourceEvents)> {
     let StageContext { shared, links, barrier, .. } = ctx;
     let (w, h) = (source.width(), source.height());
     let len = (w * h) as usize;

@@ -9,6 +9,14 @@ pub fn run(
     matcher: Matcher,
     reference: std::sync::Arc<ReferenceKeyframe>,
 ) -> anyhow::Result<super::StageReport> {
+    super::guarded(&ctx.shared, crate::messages::StageId::Match, || run_loop(ctx, matcher, reference))
+}
+
+fn run_loop(
+    ctx: &super::StageContext,
+    matcher: Matcher,
+    reference: std::sync::Arc<ReferenceKeyframe>,
+) -> anyhow::Result<super::StageReport> {
     let super::StageContext { shared, links, handoffs, barrier } = ctx;
     // A keyframe the undistort stage rectified around a prior pose
     // (`hdr.prior_seq`) is matched near the newest prior still fresh; when

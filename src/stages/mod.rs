@@ -121,6 +121,9 @@ where
 {
     loop {
         stall_if_injected(shared, stage);
+        if shared.health.inject_error[stage].swap(false, Ordering::AcqRel) {
+            anyhow::bail!("an injected error (fault stage_error)");
+        }
         shared.health.beat(stage);
         shared.health.waiting[stage].store(true, Ordering::Release);
         let got = rx.recv(IDLE_WAIT);
@@ -135,6 +138,32 @@ where
             return Ok(rx.recv(Duration::ZERO)?);
         }
     }
+}
+
+/// Runs a stage's loop so that its failure is loud and stops the run: an
+/// error or a panic is logged once with the stage, marks it failed (the
+/// watchdog raises stage_failed, every other stage stops after what it has
+/// in hand) and ends it as finished, so no stage waits on it.
+pub fn guarded<T>(shared: &Shared, stage: StageId, body: impl FnOnce() -> Result<T>) -> Result<T> {
+    let error = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(body)) {
+        Ok(Ok(v)) => return Ok(v),
+        Ok(Err(e)) => e,
+        Err(panic) => {
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "a panic without a message".into());
+            anyhow::anyhow!("panicked: {what}")
+        }
+    };
+    // A stage that only stops because another one failed is not the cause.
+    if !shared.health.has_failed() {
+        shared.health.fail(stage);
+        tracing::error!("the {} stage failed: {error:#}", stage.name());
+    }
+    finish(shared, stage);
+    Err(error.context(format!("the {} stage", stage.name())))
 }
 
 /// A stall injected by `--inject-faults`: sleep (without a heartbeat) until it ends.

@@ -13,6 +13,15 @@ pub fn run(
     bounds: Option<[u32; 4]>,
     cam: &crate::camera::CameraModel,
 ) -> Result<super::StageReport> {
+    super::guarded(&ctx.shared, crate::messages::StageId::Orb, || run_loop(ctx, cfg, bounds, cam))
+}
+
+fn run_loop(
+    ctx: &super::StageContext,
+    cfg: &OrbConfig,
+    bounds: Option<[u32; 4]>,
+    cam: &crate::camera::CameraModel,
+) -> Result<super::StageReport> {
     let super::StageContext { shared, links, handoffs, barrier } = ctx;
     use crate::messages::{DropReason, Features, MatchSet, StageId};
     let (_node, rx, tx, mut orb) = super::start_together(shared, barrier, || {

@@ -13,6 +13,16 @@ use crate::messages::Measurement;
 pub fn run(
     ctx: &super::StageContext,
     solver: &mut PoseSolver,
+    keyframes: crate::measure::keyframe::KeyframeMeasurer,
+    filter: crate::measure::filter::TemporalFilter,
+    tracking: &crate::measure::track::TrackingConfig,
+) -> anyhow::Result<super::StageReport> {
+    super::guarded(&ctx.shared, crate::messages::StageId::Pose, || run_loop(ctx, solver, keyframes, filter, tracking))
+}
+
+fn run_loop(
+    ctx: &super::StageContext,
+    solver: &mut PoseSolver,
     mut keyframes: crate::measure::keyframe::KeyframeMeasurer,
     mut filter: crate::measure::filter::TemporalFilter,
     tracking: &crate::measure::track::TrackingConfig,

@@ -20,6 +20,16 @@ pub fn run(
     reference: &ReferenceKeyframe,
     cam: &CameraModel,
 ) -> Result<super::StageReport> {
+    super::guarded(&ctx.shared, crate::messages::StageId::Track, || run_loop(ctx, cfg, refine, reference, cam))
+}
+
+fn run_loop(
+    ctx: &super::StageContext,
+    cfg: &TrackingConfig,
+    refine: &crate::measure::refine::RefineConfig,
+    reference: &ReferenceKeyframe,
+    cam: &CameraModel,
+) -> Result<super::StageReport> {
     let super::StageContext { shared, links, handoffs, barrier } = ctx;
     use crate::messages::{DropReason, MatchSet, Seed, StageId};
     use nalgebra::Rotation3;

@@ -21,6 +21,18 @@ pub fn run(
     sensor_keyframes: bool,
     prior_max_age: Option<u64>,
 ) -> Result<super::StageReport> {
+    super::guarded(&ctx.shared, crate::messages::StageId::Undistort, || {
+        run_loop(ctx, cam, sensor_tracked, sensor_keyframes, prior_max_age)
+    })
+}
+
+fn run_loop(
+    ctx: &super::StageContext,
+    cam: &CameraModel,
+    sensor_tracked: bool,
+    sensor_keyframes: bool,
+    prior_max_age: Option<u64>,
+) -> Result<super::StageReport> {
     let super::StageContext { shared, links, barrier, .. } = ctx;
     use crate::messages::{DropReason, MatchSet, StageId};
     let len = (cam.width * cam.height) as usize;

@@ -30,6 +30,11 @@ pub struct StageHealth {
     /// What the camera last said (`SOURCE_*`): the watchdog tells a silent
     /// camera from one that is gone.
     pub source_state: AtomicU8,
+    /// The first stage whose loop failed (an error or a panic), as
+    /// `StageId::index() + 1`; 0: none.
+    failed_stage: AtomicU8,
+    /// Fault injection (`stage_error`): the stage's next turn fails with an error.
+    pub inject_error: [AtomicBool; STAGE_COUNT],
 }
 
 impl StageHealth {
@@ -43,6 +48,19 @@ impl StageHealth {
 
     pub fn has_failed(&self) -> bool {
         self.failed.load(Ordering::Relaxed)
+    }
+
+    /// `stage` failed while running: every stage stops, the watchdog raises
+    /// stage_failed naming the first stage that failed.
+    pub fn fail(&self, stage: StageId) {
+        let _ = self.failed_stage.compare_exchange(0, stage.index() as u8 + 1, Ordering::AcqRel, Ordering::Acquire);
+        self.failed.store(true, Ordering::SeqCst);
+    }
+
+    /// The first stage that failed while running, if one did.
+    pub fn failed_stage(&self) -> Option<StageId> {
+        let v = self.failed_stage.load(Ordering::Acquire) as usize;
+        v.checked_sub(1).map(|i| StageId::ALL[i])
     }
 }
 

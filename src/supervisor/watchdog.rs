@@ -27,6 +27,7 @@ impl Health {
         match (self.alarm, self.stalled_stage) {
             (AlarmCode::None, _) => "healthy".into(),
             (AlarmCode::StageStalled, Some(s)) => format!("stage {s} stalled"),
+            (AlarmCode::StageFailed, Some(s)) => format!("stage {s} failed"),
             (a, _) => a.name().replace('_', " "),
         }
     }
@@ -70,6 +71,9 @@ impl Watchdog {
 
     /// One look at the pipeline.
     pub fn check(&mut self, health: &StageHealth, accounting: &Accounting, now_ns: u64) -> Health {
+        if let Some(stage) = health.failed_stage() {
+            return Health { alarm: AlarmCode::StageFailed, stalled_stage: Some(stage) };
+        }
         let captured = accounting.snapshot_captured();
         if captured != self.last_captured {
             self.last_captured = captured;
