@@ -137,6 +137,9 @@ fn the_unit_has_the_appliance_settings_and_systemd_accepts_it() {
     assert_eq!(one("NoNewPrivileges"), "yes");
     assert_eq!(one("ProtectSystem"), "strict");
     assert_eq!(one("StateDirectory"), "tiltcam", "/var/lib/tiltcam must stay writable under ProtectSystem=strict");
+    // iceoryx2's registry lives in $RUNTIME_DIRECTORY/iceoryx2: it must outlive a restart.
+    assert_eq!(one("RuntimeDirectory"), "tiltcam");
+    assert_eq!(one("RuntimeDirectoryPreserve"), "restart");
     assert!(one("LimitRTPRIO").parse::<u32>().unwrap() >= 80, "the shipped configs use priority 80");
     assert!(!one("WatchdogSec").is_empty() && !one("CPUAffinity").is_empty());
     let caps: Vec<&str> = one("AmbientCapabilities").split_whitespace().collect();
@@ -216,4 +219,48 @@ fn the_debian_package_metadata_names_files_that_exist() {
     assert!(sh.status.success(), "{}", String::from_utf8_lossy(&sh.stderr));
     let text = std::fs::read_to_string(&postinst).unwrap();
     assert!(text.contains("adduser --system") && text.contains("#DEBHELPER#"), "{text}");
+}
+
+/// iceoryx2's segments in /dev/shm (what a killed run leaves behind).
+fn shm_segments() -> usize {
+    std::fs::read_dir("/dev/shm")
+        .map(|d| d.filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("iox2_")).count())
+        .unwrap_or(0)
+}
+
+/// As the unit runs it: iceoryx2's registry under $RUNTIME_DIRECTORY, which a
+/// restart keeps. A run killed with SIGKILL leaves its shared memory in
+/// /dev/shm; the next start, finding the dead run in the registry, frees it.
+#[test]
+fn a_start_after_kill_9_frees_what_the_killed_run_left_in_shared_memory() {
+    let runtime = tmpdir("runtime");
+    let demo = |seconds: &str| {
+        let mut c = support::tiltcam();
+        c.args(["demo", "--every", "0", "--seconds", seconds, "--control"])
+            .arg(runtime.join("control.sock"))
+            .env("RUNTIME_DIRECTORY", &runtime)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null());
+        c
+    };
+    let before = shm_segments();
+    let mut run = demo("60").spawn().unwrap();
+    // Kill it once its stages run (start-up takes seconds on a loaded machine).
+    let nodes = runtime.join("iceoryx2/nodes");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_dir(&nodes).map(|d| d.count()).unwrap_or(0) < 6 && t0.elapsed().as_secs() < 40 {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    assert!(nodes.is_dir(), "the registry is not under $RUNTIME_DIRECTORY/iceoryx2");
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    run.kill().unwrap();
+    run.wait().unwrap();
+    let left = shm_segments();
+    eprintln!("/dev/shm: {before} iceoryx2 segments before, {left} after kill -9");
+    assert!(left > before, "the killed run left nothing to clean: the test would prove nothing");
+    assert!(demo("2").status().unwrap().success());
+    let after = shm_segments();
+    eprintln!("after the next start: {after}");
+    assert!(after <= before, "{} segments of the killed run stay in /dev/shm", after - before);
+    std::fs::remove_dir_all(&runtime).ok();
 }

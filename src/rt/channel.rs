@@ -168,10 +168,37 @@ pub fn node(stage: &str) -> Result<Node<ipc::Service>> {
         .map_err(|source| ChannelError::Node { node: stage.into(), source })
 }
 
-/// iceoryx2's defaults, given explicitly: without a config file it would
-/// otherwise warn on every start that it uses them.
+/// iceoryx2's settings, given explicitly (without a config file it would
+/// warn on every start that it uses its defaults), with its root folder
+/// (where it keeps the registry of nodes and services) in
+/// [`ipc_root`]. Computed once: every port is made with the same.
 fn quiet_config() -> Config {
-    Config::default()
+    static CONFIG: std::sync::OnceLock<Config> = std::sync::OnceLock::new();
+    CONFIG
+        .get_or_init(|| {
+            let mut c = Config::default();
+            if let Some(root) = ipc_root() {
+                match Path::new(root.as_bytes()) {
+                    Ok(p) => c.global.set_root_path(&p),
+                    Err(e) => tracing::error!("iceoryx2 root {root}: {e:?}; using iceoryx2's default"),
+                }
+            }
+            c
+        })
+        .clone()
+}
+
+/// Where iceoryx2 keeps its registry: under the service's runtime
+/// directory when systemd gives one (`RuntimeDirectory=` sets
+/// `RUNTIME_DIRECTORY`), so that the registry and the shared memory it
+/// describes share a lifetime — a private /tmp would lose the registry at
+/// every restart and leave the segments in /dev/shm for good. Elsewhere
+/// iceoryx2's default (/tmp/iceoryx2/).
+pub fn ipc_root() -> Option<String> {
+    let dir = std::env::var("RUNTIME_DIRECTORY").ok()?;
+    // systemd may list several directories, colon-separated: the first is ours.
+    let first = dir.split(':').next().filter(|d| d.starts_with('/'))?;
+    Some(format!("{}/iceoryx2/", first.trim_end_matches('/')))
 }
 
 /// Remove what crashed earlier runs left in shared memory and the temp folder.
