@@ -63,7 +63,7 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
     }
     assert!(report.all_passed(), "passed {}/{}", report.passed, report.injected);
     // The camera's own faults are named by the watchdog too.
-    let alarms: Vec<&str> = s.supervisor.faults.iter().map(|f| f.alarm.as_str()).collect();
+    let alarms: Vec<&str> = s.supervisor.faults.iter().map(|f| f.alarm).collect();
     for a in ["camera_stalled", "camera_lost", "stage_stalled"] {
         assert!(alarms.contains(&a), "no {a} alarm raised: {alarms:?}");
     }

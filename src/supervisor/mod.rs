@@ -18,7 +18,7 @@ use watchdog::{Health, Watchdog};
 /// One alarm episode, for the run's report.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct FaultEvent {
-    pub alarm: String,
+    pub alarm: &'static str,
     /// Monotonic ns when the watchdog raised it, and when it cleared (0: still active).
     pub raised_ns: u64,
     pub cleared_ns: u64,
@@ -30,7 +30,32 @@ pub struct SupervisorStats {
     pub rt_grant: String,
     pub checks: u64,
     pub watchdog_pings: u64,
-    pub faults: Vec<FaultEvent>,
+    /// The newest `MAX_FAULT_EVENTS` alarm episodes, oldest first: an
+    /// appliance that runs for a year keeps a bounded log.
+    pub faults: heapless::Deque<FaultEvent, MAX_FAULT_EVENTS>,
+    /// Episodes in all, those that no longer fit in `faults` included.
+    pub fault_episodes: u64,
+}
+
+/// Alarm episodes the supervisor keeps for the report.
+pub const MAX_FAULT_EVENTS: usize = 256;
+
+impl SupervisorStats {
+    /// `alarm` was raised at `now_ns`: a new episode (the oldest goes when the log is full).
+    fn raised(&mut self, alarm: AlarmCode, now_ns: u64) {
+        if self.faults.is_full() {
+            self.faults.pop_front();
+        }
+        let _ = self.faults.push_back(FaultEvent { alarm: alarm.name(), raised_ns: now_ns, cleared_ns: 0 });
+        self.fault_episodes += 1;
+    }
+
+    /// `alarm` cleared at `now_ns`: its open episode ends.
+    fn cleared(&mut self, alarm: AlarmCode, now_ns: u64) {
+        if let Some(f) = self.faults.iter_mut().rev().find(|f| f.cleared_ns == 0 && f.alarm == alarm.name()) {
+            f.cleared_ns = now_ns;
+        }
+    }
 }
 
 /// What the supervisor thread needs.
@@ -88,16 +113,12 @@ pub fn spawn(
             if h != current {
                 if !h.healthy() {
                     tracing::error!("watchdog: {}", h.describe());
-                    st.faults.push(FaultEvent { alarm: h.alarm.name().into(), raised_ns: now, cleared_ns: 0 });
+                    st.raised(h.alarm, now);
                 } else {
                     tracing::warn!("watchdog: recovered from {}", current.describe());
                 }
                 if !current.healthy() {
-                    if let Some(f) =
-                        st.faults.iter_mut().rev().find(|f| f.cleared_ns == 0 && f.alarm == current.alarm.name())
-                    {
-                        f.cleared_ns = now;
-                    }
+                    st.cleared(current.alarm, now);
                 }
                 current = h;
                 writer.set_alarm(h.alarm);
@@ -118,4 +139,24 @@ pub fn spawn(
         }
         st
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_alarm_log_keeps_the_newest_episodes_and_counts_them_all() {
+        let mut st = SupervisorStats::default();
+        for t in 0..(MAX_FAULT_EVENTS as u64 + 10) {
+            st.raised(AlarmCode::CameraStalled, 10 * t);
+            st.cleared(AlarmCode::CameraStalled, 10 * t + 5);
+        }
+        assert_eq!(st.fault_episodes, MAX_FAULT_EVENTS as u64 + 10);
+        assert_eq!(st.faults.len(), MAX_FAULT_EVENTS);
+        assert_eq!(st.faults.front().unwrap().raised_ns, 100, "the 10 oldest went");
+        assert!(st.faults.iter().all(|f| f.cleared_ns == f.raised_ns + 5));
+        st.raised(AlarmCode::StageStalled, 1);
+        assert_eq!(st.faults.back().unwrap().cleared_ns, 0, "still active");
+    }
 }
