@@ -115,7 +115,8 @@ fn calibrate_command_writes_opencv_and_ros_files_that_read_back() {
     assert!(rel(a.fx, cv.fx) < 0.005 && rel(a.cy, cv.cy) < 0.005);
     let text = std::fs::read_to_string(&yaml).unwrap();
     assert!(
-        text.starts_with("%YAML:1.0\n---\nimage_width: 720\n") && text.contains("per_view_reprojection_errors: [ "),
+        text.starts_with("%YAML:1.0\n---\nimage_width: 720\n")
+            && text.contains("per_view_reprojection_errors: !!opencv-matrix"),
         "{text}"
     );
 
