@@ -4,7 +4,7 @@
 //!
 //! A keyframe: undistort → ORB (the seed's features, in the box where the
 //! platform can be) → match/NMS in the motion envelope → RANSAC + LM (the
-//! seed pose) → sub-pixel refinement against the reference (`refine.rs`,
+//! seed pose) → sub-pixel refinement against the reference (`refine/`,
 //! `KeyframeRefinement::run`) → LM again on the refined pairs. The seed is
 //! held to looser limits than a measurement (`[refine] seed_*`, any spread);
 //! the refined measurement to `[pose]` in full. When too little of the

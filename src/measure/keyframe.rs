@@ -7,7 +7,7 @@
 //! With it: RANSAC + LM give only the *seed*, held to looser limits
 //! (`[refine] seed_*`: it only has to land LK within reach); the keyframe's
 //! rectified image is then measured again against the reference with
-//! sub-pixel LK (`refine.rs`), and the refined pairs' LM is the measurement,
+//! sub-pixel LK (`refine/`), and the refined pairs' LM is the measurement,
 //! judged by `[pose]` in full. When the refinement cannot be trusted (the
 //! refined solve invalid, or far from the seed) the keyframe keeps its ORB
 //! measurement, judged by `[pose]`; when it finds too little of the platform
