@@ -105,7 +105,7 @@ pub struct KeyframeMeasurer {
 /// puts the points within a few tenths of a pixel: a degree of tilt moves
 /// the platform ~1.2 px here) and the bilinear sample's neighbour. 2 px
 /// rectify a third fewer pixels than the refiner's tracked frames' 4
-/// (`track::BOX_MARGIN_PX`).
+/// (`BOX_MARGIN_PX` in track/follower.rs).
 pub const KEYFRAME_BOX_MARGIN_PX: i32 = 2;
 
 impl KeyframeMeasurer {
