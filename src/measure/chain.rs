@@ -20,6 +20,7 @@
 use super::keyframe::{self, KeyframeMeasurer};
 use super::matcher::{MatchConfig, MatchStats, Matcher};
 use super::orb::{OrbConfig, OrbExtractor};
+use super::policy::{self, KeyframeAsks, KeyframePolicy};
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
 use super::refine::{KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineStats};
 use super::track::{tracked_pose_config, Follower, TrackStats, TrackingConfig};
@@ -122,9 +123,12 @@ pub struct Chain {
     vision: VisionConfig,
     /// Built on first use of `measure_next` with tracking enabled.
     follower: Option<Follower>,
-    /// Frames since the last keyframe, and whether the next one must be a keyframe.
-    since_key: u32,
-    want_key: bool,
+    /// Which frames of `measure_next` are keyframes: the appliance's policy.
+    policy: KeyframePolicy,
+    /// The open keyframe request, as the appliance's stages make it (the
+    /// smallest seq that answers it; 0: none): measured one by one, the
+    /// next frame always answers it.
+    keyframe_wanted: u64,
     /// Seq of the last valid measurement of `measure_next` (0: none yet).
     last_valid_seq: u64,
 }
@@ -171,22 +175,27 @@ impl Chain {
             pairs_len: 0,
             vision,
             follower: None,
-            since_key: 0,
-            want_key: true,
+            policy: KeyframePolicy::new(&cfg.tracking),
+            // Nothing is seeded at start: the first frame must be a keyframe.
+            keyframe_wanted: 1,
             last_valid_seq: 0,
         })
     }
 
     /// Measure the next image of a sequence the way the appliance does:
     /// a keyframe (ORB + matching, RANSAC start) or a tracked frame (LK from
-    /// the seeded tracks, LM from the last pose), by the keyframe policy of
-    /// `[tracking]`. `force_keyframe` is the PLC's command.
+    /// the seeded tracks, LM from the last pose), by the keyframe policy
+    /// (`policy.rs`). `force_keyframe` is the PLC's command; `seq` increases
+    /// from frame to frame.
     pub fn measure_next(&mut self, distorted: &[u8], seq: u64, force_keyframe: bool) -> Result<ChainResult> {
         use crate::messages::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
+        let asks = KeyframeAsks {
+            wanted: self.keyframe_wanted,
+            forced: force_keyframe || self.solver.last_pose.is_none(),
+            new_reference: false,
+        };
         let cfg = &self.vision.tracking;
-        let due = self.since_key + 1 >= cfg.max_interval_frames;
-        let keyframe = !cfg.enabled || self.want_key || force_keyframe || due || self.solver.last_pose.is_none();
-        if keyframe {
+        if self.policy.decide(seq, asks) {
             // As the appliance: while tracking follows the platform, a
             // keyframe with a fresh prior pose (the last valid measurement at
             // most `prior_max_age_frames` old) is refined on `[refine] prior_points`.
@@ -198,7 +207,6 @@ impl Chain {
             if r.outcome.valid {
                 self.last_valid_seq = seq;
             }
-            self.since_key = 0;
             r.kind = FRAME_KIND_KEYFRAME;
             if self.vision.tracking.enabled {
                 if self.follower.is_none() {
@@ -215,17 +223,17 @@ impl Chain {
                         }
                         let (pairs, mask) = self.keyframes.used(&self.pairs[..self.pairs_len]);
                         follower.seed(pairs, mask, &pose, Some(&self.rect))?;
-                        self.want_key = !follower.is_seeded();
+                        let seeded = follower.is_seeded();
+                        self.keyframe_wanted = if seeded { 0 } else { seq + 1 };
                     }
                     _ => {
                         follower.reset();
-                        self.want_key = true;
+                        self.keyframe_wanted = seq + 1;
                     }
                 }
             }
             return Ok(r);
         }
-        self.since_key += 1;
         let pred = self.solver.last_pose.expect("checked above");
         let follower = self.follower.as_mut().expect("a keyframe built it");
         let ts = if self.vision.tracking.sensor_frames {
@@ -238,7 +246,8 @@ impl Chain {
         self.pairs_len = ts.tracked;
         let outcome = self.solver.solve(&self.pairs[..ts.tracked], true, seq);
         let cfg = &self.vision.tracking;
-        self.want_key = ts.lost || ts.tracked < cfg.min_tracks || cfg.degraded(&outcome);
+        let degraded = policy::tracks_lost(cfg, &ts) || policy::pose_degraded(cfg, true, &outcome);
+        self.keyframe_wanted = if degraded { seq + 1 } else { 0 };
         if outcome.valid {
             self.last_valid_seq = seq;
         }

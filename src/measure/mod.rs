@@ -11,6 +11,7 @@ pub mod lk;
 pub mod lk_frame;
 pub mod matcher;
 pub mod orb;
+pub mod policy;
 pub mod pose;
 pub mod prior;
 pub mod reference;

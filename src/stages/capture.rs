@@ -1,11 +1,13 @@
 //! The capture stage: takes each frame from the source straight into a loaned
 //! shared-memory sample, stamps it with the source's monotonic timestamp and a
 //! pipeline sequence number, and decides its kind: a keyframe (ORB +
-//! matching) or a tracked frame (LK), by the keyframe policy of `[tracking]`
-//! — at least every `max_interval_frames`, at once when the track or pose
-//! stage says the tracks degraded, or when the PLC forces one.
+//! matching) or a tracked frame (LK), by the keyframe policy
+//! (`measure::policy`): at least every `[tracking] max_interval_frames`, at
+//! once when the track or pose stage says the tracks degraded, when the PLC
+//! forces one, or when a new reference starts.
 
 use super::{finish, forward_drop, start_together, StageContext, StageReport};
+use crate::measure::policy::KeyframePolicy;
 use crate::measure::track::TrackingConfig;
 use crate::messages::{DropReason, FrameHeader, MatchSet, StageId};
 use crate::messages::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
@@ -42,9 +44,7 @@ pub fn run(
     let mut events = SourceEvents::default();
     let mut seq: u64 = 0;
     let mut last_source_seq: Option<u64> = None;
-    let mut since_keyframe: u32 = 0;
-    // Seq of the newest keyframe issued (0: none yet).
-    let mut last_key: u64 = 0;
+    let mut policy = KeyframePolicy::new(tracking);
     // The reference epoch of the last frame (the first frame is a keyframe anyway).
     let mut last_epoch = shared.control.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let result = loop {
@@ -73,19 +73,12 @@ pub fn run(
                 seq += 1;
                 shared.accounting.captured();
                 let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
-                // The keyframe policy (the feedback flag also carries the PLC's force command).
-                let needed = shared.control.keyframe_requested(seq, last_key);
                 // A new reference (re-reference) starts with a keyframe: the tracks belong to the old one.
                 let epoch = shared.control.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
                 let new_epoch = epoch != last_epoch;
                 last_epoch = epoch;
-                let keyframe =
-                    !tracking.enabled || needed || new_epoch || since_keyframe + 1 >= tracking.max_interval_frames;
+                let keyframe = policy.decide(seq, shared.control.keyframe_asks(new_epoch));
                 let kind = if keyframe { FRAME_KIND_KEYFRAME } else { FRAME_KIND_TRACKED };
-                since_keyframe = if keyframe { 0 } else { since_keyframe + 1 };
-                if keyframe {
-                    last_key = seq;
-                }
                 let mut hdr = FrameHeader {
                     seq,
                     t_capture_ns: meta.t_capture_ns,
@@ -93,7 +86,7 @@ pub fn run(
                     width: w,
                     height: h,
                     kind,
-                    key_seq: last_key,
+                    key_seq: policy.last_keyframe(),
                     ref_epoch: epoch,
                     ..Default::default()
                 };
@@ -125,7 +118,7 @@ pub fn run(
                     width: w,
                     height: h,
                     kind: FRAME_KIND_TRACKED,
-                    key_seq: last_key,
+                    key_seq: policy.last_keyframe(),
                     ref_epoch: last_epoch,
                     ..Default::default()
                 };

@@ -140,11 +140,8 @@ pub fn run(
         }
         publish(shared, m);
         // The keyframe policy's feedback.
-        if tracking.enabled {
-            let degraded = if tracked { tracking.degraded(&outcome) } else { !outcome.valid };
-            if degraded {
-                shared.control.want_keyframe_after(hdr.seq);
-            }
+        if tracking.enabled && crate::measure::policy::pose_degraded(tracking, tracked, &outcome) {
+            shared.control.want_keyframe_after(hdr.seq);
         }
         if tracking.enabled && outcome.valid {
             if let Some(pose) = solver.last_pose {

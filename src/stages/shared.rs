@@ -5,6 +5,7 @@
 //! stage hands on (`Handoffs`). Only atomics and lock-free structures: no
 //! stage ever waits on another through this.
 
+use crate::measure::policy::KeyframeAsks;
 use crate::measure::prior::PriorPose;
 use crate::messages::{FrameHeader, Measurement, STAGE_COUNT};
 use crate::rt::clock::monotonic_ns;
@@ -28,9 +29,6 @@ impl Default for Budgets {
         Budgets { stale_after_us: [200_000; STAGE_COUNT] }
     }
 }
-
-/// Frames after which a keyframe request still unanswered is issued again.
-pub const KEYFRAME_REISSUE_FRAMES: u64 = 30;
 
 /// The run's control: stop, the keyframe requests, the reference epochs.
 pub struct Control {
@@ -84,17 +82,16 @@ impl Control {
             .fetch_update(Ordering::AcqRel, Ordering::Acquire, |w| (w != 0 && w <= seq).then_some(0));
     }
 
-    /// Is a keyframe asked for at frame `seq` (policy feedback or the PLC's
-    /// command), when the newest keyframe issued so far is `last_key`? A
-    /// request that a keyframe in flight already answers waits for that
-    /// keyframe's outcome: more keyframes while the first is still measured
-    /// only add load (and a failed one asks again). After
-    /// `KEYFRAME_REISSUE_FRAMES` without an answer the request is issued
-    /// again, in case its answer was lost.
-    pub fn keyframe_requested(&self, seq: u64, last_key: u64) -> bool {
-        let forced = self.force_keyframe.swap(false, Ordering::AcqRel);
-        let wanted = self.keyframe_wanted.load(Ordering::Acquire);
-        forced || (wanted != 0 && (last_key < wanted || seq >= last_key + KEYFRAME_REISSUE_FRAMES))
+    /// What asks for a keyframe at the frame being captured (for
+    /// `KeyframePolicy::decide`): the open request of the policy feedback
+    /// and the one-shot force command (taken: it asks once).
+    /// `new_reference`: the frame is the first of a new reference epoch.
+    pub fn keyframe_asks(&self, new_reference: bool) -> KeyframeAsks {
+        KeyframeAsks {
+            wanted: self.keyframe_wanted.load(Ordering::Acquire),
+            forced: self.force_keyframe.swap(false, Ordering::AcqRel),
+            new_reference,
+        }
     }
 
     pub fn epoch(&self) -> u32 {

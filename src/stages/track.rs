@@ -2,6 +2,7 @@
 
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
+use crate::measure::policy;
 use crate::measure::track::{Follower, TrackStats, TrackingConfig};
 use crate::messages::MAX_CORRESPONDENCES;
 use crate::reference::ReferenceKeyframe;
@@ -90,9 +91,8 @@ pub fn run(
         // Ask for a keyframe, unless one newer than the seed is already on its
         // way (at start-up, or while a requested keyframe is being measured):
         // it will seed the tracks, or ask again itself if it fails.
-        let keyframe_on_its_way =
-            hdr.key_seq > seeded_from && hdr.seq < hdr.key_seq + super::shared::KEYFRAME_REISSUE_FRAMES;
-        if (stats.lost || stats.tracked < cfg.min_tracks) && !keyframe_on_its_way {
+        let keyframe_on_its_way = policy::keyframe_on_its_way(hdr.key_seq, seeded_from, hdr.seq);
+        if policy::tracks_lost(cfg, &stats) && !keyframe_on_its_way {
             shared.control.want_keyframe_after(hdr.seq);
         }
         set.count = stats.tracked as u32;
