@@ -91,7 +91,7 @@ enum Command {
     /// Ask the running appliance (its control socket): re-reference, force a keyframe, status.
     Ctl {
         /// The appliance's control socket (`[control] socket`; `tiltcam demo` uses /tmp/tiltcam-demo.sock).
-        #[arg(long, value_name = "PATH", default_value = tiltcam::app::control::DEFAULT_SOCKET)]
+        #[arg(long, value_name = "PATH", default_value = tiltcam::supervisor::control::DEFAULT_SOCKET)]
         socket: PathBuf,
         #[command(subcommand)]
         request: CtlRequest,
@@ -217,7 +217,7 @@ fn main() -> ExitCode {
             tiltcam::app::run(&config, seconds, json, every, report, control, &faults)
         }
         Command::Ctl { socket, request } => {
-            use tiltcam::app::control::ControlRequest;
+            use tiltcam::supervisor::control::ControlRequest;
             let r = match request {
                 CtlRequest::ReReference { reload } => ControlRequest::ReReference { reload },
                 CtlRequest::ForceKeyframe => ControlRequest::ForceKeyframe,

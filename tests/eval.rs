@@ -86,7 +86,7 @@ fn replay_through_the_pipeline_accounts_every_image() {
     cfg.source.looping = false;
     cfg.source.fps = 20.0;
     cfg.plc.mode = PlcMode::Off;
-    let s = run_appliance(
+    let run = run_appliance(
         &cfg,
         &RunOptions {
             seconds: Some(30.0),
@@ -95,6 +95,7 @@ fn replay_through_the_pipeline_accounts_every_image() {
         },
     )
     .unwrap();
+    let s = &run.summary;
     assert_eq!(s.frames.captured, 42, "{:?}", s.frames);
     assert!(s.frames.balanced(), "{:?}", s.frames);
     assert!(s.frames.measured >= 40, "{:?}", s.frames);

@@ -32,8 +32,9 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
         faults: Some(plan),
         ..Default::default()
     };
-    let s = run_appliance(&cfg, &opts).unwrap();
-    let report = s.faults.as_ref().expect("a fault report");
+    let run = run_appliance(&cfg, &opts).unwrap();
+    let s = &run.summary;
+    let report = run.faults.as_ref().expect("a fault report");
     report.print();
     assert!(s.frames.balanced(), "accounting: {:?}", s.frames);
     assert_eq!(s.valid_but_wrong, 0, "a spoilt frame was measured valid");
@@ -63,7 +64,7 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
     }
     assert!(report.all_passed(), "passed {}/{}", report.passed, report.injected);
     // The camera's own faults are named by the watchdog too.
-    let alarms: Vec<&str> = s.supervisor.faults.iter().map(|f| f.alarm.as_str()).collect();
+    let alarms: Vec<&str> = run.supervisor.faults.iter().map(|f| f.alarm.as_str()).collect();
     for a in ["camera_stalled", "camera_lost", "stage_stalled"] {
         assert!(alarms.contains(&a), "no {a} alarm raised: {alarms:?}");
     }

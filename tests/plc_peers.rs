@@ -657,7 +657,7 @@ fn appliance_with_faults(
     plan: &str,
     seconds: f64,
     adjust: impl FnOnce(&mut tiltcam::app::config::AppConfig, &mut tiltcam::app::appliance::RunOptions),
-) -> std::thread::JoinHandle<tiltcam::app::appliance::Summary> {
+) -> std::thread::JoinHandle<tiltcam::pipeline::ApplianceReport> {
     use tiltcam::app::appliance::{run_appliance, RunOptions};
     let mut cfg =
         tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
@@ -675,8 +675,8 @@ fn appliance_with_faults(
     std::thread::spawn(move || run_appliance(&cfg, &opts).unwrap())
 }
 
-fn assert_faults_shown_in_time(s: &tiltcam::app::appliance::Summary) {
-    let report = s.faults.as_ref().expect("a fault report");
+fn assert_faults_shown_in_time(run: &tiltcam::pipeline::ApplianceReport) {
+    let (s, report) = (&run.summary, run.faults.as_ref().expect("a fault report"));
     report.print();
     assert!(s.frames.balanced(), "{:?}", s.frames);
     assert_eq!(s.valid_but_wrong, 0);
@@ -711,7 +711,7 @@ fn injected_faults_reach_the_pymodbus_plc_and_writes_resume_after_it_returns() {
     assert!(resumed <= Duration::from_secs(1), "writes resumed only after {resumed:?}");
     let s = run.join().unwrap();
     assert_faults_shown_in_time(&s);
-    let p = s.plc.as_ref().unwrap();
+    let p = s.summary.plc.as_ref().unwrap();
     assert!(p.reconnects >= 1, "{p:?}");
 }
 
@@ -824,7 +824,8 @@ fn plc_command_re_references_and_a_failed_one_raises_alarm_43_until_acknowledged
         u(&d, "alarm_code") == 0 && plc.dump().1[21] == COMMAND_RESULT_DONE
     });
 
-    let s = run.join().unwrap();
+    let run = run.join().unwrap();
+    let s = &run.summary;
     assert!(s.frames.balanced(), "{:?}", s.frames);
     assert_eq!(s.valid_but_wrong, 0);
     let oks: Vec<bool> = s.rereferences.iter().map(|r| r.ok).collect();

@@ -320,7 +320,7 @@ fn live_report_thread_collects_from_the_run_intervals_and_finishes() {
     let (c2, m2) = (captured.clone(), measured.clone());
     let stages = intervals.take_stage_collectors(&[StageId::Capture, StageId::Track]);
     let live =
-        tiltcam::app::report_cmd::start_live_report(&plan, stages, intervals.take_e2e_collector(), move || Snapshot {
+        tiltcam::pipeline::report::start_live_report(&plan, stages, intervals.take_e2e_collector(), move || Snapshot {
             source: "live report test".into(),
             frames: FrameCounts {
                 captured: c2.load(Ordering::Relaxed),

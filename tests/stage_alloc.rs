@@ -22,6 +22,7 @@ use std::sync::Arc;
 use std::time::Duration;
 use tiltcam::app::config::AppConfig;
 use tiltcam::messages::{StageId, STAGE_COUNT};
+use tiltcam::supervisor::dispatch::ReReference;
 
 static COUNTS: [AtomicU64; STAGE_COUNT] = [const { AtomicU64::new(0) }; STAGE_COUNT];
 /// The largest block each stage asked for, from the moment `WATCH_SIZES` is set.
@@ -80,7 +81,7 @@ fn counts() -> [u64; STAGE_COUNT] {
 #[test]
 fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     let cfg = AppConfig::parse(tiltcam::app::DEMO_CONFIG, Path::new("demo.toml")).unwrap();
-    let (cam, source, reference) = tiltcam::app::appliance::build_source(&cfg).unwrap();
+    let (cam, source, reference) = tiltcam::app::source::build_source(&cfg).unwrap();
     let spec = tiltcam::pipeline::PipelineSpec {
         instance: format!("test-stage-alloc-{}", std::process::id()),
         camera: cam,
@@ -96,7 +97,7 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     std::thread::sleep(Duration::from_secs(2));
     let ctl = running.references().clone();
     let job = std::thread::spawn(move || {
-        tiltcam::app::rereference::run(tiltcam::app::rereference::Request::Teach, &ctl, None, Default::default())
+        tiltcam::pipeline::rereference::run(ReReference::Teach, &ctl, None, Default::default())
     });
     job.join().unwrap().expect("the re-reference of the warm-up");
     std::thread::sleep(Duration::from_secs(2));

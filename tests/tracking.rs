@@ -70,7 +70,8 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
         instance: Some(format!("test-tracking-{}", std::process::id())),
         ..Default::default()
     };
-    let s = run_appliance(&cfg, &opts).unwrap();
+    let run = run_appliance(&cfg, &opts).unwrap();
+    let s = &run.summary;
     let f = &s.frames;
     eprintln!("{f:?} rms {:?} kinds {:?} cpu {:?}", s.rms_deg, s.frame_kinds, s.cpu_ms_per_frame);
     assert!(f.balanced(), "captured {} != measured {} + dropped {:?}", f.captured, f.measured, f.dropped);
@@ -101,7 +102,7 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
         s.keyframes_matched_near_prior,
         s.keyframes_matched
     );
-    let plc = s.plc.expect("the simulator link ran");
+    let plc = s.plc.as_ref().expect("the simulator link ran");
     assert_eq!(plc.errors + plc.timeouts, 0, "{plc:?}");
 }
 
@@ -119,7 +120,8 @@ fn tracked_frames_by_the_refiner_are_as_accurate_as_refined_keyframes() {
         instance: Some(format!("test-tracking-refine-{}", std::process::id())),
         ..Default::default()
     };
-    let s = run_appliance(&cfg, &opts).unwrap();
+    let run = run_appliance(&cfg, &opts).unwrap();
+    let s = &run.summary;
     let f = &s.frames;
     eprintln!("{f:?} rms {:?} kinds {:?} cpu {:?}", s.rms_deg, s.frame_kinds, s.cpu_ms_per_frame);
     assert!(f.balanced(), "{f:?}");
@@ -144,7 +146,8 @@ fn the_half_second_filter_on_a_static_platform_reaches_two_thousandths_of_a_degr
         instance: Some(format!("test-tracking-filter-{}", std::process::id())),
         ..Default::default()
     };
-    let s = run_appliance(&cfg, &opts).unwrap();
+    let run = run_appliance(&cfg, &opts).unwrap();
+    let s = &run.summary;
     eprintln!("{:?} rms {:?} max {:?}", s.frames, s.rms_deg, s.max_abs_deg);
     assert!(s.frames.balanced(), "{:?}", s.frames);
     assert!(

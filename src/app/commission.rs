@@ -1,7 +1,7 @@
 //! Commissioning: `tiltcam calibrate` (the camera, from chessboard images or
 //! live from the V4L2 camera) and `tiltcam reference` (the level platform:
-//! its plane pose and its reference keyframe), and loading that keyframe for
-//! `tiltcam run` with a V4L2 camera.
+//! its plane pose and its reference keyframe). Loading that keyframe for
+//! `tiltcam run` is source.rs.
 
 use super::config::AppConfig;
 use crate::camera::calibration::{calibrate, CalibrateOptions, Calibration, View};
@@ -12,7 +12,7 @@ use crate::camera::CameraModel;
 use crate::dataset::{write_png_gray, write_reference_yaml, Reference, IMAGES_DIR, REFERENCE_FILE};
 use crate::measure::chain::{Chain, VisionConfig};
 use crate::measure::reference::build_reference;
-use crate::reference::file::{read_keyframe, write_keyframe, KeyframeFile};
+use crate::reference::file::{write_keyframe, KeyframeFile};
 use crate::reference::teach::{check_texture, drop_board_features, plane_from_board, plane_pose};
 use crate::reference::{PlanePose, ReferenceKeyframe, MIN_REFERENCE_FEATURES};
 use crate::source::v4l2::{V4l2Config, V4l2Source};
@@ -614,33 +614,4 @@ fn direction_in_image(cam: &CameraModel, plane: &PlanePose) -> String {
         }
         _ => "out of the image".into(),
     }
-}
-
-/// The V4L2 source of `tiltcam run`, with the reference keyframe of
-/// `[reference] file`, checked against the camera calibration.
-pub fn v4l2_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource>, ReferenceKeyframe)> {
-    let cam = cfg.camera_model()?;
-    let kf = commissioned_reference(cfg, &cam)?.ok_or_else(|| {
-        anyhow!("source.kind = \"v4l2\" needs the level reference made at commissioning: add [reference] file = \"…/reference.tkf\" (written by `tiltcam reference`)")
-    })?;
-    let device = cfg.source.device.clone().unwrap_or_else(|| PathBuf::from("/dev/video0"));
-    let fps = cfg.source.fps.round().max(1.0) as u32;
-    let src = V4l2Source::open(&V4l2Config::new(&device, cam.width, cam.height, fps)).map_err(|e| anyhow!("{e}"))?;
-    Ok((cam, Box::new(src), kf))
-}
-
-/// `[reference] file`'s keyframe for `cam`, if the config names one.
-pub fn commissioned_reference(cfg: &AppConfig, cam: &CameraModel) -> Result<Option<ReferenceKeyframe>> {
-    cfg.reference.file.as_ref().map(|f| load_reference_file(cfg, &cfg.resolve(f), cam)).transpose()
-}
-
-/// The reference keyframe of `[reference] file`, checked against the camera
-/// it will measure (and warned about when made with other ORB settings).
-pub fn load_reference_file(cfg: &AppConfig, path: &Path, cam: &CameraModel) -> Result<ReferenceKeyframe> {
-    let kff = read_keyframe(path)?;
-    kff.check_camera(cam, &path.display().to_string())?;
-    for d in kff.orb.differences(&cfg.orb.settings()) {
-        eprintln!("tiltcam: warning: {}: made with other ORB settings ({d}); re-run `tiltcam reference --config` with this rt-config", path.display());
-    }
-    Ok(kff.keyframe)
 }

@@ -4,14 +4,15 @@ pub mod appliance;
 pub mod check_system;
 pub mod commission;
 pub mod config;
-pub mod control;
 pub mod eval;
 pub mod replay;
 pub mod report_cmd;
-pub mod rereference;
+pub mod source;
 
+use crate::pipeline::ApplianceReport;
+use crate::supervisor::control;
 use anyhow::{Context, Result};
-use appliance::{run_appliance, RunOptions, Summary};
+use appliance::{run_appliance, RunOptions};
 use config::AppConfig;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -45,27 +46,27 @@ pub struct DemoOptions {
     pub control: Option<PathBuf>,
 }
 
-fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
-    summary.print();
-    if let Some(f) = &summary.faults {
+fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
+    run.summary.print();
+    if let Some(f) = &run.faults {
         f.print();
     }
     if let Some(p) = json {
-        std::fs::write(p, serde_json::to_string_pretty(summary)? + "\n")
+        std::fs::write(p, serde_json::to_string_pretty(run)? + "\n")
             .with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
         eprintln!("summary written to {}", p.display());
     }
     // The latency report itself was written by the appliance (periodically, and at the end).
     if let Some(dir) = report {
-        if let Some(f) = &summary.faults {
+        if let Some(f) = &run.faults {
             let p = dir.join("faults.json");
             std::fs::write(&p, serde_json::to_string_pretty(f)? + "\n")
                 .with_context(|| format!("{}: cannot write the fault report", p.display()))?;
             eprintln!("fault report written to {}", p.display());
         }
     }
-    let faults_ok = summary.faults.as_ref().is_none_or(|f| f.all_passed());
-    Ok(if summary.frames.balanced() && faults_ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
+    let faults_ok = run.faults.as_ref().is_none_or(|f| f.all_passed());
+    Ok(if run.summary.frames.balanced() && faults_ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
 /// `--report DIR`: a report every `DEFAULT_REPORT_EVERY` while running, and at the end.

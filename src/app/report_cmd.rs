@@ -27,13 +27,8 @@
 //! `max_us` (a limit is inclusive: the figure must be ≤ it). The frame
 //! accounting must be exact in every accepted report.
 
-use super::appliance::Summary;
-use crate::telemetry::interval::{IntervalCollector, StageInterval};
-use crate::telemetry::report::{
-    self, fmt_us, LatencyJson, LiveReport, ReportJson, ReportPlan, RunHistograms, Snapshot,
-};
+use crate::telemetry::report::{self, fmt_us, LatencyJson, ReportJson};
 use anyhow::{anyhow, bail, Context, Result};
-use hdrhistogram::Histogram;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -374,68 +369,6 @@ pub fn rerender(dir: &Path) -> Result<ExitCode> {
     print!("{text}");
     eprintln!("rendered {} and {} in {}", report::TEXT_FILE, report::PLOT_FILE, dir.display());
     Ok(ExitCode::SUCCESS)
-}
-
-/// Start the periodic reports of `tiltcam run/demo --report DIR` for a
-/// pipeline whose stages have started: the directory is created now, a
-/// report is written every `plan.every` (from the interval histograms the
-/// collectors receive: `RunIntervals::take_stage_collectors` and
-/// `take_e2e_collector`), and
-/// [`finish_live_report`] writes the last one at exit. `snapshot()` says
-/// what a report holds besides the histograms (source, the frame
-/// accounting of the moment, real-time grants); it runs on the report thread.
-pub fn start_live_report(
-    plan: &ReportPlan,
-    stages: Vec<(crate::messages::StageId, IntervalCollector<StageInterval>)>,
-    e2e: Option<IntervalCollector<Histogram<u64>>>,
-    snapshot: impl Fn() -> Snapshot + Send + 'static,
-) -> Result<LiveReport> {
-    let mut reporter = report::Reporter::create(
-        &plan.dir,
-        std::time::SystemTime::now(),
-        crate::rt::clock::monotonic_ns(),
-        plan.every,
-    )?;
-    reporter.add_collectors(stages, e2e);
-    LiveReport::start(reporter, snapshot)
-}
-
-fn run_snapshot(s: &Summary) -> Snapshot {
-    Snapshot {
-        source: s.source.clone(),
-        frames: s.frames.clone(),
-        best_effort: s.best_effort,
-        rt_grants: s.rt_grants.clone(),
-    }
-}
-
-fn written(dir: &Path) {
-    eprintln!(
-        "latency report written to {} ({}, {}, {}, {})",
-        dir.display(),
-        report::TEXT_FILE,
-        report::JSON_FILE,
-        crate::telemetry::hlog::HLOG_FILE,
-        report::PLOT_FILE
-    );
-}
-
-/// The end-of-run report after periodic ones ([`start_live_report`]): the
-/// interval log goes on, the other files get the run's final figures.
-pub fn finish_live_report(live: LiveReport, s: &Summary) -> Result<ReportJson> {
-    let dir = live.dir().to_path_buf();
-    let r = live.finish(&run_snapshot(s), &s.histograms)?;
-    written(&dir);
-    Ok(r)
-}
-
-/// The end-of-run report of a run without periodic reports: one interval
-/// per tag covering the whole run.
-pub fn write_run_report(dir: &Path, s: &Summary) -> Result<()> {
-    let h: &RunHistograms = &s.histograms;
-    report::write_final(dir, &run_snapshot(s), h, s.seconds)?;
-    written(dir);
-    Ok(())
 }
 
 #[cfg(test)]

@@ -157,6 +157,21 @@ impl Shared {
     }
 }
 
+/// What the supervisor's command dispatcher may do to the running pipeline.
+impl crate::supervisor::dispatch::PipelineControl for Shared {
+    fn force_keyframe(&self) {
+        self.control.force_keyframe();
+    }
+
+    fn reference_epoch(&self) -> u32 {
+        self.control.epoch()
+    }
+
+    fn newest_measurement(&self) -> Option<Measurement> {
+        self.handoffs.latest.newer_than(0).map(|(_, m)| m)
+    }
+}
+
 /// Where the stages find their state for a new reference (re-reference while
 /// running), built off their threads by `pipeline::ReferenceControl::install`:
 /// each stage takes its part with the first frame of the new epoch.

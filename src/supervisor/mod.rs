@@ -1,5 +1,9 @@
 //! The supervisor: the watchdog over the stages' heartbeats and the camera,
-//! the alarms and status bits it shows the PLC, and systemd's watchdog.
+//! the alarms and status bits it shows the PLC, systemd's watchdog, and the
+//! commands the appliance takes while running (the PLC's command word and
+//! the control socket of `tiltcam ctl`).
+pub mod control;
+pub mod dispatch;
 pub mod health;
 pub mod watchdog;
 
@@ -9,9 +13,9 @@ use crate::rt::clock::monotonic_ns;
 use crate::rt::notify::Notifier;
 use crate::supervisor::health::{LatchedAlarm, StageHealth};
 use crate::telemetry::accounting::Accounting;
+use dispatch::Dispatcher;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::thread::JoinHandle;
 use std::time::Duration;
 use watchdog::{Health, Watchdog};
 
@@ -33,43 +37,36 @@ pub struct SupervisorStats {
     pub faults: Vec<FaultEvent>,
 }
 
-/// What the supervisor thread needs.
-pub struct SupervisorSpec {
+/// The supervisor thread: the watchdog every few ms, the alarm and status
+/// bits to the PLC writer, the commands of the PLC and the control socket
+/// (`dispatch.rs`), and systemd's watchdog fed only while healthy. The
+/// pipeline starts its thread (`[threads.supervisor]`) and stops it.
+pub struct Supervisor {
     pub frame_period_ns: u64,
     /// Status bits always set (e.g. degraded when running best-effort).
     pub base_status: u16,
-    /// `[threads.supervisor]` and the rt policy.
-    pub thread: crate::rt::thread::ThreadSpec,
-    pub rt_policy: crate::rt::thread::RtPolicy,
+    pub health: Arc<StageHealth>,
+    pub accounting: Arc<Accounting>,
+    pub latched: Arc<LatchedAlarm>,
+    pub writer: Arc<WriterShared>,
+    /// The stages the watchdog expects heartbeats from.
+    pub watched: [bool; crate::messages::STAGE_COUNT],
+    /// Carries out the PLC's commands and `tiltcam ctl`'s requests.
+    pub dispatch: Option<Dispatcher>,
 }
 
-/// The supervisor thread: the watchdog every few ms, the alarm and status
-/// bits to the PLC writer, and systemd's watchdog fed only while healthy.
-pub fn spawn(
-    spec: SupervisorSpec,
-    health: Arc<StageHealth>,
-    accounting: Arc<Accounting>,
-    latched: Arc<LatchedAlarm>,
-    writer: Arc<WriterShared>,
-    stop: Arc<AtomicBool>,
-    watched: [bool; crate::messages::STAGE_COUNT],
-) -> std::io::Result<JoinHandle<SupervisorStats>> {
-    std::thread::Builder::new().name("supervisor".into()).spawn(move || {
-        let rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
-            Ok(g) => g.detail,
-            Err(e) => {
-                // Required real-time refused: the pipeline's own threads refuse the same way and stop the run.
-                tracing::error!("supervisor: {e}");
-                e.to_string()
-            }
-        };
-        let mut st = SupervisorStats { rt_grant, ..Default::default() };
+impl Supervisor {
+    /// The thread's body, until `stop` is set. (`SupervisorStats::rt_grant`
+    /// is for whoever started the thread to fill in.)
+    pub fn run(mut self, stop: &AtomicBool) -> SupervisorStats {
+        let mut st = SupervisorStats::default();
         let notifier = Notifier::from_env();
         let ping_every = crate::rt::notify::watchdog_interval();
         let mut last_ping = 0u64;
-        let mut wd = Watchdog::new(spec.frame_period_ns, watchdog::SILENT_PERIODS, 25_000_000, watched, monotonic_ns());
+        let period = self.frame_period_ns;
+        let mut wd = Watchdog::new(period, watchdog::SILENT_PERIODS, 25_000_000, self.watched, monotonic_ns());
         // Look often enough that a fault is seen well inside two periods.
-        let tick = Duration::from_nanos((spec.frame_period_ns / 8).clamp(1_000_000, 10_000_000));
+        let tick = Duration::from_nanos((period / 8).clamp(1_000_000, 10_000_000));
         let mut current = Health { alarm: AlarmCode::None, stalled_stage: None };
         if let Some(n) = &notifier {
             let _ = n.ready();
@@ -77,10 +74,10 @@ pub fn spawn(
         while !stop.load(Ordering::Relaxed) {
             std::thread::sleep(tick);
             let now = monotonic_ns();
-            let pipeline = wd.check(&health, &accounting, now);
+            let pipeline = wd.check(&self.health, &self.accounting, now);
             // An application alarm (a failed re-reference) shows while the
             // watchdog has nothing worse; it does not starve systemd's watchdog.
-            let h = match latched.current() {
+            let h = match self.latched.current() {
                 a if pipeline.healthy() && a != AlarmCode::None => Health { alarm: a, stalled_stage: None },
                 _ => pipeline,
             };
@@ -100,8 +97,8 @@ pub fn spawn(
                     }
                 }
                 current = h;
-                writer.set_alarm(h.alarm);
-                writer.set_extra_status(spec.base_status | crate::plc::registers::alarm_status_bits(h.alarm));
+                self.writer.set_alarm(h.alarm);
+                self.writer.set_extra_status(self.base_status | crate::plc::registers::alarm_status_bits(h.alarm));
             }
             if pipeline.healthy() {
                 if let (Some(n), Some(every)) = (&notifier, ping_every) {
@@ -112,10 +109,13 @@ pub fn spawn(
                     }
                 }
             }
+            if let Some(d) = &mut self.dispatch {
+                d.poll();
+            }
         }
         if let Some(n) = &notifier {
             let _ = n.stopping();
         }
         st
-    })
+    }
 }

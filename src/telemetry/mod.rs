@@ -7,6 +7,7 @@ pub mod interval;
 pub mod per_image;
 pub mod report;
 pub mod stage_report;
+pub mod summary;
 
 pub use accounting::{Accounting, FrameCounts};
 pub use stage_report::{new_histogram, StageReport};

@@ -10,14 +10,21 @@
 //! first valid measurement against it. If none comes, the previous reference
 //! is put back. On success the new reference is written to `[reference]
 //! file` (the previous file kept as `.prev`), so a restart keeps the new level.
+//!
+//! The asks come from the supervisor's dispatcher (`supervisor::dispatch`)
+//! on a channel; the desk runs one job at a time and answers whoever asked.
 
+use super::reference::ReferenceControl;
 use crate::measure::orb::OrbExtractor;
-use crate::pipeline::ReferenceControl;
+use crate::plc::client::WriterShared;
 use crate::reference::file::{write_keyframe, KeyframeFile};
 use crate::reference::live::SnapshotPose;
 use crate::reference::teach::check_texture;
 use crate::reference::{PlanePose, ReferenceKeyframe};
+use crate::supervisor::dispatch::{Asker, ReReference, ReReferenceAsk};
+use crate::telemetry::summary::ReReferenceRecord;
 use anyhow::{anyhow, bail, Context, Result};
+use crossbeam::channel::Receiver;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -26,15 +33,6 @@ use std::time::{Duration, Instant};
 
 const NOTHING_TO_RELOAD: &str =
     "nothing to reload: this appliance has no [reference] file (the synthetic cell's reference is made at start)";
-
-/// What to re-reference from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Request {
-    /// The platform as it is now becomes the level.
-    Teach,
-    /// Load `[reference] file` again.
-    Reload,
-}
 
 /// A re-reference that took effect.
 #[derive(Debug, Clone)]
@@ -85,6 +83,13 @@ pub struct Timeouts {
     pub first_valid: Duration,
 }
 
+impl Timeouts {
+    /// The longest a job waits: every keyframe attempt, then the first valid measurement.
+    pub fn longest(&self) -> Duration {
+        self.snapshot * self.attempts.max(1) + self.first_valid
+    }
+}
+
 impl Default for Timeouts {
     fn default() -> Self {
         Timeouts { snapshot: Duration::from_secs(1), attempts: 3, first_valid: Duration::from_secs(2) }
@@ -93,13 +98,13 @@ impl Default for Timeouts {
 
 /// A job in progress.
 pub struct Job {
-    pub request: Request,
+    pub request: ReReference,
     handle: JoinHandle<Result<Outcome>>,
 }
 
 impl Job {
     pub fn start(
-        request: Request,
+        request: ReReference,
         ctl: Arc<ReferenceControl>,
         file: Option<PathBuf>,
         timeouts: Timeouts,
@@ -121,15 +126,15 @@ impl Job {
 }
 
 /// The whole job, on the caller's thread.
-pub fn run(request: Request, ctl: &ReferenceControl, file: Option<&Path>, timeouts: Timeouts) -> Result<Outcome> {
+pub fn run(request: ReReference, ctl: &ReferenceControl, file: Option<&Path>, timeouts: Timeouts) -> Result<Outcome> {
     let t0 = Instant::now();
     let previous = ctl.current();
     let (new, taught) = match request {
-        Request::Teach => {
+        ReReference::Teach => {
             let (image, sp) = snapshot(ctl, timeouts)?;
             (teach(ctl, &previous, &image, &sp)?, Some(sp))
         }
-        Request::Reload => {
+        ReReference::Reload => {
             let path = file.ok_or_else(|| anyhow!(NOTHING_TO_RELOAD))?;
             let kff = crate::reference::file::read_keyframe(path)?;
             kff.check_camera(ctl.camera(), &path.display().to_string())?;
@@ -154,11 +159,11 @@ pub fn run(request: Request, ctl: &ReferenceControl, file: Option<&Path>, timeou
     }
     ctl.collect_retired();
     let saved = match (request, file) {
-        (Request::Teach, Some(path)) => {
+        (ReReference::Teach, Some(path)) => {
             save(path, ctl, &new, taught.as_ref())?;
             Some(path.to_path_buf())
         }
-        (Request::Reload, Some(path)) => Some(path.to_path_buf()),
+        (ReReference::Reload, Some(path)) => Some(path.to_path_buf()),
         _ => None,
     };
     Ok(Outcome {
@@ -268,57 +273,39 @@ fn save(path: &Path, ctl: &ReferenceControl, kf: &ReferenceKeyframe, taught: Opt
     Ok(())
 }
 
-/// Who asked for a re-reference, to be answered when it is done.
-pub enum Asker {
-    /// The PLC's command word (offset 20): answered in offset 21.
-    Plc,
-    /// `tiltcam ctl`: answered on its connection.
-    Socket(super::control::Pending),
-}
-
-/// One re-reference of the run, for the summary.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct Record {
-    pub asked_by: &'static str,
-    pub request: &'static str,
-    pub ok: bool,
-    /// The reference epoch in force afterwards.
-    pub epoch: u32,
-    pub message: String,
-    pub took_ms: f64,
-}
-
 /// The appliance's re-reference desk: one job at a time, its answer to
 /// whoever asked, alarm 43 (ReReferenceFailed, latched until the PLC
 /// acknowledges alarms or a re-reference succeeds) when it fails.
 pub struct Desk {
     ctl: Arc<ReferenceControl>,
-    writer: Arc<crate::plc::client::WriterShared>,
+    writer: Arc<WriterShared>,
     file: Option<PathBuf>,
+    asks: Receiver<ReReferenceAsk>,
     pub timeouts: Timeouts,
     job: Option<(Job, Asker, Instant)>,
-    records: Vec<Record>,
+    records: Vec<ReReferenceRecord>,
 }
 
 impl Desk {
     pub fn new(
         ctl: Arc<ReferenceControl>,
-        writer: Arc<crate::plc::client::WriterShared>,
+        writer: Arc<WriterShared>,
         file: Option<PathBuf>,
+        asks: Receiver<ReReferenceAsk>,
     ) -> Self {
-        Desk { ctl, writer, file, timeouts: Timeouts::default(), job: None, records: Vec::new() }
+        Desk { ctl, writer, file, asks, timeouts: Timeouts::default(), job: None, records: Vec::new() }
     }
 
     /// Start a re-reference, or refuse it while one is in progress.
-    pub fn ask(&mut self, asker: Asker, request: Request) {
+    pub fn ask(&mut self, asker: Asker, request: ReReference) {
         // Requests that cannot be carried out are refused without an alarm:
         // nothing was tried, the reference in force is untouched.
         if self.job.is_some() {
-            answer(asker, Err("a re-reference is already in progress".into()), &self.writer);
+            asker.answer(Err("a re-reference is already in progress".into()), &self.writer);
             return;
         }
-        if request == Request::Reload && self.file.is_none() {
-            answer(asker, Err(NOTHING_TO_RELOAD.into()), &self.writer);
+        if request == ReReference::Reload && self.file.is_none() {
+            asker.answer(Err(NOTHING_TO_RELOAD.into()), &self.writer);
             return;
         }
         match Job::start(request, self.ctl.clone(), self.file.clone(), self.timeouts) {
@@ -326,31 +313,34 @@ impl Desk {
                 tracing::info!(?request, "re-reference started");
                 self.job = Some((job, asker, Instant::now()));
             }
-            Err(e) => answer(asker, Err(format!("{e:#}")), &self.writer),
+            Err(e) => asker.answer(Err(format!("{e:#}")), &self.writer),
         }
     }
 
-    /// Answer a finished job (called by the appliance's loop).
+    /// Take up what was asked and answer a finished job (called by the appliance's loop).
     pub fn poll(&mut self) {
+        while let Ok(a) = self.asks.try_recv() {
+            self.ask(a.asker, a.request);
+        }
+        self.answer_finished();
+    }
+
+    fn answer_finished(&mut self) {
         if self.job.as_ref().is_some_and(|(j, _, _)| j.is_finished()) {
             let (job, asker, t0) = self.job.take().expect("checked");
             let request = job.request;
             let result = job.join();
-            let asked_by = match asker {
-                Asker::Plc => "plc",
-                Asker::Socket(_) => "ctl",
-            };
+            let asked_by = asker.name();
             let epoch = self.ctl.shared().control.reference_epoch.load(Ordering::Acquire);
             let (ok, message) = match &result {
                 Ok(o) => (true, o.describe()),
                 Err(e) => (false, format!("re-reference failed: {e:#}")),
             };
+            eprintln!("tiltcam: {message}");
+            let alarm = crate::messages::AlarmCode::ReReferenceFailed;
             if ok {
-                eprintln!("tiltcam: {message}");
-                self.ctl.shared().alarms.clear(crate::messages::AlarmCode::ReReferenceFailed);
+                self.ctl.shared().alarms.clear(alarm);
             } else {
-                eprintln!("tiltcam: {message}");
-                let alarm = crate::messages::AlarmCode::ReReferenceFailed;
                 self.ctl.shared().alarms.latch(alarm);
                 // Into the next block at once (the supervisor would show it
                 // within its tick), unless a worse alarm is up: the PLC reads
@@ -359,41 +349,29 @@ impl Desk {
                     self.writer.set_alarm(alarm);
                 }
             }
-            self.records.push(Record {
+            self.records.push(ReReferenceRecord {
                 asked_by,
-                request: match request {
-                    Request::Teach => "teach",
-                    Request::Reload => "reload",
-                },
+                request: request.name(),
                 ok,
                 epoch,
                 message: message.clone(),
                 took_ms: t0.elapsed().as_secs_f64() * 1e3,
             });
-            answer(asker, if ok { Ok(message) } else { Err(message) }, &self.writer);
+            asker.answer(if ok { Ok(message) } else { Err(message) }, &self.writer);
         }
     }
 
-    /// Wait for a job in progress and answer it; the run's records.
-    pub fn finish(mut self) -> Vec<Record> {
+    /// Wait for a job in progress and answer it (asks still queued are
+    /// refused: the appliance is stopping); the run's records.
+    pub fn finish(mut self) -> Vec<ReReferenceRecord> {
+        while let Ok(a) = self.asks.try_recv() {
+            a.asker.answer(Err("the appliance is stopping".into()), &self.writer);
+        }
         while self.job.is_some() {
-            self.poll();
+            self.answer_finished();
             std::thread::sleep(Duration::from_millis(5));
         }
         self.ctl.collect_retired();
         self.records
-    }
-}
-
-fn answer(asker: Asker, r: Result<String, String>, writer: &crate::plc::client::WriterShared) {
-    use crate::plc::registers::{COMMAND_RESULT_DONE, COMMAND_RESULT_REFUSED};
-    match asker {
-        Asker::Plc => {
-            if let Err(e) = &r {
-                tracing::warn!("PLC re-reference refused: {e}");
-            }
-            writer.complete_command(if r.is_ok() { COMMAND_RESULT_DONE } else { COMMAND_RESULT_REFUSED });
-        }
-        Asker::Socket(p) => p.answer(r),
     }
 }

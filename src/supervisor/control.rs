@@ -13,14 +13,18 @@
 //! | `status` | the reference epoch and the newest measurement | `ok …` |
 //!
 //! A failure answers `error <why>`. The socket is served by an ordinary
-//! thread; the appliance's main loop carries the requests out, never a stage.
+//! thread ("control"); the supervisor's dispatcher (`dispatch.rs`) carries
+//! the requests out, never a stage.
 
 use anyhow::{anyhow, bail, Context, Result};
-use crossbeam::channel::{bounded, Receiver, Sender};
+use crossbeam::channel::{bounded, Receiver, RecvTimeoutError, Sender};
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 /// Where `tiltcam run` listens unless `[control] socket` or `--control` says otherwise.
 pub const DEFAULT_SOCKET: &str = "/run/tiltcam/control.sock";
@@ -64,16 +68,22 @@ pub struct Pending {
 }
 
 impl Pending {
+    pub(crate) fn new(request: ControlRequest, reply: Sender<Result<String, String>>) -> Self {
+        Pending { request, reply }
+    }
+
     pub fn answer(self, r: Result<String, String>) {
         let _ = self.reply.try_send(r);
     }
 }
 
-/// The listening socket; dropped, it removes its file.
+/// The listening socket and its thread; stopped or dropped, it removes its file.
 #[derive(Debug)]
 pub struct ControlSocket {
     path: PathBuf,
     requests: Receiver<Pending>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
 }
 
 impl ControlSocket {
@@ -94,18 +104,23 @@ impl ControlSocket {
         let listener =
             UnixListener::bind(path).with_context(|| format!("{}: cannot listen for `tiltcam ctl`", path.display()))?;
         let (tx, rx) = bounded::<Pending>(4);
-        std::thread::Builder::new()
+        let stop = Arc::new(AtomicBool::new(false));
+        let st = stop.clone();
+        let thread = std::thread::Builder::new()
             .name("control".into())
             .spawn(move || {
                 for conn in listener.incoming() {
+                    if st.load(Ordering::Acquire) {
+                        break;
+                    }
                     match conn {
-                        Ok(c) => serve_one(c, &tx),
+                        Ok(c) => serve_one(c, &tx, &st),
                         Err(e) => tracing::warn!("control socket: {e}"),
                     }
                 }
             })
             .context("starting the control socket thread")?;
-        Ok(ControlSocket { path: path.to_path_buf(), requests: rx })
+        Ok(ControlSocket { path: path.to_path_buf(), requests: rx, stop, thread: Some(thread) })
     }
 
     pub fn path(&self) -> &Path {
@@ -116,16 +131,40 @@ impl ControlSocket {
     pub fn try_next(&self) -> Option<Pending> {
         self.requests.try_recv().ok()
     }
-}
 
-impl Drop for ControlSocket {
-    fn drop(&mut self) {
+    /// Where the requests arrive (for the dispatcher).
+    pub fn requests(&self) -> Receiver<Pending> {
+        self.requests.clone()
+    }
+
+    /// Stop listening: the thread ends after the request it is serving (a
+    /// request still waiting for its answer is answered that the appliance
+    /// is stopping), the socket file goes.
+    pub fn stop(mut self) {
+        self.end_thread();
+    }
+
+    fn end_thread(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            // The thread waits in accept(): a connection of our own wakes it.
+            // (When the file was removed under us nothing can: it is left to the process's end.)
+            if UnixStream::connect(&self.path).is_ok() {
+                let _ = t.join();
+            }
+        }
         let _ = std::fs::remove_file(&self.path);
     }
 }
 
+impl Drop for ControlSocket {
+    fn drop(&mut self) {
+        self.end_thread();
+    }
+}
+
 /// One connection: read its line, hand it over, write the answer.
-fn serve_one(conn: UnixStream, tx: &Sender<Pending>) {
+fn serve_one(conn: UnixStream, tx: &Sender<Pending>, stop: &AtomicBool) {
     let _ = conn.set_read_timeout(Some(Duration::from_secs(2)));
     let _ = conn.set_write_timeout(Some(Duration::from_secs(2)));
     let mut line = String::new();
@@ -137,12 +176,10 @@ fn serve_one(conn: UnixStream, tx: &Sender<Pending>) {
         Err(e) => Err(e),
         Ok(request) => {
             let (reply, answer) = bounded(1);
-            if tx.try_send(Pending { request, reply }).is_err() {
+            if tx.try_send(Pending::new(request, reply)).is_err() {
                 Err("busy: too many requests waiting".into())
             } else {
-                answer
-                    .recv_timeout(REPLY_TIMEOUT)
-                    .unwrap_or_else(|_| Err("no answer from the appliance in time".into()))
+                wait_answer(&answer, stop)
             }
         }
     };
@@ -152,6 +189,25 @@ fn serve_one(conn: UnixStream, tx: &Sender<Pending>) {
     };
     let mut conn = conn;
     let _ = conn.write_all(text.as_bytes());
+}
+
+/// The answer to a request handed over, within `REPLY_TIMEOUT`; looks at
+/// `stop` in between, so that stopping the socket never waits that long.
+fn wait_answer(answer: &Receiver<Result<String, String>>, stop: &AtomicBool) -> Result<String, String> {
+    let until = Instant::now() + REPLY_TIMEOUT;
+    loop {
+        match answer.recv_timeout(Duration::from_millis(50)) {
+            Ok(r) => return r,
+            Err(RecvTimeoutError::Disconnected) => return Err("no answer from the appliance in time".into()),
+            Err(RecvTimeoutError::Timeout) if stop.load(Ordering::Acquire) => {
+                return Err("the appliance is stopping".into())
+            }
+            Err(RecvTimeoutError::Timeout) if Instant::now() >= until => {
+                return Err("no answer from the appliance in time".into())
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+        }
+    }
 }
 
 /// `tiltcam ctl`: send one request, return the appliance's answer (Err on `error …`).
