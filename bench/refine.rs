@@ -22,18 +22,19 @@ use criterion::{black_box, Criterion};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
-use tiltcam::app::eval::{dataset_reference, GOOD_MATCH_PX, WRONG_DEG};
 use tiltcam::camera::CameraModel;
 use tiltcam::dataset::{Dataset, Expect, PngLoader};
 use tiltcam::geometry::tilt::Tilt;
 use tiltcam::measure::chain::{Chain, ChainTimes, RefineVerdict, VisionConfig};
 use tiltcam::measure::orb::OrbConfig;
+use tiltcam::measure::reference::dataset_reference;
 use tiltcam::measure::reference::synthetic_reference;
 use tiltcam::measure::refine::{KeyframeRefiner, RefineConfig};
 use tiltcam::messages::Correspondence;
 use tiltcam::messages::MAX_CORRESPONDENCES;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
+use tiltcam::telemetry::eval::{GOOD_MATCH_PX, WRONG_DEG};
 use tiltcam::telemetry::ErrorStats;
 
 struct Variant {

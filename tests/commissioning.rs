@@ -350,7 +350,7 @@ fn reference_from_a_given_pose_loads_and_measures_exactly_like_the_built_one() {
     // the keyframe file against the keyframe built in memory from the same image and pose
     let loaded = read_keyframe(&out.join(KEYFRAME_FILE)).unwrap();
     let vision = AppConfig::parse(tiltcam::app::DEMO_CONFIG, Path::new("demo.toml")).unwrap().vision();
-    let built = tiltcam::app::eval::dataset_reference(&ds, &vision).unwrap();
+    let built = tiltcam::measure::reference::dataset_reference(&ds, &vision).unwrap();
     let k = &loaded.keyframe;
     assert_eq!(k.len(), built.len());
     assert_eq!(k.pixels, built.pixels);

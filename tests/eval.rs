@@ -106,8 +106,9 @@ fn replay_through_the_pipeline_accounts_every_image() {
 
 #[test]
 fn pnp_beats_the_baselines_and_screening_raises_the_good_match_ratio() {
-    use tiltcam::app::eval::{evaluate, Method};
+    use tiltcam::measure::baseline::Method;
     use tiltcam::measure::chain::VisionConfig;
+    use tiltcam::telemetry::eval::evaluate;
     let dir = temp("eval-baselines");
     small_set(&dir, SynthKind::Continuous, 24);
     let v = VisionConfig::default();

@@ -9,8 +9,10 @@ pub mod replay;
 pub mod report_cmd;
 pub mod source;
 
+use crate::measure::baseline::Method;
 use crate::pipeline::ApplianceReport;
 use crate::supervisor::control;
+use crate::telemetry::accuracy_table as table;
 use anyhow::{Context, Result};
 use appliance::{run_appliance, RunOptions};
 use config::AppConfig;
@@ -174,9 +176,9 @@ pub fn eval(
     screening: bool,
     per_image: Option<&Path>,
 ) -> Result<ExitCode> {
-    let method: eval::Method = method.parse().map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
+    let method: Method = method.parse().map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
     let vision = eval_vision(config)?;
-    let report = eval::evaluate(dataset, &vision, method, screening)?;
+    let report = crate::telemetry::eval::evaluate(dataset, &vision, method, screening)?;
     if let Some(p) = per_image {
         crate::telemetry::per_image::write_csv(p, &report.per_image)?;
     }
@@ -205,16 +207,16 @@ pub fn eval_table(a: EvalTableArgs) -> Result<ExitCode> {
     let sets = list(&a.sets)
         .iter()
         .map(|k| k.parse())
-        .collect::<Result<Vec<eval::TableSet>, String>>()
+        .collect::<Result<Vec<table::TableSet>, String>>()
         .map_err(|e| anyhow::anyhow!("--sets: {e}"))?;
     let methods = list(&a.methods)
         .iter()
         .map(|m| m.parse())
-        .collect::<Result<Vec<eval::MethodRun>, String>>()
+        .collect::<Result<Vec<table::MethodRun>, String>>()
         .map_err(|e| anyhow::anyhow!("--methods: {e} (add -unscreened for no screening)"))?;
     // the command as given, so the document says how to make it again
     let command = std::iter::once("tiltcam".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
-    let opts = eval::TableOptions {
+    let opts = table::TableOptions {
         sets,
         count: a.count,
         seed: a.seed,
@@ -224,7 +226,7 @@ pub fn eval_table(a: EvalTableArgs) -> Result<ExitCode> {
         command,
         progress: true,
     };
-    let table = eval::accuracy_table(&opts)?;
+    let table = table::accuracy_table(&opts)?;
     let md = table.markdown();
     match &a.out {
         Some(p) => {

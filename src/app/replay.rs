@@ -107,7 +107,10 @@ pub fn open(
     let (src, ds) = ReplaySource::open(dir, fps)?;
     let reference = match commissioned(&ds.camera)? {
         Some(r) => r,
-        None => super::eval::dataset_reference(&ds, &VisionConfig { orb: orb.clone(), ..VisionConfig::default() })?,
+        None => crate::measure::reference::dataset_reference(
+            &ds,
+            &VisionConfig { orb: orb.clone(), ..VisionConfig::default() },
+        )?,
     };
     Ok((ds.camera, Box::new(src.looping(looping)), reference))
 }

@@ -4,6 +4,7 @@
 //! no channels: the stage loops (crate::stages) and the offline evaluation
 //! (`Chain`) call the same code.
 
+pub mod baseline;
 pub mod chain;
 pub mod filter;
 pub mod keyframe;

@@ -3,11 +3,13 @@
 //! left out.
 
 use crate::camera::{CameraModel, Intrinsics};
+use crate::dataset::{Dataset, PngLoader};
+use crate::measure::chain::VisionConfig;
 use crate::measure::orb::{OrbConfig, OrbExtractor};
 use crate::measure::undistort::Undistorter;
 use crate::messages::{Keypoint, MAX_FEATURES};
 use crate::reference::{PlanePose, ReferenceKeyframe, MIN_REFERENCE_FEATURES};
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 
 /// Commissioning on the synthetic cell: the level platform rendered under
 /// nominal light without noise, and its reference keyframe.
@@ -116,4 +118,14 @@ fn extract(
         );
     }
     Ok(r)
+}
+
+/// The reference keyframe of a dataset: reference.yaml's plane and its image.
+pub fn dataset_reference(ds: &Dataset, vision: &VisionConfig) -> Result<ReferenceKeyframe> {
+    let r = &ds.reference;
+    let mut img = vec![0u8; ds.frame_len()];
+    PngLoader::new().load_gray(&ds.reference_image_path(), &mut img)?;
+    let plane = PlanePose::from_rvec_tvec(r.plane_rvec, r.plane_tvec, r.pivot, r.platform_extent);
+    build_reference(&ds.camera, &img, plane, &vision.orb)
+        .with_context(|| format!("{}: the reference image", ds.reference_image_path().display()))
 }

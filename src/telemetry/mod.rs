@@ -1,7 +1,9 @@
 //! Latency and accuracy figures for reports: HDR histogram percentiles and
 //! error statistics, in the shapes the JSON summaries use.
 pub mod accounting;
+pub mod accuracy_table;
 pub mod datasheet;
+pub mod eval;
 pub mod hlog;
 pub mod interval;
 pub mod per_image;

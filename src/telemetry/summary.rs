@@ -4,15 +4,13 @@
 //! frame kinds, the PLC link, the re-references — and the [`Tally`] that
 //! sums the measurements up while the run goes on.
 
+use super::eval::WRONG_DEG;
 use super::report::{RunHistograms, Snapshot, FRAME_KIND_NAMES};
 use super::{Axes, ErrorStats, FrameCounts, Percentiles, StageReport};
 use crate::messages::{Measurement, StageId};
 use hdrhistogram::Histogram;
 use serde::Serialize;
 use std::collections::BTreeMap;
-
-/// A valid measurement off by more than this on either axis is wrong (DATASET.md).
-const WRONG_DEG: f64 = 0.5;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct StageSummary {
