@@ -181,7 +181,7 @@ enum Command {
     },
     /// Calibrate the camera from chessboard views (Zhang's method): a folder
     /// of images, or live from the V4L2 camera.
-    Calibrate(tiltcam::app::commission::CalibrateArgs),
+    Calibrate(tiltcam::app::calibrate::CalibrateArgs),
     /// Teach the level reference: the platform plane's pose (from a
     /// chessboard on the level platform, or given) and its reference keyframe.
     Reference(tiltcam::app::commission::ReferenceArgs),
@@ -249,7 +249,7 @@ fn main() -> ExitCode {
                 keep,
             })
         }
-        Command::Calibrate(a) => tiltcam::app::commission::calibrate_command(&a),
+        Command::Calibrate(a) => tiltcam::app::calibrate::calibrate_command(&a),
         Command::Reference(a) => tiltcam::app::commission::reference_command(&a),
         Command::Report(a) => tiltcam::app::report_cmd::report_command(&a),
         Command::Accept(a) => tiltcam::app::report_cmd::accept_command(&a),

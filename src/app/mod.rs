@@ -1,6 +1,7 @@
 //! What the subcommands do (src/main.rs only parses arguments).
 
 pub mod appliance;
+pub mod calibrate;
 pub mod check_system;
 pub mod commission;
 pub mod config;

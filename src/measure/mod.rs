@@ -17,5 +17,6 @@ pub mod pose;
 pub mod prior;
 pub mod reference;
 pub mod refine;
+pub mod teach;
 pub mod track;
 pub mod undistort;
