@@ -91,7 +91,7 @@ enum Command {
     /// Ask the running appliance (its control socket): re-reference, force a keyframe, status.
     Ctl {
         /// The appliance's control socket (`[control] socket`; `tiltcam demo` uses /tmp/tiltcam-demo.sock).
-        #[arg(long, value_name = "PATH", default_value = tiltcam::app::control::DEFAULT_SOCKET)]
+        #[arg(long, value_name = "PATH", default_value = tiltcam::supervisor::control::DEFAULT_SOCKET)]
         socket: PathBuf,
         #[command(subcommand)]
         request: CtlRequest,
@@ -181,7 +181,7 @@ enum Command {
     },
     /// Calibrate the camera from chessboard views (Zhang's method): a folder
     /// of images, or live from the V4L2 camera.
-    Calibrate(tiltcam::app::commission::CalibrateArgs),
+    Calibrate(tiltcam::app::calibrate::CalibrateArgs),
     /// Teach the level reference: the platform plane's pose (from a
     /// chessboard on the level platform, or given) and its reference keyframe.
     Reference(tiltcam::app::commission::ReferenceArgs),
@@ -217,7 +217,7 @@ fn main() -> ExitCode {
             tiltcam::app::run(&config, seconds, json, every, report, control, &faults)
         }
         Command::Ctl { socket, request } => {
-            use tiltcam::app::control::ControlRequest;
+            use tiltcam::supervisor::control::ControlRequest;
             let r = match request {
                 CtlRequest::ReReference { reload } => ControlRequest::ReReference { reload },
                 CtlRequest::ForceKeyframe => ControlRequest::ForceKeyframe,
@@ -249,7 +249,7 @@ fn main() -> ExitCode {
                 keep,
             })
         }
-        Command::Calibrate(a) => tiltcam::app::commission::calibrate_command(&a),
+        Command::Calibrate(a) => tiltcam::app::calibrate::calibrate_command(&a),
         Command::Reference(a) => tiltcam::app::commission::reference_command(&a),
         Command::Report(a) => tiltcam::app::report_cmd::report_command(&a),
         Command::Accept(a) => tiltcam::app::report_cmd::accept_command(&a),
