@@ -32,6 +32,12 @@ pub struct PoseConfig {
     /// is the mean of the last `filter_window_s` of valid measurements, at a
     /// lag of half the window (`filter.rs`). Off for step-response tests.
     pub filter_window_s: f64,
+    /// The Huber width in robust standard deviations of the solution's own
+    /// residuals (re-estimated until it settles, `huber_px` the widest);
+    /// 0: `huber_px` as it is. Set by `[refine] huber_sigmas` for the
+    /// refined pairs, not a `[pose]` key.
+    #[serde(skip)]
+    pub huber_sigmas: f64,
 }
 
 impl PoseConfig {
@@ -65,6 +71,7 @@ impl Default for PoseConfig {
             huber_px: 1.5,
             inlier_px: 3.0,
             filter_window_s: 0.0,
+            huber_sigmas: 0.0,
         }
     }
 }
@@ -76,6 +83,8 @@ pub struct PoseSolver {
     width: f64,
     height: f64,
     mask: Vec<bool>,
+    /// Scratch for the residuals' median (`huber_sigmas`).
+    residuals: Vec<f64>,
     /// Last good pose, the start for the next solve when RANSAC is not needed.
     pub last_pose: Option<Se3>,
 }
@@ -112,6 +121,7 @@ impl PoseSolver {
             width: width as f64,
             height: height as f64,
             mask: vec![false; max_pairs],
+            residuals: Vec::with_capacity(max_pairs),
             last_pose: None,
         }
     }
@@ -163,10 +173,29 @@ impl PoseSolver {
             min_rel_cost_change: LM_MIN_REL_COST_CHANGE,
             ..LmParams::default()
         };
-        let Some(est) = refine_lm(pairs, &self.k, &init, &lp, mask) else {
+        let Some(mut est) = refine_lm(pairs, &self.k, &init, &lp, mask) else {
             out.reason = InvalidReason::NoPose.code();
             return out;
         };
+        if self.cfg.huber_sigmas > 0.0 {
+            // Sub-pixel pairs have a noise of a few hundredths of a pixel and
+            // heavy tails (a window that locked onto the wrong texture): a
+            // kernel sized to this frame's own spread lets the tails go
+            // where a fixed width would weigh them in fully.
+            let mut lp = lp;
+            for _ in 0..SCALE_ROUNDS {
+                let sigma = robust_sigma_px(pairs, &self.k, &est.pose, &mut self.residuals);
+                let k = (self.cfg.huber_sigmas * sigma).clamp(MIN_HUBER_PX, self.cfg.huber_px);
+                if (k - lp.huber_px).abs() <= 0.1 * lp.huber_px {
+                    break;
+                }
+                lp.huber_px = k;
+                match refine_lm(pairs, &self.k, &est.pose, &lp, mask) {
+                    Some(e) => est = e,
+                    None => break,
+                }
+            }
+        }
         let (tilt, sx, sy) = tilt_with_sigma(&self.r_ref, &est);
         out.tilt_x_deg = tilt.tilt_x_deg;
         out.tilt_y_deg = tilt.tilt_y_deg;
@@ -192,6 +221,25 @@ impl PoseSolver {
 /// 6.65 → 4.83 LM iterations per solve from the last pose, ~100 → ~75 µs,
 /// and RMS and max error the same to 0.0001°.
 const LM_MIN_STEP: f64 = 1e-6;
+/// `huber_sigmas`: re-estimations of the width at most, and its floor (px).
+const SCALE_ROUNDS: usize = 4;
+const MIN_HUBER_PX: f64 = 0.01;
+
+/// The robust standard deviation (px, per axis) of the pairs' residuals at
+/// `pose`: the median residual norm over √(2 ln 2), the median of a 2-D
+/// Gaussian's norm in units of its per-axis σ.
+fn robust_sigma_px(pairs: &[Correspondence], k: &Intrinsics, pose: &Se3, scratch: &mut Vec<f64>) -> f64 {
+    scratch.clear();
+    scratch.extend(
+        pairs.iter().map(|c| crate::geometry::reprojection_error_sq(c, k, pose).sqrt()).filter(|e| e.is_finite()),
+    );
+    if scratch.is_empty() {
+        return f64::INFINITY;
+    }
+    let mid = scratch.len() / 2;
+    let median = *scratch.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
+    median / (2.0 * std::f64::consts::LN_2).sqrt()
+}
 const LM_MIN_REL_COST_CHANGE: f64 = 1e-6;
 
 /// Share of the 4x4 image grid cells that hold at least one inlier.
@@ -217,5 +265,50 @@ impl PoseOutcome {
         m.sigma_y_deg = self.sigma_y_deg;
         m.reproj_rms_px = self.rms_px;
         m.inliers = self.inliers.min(u16::MAX as usize) as u16;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{rngs::SmallRng, Rng, SeedableRng};
+    use rand_distr::{Distribution, Normal};
+
+    /// Refined pairs as LK gives them: 0.03 px of noise, and a tail — a
+    /// tenth of the points, on one side of the platform, 0.6 px off (windows
+    /// locked beside the texture). A fixed Huber of 0.3 px still gives each
+    /// of them half a weight; the width scaled to the pairs' own spread
+    /// (~0.1 px) bounds their pull three times tighter.
+    #[test]
+    fn a_huber_width_scaled_to_the_residuals_lets_a_biased_tail_go() {
+        let k = Intrinsics { fx: 811.0, fy: 811.0, cx: 352.0, cy: 198.0 };
+        let level = Rotation3::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let truth = Se3::new(level, nalgebra::Vector3::new(0.01, -0.008, 0.66));
+        let mut rng = SmallRng::seed_from_u64(7);
+        let noise = Normal::new(0.0, 0.03).unwrap();
+        let pairs: Vec<Correspondence> = (0..400)
+            .map(|_| {
+                let (x, y) = (rng.gen_range(-0.2..0.2), rng.gen_range(-0.15..0.15));
+                let px = k.project(&truth.transform(&nalgebra::Vector3::new(x, y, 0.0))).unwrap();
+                let tail = if x > 0.16 { 0.6 } else { 0.0 };
+                Correspondence {
+                    u: (px.x + tail + noise.sample(&mut rng)) as f32,
+                    v: (px.y + noise.sample(&mut rng)) as f32,
+                    x: x as f32,
+                    y: y as f32,
+                    ..Correspondence::default()
+                }
+            })
+            .collect();
+        let tilt_error = |huber_sigmas: f64| {
+            let cfg = PoseConfig { huber_px: 0.3, inlier_px: 0.75, huber_sigmas, ..PoseConfig::default() };
+            let mut solver = PoseSolver::new(&cfg, k, level, 704, 396, pairs.len());
+            solver.last_pose = Some(truth);
+            let o = solver.solve(&pairs, true, 1);
+            assert!(o.valid, "{o:?}");
+            o.tilt_x_deg.hypot(o.tilt_y_deg)
+        };
+        let (fixed, scaled) = (tilt_error(0.0), tilt_error(2.5));
+        assert!(scaled < 0.5 * fixed, "tilt error with the scaled width {scaled:.5}°, with 0.3 px fixed {fixed:.5}°");
     }
 }

@@ -84,6 +84,11 @@ pub struct RefineConfig {
     /// noise; LK's is a few hundredths of a pixel.
     pub huber_px: f64,
     pub inlier_px: f64,
+    /// The Huber width in robust standard deviations of the refined pairs'
+    /// own residuals, re-estimated per frame (`huber_px` the widest): LK's
+    /// noise moves with texture, blur and light, and its tails are heavy.
+    /// 0: `huber_px` fixed.
+    pub huber_sigmas: f64,
     /// The refined tilt differing from ORB's by more than this (degrees, either
     /// axis) means one of them is wrong: the ORB measurement is kept.
     pub max_change_deg: f64,
@@ -147,6 +152,7 @@ impl Default for RefineConfig {
             max_gain: 2.0,
             huber_px: 0.3,
             inlier_px: 0.75,
+            huber_sigmas: 2.5,
             max_change_deg: 0.5,
             passes: 1,
             seed_max_sigma_deg: 0.5,
@@ -238,6 +244,9 @@ impl RefineConfig {
                 "refine: huber_px = {} must be positive and inlier_px = {} at least as large",
                 self.huber_px, self.inlier_px
             ));
+        }
+        if !(self.huber_sigmas == 0.0 || (1.0..=10.0).contains(&self.huber_sigmas)) {
+            return Err(format!("refine.huber_sigmas = {}: use 0 (off) or 1..=10", self.huber_sigmas));
         }
         if !(self.seed_max_sigma_deg > 0.0) {
             return Err(format!("refine.seed_max_sigma_deg = {}: must be positive", self.seed_max_sigma_deg));

@@ -82,7 +82,12 @@ impl KeyframeRefinement {
         pose: &crate::measure::pose::PoseConfig,
     ) -> Result<Self> {
         let refiner = KeyframeRefiner::new(reference, cam, cfg)?;
-        let pc = crate::measure::pose::PoseConfig { huber_px: cfg.huber_px, inlier_px: cfg.inlier_px, ..pose.clone() };
+        let pc = crate::measure::pose::PoseConfig {
+            huber_px: cfg.huber_px,
+            inlier_px: cfg.inlier_px,
+            huber_sigmas: cfg.huber_sigmas,
+            ..pose.clone()
+        };
         let solver = crate::measure::pose::PoseSolver::new(
             &pc,
             cam.intrinsics(),

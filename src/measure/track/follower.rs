@@ -136,7 +136,12 @@ pub fn tracked_pose_config(
     pose: &PoseConfig,
 ) -> PoseConfig {
     match cfg.method {
-        TrackMethod::Refine => PoseConfig { huber_px: refine.huber_px, inlier_px: refine.inlier_px, ..pose.clone() },
+        TrackMethod::Refine => PoseConfig {
+            huber_px: refine.huber_px,
+            inlier_px: refine.inlier_px,
+            huber_sigmas: refine.huber_sigmas,
+            ..pose.clone()
+        },
         TrackMethod::Tracks => pose.clone(),
     }
 }
