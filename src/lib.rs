@@ -14,6 +14,7 @@ pub mod reference;
 pub mod dataset;
 pub mod faults;
 pub mod geometry;
+pub mod measure;
 pub mod measurement;
 pub mod plc;
 pub mod rt;

@@ -186,6 +186,9 @@ enum Command {
     /// What this host allows: real-time scheduling, memlock, isolated cores,
     /// CPU governor, PREEMPT_RT, V4L2 cameras — each with a verdict and advice.
     CheckSystem(tiltcam::app::check_system::CheckSystemArgs),
+    /// The study's classification method (SIFT, visual words, MLP) and its baselines:
+    /// train a model, cross-validate every model, sweep the vocabulary size.
+    Classify(tiltcam::app::classify::ClassifyArgs),
 }
 
 fn main() -> ExitCode {
@@ -217,6 +220,7 @@ fn main() -> ExitCode {
         Command::Report(a) => tiltcam::app::report_cmd::report_command(&a),
         Command::Accept(a) => tiltcam::app::report_cmd::accept_command(&a),
         Command::CheckSystem(a) => tiltcam::app::check_system::check_system_command(&a),
+        Command::Classify(a) => tiltcam::app::classify::classify_command(&a),
     };
     match result {
         Ok(code) => code,

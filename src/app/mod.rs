@@ -2,6 +2,8 @@
 
 pub mod appliance;
 pub mod check_system;
+pub mod classify;
+pub mod classify_table;
 pub mod commission;
 pub mod config;
 pub mod control;
