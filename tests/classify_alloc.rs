@@ -102,9 +102,21 @@ fn classifier_and_frames() -> (Classifier, Vec<Vec<u8>>) {
         features.push(feat);
         labels.push(i % 3);
     }
-    let reference = tiltcam::dataset::Reference { image: String::new(), plane_rvec: scene.plane_rvec, plane_tvec: scene.plane_tvec, pivot: scene.pivot, platform_extent: Some(scene.platform_extent) };
+    let reference = tiltcam::dataset::Reference {
+        image: String::new(),
+        plane_rvec: scene.plane_rvec,
+        plane_tvec: scene.plane_tvec,
+        pivot: scene.pivot,
+        platform_extent: Some(scene.platform_extent),
+    };
     let classes: Vec<String> = ["0", "x+4", "x+8"].iter().map(|s| s.to_string()).collect();
-    let set = LabelledSet { features, labels, classes: classes.clone(), platform_box: platform_box(&cam, &reference), sift_ms: vec![0.0; 12] };
+    let set = LabelledSet {
+        features,
+        labels,
+        classes: classes.clone(),
+        platform_box: platform_box(&cam, &reference),
+        sift_ms: vec![0.0; 12],
+    };
     let kind = FeatureKind::Spatial { grid: 8 };
     let mlp_cfg = MlpConfig { max_epochs: 2, ..MlpConfig::default() };
     let (vocabulary, mlp, report) = train_on_all(&set, kind, 70, &mlp_cfg, &mut NoProgress).unwrap();
@@ -116,7 +128,12 @@ fn classifier_and_frames() -> (Classifier, Vec<Vec<u8>>) {
         sift,
         platform_box_px: set.platform_box,
         mlp: MlpInfo { widths: mlp.widths(), config: mlp_cfg, report },
-        dataset: DatasetIdentity { path: "rendered".into(), images: 12, truth_sha256: None, reference_image_sha256: String::new() },
+        dataset: DatasetIdentity {
+            path: "rendered".into(),
+            images: 12,
+            truth_sha256: None,
+            reference_image_sha256: String::new(),
+        },
         camera: CameraIdentity { model: cam, camera_yaml_sha256: String::new() },
         trained_by: "tests/classify_alloc.rs".into(),
     };
@@ -142,7 +159,9 @@ fn measure() -> (u64, Option<(f64, f64)>) {
     }
     let (r1, c1) = (rust_allocs(), c_counts());
     let rust = r1 - r0;
-    let cxx = c0.zip(c1).map(|((a0, b0), (a1, b1))| ((a1 - a0).saturating_sub(rust) as f64 / CALLS as f64, (b1 - b0) as f64 / CALLS as f64));
+    let cxx = c0.zip(c1).map(|((a0, b0), (a1, b1))| {
+        ((a1 - a0).saturating_sub(rust) as f64 / CALLS as f64, (b1 - b0) as f64 / CALLS as f64)
+    });
     (rust, cxx)
 }
 
@@ -160,7 +179,12 @@ fn counter_library() -> PathBuf {
     let src = support::repo_file("tests/support/malloc_counter.c");
     let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("libtiltcam_malloc_counter_classify.so");
     let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
-    let o = Command::new(&cc).args(["-shared", "-fPIC", "-O2", "-o"]).arg(&out).arg(&src).output().unwrap_or_else(|e| panic!("running {cc}: {e} (the test needs a C compiler)"));
+    let o = Command::new(&cc)
+        .args(["-shared", "-fPIC", "-O2", "-o"])
+        .arg(&out)
+        .arg(&src)
+        .output()
+        .unwrap_or_else(|e| panic!("running {cc}: {e} (the test needs a C compiler)"));
     assert!(o.status.success(), "compiling {}: {}", src.display(), String::from_utf8_lossy(&o.stderr));
     out
 }
@@ -168,7 +192,10 @@ fn counter_library() -> PathBuf {
 #[test]
 fn a_classification_makes_no_rust_allocation_and_sifts_allocations_are_counted() {
     let (rust, _) = measure();
-    assert_eq!(rust, 0, "Classifier::classify allocated {rust} times on the Rust heap over {CALLS} calls after warming up");
+    assert_eq!(
+        rust, 0,
+        "Classifier::classify allocated {rust} times on the Rust heap over {CALLS} calls after warming up"
+    );
 
     let out = Command::new(std::env::current_exe().unwrap())
         .args(["--exact", "child", "--nocapture", "--test-threads=1"])
@@ -178,7 +205,10 @@ fn a_classification_makes_no_rust_allocation_and_sifts_allocations_are_counted()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(out.status.success(), "child failed:\n{text}\n{}", String::from_utf8_lossy(&out.stderr));
-    let line = text.lines().find_map(|l| l.find("CLASSIFY ").map(|i| &l[i..])).unwrap_or_else(|| panic!("no CLASSIFY line in:\n{text}"));
+    let line = text
+        .lines()
+        .find_map(|l| l.find("CLASSIFY ").map(|i| &l[i..]))
+        .unwrap_or_else(|| panic!("no CLASSIFY line in:\n{text}"));
     println!("per classification, steady state: {line}");
     assert!(line.contains("rust=0 "), "{line}");
 }

@@ -151,7 +151,11 @@ impl Progress for Bars {
         self.started = Instant::now();
         if self.tty {
             let b = ProgressBar::new(total);
-            b.set_style(ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} {elapsed_precise} (eta {eta})").expect("a valid template").progress_chars("=> "));
+            b.set_style(
+                ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} {elapsed_precise} (eta {eta})")
+                    .expect("a valid template")
+                    .progress_chars("=> "),
+            );
             b.set_message(label.to_string());
             self.bar = Some(b);
         }
@@ -184,7 +188,11 @@ fn extract(a: &FeatureArgs, progress: &mut dyn Progress) -> Result<(Dataset, Lab
     for e in &ds {
         let Some(class) = e.truth.as_ref().and_then(|t| t.class.clone()).filter(|c| !c.is_empty()) else {
             let line = e.truth.as_ref().map(|t| t.line).unwrap_or(0);
-            bail!("{}/truth.csv line {line}: {} has no `class` (the classifier learns from that column)", ds.dir.display(), e.file);
+            bail!(
+                "{}/truth.csv line {line}: {} has no `class` (the classifier learns from that column)",
+                ds.dir.display(),
+                e.file
+            );
         };
         let i = classes.iter().position(|c| *c == class).unwrap_or_else(|| {
             classes.push(class);
@@ -233,7 +241,10 @@ fn list(s: &str) -> Vec<&str> {
 }
 
 fn feature_kinds(features: &str, grids: &str) -> Result<Vec<FeatureKind>> {
-    let grids = list(grids).iter().map(|g| g.parse::<usize>().with_context(|| format!("--grid '{g}': a whole number"))).collect::<Result<Vec<_>>>()?;
+    let grids = list(grids)
+        .iter()
+        .map(|g| g.parse::<usize>().with_context(|| format!("--grid '{g}': a whole number")))
+        .collect::<Result<Vec<_>>>()?;
     let mut kinds = Vec::new();
     for f in list(features) {
         if f == "bovw" {
@@ -272,17 +283,36 @@ fn command_line() -> String {
 
 pub fn classify_command(a: &ClassifyArgs) -> Result<ExitCode> {
     match &a.command {
-        ClassifyCommand::Train { common, out, k, features, grid, model } => train(common, out, *k, &FeatureKind::new(features, *grid)?, model),
+        ClassifyCommand::Train { common, out, k, features, grid, model } => {
+            train(common, out, *k, &FeatureKind::new(features, *grid)?, model)
+        }
         ClassifyCommand::Eval { common, folds, features, grid, models: m, k, json, markdown, no_geometric } => {
-            let plan = CrossValPlan { kinds: feature_kinds(features, grid)?, k: *k, folds: *folds, models: models(m)?, seed: common.seed, mlp: mlp_config(common)? };
+            let plan = CrossValPlan {
+                kinds: feature_kinds(features, grid)?,
+                k: *k,
+                folds: *folds,
+                models: models(m)?,
+                seed: common.seed,
+                mlp: mlp_config(common)?,
+            };
             eval(common, &plan, *json, markdown.as_deref(), !no_geometric)
         }
         ClassifyCommand::SweepK { common, k, folds, features, grid, models: m, json, markdown } => {
-            let ks = list(k).iter().map(|v| v.parse::<usize>().with_context(|| format!("--k '{v}': a whole number"))).collect::<Result<Vec<_>>>()?;
+            let ks = list(k)
+                .iter()
+                .map(|v| v.parse::<usize>().with_context(|| format!("--k '{v}': a whole number")))
+                .collect::<Result<Vec<_>>>()?;
             if ks.is_empty() || ks.contains(&0) {
                 bail!("--k: one or more vocabulary sizes ≥ 1");
             }
-            let plan = CrossValPlan { kinds: feature_kinds(features, grid)?, k: 0, folds: *folds, models: models(m)?, seed: common.seed, mlp: mlp_config(common)? };
+            let plan = CrossValPlan {
+                kinds: feature_kinds(features, grid)?,
+                k: 0,
+                folds: *folds,
+                models: models(m)?,
+                seed: common.seed,
+                mlp: mlp_config(common)?,
+            };
             sweep_k(common, &ks, &plan, *json, markdown.as_deref())
         }
     }
@@ -290,7 +320,9 @@ pub fn classify_command(a: &ClassifyArgs) -> Result<ExitCode> {
 
 fn train(common: &FeatureArgs, out: &Path, k: usize, kind: &FeatureKind, model: &str) -> Result<ExitCode> {
     if model != "mlp" {
-        bail!("--model {model}: `classify train` writes the MLP (the baselines are measured by `classify eval --models`)");
+        bail!(
+            "--model {model}: `classify train` writes the MLP (the baselines are measured by `classify eval --models`)"
+        );
     }
     if k == 0 {
         bail!("--k 0: the vocabulary needs at least one word");
@@ -364,7 +396,13 @@ fn geometric(ds: &Dataset, set: &LabelledSet, progress: &mut dyn Progress) -> Re
     }
     progress.finish();
     times.sort_by(f64::total_cmp);
-    Ok(GeometricClasses { images: ds.len(), right, valid, accuracy: right as f64 / ds.len().max(1) as f64, time_ms_median: times[times.len() / 2] })
+    Ok(GeometricClasses {
+        images: ds.len(),
+        right,
+        valid,
+        accuracy: right as f64 / ds.len().max(1) as f64,
+        time_ms_median: times[times.len() / 2],
+    })
 }
 
 #[derive(Serialize)]
@@ -376,13 +414,31 @@ struct EvalOutput<'a> {
     geometric: Option<GeometricClasses>,
 }
 
-fn eval(common: &FeatureArgs, plan: &CrossValPlan, json: bool, markdown: Option<&Path>, with_geometric: bool) -> Result<ExitCode> {
+fn eval(
+    common: &FeatureArgs,
+    plan: &CrossValPlan,
+    json: bool,
+    markdown: Option<&Path>,
+    with_geometric: bool,
+) -> Result<ExitCode> {
     let mut bars = Bars::new();
     let (ds, set) = extract(common, &mut bars)?;
     let report = cross_validate(&set, plan, &mut bars)?;
     let geo = if with_geometric { Some(geometric(&ds, &set, &mut bars)?) } else { None };
-    let out = EvalOutput { dataset: ds.dir.display().to_string(), command: command_line(), max_keypoints: common.max_keypoints, report: &report, geometric: geo };
-    let md = super::classify_table::eval_markdown(&out.dataset, &out.command, common.max_keypoints, &report, out.geometric.as_ref());
+    let out = EvalOutput {
+        dataset: ds.dir.display().to_string(),
+        command: command_line(),
+        max_keypoints: common.max_keypoints,
+        report: &report,
+        geometric: geo,
+    };
+    let md = super::classify_table::eval_markdown(
+        &out.dataset,
+        &out.command,
+        common.max_keypoints,
+        &report,
+        out.geometric.as_ref(),
+    );
     if json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
@@ -394,14 +450,25 @@ fn eval(common: &FeatureArgs, plan: &CrossValPlan, json: bool, markdown: Option<
     Ok(ExitCode::SUCCESS)
 }
 
-fn sweep_k(common: &FeatureArgs, ks: &[usize], plan: &CrossValPlan, json: bool, markdown: Option<&Path>) -> Result<ExitCode> {
+fn sweep_k(
+    common: &FeatureArgs,
+    ks: &[usize],
+    plan: &CrossValPlan,
+    json: bool,
+    markdown: Option<&Path>,
+) -> Result<ExitCode> {
     let mut bars = Bars::new();
     let (ds, set) = extract(common, &mut bars)?;
     let mut reports = Vec::new();
     for &k in ks {
         reports.push(cross_validate(&set, &CrossValPlan { k, ..plan.clone() }, &mut bars)?);
     }
-    let md = super::classify_table::sweep_markdown(&ds.dir.display().to_string(), &command_line(), common.max_keypoints, &reports);
+    let md = super::classify_table::sweep_markdown(
+        &ds.dir.display().to_string(),
+        &command_line(),
+        common.max_keypoints,
+        &reports,
+    );
     if json {
         println!("{}", serde_json::to_string_pretty(&reports)?);
     } else {

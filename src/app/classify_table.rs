@@ -42,7 +42,8 @@ fn grid_table(out: &mut String, r: &CrossValReport, cell: impl Fn(&ModelResult) 
     let _ = writeln!(out, "| features | {} |", models.iter().map(|m| m.title()).collect::<Vec<_>>().join(" | "));
     let _ = writeln!(out, "|---|{}", "---|".repeat(models.len()));
     for k in kinds {
-        let cells: Vec<String> = models.iter().map(|&m| find(r, k, m).map(&cell).unwrap_or_else(|| "—".into())).collect();
+        let cells: Vec<String> =
+            models.iter().map(|&m| find(r, k, m).map(&cell).unwrap_or_else(|| "—".into())).collect();
         let _ = writeln!(out, "| {} | {} |", kind_title(k), cells.join(" | "));
     }
 }
@@ -60,11 +61,30 @@ fn cap_text(max_keypoints: usize) -> String {
 }
 
 /// `classify eval --markdown`.
-pub fn eval_markdown(dataset: &str, command: &str, max_keypoints: usize, r: &CrossValReport, geo: Option<&GeometricClasses>) -> String {
+pub fn eval_markdown(
+    dataset: &str,
+    command: &str,
+    max_keypoints: usize,
+    r: &CrossValReport,
+    geo: Option<&GeometricClasses>,
+) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "### {} — {} images, {} classes, K = {}, {} folds, {}\n", dataset_name(dataset), r.images, r.classes.len(), r.k, r.folds, cap_text(max_keypoints));
+    let _ = writeln!(
+        s,
+        "### {} — {} images, {} classes, K = {}, {} folds, {}\n",
+        dataset_name(dataset),
+        r.images,
+        r.classes.len(),
+        r.k,
+        r.folds,
+        cap_text(max_keypoints)
+    );
     let _ = writeln!(s, "`{command}`\n");
-    let _ = writeln!(s, "Accuracy (every image predicted once, by the fold that held it out; chance {}):\n", pct(1.0 / r.classes.len().max(1) as f64));
+    let _ = writeln!(
+        s,
+        "Accuracy (every image predicted once, by the fold that held it out; chance {}):\n",
+        pct(1.0 / r.classes.len().max(1) as f64)
+    );
     grid_table(&mut s, r, |x| pct(x.scores.accuracy));
     if let Some(g) = geo {
         let _ = writeln!(
@@ -87,11 +107,18 @@ pub fn eval_markdown(dataset: &str, command: &str, max_keypoints: usize, r: &Cro
         r.keypoints_per_image, r.sift_ms_per_image, r.words_ms_per_image, r.vocabulary_s
     );
     if let Some(best) = r.results.iter().max_by(|a, b| a.scores.accuracy.total_cmp(&b.scores.accuracy)) {
-        let _ = writeln!(s, "\nConfusion matrix of the best ({} on {}, {}); rows the true class, columns the predicted one:\n", best.model.title(), kind_title(best.features), pct(best.scores.accuracy));
+        let _ = writeln!(
+            s,
+            "\nConfusion matrix of the best ({} on {}, {}); rows the true class, columns the predicted one:\n",
+            best.model.title(),
+            kind_title(best.features),
+            pct(best.scores.accuracy)
+        );
         let _ = writeln!(s, "| true \\ predicted | {} |", r.classes.join(" | "));
         let _ = writeln!(s, "|---|{}", "---|".repeat(r.classes.len()));
         for (c, row) in r.classes.iter().zip(&best.scores.confusion) {
-            let cells: Vec<String> = row.iter().map(|&v| if v == 0 { "·".to_string() } else { v.to_string() }).collect();
+            let cells: Vec<String> =
+                row.iter().map(|&v| if v == 0 { "·".to_string() } else { v.to_string() }).collect();
             let _ = writeln!(s, "| {c} | {} |", cells.join(" | "));
         }
     }
@@ -102,19 +129,42 @@ pub fn eval_markdown(dataset: &str, command: &str, max_keypoints: usize, r: &Cro
 /// `classify sweep-k --markdown`.
 pub fn sweep_markdown(dataset: &str, command: &str, max_keypoints: usize, reports: &[CrossValReport]) -> String {
     let mut s = String::new();
-    let Some(first) = reports.first() else { return s };
+    let Some(first) = reports.first() else {
+        return s;
+    };
     let (kinds, models) = kinds_and_models(first);
-    let _ = writeln!(s, "### K sweep — {}, {} images, {} folds, {}\n", dataset_name(dataset), first.images, first.folds, cap_text(max_keypoints));
+    let _ = writeln!(
+        s,
+        "### K sweep — {}, {} images, {} folds, {}\n",
+        dataset_name(dataset),
+        first.images,
+        first.folds,
+        cap_text(max_keypoints)
+    );
     let _ = writeln!(s, "`{command}`\n");
     let cols: Vec<(FeatureKind, ModelKind)> = kinds.iter().flat_map(|&k| models.iter().map(move |&m| (k, m))).collect();
     let head: Vec<String> = cols.iter().map(|(k, m)| format!("{} {}", m.title(), kind_title(*k))).collect();
-    let _ = writeln!(s, "Accuracy, and train time per fold (s) / predict per image with features (ms); K-means time per fold:\n");
+    let _ = writeln!(
+        s,
+        "Accuracy, and train time per fold (s) / predict per image with features (ms); K-means time per fold:\n"
+    );
     let _ = writeln!(s, "| K | {} | K-means (s) |", head.join(" | "));
     let _ = writeln!(s, "|---|{}---|", "---|".repeat(cols.len()));
     for r in reports {
         let cells: Vec<String> = cols
             .iter()
-            .map(|&(k, m)| find(r, k, m).map(|x| format!("{} ({:.1} s / {:.1} ms)", pct(x.scores.accuracy), x.train_s, x.predict_with_features_ms)).unwrap_or_else(|| "—".into()))
+            .map(|&(k, m)| {
+                find(r, k, m)
+                    .map(|x| {
+                        format!(
+                            "{} ({:.1} s / {:.1} ms)",
+                            pct(x.scores.accuracy),
+                            x.train_s,
+                            x.predict_with_features_ms
+                        )
+                    })
+                    .unwrap_or_else(|| "—".into())
+            })
             .collect();
         let _ = writeln!(s, "| {} | {} | {:.2} |", r.k, cells.join(" | "), r.vocabulary_s);
     }

@@ -85,14 +85,19 @@ impl OpenCvModel {
         m.set_kernel(ml::SVM_RBF).map_err(cv("SVM kernel"))?;
         m.set_c(1.0).map_err(cv("SVM C"))?;
         m.set_gamma(gamma).map_err(cv("SVM gamma"))?;
-        m.set_term_criteria(TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 10_000, 1e-3).map_err(cv("TermCriteria"))?).map_err(cv("SVM criteria"))?;
+        m.set_term_criteria(
+            TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 10_000, 1e-3)
+                .map_err(cv("TermCriteria"))?,
+        )
+        .map_err(cv("SVM criteria"))?;
         m.train(&mat_f32(&xs, labels.len(), dim)?, ml::ROW_SAMPLE, &labels_mat(labels)?).map_err(cv("SVM train"))?;
         Ok(OpenCvModel { model: CvModel::Svm(m), scaler: Some(scaler), row: vec![0.0; dim] })
     }
 
     pub fn tree(rows: &[f32], dim: usize, labels: &[u32]) -> Result<Self> {
         let mut t = new_tree(25)?;
-        t.train(&mat_f32(rows, labels.len(), dim)?, ml::ROW_SAMPLE, &labels_mat(labels)?).map_err(cv("DTrees train"))?;
+        t.train(&mat_f32(rows, labels.len(), dim)?, ml::ROW_SAMPLE, &labels_mat(labels)?)
+            .map_err(cv("DTrees train"))?;
         Ok(OpenCvModel { model: CvModel::Tree(t), scaler: None, row: vec![0.0; dim] })
     }
 
@@ -104,10 +109,12 @@ impl OpenCvModel {
         f.set_use_surrogates(false).map_err(cv("RTrees surrogates"))?;
         f.set_active_var_count(0).map_err(cv("RTrees active vars"))?; // 0: √features
         f.set_calculate_var_importance(false).map_err(cv("RTrees importance"))?;
-        f.set_term_criteria(TermCriteria::new(core::TermCriteria_COUNT, 100, 0.0).map_err(cv("TermCriteria"))?).map_err(cv("RTrees criteria"))?;
+        f.set_term_criteria(TermCriteria::new(core::TermCriteria_COUNT, 100, 0.0).map_err(cv("TermCriteria"))?)
+            .map_err(cv("RTrees criteria"))?;
         // RTrees draws its bootstrap samples and split variables from OpenCV's generator
         core::set_rng_seed(seed as i32).map_err(cv("setRNGSeed"))?;
-        f.train(&mat_f32(rows, labels.len(), dim)?, ml::ROW_SAMPLE, &labels_mat(labels)?).map_err(cv("RTrees train"))?;
+        f.train(&mat_f32(rows, labels.len(), dim)?, ml::ROW_SAMPLE, &labels_mat(labels)?)
+            .map_err(cv("RTrees train"))?;
         Ok(OpenCvModel { model: CvModel::Forest(f), scaler: None, row: vec![0.0; dim] })
     }
 
@@ -181,7 +188,14 @@ impl GaussianNb {
                 continue;
             }
             let (m, v) = (&self.mean[c * self.dim..][..self.dim], &self.var[c * self.dim..][..self.dim]);
-            let ll: f64 = x.iter().zip(m).zip(v).map(|((&xi, &mi), &vi)| -0.5 * ((2.0 * std::f64::consts::PI * vi).ln() + (xi as f64 - mi).powi(2) / vi)).sum();
+            let ll: f64 = x
+                .iter()
+                .zip(m)
+                .zip(v)
+                .map(|((&xi, &mi), &vi)| {
+                    -0.5 * ((2.0 * std::f64::consts::PI * vi).ln() + (xi as f64 - mi).powi(2) / vi)
+                })
+                .sum();
             if lp + ll > best.0 {
                 best = (lp + ll, c);
             }
@@ -214,7 +228,9 @@ impl Samme {
         for _ in 0..ADABOOST_ROUNDS {
             wf.iter_mut().zip(&w).for_each(|(f, &v)| *f = v as f32);
             let wm = Mat::new_rows_cols_with_data(n as i32, 1, &wf).map_err(cv("sample weights"))?;
-            let data = TrainData::create(&x, ml::ROW_SAMPLE, &y, &core::no_array(), &core::no_array(), &wm, &core::no_array()).map_err(cv("TrainData::create"))?;
+            let data =
+                TrainData::create(&x, ml::ROW_SAMPLE, &y, &core::no_array(), &core::no_array(), &wm, &core::no_array())
+                    .map_err(cv("TrainData::create"))?;
             let mut t = new_tree(ADABOOST_DEPTH)?;
             t.train_with_data(&data, 0).map_err(cv("SAMME tree train"))?;
             t.predict(&x, &mut out, 0).map_err(cv("SAMME tree predict"))?;

@@ -22,7 +22,13 @@ pub struct ClassifierModel {
 
 /// The vocabulary and MLP trained on every image of `set` (what `tiltcam
 /// classify train` writes; cross-validation trains per fold instead).
-pub fn train_on_all(set: &LabelledSet, kind: FeatureKind, k: usize, mlp: &MlpConfig, progress: &mut dyn Progress) -> Result<(Vocabulary, Mlp, TrainReport)> {
+pub fn train_on_all(
+    set: &LabelledSet,
+    kind: FeatureKind,
+    k: usize,
+    mlp: &MlpConfig,
+    progress: &mut dyn Progress,
+) -> Result<(Vocabulary, Mlp, TrainReport)> {
     progress.start(&format!("vocabulary (K = {k})"), 1);
     let vocabulary = Vocabulary::train(&set.features, k, mlp.seed)?;
     progress.finish();
@@ -70,7 +76,10 @@ impl Classifier {
         model.info.check_camera(camera)?;
         let sift = SiftExtractor::new(model.info.sift, camera.width, camera.height)?;
         let room = capacity(&model.info.sift);
-        let features = ImageFeatures { points: Vec::with_capacity(room), descriptors: Vec::with_capacity(room * super::features::DESCRIPTOR_LEN) };
+        let features = ImageFeatures {
+            points: Vec::with_capacity(room),
+            descriptors: Vec::with_capacity(room * super::features::DESCRIPTOR_LEN),
+        };
         let vector = vec![0.0; model.mlp.inputs()];
         let scratch = model.mlp.scratch();
         Ok(Classifier { sift, features, words: Vec::with_capacity(room), vector, scratch, model })

@@ -36,7 +36,15 @@ pub enum ModelKind {
 
 impl ModelKind {
     /// In the study's table order.
-    pub const ALL: [ModelKind; 7] = [ModelKind::Mlp, ModelKind::Knn, ModelKind::Nb, ModelKind::Dt, ModelKind::Svm, ModelKind::Rf, ModelKind::Adaboost];
+    pub const ALL: [ModelKind; 7] = [
+        ModelKind::Mlp,
+        ModelKind::Knn,
+        ModelKind::Nb,
+        ModelKind::Dt,
+        ModelKind::Svm,
+        ModelKind::Rf,
+        ModelKind::Adaboost,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -73,7 +81,9 @@ impl fmt::Display for ModelKind {
 impl FromStr for ModelKind {
     type Err = ClassifyError;
     fn from_str(s: &str) -> Result<Self> {
-        ModelKind::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| ClassifyError::Invalid(format!("unknown model '{s}' (use mlp, knn, nb, dt, svm, rf, adaboost)")))
+        ModelKind::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            ClassifyError::Invalid(format!("unknown model '{s}' (use mlp, knn, nb, dt, svm, rf, adaboost)"))
+        })
     }
 }
 
@@ -87,7 +97,15 @@ pub enum Trained {
 
 impl Trained {
     /// Train `kind` on `labels.len()` rows of `dim` features.
-    pub fn train(kind: ModelKind, rows: &[f32], dim: usize, labels: &[u32], classes: usize, mlp: &MlpConfig, seed: u64) -> Result<Self> {
+    pub fn train(
+        kind: ModelKind,
+        rows: &[f32],
+        dim: usize,
+        labels: &[u32],
+        classes: usize,
+        mlp: &MlpConfig,
+        seed: u64,
+    ) -> Result<Self> {
         Ok(match kind {
             ModelKind::Mlp => {
                 let (m, _) = train_mlp(rows, dim, labels, classes, &MlpConfig { seed, ..mlp.clone() })?;
@@ -193,8 +211,18 @@ pub fn cross_validate(set: &LabelledSet, plan: &CrossValPlan, progress: &mut dyn
         return Err(ClassifyError::Invalid(format!("a class has {smallest} images: too few for {} folds", plan.folds)));
     }
     let fold_of = stratified_folds(&set.labels, plan.folds, plan.seed);
-    let combos: Vec<(FeatureKind, ModelKind)> = plan.kinds.iter().flat_map(|&f| plan.models.iter().map(move |&m| (f, m))).collect();
-    let mut runs: Vec<Running> = combos.iter().map(|_| Running { predicted: vec![0; n], fold_accuracy: Vec::new(), train_s: 0.0, predict_ns: 0, histogram_ns: 0 }).collect();
+    let combos: Vec<(FeatureKind, ModelKind)> =
+        plan.kinds.iter().flat_map(|&f| plan.models.iter().map(move |&m| (f, m))).collect();
+    let mut runs: Vec<Running> = combos
+        .iter()
+        .map(|_| Running {
+            predicted: vec![0; n],
+            fold_accuracy: Vec::new(),
+            train_s: 0.0,
+            predict_ns: 0,
+            histogram_ns: 0,
+        })
+        .collect();
     let (mut vocabulary_s, mut words_ns) = (0.0, 0u64);
     let mut words: Vec<Vec<u16>> = vec![Vec::new(); n];
     for fold in 0..plan.folds {
@@ -233,7 +261,15 @@ pub fn cross_validate(set: &LabelledSet, plan: &CrossValPlan, progress: &mut dyn
             let train_labels: Vec<u32> = train.iter().map(|&i| set.labels[i]).collect();
             for &model in &plan.models {
                 let t0 = Instant::now();
-                let mut m = Trained::train(model, &train_rows, dim, &train_labels, classes, &plan.mlp, plan.seed.wrapping_add(fold as u64))?;
+                let mut m = Trained::train(
+                    model,
+                    &train_rows,
+                    dim,
+                    &train_labels,
+                    classes,
+                    &plan.mlp,
+                    plan.seed.wrapping_add(fold as u64),
+                )?;
                 let r = &mut runs[c];
                 r.train_s += t0.elapsed().as_secs_f64();
                 let mut right = 0;

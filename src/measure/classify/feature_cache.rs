@@ -45,7 +45,9 @@ pub fn write(path: &Path, key: &CacheKey, features: &[ImageFeatures], sift_ms: &
 /// The cached features when the file holds exactly `key`'s; None when it
 /// does not exist or holds something else.
 pub fn read(path: &Path, key: &CacheKey) -> Result<Option<(Vec<ImageFeatures>, Vec<f64>)>> {
-    let Ok(file) = std::fs::File::open(path) else { return Ok(None) };
+    let Ok(file) = std::fs::File::open(path) else {
+        return Ok(None);
+    };
     let bad = |m: String| ClassifyError::file(path, format!("{m} (remove the file to rebuild it)"));
     let mut r = BufReader::new(file);
     let mut line = String::new();
@@ -70,7 +72,10 @@ pub fn read(path: &Path, key: &CacheKey) -> Result<Option<(Vec<ImageFeatures>, V
         sift_ms.push(f64::from_le_bytes(b8));
         let mut raw = vec![0u8; n * 8];
         r.read_exact(&mut raw).map_err(short)?;
-        let points = raw.chunks_exact(8).map(|c| [f32::from_le_bytes([c[0], c[1], c[2], c[3]]), f32::from_le_bytes([c[4], c[5], c[6], c[7]])]).collect();
+        let points = raw
+            .chunks_exact(8)
+            .map(|c| [f32::from_le_bytes([c[0], c[1], c[2], c[3]]), f32::from_le_bytes([c[4], c[5], c[6], c[7]])])
+            .collect();
         let mut descriptors = vec![0u8; n * DESCRIPTOR_LEN];
         r.read_exact(&mut descriptors).map_err(short)?;
         features.push(ImageFeatures { points, descriptors });

@@ -76,15 +76,29 @@ pub struct SiftExtractor {
 
 impl SiftExtractor {
     pub fn new(config: SiftConfig, width: u32, height: u32) -> Result<Self> {
-        let n = i32::try_from(config.max_keypoints).map_err(|_| ClassifyError::Invalid(format!("max_keypoints {} is too large", config.max_keypoints)))?;
-        let sift = SIFT::create(n, config.octave_layers, config.contrast_threshold, config.edge_threshold, config.sigma).map_err(cv("SIFT::create"))?;
-        let frame = Mat::new_rows_cols_with_default(height as i32, width as i32, core::CV_8UC1, Scalar::all(0.0)).map_err(cv("frame Mat"))?;
+        let n = i32::try_from(config.max_keypoints)
+            .map_err(|_| ClassifyError::Invalid(format!("max_keypoints {} is too large", config.max_keypoints)))?;
+        let sift =
+            SIFT::create(n, config.octave_layers, config.contrast_threshold, config.edge_threshold, config.sigma)
+                .map_err(cv("SIFT::create"))?;
+        let frame = Mat::new_rows_cols_with_default(height as i32, width as i32, core::CV_8UC1, Scalar::all(0.0))
+            .map_err(cv("frame Mat"))?;
         // room for the cap and the ties SIFT keeps at it
         let room = if config.max_keypoints > 0 { config.max_keypoints + 64 } else { 4096 };
         let (mut keypoints, mut positions) = (Vector::new(), Vector::new());
         keypoints.reserve(room);
         positions.reserve(room);
-        Ok(SiftExtractor { sift, config, width: width as usize, height: height as usize, frame, keypoints, positions, all_indexes: Vector::new(), descriptors: Mat::default() })
+        Ok(SiftExtractor {
+            sift,
+            config,
+            width: width as usize,
+            height: height as usize,
+            frame,
+            keypoints,
+            positions,
+            all_indexes: Vector::new(),
+            descriptors: Mat::default(),
+        })
     }
 
     pub fn config(&self) -> &SiftConfig {
@@ -97,11 +111,18 @@ impl SiftExtractor {
     pub fn extract_into(&mut self, gray: &[u8], out: &mut ImageFeatures) -> Result<usize> {
         let n = self.width * self.height;
         if gray.len() < n {
-            return Err(ClassifyError::Invalid(format!("frame of {} bytes, expected {}x{} = {n}", gray.len(), self.width, self.height)));
+            return Err(ClassifyError::Invalid(format!(
+                "frame of {} bytes, expected {}x{} = {n}",
+                gray.len(),
+                self.width,
+                self.height
+            )));
         }
         self.frame.data_bytes_mut().map_err(cv("frame bytes"))?.copy_from_slice(&gray[..n]);
         self.keypoints.clear();
-        self.sift.detect_and_compute(&self.frame, &core::no_array(), &mut self.keypoints, &mut self.descriptors, false).map_err(cv("SIFT detect_and_compute"))?;
+        self.sift
+            .detect_and_compute(&self.frame, &core::no_array(), &mut self.keypoints, &mut self.descriptors, false)
+            .map_err(cv("SIFT detect_and_compute"))?;
         out.points.clear();
         out.descriptors.clear();
         let count = self.keypoints.len();
@@ -110,7 +131,11 @@ impl SiftExtractor {
         }
         let cols = self.descriptors.cols() as usize;
         if cols != DESCRIPTOR_LEN || self.descriptors.rows() as usize != count {
-            return Err(ClassifyError::Invalid(format!("SIFT gave {}x{} descriptors for {count} keypoints", self.descriptors.rows(), cols)));
+            return Err(ClassifyError::Invalid(format!(
+                "SIFT gave {}x{} descriptors for {count} keypoints",
+                self.descriptors.rows(),
+                cols
+            )));
         }
         KeyPoint::convert(&self.keypoints, &mut self.positions, &self.all_indexes).map_err(cv("KeyPoint::convert"))?;
         out.points.extend(self.positions.as_slice().iter().map(|p| [p.x, p.y]));
@@ -135,7 +160,9 @@ pub fn platform_box(camera: &CameraModel, reference: &Reference) -> [f32; 4] {
     const STEPS: usize = 32;
     for i in 0..=STEPS {
         let s = i as f64 / STEPS as f64;
-        for (x, y) in [(x0 + s * (x1 - x0), y0), (x0 + s * (x1 - x0), y1), (x0, y0 + s * (y1 - y0)), (x1, y0 + s * (y1 - y0))] {
+        for (x, y) in
+            [(x0 + s * (x1 - x0), y0), (x0 + s * (x1 - x0), y1), (x0, y0 + s * (y1 - y0)), (x1, y0 + s * (y1 - y0))]
+        {
             let p = r * nalgebra::Vector3::new(x, y, 0.0) + t;
             if let Some(px) = camera.project_distorted(&p) {
                 lo = [lo[0].min(px.x), lo[1].min(px.y)];

@@ -83,6 +83,10 @@ impl Scores {
                 f1_sum += 2.0 * precision * recall / (precision + recall);
             }
         }
-        Scores { accuracy: right as f64 / truth.len().max(1) as f64, macro_f1: if present > 0 { f1_sum / present as f64 } else { 0.0 }, confusion }
+        Scores {
+            accuracy: right as f64 / truth.len().max(1) as f64,
+            macro_f1: if present > 0 { f1_sum / present as f64 } else { 0.0 },
+            confusion,
+        }
     }
 }

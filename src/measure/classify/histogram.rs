@@ -41,7 +41,9 @@ impl FeatureKind {
             "pyramid" => {
                 let g = needs_grid(grid)?;
                 if !g.is_power_of_two() {
-                    return Err(ClassifyError::Invalid(format!("--grid {g}: a pyramid's finest grid is a power of two (1, 2, 4, 8 …)")));
+                    return Err(ClassifyError::Invalid(format!(
+                        "--grid {g}: a pyramid's finest grid is a power of two (1, 2, 4, 8 …)"
+                    )));
                 }
                 Ok(FeatureKind::Pyramid { grid: g })
             }
@@ -121,7 +123,11 @@ impl FromStr for FeatureKind {
     /// `bovw`, `spatial:8`, `pyramid:8` (the kind and its grid in one word).
     fn from_str(s: &str) -> Result<Self> {
         match s.split_once(':') {
-            Some((name, g)) => FeatureKind::new(name, g.parse().map_err(|_| ClassifyError::Invalid(format!("'{s}': the grid after ':' is a whole number")))?),
+            Some((name, g)) => FeatureKind::new(
+                name,
+                g.parse()
+                    .map_err(|_| ClassifyError::Invalid(format!("'{s}': the grid after ':' is a whole number")))?,
+            ),
             None => FeatureKind::new(s, 0),
         }
     }

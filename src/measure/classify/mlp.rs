@@ -39,14 +39,29 @@ impl Mlp {
             return Err(ClassifyError::Invalid("an MLP has at least one layer".into()));
         }
         if scaler.dim() != layers[0].inputs {
-            return Err(ClassifyError::Invalid(format!("the standardisation has {} features, the first layer {} inputs", scaler.dim(), layers[0].inputs)));
+            return Err(ClassifyError::Invalid(format!(
+                "the standardisation has {} features, the first layer {} inputs",
+                scaler.dim(),
+                layers[0].inputs
+            )));
         }
         for (i, l) in layers.iter().enumerate() {
             if l.weight.len() != l.inputs * l.outputs || l.bias.len() != l.outputs {
-                return Err(ClassifyError::Invalid(format!("layer {i}: {} weights and {} biases for {}x{}", l.weight.len(), l.bias.len(), l.outputs, l.inputs)));
+                return Err(ClassifyError::Invalid(format!(
+                    "layer {i}: {} weights and {} biases for {}x{}",
+                    l.weight.len(),
+                    l.bias.len(),
+                    l.outputs,
+                    l.inputs
+                )));
             }
             if i > 0 && layers[i - 1].outputs != l.inputs {
-                return Err(ClassifyError::Invalid(format!("layer {i} takes {} inputs but layer {} gives {}", l.inputs, i - 1, layers[i - 1].outputs)));
+                return Err(ClassifyError::Invalid(format!(
+                    "layer {i} takes {} inputs but layer {} gives {}",
+                    l.inputs,
+                    i - 1,
+                    layers[i - 1].outputs
+                )));
             }
         }
         Ok(Mlp { scaler, layers })

@@ -43,7 +43,16 @@ pub struct MlpConfig {
 
 impl Default for MlpConfig {
     fn default() -> Self {
-        MlpConfig { hidden: vec![140, 280, 540], l2: 1e-4, learning_rate: 1e-3, batch_size: 200, max_epochs: 200, patience: 10, validation_fraction: 0.1, seed: 1 }
+        MlpConfig {
+            hidden: vec![140, 280, 540],
+            l2: 1e-4,
+            learning_rate: 1e-3,
+            batch_size: 200,
+            max_epochs: 200,
+            patience: 10,
+            validation_fraction: 0.1,
+            seed: 1,
+        }
     }
 }
 
@@ -125,7 +134,12 @@ impl Network {
     }
 
     fn snapshot(&self) -> Vec<Tensor> {
-        self.weights.iter().chain(&self.biases).map(|v| v.as_tensor().copy()).collect::<std::result::Result<_, _>>().expect("a copy of a CPU tensor")
+        self.weights
+            .iter()
+            .chain(&self.biases)
+            .map(|v| v.as_tensor().copy())
+            .collect::<std::result::Result<_, _>>()
+            .expect("a copy of a CPU tensor")
     }
 
     fn restore(&self, saved: &[Tensor]) -> Result<()> {
@@ -139,7 +153,13 @@ impl Network {
 /// Train on `rows` (`labels.len()` rows of `dim` features, unstandardised)
 /// for `classes` classes. The standardisation is fitted on these rows and
 /// becomes part of the returned network.
-pub fn train_mlp(rows: &[f32], dim: usize, labels: &[u32], classes: usize, cfg: &MlpConfig) -> Result<(Mlp, TrainReport)> {
+pub fn train_mlp(
+    rows: &[f32],
+    dim: usize,
+    labels: &[u32],
+    classes: usize,
+    cfg: &MlpConfig,
+) -> Result<(Mlp, TrainReport)> {
     let n = labels.len();
     if n == 0 || rows.len() != n * dim {
         return Err(ClassifyError::Invalid(format!("{} feature values for {n} rows of {dim}", rows.len())));
@@ -163,14 +183,20 @@ pub fn train_mlp(rows: &[f32], dim: usize, labels: &[u32], classes: usize, cfg: 
     let (x_train, y_train) = gather(&train_idx)?;
     let val = if val_idx.is_empty() { None } else { Some(gather(&val_idx)?) };
 
-    let widths: Vec<usize> = std::iter::once(dim).chain(cfg.hidden.iter().copied()).chain(std::iter::once(classes)).collect();
+    let widths: Vec<usize> =
+        std::iter::once(dim).chain(cfg.hidden.iter().copied()).chain(std::iter::once(classes)).collect();
     let net = Network::init(&widths, DType::F32, &mut rng)?;
     let params = ParamsAdamW { lr: cfg.learning_rate, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 };
     let mut opt = AdamW::new(net.vars(), params)?;
 
     let batch = cfg.batch_size.clamp(1, train_idx.len());
     let mut order: Vec<u32> = (0..train_idx.len() as u32).collect();
-    let mut report = TrainReport { best_validation_loss: f64::NAN, training_rows: train_idx.len(), validation_rows: val_idx.len(), ..TrainReport::default() };
+    let mut report = TrainReport {
+        best_validation_loss: f64::NAN,
+        training_rows: train_idx.len(),
+        validation_rows: val_idx.len(),
+        ..TrainReport::default()
+    };
     let mut best: Option<(f64, Vec<Tensor>)> = None;
     let mut since_best = 0;
     for epoch in 1..=cfg.max_epochs.max(1) {
@@ -186,7 +212,9 @@ pub fn train_mlp(rows: &[f32], dim: usize, labels: &[u32], classes: usize, cfg: 
         report.epochs = epoch;
         report.final_training_loss = sum / seen as f64;
         if !report.final_training_loss.is_finite() {
-            return Err(ClassifyError::Invalid(format!("the training loss diverged (epoch {epoch}): lower the learning rate")));
+            return Err(ClassifyError::Invalid(format!(
+                "the training loss diverged (epoch {epoch}): lower the learning rate"
+            )));
         }
         let Some((xv, yv)) = &val else {
             report.best_epoch = epoch;

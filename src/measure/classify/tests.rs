@@ -35,7 +35,8 @@ fn stratified_folds_balance_every_class_and_repeat_with_the_seed() {
     assert_eq!(f, stratified_folds(&labels, 3, 9));
     assert_ne!(f, stratified_folds(&labels, 3, 10));
     for c in 0..5u32 {
-        let per: Vec<usize> = (0..3).map(|k| labels.iter().zip(&f).filter(|(&l, &fk)| l == c && fk == k).count()).collect();
+        let per: Vec<usize> =
+            (0..3).map(|k| labels.iter().zip(&f).filter(|(&l, &fk)| l == c && fk == k).count()).collect();
         assert!(per.iter().max().unwrap() - per.iter().min().unwrap() <= 1, "class {c}: {per:?}");
     }
 }
@@ -86,9 +87,13 @@ fn the_gradient_of_the_training_loss_matches_finite_differences() {
     // nonzero biases, so their gradients are tested off the origin too
     for b in &net.biases {
         let n = b.as_tensor().dims1().unwrap();
-        b.set(&Tensor::from_vec((0..n).map(|_| rng.gen_range(-0.3..0.3)).collect::<Vec<f64>>(), n, &Device::Cpu).unwrap()).unwrap();
+        b.set(
+            &Tensor::from_vec((0..n).map(|_| rng.gen_range(-0.3..0.3)).collect::<Vec<f64>>(), n, &Device::Cpu).unwrap(),
+        )
+        .unwrap();
     }
-    let x = Tensor::from_vec((0..8 * 4).map(|_| rng.gen_range(-1.0..1.0)).collect::<Vec<f64>>(), (8, 4), &Device::Cpu).unwrap();
+    let x = Tensor::from_vec((0..8 * 4).map(|_| rng.gen_range(-1.0..1.0)).collect::<Vec<f64>>(), (8, 4), &Device::Cpu)
+        .unwrap();
     let y = Tensor::from_vec(vec![0u32, 1, 2, 0, 1, 2, 2, 1], 8, &Device::Cpu).unwrap();
     let l2 = 0.05;
     let loss = net.loss(&x, &y, l2).unwrap();
@@ -176,7 +181,15 @@ fn every_model_learns_separable_blobs() {
 fn rendered_set(per: usize) -> (CameraModel, Reference, Vec<Vec<u8>>, Vec<u32>, Vec<String>) {
     let c = CameraModel::study();
     let s = 0.5;
-    let camera = CameraModel { width: 352, height: 198, fx: c.fx * s, fy: c.fy * s, cx: (c.cx + 0.5) * s - 0.5, cy: (c.cy + 0.5) * s - 0.5, dist: c.dist };
+    let camera = CameraModel {
+        width: 352,
+        height: 198,
+        fx: c.fx * s,
+        fy: c.fy * s,
+        cx: (c.cx + 0.5) * s - 0.5,
+        cy: (c.cy + 0.5) * s - 0.5,
+        dist: c.dist,
+    };
     let scene = SceneConfig::default();
     let r = Renderer::new(&camera, &scene);
     let classes: Vec<String> = ["0", "x+8", "y+8"].iter().map(|s| s.to_string()).collect();
@@ -186,19 +199,39 @@ fn rendered_set(per: usize) -> (CameraModel, Reference, Vec<Vec<u8>>, Vec<u32>, 
         let (tx, ty) = class_tilt(name).unwrap();
         for i in 0..per {
             let tilt = Tilt { tilt_x_deg: tx, tilt_y_deg: ty, yaw_deg: rng.gen_range(-0.5..0.5) };
-            let p = FrameParams { tilt, gain: rng.gen_range(0.9..1.1), offset: rng.gen_range(-5.0..5.0), noise_sigma: 2.0, noise_seed: frame_seed(9, (ci * per + i) as u64) };
+            let p = FrameParams {
+                tilt,
+                gain: rng.gen_range(0.9..1.1),
+                offset: rng.gen_range(-5.0..5.0),
+                noise_sigma: 2.0,
+                noise_seed: frame_seed(9, (ci * per + i) as u64),
+            };
             let mut img = vec![0u8; (camera.width * camera.height) as usize];
             r.render(&p, &mut img);
             images.push(img);
             labels.push(ci as u32);
         }
     }
-    let reference = Reference { image: "images/reference.png".into(), plane_rvec: scene.plane_rvec, plane_tvec: scene.plane_tvec, pivot: scene.pivot, platform_extent: Some(scene.platform_extent) };
+    let reference = Reference {
+        image: "images/reference.png".into(),
+        plane_rvec: scene.plane_rvec,
+        plane_tvec: scene.plane_tvec,
+        pivot: scene.pivot,
+        platform_extent: Some(scene.platform_extent),
+    };
     (camera, reference, images, labels, classes)
 }
 
-fn labelled(camera: &CameraModel, reference: &Reference, images: &[Vec<u8>], labels: Vec<u32>, classes: Vec<String>) -> LabelledSet {
-    let mut sift = SiftExtractor::new(SiftConfig { max_keypoints: 300, ..SiftConfig::default() }, camera.width, camera.height).unwrap();
+fn labelled(
+    camera: &CameraModel,
+    reference: &Reference,
+    images: &[Vec<u8>],
+    labels: Vec<u32>,
+    classes: Vec<String>,
+) -> LabelledSet {
+    let mut sift =
+        SiftExtractor::new(SiftConfig { max_keypoints: 300, ..SiftConfig::default() }, camera.width, camera.height)
+            .unwrap();
     let features: Vec<ImageFeatures> = images
         .iter()
         .map(|img| {
@@ -216,16 +249,35 @@ fn a_small_rendered_set_classifies_above_chance_and_the_model_round_trips() {
     crate::rt::opencv::single_threaded().unwrap();
     let (camera, reference, images, labels, classes) = rendered_set(6);
     let b = platform_box(&camera, &reference);
-    assert!(b[0] >= 0.0 && b[2] <= camera.width as f32 && b[2] - b[0] > 50.0 && b[3] - b[1] > 50.0, "platform box {b:?}");
+    assert!(
+        b[0] >= 0.0 && b[2] <= camera.width as f32 && b[2] - b[0] > 50.0 && b[3] - b[1] > 50.0,
+        "platform box {b:?}"
+    );
     let set = labelled(&camera, &reference, &images, labels.clone(), classes.clone());
-    assert!(set.features.iter().all(|f| f.len() > 50 && f.len() <= 300 + 64), "keypoints {:?}", set.features.iter().map(|f| f.len()).collect::<Vec<_>>());
+    assert!(
+        set.features.iter().all(|f| f.len() > 50 && f.len() <= 300 + 64),
+        "keypoints {:?}",
+        set.features.iter().map(|f| f.len()).collect::<Vec<_>>()
+    );
 
-    let plan = CrossValPlan { kinds: vec![FeatureKind::Spatial { grid: 4 }], k: 20, folds: 3, models: vec![ModelKind::Mlp, ModelKind::Rf], seed: 1, mlp: small_mlp(1) };
+    let plan = CrossValPlan {
+        kinds: vec![FeatureKind::Spatial { grid: 4 }],
+        k: 20,
+        folds: 3,
+        models: vec![ModelKind::Mlp, ModelKind::Rf],
+        seed: 1,
+        mlp: small_mlp(1),
+    };
     let report = cross_validate(&set, &plan, &mut NoProgress).unwrap();
     assert_eq!(report.results.len(), 2);
     for r in &report.results {
         assert_eq!(r.scores.confusion.iter().flatten().sum::<u32>() as usize, images.len());
-        assert!(r.scores.accuracy > 0.6, "{} on a separable rendered set: {:.2} (chance 0.33)", r.model, r.scores.accuracy);
+        assert!(
+            r.scores.accuracy > 0.6,
+            "{} on a separable rendered set: {:.2} (chance 0.33)",
+            r.model,
+            r.scores.accuracy
+        );
     }
 
     // train on all of it, write, read back, and classify frames with the Classifier
@@ -239,7 +291,12 @@ fn a_small_rendered_set_classifies_above_chance_and_the_model_round_trips() {
         sift: SiftConfig { max_keypoints: 300, ..SiftConfig::default() },
         platform_box_px: set.platform_box,
         mlp: MlpInfo { widths: mlp.widths(), config: small_mlp(1), report },
-        dataset: DatasetIdentity { path: "rendered in a test".into(), images: images.len(), truth_sha256: None, reference_image_sha256: "0".repeat(64) },
+        dataset: DatasetIdentity {
+            path: "rendered in a test".into(),
+            images: images.len(),
+            truth_sha256: None,
+            reference_image_sha256: "0".repeat(64),
+        },
         camera: CameraIdentity { model: camera, camera_yaml_sha256: "0".repeat(64) },
         trained_by: "the tests".into(),
     };

@@ -28,7 +28,10 @@ pub struct Vocabulary {
 impl Vocabulary {
     pub fn from_centres(centres: Vec<f32>) -> Result<Self> {
         if centres.is_empty() || centres.len() % DESCRIPTOR_LEN != 0 {
-            return Err(ClassifyError::Invalid(format!("a vocabulary is K x {DESCRIPTOR_LEN} floats, got {}", centres.len())));
+            return Err(ClassifyError::Invalid(format!(
+                "a vocabulary is K x {DESCRIPTOR_LEN} floats, got {}",
+                centres.len()
+            )));
         }
         let norms = centres.chunks_exact(DESCRIPTOR_LEN).map(|c| c.iter().map(|v| v * v).sum()).collect();
         Ok(Vocabulary { centres, norms })
@@ -44,9 +47,13 @@ impl Vocabulary {
     /// words.
     pub fn train<'a>(images: impl IntoIterator<Item = &'a ImageFeatures>, k: usize, seed: u64) -> Result<Self> {
         let images: Vec<&ImageFeatures> = images.into_iter().collect();
-        let mut all: Vec<(u32, u32)> = images.iter().enumerate().flat_map(|(i, f)| (0..f.len() as u32).map(move |j| (i as u32, j))).collect();
+        let mut all: Vec<(u32, u32)> =
+            images.iter().enumerate().flat_map(|(i, f)| (0..f.len() as u32).map(move |j| (i as u32, j))).collect();
         if all.len() < k {
-            return Err(ClassifyError::Invalid(format!("{} descriptors in the training images: too few for {k} visual words", all.len())));
+            return Err(ClassifyError::Invalid(format!(
+                "{} descriptors in the training images: too few for {k} visual words",
+                all.len()
+            )));
         }
         let mut rng = SmallRng::seed_from_u64(seed);
         if all.len() > VOCABULARY_SAMPLES {
@@ -54,7 +61,13 @@ impl Vocabulary {
             all.truncate(VOCABULARY_SAMPLES);
             all.sort_unstable();
         }
-        let mut data = Mat::new_rows_cols_with_default(all.len() as i32, DESCRIPTOR_LEN as i32, core::CV_32FC1, core::Scalar::all(0.0)).map_err(cv("K-means data"))?;
+        let mut data = Mat::new_rows_cols_with_default(
+            all.len() as i32,
+            DESCRIPTOR_LEN as i32,
+            core::CV_32FC1,
+            core::Scalar::all(0.0),
+        )
+        .map_err(cv("K-means data"))?;
         {
             let d: &mut [f32] = data.data_typed_mut().map_err(cv("K-means data"))?;
             for (row, &(i, j)) in d.chunks_exact_mut(DESCRIPTOR_LEN).zip(&all) {
@@ -66,8 +79,10 @@ impl Vocabulary {
         core::set_rng_seed(seed as i32).map_err(cv("setRNGSeed"))?;
         let mut labels = Mat::default();
         let mut centres = Mat::default();
-        let criteria = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, KMEANS_ITERATIONS, 1e-3).map_err(cv("TermCriteria"))?;
-        core::kmeans(&data, k as i32, &mut labels, criteria, 1, core::KMEANS_PP_CENTERS, &mut centres).map_err(cv("kmeans"))?;
+        let criteria = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, KMEANS_ITERATIONS, 1e-3)
+            .map_err(cv("TermCriteria"))?;
+        core::kmeans(&data, k as i32, &mut labels, criteria, 1, core::KMEANS_PP_CENTERS, &mut centres)
+            .map_err(cv("kmeans"))?;
         let c: &[f32] = centres.data_typed().map_err(cv("K-means centres"))?;
         Vocabulary::from_centres(c.to_vec())
     }
