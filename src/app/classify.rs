@@ -282,6 +282,12 @@ fn command_line() -> String {
 }
 
 pub fn classify_command(a: &ClassifyArgs) -> Result<ExitCode> {
+    // candle hands every tensor op to rayon's pool: on a loaded 2-core machine
+    // the hand-offs, not the arithmetic, then take the time. One thread
+    // unless asked otherwise; set before any thread exists.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
     match &a.command {
         ClassifyCommand::Train { common, out, k, features, grid, model } => {
             train(common, out, *k, &FeatureKind::new(features, *grid)?, model)

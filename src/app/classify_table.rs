@@ -103,7 +103,7 @@ pub fn eval_markdown(
     grid_table(&mut s, r, |x| format!("{:.2} / {:.0} / {:.1}", x.train_s, x.predict_us, x.predict_with_features_ms));
     let _ = writeln!(
         s,
-        "\nPer image: {:.0} SIFT keypoints, SIFT {:.1} ms CPU, visual words {:.2} ms CPU; K-means {:.2} s per fold. One thread for OpenCV; the MLP trains on candle's CPU threads.",
+        "\nPer image: {:.0} SIFT keypoints, SIFT {:.1} ms CPU, visual words {:.2} ms CPU; K-means {:.2} s per fold. One thread for OpenCV and for candle (RAYON_NUM_THREADS, default 1).",
         r.keypoints_per_image, r.sift_ms_per_image, r.words_ms_per_image, r.vocabulary_s
     );
     if let Some(best) = r.results.iter().max_by(|a, b| a.scores.accuracy.total_cmp(&b.scores.accuracy)) {
