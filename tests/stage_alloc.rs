@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tiltcam::app::config::AppConfig;
-use tiltcam::stages::messages::{STAGE_COUNT, STAGE_NAMES};
+use tiltcam::messages::{StageId, STAGE_COUNT};
 
 static COUNTS: [AtomicU64; STAGE_COUNT] = [const { AtomicU64::new(0) }; STAGE_COUNT];
 /// The largest block each stage asked for, from the moment `WATCH_SIZES` is set.
@@ -40,7 +40,7 @@ fn stage_of_this_thread() -> Option<usize> {
     }
     let len = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
     let name = &buf[..len];
-    STAGE_NAMES.iter().position(|s| s.as_bytes() == name)
+    StageId::ALL.iter().position(|s| s.name().as_bytes() == name)
 }
 
 fn note(size: usize) {
@@ -95,7 +95,9 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     // the stages' first use of the new state happen here, not in the window).
     std::thread::sleep(Duration::from_secs(2));
     let ctl = running.references().clone();
-    let job = std::thread::spawn(move || tiltcam::app::rereference::run(tiltcam::app::rereference::Request::Teach, &ctl, None, Default::default()));
+    let job = std::thread::spawn(move || {
+        tiltcam::app::rereference::run(tiltcam::app::rereference::Request::Teach, &ctl, None, Default::default())
+    });
     job.join().unwrap().expect("the re-reference of the warm-up");
     std::thread::sleep(Duration::from_secs(2));
 
@@ -106,24 +108,38 @@ fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     let report = running.join().unwrap();
 
     let frames = frames_after.captured - frames_before.captured;
-    let keyframes: u64 = report.stages.iter().find(|r| r.stage == 0).map(|r| r.frames_by_kind[0]).unwrap_or(0);
+    let keyframes: u64 =
+        report.stages.iter().find(|r| r.stage == StageId::Capture).map(|r| r.frames_by_kind[0]).unwrap_or(0);
     eprintln!("window: {frames} frames ({keyframes} keyframes over the whole run); {frames_after:?}");
     assert!(frames >= 60, "only {frames} frames in the 4 s window: the pipeline did not run");
     assert!(keyframes >= 4, "the window must see keyframes as well as tracked frames");
     let mut per_stage = Vec::new();
     for s in 0..STAGE_COUNT {
-        per_stage.push(format!("{} {} (largest {} B)", STAGE_NAMES[s], after[s] - before[s], LARGEST[s].load(Ordering::Relaxed)));
+        per_stage.push(format!(
+            "{} {} (largest {} B)",
+            StageId::ALL[s].name(),
+            after[s] - before[s],
+            LARGEST[s].load(Ordering::Relaxed)
+        ));
     }
     eprintln!("allocations in the window: {}", per_stage.join(", "));
     // The counter counts stage threads at all (their start-up allocates: ports, buffers).
-    assert!(before.iter().sum::<u64>() > 0, "the allocator saw no stage thread: are they named as STAGE_NAMES?");
+    assert!(before.iter().sum::<u64>() > 0, "the allocator saw no stage thread: are they named as StageId::name?");
     // At most one per frame (each stage loans at most one sample per frame:
     // its output or a drop marker), a few frames' slack at the window's edges.
     for s in 0..STAGE_COUNT {
         let n = after[s] - before[s];
-        assert!(n <= frames + 3, "the {} stage allocated {n} times in {frames} frames: more than iceoryx2's one per loaned sample", STAGE_NAMES[s]);
+        assert!(
+            n <= frames + 3,
+            "the {} stage allocated {n} times in {frames} frames: more than iceoryx2's one per loaned sample",
+            StageId::ALL[s].name()
+        );
         let largest = LARGEST[s].load(Ordering::Relaxed);
-        assert!(largest <= 16 * 1024, "the {} stage allocated a block of {largest} bytes: larger than iceoryx2's per-loan Rc (~14 KB)", STAGE_NAMES[s]);
+        assert!(
+            largest <= 16 * 1024,
+            "the {} stage allocated a block of {largest} bytes: larger than iceoryx2's per-loan Rc (~14 KB)",
+            StageId::ALL[s].name()
+        );
     }
     // The stages that send on every frame do allocate (iceoryx2's loan): if this
     // fails, iceoryx2 stopped allocating per loan — update this test and the README.

@@ -5,7 +5,7 @@
 //! tables and files.
 
 use crate::app::config::AppConfig;
-use crate::app::eval::dataset_reference;
+use crate::app::eval::{evaluate, Method};
 use crate::dataset::{Dataset, PngLoader};
 use crate::measure::classify::classifier::{train_on_all, ClassifierModel};
 use crate::measure::classify::crossval::{cross_validate, CrossValPlan, CrossValReport, LabelledSet, ModelKind};
@@ -16,14 +16,13 @@ use crate::measure::classify::mlp_train::MlpConfig;
 use crate::measure::classify::model_file::{self, MlpInfo, ModelInfo, FORMAT};
 use crate::measure::classify::{nearest_class, Progress};
 use crate::rt::thread::current_thread_cpu_time_ns;
-use crate::stages::chain::Chain;
+use crate::telemetry::per_image::PerImage;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(Debug, Clone, clap::Args)]
@@ -371,44 +370,53 @@ fn train(common: &FeatureArgs, out: &Path, k: usize, kind: &FeatureKind, model: 
 #[derive(Debug, Clone, Serialize)]
 pub struct GeometricClasses {
     pub images: usize,
-    /// Measured, and nearest to the image's own class.
+    /// Measured valid, and the class nearest to the measurement is the image's own.
     pub right: usize,
     /// Measured valid.
     pub valid: usize,
+    /// `right / images`: an image measured invalid counts as wrong.
     pub accuracy: f64,
-    /// CPU ms per image (one thread, decode excluded), median.
+    /// CPU ms per image (one thread, decode excluded), median, as `tiltcam eval` reports it.
     pub time_ms_median: f64,
 }
 
+/// Run `tiltcam eval`'s own measurement (`eval::evaluate`, tiltcam's PnP
+/// chain with demo.toml's settings) over the dataset, and score the class
+/// nearest to each valid measured tilt.
 fn geometric(ds: &Dataset, set: &LabelledSet, progress: &mut dyn Progress) -> Result<GeometricClasses> {
+    progress.start("geometric method (tiltcam eval's chain)", 1);
     let vision = AppConfig::parse(crate::app::DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?.vision();
-    let reference = Arc::new(dataset_reference(ds, &vision)?);
-    let mut chain = Chain::new(&ds.camera, reference, &vision)?;
-    let mut img = vec![0u8; ds.frame_len()];
-    let mut loader = PngLoader::new();
-    let (mut right, mut valid) = (0, 0);
-    let mut times = Vec::with_capacity(ds.len());
-    progress.start("geometric method (tiltcam eval's chain)", ds.len() as u64);
-    for (i, e) in ds.iter().enumerate() {
-        loader.load_gray(&e.path, &mut img)?;
-        let c0 = current_thread_cpu_time_ns();
-        let o = chain.measure(&img, i as u64)?.outcome;
-        times.push((current_thread_cpu_time_ns() - c0) as f64 / 1e6);
-        if o.valid {
-            valid += 1;
-            right += (nearest_class(&set.classes, o.tilt_x_deg, o.tilt_y_deg) == Some(set.labels[i] as usize)) as usize;
-        }
-        progress.advance(1);
-    }
+    let report = evaluate(&ds.dir, &vision, Method::Pnp, true)?;
     progress.finish();
-    times.sort_by(f64::total_cmp);
-    Ok(GeometricClasses {
-        images: ds.len(),
+    if report.per_image.len() != set.labels.len() {
+        bail!(
+            "{}: tiltcam eval measured {} images, the classifier read {}",
+            ds.dir.display(),
+            report.per_image.len(),
+            set.labels.len()
+        );
+    }
+    Ok(score_geometric(&report.per_image, &set.classes, &set.labels, report.time_ms.median))
+}
+
+/// The class accuracy of per-image measurements (dataset order, as `tiltcam
+/// eval --per-image` writes them) against each image's class.
+pub fn score_geometric(rows: &[PerImage], classes: &[String], labels: &[u32], time_ms_median: f64) -> GeometricClasses {
+    let (mut right, mut valid) = (0, 0);
+    for (row, &label) in rows.iter().zip(labels) {
+        let Some([x, y]) = row.measured_deg.filter(|_| row.valid) else {
+            continue;
+        };
+        valid += 1;
+        right += (nearest_class(classes, x, y) == Some(label as usize)) as usize;
+    }
+    GeometricClasses {
+        images: rows.len(),
         right,
         valid,
-        accuracy: right as f64 / ds.len().max(1) as f64,
-        time_ms_median: times[times.len() / 2],
-    })
+        accuracy: right as f64 / rows.len().max(1) as f64,
+        time_ms_median,
+    }
 }
 
 #[derive(Serialize)]

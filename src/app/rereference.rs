@@ -11,12 +11,12 @@
 //! is put back. On success the new reference is written to `[reference]
 //! file` (the previous file kept as `.prev`), so a restart keeps the new level.
 
+use crate::measure::orb::OrbExtractor;
 use crate::pipeline::ReferenceControl;
-use crate::reference::file::{write_keyframe, KeyframeFile, OrbSettings};
+use crate::reference::file::{write_keyframe, KeyframeFile};
 use crate::reference::live::SnapshotPose;
 use crate::reference::teach::check_texture;
 use crate::reference::{PlanePose, ReferenceKeyframe};
-use crate::stages::orb::OrbExtractor;
 use anyhow::{anyhow, bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -24,7 +24,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-const NOTHING_TO_RELOAD: &str = "nothing to reload: this appliance has no [reference] file (the synthetic cell's reference is made at start)";
+const NOTHING_TO_RELOAD: &str =
+    "nothing to reload: this appliance has no [reference] file (the synthetic cell's reference is made at start)";
 
 /// What to re-reference from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -54,9 +55,16 @@ pub struct Outcome {
 impl Outcome {
     /// One line for the log and `tiltcam ctl`.
     pub fn describe(&self) -> String {
-        let mut s = format!("reference epoch {}: {} platform features, spread {:.0} %", self.epoch, self.features, self.spread * 100.0);
+        let mut s = format!(
+            "reference epoch {}: {} platform features, spread {:.0} %",
+            self.epoch,
+            self.features,
+            self.spread * 100.0
+        );
         if let (Some(seq), Some((x, y))) = (self.keyframe_seq, self.previous_tilt) {
-            s += &format!(", taught from keyframe {seq}, which the previous level measured at tilt x {x:+.4}° y {y:+.4}° (now 0)");
+            s += &format!(
+                ", taught from keyframe {seq}, which the previous level measured at tilt x {x:+.4}° y {y:+.4}° (now 0)"
+            );
         }
         match &self.saved {
             Some(p) => s += &format!(", saved to {}", p.display()),
@@ -90,7 +98,12 @@ pub struct Job {
 }
 
 impl Job {
-    pub fn start(request: Request, ctl: Arc<ReferenceControl>, file: Option<PathBuf>, timeouts: Timeouts) -> Result<Job> {
+    pub fn start(
+        request: Request,
+        ctl: Arc<ReferenceControl>,
+        file: Option<PathBuf>,
+        timeouts: Timeouts,
+    ) -> Result<Job> {
         let handle = std::thread::Builder::new()
             .name("re-reference".into())
             .spawn(move || run(request, &ctl, file.as_deref(), timeouts))
@@ -130,8 +143,14 @@ pub fn run(request: Request, ctl: &ReferenceControl, file: Option<&Path>, timeou
     let new = Arc::new(new);
     let epoch = ctl.install(new.clone())?;
     if !wait_measured(ctl, epoch, timeouts.first_valid) {
-        let back = ctl.install(previous.clone()).map(|e| format!("the previous reference is back (epoch {e})")).unwrap_or_else(|e| format!("putting the previous reference back failed too: {e}"));
-        bail!("no valid measurement against the new reference within {:.1} s: {back}", timeouts.first_valid.as_secs_f64());
+        let back = ctl
+            .install(previous.clone())
+            .map(|e| format!("the previous reference is back (epoch {e})"))
+            .unwrap_or_else(|e| format!("putting the previous reference back failed too: {e}"));
+        bail!(
+            "no valid measurement against the new reference within {:.1} s: {back}",
+            timeouts.first_valid.as_secs_f64()
+        );
     }
     ctl.collect_retired();
     let saved = match (request, file) {
@@ -160,11 +179,11 @@ fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPos
     let sh = ctl.shared();
     let mut last = String::from("no keyframe came");
     for _ in 0..t.attempts.max(1) {
-        sh.snapshot.request();
-        sh.force_keyframe.store(true, Ordering::Release);
+        sh.handoffs.snapshot.request();
+        sh.control.force_keyframe();
         let until = Instant::now() + t.snapshot;
         let got = loop {
-            if let Some(s) = sh.snapshot.take() {
+            if let Some(s) = sh.handoffs.snapshot.take() {
                 break Some(s);
             }
             if Instant::now() >= until || sh.should_stop() {
@@ -176,7 +195,7 @@ fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPos
             Some((img, sp)) if sp.pose.is_some() => return Ok((img, sp)),
             Some((_, sp)) => last = format!("keyframe {} was not measured validly", sp.seq),
             None => {
-                sh.snapshot.cancel();
+                sh.handoffs.snapshot.cancel();
                 last = format!("no keyframe was measured within {:.1} s", t.snapshot.as_secs_f64());
             }
         }
@@ -188,30 +207,44 @@ fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPos
 /// new level; the keyframe's features, back-projected through it, are the
 /// new reference features (in the platform's own frame, as before: the
 /// platform extent and pivot carry over).
-pub fn teach(ctl: &ReferenceControl, previous: &ReferenceKeyframe, image: &[u8], sp: &SnapshotPose) -> Result<ReferenceKeyframe> {
+pub fn teach(
+    ctl: &ReferenceControl,
+    previous: &ReferenceKeyframe,
+    image: &[u8],
+    sp: &SnapshotPose,
+) -> Result<ReferenceKeyframe> {
     let pose = sp.pose.ok_or_else(|| anyhow!("keyframe {} has no valid pose", sp.seq))?;
-    let plane = PlanePose { r_ref: pose.rot, t_ref: pose.t, pivot: previous.plane.pivot, extent: previous.plane.extent };
+    let plane =
+        PlanePose { r_ref: pose.rot, t_ref: pose.t, pivot: previous.plane.pivot, extent: previous.plane.extent };
     let cam = ctl.camera();
     if !ctl.vision().orb.sensor_frames {
         let mut orb = OrbExtractor::for_reference(&ctl.vision().orb)?;
-        return ReferenceKeyframe::build(image, cam.width, cam.height, &cam.intrinsics(), plane, &mut orb);
+        return crate::measure::reference::from_undistorted(
+            image,
+            cam.width,
+            cam.height,
+            &cam.intrinsics(),
+            plane,
+            &mut orb,
+        );
     }
     // Keyframes on sensor frames: the snapshot is the sensor image, rectified
     // here (off the stage threads) as commissioning does; the sensor image
     // stays with the reference (what tracking on sensor frames follows).
-    crate::stages::chain::build_reference(cam, image, plane, &ctl.vision().orb).context("building the reference from the keyframe to teach from")
+    crate::measure::reference::build_reference(cam, image, plane, &ctl.vision().orb)
+        .context("building the reference from the keyframe to teach from")
 }
 
 /// Has a valid measurement against `epoch` come out within `timeout`?
 fn wait_measured(ctl: &ReferenceControl, epoch: u32, timeout: Duration) -> bool {
     let until = Instant::now() + timeout;
     while Instant::now() < until && !ctl.shared().should_stop() {
-        if ctl.shared().measured_epoch.load(Ordering::Acquire) >= epoch {
+        if ctl.shared().control.measured_epoch.load(Ordering::Acquire) >= epoch {
             return true;
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    ctl.shared().measured_epoch.load(Ordering::Acquire) >= epoch
+    ctl.shared().control.measured_epoch.load(Ordering::Acquire) >= epoch
 }
 
 /// Write the taught reference over `path`, keeping the previous file as `<path>.prev`.
@@ -222,7 +255,7 @@ fn save(path: &Path, ctl: &ReferenceControl, kf: &ReferenceKeyframe, taught: Opt
     };
     let f = KeyframeFile {
         camera: *ctl.camera(),
-        orb: OrbSettings::of(&ctl.vision().orb),
+        orb: ctl.vision().orb.settings(),
         created: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
         note,
         keyframe: kf.clone(),
@@ -268,7 +301,11 @@ pub struct Desk {
 }
 
 impl Desk {
-    pub fn new(ctl: Arc<ReferenceControl>, writer: Arc<crate::plc::client::WriterShared>, file: Option<PathBuf>) -> Self {
+    pub fn new(
+        ctl: Arc<ReferenceControl>,
+        writer: Arc<crate::plc::client::WriterShared>,
+        file: Option<PathBuf>,
+    ) -> Self {
         Desk { ctl, writer, file, timeouts: Timeouts::default(), job: None, records: Vec::new() }
     }
 
@@ -303,18 +340,18 @@ impl Desk {
                 Asker::Plc => "plc",
                 Asker::Socket(_) => "ctl",
             };
-            let epoch = self.ctl.shared().reference_epoch.load(Ordering::Acquire);
+            let epoch = self.ctl.shared().control.reference_epoch.load(Ordering::Acquire);
             let (ok, message) = match &result {
                 Ok(o) => (true, o.describe()),
                 Err(e) => (false, format!("re-reference failed: {e:#}")),
             };
             if ok {
                 eprintln!("tiltcam: {message}");
-                self.ctl.shared().clear_alarm(crate::plc::registers::AlarmCode::ReReferenceFailed);
+                self.ctl.shared().alarms.clear(crate::messages::AlarmCode::ReReferenceFailed);
             } else {
                 eprintln!("tiltcam: {message}");
-                let alarm = crate::plc::registers::AlarmCode::ReReferenceFailed;
-                self.ctl.shared().latch_alarm(alarm);
+                let alarm = crate::messages::AlarmCode::ReReferenceFailed;
+                self.ctl.shared().alarms.latch(alarm);
                 // Into the next block at once (the supervisor would show it
                 // within its tick), unless a worse alarm is up: the PLC reads
                 // the alarm no later than the refusal.

@@ -79,7 +79,14 @@ impl FaultKind {
 
     /// Handled by the camera wrapper.
     pub fn is_camera(self) -> bool {
-        matches!(self, FaultKind::CameraStall | FaultKind::CameraVanish | FaultKind::CorruptFrames | FaultKind::BlackFrames | FaultKind::SaturatedFrames)
+        matches!(
+            self,
+            FaultKind::CameraStall
+                | FaultKind::CameraVanish
+                | FaultKind::CorruptFrames
+                | FaultKind::BlackFrames
+                | FaultKind::SaturatedFrames
+        )
     }
 
     fn code(self) -> u8 {
@@ -135,7 +142,10 @@ impl FaultPlan {
         if faults.is_empty() {
             bail!("--inject-faults: no fault named");
         }
-        if !(duration_s > 0.0) || !(every_s > duration_s) {
+        // Written so that NaN fails too.
+        if duration_s.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+            || every_s.partial_cmp(&duration_s) != Some(std::cmp::Ordering::Greater)
+        {
             bail!("--fault-every ({every_s} s) must be longer than --fault-duration ({duration_s} s), both > 0");
         }
         // The PLC stays away 5 s (the drill) unless the slot is shorter.
@@ -174,7 +184,11 @@ pub struct FaultArgs {
 
 impl FaultArgs {
     pub fn plan(&self) -> Result<Option<FaultPlan>> {
-        let plan = self.inject_faults.as_deref().map(|spec| FaultPlan::parse(spec, self.fault_every, self.fault_duration)).transpose()?;
+        let plan = self
+            .inject_faults
+            .as_deref()
+            .map(|spec| FaultPlan::parse(spec, self.fault_every, self.fault_duration))
+            .transpose()?;
         Ok(plan.map(|p| FaultPlan { count: self.fault_count, ..p }))
     }
 }

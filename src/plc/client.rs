@@ -24,10 +24,11 @@
 //! never touches 20–21, so it can't wipe a command the PLC just placed.
 
 use super::registers::{
-    encode, offset, AlarmCode, BlockInput, RegisterMapConfig, TiltValue, BLOCK_LEN, COMMAND_NONE, COMMAND_RESULT_BUSY,
-    DATA_LEN,
+    encode, offset, BlockInput, RegisterMapConfig, TiltValue, BLOCK_LEN, COMMAND_NONE, COMMAND_RESULT_BUSY, DATA_LEN,
 };
-use crate::measurement::{InvalidReason, Measurement};
+
+use crate::messages::AlarmCode;
+use crate::messages::{InvalidReason, Measurement};
 use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
 use hdrhistogram::Histogram;
@@ -302,6 +303,11 @@ impl WriterShared {
         }
     }
 
+    /// The alarm the writer shows now.
+    pub fn alarm(&self) -> AlarmCode {
+        AlarmCode::from_code(self.alarm_code.load(Ordering::Acquire)).unwrap_or(AlarmCode::None)
+    }
+
     /// The alarm the next blocks carry; `AlarmCode::None` clears it.
     pub fn set_alarm(&self, alarm: AlarmCode) {
         if self.alarm_code.swap(alarm.code(), Ordering::AcqRel) != alarm.code() {
@@ -454,7 +460,7 @@ const NO_MEASUREMENT: Measurement = Measurement {
     sigma_x_deg: 0.0,
     sigma_y_deg: 0.0,
     reproj_rms_px: 0.0,
-    truth: crate::measurement::Truth {
+    truth: crate::messages::Truth {
         known: 0,
         expect_invalid: 0,
         _pad: [0; 6],
@@ -549,7 +555,12 @@ struct WriterTask {
 }
 
 impl WriterTask {
-    fn new(cfg: PlcClientConfig, source: Arc<Latest<Measurement>>, shared: Arc<WriterShared>, shutdown: Arc<AtomicBool>) -> Self {
+    fn new(
+        cfg: PlcClientConfig,
+        source: Arc<Latest<Measurement>>,
+        shared: Arc<WriterShared>,
+        shutdown: Arc<AtomicBool>,
+    ) -> Self {
         let now = Instant::now();
         let e2e_interval = shared.e2e_interval.lock().unwrap_or_else(|e| e.into_inner()).take();
         WriterTask {
@@ -837,7 +848,9 @@ impl WriterTask {
     }
 }
 
-fn check<T>(r: Result<Result<Result<T, ExceptionCode>, tokio_modbus::Error>, tokio::time::error::Elapsed>) -> Result<T, Failure> {
+fn check<T>(
+    r: Result<Result<Result<T, ExceptionCode>, tokio_modbus::Error>, tokio::time::error::Elapsed>,
+) -> Result<T, Failure> {
     match r {
         Ok(Ok(Ok(v))) => Ok(v),
         Ok(Ok(Err(exc))) => {
@@ -855,7 +868,7 @@ fn check<T>(r: Result<Result<Result<T, ExceptionCode>, tokio_modbus::Error>, tok
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::measurement::FRAME_KIND_TRACKED;
+    use crate::messages::FRAME_KIND_TRACKED;
     use crate::plc::registers::{STATUS_ALARM_ACTIVE, STATUS_DEGRADED, STATUS_VALID};
     use crate::plc::server::PlcSimulator;
 
@@ -1010,7 +1023,8 @@ mod tests {
         let src = Arc::new(Latest::new(Measurement::default()));
         let shared = WriterShared::new();
         let stop = Arc::new(AtomicBool::new(false));
-        let cfg = PlcClientConfig { command_poll_interval: Some(Duration::from_millis(10)), ..fast_cfg(sim.local_addr()) };
+        let cfg =
+            PlcClientConfig { command_poll_interval: Some(Duration::from_millis(10)), ..fast_cfg(sim.local_addr()) };
         let h = PlcWriter::spawn(cfg, src.clone(), shared.clone(), stop.clone()).unwrap();
         wait_until("link", Duration::from_secs(5), || shared.link_up());
         sim.plc_write(offset::COMMAND, crate::plc::registers::COMMAND_FORCE_KEYFRAME);

@@ -5,15 +5,14 @@
 //! — at least every `max_interval_frames`, at once when the track or pose
 //! stage says the tracks degraded, or when the PLC forces one.
 
-use super::messages::{DropReason, FrameHeader, MatchSet, STAGE_CAPTURE};
-use super::{finish, forward_drop, start_together, Shared, StageReport};
-use crate::measurement::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
-use crate::stages::track::TrackingConfig;
-use crate::rt::channel::{self, Links};
+use super::{finish, forward_drop, start_together, StageContext, StageReport};
+use crate::measure::track::TrackingConfig;
+use crate::messages::{DropReason, FrameHeader, MatchSet, StageId};
+use crate::messages::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
+use crate::rt::channel;
 use crate::rt::clock::monotonic_ns;
 use crate::source::{FrameSource, SourceError};
 use anyhow::{anyhow, Result};
-use std::sync::Barrier;
 
 /// Counts of source events that are not frames (for the report).
 #[derive(Debug, Default, Clone, Copy)]
@@ -25,7 +24,12 @@ pub struct SourceEvents {
     pub source_skipped: u64,
 }
 
-pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, tracking: &TrackingConfig, barrier: &Barrier) -> Result<(StageReport, SourceEvents)> {
+pub fn run(
+    ctx: &StageContext,
+    source: &mut dyn FrameSource,
+    tracking: &TrackingConfig,
+) -> Result<(StageReport, SourceEvents)> {
+    let StageContext { shared, links, barrier, .. } = ctx;
     let (w, h) = (source.width(), source.height());
     let len = (w * h) as usize;
     let (_node, tx, drops) = start_together(shared, barrier, || {
@@ -34,7 +38,7 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
         let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
         Ok((node, tx, drops))
     })?;
-    let mut report = StageReport::new(STAGE_CAPTURE).with_intervals(shared);
+    let mut report = StageReport::new(StageId::Capture).with_intervals(&shared.intervals);
     let mut events = SourceEvents::default();
     let mut seq: u64 = 0;
     let mut last_source_seq: Option<u64> = None;
@@ -42,9 +46,9 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
     // Seq of the newest keyframe issued (0: none yet).
     let mut last_key: u64 = 0;
     // The reference epoch of the last frame (the first frame is a keyframe anyway).
-    let mut last_epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
+    let mut last_epoch = shared.control.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
     let result = loop {
-        shared.beat(STAGE_CAPTURE);
+        shared.health.beat(StageId::Capture);
         if shared.should_stop() {
             break Ok(());
         }
@@ -55,11 +59,11 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
         };
         let got = source.next_frame(sample.payload_mut());
         let state = match &got {
-            Err(SourceError::Timeout(_)) => super::SOURCE_TIMEOUT,
-            Err(SourceError::Disconnected(_)) => super::SOURCE_DISCONNECTED,
-            _ => super::SOURCE_OK,
+            Err(SourceError::Timeout(_)) => crate::supervisor::health::SOURCE_TIMEOUT,
+            Err(SourceError::Disconnected(_)) => crate::supervisor::health::SOURCE_DISCONNECTED,
+            _ => crate::supervisor::health::SOURCE_OK,
         };
-        shared.source_state.store(state, std::sync::atomic::Ordering::Relaxed);
+        shared.health.source_state.store(state, std::sync::atomic::Ordering::Relaxed);
         match got {
             Ok(meta) => {
                 if let Some(last) = last_source_seq {
@@ -70,28 +74,42 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
                 shared.accounting.captured();
                 let cpu0 = crate::rt::thread::current_thread_cpu_time_ns();
                 // The keyframe policy (the feedback flag also carries the PLC's force command).
-                let needed = shared.keyframe_needed(seq, last_key);
+                let needed = shared.control.keyframe_requested(seq, last_key);
                 // A new reference (re-reference) starts with a keyframe: the tracks belong to the old one.
-                let epoch = shared.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
+                let epoch = shared.control.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
                 let new_epoch = epoch != last_epoch;
                 last_epoch = epoch;
-                let keyframe = !tracking.enabled || needed || new_epoch || since_keyframe + 1 >= tracking.max_interval_frames;
+                let keyframe =
+                    !tracking.enabled || needed || new_epoch || since_keyframe + 1 >= tracking.max_interval_frames;
                 let kind = if keyframe { FRAME_KIND_KEYFRAME } else { FRAME_KIND_TRACKED };
                 since_keyframe = if keyframe { 0 } else { since_keyframe + 1 };
                 if keyframe {
                     last_key = seq;
                 }
-                let mut hdr = FrameHeader { seq, t_capture_ns: meta.t_capture_ns, truth: meta.truth, width: w, height: h, kind, key_seq: last_key, ref_epoch: epoch, ..Default::default() };
-                hdr.stamps.t_in[STAGE_CAPTURE] = meta.t_capture_ns;
-                hdr.stamps.t_out[STAGE_CAPTURE] = monotonic_ns();
-                report.record_service(hdr.stamps.t_out[STAGE_CAPTURE].saturating_sub(meta.t_capture_ns) / 1000, hdr.stamps.t_out[STAGE_CAPTURE]);
+                let mut hdr = FrameHeader {
+                    seq,
+                    t_capture_ns: meta.t_capture_ns,
+                    truth: meta.truth,
+                    width: w,
+                    height: h,
+                    kind,
+                    key_seq: last_key,
+                    ref_epoch: epoch,
+                    ..Default::default()
+                };
+                hdr.stamps.t_in[StageId::Capture] = meta.t_capture_ns;
+                hdr.stamps.t_out[StageId::Capture] = monotonic_ns();
+                report.record_service(
+                    hdr.stamps.t_out[StageId::Capture].saturating_sub(meta.t_capture_ns) / 1000,
+                    hdr.stamps.t_out[StageId::Capture],
+                );
                 hdr.cpu_ns = crate::rt::thread::current_thread_cpu_time_ns().saturating_sub(cpu0);
                 report.charge(kind, cpu0);
                 *sample.user_header_mut() = hdr;
                 let sent = match tx.delivered(sample.send()) {
                     Ok(true) => Ok(()),
                     Ok(false) => forward_drop(&drops, shared, &hdr, DropReason::Overrun),
-                    Err(e) => Err(e),
+                    Err(e) => Err(e.into()),
                 };
                 if let Err(e) = sent {
                     break Err(e.context("capture"));
@@ -101,7 +119,16 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
             Err(SourceError::Corrupt(_)) => {
                 seq += 1;
                 shared.accounting.captured();
-                let hdr = FrameHeader { seq, t_capture_ns: monotonic_ns(), width: w, height: h, kind: FRAME_KIND_TRACKED, key_seq: last_key, ref_epoch: last_epoch, ..Default::default() };
+                let hdr = FrameHeader {
+                    seq,
+                    t_capture_ns: monotonic_ns(),
+                    width: w,
+                    height: h,
+                    kind: FRAME_KIND_TRACKED,
+                    key_seq: last_key,
+                    ref_epoch: last_epoch,
+                    ..Default::default()
+                };
                 if let Err(e) = forward_drop(&drops, shared, &hdr, DropReason::SourceError) {
                     break Err(e.context("capture"));
                 }
@@ -115,6 +142,6 @@ pub fn run(shared: &Shared, links: &Links, source: &mut dyn FrameSource, trackin
             Err(SourceError::Other(e)) => break Err(anyhow!("capture: {e}")),
         }
     };
-    finish(shared, STAGE_CAPTURE);
+    finish(shared, StageId::Capture);
     result.map(|_| (report.closed(), events))
 }

@@ -1,14 +1,14 @@
-//! The supervisor's parts: frame accounting and the watchdog over stage heartbeats.
-pub mod accounting;
+//! The supervisor: the watchdog over the stages' heartbeats and the camera,
+//! the alarms and status bits it shows the PLC, and systemd's watchdog.
+pub mod health;
 pub mod watchdog;
 
-pub use accounting::{Accounting, FrameCounts};
-
+use crate::messages::AlarmCode;
 use crate::plc::client::WriterShared;
-use crate::plc::registers::AlarmCode;
 use crate::rt::clock::monotonic_ns;
 use crate::rt::notify::Notifier;
-use crate::stages::Shared;
+use crate::supervisor::health::{LatchedAlarm, StageHealth};
+use crate::telemetry::accounting::Accounting;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -45,10 +45,17 @@ pub struct SupervisorSpec {
 
 /// The supervisor thread: the watchdog every few ms, the alarm and status
 /// bits to the PLC writer, and systemd's watchdog fed only while healthy.
-pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared>, stop: Arc<AtomicBool>, watched: [bool; crate::stages::messages::STAGE_COUNT]) -> std::io::Result<JoinHandle<SupervisorStats>> {
+pub fn spawn(
+    spec: SupervisorSpec,
+    health: Arc<StageHealth>,
+    accounting: Arc<Accounting>,
+    latched: Arc<LatchedAlarm>,
+    writer: Arc<WriterShared>,
+    stop: Arc<AtomicBool>,
+    watched: [bool; crate::messages::STAGE_COUNT],
+) -> std::io::Result<JoinHandle<SupervisorStats>> {
     std::thread::Builder::new().name("supervisor".into()).spawn(move || {
-        let mut st = SupervisorStats::default();
-        st.rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
+        let rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
             Ok(g) => g.detail,
             Err(e) => {
                 // Required real-time refused: the pipeline's own threads refuse the same way and stop the run.
@@ -56,6 +63,7 @@ pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared
                 e.to_string()
             }
         };
+        let mut st = SupervisorStats { rt_grant, ..Default::default() };
         let notifier = Notifier::from_env();
         let ping_every = crate::rt::notify::watchdog_interval();
         let mut last_ping = 0u64;
@@ -69,12 +77,11 @@ pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared
         while !stop.load(Ordering::Relaxed) {
             std::thread::sleep(tick);
             let now = monotonic_ns();
-            let pipeline = wd.check(&shared, now);
+            let pipeline = wd.check(&health, &accounting, now);
             // An application alarm (a failed re-reference) shows while the
             // watchdog has nothing worse; it does not starve systemd's watchdog.
-            let latched = shared.latched_alarm.load(Ordering::Acquire);
-            let h = match AlarmCode::from_code(latched) {
-                Some(a) if pipeline.healthy() && a != AlarmCode::None => Health { alarm: a, stalled_stage: None },
+            let h = match latched.current() {
+                a if pipeline.healthy() && a != AlarmCode::None => Health { alarm: a, stalled_stage: None },
                 _ => pipeline,
             };
             st.checks += 1;
@@ -86,13 +93,15 @@ pub fn spawn(spec: SupervisorSpec, shared: Arc<Shared>, writer: Arc<WriterShared
                     tracing::warn!("watchdog: recovered from {}", current.describe());
                 }
                 if !current.healthy() {
-                    if let Some(f) = st.faults.iter_mut().rev().find(|f| f.cleared_ns == 0 && f.alarm == current.alarm.name()) {
+                    if let Some(f) =
+                        st.faults.iter_mut().rev().find(|f| f.cleared_ns == 0 && f.alarm == current.alarm.name())
+                    {
                         f.cleared_ns = now;
                     }
                 }
                 current = h;
                 writer.set_alarm(h.alarm);
-                writer.set_extra_status(spec.base_status | h.alarm.status_bits());
+                writer.set_extra_status(spec.base_status | crate::plc::registers::alarm_status_bits(h.alarm));
             }
             if pipeline.healthy() {
                 if let (Some(n), Some(every)) = (&notifier, ping_every) {

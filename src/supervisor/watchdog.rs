@@ -5,9 +5,10 @@
 //! measurement then goes stale, and the PLC writer sends it invalid. When the
 //! fault clears, the alarm clears by itself.
 
-use crate::plc::registers::AlarmCode;
-use crate::stages::messages::{STAGE_CAPTURE, STAGE_COUNT, STAGE_NAMES, STAGE_WRITER};
-use crate::stages::Shared;
+use crate::messages::AlarmCode;
+use crate::messages::{StageId, STAGE_COUNT};
+use crate::supervisor::health::{StageHealth, SOURCE_DISCONNECTED};
+use crate::telemetry::accounting::Accounting;
 use std::sync::atomic::Ordering;
 
 /// The watchdog's verdict.
@@ -15,7 +16,7 @@ use std::sync::atomic::Ordering;
 pub struct Health {
     pub alarm: AlarmCode,
     /// The stage that stalled, when `alarm` is StageStalled.
-    pub stalled_stage: Option<usize>,
+    pub stalled_stage: Option<StageId>,
 }
 
 impl Health {
@@ -25,7 +26,7 @@ impl Health {
     pub fn describe(&self) -> String {
         match (self.alarm, self.stalled_stage) {
             (AlarmCode::None, _) => "healthy".into(),
-            (AlarmCode::StageStalled, Some(s)) => format!("stage {} stalled", STAGE_NAMES[s]),
+            (AlarmCode::StageStalled, Some(s)) => format!("stage {s} stalled"),
             (a, _) => a.name().replace('_', " "),
         }
     }
@@ -68,21 +69,25 @@ impl Watchdog {
     }
 
     /// One look at the pipeline.
-    pub fn check(&mut self, shared: &Shared, now_ns: u64) -> Health {
-        let captured = shared.accounting.snapshot_captured();
+    pub fn check(&mut self, health: &StageHealth, accounting: &Accounting, now_ns: u64) -> Health {
+        let captured = accounting.snapshot_captured();
         if captured != self.last_captured {
             self.last_captured = captured;
             self.last_capture_change_ns = now_ns;
         }
-        for s in 0..STAGE_COUNT {
-            if !self.watched[s] || s == STAGE_CAPTURE || s == STAGE_WRITER || shared.done[s].load(Ordering::Acquire) {
+        for s in StageId::ALL {
+            if !self.watched[s]
+                || s == StageId::Capture
+                || s == StageId::Writer
+                || health.done[s].load(Ordering::Acquire)
+            {
                 continue;
             }
             // A stage blocked on an empty input is idle: its beat may be old.
-            if shared.waiting[s].load(Ordering::Acquire) {
+            if health.waiting[s].load(Ordering::Acquire) {
                 continue;
             }
-            let beat = shared.heartbeat_ns[s].load(Ordering::Relaxed);
+            let beat = health.heartbeat_ns[s].load(Ordering::Relaxed);
             if beat != 0 && now_ns.saturating_sub(beat) > self.limit_ns {
                 return Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(s) };
             }
@@ -91,8 +96,11 @@ impl Watchdog {
         // takes a moment to stream); after it, the same limit as the stages.
         let camera_limit = if captured == 0 { self.limit_ns.max(STARTUP_GRACE_NS) } else { self.limit_ns };
         if now_ns.saturating_sub(self.last_capture_change_ns) > camera_limit {
-            let gone = shared.source_state.load(Ordering::Relaxed) == crate::stages::SOURCE_DISCONNECTED;
-            return Health { alarm: if gone { AlarmCode::CameraLost } else { AlarmCode::CameraStalled }, stalled_stage: None };
+            let gone = health.source_state.load(Ordering::Relaxed) == SOURCE_DISCONNECTED;
+            return Health {
+                alarm: if gone { AlarmCode::CameraLost } else { AlarmCode::CameraStalled },
+                stalled_stage: None,
+            };
         }
         Health { alarm: AlarmCode::None, stalled_stage: None }
     }
@@ -101,14 +109,19 @@ impl Watchdog {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stages::messages::{STAGE_MATCH, STAGE_ORB, STAGE_POSE, STAGE_UNDISTORT};
-    use crate::stages::Budgets;
+
+    /// What the watchdog reads, as the stages and telemetry fill it.
+    #[derive(Default)]
+    struct Shared {
+        health: StageHealth,
+        accounting: Accounting,
+    }
 
     const MS: u64 = 1_000_000;
 
     fn watched() -> [bool; STAGE_COUNT] {
         let mut w = [false; STAGE_COUNT];
-        for s in [STAGE_CAPTURE, STAGE_UNDISTORT, STAGE_ORB, STAGE_MATCH, STAGE_POSE] {
+        for s in [StageId::Capture, StageId::Undistort, StageId::Orb, StageId::Match, StageId::Pose] {
             w[s] = true;
         }
         w
@@ -116,13 +129,13 @@ mod tests {
 
     fn beat_all(sh: &Shared, t: u64) {
         for s in 0..STAGE_COUNT {
-            sh.heartbeat_ns[s].store(t, Ordering::Relaxed);
+            sh.health.heartbeat_ns[s].store(t, Ordering::Relaxed);
         }
     }
 
     #[test]
     fn a_stalled_stage_is_named_within_two_periods_and_clears_by_itself() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let t0 = 1_000 * MS;
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), t0);
         assert_eq!(w.limit_ns(), 66 * MS);
@@ -131,7 +144,7 @@ mod tests {
             t += 33 * MS;
             sh.accounting.captured();
             beat_all(&sh, t);
-            assert!(w.check(&sh, t).healthy());
+            assert!(w.check(&sh.health, &sh.accounting, t).healthy());
         }
         // ORB stops beating; everything else goes on.
         let stuck = t;
@@ -139,73 +152,76 @@ mod tests {
             t += 33 * MS;
             sh.accounting.captured();
             beat_all(&sh, t);
-            sh.heartbeat_ns[STAGE_ORB].store(stuck, Ordering::Relaxed);
-            let h = w.check(&sh, t);
+            sh.health.heartbeat_ns[StageId::Orb].store(stuck, Ordering::Relaxed);
+            let h = w.check(&sh.health, &sh.accounting, t);
             if k < 3 {
                 assert!(h.healthy(), "after {k} periods: {h:?}");
             } else {
-                assert_eq!(h, Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(STAGE_ORB) });
+                assert_eq!(h, Health { alarm: AlarmCode::StageStalled, stalled_stage: Some(StageId::Orb) });
                 assert_eq!(h.describe(), "stage orb stalled");
             }
         }
         t += 33 * MS;
         sh.accounting.captured();
         beat_all(&sh, t);
-        assert!(w.check(&sh, t).healthy(), "recovers when the stage beats again");
+        assert!(w.check(&sh.health, &sh.accounting, t).healthy(), "recovers when the stage beats again");
     }
 
     #[test]
     fn a_silent_camera_raises_camera_stalled_and_recovers() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let t0 = 5 * MS;
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), t0);
         let mut t = t0;
         sh.accounting.captured();
         beat_all(&sh, t);
-        assert!(w.check(&sh, t).healthy());
+        assert!(w.check(&sh.health, &sh.accounting, t).healthy());
         for _ in 0..3 {
             t += 33 * MS;
             beat_all(&sh, t); // stages idle but alive; no new frame
         }
-        assert_eq!(w.check(&sh, t).alarm, AlarmCode::CameraStalled);
+        assert_eq!(w.check(&sh.health, &sh.accounting, t).alarm, AlarmCode::CameraStalled);
         sh.accounting.captured();
-        assert!(w.check(&sh, t + MS).healthy());
+        assert!(w.check(&sh.health, &sh.accounting, t + MS).healthy());
     }
 
     #[test]
     fn the_camera_gets_a_start_up_grace_before_its_first_frame() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
         beat_all(&sh, 500 * MS);
-        assert!(w.check(&sh, 500 * MS).healthy(), "no alarm while the first frame is on its way");
+        assert!(
+            w.check(&sh.health, &sh.accounting, 500 * MS).healthy(),
+            "no alarm while the first frame is on its way"
+        );
         beat_all(&sh, STARTUP_GRACE_NS + MS);
-        assert_eq!(w.check(&sh, STARTUP_GRACE_NS + MS).alarm, AlarmCode::CameraStalled);
+        assert_eq!(w.check(&sh.health, &sh.accounting, STARTUP_GRACE_NS + MS).alarm, AlarmCode::CameraStalled);
     }
 
     #[test]
     fn a_stage_waiting_on_an_empty_input_is_idle_not_stalled() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
         sh.accounting.captured();
         beat_all(&sh, 100 * MS);
         // ORB's last beat is 90 ms old, but it is blocked on its input: healthy.
-        sh.heartbeat_ns[STAGE_ORB].store(10 * MS, Ordering::Relaxed);
-        sh.waiting[STAGE_ORB].store(true, Ordering::Release);
-        assert!(w.check(&sh, 100 * MS).healthy());
+        sh.health.heartbeat_ns[StageId::Orb].store(10 * MS, Ordering::Relaxed);
+        sh.health.waiting[StageId::Orb].store(true, Ordering::Release);
+        assert!(w.check(&sh.health, &sh.accounting, 100 * MS).healthy());
         // The same old beat while it works (not waiting): stalled.
-        sh.waiting[STAGE_ORB].store(false, Ordering::Release);
-        assert_eq!(w.check(&sh, 100 * MS).stalled_stage, Some(STAGE_ORB));
+        sh.health.waiting[StageId::Orb].store(false, Ordering::Release);
+        assert_eq!(w.check(&sh.health, &sh.accounting, 100 * MS).stalled_stage, Some(StageId::Orb));
     }
 
     #[test]
     fn finished_stages_and_unused_ones_are_not_watched() {
-        let sh = Shared::new(Budgets::default(), None);
+        let sh = Shared::default();
         let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
         sh.accounting.captured();
         beat_all(&sh, 100 * MS);
-        sh.heartbeat_ns[STAGE_POSE].store(1, Ordering::Relaxed);
-        sh.done[STAGE_POSE].store(true, Ordering::Release);
-        sh.heartbeat_ns[crate::stages::messages::STAGE_TRACK].store(1, Ordering::Relaxed);
-        assert!(w.check(&sh, 110 * MS).healthy());
+        sh.health.heartbeat_ns[StageId::Pose].store(1, Ordering::Relaxed);
+        sh.health.done[StageId::Pose].store(true, Ordering::Release);
+        sh.health.heartbeat_ns[StageId::Track].store(1, Ordering::Relaxed);
+        assert!(w.check(&sh.health, &sh.accounting, 110 * MS).healthy());
     }
 }

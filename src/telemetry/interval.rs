@@ -39,8 +39,8 @@
 //! final report use them, and the final report logs what they hold beyond
 //! the handed-over intervals as the last interval, so the log adds up.
 
+use crate::messages::{StageId, STAGE_COUNT};
 use hdrhistogram::Histogram;
-use crate::stages::messages::STAGE_COUNT;
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
@@ -67,7 +67,11 @@ pub struct StageInterval {
 
 impl StageInterval {
     pub fn new() -> Self {
-        StageInterval { service_us: crate::stages::new_histogram(), wait_us: crate::stages::new_histogram(), frames: 0 }
+        StageInterval {
+            service_us: crate::telemetry::new_histogram(),
+            wait_us: crate::telemetry::new_histogram(),
+            frames: 0,
+        }
     }
 }
 
@@ -120,9 +124,16 @@ pub struct IntervalCollector<T> {
 /// A recorder/collector pair; `active` and `spare` must be alike (same
 /// histogram bounds), both allocated now, never in the loop. `now_ns` starts
 /// the first interval.
-pub fn interval_pair<T: IntervalData>(active: T, mut spare: T, now_ns: u64) -> (IntervalRecorder<T>, IntervalCollector<T>) {
+pub fn interval_pair<T: IntervalData>(
+    active: T,
+    mut spare: T,
+    now_ns: u64,
+) -> (IntervalRecorder<T>, IntervalCollector<T>) {
     spare.reset();
-    let x = Arc::new(Exchange { state: AtomicU8::new(IDLE), slot: UnsafeCell::new(Slot { data: spare, start_ns: now_ns, end_ns: now_ns }) });
+    let x = Arc::new(Exchange {
+        state: AtomicU8::new(IDLE),
+        slot: UnsafeCell::new(Slot { data: spare, start_ns: now_ns, end_ns: now_ns }),
+    });
     (IntervalRecorder { active, start_ns: now_ns, x: x.clone() }, IntervalCollector { x })
 }
 
@@ -134,7 +145,10 @@ pub fn stage_interval_pair(now_ns: u64) -> (IntervalRecorder<StageInterval>, Int
 // Debug without the histograms (they are large): where the interval stands.
 impl<T> std::fmt::Debug for IntervalRecorder<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("IntervalRecorder").field("interval_start_ns", &self.start_ns).field("state", &self.x.state.load(Ordering::Relaxed)).finish()
+        f.debug_struct("IntervalRecorder")
+            .field("interval_start_ns", &self.start_ns)
+            .field("state", &self.x.state.load(Ordering::Relaxed))
+            .finish()
     }
 }
 
@@ -259,14 +273,14 @@ impl RunIntervals {
                 (Some(r), Some(c))
             })
             .collect();
-        let (r, c) = interval_pair(crate::stages::new_histogram(), crate::stages::new_histogram(), now_ns);
+        let (r, c) = interval_pair(crate::telemetry::new_histogram(), crate::telemetry::new_histogram(), now_ns);
         RunIntervals { stages: Mutex::new(stages), e2e: Mutex::new((Some(r), Some(c))) }
     }
 
     /// Stage `stage`'s recorder, for its thread (once; None afterwards or
     /// for an unknown stage).
-    pub fn take_stage_recorder(&self, stage: usize) -> Option<IntervalRecorder<StageInterval>> {
-        self.stages.lock().unwrap_or_else(|e| e.into_inner()).get_mut(stage).and_then(|p| p.0.take())
+    pub fn take_stage_recorder(&self, stage: StageId) -> Option<IntervalRecorder<StageInterval>> {
+        self.stages.lock().unwrap_or_else(|e| e.into_inner()).get_mut(stage.index()).and_then(|p| p.0.take())
     }
 
     /// The end-to-end recorder, for the PLC writer (once).
@@ -274,13 +288,12 @@ impl RunIntervals {
         self.e2e.lock().unwrap_or_else(|e| e.into_inner()).0.take()
     }
 
-    /// The collectors of `stages` (`STAGE_*` indices, the stages the
-    /// pipeline runs), for the reporter (each once). Their recorders may
+    /// The collectors of `stages` (the stages the pipeline runs), for the reporter (each once). Their recorders may
     /// be taken before or after: a stage thread takes its own when it
     /// starts.
-    pub fn take_stage_collectors(&self, stages: &[usize]) -> Vec<(usize, IntervalCollector<StageInterval>)> {
+    pub fn take_stage_collectors(&self, stages: &[StageId]) -> Vec<(StageId, IntervalCollector<StageInterval>)> {
         let mut t = self.stages.lock().unwrap_or_else(|e| e.into_inner());
-        stages.iter().filter_map(|&i| t.get_mut(i).and_then(|p| p.1.take()).map(|c| (i, c))).collect()
+        stages.iter().filter_map(|&s| t.get_mut(s.index()).and_then(|p| p.1.take()).map(|c| (s, c))).collect()
     }
 
     /// The end-to-end collector, for the reporter (once).
@@ -341,7 +354,7 @@ mod tests {
         let reporter = {
             let stop = stop.clone();
             std::thread::spawn(move || {
-                let mut total = crate::stages::new_histogram();
+                let mut total = crate::telemetry::new_histogram();
                 let mut frames = 0u64;
                 let mut intervals: Vec<(u64, u64)> = Vec::new();
                 loop {
@@ -373,12 +386,16 @@ mod tests {
         total.add(&rec.data().service_us).unwrap();
         frames += rec.data().frames;
         assert_eq!(frames, N);
-        let mut expected = crate::stages::new_histogram();
+        let mut expected = crate::telemetry::new_histogram();
         for i in 1..=N {
             expected.saturating_record(i % 5000 + 1);
         }
         assert_eq!(total, expected);
-        assert!(intervals.len() >= 2, "the reporter should have collected intervals while the stage ran: {}", intervals.len());
+        assert!(
+            intervals.len() >= 2,
+            "the reporter should have collected intervals while the stage ran: {}",
+            intervals.len()
+        );
         for w in intervals.windows(2) {
             assert_eq!(w[0].1, w[1].0, "intervals must tile: {:?}", w);
         }
@@ -387,17 +404,20 @@ mod tests {
     #[test]
     fn run_intervals_hand_each_side_out_once() {
         let t = RunIntervals::new(5);
-        let mut rec = t.take_stage_recorder(2).expect("stage 2's recorder");
-        assert!(t.take_stage_recorder(2).is_none(), "a recorder is handed out once");
-        assert!(t.take_stage_recorder(STAGE_COUNT).is_none());
+        let mut rec = t.take_stage_recorder(StageId::Orb).expect("the ORB stage's recorder");
+        assert!(t.take_stage_recorder(StageId::Orb).is_none(), "a recorder is handed out once");
         let mut e2e = t.take_e2e_recorder().unwrap();
         assert!(t.take_e2e_recorder().is_none());
-        let cols = t.take_stage_collectors(&[0, 2, STAGE_COUNT + 1]);
-        assert_eq!(cols.iter().map(|c| c.0).collect::<Vec<_>>(), [0, 2], "the stages asked for (an unknown one is left out)");
-        assert!(t.take_stage_collectors(&[2]).is_empty(), "a collector is handed out once");
+        let cols = t.take_stage_collectors(&[StageId::Capture, StageId::Orb]);
+        assert_eq!(
+            cols.iter().map(|c| c.0).collect::<Vec<_>>(),
+            [StageId::Capture, StageId::Orb],
+            "the stages asked for"
+        );
+        assert!(t.take_stage_collectors(&[StageId::Orb]).is_empty(), "a collector is handed out once");
         let e2e_col = t.take_e2e_collector();
         assert!(t.take_e2e_collector().is_none());
-        let (_, col) = cols.into_iter().find(|c| c.0 == 2).unwrap();
+        let (_, col) = cols.into_iter().find(|c| c.0 == StageId::Orb).unwrap();
         let e2e_col = e2e_col.unwrap();
         rec.record_wait(3);
         rec.record_service(40, 10);

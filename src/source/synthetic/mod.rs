@@ -20,6 +20,9 @@
 //! steel rails lies 0.15 m below it and never moves.
 
 pub mod effects;
+pub mod floor;
+mod markings;
+pub mod noise;
 pub mod profile;
 pub mod render;
 pub mod texture;
@@ -34,7 +37,7 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::CameraModel;
-use crate::measurement::Truth;
+use crate::messages::Truth;
 use crate::rt::clock::{monotonic_ns, sleep_until_ns};
 use crate::source::{FrameMeta, FrameSource, SourceError};
 
@@ -137,6 +140,16 @@ impl Default for SceneConfig {
 }
 
 impl SceneConfig {
+    /// The level plane of this scene.
+    pub fn plane_pose(&self) -> crate::reference::PlanePose {
+        crate::reference::PlanePose::from_rvec_tvec(
+            self.plane_rvec,
+            self.plane_tvec,
+            self.pivot,
+            Some(self.platform_extent),
+        )
+    }
+
     /// A scene whose camera looks at the platform origin from `distance_m`,
     /// its optical axis `off_normal_deg` away from the platform normal,
     /// `azimuth_deg` round the normal from straight in front (-y_p), with
@@ -167,28 +180,46 @@ impl SceneConfig {
         }
         let [x0, x1, y0, y1] = self.platform_extent;
         if !(x0 < x1 && y0 < y1) {
-            return Err(format!("scene.platform_extent: expected xmin < xmax and ymin < ymax, got {:?}", self.platform_extent));
+            return Err(format!(
+                "scene.platform_extent: expected xmin < xmax and ymin < ymax, got {:?}",
+                self.platform_extent
+            ));
         }
         if !(self.texel_m >= 1e-4 && self.texel_m <= 0.01) {
             return Err(format!("scene.texel_m: {} m is outside [0.0001, 0.01]", self.texel_m));
         }
         if (x1 - x0).max(y1 - y0) / self.texel_m > 8000.0 {
-            return Err(format!("scene: the platform is over 8000 texels across at texel_m {}; use a coarser texel", self.texel_m));
+            return Err(format!(
+                "scene: the platform is over 8000 texels across at texel_m {}; use a coarser texel",
+                self.texel_m
+            ));
         }
         if self.plane_tvec[2] <= 0.0 {
-            return Err(format!("scene.plane_tvec: the platform must be in front of the camera (tz > 0), got {}", self.plane_tvec[2]));
+            return Err(format!(
+                "scene.plane_tvec: the platform must be in front of the camera (tz > 0), got {}",
+                self.plane_tvec[2]
+            ));
         }
         if !(self.platform_thickness_m >= 0.0 && self.floor_depth_m > self.platform_thickness_m) {
-            return Err(format!("scene: need 0 <= platform_thickness_m ({}) < floor_depth_m ({})", self.platform_thickness_m, self.floor_depth_m));
+            return Err(format!(
+                "scene: need 0 <= platform_thickness_m ({}) < floor_depth_m ({})",
+                self.platform_thickness_m, self.floor_depth_m
+            ));
         }
         if !(self.texture_blur_m >= 0.0 && self.texture_blur_m <= 0.01) {
             return Err(format!("scene.texture_blur_m: {} m is outside [0, 0.01]", self.texture_blur_m));
         }
         let l = &self.lighting;
-        if !(l.gain > 0.0 && l.gain.is_finite() && l.offset.is_finite() && (0.0..1.0).contains(&l.vignetting) && (0.0..=1.0).contains(&l.ambient)) {
+        if !(l.gain > 0.0
+            && l.gain.is_finite()
+            && l.offset.is_finite()
+            && (0.0..1.0).contains(&l.vignetting)
+            && (0.0..=1.0).contains(&l.ambient))
+        {
             return Err("scene.lighting: need gain > 0, 0 <= vignetting < 1, 0 <= ambient <= 1".into());
         }
-        if !(l.gain_period_s > 0.0 && l.offset_period_s > 0.0 && l.gain_swing.abs() < 1.0 && l.offset_swing.is_finite()) {
+        if !(l.gain_period_s > 0.0 && l.offset_period_s > 0.0 && l.gain_swing.abs() < 1.0 && l.offset_swing.is_finite())
+        {
             return Err("scene.lighting: need periods > 0 and |gain_swing| < 1".into());
         }
         if l.light_dir.iter().all(|v| *v == 0.0) || l.light_dir.iter().any(|v| !v.is_finite()) {
@@ -213,7 +244,12 @@ impl SceneConfig {
 
 /// Level pose (rvec, tvec) of a camera looking at the platform origin; see
 /// [`SceneConfig::from_view`].
-pub fn level_pose_from_view(distance_m: f64, off_normal_deg: f64, azimuth_deg: f64, roll_deg: f64) -> ([f64; 3], [f64; 3]) {
+pub fn level_pose_from_view(
+    distance_m: f64,
+    off_normal_deg: f64,
+    azimuth_deg: f64,
+    roll_deg: f64,
+) -> ([f64; 3], [f64; 3]) {
     let (a, b, r) = (off_normal_deg.to_radians(), azimuth_deg.to_radians(), roll_deg.to_radians());
     // camera centre in the platform frame
     let c = Vector3::new(a.sin() * b.sin(), -a.sin() * b.cos(), a.cos()) * distance_m;
@@ -325,7 +361,11 @@ impl SyntheticSource {
     }
 
     /// A synthetic camera on an existing renderer (share one between sources).
-    pub fn with_renderer(renderer: Arc<Renderer>, profile: TiltProfile, opts: SyntheticOptions) -> Result<Self, SourceError> {
+    pub fn with_renderer(
+        renderer: Arc<Renderer>,
+        profile: TiltProfile,
+        opts: SyntheticOptions,
+    ) -> Result<Self, SourceError> {
         if !(opts.fps.is_finite() && opts.fps > 0.0 && opts.fps <= 10_000.0) {
             return Err(SourceError::Other(format!("synthetic: fps must be in (0, 10000], got {}", opts.fps)));
         }
@@ -360,7 +400,14 @@ impl SyntheticSource {
                         let p = renderer.frame_params(tl, t, index, sigma, seed);
                         renderer.render(&p, &mut pixels);
                     }
-                    let truth = Truth { known: 1, expect_invalid: covered as u8, _pad: [0; 6], tilt_x_deg: tl.tilt_x_deg, tilt_y_deg: tl.tilt_y_deg, yaw_deg: tl.yaw_deg };
+                    let truth = Truth {
+                        known: 1,
+                        expect_invalid: covered as u8,
+                        _pad: [0; 6],
+                        tilt_x_deg: tl.tilt_x_deg,
+                        tilt_y_deg: tl.tilt_y_deg,
+                        yaw_deg: tl.yaw_deg,
+                    };
                     if full_tx.send(Rendered { index, truth, pixels }).is_err() {
                         break;
                     }
