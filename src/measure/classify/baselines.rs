@@ -125,15 +125,21 @@ impl OpenCvModel {
         }
         let m = Mat::new_rows_cols_with_data(1, self.row.len() as i32, &self.row).map_err(cv("sample Mat"))?;
         let mut out = Mat::default();
-        let v = match &self.model {
+        match &self.model {
             CvModel::Knn(k) => k.predict(&m, &mut out, 0),
             CvModel::Svm(s) => s.predict(&m, &mut out, 0),
             CvModel::Tree(t) => t.predict(&m, &mut out, 0),
             CvModel::Forest(f) => f.predict(&m, &mut out, 0),
         }
         .map_err(cv("predict"))?;
-        Ok(v.round().max(0.0) as usize)
+        Ok(first_response(&out)?.round().max(0.0) as usize)
     }
+}
+
+/// The first row's answer in `predict`'s results. Not `predict`'s return
+/// value: SVM returns 0 there whenever a results array is passed.
+fn first_response(out: &Mat) -> Result<f32> {
+    out.at::<f32>(0).copied().map_err(cv("predict results"))
 }
 
 /// Gaussian naive Bayes with one variance per class and feature.
@@ -275,7 +281,8 @@ impl Samme {
         let mut out = Mat::default();
         self.row_votes.fill(0.0);
         for (t, alpha) in &self.trees {
-            let c = t.predict(&m, &mut out, 0).map_err(cv("SAMME predict"))?.round() as usize;
+            t.predict(&m, &mut out, 0).map_err(cv("SAMME predict"))?;
+            let c = first_response(&out)?.round() as usize;
             if c < self.classes {
                 self.row_votes[c] += alpha;
             }
