@@ -281,9 +281,8 @@ fn command_line() -> String {
 }
 
 pub fn classify_command(a: &ClassifyArgs) -> Result<ExitCode> {
-    // candle hands every tensor op to rayon's pool: on a loaded 2-core machine
-    // the hand-offs, not the arithmetic, then take the time. One thread
-    // unless asked otherwise; set before any thread exists.
+    // candle on one thread unless asked otherwise, as OpenCV is here, so every
+    // model's train time is one core's; set before any thread exists.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
@@ -501,4 +500,37 @@ fn write_file(p: &Path, text: &str) -> Result<()> {
     std::fs::write(p, text).with_context(|| format!("--markdown: cannot write {}", p.display()))?;
     eprintln!("classify: wrote {}", p.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(measured: Option<[f64; 2]>, valid: bool) -> PerImage {
+        PerImage {
+            file: "f.png".into(),
+            truth_deg: None,
+            class: None,
+            measured_deg: measured,
+            sigma_deg: None,
+            valid,
+            reason: "none",
+            inliers: 0,
+        }
+    }
+
+    #[test]
+    fn the_geometric_method_scores_the_class_nearest_to_each_valid_measurement() {
+        let classes: Vec<String> = ["0", "x+1", "y+1"].iter().map(|s| s.to_string()).collect();
+        let rows = [
+            row(Some([0.1, 0.0]), true),  // 0, right
+            row(Some([0.4, 0.7]), true),  // nearest y+1, truth x+1: wrong
+            row(Some([0.0, 1.2]), false), // y+1 but refused: wrong
+            row(None, false),             // no pose: wrong
+            row(Some([0.0, 0.9]), true),  // y+1, right
+        ];
+        let g = score_geometric(&rows, &classes, &[0, 1, 2, 2, 2], 1.5);
+        assert_eq!((g.images, g.valid, g.right), (5, 3, 2));
+        assert!((g.accuracy - 0.4).abs() < 1e-12);
+    }
 }

@@ -101,7 +101,7 @@ impl Mlp {
                 *o = if i < last { v.max(0.0) } else { v };
             }
         }
-        let out = if last % 2 == 0 { a } else { b };
+        let out = if last.is_multiple_of(2) { a } else { b };
         &out[..self.classes()]
     }
 

@@ -27,7 +27,7 @@ pub struct Vocabulary {
 
 impl Vocabulary {
     pub fn from_centres(centres: Vec<f32>) -> Result<Self> {
-        if centres.is_empty() || centres.len() % DESCRIPTOR_LEN != 0 {
+        if centres.is_empty() || !centres.len().is_multiple_of(DESCRIPTOR_LEN) {
             return Err(ClassifyError::Invalid(format!(
                 "a vocabulary is K x {DESCRIPTOR_LEN} floats, got {}",
                 centres.len()
