@@ -352,13 +352,13 @@ fn train(common: &FeatureArgs, out: &Path, k: usize, kind: &FeatureKind, model: 
     let widths = net.widths();
     model_file::save(out, &ClassifierModel { info, vocabulary, mlp: net })?;
     println!(
-        "classify train: {} images, {} classes, {kind}, K = {k}, MLP {} — {} epochs (best {}, validation loss {:.4}); wrote {} in {:.0} s",
+        "classify train: {} images, {} classes, {kind}, K = {k}, MLP {} — {} epochs (best {}, validation loss {}); wrote {} in {:.0} s",
         set.labels.len(),
         set.classes.len(),
         widths.iter().map(|w| w.to_string()).collect::<Vec<_>>().join("-"),
         report.epochs,
         report.best_epoch,
-        report.best_validation_loss,
+        report.best_validation_loss.map_or("none: too few images to hold any out".into(), |v| format!("{v:.4}")),
         out.display(),
         t0.elapsed().as_secs_f64()
     );

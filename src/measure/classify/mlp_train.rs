@@ -61,9 +61,9 @@ impl Default for MlpConfig {
 pub struct TrainReport {
     pub epochs: usize,
     pub best_epoch: usize,
-    /// Cross-entropy on the validation rows at the best epoch (NaN when
-    /// there were too few rows to hold any out).
-    pub best_validation_loss: f64,
+    /// Cross-entropy on the validation rows at the best epoch; None when
+    /// there were too few rows to hold any out (then every epoch is trained).
+    pub best_validation_loss: Option<f64>,
     pub final_training_loss: f64,
     pub training_rows: usize,
     pub validation_rows: usize,
@@ -191,12 +191,8 @@ pub fn train_mlp(
 
     let batch = cfg.batch_size.clamp(1, train_idx.len());
     let mut order: Vec<u32> = (0..train_idx.len() as u32).collect();
-    let mut report = TrainReport {
-        best_validation_loss: f64::NAN,
-        training_rows: train_idx.len(),
-        validation_rows: val_idx.len(),
-        ..TrainReport::default()
-    };
+    let mut report =
+        TrainReport { training_rows: train_idx.len(), validation_rows: val_idx.len(), ..TrainReport::default() };
     let mut best: Option<(f64, Vec<Tensor>)> = None;
     let mut since_best = 0;
     for epoch in 1..=cfg.max_epochs.max(1) {
@@ -224,7 +220,7 @@ pub fn train_mlp(
         if best.as_ref().is_none_or(|(b, _)| v < *b - 1e-4) {
             best = Some((v, net.snapshot()));
             report.best_epoch = epoch;
-            report.best_validation_loss = v;
+            report.best_validation_loss = Some(v);
             since_best = 0;
         } else {
             since_best += 1;

@@ -146,6 +146,13 @@ fn training_is_reproducible_with_a_seed_and_the_forward_pass_equals_the_trainer(
     let (b, rb) = train_mlp(&rows, 6, &labels, 3, &small_mlp(5)).unwrap();
     assert_eq!(a, b, "the same seed gave different weights");
     assert_eq!(ra, rb);
+    assert!(ra.best_validation_loss.is_some() && ra.validation_rows > 0, "{ra:?}");
+    // too few rows to hold any out: every epoch trains, and model.json can still say so
+    let few = MlpConfig { max_epochs: 3, ..small_mlp(5) };
+    let (_, r) = train_mlp(&rows[..3 * 6 * 4], 6, &[0, 0, 1, 1, 2, 2, 0, 1, 2, 0, 1, 2], 3, &few).unwrap();
+    assert_eq!((r.validation_rows, r.best_validation_loss, r.epochs), (0, None, 3), "{r:?}");
+    let back: super::mlp_train::TrainReport = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+    assert_eq!(back, r);
     let (c, _) = train_mlp(&rows, 6, &labels, 3, &small_mlp(6)).unwrap();
     assert_ne!(a, c, "another seed gave the same weights");
 
