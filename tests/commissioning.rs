@@ -8,9 +8,10 @@ mod support;
 use nalgebra::{Rotation3, Vector3};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use tiltcam::app::appliance::build_source;
-use tiltcam::app::commission::{collect_live_views, views_of_folder, KEYFRAME_FILE};
+use tiltcam::app::calibrate::{collect_live_views, views_of_folder};
+use tiltcam::app::commission::KEYFRAME_FILE;
 use tiltcam::app::config::AppConfig;
+use tiltcam::app::source::build_source;
 use tiltcam::camera::calibration::{calibrate, CalibrateOptions};
 use tiltcam::camera::chessboard::{Board, BoardRenderer, BoardSize};
 use tiltcam::camera::file_storage::FileStorageReader;
@@ -115,7 +116,8 @@ fn calibrate_command_writes_opencv_and_ros_files_that_read_back() {
     assert!(rel(a.fx, cv.fx) < 0.005 && rel(a.cy, cv.cy) < 0.005);
     let text = std::fs::read_to_string(&yaml).unwrap();
     assert!(
-        text.starts_with("%YAML:1.0\n---\nimage_width: 720\n") && text.contains("per_view_reprojection_errors: [ "),
+        text.starts_with("%YAML:1.0\n---\nimage_width: 720\n")
+            && text.contains("per_view_reprojection_errors: !!opencv-matrix"),
         "{text}"
     );
 
@@ -350,7 +352,7 @@ fn reference_from_a_given_pose_loads_and_measures_exactly_like_the_built_one() {
     // the keyframe file against the keyframe built in memory from the same image and pose
     let loaded = read_keyframe(&out.join(KEYFRAME_FILE)).unwrap();
     let vision = AppConfig::parse(tiltcam::app::DEMO_CONFIG, Path::new("demo.toml")).unwrap().vision();
-    let built = tiltcam::app::eval::dataset_reference(&ds, &vision).unwrap();
+    let built = tiltcam::measure::reference::dataset_reference(&ds, &vision).unwrap();
     let k = &loaded.keyframe;
     assert_eq!(k.len(), built.len());
     assert_eq!(k.pixels, built.pixels);

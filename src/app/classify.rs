@@ -5,8 +5,8 @@
 //! tables and files.
 
 use crate::app::config::AppConfig;
-use crate::app::eval::{evaluate, Method};
 use crate::dataset::{Dataset, PngLoader};
+use crate::measure::baseline::Method;
 use crate::measure::classify::classifier::{train_on_all, ClassifierModel};
 use crate::measure::classify::crossval::{cross_validate, CrossValPlan, CrossValReport, LabelledSet, ModelKind};
 use crate::measure::classify::feature_cache;
@@ -16,6 +16,7 @@ use crate::measure::classify::mlp_train::MlpConfig;
 use crate::measure::classify::model_file::{self, MlpInfo, ModelInfo, FORMAT};
 use crate::measure::classify::{nearest_class, Progress};
 use crate::rt::thread::current_thread_cpu_time_ns;
+use crate::telemetry::eval::evaluate;
 use crate::telemetry::per_image::PerImage;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};

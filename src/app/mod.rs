@@ -1,19 +1,23 @@
 //! What the subcommands do (src/main.rs only parses arguments).
 
 pub mod appliance;
+pub mod calibrate;
 pub mod check_system;
 pub mod classify;
 pub mod classify_table;
 pub mod commission;
 pub mod config;
-pub mod control;
 pub mod eval;
 pub mod replay;
 pub mod report_cmd;
-pub mod rereference;
+pub mod source;
 
+use crate::measure::baseline::Method;
+use crate::pipeline::ApplianceReport;
+use crate::supervisor::control;
+use crate::telemetry::accuracy_table as table;
 use anyhow::{Context, Result};
-use appliance::{run_appliance, RunOptions, Summary};
+use appliance::{run_appliance, RunOptions};
 use config::AppConfig;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -47,27 +51,27 @@ pub struct DemoOptions {
     pub control: Option<PathBuf>,
 }
 
-fn finish(summary: &Summary, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
-    summary.print();
-    if let Some(f) = &summary.faults {
+fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
+    run.summary.print();
+    if let Some(f) = &run.faults {
         f.print();
     }
     if let Some(p) = json {
-        std::fs::write(p, serde_json::to_string_pretty(summary)? + "\n")
+        std::fs::write(p, serde_json::to_string_pretty(run)? + "\n")
             .with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
         eprintln!("summary written to {}", p.display());
     }
     // The latency report itself was written by the appliance (periodically, and at the end).
     if let Some(dir) = report {
-        if let Some(f) = &summary.faults {
+        if let Some(f) = &run.faults {
             let p = dir.join("faults.json");
             std::fs::write(&p, serde_json::to_string_pretty(f)? + "\n")
                 .with_context(|| format!("{}: cannot write the fault report", p.display()))?;
             eprintln!("fault report written to {}", p.display());
         }
     }
-    let faults_ok = summary.faults.as_ref().is_none_or(|f| f.all_passed());
-    Ok(if summary.frames.balanced() && faults_ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
+    let faults_ok = run.faults.as_ref().is_none_or(|f| f.all_passed());
+    Ok(if run.summary.frames.balanced() && faults_ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
 /// `--report DIR`: a report every `DEFAULT_REPORT_EVERY` while running, and at the end.
@@ -175,9 +179,9 @@ pub fn eval(
     screening: bool,
     per_image: Option<&Path>,
 ) -> Result<ExitCode> {
-    let method: eval::Method = method.parse().map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
+    let method: Method = method.parse().map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
     let vision = eval_vision(config)?;
-    let report = eval::evaluate(dataset, &vision, method, screening)?;
+    let report = crate::telemetry::eval::evaluate(dataset, &vision, method, screening)?;
     if let Some(p) = per_image {
         crate::telemetry::per_image::write_csv(p, &report.per_image)?;
     }
@@ -206,16 +210,16 @@ pub fn eval_table(a: EvalTableArgs) -> Result<ExitCode> {
     let sets = list(&a.sets)
         .iter()
         .map(|k| k.parse())
-        .collect::<Result<Vec<eval::TableSet>, String>>()
+        .collect::<Result<Vec<table::TableSet>, String>>()
         .map_err(|e| anyhow::anyhow!("--sets: {e}"))?;
     let methods = list(&a.methods)
         .iter()
         .map(|m| m.parse())
-        .collect::<Result<Vec<eval::MethodRun>, String>>()
+        .collect::<Result<Vec<table::MethodRun>, String>>()
         .map_err(|e| anyhow::anyhow!("--methods: {e} (add -unscreened for no screening)"))?;
     // the command as given, so the document says how to make it again
     let command = std::iter::once("tiltcam".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
-    let opts = eval::TableOptions {
+    let opts = table::TableOptions {
         sets,
         count: a.count,
         seed: a.seed,
@@ -225,7 +229,7 @@ pub fn eval_table(a: EvalTableArgs) -> Result<ExitCode> {
         command,
         progress: true,
     };
-    let table = eval::accuracy_table(&opts)?;
+    let table = table::accuracy_table(&opts)?;
     let md = table.markdown();
     match &a.out {
         Some(p) => {

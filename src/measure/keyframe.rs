@@ -7,7 +7,7 @@
 //! With it: RANSAC + LM give only the *seed*, held to looser limits
 //! (`[refine] seed_*`: it only has to land LK within reach); the keyframe's
 //! rectified image is then measured again against the reference with
-//! sub-pixel LK (`refine.rs`), and the refined pairs' LM is the measurement,
+//! sub-pixel LK (`refine/`), and the refined pairs' LM is the measurement,
 //! judged by `[pose]` in full. When the refinement cannot be trusted (the
 //! refined solve invalid, or far from the seed) the keyframe keeps its ORB
 //! measurement, judged by `[pose]`; when it finds too little of the platform
@@ -105,7 +105,7 @@ pub struct KeyframeMeasurer {
 /// puts the points within a few tenths of a pixel: a degree of tilt moves
 /// the platform ~1.2 px here) and the bilinear sample's neighbour. 2 px
 /// rectify a third fewer pixels than the refiner's tracked frames' 4
-/// (`track::BOX_MARGIN_PX`).
+/// (`BOX_MARGIN_PX` in track/follower.rs).
 pub const KEYFRAME_BOX_MARGIN_PX: i32 = 2;
 
 impl KeyframeMeasurer {

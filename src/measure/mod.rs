@@ -4,6 +4,7 @@
 //! no channels: the stage loops (crate::stages) and the offline evaluation
 //! (`Chain`) call the same code.
 
+pub mod baseline;
 pub mod chain;
 pub mod classify;
 pub mod filter;
@@ -12,9 +13,11 @@ pub mod lk;
 pub mod lk_frame;
 pub mod matcher;
 pub mod orb;
+pub mod policy;
 pub mod pose;
 pub mod prior;
 pub mod reference;
 pub mod refine;
+pub mod teach;
 pub mod track;
 pub mod undistort;

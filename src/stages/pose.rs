@@ -13,6 +13,16 @@ use crate::messages::Measurement;
 pub fn run(
     ctx: &super::StageContext,
     solver: &mut PoseSolver,
+    keyframes: crate::measure::keyframe::KeyframeMeasurer,
+    filter: crate::measure::filter::TemporalFilter,
+    tracking: &crate::measure::track::TrackingConfig,
+) -> anyhow::Result<super::StageReport> {
+    super::guarded(&ctx.shared, crate::messages::StageId::Pose, || run_loop(ctx, solver, keyframes, filter, tracking))
+}
+
+fn run_loop(
+    ctx: &super::StageContext,
+    solver: &mut PoseSolver,
     mut keyframes: crate::measure::keyframe::KeyframeMeasurer,
     mut filter: crate::measure::filter::TemporalFilter,
     tracking: &crate::measure::track::TrackingConfig,
@@ -140,11 +150,8 @@ pub fn run(
         }
         publish(shared, m);
         // The keyframe policy's feedback.
-        if tracking.enabled {
-            let degraded = if tracked { tracking.degraded(&outcome) } else { !outcome.valid };
-            if degraded {
-                shared.control.want_keyframe_after(hdr.seq);
-            }
+        if tracking.enabled && crate::measure::policy::pose_degraded(tracking, tracked, &outcome) {
+            shared.control.want_keyframe_after(hdr.seq);
         }
         if tracking.enabled && outcome.valid {
             if let Some(pose) = solver.last_pose {

@@ -1,5 +1,9 @@
 //! The supervisor: the watchdog over the stages' heartbeats and the camera,
-//! the alarms and status bits it shows the PLC, and systemd's watchdog.
+//! the alarms and status bits it shows the PLC, systemd's watchdog, and the
+//! commands the appliance takes while running (the PLC's command word and
+//! the control socket of `tiltcam ctl`).
+pub mod control;
+pub mod dispatch;
 pub mod health;
 pub mod watchdog;
 
@@ -9,16 +13,16 @@ use crate::rt::clock::monotonic_ns;
 use crate::rt::notify::Notifier;
 use crate::supervisor::health::{LatchedAlarm, StageHealth};
 use crate::telemetry::accounting::Accounting;
+use dispatch::Dispatcher;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::thread::JoinHandle;
 use std::time::Duration;
 use watchdog::{Health, Watchdog};
 
 /// One alarm episode, for the run's report.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct FaultEvent {
-    pub alarm: String,
+    pub alarm: &'static str,
     /// Monotonic ns when the watchdog raised it, and when it cleared (0: still active).
     pub raised_ns: u64,
     pub cleared_ns: u64,
@@ -30,46 +34,64 @@ pub struct SupervisorStats {
     pub rt_grant: String,
     pub checks: u64,
     pub watchdog_pings: u64,
-    pub faults: Vec<FaultEvent>,
+    /// The newest `MAX_FAULT_EVENTS` alarm episodes, oldest first: an
+    /// appliance that runs for a year keeps a bounded log.
+    pub faults: heapless::Deque<FaultEvent, MAX_FAULT_EVENTS>,
+    /// Episodes in all, those that no longer fit in `faults` included.
+    pub fault_episodes: u64,
 }
 
-/// What the supervisor thread needs.
-pub struct SupervisorSpec {
-    pub frame_period_ns: u64,
-    /// Status bits always set (e.g. degraded when running best-effort).
-    pub base_status: u16,
-    /// `[threads.supervisor]` and the rt policy.
-    pub thread: crate::rt::thread::ThreadSpec,
-    pub rt_policy: crate::rt::thread::RtPolicy,
+/// Alarm episodes the supervisor keeps for the report.
+pub const MAX_FAULT_EVENTS: usize = 256;
+
+impl SupervisorStats {
+    /// `alarm` was raised at `now_ns`: a new episode (the oldest goes when the log is full).
+    fn raised(&mut self, alarm: AlarmCode, now_ns: u64) {
+        if self.faults.is_full() {
+            self.faults.pop_front();
+        }
+        let _ = self.faults.push_back(FaultEvent { alarm: alarm.name(), raised_ns: now_ns, cleared_ns: 0 });
+        self.fault_episodes += 1;
+    }
+
+    /// `alarm` cleared at `now_ns`: its open episode ends.
+    fn cleared(&mut self, alarm: AlarmCode, now_ns: u64) {
+        if let Some(f) = self.faults.iter_mut().rev().find(|f| f.cleared_ns == 0 && f.alarm == alarm.name()) {
+            f.cleared_ns = now_ns;
+        }
+    }
 }
 
 /// The supervisor thread: the watchdog every few ms, the alarm and status
-/// bits to the PLC writer, and systemd's watchdog fed only while healthy.
-pub fn spawn(
-    spec: SupervisorSpec,
-    health: Arc<StageHealth>,
-    accounting: Arc<Accounting>,
-    latched: Arc<LatchedAlarm>,
-    writer: Arc<WriterShared>,
-    stop: Arc<AtomicBool>,
-    watched: [bool; crate::messages::STAGE_COUNT],
-) -> std::io::Result<JoinHandle<SupervisorStats>> {
-    std::thread::Builder::new().name("supervisor".into()).spawn(move || {
-        let rt_grant = match crate::rt::thread::apply_current("supervisor", &spec.thread, spec.rt_policy) {
-            Ok(g) => g.detail,
-            Err(e) => {
-                // Required real-time refused: the pipeline's own threads refuse the same way and stop the run.
-                tracing::error!("supervisor: {e}");
-                e.to_string()
-            }
-        };
-        let mut st = SupervisorStats { rt_grant, ..Default::default() };
+/// bits to the PLC writer, the commands of the PLC and the control socket
+/// (`dispatch.rs`), and systemd's watchdog fed only while healthy. The
+/// pipeline starts its thread (`[threads.supervisor]`) and stops it.
+pub struct Supervisor {
+    pub frame_period_ns: u64,
+    /// Status bits always set (e.g. degraded when running best-effort).
+    pub base_status: u16,
+    pub health: Arc<StageHealth>,
+    pub accounting: Arc<Accounting>,
+    pub latched: Arc<LatchedAlarm>,
+    pub writer: Arc<WriterShared>,
+    /// The stages the watchdog expects heartbeats from.
+    pub watched: [bool; crate::messages::STAGE_COUNT],
+    /// Carries out the PLC's commands and `tiltcam ctl`'s requests.
+    pub dispatch: Option<Dispatcher>,
+}
+
+impl Supervisor {
+    /// The thread's body, until `stop` is set. (`SupervisorStats::rt_grant`
+    /// is for whoever started the thread to fill in.)
+    pub fn run(mut self, stop: &AtomicBool) -> SupervisorStats {
+        let mut st = SupervisorStats::default();
         let notifier = Notifier::from_env();
         let ping_every = crate::rt::notify::watchdog_interval();
         let mut last_ping = 0u64;
-        let mut wd = Watchdog::new(spec.frame_period_ns, watchdog::SILENT_PERIODS, 25_000_000, watched, monotonic_ns());
+        let period = self.frame_period_ns;
+        let mut wd = Watchdog::new(period, watchdog::SILENT_PERIODS, 25_000_000, self.watched, monotonic_ns());
         // Look often enough that a fault is seen well inside two periods.
-        let tick = Duration::from_nanos((spec.frame_period_ns / 8).clamp(1_000_000, 10_000_000));
+        let tick = Duration::from_nanos((period / 8).clamp(1_000_000, 10_000_000));
         let mut current = Health { alarm: AlarmCode::None, stalled_stage: None };
         if let Some(n) = &notifier {
             let _ = n.ready();
@@ -77,10 +99,10 @@ pub fn spawn(
         while !stop.load(Ordering::Relaxed) {
             std::thread::sleep(tick);
             let now = monotonic_ns();
-            let pipeline = wd.check(&health, &accounting, now);
+            let pipeline = wd.check(&self.health, &self.accounting, now);
             // An application alarm (a failed re-reference) shows while the
             // watchdog has nothing worse; it does not starve systemd's watchdog.
-            let h = match latched.current() {
+            let h = match self.latched.current() {
                 a if pipeline.healthy() && a != AlarmCode::None => Health { alarm: a, stalled_stage: None },
                 _ => pipeline,
             };
@@ -88,20 +110,16 @@ pub fn spawn(
             if h != current {
                 if !h.healthy() {
                     tracing::error!("watchdog: {}", h.describe());
-                    st.faults.push(FaultEvent { alarm: h.alarm.name().into(), raised_ns: now, cleared_ns: 0 });
+                    st.raised(h.alarm, now);
                 } else {
                     tracing::warn!("watchdog: recovered from {}", current.describe());
                 }
                 if !current.healthy() {
-                    if let Some(f) =
-                        st.faults.iter_mut().rev().find(|f| f.cleared_ns == 0 && f.alarm == current.alarm.name())
-                    {
-                        f.cleared_ns = now;
-                    }
+                    st.cleared(current.alarm, now);
                 }
                 current = h;
-                writer.set_alarm(h.alarm);
-                writer.set_extra_status(spec.base_status | crate::plc::registers::alarm_status_bits(h.alarm));
+                self.writer.set_alarm(h.alarm);
+                self.writer.set_extra_status(self.base_status | crate::plc::registers::alarm_status_bits(h.alarm));
             }
             if pipeline.healthy() {
                 if let (Some(n), Some(every)) = (&notifier, ping_every) {
@@ -112,10 +130,33 @@ pub fn spawn(
                     }
                 }
             }
+            if let Some(d) = &mut self.dispatch {
+                d.poll();
+            }
         }
         if let Some(n) = &notifier {
             let _ = n.stopping();
         }
         st
-    })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_alarm_log_keeps_the_newest_episodes_and_counts_them_all() {
+        let mut st = SupervisorStats::default();
+        for t in 0..(MAX_FAULT_EVENTS as u64 + 10) {
+            st.raised(AlarmCode::CameraStalled, 10 * t);
+            st.cleared(AlarmCode::CameraStalled, 10 * t + 5);
+        }
+        assert_eq!(st.fault_episodes, MAX_FAULT_EVENTS as u64 + 10);
+        assert_eq!(st.faults.len(), MAX_FAULT_EVENTS);
+        assert_eq!(st.faults.front().unwrap().raised_ns, 100, "the 10 oldest went");
+        assert!(st.faults.iter().all(|f| f.cleared_ns == f.raised_ns + 5));
+        st.raised(AlarmCode::StageStalled, 1);
+        assert_eq!(st.faults.back().unwrap().cleared_ns, 0, "still active");
+    }
 }
