@@ -12,7 +12,7 @@ use crate::measure::classify::crossval::{cross_validate, CrossValPlan, CrossValR
 use crate::measure::classify::feature_cache;
 use crate::measure::classify::features::{platform_box, ImageFeatures, SiftConfig, SiftExtractor};
 use crate::measure::classify::histogram::FeatureKind;
-use crate::measure::classify::mlp_train::MlpConfig;
+use crate::measure::classify::mlp_train::{LrSchedule, MlpConfig};
 use crate::measure::classify::model_file::{self, MlpInfo, ModelInfo, FORMAT};
 use crate::measure::classify::{nearest_class, Progress};
 use crate::rt::thread::current_thread_cpu_time_ns;
@@ -47,6 +47,21 @@ pub struct FeatureArgs {
     /// λ of the MLP's L2 term on its hidden kernels.
     #[arg(long, default_value_t = MlpConfig::default().l2)]
     pub l2: f64,
+    /// The MLP's dropout on its hidden units in training (0: none).
+    #[arg(long, default_value_t = MlpConfig::default().dropout)]
+    pub dropout: f64,
+    /// The MLP's learning rate over the epochs: constant or cosine (down to 0 at --epochs).
+    #[arg(long, default_value = "constant")]
+    pub lr_schedule: LrSchedule,
+    /// The MLP's epochs at most (early stopping may end it sooner).
+    #[arg(long, default_value_t = MlpConfig::default().max_epochs)]
+    pub epochs: usize,
+    /// Epochs without a lower validation loss before the MLP's training stops.
+    #[arg(long, default_value_t = MlpConfig::default().patience)]
+    pub patience: usize,
+    /// Floor on the MLP's input standardisation deviation, as a share of the mean deviation (0: none).
+    #[arg(long, default_value_t = MlpConfig::default().std_floor)]
+    pub std_floor: f64,
     /// Keep SIFT's output for this dataset in FILE and reuse it when it matches
     /// (the same images and SIFT settings), so later commands skip SIFT.
     #[arg(long, value_name = "FILE")]
@@ -273,7 +288,25 @@ fn mlp_config(a: &FeatureArgs) -> Result<MlpConfig> {
     if !(a.l2.is_finite() && a.l2 >= 0.0) {
         bail!("--l2 {}: λ is ≥ 0", a.l2);
     }
-    Ok(MlpConfig { l2: a.l2, seed: a.seed, ..MlpConfig::default() })
+    if !(0.0..1.0).contains(&a.dropout) {
+        bail!("--dropout {}: a probability in [0, 1)", a.dropout);
+    }
+    if !(a.std_floor.is_finite() && a.std_floor >= 0.0) {
+        bail!("--std-floor {}: a share ≥ 0 of the mean deviation", a.std_floor);
+    }
+    if a.epochs == 0 || a.patience == 0 {
+        bail!("--epochs and --patience are at least 1");
+    }
+    Ok(MlpConfig {
+        l2: a.l2,
+        seed: a.seed,
+        dropout: a.dropout,
+        schedule: a.lr_schedule,
+        max_epochs: a.epochs,
+        patience: a.patience,
+        std_floor: a.std_floor,
+        ..MlpConfig::default()
+    })
 }
 
 /// The command as given, for the documents.

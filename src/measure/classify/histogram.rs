@@ -145,6 +145,12 @@ pub struct Standardizer {
 impl Standardizer {
     /// Fit on `rows` (each `dim` long, concatenated).
     pub fn fit(rows: &[f32], dim: usize) -> Self {
+        Self::fit_with_floor(rows, dim, 0.0)
+    }
+
+    /// Fit, with no feature's deviation below `floor` times the mean
+    /// deviation over the features (0: no floor).
+    pub fn fit_with_floor(rows: &[f32], dim: usize, floor: f64) -> Self {
         let n = (rows.len() / dim.max(1)).max(1) as f64;
         let mut mean = vec![0f64; dim];
         let mut sq = vec![0f64; dim];
@@ -154,14 +160,23 @@ impl Standardizer {
                 sq[j] += (v as f64) * (v as f64);
             }
         }
-        let mut inv_std = vec![1f32; dim];
+        let mut std = vec![0f64; dim];
         for j in 0..dim {
             mean[j] /= n;
-            let var = (sq[j] / n - mean[j] * mean[j]).max(0.0);
-            if var > 1e-12 {
-                inv_std[j] = (1.0 / var.sqrt()) as f32;
-            }
+            std[j] = (sq[j] / n - mean[j] * mean[j]).max(0.0).sqrt();
         }
+        let least = floor * std.iter().sum::<f64>() / dim.max(1) as f64;
+        let inv_std = std
+            .iter()
+            .map(|&s| {
+                let s = s.max(least);
+                if s > 1e-6 {
+                    (1.0 / s) as f32
+                } else {
+                    1.0
+                }
+            })
+            .collect();
         Standardizer { mean: mean.into_iter().map(|m| m as f32).collect(), inv_std }
     }
 

@@ -39,6 +39,50 @@ pub struct MlpConfig {
     /// Share of the training rows held out (per class) for early stopping.
     pub validation_fraction: f64,
     pub seed: u64,
+    /// Probability of zeroing each hidden unit in a training step (inverted
+    /// dropout, masks drawn from `seed`); 0 trains without dropout.
+    pub dropout: f64,
+    /// How the learning rate moves over the epochs.
+    pub schedule: LrSchedule,
+    /// A floor on the input standardisation's deviation, as a share of the
+    /// mean deviation over all features (0: none). A histogram bin that is
+    /// non-zero in a handful of images has a tiny deviation, and dividing by
+    /// it turns those images' counts into huge inputs the network memorises.
+    pub std_floor: f64,
+}
+
+/// The learning rate over the epochs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// `learning_rate` throughout (Keras' and scikit-learn's default).
+    Constant,
+    /// From `learning_rate` down to 0 at `max_epochs` along half a cosine.
+    Cosine,
+}
+
+impl std::str::FromStr for LrSchedule {
+    type Err = ClassifyError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "constant" => Ok(LrSchedule::Constant),
+            "cosine" => Ok(LrSchedule::Cosine),
+            _ => Err(ClassifyError::Invalid(format!("learning-rate schedule '{s}': use constant or cosine"))),
+        }
+    }
+}
+
+impl LrSchedule {
+    /// The rate for `epoch` (1-based) of `max_epochs`.
+    pub fn rate(self, base: f64, epoch: usize, max_epochs: usize) -> f64 {
+        match self {
+            LrSchedule::Constant => base,
+            LrSchedule::Cosine => {
+                let progress = (epoch - 1) as f64 / max_epochs.max(1) as f64;
+                base * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
+    }
 }
 
 impl Default for MlpConfig {
@@ -52,6 +96,9 @@ impl Default for MlpConfig {
             patience: 10,
             validation_fraction: 0.1,
             seed: 1,
+            dropout: 0.0,
+            schedule: LrSchedule::Constant,
+            std_floor: 0.0,
         }
     }
 }
@@ -96,12 +143,26 @@ impl Network {
 
     /// Logits of the rows of `x` (`n × inputs`).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_dropping(x, None)
+    }
+
+    /// Logits, with each hidden unit zeroed with probability p and the rest
+    /// scaled by 1/(1 − p) when `dropout` is (rng, p); as [`Self::forward`]
+    /// without it.
+    fn forward_dropping(&self, x: &Tensor, mut dropout: Option<(&mut SmallRng, f64)>) -> Result<Tensor> {
         let last = self.weights.len() - 1;
         let mut h = x.clone();
         for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
             h = h.matmul(&w.as_tensor().t()?)?.broadcast_add(b.as_tensor())?;
             if i < last {
                 h = h.relu()?;
+                if let Some((rng, p)) = dropout.as_mut() {
+                    let keep = (1.0 / (1.0 - *p)) as f32;
+                    let mask: Vec<f32> =
+                        (0..h.elem_count()).map(|_| if rng.gen_bool(*p) { 0.0 } else { keep }).collect();
+                    let mask = Tensor::from_vec(mask, h.shape(), &Device::Cpu)?.to_dtype(h.dtype())?;
+                    h = (h * mask)?;
+                }
             }
         }
         Ok(h)
@@ -110,7 +171,17 @@ impl Network {
     /// The training loss: mean softmax cross-entropy of the logits against
     /// `labels` (u32), plus `l2`·Σ‖W‖² over every kernel but the output's.
     pub fn loss(&self, x: &Tensor, labels: &Tensor, l2: f64) -> Result<Tensor> {
-        let ce = candle_nn::loss::cross_entropy(&self.forward(x)?, labels)?;
+        self.loss_dropping(x, labels, l2, None)
+    }
+
+    fn loss_dropping(
+        &self,
+        x: &Tensor,
+        labels: &Tensor,
+        l2: f64,
+        dropout: Option<(&mut SmallRng, f64)>,
+    ) -> Result<Tensor> {
+        let ce = candle_nn::loss::cross_entropy(&self.forward_dropping(x, dropout)?, labels)?;
         if l2 == 0.0 || self.weights.len() < 2 {
             return Ok(ce);
         }
@@ -167,7 +238,10 @@ pub fn train_mlp(
     if let Some(&bad) = labels.iter().find(|&&l| l as usize >= classes) {
         return Err(ClassifyError::Invalid(format!("label {bad} of {classes} classes")));
     }
-    let scaler = Standardizer::fit(rows, dim);
+    if !(0.0..1.0).contains(&cfg.dropout) {
+        return Err(ClassifyError::Invalid(format!("dropout {}: a probability in [0, 1)", cfg.dropout)));
+    }
+    let scaler = Standardizer::fit_with_floor(rows, dim, cfg.std_floor);
     let x_all = scaler.apply_all(rows);
     let mut rng = SmallRng::seed_from_u64(cfg.seed);
     let (train_idx, val_idx) = stratified_split(labels, cfg.validation_fraction, &mut rng);
@@ -196,11 +270,14 @@ pub fn train_mlp(
     let mut best: Option<(f64, Vec<Tensor>)> = None;
     let mut since_best = 0;
     for epoch in 1..=cfg.max_epochs.max(1) {
+        opt.set_learning_rate(cfg.schedule.rate(cfg.learning_rate, epoch, cfg.max_epochs));
         order.shuffle(&mut rng);
         let (mut sum, mut seen) = (0.0, 0usize);
         for chunk in order.chunks(batch) {
             let idx = Tensor::from_slice(chunk, chunk.len(), &Device::Cpu)?;
-            let loss = net.loss(&x_train.index_select(&idx, 0)?, &y_train.index_select(&idx, 0)?, cfg.l2)?;
+            let dropout = (cfg.dropout > 0.0).then_some((&mut rng, cfg.dropout));
+            let loss =
+                net.loss_dropping(&x_train.index_select(&idx, 0)?, &y_train.index_select(&idx, 0)?, cfg.l2, dropout)?;
             opt.backward_step(&loss)?;
             sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
             seen += chunk.len();

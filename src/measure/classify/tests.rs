@@ -3,7 +3,7 @@ use super::crossval::{cross_validate, CrossValPlan, LabelledSet, ModelKind, Trai
 use super::features::{platform_box, ImageFeatures, SiftConfig, SiftExtractor};
 use super::folds::{stratified_folds, Scores};
 use super::histogram::{FeatureKind, Standardizer};
-use super::mlp_train::{train_mlp, MlpConfig, Network};
+use super::mlp_train::{train_mlp, LrSchedule, MlpConfig, Network};
 use super::model_file::{self, CameraIdentity, DatasetIdentity, MlpInfo, ModelInfo, FORMAT};
 use super::*;
 use crate::camera::CameraModel;
@@ -331,4 +331,47 @@ fn a_small_rendered_set_classifies_above_chance_and_the_model_round_trips() {
     let other = CameraModel { fx: camera.fx * 1.01, ..camera };
     let err = Classifier::new(model.clone(), &other).err().expect("another camera must be refused").to_string();
     assert!(err.contains("fx"), "{err}");
+}
+
+#[test]
+fn dropout_a_schedule_and_a_deviation_floor_train_reproducibly() {
+    let (rows, labels) = blobs(6, 20, 1);
+    let tuned = MlpConfig { dropout: 0.3, schedule: LrSchedule::Cosine, std_floor: 1.0, ..small_mlp(5) };
+    let (a, _) = train_mlp(&rows, 6, &labels, 3, &tuned).unwrap();
+    let (b, _) = train_mlp(&rows, 6, &labels, 3, &tuned).unwrap();
+    assert_eq!(a, b, "dropout's masks are not drawn from the seed");
+    let (plain, _) = train_mlp(&rows, 6, &labels, 3, &small_mlp(5)).unwrap();
+    assert_ne!(a, plain, "the settings changed nothing");
+    let (test, test_labels) = blobs(6, 10, 3);
+    let mut s = a.scratch();
+    let right = test.chunks_exact(6).zip(&test_labels).filter(|(r, &l)| a.predict(r, &mut s).0 as u32 == l).count();
+    assert!(right >= 27, "{right} of 30 right with dropout");
+    let bad = MlpConfig { dropout: 1.0, ..small_mlp(5) };
+    assert!(train_mlp(&rows, 6, &labels, 3, &bad).is_err(), "a dropout of 1 trains nothing");
+
+    // cosine: the full rate first, half of it halfway, near 0 at the end
+    let rate = |e| LrSchedule::Cosine.rate(1e-3, e, 100);
+    assert_eq!(rate(1), 1e-3);
+    assert!((rate(51) - 5e-4).abs() < 1e-12, "{}", rate(51));
+    assert!(rate(100) < 1e-6 && rate(100) > 0.0);
+    assert_eq!(LrSchedule::Constant.rate(1e-3, 77, 100), 1e-3);
+    assert_eq!("cosine".parse::<LrSchedule>().unwrap(), LrSchedule::Cosine);
+    assert!("linear".parse::<LrSchedule>().is_err());
+}
+
+#[test]
+fn the_deviation_floor_bounds_a_rare_feature_s_scale() {
+    // feature 0 varies everywhere (deviation 0.5); feature 1 is non-zero in one row of 100
+    let mut rows = Vec::new();
+    for i in 0..100 {
+        rows.extend_from_slice(&[(i % 2) as f32, if i == 0 { 0.01 } else { 0.0 }]);
+    }
+    let plain = Standardizer::fit(&rows, 2);
+    assert!((plain.inv_std[0] - 2.0).abs() < 1e-4);
+    assert!(plain.inv_std[1] > 1000.0, "{:?}", plain.inv_std);
+    let floored = Standardizer::fit_with_floor(&rows, 2, 1.0);
+    let mean_std = (0.5 + plain.inv_std[1].recip() as f64) / 2.0;
+    assert!((floored.inv_std[1] as f64 - 1.0 / mean_std).abs() < 1e-3, "{:?}", floored.inv_std);
+    assert!((floored.inv_std[0] - 2.0).abs() < 1e-4, "a feature above the floor keeps its scale");
+    assert_eq!(Standardizer::fit_with_floor(&rows, 2, 0.0), plain);
 }
