@@ -16,10 +16,11 @@
 #   5. a spatial pyramid to 8x8 (the MLP, SVM and forest);
 #   6. the holdout sample's gravel-classes on its own folds, the spatial
 #      pyramid too;
-#   7. the MLP's training on the 8x8 grid (SIFT capped): the study's settings
-#      against a floor on the input standardisation's deviation, dropout, a
-#      stronger L2 term and a cosine learning rate, each over 3 seeds (a seed
-#      moves the folds, the vocabulary and the weights).
+#   7. the MLP's training on the 8x8 and 12x12 grids (SIFT capped): the
+#      study's settings against a floor on the input standardisation's
+#      deviation, dropout, a stronger L2 term and a cosine learning rate, the
+#      most promising at several seeds (a seed moves the folds, the
+#      vocabulary and the weights).
 # Each step's table is kept in WORK (TILTCAM_CLASSIFIER_WORK, default
 # /var/tmp/tiltcam-classifier-work) and a step whose table is there is not run
 # again: remove WORK to measure everything anew.
@@ -58,7 +59,7 @@ step 5-pyramid "$bin" classify eval --dataset "$c21" --sift-cache "$work/c21-500
 step 4-gravel "$bin" classify eval --dataset "$gravel" --folds 3 --features bovw,spatial,pyramid --grid 4,8 \
     --models "$models"
 # step 7: NAME|GRID|SEEDS|MLP options (the study's settings first; the most
-# promising over 3 seeds, the others over one)
+# promising at more than one seed, the others at one)
 mlp_variants=(
     "study|8|1 2 3|"
     "l2-1e-3|8|1|--l2 1e-3"
@@ -117,7 +118,7 @@ results="$work/results.md"
     echo "### The study's search for K"
     echo
     sed 's/^### /#### /' "$work/3-sweep-k.md"
-    echo "### The MLP's training on the per-cell histograms (SIFT capped at 500; the most promising settings at 3 seeds)"
+    echo "### The MLP's training on the per-cell histograms (SIFT capped at 500; the most promising settings at more than one seed)"
     echo
     cat "$work/6-mlp.md"
     echo
