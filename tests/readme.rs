@@ -32,7 +32,8 @@ fn code_spans(text: &str) -> Vec<String> {
 }
 
 /// (subcommand, options) of every `tiltcam …` (or `cargo run --release -- …`)
-/// invocation in `span`. The subcommand is one word, two for `ctl`.
+/// invocation in `span`. The subcommand is one word, two for `ctl` and
+/// `classify` (whose options belong to their subcommands).
 fn invocations(span: &str) -> Vec<(Vec<String>, Vec<String>)> {
     let mut out = Vec::new();
     for part in span.split("&&") {
@@ -48,7 +49,8 @@ fn invocations(span: &str) -> Vec<(Vec<String>, Vec<String>)> {
         let rest = &words[start + 1..];
         let is_word = |w: &&&str| !w.starts_with('-') && w.chars().all(|c| c.is_ascii_lowercase() || c == '-');
         let mut sub: Vec<String> = rest.iter().take_while(is_word).map(|w| w.to_string()).collect();
-        sub.truncate(if sub.first().is_some_and(|s| s == "ctl") { 2 } else { 1 });
+        let two_words = sub.first().is_some_and(|s| s == "ctl" || s == "classify");
+        sub.truncate(if two_words { 2 } else { 1 });
         // "`tiltcam COMMAND --help`" and prose mentions like "tiltcam is ..." are not invocations
         if sub.is_empty() || !rest.first().is_some_and(|w| w.chars().all(|c| c.is_ascii_lowercase() || c == '-')) {
             continue;

@@ -3,6 +3,8 @@
 pub mod appliance;
 pub mod calibrate;
 pub mod check_system;
+pub mod classify;
+pub mod classify_table;
 pub mod commission;
 pub mod config;
 pub mod eval;
