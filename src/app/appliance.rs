@@ -104,6 +104,7 @@ pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, camera: CameraModel) -
         reference_file: cfg.reference.file.as_ref().map(|f| cfg.resolve(f)),
         seconds: opts.seconds,
         lock_memory: cfg.rt.lock_memory,
+        alarms: cfg.alarms,
     }
 }
 

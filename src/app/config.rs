@@ -21,6 +21,8 @@ pub struct AppConfig {
     pub rt: RtSection,
     pub threads: ThreadsConfig,
     pub budgets: BudgetSection,
+    /// `[alarms]`: when the rate alarms (21, 22) and the invalid streak (31) are raised.
+    pub alarms: crate::supervisor::conditions::AlarmLimits,
     pub orb: crate::measure::orb::OrbConfig,
     pub matching: crate::measure::matcher::MatchConfig,
     pub pose: crate::measure::pose::PoseConfig,
@@ -120,22 +122,25 @@ impl Default for RtSection {
 }
 
 /// `[budgets]`: a frame older than `stale_after_us` (since capture) when a
-/// stage receives it is dropped as stale.
+/// stage receives it is dropped as stale; a measurement later than
+/// `deadline_us` (capture → measured) missed its deadline.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BudgetSection {
     pub stale_after_us: u64,
+    pub deadline_us: u64,
 }
 
 impl Default for BudgetSection {
     fn default() -> Self {
-        BudgetSection { stale_after_us: 200_000 }
+        let d = Budgets::default();
+        BudgetSection { stale_after_us: d.stale_after_us[0], deadline_us: d.deadline_us }
     }
 }
 
 impl BudgetSection {
     pub fn budgets(&self) -> Budgets {
-        Budgets { stale_after_us: [self.stale_after_us; STAGE_COUNT] }
+        Budgets { stale_after_us: [self.stale_after_us; STAGE_COUNT], deadline_us: self.deadline_us }
     }
 }
 
@@ -201,6 +206,7 @@ impl AppConfig {
         self.matching.check().map_err(|e| anyhow!("{e}"))?;
         self.tracking.check().map_err(|e| anyhow!("{e}"))?;
         self.refine.check().map_err(|e| anyhow!("{e}"))?;
+        self.alarms.check().map_err(|e| anyhow!("{e}"))?;
         if self.camera.model.is_some() && self.camera.file.is_some() {
             bail!("camera: give either model or file, not both");
         }

@@ -93,6 +93,10 @@ pub struct CampaignReport {
     /// Resident memory at every fault's start and at the end (kB): flat means no growth.
     pub rss_kb: Vec<u64>,
     pub register_blocks_seen: usize,
+    /// Every alarm code and every status bit (by number) the registers
+    /// showed during the run, ascending.
+    pub alarm_codes_seen: Vec<u16>,
+    pub status_bits_seen: Vec<u8>,
 }
 
 impl CampaignReport {
@@ -138,6 +142,7 @@ impl CampaignReport {
                 println!("      skipped: {why}");
             }
         }
+        println!("  alarm codes seen: {:?}; status bits seen: {:?}", self.alarm_codes_seen, self.status_bits_seen);
         println!(
             "  passed {}/{}; worst visible {} periods, worst recovery {} ms, PLC writes resumed after {} ms; RSS {} kB at the first fault, {} kB at the end (max {} kB)",
             self.passed,
@@ -207,10 +212,23 @@ impl Campaign {
             rss_kb_max: rss.iter().copied().max().unwrap_or(0),
             rss_kb: rss,
             register_blocks_seen: seen.len(),
+            alarm_codes_seen: alarm_codes_seen(seen),
+            status_bits_seen: status_bits_seen(seen),
             faults,
         };
         CampaignEnd { report, sim }
     }
+}
+
+fn alarm_codes_seen(seen: &[Seen]) -> Vec<u16> {
+    let codes: std::collections::BTreeSet<u16> =
+        seen.iter().filter(|s| s.reachable && s.alarm != 0).map(|s| s.alarm).collect();
+    codes.into_iter().collect()
+}
+
+fn status_bits_seen(seen: &[Seen]) -> Vec<u8> {
+    let all = seen.iter().filter(|s| s.reachable).fold(0u16, |acc, s| acc | s.status);
+    (0..16).filter(|b| all & (1 << b) != 0).collect()
 }
 
 /// Resident set size of this process, kB (/proc/self/statm; 0 if unreadable).
@@ -269,13 +287,26 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
                 s.switch.set_camera(None);
             }
             FaultKind::StageStall => {
-                s.shared.health.stall_until_ns[StageId::Orb].store(end, Ordering::Relaxed);
+                let stage = plan.stage;
+                s.shared.health.stall_until_ns[stage].store(end, Ordering::Relaxed);
                 // The stage stops at the top of its loop, within one input wait:
                 // its last heartbeat is when it stopped making progress (the onset).
                 sleep_until(injected_ns + 2 * crate::stages::IDLE_WAIT.as_nanos() as u64, &stop);
-                w.onset_ns = s.shared.health.heartbeat_ns[StageId::Orb].load(Ordering::Relaxed).max(injected_ns);
+                w.onset_ns = s.shared.health.heartbeat_ns[stage].load(Ordering::Relaxed).max(injected_ns);
                 sleep_until(end, &stop);
-                s.shared.health.stall_until_ns[StageId::Orb].store(0, Ordering::Relaxed);
+                s.shared.health.stall_until_ns[stage].store(0, Ordering::Relaxed);
+            }
+            FaultKind::SlowStage => {
+                let h = &s.shared.health;
+                h.slow_by_ns.store(3 * s.frame_period_ns, Ordering::Relaxed);
+                h.slow_until_ns[StageId::Undistort].store(end, Ordering::Relaxed);
+                sleep_until(end, &stop);
+                h.slow_until_ns[StageId::Undistort].store(0, Ordering::Relaxed);
+            }
+            FaultKind::StageError => {
+                // The stage fails at its next turn; the appliance ends the run.
+                s.shared.health.inject_error[plan.stage].store(true, Ordering::Release);
+                sleep_until(end, &stop);
             }
             FaultKind::CpuHog => {
                 let hogs: Vec<_> = (0..available_cores()).map(|_| std::thread::spawn(move || spin_until(end))).collect();
@@ -318,7 +349,8 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
     }
     // Never leave a fault behind.
     s.switch.set_camera(None);
-    s.shared.health.stall_until_ns[StageId::Orb].store(0, Ordering::Relaxed);
+    s.shared.health.stall_until_ns[plan.stage].store(0, Ordering::Relaxed);
+    s.shared.health.slow_until_ns[StageId::Undistort].store(0, Ordering::Relaxed);
     rss.push(rss_kb());
     (windows, s.sim, rss)
 }
@@ -403,6 +435,7 @@ mod tests {
             reachable: true,
             valid,
             alarm,
+            status: valid as u16,
             reason: if valid { 0 } else { 8 },
             heartbeat: t_ms as u16,
             frame_seq: t_ms as u32,

@@ -14,6 +14,7 @@ pub mod campaign;
 pub mod observer;
 pub mod source;
 
+use crate::messages::StageId;
 use anyhow::{bail, Result};
 use serde::Serialize;
 use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
@@ -33,22 +34,50 @@ pub enum FaultKind {
     BlackFrames,
     /// All-white frames (sensor saturated).
     SaturatedFrames,
-    /// The ORB stage stops, as if stuck.
+    /// Frames arrive already older than the stale budget (a driver's queue
+    /// backed up): every one is dropped as stale.
+    StaleFrames,
+    /// A stage (`--fault-stage`, ORB by default) stops, as if stuck.
     StageStall,
+    /// The undistort stage (every frame passes it) takes three frame
+    /// periods per frame while it goes on beating: deadlines are missed and
+    /// frames dropped.
+    SlowStage,
     /// Busy threads on every core compete with the pipeline.
     CpuHog,
     /// The PLC's Modbus server goes away, then comes back (built-in simulator only).
     PlcAway,
+    /// A stage's loop (`--fault-stage`) fails with an error: alarm 23, and
+    /// the appliance ends with a non-zero exit. Not part of "all".
+    StageError,
 }
 
 impl FaultKind {
-    pub const ALL: [FaultKind; 8] = [
+    pub const ALL: [FaultKind; 11] = [
         FaultKind::CameraStall,
         FaultKind::CameraVanish,
         FaultKind::CorruptFrames,
         FaultKind::BlackFrames,
         FaultKind::SaturatedFrames,
+        FaultKind::StaleFrames,
         FaultKind::StageStall,
+        FaultKind::SlowStage,
+        FaultKind::CpuHog,
+        FaultKind::PlcAway,
+        FaultKind::StageError,
+    ];
+
+    /// What "all" injects: every fault the appliance recovers from
+    /// (stage_error ends the run).
+    pub const DRILL: [FaultKind; 10] = [
+        FaultKind::CameraStall,
+        FaultKind::CameraVanish,
+        FaultKind::CorruptFrames,
+        FaultKind::BlackFrames,
+        FaultKind::SaturatedFrames,
+        FaultKind::StaleFrames,
+        FaultKind::StageStall,
+        FaultKind::SlowStage,
         FaultKind::CpuHog,
         FaultKind::PlcAway,
     ];
@@ -60,9 +89,12 @@ impl FaultKind {
             FaultKind::CorruptFrames => "corrupt_frames",
             FaultKind::BlackFrames => "black_frames",
             FaultKind::SaturatedFrames => "saturated_frames",
+            FaultKind::StaleFrames => "stale_frames",
             FaultKind::StageStall => "stage_stall",
+            FaultKind::SlowStage => "slow_stage",
             FaultKind::CpuHog => "cpu_hog",
             FaultKind::PlcAway => "plc_away",
+            FaultKind::StageError => "stage_error",
         }
     }
 
@@ -74,7 +106,9 @@ impl FaultKind {
     /// CPU hog is a stress, not a fault of the measurement; while the PLC is
     /// away nobody can show it anything.
     pub fn must_be_visible(self) -> bool {
-        !matches!(self, FaultKind::CpuHog | FaultKind::PlcAway)
+        // A slow stage's measurements are late, not wrong: alarm 21 follows
+        // once the late ones are a rate (the last second's), not within two periods.
+        !matches!(self, FaultKind::CpuHog | FaultKind::PlcAway | FaultKind::SlowStage)
     }
 
     /// Handled by the camera wrapper.
@@ -86,6 +120,7 @@ impl FaultKind {
                 | FaultKind::CorruptFrames
                 | FaultKind::BlackFrames
                 | FaultKind::SaturatedFrames
+                | FaultKind::StaleFrames
         )
     }
 
@@ -113,6 +148,13 @@ pub struct FaultPlan {
     pub first_after: Duration,
     /// Stop after this many faults (None: go round until the run ends).
     pub count: Option<usize>,
+    /// The stage stage_stall stops and stage_error fails.
+    #[serde(serialize_with = "stage_name")]
+    pub stage: StageId,
+}
+
+fn stage_name<S: serde::Serializer>(s: &StageId, ser: S) -> Result<S::Ok, S::Error> {
+    ser.serialize_str(s.name())
 }
 
 mod secs {
@@ -122,10 +164,11 @@ mod secs {
 }
 
 impl FaultPlan {
-    /// `spec`: "all", or fault names separated by commas (see `FaultKind::name`).
+    /// `spec`: "all" (`FaultKind::DRILL`), or fault names separated by
+    /// commas (see `FaultKind::name`).
     pub fn parse(spec: &str, every_s: f64, duration_s: f64) -> Result<Self> {
         let faults = if spec.trim() == "all" {
-            FaultKind::ALL.to_vec()
+            FaultKind::DRILL.to_vec()
         } else {
             let mut v = Vec::new();
             for name in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
@@ -158,6 +201,7 @@ impl FaultPlan {
             // Let the pipeline settle (first keyframe, PLC link up) first.
             first_after: Duration::from_secs_f64((every_s * 0.5).min(5.0)),
             count: None,
+            stage: StageId::Orb,
         })
     }
 }
@@ -168,9 +212,15 @@ pub struct FaultArgs {
     /// Inject faults while running and report on each (when injected, when the
     /// registers showed it, when they showed recovery): "all", or some of
     /// camera_stall, camera_vanish, corrupt_frames, black_frames,
-    /// saturated_frames, stage_stall, cpu_hog, plc_away (comma-separated).
+    /// saturated_frames, stale_frames, stage_stall, slow_stage, cpu_hog,
+    /// plc_away (comma-separated); and stage_error (not in "all": the
+    /// appliance ends with alarm 23 and a non-zero exit).
     #[arg(long, value_name = "FAULTS")]
     pub inject_faults: Option<String>,
+    /// The stage stage_stall stops and stage_error fails: undistort, orb,
+    /// match, pose or track.
+    #[arg(long, default_value = "orb", value_name = "STAGE")]
+    pub fault_stage: String,
     /// One fault every this many seconds, in turn.
     #[arg(long, default_value_t = 30.0, value_name = "S")]
     pub fault_every: f64,
@@ -189,7 +239,14 @@ impl FaultArgs {
             .as_deref()
             .map(|spec| FaultPlan::parse(spec, self.fault_every, self.fault_duration))
             .transpose()?;
-        Ok(plan.map(|p| FaultPlan { count: self.fault_count, ..p }))
+        let Some(plan) = plan else { return Ok(None) };
+        let named =
+            if self.fault_stage.is_empty() { Some(StageId::Orb) } else { StageId::from_name(&self.fault_stage) };
+        let stage = match named {
+            Some(s) if !matches!(s, StageId::Capture | StageId::Writer) => s,
+            _ => bail!("--fault-stage {:?}: use undistort, orb, match, pose or track", self.fault_stage),
+        };
+        Ok(Some(FaultPlan { count: self.fault_count, stage, ..plan }))
     }
 }
 
@@ -232,7 +289,8 @@ mod tests {
     #[test]
     fn plans_parse_names_and_refuse_unknown_ones() {
         let p = FaultPlan::parse("all", 30.0, 3.0).unwrap();
-        assert_eq!(p.faults.len(), FaultKind::ALL.len());
+        assert_eq!(p.faults, FaultKind::DRILL);
+        assert!(!p.faults.contains(&FaultKind::StageError), "stage_error ends the run: not in all");
         assert_eq!(p.plc_away, Duration::from_secs(5));
         let p = FaultPlan::parse("camera_stall, black_frames", 4.0, 1.0).unwrap();
         assert_eq!(p.faults, vec![FaultKind::CameraStall, FaultKind::BlackFrames]);

@@ -23,19 +23,25 @@ pub struct Seen {
     pub reachable: bool,
     pub valid: bool,
     pub alarm: u16,
+    /// The whole status word (offset 1).
+    pub status: u16,
     pub reason: u16,
     pub heartbeat: u16,
     pub frame_seq: u32,
 }
 
 impl Seen {
-    /// Does this block tell the PLC something is wrong?
+    /// Does this block tell the PLC something is wrong with the measurement?
+    /// (An advisory alarm, e.g. running best-effort, does not.)
     pub fn shows_fault(&self) -> bool {
-        self.reachable && (!self.valid || self.alarm != 0)
+        self.reachable && (!self.valid || (self.alarm != 0 && !self.advisory()))
     }
-    /// A valid measurement and no alarm.
+    /// A valid measurement and no alarm but an advisory one.
     pub fn healthy(&self) -> bool {
-        self.reachable && self.valid && self.alarm == 0
+        self.reachable && self.valid && (self.alarm == 0 || self.advisory())
+    }
+    fn advisory(&self) -> bool {
+        crate::messages::AlarmCode::from_code(self.alarm).is_some_and(|a| a.is_advisory())
     }
 }
 
@@ -93,13 +99,14 @@ async fn observe(addr: SocketAddr, map: RegisterMapConfig, every: Duration, stop
                         reachable: true,
                         valid: b.valid(),
                         alarm: b.alarm_code,
+                        status: b.status,
                         reason: b.invalid_reason,
                         heartbeat: b.heartbeat,
                         frame_seq: b.frame_seq,
                     };
                     let changed = seen.last().is_none_or(|l| {
-                        (l.reachable, l.valid, l.alarm, l.reason, l.heartbeat, l.frame_seq)
-                            != (s.reachable, s.valid, s.alarm, s.reason, s.heartbeat, s.frame_seq)
+                        (l.reachable, l.status, l.alarm, l.reason, l.heartbeat, l.frame_seq)
+                            != (s.reachable, s.status, s.alarm, s.reason, s.heartbeat, s.frame_seq)
                     });
                     if changed {
                         seen.push(s);
@@ -124,6 +131,7 @@ fn note_unreachable(seen: &mut Vec<Seen>) {
             reachable: false,
             valid: false,
             alarm: 0,
+            status: 0,
             reason: 0,
             heartbeat: 0,
             frame_seq: 0,

@@ -9,6 +9,10 @@ use crate::source::{FrameMeta, FrameSource, SourceError};
 use std::sync::Arc;
 use std::time::Duration;
 
+/// How old a frame of `stale_frames` is on arrival: far beyond any stage's
+/// stale budget (`[budgets] stale_after_us`, 200 ms by default).
+pub const STALE_BY: Duration = Duration::from_secs(1);
+
 pub struct FaultySource {
     inner: Box<dyn FrameSource>,
     switch: Arc<FaultSwitch>,
@@ -61,6 +65,12 @@ impl FrameSource for FaultySource {
                     out.len()
                 )))
             }
+            Some(FaultKind::StaleFrames) => {
+                self.switch.note_onset(meta.t_capture_ns);
+                meta.t_capture_ns = meta.t_capture_ns.saturating_sub(STALE_BY.as_nanos() as u64);
+                meta.truth.expect_invalid = 1;
+                Ok(meta)
+            }
             Some(k @ (FaultKind::BlackFrames | FaultKind::SaturatedFrames)) => {
                 self.switch.note_onset(meta.t_capture_ns);
                 out.fill(if k == FaultKind::BlackFrames { 0 } else { 255 });
@@ -112,6 +122,10 @@ mod tests {
         switch.set_camera(Some(FaultKind::SaturatedFrames));
         s.next_frame(&mut px).unwrap();
         assert_eq!(px, [255; 8]);
+        switch.set_camera(Some(FaultKind::StaleFrames));
+        let before = monotonic_ns();
+        let m = s.next_frame(&mut px).unwrap();
+        assert!(m.t_capture_ns + STALE_BY.as_nanos() as u64 <= before + 1_000_000 && m.truth.expect_invalid == 1);
         switch.set_camera(Some(FaultKind::CorruptFrames));
         assert!(matches!(s.next_frame(&mut px), Err(SourceError::Corrupt(_))));
         switch.set_camera(Some(FaultKind::CameraVanish));

@@ -3,7 +3,9 @@
 
 /// Alarm codes (register offset 2). Stable numbers: a code never changes
 /// meaning; new codes get new numbers. Grouped by tens: 1x camera, 2x
-/// pipeline, 3x measurement, 4x commissioning/config, 5x PLC link, 6x host.
+/// pipeline, 3x measurement, 4x reference, 5x PLC link, 6x host. 40, 41
+/// and 42 are not used: a missing reference or calibration, or a bad config,
+/// stops tiltcam at start, before any block is written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u16)]
 pub enum AlarmCode {
@@ -12,37 +14,36 @@ pub enum AlarmCode {
     CameraStalled = 10,
     /// The camera device vanished or cannot be opened.
     CameraLost = 11,
-    /// The camera delivers corrupt frames or no usable pixel format.
+    /// The last frame the camera delivered was corrupt (the wrong size).
     CameraBadFrames = 12,
     /// A pipeline stage missed its heartbeat (watchdog).
     StageStalled = 20,
-    /// The end-to-end latency budget is being missed persistently.
+    /// More of the last second's measurements than `[alarms]
+    /// max_deadline_miss_rate` came later than `[budgets] deadline_us`.
     DeadlineMissed = 21,
-    /// Frames are being dropped (stale on arrival) beyond the configured rate.
+    /// More of the last second's frames than `[alarms] max_drop_rate` were
+    /// dropped because the pipeline was behind (stale or overrun).
     FramesDropped = 22,
     /// A stage's loop failed (an error or a panic): the appliance stops and
     /// exits non-zero, so that its service manager restarts it.
     StageFailed = 23,
     /// The newest measurement is older than `stale_after`: nothing fresh to send.
     MeasurementStale = 30,
-    /// Too many consecutive invalid measurements.
+    /// `[alarms] invalid_streak` measurements in a row were invalid.
     InvalidStreak = 31,
-    /// No reference keyframe is loaded, or it does not match the camera.
-    ReferenceMissing = 40,
-    /// Calibration file missing or invalid.
-    CalibrationMissing = 41,
-    /// rt-config invalid or inconsistent.
-    ConfigFault = 42,
     /// Re-reference command failed.
     ReReferenceFailed = 43,
-    /// Write errors/timeouts towards the PLC (reported once the link is back).
+    /// Requests to the PLC failed (timeouts, errors): shown from the first
+    /// failure until the link has been back for `PLC_LINK_ALARM_HOLD`.
     PlcLinkErrors = 50,
-    /// Real-time setup refused (no SCHED_FIFO / mlock): running best-effort.
+    /// A real-time request was refused (SCHED_FIFO, pinning, mlock): running
+    /// best-effort. Raised at start, latched until the PLC acknowledges
+    /// alarms; status bit 3 (degraded) stays for the whole run.
     RealtimeUnavailable = 60,
 }
 
 impl AlarmCode {
-    pub const ALL: [AlarmCode; 16] = [
+    pub const ALL: [AlarmCode; 13] = [
         AlarmCode::None,
         AlarmCode::CameraStalled,
         AlarmCode::CameraLost,
@@ -53,9 +54,6 @@ impl AlarmCode {
         AlarmCode::StageFailed,
         AlarmCode::MeasurementStale,
         AlarmCode::InvalidStreak,
-        AlarmCode::ReferenceMissing,
-        AlarmCode::CalibrationMissing,
-        AlarmCode::ConfigFault,
         AlarmCode::ReReferenceFailed,
         AlarmCode::PlcLinkErrors,
         AlarmCode::RealtimeUnavailable,
@@ -82,9 +80,6 @@ impl AlarmCode {
             AlarmCode::StageFailed => "stage_failed",
             AlarmCode::MeasurementStale => "measurement_stale",
             AlarmCode::InvalidStreak => "invalid_streak",
-            AlarmCode::ReferenceMissing => "reference_missing",
-            AlarmCode::CalibrationMissing => "calibration_missing",
-            AlarmCode::ConfigFault => "config_fault",
             AlarmCode::ReReferenceFailed => "re_reference_failed",
             AlarmCode::PlcLinkErrors => "plc_link_errors",
             AlarmCode::RealtimeUnavailable => "realtime_unavailable",
@@ -101,7 +96,12 @@ impl AlarmCode {
                 | AlarmCode::CameraBadFrames
                 | AlarmCode::StageStalled
                 | AlarmCode::StageFailed
-                | AlarmCode::ReferenceMissing
         )
+    }
+
+    /// Alarms about the appliance's surroundings, not about the measurement:
+    /// a block with one of these and bit 0 set is a good measurement.
+    pub fn is_advisory(self) -> bool {
+        matches!(self, AlarmCode::PlcLinkErrors | AlarmCode::RealtimeUnavailable)
     }
 }

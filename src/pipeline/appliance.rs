@@ -54,6 +54,8 @@ pub struct ApplianceSpec {
     pub seconds: Option<f64>,
     /// `[rt] lock_memory`: mlockall before the threads start.
     pub lock_memory: bool,
+    /// `[alarms]`: when the supervisor's rate and streak alarms are raised.
+    pub alarms: crate::supervisor::conditions::AlarmLimits,
 }
 
 /// The run's report (`tiltcam demo --json`): the telemetry summary, and
@@ -128,6 +130,7 @@ impl Appliance {
             reference_file,
             seconds,
             lock_memory,
+            alarms,
         } = spec;
         if faults.is_some() && plc.client().is_none() && server.is_none() {
             bail!("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve");
@@ -171,6 +174,8 @@ impl Appliance {
         let (ask_tx, ask_rx) = crossbeam::channel::bounded(4);
         let (mut sim, mut writer, mut live_report, mut server_mode) = (None, None, None, None);
         let (mut desk, mut control_socket, mut supervisor, mut campaign) = (None, None, None, None);
+        // Set once every thread's grant is known; the supervisor reads it (status bit 3, alarm 60).
+        let best_effort = Arc::new(AtomicBool::new(false));
         for row in &rows {
             match row.part {
                 Part::PlcSimulator => {
@@ -251,9 +256,27 @@ impl Appliance {
                         control: control_socket.as_ref().map(ControlSocket::requests),
                         rereference: ask_tx.clone(),
                     };
+                    // Best-effort if any thread started so far, or the memory lock, was refused
+                    // (the writer applies its settings on its own thread: give it a moment).
+                    let give_up = monotonic_ns() + 200_000_000;
+                    while writer.is_some()
+                        && writer_grant.lock().unwrap_or_else(|e| e.into_inner()).is_none()
+                        && monotonic_ns() < give_up
+                    {
+                        std::thread::sleep(Duration::from_millis(1));
+                    }
+                    let writer_degraded = writer_grant
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .as_ref()
+                        .is_some_and(|g| g.as_ref().map_or(true, |g| g.degraded));
+                    let degraded =
+                        stages.grants().iter().any(|(_, g)| g.degraded) || (lock_memory && !locked) || writer_degraded;
                     let sup = Supervisor {
                         frame_period_ns,
-                        base_status: 0,
+                        best_effort: best_effort.clone(),
+                        limits: alarms,
+                        plc_client: plc.client().is_some(),
                         health: shared.health.clone(),
                         accounting: shared.accounting.clone(),
                         latched: shared.alarms.clone(),
@@ -264,6 +287,7 @@ impl Appliance {
                     let stop = supervisor_stop.clone();
                     let t = spawn_stage(row.name, &row.thread, policy, move || sup.run(&stop))
                         .map_err(|e| anyhow!("starting the supervisor: {e}"))?;
+                    best_effort.store(degraded || t.grant().degraded, Ordering::Release);
                     supervisor = Some(t);
                 }
                 Part::Faults => {

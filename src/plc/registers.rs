@@ -71,17 +71,17 @@ pub const STATUS_VALID: u16 = 1 << 0;
 pub const STATUS_KEYFRAME: u16 = 1 << 1;
 /// Bit 2: measured on a tracked frame (LK between keyframes).
 pub const STATUS_TRACKING: u16 = 1 << 2;
-/// Bit 3: running degraded (e.g. best-effort instead of real-time).
+/// Bit 3: running degraded: a real-time request was refused (best-effort).
 pub const STATUS_DEGRADED: u16 = 1 << 3;
-/// Bit 4: a deadline was missed.
+/// Bit 4: the pipeline is behind: deadlines missed or frames dropped (alarms 21, 22).
 pub const STATUS_DEADLINE_MISSED: u16 = 1 << 4;
 /// Bit 5: camera fault (stalled, vanished, bad frames).
 pub const STATUS_CAMERA_FAULT: u16 = 1 << 5;
 /// Bit 6: a pipeline stage stalled.
 pub const STATUS_STAGE_STALLED: u16 = 1 << 6;
-/// Bit 7: configuration fault.
-pub const STATUS_CONFIG_FAULT: u16 = 1 << 7;
-/// Bit 8: no reference keyframe.
+// Bit 7 is not used (always 0): a configuration fault stops tiltcam at
+// start, before any block is written.
+/// Bit 8: reference fault: a re-reference failed (alarm 43).
 pub const STATUS_REFERENCE_MISSING: u16 = 1 << 8;
 /// Bit 15: an alarm is active (alarm_code ≠ 0).
 pub const STATUS_ALARM_ACTIVE: u16 = 1 << 15;
@@ -109,8 +109,7 @@ pub fn alarm_status_bits(alarm: AlarmCode) -> u16 {
         AlarmCode::StageStalled | AlarmCode::StageFailed => STATUS_STAGE_STALLED,
         AlarmCode::DeadlineMissed | AlarmCode::FramesDropped => STATUS_DEADLINE_MISSED,
         AlarmCode::MeasurementStale | AlarmCode::InvalidStreak => 0,
-        AlarmCode::ReferenceMissing | AlarmCode::ReReferenceFailed => STATUS_REFERENCE_MISSING,
-        AlarmCode::CalibrationMissing | AlarmCode::ConfigFault => STATUS_CONFIG_FAULT,
+        AlarmCode::ReReferenceFailed => STATUS_REFERENCE_MISSING,
         AlarmCode::PlcLinkErrors => 0,
         AlarmCode::RealtimeUnavailable => STATUS_DEGRADED,
     }
@@ -552,7 +551,7 @@ mod tests {
 
     #[test]
     fn alarm_codes_are_stable_and_unique() {
-        let expect: [(AlarmCode, u16); 16] = [
+        let expect: [(AlarmCode, u16); 13] = [
             (AlarmCode::None, 0),
             (AlarmCode::CameraStalled, 10),
             (AlarmCode::CameraLost, 11),
@@ -563,9 +562,6 @@ mod tests {
             (AlarmCode::FramesDropped, 22),
             (AlarmCode::MeasurementStale, 30),
             (AlarmCode::InvalidStreak, 31),
-            (AlarmCode::ReferenceMissing, 40),
-            (AlarmCode::CalibrationMissing, 41),
-            (AlarmCode::ConfigFault, 42),
             (AlarmCode::ReReferenceFailed, 43),
             (AlarmCode::PlcLinkErrors, 50),
             (AlarmCode::RealtimeUnavailable, 60),
@@ -579,6 +575,10 @@ mod tests {
         names.dedup();
         assert_eq!(names.len(), AlarmCode::ALL.len());
         assert_eq!(AlarmCode::from_code(1), None);
+        // Never used: a config, calibration or reference fault stops tiltcam at start.
+        for unused in [40, 41, 42] {
+            assert_eq!(AlarmCode::from_code(unused), None);
+        }
     }
 
     #[test]

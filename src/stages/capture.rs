@@ -69,6 +69,7 @@ fn run_loop(
         let state = match &got {
             Err(SourceError::Timeout(_)) => crate::supervisor::health::SOURCE_TIMEOUT,
             Err(SourceError::Disconnected(_)) => crate::supervisor::health::SOURCE_DISCONNECTED,
+            Err(SourceError::Corrupt(_)) => crate::supervisor::health::SOURCE_BAD_FRAME,
             _ => crate::supervisor::health::SOURCE_OK,
         };
         shared.health.source_state.store(state, std::sync::atomic::Ordering::Relaxed);

@@ -131,6 +131,7 @@ where
         shared.health.beat(stage);
         shared.health.waiting[stage].store(false, Ordering::Release);
         if let Some(s) = got? {
+            slow_if_injected(shared, stage);
             return Ok(Some(s));
         }
         if upstreams.iter().all(|&u| shared.health.finished(u)) || shared.health.has_failed() {
@@ -170,6 +171,20 @@ pub fn guarded<T>(shared: &Shared, stage: StageId, body: impl FnOnce() -> Result
 fn stall_if_injected(shared: &Shared, stage: StageId) {
     let until = shared.health.stall_until_ns[stage].load(Ordering::Relaxed);
     while until != 0 && monotonic_ns() < until && !shared.should_stop() {
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// A slow stage injected by `--inject-faults slow_stage`: the frame in hand
+/// takes `slow_by_ns` longer, with heartbeats (slow, not stuck).
+fn slow_if_injected(shared: &Shared, stage: StageId) {
+    let until = shared.health.slow_until_ns[stage].load(Ordering::Relaxed);
+    if until == 0 || monotonic_ns() >= until {
+        return;
+    }
+    let done = monotonic_ns() + shared.health.slow_by_ns.load(Ordering::Relaxed);
+    while monotonic_ns() < done && !shared.should_stop() {
+        shared.health.beat(stage);
         std::thread::sleep(Duration::from_millis(2));
     }
 }

@@ -91,7 +91,7 @@ fn run_loop(
                 ..Default::default()
             };
             filter.apply(&mut m);
-            publish(shared, m);
+            publish(shared, m, false);
             continue;
         }
         let n = set.count as usize;
@@ -148,7 +148,7 @@ fn run_loop(
         } else {
             shared.accounting.invalid(m.reason());
         }
-        publish(shared, m);
+        publish(shared, m, true);
         // The keyframe policy's feedback.
         if tracking.enabled && crate::measure::policy::pose_degraded(tracking, tracked, &outcome) {
             shared.control.want_keyframe_after(hdr.seq);
@@ -203,8 +203,12 @@ fn update_prior_gate(shared: &super::Shared, gate: &mut crate::measure::prior::P
     }
 }
 
-/// Hand a measurement to the PLC writer (newest value) and the optional tap.
-fn publish(shared: &super::Shared, m: Measurement) {
+/// Hand a measurement to the PLC writer (newest value) and the optional
+/// tap, counting it for the invalid-streak alarm and, if the frame was
+/// `measured` (not dropped on the way), for the deadline alarm.
+fn publish(shared: &super::Shared, m: Measurement, measured: bool) {
+    let late = m.t_measured_ns.saturating_sub(m.t_capture_ns) > shared.budgets.deadline_us * 1000;
+    shared.accounting.published(m.is_valid(), measured.then_some(late));
     shared.handoffs.latest.publish(m);
     if let Some(tap) = &shared.handoffs.tap {
         let _ = tap.try_send(m);

@@ -22,11 +22,14 @@ use std::sync::Arc;
 #[derive(Debug, Clone, Copy)]
 pub struct Budgets {
     pub stale_after_us: [u64; STAGE_COUNT],
+    /// Capture → measurement: a measurement later than this missed its
+    /// deadline (alarm 21 when too many of them do).
+    pub deadline_us: u64,
 }
 
 impl Default for Budgets {
     fn default() -> Self {
-        Budgets { stale_after_us: [200_000; STAGE_COUNT] }
+        Budgets { stale_after_us: [200_000; STAGE_COUNT], deadline_us: 100_000 }
     }
 }
 

@@ -12,6 +12,8 @@ pub const SOURCE_OK: u8 = 0;
 pub const SOURCE_TIMEOUT: u8 = 1;
 /// The device is gone.
 pub const SOURCE_DISCONNECTED: u8 = 2;
+/// The last frame it delivered was corrupt (alarm 12 until a good one comes).
+pub const SOURCE_BAD_FRAME: u8 = 3;
 
 /// Each stage's signs of life.
 #[derive(Default)]
@@ -35,6 +37,10 @@ pub struct StageHealth {
     failed_stage: AtomicU8,
     /// Fault injection (`stage_error`): the stage's next turn fails with an error.
     pub inject_error: [AtomicBool; STAGE_COUNT],
+    /// Fault injection (`slow_stage`): until this monotonic time (ns; 0 =
+    /// never) the stage takes `slow_by_ns` longer per frame, beating.
+    pub slow_until_ns: [AtomicU64; STAGE_COUNT],
+    pub slow_by_ns: AtomicU64,
 }
 
 impl StageHealth {

@@ -2,6 +2,7 @@
 //! the alarms and status bits it shows the PLC, systemd's watchdog, and the
 //! commands the appliance takes while running (the PLC's command word and
 //! the control socket of `tiltcam ctl`).
+pub mod conditions;
 pub mod control;
 pub mod dispatch;
 pub mod health;
@@ -68,8 +69,14 @@ impl SupervisorStats {
 /// pipeline starts its thread (`[threads.supervisor]`) and stops it.
 pub struct Supervisor {
     pub frame_period_ns: u64,
-    /// Status bits always set (e.g. degraded when running best-effort).
-    pub base_status: u16,
+    /// A real-time request was refused: status bit 3 (degraded) for the
+    /// whole run, and alarm 60 latched at start until the PLC acknowledges.
+    /// Set by whoever starts the threads once their grants are known.
+    pub best_effort: Arc<AtomicBool>,
+    /// When the rate and streak alarms are raised.
+    pub limits: conditions::AlarmLimits,
+    /// tiltcam writes to the PLC (client mode): its link errors raise alarm 50.
+    pub plc_client: bool,
     pub health: Arc<StageHealth>,
     pub accounting: Arc<Accounting>,
     pub latched: Arc<LatchedAlarm>,
@@ -93,19 +100,26 @@ impl Supervisor {
         // Look often enough that a fault is seen well inside two periods.
         let tick = Duration::from_nanos((period / 8).clamp(1_000_000, 10_000_000));
         let mut current = Health { alarm: AlarmCode::None, stalled_stage: None };
+        let mut conditions = conditions::Conditions::new(self.limits);
+        let mut base_status = 0;
         if let Some(n) = &notifier {
             let _ = n.ready();
         }
         while !stop.load(Ordering::Relaxed) {
             std::thread::sleep(tick);
             let now = monotonic_ns();
+            if base_status == 0 && self.best_effort.load(Ordering::Acquire) {
+                base_status = crate::plc::registers::STATUS_DEGRADED;
+                self.latched.latch(AlarmCode::RealtimeUnavailable);
+                tracing::warn!("running best-effort: status bit 3 (degraded) set, alarm 60 raised until acknowledged");
+            }
             let pipeline = wd.check(&self.health, &self.accounting, now);
-            // An application alarm (a failed re-reference) shows while the
-            // watchdog has nothing worse; it does not starve systemd's watchdog.
-            let h = match self.latched.current() {
-                a if pipeline.healthy() && a != AlarmCode::None => Health { alarm: a, stalled_stage: None },
-                _ => pipeline,
-            };
+            let link = self.plc_client.then(|| {
+                let c = self.writer.counters();
+                conditions::LinkSignals { failures: c.timeouts + c.errors, up: self.writer.link_up() }
+            });
+            let active = conditions.check(self.accounting.outcomes(), link, now);
+            let (h, status) = verdict(pipeline, active, self.latched.current(), base_status);
             st.checks += 1;
             if h != current {
                 if !h.healthy() {
@@ -119,8 +133,8 @@ impl Supervisor {
                 }
                 current = h;
                 self.writer.set_alarm(h.alarm);
-                self.writer.set_extra_status(self.base_status | crate::plc::registers::alarm_status_bits(h.alarm));
             }
+            self.writer.set_extra_status(status);
             if pipeline.healthy() {
                 if let (Some(n), Some(every)) = (&notifier, ping_every) {
                     if now.saturating_sub(last_ping) >= every.as_nanos() as u64 {
@@ -141,9 +155,67 @@ impl Supervisor {
     }
 }
 
+/// The alarm the PLC is shown and the status bits: the watchdog's verdict
+/// first (the pipeline or the camera is not working), then the pipeline
+/// falling behind (21, 22), a failed re-reference (43, latched), an invalid
+/// streak (31), PLC link errors (50), running best-effort (60, latched).
+/// The status bits are those of every active alarm, not only the one shown.
+/// Only the watchdog's verdict starves systemd's watchdog.
+fn verdict(pipeline: Health, active: conditions::Active, latched: AlarmCode, base_status: u16) -> (Health, u16) {
+    use crate::plc::registers::alarm_status_bits;
+    let mut status = base_status | alarm_status_bits(pipeline.alarm) | alarm_status_bits(latched);
+    for a in active.alarms() {
+        status |= alarm_status_bits(a);
+    }
+    if !pipeline.healthy() {
+        return (pipeline, status);
+    }
+    let (advisory, operator) = match latched {
+        AlarmCode::None => (None, None),
+        a if a.is_advisory() => (Some(a), None),
+        a => (None, Some(a)),
+    };
+    let behind = |a: &AlarmCode| matches!(a, AlarmCode::DeadlineMissed | AlarmCode::FramesDropped);
+    let shown = active
+        .alarms()
+        .find(behind)
+        .or(operator)
+        .or_else(|| active.alarms().find(|a| !behind(a)))
+        .or(advisory)
+        .unwrap_or(AlarmCode::None);
+    (Health { alarm: shown, stalled_stage: None }, status)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::plc::registers::{STATUS_DEADLINE_MISSED, STATUS_DEGRADED, STATUS_REFERENCE_MISSING};
+
+    #[test]
+    fn the_alarm_shown_is_the_most_severe_and_the_bits_are_all_of_them() {
+        let healthy = Health { alarm: AlarmCode::None, stalled_stage: None };
+        let none = conditions::Active::default();
+        assert_eq!(verdict(healthy, none, AlarmCode::None, 0), (healthy, 0));
+        let streak = conditions::Active { invalid_streak: true, plc_link_errors: true, ..none };
+        assert_eq!(verdict(healthy, streak, AlarmCode::None, 0).0.alarm, AlarmCode::InvalidStreak);
+        assert_eq!(verdict(healthy, streak, AlarmCode::ReReferenceFailed, 0).0.alarm, AlarmCode::ReReferenceFailed);
+        let behind = conditions::Active { frames_dropped: true, ..streak };
+        let (h, bits) = verdict(healthy, behind, AlarmCode::RealtimeUnavailable, STATUS_DEGRADED);
+        assert_eq!((h.alarm, bits), (AlarmCode::FramesDropped, STATUS_DEGRADED | STATUS_DEADLINE_MISSED));
+        let camera = Health { alarm: AlarmCode::CameraStalled, stalled_stage: None };
+        let (h, bits) = verdict(camera, behind, AlarmCode::ReReferenceFailed, 0);
+        assert_eq!(h, camera);
+        assert_eq!(
+            bits,
+            crate::plc::registers::STATUS_CAMERA_FAULT | STATUS_DEADLINE_MISSED | STATUS_REFERENCE_MISSING
+        );
+        let link = conditions::Active { plc_link_errors: true, ..none };
+        assert_eq!(verdict(healthy, link, AlarmCode::None, 0).0.alarm, AlarmCode::PlcLinkErrors);
+        // Running best-effort is shown only when nothing else is.
+        assert_eq!(verdict(healthy, link, AlarmCode::RealtimeUnavailable, 0).0.alarm, AlarmCode::PlcLinkErrors);
+        assert_eq!(verdict(healthy, streak, AlarmCode::RealtimeUnavailable, 0).0.alarm, AlarmCode::InvalidStreak);
+        assert_eq!(verdict(healthy, none, AlarmCode::RealtimeUnavailable, 0).0.alarm, AlarmCode::RealtimeUnavailable);
+    }
 
     #[test]
     fn the_alarm_log_keeps_the_newest_episodes_and_counts_them_all() {

@@ -7,7 +7,7 @@
 
 use crate::messages::AlarmCode;
 use crate::messages::{StageId, STAGE_COUNT};
-use crate::supervisor::health::{StageHealth, SOURCE_DISCONNECTED};
+use crate::supervisor::health::{StageHealth, SOURCE_BAD_FRAME, SOURCE_DISCONNECTED};
 use crate::telemetry::accounting::Accounting;
 use std::sync::atomic::Ordering;
 
@@ -106,6 +106,10 @@ impl Watchdog {
                 stalled_stage: None,
             };
         }
+        // Frames come, but the newest one was unusable.
+        if health.source_state.load(Ordering::Relaxed) == SOURCE_BAD_FRAME {
+            return Health { alarm: AlarmCode::CameraBadFrames, stalled_stage: None };
+        }
         Health { alarm: AlarmCode::None, stalled_stage: None }
     }
 }
@@ -200,6 +204,18 @@ mod tests {
         );
         beat_all(&sh, STARTUP_GRACE_NS + MS);
         assert_eq!(w.check(&sh.health, &sh.accounting, STARTUP_GRACE_NS + MS).alarm, AlarmCode::CameraStalled);
+    }
+
+    #[test]
+    fn a_corrupt_frame_raises_camera_bad_frames_until_a_good_one_comes() {
+        let sh = Shared::default();
+        let mut w = Watchdog::new(33 * MS, 2.0, 25 * MS, watched(), 0);
+        sh.accounting.captured();
+        beat_all(&sh, 10 * MS);
+        sh.health.source_state.store(SOURCE_BAD_FRAME, Ordering::Relaxed);
+        assert_eq!(w.check(&sh.health, &sh.accounting, 10 * MS).alarm, AlarmCode::CameraBadFrames);
+        sh.health.source_state.store(crate::supervisor::health::SOURCE_OK, Ordering::Relaxed);
+        assert!(w.check(&sh.health, &sh.accounting, 11 * MS).healthy());
     }
 
     #[test]

@@ -15,6 +15,26 @@ pub struct Accounting {
     measured: AtomicU64,
     dropped: [AtomicU64; DropReason::ALL.len()],
     invalid: [AtomicU64; InvalidReason::ALL.len()],
+    /// Frames measured (valid or not; not those dropped on the way), those
+    /// of them later than the deadline, and how many published measurements
+    /// in a row were invalid: what alarms 21 and 31 are judged on. Written
+    /// by the pose stage only.
+    timed: AtomicU64,
+    late: AtomicU64,
+    invalid_streak: AtomicU64,
+}
+
+/// What the supervisor's rate alarms read (`supervisor::conditions`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Outcomes {
+    pub captured: u64,
+    /// Frames dropped because the pipeline was behind (stale or overrun).
+    pub behind: u64,
+    /// Frames measured (not dropped on the way).
+    pub timed: u64,
+    /// Of those, measured later than the deadline.
+    pub late: u64,
+    pub invalid_streak: u64,
 }
 
 /// A consistent-enough copy for reports (taken after the pipeline drained it
@@ -49,6 +69,31 @@ impl Accounting {
     /// The pose stage refused the frame's measurement.
     pub fn invalid(&self, why: InvalidReason) {
         self.invalid[why.code() as usize].fetch_add(1, Relaxed);
+    }
+
+    /// A measurement went out: `valid`; `late`: None for a frame dropped
+    /// on the way, else whether it was measured after the deadline. Only
+    /// the pose stage calls this (the streak is its own count).
+    pub fn published(&self, valid: bool, late: Option<bool>) {
+        if let Some(late) = late {
+            self.timed.fetch_add(1, Relaxed);
+            if late {
+                self.late.fetch_add(1, Relaxed);
+            }
+        }
+        let streak = if valid { 0 } else { self.invalid_streak.load(Relaxed) + 1 };
+        self.invalid_streak.store(streak, Relaxed);
+    }
+
+    pub fn outcomes(&self) -> Outcomes {
+        Outcomes {
+            captured: self.captured.load(Relaxed),
+            behind: self.dropped[DropReason::Stale as usize].load(Relaxed)
+                + self.dropped[DropReason::Overrun as usize].load(Relaxed),
+            timed: self.timed.load(Relaxed),
+            late: self.late.load(Relaxed),
+            invalid_streak: self.invalid_streak.load(Relaxed),
+        }
     }
 
     /// Frames captured so far (the watchdog watches it move).

@@ -2,6 +2,9 @@
 
 use std::path::PathBuf;
 
+#[allow(dead_code)]
+pub mod pyplc;
+
 /// The checkout the tests run from. Read when the test runs (cargo sets
 /// `CARGO_MANIFEST_DIR` for every test process), not baked in when it was
 /// compiled: a warm target directory shared between clones at different
