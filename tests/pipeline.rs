@@ -91,3 +91,49 @@ fn a_stage_that_fails_mid_run_stops_the_pipeline_with_its_error() {
         assert_eq!(verdict.stalled_stage, Some(stage));
     }
 }
+
+/// A keyframe has two readers, ORB ("rect") and the pose stage (its copy on
+/// "rect_pose", for the refinement). With every frame a keyframe, ORB is
+/// stalled, then the pose stage: the readers' queues fill, and every frame
+/// either reached both or is counted as dropped (overrun) once: the
+/// accounting balances and no keyframe is measured without its image.
+#[test]
+fn a_keyframe_one_reader_missed_is_counted_as_dropped() {
+    use std::sync::atomic::Ordering;
+    use std::sync::Arc;
+    use std::time::Duration;
+    use tiltcam::messages::StageId;
+    use tiltcam::pipeline::{self, PipelineSpec};
+    use tiltcam::rt::clock::monotonic_ns;
+    use tiltcam::source::synthetic::profile::TiltProfile;
+    use tiltcam::source::synthetic::render::Renderer;
+    use tiltcam::source::synthetic::{SceneConfig, SyntheticOptions, SyntheticSource};
+
+    let mut cfg = AppConfig::parse(DEMO_CONFIG, Path::new("demo.toml")).unwrap();
+    cfg.tracking.enabled = false;
+    let cam = cfg.camera_model().unwrap();
+    let renderer = Arc::new(Renderer::new(&cam, &SceneConfig::default()));
+    let reference = Arc::new(tiltcam::measure::reference::synthetic_reference(&renderer, &cfg.vision().orb).unwrap());
+    let source =
+        SyntheticSource::with_renderer(renderer, TiltProfile::static_level(), SyntheticOptions::default()).unwrap();
+    let spec = PipelineSpec {
+        instance: format!("test-two-readers-{}", std::process::id()),
+        camera: cam,
+        vision: cfg.vision(),
+        threads: cfg.threads.clone(),
+        rt_policy: cfg.rt.policy,
+        budgets: cfg.budgets.budgets(),
+    };
+    let running = pipeline::start(&spec, Box::new(source), reference, None).unwrap();
+    std::thread::sleep(Duration::from_millis(800));
+    let health = running.shared().health.clone();
+    for stage in [StageId::Orb, StageId::Pose] {
+        health.stall_until_ns[stage].store(monotonic_ns() + 600_000_000, Ordering::Relaxed);
+        std::thread::sleep(Duration::from_millis(1200));
+    }
+    let report = running.join().unwrap();
+    let f = &report.frames;
+    eprintln!("{f:?}");
+    assert!(f.dropped.get("overrun").copied().unwrap_or(0) > 0, "no queue filled: {f:?}");
+    assert!(f.balanced(), "captured {} != measured {} + dropped {:?}", f.captured, f.measured, f.dropped);
+}

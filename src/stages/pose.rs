@@ -35,7 +35,7 @@ fn run_loop(
         let rx = links.merged_rx::<MatchSet>(&node, "matches")?;
         let seed_tx = links.tx::<Seed>(&node, "seed")?;
         // Keyframes' rectified images, read (in place) when their matches arrive.
-        let images = links.frames_peek(&node, "rect", |h: &crate::messages::FrameHeader| h.seq)?;
+        let images = links.frames_peek(&node, "rect_pose", |h: &crate::messages::FrameHeader| h.seq)?;
         Ok((node, rx, (seed_tx, images)))
     })?;
     let (seed_tx, mut images) = seed_tx;
@@ -66,7 +66,13 @@ fn run_loop(
         // invalid measurement naming why, for this frame.
         let stale = || super::is_stale(shared, StageId::Pose, &hdr, t_in).then_some(DropReason::Stale);
         let swapped = || (hdr.ref_epoch != epoch).then_some(DropReason::ReferenceSwap);
-        if let Some(why) = hdr.dropped().or_else(stale).or_else(swapped) {
+        // A keyframe's image, read in place (every keyframe: older ones queued
+        // are let go). Undistort sends a keyframe on only when this stage got
+        // its copy, so a missing one is a frame lost on the way: dropped, never
+        // measured without its refinement.
+        let image = if tracked { None } else { images.find(hdr.seq)? };
+        let no_image = || (!tracked && image.is_none()).then_some(DropReason::Overrun);
+        if let Some(why) = hdr.dropped().or_else(stale).or_else(swapped).or_else(no_image) {
             if hdr.drop_reason == 0 && !tracked {
                 shared.control.want_keyframe_after(hdr.seq);
             }
@@ -95,8 +101,6 @@ fn run_loop(
             continue;
         }
         let n = set.count as usize;
-        // A keyframe's image, read in place (every keyframe: older ones queued are let go).
-        let image = if tracked { None } else { images.find(hdr.seq)? };
         let outcome = if tracked {
             solver.solve(&set.pairs[..n], true, hdr.seq)
         } else {

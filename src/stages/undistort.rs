@@ -1,4 +1,6 @@
-//! The undistort stage: sensor frames ("raw") → what the next stages read ("rect", "rect_track").
+//! The undistort stage: sensor frames ("raw") → what the next stages read
+//! ("rect" for ORB and "rect_pose" for the pose stage's refinement: each
+//! keyframe on both; "rect_track" for the track stage).
 
 use crate::camera::CameraModel;
 use crate::measure::undistort::Undistorter;
@@ -39,13 +41,14 @@ fn run_loop(
     let (_node, rx, tx, und) = super::start_together(shared, barrier, || {
         let node = crate::rt::channel::node("undistort")?;
         let rx = links.frames_rx(&node, "raw")?;
-        // Keyframes go to ORB, tracked frames to the track stage.
+        // Keyframes go to ORB (and a copy to the pose stage), tracked frames to the track stage.
         let tx = links.frames_tx(&node, "rect", len)?;
+        let tx_pose = links.frames_tx(&node, "rect_pose", len)?;
         let tx_track = links.frames_tx(&node, "rect_track", len)?;
         let drops = links.merged_tx::<MatchSet>(&node, "matches")?;
-        Ok((node, rx, (tx, tx_track, drops), Undistorter::new(cam)?))
+        Ok((node, rx, (tx, tx_pose, tx_track, drops), Undistorter::new(cam)?))
     })?;
-    let (tx, tx_track, drops) = tx;
+    let (tx, tx_pose, tx_track, drops) = tx;
     let mut report = super::StageReport::new(StageId::Undistort).with_intervals(&shared.intervals);
     while let Some(input) = super::next_input(&rx, shared, StageId::Undistort, StageId::Capture)? {
         let mut hdr = *input.user_header();
@@ -98,11 +101,34 @@ fn run_loop(
         // SAFETY: every byte was written by remap above.
         let mut out = unsafe { out.assume_init() };
         *out.user_header_mut() = hdr;
-        if !tx.delivered(out.send())? {
+        // A keyframe needs both its readers: the pose stage's copy goes
+        // first, and if its queue is full the keyframe is not sent to ORB
+        // at all; so a keyframe either reaches both or is dropped, once.
+        if !tracked && !send_copy(&tx_pose, &out, &hdr, len)? {
+            super::forward_drop(&drops, shared, &hdr, DropReason::Overrun)?;
+        } else if !tx.delivered(out.send())? {
             super::forward_drop(&drops, shared, &hdr, DropReason::Overrun)?;
         }
         report.charge(hdr.kind, cpu0);
     }
     super::finish(shared, StageId::Undistort);
     Ok(report.closed())
+}
+
+/// Send a copy of the keyframe `image` to the pose stage; false when its queue is full.
+fn send_copy(
+    tx: &crate::rt::channel::Tx<[u8], crate::messages::FrameHeader>,
+    image: &iceoryx2::sample_mut::SampleMut<iceoryx2::prelude::ipc::Service, [u8], crate::messages::FrameHeader>,
+    hdr: &crate::messages::FrameHeader,
+    len: usize,
+) -> Result<bool> {
+    let mut copy = tx.publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("undistort: loan: {e:?}"))?;
+    // SAFETY: both samples hold `len` bytes; the copy is ours until sent, and
+    // every byte of it is written here.
+    let mut copy = unsafe {
+        std::ptr::copy_nonoverlapping(image.payload().as_ptr(), copy.payload_mut().as_mut_ptr().cast::<u8>(), len);
+        copy.assume_init()
+    };
+    *copy.user_header_mut() = *hdr;
+    Ok(tx.delivered(copy.send())?)
 }
