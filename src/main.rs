@@ -88,6 +88,12 @@ enum Command {
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
     },
+    /// Print the PLC register map: offsets, types, status bits, alarm codes, invalid reasons, commands.
+    Registers {
+        /// As JSON (the same data), for tools and the PLC programmer's checks.
+        #[arg(long)]
+        json: bool,
+    },
     /// Ask the running appliance (its control socket): re-reference, force a keyframe, status.
     Ctl {
         /// The appliance's control socket (`[control] socket`; `tiltcam demo` uses /tmp/tiltcam-demo.sock).
@@ -215,6 +221,15 @@ fn main() -> ExitCode {
         }
         Command::Run { config, seconds, json, every, report, control, faults } => {
             tiltcam::app::run(&config, seconds, json, every, report, control, &faults)
+        }
+        Command::Registers { json } => {
+            let map = tiltcam::plc::map::register_map();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&map).expect("the map serializes"));
+            } else {
+                print!("{}", map.text());
+            }
+            Ok(ExitCode::SUCCESS)
         }
         Command::Ctl { socket, request } => {
             use tiltcam::supervisor::control::ControlRequest;

@@ -3,6 +3,7 @@
 //! Modbus TCP server over a register bank (the demo's PLC simulator, and
 //! server mode where the PLC polls tiltcam).
 pub mod client;
+pub mod map;
 pub mod registers;
 pub mod serve;
 pub mod server;
