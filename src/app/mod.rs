@@ -55,7 +55,7 @@ fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> 
         f.print();
     }
     if let Some(p) = json {
-        std::fs::write(p, serde_json::to_string_pretty(run)? + "\n")
+        crate::rt::files::write_atomic(p, (serde_json::to_string_pretty(run)? + "\n").as_bytes())
             .with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
         eprintln!("summary written to {}", p.display());
     }
@@ -63,7 +63,7 @@ fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> 
     if let Some(dir) = report {
         if let Some(f) = &run.faults {
             let p = dir.join("faults.json");
-            std::fs::write(&p, serde_json::to_string_pretty(f)? + "\n")
+            crate::rt::files::write_atomic(&p, (serde_json::to_string_pretty(f)? + "\n").as_bytes())
                 .with_context(|| format!("{}: cannot write the fault report", p.display()))?;
             eprintln!("fault report written to {}", p.display());
         }

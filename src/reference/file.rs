@@ -371,11 +371,10 @@ pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
 }
 
 pub fn write_keyframe(path: &Path, f: &KeyframeFile) -> Result<(), FileError> {
-    // Write beside and rename, so a running appliance never reads half a file.
-    let tmp = path.with_extension("tkf.partial");
+    // Whole or not at all (fsync, rename): a running appliance or the next
+    // start never reads half a file, even after a crash mid-write.
     let err = |e: std::io::Error| FileError::new(path.display().to_string(), None, None, format!("cannot write: {e}"));
-    std::fs::write(&tmp, to_bytes(f)).map_err(err)?;
-    std::fs::rename(&tmp, path).map_err(err)
+    crate::rt::files::write_atomic(path, &to_bytes(f)).map_err(err)
 }
 
 pub fn read_keyframe(path: &Path) -> Result<KeyframeFile, FileError> {

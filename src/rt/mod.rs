@@ -1,6 +1,7 @@
-//! Real-time plumbing: clock, threads, channels, latest-value handoff.
+//! Real-time plumbing: clock, threads, channels, latest-value handoff, whole-file writes.
 pub mod channel;
 pub mod clock;
+pub mod files;
 pub mod handoff;
 pub mod latest;
 pub mod memory;

@@ -14,7 +14,13 @@ use crate::messages::{FRAME_KIND_KEYFRAME, FRAME_KIND_TRACKED};
 use crate::rt::channel;
 use crate::rt::clock::monotonic_ns;
 use crate::source::{FrameSource, SourceError};
+use crate::telemetry::repeat::Log;
 use anyhow::{anyhow, Result};
+
+/// How often a vanished camera is tried again.
+const RETRY_EVERY: std::time::Duration = std::time::Duration::from_millis(200);
+/// How often a camera that stays gone is logged again (with the count of attempts).
+const GONE_LOG_EVERY: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Counts of source events that are not frames (for the report).
 #[derive(Debug, Default, Clone, Copy)]
@@ -55,6 +61,8 @@ fn run_loop(
     let mut policy = KeyframePolicy::new(tracking);
     // The reference epoch of the last frame (the first frame is a keyframe anyway).
     let mut last_epoch = shared.control.reference_epoch.load(std::sync::atomic::Ordering::Acquire);
+    // The camera gone: logged once, then a count every so often, and when it is back.
+    let mut gone = crate::telemetry::repeat::Repeated::new(GONE_LOG_EVERY);
     let result = loop {
         shared.health.beat(StageId::Capture);
         if shared.should_stop() {
@@ -73,6 +81,11 @@ fn run_loop(
             _ => crate::supervisor::health::SOURCE_OK,
         };
         shared.health.source_state.store(state, std::sync::atomic::Ordering::Relaxed);
+        if !matches!(got, Err(SourceError::Disconnected(_))) {
+            if let Some(retries) = gone.ended() {
+                tracing::warn!("camera back after {retries} reconnection attempts");
+            }
+        }
         match got {
             Ok(meta) => {
                 if let Some(last) = last_source_seq {
@@ -138,8 +151,16 @@ fn run_loop(
             Err(SourceError::EndOfStream) => break Ok(()),
             Err(SourceError::Disconnected(what)) => {
                 events.disconnects += 1;
-                tracing::error!("camera disconnected: {what}; retrying");
-                std::thread::sleep(std::time::Duration::from_millis(200));
+                match gone.occurred(monotonic_ns()) {
+                    Log::First => tracing::error!("camera disconnected: {what}; retrying every {RETRY_EVERY:?}"),
+                    Log::Again(n) => {
+                        tracing::error!(
+                            "camera still disconnected: {what}; {n} more attempts in the last {GONE_LOG_EVERY:?}"
+                        )
+                    }
+                    Log::Quiet => {}
+                }
+                std::thread::sleep(RETRY_EVERY);
             }
             Err(SourceError::Other(e)) => break Err(anyhow!("capture: {e}")),
         }

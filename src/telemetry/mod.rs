@@ -7,6 +7,7 @@ pub mod eval;
 pub mod hlog;
 pub mod interval;
 pub mod per_image;
+pub mod repeat;
 pub mod report;
 pub mod stage_report;
 pub mod summary;

@@ -7,13 +7,11 @@ use crate::telemetry::hlog::{Hlog, HLOG_FILE};
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 
-/// Write `bytes` to `dir/name` through a temporary file and a rename, so a
+/// Write `bytes` to `dir/name` whole (`rt::files::write_atomic`), so a
 /// reader never sees half a report.
 pub(super) fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<()> {
-    let tmp = dir.join(format!(".{name}.tmp"));
-    std::fs::write(&tmp, bytes).with_context(|| format!("{}: cannot write", tmp.display()))?;
-    std::fs::rename(&tmp, dir.join(name)).with_context(|| format!("{}: cannot replace", dir.join(name).display()))?;
-    Ok(())
+    let p = dir.join(name);
+    crate::rt::files::write_atomic(&p, bytes).with_context(|| format!("{}: cannot write", p.display()))
 }
 
 /// Write report.json, report.txt and report.svg (not the interval log).
