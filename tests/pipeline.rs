@@ -34,8 +34,11 @@ fn synthetic_run_accounts_every_frame_and_measures_the_tilt() {
     assert_eq!(got.heartbeat as u64, plc.writes % 65536, "{got:?} vs {} writes", plc.writes);
     assert_eq!(got.frame_seq as u64, f.captured, "the PLC holds the last frame");
     assert!(s.e2e_us.count > 0 && s.e2e_us.p50 > 0);
-    // A healthy run raises no watchdog alarm (neither at start-up nor at the end).
-    assert!(run.supervisor.faults.is_empty(), "{:?}", run.supervisor.faults);
+    // A healthy run raises no alarm (neither at start-up nor at the end), but
+    // running best-effort (alarm 60, where the host refuses real-time).
+    let raised: Vec<_> = run.supervisor.faults.iter().filter(|f| f.alarm != "realtime_unavailable").collect();
+    assert!(raised.is_empty(), "{raised:?}");
+    assert_eq!(run.supervisor.faults.len() - raised.len(), s.best_effort as usize, "{:?}", run.supervisor.faults);
     assert!(run.supervisor.checks > 100, "the supervisor looked only {} times", run.supervisor.checks);
 }
 

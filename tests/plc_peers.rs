@@ -30,6 +30,10 @@ use tiltcam::rt::latest::Latest;
 
 use support::pyplc::{free_port, wait_until, PyPlc, SETUP_HINT};
 
+/// Alarm 60: shown from the start where the host refuses real-time (advisory:
+/// the measurements are good), until the PLC acknowledges alarms.
+const BEST_EFFORT: u16 = AlarmCode::RealtimeUnavailable as u16;
+
 fn mbpoll() -> PathBuf {
     let path = std::env::var_os("PATH").unwrap_or_default();
     std::env::split_paths(&path)
@@ -613,7 +617,7 @@ fn mbpoll_sees_the_camera_stall_alarm_in_server_mode() {
             let (status, alarm) = (w[1], w[2]);
             if alarm == AlarmCode::CameraStalled.code() && status & STATUS_VALID == 0 {
                 saw_alarm = true;
-            } else if saw_alarm && alarm == 0 && status & STATUS_VALID != 0 {
+            } else if saw_alarm && (alarm == 0 || alarm == BEST_EFFORT) && status & STATUS_VALID != 0 {
                 healthy_after = true;
             }
         }
@@ -672,7 +676,7 @@ fn plc_command_re_references_and_a_failed_one_raises_alarm_43_until_acknowledged
     });
     eprintln!("re-reference done {:.2} s into the run (BUSY seen: {saw_busy})", t0.elapsed().as_secs_f64());
     wait_until("the PLC reads the new level", Duration::from_secs(3), || reads(&mut plc, 0.0, 0.0, 0.06));
-    assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), 0);
+    assert!(matches!(u(&plc.decoded(order, 0), "alarm_code") as u16, 0 | BEST_EFFORT));
 
     // Into the black frames (the PLC reads invalid, no features): the second re-reference cannot measure anything.
     wait_until("the black frames", Duration::from_secs(10), || {
