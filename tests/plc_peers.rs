@@ -516,9 +516,16 @@ fn server_mode_enforces_its_allowlist_connection_limit_and_idle_timeout() {
         PlcServerConfig { bind: "127.0.0.1:0".into(), max_connections: 1, idle_timeout_ms: 300, ..Default::default() };
     let serve = ServerMode::start(ServeConfig::new(limited), latest, WriterShared::new()).unwrap();
     let port = serve.local_addr().port();
-    let mut idle = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    // A connection left open takes the only slot; the PLC's read closes it and is served.
+    let mut zombie = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
     wait_until("the idle connection is counted", Duration::from_secs(5), || serve.server().active_connections() == 1);
-    assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_err(), "a second connection must be refused");
+    assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_ok(), "the PLC gets in at the limit");
+    zombie.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    assert_eq!(zombie.read(&mut [0u8; 8]).unwrap_or(0), 0, "the idle connection made room");
+    assert_eq!(serve.server().evicted_connections(), 1);
+    // With room to spare, an idle connection is closed after the idle timeout.
+    wait_until("the slot is free again", Duration::from_secs(5), || serve.server().active_connections() == 0);
+    let mut idle = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
     idle.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     let t0 = Instant::now();
     let n = idle.read(&mut [0u8; 8]).unwrap_or(0);
@@ -526,6 +533,37 @@ fn server_mode_enforces_its_allowlist_connection_limit_and_idle_timeout() {
     assert!(t0.elapsed() < Duration::from_secs(4));
     wait_until("the slot is free again", Duration::from_secs(5), || serve.server().active_connections() == 0);
     assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_ok());
+    serve.stop();
+}
+
+/// 64 connections opened and left idle ("zombies", as S7 plants know them)
+/// against server mode's default limit of 4: the PLC's next read, by mbpoll,
+/// is served; each zombie beyond the limit closed the one idle longest.
+#[test]
+fn the_plc_gets_in_past_64_idle_connections() {
+    use tiltcam::plc::serve::{ServeConfig, ServerMode};
+    use tiltcam::plc::server::PlcServerConfig;
+    let latest = Arc::new(Latest::new(Measurement::default()));
+    let cfg = PlcServerConfig { bind: "127.0.0.1:0".into(), ..Default::default() };
+    let limit = cfg.max_connections as u64;
+    let serve = ServerMode::start(ServeConfig::new(cfg), latest, WriterShared::new()).unwrap();
+    let port = serve.local_addr().port();
+    let mut zombies = Vec::new();
+    for _ in 0..64 {
+        zombies.push(std::net::TcpStream::connect(("127.0.0.1", port)).unwrap());
+    }
+    wait_until("64 connections accepted", Duration::from_secs(5), || serve.server().connections() == 64);
+    wait_until("all but the limit evicted", Duration::from_secs(5), || serve.server().active_connections() == limit);
+    let t0 = Instant::now();
+    let read = mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port);
+    eprintln!(
+        "mbpoll's read past 64 idle connections took {} ms (mbpoll's own start included)",
+        t0.elapsed().as_millis()
+    );
+    assert_eq!(read.map(|v| v.len()), Ok(1), "the PLC's read is served");
+    assert_eq!(serve.server().evicted_connections(), 64 + 1 - limit);
+    assert_eq!(serve.server().refused_connections(), 0);
+    drop(zombies);
     serve.stop();
 }
 

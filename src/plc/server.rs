@@ -19,6 +19,7 @@
 //! `server/bank.rs`, the demo's PLC in `server/simulator.rs`.
 
 mod bank;
+mod connections;
 mod simulator;
 
 pub use bank::{RegisterBank, WritePolicy};
@@ -57,7 +58,9 @@ pub struct PlcServerConfig {
     pub bind: String,
     /// Client IP addresses allowed to connect; empty = any.
     pub allow: Vec<std::net::IpAddr>,
-    /// Most simultaneous connections; more are refused at accept.
+    /// Most simultaneous connections; at the limit a new one (from an
+    /// allowed address) closes the one idle longest, so a PLC always gets in
+    /// past connections left open by others ("zombies").
     pub max_connections: usize,
     /// A connection that sends nothing for this long is closed (ms).
     pub idle_timeout_ms: u64,
@@ -88,75 +91,6 @@ impl From<&PlcServerConfig> for ConnectionPolicy {
     }
 }
 
-/// A served TCP stream that counts itself out of the active connections when
-/// it ends, and ends itself when the peer stays silent past the idle timeout.
-struct GuardedStream {
-    inner: tokio::net::TcpStream,
-    active: Arc<AtomicU64>,
-    idle: Option<(Duration, std::pin::Pin<Box<tokio::time::Sleep>>)>,
-}
-
-impl Drop for GuardedStream {
-    fn drop(&mut self) {
-        self.active.fetch_sub(1, Ordering::AcqRel);
-    }
-}
-
-impl tokio::io::AsyncRead for GuardedStream {
-    fn poll_read(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-        buf: &mut tokio::io::ReadBuf<'_>,
-    ) -> std::task::Poll<io::Result<()>> {
-        use std::task::Poll;
-        let before = buf.filled().len();
-        match std::pin::Pin::new(&mut self.inner).poll_read(cx, buf) {
-            Poll::Ready(r) => {
-                if buf.filled().len() > before {
-                    if let Some((d, sleep)) = self.idle.as_mut() {
-                        let d = *d;
-                        sleep.as_mut().reset(tokio::time::Instant::now() + d);
-                    }
-                }
-                Poll::Ready(r)
-            }
-            Poll::Pending => {
-                let expired = match self.idle.as_mut() {
-                    Some((_, sleep)) => std::future::Future::poll(sleep.as_mut(), cx).is_ready(),
-                    None => false,
-                };
-                if expired {
-                    Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "modbus client idle past the timeout")))
-                } else {
-                    Poll::Pending
-                }
-            }
-        }
-    }
-}
-
-impl tokio::io::AsyncWrite for GuardedStream {
-    fn poll_write(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-        buf: &[u8],
-    ) -> std::task::Poll<io::Result<usize>> {
-        std::pin::Pin::new(&mut self.inner).poll_write(cx, buf)
-    }
-    fn poll_flush(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<io::Result<()>> {
-        std::pin::Pin::new(&mut self.inner).poll_flush(cx)
-    }
-    fn poll_shutdown(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<io::Result<()>> {
-        std::pin::Pin::new(&mut self.inner).poll_shutdown(cx)
-    }
-}
-
 /// A running Modbus TCP server over a [`RegisterBank`], on its own thread.
 pub struct PlcServer {
     local_addr: SocketAddr,
@@ -164,6 +98,7 @@ pub struct PlcServer {
     connections: Arc<AtomicU64>,
     active: Arc<AtomicU64>,
     refused: Arc<AtomicU64>,
+    slots: Arc<connections::Slots>,
     stop_tx: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<JoinHandle<()>>,
 }
@@ -175,8 +110,9 @@ impl PlcServer {
         Self::start_with_policy(addr, bank, ConnectionPolicy::default())
     }
 
-    /// As [`Self::start`], refusing peers outside `policy.allow`, beyond
-    /// `policy.max_connections`, and closing connections idle past the timeout.
+    /// As [`Self::start`], refusing peers outside `policy.allow`, closing the
+    /// longest idle connection to make room beyond `policy.max_connections`,
+    /// and closing connections idle past the timeout.
     pub fn start_with_policy<A: ToSocketAddrs>(
         addr: A,
         bank: Arc<RegisterBank>,
@@ -191,7 +127,8 @@ impl PlcServer {
         let refused = Arc::new(AtomicU64::new(0));
         let svc = BankService(bank.clone());
         let conns = connections.clone();
-        let (act, refu) = (active.clone(), refused.clone());
+        let slots = Arc::new(connections::Slots::default());
+        let (act, refu, slo) = (active.clone(), refused.clone(), slots.clone());
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         let thread = std::thread::Builder::new().name("plc-server".into()).spawn(move || {
             // It answers the PLC (server mode) or stands for it (the simulator):
@@ -202,17 +139,18 @@ impl PlcServer {
                 let server = Server::new(listener);
                 let on_connected = move |stream: tokio::net::TcpStream, peer: SocketAddr| {
                     let allowed = policy.allow.is_empty() || policy.allow.contains(&peer.ip());
-                    let room = policy.max_connections == 0 || (act.load(Ordering::Acquire) as usize) < policy.max_connections;
-                    let accepted = if allowed && room {
+                    let accepted = if allowed {
+                        let full = policy.max_connections != 0 && slo.open() >= policy.max_connections;
+                        if full {
+                            slo.evict_longest_idle(&peer);
+                        }
                         let _ = stream.set_nodelay(true);
                         conns.fetch_add(1, Ordering::Relaxed);
-                        act.fetch_add(1, Ordering::AcqRel);
                         tracing::debug!(%peer, "modbus peer connected");
-                        let idle = policy.idle_timeout.map(|d| (d, Box::pin(tokio::time::sleep(d))));
-                        Some((svc.clone(), GuardedStream { inner: stream, active: act.clone(), idle }))
+                        Some((svc.clone(), connections::GuardedStream::new(stream, &slo, &act, policy.idle_timeout)))
                     } else {
                         refu.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(%peer, allowed, "modbus peer refused ({})", if allowed { "connection limit" } else { "not in plc.server.allow" });
+                        tracing::warn!(%peer, "modbus peer refused (not in plc.server.allow)");
                         None
                     };
                     std::future::ready(Ok(accepted))
@@ -230,7 +168,16 @@ impl PlcServer {
             }
             // Dropping the runtime here ends every connection task.
         })?;
-        Ok(PlcServer { local_addr, bank, connections, active, refused, stop_tx: Some(stop_tx), thread: Some(thread) })
+        Ok(PlcServer {
+            local_addr,
+            bank,
+            connections,
+            active,
+            refused,
+            slots,
+            stop_tx: Some(stop_tx),
+            thread: Some(thread),
+        })
     }
 
     pub fn local_addr(&self) -> SocketAddr {
@@ -251,9 +198,14 @@ impl PlcServer {
         self.active.load(Ordering::Acquire)
     }
 
-    /// Connections refused (not allowed, or over the limit).
+    /// Connections refused (not in the allow list).
     pub fn refused_connections(&self) -> u64 {
         self.refused.load(Ordering::Relaxed)
+    }
+
+    /// Connections closed to make room for a new one (the longest idle at the limit).
+    pub fn evicted_connections(&self) -> u64 {
+        self.slots.evicted()
     }
 
     /// Stops listening, closes every connection, joins the thread.
