@@ -104,9 +104,8 @@ fn run_loop(
         // A keyframe needs both its readers: the pose stage's copy goes
         // first, and if its queue is full the keyframe is not sent to ORB
         // at all; so a keyframe either reaches both or is dropped, once.
-        if !tracked && !send_copy(&tx_pose, &out, &hdr, len)? {
-            super::forward_drop(&drops, shared, &hdr, DropReason::Overrun)?;
-        } else if !tx.delivered(out.send())? {
+        let reached_all = (tracked || send_copy(&tx_pose, &out, &hdr, len)?) && tx.delivered(out.send())?;
+        if !reached_all {
             super::forward_drop(&drops, shared, &hdr, DropReason::Overrun)?;
         }
         report.charge(hdr.kind, cpu0);

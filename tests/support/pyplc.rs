@@ -1,6 +1,5 @@
 //! The pymodbus PLC stand-in (tests/peers/pymodbus_plc.py) driven over
 //! stdin/stdout, for the test files that need a real PLC peer.
-#![allow(dead_code)] // not every test file uses every helper
 
 use serde_json::Value;
 use std::io::{BufRead, BufReader, Write};
