@@ -10,12 +10,10 @@
 mod support;
 
 use serde_json::Value;
-use std::io::{BufRead, BufReader, Write};
-use std::net::{SocketAddr, TcpListener};
+use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::process::{Child, ChildStdin, Command, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{self, Receiver};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tiltcam::messages::AlarmCode;
@@ -30,21 +28,11 @@ use tiltcam::plc::{
 use tiltcam::rt::clock::monotonic_ns;
 use tiltcam::rt::latest::Latest;
 
-const SETUP_HINT: &str =
-    "run tests/peers/setup-peers.sh (creates .venv-peers with pymodbus==3.16.1 and installs mbpoll)";
+use support::pyplc::{free_port, wait_until, PyPlc, SETUP_HINT};
 
-fn repo() -> PathBuf {
-    support::repo()
-}
-
-fn peer_python() -> PathBuf {
-    let p = match std::env::var_os("TILTCAM_PEER_PYTHON") {
-        Some(p) => PathBuf::from(p),
-        None => repo().join(".venv-peers/bin/python"),
-    };
-    assert!(p.exists(), "peer Python {} not found: {SETUP_HINT}", p.display());
-    p
-}
+/// Alarm 60: shown from the start where the host refuses real-time (advisory:
+/// the measurements are good), until the PLC acknowledges alarms.
+const BEST_EFFORT: u16 = AlarmCode::RealtimeUnavailable as u16;
 
 fn mbpoll() -> PathBuf {
     let path = std::env::var_os("PATH").unwrap_or_default();
@@ -52,113 +40,6 @@ fn mbpoll() -> PathBuf {
         .map(|d| d.join("mbpoll"))
         .find(|p| p.is_file())
         .unwrap_or_else(|| panic!("mbpoll not found in PATH: {SETUP_HINT}"))
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) -> Duration {
-    let t0 = Instant::now();
-    while !f() {
-        assert!(t0.elapsed() < limit, "timed out after {limit:?} waiting for {what}");
-        std::thread::sleep(Duration::from_millis(3));
-    }
-    t0.elapsed()
-}
-
-/// The pymodbus PLC, driven over stdin/stdout.
-struct PyPlc {
-    child: Child,
-    stdin: ChildStdin,
-    lines: Receiver<String>,
-    port: u16,
-}
-
-impl PyPlc {
-    fn start(port: u16) -> PyPlc {
-        let py = peer_python();
-        let script = repo().join("tests/peers/pymodbus_plc.py");
-        let mut child = Command::new(&py)
-            .arg(&script)
-            .args(["--host", "127.0.0.1", "--port", &port.to_string(), "--size", "64"])
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {} {}: {e}; {SETUP_HINT}", py.display(), script.display()));
-        let stdin = child.stdin.take().unwrap();
-        let stdout = child.stdout.take().unwrap();
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        let mut plc = PyPlc { child, stdin, lines, port };
-        match plc.lines.recv_timeout(Duration::from_secs(20)) {
-            Ok(l) if l == format!("READY {port}") => {}
-            Ok(l) => panic!("pymodbus PLC said {l:?} instead of READY"),
-            Err(_) => {
-                let status = plc.child.try_wait().ok().flatten();
-                panic!("pymodbus PLC did not come up on port {port} (exit: {status:?}); if pymodbus is missing, {SETUP_HINT}")
-            }
-        }
-        plc
-    }
-
-    fn addr(&self) -> SocketAddr {
-        SocketAddr::from(([127, 0, 0, 1], self.port))
-    }
-
-    fn ask(&mut self, cmd: &str, reply: &str) -> String {
-        writeln!(self.stdin, "{cmd}").unwrap();
-        self.stdin.flush().unwrap();
-        let l = self.lines.recv_timeout(Duration::from_secs(10)).unwrap_or_else(|_| panic!("no reply to {cmd:?}"));
-        assert!(l.starts_with(reply), "reply to {cmd:?} was {l:?}");
-        l[reply.len()..].trim().to_string()
-    }
-
-    /// (write requests received, holding registers 0..64)
-    fn dump(&mut self) -> (u64, Vec<u16>) {
-        let r = self.ask("dump", "REGS");
-        let mut it = r.split_whitespace().map(|t| t.parse::<u64>().unwrap());
-        let writes = it.next().unwrap();
-        (writes, it.map(|v| v as u16).collect())
-    }
-
-    /// The v1 block at `base` as decoded by Python.
-    fn decoded(&mut self, order: WordOrder, base: u16) -> Value {
-        let o = match order {
-            WordOrder::Abcd => "abcd",
-            WordOrder::Cdab => "cdab",
-        };
-        serde_json::from_str(&self.ask(&format!("decode {o} {base}"), "DECODED")).unwrap()
-    }
-
-    fn set(&mut self, addr: u16, value: u16) {
-        self.ask(&format!("set {addr} {value}"), "OK");
-    }
-
-    fn stall(&mut self, secs: f64) {
-        self.ask(&format!("stall {secs}"), "OK");
-    }
-
-    /// Hard kill, like pulling the PLC's plug.
-    fn kill(mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for PyPlc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 fn u(v: &Value, k: &str) -> i64 {
@@ -635,9 +516,16 @@ fn server_mode_enforces_its_allowlist_connection_limit_and_idle_timeout() {
         PlcServerConfig { bind: "127.0.0.1:0".into(), max_connections: 1, idle_timeout_ms: 300, ..Default::default() };
     let serve = ServerMode::start(ServeConfig::new(limited), latest, WriterShared::new()).unwrap();
     let port = serve.local_addr().port();
-    let mut idle = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    // A connection left open takes the only slot; the PLC's read closes it and is served.
+    let mut zombie = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
     wait_until("the idle connection is counted", Duration::from_secs(5), || serve.server().active_connections() == 1);
-    assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_err(), "a second connection must be refused");
+    assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_ok(), "the PLC gets in at the limit");
+    zombie.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    assert_eq!(zombie.read(&mut [0u8; 8]).unwrap_or(0), 0, "the idle connection made room");
+    assert_eq!(serve.server().evicted_connections(), 1);
+    // With room to spare, an idle connection is closed after the idle timeout.
+    wait_until("the slot is free again", Duration::from_secs(5), || serve.server().active_connections() == 0);
+    let mut idle = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
     idle.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     let t0 = Instant::now();
     let n = idle.read(&mut [0u8; 8]).unwrap_or(0);
@@ -645,6 +533,37 @@ fn server_mode_enforces_its_allowlist_connection_limit_and_idle_timeout() {
     assert!(t0.elapsed() < Duration::from_secs(4));
     wait_until("the slot is free again", Duration::from_secs(5), || serve.server().active_connections() == 0);
     assert!(mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port).is_ok());
+    serve.stop();
+}
+
+/// 64 connections opened and left idle ("zombies", as S7 plants know them)
+/// against server mode's default limit of 4: the PLC's next read, by mbpoll,
+/// is served; each zombie beyond the limit closed the one idle longest.
+#[test]
+fn the_plc_gets_in_past_64_idle_connections() {
+    use tiltcam::plc::serve::{ServeConfig, ServerMode};
+    use tiltcam::plc::server::PlcServerConfig;
+    let latest = Arc::new(Latest::new(Measurement::default()));
+    let cfg = PlcServerConfig { bind: "127.0.0.1:0".into(), ..Default::default() };
+    let limit = cfg.max_connections as u64;
+    let serve = ServerMode::start(ServeConfig::new(cfg), latest, WriterShared::new()).unwrap();
+    let port = serve.local_addr().port();
+    let mut zombies = Vec::new();
+    for _ in 0..64 {
+        zombies.push(std::net::TcpStream::connect(("127.0.0.1", port)).unwrap());
+    }
+    wait_until("64 connections accepted", Duration::from_secs(5), || serve.server().connections() == 64);
+    wait_until("all but the limit evicted", Duration::from_secs(5), || serve.server().active_connections() == limit);
+    let t0 = Instant::now();
+    let read = mbpoll_values(&["-r", "0", "-c", "1", "-t", "4"], port);
+    eprintln!(
+        "mbpoll's read past 64 idle connections took {} ms (mbpoll's own start included)",
+        t0.elapsed().as_millis()
+    );
+    assert_eq!(read.map(|v| v.len()), Ok(1), "the PLC's read is served");
+    assert_eq!(serve.server().evicted_connections(), 64 + 1 - limit);
+    assert_eq!(serve.server().refused_connections(), 0);
+    drop(zombies);
     serve.stop();
 }
 
@@ -736,7 +655,7 @@ fn mbpoll_sees_the_camera_stall_alarm_in_server_mode() {
             let (status, alarm) = (w[1], w[2]);
             if alarm == AlarmCode::CameraStalled.code() && status & STATUS_VALID == 0 {
                 saw_alarm = true;
-            } else if saw_alarm && alarm == 0 && status & STATUS_VALID != 0 {
+            } else if saw_alarm && (alarm == 0 || alarm == BEST_EFFORT) && status & STATUS_VALID != 0 {
                 healthy_after = true;
             }
         }
@@ -795,7 +714,7 @@ fn plc_command_re_references_and_a_failed_one_raises_alarm_43_until_acknowledged
     });
     eprintln!("re-reference done {:.2} s into the run (BUSY seen: {saw_busy})", t0.elapsed().as_secs_f64());
     wait_until("the PLC reads the new level", Duration::from_secs(3), || reads(&mut plc, 0.0, 0.0, 0.06));
-    assert_eq!(u(&plc.decoded(order, 0), "alarm_code"), 0);
+    assert!(matches!(u(&plc.decoded(order, 0), "alarm_code") as u16, 0 | BEST_EFFORT));
 
     // Into the black frames (the PLC reads invalid, no features): the second re-reference cannot measure anything.
     wait_until("the black frames", Duration::from_secs(10), || {

@@ -35,7 +35,7 @@ fn run_loop(
         let rx = links.merged_rx::<MatchSet>(&node, "matches")?;
         let seed_tx = links.tx::<Seed>(&node, "seed")?;
         // Keyframes' rectified images, read (in place) when their matches arrive.
-        let images = links.frames_peek(&node, "rect", |h: &crate::messages::FrameHeader| h.seq)?;
+        let images = links.frames_peek(&node, "rect_pose", |h: &crate::messages::FrameHeader| h.seq)?;
         Ok((node, rx, (seed_tx, images)))
     })?;
     let (seed_tx, mut images) = seed_tx;
@@ -66,7 +66,13 @@ fn run_loop(
         // invalid measurement naming why, for this frame.
         let stale = || super::is_stale(shared, StageId::Pose, &hdr, t_in).then_some(DropReason::Stale);
         let swapped = || (hdr.ref_epoch != epoch).then_some(DropReason::ReferenceSwap);
-        if let Some(why) = hdr.dropped().or_else(stale).or_else(swapped) {
+        // A keyframe's image, read in place (every keyframe: older ones queued
+        // are let go). Undistort sends a keyframe on only when this stage got
+        // its copy, so a missing one is a frame lost on the way: dropped, never
+        // measured without its refinement.
+        let image = if tracked { None } else { images.find(hdr.seq)? };
+        let no_image = || (!tracked && image.is_none()).then_some(DropReason::Overrun);
+        if let Some(why) = hdr.dropped().or_else(stale).or_else(swapped).or_else(no_image) {
             if hdr.drop_reason == 0 && !tracked {
                 shared.control.want_keyframe_after(hdr.seq);
             }
@@ -91,12 +97,10 @@ fn run_loop(
                 ..Default::default()
             };
             filter.apply(&mut m);
-            publish(shared, m);
+            publish(shared, m, false);
             continue;
         }
         let n = set.count as usize;
-        // A keyframe's image, read in place (every keyframe: older ones queued are let go).
-        let image = if tracked { None } else { images.find(hdr.seq)? };
         let outcome = if tracked {
             solver.solve(&set.pairs[..n], true, hdr.seq)
         } else {
@@ -148,7 +152,7 @@ fn run_loop(
         } else {
             shared.accounting.invalid(m.reason());
         }
-        publish(shared, m);
+        publish(shared, m, true);
         // The keyframe policy's feedback.
         if tracking.enabled && crate::measure::policy::pose_degraded(tracking, tracked, &outcome) {
             shared.control.want_keyframe_after(hdr.seq);
@@ -203,8 +207,12 @@ fn update_prior_gate(shared: &super::Shared, gate: &mut crate::measure::prior::P
     }
 }
 
-/// Hand a measurement to the PLC writer (newest value) and the optional tap.
-fn publish(shared: &super::Shared, m: Measurement) {
+/// Hand a measurement to the PLC writer (newest value) and the optional
+/// tap, counting it for the invalid-streak alarm and, if the frame was
+/// `measured` (not dropped on the way), for the deadline alarm.
+fn publish(shared: &super::Shared, m: Measurement, measured: bool) {
+    let late = m.t_measured_ns.saturating_sub(m.t_capture_ns) > shared.budgets.deadline_us * 1000;
+    shared.accounting.published(m.is_valid(), measured.then_some(late));
     shared.handoffs.latest.publish(m);
     if let Some(tap) = &shared.handoffs.tap {
         let _ = tap.try_send(m);
