@@ -21,6 +21,7 @@ pub mod source;
 pub mod stages;
 pub mod supervisor;
 pub mod telemetry;
+pub mod web;
 
 /// The checkout unit tests run from, read when the test runs (cargo sets
 /// `CARGO_MANIFEST_DIR` for test processes): a warm target directory shared

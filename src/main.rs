@@ -65,6 +65,12 @@ enum Command {
         /// Listen for `tiltcam ctl` (re-reference, force-keyframe, status) on this Unix socket.
         #[arg(long, value_name = "PATH", default_value = "/tmp/tiltcam-demo.sock")]
         control: PathBuf,
+        /// Serve the web page and /metrics (OpenMetrics) on this address, e.g. 127.0.0.1:8080.
+        #[arg(long, value_name = "ADDR:PORT")]
+        web: Option<SocketAddr>,
+        /// The web page's Edit mode token, in a file only its owner may read (chmod 600).
+        #[arg(long, value_name = "FILE")]
+        web_token: Option<PathBuf>,
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
     },
@@ -85,6 +91,12 @@ enum Command {
         /// Listen for `tiltcam ctl` on this Unix socket (instead of `[control] socket`).
         #[arg(long, value_name = "PATH")]
         control: Option<PathBuf>,
+        /// Serve the web page and /metrics on this address (instead of `[web] listen`).
+        #[arg(long, value_name = "ADDR:PORT")]
+        web: Option<SocketAddr>,
+        /// The web page's Edit mode token file (instead of `[web] token_file`; chmod 600).
+        #[arg(long, value_name = "FILE")]
+        web_token: Option<PathBuf>,
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
     },
@@ -199,23 +211,38 @@ fn main() -> ExitCode {
     tiltcam::app::init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo { seconds, json, plc, fps, every, report, no_tracking, serve, control, faults } => {
-            tiltcam::app::demo(tiltcam::app::DemoOptions {
-                seconds,
-                json,
-                plc,
-                fps,
-                every,
-                report,
-                no_tracking,
-                serve,
-                control: Some(control),
-                faults,
-            })
-        }
-        Command::Run { config, seconds, json, every, report, control, faults } => {
-            tiltcam::app::run(&config, seconds, json, every, report, control, &faults)
-        }
+        Command::Demo {
+            seconds,
+            json,
+            plc,
+            fps,
+            every,
+            report,
+            no_tracking,
+            serve,
+            control,
+            web,
+            web_token,
+            faults,
+        } => tiltcam::app::demo(tiltcam::app::DemoOptions {
+            seconds,
+            json,
+            plc,
+            fps,
+            every,
+            report,
+            no_tracking,
+            serve,
+            control: Some(control),
+            web,
+            web_token,
+            faults,
+        }),
+        Command::Run { config, seconds, json, every, report, control, web, web_token, faults } => tiltcam::app::run(
+            &config,
+            tiltcam::app::RunArgs { seconds, json, every, report, control, web, web_token },
+            &faults,
+        ),
         Command::Ctl { socket, request } => {
             use tiltcam::supervisor::control::ControlRequest;
             let r = match request {

@@ -32,6 +32,10 @@ pub struct RunOptions {
     pub control: Option<std::path::PathBuf>,
     /// `--report DIR`: latency reports periodically while running and at the end.
     pub report: Option<crate::telemetry::report::ReportPlan>,
+    /// `--web ADDR`: serve the page and `/metrics` here (instead of `[web] listen`).
+    pub web: Option<SocketAddr>,
+    /// `--web-token FILE`: the Edit mode token (instead of `[web] token_file`).
+    pub web_token: Option<std::path::PathBuf>,
 }
 
 /// Set by SIGINT/SIGTERM: stop cleanly, still print the summary.
@@ -104,6 +108,11 @@ pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, camera: CameraModel) -
         reference_file: cfg.reference.file.as_ref().map(|f| cfg.resolve(f)),
         seconds: opts.seconds,
         lock_memory: cfg.rt.lock_memory,
+        web: Some(crate::web::WebConfig {
+            listen: opts.web.or(cfg.web.listen),
+            token_file: opts.web_token.clone().or_else(|| cfg.web.token_file.as_ref().map(|f| cfg.resolve(f))),
+            ..cfg.web.clone()
+        }),
     }
 }
 

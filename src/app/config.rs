@@ -30,6 +30,8 @@ pub struct AppConfig {
     pub plc: PlcSection,
     pub reference: ReferenceSection,
     pub control: ControlSection,
+    /// `[web]`: the page and `/metrics` (crate::web::WebConfig).
+    pub web: crate::web::WebConfig,
     /// Where the file was read from (relative paths in it are relative to its folder).
     #[serde(skip)]
     pub path: Option<PathBuf>,

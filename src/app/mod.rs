@@ -47,6 +47,10 @@ pub struct DemoOptions {
     pub faults: crate::faults::FaultArgs,
     /// The control socket for `tiltcam ctl`.
     pub control: Option<PathBuf>,
+    /// `--web ADDR`: the page and `/metrics`.
+    pub web: Option<SocketAddr>,
+    /// `--web-token FILE`: the page's Edit mode token.
+    pub web_token: Option<PathBuf>,
 }
 
 fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
@@ -99,20 +103,26 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
             faults,
             control: o.control,
             report: report_plan(o.report.as_deref()),
+            web: o.web,
+            web_token: o.web_token,
         },
     )?;
     finish(&summary, o.json.as_deref(), o.report.as_deref())
 }
 
-pub fn run(
-    config: &Path,
-    seconds: Option<f64>,
-    json: Option<PathBuf>,
-    every: u64,
-    report: Option<PathBuf>,
-    control: Option<PathBuf>,
-    faults: &crate::faults::FaultArgs,
-) -> Result<ExitCode> {
+/// `tiltcam run`'s arguments besides the config file.
+pub struct RunArgs {
+    pub seconds: Option<f64>,
+    pub json: Option<PathBuf>,
+    pub every: u64,
+    pub report: Option<PathBuf>,
+    pub control: Option<PathBuf>,
+    pub web: Option<SocketAddr>,
+    pub web_token: Option<PathBuf>,
+}
+
+pub fn run(config: &Path, a: RunArgs, faults: &crate::faults::FaultArgs) -> Result<ExitCode> {
+    let RunArgs { seconds, json, every, report, control, web, web_token } = a;
     let cfg = AppConfig::load(config)?;
     let faults = faults.plan()?;
     let summary = run_appliance(
@@ -126,6 +136,8 @@ pub fn run(
             faults,
             control,
             report: report_plan(report.as_deref()),
+            web,
+            web_token,
         },
     )?;
     finish(&summary, json.as_deref(), report.as_deref())

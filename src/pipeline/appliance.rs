@@ -54,6 +54,8 @@ pub struct ApplianceSpec {
     pub seconds: Option<f64>,
     /// `[rt] lock_memory`: mlockall before the threads start.
     pub lock_memory: bool,
+    /// `[web]` / `--web`: serve the page and `/metrics` (when it has `listen`).
+    pub web: Option<crate::web::WebConfig>,
 }
 
 /// The run's report (`tiltcam demo --json`): the telemetry summary, and
@@ -96,6 +98,7 @@ pub struct Appliance {
     supervisor: StageThread<SupervisorStats>,
     supervisor_stop: Arc<AtomicBool>,
     faults: Option<(Campaign, Observer)>,
+    web: Option<crate::web::WebServer>,
     t_start: u64,
 }
 
@@ -128,6 +131,7 @@ impl Appliance {
             reference_file,
             seconds,
             lock_memory,
+            web,
         } = spec;
         if faults.is_some() && plc.client().is_none() && server.is_none() {
             bail!("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve");
@@ -151,6 +155,7 @@ impl Appliance {
             reporter: report.is_some(),
             server: server.is_some(),
             control: control.is_some(),
+            web: web.as_ref().is_some_and(|w| w.listen.is_some()),
             faults: faults.as_ref().map(|f| f.duration),
         };
         let rows = table::table(&pipeline.threads, &wanted);
@@ -158,6 +163,7 @@ impl Appliance {
         let frame_period_ns = (1e9 / fps) as u64;
 
         let (tap_tx, tap) = crossbeam::channel::bounded::<Measurement>(1024);
+        let web_reference = reference.clone();
         let mut stages = StageStarter::prepare(&pipeline, source, reference, Some(tap_tx))?;
         let shared = stages.shared().clone();
         let writer_shared = WriterShared::new();
@@ -171,6 +177,7 @@ impl Appliance {
         let (ask_tx, ask_rx) = crossbeam::channel::bounded(4);
         let (mut sim, mut writer, mut live_report, mut server_mode) = (None, None, None, None);
         let (mut desk, mut control_socket, mut supervisor, mut campaign) = (None, None, None, None);
+        let mut web_server = None;
         for row in &rows {
             match row.part {
                 Part::PlcSimulator => {
@@ -266,6 +273,27 @@ impl Appliance {
                         .map_err(|e| anyhow!("starting the supervisor: {e}"))?;
                     supervisor = Some(t);
                 }
+                Part::Web => {
+                    let cfg = web.as_ref().expect("a web row only with [web] listen");
+                    let plc_registers = match (plc.client(), &server_mode) {
+                        (Some(c), _) => Some((c.addr, c.map)),
+                        (None, Some(sm)) => Some((sm.local_addr(), Default::default())),
+                        (None, None) => None,
+                    };
+                    let wiring = super::web::WebWiring {
+                        writer: &writer_shared,
+                        has_plc: plc.client().is_some(),
+                        camera: &pipeline.camera,
+                        reference: &web_reference,
+                        plc_registers,
+                        control: control_socket.as_ref().and(control.clone()),
+                    };
+                    let view = super::web::view(&shared, wiring);
+                    let w = crate::web::WebServer::start(cfg, view, super::web::rt_cores(&pipeline.threads))
+                        .context("starting the web server ([web] / --web)")?;
+                    eprintln!("tiltcam: web page and /metrics on http://{}/", w.local_addr());
+                    web_server = Some(w);
+                }
                 Part::Faults => {
                     let plan = faults.clone().expect("a faults row only with --inject-faults");
                     // The register observer reads what the PLC sees.
@@ -312,6 +340,7 @@ impl Appliance {
             supervisor: supervisor.ok_or_else(|| missing("supervisor"))?,
             supervisor_stop,
             faults: campaign,
+            web: web_server,
             rows,
             t_start: monotonic_ns(),
         })
@@ -376,6 +405,7 @@ impl Appliance {
             supervisor,
             supervisor_stop,
             faults,
+            web,
             t_start,
             ..
         } = self;
@@ -383,6 +413,9 @@ impl Appliance {
         let mut end = Shutdown::default();
         let mut tail: Vec<Measurement> = Vec::new();
         let mut fault_report = None;
+        if let Some(w) = web {
+            end.within(&row(Part::Web), move || w.stop());
+        }
         if let Some((mut campaign, observer)) = faults {
             tail.extend(tap.try_iter());
             tail.iter().for_each(|m| campaign.note_measurement(m));

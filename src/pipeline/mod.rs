@@ -19,6 +19,7 @@ pub mod rereference;
 mod shutdown;
 pub mod stages;
 pub mod table;
+mod web;
 
 pub use appliance::{Appliance, ApplianceReport, ApplianceSpec};
 pub use plc::PlcLink;

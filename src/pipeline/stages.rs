@@ -101,6 +101,7 @@ impl StageStarter {
         channel::cleanup_dead_nodes();
         let shared = Arc::new(Shared::new(spec.budgets, tap));
         shared.handoffs.snapshot.reserve((spec.camera.width * spec.camera.height) as usize);
+        shared.handoffs.view.size_for(spec.camera.width, spec.camera.height);
         let handoffs = Arc::new(ReferenceHandoffs::default());
         let ctx = StageContext {
             shared: shared.clone(),

@@ -59,6 +59,8 @@ pub enum Part {
     Control,
     /// The watchdog, the alarms and the commands.
     Supervisor,
+    /// The web page and `/metrics` (`[web] listen`, `--web`).
+    Web,
     /// Fault injection (`--inject-faults`) and the register observer that
     /// watches what the PLC is shown.
     Faults,
@@ -98,6 +100,7 @@ pub struct PartsWanted {
     pub reporter: bool,
     pub server: bool,
     pub control: bool,
+    pub web: bool,
     /// The longest a fault lasts, if faults are injected (a CPU hog runs to its end).
     pub faults: Option<Duration>,
 }
@@ -119,7 +122,8 @@ pub fn stage_rows(threads: &ThreadsConfig) -> Vec<ThreadEntry> {
 /// its address), the stages, the writer, the reporter (it reports the
 /// stages' grants), server mode, the re-reference desk, the control socket,
 /// the supervisor (its dispatcher reads the control socket's requests and
-/// hands re-references to the desk), and the fault campaign last (it
+/// hands re-references to the desk), the web server (it shows what they
+/// all share), and the fault campaign last (it
 /// watches the PLC link and acts on the running parts).
 pub fn table(threads: &ThreadsConfig, wanted: &PartsWanted) -> Vec<ThreadEntry> {
     let helper = |part, name, end_within| ThreadEntry { part, name, thread: ThreadSpec::default(), end_within };
@@ -153,6 +157,9 @@ pub fn table(threads: &ThreadsConfig, wanted: &PartsWanted) -> Vec<ThreadEntry> 
         thread: threads.supervisor.clone(),
         end_within: END_MARGIN,
     });
+    if wanted.web {
+        rows.push(helper(Part::Web, "web", END_MARGIN));
+    }
     if let Some(longest) = wanted.faults {
         rows.push(helper(Part::Faults, "fault-injector", longest + END_MARGIN));
     }

@@ -115,6 +115,9 @@ pub struct WriterShared {
     command_done: AtomicU32,
     /// The end-to-end interval recorder for the periodic reports, taken by the writer when it starts.
     e2e_interval: std::sync::Mutex<Option<crate::telemetry::interval::IntervalRecorder<Histogram<u64>>>>,
+    /// Capture → acknowledgement (µs) of every measurement written, readable
+    /// at any time (`/metrics`).
+    pub e2e_live: crate::telemetry::live::LiveHistogram,
 }
 
 impl WriterShared {

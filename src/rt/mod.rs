@@ -1,4 +1,4 @@
-//! Real-time plumbing: clock, threads, channels, latest-value handoff.
+//! Real-time plumbing: clock, threads, channels, latest-value handoffs.
 pub mod channel;
 pub mod clock;
 pub mod handoff;
@@ -7,3 +7,4 @@ pub mod memory;
 pub mod notify;
 pub mod opencv;
 pub mod thread;
+pub mod triple;

@@ -18,7 +18,7 @@ mod apply;
 mod cpu_time;
 mod errno;
 
-pub use apply::{current_affinity, current_sched, policy_name, prefault_stack};
+pub use apply::{current_affinity, current_sched, keep_off_cores, policy_name, prefault_stack};
 pub use cpu_time::{current_thread_cpu_time_ns, process_cpu_time_ns};
 pub use errno::{errno_name, errno_text};
 

@@ -99,6 +99,8 @@ fn run_loop(
                     ..Default::default()
                 };
                 hdr.stamps.t_in[StageId::Capture] = meta.t_capture_ns;
+                // The web page's live image, when somebody watches (at most 10 a second).
+                shared.handoffs.view.offer_image(seq, meta.t_capture_ns, w, h, sample.payload());
                 hdr.stamps.t_out[StageId::Capture] = monotonic_ns();
                 report.record_service(
                     hdr.stamps.t_out[StageId::Capture].saturating_sub(meta.t_capture_ns) / 1000,

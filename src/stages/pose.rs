@@ -138,6 +138,9 @@ fn run_loop(
                 shared.handoffs.prior.publish(keyframes.prior(hdr.seq, epoch, &pose));
             }
         }
+        if shared.handoffs.view.wants_overlay(hdr.seq) {
+            offer_overlay(shared, &m, solver, &keyframes, &set.pairs[..n]);
+        }
         filter.apply(&mut m);
         if m.is_valid() {
             shared.accounting.measured();
@@ -193,6 +196,37 @@ fn run_loop(
     Ok(report.closed())
 }
 
+/// The web page's overlay of a frame whose image it was offered: the
+/// measurement, its pose and the pairs the fit kept or refused.
+fn offer_overlay(
+    shared: &super::Shared,
+    m: &Measurement,
+    solver: &PoseSolver,
+    keyframes: &crate::measure::keyframe::KeyframeMeasurer,
+    pairs: &[crate::messages::Correspondence],
+) {
+    use crate::telemetry::view_frames::OverlayHead;
+    let tracked = m.kind == crate::messages::FRAME_KIND_TRACKED;
+    let (pairs, mask) = if tracked { (pairs, solver.inlier_mask()) } else { keyframes.used(pairs) };
+    let pose = solver.last_pose.filter(|_| m.is_valid()).map(|p| {
+        let r = p.rot.matrix();
+        (
+            [r[(0, 0)], r[(0, 1)], r[(0, 2)], r[(1, 0)], r[(1, 1)], r[(1, 2)], r[(2, 0)], r[(2, 1)], r[(2, 2)]],
+            [p.t[0], p.t[1], p.t[2]],
+        )
+    });
+    let head = OverlayHead {
+        seq: m.seq,
+        kind: m.kind,
+        valid: m.is_valid(),
+        invalid_reason: m.invalid_reason,
+        tilt_x_deg: m.tilt_x_deg,
+        tilt_y_deg: m.tilt_y_deg,
+        pose,
+    };
+    shared.handoffs.view.offer_overlay(head, pairs, mask);
+}
+
 /// A keyframe's outcome to the prior gate; when it closes (a keyframe near
 /// a prior failed), the prior upstream is withdrawn at once.
 fn update_prior_gate(shared: &super::Shared, gate: &mut crate::measure::prior::PriorGate, guided: bool, valid: bool) {
@@ -205,6 +239,7 @@ fn update_prior_gate(shared: &super::Shared, gate: &mut crate::measure::prior::P
 
 /// Hand a measurement to the PLC writer (newest value) and the optional tap.
 fn publish(shared: &super::Shared, m: Measurement) {
+    shared.accounting.ended_as(m.kind);
     shared.handoffs.latest.publish(m);
     if let Some(tap) = &shared.handoffs.tap {
         let _ = tap.try_send(m);

@@ -109,6 +109,8 @@ pub struct Handoffs {
     pub tap: Option<crossbeam::channel::Sender<Measurement>>,
     pub prior: Latest<PriorPose>,
     pub snapshot: crate::reference::live::Snapshot,
+    /// Frames and their overlays for the web page's live image (idle unless watched).
+    pub view: Arc<crate::telemetry::view_frames::ViewFrames>,
 }
 
 /// Everything the stage threads share.
@@ -137,6 +139,7 @@ impl Shared {
                 tap,
                 prior: Latest::new(PriorPose::default()),
                 snapshot: Default::default(),
+                view: Default::default(),
             },
             budgets,
         }

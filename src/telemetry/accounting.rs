@@ -15,6 +15,8 @@ pub struct Accounting {
     measured: AtomicU64,
     dropped: [AtomicU64; DropReason::ALL.len()],
     invalid: [AtomicU64; InvalidReason::ALL.len()],
+    /// Frames that reached the pose stage, by FRAME_KIND_* (keyframe, tracked).
+    by_kind: [AtomicU64; 2],
 }
 
 /// A consistent-enough copy for reports (taken after the pipeline drained it
@@ -49,6 +51,31 @@ impl Accounting {
     /// The pose stage refused the frame's measurement.
     pub fn invalid(&self, why: InvalidReason) {
         self.invalid[why.code() as usize].fetch_add(1, Relaxed);
+    }
+
+    /// The pose stage published a measurement (valid or not) of a frame of `kind`.
+    pub fn ended_as(&self, kind: u8) {
+        self.by_kind[(kind as usize).min(1)].fetch_add(1, Relaxed);
+    }
+
+    /// Frames of each kind (FRAME_KIND_*) the pose stage published so far.
+    pub fn by_kind(&self) -> [u64; 2] {
+        [self.by_kind[0].load(Relaxed), self.by_kind[1].load(Relaxed)]
+    }
+
+    /// Frames dropped for `why` so far.
+    pub fn dropped_for(&self, why: DropReason) -> u64 {
+        self.dropped[why as usize].load(Relaxed)
+    }
+
+    /// Measurements refused for `why` so far.
+    pub fn invalid_for(&self, why: InvalidReason) -> u64 {
+        self.invalid[why.code() as usize].load(Relaxed)
+    }
+
+    /// Valid measurements so far.
+    pub fn measured_count(&self) -> u64 {
+        self.measured.load(Relaxed)
     }
 
     /// Frames captured so far (the watchdog watches it move).

@@ -262,6 +262,9 @@ type Pair<T> = (Option<IntervalRecorder<T>>, Option<IntervalCollector<T>>);
 pub struct RunIntervals {
     stages: Mutex<Vec<Pair<StageInterval>>>,
     e2e: Mutex<Pair<Histogram<u64>>>,
+    /// The same stage values, readable at any time (`/metrics`): every
+    /// stage records into it beside its own histograms.
+    pub live: Arc<crate::telemetry::live::LiveLatency>,
 }
 
 impl RunIntervals {
@@ -274,7 +277,7 @@ impl RunIntervals {
             })
             .collect();
         let (r, c) = interval_pair(crate::telemetry::new_histogram(), crate::telemetry::new_histogram(), now_ns);
-        RunIntervals { stages: Mutex::new(stages), e2e: Mutex::new((Some(r), Some(c))) }
+        RunIntervals { stages: Mutex::new(stages), e2e: Mutex::new((Some(r), Some(c))), live: Default::default() }
     }
 
     /// Stage `stage`'s recorder, for its thread (once; None afterwards or

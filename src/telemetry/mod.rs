@@ -6,10 +6,12 @@ pub mod datasheet;
 pub mod eval;
 pub mod hlog;
 pub mod interval;
+pub mod live;
 pub mod per_image;
 pub mod report;
 pub mod stage_report;
 pub mod summary;
+pub mod view_frames;
 
 pub use accounting::{Accounting, FrameCounts};
 pub use stage_report::{new_histogram, StageReport};

@@ -31,6 +31,8 @@ pub struct StageReport {
     /// The match stage: keyframes matched, and those matched near a prior pose.
     pub keyframes_measured: u64,
     pub keyframes_guided: u64,
+    /// The run's live histograms (`/metrics`), attached with the intervals.
+    live: Option<std::sync::Arc<super::live::LiveLatency>>,
 }
 
 pub fn new_histogram() -> Histogram<u64> {
@@ -52,6 +54,7 @@ impl StageReport {
             frame_cpu_us: None,
             keyframes_measured: 0,
             keyframes_guided: 0,
+            live: None,
         }
     }
 
@@ -72,11 +75,16 @@ impl StageReport {
         if let Some(h) = &mut self.frame_cpu_us {
             h[(hdr.kind as usize).min(1)].saturating_record((hdr.cpu_ns / 1000).max(1));
         }
+        if let Some(live) = &self.live {
+            live.frame_cpu[(hdr.kind as usize).min(1)].record(hdr.cpu_ns / 1000);
+        }
     }
 
-    /// Also record into this run's interval histograms (periodic reports).
+    /// Also record into this run's interval histograms (periodic reports)
+    /// and its live ones (`/metrics`).
     pub fn with_intervals(mut self, intervals: &super::interval::RunIntervals) -> Self {
         self.interval = intervals.take_stage_recorder(self.stage);
+        self.live = Some(intervals.live.clone());
         self
     }
 
@@ -86,6 +94,9 @@ impl StageReport {
         self.frames += 1;
         if let Some(i) = &mut self.interval {
             i.record_service(us, now_ns);
+        }
+        if let Some(live) = &self.live {
+            live.stage_service[self.stage].record(us);
         }
     }
 

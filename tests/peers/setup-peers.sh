@@ -85,3 +85,40 @@ if ! command -v systemd-analyze >/dev/null; then
     export DEBIAN_FRONTEND=noninteractive
     apt-get install -y -qq systemd >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq systemd >/dev/null; }
 fi
+
+# tests/metrics_prometheus.rs: Debian's Prometheus server scrapes a running
+# demo's /metrics and promtool checks the exposition (package prometheus).
+if ! command -v prometheus >/dev/null || ! command -v promtool >/dev/null; then
+    echo "setup-peers: installing prometheus (apt)"
+    if [ "$(id -u)" -ne 0 ]; then
+        echo "setup-peers: needs root: sudo apt-get install prometheus" >&2
+        exit 1
+    fi
+    export DEBIAN_FRONTEND=noninteractive
+    # --no-install-recommends: the exporters it recommends are not needed.
+    apt-get install -y -qq --no-install-recommends prometheus >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq --no-install-recommends prometheus >/dev/null; }
+    command -v prometheus >/dev/null && command -v promtool >/dev/null || { echo "setup-peers: prometheus install failed" >&2; exit 1; }
+fi
+
+# tests/web_browser.rs: Playwright (PyPI) drives Debian's headless Chromium;
+# no browser download (executable_path=/usr/bin/chromium-headless-shell).
+HEADLESS_SHELL=/usr/bin/chromium-headless-shell
+if [ ! -x "$HEADLESS_SHELL" ]; then
+    echo "setup-peers: installing chromium-headless-shell (apt)"
+    if [ "$(id -u)" -ne 0 ]; then
+        echo "setup-peers: needs root: sudo apt-get install chromium-headless-shell" >&2
+        exit 1
+    fi
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get install -y -qq chromium-headless-shell >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium-headless-shell >/dev/null; }
+    [ -x "$HEADLESS_SHELL" ] || { echo "setup-peers: chromium-headless-shell install failed" >&2; exit 1; }
+fi
+PLAYWRIGHT_VERSION="1.65.2"
+have_playwright() {
+    "$VENV/bin/python" -c "import importlib.metadata as m, sys; sys.exit(0 if m.version('playwright') == '$PLAYWRIGHT_VERSION' else 1)" 2>/dev/null
+}
+if ! have_playwright; then
+    echo "setup-peers: installing playwright==$PLAYWRIGHT_VERSION into $VENV (no browser download)"
+    PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 "$VENV/bin/python" -m pip install -q "playwright==$PLAYWRIGHT_VERSION"
+    have_playwright || { echo "setup-peers: playwright import failed in $VENV" >&2; exit 1; }
+fi

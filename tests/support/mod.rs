@@ -65,3 +65,7 @@ pub fn reference_with_pose(
         .arg(out);
     c
 }
+
+/// A running `tiltcam demo --web`, and plain HTTP to it.
+#[allow(dead_code)]
+pub mod web;

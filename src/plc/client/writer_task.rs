@@ -317,6 +317,7 @@ impl WriterTask {
             if m.t_capture_ns != 0 {
                 let e2e = ack_ns.saturating_sub(m.t_capture_ns) / 1000;
                 self.st.e2e_us.saturating_record(e2e);
+                self.shared.e2e_live.record(e2e);
                 if let Some(r) = &mut self.e2e_interval {
                     r.record(e2e, ack_ns);
                 }

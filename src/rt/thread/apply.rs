@@ -153,6 +153,30 @@ fn set_current_affinity(core: usize) -> Result<(), i32> {
     Ok(())
 }
 
+/// Keep the calling (helper) thread off `rt_cores`, the cores real-time
+/// stages are pinned to: its affinity becomes what it had less those. The
+/// cores it may run on now; None when that would leave none (every core it
+/// may use runs a stage: then it stays where it was, at SCHED_OTHER, which
+/// any SCHED_FIFO stage preempts).
+pub fn keep_off_cores(rt_cores: &[usize]) -> Option<Vec<usize>> {
+    let allowed: Vec<usize> = current_affinity()?.into_iter().filter(|c| !rt_cores.contains(c)).collect();
+    if allowed.is_empty() {
+        return None;
+    }
+    // SAFETY: as in set_current_affinity; every index comes from CPU_ISSET's range.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_ZERO(&mut set);
+        for &c in &allowed {
+            libc::CPU_SET(c, &mut set);
+        }
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return None;
+        }
+    }
+    Some(allowed)
+}
+
 /// The calling thread's CPU affinity, as a sorted list of CPU numbers.
 pub fn current_affinity() -> Option<Vec<usize>> {
     // SAFETY: sched_getaffinity fills the set we own; CPU_ISSET stays in bounds.
