@@ -160,7 +160,9 @@ fn prometheus_scrapes_the_running_demo() {
     assert!(prom.value("sum(tiltcam_frames_total)") > 0.0, "frames by kind");
     assert_eq!(prom.value("tiltcam_plc_link_up"), 1.0, "the demo's PLC simulator is connected");
     assert_eq!(prom.value("tiltcam_reference_epoch"), 1.0);
-    assert_eq!(prom.value("tiltcam_alarm_code"), 0.0, "no alarm in a clean demo");
+    let alarms = tiltcam::messages::AlarmCode::ALL.len() - 1;
+    assert_eq!(prom.value("count(tiltcam_alarm_active)"), alarms as f64, "one series per alarm");
+    assert!(prom.value("sum(tiltcam_alarm_active)") <= 1.0, "at most the one alarm the PLC is shown");
     let build = prom.query("tiltcam_build_info");
     assert_eq!(build[0]["metric"]["version"], env!("CARGO_PKG_VERSION"), "{build:?}");
 

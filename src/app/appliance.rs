@@ -121,6 +121,10 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<ApplianceRepo
     install_signal_handlers();
     let (cam, source, reference) = super::source::build_source(cfg)?;
     let spec = appliance_spec(cfg, opts, cam);
+    // A token file others may read refuses the start before anything runs.
+    if let Some(f) = spec.web.as_ref().and_then(|w| w.listen.and(w.token_file.as_ref())) {
+        crate::web::actions::read_token(f)?;
+    }
     let mut appliance = Appliance::start(spec, source, Arc::new(reference))?;
     let mut rows = LiveRows::new(opts.every, appliance.writer().clone(), appliance.has_plc());
     appliance.run(&INTERRUPTED, |m| rows.show(m));

@@ -10,7 +10,7 @@ use super::render::Aids;
 use super::view::ApplianceView;
 use crate::messages::{AlarmCode, DropReason, InvalidReason, FRAME_KIND_TRACKED};
 use crate::plc::client::LinkState;
-use crate::plc::registers::DecodedBlock;
+use crate::plc::registers::{self, DecodedBlock};
 use crate::rt::clock::monotonic_ns;
 use crate::telemetry::live::{LiveCounts, BUCKETS_US};
 use serde::Serialize;
@@ -61,10 +61,26 @@ pub struct Quantiles {
     pub p99_ms: Option<f64>,
 }
 
+/// The status word's bits by name (register map v1, offset 1).
+const STATUS_BITS: [(u16, &str); 10] = [
+    (registers::STATUS_VALID, "valid"),
+    (registers::STATUS_KEYFRAME, "keyframe"),
+    (registers::STATUS_TRACKING, "tracking"),
+    (registers::STATUS_DEGRADED, "degraded"),
+    (registers::STATUS_DEADLINE_MISSED, "deadline_missed"),
+    (registers::STATUS_CAMERA_FAULT, "camera_fault"),
+    (registers::STATUS_STAGE_STALLED, "stage_stalled"),
+    (registers::STATUS_CONFIG_FAULT, "config_fault"),
+    (registers::STATUS_REFERENCE_MISSING, "reference_missing"),
+    (registers::STATUS_ALARM_ACTIVE, "alarm_active"),
+];
+
 /// What the PLC holds, read back from it (the words and what they mean).
 #[derive(Debug, Clone, Serialize)]
 pub struct RegisterBlock {
     pub words: Vec<u16>,
+    /// The status bits set, by name.
+    pub status_bits: Vec<&'static str>,
     pub valid: bool,
     pub tilt_x_deg: f32,
     pub tilt_y_deg: f32,
@@ -82,6 +98,7 @@ impl RegisterBlock {
     pub fn of(words: &[u16], b: &DecodedBlock, age_s: f64) -> Self {
         RegisterBlock {
             words: words.to_vec(),
+            status_bits: STATUS_BITS.iter().filter(|(m, _)| b.status & m != 0).map(|(_, n)| *n).collect(),
             valid: b.valid(),
             tilt_x_deg: b.tilt_x_real,
             tilt_y_deg: b.tilt_y_real,

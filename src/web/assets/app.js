@@ -113,7 +113,7 @@ function show(s) {
     const r = s.plc.registers;
     table("plc", r ? [
       ["words 0–21", r.words.join(" ")],
-      ["status valid", r.valid ? "1" : "0"],
+      ["status bits", r.status_bits.join(", ") || "none"],
       ["tilt x / y (REAL)", fmt(r.tilt_x_deg, 3) + " / " + fmt(r.tilt_y_deg, 3)],
       ["sigma x / y", fmt(r.sigma_x_deg, 3) + " / " + fmt(r.sigma_y_deg, 3)],
       ["alarm_code", r.alarm_code], ["heartbeat", r.heartbeat], ["frame_seq", r.frame_seq],
