@@ -32,6 +32,10 @@ pub struct RunOptions {
     pub control: Option<std::path::PathBuf>,
     /// `--report DIR`: latency reports periodically while running and at the end.
     pub report: Option<crate::telemetry::report::ReportPlan>,
+    /// `--web ADDR`: serve the page and `/metrics` here (instead of `[web] listen`).
+    pub web: Option<SocketAddr>,
+    /// `--web-token FILE`: the Edit mode token (instead of `[web] token_file`).
+    pub web_token: Option<std::path::PathBuf>,
 }
 
 /// Set by SIGINT/SIGTERM: stop cleanly, still print the summary.
@@ -105,6 +109,11 @@ pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, camera: CameraModel) -
         seconds: opts.seconds,
         lock_memory: cfg.rt.lock_memory,
         alarms: cfg.alarms,
+        web: Some(crate::web::WebConfig {
+            listen: opts.web.or(cfg.web.listen),
+            token_file: opts.web_token.clone().or_else(|| cfg.web.token_file.as_ref().map(|f| cfg.resolve(f))),
+            ..cfg.web.clone()
+        }),
     }
 }
 
@@ -113,6 +122,10 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<ApplianceRepo
     install_signal_handlers();
     let (cam, source, reference) = super::source::build_source(cfg)?;
     let spec = appliance_spec(cfg, opts, cam);
+    // A token file others may read refuses the start before anything runs.
+    if let Some(f) = spec.web.as_ref().and_then(|w| w.listen.and(w.token_file.as_ref())) {
+        crate::web::actions::read_token(f)?;
+    }
     let mut appliance = Appliance::start(spec, source, Arc::new(reference))?;
     let mut rows = LiveRows::new(opts.every, appliance.writer().clone(), appliance.has_plc());
     appliance.run(&INTERRUPTED, |m| rows.show(m));

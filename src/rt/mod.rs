@@ -1,4 +1,4 @@
-//! Real-time plumbing: clock, threads, channels, latest-value handoff, whole-file writes.
+//! Real-time plumbing: clock, threads, channels, latest-value handoffs, whole-file writes.
 pub mod channel;
 pub mod clock;
 pub mod files;
@@ -8,3 +8,4 @@ pub mod memory;
 pub mod notify;
 pub mod opencv;
 pub mod thread;
+pub mod triple;

@@ -22,6 +22,8 @@ pub struct Accounting {
     timed: AtomicU64,
     late: AtomicU64,
     invalid_streak: AtomicU64,
+    /// Frames that reached the pose stage, by FRAME_KIND_* (keyframe, tracked).
+    by_kind: [AtomicU64; 2],
 }
 
 /// What the supervisor's rate alarms read (`supervisor::conditions`).
@@ -94,6 +96,31 @@ impl Accounting {
             late: self.late.load(Relaxed),
             invalid_streak: self.invalid_streak.load(Relaxed),
         }
+    }
+
+    /// The pose stage published a measurement (valid or not) of a frame of `kind`.
+    pub fn ended_as(&self, kind: u8) {
+        self.by_kind[(kind as usize).min(1)].fetch_add(1, Relaxed);
+    }
+
+    /// Frames of each kind (FRAME_KIND_*) the pose stage published so far.
+    pub fn by_kind(&self) -> [u64; 2] {
+        [self.by_kind[0].load(Relaxed), self.by_kind[1].load(Relaxed)]
+    }
+
+    /// Frames dropped for `why` so far.
+    pub fn dropped_for(&self, why: DropReason) -> u64 {
+        self.dropped[why as usize].load(Relaxed)
+    }
+
+    /// Measurements refused for `why` so far.
+    pub fn invalid_for(&self, why: InvalidReason) -> u64 {
+        self.invalid[why.code() as usize].load(Relaxed)
+    }
+
+    /// Valid measurements so far.
+    pub fn measured_count(&self) -> u64 {
+        self.measured.load(Relaxed)
     }
 
     /// Frames captured so far (the watchdog watches it move).
