@@ -486,15 +486,7 @@ fn eval(
         &report,
         out.geometric.as_ref(),
     );
-    if json {
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    } else {
-        print!("{md}");
-    }
-    if let Some(p) = markdown {
-        write_file(p, &md)?;
-    }
-    Ok(ExitCode::SUCCESS)
+    print_and_write(&out, &md, json, markdown)
 }
 
 fn sweep_k(
@@ -516,13 +508,18 @@ fn sweep_k(
         common.max_keypoints,
         &reports,
     );
+    print_and_write(&reports, &md, json, markdown)
+}
+
+/// The report on stdout (JSON, or the markdown table) and the table into `markdown` if given.
+fn print_and_write(report: &impl serde::Serialize, md: &str, json: bool, markdown: Option<&Path>) -> Result<ExitCode> {
     if json {
-        println!("{}", serde_json::to_string_pretty(&reports)?);
+        println!("{}", serde_json::to_string_pretty(report)?);
     } else {
         print!("{md}");
     }
     if let Some(p) = markdown {
-        write_file(p, &md)?;
+        write_file(p, md)?;
     }
     Ok(ExitCode::SUCCESS)
 }
