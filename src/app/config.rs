@@ -29,6 +29,7 @@ pub struct AppConfig {
     pub tracking: crate::measure::track::TrackingConfig,
     /// `[refine]`: the keyframes' sub-pixel refinement and seed (crate::measure::refine::RefineConfig).
     pub refine: crate::measure::refine::RefineConfig,
+    pub direct: crate::measure::direct::DirectConfig,
     pub plc: PlcSection,
     pub reference: ReferenceSection,
     pub control: ControlSection,
@@ -208,6 +209,7 @@ impl AppConfig {
         self.matching.check().map_err(|e| anyhow!("{e}"))?;
         self.tracking.check().map_err(|e| anyhow!("{e}"))?;
         self.refine.check().map_err(|e| anyhow!("{e}"))?;
+        self.direct.check().map_err(|e| anyhow!("{e}"))?;
         self.alarms.check().map_err(|e| anyhow!("{e}"))?;
         if self.camera.model.is_some() && self.camera.file.is_some() {
             bail!("camera: give either model or file, not both");
@@ -230,6 +232,7 @@ impl AppConfig {
             pose: self.pose.clone(),
             tracking: self.tracking.clone(),
             refine: self.refine.clone(),
+            direct: self.direct.clone(),
         }
     }
 

@@ -43,6 +43,7 @@ pub struct VisionConfig {
     pub pose: PoseConfig,
     pub tracking: TrackingConfig,
     pub refine: RefineConfig,
+    pub direct: super::direct::DirectConfig,
 }
 
 pub struct ChainResult {
@@ -69,6 +70,8 @@ pub struct RefineReport {
     /// The ORB measurement the refinement started from (equal to `outcome`
     /// unless the verdict is `Refined`).
     pub seed: PoseOutcome,
+    /// What the direct alignment did (None: it did not run).
+    pub direct: Option<super::keyframe::DirectReport>,
 }
 
 /// CPU time of the calling thread in each step of one `measure`,
@@ -290,7 +293,7 @@ impl Chain {
             self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed, near_prior)?;
         times.undistort_us += k.rectify_us;
         times.pose_us = k.seed_us;
-        times.refine_us = k.refine_us;
+        times.refine_us = k.refine_us + k.direct_us;
         times.refine_pose_us = k.refine_lm_us;
         Ok(ChainResult {
             outcome: k.outcome,

@@ -18,6 +18,7 @@
 //! place that builds one.
 
 use super::chain::{RefineReport, VisionConfig};
+use super::direct::{DirectAligner, DirectConfig};
 use super::matcher::Matcher;
 use super::orb::OrbConfig;
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
@@ -72,6 +73,18 @@ pub struct KeyframeResult {
     pub rectify_us: f64,
     pub refine_us: f64,
     pub refine_lm_us: f64,
+    /// The direct alignment (`[direct]`), when it ran.
+    pub direct_us: f64,
+}
+
+/// What the direct alignment did on a keyframe.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DirectReport {
+    /// Its measurement replaced the refined points'.
+    pub used: bool,
+    pub iterations: u32,
+    pub inlier_share: f64,
+    pub sigma_gray: f64,
 }
 
 /// Everything a keyframe's measurement needs besides the solver that carries
@@ -98,6 +111,9 @@ pub struct KeyframeMeasurer {
     /// and only the refinement's windows are rectified, around where the
     /// seed pose puts its points.
     sensor: Option<super::undistort::WindowRectifier>,
+    /// `[direct]`: the photometric alignment after the refined points.
+    direct: Option<DirectAligner>,
+    direct_cfg: DirectConfig,
 }
 
 /// Pixels beyond the LK window's half that a keyframe's rectified window
@@ -148,6 +164,12 @@ impl KeyframeMeasurer {
             sensor,
             near_prior,
             light: false,
+            direct: if vision.direct.enabled && refine.enabled {
+                Some(DirectAligner::new(reference, cam, &vision.direct, vision.orb.sensor_frames)?)
+            } else {
+                None
+            },
+            direct_cfg: vision.direct.clone(),
         })
     }
 
@@ -248,6 +270,7 @@ impl KeyframeMeasurer {
             solver.last_pose = orb.valid.then_some(orb_pose);
             return Ok(result);
         };
+        let frame = rect;
         let rect = match &mut self.sensor {
             None => rect,
             Some(windows) => {
@@ -268,6 +291,53 @@ impl KeyframeMeasurer {
                 self.refined = true;
                 solver.last_pose = Some(pose);
                 result.outcome = o;
+                let direct = self.direct.as_mut().filter(|_| !near_prior || self.direct_cfg.with_prior);
+                if let Some(direct) = direct {
+                    let t = clock();
+                    let (gain, offset) = (r.stats.gain, r.stats.offset);
+                    let aligned = direct.align(frame, &pose, gain, offset);
+                    let mut report = DirectReport::default();
+                    if let Some(d) = aligned {
+                        report = DirectReport {
+                            used: false,
+                            iterations: d.iterations,
+                            inlier_share: d.inlier_share,
+                            sigma_gray: d.sigma_gray,
+                        };
+                        let est = crate::geometry::PoseEstimate {
+                            pose: d.pose,
+                            rms_px: o.rms_px,
+                            inliers: o.inliers,
+                            cov: d.cov,
+                            iterations: d.iterations,
+                            converged: d.converged,
+                        };
+                        let (tilt, sx, sy) = crate::geometry::tilt_with_sigma(&self.plane.r_ref, &est);
+                        let cfg = &self.direct_cfg;
+                        let near = (tilt.tilt_x_deg - o.tilt_x_deg).abs() <= cfg.max_change_deg
+                            && (tilt.tilt_y_deg - o.tilt_y_deg).abs() <= cfg.max_change_deg;
+                        if near && d.inlier_share >= cfg.min_inlier_share {
+                            let mut out = PoseOutcome {
+                                tilt_x_deg: tilt.tilt_x_deg,
+                                tilt_y_deg: tilt.tilt_y_deg,
+                                yaw_deg: tilt.yaw_deg,
+                                sigma_x_deg: sx,
+                                sigma_y_deg: sy,
+                                ..o
+                            };
+                            let reason = self.strict.verdict(&out);
+                            out.valid = reason == InvalidReason::None;
+                            out.reason = reason.code();
+                            if out.valid {
+                                report.used = true;
+                                result.outcome = out;
+                                solver.last_pose = Some(d.pose);
+                            }
+                        }
+                    }
+                    result.refine.direct = Some(report);
+                    result.direct_us = us(t, clock());
+                }
             }
             None if r.verdict.platform_hidden() => {
                 // Too little of the platform is where the seed pose puts it:

@@ -7,6 +7,7 @@
 pub mod baseline;
 pub mod chain;
 pub mod classify;
+pub mod direct;
 pub mod filter;
 pub mod keyframe;
 pub mod lk;
