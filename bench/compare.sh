@@ -76,8 +76,9 @@ import re, sys
 src, data, dst = sys.argv[1:]
 text = open(src).read()
 source = '[source]\nkind = "replay"\ndir = "%s"\nfps = 30\nloop = false\n\n' % data
-text, n = re.subn(r"\[source\]\n(?:(?!\n\[).)*\n\n", source, text, count=1, flags=re.S)
-assert n == 1, "rt-config/demo.toml: no [source] section to replace"
+assert "[source]" not in text and "[tracking]" not in text, "rt-config/demo.toml sets [source] or [tracking] now: update this script"
+# the source swapped, and [tracking] for the keyframes-only run below to switch off
+text = source + "[tracking]\nenabled = true\n\n" + text
 open(dst, "w").write(text)
 EOF
 echo "== tiltcam run (appliance, tracking on), steps: $frames frames at 30 fps"

@@ -140,6 +140,24 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
     }
 }
 
+/// OpenCV's LK of the keyframe's inliers in the sensor image, tracked
+/// forward and back, the retry decided by the forward–backward check (a lab
+/// setting: the shipped tracking warps the templates).
+fn plain_lk() -> tiltcam::measure::track::TrackingConfig {
+    use tiltcam::measure::track::{SeedPoints, TrackingConfig};
+    TrackingConfig {
+        seed_points: SeedPoints::KeyframeInliers,
+        max_interval_frames: 30,
+        max_tracks: 120,
+        window_px: 8,
+        warp_templates: false,
+        rectify_windows: false,
+        fb_check: true,
+        patch_error_factor: 0.0,
+        ..TrackingConfig::default()
+    }
+}
+
 /// Tracked frames (LK against the reference, then LM from the last pose)
 /// allocate nothing either — the full-resolution pass and the retry with
 /// the whole pyramid (a 9° jump from the prediction) both.
@@ -151,13 +169,11 @@ fn tracked_frames_allocate_nothing() {
     use tiltcam::messages::FRAME_KIND_TRACKED;
     use tiltcam::messages::MAX_CORRESPONDENCES;
     use tiltcam::source::synthetic::profile::TiltProfile;
-    // The struct defaults (OpenCV's LK in the sensor image) and the demo's
-    // tracking (our LK of warped tiles in per-track rectified boxes).
-    let demo =
-        tiltcam::app::config::AppConfig::parse(tiltcam::app::DEMO_CONFIG, std::path::Path::new("rt-config/demo.toml"))
-            .unwrap()
-            .vision();
-    for (name, v) in [("struct defaults", VisionConfig::default()), ("rt-config/demo.toml", demo)] {
+    // The shipped tracking (our LK of warped tiles in per-track rectified
+    // boxes, the defaults and rt-config/demo.toml) and plain OpenCV LK in the
+    // sensor image with the forward–backward check.
+    let plain = VisionConfig { tracking: plain_lk(), ..VisionConfig::default() };
+    for (name, v) in [("struct defaults", VisionConfig::default()), ("plain LK", plain)] {
         let (renderer, mut chain, n) = synthetic_chain_with(&v);
         let profile = TiltProfile::demo();
         let frames: Vec<Vec<u8>> = (0..50u64)
@@ -190,7 +206,7 @@ fn tracked_frames_allocate_nothing() {
     let cam = CameraModel::study();
     let v = VisionConfig::default();
     let reference = synthetic_reference(&renderer, &v.orb).unwrap();
-    let mut tr = Tracker::new(&v.tracking, &reference, &cam).unwrap();
+    let mut tr = Tracker::new(&plain_lk(), &reference, &cam).unwrap();
     let pose = |x: f64| {
         let (r, t) = renderer.pose(&Tilt { tilt_x_deg: x, tilt_y_deg: 0.0, yaw_deg: 0.0 });
         Se3::new(r, t)

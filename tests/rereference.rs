@@ -113,9 +113,9 @@ fn ctl_re_reference_teaches_the_level_saves_it_and_reloads_it() {
 
     // The cell: the platform held at 2.0° / -1.5°, measured against that reference.
     let demo = std::fs::read_to_string(support::repo_file("rt-config/demo.toml")).unwrap();
-    let cfg_text = demo.replace("profile = \"demo\"", "profile = \"constant:2.0,-1.5\"")
-        + &format!("\n[reference]\nfile = \"{}\"\n", tkf.display());
-    assert!(cfg_text.contains("constant:2.0,-1.5"), "demo.toml's profile line changed: update this test");
+    assert!(!demo.contains("[source]"), "demo.toml sets [source] now: update this test");
+    let cfg_text =
+        format!("[source]\nprofile = \"constant:2.0,-1.5\"\n\n[reference]\nfile = \"{}\"\n\n{demo}", tkf.display());
     let cfg = dir.join("cell.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
     let sock = dir.join("control.sock");

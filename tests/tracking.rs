@@ -84,7 +84,7 @@ fn tracking_through_the_threaded_pipeline_accounts_every_frame_and_stays_accurat
     assert!(trk.valid as f64 >= 0.9 * trk.captured as f64, "{trk:?}");
     assert_eq!(s.valid_but_wrong, 0);
     assert!(s.rms_deg.tilt_x <= 0.05 && s.rms_deg.tilt_y <= 0.05, "rms {:?}", s.rms_deg);
-    // Warped templates in rectified windows, 250 grid tracks: ~0.0034° over the 30 s demo (0.008° before the templates were warped).
+    // Warped templates in rectified windows, 250 grid tracks (the defaults).
     assert!(trk.rms_deg.tilt_x <= 0.01 && trk.rms_deg.tilt_y <= 0.01, "tracked rms {:?}", trk.rms_deg);
     // A tracked frame costs less than a keyframe (undistort + ORB + matching + RANSAC).
     let c = s.cpu_ms_per_frame;
@@ -128,13 +128,13 @@ fn tracked_frames_by_the_refiner_are_as_accurate_as_refined_keyframes() {
     let trk = &s.frame_kinds["tracked"];
     assert!(trk.valid as f64 >= 0.9 * trk.captured as f64 && trk.captured as f64 >= 0.8 * f.captured as f64, "{trk:?}");
     assert_eq!(s.valid_but_wrong, 0);
-    // The demo profile moves (steps, ramps, vibration); ~0.0045° measured here, ~0.004° with method = "tracks" (demo.toml).
+    // The demo profile moves (steps, ramps, vibration).
     assert!(trk.rms_deg.tilt_x <= 0.01 && trk.rms_deg.tilt_y <= 0.01, "tracked rms {:?}", trk.rms_deg);
 }
 
 /// The temporal filter (`[pose] filter_window_s = 0.5`) on a static,
 /// level platform, tracked frames by the refiner: RMS ≤ 0.002° per axis (the
-/// accuracy issue's target), where the unfiltered frames are ~0.0026°.
+/// accuracy issue's target).
 #[test]
 fn the_half_second_filter_on_a_static_platform_reaches_two_thousandths_of_a_degree() {
     let mut cfg = demo_config();

@@ -248,13 +248,7 @@ impl AppConfig {
 mod tests {
     use super::*;
 
-    #[test]
-    fn the_shipped_configs_parse() {
-        for f in ["rt-config/demo.toml", "rt-config/plant-cell.toml"] {
-            let p = crate::repo_dir().join(f);
-            AppConfig::load(&p).unwrap_or_else(|e| panic!("{f}: {e:#}"));
-        }
-    }
+    // The shipped files' strictness and minimality: tests/config_docs.rs.
 
     #[test]
     fn a_typo_is_an_error_naming_file_line_and_key() {

@@ -37,10 +37,8 @@ pub struct MatchConfig {
     pub max_pairs: usize,
     /// Guided by a prior pose: a reference feature is a candidate only
     /// within this many pixels (either axis) of where the prior pose
-    /// projects it. Covers the motion since the prior and its error:
-    /// tracked poses are within ~0.01°, and a degree of tilt moves the
-    /// platform's points by ~1.2 px here, so 6 px holds a prior ~4° off;
-    /// a prior farther off finds few pairs (`prior_min_pairs`). 0 = never
+    /// projects it. Covers the motion since the prior and its error; a
+    /// prior farther off finds few pairs (`prior_min_pairs`). 0 = never
     /// guided by a prior.
     pub prior_radius_px: f32,
     /// A prior older than this many frames is not used (the keyframe is

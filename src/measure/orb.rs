@@ -27,9 +27,8 @@ pub struct OrbConfig {
     /// every frame feature finds its partner).
     pub reference_features: usize,
     /// Rank the FAST corners by FAST's own score instead of the Harris
-    /// response: ORB then skips computing Harris on twice the candidates
-    /// (~0.3 ms of a keyframe), and on the rendered sets as many or more
-    /// matches survive screening. The reference and the frames must be
+    /// response: ORB then skips computing Harris on the candidates, and as
+    /// many matches survive screening (docs/latency.md). The reference and the frames must be
     /// ranked alike (both take this `[orb]`).
     pub fast_score: bool,
     /// Keyframes on sensor frames: ORB runs on the image as the sensor
@@ -101,7 +100,7 @@ pub const ORB_BORDER: u32 = 32;
 
 /// `cv::KeyPoint` as OpenCV 4 lays it out (Point2f pt; float size, angle,
 /// response; int octave, class_id). The opencv crate boxes every KeyPoint it
-/// hands out (one C++ `new` per `Vector::get`: ~43 000 per keyframe in the
+/// hands out (one C++ `new` per `Vector::get`, many per keyframe in the
 /// spreading sort), so the keypoints are read where OpenCV put them.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]

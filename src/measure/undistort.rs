@@ -272,8 +272,7 @@ impl SensorGeometry {
         (c.fx * x + c.cx, c.fy * y + c.cy)
     }
 
-    /// A sensor pixel as a rectified pixel (Newton on the distortion: a few
-    /// steps, ~0.1 µs a point).
+    /// A sensor pixel as a rectified pixel (Newton on the distortion, a few steps).
     pub fn rectify_pixel(&self, u: f32, v: f32) -> (f32, f32) {
         let c = &self.cam;
         let r = c.ray_of_distorted_pixel(u as f64, v as f64);

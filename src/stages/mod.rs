@@ -41,8 +41,8 @@ pub struct StageContext {
 /// How long a stage waits on its input before it looks at the stop flags
 /// again. While it waits its `Shared::waiting` flag is up: an idle stage is
 /// not a stalled one, so the watchdog does not need a heartbeat from it and
-/// the wait can be long. (Waking every 5 ms to beat cost an idle stage ~3 ms
-/// of CPU a second: the orb and match stages between keyframes, 30 fps demo.)
+/// the wait can be long (a stage waking every few ms to beat would spend CPU
+/// for nothing: the orb and match stages idle between keyframes).
 /// It bounds how long a stage takes to see that its upstream stopped.
 pub const IDLE_WAIT: Duration = Duration::from_millis(100);
 

@@ -68,9 +68,8 @@ pub struct TrackingConfig {
     /// With sensor_frames (method = "tracks"): rectify only the boxes LK
     /// reads around the predictions (`undistort::WindowRectifier`, the whole
     /// frame for a pyramid retry) and track in rectified geometry against
-    /// the rectified reference, as keyframes are measured. Measured on the
-    /// demo profile, tracking in the sensor geometry keeps a tilt bias of
-    /// ~0.005° that the rectified geometry does not have.
+    /// the rectified reference, as keyframes are measured (the sensor
+    /// geometry leaves the lens distortion in LK's windows, which biases the tilt).
     pub rectify_windows: bool,
     /// A keyframe at least every this many frames.
     pub max_interval_frames: u32,
@@ -133,24 +132,24 @@ impl Default for TrackingConfig {
             mode: TrackMode::Reference,
             prewarp: false,
             sensor_frames: true,
-            rectify_windows: false,
-            max_interval_frames: 30,
+            rectify_windows: true,
+            max_interval_frames: 45,
             min_tracks: 40,
             min_spread: 0.5,
             max_rms_px: 1.0,
-            max_tracks: 120,
-            seed_points: SeedPoints::KeyframeInliers,
-            window_px: 8,
-            warp_templates: false,
+            max_tracks: 250,
+            seed_points: SeedPoints::Grid,
+            window_px: 13,
+            warp_templates: true,
             pyramid_levels: 2,
             first_levels: 0,
             retry_share: 0.5,
             max_iterations: 20,
             epsilon_px: 0.01,
-            fb_check: true,
+            fb_check: false,
             fb_max_px: 0.5,
             max_patch_error: 16.0,
-            patch_error_factor: 0.0,
+            patch_error_factor: 2.0,
             min_gain: 0.5,
             max_gain: 2.0,
         }

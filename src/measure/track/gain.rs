@@ -33,9 +33,8 @@ impl Tracker {
 }
 
 /// Tracks whose patches the gain fit reads (every k-th of them): the fit is
-/// one pair for the frame, and reading all 250 tracks' patches was ~6 % of
-/// the track stage's CPU in the demo (perf); with 64 the demo's RMS is as
-/// with all (bench/tracking.rs).
+/// one pair for the frame, and a sample of the tracks fits it as well as all
+/// of them at a fraction of the reads (bench/tracking.rs measures both).
 const GAIN_FIT_POINTS: usize = 64;
 
 /// Gain and offset mapping the template's photometry onto the frame's

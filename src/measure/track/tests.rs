@@ -31,7 +31,18 @@ fn a_jump_beyond_full_resolution_is_tracked_with_the_pyramid() {
     use crate::source::synthetic::SceneConfig;
     let cam = CameraModel::study();
     let renderer = Renderer::new(&cam, &SceneConfig::default());
-    let cfg = TrackingConfig::default();
+    // The keyframe's inliers as seeds, plain templates, the forward–backward
+    // check deciding the pyramid retry.
+    let cfg = TrackingConfig {
+        seed_points: SeedPoints::KeyframeInliers,
+        max_tracks: 120,
+        window_px: 8,
+        warp_templates: false,
+        rectify_windows: false,
+        fb_check: true,
+        patch_error_factor: 0.0,
+        ..TrackingConfig::default()
+    };
     let reference = synthetic_reference(&renderer, &crate::measure::orb::OrbConfig::default()).unwrap();
     let pose = |x: f64, y: f64| {
         let (r, t) = renderer.pose(&Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 });
@@ -81,7 +92,7 @@ fn a_jump_beyond_full_resolution_is_tracked_with_the_pyramid() {
 
 /// seed_points = "grid": the tracks are the tracker's own reference
 /// points, about as many as asked for whatever pairs the keyframe brings
-/// (none here), placed by the keyframe's pose; the demo's tracking settings
+/// (none here), placed by the keyframe's pose; the default tracking settings
 /// (warped templates in rectified boxes) find them where the true pose
 /// puts them.
 #[test]
@@ -92,16 +103,8 @@ fn grid_seeds_give_max_tracks_points_tracked_to_the_truth() {
     use crate::source::synthetic::SceneConfig;
     let cam = CameraModel::study();
     let renderer = Renderer::new(&cam, &SceneConfig::default());
-    let cfg = TrackingConfig {
-        seed_points: SeedPoints::Grid,
-        max_tracks: 250,
-        window_px: 13,
-        warp_templates: true,
-        rectify_windows: true,
-        fb_check: false,
-        patch_error_factor: 2.0,
-        ..TrackingConfig::default()
-    };
+    let cfg = TrackingConfig::default();
+    assert_eq!(cfg.seed_points, SeedPoints::Grid);
     let reference = synthetic_reference(&renderer, &crate::measure::orb::OrbConfig::default()).unwrap();
     let pose = |x: f64, y: f64| {
         let (r, t) = renderer.pose(&Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 });

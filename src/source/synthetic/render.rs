@@ -9,11 +9,9 @@
 //! sensor noise, clamp. Edges of the platform are anti-aliased analytically.
 //! No allocation per frame.
 //!
-//! Cost (release, one thread, 704x396, default scene): 3.6 ms per frame at
-//! best, 5–6 ms mean, measured on the shared 2-core development VM with other
-//! builds running (`cargo test --release --lib -- --ignored render_cost_report
-//! --nocapture`). Building a renderer takes ~1.2 s the first time (textures,
-//! then cached per process), ~0.3 s after.
+//! Its cost per frame: `cargo test --release --lib -- --ignored
+//! render_cost_report --nocapture`. A renderer builds its textures the first
+//! time (then cached per process).
 
 use std::sync::Arc;
 
