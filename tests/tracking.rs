@@ -289,8 +289,13 @@ fn keyframe_policy_interval_and_degradation_triggers() {
     let alternating: Vec<u8> = (0..12).map(|i| if i % 2 == 0 { K } else { T }).collect();
     for (what, f) in [
         (
+            // The grid refuses at the start a min_tracks it cannot reach; seeded
+            // from the keyframe's inliers the tracks fall short frame by frame.
             "min_tracks",
-            Box::new(|t: &mut tiltcam::measure::track::TrackingConfig| t.min_tracks = 10_000) as Box<dyn Fn(&mut _)>,
+            Box::new(|t: &mut tiltcam::measure::track::TrackingConfig| {
+                t.seed_points = tiltcam::measure::track::SeedPoints::KeyframeInliers;
+                t.min_tracks = 10_000
+            }) as Box<dyn Fn(&mut _)>,
         ),
         ("min_spread", Box::new(|t: &mut tiltcam::measure::track::TrackingConfig| t.min_spread = 1.01)),
         ("max_rms_px", Box::new(|t: &mut tiltcam::measure::track::TrackingConfig| t.max_rms_px = 0.0)),
