@@ -37,43 +37,7 @@ enum CtlRequest {
 enum Command {
     /// The whole appliance on the built-in synthetic camera and PLC simulator,
     /// with live rows (true vs measured tilt, latency) and a summary.
-    Demo {
-        /// Stop after this many seconds (default: run until Ctrl-C).
-        #[arg(long)]
-        seconds: Option<f64>,
-        /// Write the summary as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Send to an external PLC (Modbus TCP server) instead of the built-in simulator.
-        #[arg(long, value_name = "HOST:PORT")]
-        plc: Option<SocketAddr>,
-        /// Frames per second of the synthetic camera.
-        #[arg(long, default_value_t = 30.0)]
-        fps: f64,
-        /// Print a live row every N frames (0: no live rows).
-        #[arg(long, default_value_t = 15)]
-        every: u64,
-        /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory every 10 s and at the end.
-        #[arg(long, value_name = "DIR")]
-        report: Option<PathBuf>,
-        /// ORB + matching on every frame, no tracking between keyframes (for comparison).
-        #[arg(long)]
-        no_tracking: bool,
-        /// Also serve the registers as a Modbus TCP server (server mode) on this address, for a PLC that polls.
-        #[arg(long, value_name = "ADDR:PORT")]
-        serve: Option<SocketAddr>,
-        /// Listen for `tiltcam ctl` (re-reference, force-keyframe, status) on this Unix socket.
-        #[arg(long, value_name = "PATH", default_value = "/tmp/tiltcam-demo.sock")]
-        control: PathBuf,
-        /// Serve the web page and /metrics (OpenMetrics) on this address, e.g. 127.0.0.1:8080.
-        #[arg(long, value_name = "ADDR:PORT")]
-        web: Option<SocketAddr>,
-        /// The web page's Edit mode token, in a file only its owner may read (chmod 600).
-        #[arg(long, value_name = "FILE")]
-        web_token: Option<PathBuf>,
-        #[command(flatten)]
-        faults: tiltcam::faults::FaultArgs,
-    },
+    Demo(tiltcam::app::DemoOptions),
     /// Run the appliance from an rt-config file.
     Run {
         #[arg(long)]
@@ -220,33 +184,7 @@ fn main() -> ExitCode {
     tiltcam::app::init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo {
-            seconds,
-            json,
-            plc,
-            fps,
-            every,
-            report,
-            no_tracking,
-            serve,
-            control,
-            web,
-            web_token,
-            faults,
-        } => tiltcam::app::demo(tiltcam::app::DemoOptions {
-            seconds,
-            json,
-            plc,
-            fps,
-            every,
-            report,
-            no_tracking,
-            serve,
-            control: Some(control),
-            web,
-            web_token,
-            faults,
-        }),
+        Command::Demo(o) => tiltcam::app::demo(o),
         Command::Run { config, seconds, json, every, report, control, web, web_token, faults } => tiltcam::app::run(
             &config,
             tiltcam::app::RunArgs { seconds, json, every, report, control, web, web_token },

@@ -140,22 +140,10 @@ fn the_keyframe_refiner_allocates_nothing_per_call() {
     }
 }
 
-/// OpenCV's LK of the keyframe's inliers in the sensor image, tracked
-/// forward and back, the retry decided by the forward–backward check (a lab
-/// setting: the shipped tracking warps the templates).
+/// `TrackingConfig::plain_lk`, a keyframe at least every 30 frames.
 fn plain_lk() -> tiltcam::measure::track::TrackingConfig {
-    use tiltcam::measure::track::{SeedPoints, TrackingConfig};
-    TrackingConfig {
-        seed_points: SeedPoints::KeyframeInliers,
-        max_interval_frames: 30,
-        max_tracks: 120,
-        window_px: 8,
-        warp_templates: false,
-        rectify_windows: false,
-        fb_check: true,
-        patch_error_factor: 0.0,
-        ..TrackingConfig::default()
-    }
+    use tiltcam::measure::track::TrackingConfig;
+    TrackingConfig { max_interval_frames: 30, ..TrackingConfig::plain_lk() }
 }
 
 /// Tracked frames (LK against the reference, then LM from the last pose)

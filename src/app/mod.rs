@@ -33,26 +33,43 @@ pub fn init_logging() {
 /// so `tiltcam demo` works from anywhere.
 pub const DEMO_CONFIG: &str = include_str!("../../rt-config/demo.toml");
 
+#[derive(clap::Args, Debug)]
 pub struct DemoOptions {
+    /// Stop after this many seconds (default: run until Ctrl-C).
+    #[arg(long)]
     pub seconds: Option<f64>,
+    /// Write the summary as JSON here.
+    #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Send to an external PLC (Modbus TCP server) instead of the built-in simulator.
+    #[arg(long, value_name = "HOST:PORT")]
     pub plc: Option<SocketAddr>,
+    /// Frames per second of the synthetic camera.
+    #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
+    /// Print a live row every N frames (0: no live rows).
+    #[arg(long, default_value_t = 15)]
     pub every: u64,
-    /// Write the latency report into this directory at the end.
+    /// Write the latency report (report.txt/.json/.hlog/.svg) into this directory every 10 s and at the end.
+    #[arg(long, value_name = "DIR")]
     pub report: Option<PathBuf>,
-    /// ORB + matching on every frame (`[tracking] enabled = false`), for comparison.
+    /// ORB + matching on every frame, no tracking between keyframes (for comparison).
+    #[arg(long)]
     pub no_tracking: bool,
-    /// Also serve the registers (server mode) here.
+    /// Also serve the registers as a Modbus TCP server (server mode) on this address, for a PLC that polls.
+    #[arg(long, value_name = "ADDR:PORT")]
     pub serve: Option<SocketAddr>,
-    /// `--inject-faults` and its timing.
-    pub faults: crate::faults::FaultArgs,
-    /// The control socket for `tiltcam ctl`.
-    pub control: Option<PathBuf>,
-    /// `--web ADDR`: the page and `/metrics`.
+    /// Listen for `tiltcam ctl` (re-reference, force-keyframe, status) on this Unix socket.
+    #[arg(long, value_name = "PATH", default_value = "/tmp/tiltcam-demo.sock")]
+    pub control: PathBuf,
+    /// Serve the web page and /metrics (OpenMetrics) on this address, e.g. 127.0.0.1:8080.
+    #[arg(long, value_name = "ADDR:PORT")]
     pub web: Option<SocketAddr>,
-    /// `--web-token FILE`: the page's Edit mode token.
+    /// The web page's Edit mode token, in a file only its owner may read (chmod 600).
+    #[arg(long, value_name = "FILE")]
     pub web_token: Option<PathBuf>,
+    #[command(flatten)]
+    pub faults: crate::faults::FaultArgs,
 }
 
 fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
@@ -103,7 +120,7 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
             instance: None,
             serve: o.serve,
             faults,
-            control: o.control,
+            control: Some(o.control),
             report: report_plan(o.report.as_deref()),
             web: o.web,
             web_token: o.web_token,

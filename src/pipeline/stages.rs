@@ -36,7 +36,10 @@ pub(super) enum StageOutput {
     Stage(StageReport),
 }
 
-type StageBody = Box<dyn FnOnce() -> Result<StageOutput> + Send>;
+/// A stage's result: its report, or the stage and why it failed (typed).
+type StageResult = std::result::Result<StageOutput, stages::StageFailed>;
+
+type StageBody = Box<dyn FnOnce() -> StageResult + Send>;
 
 /// The stages' state, built, and their threads as they are started.
 pub(super) struct StageStarter {
@@ -44,13 +47,13 @@ pub(super) struct StageStarter {
     references: Arc<ReferenceControl>,
     bodies: Vec<(StageId, StageBody)>,
     policy: RtPolicy,
-    threads: Vec<(StageThread<Result<StageOutput>>, Duration)>,
+    threads: Vec<(StageThread<StageResult>, Duration)>,
 }
 
 /// A running pipeline.
 pub struct Running {
     shared: Arc<Shared>,
-    threads: Vec<(StageThread<Result<StageOutput>>, Duration)>,
+    threads: Vec<(StageThread<StageResult>, Duration)>,
     references: Arc<ReferenceControl>,
 }
 
@@ -214,7 +217,7 @@ impl StageStarter {
                 anyhow!("the {} stage is started twice, or is not a stage of the pipeline", stage.name())
             })?;
         let (_, body) = self.bodies.swap_remove(at);
-        let t = spawn_stage(row.name, &row.thread, self.policy, body).map_err(|e| anyhow!("{e}"))?;
+        let t = spawn_stage(row.name, &row.thread, self.policy, body)?;
         self.threads.push((t, row.end_within));
         Ok(())
     }
@@ -282,7 +285,7 @@ impl Running {
                     stages.push(r);
                     source_events = e;
                 }
-                Ok(Err(e)) => errors.push(format!("{name}: {e:#}")),
+                Ok(Err(e)) => errors.push(format!("{name}: {}", stages::error::chain(&e))),
                 Err(e) => errors.push(format!("{name}: {e}")),
             }
             grants.push((name, grant));

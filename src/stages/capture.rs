@@ -7,6 +7,7 @@
 //! forces one, or when a new reference starts.
 
 use super::{finish, forward_drop, start_together, StageContext, StageReport};
+use super::{Result, StageError, StageFailed};
 use crate::measure::policy::KeyframePolicy;
 use crate::measure::track::TrackingConfig;
 use crate::messages::{DropReason, FrameHeader, MatchSet, StageId};
@@ -15,7 +16,6 @@ use crate::rt::channel;
 use crate::rt::clock::monotonic_ns;
 use crate::source::{FrameSource, SourceError};
 use crate::telemetry::repeat::Log;
-use anyhow::{anyhow, Result};
 
 /// How often a vanished camera is tried again.
 const RETRY_EVERY: std::time::Duration = std::time::Duration::from_millis(200);
@@ -36,7 +36,7 @@ pub fn run(
     ctx: &StageContext,
     source: &mut dyn FrameSource,
     tracking: &TrackingConfig,
-) -> Result<(StageReport, SourceEvents)> {
+) -> Result<(StageReport, SourceEvents), StageFailed> {
     super::guarded(&ctx.shared, crate::messages::StageId::Capture, || run_loop(ctx, source, tracking))
 }
 
@@ -71,7 +71,7 @@ fn run_loop(
         // loan_slice fills with zeros once; the source then writes every pixel.
         let mut sample = match tx.publisher.loan_slice(len) {
             Ok(s) => s,
-            Err(e) => break Err(anyhow!("capture: no shared-memory sample to loan: {e:?}")),
+            Err(source) => break Err(StageError::Loan { output: "raw", len, source }),
         };
         let got = source.next_frame(sample.payload_mut());
         let state = match &got {
@@ -129,7 +129,7 @@ fn run_loop(
                     Err(e) => Err(e.into()),
                 };
                 if let Err(e) = sent {
-                    break Err(e.context("capture"));
+                    break Err(e);
                 }
             }
             Err(SourceError::Timeout(_)) => events.timeouts += 1,
@@ -147,7 +147,7 @@ fn run_loop(
                     ..Default::default()
                 };
                 if let Err(e) = forward_drop(&drops, shared, &hdr, DropReason::SourceError) {
-                    break Err(e.context("capture"));
+                    break Err(e);
                 }
             }
             Err(SourceError::EndOfStream) => break Ok(()),
@@ -164,7 +164,7 @@ fn run_loop(
                 }
                 std::thread::sleep(RETRY_EVERY);
             }
-            Err(SourceError::Other(e)) => break Err(anyhow!("capture: {e}")),
+            Err(e @ SourceError::Other(_)) => break Err(StageError::Source(e)),
         }
     };
     finish(shared, StageId::Capture);

@@ -8,7 +8,7 @@ pub fn run(
     ctx: &super::StageContext,
     matcher: Matcher,
     reference: std::sync::Arc<ReferenceKeyframe>,
-) -> anyhow::Result<super::StageReport> {
+) -> super::Result<super::StageReport, super::StageFailed> {
     super::guarded(&ctx.shared, crate::messages::StageId::Match, || run_loop(ctx, matcher, reference))
 }
 
@@ -16,7 +16,7 @@ fn run_loop(
     ctx: &super::StageContext,
     matcher: Matcher,
     reference: std::sync::Arc<ReferenceKeyframe>,
-) -> anyhow::Result<super::StageReport> {
+) -> super::Result<super::StageReport> {
     let super::StageContext { shared, links, handoffs, barrier } = ctx;
     // A keyframe the undistort stage rectified around a prior pose
     // (`hdr.prior_seq`) is matched near the newest prior still fresh; when

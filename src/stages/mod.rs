@@ -5,6 +5,7 @@
 //! have in common: waiting for input, stamping and accounting frames.
 
 pub mod capture;
+pub mod error;
 pub mod matcher;
 pub mod orb;
 pub mod pose;
@@ -13,12 +14,12 @@ pub mod track;
 pub mod undistort;
 
 pub use crate::telemetry::stage_report::StageReport;
+pub use error::{StageError, StageFailed};
 pub use shared::{Budgets, Control, PoseReference, ReferenceHandoffs, Shared};
 
 use crate::messages::{DropReason, FrameHeader, MatchSet, StageId};
 use crate::rt::channel::{Receive, Rx};
 use crate::rt::clock::monotonic_ns;
-use anyhow::Result;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
@@ -26,6 +27,9 @@ use std::fmt::Debug;
 use std::sync::atomic::Ordering;
 use std::sync::Barrier;
 use std::time::Duration;
+
+/// A stage loop's result: `StageError` inside the loop, `StageFailed` (the stage named) out of `guarded`.
+pub type Result<T, E = StageError> = std::result::Result<T, E>;
 
 /// What every stage thread is started with: the state the stages share,
 /// the channel names of this instance, the reference swaps on offer, and
@@ -122,7 +126,7 @@ where
     loop {
         stall_if_injected(shared, stage);
         if shared.health.inject_error[stage].swap(false, Ordering::AcqRel) {
-            anyhow::bail!("an injected error (fault stage_error)");
+            return Err(StageError::Injected);
         }
         shared.health.beat(stage);
         shared.health.waiting[stage].store(true, Ordering::Release);
@@ -145,7 +149,7 @@ where
 /// error or a panic is logged once with the stage, marks it failed (the
 /// watchdog raises stage_failed, every other stage stops after what it has
 /// in hand) and ends it as finished, so no stage waits on it.
-pub fn guarded<T>(shared: &Shared, stage: StageId, body: impl FnOnce() -> Result<T>) -> Result<T> {
+pub fn guarded<T>(shared: &Shared, stage: StageId, body: impl FnOnce() -> Result<T>) -> Result<T, StageFailed> {
     let error = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(body)) {
         Ok(Ok(v)) => return Ok(v),
         Ok(Err(e)) => e,
@@ -155,16 +159,16 @@ pub fn guarded<T>(shared: &Shared, stage: StageId, body: impl FnOnce() -> Result
                 .map(|s| s.to_string())
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "a panic without a message".into());
-            anyhow::anyhow!("panicked: {what}")
+            StageError::Panicked { message: what }
         }
     };
     // A stage that only stops because another one failed is not the cause.
     if !shared.health.has_failed() {
         shared.health.fail(stage);
-        tracing::error!("the {} stage failed: {error:#}", stage.name());
+        tracing::error!("the {} stage failed: {}", stage.name(), error::chain(&error));
     }
     finish(shared, stage);
-    Err(error.context(format!("the {} stage", stage.name())))
+    Err(StageFailed { stage, source: error })
 }
 
 /// A stall injected by `--inject-faults`: sleep (without a heartbeat) until it ends.
@@ -200,7 +204,7 @@ pub fn start_together<T>(shared: &Shared, barrier: &Barrier, setup: impl FnOnce(
     barrier.wait();
     let v = r?;
     if shared.health.failed.load(Ordering::SeqCst) {
-        anyhow::bail!("another stage failed to start");
+        return Err(StageError::PeerFailedToStart);
     }
     Ok(v)
 }

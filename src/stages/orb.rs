@@ -1,7 +1,7 @@
 //! The ORB stage: keyframes' rectified images ("rect") → ORB features ("features").
 
+use super::Result;
 use crate::measure::orb::{intersect, OrbConfig, OrbExtractor};
-use anyhow::Result;
 
 /// The ORB stage loop: rect → features (with `cfg.sensor_frames` the
 /// keyframes arrive as the sensor delivered them, `OrbExtractor::for_keyframes`).
@@ -12,7 +12,7 @@ pub fn run(
     cfg: &OrbConfig,
     bounds: Option<[u32; 4]>,
     cam: &crate::camera::CameraModel,
-) -> Result<super::StageReport> {
+) -> Result<super::StageReport, super::StageFailed> {
     super::guarded(&ctx.shared, crate::messages::StageId::Orb, || run_loop(ctx, cfg, bounds, cam))
 }
 

@@ -16,7 +16,7 @@ pub fn run(
     keyframes: crate::measure::keyframe::KeyframeMeasurer,
     filter: crate::measure::filter::TemporalFilter,
     tracking: &crate::measure::track::TrackingConfig,
-) -> anyhow::Result<super::StageReport> {
+) -> super::Result<super::StageReport, super::StageFailed> {
     super::guarded(&ctx.shared, crate::messages::StageId::Pose, || run_loop(ctx, solver, keyframes, filter, tracking))
 }
 
@@ -26,7 +26,7 @@ fn run_loop(
     mut keyframes: crate::measure::keyframe::KeyframeMeasurer,
     mut filter: crate::measure::filter::TemporalFilter,
     tracking: &crate::measure::track::TrackingConfig,
-) -> anyhow::Result<super::StageReport> {
+) -> super::Result<super::StageReport> {
     let super::StageContext { shared, links, handoffs, barrier } = ctx;
     use crate::messages::FRAME_KIND_TRACKED;
     use crate::messages::{DropReason, MatchSet, Seed, StageId};

@@ -1,12 +1,12 @@
 //! The track stage: tracked frames ("rect_track") → tracked 2D–3D pairs ("matches").
 
+use super::Result;
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
 use crate::measure::policy;
 use crate::measure::track::{Follower, TrackStats, TrackingConfig};
 use crate::messages::MAX_CORRESPONDENCES;
 use crate::reference::ReferenceKeyframe;
-use anyhow::Result;
 
 /// The track stage loop: tracked frames ("rect_track") → tracked 2D–3D pairs
 /// ("matches", merged with the match stage's) for the pose stage. Seeds and
@@ -20,7 +20,7 @@ pub fn run(
     refine: &crate::measure::refine::RefineConfig,
     reference: &ReferenceKeyframe,
     cam: &CameraModel,
-) -> Result<super::StageReport> {
+) -> Result<super::StageReport, super::StageFailed> {
     super::guarded(&ctx.shared, crate::messages::StageId::Track, || run_loop(ctx, cfg, refine, reference, cam))
 }
 

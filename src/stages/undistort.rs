@@ -2,9 +2,9 @@
 //! ("rect" for ORB and "rect_pose" for the pose stage's refinement: each
 //! keyframe on both; "rect_track" for the track stage).
 
+use super::Result;
 use crate::camera::CameraModel;
 use crate::measure::undistort::Undistorter;
-use anyhow::Result;
 
 /// The undistort stage loop: raw → rect (keyframes, to ORB) and raw →
 /// rect_track (tracked frames, to the track stage). With `sensor_tracked`
@@ -22,7 +22,7 @@ pub fn run(
     sensor_tracked: bool,
     sensor_keyframes: bool,
     prior_max_age: Option<u64>,
-) -> Result<super::StageReport> {
+) -> Result<super::StageReport, super::StageFailed> {
     super::guarded(&ctx.shared, crate::messages::StageId::Undistort, || {
         run_loop(ctx, cam, sensor_tracked, sensor_keyframes, prior_max_age)
     })
@@ -60,7 +60,9 @@ fn run_loop(
             super::forward_drop(&drops, shared, &hdr, why)?;
             continue;
         }
-        let mut out = tx.publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("undistort: loan: {e:?}"))?;
+        let output = if tracked { "rect_track" } else { "rect" };
+        let mut out =
+            tx.publisher.loan_slice_uninit(len).map_err(|source| super::StageError::Loan { output, len, source })?;
         // SAFETY: the loaned slice has `len` bytes, exclusively ours until sent;
         // remap writes every one of them.
         // A keyframe with a fresh prior pose: only the platform's box at it.
@@ -121,7 +123,11 @@ fn send_copy(
     hdr: &crate::messages::FrameHeader,
     len: usize,
 ) -> Result<bool> {
-    let mut copy = tx.publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("undistort: loan: {e:?}"))?;
+    let mut copy = tx.publisher.loan_slice_uninit(len).map_err(|source| super::StageError::Loan {
+        output: "rect_pose",
+        len,
+        source,
+    })?;
     // SAFETY: both samples hold `len` bytes; the copy is ours until sent, and
     // every byte of it is written here.
     let mut copy = unsafe {

@@ -157,6 +157,23 @@ impl Default for TrackingConfig {
 }
 
 impl TrackingConfig {
+    /// A lab setting to compare the defaults with: OpenCV's LK of the
+    /// keyframe's inliers on plain (unwarped) templates in the sensor image,
+    /// tracked forward and back, the pyramid retry decided by the
+    /// forward–backward check.
+    pub fn plain_lk() -> Self {
+        TrackingConfig {
+            seed_points: SeedPoints::KeyframeInliers,
+            max_tracks: 120,
+            window_px: 8,
+            warp_templates: false,
+            rectify_windows: false,
+            fb_check: true,
+            patch_error_factor: 0.0,
+            ..TrackingConfig::default()
+        }
+    }
+
     /// After a tracked frame's pose: are the tracks too few, too clustered or
     /// too inaccurate to go on (so the next frame must be a keyframe)?
     pub fn degraded(&self, o: &PoseOutcome) -> bool {

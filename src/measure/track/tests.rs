@@ -33,16 +33,7 @@ fn a_jump_beyond_full_resolution_is_tracked_with_the_pyramid() {
     let renderer = Renderer::new(&cam, &SceneConfig::default());
     // The keyframe's inliers as seeds, plain templates, the forward–backward
     // check deciding the pyramid retry.
-    let cfg = TrackingConfig {
-        seed_points: SeedPoints::KeyframeInliers,
-        max_tracks: 120,
-        window_px: 8,
-        warp_templates: false,
-        rectify_windows: false,
-        fb_check: true,
-        patch_error_factor: 0.0,
-        ..TrackingConfig::default()
-    };
+    let cfg = TrackingConfig::plain_lk();
     let reference = synthetic_reference(&renderer, &crate::measure::orb::OrbConfig::default()).unwrap();
     let pose = |x: f64, y: f64| {
         let (r, t) = renderer.pose(&Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 });

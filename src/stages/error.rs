@@ -1,0 +1,65 @@
+//! What ends a stage, with its cause kept as a typed error (iceoryx2's, the
+//! frame source's, the measurement library's) so the log and the run's
+//! error show the whole chain, and a caller can match on the kind.
+
+use crate::messages::StageId;
+use crate::rt::channel::ChannelError;
+use crate::source::SourceError;
+
+/// Why a stage's loop stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// Creating or using one of the stage's links (the link is named in it).
+    #[error(transparent)]
+    Channel(#[from] ChannelError),
+    /// No shared-memory sample for an output image: every sample of the
+    /// link is held (a downstream stage keeps them, or has stopped).
+    #[error("no shared-memory sample of {len} bytes to loan for the {output} image")]
+    Loan {
+        output: &'static str,
+        len: usize,
+        #[source]
+        source: iceoryx2::port::LoanError,
+    },
+    /// The frame source failed in a way it cannot recover from.
+    #[error("the frame source")]
+    Source(#[source] SourceError),
+    /// The measurement library (crate::measure) refused or failed.
+    #[error(transparent)]
+    Measure(Box<dyn std::error::Error + Send + Sync + 'static>),
+    /// `--inject-faults stage_error`.
+    #[error("an injected error (fault stage_error)")]
+    Injected,
+    #[error("panicked: {message}")]
+    Panicked { message: String },
+    /// This stage set up, but another did not: all stop before the first frame.
+    #[error("another stage failed to start")]
+    PeerFailedToStart,
+}
+
+impl From<anyhow::Error> for StageError {
+    fn from(e: anyhow::Error) -> Self {
+        StageError::Measure(e.into())
+    }
+}
+
+/// A stage that failed, and why.
+#[derive(Debug, thiserror::Error)]
+#[error("the {} stage", stage.name())]
+pub struct StageFailed {
+    pub stage: StageId,
+    #[source]
+    pub source: StageError,
+}
+
+/// `e` and its sources, joined by ": " (as anyhow's `{:#}` shows a chain).
+pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut next = e.source();
+    while let Some(s) = next {
+        out.push_str(": ");
+        out.push_str(&s.to_string());
+        next = s.source();
+    }
+    out
+}
