@@ -100,6 +100,27 @@ enum Command {
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
     },
+    /// Kill `tiltcam run` with SIGKILL at random moments (start, steady state, re-reference,
+    /// shutdown), restarting it each time as deploy/tiltcam.service would under a staging root;
+    /// checks every restart measures validly in time, no crash leaves shared memory or a
+    /// half-written file, and prints the figures.
+    CrashDrill {
+        /// Kills (the four moments in turn), then one run stopped cleanly.
+        #[arg(long, default_value_t = 20)]
+        kills: usize,
+        /// The staging root for the unit's paths (etc/, var/lib/, run/); default a new folder in /tmp.
+        #[arg(long, value_name = "DIR")]
+        root: Option<PathBuf>,
+        /// Seed of the kill moments.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// A restart must measure validly within this many seconds.
+        #[arg(long, default_value_t = 3.0, value_name = "S")]
+        valid_within: f64,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Print the PLC register map: offsets, types, status bits, alarm codes, invalid reasons, commands.
     Registers {
         /// As JSON (the same data), for tools and the PLC programmer's checks.
@@ -252,6 +273,15 @@ fn main() -> ExitCode {
             tiltcam::app::RunArgs { seconds, json, every, report, control, web, web_token },
             &faults,
         ),
+        Command::CrashDrill { kills, root, seed, valid_within, json } => {
+            tiltcam::app::crash_drill::crash_drill(tiltcam::app::crash_drill::DrillOptions {
+                kills,
+                root,
+                seed,
+                json,
+                valid_within: std::time::Duration::from_secs_f64(valid_within),
+            })
+        }
         Command::Registers { json } => {
             let map = tiltcam::plc::map::register_map();
             if json {

@@ -7,6 +7,7 @@ pub mod classify;
 pub mod classify_table;
 pub mod commission;
 pub mod config;
+pub mod crash_drill;
 pub mod eval;
 pub mod replay;
 pub mod report_cmd;

@@ -267,7 +267,9 @@ fn save(path: &Path, ctl: &ReferenceControl, kf: &ReferenceKeyframe, taught: Opt
     };
     if path.exists() {
         let prev = PathBuf::from(format!("{}.prev", path.display()));
-        std::fs::copy(path, &prev).with_context(|| format!("keeping the previous reference as {}", prev.display()))?;
+        // Whole or absent like the reference itself: a crash mid-copy never leaves half a .prev.
+        let keep = std::fs::read(path).and_then(|b| crate::rt::files::write_atomic(&prev, &b));
+        keep.with_context(|| format!("keeping the previous reference as {}", prev.display()))?;
     }
     write_keyframe(path, &f)?;
     Ok(())

@@ -1,0 +1,51 @@
+//! The crash drill through the real binary, shortened: `tiltcam crash-drill
+//! --kills 5` kills `tiltcam run` (started as deploy/tiltcam.service starts
+//! it, under a staging root) once in each moment and once more during a
+//! start, then stops it cleanly. Every restart measures validly, no file the
+//! appliance writes is found half-written, no run finds an earlier run's
+//! shared memory, and the clean stop leaves none. Timing is not judged here
+//! (`--valid-within 60`): the 20-kill drill's figures, with the 3 s goal,
+//! are in docs/measurements/.
+
+mod support;
+
+use serde_json::Value;
+
+#[test]
+fn five_kills_and_a_clean_stop_leave_whole_files_and_no_shared_memory() {
+    let root = support::fresh_dir("crash-drill");
+    let json = root.join("drill.json");
+    let out = support::tiltcam()
+        .args(["crash-drill", "--kills", "5", "--valid-within", "60", "--root"])
+        .arg(root.join("stage"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap_or_default())
+        .unwrap_or_else(|e| panic!("no figures ({e}):\n{text}"));
+    assert!(out.status.success(), "{text}");
+    assert_eq!(r["failures"].as_array().unwrap().len(), 0, "{text}");
+    let cycles = r["cycles"].as_array().unwrap();
+    let phases: Vec<&str> = cycles.iter().map(|c| c["phase"].as_str().unwrap()).collect();
+    assert_eq!(phases, ["start", "steady", "re_reference", "shutdown", "start", "clean_stop"], "{text}");
+    for c in cycles {
+        assert!(c["files"]["broken"].as_array().unwrap().is_empty(), "{c}");
+        if c["phase"] != "start" {
+            assert!(c["valid_ms"].is_u64(), "a restart that never measured validly: {c}\n{text}");
+            assert!(
+                c["shm_files"].as_u64().unwrap() > 0,
+                "the drill saw no shared memory: it would prove nothing: {c}"
+            );
+            assert_eq!(c["earlier_shm_left"], 0, "{c}");
+        }
+        if c["phase"] != "start" && c["phase"] != "clean_stop" {
+            assert!(c["killed_ms"].is_u64(), "not killed: {c}");
+        }
+    }
+    // The reference a re-reference may have rewritten, and the reports, parse.
+    assert!(cycles.iter().map(|c| c["files"]["whole"].as_u64().unwrap()).sum::<u64>() >= 6, "{text}");
+    assert_eq!(cycles.last().unwrap()["exit_code"], 0, "{text}");
+    std::fs::remove_dir_all(&root).ok();
+}
