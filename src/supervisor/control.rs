@@ -18,7 +18,7 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use crossbeam::channel::{bounded, Receiver, RecvTimeoutError, Sender};
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -28,6 +28,9 @@ use std::time::{Duration, Instant};
 
 /// Where `tiltcam run` listens unless `[control] socket` or `--control` says otherwise.
 pub const DEFAULT_SOCKET: &str = "/run/tiltcam/control.sock";
+
+/// The longest request line read (the longest request is 22 bytes).
+pub const MAX_REQUEST_BYTES: usize = 256;
 
 /// The longest a request may take (a re-reference waits for keyframes).
 pub const REPLY_TIMEOUT: Duration = Duration::from_secs(15);
@@ -167,12 +170,20 @@ impl Drop for ControlSocket {
 fn serve_one(conn: UnixStream, tx: &Sender<Pending>, stop: &AtomicBool) {
     let _ = conn.set_read_timeout(Some(Duration::from_secs(2)));
     let _ = conn.set_write_timeout(Some(Duration::from_secs(2)));
-    let mut line = String::new();
     let Ok(reader) = conn.try_clone() else { return };
-    if BufReader::new(reader).read_line(&mut line).is_err() {
-        return;
-    }
-    let answer = match ControlRequest::parse(line.trim()) {
+    // One line, read no further than the longest request could be: a client
+    // sending without end never makes this thread buffer it.
+    let mut bytes = Vec::new();
+    let read = BufReader::new(reader.take(MAX_REQUEST_BYTES as u64)).read_until(b'\n', &mut bytes);
+    let line = match (read, std::str::from_utf8(&bytes)) {
+        (Err(e), _) => Err(format!("cannot read the request: {e}")),
+        (Ok(_), _) if !bytes.ends_with(b"\n") && bytes.len() >= MAX_REQUEST_BYTES => {
+            Err(format!("request longer than {MAX_REQUEST_BYTES} bytes"))
+        }
+        (Ok(_), Err(_)) => Err("the request is not UTF-8 text".to_string()),
+        (Ok(_), Ok(l)) => Ok(l),
+    };
+    let answer = match line.and_then(|l| ControlRequest::parse(l.trim())) {
         Err(e) => Err(e),
         Ok(request) => {
             let (reply, answer) = bounded(1);

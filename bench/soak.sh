@@ -1,0 +1,90 @@
+#!/usr/bin/env bash
+# The soak (issue 17 item 8): `tiltcam run` on the demo cell for SECONDS
+# (default 3600) with a fault every 30 s (--inject-faults all), niced, while
+# this script samples the process every 10 s: RSS (VmRSS), open file
+# descriptors, and the /dev/shm files it has mapped (count and bytes: its own
+# only, whatever else runs on the machine). At the end it checks the run's
+# summary and fault report and says PASSED or FAILED:
+#   - RSS, fds and shm bytes flat within 2 % (max against min, from the
+#     first sample after the first 60 s: start-up is not a leak);
+#   - accounting exact (captured = measured + dropped), valid_but_wrong 0;
+#   - every fault passed (visible within 2 frame periods, no valid frame
+#     during it) and the fault report's own verdict.
+#
+#   bash bench/soak.sh [SECONDS] [OUT-DIR]      (OUT-DIR default /var/tmp/tiltcam-soak)
+#
+# TILTCAM: the binary (default target/release/tiltcam under CARGO_TARGET_DIR).
+set -euo pipefail
+here="$(cd "$(dirname "$0")/.." && pwd)"
+seconds="${1:-3600}"
+out="${2:-/var/tmp/tiltcam-soak}"
+bin="${TILTCAM:-${CARGO_TARGET_DIR:-$here/target}/release/tiltcam}"
+[ -x "$bin" ] || { echo "soak: no binary at $bin (cargo build --release, or set TILTCAM)" >&2; exit 2; }
+rm -rf "$out"
+mkdir -p "$out/report" "$out/runtime"
+samples="$out/samples.csv"
+echo "t_s,rss_kb,fds,shm_files,shm_bytes" >"$samples"
+
+RUNTIME_DIRECTORY="$out/runtime" nice -n 10 "$bin" run --config "$here/rt-config/demo.toml" \
+    --seconds "$seconds" --inject-faults all --fault-every 30 --fault-duration 3 \
+    --report "$out/report" --json "$out/summary.json" --control "$out/runtime/control.sock" \
+    >"$out/stdout.log" 2>"$out/stderr.log" &
+pid=$!
+trap 'kill $pid 2>/dev/null || true' INT TERM
+t0=$(date +%s)
+while kill -0 "$pid" 2>/dev/null; do
+    t=$(( $(date +%s) - t0 ))
+    rss=$(awk '/^VmRSS:/ {print $2}' "/proc/$pid/status" 2>/dev/null || true)
+    fds=$(ls "/proc/$pid/fd" 2>/dev/null | wc -l)
+    shm=$(awk '$6 ~ /^\/dev\/shm\// {print $6}' "/proc/$pid/maps" 2>/dev/null | sort -u || true)
+    nshm=$(printf '%s\n' "$shm" | grep -c . || true)
+    bytes=0
+    for f in $shm; do
+        [ -e "$f" ] && bytes=$(( bytes + $(stat -c %s "$f") ))
+    done
+    [ -n "$rss" ] && echo "$t,$rss,$fds,$nshm,$bytes" >>"$samples"
+    sleep 10
+done
+set +e
+wait "$pid"
+code=$?
+set -e
+echo "soak: tiltcam run ended with exit code $code after $(( $(date +%s) - t0 )) s; samples in $samples"
+
+python3 - "$samples" "$out/summary.json" "$out/report/faults.json" "$code" <<'EOF'
+import csv, json, sys
+samples, summary, faults, code = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+rows = [r for r in csv.DictReader(open(samples))]
+late = [r for r in rows if int(r["t_s"]) >= 60]
+ok = True
+def flat(name):
+    global ok
+    v = [int(r[name]) for r in late]
+    if not v:
+        print(f"{name}: no samples after 60 s"); ok = False; return
+    lo, hi = min(v), max(v)
+    spread = (hi - lo) / lo * 100 if lo else (0.0 if hi == 0 else float("inf"))
+    good = spread <= 2.0
+    ok &= good
+    print(f"{name}: first {v[0]}, last {v[-1]}, min {lo}, max {hi}: spread {spread:.2f} % ({'flat' if good else 'NOT flat'} within 2 %)")
+for n in ["rss_kb", "fds", "shm_files", "shm_bytes"]:
+    flat(n)
+print(f"samples: {len(rows)} ({len(late)} after the first 60 s)")
+s = json.load(open(summary))
+f = s["frames"]
+dropped = sum(f["dropped"].values())
+balanced = f["captured"] == f["measured"] + dropped
+print(f"accounting: captured {f['captured']} = measured {f['measured']} + dropped {dropped} ({'exact' if balanced else 'NOT exact'}); dropped by reason {f['dropped']}")
+vbw = s.get("valid_but_wrong")
+print(f"valid_but_wrong: {vbw}")
+fr = json.load(open(faults))
+worst = fr.get("worst_visible_periods")
+failed = [r for r in fr["faults"] if not r["ok"]]
+print(f"faults: {fr['passed']} of {fr['injected']} passed; worst visible after {worst} frame periods; alarm codes seen {fr['alarm_codes_seen']}, status bits {fr['status_bits_seen']}")
+for r in failed[:10]:
+    print(f"  failed: {r['fault']} at {r['injected_s']:.1f} s: visible after {r['visible_after_periods']} periods, valid during {r['valid_measurements_of_faulty_frames']}, skipped {r['skipped']}")
+ok &= balanced and vbw == 0 and not failed and fr["passed"] == fr["injected"] and code == 0
+ok &= worst is not None and worst <= 2.0
+print("soak PASSED" if ok else "soak FAILED")
+sys.exit(0 if ok else 1)
+EOF
