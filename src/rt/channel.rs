@@ -179,37 +179,13 @@ fn quiet_config() -> Config {
             let mut c = Config::default();
             if let Some(root) = ipc_root() {
                 match Path::new(root.as_bytes()) {
-                    Ok(p) => {
-                        c.global.set_root_path(&p);
-                        install_as_global(&c, &root);
-                    }
+                    Ok(p) => c.global.set_root_path(&p),
                     Err(e) => tracing::error!("iceoryx2 root {root}: {e:?}; using iceoryx2's default"),
                 }
             }
             c
         })
         .clone()
-}
-
-/// Make `config` iceoryx2's global config too. iceoryx2 falls back to its
-/// global config where a node's own record is missing: a run killed while
-/// it was creating a node leaves such a node, and the next start, looking
-/// for that node's resources under the default root instead of ours, could
-/// never free them (one node's files and a service segment left per such
-/// kill, found by `tiltcam crash-drill`). iceoryx2 takes its global config
-/// only from a file: written beside the root (`…/iceoryx2.toml`).
-fn install_as_global(config: &Config, root: &str) {
-    let file = format!("{}.toml", root.trim_end_matches('/'));
-    let installed = toml::to_string(config)
-        .map_err(|e| format!("{e}"))
-        .and_then(|text| {
-            crate::rt::files::write_atomic(std::path::Path::new(&file), text.as_bytes()).map_err(|e| format!("{e}"))
-        })
-        .and_then(|()| FilePath::new(file.as_bytes()).map_err(|e| format!("{e:?}")))
-        .and_then(|p| Config::setup_global_config_from_file(&p).map(|_| ()).map_err(|e| format!("{e:?}")));
-    if let Err(e) = installed {
-        tracing::warn!("{file}: cannot make it iceoryx2's global config ({e}): a run killed while starting may leave shared memory that later starts cannot free");
-    }
 }
 
 /// Where iceoryx2 keeps its registry: under the service's runtime

@@ -191,6 +191,9 @@ pub fn crash_drill(o: DrillOptions) -> Result<ExitCode> {
     let ipc_root = unit.runtime_dir.join("iceoryx2");
     for n in 0..=o.kills {
         let phase = if n == o.kills { Phase::CleanStop } else { PHASES[n % PHASES.len()] };
+        // What the killed run sent after the last look is not this run's READY=1.
+        let mut stale = [0u8; 256];
+        while notify.recv(&mut stale).is_ok() {}
         let mut w = Watch {
             child: unit.command(&exe, &notify_path, &journal)?.spawn().context("starting tiltcam run")?,
             t0: Instant::now(),
