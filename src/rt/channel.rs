@@ -204,7 +204,14 @@ pub fn ipc_root() -> Option<String> {
 /// Remove what crashed earlier runs left in shared memory and the temp folder.
 pub fn cleanup_dead_nodes() {
     if let Ok(n) = NodeBuilder::new().config(&quiet_config()).create::<ipc::Service>() {
-        let _ = n.try_cleanup_dead_nodes();
+        let state = n.try_cleanup_dead_nodes();
+        if state.failed_cleanups > 0 {
+            tracing::warn!(
+                freed = state.cleanups,
+                failed = state.failed_cleanups,
+                "iceoryx2: some dead runs' shared memory could not be freed (see /dev/shm and the iceoryx2 root)"
+            );
+        }
     }
 }
 
