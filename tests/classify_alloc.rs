@@ -3,7 +3,9 @@
 //!
 //! `Classifier::classify` (SIFT, visual words, the spatial histogram, the
 //! MLP) must make no Rust heap allocation once warmed up: a counting global
-//! allocator checks that. OpenCV's SIFT allocates inside C++ (its pyramids),
+//! allocator checks that, and as much for the appliance's cross-check per
+//! frame (`CrossChecker::check`: the classification, the comparison with the
+//! frame's measurement, the counters). OpenCV's SIFT allocates inside C++ (its pyramids),
 //! which Rust's allocator never sees; the test re-executes itself with the
 //! LD_PRELOAD counter of tests/support/malloc_counter.c and prints those
 //! counts per call:
@@ -16,15 +18,18 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::Arc;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
 use tiltcam::measure::classify::classifier::{train_on_all, Classifier, ClassifierModel};
+use tiltcam::measure::classify::cross_check::{CrossCheckCounters, CrossChecker};
 use tiltcam::measure::classify::crossval::LabelledSet;
 use tiltcam::measure::classify::features::{platform_box, ImageFeatures, SiftConfig, SiftExtractor};
 use tiltcam::measure::classify::histogram::FeatureKind;
 use tiltcam::measure::classify::mlp_train::MlpConfig;
 use tiltcam::measure::classify::model_file::{CameraIdentity, DatasetIdentity, MlpInfo, ModelInfo, FORMAT};
 use tiltcam::measure::classify::NoProgress;
+use tiltcam::messages::{Measurement, Truth};
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
 
@@ -146,8 +151,10 @@ const WARM: usize = 4;
 const CALLS: usize = 8;
 
 /// Classify frames after a warm-up; per call: Rust allocations, and (when
-/// preloaded) C/C++ allocations and bytes.
-fn measure() -> (u64, Option<(f64, f64)>) {
+/// preloaded) C/C++ allocations and bytes. Then the appliance's whole
+/// cross-check per frame (`CrossChecker::check`: classify, compare with the
+/// frame's measurement, count): its Rust allocations over as many calls.
+fn measure() -> (u64, u64, Option<(f64, f64)>) {
     let (mut c, frames) = classifier_and_frames();
     for f in frames.iter().take(WARM) {
         c.classify(f).unwrap();
@@ -162,7 +169,18 @@ fn measure() -> (u64, Option<(f64, f64)>) {
     let cxx = c0.zip(c1).map(|((a0, b0), (a1, b1))| {
         ((a1 - a0).saturating_sub(rust) as f64 / CALLS as f64, (b1 - b0) as f64 / CALLS as f64)
     });
-    (rust, cxx)
+    let counters = Arc::new(CrossCheckCounters::default());
+    let mut checker = CrossChecker::new(c, counters.clone());
+    let truth = Truth { known: 1, tilt_x_deg: 4.0, ..Truth::default() };
+    let m = Measurement { tilt_x_deg: 4.02, valid: 1, truth, ..Measurement::default() };
+    checker.check(&frames[0], Some(&m)).unwrap();
+    let r2 = rust_allocs();
+    for i in 0..CALLS {
+        checker.check(&frames[i % frames.len()], Some(&m)).unwrap();
+    }
+    let check = rust_allocs() - r2;
+    assert_eq!(counters.report().compared, CALLS as u64 + 1, "{:?}", counters.report());
+    (rust, check, cxx)
 }
 
 #[test]
@@ -170,7 +188,7 @@ fn child() {
     if std::env::var(CHILD_ENV).is_err() {
         return;
     }
-    let (rust, cxx) = measure();
+    let (rust, _, cxx) = measure();
     let (allocs, bytes) = cxx.expect("the child runs with the counter preloaded");
     println!("CLASSIFY rust={rust} cxx_allocs={allocs:.1} cxx_bytes={bytes:.0}");
 }
@@ -191,11 +209,12 @@ fn counter_library() -> PathBuf {
 
 #[test]
 fn a_classification_makes_no_rust_allocation_and_sifts_allocations_are_counted() {
-    let (rust, _) = measure();
+    let (rust, check, _) = measure();
     assert_eq!(
         rust, 0,
         "Classifier::classify allocated {rust} times on the Rust heap over {CALLS} calls after warming up"
     );
+    assert_eq!(check, 0, "CrossChecker::check allocated {check} times on the Rust heap over {CALLS} calls");
 
     let out = Command::new(std::env::current_exe().unwrap())
         .args(["--exact", "child", "--nocapture", "--test-threads=1"])

@@ -5,10 +5,11 @@
 use super::config::{AppConfig, PlcMode};
 use crate::camera::CameraModel;
 use crate::messages::Measurement;
+use crate::pipeline::cross_check::CrossCheckSpec;
 use crate::pipeline::{Appliance, ApplianceReport, ApplianceSpec, PipelineSpec, PlcLink};
 use crate::plc::client::{PlcClientConfig, WriterShared};
 use crate::plc::server::PlcServerConfig;
-use anyhow::Result;
+use anyhow::{anyhow, Result};
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -114,14 +115,25 @@ pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, camera: CameraModel) -
             token_file: opts.web_token.clone().or_else(|| cfg.web.token_file.as_ref().map(|f| cfg.resolve(f))),
             ..cfg.web.clone()
         }),
+        cross_check: None,
     }
+}
+
+/// `[classifier] model`: the cross-check's model, read now so that a bad
+/// one stops the start with the file named.
+fn cross_check_spec(cfg: &AppConfig) -> Result<Option<CrossCheckSpec>> {
+    let Some(dir) = cfg.classifier.model.as_ref().map(|m| cfg.resolve(m)) else { return Ok(None) };
+    let model = crate::measure::classify::model_file::load(&dir)
+        .map_err(|e| anyhow!("[classifier] model = {:?}: {e}", dir.display().to_string()))?;
+    Ok(Some(CrossCheckSpec { model, model_dir: dir, rate_hz: cfg.classifier.rate_hz }))
 }
 
 /// Run the appliance until `seconds` pass, the source ends, or Ctrl-C.
 pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<ApplianceReport> {
     install_signal_handlers();
     let (cam, source, reference) = super::source::build_source(cfg)?;
-    let spec = appliance_spec(cfg, opts, cam);
+    let mut spec = appliance_spec(cfg, opts, cam);
+    spec.cross_check = cross_check_spec(cfg)?;
     // A token file others may read refuses the start before anything runs.
     if let Some(f) = spec.web.as_ref().and_then(|w| w.listen.and(w.token_file.as_ref())) {
         crate::web::actions::read_token(f)?;

@@ -34,6 +34,9 @@ pub struct AppConfig {
     pub control: ControlSection,
     /// `[web]`: the page and `/metrics` (crate::web::WebConfig).
     pub web: crate::web::WebConfig,
+    /// `[classifier]`: the classifier's cross-check, off unless `model` is given
+    /// (crate::measure::classify::cross_check::CrossCheckConfig).
+    pub classifier: crate::measure::classify::cross_check::CrossCheckConfig,
     /// Where the file was read from (relative paths in it are relative to its folder).
     #[serde(skip)]
     pub path: Option<PathBuf>,
@@ -209,6 +212,7 @@ impl AppConfig {
         self.tracking.check().map_err(|e| anyhow!("{e}"))?;
         self.refine.check().map_err(|e| anyhow!("{e}"))?;
         self.alarms.check().map_err(|e| anyhow!("{e}"))?;
+        self.classifier.check().map_err(|e| anyhow!("{e}"))?;
         if self.camera.model.is_some() && self.camera.file.is_some() {
             bail!("camera: give either model or file, not both");
         }

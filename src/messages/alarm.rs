@@ -31,6 +31,11 @@ pub enum AlarmCode {
     MeasurementStale = 30,
     /// `[alarms] invalid_streak` measurements in a row were invalid.
     InvalidStreak = 31,
+    /// The classifier's cross-check (`[classifier] model`): `[alarms]
+    /// disagreement_streak` compared checks in a row put the frame in a
+    /// class other than the measured tilt's (or its neighbours'); clears
+    /// after as many in a row agree.
+    ClassifierDisagrees = 32,
     /// Re-reference command failed.
     ReReferenceFailed = 43,
     /// Requests to the PLC failed (timeouts, errors): shown from the first
@@ -43,7 +48,7 @@ pub enum AlarmCode {
 }
 
 impl AlarmCode {
-    pub const ALL: [AlarmCode; 13] = [
+    pub const ALL: [AlarmCode; 14] = [
         AlarmCode::None,
         AlarmCode::CameraStalled,
         AlarmCode::CameraLost,
@@ -54,6 +59,7 @@ impl AlarmCode {
         AlarmCode::StageFailed,
         AlarmCode::MeasurementStale,
         AlarmCode::InvalidStreak,
+        AlarmCode::ClassifierDisagrees,
         AlarmCode::ReReferenceFailed,
         AlarmCode::PlcLinkErrors,
         AlarmCode::RealtimeUnavailable,
@@ -80,6 +86,7 @@ impl AlarmCode {
             AlarmCode::StageFailed => "stage_failed",
             AlarmCode::MeasurementStale => "measurement_stale",
             AlarmCode::InvalidStreak => "invalid_streak",
+            AlarmCode::ClassifierDisagrees => "classifier_disagrees",
             AlarmCode::ReReferenceFailed => "re_reference_failed",
             AlarmCode::PlcLinkErrors => "plc_link_errors",
             AlarmCode::RealtimeUnavailable => "realtime_unavailable",

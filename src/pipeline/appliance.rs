@@ -58,6 +58,8 @@ pub struct ApplianceSpec {
     pub alarms: crate::supervisor::conditions::AlarmLimits,
     /// `[web]` / `--web`: serve the page and `/metrics` (when it has `listen`).
     pub web: Option<crate::web::WebConfig>,
+    /// `[classifier] model`: the classifier's cross-check (alarm 32).
+    pub cross_check: Option<super::cross_check::CrossCheckSpec>,
 }
 
 /// The run's report (`tiltcam demo --json`): the telemetry summary, and
@@ -72,6 +74,8 @@ pub struct ApplianceReport {
     pub served_blocks: Option<u64>,
     /// `--inject-faults`: every fault, when the registers showed it and its recovery.
     pub faults: Option<CampaignReport>,
+    /// `[classifier] model`: what the cross-check classified and compared.
+    pub cross_check: Option<crate::measure::classify::cross_check::CrossCheckReport>,
 }
 
 type WriterGrant = Arc<Mutex<Option<Result<RtGrant, RtError>>>>;
@@ -101,6 +105,7 @@ pub struct Appliance {
     supervisor_stop: Arc<AtomicBool>,
     faults: Option<(Campaign, Observer)>,
     web: Option<crate::web::WebServer>,
+    cross_check: Option<super::cross_check::CrossCheck>,
     t_start: u64,
 }
 
@@ -135,6 +140,7 @@ impl Appliance {
             lock_memory,
             alarms,
             web,
+            cross_check,
         } = spec;
         if faults.is_some() && plc.client().is_none() && server.is_none() {
             bail!("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve");
@@ -159,6 +165,7 @@ impl Appliance {
             server: server.is_some(),
             control: control.is_some(),
             web: web.as_ref().is_some_and(|w| w.listen.is_some()),
+            cross_check: cross_check.is_some(),
             faults: faults.as_ref().map(|f| f.duration),
         };
         let rows = table::table(&pipeline.threads, &wanted);
@@ -182,7 +189,8 @@ impl Appliance {
         let (mut desk, mut control_socket, mut supervisor, mut campaign) = (None, None, None, None);
         // Set once every thread's grant is known; the supervisor reads it (status bit 3, alarm 60).
         let best_effort = Arc::new(AtomicBool::new(false));
-        let mut web_server = None;
+        let (mut web_server, mut checker) = (None, None);
+        let mut cross_check = cross_check;
         for row in &rows {
             match row.part {
                 Part::PlcSimulator => {
@@ -251,6 +259,14 @@ impl Appliance {
                         Err(e) => eprintln!("tiltcam: warning: no control socket: {e:#}"),
                     }
                 }
+                Part::CrossCheck => {
+                    let spec = cross_check.take().expect("a cross-check row only with [classifier] model");
+                    let dir = spec.model_dir.display().to_string();
+                    let cores = super::web::rt_cores(&pipeline.threads);
+                    let c = super::cross_check::CrossCheck::start(spec, &pipeline.camera, &shared, cores)?;
+                    eprintln!("tiltcam: classifier cross-check from {dir} (alarm 32 when it disagrees)");
+                    checker = Some(c);
+                }
                 Part::Supervisor => {
                     let mut watched = [false; STAGE_COUNT];
                     for s in stages_at_work(tracking) {
@@ -290,6 +306,7 @@ impl Appliance {
                         writer: writer_shared.clone(),
                         watched,
                         dispatch: Some(dispatch),
+                        cross_check: checker.as_ref().map(|c: &super::cross_check::CrossCheck| c.counters().clone()),
                     };
                     let stop = supervisor_stop.clone();
                     let t = spawn_stage(row.name, &row.thread, policy, move || sup.run(&stop))
@@ -365,6 +382,7 @@ impl Appliance {
             supervisor_stop,
             faults: campaign,
             web: web_server,
+            cross_check: checker,
             rows,
             t_start: monotonic_ns(),
         })
@@ -430,6 +448,7 @@ impl Appliance {
             supervisor_stop,
             faults,
             web,
+            cross_check,
             t_start,
             ..
         } = self;
@@ -440,6 +459,7 @@ impl Appliance {
         if let Some(w) = web {
             end.within(&row(Part::Web), move || w.stop());
         }
+        let cross_check = cross_check.and_then(|c| end.within(&row(Part::CrossCheck), move || c.stop()));
         if let Some((mut campaign, observer)) = faults {
             tail.extend(tap.try_iter());
             tail.iter().for_each(|m| campaign.note_measurement(m));
@@ -543,6 +563,7 @@ impl Appliance {
             supervisor: supervisor_stats,
             served_blocks: served.map(|s| s.blocks),
             faults: fault_report,
+            cross_check,
         })
     }
 }

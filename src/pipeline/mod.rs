@@ -3,8 +3,8 @@
 //! stage, linked by iceoryx2 services, started together and drained in
 //! order on stop) and the parts around them (`appliance.rs`: the PLC
 //! simulator and writer, the latency reporter, server mode, the
-//! re-reference desk, the control socket, the supervisor, the fault
-//! campaign). The pipeline owns their end too: each part within its time
+//! re-reference desk, the control socket, the classifier's cross-check
+//! (`cross_check.rs`), the supervisor, the fault campaign). The pipeline owns their end too: each part within its time
 //! (`shutdown.rs`), one that does not end named in the error.
 //!
 //! Also here: swapping the reference of the running stages
@@ -12,6 +12,7 @@
 //! (`rereference.rs`).
 
 pub mod appliance;
+pub mod cross_check;
 pub mod plc;
 pub mod reference;
 pub mod report;

@@ -61,6 +61,9 @@ pub enum Part {
     Supervisor,
     /// The web page and `/metrics` (`[web] listen`, `--web`).
     Web,
+    /// The classifier's cross-check (`[classifier] model`): low priority,
+    /// off the stages' cores.
+    CrossCheck,
     /// Fault injection (`--inject-faults`) and the register observer that
     /// watches what the PLC is shown.
     Faults,
@@ -101,6 +104,7 @@ pub struct PartsWanted {
     pub server: bool,
     pub control: bool,
     pub web: bool,
+    pub cross_check: bool,
     /// The longest a fault lasts, if faults are injected (a CPU hog runs to its end).
     pub faults: Option<Duration>,
 }
@@ -121,7 +125,8 @@ pub fn stage_rows(threads: &ThreadsConfig) -> Vec<ThreadEntry> {
 /// The whole appliance, in start order: the simulator (the writer needs
 /// its address), the stages, the writer, the reporter (it reports the
 /// stages' grants), server mode, the re-reference desk, the control socket,
-/// the supervisor (its dispatcher reads the control socket's requests and
+/// the classifier's cross-check (the supervisor reads its streaks), the
+/// supervisor (its dispatcher reads the control socket's requests and
 /// hands re-references to the desk), the web server (it shows what they
 /// all share), and the fault campaign last (it
 /// watches the PLC link and acts on the running parts).
@@ -150,6 +155,10 @@ pub fn table(threads: &ThreadsConfig, wanted: &PartsWanted) -> Vec<ThreadEntry> 
     rows.push(helper(Part::ReReference, "re-reference", rereference + END_MARGIN));
     if wanted.control {
         rows.push(helper(Part::Control, "control", END_MARGIN));
+    }
+    if wanted.cross_check {
+        // It ends after the classification in progress and its wait for a measurement.
+        rows.push(helper(Part::CrossCheck, "cross-check", END_MARGIN + Duration::from_secs(1)));
     }
     rows.push(ThreadEntry {
         part: Part::Supervisor,
@@ -187,6 +196,7 @@ mod tests {
             simulator: true,
             writer: Some(Duration::from_millis(1000)),
             control: true,
+            cross_check: true,
             faults: Some(Duration::from_secs(3)),
             ..PartsWanted::default()
         };
@@ -205,6 +215,7 @@ mod tests {
                 "plc-writer",
                 "re-reference",
                 "control",
+                "cross-check",
                 "supervisor",
                 "fault-injector"
             ]

@@ -87,7 +87,7 @@ const FIELDS: [Field; 17] = [
 ];
 
 /// (mask, name, meaning) of every status bit in use.
-const STATUS: [(u16, &str, &str); 9] = [
+const STATUS: [(u16, &str, &str); 10] = [
     (r::STATUS_VALID, "valid", "this measurement may be used"),
     (r::STATUS_KEYFRAME, "keyframe", "measured on a keyframe (ORB + matching)"),
     (r::STATUS_TRACKING, "tracking", "measured on a tracked frame"),
@@ -96,6 +96,7 @@ const STATUS: [(u16, &str, &str); 9] = [
     (r::STATUS_CAMERA_FAULT, "camera_fault", "camera stalled, lost or bad frames (alarms 10-12)"),
     (r::STATUS_STAGE_STALLED, "stage_fault", "a stage stalled or failed (alarms 20, 23)"),
     (r::STATUS_REFERENCE_MISSING, "reference_fault", "a re-reference failed (alarm 43)"),
+    (r::STATUS_IMPLAUSIBLE, "implausible", "the classifier's cross-check disagrees with the tilt (alarm 32)"),
     (r::STATUS_ALARM_ACTIVE, "alarm_active", "alarm_code is not 0"),
 ];
 
@@ -116,6 +117,9 @@ fn raised_when(a: AlarmCode) -> &'static str {
         AlarmCode::StageFailed => "a stage's loop ended with an error or a panic; tiltcam exits non-zero",
         AlarmCode::MeasurementStale => "the newest measurement is older than stale_after_ms",
         AlarmCode::InvalidStreak => "[alarms] invalid_streak measurements in a row invalid",
+        AlarmCode::ClassifierDisagrees => {
+            "[alarms] disagreement_streak cross-checks in a row put the frame in another class than the measured tilt's; until as many agree"
+        }
         AlarmCode::ReReferenceFailed => "a re-reference was refused; latched until command 2",
         AlarmCode::PlcLinkErrors => "a request to the PLC failed; until the link has been back 2 s",
         AlarmCode::RealtimeUnavailable => "a real-time request was refused at start; latched until command 2",

@@ -83,6 +83,8 @@ pub const STATUS_STAGE_STALLED: u16 = 1 << 6;
 // start, before any block is written.
 /// Bit 8: reference fault: a re-reference failed (alarm 43).
 pub const STATUS_REFERENCE_MISSING: u16 = 1 << 8;
+/// Bit 9: implausible: the classifier's cross-check disagrees with the measured tilt (alarm 32).
+pub const STATUS_IMPLAUSIBLE: u16 = 1 << 9;
 /// Bit 15: an alarm is active (alarm_code ≠ 0).
 pub const STATUS_ALARM_ACTIVE: u16 = 1 << 15;
 /// Bits that come from the measurement itself; `BlockInput::extra_status`
@@ -109,6 +111,7 @@ pub fn alarm_status_bits(alarm: AlarmCode) -> u16 {
         AlarmCode::StageStalled | AlarmCode::StageFailed => STATUS_STAGE_STALLED,
         AlarmCode::DeadlineMissed | AlarmCode::FramesDropped => STATUS_DEADLINE_MISSED,
         AlarmCode::MeasurementStale | AlarmCode::InvalidStreak => 0,
+        AlarmCode::ClassifierDisagrees => STATUS_IMPLAUSIBLE,
         AlarmCode::ReReferenceFailed => STATUS_REFERENCE_MISSING,
         AlarmCode::PlcLinkErrors => 0,
         AlarmCode::RealtimeUnavailable => STATUS_DEGRADED,

@@ -115,6 +115,8 @@ fn run_loop(
                 hdr.stamps.t_in[StageId::Capture] = meta.t_capture_ns;
                 // The web page's live image, when somebody watches (at most 10 a second).
                 shared.handoffs.view.offer_image(seq, meta.t_capture_ns, w, h, sample.payload());
+                // The classifier's cross-check, when on (at most [classifier] rate_hz a second).
+                shared.handoffs.check.offer_image(seq, meta.t_capture_ns, w, h, sample.payload());
                 hdr.stamps.t_out[StageId::Capture] = monotonic_ns();
                 report.record_service(
                     hdr.stamps.t_out[StageId::Capture].saturating_sub(meta.t_capture_ns) / 1000,

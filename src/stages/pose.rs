@@ -249,6 +249,8 @@ fn publish(shared: &super::Shared, m: Measurement, measured: bool) {
     shared.accounting.published(m.is_valid(), measured.then_some(late));
     shared.accounting.ended_as(m.kind);
     shared.handoffs.latest.publish(m);
+    // The classifier's cross-check compares the frame it was offered with this (one atomic load otherwise).
+    shared.handoffs.check.offer_measurement(&m);
     if let Some(tap) = &shared.handoffs.tap {
         let _ = tap.try_send(m);
     }

@@ -104,8 +104,9 @@ impl Control {
 
 /// What the pose stage hands on without waiting: the newest measurement (the
 /// PLC writer and every other outlet read it), a copy of each for the demo's
-/// live view, the newest valid pose for the keyframe stages upstream, and
-/// one keyframe's image for teaching the reference live.
+/// live view, the newest valid pose for the keyframe stages upstream, one
+/// keyframe's image for teaching the reference live, and frames for the
+/// web page and the classifier's cross-check.
 pub struct Handoffs {
     pub latest: Arc<Latest<Measurement>>,
     /// Never blocks: `try_send`.
@@ -114,6 +115,8 @@ pub struct Handoffs {
     pub snapshot: crate::reference::live::Snapshot,
     /// Frames and their overlays for the web page's live image (idle unless watched).
     pub view: Arc<crate::telemetry::view_frames::ViewFrames>,
+    /// Frames for the classifier's cross-check (off unless `[classifier] model`).
+    pub check: Arc<crate::telemetry::check_frames::CheckFrames>,
 }
 
 /// Everything the stage threads share.
@@ -143,6 +146,7 @@ impl Shared {
                 prior: Latest::new(PriorPose::default()),
                 snapshot: Default::default(),
                 view: Default::default(),
+                check: Default::default(),
             },
             budgets,
         }

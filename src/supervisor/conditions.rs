@@ -1,9 +1,11 @@
 //! The alarms that come from rates and streaks rather than from silence
 //! (the watchdog's): deadlines missed (21) and frames dropped (22) over the
-//! last second, an invalid streak (31), and PLC link errors (50). The
+//! last second, an invalid streak (31), the classifier's cross-check
+//! disagreeing with the measurement (32), and PLC link errors (50). The
 //! supervisor asks once per tick; everything here is arithmetic on counters
 //! the stages and the PLC writer already keep, in a fixed-size ring.
 
+use crate::measure::classify::cross_check::Streaks;
 use crate::messages::AlarmCode;
 use crate::telemetry::accounting::Outcomes;
 use serde::Deserialize;
@@ -20,11 +22,15 @@ pub struct AlarmLimits {
     pub max_deadline_miss_rate: f64,
     /// Alarm 31 when this many measurements in a row were invalid.
     pub invalid_streak: u64,
+    /// Alarm 32 (with `[classifier] model`) when this many of the
+    /// cross-check's compared frames in a row disagreed with the measured
+    /// tilt; it clears when as many in a row agree.
+    pub disagreement_streak: u64,
 }
 
 impl Default for AlarmLimits {
     fn default() -> Self {
-        AlarmLimits { max_drop_rate: 0.1, max_deadline_miss_rate: 0.1, invalid_streak: 15 }
+        AlarmLimits { max_drop_rate: 0.1, max_deadline_miss_rate: 0.1, invalid_streak: 15, disagreement_streak: 3 }
     }
 }
 
@@ -39,6 +45,9 @@ impl AlarmLimits {
         }
         if self.invalid_streak == 0 {
             return Err("alarms.invalid_streak = 0: must be at least 1 (measurements in a row)".into());
+        }
+        if self.disagreement_streak == 0 {
+            return Err("alarms.disagreement_streak = 0: must be at least 1 (cross-checks in a row)".into());
         }
         Ok(())
     }
@@ -69,6 +78,7 @@ pub struct Active {
     pub deadline_missed: bool,
     pub frames_dropped: bool,
     pub invalid_streak: bool,
+    pub classifier_disagrees: bool,
     pub plc_link_errors: bool,
 }
 
@@ -79,6 +89,7 @@ impl Active {
             (self.deadline_missed, AlarmCode::DeadlineMissed),
             (self.frames_dropped, AlarmCode::FramesDropped),
             (self.invalid_streak, AlarmCode::InvalidStreak),
+            (self.classifier_disagrees, AlarmCode::ClassifierDisagrees),
             (self.plc_link_errors, AlarmCode::PlcLinkErrors),
         ]
         .into_iter()
@@ -96,6 +107,8 @@ pub struct Conditions {
     /// Monotonic ns until which alarm 50 shows (0: not shown); while the
     /// link is down it is pushed forward.
     plc_alarm_until_ns: u64,
+    /// Alarm 32 is up: it stays until the cross-check agrees often enough in a row.
+    disagrees: bool,
 }
 
 impl Conditions {
@@ -107,11 +120,19 @@ impl Conditions {
             next: 0,
             link_failures_seen: 0,
             plc_alarm_until_ns: 0,
+            disagrees: false,
         }
     }
 
-    /// One look at the counters at `now_ns`.
-    pub fn check(&mut self, now: Outcomes, link: Option<LinkSignals>, now_ns: u64) -> Active {
+    /// One look at the counters at `now_ns`; `cross_check`: the classifier's
+    /// streaks, when it runs.
+    pub fn check(
+        &mut self,
+        now: Outcomes,
+        link: Option<LinkSignals>,
+        cross_check: Option<Streaks>,
+        now_ns: u64,
+    ) -> Active {
         let newest_slot_ns = if self.filled == 0 { 0 } else { self.ring[(self.next + SLOTS - 1) % SLOTS].0 };
         if self.filled == 0 || now_ns.saturating_sub(newest_slot_ns) >= RATE_WINDOW_NS / SLOTS as u64 {
             self.ring[self.next] = (now_ns, now);
@@ -127,8 +148,20 @@ impl Conditions {
             deadline_missed: late.is_some_and(|r| r > self.limits.max_deadline_miss_rate),
             frames_dropped: dropped.is_some_and(|r| r > self.limits.max_drop_rate),
             invalid_streak: now.invalid_streak >= self.limits.invalid_streak,
+            classifier_disagrees: cross_check.is_some_and(|s| self.disagreement(s)),
             plc_link_errors: link.is_some_and(|l| self.link_errors(l, now_ns)),
         }
+    }
+
+    /// Up after `disagreement_streak` disagreements in a row, down after as many agreements.
+    fn disagreement(&mut self, s: Streaks) -> bool {
+        let n = self.limits.disagreement_streak;
+        if s.disagree >= n {
+            self.disagrees = true;
+        } else if s.agree >= n {
+            self.disagrees = false;
+        }
+        self.disagrees
     }
 
     fn link_errors(&mut self, link: LinkSignals, now_ns: u64) -> bool {
@@ -161,7 +194,7 @@ mod tests {
                 o.timed += 1;
                 o.late += u64::from(i % 10 < late);
             }
-            a = c.check(*o, None, *t);
+            a = c.check(*o, None, None, *t);
         }
         a
     }
@@ -183,17 +216,31 @@ mod tests {
     fn the_invalid_streak_counts_in_a_row() {
         let mut c = Conditions::new(AlarmLimits { invalid_streak: 3, ..Default::default() });
         let o = Outcomes { invalid_streak: 2, ..Default::default() };
-        assert!(!c.check(o, None, 0).invalid_streak);
-        assert!(c.check(Outcomes { invalid_streak: 3, ..o }, None, MS).invalid_streak);
-        assert!(!c.check(Outcomes { invalid_streak: 0, ..o }, None, 2 * MS).invalid_streak);
+        assert!(!c.check(o, None, None, 0).invalid_streak);
+        assert!(c.check(Outcomes { invalid_streak: 3, ..o }, None, None, MS).invalid_streak);
+        assert!(!c.check(Outcomes { invalid_streak: 0, ..o }, None, None, 2 * MS).invalid_streak);
+    }
+
+    #[test]
+    fn alarm_32_rises_after_the_streak_of_disagreements_and_falls_after_as_many_agreements() {
+        let mut c = Conditions::new(AlarmLimits { disagreement_streak: 3, ..Default::default() });
+        let o = Outcomes::default();
+        let mut at = |disagree, agree| c.check(o, None, Some(Streaks { disagree, agree }), 0).classifier_disagrees;
+        assert!(!at(2, 0));
+        assert!(at(3, 0));
+        assert!(at(0, 1) && at(0, 2), "one or two agreements do not clear it");
+        assert!(!at(0, 3));
+        assert!(!at(1, 0));
+        assert!(!c.check(o, None, None, 0).classifier_disagrees, "no cross-check, no alarm 32");
     }
 
     #[test]
     fn plc_link_errors_show_until_the_link_has_been_back_for_the_hold() {
         let mut c = Conditions::new(AlarmLimits::default());
         let o = Outcomes::default();
-        let at =
-            |c: &mut Conditions, failures, up, t| c.check(o, Some(LinkSignals { failures, up }), t).plc_link_errors;
+        let at = |c: &mut Conditions, failures, up, t| {
+            c.check(o, Some(LinkSignals { failures, up }), None, t).plc_link_errors
+        };
         assert!(!at(&mut c, 0, true, 0));
         assert!(at(&mut c, 1, false, 10 * MS), "the first failure raises it");
         // Down for longer than the hold: still shown, so the PLC reads it when it is back.
@@ -202,7 +249,7 @@ mod tests {
         assert!(at(&mut c, 1, true, back));
         assert!(at(&mut c, 1, true, back + PLC_LINK_ALARM_HOLD_NS - 2 * MS));
         assert!(!at(&mut c, 1, true, back + PLC_LINK_ALARM_HOLD_NS + MS), "cleared after the hold");
-        assert!(!c.check(o, None, back + 2 * PLC_LINK_ALARM_HOLD_NS).plc_link_errors, "no PLC link, no alarm");
+        assert!(!c.check(o, None, None, back + 2 * PLC_LINK_ALARM_HOLD_NS).plc_link_errors, "no PLC link, no alarm");
     }
 
     #[test]
@@ -211,5 +258,6 @@ mod tests {
         let e = AlarmLimits { max_drop_rate: 1.5, ..Default::default() }.check().unwrap_err();
         assert!(e.contains("alarms.max_drop_rate"), "{e}");
         assert!(AlarmLimits { invalid_streak: 0, ..Default::default() }.check().is_err());
+        assert!(AlarmLimits { disagreement_streak: 0, ..Default::default() }.check().is_err());
     }
 }

@@ -85,6 +85,8 @@ pub struct Supervisor {
     pub watched: [bool; crate::messages::STAGE_COUNT],
     /// Carries out the PLC's commands and `tiltcam ctl`'s requests.
     pub dispatch: Option<Dispatcher>,
+    /// The classifier's cross-check, when it runs (alarm 32).
+    pub cross_check: Option<Arc<crate::measure::classify::cross_check::CrossCheckCounters>>,
 }
 
 impl Supervisor {
@@ -118,7 +120,8 @@ impl Supervisor {
                 let c = self.writer.counters();
                 conditions::LinkSignals { failures: c.timeouts + c.errors, up: self.writer.link_up() }
             });
-            let active = conditions.check(self.accounting.outcomes(), link, now);
+            let streaks = self.cross_check.as_ref().map(|c| c.streaks());
+            let active = conditions.check(self.accounting.outcomes(), link, streaks, now);
             let (h, status) = verdict(pipeline, active, self.latched.current(), base_status);
             st.checks += 1;
             if h != current {
@@ -158,7 +161,8 @@ impl Supervisor {
 /// The alarm the PLC is shown and the status bits: the watchdog's verdict
 /// first (the pipeline or the camera is not working), then the pipeline
 /// falling behind (21, 22), a failed re-reference (43, latched), an invalid
-/// streak (31), PLC link errors (50), running best-effort (60, latched).
+/// streak (31), the classifier disagreeing (32), PLC link errors (50),
+/// running best-effort (60, latched).
 /// The status bits are those of every active alarm, not only the one shown.
 /// Only the watchdog's verdict starves systemd's watchdog.
 fn verdict(pipeline: Health, active: conditions::Active, latched: AlarmCode, base_status: u16) -> (Health, u16) {

@@ -2,6 +2,7 @@
 //! error statistics, in the shapes the JSON summaries use.
 pub mod accounting;
 pub mod accuracy_table;
+pub mod check_frames;
 pub mod datasheet;
 pub mod eval;
 pub mod hlog;

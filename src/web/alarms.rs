@@ -33,6 +33,9 @@ pub fn what_to_do(alarm: AlarmCode) -> &'static str {
         AlarmCode::InvalidStreak => {
             "Many measurements in a row are refused: see the invalid reason; clear the view, check focus and light below."
         }
+        AlarmCode::ClassifierDisagrees => {
+            "The classifier sees another tilt than the measurement: was the reference taught level? Check the platform with a spirit level, then re-reference."
+        }
         AlarmCode::ReReferenceFailed => {
             "The re-reference failed (the old reference stays): make sure the whole platform is visible and level, then try again."
         }

@@ -62,7 +62,7 @@ pub struct Quantiles {
 }
 
 /// The status word's bits by name (register map v1, offset 1).
-const STATUS_BITS: [(u16, &str); 9] = [
+const STATUS_BITS: [(u16, &str); 10] = [
     (registers::STATUS_VALID, "valid"),
     (registers::STATUS_KEYFRAME, "keyframe"),
     (registers::STATUS_TRACKING, "tracking"),
@@ -71,6 +71,7 @@ const STATUS_BITS: [(u16, &str); 9] = [
     (registers::STATUS_CAMERA_FAULT, "camera_fault"),
     (registers::STATUS_STAGE_STALLED, "stage_stalled"),
     (registers::STATUS_REFERENCE_MISSING, "reference_missing"),
+    (registers::STATUS_IMPLAUSIBLE, "implausible"),
     (registers::STATUS_ALARM_ACTIVE, "alarm_active"),
 ];
 

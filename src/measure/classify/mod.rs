@@ -13,11 +13,15 @@
 //! frame with preallocated buffers, and [`feature_cache`] keeps a dataset's
 //! SIFT output between commands.
 //!
+//! [`cross_check`] holds the rule by which the appliance's cross-check
+//! compares a classified frame with its geometric measurement.
+//!
 //! No threads here: the caller decides where this runs (the command line,
-//! or later a low-priority cross-check thread).
+//! or the appliance's low-priority cross-check thread, `pipeline::cross_check`).
 
 pub mod baselines;
 pub mod classifier;
+pub mod cross_check;
 pub mod crossval;
 pub mod feature_cache;
 pub mod features;
