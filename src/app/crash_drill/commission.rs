@@ -19,9 +19,6 @@ pub struct Cell {
     pub control_socket: PathBuf,
 }
 
-/// The source line of demo.toml the drill's cell replaces.
-const DEMO_SOURCE: &str = "kind = \"synthetic\"";
-
 pub fn prepare_cell(unit: &UnitMirror) -> Result<Cell> {
     let config = unit.option("--config").ok_or_else(|| anyhow!("tiltcam.service: ExecStart has no --config"))?;
     if !config.exists() {
@@ -35,17 +32,24 @@ pub fn prepare_cell(unit: &UnitMirror) -> Result<Cell> {
             let o = SynthOptions { count: Some(1), seed: 17, progress: false, ..SynthOptions::default() };
             write_synthetic_dataset(&recording, SynthKind::Continuous, &o)?;
         }
-        let demo = crate::app::DEMO_CONFIG;
-        if !demo.contains(DEMO_SOURCE) {
-            return Err(anyhow!("rt-config/demo.toml has no `{DEMO_SOURCE}` line: update the crash drill"));
+        // demo.toml's threads, with the recording as its source and the plant's paths.
+        let mut table: toml::Table = toml::from_str(crate::app::DEMO_CONFIG).context("rt-config/demo.toml")?;
+        let mut source = toml::Table::new();
+        source.insert("kind".into(), "replay".into());
+        source.insert("dir".into(), recording.display().to_string().into());
+        source.insert("loop".into(), true.into());
+        let mut reference_table = toml::Table::new();
+        reference_table.insert("file".into(), reference.display().to_string().into());
+        let mut control = toml::Table::new();
+        control.insert("socket".into(), socket.display().to_string().into());
+        for (key, value) in [("source", source), ("reference", reference_table), ("control", control)] {
+            if table.insert(key.into(), value.into()).is_some() {
+                return Err(anyhow!(
+                    "rt-config/demo.toml sets [{key}], which the crash drill writes itself: update the crash drill"
+                ));
+            }
         }
-        let text = demo
-            .replace(DEMO_SOURCE, &format!("kind = \"replay\"\ndir = \"{}\"\nloop = true", recording.display()))
-            + &format!(
-                "\n[reference]\nfile = \"{}\"\n\n[control]\nsocket = \"{}\"\n",
-                reference.display(),
-                socket.display()
-            );
+        let text = toml::to_string(&table).context("the drill's cell config")?;
         if let Some(d) = config.parent() {
             std::fs::create_dir_all(d).with_context(|| format!("{}: cannot create", d.display()))?;
         }
