@@ -13,6 +13,7 @@ pub mod faults;
 pub mod geometry;
 pub mod measure;
 pub mod messages;
+pub mod opcua;
 pub mod pipeline;
 pub mod plc;
 pub mod reference;

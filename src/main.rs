@@ -71,6 +71,15 @@ enum Command {
         /// The web page's Edit mode token, in a file only its owner may read (chmod 600).
         #[arg(long, value_name = "FILE")]
         web_token: Option<PathBuf>,
+        /// Serve OPC UA on this endpoint, e.g. opc.tcp://127.0.0.1:4840 (port 0: any free port).
+        #[arg(long, value_name = "URL")]
+        opcua: Option<String>,
+        /// The OPC UA users allowed to call the methods: `name:password` lines, chmod 600.
+        #[arg(long, value_name = "FILE")]
+        opcua_users: Option<PathBuf>,
+        /// The OPC UA server's certificate store (made at the first start).
+        #[arg(long, value_name = "DIR", default_value = "/tmp/tiltcam-demo-pki")]
+        opcua_pki: PathBuf,
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
     },
@@ -97,6 +106,9 @@ enum Command {
         /// The web page's Edit mode token file (instead of `[web] token_file`; chmod 600).
         #[arg(long, value_name = "FILE")]
         web_token: Option<PathBuf>,
+        /// Serve OPC UA on this endpoint (instead of `[opcua] endpoint`).
+        #[arg(long, value_name = "URL")]
+        opcua: Option<String>,
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
     },
@@ -232,6 +244,9 @@ fn main() -> ExitCode {
             control,
             web,
             web_token,
+            opcua,
+            opcua_users,
+            opcua_pki,
             faults,
         } => tiltcam::app::demo(tiltcam::app::DemoOptions {
             seconds,
@@ -245,13 +260,18 @@ fn main() -> ExitCode {
             control: Some(control),
             web,
             web_token,
+            opcua,
+            opcua_users,
+            opcua_pki,
             faults,
         }),
-        Command::Run { config, seconds, json, every, report, control, web, web_token, faults } => tiltcam::app::run(
-            &config,
-            tiltcam::app::RunArgs { seconds, json, every, report, control, web, web_token },
-            &faults,
-        ),
+        Command::Run { config, seconds, json, every, report, control, web, web_token, opcua, faults } => {
+            tiltcam::app::run(
+                &config,
+                tiltcam::app::RunArgs { seconds, json, every, report, control, web, web_token, opcua },
+                &faults,
+            )
+        }
         Command::Registers { json } => {
             let map = tiltcam::plc::map::register_map();
             if json {

@@ -36,6 +36,11 @@ pub struct RunOptions {
     pub web: Option<SocketAddr>,
     /// `--web-token FILE`: the Edit mode token (instead of `[web] token_file`).
     pub web_token: Option<std::path::PathBuf>,
+    /// `--opcua URL`: the OPC UA server's endpoint (instead of `[opcua] endpoint`).
+    pub opcua: Option<String>,
+    /// `--opcua-users FILE`, `--opcua-pki DIR` (demo): instead of `[opcua] users_file` and `pki_dir`.
+    pub opcua_users: Option<std::path::PathBuf>,
+    pub opcua_pki: Option<std::path::PathBuf>,
 }
 
 /// Set by SIGINT/SIGTERM: stop cleanly, still print the summary.
@@ -113,6 +118,12 @@ pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, camera: CameraModel) -
             listen: opts.web.or(cfg.web.listen),
             token_file: opts.web_token.clone().or_else(|| cfg.web.token_file.as_ref().map(|f| cfg.resolve(f))),
             ..cfg.web.clone()
+        }),
+        opcua: Some(crate::opcua::OpcuaConfig {
+            endpoint: opts.opcua.clone().or_else(|| cfg.opcua.endpoint.clone()),
+            users_file: opts.opcua_users.clone().or_else(|| cfg.opcua.users_file.as_ref().map(|f| cfg.resolve(f))),
+            pki_dir: opts.opcua_pki.clone().unwrap_or_else(|| cfg.resolve(&cfg.opcua.pki_dir)),
+            ..cfg.opcua.clone()
         }),
     }
 }

@@ -34,6 +34,8 @@ pub struct AppConfig {
     pub control: ControlSection,
     /// `[web]`: the page and `/metrics` (crate::web::WebConfig).
     pub web: crate::web::WebConfig,
+    /// `[opcua]`: the OPC UA server (crate::opcua::OpcuaConfig).
+    pub opcua: crate::opcua::OpcuaConfig,
     /// Where the file was read from (relative paths in it are relative to its folder).
     #[serde(skip)]
     pub path: Option<PathBuf>,

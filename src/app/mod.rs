@@ -53,10 +53,21 @@ pub struct DemoOptions {
     pub web: Option<SocketAddr>,
     /// `--web-token FILE`: the page's Edit mode token.
     pub web_token: Option<PathBuf>,
+    /// `--opcua URL`, `--opcua-users FILE`, `--opcua-pki DIR`: the OPC UA server.
+    pub opcua: Option<String>,
+    pub opcua_users: Option<PathBuf>,
+    pub opcua_pki: PathBuf,
 }
 
 fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
     run.summary.print();
+    if let Some(o) = &run.opcua {
+        let p = &o.publish_us;
+        println!(
+            "          capture→OPC UA   p50 {} µs  p99 {} µs  max {} µs ({} published, {} superseded; {})",
+            p.p50, p.p99, p.max, o.published, o.superseded, o.url
+        );
+    }
     if let Some(f) = &run.faults {
         f.print();
     }
@@ -107,6 +118,9 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
             report: report_plan(o.report.as_deref()),
             web: o.web,
             web_token: o.web_token,
+            opcua: o.opcua,
+            opcua_users: o.opcua_users,
+            opcua_pki: Some(o.opcua_pki),
         },
     )?;
     finish(&summary, o.json.as_deref(), o.report.as_deref())
@@ -121,10 +135,11 @@ pub struct RunArgs {
     pub control: Option<PathBuf>,
     pub web: Option<SocketAddr>,
     pub web_token: Option<PathBuf>,
+    pub opcua: Option<String>,
 }
 
 pub fn run(config: &Path, a: RunArgs, faults: &crate::faults::FaultArgs) -> Result<ExitCode> {
-    let RunArgs { seconds, json, every, report, control, web, web_token } = a;
+    let RunArgs { seconds, json, every, report, control, web, web_token, opcua } = a;
     let cfg = AppConfig::load(config)?;
     let faults = faults.plan()?;
     let summary = run_appliance(
@@ -140,6 +155,9 @@ pub fn run(config: &Path, a: RunArgs, faults: &crate::faults::FaultArgs) -> Resu
             report: report_plan(report.as_deref()),
             web,
             web_token,
+            opcua,
+            opcua_users: None,
+            opcua_pki: None,
         },
     )?;
     finish(&summary, json.as_deref(), report.as_deref())

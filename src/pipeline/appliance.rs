@@ -58,6 +58,8 @@ pub struct ApplianceSpec {
     pub alarms: crate::supervisor::conditions::AlarmLimits,
     /// `[web]` / `--web`: serve the page and `/metrics` (when it has `listen`).
     pub web: Option<crate::web::WebConfig>,
+    /// `[opcua]` / `--opcua`: the OPC UA server (when it has an `endpoint`).
+    pub opcua: Option<crate::opcua::OpcuaConfig>,
 }
 
 /// The run's report (`tiltcam demo --json`): the telemetry summary, and
@@ -72,6 +74,8 @@ pub struct ApplianceReport {
     pub served_blocks: Option<u64>,
     /// `--inject-faults`: every fault, when the registers showed it and its recovery.
     pub faults: Option<CampaignReport>,
+    /// The OPC UA server: what it published, and its publish latency.
+    pub opcua: Option<super::opcua::OpcuaReport>,
 }
 
 type WriterGrant = Arc<Mutex<Option<Result<RtGrant, RtError>>>>;
@@ -101,6 +105,7 @@ pub struct Appliance {
     supervisor_stop: Arc<AtomicBool>,
     faults: Option<(Campaign, Observer)>,
     web: Option<crate::web::WebServer>,
+    opcua: Option<crate::opcua::OpcuaServer>,
     t_start: u64,
 }
 
@@ -135,6 +140,7 @@ impl Appliance {
             lock_memory,
             alarms,
             web,
+            opcua,
         } = spec;
         if faults.is_some() && plc.client().is_none() && server.is_none() {
             bail!("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve");
@@ -159,6 +165,7 @@ impl Appliance {
             server: server.is_some(),
             control: control.is_some(),
             web: web.as_ref().is_some_and(|w| w.listen.is_some()),
+            opcua: opcua.as_ref().is_some_and(|o| o.endpoint.is_some()),
             faults: faults.as_ref().map(|f| f.duration),
         };
         let rows = table::table(&pipeline.threads, &wanted);
@@ -182,7 +189,8 @@ impl Appliance {
         let (mut desk, mut control_socket, mut supervisor, mut campaign) = (None, None, None, None);
         // Set once every thread's grant is known; the supervisor reads it (status bit 3, alarm 60).
         let best_effort = Arc::new(AtomicBool::new(false));
-        let mut web_server = None;
+        let (mut web_server, mut opcua_server) = (None, None);
+        let (opcua_tx, opcua_rx) = super::opcua::command_channel();
         for row in &rows {
             match row.part {
                 Part::PlcSimulator => {
@@ -261,6 +269,7 @@ impl Appliance {
                         alarms: shared.alarms.clone(),
                         pipeline: shared.clone(),
                         control: control_socket.as_ref().map(ControlSocket::requests),
+                        opcua: wanted.opcua.then(|| opcua_rx.clone()),
                         rereference: ask_tx.clone(),
                     };
                     // Best-effort if any thread started so far, or the memory lock, was refused
@@ -318,6 +327,19 @@ impl Appliance {
                     eprintln!("tiltcam: web page and /metrics on http://{}/", w.local_addr());
                     web_server = Some(w);
                 }
+                Part::Opcua => {
+                    let cfg = opcua.as_ref().expect("an opcua row only with [opcua] endpoint");
+                    let inputs = crate::opcua::OpcuaInputs {
+                        latest: shared.handoffs.latest.clone(),
+                        writer: writer_shared.clone(),
+                        commands: super::opcua::commands_through(opcua_tx.clone()),
+                        rt_cores: super::web::rt_cores(&pipeline.threads),
+                    };
+                    let o = crate::opcua::OpcuaServer::start(cfg, inputs)
+                        .context("starting the OPC UA server ([opcua] / --opcua)")?;
+                    eprintln!("tiltcam: OPC UA server on {}", o.url());
+                    opcua_server = Some(o);
+                }
                 Part::Faults => {
                     let plan = faults.clone().expect("a faults row only with --inject-faults");
                     // The register observer reads what the PLC sees.
@@ -365,6 +387,7 @@ impl Appliance {
             supervisor_stop,
             faults: campaign,
             web: web_server,
+            opcua: opcua_server,
             rows,
             t_start: monotonic_ns(),
         })
@@ -430,6 +453,7 @@ impl Appliance {
             supervisor_stop,
             faults,
             web,
+            opcua,
             t_start,
             ..
         } = self;
@@ -440,6 +464,10 @@ impl Appliance {
         if let Some(w) = web {
             end.within(&row(Part::Web), move || w.stop());
         }
+        let opcua_report = opcua.and_then(|o| {
+            let url = o.url().to_string();
+            end.within(&row(Part::Opcua), move || o.stop()).map(|st| super::opcua::OpcuaReport::new(url, &st))
+        });
         if let Some((mut campaign, observer)) = faults {
             tail.extend(tap.try_iter());
             tail.iter().for_each(|m| campaign.note_measurement(m));
@@ -543,6 +571,7 @@ impl Appliance {
             supervisor: supervisor_stats,
             served_blocks: served.map(|s| s.blocks),
             faults: fault_report,
+            opcua: opcua_report,
         })
     }
 }

@@ -12,6 +12,7 @@
 //! (`rereference.rs`).
 
 pub mod appliance;
+pub mod opcua;
 pub mod plc;
 pub mod reference;
 pub mod report;
@@ -22,6 +23,7 @@ pub mod table;
 mod web;
 
 pub use appliance::{Appliance, ApplianceReport, ApplianceSpec};
+pub use opcua::OpcuaReport;
 pub use plc::PlcLink;
 pub use reference::{InstallError, ReferenceControl};
 pub use stages::{start, PipelineReport, PipelineSpec, Running};

@@ -61,6 +61,8 @@ pub enum Part {
     Supervisor,
     /// The web page and `/metrics` (`[web] listen`, `--web`).
     Web,
+    /// The OPC UA server (`[opcua] endpoint`, `--opcua`).
+    Opcua,
     /// Fault injection (`--inject-faults`) and the register observer that
     /// watches what the PLC is shown.
     Faults,
@@ -101,6 +103,7 @@ pub struct PartsWanted {
     pub server: bool,
     pub control: bool,
     pub web: bool,
+    pub opcua: bool,
     /// The longest a fault lasts, if faults are injected (a CPU hog runs to its end).
     pub faults: Option<Duration>,
 }
@@ -123,7 +126,8 @@ pub fn stage_rows(threads: &ThreadsConfig) -> Vec<ThreadEntry> {
 /// stages' grants), server mode, the re-reference desk, the control socket,
 /// the supervisor (its dispatcher reads the control socket's requests and
 /// hands re-references to the desk), the web server (it shows what they
-/// all share), and the fault campaign last (it
+/// all share), the OPC UA server (the same, and its methods go to the
+/// dispatcher), and the fault campaign last (it
 /// watches the PLC link and acts on the running parts).
 pub fn table(threads: &ThreadsConfig, wanted: &PartsWanted) -> Vec<ThreadEntry> {
     let helper = |part, name, end_within| ThreadEntry { part, name, thread: ThreadSpec::default(), end_within };
@@ -159,6 +163,9 @@ pub fn table(threads: &ThreadsConfig, wanted: &PartsWanted) -> Vec<ThreadEntry> 
     });
     if wanted.web {
         rows.push(helper(Part::Web, "web", END_MARGIN));
+    }
+    if wanted.opcua {
+        rows.push(helper(Part::Opcua, "opcua", END_MARGIN));
     }
     if let Some(longest) = wanted.faults {
         rows.push(helper(Part::Faults, "fault-injector", longest + END_MARGIN));

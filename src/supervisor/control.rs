@@ -11,6 +11,7 @@
 //! | `re-reference --reload` | load `[reference] file` again | `ok reference epoch …` |
 //! | `force-keyframe` | the next frame is a keyframe (PLC command 3) | `ok …` |
 //! | `status` | the reference epoch and the newest measurement | `ok …` |
+//! | `ack-alarms` | acknowledge alarms (PLC command 2; OPC UA's AckAlarms) | `ok …` |
 //!
 //! A failure answers `error <why>`. The socket is served by an ordinary
 //! thread ("control"); the supervisor's dispatcher (`dispatch.rs`) carries
@@ -37,6 +38,7 @@ pub enum ControlRequest {
     ReReference { reload: bool },
     ForceKeyframe,
     Status,
+    AckAlarms,
 }
 
 impl ControlRequest {
@@ -47,7 +49,10 @@ impl ControlRequest {
             ["re-reference", "--reload"] => Ok(ControlRequest::ReReference { reload: true }),
             ["force-keyframe"] => Ok(ControlRequest::ForceKeyframe),
             ["status"] => Ok(ControlRequest::Status),
-            _ => Err(format!("unknown request {line:?}: use re-reference [--reload], force-keyframe or status")),
+            ["ack-alarms"] => Ok(ControlRequest::AckAlarms),
+            _ => Err(format!(
+                "unknown request {line:?}: use re-reference [--reload], force-keyframe, ack-alarms or status"
+            )),
         }
     }
 
@@ -57,6 +62,7 @@ impl ControlRequest {
             ControlRequest::ReReference { reload: true } => "re-reference --reload",
             ControlRequest::ForceKeyframe => "force-keyframe",
             ControlRequest::Status => "status",
+            ControlRequest::AckAlarms => "ack-alarms",
         }
     }
 }

@@ -1,11 +1,12 @@
 //! The commands the running appliance takes, carried out on the supervisor
 //! thread (never on a stage's): the PLC's command word (register offset 20,
-//! answered in offset 21) and `tiltcam ctl` on the control socket.
+//! answered in offset 21), `tiltcam ctl` on the control socket, and the
+//! OPC UA server's methods (the same requests, on a channel of their own).
 //!
 //! | PLC | `tiltcam ctl` | what |
 //! |---|---|---|
 //! | 3 | `force-keyframe` | the next captured frame is a keyframe |
-//! | 2 | — | acknowledge alarms: the latched one goes (the watchdog's clear by themselves when the fault does; a failed re-reference's alarm 43 stays until acknowledged) |
+//! | 2 | `ack-alarms` | acknowledge alarms: the latched one goes (the watchdog's clear by themselves when the fault does; a failed re-reference's alarm 43 stays until acknowledged) |
 //! | 1 | `re-reference [--reload]` | the platform as it is now becomes the level (or `[reference] file` is loaded again) |
 //! | — | `status` | the reference epoch and the newest measurement |
 //!
@@ -98,6 +99,8 @@ pub struct Dispatcher {
     pub pipeline: Arc<dyn PipelineControl>,
     /// Requests from the control socket, if there is one.
     pub control: Option<Receiver<Pending>>,
+    /// Requests from the OPC UA server's methods, if it runs.
+    pub opcua: Option<Receiver<Pending>>,
     /// To the pipeline's re-reference desk.
     pub rereference: Sender<ReReferenceAsk>,
 }
@@ -111,6 +114,9 @@ impl Dispatcher {
         if let Some(p) = self.control.as_ref().and_then(|c| c.try_recv().ok()) {
             self.socket_request(p);
         }
+        if let Some(p) = self.opcua.as_ref().and_then(|c| c.try_recv().ok()) {
+            self.socket_request(p);
+        }
     }
 
     fn plc_command(&self, cmd: u16) {
@@ -120,12 +126,7 @@ impl Dispatcher {
                 self.writer.complete_command(COMMAND_RESULT_DONE);
             }
             COMMAND_ACK_ALARMS => {
-                // The latched alarm goes, in the next block if it is the one shown.
-                let latched = self.alarms.current();
-                self.alarms.acknowledge();
-                if latched != AlarmCode::None && self.writer.alarm() == latched {
-                    self.writer.set_alarm(AlarmCode::None);
-                }
+                self.acknowledge_alarms();
                 self.writer.complete_command(COMMAND_RESULT_DONE);
             }
             COMMAND_RE_REFERENCE => self.ask_rereference(Asker::Plc, ReReference::Teach),
@@ -134,6 +135,17 @@ impl Dispatcher {
                 self.writer.complete_command(COMMAND_RESULT_REFUSED);
             }
         }
+    }
+
+    /// The latched alarm goes, in the next block if it is the one shown;
+    /// what it was.
+    fn acknowledge_alarms(&self) -> AlarmCode {
+        let latched = self.alarms.current();
+        self.alarms.acknowledge();
+        if latched != AlarmCode::None && self.writer.alarm() == latched {
+            self.writer.set_alarm(AlarmCode::None);
+        }
+        latched
     }
 
     fn socket_request(&self, p: Pending) {
@@ -145,6 +157,10 @@ impl Dispatcher {
             ControlRequest::ForceKeyframe => {
                 self.pipeline.force_keyframe();
                 p.answer(Ok("the next frame is a keyframe".into()));
+            }
+            ControlRequest::AckAlarms => {
+                let latched = self.acknowledge_alarms();
+                p.answer(Ok(format!("alarms acknowledged (latched: {})", latched.name())));
             }
             ControlRequest::Status => {
                 let line = status_line(self.pipeline.reference_epoch(), self.pipeline.newest_measurement().as_ref());
@@ -215,6 +231,7 @@ mod tests {
             alarms: Arc::new(LatchedAlarm::default()),
             pipeline: pipeline.clone(),
             control: None,
+            opcua: None,
             rereference: tx,
         };
         d.plc_command(COMMAND_FORCE_KEYFRAME);

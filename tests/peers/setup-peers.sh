@@ -3,6 +3,7 @@
 #   - a Python venv at $REPO/.venv-peers with pymodbus==3.16.1 (the PLC as a server)
 #   - opencv-python-headless, numpy, PyYAML in the same venv (they read camera.yaml, camera_info)
 #   - mbpoll (the PLC as a client), from Debian's packages if missing
+#   - asyncua (an OPC UA client, tests/opcua.rs) in the same venv
 # Idempotent and quiet when everything is already there.
 set -euo pipefail
 
@@ -121,4 +122,17 @@ if ! have_playwright; then
     echo "setup-peers: installing playwright==$PLAYWRIGHT_VERSION into $VENV (no browser download)"
     PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 "$VENV/bin/python" -m pip install -q "playwright==$PLAYWRIGHT_VERSION"
     have_playwright || { echo "setup-peers: playwright import failed in $VENV" >&2; exit 1; }
+fi
+
+# tests/opcua.rs: asyncua (FreeOpcUa's Python client and server, PyPI) is the
+# OPC UA client nobody here wrote; its `cryptography` dependency makes the
+# client certificate for the Basic256Sha256 endpoint.
+ASYNCUA_VERSION="2.1.0"
+have_asyncua() {
+    "$VENV/bin/python" -c "import importlib.metadata as m, sys; sys.exit(0 if m.version('asyncua') == '$ASYNCUA_VERSION' else 1)" 2>/dev/null
+}
+if ! have_asyncua; then
+    echo "setup-peers: installing asyncua==$ASYNCUA_VERSION into $VENV"
+    "$VENV/bin/python" -m pip install -q "asyncua==$ASYNCUA_VERSION"
+    have_asyncua || { echo "setup-peers: asyncua import failed in $VENV" >&2; exit 1; }
 fi

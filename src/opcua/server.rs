@@ -1,0 +1,406 @@
+//! The OPC UA server's thread: async-opcua's server on a tokio runtime of its
+//! own (two workers, named "opcua"), at normal priority and kept off the
+//! cores the real-time stages are pinned to, and the publisher beside it,
+//! which takes every new measurement from the pose stage's latest-value slot
+//! (the one the Modbus writer reads) and the supervisor's alarm, and sets
+//! the variables: the subscriptions see each change.
+
+use super::config::{Endpoint, OpcuaConfig};
+use super::model::{self, Identity, Nodes};
+use super::quality::{device_health, value_status, DeviceHealth};
+use super::users::{read_users, Operators, User};
+use crate::messages::{AlarmCode, InvalidReason, Measurement, FRAME_KIND_KEYFRAME};
+use crate::plc::client::{WriterShared, E2E_HIGHEST_US, E2E_LOWEST_US, E2E_SIGFIG};
+use crate::rt::clock::monotonic_ns;
+use crate::rt::latest::Latest;
+use anyhow::{anyhow, bail, Context, Result};
+use hdrhistogram::Histogram;
+use opcua::server::diagnostics::NamespaceMetadata;
+use opcua::server::node_manager::memory::{simple_node_manager, SimpleNodeManager};
+use opcua::server::{ServerBuilder, ServerEndpoint, ServerHandle, SubscriptionCache, ANONYMOUS_USER_TOKEN_ID};
+use opcua::types::{DataValue, DateTime, LocalizedText, NodeId, StatusCode, Variant};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+/// How often the publisher looks for a new measurement or alarm. The slot's
+/// wake-up belongs to the Modbus writer (one waiter), so this side polls:
+/// a frame period is tens of ms, so no measurement is missed, and each waits
+/// at most this long before it reaches the subscriptions.
+pub const POLL_PERIOD: Duration = Duration::from_millis(1);
+
+/// The subscriptions' own timer, and the shortest publishing interval a client may ask for.
+const SUBSCRIPTION_TICK_MS: u64 = 5;
+
+/// The deepest queue a monitored item may ask for: a second of frames at
+/// 60 fps and more, so a client with a long publishing interval still gets every one.
+const MAX_QUEUE: usize = 256;
+
+/// What the methods ask the appliance to do (the PLC's commands 1, 3 and 2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Command {
+    ReReference,
+    ForceKeyframe,
+    AckAlarms,
+}
+
+/// Carries a command out and answers (on a worker thread of the server's
+/// runtime; it may block until the appliance answers).
+pub type CommandRunner = Arc<dyn Fn(Command) -> Result<String, String> + Send + Sync>;
+
+/// What the server is given of the running appliance.
+pub struct OpcuaInputs {
+    /// The pose stage's latest-value slot.
+    pub latest: Arc<Latest<Measurement>>,
+    /// The supervisor's alarm and status bits.
+    pub writer: Arc<WriterShared>,
+    pub commands: CommandRunner,
+    /// The cores the stages are pinned to, which the server's threads keep off.
+    pub rt_cores: Vec<usize>,
+}
+
+/// What the server did, when it ends: its own publish latency (capture →
+/// the value handed to the subscriptions), beside the Modbus writer's.
+#[derive(Debug, Clone)]
+pub struct OpcuaStats {
+    /// Measurements published to the address space.
+    pub published: u64,
+    /// Measurements overwritten in the slot before the publisher took them.
+    pub superseded: u64,
+    pub publish_us: Histogram<u64>,
+}
+
+/// The running server.
+pub struct OpcuaServer {
+    url: String,
+    handle: ServerHandle,
+    thread: Option<JoinHandle<OpcuaStats>>,
+}
+
+/// The server's certificate (`own/cert.der` under the store), made by the
+/// server at its first start when missing.
+fn certificate_path(pki: &std::path::Path) -> std::path::PathBuf {
+    pki.join("own").join("cert.der")
+}
+
+fn builder(cfg: &OpcuaConfig, endpoint: &Endpoint, users: &[User], namespace: &str) -> ServerBuilder {
+    let mut b = ServerBuilder::new()
+        .application_name("tiltcam")
+        .application_uri(format!("{namespace}:server"))
+        .product_uri("urn:tiltcam")
+        .host(endpoint.host.clone())
+        .port(endpoint.addr.port())
+        .pki_dir(cfg.pki_dir.clone())
+        .create_sample_keypair(true)
+        .trust_client_certs(false)
+        .discovery_urls(vec!["/".to_owned()])
+        .subscription_poll_interval_ms(SUBSCRIPTION_TICK_MS)
+        .diagnostics_enabled(false)
+        .with_authenticator(Arc::new(Operators::new(users)))
+        .with_node_manager(simple_node_manager(
+            NamespaceMetadata { namespace_uri: namespace.to_owned(), ..Default::default() },
+            "tiltcam",
+        ));
+    let limits = &mut b.limits_mut().subscriptions;
+    limits.min_sampling_interval_ms = 0.0;
+    limits.min_publishing_interval_ms = SUBSCRIPTION_TICK_MS as f64;
+    limits.max_monitored_item_queue_size = MAX_QUEUE;
+    if endpoint.is_loopback() {
+        b = b.add_endpoint("none", ServerEndpoint::new_none("/", &[ANONYMOUS_USER_TOKEN_ID.to_owned()]));
+    }
+    if !users.is_empty() {
+        let ids: Vec<String> = users.iter().map(User::token_id).collect();
+        b = b.add_endpoint("basic256sha256_sign_encrypt", ServerEndpoint::new_basic256sha256_sign_encrypt("/", &ids));
+    }
+    b
+}
+
+impl OpcuaServer {
+    /// Listen on `cfg.endpoint` and serve the model from a new thread named
+    /// "opcua". Returns once the socket listens.
+    pub fn start(cfg: &OpcuaConfig, inputs: OpcuaInputs) -> Result<OpcuaServer> {
+        cfg.check()?;
+        let url = cfg.endpoint.as_deref().context("[opcua] endpoint is not set")?;
+        let endpoint = Endpoint::parse(url)?;
+        let users = cfg.users_file.as_deref().map(read_users).transpose()?.unwrap_or_default();
+        if users.is_empty() && !endpoint.is_loopback() {
+            bail!(
+                "[opcua] endpoint = {url:?} is not loopback, where anonymous access is refused: set [opcua] users_file for the secure endpoint"
+            );
+        }
+        let listener = std::net::TcpListener::bind(endpoint.addr).with_context(|| {
+            format!("[opcua] endpoint = {url:?}: cannot listen there (in use, or not this host's address?)")
+        })?;
+        listener.set_nonblocking(true).context("opcua: the listening socket")?;
+        let bound = listener.local_addr().context("opcua: the listening socket's address")?;
+        let endpoint = Endpoint { addr: bound, ..endpoint };
+        let serial = cfg.serial();
+        let namespace = format!("urn:tiltcam:{serial}");
+        let certificate = certificate_path(&cfg.pki_dir);
+        let had_certificate = certificate.exists();
+        let (server, handle) =
+            builder(cfg, &endpoint, &users, &namespace).build().map_err(|e| anyhow!("opcua: the server: {e}"))?;
+        if !had_certificate {
+            if !certificate.exists() {
+                bail!("[opcua] pki_dir = {}: cannot make the server's certificate there", cfg.pki_dir.display());
+            }
+            eprintln!("tiltcam: OPC UA: made the server's certificate {} (first start)", certificate.display());
+        }
+        let manager = handle
+            .node_managers()
+            .get_of_type::<SimpleNodeManager>()
+            .context("opcua: the tiltcam node manager is missing")?;
+        let ns = handle.get_namespace_index(&namespace).context("opcua: the tiltcam namespace is missing")?;
+        let who = Identity {
+            manufacturer: "tiltcam developers".into(),
+            model: "tiltcam vision inclinometer".into(),
+            serial,
+            software_revision: env!("CARGO_PKG_VERSION").into(),
+            range_deg: cfg.range_deg,
+        };
+        let nodes = model::build(&mut manager.address_space().write(), ns, &who);
+        for (id, command) in
+            nodes.methods.iter().zip([Command::ReReference, Command::ForceKeyframe, Command::AckAlarms])
+        {
+            let run = inputs.commands.clone();
+            manager.inner().add_method_callback(id.clone(), move |_args| {
+                match tokio::task::block_in_place(|| run(command)) {
+                    Ok(answer) => Ok(vec![Variant::from(answer)]),
+                    Err(why) => {
+                        tracing::warn!("OPC UA {command:?} refused: {why}");
+                        Err(StatusCode::BadInvalidState)
+                    }
+                }
+            });
+        }
+        let publisher = Publisher::new(manager, handle.subscriptions().clone(), nodes, inputs.writer.clone());
+        let (rt_cores, latest, token) = (inputs.rt_cores, inputs.latest, handle.token().clone());
+        let thread = std::thread::Builder::new()
+            .name("opcua".into())
+            .spawn(move || {
+                if crate::rt::thread::keep_off_cores(&rt_cores).is_none() && !rt_cores.is_empty() {
+                    tracing::info!("opcua: every core runs a stage; the server shares them at normal priority");
+                }
+                let empty = OpcuaStats { published: 0, superseded: 0, publish_us: publisher.stats.publish_us.clone() };
+                let rt = match tokio::runtime::Builder::new_multi_thread()
+                    .worker_threads(2)
+                    .thread_name("opcua")
+                    .enable_all()
+                    .build()
+                {
+                    Ok(rt) => rt,
+                    Err(e) => {
+                        tracing::error!("opcua: no tokio runtime: {e}");
+                        return empty;
+                    }
+                };
+                rt.block_on(async move {
+                    let listener = match tokio::net::TcpListener::from_std(listener) {
+                        Ok(l) => l,
+                        Err(e) => {
+                            tracing::error!("opcua: {e}");
+                            return empty;
+                        }
+                    };
+                    let publishing = tokio::spawn(publisher.run(latest, token));
+                    if let Err(e) = server.run_with(listener).await {
+                        tracing::error!("opcua: the server ended: {e}");
+                    }
+                    publishing.await.unwrap_or(empty)
+                })
+            })
+            .context("opcua: starting its thread")?;
+        Ok(OpcuaServer { url: format!("opc.tcp://{}:{}/", endpoint.host, bound.port()), handle, thread: Some(thread) })
+    }
+
+    /// The endpoint URL clients connect to (the port chosen when the endpoint asked for port 0).
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        // The URL was made from the bound address.
+        let port = self.url.rsplit(':').next().and_then(|p| p.trim_end_matches('/').parse().ok()).unwrap_or(0);
+        SocketAddr::from(([127, 0, 0, 1], port))
+    }
+
+    /// Close every session, stop serving and wait for the thread: what it published.
+    pub fn stop(mut self) -> OpcuaStats {
+        self.handle.cancel();
+        let stats = self.thread.take().and_then(|t| t.join().ok());
+        stats.unwrap_or_else(|| OpcuaStats { published: 0, superseded: 0, publish_us: new_histogram() })
+    }
+}
+
+fn new_histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(E2E_LOWEST_US, E2E_HIGHEST_US, E2E_SIGFIG).expect("valid histogram bounds")
+}
+
+/// CLOCK_MONOTONIC ns as an OPC UA DateTime (100 ns ticks since 1601), through the wall clock now.
+fn wall_time(monotonic: u64, now_monotonic: u64, now_unix_ns: u64) -> DateTime {
+    const UNIX_EPOCH_TICKS: i64 = 116_444_736_000_000_000;
+    let unix_ns = now_unix_ns.saturating_sub(now_monotonic.saturating_sub(monotonic));
+    DateTime::from(UNIX_EPOCH_TICKS + (unix_ns / 100) as i64)
+}
+
+/// Sets the variables from the slot and the supervisor.
+struct Publisher {
+    manager: Arc<SimpleNodeManager>,
+    subscriptions: Arc<SubscriptionCache>,
+    nodes: Nodes,
+    writer: Arc<WriterShared>,
+    stats: OpcuaStats,
+    /// The tilt and sigma of the last valid measurement (what an invalid one shows, as in the registers).
+    last_valid: [f64; 4],
+    heartbeat: u16,
+    /// Alarm, status bits: the alarm nodes are set when they change.
+    shown: Option<(AlarmCode, u16)>,
+}
+
+impl Publisher {
+    fn new(
+        manager: Arc<SimpleNodeManager>,
+        subscriptions: Arc<SubscriptionCache>,
+        nodes: Nodes,
+        writer: Arc<WriterShared>,
+    ) -> Publisher {
+        Publisher {
+            manager,
+            subscriptions,
+            nodes,
+            writer,
+            stats: OpcuaStats { published: 0, superseded: 0, publish_us: new_histogram() },
+            last_valid: [0.0; 4],
+            heartbeat: 0,
+            shown: None,
+        }
+    }
+
+    /// Until the server stops: every new measurement, and every alarm change
+    /// (a fault shows at once, even when no measurement comes any more).
+    async fn run(mut self, latest: Arc<Latest<Measurement>>, stop: tokio_util::sync::CancellationToken) -> OpcuaStats {
+        let mut tick = tokio::time::interval(POLL_PERIOD);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let (mut seen, mut supervision, mut current) = (0u64, u64::MAX, None::<Measurement>);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {}
+                _ = stop.cancelled() => break,
+            }
+            let newer = latest.newer_than(seen);
+            let version = self.writer.supervision_version();
+            if newer.is_none() && version == supervision {
+                continue;
+            }
+            supervision = version;
+            let fresh = newer.is_some();
+            if let Some((v, m)) = newer {
+                if seen != 0 {
+                    self.stats.superseded += v - seen - 1;
+                }
+                seen = v;
+                current = Some(m);
+            }
+            let Some(m) = current else {
+                self.publish_alarms();
+                continue;
+            };
+            self.publish(&m, fresh);
+        }
+        self.stats
+    }
+
+    fn set(&self, values: Vec<(&NodeId, DataValue)>) {
+        let values = values.into_iter().map(|(id, v)| (id, None, v));
+        if let Err(e) = self.manager.set_values(&self.subscriptions, values) {
+            tracing::warn!("opcua: setting the variables: {e}");
+        }
+    }
+
+    /// The alarm, the active alarm groups and the health, when they changed.
+    fn publish_alarms(&mut self) {
+        let (alarm, bits) = (self.writer.alarm(), self.writer.extra_status());
+        if self.shown == Some((alarm, bits)) {
+            return;
+        }
+        self.shown = Some((alarm, bits));
+        let health = device_health(alarm, bits);
+        let groups: Vec<String> = crate::plc::map::register_map()
+            .status_bits
+            .iter()
+            .filter(|b| (3..=8).contains(&b.bit) && bits & (1 << b.bit) != 0)
+            .map(|b| b.name.to_string())
+            .collect();
+        let now = DateTime::now();
+        let dv = |v: Variant| DataValue::new_at(v, now);
+        let n = &self.nodes;
+        self.set(vec![
+            (&n.alarm_code, dv(Variant::from(alarm.code()))),
+            (&n.alarm_code_text, dv(Variant::from(LocalizedText::new("", alarm.name())))),
+            (&n.active_alarms, dv(Variant::from(groups))),
+            (&n.device_health, dv(Variant::from(health as i32))),
+            (&n.device_health_text, dv(Variant::from(LocalizedText::new("", DeviceHealth::name(health))))),
+        ]);
+    }
+
+    /// One measurement (`fresh`: new in the slot; else the same one again, under a new alarm).
+    fn publish(&mut self, m: &Measurement, fresh: bool) {
+        self.publish_alarms();
+        let now_unix_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+        let now = monotonic_ns();
+        let (captured, published) = (wall_time(m.t_capture_ns, now, now_unix_ns), wall_time(now, now, now_unix_ns));
+        if m.is_valid() {
+            self.last_valid = [m.tilt_x_deg, m.tilt_y_deg, m.sigma_x_deg, m.sigma_y_deg];
+        }
+        self.heartbeat = self.heartbeat.wrapping_add(1);
+        let latency_us = now.saturating_sub(m.t_capture_ns) / 1000;
+        let quality = value_status(m, self.writer.alarm());
+        let dv = |v: Variant, status: StatusCode| DataValue {
+            value: Some(v),
+            status: Some(status),
+            source_timestamp: Some(captured),
+            source_picoseconds: None,
+            server_timestamp: Some(published),
+            server_picoseconds: None,
+        };
+        let good = StatusCode::Good;
+        let reason = m.reason();
+        let reason_name = if m.is_valid() { InvalidReason::None.name() } else { reason.name() };
+        let n = &self.nodes;
+        let [tx, ty, sx, sy] = self.last_valid;
+        self.set(vec![
+            (&n.tilt_x, dv(Variant::from(tx), quality)),
+            (&n.tilt_y, dv(Variant::from(ty), quality)),
+            (&n.sigma_x, dv(Variant::from(sx), quality)),
+            (&n.sigma_y, dv(Variant::from(sy), quality)),
+            (&n.valid, dv(Variant::from(m.is_valid() && quality.is_good()), good)),
+            (&n.invalid_reason, dv(Variant::from(m.invalid_reason), good)),
+            (&n.invalid_reason_text, dv(Variant::from(LocalizedText::new("", reason_name)), good)),
+            (&n.frame_seq, dv(Variant::from(m.seq), good)),
+            (&n.latency_us, dv(Variant::from(latency_us.min(u32::MAX as u64) as u32), good)),
+            (&n.inliers, dv(Variant::from(m.inliers), good)),
+            (&n.keyframe, dv(Variant::from(m.kind == FRAME_KIND_KEYFRAME), good)),
+            (&n.reference_epoch, dv(Variant::from(m.ref_epoch), good)),
+            (&n.heartbeat, dv(Variant::from(self.heartbeat), good)),
+        ]);
+        if fresh {
+            let us = monotonic_ns().saturating_sub(m.t_capture_ns) / 1000;
+            self.stats.publish_us.saturating_record(us.max(E2E_LOWEST_US));
+            self.stats.published += 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_monotonic_time_becomes_the_wall_time_it_was() {
+        // 1 s before "now", now being the Unix epoch + 10 s.
+        let t = wall_time(4_000_000_000, 5_000_000_000, 10_000_000_000);
+        let unix: i64 = 116_444_736_000_000_000;
+        assert_eq!(i64::from(t), unix + 9 * 10_000_000);
+    }
+}

@@ -1,0 +1,64 @@
+//! What the OPC UA server is given of the running appliance: the pose
+//! stage's latest-value slot, the supervisor's alarm, and a way to its
+//! dispatcher for the methods (the same requests as `tiltcam ctl`'s, on a
+//! channel of their own), and what its run adds to the report.
+
+use crate::opcua::{Command, CommandRunner, OpcuaStats};
+use crate::supervisor::control::{ControlRequest, Pending, REPLY_TIMEOUT};
+use crate::telemetry::Percentiles;
+use crossbeam::channel::{bounded, Receiver, RecvTimeoutError, Sender, TrySendError};
+use serde::Serialize;
+use std::sync::Arc;
+
+/// The methods' requests, from the server to the supervisor's dispatcher.
+pub(super) fn command_channel() -> (Sender<Pending>, Receiver<Pending>) {
+    bounded(4)
+}
+
+/// Each method as the dispatcher's request; waits for its answer (a
+/// re-reference answers when the job is done).
+pub(super) fn commands_through(requests: Sender<Pending>) -> CommandRunner {
+    Arc::new(move |c| {
+        let request = match c {
+            Command::ReReference => ControlRequest::ReReference { reload: false },
+            Command::ForceKeyframe => ControlRequest::ForceKeyframe,
+            Command::AckAlarms => ControlRequest::AckAlarms,
+        };
+        let (reply, answer) = bounded(1);
+        match requests.try_send(Pending::new(request, reply)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => return Err("busy: too many requests waiting".into()),
+            Err(TrySendError::Disconnected(_)) => return Err("the appliance is stopping".into()),
+        }
+        match answer.recv_timeout(REPLY_TIMEOUT) {
+            Ok(r) => r,
+            Err(RecvTimeoutError::Timeout) => Err("no answer from the appliance in time".into()),
+            Err(RecvTimeoutError::Disconnected) => Err("the appliance is stopping".into()),
+        }
+    })
+}
+
+/// The OPC UA server's part of the run's report.
+#[derive(Debug, Clone, Serialize)]
+pub struct OpcuaReport {
+    /// The endpoint clients connected to.
+    pub url: String,
+    /// Measurements published to the address space.
+    pub published: u64,
+    /// Measurements overwritten in the slot before the server took them.
+    pub superseded: u64,
+    /// Capture → the value handed to the subscriptions, µs (the Modbus
+    /// writer's capture → acknowledged is `e2e_us`).
+    pub publish_us: Percentiles,
+}
+
+impl OpcuaReport {
+    pub(super) fn new(url: String, stats: &OpcuaStats) -> OpcuaReport {
+        OpcuaReport {
+            url,
+            published: stats.published,
+            superseded: stats.superseded,
+            publish_us: Percentiles::of(&stats.publish_us),
+        }
+    }
+}
