@@ -68,11 +68,11 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
             "--inject-faults",
             "camera_stall",
             "--fault-every",
-            "20",
+            "30",
             "--fault-duration",
             "3",
             "--fault-count",
-            "1",
+            "2",
         ],
     );
     let (mut url, mut made_certificate) = (None, false);
@@ -82,6 +82,9 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
         url = line.split("OPC UA server on ").nth(1).map(str::to_string);
     }
     let url = url.unwrap();
+    // The first stall comes 5 s after the start, the second 30 s later: the
+    // client reads and subscribes between them, and waits for the second.
+    std::thread::sleep(Duration::from_secs(10));
     assert!(made_certificate, "a fresh certificate store: the server makes its certificate and says so");
     assert!(pki.join("own/cert.der").exists());
     let out = Command::new(&python)
@@ -170,7 +173,7 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     let after = &r["keyframe_after"];
     assert!(
         after.as_object().unwrap().values().any(|k| k == true),
-        "one of the two frames after ForceKeyframe's answer is a keyframe: {after}"
+        "one of the three frames after ForceKeyframe's answer is a keyframe: {after}"
     );
     assert!(r["ack_alarms"].as_str().unwrap().contains("acknowledged"), "{}", r["ack_alarms"]);
 

@@ -17,7 +17,9 @@ use anyhow::{anyhow, bail, Context, Result};
 use hdrhistogram::Histogram;
 use opcua::server::diagnostics::NamespaceMetadata;
 use opcua::server::node_manager::memory::{simple_node_manager, SimpleNodeManager};
-use opcua::server::{ServerBuilder, ServerEndpoint, ServerHandle, SubscriptionCache, ANONYMOUS_USER_TOKEN_ID};
+use opcua::server::{
+    Server, ServerBuilder, ServerEndpoint, ServerHandle, ServerUserToken, SubscriptionCache, ANONYMOUS_USER_TOKEN_ID,
+};
 use opcua::types::{DataValue, DateTime, LocalizedText, NodeId, StatusCode, Variant};
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -75,7 +77,63 @@ pub struct OpcuaStats {
 pub struct OpcuaServer {
     url: String,
     handle: ServerHandle,
-    thread: Option<JoinHandle<OpcuaStats>>,
+    thread: Option<JoinHandle<Option<OpcuaStats>>>,
+}
+
+/// What the server's thread builds the server from.
+struct Prepared {
+    cfg: OpcuaConfig,
+    endpoint: Endpoint,
+    users: Vec<User>,
+    inputs: OpcuaInputs,
+}
+
+impl Prepared {
+    /// The server, its model and methods, and the publisher (inside the runtime).
+    fn build(self) -> Result<(Server, ServerHandle, Publisher, Arc<Latest<Measurement>>)> {
+        let Prepared { cfg, endpoint, users, inputs } = self;
+        let serial = cfg.serial();
+        let namespace = format!("urn:tiltcam:{serial}");
+        let certificate = certificate_path(&cfg.pki_dir);
+        let had_certificate = certificate.exists();
+        let (server, handle) =
+            builder(&cfg, &endpoint, &users, &namespace).build().map_err(|e| anyhow!("opcua: the server: {e}"))?;
+        if !had_certificate {
+            if !certificate.exists() {
+                bail!("[opcua] pki_dir = {}: cannot make the server's certificate there", cfg.pki_dir.display());
+            }
+            eprintln!("tiltcam: OPC UA: made the server's certificate {} (first start)", certificate.display());
+        }
+        let manager = handle
+            .node_managers()
+            .get_of_type::<SimpleNodeManager>()
+            .context("opcua: the tiltcam node manager is missing")?;
+        let ns = handle.get_namespace_index(&namespace).context("opcua: the tiltcam namespace is missing")?;
+        let who = Identity {
+            manufacturer: "tiltcam developers".into(),
+            model: "tiltcam vision inclinometer".into(),
+            serial,
+            software_revision: env!("CARGO_PKG_VERSION").into(),
+            range_deg: cfg.range_deg,
+        };
+        let nodes = model::build(&mut manager.address_space().write(), ns, &who);
+        for (id, command) in
+            nodes.methods.iter().zip([Command::ReReference, Command::ForceKeyframe, Command::AckAlarms])
+        {
+            let run = inputs.commands.clone();
+            manager.inner().add_method_callback(id.clone(), move |_args| {
+                match tokio::task::block_in_place(|| run(command)) {
+                    Ok(answer) => Ok(vec![Variant::from(answer)]),
+                    Err(why) => {
+                        tracing::warn!("OPC UA {command:?} refused: {why}");
+                        Err(StatusCode::BadInvalidState)
+                    }
+                }
+            });
+        }
+        let publisher = Publisher::new(manager, handle.subscriptions().clone(), nodes, inputs.writer);
+        Ok((server, handle, publisher, inputs.latest))
+    }
 }
 
 /// The server's certificate (`own/cert.der` under the store), made by the
@@ -110,6 +168,10 @@ fn builder(cfg: &OpcuaConfig, endpoint: &Endpoint, users: &[User], namespace: &s
         b = b.add_endpoint("none", ServerEndpoint::new_none("/", &[ANONYMOUS_USER_TOKEN_ID.to_owned()]));
     }
     if !users.is_empty() {
+        // The endpoint names its users by id; the config must know them too.
+        for u in users {
+            b = b.add_user_token(u.token_id(), ServerUserToken::user_pass(u.name.clone(), u.password.clone()));
+        }
         let ids: Vec<String> = users.iter().map(User::token_id).collect();
         b = b.add_endpoint("basic256sha256_sign_encrypt", ServerEndpoint::new_basic256sha256_sign_encrypt("/", &ids));
     }
@@ -135,54 +197,16 @@ impl OpcuaServer {
         listener.set_nonblocking(true).context("opcua: the listening socket")?;
         let bound = listener.local_addr().context("opcua: the listening socket's address")?;
         let endpoint = Endpoint { addr: bound, ..endpoint };
-        let serial = cfg.serial();
-        let namespace = format!("urn:tiltcam:{serial}");
-        let certificate = certificate_path(&cfg.pki_dir);
-        let had_certificate = certificate.exists();
-        let (server, handle) =
-            builder(cfg, &endpoint, &users, &namespace).build().map_err(|e| anyhow!("opcua: the server: {e}"))?;
-        if !had_certificate {
-            if !certificate.exists() {
-                bail!("[opcua] pki_dir = {}: cannot make the server's certificate there", cfg.pki_dir.display());
-            }
-            eprintln!("tiltcam: OPC UA: made the server's certificate {} (first start)", certificate.display());
-        }
-        let manager = handle
-            .node_managers()
-            .get_of_type::<SimpleNodeManager>()
-            .context("opcua: the tiltcam node manager is missing")?;
-        let ns = handle.get_namespace_index(&namespace).context("opcua: the tiltcam namespace is missing")?;
-        let who = Identity {
-            manufacturer: "tiltcam developers".into(),
-            model: "tiltcam vision inclinometer".into(),
-            serial,
-            software_revision: env!("CARGO_PKG_VERSION").into(),
-            range_deg: cfg.range_deg,
-        };
-        let nodes = model::build(&mut manager.address_space().write(), ns, &who);
-        for (id, command) in
-            nodes.methods.iter().zip([Command::ReReference, Command::ForceKeyframe, Command::AckAlarms])
-        {
-            let run = inputs.commands.clone();
-            manager.inner().add_method_callback(id.clone(), move |_args| {
-                match tokio::task::block_in_place(|| run(command)) {
-                    Ok(answer) => Ok(vec![Variant::from(answer)]),
-                    Err(why) => {
-                        tracing::warn!("OPC UA {command:?} refused: {why}");
-                        Err(StatusCode::BadInvalidState)
-                    }
-                }
-            });
-        }
-        let publisher = Publisher::new(manager, handle.subscriptions().clone(), nodes, inputs.writer.clone());
-        let (rt_cores, latest, token) = (inputs.rt_cores, inputs.latest, handle.token().clone());
+        let prepared = Prepared { cfg: cfg.clone(), endpoint: endpoint.clone(), users, inputs };
+        let (ready_tx, ready) = std::sync::mpsc::sync_channel::<Result<ServerHandle, String>>(1);
         let thread = std::thread::Builder::new()
             .name("opcua".into())
             .spawn(move || {
+                let rt_cores = prepared.inputs.rt_cores.clone();
                 if crate::rt::thread::keep_off_cores(&rt_cores).is_none() && !rt_cores.is_empty() {
                     tracing::info!("opcua: every core runs a stage; the server shares them at normal priority");
                 }
-                let empty = OpcuaStats { published: 0, superseded: 0, publish_us: publisher.stats.publish_us.clone() };
+                // The runtime's workers start from this thread, off the stages' cores like it.
                 let rt = match tokio::runtime::Builder::new_multi_thread()
                     .worker_threads(2)
                     .thread_name("opcua")
@@ -191,26 +215,43 @@ impl OpcuaServer {
                 {
                     Ok(rt) => rt,
                     Err(e) => {
-                        tracing::error!("opcua: no tokio runtime: {e}");
-                        return empty;
+                        let _ = ready_tx.send(Err(format!("opcua: no tokio runtime: {e}")));
+                        return None;
                     }
                 };
+                // The server's parts start tasks as they are built: inside the runtime.
+                let entered = rt.enter();
+                let (server, handle, publisher, latest) = match prepared.build() {
+                    Ok(p) => p,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(format!("{e:#}")));
+                        return None;
+                    }
+                };
+                drop(entered);
+                let token = handle.token().clone();
+                let _ = ready_tx.send(Ok(handle));
                 rt.block_on(async move {
                     let listener = match tokio::net::TcpListener::from_std(listener) {
                         Ok(l) => l,
                         Err(e) => {
                             tracing::error!("opcua: {e}");
-                            return empty;
+                            return None;
                         }
                     };
                     let publishing = tokio::spawn(publisher.run(latest, token));
                     if let Err(e) = server.run_with(listener).await {
                         tracing::error!("opcua: the server ended: {e}");
                     }
-                    publishing.await.unwrap_or(empty)
+                    publishing.await.ok()
                 })
             })
             .context("opcua: starting its thread")?;
+        let handle = match ready.recv_timeout(Duration::from_secs(60)) {
+            Ok(Ok(h)) => h,
+            Ok(Err(e)) => bail!("{e}"),
+            Err(_) => bail!("opcua: the server did not start within 60 s"),
+        };
         Ok(OpcuaServer { url: format!("opc.tcp://{}:{}/", endpoint.host, bound.port()), handle, thread: Some(thread) })
     }
 
@@ -228,7 +269,7 @@ impl OpcuaServer {
     /// Close every session, stop serving and wait for the thread: what it published.
     pub fn stop(mut self) -> OpcuaStats {
         self.handle.cancel();
-        let stats = self.thread.take().and_then(|t| t.join().ok());
+        let stats = self.thread.take().and_then(|t| t.join().ok()).flatten();
         stats.unwrap_or_else(|| OpcuaStats { published: 0, superseded: 0, publish_us: new_histogram() })
     }
 }

@@ -27,6 +27,11 @@ SUBSCRIBE_S = 2.0
 PUBLISH_MS = 50
 
 
+def status_name(dv):
+    """The DataValue's StatusCode by name (absent: Good)."""
+    return dv.StatusCode.name if dv.StatusCode is not None else "Good"
+
+
 class Recorder:
     """Every data change, by node name: (value, status name, source ts, server ts, client time)."""
 
@@ -37,7 +42,7 @@ class Recorder:
     def datachange_notification(self, node, val, data):
         dv = data.monitored_item.Value
         name = self.names[node.nodeid]
-        status = dv.StatusCode_.name if dv.StatusCode_ is not None else "Good"
+        status = status_name(dv)
         src = dv.SourceTimestamp.timestamp() if dv.SourceTimestamp else None
         srv = dv.ServerTimestamp.timestamp() if dv.ServerTimestamp else None
         self.seen[name].append((val, status, src, srv, time.time()))
@@ -68,7 +73,7 @@ async def anonymous(url, out):
         units = await (await tilt_x.get_child("0:EngineeringUnits")).read_value()
         out["tilt_x"] = {
             "value": dv.Value.Value,
-            "status": dv.StatusCode_.name if dv.StatusCode_ is not None else "Good",
+            "status": status_name(dv),
             "type_definition": (await tilt_x.read_type_definition()).Identifier,
             "eu_range": [eu_range.Low, eu_range.High],
             "unit_id": units.UnitId,
@@ -157,7 +162,8 @@ async def as_user(url, user, password, server_pki, work, out):
                 last = kind[src]
             if src in seqs and last is not None:
                 keyframe_of[seqs[src]] = last
-        out["keyframe_after"] = {str(s): keyframe_of.get(s) for s in [at + 1, at + 2]}
+        # Frames captured before the answer may still be in flight: one of the next three.
+        out["keyframe_after"] = {str(s): keyframe_of.get(s) for s in [at + 1, at + 2, at + 3]}
         out["ack_alarms"] = await device.call_method(children["AckAlarms"][0])
         await sub.delete()
 
@@ -165,7 +171,9 @@ async def as_user(url, user, password, server_pki, work, out):
         names = {children[n][0].nodeid: n for n in ["TiltX", "DeviceHealth"]}
         fault = Recorder(names)
         sub = await client.create_subscription(PUBLISH_MS, fault)
-        await sub.subscribe_data_change([children[n][0] for n in ["TiltX", "DeviceHealth"]], queuesize=100, sampling_interval=0)
+        # The StatusValue trigger (a DataChangeFilter without deadband): async-opcua
+        # reports a change of the status alone only with it.
+        await sub.deadband_monitor([children[n][0] for n in ["TiltX", "DeviceHealth"]], 0, deadbandtype=0, queuesize=100)
         deadline = time.time() + 60
         while time.time() < deadline:
             statuses = [s for _, s, *_ in fault.seen["TiltX"]]
