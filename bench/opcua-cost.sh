@@ -10,7 +10,8 @@
 # drift of the machine shows in every case alike. Prints the table (e2e p99,
 # every stage's service p99, the server's own publish latency, frames) and
 # writes it with the raw JSON to DIR (default /tmp/tiltcam-opcua-cost).
-# asyncua comes from tests/peers/setup-peers.sh.
+# asyncua comes from tests/peers/setup-peers.sh; TILTCAM_BIN=PATH runs that
+# binary instead of building one.
 set -euo pipefail
 here="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$here"
@@ -22,14 +23,15 @@ while [ $# -gt 0 ]; do
         --seconds) seconds="$2"; shift 2 ;;
         --rounds) rounds="$2"; shift 2 ;;
         --out) out="$2"; shift 2 ;;
-        -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
         *) echo "opcua-cost.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
 done
 python="${TILTCAM_PEER_PYTHON:-$here/.venv-peers/bin/python}"
 [ -x "$python" ] || { echo "opcua-cost.sh: no $python: run bash tests/peers/setup-peers.sh" >&2; exit 2; }
-cargo build --release --quiet --bin tiltcam
-bin="${CARGO_TARGET_DIR:-$here/target}/release/tiltcam"
+# TILTCAM_BIN: a binary built already (no cargo build here).
+if [ -z "${TILTCAM_BIN:-}" ]; then cargo build --release --quiet --bin tiltcam; fi
+bin="${TILTCAM_BIN:-${CARGO_TARGET_DIR:-$here/target}/release/tiltcam}"
 rm -rf "$out" && mkdir -p "$out"
 port=18484
 

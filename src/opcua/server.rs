@@ -21,7 +21,6 @@ use opcua::server::{
     Server, ServerBuilder, ServerEndpoint, ServerHandle, ServerUserToken, SubscriptionCache, ANONYMOUS_USER_TOKEN_ID,
 };
 use opcua::types::{DataValue, DateTime, LocalizedText, NodeId, StatusCode, Variant};
-use std::net::SocketAddr;
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -258,12 +257,6 @@ impl OpcuaServer {
     /// The endpoint URL clients connect to (the port chosen when the endpoint asked for port 0).
     pub fn url(&self) -> &str {
         &self.url
-    }
-
-    pub fn local_addr(&self) -> SocketAddr {
-        // The URL was made from the bound address.
-        let port = self.url.rsplit(':').next().and_then(|p| p.trim_end_matches('/').parse().ok()).unwrap_or(0);
-        SocketAddr::from(([127, 0, 0, 1], port))
     }
 
     /// Close every session, stop serving and wait for the thread: what it published.
