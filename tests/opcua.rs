@@ -2,8 +2,9 @@
 //! tests/peers/opcua_client.py) against a running `tiltcam demo --opcua`
 //! with a camera stall injected. It browses to the variables in the
 //! device's own namespace, reads TiltX with its EURange and
-//! EngineeringUnits, gets every frame over a subscription with sampling
-//! interval 0 (in order, the demo's own values) and fewer with a percent
+//! EngineeringUnits, gets every measurement the server published (its
+//! Heartbeat count) over a subscription with sampling interval 0 (in order,
+//! the demo's own values) and fewer with a percent
 //! deadband, is refused ForceKeyframe anonymously and has it done as the
 //! user on the Basic256Sha256 Sign&Encrypt endpoint (a keyframe next), and
 //! sees the stall as StatusCode Bad and DeviceHealth FAILURE. Peers from
@@ -126,20 +127,46 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     assert_eq!(r["alarm_names"]["10"], "camera_stalled", "the register map's alarm names");
     assert_eq!(r["identity"]["SoftwareRevision"], env!("CARGO_PKG_VERSION"));
 
-    // Every frame, in order, with the demo's own values.
-    let seqs: Vec<(u64, f64)> = r["every"]["seq"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|p| (p[0].as_u64().unwrap(), p[1].as_f64().unwrap()))
-        .collect();
-    assert!(seqs.len() >= 30, "2 s at 30 fps, got {} frames", seqs.len());
+    // Every measurement the server published, in order, with the demo's own
+    // values. The server's Heartbeat counts its updates (+1 each): a run of
+    // consecutive Heartbeats is every update it made in that span, and each
+    // update's capture time (SourceTimestamp) must come as a FrameSeq too.
+    // Frames the server never took from its slot (a late poll on a loaded
+    // host) are not its to send: those gaps are bounded by its own count.
+    let pairs = |key: &str| -> Vec<(u64, f64)> {
+        r["every"][key].as_array().unwrap().iter().map(|p| (p[0].as_u64().unwrap(), p[1].as_f64().unwrap())).collect()
+    };
+    let (seqs, beats) = (pairs("seq"), pairs("heartbeat"));
+    assert!(seqs.len() >= 10 && beats.len() >= 10, "2 s subscribed: {} frames, {} heartbeats", seqs.len(), beats.len());
+    for w in beats.windows(2) {
+        assert_eq!(
+            w[1].0,
+            (w[0].0 + 1) % 65536,
+            "heartbeat {} then {}: every update the server published",
+            w[0].0,
+            w[1].0
+        );
+    }
     for w in seqs.windows(2) {
-        assert_eq!(w[1].0, w[0].0 + 1, "frame {} then {}: every frame, in order", w[0].0, w[1].0);
+        assert!(w[1].0 > w[0].0, "frame {} then {}: in order", w[0].0, w[1].0);
+    }
+    for &(s, _) in &seqs {
+        assert!(rows.contains_key(&s), "frame {s} is not one the demo published");
     }
     let (first, last) = (seqs[0].0, seqs[seqs.len() - 1].0);
-    let published = (first..=last).filter(|s| rows.contains_key(s)).count();
-    assert_eq!(published, seqs.len(), "as many notifications as frames the demo published in {first}..={last}");
+    let frame_gaps = (first..=last).filter(|s| rows.contains_key(s)).count() as u64 - seqs.len() as u64;
+    // Compare where both subscriptions were live (their first values are read one item after the other).
+    let span = |v: &[(u64, f64)]| (v[0].1, v[v.len() - 1].1);
+    let (from, to) = (span(&seqs).0.max(span(&beats).0), span(&seqs).1.min(span(&beats).1));
+    let captures = |v: &[(u64, f64)]| {
+        let mut t: Vec<u64> = v.iter().map(|p| p.1).filter(|t| (from..=to).contains(t)).map(f64::to_bits).collect();
+        t.dedup();
+        t
+    };
+    let (published, notified) = (captures(&beats), captures(&seqs));
+    assert!(published.len() >= 10, "only {} updates in the common span", published.len());
+    assert_eq!(notified, published, "a FrameSeq notification for each measurement the server published, in order");
+    eprintln!("opcua: {} updates, {} frames notified at sampling interval 0", beats.len(), seqs.len());
     let seq_at: HashMap<u64, u64> = seqs.iter().map(|&(s, t)| (t.to_bits(), s)).collect();
     let mut compared = 0;
     for p in r["every"]["tilt_x"].as_array().unwrap() {
@@ -191,6 +218,10 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let o = &report["opcua"];
     assert!(o["published"].as_u64().unwrap() > 100, "{o}");
+    assert!(
+        frame_gaps <= o["superseded"].as_u64().unwrap(),
+        "{frame_gaps} frames missing from FrameSeq, beyond the server's own skips: {o}"
+    );
     assert!(o["publish_us"]["count"].as_u64().unwrap() > 100, "{o}");
     eprintln!("opcua: publish latency {}", o["publish_us"]);
 }

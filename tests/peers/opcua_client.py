@@ -5,7 +5,7 @@
 
 It browses to the Tiltcam object, reads TiltX with its EURange and
 EngineeringUnits, subscribes for 2 s with sampling interval 0 (every
-FrameSeq and TiltX) and with a percent deadband, calls ForceKeyframe
+FrameSeq, TiltX and Heartbeat) and with a percent deadband, calls ForceKeyframe
 anonymously (refused) and as the user on the Basic256Sha256 Sign&Encrypt
 endpoint (done; then looks at the next frames' Keyframe), acknowledges
 the alarms, and waits for the demo's injected camera stall to show as
@@ -90,10 +90,11 @@ async def anonymous(url, out):
         out["identity"] = identity
 
         # Every frame: sampling interval 0, a queue deeper than a publishing interval's frames.
-        names = {children[n][0].nodeid: n for n in ["FrameSeq", "TiltX"]}
-        every = Recorder(names)
+        # Heartbeat is the server's own count of its updates: each one it published shows there.
+        every_names = ["FrameSeq", "TiltX", "Heartbeat"]
+        every = Recorder({children[n][0].nodeid: n for n in every_names})
         sub = await client.create_subscription(PUBLISH_MS, every)
-        await sub.subscribe_data_change([children[n][0] for n in ["FrameSeq", "TiltX"]], queuesize=100, sampling_interval=0)
+        await sub.subscribe_data_change([children[n][0] for n in every_names], queuesize=100, sampling_interval=0)
         # A 1 % deadband on TiltX's EURange (±10°: 0.2°), on a subscription of its own.
         banded = Recorder({tilt_x.nodeid: "TiltX"})
         sub2 = await client.create_subscription(PUBLISH_MS, banded)
@@ -104,6 +105,7 @@ async def anonymous(url, out):
         out["every"] = {
             "seq": [[v, src] for v, _, src, *_ in every.seen["FrameSeq"]],
             "tilt_x": [[v, s, src] for v, s, src, *_ in every.seen["TiltX"]],
+            "heartbeat": [[v, src] for v, _, src, *_ in every.seen["Heartbeat"]],
         }
         out["deadband"] = [[v, s] for v, s, *_ in banded.seen["TiltX"]]
 
