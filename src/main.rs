@@ -61,6 +61,9 @@ enum Command {
         /// The web page's Edit mode token file (instead of `[web] token_file`; chmod 600).
         #[arg(long, value_name = "FILE")]
         web_token: Option<PathBuf>,
+        /// Serve OPC UA on this endpoint (instead of `[opcua] endpoint`).
+        #[arg(long, value_name = "URL")]
+        opcua: Option<String>,
         #[command(flatten)]
         faults: tiltcam::faults::FaultArgs,
     },
@@ -206,11 +209,6 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo(o) => tiltcam::app::demo(o),
-        Command::Run { config, seconds, json, every, report, control, web, web_token, faults } => tiltcam::app::run(
-            &config,
-            tiltcam::app::RunArgs { seconds, json, every, report, control, web, web_token },
-            &faults,
-        ),
         Command::CrashDrill { kills, root, seed, valid_within, json } => {
             tiltcam::app::crash_drill::crash_drill(tiltcam::app::crash_drill::DrillOptions {
                 kills,
@@ -219,6 +217,13 @@ fn main() -> ExitCode {
                 json,
                 valid_within: std::time::Duration::from_secs_f64(valid_within),
             })
+        }
+        Command::Run { config, seconds, json, every, report, control, web, web_token, opcua, faults } => {
+            tiltcam::app::run(
+                &config,
+                tiltcam::app::RunArgs { seconds, json, every, report, control, web, web_token, opcua },
+                &faults,
+            )
         }
         Command::Registers { json } => {
             let map = tiltcam::plc::map::register_map();

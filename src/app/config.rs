@@ -38,6 +38,8 @@ pub struct AppConfig {
     /// `[classifier]`: the classifier's cross-check, off unless `model` is given
     /// (crate::measure::classify::cross_check::CrossCheckConfig).
     pub classifier: crate::measure::classify::cross_check::CrossCheckConfig,
+    /// `[opcua]`: the OPC UA server (crate::opcua::OpcuaConfig).
+    pub opcua: crate::opcua::OpcuaConfig,
     /// Where the file was read from (relative paths in it are relative to its folder).
     #[serde(skip)]
     pub path: Option<PathBuf>,

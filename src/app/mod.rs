@@ -71,10 +71,26 @@ pub struct DemoOptions {
     pub web_token: Option<PathBuf>,
     #[command(flatten)]
     pub faults: crate::faults::FaultArgs,
+    /// Serve OPC UA on this endpoint, e.g. opc.tcp://127.0.0.1:4840 (port 0: any free port).
+    #[arg(long, value_name = "URL")]
+    pub opcua: Option<String>,
+    /// The OPC UA users allowed to call the methods: `name:password` lines, chmod 600.
+    #[arg(long, value_name = "FILE")]
+    pub opcua_users: Option<PathBuf>,
+    /// The OPC UA server's certificate store (made at the first start).
+    #[arg(long, value_name = "DIR", default_value = "/tmp/tiltcam-demo-pki")]
+    pub opcua_pki: PathBuf,
 }
 
 fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> Result<ExitCode> {
     run.summary.print();
+    if let Some(o) = &run.opcua {
+        let p = &o.publish_us;
+        println!(
+            "          capture→OPC UA   p50 {} µs  p99 {} µs  max {} µs ({} published, {} superseded; {})",
+            p.p50, p.p99, p.max, o.published, o.superseded, o.url
+        );
+    }
     if let Some(f) = &run.faults {
         f.print();
     }
@@ -125,6 +141,9 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
             report: report_plan(o.report.as_deref()),
             web: o.web,
             web_token: o.web_token,
+            opcua: o.opcua,
+            opcua_users: o.opcua_users,
+            opcua_pki: Some(o.opcua_pki),
         },
     )?;
     finish(&summary, o.json.as_deref(), o.report.as_deref())
@@ -139,10 +158,11 @@ pub struct RunArgs {
     pub control: Option<PathBuf>,
     pub web: Option<SocketAddr>,
     pub web_token: Option<PathBuf>,
+    pub opcua: Option<String>,
 }
 
 pub fn run(config: &Path, a: RunArgs, faults: &crate::faults::FaultArgs) -> Result<ExitCode> {
-    let RunArgs { seconds, json, every, report, control, web, web_token } = a;
+    let RunArgs { seconds, json, every, report, control, web, web_token, opcua } = a;
     let cfg = AppConfig::load(config)?;
     let faults = faults.plan()?;
     let summary = run_appliance(
@@ -158,6 +178,9 @@ pub fn run(config: &Path, a: RunArgs, faults: &crate::faults::FaultArgs) -> Resu
             report: report_plan(report.as_deref()),
             web,
             web_token,
+            opcua,
+            opcua_users: None,
+            opcua_pki: None,
         },
     )?;
     finish(&summary, json.as_deref(), report.as_deref())

@@ -60,6 +60,8 @@ pub struct ApplianceSpec {
     pub web: Option<crate::web::WebConfig>,
     /// `[classifier] model`: the classifier's cross-check (alarm 32).
     pub cross_check: Option<super::cross_check::CrossCheckSpec>,
+    /// `[opcua]` / `--opcua`: the OPC UA server (when it has an `endpoint`).
+    pub opcua: Option<crate::opcua::OpcuaConfig>,
 }
 
 /// The run's report (`tiltcam demo --json`): the telemetry summary, and
@@ -76,6 +78,8 @@ pub struct ApplianceReport {
     pub faults: Option<CampaignReport>,
     /// `[classifier] model`: what the cross-check classified and compared.
     pub cross_check: Option<crate::measure::classify::cross_check::CrossCheckReport>,
+    /// The OPC UA server: what it published, and its publish latency.
+    pub opcua: Option<super::opcua::OpcuaReport>,
 }
 
 type WriterGrant = Arc<Mutex<Option<Result<RtGrant, RtError>>>>;
@@ -106,6 +110,7 @@ pub struct Appliance {
     faults: Option<(Campaign, Observer)>,
     web: Option<crate::web::WebServer>,
     cross_check: Option<super::cross_check::CrossCheck>,
+    opcua: Option<crate::opcua::OpcuaServer>,
     t_start: u64,
 }
 
@@ -141,6 +146,7 @@ impl Appliance {
             alarms,
             web,
             cross_check,
+            opcua,
         } = spec;
         if faults.is_some() && plc.client().is_none() && server.is_none() {
             bail!("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve");
@@ -166,6 +172,7 @@ impl Appliance {
             control: control.is_some(),
             web: web.as_ref().is_some_and(|w| w.listen.is_some()),
             cross_check: cross_check.is_some(),
+            opcua: opcua.as_ref().is_some_and(|o| o.endpoint.is_some()),
             faults: faults.as_ref().map(|f| f.duration),
         };
         let rows = table::table(&pipeline.threads, &wanted);
@@ -189,8 +196,9 @@ impl Appliance {
         let (mut desk, mut control_socket, mut supervisor, mut campaign) = (None, None, None, None);
         // Set once every thread's grant is known; the supervisor reads it (status bit 3, alarm 60).
         let best_effort = Arc::new(AtomicBool::new(false));
-        let (mut web_server, mut checker) = (None, None);
+        let (mut web_server, mut checker, mut opcua_server) = (None, None, None);
         let mut cross_check = cross_check;
+        let (opcua_tx, opcua_rx) = super::opcua::command_channel();
         for row in &rows {
             match row.part {
                 Part::PlcSimulator => {
@@ -277,6 +285,7 @@ impl Appliance {
                         alarms: shared.alarms.clone(),
                         pipeline: shared.clone(),
                         control: control_socket.as_ref().map(ControlSocket::requests),
+                        opcua: wanted.opcua.then(|| opcua_rx.clone()),
                         rereference: ask_tx.clone(),
                     };
                     // Best-effort if any thread started so far, or the memory lock, was refused
@@ -335,6 +344,19 @@ impl Appliance {
                     eprintln!("tiltcam: web page and /metrics on http://{}/", w.local_addr());
                     web_server = Some(w);
                 }
+                Part::Opcua => {
+                    let cfg = opcua.as_ref().expect("an opcua row only with [opcua] endpoint");
+                    let inputs = crate::opcua::OpcuaInputs {
+                        latest: shared.handoffs.latest.clone(),
+                        writer: writer_shared.clone(),
+                        commands: super::opcua::commands_through(opcua_tx.clone()),
+                        rt_cores: super::web::rt_cores(&pipeline.threads),
+                    };
+                    let o = crate::opcua::OpcuaServer::start(cfg, inputs)
+                        .context("starting the OPC UA server ([opcua] / --opcua)")?;
+                    eprintln!("tiltcam: OPC UA server on {}", o.url());
+                    opcua_server = Some(o);
+                }
                 Part::Faults => {
                     let plan = faults.clone().expect("a faults row only with --inject-faults");
                     // The register observer reads what the PLC sees.
@@ -383,6 +405,7 @@ impl Appliance {
             faults: campaign,
             web: web_server,
             cross_check: checker,
+            opcua: opcua_server,
             rows,
             t_start: monotonic_ns(),
         })
@@ -449,6 +472,7 @@ impl Appliance {
             faults,
             web,
             cross_check,
+            opcua,
             t_start,
             ..
         } = self;
@@ -460,6 +484,10 @@ impl Appliance {
             end.within(&row(Part::Web), move || w.stop());
         }
         let cross_check = cross_check.and_then(|c| end.within(&row(Part::CrossCheck), move || c.stop()));
+        let opcua_report = opcua.and_then(|o| {
+            let url = o.url().to_string();
+            end.within(&row(Part::Opcua), move || o.stop()).map(|st| super::opcua::OpcuaReport::new(url, &st))
+        });
         if let Some((mut campaign, observer)) = faults {
             tail.extend(tap.try_iter());
             tail.iter().for_each(|m| campaign.note_measurement(m));
@@ -564,6 +592,7 @@ impl Appliance {
             served_blocks: served.map(|s| s.blocks),
             faults: fault_report,
             cross_check,
+            opcua: opcua_report,
         })
     }
 }

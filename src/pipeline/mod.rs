@@ -13,6 +13,7 @@
 
 pub mod appliance;
 pub mod cross_check;
+pub mod opcua;
 pub mod plc;
 pub mod reference;
 pub mod report;
@@ -23,6 +24,7 @@ pub mod table;
 mod web;
 
 pub use appliance::{Appliance, ApplianceReport, ApplianceSpec};
+pub use opcua::OpcuaReport;
 pub use plc::PlcLink;
 pub use reference::{InstallError, ReferenceControl};
 pub use stages::{start, PipelineReport, PipelineSpec, Running};

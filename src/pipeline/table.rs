@@ -64,6 +64,8 @@ pub enum Part {
     /// The classifier's cross-check (`[classifier] model`): low priority,
     /// off the stages' cores.
     CrossCheck,
+    /// The OPC UA server (`[opcua] endpoint`, `--opcua`).
+    Opcua,
     /// Fault injection (`--inject-faults`) and the register observer that
     /// watches what the PLC is shown.
     Faults,
@@ -105,6 +107,7 @@ pub struct PartsWanted {
     pub control: bool,
     pub web: bool,
     pub cross_check: bool,
+    pub opcua: bool,
     /// The longest a fault lasts, if faults are injected (a CPU hog runs to its end).
     pub faults: Option<Duration>,
 }
@@ -128,7 +131,8 @@ pub fn stage_rows(threads: &ThreadsConfig) -> Vec<ThreadEntry> {
 /// the classifier's cross-check (the supervisor reads its streaks), the
 /// supervisor (its dispatcher reads the control socket's requests and
 /// hands re-references to the desk), the web server (it shows what they
-/// all share), and the fault campaign last (it
+/// all share), the OPC UA server (the same, and its methods go to the
+/// dispatcher), and the fault campaign last (it
 /// watches the PLC link and acts on the running parts).
 pub fn table(threads: &ThreadsConfig, wanted: &PartsWanted) -> Vec<ThreadEntry> {
     let helper = |part, name, end_within| ThreadEntry { part, name, thread: ThreadSpec::default(), end_within };
@@ -168,6 +172,9 @@ pub fn table(threads: &ThreadsConfig, wanted: &PartsWanted) -> Vec<ThreadEntry> 
     });
     if wanted.web {
         rows.push(helper(Part::Web, "web", END_MARGIN));
+    }
+    if wanted.opcua {
+        rows.push(helper(Part::Opcua, "opcua", END_MARGIN));
     }
     if let Some(longest) = wanted.faults {
         rows.push(helper(Part::Faults, "fault-injector", longest + END_MARGIN));
