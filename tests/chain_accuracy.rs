@@ -3,7 +3,10 @@
 //! the refinement cuts them several times, no wrong angle is valid, and a
 //! mostly hidden platform is never made valid by the refinement.
 
+mod support;
+
 use std::sync::Arc;
+use support::rendered::frames as rendered_frames;
 use tiltcam::camera::CameraModel;
 use tiltcam::geometry::tilt::Tilt;
 use tiltcam::measure::chain::{Chain, VisionConfig};
@@ -74,27 +77,6 @@ fn good_pairs(
 ) -> usize {
     let k = cam.intrinsics();
     pairs.iter().filter(|p| k.project(&(rot * p.point() + t)).is_some_and(|q| (q - p.pixel()).norm() <= 3.0)).count()
-}
-
-/// The rendered frames of the refinement tests: tilts uniform in ±10°, small
-/// yaw, sensor noise σ 3 gray levels (the target conditions).
-fn rendered_frames(renderer: &Renderer, n: usize, seed: u64) -> Vec<(Tilt, Vec<u8>)> {
-    let cam = renderer.camera();
-    let mut rng = seed | 1;
-    let mut uniform = move || {
-        rng ^= rng << 13;
-        rng ^= rng >> 7;
-        rng ^= rng << 17;
-        (rng >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-    };
-    (0..n as u64)
-        .map(|i| {
-            let tilt = Tilt { tilt_x_deg: 10.0 * uniform(), tilt_y_deg: 10.0 * uniform(), yaw_deg: 0.5 * uniform() };
-            let mut img = vec![0u8; (cam.width * cam.height) as usize];
-            renderer.render(&renderer.frame_params(tilt, i as f64 / 30.0, i, 3.0, seed), &mut img);
-            (tilt, img)
-        })
-        .collect()
 }
 
 #[test]

@@ -4,35 +4,17 @@
 //! out rather than pulling the tilt; and a view that is not the platform is
 //! never made valid by it.
 
+mod support;
+
 use std::sync::Arc;
+use support::rendered::frames;
 use tiltcam::camera::CameraModel;
-use tiltcam::geometry::tilt::Tilt;
 use tiltcam::measure::chain::{Chain, VisionConfig};
 use tiltcam::measure::direct::DirectConfig;
 use tiltcam::measure::reference::synthetic_reference;
 use tiltcam::source::synthetic::render::Renderer;
 use tiltcam::source::synthetic::SceneConfig;
 use tiltcam::telemetry::ErrorStats;
-
-/// Tilts uniform in ±10°, small yaw, sensor noise σ 3 gray levels.
-fn frames(renderer: &Renderer, n: usize, seed: u64) -> Vec<(Tilt, Vec<u8>)> {
-    let cam = renderer.camera();
-    let mut rng = seed | 1;
-    let mut uniform = move || {
-        rng ^= rng << 13;
-        rng ^= rng >> 7;
-        rng ^= rng << 17;
-        (rng >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-    };
-    (0..n as u64)
-        .map(|i| {
-            let tilt = Tilt { tilt_x_deg: 10.0 * uniform(), tilt_y_deg: 10.0 * uniform(), yaw_deg: 0.5 * uniform() };
-            let mut img = vec![0u8; (cam.width * cam.height) as usize];
-            renderer.render(&renderer.frame_params(tilt, i as f64 / 30.0, i, 3.0, seed), &mut img);
-            (tilt, img)
-        })
-        .collect()
-}
 
 fn chains(direct: bool) -> (Renderer, Chain) {
     let cam = CameraModel::study();

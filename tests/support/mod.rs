@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 #[allow(dead_code)]
 pub mod pyplc;
+#[allow(dead_code)]
+pub mod rendered;
 
 /// The checkout the tests run from. Read when the test runs (cargo sets
 /// `CARGO_MANIFEST_DIR` for every test process), not baked in when it was

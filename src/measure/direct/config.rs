@@ -7,7 +7,10 @@ use serde::Deserialize;
 #[serde(default, deny_unknown_fields)]
 pub struct DirectConfig {
     /// false: keyframes are measured from the refined points alone. Needs
-    /// `[refine] enabled` (the alignment starts from the refined pose).
+    /// `[refine] enabled` (the alignment starts from the refined pose). Off
+    /// by default until its cost fits every keyframe: a first keyframe that
+    /// takes this much longer can, on a loaded host, draw an extra keyframe
+    /// at start-up (tests/tracking.rs).
     pub enabled: bool,
     /// The reference is cut into cells of this side (px); each cell gives
     /// its most textured pixel. Smaller: more pixels, more CPU.
@@ -53,7 +56,7 @@ pub struct DirectConfig {
 impl Default for DirectConfig {
     fn default() -> Self {
         DirectConfig {
-            enabled: true,
+            enabled: false,
             cell_px: 3,
             min_gradient_share: 0.15,
             max_iterations: 12,
