@@ -33,8 +33,7 @@ impl CheckFrames {
     pub fn enable(&self, width: u32, height: u32, interval_ns: u64) {
         let len = (width * height) as usize;
         self.interval_ns.store(interval_ns, Ordering::Relaxed);
-        let _ =
-            self.image.set(TripleBuffer::new(|| ViewImage { pixels: Vec::with_capacity(len), ..Default::default() }));
+        let _ = self.image.set(ViewImage::slot(len));
     }
 
     /// Capture stage, per frame: offer frame `seq` (captured at
@@ -45,18 +44,7 @@ impl CheckFrames {
         if last != 0 && t_capture_ns < last + self.interval_ns.load(Ordering::Relaxed) {
             return;
         }
-        let mut copied = false;
-        slot.write(|img| {
-            if img.pixels.capacity() < pixels.len() {
-                return false; // not sized for this frame: never allocate here
-            }
-            img.pixels.clear();
-            img.pixels.extend_from_slice(pixels);
-            (img.seq, img.t_capture_ns, img.width, img.height) = (seq, t_capture_ns, width, height);
-            copied = true;
-            true
-        });
-        if copied {
+        if ViewImage::offer(slot, seq, t_capture_ns, width, height, pixels) {
             self.last_offer_ns.store(t_capture_ns.max(1), Ordering::Relaxed);
             self.offered_seq.store(seq, Ordering::Release);
         }

@@ -32,6 +32,37 @@ pub struct ViewImage {
     pub pixels: Vec<u8>,
 }
 
+impl ViewImage {
+    /// A latest-value slot of images of `len` pixels, allocated here (at start).
+    pub fn slot(len: usize) -> TripleBuffer<ViewImage> {
+        TripleBuffer::new(|| ViewImage { pixels: Vec::with_capacity(len), ..Default::default() })
+    }
+
+    /// Copy frame `seq` into `slot`; false (nothing copied) when the slot
+    /// was not sized for it: this never allocates, so a stage may call it.
+    pub fn offer(
+        slot: &TripleBuffer<ViewImage>,
+        seq: u64,
+        t_capture_ns: u64,
+        width: u32,
+        height: u32,
+        pixels: &[u8],
+    ) -> bool {
+        let mut copied = false;
+        slot.write(|img| {
+            if img.pixels.capacity() < pixels.len() {
+                return false;
+            }
+            img.pixels.clear();
+            img.pixels.extend_from_slice(pixels);
+            (img.seq, img.t_capture_ns, img.width, img.height) = (seq, t_capture_ns, width, height);
+            copied = true;
+            true
+        });
+        copied
+    }
+}
+
 /// A point the pose was fitted to: where it was seen (undistorted pixels)
 /// and whether the fit kept it.
 #[derive(Debug, Default, Clone, Copy, PartialEq)]
@@ -84,8 +115,7 @@ impl ViewFrames {
     /// Allocate the buffers for `width` × `height` frames (at pipeline start).
     pub fn size_for(&self, width: u32, height: u32) {
         let len = (width * height) as usize;
-        let _ =
-            self.image.set(TripleBuffer::new(|| ViewImage { pixels: Vec::with_capacity(len), ..Default::default() }));
+        let _ = self.image.set(ViewImage::slot(len));
         let _ = self.overlay.set(TripleBuffer::new(ViewOverlay::default));
     }
 
@@ -103,18 +133,7 @@ impl ViewFrames {
             return;
         }
         let Some(slot) = self.image.get() else { return };
-        let mut copied = false;
-        slot.write(|img| {
-            if img.pixels.capacity() < pixels.len() {
-                return false; // not sized for this frame: never allocate here
-            }
-            img.pixels.clear();
-            img.pixels.extend_from_slice(pixels);
-            (img.seq, img.t_capture_ns, img.width, img.height) = (seq, t_capture_ns, width, height);
-            copied = true;
-            true
-        });
-        if copied {
+        if ViewImage::offer(slot, seq, t_capture_ns, width, height, pixels) {
             self.last_offer_ns.store(t_capture_ns, Ordering::Relaxed);
             self.offered_seq.store(seq, Ordering::Release);
         }
