@@ -76,6 +76,20 @@ impl CameraModel {
         (xd, yd)
     }
 
+    /// The distortion's Jacobian at normalised (x, y): ∂(xd, yd)/∂(x, y), row-major.
+    #[inline]
+    pub fn distortion_jacobian(&self, x: f64, y: f64) -> [f64; 4] {
+        let [k1, k2, p1, p2, k3] = self.dist;
+        let r2 = x * x + y * y;
+        let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        // d(radial)/d(r²)
+        let dr = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3);
+        let cross = 2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y;
+        let dxx = radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x;
+        let dyy = radial + 2.0 * y * y * dr + 6.0 * p1 * y + 2.0 * p2 * x;
+        [dxx, cross, cross, dyy]
+    }
+
     /// Invert the distortion (Newton iterations on the 2x2 Jacobian; converges
     /// in a few steps inside the region where the model is monotonic).
     pub fn undistort_normalized(&self, xd: f64, yd: f64) -> (f64, f64) {
@@ -122,6 +136,22 @@ impl CameraModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_distortion_jacobian_is_the_derivative_of_the_distortion() {
+        let cam = CameraModel { dist: [-0.25, 3.84, 0.001, -0.002, 0.5], ..CameraModel::study() };
+        let h = 1e-7;
+        for &(x, y) in &[(0.0, 0.0), (0.3, -0.2), (-0.4, 0.25)] {
+            let j = cam.distortion_jacobian(x, y);
+            let (fx, fy) = cam.distort_normalized(x, y);
+            let (ax, ay) = cam.distort_normalized(x + h, y);
+            let (bx, by) = cam.distort_normalized(x, y + h);
+            let numeric = [(ax - fx) / h, (bx - fx) / h, (ay - fy) / h, (by - fy) / h];
+            for (a, n) in j.iter().zip(numeric) {
+                assert!((a - n).abs() < 1e-5, "at ({x}, {y}): analytic {j:?}, numeric {numeric:?}");
+            }
+        }
+    }
 
     #[test]
     fn distortion_round_trip_over_the_image() {

@@ -18,12 +18,13 @@
 //! place that builds one.
 
 use super::chain::{RefineReport, VisionConfig};
-use super::direct::{DirectAligner, DirectConfig};
+use super::direct::DirectAligner;
 use super::matcher::Matcher;
 use super::orb::OrbConfig;
 use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
 use super::refine::{platform_coverage, KeyframeRefinement, RefineVerdict};
 use crate::camera::CameraModel;
+use crate::geometry::Se3;
 use crate::messages::Correspondence;
 use crate::messages::InvalidReason;
 use crate::messages::{MAX_CORRESPONDENCES, MAX_FEATURES};
@@ -113,7 +114,6 @@ pub struct KeyframeMeasurer {
     sensor: Option<super::undistort::WindowRectifier>,
     /// `[direct]`: the photometric alignment after the refined points.
     direct: Option<DirectAligner>,
-    direct_cfg: DirectConfig,
 }
 
 /// Pixels beyond the LK window's half that a keyframe's rectified window
@@ -169,7 +169,6 @@ impl KeyframeMeasurer {
             } else {
                 None
             },
-            direct_cfg: vision.direct.clone(),
         })
     }
 
@@ -231,9 +230,7 @@ impl KeyframeMeasurer {
         // limit: the ORB measurement's own verdict is by `[pose]`.
         let mut orb = seed;
         if seed.valid {
-            let reason = self.strict.verdict(&seed);
-            orb.valid = reason == InvalidReason::None;
-            orb.reason = reason.code();
+            self.strict.judge(&mut orb);
         }
         let mut result = KeyframeResult {
             outcome: orb,
@@ -291,49 +288,12 @@ impl KeyframeMeasurer {
                 self.refined = true;
                 solver.last_pose = Some(pose);
                 result.outcome = o;
-                let direct = self.direct.as_mut().filter(|_| !near_prior || self.direct_cfg.with_prior);
-                if let Some(direct) = direct {
+                if self.direct.as_ref().is_some_and(|d| !near_prior || d.config().with_prior) {
                     let t = clock();
-                    let (gain, offset) = (r.stats.gain, r.stats.offset);
-                    let aligned = direct.align(frame, &pose, gain, offset);
-                    let mut report = DirectReport::default();
-                    if let Some(d) = aligned {
-                        report = DirectReport {
-                            used: false,
-                            iterations: d.iterations,
-                            inlier_share: d.inlier_share,
-                            sigma_gray: d.sigma_gray,
-                        };
-                        let est = crate::geometry::PoseEstimate {
-                            pose: d.pose,
-                            rms_px: o.rms_px,
-                            inliers: o.inliers,
-                            cov: d.cov,
-                            iterations: d.iterations,
-                            converged: d.converged,
-                        };
-                        let (tilt, sx, sy) = crate::geometry::tilt_with_sigma(&self.plane.r_ref, &est);
-                        let cfg = &self.direct_cfg;
-                        let near = (tilt.tilt_x_deg - o.tilt_x_deg).abs() <= cfg.max_change_deg
-                            && (tilt.tilt_y_deg - o.tilt_y_deg).abs() <= cfg.max_change_deg;
-                        if near && d.inlier_share >= cfg.min_inlier_share {
-                            let mut out = PoseOutcome {
-                                tilt_x_deg: tilt.tilt_x_deg,
-                                tilt_y_deg: tilt.tilt_y_deg,
-                                yaw_deg: tilt.yaw_deg,
-                                sigma_x_deg: sx,
-                                sigma_y_deg: sy,
-                                ..o
-                            };
-                            let reason = self.strict.verdict(&out);
-                            out.valid = reason == InvalidReason::None;
-                            out.reason = reason.code();
-                            if out.valid {
-                                report.used = true;
-                                result.outcome = out;
-                                solver.last_pose = Some(d.pose);
-                            }
-                        }
+                    let (report, aligned) = self.align_direct(frame, &pose, &o, (r.stats.gain, r.stats.offset));
+                    if let Some((out, pose)) = aligned {
+                        result.outcome = out;
+                        solver.last_pose = Some(pose);
                     }
                     result.refine.direct = Some(report);
                     result.direct_us = us(t, clock());
@@ -350,6 +310,54 @@ impl KeyframeMeasurer {
             }
         }
         Ok(result)
+    }
+
+    /// The direct alignment of `frame` from the refined `pose` and its
+    /// measurement `refined` (photometry `(gain, offset)`): what it did, and
+    /// its measurement and pose when they replace the refined ones — it
+    /// converged, kept enough of its pixels, stayed within `max_change_deg`
+    /// of the refined tilt and is valid by `[pose]`.
+    fn align_direct(
+        &mut self,
+        frame: &[u8],
+        pose: &Se3,
+        refined: &PoseOutcome,
+        (gain, offset): (f64, f64),
+    ) -> (DirectReport, Option<(PoseOutcome, Se3)>) {
+        let Some(direct) = self.direct.as_mut() else { return (DirectReport::default(), None) };
+        let Some(d) = direct.align(frame, pose, gain, offset) else { return (DirectReport::default(), None) };
+        let mut report = DirectReport {
+            used: false,
+            iterations: d.iterations,
+            inlier_share: d.inlier_share,
+            sigma_gray: d.sigma_gray,
+        };
+        let est = crate::geometry::PoseEstimate {
+            pose: d.pose,
+            rms_px: refined.rms_px,
+            inliers: refined.inliers,
+            cov: d.cov,
+            iterations: d.iterations,
+            converged: d.converged,
+        };
+        let (tilt, sx, sy) = crate::geometry::tilt_with_sigma(&self.plane.r_ref, &est);
+        let cfg = direct.config();
+        let near = (tilt.tilt_x_deg - refined.tilt_x_deg).abs() <= cfg.max_change_deg
+            && (tilt.tilt_y_deg - refined.tilt_y_deg).abs() <= cfg.max_change_deg;
+        if !near || d.inlier_share < cfg.min_inlier_share {
+            return (report, None);
+        }
+        let mut out = PoseOutcome {
+            tilt_x_deg: tilt.tilt_x_deg,
+            tilt_y_deg: tilt.tilt_y_deg,
+            yaw_deg: tilt.yaw_deg,
+            sigma_x_deg: sx,
+            sigma_y_deg: sy,
+            ..*refined
+        };
+        self.strict.judge(&mut out);
+        report.used = out.valid;
+        (report, out.valid.then_some((out, d.pose)))
     }
 
     /// Did the last measurement come from the refined pairs?

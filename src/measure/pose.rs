@@ -59,6 +59,15 @@ impl PoseConfig {
     }
 }
 
+impl PoseConfig {
+    /// Set `o`'s validity and reason by these limits (`verdict`).
+    pub fn judge(&self, o: &mut PoseOutcome) {
+        let reason = self.verdict(o);
+        o.valid = reason == InvalidReason::None;
+        o.reason = reason.code();
+    }
+}
+
 impl Default for PoseConfig {
     fn default() -> Self {
         PoseConfig {
@@ -205,9 +214,7 @@ impl PoseSolver {
         out.rms_px = est.rms_px;
         out.inliers = est.inliers;
         out.spread = grid_spread(pairs, mask, self.width, self.height);
-        let reason = self.cfg.verdict(&out);
-        out.valid = reason == InvalidReason::None;
-        out.reason = reason.code();
+        self.cfg.judge(&mut out);
         self.last_pose = if out.valid { Some(est.pose) } else { None };
         out
     }

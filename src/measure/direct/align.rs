@@ -48,27 +48,59 @@ pub struct DirectResult {
     pub cov: Matrix6<f64>,
     pub iterations: u32,
     pub converged: bool,
-    /// Pixels projected inside the frame, and the share of them with a weight.
-    pub used: usize,
+    /// The share of the pixels inside the frame that kept a weight.
     pub inlier_share: f64,
     /// The residuals' robust σ (gray levels).
     pub sigma_gray: f64,
-    /// The frame's photometry against the reference: frame ≈ gain·ref + offset.
-    pub gain: f64,
-    pub offset: f64,
 }
 
 /// The reference's textured pixels and every buffer an alignment needs.
 pub struct DirectAligner {
+    images: Images,
+    fit: Fit,
+}
+
+/// An 8-bit image as floats, blurred by `sigma` (> 0) for the comparison.
+struct Images {
+    float: core::Mat,
+    blurred: core::Mat,
+    sigma: f64,
+}
+
+impl Images {
+    fn new(w: i32, h: i32, sigma: f64) -> Result<Self> {
+        let float = core::Mat::new_rows_cols_with_default(h, w, core::CV_32F, core::Scalar::all(0.0))?;
+        Ok(Images { blurred: float.try_clone()?, float, sigma })
+    }
+
+    /// `src` (8-bit, this size) as the comparison reads it.
+    fn load(&mut self, src: &impl MatTraitConst) -> Result<&[f32]> {
+        src.convert_to(&mut self.float, core::CV_32F, 1.0, 0.0)?;
+        if self.sigma > 0.0 {
+            let s = self.sigma;
+            opencv::imgproc::gaussian_blur(
+                &self.float,
+                &mut self.blurred,
+                Size::new(0, 0),
+                s,
+                s,
+                core::BORDER_REFLECT,
+            )?;
+            Ok(self.blurred.data_typed()?)
+        } else {
+            Ok(self.float.data_typed()?)
+        }
+    }
+}
+
+/// The Gauss–Newton: the pixels and the per-pixel buffers.
+struct Fit {
     cfg: DirectConfig,
     cam: CameraModel,
     /// Frames come as the sensor delivered them (projected through the lens
     /// distortion), else rectified.
     sensor: bool,
     sel: Selection,
-    /// The frame as floats, and blurred (`blur_sigma`).
-    frame_f: opencv::core::Mat,
-    frame_blur: opencv::core::Mat,
     residual: Vec<f32>,
     weight: Vec<f32>,
     jac: Vec<[f32; NP]>,
@@ -78,16 +110,7 @@ pub struct DirectAligner {
     cluster_sum: Vec<VecP>,
 }
 
-/// `src` (8-bit) as floats into `f`, and blurred by `sigma` into `blur` (sigma > 0 only).
-fn blurred(src: &impl MatTraitConst, f: &mut core::Mat, blur: &mut core::Mat, sigma: f64) -> Result<()> {
-    src.convert_to(f, core::CV_32F, 1.0, 0.0)?;
-    if sigma > 0.0 {
-        opencv::imgproc::gaussian_blur(f, blur, Size::new(0, 0), sigma, sigma, core::BORDER_REFLECT)?;
-    }
-    Ok(())
-}
-
-/// Bilinear samples of an 8-bit image around one point: fractions fixed,
+/// Bilinear samples of an image around one point: fractions fixed,
 /// integer offsets from the point's cell.
 struct Around<'a> {
     img: &'a [f32],
@@ -130,19 +153,14 @@ impl DirectAligner {
             source.len() == (w * h) as usize,
             "the reference keyframe carries no image to align with: build it again with `tiltcam reference`"
         );
-        let mut frame_f = core::Mat::new_rows_cols_with_default(h, w, core::CV_32F, core::Scalar::all(0.0))?;
-        let mut frame_blur = frame_f.try_clone()?;
-        let src = core::Mat::new_rows_cols_with_data::<u8>(h, w, source)?;
-        blurred(&src, &mut frame_f, &mut frame_blur, cfg.blur_sigma)?;
-        let img: &[f32] = if cfg.blur_sigma > 0.0 { frame_blur.data_typed()? } else { frame_f.data_typed()? };
-        let sel = select(reference, img, cfg)?;
+        // The frames' buffers blur the reference first, as the frames will be.
+        let mut images = Images::new(w, h, cfg.blur_sigma)?;
+        let sel = select(reference, images.load(&core::Mat::new_rows_cols_with_data::<u8>(h, w, source)?)?, cfg)?;
         let n = sel.plane_xy.len();
-        Ok(DirectAligner {
+        let fit = Fit {
             cfg: cfg.clone(),
             cam: *cam,
             sensor,
-            frame_f,
-            frame_blur,
             residual: vec![0.0; n],
             weight: vec![0.0; n],
             jac: vec![[0.0; NP]; n],
@@ -150,37 +168,30 @@ impl DirectAligner {
             stride: 1,
             cluster_sum: vec![VecP::zeros(); sel.clusters],
             sel,
-        })
+        };
+        Ok(DirectAligner { images, fit })
     }
 
-    /// Pixels picked on the reference.
-    pub fn pixel_count(&self) -> usize {
-        self.sel.plane_xy.len()
+    pub fn config(&self) -> &DirectConfig {
+        &self.fit.cfg
     }
 
     /// Align `frame` (the keyframe's image, `cam`'s size) from `start`, with
     /// the frame's photometry starting at `gain`, `offset`. None when too few
     /// pixels land in the frame or the normal equations are singular.
     pub fn align(&mut self, frame: &[u8], start: &Se3, gain: f64, offset: f64) -> Option<DirectResult> {
-        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        let (w, h) = (self.fit.cam.width as usize, self.fit.cam.height as usize);
         if frame.len() < w * h {
             return None;
         }
-        let Ok(src) = core::Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &frame[..w * h]) else {
-            return None;
-        };
-        blurred(&src, &mut self.frame_f, &mut self.frame_blur, self.cfg.blur_sigma).ok()?;
-        // The buffers move out while the passes borrow `self` (no copy).
-        let frame_f = std::mem::take(&mut self.frame_f);
-        let frame_blur = std::mem::take(&mut self.frame_blur);
-        let out = self.iterate(if self.cfg.blur_sigma > 0.0 { &frame_blur } else { &frame_f }, start, gain, offset);
-        self.frame_f = frame_f;
-        self.frame_blur = frame_blur;
-        out
+        let src = core::Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &frame[..w * h]).ok()?;
+        let image = self.images.load(&src).ok()?;
+        self.fit.iterate(image, start, gain, offset)
     }
+}
 
-    fn iterate(&mut self, frame: &core::Mat, start: &Se3, gain: f64, offset: f64) -> Option<DirectResult> {
-        let frame: &[f32] = frame.data_typed().ok()?;
+impl Fit {
+    fn iterate(&mut self, frame: &[f32], start: &Se3, gain: f64, offset: f64) -> Option<DirectResult> {
         let mut pose = *start;
         let mut photo = [gain, offset, 0.0, 0.0, 0.0, 0.0, 0.0];
         let mut result = None;
@@ -218,11 +229,8 @@ impl DirectAligner {
                 cov: Matrix6::zeros(),
                 iterations: it + 1,
                 converged,
-                used,
                 inlier_share: inliers as f64 / used as f64,
                 sigma_gray: sigma,
-                gain: photo[0],
-                offset: photo[1],
             });
             if converged {
                 break;
@@ -243,7 +251,7 @@ impl DirectAligner {
         let r = pose.rot.matrix();
         let (r00, r01, r10, r11, r20, r21) = (r[(0, 0)], r[(0, 1)], r[(1, 0)], r[(1, 1)], r[(2, 0)], r[(2, 1)]);
         let t = pose.t;
-        let [k1, k2, p1, p2, k3] = c.dist;
+        let ramp = if self.cfg.gain_ramp { 1.0 } else { 0.0 };
         let (iw, ih) = (1.0 / w as f64, 1.0 / h as f64);
         let mut used = 0;
         for (i, xy) in self.sel.plane_xy.iter().enumerate() {
@@ -263,15 +271,8 @@ impl DirectAligner {
             let (xn, yn) = (pc.x * iz, pc.y * iz);
             // The lens: distorted coordinates and their 2x2 Jacobian (identity when rectified).
             let (xd, yd, d) = if self.sensor {
-                let r2 = xn * xn + yn * yn;
-                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-                let dr = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3);
-                let xd = xn * radial + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn);
-                let yd = yn * radial + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn;
-                let cross = 2.0 * xn * yn * dr + 2.0 * p1 * xn + 2.0 * p2 * yn;
-                let dxx = radial + 2.0 * xn * xn * dr + 2.0 * p1 * yn + 6.0 * p2 * xn;
-                let dyy = radial + 2.0 * yn * yn * dr + 6.0 * p1 * yn + 2.0 * p2 * xn;
-                (xd, yd, [dxx, cross, cross, dyy])
+                let (xd, yd) = c.distort_normalized(xn, yn);
+                (xd, yd, c.distortion_jacobian(xn, yn))
             } else {
                 (xn, yn, [1.0, 0.0, 0.0, 1.0])
             };
@@ -295,7 +296,6 @@ impl DirectAligner {
             let field = [ux, uy, ux * ux, uy * uy, ux * uy];
             let gain = photo[0] + field.iter().zip(&photo[2..]).map(|(f, p)| f * p).sum::<f64>();
             self.residual[i] = (value as f64 - (gain * reference + photo[1])) as f32;
-            let ramp = if self.cfg.gain_ramp { 1.0 } else { 0.0 };
             self.jac[i] = [
                 jw.x as f32,
                 jw.y as f32,

@@ -6,7 +6,7 @@
 //! platform. Each such pixel of the reference, picked once, is a point on
 //! the level plane with a brightness. Per keyframe, from the refined pose:
 //! Gauss–Newton on SE(3) and the frame's photometry (gain, offset, and a
-//! linear gain ramp across the image for vignetting), minimising the robust
+//! a quadratic gain field across the image for vignetting and uneven light), minimising the robust
 //! difference between the frame at the pose's projection of each point and
 //! the reference's brightness there. Robust weights (Huber, then Tukey's
 //! biweight once the scale is known) let occluders and glare go.

@@ -33,10 +33,6 @@ fn gradient_sq(img: &[f32], w: usize, x: usize, y: usize) -> f32 {
 /// will be) by `cfg`, on `reference`'s plane.
 pub(super) fn select(reference: &ReferenceKeyframe, img: &[f32], cfg: &DirectConfig) -> Result<Selection> {
     let (w, h) = (reference.width as usize, reference.height as usize);
-    ensure!(
-        img.len() == w * h,
-        "the reference keyframe carries no image to align with: build it again with `tiltcam reference`"
-    );
     let k = &reference.intrinsics;
     let plane = &reference.plane;
     // The extent, shrunk by the edge margin at the platform's distance.
@@ -52,8 +48,8 @@ pub(super) fn select(reference: &ReferenceKeyframe, img: &[f32], cfg: &DirectCon
         }
     };
     let cell = cfg.cell_px as usize;
-    // Each cell's best pixel: (gradient², x, y).
-    let mut best: Vec<(f32, usize, usize)> = Vec::new();
+    // Each cell's best pixel on the platform: (gradient², x, y, its point on the plane).
+    let mut best: Vec<(f32, usize, usize, [f64; 2])> = Vec::new();
     // Two pixels from the image's edge: the frame's samples and their differences stay inside.
     let border = 2;
     for cy in (border..h - border).step_by(cell) {
@@ -67,8 +63,10 @@ pub(super) fn select(reference: &ReferenceKeyframe, img: &[f32], cfg: &DirectCon
                     }
                 }
             }
-            if let Some(t) = top.filter(|t| on_platform(t.1, t.2).is_some()) {
-                best.push(t);
+            if let Some((g, x, y)) = top {
+                if let Some(p) = on_platform(x, y) {
+                    best.push((g, x, y, p));
+                }
             }
         }
     }
@@ -83,8 +81,7 @@ pub(super) fn select(reference: &ReferenceKeyframe, img: &[f32], cfg: &DirectCon
     let threshold = floor * cfg.min_gradient_share * cfg.min_gradient_share;
     let cols = w.div_ceil(cfg.cluster_px as usize);
     let mut s = Selection { plane_xy: Vec::new(), value: Vec::new(), cluster: Vec::new(), clusters: 0 };
-    for &(_, x, y) in best.iter().filter(|b| b.0 >= threshold && b.0 > 0.0) {
-        let Some(p) = on_platform(x, y) else { continue };
+    for &(_, x, y, p) in best.iter().filter(|b| b.0 >= threshold && b.0 > 0.0) {
         s.plane_xy.push(p);
         s.value.push(img[y * w + x]);
         let c = (y / cfg.cluster_px as usize) * cols + x / cfg.cluster_px as usize;
