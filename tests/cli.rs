@@ -82,21 +82,23 @@ fn under_systemd_the_demo_says_ready_and_feeds_the_watchdog_while_healthy() {
     let _ = std::fs::remove_file(&sock_path);
     let sock = UnixDatagram::bind(&sock_path).unwrap();
     sock.set_read_timeout(Some(std::time::Duration::from_millis(200))).unwrap();
-    // Read while the demo runs, as systemd does.
+    // Read while the demo runs, as systemd does: until it has exited (however
+    // long a loaded host takes to start it) and the socket is drained.
+    let exited = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let demo_exited = exited.clone();
     let reader = std::thread::spawn(move || {
         let mut msgs = Vec::new();
         let mut buf = [0u8; 256];
-        let mut quiet = 0;
-        while quiet < 40 {
+        loop {
             match sock.recv(&mut buf) {
                 Ok(n) => {
-                    quiet = 0;
                     msgs.push(String::from_utf8_lossy(&buf[..n]).to_string());
                     if msgs.last().map(String::as_str) == Some("STOPPING=1") {
                         break;
                     }
                 }
-                Err(_) => quiet += 1,
+                Err(_) if demo_exited.load(std::sync::atomic::Ordering::Acquire) => break,
+                Err(_) => {}
             }
         }
         msgs
@@ -107,6 +109,7 @@ fn under_systemd_the_demo_says_ready_and_feeds_the_watchdog_while_healthy() {
         .env("WATCHDOG_USEC", "400000")
         .output()
         .unwrap();
+    exited.store(true, std::sync::atomic::Ordering::Release);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let msgs = reader.join().unwrap();
     assert_eq!(msgs.first().map(String::as_str), Some("READY=1"), "{msgs:?}");

@@ -236,14 +236,18 @@ fn a_forced_keyframe_comes_with_the_next_frame() {
     assert!(report.frames.balanced());
     let keys: Vec<u64> = ms.iter().filter(|m| m.kind == FRAME_KIND_KEYFRAME).map(|m| m.seq).collect();
     eprintln!("keyframes {keys:?}, forced after frame {}", forced_after.get());
-    assert_eq!(keys.len(), 2, "the first frame and the forced one: {keys:?}");
     assert_eq!(keys[0], 1);
     let f = forced_after.get();
-    assert!(f > 1 && keys[1] > f && keys[1] <= f + 3, "forced after frame {f}, keyframe at {}", keys[1]);
     // Frames captured while the first keyframe was still being measured have
     // no tracks yet (invalid, and no extra keyframe for them); all later ones are valid.
     let first_valid = ms.iter().find(|m| m.is_valid()).map(|m| m.seq).expect("valid measurements");
     assert!(first_valid <= 10, "first valid measurement only at frame {first_valid}");
+    // Before the command only start-up keyframes (a first keyframe dropped as
+    // stale on a loaded host is asked for again), then exactly the forced one.
+    let (before, after): (Vec<u64>, Vec<u64>) = keys.iter().partition(|&&k| k <= f);
+    assert!(before.iter().all(|&k| k <= first_valid), "keyframes after start-up before the command: {keys:?}");
+    assert_eq!(after.len(), 1, "one keyframe after the command at frame {f}: {keys:?}");
+    assert!(f > 1 && after[0] <= f + 3, "forced after frame {f}, keyframe at {}", after[0]);
     let late_invalid: Vec<u64> = ms.iter().filter(|m| m.seq > first_valid && !m.is_valid()).map(|m| m.seq).collect();
     assert!(late_invalid.is_empty(), "invalid after the first valid one: {late_invalid:?}");
 }

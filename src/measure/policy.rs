@@ -97,7 +97,13 @@ pub fn keyframe_on_its_way(key_seq: u64, seeded_from: u64, seq: u64) -> bool {
 
 /// After tracking one frame: are the tracks lost, or too few to go on?
 pub fn tracks_lost(cfg: &TrackingConfig, stats: &TrackStats) -> bool {
-    stats.lost || stats.tracked < cfg.min_tracks
+    stats.lost || too_few_tracks(cfg, stats.tracked)
+}
+
+/// Too few tracks to go on (a lost view tracks none): what `tracks_lost`
+/// decided for a frame, as seen downstream from its track count.
+pub fn too_few_tracks(cfg: &TrackingConfig, tracked: usize) -> bool {
+    tracked < cfg.min_tracks
 }
 
 /// After measuring a frame: does tracking need a keyframe next? A tracked
@@ -109,6 +115,17 @@ pub fn pose_degraded(cfg: &TrackingConfig, tracked: bool, outcome: &PoseOutcome)
     } else {
         !outcome.valid
     }
+}
+
+/// The pose stage's feedback after measuring a frame with `tracks` pairs:
+/// ask for a keyframe? Not for a tracked frame with too few tracks: the
+/// track stage saw that itself and asked, unless a keyframe was already on
+/// its way (`keyframe_on_its_way`); asking again here would draw a second
+/// keyframe for the same gap (at start-up, frames captured while the first
+/// keyframe is measured have no tracks yet).
+pub fn pose_asks_keyframe(cfg: &TrackingConfig, tracked: bool, tracks: usize, outcome: &PoseOutcome) -> bool {
+    let track_stage_decided = tracked && too_few_tracks(cfg, tracks);
+    !track_stage_decided && pose_degraded(cfg, tracked, outcome)
 }
 
 #[cfg(test)]
@@ -155,6 +172,16 @@ mod tests {
         assert!(p.decide(2, KeyframeAsks { forced: true, ..Default::default() }));
         assert!(!p.decide(3, KeyframeAsks::default()));
         assert!(p.decide(4, KeyframeAsks { new_reference: true, ..Default::default() }));
+    }
+
+    #[test]
+    fn the_pose_stage_leaves_too_few_tracks_to_the_track_stage() {
+        let cfg = TrackingConfig::default();
+        let invalid = PoseOutcome::default();
+        assert!(!invalid.valid);
+        assert!(!pose_asks_keyframe(&cfg, true, 0, &invalid), "no tracks yet: the track stage decided");
+        assert!(pose_asks_keyframe(&cfg, true, cfg.min_tracks, &invalid), "enough tracks, yet no pose");
+        assert!(pose_asks_keyframe(&cfg, false, 0, &invalid), "a keyframe measured invalid");
     }
 
     #[test]

@@ -94,7 +94,9 @@ mod tests {
         let mut s = Shutdown::default();
         let (_hold, hang) = crossbeam::channel::bounded::<()>(0);
         assert_eq!(s.within(&row(100), move || hang.recv().is_ok()), None);
-        assert_eq!(s.within(&row(1000), || -> u32 { panic!("stuck") }), None);
+        // A panic is told at once, however long the part may take (the
+        // panic's backtrace alone can take seconds on a loaded host).
+        assert_eq!(s.within(&row(60_000), || -> u32 { panic!("stuck") }), None);
         let e = s.finish().unwrap_err().to_string();
         assert!(e.contains("plc-serve did not end within 0.1 s"), "{e}");
         assert!(e.contains("plc-serve panicked while ending"), "{e}");

@@ -157,7 +157,7 @@ fn run_loop(
         }
         publish(shared, m, true);
         // The keyframe policy's feedback.
-        if tracking.enabled && crate::measure::policy::pose_degraded(tracking, tracked, &outcome) {
+        if tracking.enabled && crate::measure::policy::pose_asks_keyframe(tracking, tracked, n, &outcome) {
             shared.control.want_keyframe_after(hdr.seq);
         }
         if tracking.enabled && outcome.valid {

@@ -181,6 +181,9 @@ impl TrackingConfig {
     }
 
     pub fn check(&self) -> std::result::Result<(), String> {
+        if self.min_tracks < 4 {
+            return Err(format!("tracking.min_tracks = {}: use at least 4 (a pose needs 4 points)", self.min_tracks));
+        }
         if self.max_interval_frames == 0 {
             return Err("tracking.max_interval_frames must be at least 1".into());
         }
