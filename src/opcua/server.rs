@@ -290,6 +290,10 @@ struct Publisher {
     heartbeat: u16,
     /// Alarm, status bits: the alarm nodes are set when they change.
     shown: Option<(AlarmCode, u16)>,
+    /// The current measurement's capture time as a wall time, converted
+    /// once: published again under a new alarm it keeps the same
+    /// SourceTimestamp.
+    captured: DateTime,
 }
 
 impl Publisher {
@@ -308,6 +312,7 @@ impl Publisher {
             last_valid: [0.0; 4],
             heartbeat: 0,
             shown: None,
+            captured: DateTime::null(),
         }
     }
 
@@ -383,7 +388,10 @@ impl Publisher {
         self.publish_alarms();
         let now_unix_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
         let now = monotonic_ns();
-        let (captured, published) = (wall_time(m.t_capture_ns, now, now_unix_ns), wall_time(now, now, now_unix_ns));
+        if fresh {
+            self.captured = wall_time(m.t_capture_ns, now, now_unix_ns);
+        }
+        let (captured, published) = (self.captured, wall_time(now, now, now_unix_ns));
         if m.is_valid() {
             self.last_valid = [m.tilt_x_deg, m.tilt_y_deg, m.sigma_x_deg, m.sigma_y_deg];
         }
