@@ -94,6 +94,7 @@ fn keyframe_of(r: &Feats, w: u32, h: u32) -> ReferenceKeyframe {
         descriptors: r.desc.clone(),
         image: Vec::new(),
         sensor_image: Vec::new(),
+        texture: None,
     }
 }
 

@@ -42,6 +42,15 @@ fn rows(lines: &[String]) -> HashMap<u64, (String, String)> {
         .collect()
 }
 
+/// The two numbers "X / Y" of the texture table's row `label` (cells tab-separated).
+fn axis_pair(table: &str, label: &str) -> (f64, f64) {
+    let row = table.lines().find(|l| l.starts_with(label)).unwrap_or_else(|| panic!("no row {label:?} in {table}"));
+    let value = row.split('\t').nth(1).unwrap_or_else(|| panic!("row {row:?} has no value"));
+    let (x, y) = value.split_once(" / ").unwrap_or_else(|| panic!("{label}: {value:?} is not X / Y"));
+    let num = |s: &str| s.trim().parse::<f64>().unwrap_or_else(|_| panic!("{label}: {s:?} is not a number"));
+    (num(x), num(y))
+}
+
 #[test]
 fn the_page_shows_the_demo_and_guards_its_actions() {
     let python = peer_python();
@@ -108,6 +117,16 @@ fn the_page_shows_the_demo_and_guards_its_actions() {
         }
     }
     assert!(matched > 0, "no readout of a frame the demo printed: {readouts:?}");
+
+    // The texture check: the bound and the achieved σ, each a number per axis.
+    let texture = steps["texture"]["text"].as_str().unwrap();
+    for label in ["bound, refined points", "bound, every platform pixel"] {
+        let (x, y) = axis_pair(texture, label);
+        assert!(x > 0.0 && y > 0.0 && x < 1.0 && y < 1.0, "{label}: {x} / {y} in {texture}");
+    }
+    // The newest measurement's σ (0 while a frame is invalid).
+    let (x, y) = axis_pair(texture, "achieved σ");
+    assert!((0.0..1.0).contains(&x) && (0.0..1.0).contains(&y), "achieved σ {x} / {y} in {texture}");
 
     let refused = steps["re-reference without token"]["answer"].as_str().unwrap();
     assert!(refused.starts_with("refused"), "{refused}");

@@ -142,8 +142,16 @@ fn cross_check_spec(cfg: &AppConfig) -> Result<Option<CrossCheckSpec>> {
 /// Run the appliance until `seconds` pass, the source ends, or Ctrl-C.
 pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<ApplianceReport> {
     install_signal_handlers();
-    let (cam, source, reference) = super::source::build_source(cfg)?;
+    let (cam, source, mut reference) = super::source::build_source(cfg)?;
     let mut spec = appliance_spec(cfg, opts, cam);
+    // The page's texture check on the synthetic cell (a taught reference carries its own).
+    let web_listens = spec.web.as_ref().is_some_and(|w| w.listen.is_some());
+    if web_listens && reference.texture.is_none() && matches!(cfg.source.kind, super::config::SourceKind::Synthetic) {
+        match super::texture_check::synthetic_cell_bound(&cam, &reference, cfg.source.noise, &cfg.vision().refine) {
+            Ok(b) => reference.texture = Some(b),
+            Err(e) => eprintln!("tiltcam: no texture check on the page: {e:#}"),
+        }
+    }
     spec.cross_check = cross_check_spec(cfg)?;
     // A token file others may read refuses the start before anything runs.
     if let Some(f) = spec.web.as_ref().and_then(|w| w.listen.and(w.token_file.as_ref())) {

@@ -4,6 +4,7 @@
 //! by `tiltcam calibrate` (calibrate.rs).
 
 use super::config::AppConfig;
+use super::texture_check;
 use crate::camera::chessboard::{read_gray, BoardSize};
 use crate::camera::files::{read_camera_yaml, write_camera_yaml};
 use crate::camera::CameraModel;
@@ -114,17 +115,18 @@ impl ReferenceArgs {
     }
 }
 
-/// The mean of the `--image` frames of the still platform (rounded), each
-/// checked against the calibration's size.
-fn load_averaged(paths: &[PathBuf], cam: &CameraModel) -> Result<Vec<u8>> {
+/// The `--image` frames of the still platform, each checked against the
+/// calibration's size, and their mean (rounded).
+fn load_averaged(paths: &[PathBuf], cam: &CameraModel) -> Result<(Vec<Vec<u8>>, Vec<u8>)> {
+    let frames = paths.iter().map(|p| load_image(p, cam)).collect::<Result<Vec<_>>>()?;
     let mut sum = vec![0u32; (cam.width * cam.height) as usize];
-    for p in paths {
-        for (s, &v) in sum.iter_mut().zip(&load_image(p, cam)?) {
+    for f in &frames {
+        for (s, &v) in sum.iter_mut().zip(f) {
             *s += v as u32;
         }
     }
     let n = paths.len().max(1) as u32;
-    Ok(sum.iter().map(|&s| ((s + n / 2) / n) as u8).collect())
+    Ok((frames, sum.iter().map(|&s| ((s + n / 2) / n) as u8).collect()))
 }
 
 fn load_image(path: &Path, cam: &CameraModel) -> Result<Vec<u8>> {
@@ -152,10 +154,15 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
         Some(p) => AppConfig::load(p)?.vision(),
         None => AppConfig::parse(super::DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?.vision(),
     };
-    let image = load_averaged(&a.image, &cam)?;
+    let (frames, image) = load_averaged(&a.image, &cam)?;
     let board_img = a.board_image.as_ref().map(|p| load_image(p, &cam)).transpose()?;
-    let t = teach(&cam, &a.teach_input(&image, board_img.as_deref())?, &vision.orb)?;
+    let mut t = teach(&cam, &a.teach_input(&image, board_img.as_deref())?, &vision.orb)?;
     let tex = check_texture(&t.keyframe);
+    // The accuracy this texture allows, for the noise of these frames.
+    let frame_refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+    let noise = texture_check::measured_noise(&frame_refs, cam.width as usize, cam.height as usize)?;
+    let bound = texture_check::bound_of(&t.keyframe, &cam, &vision.refine, noise);
+    t.keyframe.texture = bound.as_ref().ok().copied();
 
     std::fs::create_dir_all(a.out.join(IMAGES_DIR))
         .with_context(|| format!("{}: cannot create the folder", a.out.display()))?;
@@ -226,6 +233,10 @@ pub fn reference_command(a: &ReferenceArgs) -> Result<ExitCode> {
     print!("{}", tex.map());
     for adv in &tex.advice {
         println!("advice    {adv}");
+    }
+    match &bound {
+        Ok(b) => texture_check::lines(b).iter().for_each(|l| println!("{l}")),
+        Err(e) => println!("bound     not computed: {e:#}"),
     }
     println!(
         "self-check the reference image measures tilt x {:.4}° y {:.4}°, {} inliers, {}",

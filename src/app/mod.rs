@@ -12,6 +12,7 @@ pub mod eval;
 pub mod replay;
 pub mod report_cmd;
 pub mod source;
+pub mod texture_check;
 
 use crate::measure::baseline::Method;
 use crate::pipeline::ApplianceReport;

@@ -5,6 +5,7 @@
 //! (`Chain`) call the same code.
 
 pub mod baseline;
+pub mod bound;
 pub mod chain;
 pub mod classify;
 pub mod direct;
@@ -13,6 +14,7 @@ pub mod keyframe;
 pub mod lk;
 pub mod lk_frame;
 pub mod matcher;
+pub mod noise;
 pub mod orb;
 pub mod policy;
 pub mod pose;
@@ -20,5 +22,6 @@ pub mod prior;
 pub mod reference;
 pub mod refine;
 pub mod teach;
+pub mod texture_bound;
 pub mod track;
 pub mod undistort;

@@ -74,6 +74,7 @@ pub fn with_sensor_features(
         orb,
     )?;
     r.sensor_image = reference.sensor_image.clone();
+    r.texture = reference.texture;
     Ok(Some(r))
 }
 
@@ -100,6 +101,7 @@ fn extract(
         descriptors: Vec::with_capacity(n),
         image: undistorted.to_vec(),
         sensor_image: Vec::new(),
+        texture: None,
     };
     for i in 0..n {
         let Some(p) = plane.back_project(k, kps[i].x as f64, kps[i].y as f64) else { continue };

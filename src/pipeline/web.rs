@@ -68,6 +68,7 @@ pub(super) fn view(shared: &Arc<Shared>, w: WebWiring) -> ApplianceView {
         scene: Scene { camera: *w.camera, platform: platform_extent(w.reference) },
         plc_registers: w.plc_registers,
         actions: w.control.map(actions_through),
+        texture: w.reference.texture,
     }
 }
 

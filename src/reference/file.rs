@@ -10,7 +10,7 @@
 //! offset  size  field
 //!      0     8  magic "TILTCAMK"
 //!      8     4  u32 format version (1)
-//!     12     4  u32 header bytes that follow (H; 341, or 337 in the first files)
+//!     12     4  u32 header bytes that follow (H; 403; 341 or 337 in older files)
 //!     16     H  header:
 //!                 camera  u32 width, u32 height, f64 fx fy cx cy, f64 k1 k2 p1 p2 k3
 //!                 plane   f64 R[9] (row-major, platform → camera), tvec[3], pivot[3],
@@ -20,6 +20,9 @@
 //!                 u32 feature count N, u32 image bytes I (= width·height),
 //!                 u64 created (unix seconds), [u8; 64] note (UTF-8, zero padded)
 //!                 u32 sensor image bytes S (0 or I; absent in 337-byte headers: 0)
+//!                 texture bound (absent in 341-byte headers: none): u8 has_bound,
+//!                         f64 noise σ, u32 frames, f64 points x y, f64 platform x y,
+//!                         u8 has_speckle, f64 speckle x y (degrees)
 //!   16+H  52·N  features: f32 u, v (undistorted pixel), f32 x, y, z (platform frame), [u8; 32] descriptor
 //!      …     I  the undistorted reference image, row-major 8-bit gray
 //!      …     S  the same image as the sensor delivered it (the template for tracking sensor frames)
@@ -29,7 +32,7 @@
 //! A newer header (more bytes, same leading fields) is skipped over; a
 //! different major layout gets a new version number and is refused by name.
 
-use super::{PlanePose, ReferenceKeyframe};
+use super::{PlanePose, ReferenceKeyframe, TextureBound};
 use crate::camera::files::FileError;
 use crate::camera::CameraModel;
 use nalgebra::{Rotation3, Vector3};
@@ -38,8 +41,12 @@ use std::path::Path;
 pub const MAGIC: &[u8; 8] = b"TILTCAMK";
 pub const VERSION: u32 = 1;
 const HEADER_V1: usize = 8 + 4 * 8 + 5 * 8 + 15 * 8 + 1 + 4 * 8 + 6 * 4 + 4 + 4 + 8 + 64;
-/// The header written now: version 1's first fields and the sensor image's size.
-const HEADER_WRITTEN: usize = HEADER_V1 + 4;
+/// Version 1's first fields and the sensor image's size.
+const HEADER_SENSOR: usize = HEADER_V1 + 4;
+/// The texture bound's bytes.
+const TEXTURE_BYTES: usize = 1 + 8 + 4 + 2 * 8 + 2 * 8 + 1 + 2 * 8;
+/// The header written now: the sensor image's size, then the texture bound.
+const HEADER_WRITTEN: usize = HEADER_SENSOR + TEXTURE_BYTES;
 const FEATURE_BYTES: usize = 5 * 4 + 32;
 /// More features than this is not a file tiltcam wrote.
 pub const MAX_FILE_FEATURES: usize = 1 << 20;
@@ -175,6 +182,7 @@ pub fn to_bytes(f: &KeyframeFile) -> Vec<u8> {
     note[..n].copy_from_slice(&nb[..n]);
     w.0.extend_from_slice(&note);
     w.u32(sensor.len() as u32);
+    write_texture(&mut w, k.texture.as_ref());
     debug_assert_eq!(w.0.len(), 16 + HEADER_WRITTEN);
     for i in 0..k.len() {
         w.f32(k.pixels[i][0]);
@@ -189,6 +197,44 @@ pub fn to_bytes(f: &KeyframeFile) -> Vec<u8> {
     let crc = crc32(&w.0);
     w.u32(crc);
     w.0
+}
+
+fn write_texture(w: &mut W, t: Option<&TextureBound>) {
+    w.u8(t.is_some() as u8);
+    let none =
+        TextureBound { noise_sigma: 0.0, frames: 0, points_deg: [0.0; 2], platform_deg: [0.0; 2], speckle_deg: None };
+    let t = t.unwrap_or(&none);
+    w.f64(t.noise_sigma);
+    w.u32(t.frames);
+    for v in t.points_deg.iter().chain(&t.platform_deg) {
+        w.f64(*v);
+    }
+    w.u8(t.speckle_deg.is_some() as u8);
+    for v in t.speckle_deg.unwrap_or([0.0; 2]) {
+        w.f64(v);
+    }
+}
+
+fn read_texture(r: &mut R) -> Result<Option<TextureBound>, FileError> {
+    let has = r.u8("the texture bound")?;
+    let noise_sigma = r.f64("the texture bound's noise")?;
+    let frames = r.u32("the texture bound's frames")?;
+    let mut v = [0.0; 4];
+    for x in v.iter_mut() {
+        *x = r.f64("the texture bound")?;
+    }
+    let has_speckle = r.u8("the speckle bound")?;
+    let speckle = [r.f64("the speckle bound")?, r.f64("the speckle bound")?];
+    if has > 1 || has_speckle > 1 {
+        return Err(r.err("the texture bound's flags are not 0 or 1: the file is damaged — re-run `tiltcam reference`"));
+    }
+    Ok((has == 1).then_some(TextureBound {
+        noise_sigma,
+        frames,
+        points_deg: [v[0], v[1]],
+        platform_deg: [v[2], v[3]],
+        speckle_deg: (has_speckle == 1).then_some(speckle),
+    }))
 }
 
 struct R<'a> {
@@ -302,7 +348,8 @@ pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
     let created = r.u64("created")?;
     let note_b = r.take(64, "the note")?;
     let note = String::from_utf8_lossy(&note_b[..note_b.iter().position(|&c| c == 0).unwrap_or(64)]).into_owned();
-    let sensor_len = if header_len >= HEADER_WRITTEN { r.u32("the sensor image size")? as usize } else { 0 };
+    let sensor_len = if header_len >= HEADER_SENSOR { r.u32("the sensor image size")? as usize } else { 0 };
+    let texture = if header_len >= HEADER_WRITTEN { read_texture(&mut r)? } else { None };
     if header_end > b.len() {
         return Err(r.err(format!("truncated: the header says {header_len} bytes but the file has {}", b.len())));
     }
@@ -355,6 +402,7 @@ pub fn from_bytes(b: &[u8], file: &str) -> Result<KeyframeFile, FileError> {
         descriptors: Vec::with_capacity(n),
         image: Vec::new(),
         sensor_image: Vec::new(),
+        texture,
     };
     for i in 0..n {
         let what = format!("feature {i}");
@@ -441,6 +489,13 @@ mod tests {
             descriptors: (0..n).map(|i| [i as u8; 32]).collect(),
             image: (0..camera.width * camera.height).map(|i| (i % 251) as u8).collect(),
             sensor_image: (0..camera.width * camera.height).map(|i| (i % 241) as u8).collect(),
+            texture: Some(TextureBound {
+                noise_sigma: 2.25,
+                frames: 8,
+                points_deg: [0.003, 0.002],
+                platform_deg: [0.001, 0.0008],
+                speckle_deg: Some([0.0004, 0.0003]),
+            }),
         };
         KeyframeFile {
             camera,
@@ -479,6 +534,7 @@ mod tests {
         );
         assert_eq!(k.image, a.image);
         assert_eq!(k.sensor_image, a.sensor_image);
+        assert_eq!(k.texture, a.texture);
         assert_eq!(k.plane.t_ref, a.plane.t_ref);
         assert_eq!(k.plane.extent, a.plane.extent);
         assert_eq!(k.plane.r_ref, a.plane.r_ref);
@@ -500,6 +556,22 @@ mod tests {
         let g = from_bytes(&b, "old.tkf").unwrap();
         assert_eq!(g.keyframe.image, f.keyframe.image);
         assert!(g.keyframe.sensor_image.is_empty());
+        assert_eq!(g.keyframe.texture, None);
+    }
+
+    #[test]
+    fn files_without_a_texture_bound_still_read() {
+        let f = sample();
+        let mut b = to_bytes(&f);
+        // The files before the texture bound: a 341-byte header.
+        b.drain(16 + HEADER_SENSOR..16 + HEADER_WRITTEN);
+        b[12..16].copy_from_slice(&(HEADER_SENSOR as u32).to_le_bytes());
+        let n = b.len() - 4;
+        let crc = crc32(&b[..n]);
+        b[n..].copy_from_slice(&crc.to_le_bytes());
+        let g = from_bytes(&b, "old.tkf").unwrap();
+        assert_eq!(g.keyframe.sensor_image, f.keyframe.sensor_image);
+        assert_eq!(g.keyframe.texture, None);
     }
 
     #[test]

@@ -74,6 +74,29 @@ pub struct ReferenceKeyframe {
     /// frames. Rectifying and distorting back would resample it twice, and the
     /// remap table's 1/32-pixel steps would not cancel against a raw frame.
     pub sensor_image: Vec<u8>,
+    /// The accuracy this reference's texture allows (`tiltcam reference`
+    /// computes it; None for references made otherwise or read from older files).
+    pub texture: Option<TextureBound>,
+}
+
+/// The tilt's Cramér–Rao bound for a reference: the smallest standard
+/// deviation of tilt x and y an unbiased measurement can reach with this
+/// texture, this geometry and this sensor noise (`measure::bound`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct TextureBound {
+    /// One frame's sensor noise, gray levels (1σ).
+    pub noise_sigma: f64,
+    /// Frames the reference image is the mean of; with 1 the noise was
+    /// estimated from that one image, with more from their spread per pixel.
+    pub frames: u32,
+    /// Over the refined points' windows (the keyframe point grid), degrees (x, y).
+    pub points_deg: [f64; 2],
+    /// Over every textured pixel of the platform: what any method measuring
+    /// against this reference could reach, degrees (x, y).
+    pub platform_deg: [f64; 2],
+    /// `platform_deg` were the platform covered with the synthetic cell's
+    /// rendered random texture (a speckle label), same geometry and noise.
+    pub speckle_deg: Option<[f64; 2]>,
 }
 
 /// At least this many platform features make a usable reference.

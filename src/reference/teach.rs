@@ -206,6 +206,7 @@ mod tests {
             descriptors: vec![[0; 32]; n],
             image: Vec::new(),
             sensor_image: Vec::new(),
+            texture: None,
         }
     }
 

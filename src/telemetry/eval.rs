@@ -5,6 +5,7 @@
 //! case, the good-match ratio, time per image and the datasheet figures.
 
 use super::datasheet::Datasheet;
+use super::eval_bound::{BoundMeter, EvalBound};
 use super::per_image::PerImage;
 use super::{Axes, ErrorStats};
 use crate::camera::CameraModel;
@@ -79,6 +80,10 @@ pub struct EvalReport {
     pub invalid: usize,
     pub invalid_reasons: BTreeMap<String, usize>,
     pub rms_deg: Axes,
+    /// The tilt's Cramér–Rao bound over the same images: the least RMS
+    /// error the texture, the geometry and the frames' noise allow
+    /// (`telemetry::eval_bound`); None when it cannot be computed.
+    pub bound: Option<EvalBound>,
     pub mean_abs_deg: Axes,
     pub max_abs_deg: Axes,
     pub valid_but_wrong: usize,
@@ -151,6 +156,9 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
     let ds = Dataset::open(dir)?;
     let reference = Arc::new(dataset_reference(&ds, vision)?);
     let plane = reference.plane;
+    let mut bound = BoundMeter::new(&reference, &ds.camera, &vision.refine)
+        .map_err(|e| eprintln!("tiltcam eval: no texture bound: {e:#}"))
+        .ok();
     let used = if screening { vision.clone() } else { unscreened(vision) };
     let mut chain = Chain::new(&ds.camera, reference.clone(), &used)?;
     let mut raw_chain = Chain::new(&ds.camera, reference, &unscreened(vision))?;
@@ -265,6 +273,9 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
                 if o.valid {
                     let (ex, ey) = (o.tilt_x_deg - t.tilt.tilt_x_deg, o.tilt_y_deg - t.tilt.tilt_y_deg);
                     errors.add(ex, ey);
+                    if let Some(b) = bound.as_mut() {
+                        b.add_frame(&img);
+                    }
                     let off = ex.abs() > WRONG_DEG || ey.abs() > WRONG_DEG;
                     if let Some(c) = case.as_mut() {
                         c.errors.add(ex, ey);
@@ -300,6 +311,7 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
         invalid,
         invalid_reasons: reasons,
         rms_deg: errors.rms(),
+        bound: bound.and_then(|b| b.report()),
         mean_abs_deg: errors.mean_abs(),
         max_abs_deg: errors.max_abs(),
         valid_but_wrong: wrong,
@@ -327,6 +339,12 @@ impl EvalReport {
             self.images, self.valid, self.invalid, self.invalid_reasons
         );
         println!("rms error         x {:.4}°  y {:.4}°", self.rms_deg.tilt_x, self.rms_deg.tilt_y);
+        if let Some(b) = &self.bound {
+            println!(
+                "bound (CRB)       x {:.4}°  y {:.4}° over the refined points, x {:.4}°  y {:.4}° over every platform pixel (noise σ {:.2} frames, {:.2} reference)",
+                b.points_deg.tilt_x, b.points_deg.tilt_y, b.platform_deg.tilt_x, b.platform_deg.tilt_y, b.frame_noise_sigma, b.reference_noise_sigma
+            );
+        }
         println!("mean |error|      x {:.4}°  y {:.4}°", self.mean_abs_deg.tilt_x, self.mean_abs_deg.tilt_y);
         println!("max |error|       x {:.4}°  y {:.4}°", self.max_abs_deg.tilt_x, self.max_abs_deg.tilt_y);
         println!(

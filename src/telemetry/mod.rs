@@ -5,6 +5,7 @@ pub mod accuracy_table;
 pub mod check_frames;
 pub mod datasheet;
 pub mod eval;
+pub mod eval_bound;
 pub mod hlog;
 pub mod interval;
 pub mod live;

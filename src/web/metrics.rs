@@ -303,6 +303,7 @@ mod tests {
             scene: crate::web::render::Scene { camera: crate::camera::CameraModel::study(), platform: [0.0; 4] },
             plc_registers: None,
             actions: None,
+            texture: None,
         }
     }
 

@@ -151,6 +151,10 @@ pub struct Status {
     pub cpu_tracked_ms: Option<f64>,
     pub plc: Option<Plc>,
     pub aids: Option<Aids>,
+    /// The texture check: the accuracy the reference's texture allows
+    /// (beside the measurement's own σ in `x` and `y`); None when the
+    /// reference carries none (made before the check, or re-referenced live).
+    pub texture: Option<crate::reference::TextureBound>,
     /// "run" or "edit".
     pub mode: &'static str,
     /// The page's actions and refusals, oldest first.
@@ -173,6 +177,8 @@ pub struct Sampler {
     tolerance_deg: f64,
     t0_ns: u64,
     window: VecDeque<Reading>,
+    /// The reference epoch the view's texture bound belongs to.
+    texture_epoch: u32,
 }
 
 /// The value at quantile `q` of per-bucket counts, µs: linear within the
@@ -210,7 +216,8 @@ fn mean_ms(c: &LiveCounts) -> Option<f64> {
 
 impl Sampler {
     pub fn new(view: ApplianceView, tolerance_deg: f64) -> Self {
-        Sampler { view, tolerance_deg, t0_ns: monotonic_ns(), window: VecDeque::new() }
+        let texture_epoch = (view.reference_epoch)();
+        Sampler { view, tolerance_deg, t0_ns: monotonic_ns(), window: VecDeque::new(), texture_epoch }
     }
 
     fn read(&self) -> Reading {
@@ -249,6 +256,7 @@ impl Sampler {
         let secs = (now.t_ns - first.t_ns) as f64 / 1e9;
         let e2e = delta(&now.e2e, &first.e2e);
         let m = self.view.latest.newer_than(0).map(|(_, m)| m).unwrap_or_default();
+        let epoch = (self.view.reference_epoch)();
         let valid = m.is_valid();
         let alarm = self.view.writer.alarm();
         let a = &self.view.accounting;
@@ -288,7 +296,7 @@ impl Sampler {
                 sigma_deg: m.sigma_y_deg,
                 verdict: verdict(valid, m.tilt_y_deg, m.sigma_y_deg, self.tolerance_deg),
             },
-            reference_epoch: (self.view.reference_epoch)(),
+            reference_epoch: epoch,
             alarm: (alarm != AlarmCode::None).then(|| Alarm {
                 code: alarm.code(),
                 name: alarm.name(),
@@ -318,6 +326,7 @@ impl Sampler {
             cpu_tracked_ms: mean_ms(&delta(&now.cpu[1], &first.cpu[1])),
             plc,
             aids,
+            texture: self.view.texture.filter(|_| epoch == self.texture_epoch),
             mode,
             log,
         }

@@ -42,4 +42,7 @@ pub struct ApplianceView {
     pub plc_registers: Option<(SocketAddr, RegisterMapConfig)>,
     /// Carries out the page's actions (None: the appliance takes none, e.g. no control socket).
     pub actions: Option<ActionRunner>,
+    /// The accuracy the reference's texture allows (the texture check),
+    /// when the reference carries it.
+    pub texture: Option<crate::reference::TextureBound>,
 }

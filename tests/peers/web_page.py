@@ -82,6 +82,11 @@ def main():
             readouts.append(r)
             time.sleep(0.3)
         step("readouts", readouts=readouts)
+        # The texture check: the bound the reference's texture allows, beside the achieved σ.
+        page.wait_for_function(
+            "document.getElementById('texture').innerText.includes('bound, refined points')", timeout=WAIT_MS
+        )
+        step("texture", text=page.inner_text("#texture"))
         page.screenshot(path=f"{shots}/page.jpg", type="jpeg", quality=80, full_page=True)
 
         # Run mode, no token: refused.

@@ -108,6 +108,15 @@ function show(s) {
     ["clipped bright / dark", fmt(100 * s.aids.clipped_bright, 2) + " % / " + fmt(100 * s.aids.clipped_dark, 2) + " %"],
     ["measured in (px)", s.aids.region.join(", ")],
   ] : [["(shown while the live image is watched)", ""]]);
+  const b = s.texture;
+  const xy = (v, d) => fmt(v[0], d) + " / " + fmt(v[1], d);
+  table("texture", b ? [
+    ["bound, refined points x / y (°)", xy(b.points_deg, 4)],
+    ["bound, every platform pixel x / y (°)", xy(b.platform_deg, 4)],
+    ["achieved σ x / y (°)", xy([s.x.sigma_deg, s.y.sigma_deg], 4)],
+    ["speckle label would allow x / y (°)", b.speckle_deg ? xy(b.speckle_deg, 4) : "–"],
+    ["sensor noise σ (gray levels)", fmt(b.noise_sigma, 2)],
+  ] : [["no bound for this reference: teach it with `tiltcam reference`", ""]]);
   if (s.plc) {
     $("plc-link").textContent = `link ${s.plc.link} — ${s.plc.written} writes, ${s.plc.timeouts} timeouts, ${s.plc.errors} errors, ${s.plc.reconnects} reconnects`;
     const r = s.plc.registers;
