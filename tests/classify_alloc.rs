@@ -13,6 +13,7 @@
 //!     cargo test --release --test classify_alloc -- --nocapture
 
 mod support;
+use support::malloc_counter;
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -60,29 +61,8 @@ fn rust_allocs() -> u64 {
     ALLOCS.with(|c| c.get())
 }
 
-/// malloc_counter.c's `struct tiltcam_malloc_counts` (its first fields).
-#[repr(C)]
-struct CCounts {
-    allocs: u64,
-    reallocs: u64,
-    frees: u64,
-    bytes: u64,
-    largest: u64,
-    by_size: [u64; 40],
-}
-
-type CountsFn = unsafe extern "C" fn(*mut CCounts);
-
 fn c_counts() -> Option<(u64, u64)> {
-    // SAFETY: dlsym with a NUL-terminated name; null means not preloaded.
-    let p = unsafe { libc::dlsym(libc::RTLD_DEFAULT, c"tiltcam_malloc_counts".as_ptr()) };
-    if p.is_null() {
-        return None;
-    }
-    // SAFETY: malloc_counter.c's function of this signature, writing one struct we own.
-    let f = unsafe { std::mem::transmute::<*mut libc::c_void, CountsFn>(p) };
-    let mut c = CCounts { allocs: 0, reallocs: 0, frees: 0, bytes: 0, largest: 0, by_size: [0; 40] };
-    unsafe { f(&mut c) };
+    let c = malloc_counter::counts(malloc_counter::counter()?);
     Some((c.allocs + c.reallocs, c.bytes))
 }
 
@@ -194,17 +174,7 @@ fn child() {
 }
 
 fn counter_library() -> PathBuf {
-    let src = support::repo_file("tests/support/malloc_counter.c");
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("libtiltcam_malloc_counter_classify.so");
-    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
-    let o = Command::new(&cc)
-        .args(["-shared", "-fPIC", "-O2", "-o"])
-        .arg(&out)
-        .arg(&src)
-        .output()
-        .unwrap_or_else(|e| panic!("running {cc}: {e} (the test needs a C compiler)"));
-    assert!(o.status.success(), "compiling {}: {}", src.display(), String::from_utf8_lossy(&o.stderr));
-    out
+    malloc_counter::library(Path::new(env!("CARGO_TARGET_TMPDIR")))
 }
 
 #[test]

@@ -88,39 +88,10 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static A: Counting = Counting;
 
-const BUCKETS: usize = 40;
+use support::malloc_counter::{counter, sym, CCounts, CountsFn, BUCKETS};
 
-/// `struct tiltcam_malloc_counts` of malloc_counter.c.
-#[repr(C)]
-#[derive(Clone, Copy)]
-struct CCounts {
-    allocs: u64,
-    reallocs: u64,
-    frees: u64,
-    bytes: u64,
-    largest: u64,
-    by_size: [u64; BUCKETS],
-}
-
-impl CCounts {
-    const ZERO: CCounts = CCounts { allocs: 0, reallocs: 0, frees: 0, bytes: 0, largest: 0, by_size: [0; BUCKETS] };
-}
-
-type CountsFn = unsafe extern "C" fn(*mut CCounts);
 type ResetFn = unsafe extern "C" fn();
 type TraceFn = unsafe extern "C" fn(i32, i32);
-
-fn sym(name: &std::ffi::CStr) -> *mut libc::c_void {
-    // SAFETY: dlsym with a NUL-terminated name; a null result means absent.
-    unsafe { libc::dlsym(libc::RTLD_DEFAULT, name.as_ptr()) }
-}
-
-/// The preloaded counter, or None when this process runs without it.
-fn counter() -> Option<CountsFn> {
-    let p = sym(c"tiltcam_malloc_counts");
-    // SAFETY: the symbol is malloc_counter.c's function of this signature.
-    (!p.is_null()).then(|| unsafe { std::mem::transmute::<*mut libc::c_void, CountsFn>(p) })
-}
 
 #[derive(Clone, Copy)]
 struct Snap {
@@ -889,21 +860,7 @@ fn child() {
 
 /// Compile the counter into the test's scratch directory (once per process).
 fn counter_library() -> PathBuf {
-    static LIB: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    LIB.get_or_init(|| {
-        let src = support::repo_file("tests/support/malloc_counter.c");
-        let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("libtiltcam_malloc_counter.so");
-        let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
-        let o = Command::new(&cc)
-            .args(["-shared", "-fPIC", "-O2", "-Wall", "-o"])
-            .arg(&out)
-            .arg(&src)
-            .output()
-            .unwrap_or_else(|e| panic!("running {cc}: {e} (the test needs a C compiler)"));
-        assert!(o.status.success(), "compiling {}: {}", src.display(), String::from_utf8_lossy(&o.stderr));
-        out
-    })
-    .clone()
+    support::malloc_counter::library(Path::new(env!("CARGO_TARGET_TMPDIR")))
 }
 
 fn run_child(mode: &str, preload: bool) -> String {

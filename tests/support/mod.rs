@@ -3,6 +3,8 @@
 use std::path::PathBuf;
 
 #[allow(dead_code)]
+pub mod malloc_counter;
+#[allow(dead_code)]
 pub mod pyplc;
 #[allow(dead_code)]
 pub mod rendered;
