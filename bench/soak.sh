@@ -5,8 +5,11 @@
 # descriptors, and the /dev/shm files it has mapped (count and bytes: its own
 # only, whatever else runs on the machine). At the end it checks the run's
 # summary and fault report and says PASSED or FAILED:
-#   - RSS, fds and shm bytes flat within 2 % (max against min, from the
-#     first sample after the first 60 s: start-up is not a leak);
+#   - RSS, fds and shm bytes flat within 2 %: the median of the last tenth
+#     of the samples against the median of the first tenth after the first
+#     60 s (start-up is not a leak). A fault's passing excursion (plc_away
+#     stops the built-in PLC simulator and its sockets for 5 s) is not
+#     growth; the min and max are printed beside it;
 #   - accounting exact (captured = measured + dropped), valid_but_wrong 0;
 #   - every fault passed (visible within 2 frame periods, no valid frame
 #     during it) and the fault report's own verdict.
@@ -52,7 +55,7 @@ set -e
 echo "soak: tiltcam run ended with exit code $code after $(( $(date +%s) - t0 )) s; samples in $samples"
 
 python3 - "$samples" "$out/summary.json" "$out/report/faults.json" "$code" <<'EOF'
-import csv, json, sys
+import csv, json, statistics, sys
 samples, summary, faults, code = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 rows = [r for r in csv.DictReader(open(samples))]
 late = [r for r in rows if int(r["t_s"]) >= 60]
@@ -63,10 +66,13 @@ def flat(name):
     if not v:
         print(f"{name}: no samples after 60 s"); ok = False; return
     lo, hi = min(v), max(v)
-    spread = (hi - lo) / lo * 100 if lo else (0.0 if hi == 0 else float("inf"))
-    good = spread <= 2.0
+    tenth = max(1, len(v) // 10)
+    early, late_ = statistics.median(v[:tenth]), statistics.median(v[-tenth:])
+    growth = (late_ - early) / early * 100 if early else (0.0 if late_ == 0 else float("inf"))
+    good = abs(growth) <= 2.0
     ok &= good
-    print(f"{name}: first {v[0]}, last {v[-1]}, min {lo}, max {hi}: spread {spread:.2f} % ({'flat' if good else 'NOT flat'} within 2 %)")
+    print(f"{name}: median of the first tenth {early:g}, of the last tenth {late_:g}: {growth:+.2f} % "
+          f"({'flat' if good else 'NOT flat'} within 2 %); min {lo}, max {hi}, first {v[0]}, last {v[-1]}")
 for n in ["rss_kb", "fds", "shm_files", "shm_bytes"]:
     flat(n)
 print(f"samples: {len(rows)} ({len(late)} after the first 60 s)")

@@ -50,6 +50,17 @@ struct Window {
     skipped: Option<String>,
 }
 
+/// One published measurement as the report needs it.
+#[derive(Debug, Clone, Copy)]
+struct Measured {
+    /// The frame's sequence number, low 32 bits (as the block's frame_seq).
+    seq: u32,
+    t_capture_ns: u64,
+    valid: bool,
+    /// A frame the fault spoilt (`expect_invalid`).
+    spoilt: bool,
+}
+
 /// One line of the report.
 #[derive(Debug, Clone, Serialize)]
 pub struct FaultRecord {
@@ -64,7 +75,10 @@ pub struct FaultRecord {
     pub recovered_after_ms: Option<f64>,
     /// Valid measurements of frames this fault spoilt (must be 0).
     pub valid_measurements_of_faulty_frames: u64,
-    /// Blocks with valid set seen after the fault was visible and before it cleared (must be 0).
+    /// Blocks with valid set seen after the fault was visible and before it
+    /// cleared, of frames captured after its onset (must be 0). A valid block
+    /// of a frame captured before the onset is a good measurement of a good
+    /// frame, still on its way when the alarm rose.
     pub valid_blocks_while_shown: u64,
     /// Measurements of frames captured during the fault, and the valid ones.
     pub measurements: u64,
@@ -164,8 +178,8 @@ pub struct Campaign {
     plan: FaultPlan,
     frame_period_ns: u64,
     t0_ns: u64,
-    /// Every measurement's (capture time, valid, spoilt frame), for the report.
-    measured: Vec<(u64, bool, bool)>,
+    /// Every measurement the pipeline published, for the report.
+    measured: Vec<Measured>,
 }
 
 /// The campaign's result: the report, and the simulator back for the run's summary.
@@ -178,16 +192,23 @@ impl Campaign {
     pub fn start(setup: CampaignSetup) -> std::io::Result<Campaign> {
         let stop = Arc::new(AtomicBool::new(false));
         let (plan, period) = (setup.plan.clone(), setup.frame_period_ns);
+        let setup_seconds = setup.run_ends_ns.map(|end| end.saturating_sub(monotonic_ns()) as f64 / 1e9);
         let st = stop.clone();
         let t0_ns = monotonic_ns();
         let thread =
             std::thread::Builder::new().name("fault-injector".into()).spawn(move || inject(setup, st, t0_ns))?;
-        Ok(Campaign { stop, thread, plan, frame_period_ns: period, t0_ns, measured: Vec::with_capacity(1 << 16) })
+        let room = super::observer::record_room(setup_seconds, period, 1.0);
+        Ok(Campaign { stop, thread, plan, frame_period_ns: period, t0_ns, measured: Vec::with_capacity(room) })
     }
 
     /// Every measurement the pipeline published (the appliance's tap).
     pub fn note_measurement(&mut self, m: &Measurement) {
-        self.measured.push((m.t_capture_ns, m.is_valid(), m.truth.expect_invalid == 1));
+        self.measured.push(Measured {
+            seq: m.seq as u32,
+            t_capture_ns: m.t_capture_ns,
+            valid: m.is_valid(),
+            spoilt: m.truth.expect_invalid == 1,
+        });
     }
 
     /// Stop (clearing any fault in force) and hold every fault against `seen`.
@@ -309,7 +330,10 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
                 sleep_until(end, &stop);
             }
             FaultKind::CpuHog => {
-                let hogs: Vec<_> = (0..available_cores()).map(|_| std::thread::spawn(move || spin_until(end))).collect();
+                // Small stacks: under mlockall every stack page is resident, and
+                // the C library keeps a joined thread's stack for reuse.
+                let hog = || std::thread::Builder::new().name("cpu-hog".into()).stack_size(HOG_STACK);
+                let hogs: Vec<_> = (0..available_cores()).filter_map(|_| hog().spawn(move || spin_until(end)).ok()).collect();
                 sleep_until(end, &stop);
                 for h in hogs {
                     let _ = h.join();
@@ -355,6 +379,9 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
     (windows, s.sim, rss)
 }
 
+/// A CPU hog's stack: it only spins.
+const HOG_STACK: usize = 64 * 1024;
+
 fn available_cores() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get())
 }
@@ -381,22 +408,36 @@ fn restart_simulator(addr: std::net::SocketAddr) -> (Option<PlcSimulator>, u64) 
 }
 
 /// Hold one fault against the registers and the measurements.
-fn judge(w: &Window, seen: &[Seen], measured: &[(u64, bool, bool)], period_ns: u64, t0_ns: u64) -> FaultRecord {
+fn judge(w: &Window, seen: &[Seen], measured: &[Measured], period_ns: u64, t0_ns: u64) -> FaultRecord {
     let ms = |ns: u64| ns as f64 / 1e6;
+    let shows_this = |s: &Seen| match w.fault.own_alarm() {
+        Some(a) => s.reachable && s.alarm == a.code(),
+        None => s.shows_fault(),
+    };
     let visible =
-        w.fault.must_be_visible().then(|| seen.iter().find(|s| s.t_ns >= w.onset_ns && s.shows_fault())).flatten();
+        w.fault.must_be_visible().then(|| seen.iter().find(|s| s.t_ns >= w.onset_ns && shows_this(s))).flatten();
     let visible_after = visible.map(|v| v.t_ns.saturating_sub(w.onset_ns));
     // Recovery: the first healthy block after the fault cleared.
     let recovered = seen.iter().find(|s| s.t_ns >= w.cleared_ns && s.healthy()).map(|s| s.t_ns - w.cleared_ns);
+    // A block's frame captured before the onset was a good frame. A frame
+    // not found among those captured from a second before: counted against the fault.
+    let near: Vec<&Measured> = measured
+        .iter()
+        .filter(|m| m.t_capture_ns + 1_000_000_000 >= w.onset_ns && m.t_capture_ns < w.cleared_ns)
+        .collect();
+    let captured_before_onset =
+        |seq: u32| near.iter().rev().find(|m| m.seq == seq).is_some_and(|m| m.t_capture_ns < w.onset_ns);
     let valid_blocks_while_shown = match visible {
-        Some(v) => {
-            seen.iter().filter(|s| s.t_ns > v.t_ns && s.t_ns < w.cleared_ns && s.reachable && s.valid).count() as u64
-        }
+        Some(v) => seen
+            .iter()
+            .filter(|s| s.t_ns > v.t_ns && s.t_ns < w.cleared_ns && s.reachable && s.valid)
+            .filter(|s| !captured_before_onset(s.frame_seq))
+            .count() as u64,
         None => 0,
     };
-    let during: Vec<&(u64, bool, bool)> =
-        measured.iter().filter(|(t, _, _)| *t >= w.onset_ns && *t < w.cleared_ns).collect();
-    let valid_bad = during.iter().filter(|(_, valid, spoilt)| *valid && *spoilt).count() as u64;
+    let during: Vec<&Measured> =
+        measured.iter().filter(|m| m.t_capture_ns >= w.onset_ns && m.t_capture_ns < w.cleared_ns).collect();
+    let valid_bad = during.iter().filter(|m| m.valid && m.spoilt).count() as u64;
     let writes_resumed = (w.fault == FaultKind::PlcAway && w.plc_written_ns != 0)
         .then(|| ms(w.plc_written_ns.saturating_sub(w.plc_back_ns)));
     let visible_ok = !w.fault.must_be_visible() || visible_after.is_some_and(|v| v <= 2 * period_ns);
@@ -411,7 +452,7 @@ fn judge(w: &Window, seen: &[Seen], measured: &[(u64, bool, bool)], period_ns: u
         valid_measurements_of_faulty_frames: valid_bad,
         valid_blocks_while_shown,
         measurements: during.len() as u64,
-        valid: during.iter().filter(|(_, v, _)| *v).count() as u64,
+        valid: during.iter().filter(|m| m.valid).count() as u64,
         writes_resumed_after_ms: writes_resumed,
         ok: w.skipped.is_none()
             && visible_ok
@@ -473,11 +514,55 @@ mod tests {
         let r = judge(
             &window(FaultKind::BlackFrames, 1000, 2000),
             &seen,
-            &[(1500 * MS, true, true), (1600 * MS, false, true)],
+            &[measured(1500, 1500, true, true), measured(1600, 1600, false, true)],
             33 * MS,
             0,
         );
         assert_eq!((r.valid_measurements_of_faulty_frames, r.measurements, r.valid), (1, 2, 1));
+        assert!(!r.ok);
+    }
+
+    /// A measurement of frame `seq` captured at `t_ms`.
+    fn measured(seq: u32, t_ms: u64, valid: bool, spoilt: bool) -> Measured {
+        Measured { seq, t_capture_ns: t_ms * MS, valid, spoilt }
+    }
+
+    /// The block of a measurement: valid, no alarm, its frame number.
+    fn of_frame(t_ms: u64, seq: u32) -> Seen {
+        Seen { frame_seq: seq, ..block(t_ms, true, 0) }
+    }
+
+    #[test]
+    fn another_alarm_at_the_onset_is_not_the_fault_and_a_frame_from_before_it_is_no_lie() {
+        // A late camera has camera_stalled up when ORB stalls; tracked frames
+        // stay valid until the watchdog names the stall (alarm 20) after 45 ms.
+        let seen = [
+            block(1002, false, 10),
+            of_frame(1010, 90),
+            of_frame(1030, 91),
+            block(1045, false, 20),
+            block(2030, true, 0),
+        ];
+        let frames = [measured(90, 995, true, false), measured(91, 1020, true, false)];
+        let r = judge(&window(FaultKind::StageStall, 1000, 2000), &seen, &frames, 33 * MS, 0);
+        assert_eq!(r.visible_after_ms, Some(45.0));
+        assert_eq!(r.valid_blocks_while_shown, 0);
+        assert!(r.ok, "{r:?}");
+        // A camera stall shown at once (the camera was already late): the
+        // valid block of the frame captured just before the stall is no lie...
+        let seen = [block(1001, false, 10), of_frame(1010, 90), block(1060, false, 10), block(2030, true, 0)];
+        let r = judge(&window(FaultKind::CameraStall, 1000, 2000), &seen, &frames, 33 * MS, 0);
+        assert_eq!((r.visible_after_ms, r.valid_blocks_while_shown), (Some(1.0), 0));
+        assert!(r.ok, "{r:?}");
+        // ...but one of a frame captured during the fault is.
+        let seen = [block(1001, false, 10), of_frame(1030, 91), block(1060, false, 10), block(2030, true, 0)];
+        let r = judge(&window(FaultKind::CameraStall, 1000, 2000), &seen, &frames, 33 * MS, 0);
+        assert_eq!(r.valid_blocks_while_shown, 1);
+        assert!(!r.ok);
+        // A stall that only ever shows someone else's alarm is not visible.
+        let seen = [block(1002, false, 10), block(1500, false, 10), block(2030, true, 0)];
+        let r = judge(&window(FaultKind::StageStall, 1000, 2000), &seen, &frames, 33 * MS, 0);
+        assert_eq!(r.visible_after_ms, None);
         assert!(!r.ok);
     }
 

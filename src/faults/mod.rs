@@ -102,6 +102,21 @@ impl FaultKind {
         Self::ALL.iter().copied().find(|k| k.name() == s)
     }
 
+    /// The alarm that names this fault, for the faults that have one. Their
+    /// visibility is judged on it, not on any alarm: on a loaded host the
+    /// camera can run late and raise camera_stalled by itself, and that is
+    /// not a stalled stage showing. The frame faults show by the valid bit.
+    pub fn own_alarm(self) -> Option<crate::messages::AlarmCode> {
+        use crate::messages::AlarmCode;
+        match self {
+            FaultKind::CameraStall => Some(AlarmCode::CameraStalled),
+            FaultKind::CameraVanish => Some(AlarmCode::CameraLost),
+            FaultKind::StageStall => Some(AlarmCode::StageStalled),
+            FaultKind::StageError => Some(AlarmCode::StageFailed),
+            _ => None,
+        }
+    }
+
     /// Must the registers show this fault (valid cleared, or an alarm)? A
     /// CPU hog is a stress, not a fault of the measurement; while the PLC is
     /// away nobody can show it anything.

@@ -45,21 +45,33 @@ impl Seen {
     }
 }
 
+/// Room for a run's record of `per_frame` entries a frame: all of a bounded
+/// run's taken at its start, so the record never regrows under mlockall (a
+/// regrowth there shows as a step in resident memory). Unbounded runs start
+/// with room for ten minutes at 30 fps and grow.
+pub fn record_room(seconds: Option<f64>, frame_period_ns: u64, per_frame: f64) -> usize {
+    let fps = 1e9 / frame_period_ns.max(1) as f64;
+    let frames = seconds.unwrap_or(600.0).max(1.0) * fps.max(30.0);
+    // A few extra minutes: the run's end, its start-up and the faults' alarms.
+    ((frames + 180.0 * fps) * per_frame).min(1e8) as usize
+}
+
 pub struct Observer {
     stop: Arc<AtomicBool>,
     thread: JoinHandle<Vec<Seen>>,
 }
 
 impl Observer {
-    /// Poll the block at `map.base` on `addr` every `every`.
-    pub fn spawn(addr: SocketAddr, map: RegisterMapConfig, every: Duration) -> std::io::Result<Observer> {
+    /// Poll the block at `map.base` on `addr` every `every`, with room for
+    /// `room` changes (see [`record_room`]) taken at the start.
+    pub fn spawn(addr: SocketAddr, map: RegisterMapConfig, every: Duration, room: usize) -> std::io::Result<Observer> {
         let stop = Arc::new(AtomicBool::new(false));
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         let st = stop.clone();
         let thread = std::thread::Builder::new().name("register-observer".into()).spawn(move || {
             // Like a PLC's scan, its timing must not depend on the host's load.
             crate::rt::thread::prefer_realtime("register-observer", crate::plc::server::SERVER_PRIORITY);
-            rt.block_on(observe(addr, map, every, st))
+            rt.block_on(observe(addr, map, every, st, room))
         })?;
         Ok(Observer { stop, thread })
     }
@@ -71,9 +83,14 @@ impl Observer {
     }
 }
 
-async fn observe(addr: SocketAddr, map: RegisterMapConfig, every: Duration, stop: Arc<AtomicBool>) -> Vec<Seen> {
-    // A 10-minute soak at 60 fps writes ~40 000 blocks; room for all without regrowth.
-    let mut seen: Vec<Seen> = Vec::with_capacity(1 << 16);
+async fn observe(
+    addr: SocketAddr,
+    map: RegisterMapConfig,
+    every: Duration,
+    stop: Arc<AtomicBool>,
+    room: usize,
+) -> Vec<Seen> {
+    let mut seen: Vec<Seen> = Vec::with_capacity(room);
     let mut ctx: Option<client::Context> = None;
     let request_timeout = Duration::from_millis(100);
     while !stop.load(Ordering::Relaxed) {
@@ -149,7 +166,7 @@ mod tests {
     fn the_observer_sees_each_change_of_the_block_and_the_plc_going_away() {
         let sim = PlcSimulator::start("127.0.0.1:0").unwrap();
         let addr = sim.local_addr();
-        let obs = Observer::spawn(addr, RegisterMapConfig::default(), Duration::from_millis(2)).unwrap();
+        let obs = Observer::spawn(addr, RegisterMapConfig::default(), Duration::from_millis(2), 1024).unwrap();
         let mut words = [0u16; BLOCK_LEN];
         let mut put = |hb: u16, valid: bool, alarm: u16| {
             let mut m = crate::messages::Measurement {

@@ -365,7 +365,8 @@ impl Appliance {
                         (None, Some(sm)) => (sm.local_addr(), Default::default()),
                         (None, None) => unreachable!("checked before anything started"),
                     };
-                    let observer = Observer::spawn(addr, map, Duration::from_millis(2))
+                    let room = crate::faults::observer::record_room(seconds, frame_period_ns, 2.0);
+                    let observer = Observer::spawn(addr, map, Duration::from_millis(2), room)
                         .context("starting the register observer")?;
                     // The campaign takes the simulator (to take it away and bring it back).
                     let setup = CampaignSetup {
