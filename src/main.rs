@@ -205,7 +205,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    tiltcam::app::init_logging();
+    let _logs = tiltcam::app::init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo(o) => tiltcam::app::demo(o),

@@ -24,10 +24,20 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-pub fn init_logging() {
+/// Logs go to stderr through a logger thread: a thread that logs (the
+/// priority-85 supervisor, a stage) only puts the line in a queue and never
+/// waits on the pipe or the journal. A full queue drops lines rather than
+/// wait. Keep the guard until the process ends: dropping it writes out what
+/// is queued.
+pub fn init_logging() -> tracing_appender::non_blocking::WorkerGuard {
     let filter = tracing_subscriber::EnvFilter::try_from_env("TILTCAM_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let (writer, guard) = tracing_appender::non_blocking::NonBlockingBuilder::default()
+        .thread_name("logger")
+        .lossy(true)
+        .finish(std::io::stderr());
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(writer).try_init();
+    guard
 }
 
 /// The demo's own configuration: rt-config/demo.toml, built into the binary

@@ -2,6 +2,7 @@
 //! the alarms and status bits it shows the PLC, systemd's watchdog, and the
 //! commands the appliance takes while running (the PLC's command word and
 //! the control socket of `tiltcam ctl`).
+pub mod alarm_log;
 pub mod conditions;
 pub mod control;
 pub mod dispatch;
@@ -104,6 +105,7 @@ impl Supervisor {
         let mut current = Health { alarm: AlarmCode::None, stalled_stage: None };
         let mut conditions = conditions::Conditions::new(self.limits);
         let mut base_status = 0;
+        let mut alarm_log = alarm_log::AlarmLog::new(alarm_log::ALARM_LOG_EVERY);
         if let Some(n) = &notifier {
             let _ = n.ready();
         }
@@ -125,18 +127,18 @@ impl Supervisor {
             let (h, status) = verdict(pipeline, active, self.latched.current(), base_status);
             st.checks += 1;
             if h != current {
-                if !h.healthy() {
-                    tracing::error!("watchdog: {}", h.describe());
-                    st.raised(h.alarm, now);
-                } else {
-                    tracing::warn!("watchdog: recovered from {}", current.describe());
-                }
                 if !current.healthy() {
+                    alarm_log.cleared(current);
                     st.cleared(current.alarm, now);
+                }
+                if !h.healthy() {
+                    alarm_log.raised(h, now);
+                    st.raised(h.alarm, now);
                 }
                 current = h;
                 self.writer.set_alarm(h.alarm);
             }
+            alarm_log.tick(current.alarm, now);
             self.writer.set_extra_status(status);
             if pipeline.healthy() {
                 if let (Some(n), Some(every)) = (&notifier, ping_every) {
