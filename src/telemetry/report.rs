@@ -23,6 +23,7 @@ mod files;
 mod live;
 mod plot;
 mod reporter;
+pub mod rotation;
 mod text;
 
 pub use files::{load, load_json, rerender, write_files, LoadedReport, ReportJsonError};

@@ -3,7 +3,6 @@
 //! and `tiltcam report DIR`'s re-rendering.
 
 use super::{render_svg, render_text, ReportJson, RunHistograms, JSON_FILE, PLOT_FILE, TEXT_FILE};
-use crate::telemetry::hlog::{Hlog, HLOG_FILE};
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 
@@ -48,7 +47,7 @@ pub fn load_json(dir: &Path) -> Result<ReportJson> {
 
 pub fn load(dir: &Path) -> Result<LoadedReport> {
     let meta = load_json(dir)?;
-    let log = Hlog::read(&dir.join(HLOG_FILE))?;
+    let log = super::rotation::read_set(dir)?;
     Ok(LoadedReport { meta, histograms: RunHistograms::from_hlog(&log)? })
 }
 

@@ -65,6 +65,8 @@ pub struct Reporter {
     e2e_logged: Histogram<u64>,
     e2e_logged_until_ns: u64,
     ticks: u64,
+    /// The interval log's header, for each file it rotates into.
+    head: String,
 }
 
 /// How long a tick waits for the stages to hand their intervals over (a
@@ -82,8 +84,9 @@ impl Reporter {
             let _ = std::fs::remove_file(dir.join(f));
         }
         let head = hlog::header(start_wall, &[&format!("tiltcam {} latency report: one tag per stage (service time), STAGE.wait (queue wait), e2e (capture -> PLC ack); values in microseconds", env!("CARGO_PKG_VERSION"))]);
-        std::fs::write(dir.join(HLOG_FILE), head)
+        std::fs::write(dir.join(HLOG_FILE), &head)
             .with_context(|| format!("{}: cannot write", dir.join(HLOG_FILE).display()))?;
+        super::rotation::remove_rotated(dir);
         let every_ns = every.filter(|d| !d.is_zero()).map(|d| d.as_nanos() as u64);
         Ok(Reporter {
             dir: dir.to_path_buf(),
@@ -96,6 +99,7 @@ impl Reporter {
             e2e_logged: crate::telemetry::new_histogram(),
             e2e_logged_until_ns: start_ns,
             ticks: 0,
+            head,
         })
     }
 
@@ -158,6 +162,8 @@ impl Reporter {
     }
 
     fn append(&self, bytes: &[u8]) -> Result<()> {
+        use super::rotation::{rotate_if_full, HLOG_KEEP, HLOG_MAX_BYTES};
+        rotate_if_full(&self.dir, bytes.len(), &self.head, HLOG_MAX_BYTES, HLOG_KEEP)?;
         let p = self.dir.join(HLOG_FILE);
         let mut f = std::fs::OpenOptions::new()
             .append(true)
