@@ -285,7 +285,20 @@ pub struct Desk {
     asks: Receiver<ReReferenceAsk>,
     pub timeouts: Timeouts,
     job: Option<(Job, Asker, Instant)>,
-    records: Vec<ReReferenceRecord>,
+    /// The newest `MAX_REREFERENCE_RECORDS`: a PLC that re-references every
+    /// shift for a year keeps a bounded list.
+    records: std::collections::VecDeque<ReReferenceRecord>,
+}
+
+/// Re-reference records a run keeps for its summary (the newest).
+pub const MAX_REREFERENCE_RECORDS: usize = 64;
+
+/// Append `r`, dropping the oldest once `cap` are held.
+fn push_capped<T>(list: &mut std::collections::VecDeque<T>, r: T, cap: usize) {
+    if list.len() >= cap {
+        list.pop_front();
+    }
+    list.push_back(r);
 }
 
 impl Desk {
@@ -295,7 +308,8 @@ impl Desk {
         file: Option<PathBuf>,
         asks: Receiver<ReReferenceAsk>,
     ) -> Self {
-        Desk { ctl, writer, file, asks, timeouts: Timeouts::default(), job: None, records: Vec::new() }
+        let records = std::collections::VecDeque::with_capacity(MAX_REREFERENCE_RECORDS);
+        Desk { ctl, writer, file, asks, timeouts: Timeouts::default(), job: None, records }
     }
 
     /// Start a re-reference, or refuse it while one is in progress.
@@ -351,20 +365,21 @@ impl Desk {
                     self.writer.set_alarm(alarm);
                 }
             }
-            self.records.push(ReReferenceRecord {
+            let record = ReReferenceRecord {
                 asked_by,
                 request: request.name(),
                 ok,
                 epoch,
                 message: message.clone(),
                 took_ms: t0.elapsed().as_secs_f64() * 1e3,
-            });
+            };
+            push_capped(&mut self.records, record, MAX_REREFERENCE_RECORDS);
             asker.answer(if ok { Ok(message) } else { Err(message) }, &self.writer);
         }
     }
 
     /// Wait for a job in progress and answer it (asks still queued are
-    /// refused: the appliance is stopping); the run's records.
+    /// refused: the appliance is stopping); the run's newest records.
     pub fn finish(mut self) -> Vec<ReReferenceRecord> {
         while let Ok(a) = self.asks.try_recv() {
             a.asker.answer(Err("the appliance is stopping".into()), &self.writer);
@@ -374,6 +389,19 @@ impl Desk {
             std::thread::sleep(Duration::from_millis(5));
         }
         self.ctl.collect_retired();
-        self.records
+        self.records.into()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_record_list_keeps_the_newest() {
+        let mut list = std::collections::VecDeque::new();
+        for k in 0..100 {
+            super::push_capped(&mut list, k, 64);
+        }
+        assert_eq!(list.len(), 64);
+        assert_eq!((list.front(), list.back()), (Some(&36), Some(&99)));
     }
 }

@@ -97,7 +97,7 @@ pub struct Summary {
     /// Frames by kind: the capture stage's decision, and the measurements (valid or not) of each kind.
     pub frame_kinds: BTreeMap<String, KindSummary>,
     pub plc: Option<PlcSummary>,
-    /// Every re-reference asked for during the run, and how it went.
+    /// The re-references asked for during the run (the newest 64), and how they went.
     pub rereferences: Vec<ReReferenceRecord>,
     /// Valid measurements against a re-referenced level: not compared with
     /// the synthetic truth (which stays against the scene's level).
