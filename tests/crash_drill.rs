@@ -1,7 +1,8 @@
 //! The crash drill through the real binary, shortened: `tiltcam crash-drill
 //! --kills 5` kills `tiltcam run` (started as deploy/tiltcam.service starts
 //! it, under a staging root) once in each moment and once more during a
-//! start, then stops it cleanly. Every restart measures validly, no file the
+//! start, then stops it cleanly. Every restart after a kill measures validly
+//! (the one before a start kill too, stopped cleanly then), no file the
 //! appliance writes is found half-written, no run finds an earlier run's
 //! shared memory, and the clean stop leaves none. Timing is not judged here
 //! (`--valid-within 60`): the 20-kill drill's figures, with the 3 s goal,
@@ -52,8 +53,15 @@ fn five_kills_and_a_clean_stop_leave_whole_files_and_no_shared_memory() {
     assert_eq!(phases, ["start", "steady", "re_reference", "shutdown", "start", "clean_stop"], "{text}");
     for c in cycles {
         assert!(c["files"]["broken"].as_array().unwrap().is_empty(), "{c}");
-        if c["phase"] != "start" {
+        // Every run after a kill measures: before a start kill, the last
+        // kill's restart measured and stopped cleanly.
+        if c["n"] != 1 {
             assert!(c["valid_ms"].is_u64(), "a restart that never measured validly: {c}\n{text}");
+        }
+        if c["phase"] == "start" && c["n"] != 1 {
+            assert_eq!(c["stopped_before_start_kill"], 0, "{c}\n{text}");
+        }
+        if c["phase"] != "start" {
             assert!(
                 c["shm_files"].as_u64().unwrap() > 0,
                 "the drill saw no shared memory: it would prove nothing: {c}"

@@ -64,18 +64,29 @@ pub fn check_files(reference: &Path, report_dir: &Path) -> FileCheck {
 
 /// The /dev/shm files a process has mapped (iceoryx2's segments), from
 /// /proc/PID/maps: this run's files only, whatever else runs on the machine.
+///
+/// Not iceoryx2's global management segment (`…node.<version>.global_mgmt`,
+/// 16 bytes): the node counter every iceoryx2 process of that version on the
+/// machine shares, kept on purpose across runs (iceoryx2 makes it without
+/// ownership and may remove it only when no process uses the domain). It is
+/// one file per machine, not a run's leftover.
 pub fn mapped_shm(pid: u32) -> BTreeSet<String> {
     let maps = std::fs::read_to_string(format!("/proc/{pid}/maps")).unwrap_or_default();
     maps.lines()
         .filter_map(|l| l.split_whitespace().nth(5))
-        .filter(|p| p.starts_with("/dev/shm/"))
+        .filter(|p| p.starts_with("/dev/shm/") && !p.ends_with(".global_mgmt"))
         .map(|p| p.trim_end_matches(" (deleted)").to_string())
         .collect()
 }
 
 /// Those of `files` that still exist.
 pub fn still_there(files: &BTreeSet<String>) -> usize {
-    files.iter().filter(|f| Path::new(f).exists()).count()
+    left_of(files).len()
+}
+
+/// The names of those of `files` that still exist.
+pub fn left_of(files: &BTreeSet<String>) -> Vec<&str> {
+    files.iter().filter(|f| Path::new(f).exists()).map(String::as_str).collect()
 }
 
 /// Files (not folders) under `dir`, recursively.

@@ -66,6 +66,9 @@ pub struct Cycle {
     pub rereference: Option<String>,
     /// Shutdown phases: it had ended by itself (after SIGTERM) before the kill; its exit code.
     pub exit_code: Option<i32>,
+    /// Start phase after an earlier kill: that kill's restart measured, then
+    /// stopped with SIGTERM (its exit code) before the start that is killed.
+    pub stopped_before_start_kill: Option<i32>,
     /// Shared-memory files this run mapped.
     pub shm_files: usize,
     /// Files of earlier runs still in /dev/shm once this run measured.
@@ -74,6 +77,14 @@ pub struct Cycle {
     pub ipc_root_files: usize,
     /// The written files after this run ended.
     pub files: FileCheck,
+}
+
+impl Cycle {
+    /// This cycle's first run is the restart after a kill, watched until it
+    /// measures: every cycle but the very first start.
+    fn restart_measured(&self) -> bool {
+        self.phase != Phase::Start || self.n > 1
+    }
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -137,6 +148,21 @@ impl Watch<'_> {
             self.poll();
             std::thread::sleep(Duration::from_millis(20));
         }
+    }
+
+    /// SIGTERM, and the unit's TimeoutStopSec (15 s) to end by itself (then
+    /// SIGKILL, as systemd would): the exit code, None if it had to be killed.
+    fn stop_cleanly(&mut self) -> Option<i32> {
+        self.poll();
+        if self.exited.is_none() {
+            kill(&self.child, libc::SIGTERM);
+            let at = self.t0.elapsed() + Duration::from_secs(15);
+            self.poll_until(at, |_| false);
+            if self.sigkill().is_some() {
+                return None;
+            }
+        }
+        self.exited.and_then(|s| s.code())
     }
 
     fn sigkill(&mut self) -> Option<u64> {
@@ -212,6 +238,7 @@ pub fn crash_drill(o: DrillOptions) -> Result<ExitCode> {
             killed_ms: None,
             rereference: None,
             exit_code: None,
+            stopped_before_start_kill: None,
             shm_files: 0,
             earlier_shm_left: 0,
             ipc_root_files: 0,
@@ -219,6 +246,28 @@ pub fn crash_drill(o: DrillOptions) -> Result<ExitCode> {
         };
         let deadline = Duration::from_secs(20);
         if phase == Phase::Start {
+            if n > 0 {
+                // This run is the restart after the last kill: it must measure
+                // too. Then a clean stop, and the start that is killed.
+                w.poll_until(deadline, |w| w.valid.is_some());
+                cycle.ready_ms = w.ready.map(ms);
+                cycle.valid_ms = w.valid.map(ms);
+                if w.valid.is_some() {
+                    cycle.earlier_shm_left = checks::still_there(&earlier_shm);
+                    cycle.ipc_root_files = checks::count_files(&ipc_root);
+                }
+                cycle.stopped_before_start_kill = Some(w.stop_cleanly().unwrap_or(-1));
+                earlier_shm.append(&mut w.shm);
+                w = Watch {
+                    child: unit.command(&exe, &notify_path, &journal)?.spawn().context("starting tiltcam run")?,
+                    t0: Instant::now(),
+                    ready: None,
+                    valid: None,
+                    shm: BTreeSet::new(),
+                    exited: None,
+                    ..w
+                };
+            }
             let at = typical_valid.mul_f64(rng.gen_range(0.0..1.0));
             w.poll_until(at, |_| false);
             cycle.killed_ms = w.sigkill();
@@ -249,29 +298,36 @@ pub fn crash_drill(o: DrillOptions) -> Result<ExitCode> {
                     });
                 }
                 Phase::Shutdown | Phase::CleanStop => {
-                    kill(&w.child, libc::SIGTERM);
-                    let wait = if phase == Phase::Shutdown {
-                        Duration::from_millis(rng.gen_range(0..400))
+                    if phase == Phase::Shutdown {
+                        kill(&w.child, libc::SIGTERM);
+                        let at = w.t0.elapsed() + Duration::from_millis(rng.gen_range(0..400));
+                        w.poll_until(at, |_| false);
+                        cycle.killed_ms = w.sigkill();
+                        cycle.exit_code = w.exited.and_then(|s| s.code());
                     } else {
-                        Duration::from_secs(15) // the unit's TimeoutStopSec
-                    };
-                    let at = w.t0.elapsed() + wait;
-                    w.poll_until(at, |_| false);
-                    cycle.killed_ms = w.sigkill();
-                    cycle.exit_code = w.exited.and_then(|s| s.code());
+                        cycle.exit_code = w.stop_cleanly();
+                    }
                 }
                 Phase::Start => unreachable!(),
             }
         }
-        cycle.ready_ms = w.ready.map(ms);
-        cycle.valid_ms = w.valid.map(ms);
+        if phase != Phase::Start {
+            cycle.ready_ms = w.ready.map(ms);
+            cycle.valid_ms = w.valid.map(ms);
+        }
         cycle.shm_files = w.shm.len();
         cycle.files = checks::check_files(&cell.reference, &unit.state_dir.join("report"));
         judge(&mut report.failures, &cycle, o.valid_within, &mut ipc_baseline);
         if phase == Phase::CleanStop {
-            let left = checks::still_there(&w.shm) + checks::still_there(&earlier_shm);
-            if left > 0 {
-                report.failures.push(format!("run {}: {left} shared-memory files left after the clean stop", n + 1));
+            let mut left = checks::left_of(&w.shm);
+            left.extend(checks::left_of(&earlier_shm));
+            if !left.is_empty() {
+                report.failures.push(format!(
+                    "run {}: {} shared-memory files left after the clean stop: {}",
+                    n + 1,
+                    left.len(),
+                    left.join(", ")
+                ));
             }
         }
         earlier_shm.extend(w.shm);
@@ -289,7 +345,7 @@ pub fn crash_drill(o: DrillOptions) -> Result<ExitCode> {
 /// What the drill requires of one cycle.
 fn judge(failures: &mut Vec<String>, c: &Cycle, valid_within: Duration, ipc_baseline: &mut Option<usize>) {
     let n = c.n;
-    if c.phase != Phase::Start {
+    if c.restart_measured() {
         match c.valid_ms {
             None => failures.push(format!("run {n}: no valid measurement")),
             Some(v) if v > ms(valid_within) => {
@@ -313,6 +369,12 @@ fn judge(failures: &mut Vec<String>, c: &Cycle, valid_within: Duration, ipc_base
     }
     if c.phase == Phase::CleanStop && c.exit_code != Some(0) {
         failures.push(format!("run {n}: the clean stop ended with {:?}, not 0", c.exit_code));
+    }
+    if c.stopped_before_start_kill.is_some_and(|e| e != 0) {
+        failures.push(format!(
+            "run {n}: the stop before the start kill ended with {:?}, not 0",
+            c.stopped_before_start_kill
+        ));
     }
 }
 
@@ -356,14 +418,14 @@ fn print_cycle(c: &Cycle) {
 }
 
 fn print_summary(r: &DrillReport) {
-    let mut valid: Vec<u64> = r.cycles.iter().filter(|c| c.phase != Phase::Start).filter_map(|c| c.valid_ms).collect();
+    let mut valid: Vec<u64> = r.cycles.iter().filter(|c| c.restart_measured()).filter_map(|c| c.valid_ms).collect();
     valid.sort_unstable();
     let kills = r.cycles.iter().filter(|c| c.killed_ms.is_some()).count();
     let pct = |q: f64| valid.get(((valid.len() as f64 - 1.0) * q).round() as usize).copied();
     println!(
         "restarts measuring: {} of {} within {} ms (median {} ms, max {} ms); SIGKILLs delivered: {kills}; files checked whole: {}, broken: {}; earlier runs' shm left: {}",
         valid.iter().filter(|&&v| v <= r.valid_within_ms).count(),
-        r.cycles.iter().filter(|c| c.phase != Phase::Start).count(),
+        r.cycles.iter().filter(|c| c.restart_measured()).count(),
         r.valid_within_ms,
         opt(pct(0.5)),
         opt(pct(1.0)),
