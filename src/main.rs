@@ -29,6 +29,8 @@ enum CtlRequest {
     },
     /// The next frame is a keyframe (as PLC command 3).
     ForceKeyframe,
+    /// Acknowledge the alarms (as PLC command 2): a latched alarm goes.
+    AckAlarms,
     /// The reference epoch and the newest measurement.
     Status,
 }
@@ -239,6 +241,7 @@ fn main() -> ExitCode {
             let r = match request {
                 CtlRequest::ReReference { reload } => ControlRequest::ReReference { reload },
                 CtlRequest::ForceKeyframe => ControlRequest::ForceKeyframe,
+                CtlRequest::AckAlarms => ControlRequest::AckAlarms,
                 CtlRequest::Status => ControlRequest::Status,
             };
             tiltcam::app::ctl(&socket, r)

@@ -165,6 +165,10 @@ fn ctl_re_reference_teaches_the_level_saves_it_and_reloads_it() {
     assert!(text(&o).contains("reference epoch 3"), "{}", text(&o));
     settles_at(&sock, 3, (0.0, 0.0), 0.06);
 
+    // Alarms acknowledged from the command line, as PLC command 2 does (none is latched here).
+    let o = ctl(&sock, &["ack-alarms"]);
+    assert!(o.status.success() && text(&o).contains("alarms acknowledged (latched: "), "{}", text(&o));
+
     // Nonsense is refused plainly; a socket nobody listens on says so (exit 2).
     let o = ctl(&dir.join("nobody.sock"), &["status"]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
