@@ -103,13 +103,10 @@ struct Snap {
 }
 
 fn snap(read: CountsFn) -> Snap {
-    let mut c = CCounts::ZERO;
-    // SAFETY: writes one struct we own; getrusage likewise.
+    let c = support::malloc_counter::counts(read);
+    // SAFETY: getrusage writes one struct we own.
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    unsafe {
-        read(&mut c);
-        libc::getrusage(libc::RUSAGE_SELF, &mut ru);
-    }
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
     Snap {
         c,
         rust_allocs: RUST_ALLOCS.with(|c| c.get()),

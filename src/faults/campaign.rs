@@ -316,7 +316,6 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
                 w.onset_ns = s.shared.health.heartbeat_ns[stage].load(Ordering::Relaxed).max(injected_ns);
                 sleep_until(end, &stop);
                 s.shared.health.stall_until_ns[stage].store(0, Ordering::Relaxed);
-                w.cleared_ns = ended_by_itself(end);
             }
             FaultKind::SlowStage => {
                 let h = &s.shared.health;
@@ -366,9 +365,14 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
             },
             _ => unreachable!("every fault kind is handled"),
         }
-        if w.cleared_ns == 0 {
-            w.cleared_ns = monotonic_ns();
-        }
+        // A stall the stage ends itself at its deadline: over then, not when
+        // this thread, which may wake late, got round to clearing it (sooner
+        // if the run stopped first). A slow stage's last slow frame runs past
+        // its deadline, and the other faults end when cleared here.
+        w.cleared_ns = match fault {
+            FaultKind::StageStall => end.min(monotonic_ns()),
+            _ => monotonic_ns(),
+        };
         if stop.load(Ordering::Relaxed) && w.skipped.is_none() {
             w.skipped = Some("the run ended during this fault".into());
         }
@@ -380,14 +384,6 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
     s.shared.health.slow_until_ns[StageId::Undistort].store(0, Ordering::Relaxed);
     rss.push(rss_kb());
     (windows, s.sim, rss)
-}
-
-/// When a stall, which the stage ends itself at its deadline `end_ns`, was
-/// over: at that deadline, not when this thread, which may wake late, got
-/// round to clearing it; sooner if the run stopped first. (A slow stage's
-/// last slow frame runs past its deadline: its end stays when it is cleared.)
-fn ended_by_itself(end_ns: u64) -> u64 {
-    end_ns.min(monotonic_ns())
 }
 
 /// A CPU hog's stack: it only spins.
