@@ -135,7 +135,9 @@ fn run_dataset(dir: &Path, variants: &[Variant]) {
             let t0 = Instant::now();
             let r = chain.measure(&img, i as u64).expect("measure");
             total.push(t0.elapsed().as_secs_f64() * 1e3);
-            let ChainTimes { undistort_us, orb_us, match_us, pose_us, refine_us, refine_pose_us } = r.times;
+            let ChainTimes { undistort_us, orb_us, match_us, pose_us, refine_us, refine_pose_us, direct_us } = r.times;
+            // The refinement's column holds the direct alignment too.
+            let refine_us = refine_us + direct_us;
             for (s, x) in steps.iter_mut().zip([undistort_us, orb_us, match_us, pose_us, refine_us, refine_pose_us]) {
                 s.push(x / 1e3);
             }

@@ -49,6 +49,16 @@ fn synth_then_eval_measures_every_image_within_a_tenth_of_a_degree() {
         assert!(v["time_ms"][k].as_f64().unwrap() > 0.0);
         assert!(v["wall_ms"][k].as_f64().unwrap() > 0.0);
     }
+    // The steps' medians: each step ran on this machine's clock and none exceeds the whole.
+    let steps = v["step_median_ms"].as_object().unwrap();
+    assert_eq!(steps.len(), 7, "{v}");
+    assert!(steps["orb"].as_f64().unwrap() > 0.0 && steps["refine"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(steps.values().all(|s| s.as_f64().unwrap() <= v["time_ms"]["max"].as_f64().unwrap()), "{v}");
+    // The σ reported with each tilt covers its error at 2σ on most images.
+    for axis in ["tilt_x", "tilt_y"] {
+        let c = v["sigma_coverage_2"][axis].as_f64().unwrap();
+        assert!((0.75..=1.0).contains(&c), "{v}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -88,11 +88,32 @@ pub struct ChainTimes {
     pub refine_us: f64,
     /// LM on the refined pairs (all passes).
     pub refine_pose_us: f64,
+    /// The direct (photometric) alignment, `[direct]`.
+    pub direct_us: f64,
 }
 
 impl ChainTimes {
+    /// Each step by name, in chain order (µs).
+    pub fn steps(&self) -> [(&'static str, f64); 7] {
+        [
+            ("undistort", self.undistort_us),
+            ("orb", self.orb_us),
+            ("match", self.match_us),
+            ("seed_pose", self.pose_us),
+            ("refine", self.refine_us),
+            ("refine_pose", self.refine_pose_us),
+            ("direct", self.direct_us),
+        ]
+    }
+
     pub fn total_us(&self) -> f64 {
-        self.undistort_us + self.orb_us + self.match_us + self.pose_us + self.refine_us + self.refine_pose_us
+        self.undistort_us
+            + self.orb_us
+            + self.match_us
+            + self.pose_us
+            + self.refine_us
+            + self.refine_pose_us
+            + self.direct_us
     }
 }
 
@@ -293,8 +314,9 @@ impl Chain {
             self.keyframes.measure(&mut self.solver, &self.pairs[..stats.screened], Some(image), seed, near_prior)?;
         times.undistort_us += k.rectify_us;
         times.pose_us = k.seed_us;
-        times.refine_us = k.refine_us + k.direct_us;
+        times.refine_us = k.refine_us;
         times.refine_pose_us = k.refine_lm_us;
+        times.direct_us = k.direct_us;
         Ok(ChainResult {
             outcome: k.outcome,
             matches: stats,

@@ -338,23 +338,28 @@ impl AccuracyTable {
         s.push_str(
             "Per axis, over the `expect=valid` images reported valid, the error fitted as bias + scale_error · own tilt + \
              cross_axis · other tilt: `bias` is the error at level, `scale` and `cross` the slopes (° per °), `lin.` the \
-             largest residual after the fit, `rep.` the standard deviation within a class (classes sets only); — where \
-             the set cannot tell.\n\n",
+             largest residual after the fit, `rep.` the standard deviation within a class (classes sets only), `2σ` the \
+             share of those images whose error is within twice the σ reported with it; — where the set cannot tell.\n\n",
         );
         let _ = writeln!(
             s,
-            "| set | axis | bias (°) | scale | cross | lin. (°) | rep. (°) |\n|---|---|---|---|---|---|---|"
+            "| set | axis | bias (°) | scale | cross | lin. (°) | rep. (°) | 2σ |\n|---|---|---|---|---|---|---|---|"
         );
         let opt = |v: Option<f64>, d: usize| v.map_or("—".to_string(), |v| format!("{v:+.d$}"));
         for (set, method, r) in &self.runs {
             if method != "pnp" || r.datasheet.images == 0 {
                 continue;
             }
-            for (axis, a) in [("x", &r.datasheet.tilt_x), ("y", &r.datasheet.tilt_y)] {
+            let coverage = r.sigma_coverage_2.as_ref();
+            for (axis, a, c) in [
+                ("x", &r.datasheet.tilt_x, coverage.map(|c| c.tilt_x)),
+                ("y", &r.datasheet.tilt_y, coverage.map(|c| c.tilt_y)),
+            ] {
                 let rep = a.repeatability_deg.map_or("—".to_string(), |v| format!("{v:.4}"));
+                let c = c.map_or("—".to_string(), |c| format!("{:.0} %", 100.0 * c));
                 let _ = writeln!(
                     s,
-                    "| `{set}` | {axis} | {:+.4} | {} | {} | {:.4} | {rep} |",
+                    "| `{set}` | {axis} | {:+.4} | {} | {} | {:.4} | {rep} | {c} |",
                     a.bias_deg,
                     opt(a.scale_error, 5),
                     opt(a.cross_axis, 5),

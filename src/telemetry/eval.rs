@@ -12,7 +12,7 @@ use crate::camera::CameraModel;
 use crate::dataset::{Dataset, Expect, PngLoader};
 use crate::geometry::tilt::tilted_pose;
 use crate::measure::baseline::{baseline_tilt, unscreened, Method};
-use crate::measure::chain::{Chain, VisionConfig};
+use crate::measure::chain::{Chain, ChainTimes, VisionConfig};
 use crate::measure::reference::dataset_reference;
 use crate::messages::{Correspondence, InvalidReason};
 use crate::reference::PlanePose;
@@ -115,6 +115,12 @@ pub struct EvalReport {
     pub time_ms: TimeMs,
     /// The same, wall-clock (stretched by whatever else runs on the machine).
     pub wall_ms: TimeMs,
+    /// Whether the reported σ is honest: the share of the `expect=valid`
+    /// images reported valid whose error is within 2σ, per axis (None
+    /// without such images).
+    pub sigma_coverage_2: Option<Axes>,
+    /// Median CPU ms of each step of the keyframe chain, by step.
+    pub step_median_ms: BTreeMap<&'static str, f64>,
     /// Offset, sensitivity and cross-axis error, non-linearity and
     /// repeatability over the `expect=valid` images reported valid
     /// (`telemetry::datasheet`).
@@ -172,6 +178,7 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
     let (mut good, mut screened) = (0usize, 0usize);
     let mut times = Vec::with_capacity(ds.len());
     let mut walls = Vec::with_capacity(ds.len());
+    let mut steps: Vec<ChainTimes> = Vec::with_capacity(ds.len());
     let mut wrong_images = Vec::new();
     let mut cases: BTreeMap<String, CaseReport> = BTreeMap::new();
     let mut expect_invalid = 0usize;
@@ -198,6 +205,7 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
         }
         times.push(crate::rt::thread::current_thread_cpu_time_ns().saturating_sub(c0) as f64 / 1e6);
         walls.push(t0.elapsed().as_secs_f64() * 1e3);
+        steps.push(r.times);
         let o = &o;
         let reason = InvalidReason::from_code(o.reason).map(|r| r.name()).unwrap_or("unknown");
         if o.valid {
@@ -325,9 +333,37 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
         frame_kinds: BTreeMap::from([("keyframe".to_string(), ds.len()), ("tracked".to_string(), 0)]),
         time_ms: summary(&times),
         wall_ms: summary(&walls),
+        step_median_ms: step_medians(&steps),
+        sigma_coverage_2: sigma_coverage(&per_image, 2.0),
         datasheet: Datasheet::of(&per_image.iter().filter_map(PerImage::sample).collect::<Vec<_>>()),
         per_image,
     })
+}
+
+/// The share of the valid images with truth whose |error| ≤ `k`·σ, per axis.
+fn sigma_coverage(rows: &[PerImage], k: f64) -> Option<Axes> {
+    let (mut n, mut x, mut y) = (0usize, 0usize, 0usize);
+    for r in rows.iter().filter(|r| r.valid) {
+        let (Some(e), Some(s)) = (r.error_deg(), r.sigma_deg) else { continue };
+        n += 1;
+        x += (e[0].abs() <= k * s[0]) as usize;
+        y += (e[1].abs() <= k * s[1]) as usize;
+    }
+    (n > 0).then(|| Axes { tilt_x: x as f64 / n as f64, tilt_y: y as f64 / n as f64 })
+}
+
+/// The median of each step's CPU time over the images (ms).
+fn step_medians(steps: &[ChainTimes]) -> BTreeMap<&'static str, f64> {
+    let names = ChainTimes::default().steps().map(|(name, _)| name);
+    names
+        .iter()
+        .enumerate()
+        .map(|(k, name)| {
+            let mut v: Vec<f64> = steps.iter().map(|t| t.steps()[k].1).collect();
+            v.sort_by(f64::total_cmp);
+            (*name, if v.is_empty() { 0.0 } else { v[v.len() / 2] / 1e3 })
+        })
+        .collect()
 }
 
 impl EvalReport {
@@ -401,6 +437,11 @@ impl EvalReport {
                 a.repeatability_deg.map_or("—".to_string(), |v| format!("{v:.4}"))
             );
         }
+        if let Some(c) = &self.sigma_coverage_2 {
+            println!("|error| ≤ 2σ      x {:.0} %  y {:.0} % of the valid images", 100.0 * c.tilt_x, 100.0 * c.tilt_y);
+        }
         println!("time per image    median {:.2} ms  p99 {:.2} ms  max {:.2} ms CPU (one thread, decode excluded); wall median {:.2} ms", self.time_ms.median, self.time_ms.p99, self.time_ms.max, self.wall_ms.median);
+        let steps: Vec<String> = self.step_median_ms.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
+        println!("step medians (ms) {}", steps.join("  "));
     }
 }
