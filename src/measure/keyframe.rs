@@ -31,6 +31,10 @@ use crate::messages::{MAX_CORRESPONDENCES, MAX_FEATURES};
 use crate::reference::{PlanePose, ReferenceKeyframe};
 use anyhow::Result;
 
+/// How many of the refined points' σ the direct tilt may move from theirs
+/// (beyond `[direct] max_change_deg`) and still replace it.
+const CHANGE_SIGMAS: f64 = 4.0;
+
 /// The ORB settings keyframes are extracted with (a seed needs fewer
 /// features when the refinement does the accuracy).
 pub fn orb_config(vision: &VisionConfig) -> OrbConfig {
@@ -315,8 +319,10 @@ impl KeyframeMeasurer {
     /// The direct alignment of `frame` from the refined `pose` and its
     /// measurement `refined` (photometry `(gain, offset)`): what it did, and
     /// its measurement and pose when they replace the refined ones — it
-    /// converged, kept enough of its pixels, stayed within `max_change_deg`
-    /// of the refined tilt and is valid by `[pose]`.
+    /// kept enough of its pixels, stayed near the refined tilt (within
+    /// `max_change_deg`, or within CHANGE_SIGMAS of the points' own σ when
+    /// that is wider) and is valid by `[pose]`. An alignment that ran out of
+    /// iterations still counts: its σ and `[pose]` judge it.
     fn align_direct(
         &mut self,
         frame: &[u8],
@@ -342,8 +348,12 @@ impl KeyframeMeasurer {
         };
         let (tilt, sx, sy) = crate::geometry::tilt_with_sigma(&self.plane.r_ref, &est);
         let cfg = direct.config();
-        let near = (tilt.tilt_x_deg - refined.tilt_x_deg).abs() <= cfg.max_change_deg
-            && (tilt.tilt_y_deg - refined.tilt_y_deg).abs() <= cfg.max_change_deg;
+        // The points' tilt is itself only known to its σ: a direct tilt
+        // within a few of them is no sign that either is wrong.
+        let near = (tilt.tilt_x_deg - refined.tilt_x_deg).abs()
+            <= cfg.max_change_deg.max(CHANGE_SIGMAS * refined.sigma_x_deg)
+            && (tilt.tilt_y_deg - refined.tilt_y_deg).abs()
+                <= cfg.max_change_deg.max(CHANGE_SIGMAS * refined.sigma_y_deg);
         if !near || d.inlier_share < cfg.min_inlier_share {
             return (report, None);
         }

@@ -49,7 +49,8 @@ pub struct DirectConfig {
     /// the reference's (occluded, glare): the refined points' measurement stays.
     pub min_inlier_share: f64,
     /// The direct tilt farther than this from the points' (degrees, either
-    /// axis): one of them is wrong, the points' measurement stays.
+    /// axis), and farther than 4 σ of the points' tilt: one of them is
+    /// wrong, the points' measurement stays.
     pub max_change_deg: f64,
 }
 
