@@ -4,6 +4,8 @@
 #   - /usr/bin/tiltcam
 #   - /etc/tiltcam/cell.toml (from rt-config/plant-cell.toml unless one is there already)
 #   - /var/lib/tiltcam (state and the latency report)
+#   - the OPC UA server's certificate and key in /var/lib/tiltcam/pki (`tiltcam opcua-cert`;
+#     an existing pair is kept, so clients that trust it keep trusting it)
 #   - /etc/systemd/system/tiltcam.service, then `systemctl daemon-reload`
 #   - /etc/udev/rules.d/99-tiltcam-camera.rules, then the rules are reloaded
 # It does not enable or start the service: check the host first
@@ -96,7 +98,14 @@ run install -D -m 0644 "$here/deploy/RT-TUNING.md" "$root/usr/share/doc/tiltcam/
 run install -D -m 0644 "$here/README.md" "$root/usr/share/doc/tiltcam/README.md"
 run install -D -m 0644 "$here/rt-config/budget-example.toml" "$root/usr/share/doc/tiltcam/budget-example.toml"
 
-# 3. reload udev and systemd
+# 3. the OPC UA server's certificate, made by the tiltcam user in [opcua] pki_dir (docs/opcua.md)
+if [ -n "$root" ]; then
+    run "$root/usr/bin/tiltcam" opcua-cert --config "$root/etc/tiltcam/cell.toml" --pki "$root/var/lib/tiltcam/pki"
+else
+    run runuser -u tiltcam -- /usr/bin/tiltcam opcua-cert --config /etc/tiltcam/cell.toml
+fi
+
+# 4. reload udev and systemd
 if [ -z "$root" ]; then
     run udevadm control --reload-rules
     run udevadm trigger --subsystem-match=video4linux

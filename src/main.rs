@@ -201,6 +201,9 @@ enum Command {
     /// What this host allows: real-time scheduling, memlock, isolated cores,
     /// CPU governor, PREEMPT_RT, V4L2 cameras — each with a verdict and advice.
     CheckSystem(tiltcam::app::check_system::CheckSystemArgs),
+    /// Make the OPC UA server's certificate and private key in `[opcua] pki_dir`
+    /// (an install step; an existing pair is kept).
+    OpcuaCert(tiltcam::app::opcua_cert::OpcuaCertArgs),
     /// The study's classification method (SIFT, visual words, MLP) and its baselines:
     /// train a model, cross-validate every model, sweep the vocabulary size.
     Classify(tiltcam::app::classify::ClassifyArgs),
@@ -275,6 +278,7 @@ fn main() -> ExitCode {
         Command::Report(a) => tiltcam::app::report_cmd::report_command(&a),
         Command::Accept(a) => tiltcam::app::report_cmd::accept_command(&a),
         Command::CheckSystem(a) => tiltcam::app::check_system::check_system_command(&a),
+        Command::OpcuaCert(a) => tiltcam::app::opcua_cert::opcua_cert_command(&a),
         Command::Classify(a) => tiltcam::app::classify::classify_command(&a),
     };
     match result {

@@ -58,6 +58,7 @@ fn install_dry_run_prints_every_step_and_changes_nothing() {
         &["install", env!("CARGO_BIN_EXE_tiltcam"), "/usr/bin/tiltcam"][..],
         &["install", "plant-cell.toml", "/etc/tiltcam/cell.toml"],
         &["install", "-d", "/var/lib/tiltcam"],
+        &["runuser", "-u", "tiltcam", "/usr/bin/tiltcam", "opcua-cert", "--config", "/etc/tiltcam/cell.toml"],
         &["install", "deploy/tiltcam.service", "/etc/systemd/system/tiltcam.service"],
         &["install", "deploy/99-tiltcam-camera.rules", "/etc/udev/rules.d/99-tiltcam-camera.rules"],
         &["udevadm", "control", "--reload-rules"],
@@ -91,6 +92,10 @@ fn install_into_a_staging_root_lays_out_the_files_and_keeps_an_existing_config()
     assert_eq!(mode("var/lib/tiltcam"), 0o750);
     assert_eq!(mode("etc/systemd/system/tiltcam.service"), 0o644);
     assert_eq!(mode("etc/udev/rules.d/99-tiltcam-camera.rules"), 0o644);
+    // The OPC UA server's certificate, made at install by the installed binary; its key private.
+    assert!(out.contains("tiltcam opcua-cert: made"), "{out}");
+    let certificate = std::fs::read(root.join("var/lib/tiltcam/pki/own/cert.der")).unwrap();
+    assert_eq!(mode("var/lib/tiltcam/pki/private/private.pem"), 0o600);
     for doc in ["RT-TUNING.md", "README.md", "budget-example.toml"] {
         assert!(root.join("usr/share/doc/tiltcam").join(doc).is_file(), "{doc}");
     }
@@ -109,6 +114,12 @@ fn install_into_a_staging_root_lays_out_the_files_and_keeps_an_existing_config()
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains("keeping the existing"), "{out}");
     assert_eq!(std::fs::read_to_string(root.join("etc/tiltcam/cell.toml")).unwrap(), plant);
+    assert!(out.contains("tiltcam opcua-cert: keeping the existing"), "{out}");
+    assert_eq!(
+        std::fs::read(root.join("var/lib/tiltcam/pki/own/cert.der")).unwrap(),
+        certificate,
+        "the certificate is kept"
+    );
     std::fs::remove_dir_all(&root).ok();
 }
 

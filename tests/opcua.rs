@@ -1,6 +1,8 @@
 //! The OPC UA server against a client nobody here wrote: asyncua (PyPI,
 //! tests/peers/opcua_client.py) against a running `tiltcam demo --opcua`
-//! with a camera stall injected. It browses to the variables in the
+//! with a camera stall injected, its certificate made beforehand by the
+//! install step `tiltcam opcua-cert`. It finds that certificate in the
+//! server's endpoints, browses to the variables in the
 //! device's own namespace, reads TiltX with its EURange and
 //! EngineeringUnits, gets every measurement the server published (its
 //! Heartbeat count) over a subscription with sampling interval 0 (in order,
@@ -52,6 +54,11 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     std::fs::write(&users, "# who may call the methods\noperator:opcua-test-password\n").unwrap();
     std::fs::set_permissions(&users, std::fs::Permissions::from_mode(0o600)).unwrap();
     let (pki, json) = (dir.join("pki"), dir.join("demo.json"));
+    // The install step: the certificate the server must present (and not make again).
+    let made = Command::new(env!("CARGO_BIN_EXE_tiltcam")).args(["opcua-cert", "--pki"]).arg(&pki).output().unwrap();
+    assert!(made.status.success(), "tiltcam opcua-cert: {}", String::from_utf8_lossy(&made.stderr));
+    assert!(String::from_utf8_lossy(&made.stdout).contains("tiltcam opcua-cert: made"), "{made:?}");
+    let installed = std::fs::read(pki.join("own/cert.der")).expect("opcua-cert made own/cert.der");
     let demo = WebDemo::start(
         "opcua",
         1,
@@ -79,15 +86,14 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     let (mut url, mut made_certificate) = (None, false);
     while url.is_none() {
         let line = demo.stderr.recv_timeout(Duration::from_secs(60)).expect("the demo names its OPC UA endpoint");
-        made_certificate |= line.contains("made the server's certificate");
+        made_certificate |= line.contains("no server certificate was installed");
         url = line.split("OPC UA server on ").nth(1).map(str::to_string);
     }
     let url = url.unwrap();
     // The first stall comes 5 s after the start, the second 30 s later: the
     // client reads and subscribes between them, and waits for the second.
     std::thread::sleep(Duration::from_secs(10));
-    assert!(made_certificate, "a fresh certificate store: the server makes its certificate and says so");
-    assert!(pki.join("own/cert.der").exists());
+    assert!(!made_certificate, "the server made a certificate over the installed one");
     let out = Command::new(&python)
         .arg(support::repo_file("tests/peers/opcua_client.py"))
         .args([&url, "operator", "opcua-test-password"])
@@ -100,6 +106,11 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     let r: Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
     let rows = rows(&demo.stdout.lock().unwrap());
     drop(demo);
+
+    // The certificate the server presents is the installed one, still on disk unchanged.
+    let hex: String = installed.iter().map(|b| format!("{b:02x}")).collect();
+    assert_eq!(r["endpoint_certificates"], serde_json::json!([hex]), "the endpoints' certificate");
+    assert_eq!(std::fs::read(pki.join("own/cert.der")).unwrap(), installed);
 
     // Browsing: the device's own namespace, every browse name in it.
     assert!(r["namespace"].as_str().unwrap().starts_with("urn:tiltcam:"), "{}", r["namespace"]);

@@ -9,6 +9,7 @@ pub mod commission;
 pub mod config;
 pub mod crash_drill;
 pub mod eval;
+pub mod opcua_cert;
 pub mod replay;
 pub mod report_cmd;
 pub mod source;
@@ -88,7 +89,7 @@ pub struct DemoOptions {
     /// The OPC UA users allowed to call the methods: `name:password` lines, chmod 600.
     #[arg(long, value_name = "FILE")]
     pub opcua_users: Option<PathBuf>,
-    /// The OPC UA server's certificate store (made at the first start).
+    /// The OPC UA server's certificate store (`tiltcam opcua-cert --pki DIR`; made at the start when empty).
     #[arg(long, value_name = "DIR", default_value = "/tmp/tiltcam-demo-pki")]
     pub opcua_pki: PathBuf,
 }

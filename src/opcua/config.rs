@@ -19,7 +19,7 @@ pub struct OpcuaConfig {
     pub users_file: Option<PathBuf>,
     /// The server's certificate store (own/cert.der, private/private.pem,
     /// trusted/ and rejected/ client certificates); the certificate is made
-    /// at the first start when missing.
+    /// at install (`tiltcam opcua-cert`).
     pub pki_dir: PathBuf,
     /// The device's serial number (the namespace is `urn:tiltcam:<serial>`).
     /// None: the host's machine id (its first 12 characters), else its name.
@@ -95,6 +95,11 @@ impl OpcuaConfig {
             "" => "unknown".into(),
             h => h.to_string(),
         }
+    }
+
+    /// `urn:tiltcam:<serial>`: the namespace of the device's nodes.
+    pub fn namespace(&self) -> String {
+        format!("urn:tiltcam:{}", self.serial())
     }
 
     /// Refuse a range that would make the EURange (and the percent deadband) meaningless.

@@ -7,6 +7,7 @@
 //! - `model.rs`: the address space: the `Tiltcam` object, its variables and methods;
 //! - `quality.rs`: StatusCode and DeviceHealth from the measurement and the alarms;
 //! - `users.rs`: the users file and who may call the methods;
+//! - `certificate.rs`: the server's certificate, made at install (`tiltcam opcua-cert`);
 //! - `server.rs`: the server's thread and the publisher.
 //!
 //! It runs on threads of its own at normal priority, off the cores the
@@ -14,6 +15,7 @@
 //! stage's latest-value slot (the one the Modbus writer reads) and the
 //! supervisor's alarm. No stage does anything for it.
 
+pub mod certificate;
 pub mod config;
 pub mod model;
 pub mod quality;

@@ -5,6 +5,7 @@
 //! (the one the Modbus writer reads) and the supervisor's alarm, and sets
 //! the variables: the subscriptions see each change.
 
+use super::certificate::{self, Outcome};
 use super::config::{Endpoint, OpcuaConfig};
 use super::model::{self, Identity, Nodes};
 use super::quality::{device_health, value_status, DeviceHealth};
@@ -92,17 +93,19 @@ impl Prepared {
     fn build(self) -> Result<(Server, ServerHandle, Publisher, Arc<Latest<Measurement>>)> {
         let Prepared { cfg, endpoint, users, inputs } = self;
         let serial = cfg.serial();
-        let namespace = format!("urn:tiltcam:{serial}");
-        let certificate = certificate_path(&cfg.pki_dir);
-        let had_certificate = certificate.exists();
-        let (server, handle) =
-            builder(&cfg, &endpoint, &users, &namespace).build().map_err(|e| anyhow!("opcua: the server: {e}"))?;
-        if !had_certificate {
-            if !certificate.exists() {
-                bail!("[opcua] pki_dir = {}: cannot make the server's certificate there", cfg.pki_dir.display());
+        let namespace = cfg.namespace();
+        let certificate = certificate::certificate_path(&cfg.pki_dir);
+        match certificate::at_start(&cfg)? {
+            Outcome::Kept { thumbprint } => {
+                tracing::info!("OPC UA: the server's certificate {} (thumbprint {thumbprint})", certificate.display())
             }
-            eprintln!("tiltcam: OPC UA: made the server's certificate {} (first start)", certificate.display());
+            Outcome::Made { thumbprint } => eprintln!(
+                "tiltcam: OPC UA: no server certificate was installed: made {} (thumbprint {thumbprint}); make it at install with `tiltcam opcua-cert`",
+                certificate.display()
+            ),
         }
+        let (server, handle) =
+            builder(&cfg, &endpoint, &users).build().map_err(|e| anyhow!("opcua: the server: {e}"))?;
         let manager = handle
             .node_managers()
             .get_of_type::<SimpleNodeManager>()
@@ -135,28 +138,26 @@ impl Prepared {
     }
 }
 
-/// The server's certificate (`own/cert.der` under the store), made by the
-/// server at its first start when missing.
-fn certificate_path(pki: &std::path::Path) -> std::path::PathBuf {
-    pki.join("own").join("cert.der")
-}
-
-fn builder(cfg: &OpcuaConfig, endpoint: &Endpoint, users: &[User], namespace: &str) -> ServerBuilder {
+fn builder(cfg: &OpcuaConfig, endpoint: &Endpoint, users: &[User]) -> ServerBuilder {
+    let namespace = cfg.namespace();
     let mut b = ServerBuilder::new()
-        .application_name("tiltcam")
-        .application_uri(format!("{namespace}:server"))
-        .product_uri("urn:tiltcam")
+        .application_name(certificate::APPLICATION_NAME)
+        .application_uri(certificate::application_uri(cfg))
+        .product_uri(certificate::PRODUCT_URI)
         .host(endpoint.host.clone())
         .port(endpoint.addr.port())
         .pki_dir(cfg.pki_dir.clone())
-        .create_sample_keypair(true)
+        // The certificate is made at install (certificate.rs), never over an existing one.
+        .create_sample_keypair(false)
+        .certificate_path(certificate::CERTIFICATE_FILE)
+        .private_key_path(certificate::PRIVATE_KEY_FILE)
         .trust_client_certs(false)
         .discovery_urls(vec!["/".to_owned()])
         .subscription_poll_interval_ms(SUBSCRIPTION_TICK_MS)
         .diagnostics_enabled(false)
         .with_authenticator(Arc::new(Operators::new(users)))
         .with_node_manager(simple_node_manager(
-            NamespaceMetadata { namespace_uri: namespace.to_owned(), ..Default::default() },
+            NamespaceMetadata { namespace_uri: namespace, ..Default::default() },
             "tiltcam",
         ));
     let limits = &mut b.limits_mut().subscriptions;

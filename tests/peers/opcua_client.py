@@ -3,7 +3,7 @@
 
     python opcua_client.py URL USER PASSWORD SERVER_PKI_DIR WORK_DIR
 
-It browses to the Tiltcam object, reads TiltX with its EURange and
+It reads the server's certificate from its endpoints, browses to the Tiltcam object, reads TiltX with its EURange and
 EngineeringUnits, subscribes for 2 s with sampling interval 0 (every
 FrameSeq, TiltX and Heartbeat) and with a percent deadband, calls ForceKeyframe
 anonymously (refused) and as the user on the Basic256Sha256 Sign&Encrypt
@@ -58,6 +58,12 @@ async def device_of(client):
         bn = await c.read_browse_name()
         children[bn.Name] = (c, bn.NamespaceIndex)
     return uris[ns], ns, device, children
+
+
+async def server_certificates(url, out):
+    """The certificates the server presents in its endpoint descriptions (DER, hex)."""
+    endpoints = await Client(url=url, timeout=10).connect_and_get_server_endpoints()
+    out["endpoint_certificates"] = sorted({bytes(e.ServerCertificate).hex() for e in endpoints if e.ServerCertificate})
 
 
 async def anonymous(url, out):
@@ -198,6 +204,7 @@ async def as_user(url, user, password, server_pki, work, out):
 async def main():
     url, user, password, server_pki, work = sys.argv[1:6]
     out = {}
+    await server_certificates(url, out)
     await anonymous(url, out)
     await as_user(url, user, password, Path(server_pki), Path(work), out)
     print(json.dumps(out))
