@@ -9,7 +9,9 @@
 //! the demo's own values) and fewer with a percent
 //! deadband, is refused ForceKeyframe anonymously and has it done as the
 //! user on the Basic256Sha256 Sign&Encrypt endpoint (a keyframe next), and
-//! sees the stall as StatusCode Bad and DeviceHealth FAILURE. Peers from
+//! sees the stall as StatusCode Bad, DeviceHealth FAILURE and an alarm
+//! event raised and cleared, and a
+//! re-reference as DeviceHealth CHECK_FUNCTION while it runs. Peers from
 //! tests/peers/setup-peers.sh (tests/run.sh runs it); this test never skips.
 
 mod support;
@@ -224,6 +226,26 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
         r["fault_health"]
     );
     eprintln!("opcua: the stall shown {} ms after the last good frame's capture", r["fault_shown_after_ms"]);
+    // ... and as events on the device: camera_stalled raised (Severity 800), then cleared.
+    let events = r["events"].as_array().unwrap();
+    let at = |text: &str| events.iter().position(|e| e[1].as_str().unwrap().starts_with(text));
+    let raised =
+        at("camera_stalled (10) raised").unwrap_or_else(|| panic!("no camera_stalled raised event: {events:?}"));
+    let cleared =
+        at("camera_stalled (10) cleared").unwrap_or_else(|| panic!("no camera_stalled cleared event: {events:?}"));
+    assert!(raised < cleared, "{events:?}");
+    assert_eq!(events[raised][0], 800, "Severity: {events:?}");
+    for e in [&events[raised], &events[cleared]] {
+        assert_eq!(e[2], r["device_node"], "the source is the Tiltcam object: {e}");
+        assert_eq!(e[3], "i=2130", "SystemEventType: {e}");
+    }
+
+    // ReReference as the user: CHECK_FUNCTION while it runs, then the health
+    // it had before (NORMAL, or MAINTENANCE_REQUIRED on a host without real time).
+    assert!(r["rereference_call"].as_str().unwrap().contains("reference epoch 2"), "{}", r["rereference_call"]);
+    let health: Vec<i64> = r["rereference_health"].as_array().unwrap().iter().filter_map(Value::as_i64).collect();
+    assert!(health.contains(&2), "no CHECK_FUNCTION during the re-reference: {health:?}");
+    assert!(health[0] != 2 && health.last() == Some(&health[0]), "back to {} after it: {health:?}", health[0]);
 
     // The run's report: the server's own publish latency, beside the writer's.
     let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();

@@ -6,6 +6,7 @@
 //! - `config.rs`: `[opcua]` of rt-config (`--opcua URL`);
 //! - `model.rs`: the address space: the `Tiltcam` object, its variables and methods;
 //! - `quality.rs`: StatusCode and DeviceHealth from the measurement and the alarms;
+//! - `events.rs`: an OPC UA event per alarm raised and cleared;
 //! - `users.rs`: the users file and who may call the methods;
 //! - `certificate.rs`: the server's certificate, made at install (`tiltcam opcua-cert`);
 //! - `server.rs`: the server's thread and the publisher.
@@ -17,6 +18,7 @@
 
 pub mod certificate;
 pub mod config;
+pub mod events;
 pub mod model;
 pub mod quality;
 pub mod server;

@@ -9,7 +9,7 @@
 
 use super::quality::DeviceHealth;
 use crate::messages::{AlarmCode, InvalidReason};
-use opcua::nodes::{AccessLevel, MethodBuilder, ObjectBuilder, VariableBuilder};
+use opcua::nodes::{AccessLevel, EventNotifier, MethodBuilder, ObjectBuilder, VariableBuilder};
 use opcua::server::address_space::AddressSpace;
 use opcua::types::{
     Argument, DataTypeId, EUInformation, EnumValueType, LocalizedText, NodeId, ObjectId, ObjectTypeId, QualifiedName,
@@ -173,6 +173,8 @@ pub fn build(address_space: &mut AddressSpace, ns: u16, who: &Identity) -> Nodes
     ObjectBuilder::new(&device, QualifiedName::new(ns, "Tiltcam"), "Tiltcam")
         .organized_by(ObjectId::ObjectsFolder)
         .has_type_definition(ObjectTypeId::BaseObjectType)
+        // Its alarms are events on it (events.rs).
+        .event_notifier(EventNotifier::SUBSCRIBE_TO_EVENTS)
         .description(text("Vision inclinometer: the platform's tilt from a fixed camera, every frame"))
         .insert(address_space);
     let r = who.range_deg;

@@ -44,7 +44,9 @@ impl DeviceHealth {
         match self {
             DeviceHealth::Normal => "measuring, no alarm",
             DeviceHealth::Failure => "no current measurement: camera or pipeline fault, or the newest one is stale (alarms 10-12, 20, 23, 30)",
-            DeviceHealth::CheckFunction => "not raised by tiltcam (kept for the numbering of DI)",
+            DeviceHealth::CheckFunction => {
+                "a re-reference is in progress: the level the tilt is measured from is being replaced"
+            }
             DeviceHealth::OffSpec => "measuring, but behind or refusing frames (alarms 21, 22, 31)",
             DeviceHealth::MaintenanceRequired => {
                 "measuring; something around it needs attention (alarms 43, 50, 60)"
@@ -65,7 +67,7 @@ impl DeviceHealth {
 }
 
 /// The alarm's share of the device's health.
-fn alarm_health(alarm: AlarmCode) -> DeviceHealth {
+pub fn alarm_health(alarm: AlarmCode) -> DeviceHealth {
     match alarm {
         AlarmCode::None => DeviceHealth::Normal,
         AlarmCode::CameraStalled
@@ -85,9 +87,11 @@ fn alarm_health(alarm: AlarmCode) -> DeviceHealth {
     }
 }
 
-/// The device's health from the alarm shown and the status bits of every
-/// active alarm (`WriterShared::extra_status`): the worst of them.
-pub fn device_health(alarm: AlarmCode, status_bits: u16) -> DeviceHealth {
+/// The device's health from the alarm shown, the status bits of every
+/// active alarm (`WriterShared::extra_status`) and whether a re-reference is
+/// in progress (CHECK_FUNCTION: the measurement is deliberately not normal
+/// while its level is replaced): the worst of them.
+pub fn device_health(alarm: AlarmCode, status_bits: u16, rereferencing: bool) -> DeviceHealth {
     let mut worst = alarm_health(alarm);
     let mut take = |h: DeviceHealth| {
         if h.severity() > worst.severity() {
@@ -96,6 +100,9 @@ pub fn device_health(alarm: AlarmCode, status_bits: u16) -> DeviceHealth {
     };
     if status_bits & (STATUS_CAMERA_FAULT | STATUS_STAGE_STALLED) != 0 {
         take(DeviceHealth::Failure);
+    }
+    if rereferencing {
+        take(DeviceHealth::CheckFunction);
     }
     if status_bits & STATUS_DEADLINE_MISSED != 0 {
         take(DeviceHealth::OffSpec);
@@ -152,13 +159,17 @@ mod tests {
 
     #[test]
     fn the_health_is_the_worst_of_the_alarm_and_the_status_bits() {
-        assert_eq!(device_health(AlarmCode::None, 0), DeviceHealth::Normal);
-        assert_eq!(device_health(AlarmCode::CameraLost, 0), DeviceHealth::Failure);
-        assert_eq!(device_health(AlarmCode::RealtimeUnavailable, 0), DeviceHealth::MaintenanceRequired);
+        assert_eq!(device_health(AlarmCode::None, 0, false), DeviceHealth::Normal);
+        assert_eq!(device_health(AlarmCode::CameraLost, 0, false), DeviceHealth::Failure);
+        assert_eq!(device_health(AlarmCode::RealtimeUnavailable, 0, false), DeviceHealth::MaintenanceRequired);
         // The alarm shown is the latched 60, but a camera fault is active too: FAILURE.
-        let h = device_health(AlarmCode::RealtimeUnavailable, STATUS_DEGRADED | STATUS_CAMERA_FAULT);
+        let h = device_health(AlarmCode::RealtimeUnavailable, STATUS_DEGRADED | STATUS_CAMERA_FAULT, false);
         assert_eq!(h, DeviceHealth::Failure);
-        assert_eq!(device_health(AlarmCode::InvalidStreak, 0), DeviceHealth::OffSpec);
+        assert_eq!(device_health(AlarmCode::InvalidStreak, 0, false), DeviceHealth::OffSpec);
+        // A re-reference in progress: CHECK_FUNCTION over OFF_SPEC and MAINTENANCE_REQUIRED, not over FAILURE.
+        assert_eq!(device_health(AlarmCode::None, 0, true), DeviceHealth::CheckFunction);
+        assert_eq!(device_health(AlarmCode::InvalidStreak, STATUS_DEGRADED, true), DeviceHealth::CheckFunction);
+        assert_eq!(device_health(AlarmCode::CameraStalled, 0, true), DeviceHealth::Failure);
         for (i, h) in DeviceHealth::ALL.iter().enumerate() {
             assert_eq!(*h as i32, i as i32, "DI's numbering");
         }

@@ -7,6 +7,7 @@
 
 use super::certificate::{self, Outcome};
 use super::config::{Endpoint, OpcuaConfig};
+use super::events::AlarmEvents;
 use super::model::{self, Identity, Nodes};
 use super::quality::{device_health, value_status, DeviceHealth};
 use super::users::{read_users, Operators, User};
@@ -16,6 +17,7 @@ use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
 use anyhow::{anyhow, bail, Context, Result};
 use hdrhistogram::Histogram;
+use opcua::nodes::Event;
 use opcua::server::diagnostics::NamespaceMetadata;
 use opcua::server::node_manager::memory::{simple_node_manager, SimpleNodeManager};
 use opcua::server::{
@@ -289,8 +291,9 @@ struct Publisher {
     /// The tilt and sigma of the last valid measurement (what an invalid one shows, as in the registers).
     last_valid: [f64; 4],
     heartbeat: u16,
-    /// Alarm, status bits: the alarm nodes are set when they change.
-    shown: Option<(AlarmCode, u16)>,
+    events: AlarmEvents,
+    /// Alarm, status bits, re-reference in progress: the alarm nodes are set when they change.
+    shown: Option<(AlarmCode, u16, bool)>,
     /// The current measurement's capture time as a wall time, converted
     /// once: published again under a new alarm it keeps the same
     /// SourceTimestamp.
@@ -312,6 +315,7 @@ impl Publisher {
             stats: OpcuaStats { published: 0, superseded: 0, publish_us: new_histogram() },
             last_valid: [0.0; 4],
             heartbeat: 0,
+            events: AlarmEvents::new(),
             shown: None,
             captured: DateTime::null(),
         }
@@ -322,18 +326,20 @@ impl Publisher {
     async fn run(mut self, latest: Arc<Latest<Measurement>>, stop: tokio_util::sync::CancellationToken) -> OpcuaStats {
         let mut tick = tokio::time::interval(POLL_PERIOD);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-        let (mut seen, mut supervision, mut current) = (0u64, u64::MAX, None::<Measurement>);
+        // What the alarm nodes, the health and the events are made from, as last seen.
+        let (mut seen, mut supervision, mut current) = (0u64, None, None::<Measurement>);
         loop {
             tokio::select! {
                 _ = tick.tick() => {}
                 _ = stop.cancelled() => break,
             }
             let newer = latest.newer_than(seen);
-            let version = self.writer.supervision_version();
-            if newer.is_none() && version == supervision {
+            let w = &self.writer;
+            let inputs = Some((w.supervision_version(), w.rereferencing(), w.active_alarm_mask()));
+            if newer.is_none() && inputs == supervision {
                 continue;
             }
-            supervision = version;
+            supervision = inputs;
             let fresh = newer.is_some();
             if let Some((v, m)) = newer {
                 if seen != 0 {
@@ -360,12 +366,18 @@ impl Publisher {
 
     /// The alarm, the active alarm groups and the health, when they changed.
     fn publish_alarms(&mut self) {
-        let (alarm, bits) = (self.writer.alarm(), self.writer.extra_status());
-        if self.shown == Some((alarm, bits)) {
+        let raised_and_cleared = self.events.changes(self.writer.active_alarm_mask(), &self.nodes.device);
+        if !raised_and_cleared.is_empty() {
+            let device = &self.nodes.device;
+            self.subscriptions.notify_events(raised_and_cleared.iter().map(|e| (e as &dyn Event, device)));
+        }
+        let (alarm, bits, rereferencing) =
+            (self.writer.alarm(), self.writer.extra_status(), self.writer.rereferencing());
+        if self.shown == Some((alarm, bits, rereferencing)) {
             return;
         }
-        self.shown = Some((alarm, bits));
-        let health = device_health(alarm, bits);
+        self.shown = Some((alarm, bits, rereferencing));
+        let health = device_health(alarm, bits, rereferencing);
         let groups: Vec<String> = crate::plc::map::register_map()
             .status_bits
             .iter()

@@ -327,6 +327,7 @@ impl Desk {
         match Job::start(request, self.ctl.clone(), self.file.clone(), self.timeouts) {
             Ok(job) => {
                 tracing::info!(?request, "re-reference started");
+                self.writer.set_rereferencing(true);
                 self.job = Some((job, asker, Instant::now()));
             }
             Err(e) => asker.answer(Err(format!("{e:#}")), &self.writer),
@@ -374,6 +375,8 @@ impl Desk {
                 took_ms: t0.elapsed().as_secs_f64() * 1e3,
             };
             push_capped(&mut self.records, record, MAX_REREFERENCE_RECORDS);
+            // After the alarm of a failure, so that no one sees NORMAL in between.
+            self.writer.set_rereferencing(false);
             asker.answer(if ok { Ok(message) } else { Err(message) }, &self.writer);
         }
     }

@@ -113,6 +113,12 @@ pub struct WriterShared {
     wake_server: tokio::sync::Notify,
     command_pending: AtomicU16,
     command_done: AtomicU32,
+    /// A re-reference is in progress (the pipeline's re-reference desk sets
+    /// it): the level the tilt is measured from is being replaced.
+    rereferencing: AtomicBool,
+    /// Every alarm active now, not only the one shown: bit i is
+    /// `AlarmCode::ALL[i]` (the supervisor sets it each tick).
+    active_alarms: AtomicU16,
     /// The end-to-end interval recorder for the periodic reports, taken by the writer when it starts.
     e2e_interval: std::sync::Mutex<Option<crate::telemetry::interval::IntervalRecorder<Histogram<u64>>>>,
     /// Capture → acknowledgement (µs) of every measurement written, readable
@@ -218,6 +224,26 @@ impl WriterShared {
         }
     }
 
+    /// Every alarm active now (the watchdog's, the conditions', the latched one).
+    pub fn set_active_alarms(&self, alarms: impl Iterator<Item = AlarmCode>) {
+        let mask = alarms.fold(0u16, |m, a| m | alarm_bit(a));
+        self.active_alarms.store(mask, Ordering::Release);
+    }
+
+    /// The alarms active now, as `set_active_alarms` left them (see [`alarms_in`]).
+    pub fn active_alarm_mask(&self) -> u16 {
+        self.active_alarms.load(Ordering::Acquire)
+    }
+
+    /// From the start of a re-reference job to its answer.
+    pub fn set_rereferencing(&self, on: bool) {
+        self.rereferencing.store(on, Ordering::Release);
+    }
+
+    pub fn rereferencing(&self) -> bool {
+        self.rereferencing.load(Ordering::Acquire)
+    }
+
     /// An alarm that means the pipeline cannot be trusted right now.
     pub fn fault_active(&self) -> bool {
         AlarmCode::from_code(self.alarm_code.load(Ordering::Acquire)).is_some_and(|a| a.invalidates_measurements())
@@ -295,6 +321,21 @@ impl WriterStats {
                 .expect("static histogram bounds are valid"),
         }
     }
+}
+
+const _: () = assert!(AlarmCode::ALL.len() <= 16, "the active-alarm mask is a u16: one bit per alarm");
+
+/// `alarm`'s bit in an active-alarm mask (none for `AlarmCode::None`).
+pub fn alarm_bit(alarm: AlarmCode) -> u16 {
+    match AlarmCode::ALL.iter().position(|&a| a == alarm) {
+        Some(i) if alarm != AlarmCode::None => 1 << i,
+        _ => 0,
+    }
+}
+
+/// The alarms of an active-alarm mask, in `AlarmCode::ALL`'s order.
+pub fn alarms_in(mask: u16) -> impl Iterator<Item = AlarmCode> {
+    AlarmCode::ALL.into_iter().filter(move |&a| alarm_bit(a) & mask != 0)
 }
 
 /// Latency for the `latency_us` register: capture → `now_ns` in µs,

@@ -124,7 +124,9 @@ impl Supervisor {
             });
             let streaks = self.cross_check.as_ref().map(|c| c.streaks());
             let active = conditions.check(self.accounting.outcomes(), link, streaks, now);
-            let (h, status) = verdict(pipeline, active, self.latched.current(), base_status);
+            let latched = self.latched.current();
+            let (h, status) = verdict(pipeline, active, latched, base_status);
+            self.writer.set_active_alarms([pipeline.alarm, latched].into_iter().chain(active.alarms()));
             st.checks += 1;
             if h != current {
                 if !current.healthy() {

@@ -9,7 +9,8 @@ FrameSeq, TiltX and Heartbeat) and with a percent deadband, calls ForceKeyframe
 anonymously (refused) and as the user on the Basic256Sha256 Sign&Encrypt
 endpoint (done; then looks at the next frames' Keyframe), acknowledges
 the alarms, and waits for the demo's injected camera stall to show as
-StatusCode Bad and DeviceHealth FAILURE, and to clear. One JSON object on
+StatusCode Bad and DeviceHealth FAILURE and as alarm events, and to clear, then re-references
+(DeviceHealth CHECK_FUNCTION meanwhile). One JSON object on
 stdout; the assertions are the Rust test's.
 """
 
@@ -38,6 +39,10 @@ class Recorder:
     def __init__(self, names):
         self.names = names
         self.seen = {n: [] for n in names.values()}
+        self.events = []
+
+    def event_notification(self, event):
+        self.events.append([event.Severity, event.Message.Text, event.SourceNode.to_string(), event.EventType.to_string()])
 
     def datachange_notification(self, node, val, data):
         dv = data.monitored_item.Value
@@ -182,6 +187,8 @@ async def as_user(url, user, password, server_pki, work, out):
         # The StatusValue trigger (a DataChangeFilter without deadband): async-opcua
         # reports a change of the status alone only with it.
         await sub.deadband_monitor([children[n][0] for n in ["TiltX", "DeviceHealth"]], 0, deadbandtype=0, queuesize=100)
+        # The alarms as events on the device object: the stall raised and cleared.
+        await sub.subscribe_events(device, ua.ObjectIds.BaseEventType, queuesize=100)
         deadline = time.time() + 60
         while time.time() < deadline:
             statuses = [s for _, s, *_ in fault.seen["TiltX"]]
@@ -193,10 +200,22 @@ async def as_user(url, user, password, server_pki, work, out):
         tilt = fault.seen["TiltX"]
         out["fault_statuses"] = sorted({s for _, s, *_ in tilt})
         out["fault_health"] = sorted({v for v, *_ in fault.seen["DeviceHealth"]})
+        out["events"] = fault.events
+        out["device_node"] = device.nodeid.to_string()
         # The stall as the client saw it: the last good frame's capture to the first Bad's server time.
         first_bad = next((i for i, (_, s, *_) in enumerate(tilt) if s.startswith("Bad")), None)
         if first_bad is not None and first_bad > 0:
             out["fault_shown_after_ms"] = round((tilt[first_bad][3] - tilt[first_bad - 1][2]) * 1000, 1)
+
+        # ReReference: DeviceHealth CHECK_FUNCTION (2) while it is in progress, then back.
+        health = Recorder({children["DeviceHealth"][0].nodeid: "DeviceHealth"})
+        sub = await client.create_subscription(PUBLISH_MS, health)
+        await sub.subscribe_data_change([children["DeviceHealth"][0]], queuesize=100, sampling_interval=0)
+        await asyncio.sleep(0.3)
+        out["rereference_call"] = await device.call_method(children["ReReference"][0])
+        await asyncio.sleep(0.5)
+        await sub.delete()
+        out["rereference_health"] = [v for v, *_ in health.seen["DeviceHealth"]]
     finally:
         await client.disconnect()
 
