@@ -120,7 +120,13 @@ fn promtool_check(dir: &std::path::Path, name: &str, text: &str) {
 #[test]
 fn prometheus_scrapes_the_running_demo() {
     let dir = support::fresh_dir("prometheus");
-    let demo = WebDemo::start("prometheus", 0, &["--seconds", "300"]);
+    // With the OPC UA server on, whose publish latency is served beside the Modbus one.
+    let pki = dir.join("pki");
+    let demo = WebDemo::start(
+        "prometheus",
+        0,
+        &["--seconds", "300", "--opcua", "opc.tcp://127.0.0.1:0", "--opcua-pki", pki.to_str().unwrap()],
+    );
 
     // The exposition, in both formats, passes Prometheus' own linter.
     let text = demo.get("/metrics");
@@ -155,6 +161,10 @@ fn prometheus_scrapes_the_running_demo() {
     let e2e_p99 =
         prom.value("histogram_quantile(0.99, sum by (le) (rate(tiltcam_end_to_end_latency_seconds_bucket[10s])))");
     assert!(e2e_p99.is_finite() && e2e_p99 > 0.0, "e2e p99 {e2e_p99} s");
+    let opcua_p99 =
+        prom.value("histogram_quantile(0.99, sum by (le) (rate(tiltcam_opcua_publish_latency_seconds_bucket[10s])))");
+    assert!(opcua_p99.is_finite() && opcua_p99 > 0.0, "OPC UA publish p99 {opcua_p99} s");
+    assert!(prom.value("tiltcam_opcua_publish_latency_seconds_count") > 0.0, "every measurement published");
     assert_eq!(prom.value("count(tiltcam_stage_service_seconds_count)"), 6.0, "one histogram per stage");
     assert!(prom.value("sum(tiltcam_frame_cpu_seconds_count)") > 0.0);
     assert!(prom.value("sum(tiltcam_frames_total)") > 0.0, "frames by kind");

@@ -15,6 +15,7 @@ use crate::messages::{AlarmCode, InvalidReason, Measurement, FRAME_KIND_KEYFRAME
 use crate::plc::client::{WriterShared, E2E_HIGHEST_US, E2E_LOWEST_US, E2E_SIGFIG};
 use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
+use crate::telemetry::live::LiveLatency;
 use anyhow::{anyhow, bail, Context, Result};
 use hdrhistogram::Histogram;
 use opcua::nodes::Event;
@@ -62,6 +63,8 @@ pub struct OpcuaInputs {
     pub commands: CommandRunner,
     /// The cores the stages are pinned to, which the server's threads keep off.
     pub rt_cores: Vec<usize>,
+    /// Where the publish latency goes for `/metrics`, beside the Modbus writer's.
+    pub live: Arc<LiveLatency>,
 }
 
 /// What the server did, when it ends: its own publish latency (capture →
@@ -135,7 +138,7 @@ impl Prepared {
                 }
             });
         }
-        let publisher = Publisher::new(manager, handle.subscriptions().clone(), nodes, inputs.writer);
+        let publisher = Publisher::new(manager, handle.subscriptions().clone(), nodes, inputs.writer, inputs.live);
         Ok((server, handle, publisher, inputs.latest))
     }
 }
@@ -287,6 +290,7 @@ struct Publisher {
     subscriptions: Arc<SubscriptionCache>,
     nodes: Nodes,
     writer: Arc<WriterShared>,
+    live: Arc<LiveLatency>,
     stats: OpcuaStats,
     /// The tilt and sigma of the last valid measurement (what an invalid one shows, as in the registers).
     last_valid: [f64; 4],
@@ -306,12 +310,14 @@ impl Publisher {
         subscriptions: Arc<SubscriptionCache>,
         nodes: Nodes,
         writer: Arc<WriterShared>,
+        live: Arc<LiveLatency>,
     ) -> Publisher {
         Publisher {
             manager,
             subscriptions,
             nodes,
             writer,
+            live,
             stats: OpcuaStats { published: 0, superseded: 0, publish_us: new_histogram() },
             last_valid: [0.0; 4],
             heartbeat: 0,
@@ -442,6 +448,7 @@ impl Publisher {
         if fresh {
             let us = monotonic_ns().saturating_sub(m.t_capture_ns) / 1000;
             self.stats.publish_us.saturating_record(us.max(E2E_LOWEST_US));
+            self.live.opcua_publish.record(us);
             self.stats.published += 1;
         }
     }

@@ -333,6 +333,7 @@ impl Appliance {
                     let wiring = super::web::WebWiring {
                         writer: &writer_shared,
                         has_plc: plc.client().is_some(),
+                        has_opcua: opcua.is_some(),
                         camera: &pipeline.camera,
                         reference: &web_reference,
                         plc_registers,
@@ -346,12 +347,8 @@ impl Appliance {
                 }
                 Part::Opcua => {
                     let cfg = opcua.as_ref().expect("an opcua row only with [opcua] endpoint");
-                    let inputs = crate::opcua::OpcuaInputs {
-                        latest: shared.handoffs.latest.clone(),
-                        writer: writer_shared.clone(),
-                        commands: super::opcua::commands_through(opcua_tx.clone()),
-                        rt_cores: super::web::rt_cores(&pipeline.threads),
-                    };
+                    let rt_cores = super::web::rt_cores(&pipeline.threads);
+                    let inputs = super::opcua::inputs(&shared, &writer_shared, opcua_tx.clone(), rt_cores);
                     let o = crate::opcua::OpcuaServer::start(cfg, inputs)
                         .context("starting the OPC UA server ([opcua] / --opcua)")?;
                     eprintln!("tiltcam: OPC UA server on {}", o.url());

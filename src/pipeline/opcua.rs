@@ -3,7 +3,8 @@
 //! dispatcher for the methods (the same requests as `tiltcam ctl`'s, on a
 //! channel of their own), and what its run adds to the report.
 
-use crate::opcua::{Command, CommandRunner, OpcuaStats};
+use crate::opcua::{Command, CommandRunner, OpcuaInputs, OpcuaStats};
+use crate::plc::client::WriterShared;
 use crate::supervisor::control::{ControlRequest, Pending, REPLY_TIMEOUT};
 use crate::telemetry::Percentiles;
 use crossbeam::channel::{bounded, Receiver, RecvTimeoutError, Sender, TrySendError};
@@ -15,9 +16,26 @@ pub(super) fn command_channel() -> (Sender<Pending>, Receiver<Pending>) {
     bounded(4)
 }
 
+/// What the server reads: the pose stage's slot, the supervisor's alarm
+/// (the writer's shared state), the live latency record for `/metrics`.
+pub(super) fn inputs(
+    shared: &crate::stages::Shared,
+    writer: &Arc<WriterShared>,
+    requests: Sender<Pending>,
+    rt_cores: Vec<usize>,
+) -> OpcuaInputs {
+    OpcuaInputs {
+        latest: shared.handoffs.latest.clone(),
+        writer: writer.clone(),
+        commands: commands_through(requests),
+        rt_cores,
+        live: shared.intervals.live.clone(),
+    }
+}
+
 /// Each method as the dispatcher's request; waits for its answer (a
 /// re-reference answers when the job is done).
-pub(super) fn commands_through(requests: Sender<Pending>) -> CommandRunner {
+fn commands_through(requests: Sender<Pending>) -> CommandRunner {
     Arc::new(move |c| {
         let request = match c {
             Command::ReReference => ControlRequest::ReReference { reload: false },

@@ -22,6 +22,7 @@ use std::sync::Arc;
 pub(super) struct WebWiring<'a> {
     pub writer: &'a Arc<WriterShared>,
     pub has_plc: bool,
+    pub has_opcua: bool,
     pub camera: &'a CameraModel,
     pub reference: &'a ReferenceKeyframe,
     pub plc_registers: Option<(SocketAddr, RegisterMapConfig)>,
@@ -62,6 +63,7 @@ pub(super) fn view(shared: &Arc<Shared>, w: WebWiring) -> ApplianceView {
         latest: shared.handoffs.latest.clone(),
         writer: w.writer.clone(),
         has_plc: w.has_plc,
+        has_opcua: w.has_opcua,
         latency: shared.intervals.live.clone(),
         reference_epoch: Arc::new(move || epoch.control.epoch()),
         frames: shared.handoffs.view.clone(),

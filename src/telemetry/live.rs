@@ -53,12 +53,15 @@ impl LiveHistogram {
 }
 
 /// The run's live latency record: each stage's service time, each frame's
-/// CPU over all stages by kind (FRAME_KIND_*), and end to end (capture →
-/// the PLC's acknowledgement, recorded by the writer).
+/// CPU over all stages by kind (FRAME_KIND_*), and the OPC UA server's
+/// publish latency (capture → the value handed to its subscriptions,
+/// recorded by its publisher). End to end over Modbus (capture → the PLC's
+/// acknowledgement) is the writer's (`WriterShared::e2e_live`).
 #[derive(Debug, Default)]
 pub struct LiveLatency {
     pub stage_service: [LiveHistogram; STAGE_COUNT],
     pub frame_cpu: [LiveHistogram; 2],
+    pub opcua_publish: LiveHistogram,
 }
 
 #[cfg(test)]

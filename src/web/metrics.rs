@@ -235,6 +235,15 @@ impl ApplianceCollector {
             )?;
             histogram(&mut h, &self.view.writer.e2e_live.read())?;
         }
+        if self.view.has_opcua {
+            let mut h = enc.encode_descriptor(
+                "tiltcam_opcua_publish_latency",
+                "Capture to the value handed to the OPC UA server's subscriptions, per measurement.",
+                Some(&Unit::Seconds),
+                MetricType::Histogram,
+            )?;
+            histogram(&mut h, &self.view.latency.opcua_publish.read())?;
+        }
         Ok(())
     }
 
@@ -297,6 +306,7 @@ mod tests {
             latest: Arc::new(crate::rt::latest::Latest::new(Measurement::default())),
             writer: crate::plc::client::WriterShared::new(),
             has_plc: true,
+            has_opcua: true,
             latency: Default::default(),
             reference_epoch: Arc::new(|| 3),
             frames: Default::default(),
@@ -319,6 +329,7 @@ mod tests {
         v.latest.publish(Measurement { tilt_x_deg: 1.25, valid: 1, ..Default::default() });
         v.latency.stage_service[StageId::Orb].record(2_500);
         v.writer.e2e_live.record(40_000);
+        v.latency.opcua_publish.record(1_200);
         let text = exposition(&r, Format::OpenMetrics).unwrap();
         for line in [
             "tiltcam_frames_captured_total 7",
@@ -330,6 +341,7 @@ mod tests {
             "tiltcam_stage_service_seconds_bucket{le=\"0.003\",stage=\"orb\"} 1",
             "tiltcam_stage_service_seconds_count{stage=\"orb\"} 1",
             "tiltcam_end_to_end_latency_seconds_bucket{le=\"+Inf\"} 1",
+            "tiltcam_opcua_publish_latency_seconds_bucket{le=\"0.0015\"} 1",
             "tiltcam_build_info{version=\"",
             "tiltcam_alarm_active{alarm=\"camera_stalled\"} 0",
         ] {
@@ -345,5 +357,8 @@ mod tests {
             "{text}"
         );
         assert!(!text.contains("# EOF"));
+        // Without the OPC UA server, no histogram of it.
+        let off = exposition(&registry(ApplianceView { has_opcua: false, ..view() }), Format::PrometheusText).unwrap();
+        assert!(!off.contains("tiltcam_opcua_publish_latency"), "{off}");
     }
 }

@@ -30,6 +30,8 @@ pub struct ApplianceView {
     pub writer: Arc<WriterShared>,
     /// Is there a PLC link at all (client or simulator)?
     pub has_plc: bool,
+    /// Does the OPC UA server run (its publish latency is in `latency`)?
+    pub has_opcua: bool,
     /// Each stage's service time and each frame's CPU, live.
     pub latency: Arc<LiveLatency>,
     /// The reference epoch new frames are measured against.
