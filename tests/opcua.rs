@@ -1,13 +1,17 @@
 //! The OPC UA server against a client nobody here wrote: asyncua (PyPI,
 //! tests/peers/opcua_client.py) against a running `tiltcam demo --opcua`
-//! with a camera stall injected. It browses to the variables in the
+//! with a camera stall injected, its certificate made beforehand by the
+//! install step `tiltcam opcua-cert`. It finds that certificate in the
+//! server's endpoints, browses to the variables in the
 //! device's own namespace, reads TiltX with its EURange and
 //! EngineeringUnits, gets every measurement the server published (its
 //! Heartbeat count) over a subscription with sampling interval 0 (in order,
 //! the demo's own values) and fewer with a percent
 //! deadband, is refused ForceKeyframe anonymously and has it done as the
 //! user on the Basic256Sha256 Sign&Encrypt endpoint (a keyframe next), and
-//! sees the stall as StatusCode Bad and DeviceHealth FAILURE. Peers from
+//! sees the stall as StatusCode Bad, DeviceHealth FAILURE and an alarm
+//! event raised and cleared, and a
+//! re-reference as DeviceHealth CHECK_FUNCTION while it runs. Peers from
 //! tests/peers/setup-peers.sh (tests/run.sh runs it); this test never skips.
 
 mod support;
@@ -52,6 +56,11 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     std::fs::write(&users, "# who may call the methods\noperator:opcua-test-password\n").unwrap();
     std::fs::set_permissions(&users, std::fs::Permissions::from_mode(0o600)).unwrap();
     let (pki, json) = (dir.join("pki"), dir.join("demo.json"));
+    // The install step: the certificate the server must present (and not make again).
+    let made = Command::new(env!("CARGO_BIN_EXE_tiltcam")).args(["opcua-cert", "--pki"]).arg(&pki).output().unwrap();
+    assert!(made.status.success(), "tiltcam opcua-cert: {}", String::from_utf8_lossy(&made.stderr));
+    assert!(String::from_utf8_lossy(&made.stdout).contains("tiltcam opcua-cert: made"), "{made:?}");
+    let installed = std::fs::read(pki.join("own/cert.der")).expect("opcua-cert made own/cert.der");
     let demo = WebDemo::start(
         "opcua",
         1,
@@ -79,15 +88,14 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     let (mut url, mut made_certificate) = (None, false);
     while url.is_none() {
         let line = demo.stderr.recv_timeout(Duration::from_secs(60)).expect("the demo names its OPC UA endpoint");
-        made_certificate |= line.contains("made the server's certificate");
+        made_certificate |= line.contains("no server certificate was installed");
         url = line.split("OPC UA server on ").nth(1).map(str::to_string);
     }
     let url = url.unwrap();
     // The first stall comes 5 s after the start, the second 30 s later: the
     // client reads and subscribes between them, and waits for the second.
     std::thread::sleep(Duration::from_secs(10));
-    assert!(made_certificate, "a fresh certificate store: the server makes its certificate and says so");
-    assert!(pki.join("own/cert.der").exists());
+    assert!(!made_certificate, "the server made a certificate over the installed one");
     let out = Command::new(&python)
         .arg(support::repo_file("tests/peers/opcua_client.py"))
         .args([&url, "operator", "opcua-test-password"])
@@ -100,6 +108,11 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
     let r: Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
     let rows = rows(&demo.stdout.lock().unwrap());
     drop(demo);
+
+    // The certificate the server presents is the installed one, still on disk unchanged.
+    let hex: String = installed.iter().map(|b| format!("{b:02x}")).collect();
+    assert_eq!(r["endpoint_certificates"], serde_json::json!([hex]), "the endpoints' certificate");
+    assert_eq!(std::fs::read(pki.join("own/cert.der")).unwrap(), installed);
 
     // Browsing: the device's own namespace, every browse name in it.
     assert!(r["namespace"].as_str().unwrap().starts_with("urn:tiltcam:"), "{}", r["namespace"]);
@@ -213,6 +226,26 @@ fn a_plant_client_browses_reads_subscribes_and_calls() {
         r["fault_health"]
     );
     eprintln!("opcua: the stall shown {} ms after the last good frame's capture", r["fault_shown_after_ms"]);
+    // ... and as events on the device: camera_stalled raised (Severity 800), then cleared.
+    let events = r["events"].as_array().unwrap();
+    let at = |text: &str| events.iter().position(|e| e[1].as_str().unwrap().starts_with(text));
+    let raised =
+        at("camera_stalled (10) raised").unwrap_or_else(|| panic!("no camera_stalled raised event: {events:?}"));
+    let cleared =
+        at("camera_stalled (10) cleared").unwrap_or_else(|| panic!("no camera_stalled cleared event: {events:?}"));
+    assert!(raised < cleared, "{events:?}");
+    assert_eq!(events[raised][0], 800, "Severity: {events:?}");
+    for e in [&events[raised], &events[cleared]] {
+        assert_eq!(e[2], r["device_node"], "the source is the Tiltcam object: {e}");
+        assert_eq!(e[3], "i=2130", "SystemEventType: {e}");
+    }
+
+    // ReReference as the user: CHECK_FUNCTION while it runs, then the health
+    // it had before (NORMAL, or MAINTENANCE_REQUIRED on a host without real time).
+    assert!(r["rereference_call"].as_str().unwrap().contains("reference epoch 2"), "{}", r["rereference_call"]);
+    let health: Vec<i64> = r["rereference_health"].as_array().unwrap().iter().filter_map(Value::as_i64).collect();
+    assert!(health.contains(&2), "no CHECK_FUNCTION during the re-reference: {health:?}");
+    assert!(health[0] != 2 && health.last() == Some(&health[0]), "back to {} after it: {health:?}", health[0]);
 
     // The run's report: the server's own publish latency, beside the writer's.
     let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();

@@ -6,7 +6,9 @@
 //! - `config.rs`: `[opcua]` of rt-config (`--opcua URL`);
 //! - `model.rs`: the address space: the `Tiltcam` object, its variables and methods;
 //! - `quality.rs`: StatusCode and DeviceHealth from the measurement and the alarms;
+//! - `events.rs`: an OPC UA event per alarm raised and cleared;
 //! - `users.rs`: the users file and who may call the methods;
+//! - `certificate.rs`: the server's certificate, made at install (`tiltcam opcua-cert`);
 //! - `server.rs`: the server's thread and the publisher.
 //!
 //! It runs on threads of its own at normal priority, off the cores the
@@ -14,7 +16,9 @@
 //! stage's latest-value slot (the one the Modbus writer reads) and the
 //! supervisor's alarm. No stage does anything for it.
 
+pub mod certificate;
 pub mod config;
+pub mod events;
 pub mod model;
 pub mod quality;
 pub mod server;

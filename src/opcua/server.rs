@@ -5,7 +5,9 @@
 //! (the one the Modbus writer reads) and the supervisor's alarm, and sets
 //! the variables: the subscriptions see each change.
 
+use super::certificate::{self, Outcome};
 use super::config::{Endpoint, OpcuaConfig};
+use super::events::AlarmEvents;
 use super::model::{self, Identity, Nodes};
 use super::quality::{device_health, value_status, DeviceHealth};
 use super::users::{read_users, Operators, User};
@@ -13,8 +15,10 @@ use crate::messages::{AlarmCode, InvalidReason, Measurement, FRAME_KIND_KEYFRAME
 use crate::plc::client::{WriterShared, E2E_HIGHEST_US, E2E_LOWEST_US, E2E_SIGFIG};
 use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
+use crate::telemetry::live::LiveLatency;
 use anyhow::{anyhow, bail, Context, Result};
 use hdrhistogram::Histogram;
+use opcua::nodes::Event;
 use opcua::server::diagnostics::NamespaceMetadata;
 use opcua::server::node_manager::memory::{simple_node_manager, SimpleNodeManager};
 use opcua::server::{
@@ -59,6 +63,8 @@ pub struct OpcuaInputs {
     pub commands: CommandRunner,
     /// The cores the stages are pinned to, which the server's threads keep off.
     pub rt_cores: Vec<usize>,
+    /// Where the publish latency goes for `/metrics`, beside the Modbus writer's.
+    pub live: Arc<LiveLatency>,
 }
 
 /// What the server did, when it ends: its own publish latency (capture →
@@ -92,17 +98,19 @@ impl Prepared {
     fn build(self) -> Result<(Server, ServerHandle, Publisher, Arc<Latest<Measurement>>)> {
         let Prepared { cfg, endpoint, users, inputs } = self;
         let serial = cfg.serial();
-        let namespace = format!("urn:tiltcam:{serial}");
-        let certificate = certificate_path(&cfg.pki_dir);
-        let had_certificate = certificate.exists();
-        let (server, handle) =
-            builder(&cfg, &endpoint, &users, &namespace).build().map_err(|e| anyhow!("opcua: the server: {e}"))?;
-        if !had_certificate {
-            if !certificate.exists() {
-                bail!("[opcua] pki_dir = {}: cannot make the server's certificate there", cfg.pki_dir.display());
+        let namespace = cfg.namespace();
+        let certificate = certificate::certificate_path(&cfg.pki_dir);
+        match certificate::at_start(&cfg)? {
+            Outcome::Kept { thumbprint } => {
+                tracing::info!("OPC UA: the server's certificate {} (thumbprint {thumbprint})", certificate.display())
             }
-            eprintln!("tiltcam: OPC UA: made the server's certificate {} (first start)", certificate.display());
+            Outcome::Made { thumbprint } => eprintln!(
+                "tiltcam: OPC UA: no server certificate was installed: made {} (thumbprint {thumbprint}); make it at install with `tiltcam opcua-cert`",
+                certificate.display()
+            ),
         }
+        let (server, handle) =
+            builder(&cfg, &endpoint, &users).build().map_err(|e| anyhow!("opcua: the server: {e}"))?;
         let manager = handle
             .node_managers()
             .get_of_type::<SimpleNodeManager>()
@@ -130,33 +138,31 @@ impl Prepared {
                 }
             });
         }
-        let publisher = Publisher::new(manager, handle.subscriptions().clone(), nodes, inputs.writer);
+        let publisher = Publisher::new(manager, handle.subscriptions().clone(), nodes, inputs.writer, inputs.live);
         Ok((server, handle, publisher, inputs.latest))
     }
 }
 
-/// The server's certificate (`own/cert.der` under the store), made by the
-/// server at its first start when missing.
-fn certificate_path(pki: &std::path::Path) -> std::path::PathBuf {
-    pki.join("own").join("cert.der")
-}
-
-fn builder(cfg: &OpcuaConfig, endpoint: &Endpoint, users: &[User], namespace: &str) -> ServerBuilder {
+fn builder(cfg: &OpcuaConfig, endpoint: &Endpoint, users: &[User]) -> ServerBuilder {
+    let namespace = cfg.namespace();
     let mut b = ServerBuilder::new()
-        .application_name("tiltcam")
-        .application_uri(format!("{namespace}:server"))
-        .product_uri("urn:tiltcam")
+        .application_name(certificate::APPLICATION_NAME)
+        .application_uri(certificate::application_uri(cfg))
+        .product_uri(certificate::PRODUCT_URI)
         .host(endpoint.host.clone())
         .port(endpoint.addr.port())
         .pki_dir(cfg.pki_dir.clone())
-        .create_sample_keypair(true)
+        // The certificate is made at install (certificate.rs), never over an existing one.
+        .create_sample_keypair(false)
+        .certificate_path(certificate::CERTIFICATE_FILE)
+        .private_key_path(certificate::PRIVATE_KEY_FILE)
         .trust_client_certs(false)
         .discovery_urls(vec!["/".to_owned()])
         .subscription_poll_interval_ms(SUBSCRIPTION_TICK_MS)
         .diagnostics_enabled(false)
         .with_authenticator(Arc::new(Operators::new(users)))
         .with_node_manager(simple_node_manager(
-            NamespaceMetadata { namespace_uri: namespace.to_owned(), ..Default::default() },
+            NamespaceMetadata { namespace_uri: namespace, ..Default::default() },
             "tiltcam",
         ));
     let limits = &mut b.limits_mut().subscriptions;
@@ -284,12 +290,14 @@ struct Publisher {
     subscriptions: Arc<SubscriptionCache>,
     nodes: Nodes,
     writer: Arc<WriterShared>,
+    live: Arc<LiveLatency>,
     stats: OpcuaStats,
     /// The tilt and sigma of the last valid measurement (what an invalid one shows, as in the registers).
     last_valid: [f64; 4],
     heartbeat: u16,
-    /// Alarm, status bits: the alarm nodes are set when they change.
-    shown: Option<(AlarmCode, u16)>,
+    events: AlarmEvents,
+    /// Alarm, status bits, re-reference in progress: the alarm nodes are set when they change.
+    shown: Option<(AlarmCode, u16, bool)>,
     /// The current measurement's capture time as a wall time, converted
     /// once: published again under a new alarm it keeps the same
     /// SourceTimestamp.
@@ -302,15 +310,18 @@ impl Publisher {
         subscriptions: Arc<SubscriptionCache>,
         nodes: Nodes,
         writer: Arc<WriterShared>,
+        live: Arc<LiveLatency>,
     ) -> Publisher {
         Publisher {
             manager,
             subscriptions,
             nodes,
             writer,
+            live,
             stats: OpcuaStats { published: 0, superseded: 0, publish_us: new_histogram() },
             last_valid: [0.0; 4],
             heartbeat: 0,
+            events: AlarmEvents::new(),
             shown: None,
             captured: DateTime::null(),
         }
@@ -321,18 +332,20 @@ impl Publisher {
     async fn run(mut self, latest: Arc<Latest<Measurement>>, stop: tokio_util::sync::CancellationToken) -> OpcuaStats {
         let mut tick = tokio::time::interval(POLL_PERIOD);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-        let (mut seen, mut supervision, mut current) = (0u64, u64::MAX, None::<Measurement>);
+        // What the alarm nodes, the health and the events are made from, as last seen.
+        let (mut seen, mut supervision, mut current) = (0u64, None, None::<Measurement>);
         loop {
             tokio::select! {
                 _ = tick.tick() => {}
                 _ = stop.cancelled() => break,
             }
             let newer = latest.newer_than(seen);
-            let version = self.writer.supervision_version();
-            if newer.is_none() && version == supervision {
+            let w = &self.writer;
+            let inputs = Some((w.supervision_version(), w.rereferencing(), w.active_alarm_mask()));
+            if newer.is_none() && inputs == supervision {
                 continue;
             }
-            supervision = version;
+            supervision = inputs;
             let fresh = newer.is_some();
             if let Some((v, m)) = newer {
                 if seen != 0 {
@@ -359,12 +372,18 @@ impl Publisher {
 
     /// The alarm, the active alarm groups and the health, when they changed.
     fn publish_alarms(&mut self) {
-        let (alarm, bits) = (self.writer.alarm(), self.writer.extra_status());
-        if self.shown == Some((alarm, bits)) {
+        let raised_and_cleared = self.events.changes(self.writer.active_alarm_mask(), &self.nodes.device);
+        if !raised_and_cleared.is_empty() {
+            let device = &self.nodes.device;
+            self.subscriptions.notify_events(raised_and_cleared.iter().map(|e| (e as &dyn Event, device)));
+        }
+        let (alarm, bits, rereferencing) =
+            (self.writer.alarm(), self.writer.extra_status(), self.writer.rereferencing());
+        if self.shown == Some((alarm, bits, rereferencing)) {
             return;
         }
-        self.shown = Some((alarm, bits));
-        let health = device_health(alarm, bits);
+        self.shown = Some((alarm, bits, rereferencing));
+        let health = device_health(alarm, bits, rereferencing);
         let groups: Vec<String> = crate::plc::map::register_map()
             .status_bits
             .iter()
@@ -429,6 +448,7 @@ impl Publisher {
         if fresh {
             let us = monotonic_ns().saturating_sub(m.t_capture_ns) / 1000;
             self.stats.publish_us.saturating_record(us.max(E2E_LOWEST_US));
+            self.live.opcua_publish.record(us);
             self.stats.published += 1;
         }
     }
