@@ -200,70 +200,126 @@ pub fn board_pose(
 }
 
 /// Draws a printed chessboard (black and white squares, one square of white
-/// paper around them) through a camera model, lens distortion included,
-/// with 4 samples per pixel. For tests and rendered commissioning scenes.
+/// paper around them) through a camera model, lens distortion included.
+/// A pixel an edge crosses is the mean of 8 x 8 samples over its area (a
+/// coarser grid shifts the corners `find_corners` finds by a few tenths of a
+/// pixel, which tilts the board's pose by about 0.1°). For tests and
+/// rendered commissioning scenes.
 pub struct BoardRenderer {
     cam: CameraModel,
-    /// Unit-depth rays of the 2x2 sub-samples of every pixel.
-    rays: Vec<[f32; 2]>,
+    /// Unit-depth rays through the pixel corners: (width + 1) x (height + 1),
+    /// corner (u, v) at the image position (u − ½, v − ½).
+    corner_rays: Vec<[f64; 2]>,
 }
 
 pub const BOARD_BLACK: f64 = 25.0;
 pub const BOARD_WHITE: f64 = 225.0;
+/// Samples per side of a pixel that an edge of the board crosses.
+const EDGE_SAMPLES: usize = 8;
+
+/// Where rays meet a board at one pose.
+struct BoardAt {
+    n: Vector3<f64>,
+    nt: f64,
+    rt: Rotation3<f64>,
+    t: Vector3<f64>,
+    s: f64,
+    paper: [f64; 4],
+    squares: [f64; 4],
+}
+
+impl BoardAt {
+    fn new(board: &Board, r: &Rotation3<f64>, t: &Vector3<f64>) -> Self {
+        let n = r * Vector3::z();
+        let s = board.square_m;
+        BoardAt {
+            n,
+            nt: n.dot(t),
+            rt: r.transpose(),
+            t: *t,
+            s,
+            // paper: one square of white around the squares; squares: index floor(x/s)+1 in 0..=cols
+            paper: [-2.0 * s, (board.cols as f64 + 1.0) * s, -2.0 * s, (board.rows as f64 + 1.0) * s],
+            squares: [-s, board.cols as f64 * s, -s, board.rows as f64 * s],
+        }
+    }
+
+    /// The paper's gray value where the unit-depth ray (x, y, 1) meets it; None off the paper.
+    fn shade(&self, x: f64, y: f64) -> Option<f64> {
+        let d = Vector3::new(x, y, 1.0);
+        let den = self.n.dot(&d);
+        if den.abs() < 1e-12 {
+            return None;
+        }
+        let depth = self.nt / den;
+        if depth <= 0.0 {
+            return None;
+        }
+        let p = self.rt * (d * depth - self.t);
+        let [x0, x1, y0, y1] = self.paper;
+        if p.x < x0 || p.x > x1 || p.y < y0 || p.y > y1 {
+            return None;
+        }
+        let [sx0, sx1, sy0, sy1] = self.squares;
+        let inside = p.x >= sx0 && p.x < sx1 && p.y >= sy0 && p.y < sy1;
+        let black = inside && (((p.x / self.s).floor() as i64 + (p.y / self.s).floor() as i64) & 1 == 0);
+        Some(if black { BOARD_BLACK } else { BOARD_WHITE })
+    }
+}
 
 impl BoardRenderer {
     pub fn new(cam: &CameraModel) -> Self {
         let (w, h) = (cam.width as usize, cam.height as usize);
-        let mut rays = Vec::with_capacity(w * h * 4);
-        for v in 0..h {
-            for u in 0..w {
-                for (du, dv) in [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)] {
-                    let r = cam.ray_of_distorted_pixel(u as f64 + du, v as f64 + dv);
-                    rays.push([r.x as f32, r.y as f32]);
-                }
+        let mut corner_rays = Vec::with_capacity((w + 1) * (h + 1));
+        for v in 0..=h {
+            for u in 0..=w {
+                let r = cam.ray_of_distorted_pixel(u as f64 - 0.5, v as f64 - 0.5);
+                corner_rays.push([r.x, r.y]);
             }
         }
-        BoardRenderer { cam: *cam, rays }
+        BoardRenderer { cam: *cam, corner_rays }
     }
 
     /// Draw `board` at pose (board frame → camera) `r`, `t` over `out`
     /// (pixels the paper does not cover keep their value; edges blend).
     pub fn draw(&self, board: &Board, r: &Rotation3<f64>, t: &Vector3<f64>, out: &mut [u8]) {
-        let n = r * Vector3::z();
-        let nt = n.dot(t);
-        let rt = r.transpose();
-        let s = board.square_m;
-        let (x0, x1) = (-2.0 * s, (board.cols as f64 + 1.0) * s);
-        let (y0, y1) = (-2.0 * s, (board.rows as f64 + 1.0) * s);
-        // squares: index floor(x/s)+1 in 0..=cols, floor(y/s)+1 in 0..=rows
-        let (sx0, sx1) = (-s, board.cols as f64 * s);
-        let (sy0, sy1) = (-s, board.rows as f64 * s);
-        let npx = (self.cam.width * self.cam.height) as usize;
-        for (px, o) in out.iter_mut().enumerate().take(npx) {
-            let mut sum = 0.0;
-            let mut hits = 0;
-            for ray in &self.rays[px * 4..px * 4 + 4] {
-                let d = Vector3::new(ray[0] as f64, ray[1] as f64, 1.0);
-                let den = n.dot(&d);
-                if den.abs() < 1e-12 {
+        let at = BoardAt::new(board, r, t);
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        // The paper's value at every pixel corner: a pixel whose four corners
+        // agree is uniform (the squares are many pixels wide).
+        let corner: Vec<Option<f64>> = self.corner_rays.iter().map(|&[x, y]| at.shade(x, y)).collect();
+        let n2 = (EDGE_SAMPLES * EDGE_SAMPLES) as f64;
+        for v in 0..h {
+            for u in 0..w {
+                let k = [v * (w + 1) + u, v * (w + 1) + u + 1, (v + 1) * (w + 1) + u, (v + 1) * (w + 1) + u + 1];
+                let o = &mut out[v * w + u];
+                let c0 = corner[k[0]];
+                if k[1..].iter().all(|&i| corner[i] == c0) {
+                    if let Some(val) = c0 {
+                        *o = val.round() as u8;
+                    }
                     continue;
                 }
-                let depth = nt / den;
-                if depth <= 0.0 {
-                    continue;
+                // an edge crosses the pixel: sample its area, rays interpolated between its corners
+                let [a, b, c, d] = k.map(|i| self.corner_rays[i]);
+                let (mut sum, mut hits) = (0.0, 0usize);
+                for j in 0..EDGE_SAMPLES {
+                    let fy = (j as f64 + 0.5) / EDGE_SAMPLES as f64;
+                    for i in 0..EDGE_SAMPLES {
+                        let fx = (i as f64 + 0.5) / EDGE_SAMPLES as f64;
+                        let lerp = |q: usize| {
+                            (a[q] * (1.0 - fx) + b[q] * fx) * (1.0 - fy) + (c[q] * (1.0 - fx) + d[q] * fx) * fy
+                        };
+                        if let Some(val) = at.shade(lerp(0), lerp(1)) {
+                            sum += val;
+                            hits += 1;
+                        }
+                    }
                 }
-                let p = rt * (d * depth - t);
-                if p.x < x0 || p.x > x1 || p.y < y0 || p.y > y1 {
-                    continue;
+                if hits > 0 {
+                    let val = (sum + (n2 - hits as f64) * *o as f64) / n2;
+                    *o = val.round().clamp(0.0, 255.0) as u8;
                 }
-                hits += 1;
-                let inside = p.x >= sx0 && p.x < sx1 && p.y >= sy0 && p.y < sy1;
-                let black = inside && (((p.x / s).floor() as i64 + (p.y / s).floor() as i64) & 1 == 0);
-                sum += if black { BOARD_BLACK } else { BOARD_WHITE };
-            }
-            if hits > 0 {
-                let v = (sum + (4 - hits) as f64 * *o as f64) / 4.0;
-                *o = v.round().clamp(0.0, 255.0) as u8;
             }
         }
     }
@@ -321,7 +377,7 @@ mod tests {
         };
         let (e0, e1) = (err(false), err(true));
         let e = e0.min(e1);
-        // the renderer's 2x2 anti-aliasing limits how exact the drawn corners are
+        // cornerSubPix's own interpolation limits how exact the found corners are
         assert!(e < 0.5, "max corner error {e:.3} px");
         let mut ordered = found.clone();
         if e1 < e0 {
