@@ -137,6 +137,8 @@ enum Command {
         /// Replace a dataset already in --out (its images are removed first).
         #[arg(long)]
         force: bool,
+        #[command(flatten)]
+        board: tiltcam::app::eval::SynthBoardArgs,
     },
     /// Measure every image of a DATASET.md directory and report the errors.
     Eval {
@@ -157,6 +159,10 @@ enum Command {
         /// Also write one CSV row per image here: truth, measured, error, σ, valid, reason, inliers.
         #[arg(long, value_name = "FILE.csv")]
         per_image: Option<PathBuf>,
+        /// Measure against this keyframe file (`tiltcam reference`'s reference.tkf, as the appliance
+        /// loads `[reference] file`) instead of reference.yaml's plane pose; the truth stays the dataset's.
+        #[arg(long, value_name = "FILE.tkf")]
+        reference: Option<PathBuf>,
     },
     /// The accuracy table (method × set → RMS, max, valid, invalid, valid_but_wrong, time):
     /// renders the sets into a temporary directory, measures each with each method, writes markdown.
@@ -246,18 +252,27 @@ fn main() -> ExitCode {
             };
             tiltcam::app::ctl(&socket, r)
         }
-        Command::Synth { out, kind, count, seed, noise, reference_frames, texture_seed, force } => tiltcam::app::synth(
-            &out,
-            &kind,
-            count,
-            seed,
-            tiltcam::app::eval::SynthNoise { sigma: noise, reference_frames },
-            texture_seed,
-            force,
-        ),
-        Command::Eval { dataset, json, config, method, no_screening, per_image } => {
-            tiltcam::app::eval(&dataset, json, config.as_deref(), &method, !no_screening, per_image.as_deref())
+        Command::Synth { out, kind, count, seed, noise, reference_frames, texture_seed, force, board } => {
+            tiltcam::app::synth(
+                &out,
+                &kind,
+                count,
+                seed,
+                tiltcam::app::eval::SynthNoise { sigma: noise, reference_frames },
+                texture_seed,
+                force,
+                &board,
+            )
         }
+        Command::Eval { dataset, json, config, method, no_screening, per_image, reference } => tiltcam::app::eval(
+            &dataset,
+            json,
+            config.as_deref(),
+            &method,
+            !no_screening,
+            per_image.as_deref(),
+            reference.as_deref(),
+        ),
         Command::EvalTable { out, json, count, seed, sets, methods, config, keep } => {
             tiltcam::app::eval_table(tiltcam::app::EvalTableArgs {
                 out,

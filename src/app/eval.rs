@@ -2,9 +2,56 @@
 //! and `eval-table` measure and report is `telemetry::eval` and
 //! `telemetry::accuracy_table`.)
 
+use crate::camera::chessboard::BoardSize;
+use crate::dataset::board::BoardPlacement;
 use crate::dataset::{write_synthetic_dataset, SynthKind, SynthOptions};
 use anyhow::{anyhow, Result};
 use std::path::Path;
+
+fn offset2(s: &str) -> Result<[f64; 2], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("--board-offset '{s}': expected X,Y in millimetres on the platform (e.g. 40,-25)"))?;
+    match v[..] {
+        [x, y] if x.is_finite() && y.is_finite() => Ok([x, y]),
+        _ => Err(format!("--board-offset '{s}': expected two numbers X,Y in millimetres")),
+    }
+}
+
+/// `tiltcam synth`'s commissioning board: a photo of a chessboard lying on
+/// the level platform (board.png in the set), to teach the reference from
+/// with `tiltcam reference --board`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct SynthBoardArgs {
+    /// Also write board.png: the level platform with a chessboard of WxH
+    /// inner corners lying on it, its rows along the platform's x axis
+    /// (9x6 with 30-mm squares fits the default scene, whole in view).
+    #[arg(long, requires = "square", value_name = "WxH")]
+    pub board: Option<BoardSize>,
+    /// Side of one of the board's squares, millimetres.
+    #[arg(long, requires = "board", value_name = "MM")]
+    pub square: Option<f64>,
+    /// Lay the board askew: turned this many degrees about the platform's
+    /// normal (positive from +x towards +y).
+    #[arg(long, requires = "board", allow_hyphen_values = true, default_value_t = 0.0, value_name = "DEG")]
+    pub board_turn: f64,
+    /// Centre of the board's corner grid on the platform, X,Y millimetres from the platform's centre.
+    #[arg(long, requires = "board", value_parser = offset2, allow_hyphen_values = true, value_name = "X,Y")]
+    pub board_offset: Option<[f64; 2]>,
+}
+
+impl SynthBoardArgs {
+    pub fn placement(&self) -> Option<BoardPlacement> {
+        Some(BoardPlacement {
+            size: self.board?,
+            square_mm: self.square?,
+            turn_deg: self.board_turn,
+            offset_mm: self.board_offset.unwrap_or([0.0; 2]),
+        })
+    }
+}
 
 /// `tiltcam synth`'s sensor noise: σ of the frames (gray levels), and how
 /// many such frames the reference image is the mean of.
@@ -14,6 +61,7 @@ pub struct SynthNoise {
     pub reference_frames: u32,
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn synth(
     out: &Path,
     kind: &str,
@@ -22,6 +70,7 @@ pub fn synth(
     noise: SynthNoise,
     texture_seed: Option<u64>,
     overwrite: bool,
+    board: &SynthBoardArgs,
 ) -> Result<()> {
     let kind: SynthKind = kind.parse().map_err(|e: String| anyhow!("--kind: {e}"))?;
     anyhow::ensure!(
@@ -35,6 +84,7 @@ pub fn synth(
         noise_sigma: noise.sigma,
         reference_frames: noise.reference_frames,
         overwrite,
+        board: board.placement(),
         ..SynthOptions::default()
     };
     if let Some(t) = texture_seed {

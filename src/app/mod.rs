@@ -215,6 +215,7 @@ pub fn ctl(socket: &Path, request: control::ControlRequest) -> Result<ExitCode> 
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn synth(
     out: &Path,
     kind: &str,
@@ -223,8 +224,9 @@ pub fn synth(
     noise: eval::SynthNoise,
     texture_seed: Option<u64>,
     force: bool,
+    board: &eval::SynthBoardArgs,
 ) -> Result<ExitCode> {
-    eval::synth(out, kind, count, seed, noise, texture_seed, force)?;
+    eval::synth(out, kind, count, seed, noise, texture_seed, force, board)?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -242,10 +244,11 @@ pub fn eval(
     method: &str,
     screening: bool,
     per_image: Option<&Path>,
+    reference: Option<&Path>,
 ) -> Result<ExitCode> {
     let method: Method = method.parse().map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
     let vision = eval_vision(config)?;
-    let report = crate::telemetry::eval::evaluate(dataset, &vision, method, screening)?;
+    let report = crate::telemetry::eval::evaluate_against(dataset, &vision, method, screening, reference)?;
     if let Some(p) = per_image {
         crate::telemetry::per_image::write_csv(p, &report.per_image)?;
     }

@@ -11,8 +11,10 @@
 //! [`Dataset::open`] validates all of it up front (every file named in an
 //! error, with its line and field), then iterates the images; PNGs load
 //! into a caller's buffer as 8-bit gray. [`write_synthetic_dataset`] renders
-//! a new one.
+//! a new one (and, when asked, the photo of a chessboard on its level
+//! platform to teach the reference from: [`board`]).
 
+pub mod board;
 pub mod hard;
 pub mod reference;
 pub mod synth;

@@ -11,7 +11,9 @@
 //!   covered lens, black, saturated, another scene, no platform, 60 % of the
 //!   platform hidden. The cases are documented in [`super::hard`].
 //!
-//! Images are what the camera delivers: distorted, 8-bit gray PNG.
+//! Images are what the camera delivers: distorted, 8-bit gray PNG. With
+//! [`SynthOptions::board`], the set also holds the board photo that
+//! `tiltcam reference --board` teaches from ([`super::board`]).
 
 use std::fmt;
 use std::io::{IsTerminal, Write};
@@ -23,6 +25,7 @@ use anyhow::{bail, Context};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
+use super::board::{render_board_image, BoardPlacement, BOARD_FILE};
 use super::hard::{plan_hard, plan_refuse, SceneChoice, HARD_CASES, REFUSE_CASES};
 use super::reference::{write_reference_yaml, Reference};
 use super::truth::{write_truth_csv, TruthRow};
@@ -122,6 +125,10 @@ pub struct SynthOptions {
     /// Write into a directory that already holds a dataset (its old
     /// images/*.png are removed first).
     pub overwrite: bool,
+    /// Also photograph a chessboard lying on the level platform
+    /// ([`BOARD_FILE`], one exposure at `noise_sigma`), to teach the
+    /// reference from as commissioning does.
+    pub board: Option<BoardPlacement>,
 }
 
 impl Default for SynthOptions {
@@ -136,6 +143,7 @@ impl Default for SynthOptions {
             max_tilt_deg: 10.0,
             progress: true,
             overwrite: false,
+            board: None,
         }
     }
 }
@@ -154,6 +162,8 @@ pub struct Summary {
     pub render_ms: f64,
     /// Share of the image the level platform covers.
     pub platform_fraction: f64,
+    /// With a board photo: the `tiltcam reference` command that teaches from it.
+    pub board_command: Option<String>,
 }
 
 impl fmt::Display for Summary {
@@ -172,7 +182,15 @@ impl fmt::Display for Summary {
             self.seconds,
             self.render_ms,
             self.platform_fraction * 100.0
-        )
+        )?;
+        if let Some(c) = &self.board_command {
+            write!(
+                f,
+                "\nboard photo {}; teach the reference from it with\n  {c}",
+                self.dir.join(BOARD_FILE).display()
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -248,6 +266,11 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
                     .with_context(|| format!("cannot remove the old {}", e.path().display()))?;
             }
         }
+        // an old board photo would pass for this set's
+        let board = out.join(BOARD_FILE);
+        if board.exists() {
+            std::fs::remove_file(&board).with_context(|| format!("cannot remove the old {}", board.display()))?;
+        }
     }
 
     // plan the images: (file, class, tilt, gain, offset, sigma)
@@ -292,6 +315,9 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
     let renderer = Renderer::try_new(cam, &opts.scene).map_err(anyhow::Error::msg)?;
     let (w, h) = (cam.width, cam.height);
     let mut buf = vec![0u8; w as usize * h as usize];
+    if let Some(b) = &opts.board {
+        b.check(&renderer)?;
+    }
 
     write_camera_yaml(&out.join(CAMERA_FILE), cam)?;
     let reference = Reference {
@@ -304,6 +330,10 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
     renderer.render_reference(opts.noise_sigma, opts.seed, opts.reference_frames, &mut buf);
     write_png_gray(&out.join(&reference.image), w, h, &buf)?;
     write_reference_yaml(&out.join(REFERENCE_FILE), &reference)?;
+    if let Some(b) = &opts.board {
+        render_board_image(&renderer, b, opts.noise_sigma, opts.seed, &mut buf);
+        write_png_gray(&out.join(BOARD_FILE), w, h, &buf)?;
+    }
 
     let total = match kind {
         SynthKind::Hard | SynthKind::Refuse => count * kind.groups(),
@@ -358,6 +388,7 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
         seconds: t_start.elapsed().as_secs_f64(),
         render_ms: render_s * 1e3 / rows.len().max(1) as f64,
         platform_fraction: renderer.platform_fraction(&Tilt::default()),
+        board_command: opts.board.map(|b| b.reference_command(out, &opts.scene)),
     })
 }
 

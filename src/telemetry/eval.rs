@@ -6,6 +6,7 @@
 
 use super::datasheet::Datasheet;
 use super::eval_bound::{BoundMeter, EvalBound};
+use super::eval_reference::eval_reference;
 use super::per_image::PerImage;
 use super::{Axes, ErrorStats};
 use crate::camera::CameraModel;
@@ -13,7 +14,6 @@ use crate::dataset::{Dataset, Expect, PngLoader};
 use crate::geometry::tilt::tilted_pose;
 use crate::measure::baseline::{baseline_tilt, unscreened, Method};
 use crate::measure::chain::{Chain, VisionConfig};
-use crate::measure::reference::dataset_reference;
 use crate::messages::{Correspondence, InvalidReason};
 use crate::reference::PlanePose;
 use anyhow::Result;
@@ -72,6 +72,9 @@ pub struct TimeMs {
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
     pub dataset: String,
+    /// What the images were measured against: the dataset's reference.yaml,
+    /// or the keyframe file given to `--reference`.
+    pub reference: String,
     pub method: Method,
     /// false with --no-screening.
     pub screening: bool,
@@ -149,12 +152,26 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
+/// [`evaluate_against`] the dataset's own reference.
 pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bool) -> Result<EvalReport> {
+    evaluate_against(dir, vision, method, screening, None)
+}
+
+/// Measure the dataset in `dir` against its reference.yaml, or against the
+/// keyframe file `reference` (taught elsewhere, `eval_reference`).
+pub fn evaluate_against(
+    dir: &Path,
+    vision: &VisionConfig,
+    method: Method,
+    screening: bool,
+    reference: Option<&Path>,
+) -> Result<EvalReport> {
     // One thread, as in the appliance's stage threads: the CPU time of this
     // thread is then the whole cost of an image.
     crate::rt::opencv::single_threaded()?;
     let ds = Dataset::open(dir)?;
-    let reference = Arc::new(dataset_reference(&ds, vision)?);
+    let (reference, reference_name) = eval_reference(&ds, vision, reference)?;
+    let reference = Arc::new(reference);
     let plane = reference.plane;
     let mut bound = BoundMeter::new(&reference, &ds.camera, &vision.refine)
         .map_err(|e| eprintln!("tiltcam eval: no texture bound: {e:#}"))
@@ -304,6 +321,7 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
     };
     Ok(EvalReport {
         dataset: dir.display().to_string(),
+        reference: reference_name,
         method,
         screening,
         images: ds.len(),
@@ -333,6 +351,7 @@ pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bo
 impl EvalReport {
     pub fn print_table(&self) {
         println!("dataset           {}", self.dataset);
+        println!("reference         {}", self.reference);
         println!("method            {:?}{}", self.method, if self.screening { "" } else { " (no screening)" });
         println!(
             "images            {}  valid {}  invalid {} {:?}",
