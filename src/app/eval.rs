@@ -1,4 +1,5 @@
-//! `tiltcam synth`: render a DATASET.md directory. (What `tiltcam eval`
+//! `tiltcam synth`: render a DATASET.md directory, and with `--board` the
+//! photo of a chessboard on its level platform. (What `tiltcam eval`
 //! and `eval-table` measure and report is `telemetry::eval` and
 //! `telemetry::accuracy_table`.)
 

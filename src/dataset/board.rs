@@ -146,7 +146,8 @@ impl BoardPlacement {
     /// The `tiltcam reference` command that teaches from this board, for
     /// the set in `dir` (the dataset's averaged level image, the board photo).
     pub fn reference_command(&self, dir: &Path, scene: &SceneConfig) -> String {
-        let list = |v: &[f64]| v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().join(",");
+        // to the micrometre: the extent less the offset prints without float noise
+        let list = |v: &[f64]| v.iter().map(|x| format!("{}", (x * 1e6).round() / 1e6)).collect::<Vec<_>>().join(",");
         let d = dir.display();
         let pivot = self.pivot_from_board(scene);
         format!(
