@@ -239,7 +239,7 @@ fn a_forced_keyframe_comes_with_the_next_frame() {
     assert_eq!(keys[0], 1);
     let f = forced_after.get();
     // Frames captured while the first keyframe was still being measured have
-    // no tracks yet (invalid, and no extra keyframe for them); all later ones are valid.
+    // no tracks yet (invalid, and no extra keyframe for them).
     let first_valid = ms.iter().find(|m| m.is_valid()).map(|m| m.seq).expect("valid measurements");
     assert!(first_valid <= 10, "first valid measurement only at frame {first_valid}");
     // Before the command only start-up keyframes (a first keyframe dropped as
@@ -248,8 +248,17 @@ fn a_forced_keyframe_comes_with_the_next_frame() {
     assert!(before.iter().all(|&k| k <= first_valid), "keyframes after start-up before the command: {keys:?}");
     assert_eq!(after.len(), 1, "one keyframe after the command at frame {f}: {keys:?}");
     assert!(f > 1 && after[0] <= f + 3, "forced after frame {f}, keyframe at {}", after[0]);
-    let late_invalid: Vec<u64> = ms.iter().filter(|m| m.seq > first_valid && !m.is_valid()).map(|m| m.seq).collect();
-    assert!(late_invalid.is_empty(), "invalid after the first valid one: {late_invalid:?}");
+    // On a loaded host frames captured after the first keyframe can still
+    // reach the track stage before its pose does (seq 2 after keyframe 1):
+    // once one frame is tracked, every later one is valid.
+    let first_tracked = ms
+        .iter()
+        .find(|m| m.kind == FRAME_KIND_TRACKED && m.is_valid())
+        .map(|m| m.seq)
+        .expect("valid tracked measurements");
+    assert!(first_tracked <= 10, "first valid tracked measurement only at frame {first_tracked}");
+    let late_invalid: Vec<u64> = ms.iter().filter(|m| m.seq > first_tracked && !m.is_valid()).map(|m| m.seq).collect();
+    assert!(late_invalid.is_empty(), "invalid after the first tracked one: {late_invalid:?}");
 }
 
 /// Render the demo profile at 30 fps and measure it with the tracking chain.
