@@ -65,7 +65,7 @@ pub fn bound_of(
     noise: Noise,
 ) -> Result<TextureBound> {
     let speckle = if kf.sensor_image.len() == kf.image.len() { rendered_texture(kf, cam) } else { None };
-    texture_bound(kf, cam, refine, noise, speckle.as_deref())
+    Ok(texture_bound(kf, cam, refine, noise, speckle.as_deref())?)
 }
 
 /// What `tiltcam reference` prints of the bound, and what to do about it.

@@ -4,7 +4,6 @@
 //! model (lens distortion included) for tests and the synthetic cell.
 
 use crate::camera::CameraModel;
-use anyhow::{bail, Context, Result};
 use nalgebra::{Rotation3, Vector3};
 use opencv::calib3d;
 use opencv::core::{self, Mat, Point2f, Point3f, Size, TermCriteria, Vector};
@@ -95,6 +94,31 @@ pub struct GrayImage {
     pub pixels: Vec<u8>,
 }
 
+/// Why a board photo could not be read, or a board not found or posed.
+#[derive(Debug, thiserror::Error)]
+pub enum BoardError {
+    #[error("{}: file not found", path.display())]
+    NotFound { path: std::path::PathBuf },
+    #[error("{}: cannot read", path.display())]
+    Unreadable {
+        path: std::path::PathBuf,
+        #[source]
+        source: opencv::Error,
+    },
+    #[error("{}: not an image OpenCV can decode", path.display())]
+    NotAnImage { path: std::path::PathBuf },
+    #[error("solvePnP found no pose for the board")]
+    NoPose,
+    #[error("a board corner is behind the camera")]
+    CornerBehind,
+    #[error(transparent)]
+    OpenCv(#[from] opencv::Error),
+    #[error(transparent)]
+    Pool(#[from] crate::rt::opencv::PoolError),
+}
+
+type Result<T, E = BoardError> = std::result::Result<T, E>;
+
 impl GrayImage {
     pub fn mat(&self) -> Result<opencv::boxed_ref::BoxedRef<'_, Mat>> {
         Ok(Mat::new_rows_cols_with_data::<u8>(self.height as i32, self.width as i32, &self.pixels)?)
@@ -107,12 +131,12 @@ impl GrayImage {
 pub fn read_gray(path: &Path) -> Result<GrayImage> {
     crate::rt::opencv::single_threaded()?;
     if !path.exists() {
-        bail!("{}: file not found", path.display());
+        return Err(BoardError::NotFound { path: path.to_path_buf() });
     }
     let bgr = opencv::imgcodecs::imread(path.as_os_str(), opencv::imgcodecs::IMREAD_COLOR)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
+        .map_err(|source| BoardError::Unreadable { path: path.to_path_buf(), source })?;
     if bgr.empty() {
-        bail!("{}: not an image OpenCV can decode", path.display());
+        return Err(BoardError::NotAnImage { path: path.to_path_buf() });
     }
     let mut gray = Mat::default();
     imgproc::cvt_color_def(&bgr, &mut gray, imgproc::COLOR_BGR2GRAY)?;
@@ -183,7 +207,7 @@ pub fn board_pose(
     let d = Mat::from_slice(&cam.dist)?;
     let (mut rvec, mut tvec) = (Mat::default(), Mat::default());
     if !calib3d::solve_pnp(&obj, &img, &k, &d, &mut rvec, &mut tvec, false, calib3d::SOLVEPNP_ITERATIVE)? {
-        bail!("solvePnP found no pose for the board");
+        return Err(BoardError::NoPose);
     }
     let r: Vec<f64> = (0..3).map(|i| rvec.at::<f64>(i).copied()).collect::<Result<_, _>>()?;
     let t: Vec<f64> = (0..3).map(|i| tvec.at::<f64>(i).copied()).collect::<Result<_, _>>()?;
@@ -193,7 +217,7 @@ pub fn board_pose(
     for (k, c) in corners.iter().enumerate() {
         let p = board.object_point(k);
         let x = rot * Vector3::new(p[0], p[1], p[2]) + tr;
-        let px = cam.project_distorted(&x).context("a board corner is behind the camera")?;
+        let px = cam.project_distorted(&x).ok_or(BoardError::CornerBehind)?;
         se += (px.x - c[0] as f64).powi(2) + (px.y - c[1] as f64).powi(2);
     }
     Ok((rot, tr, (se / corners.len() as f64).sqrt()))

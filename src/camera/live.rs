@@ -9,8 +9,8 @@
 //! `tiltcam calibrate --live` feeds it from the V4L2 camera.
 
 use super::calibration::{Coverage, View};
+use super::chessboard::BoardError;
 use super::chessboard::{find_corners, BoardSize, GrayImage};
-use anyhow::Result;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LiveConfig {
@@ -193,7 +193,7 @@ impl LiveSession {
     }
 
     /// Detect the board in one frame (`width*height` gray bytes) and decide.
-    pub fn feed(&mut self, gray: &[u8]) -> Result<Step> {
+    pub fn feed(&mut self, gray: &[u8]) -> Result<Step, BoardError> {
         self.frames += 1;
         let img = GrayImage {
             width: self.width,

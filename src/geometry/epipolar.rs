@@ -7,11 +7,19 @@
 //! wins; it stays here to measure by how much.
 
 use crate::camera::Intrinsics;
-use anyhow::Result;
 use nalgebra::{Matrix3, Rotation3};
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Vector};
 use opencv::prelude::*;
+
+/// OpenCV failed inside the essential-matrix fit, or would not run on this thread only.
+#[derive(Debug, thiserror::Error)]
+pub enum EpipolarError {
+    #[error(transparent)]
+    Pool(#[from] crate::rt::opencv::PoolError),
+    #[error(transparent)]
+    OpenCv(#[from] opencv::Error),
+}
 
 /// Rotation `R_c` taking reference-camera coordinates to frame-camera
 /// coordinates (`X_t = R_c X_ref + t_c`) from pixel pairs of the undistorted
@@ -21,7 +29,7 @@ pub fn relative_rotation(
     frame_px: &[[f32; 2]],
     k: &Intrinsics,
     threshold_px: f64,
-) -> Result<Option<(Rotation3<f64>, usize)>> {
+) -> Result<Option<(Rotation3<f64>, usize)>, EpipolarError> {
     crate::rt::opencv::single_threaded()?;
     if reference_px.len() < 5 || reference_px.len() != frame_px.len() {
         return Ok(None);

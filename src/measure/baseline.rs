@@ -5,9 +5,9 @@
 use crate::camera::CameraModel;
 use crate::geometry::{epipolar, ransac_planar_pose, tilt_between, RansacParams};
 use crate::measure::chain::VisionConfig;
+use crate::measure::error::Result;
 use crate::messages::Correspondence;
 use crate::reference::PlanePose;
-use anyhow::Result;
 use serde::Serialize;
 
 /// How the pose is computed from the screened matches.

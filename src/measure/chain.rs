@@ -26,10 +26,10 @@ use super::refine::{KeyframeRefinement, KeyframeRefiner, RefineConfig, RefineSta
 use super::track::{tracked_pose_config, Follower, TrackStats, TrackingConfig};
 use super::undistort::Undistorter;
 use crate::camera::CameraModel;
+use crate::measure::error::Result;
 use crate::messages::Correspondence;
 use crate::messages::{Keypoint, MAX_CORRESPONDENCES, MAX_FEATURES};
 use crate::reference::ReferenceKeyframe;
-use anyhow::Result;
 use serde::Deserialize;
 use std::sync::Arc;
 

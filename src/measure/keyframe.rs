@@ -25,11 +25,11 @@ use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
 use super::refine::{platform_coverage, KeyframeRefinement, RefineVerdict};
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
+use crate::measure::error::Result;
 use crate::messages::Correspondence;
 use crate::messages::InvalidReason;
 use crate::messages::{MAX_CORRESPONDENCES, MAX_FEATURES};
 use crate::reference::{PlanePose, ReferenceKeyframe};
-use anyhow::Result;
 
 /// The ORB settings keyframes are extracted with (a seed needs fewer
 /// features when the refinement does the accuracy).

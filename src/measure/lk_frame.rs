@@ -4,7 +4,7 @@
 //! `calcOpticalFlowPyrLK` as one-level pyramids. The track stage's backward
 //! pass and the keyframe refiner's template use them.
 
-use anyhow::{ensure, Result};
+use crate::measure::error::{MeasureError, Result};
 use opencv::core::{self, Mat, Point2f, Vector};
 use opencv::prelude::*;
 
@@ -30,10 +30,9 @@ pub(crate) struct FullRes {
 /// `bordered` buffer) as one mutable slice, and its row step: pixel (x, y)
 /// is element y·step + x.
 pub(crate) fn view_rows_mut(m: &mut Mat, w: usize, h: usize) -> Result<(&mut [u8], usize)> {
-    ensure!(
-        m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0,
-        "a {w}x{h} 8-bit view expected"
-    );
+    if !(m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0) {
+        return Err(MeasureError::NotAView { width: w, height: h });
+    }
     let step = m.step1(0)?;
     // SAFETY: a view into a live buffer whose rows 0..h span (h-1)*step + w bytes from its first element.
     let rows = unsafe { std::slice::from_raw_parts_mut(m.data_mut(), (h - 1) * step + w) };
@@ -42,10 +41,9 @@ pub(crate) fn view_rows_mut(m: &mut Mat, w: usize, h: usize) -> Result<(&mut [u8
 
 /// `view_rows_mut`, read only.
 pub(crate) fn view_rows(m: &Mat, w: usize, h: usize) -> Result<(&[u8], usize)> {
-    ensure!(
-        m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0,
-        "a {w}x{h} 8-bit view expected"
-    );
+    if !(m.typ() == core::CV_8UC1 && m.cols() as usize >= w && m.rows() as usize >= h && h > 0) {
+        return Err(MeasureError::NotAView { width: w, height: h });
+    }
     let step = m.step1(0)?;
     // SAFETY: as view_rows_mut.
     let rows = unsafe { std::slice::from_raw_parts(m.data(), (h - 1) * step + w) };
@@ -91,15 +89,18 @@ impl FullRes {
 /// they are (the zero border).
 pub(crate) fn scharr_windows(img: &Mat, deriv: &mut Mat, pts: &[Point2f], win: i32) -> Result<()> {
     let (w, h) = (img.cols(), img.rows());
-    ensure!(
-        w >= 2
-            && h >= 2
-            && deriv.cols() == w
-            && deriv.rows() == h
-            && deriv.typ() == core::CV_16SC2
-            && img.typ() == core::CV_8UC1,
-        "scharr_windows: image and derivative buffers do not match"
-    );
+    let matching = w >= 2
+        && h >= 2
+        && deriv.cols() == w
+        && deriv.rows() == h
+        && deriv.typ() == core::CV_16SC2
+        && img.typ() == core::CV_8UC1;
+    if !matching {
+        return Err(MeasureError::Misuse {
+            part: "scharr_windows",
+            problem: "image and derivative buffers do not match",
+        });
+    }
     let (s, ds) = (img.step1(0)?, deriv.step1(0)?);
     // SAFETY: both are views into live buffers whose rows 0..h span
     // (h-1)*step + width elements from the view's first element.

@@ -9,6 +9,7 @@ pub mod bound;
 pub mod chain;
 pub mod classify;
 pub mod direct;
+pub mod error;
 pub mod filter;
 pub mod keyframe;
 pub mod lk;
@@ -25,3 +26,5 @@ pub mod teach;
 pub mod texture_bound;
 pub mod track;
 pub mod undistort;
+
+pub use error::MeasureError;

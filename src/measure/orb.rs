@@ -2,8 +2,8 @@
 //! changes scale), spread over a grid so every part of the platform votes, then
 //! rBRIEF descriptors for the kept ones (OpenCV).
 
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::messages::Keypoint;
-use anyhow::{Context, Result};
 use opencv::core::{self, KeyPoint, Mat, Ptr, Vector};
 use opencv::features2d::{ORB_ScoreType, ORB};
 use opencv::prelude::*;
@@ -151,10 +151,9 @@ fn check_keypoint_layout() -> Result<()> {
             class_id,
         })
         .collect();
-    anyhow::ensure!(
+    ensure!(
         got == want.as_slice() && std::mem::size_of::<RawKeyPoint>() == 28,
-        "this OpenCV build lays out std::vector<cv::KeyPoint> differently from what the ORB stage reads in place (got {got:?}); \
-         it was written for OpenCV 4 with libstdc++ (Debian's libopencv-dev)"
+        MeasureError::KeypointLayout { got: format!("{got:?}") }
     );
     Ok(())
 }
@@ -174,7 +173,7 @@ impl OrbExtractor {
             31,
             cfg.fast_threshold,
         )
-        .context("creating the ORB detector")?;
+        .map_err(MeasureError::opencv_while("creating the ORB detector"))?;
         let n = cfg.max_features * cfg.oversample.max(1) + 64;
         Ok(OrbExtractor {
             orb,

@@ -5,11 +5,11 @@
 use crate::camera::{CameraModel, Intrinsics};
 use crate::dataset::{Dataset, PngLoader};
 use crate::measure::chain::VisionConfig;
+use crate::measure::error::{MeasureError, Result};
 use crate::measure::orb::{OrbConfig, OrbExtractor};
 use crate::measure::undistort::Undistorter;
 use crate::messages::{Keypoint, MAX_FEATURES};
 use crate::reference::{PlanePose, ReferenceKeyframe, MIN_REFERENCE_FEATURES};
-use anyhow::{bail, Context, Result};
 
 /// Commissioning on the synthetic cell: the level platform rendered under
 /// nominal light without noise, and its reference keyframe.
@@ -113,11 +113,7 @@ fn extract(
         r.descriptors.push(desc[i]);
     }
     if r.len() < MIN_REFERENCE_FEATURES {
-        bail!(
-            "the reference image has only {} features on the platform (need {MIN_REFERENCE_FEATURES}): \
-                 check the platform extent in reference.yaml, the lighting and the focus",
-            r.len()
-        );
+        return Err(MeasureError::TooFewReferenceFeatures { found: r.len(), need: MIN_REFERENCE_FEATURES });
     }
     Ok(r)
 }
@@ -129,5 +125,5 @@ pub fn dataset_reference(ds: &Dataset, vision: &VisionConfig) -> Result<Referenc
     PngLoader::new().load_gray(&ds.reference_image_path(), &mut img)?;
     let plane = PlanePose::from_rvec_tvec(r.plane_rvec, r.plane_tvec, r.pivot, r.platform_extent);
     build_reference(&ds.camera, &img, plane, &vision.orb)
-        .with_context(|| format!("{}: the reference image", ds.reference_image_path().display()))
+        .map_err(|e| MeasureError::DatasetReference { path: ds.reference_image_path(), source: Box::new(e) })
 }

@@ -7,9 +7,9 @@ use super::orb::OrbConfig;
 use super::reference::build_reference;
 use crate::camera::chessboard::{find_corners, Board, BoardSize, GrayImage};
 use crate::camera::CameraModel;
+use crate::measure::error::{MeasureError, Result};
 use crate::reference::teach::{drop_board_features, plane_from_board, plane_pose};
 use crate::reference::{PlanePose, ReferenceKeyframe, MIN_REFERENCE_FEATURES};
-use anyhow::{anyhow, bail, Result};
 use std::path::Path;
 
 /// How the level platform's plane is known.
@@ -48,35 +48,31 @@ pub struct Taught {
 
 /// Build the reference keyframe of a level platform image, from a board or a given pose.
 pub fn teach(cam: &CameraModel, input: &TeachInput, orb: &OrbConfig) -> Result<Taught> {
-    let (image, named) = (input.image, input.image_path.display());
+    let image = input.image;
     // A covered lens, lights off or a wrong exposure: say so before anything else.
     let n = image.len().max(1) as f64;
     let mean = image.iter().map(|&v| v as f64).sum::<f64>() / n;
     let sd = (image.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
     if sd < 2.0 {
-        bail!("{named}: the image is blank (mean {mean:.0}, contrast σ {sd:.1} gray levels): lens cap, lights, exposure or the wrong camera?");
+        return Err(MeasureError::BlankImage { image: input.image_path.to_path_buf(), mean, sd });
     }
     let (plane, board) = match input.plane {
         PlaneFrom::Board { size, square_mm, image: board_image } => {
             if !(square_mm.is_finite() && square_mm > 0.0) {
-                bail!("--square {square_mm}: the side of a square in millimetres must be > 0");
+                return Err(MeasureError::BadSquare { square_mm });
             }
             let board = Board::new(size, square_mm / 1000.0);
             let (src, which) = board_image.unwrap_or((image, input.image_path));
             let g = GrayImage { width: cam.width, height: cam.height, pixels: src.to_vec() };
-            let corners = find_corners(&g, size, false)?.ok_or_else(|| {
-                anyhow!(
-                    "{}: no {size} board found — --board counts the INNER corners (10x7 squares = 9x6); the whole board must be in view, flat on the platform, sharp and evenly lit",
-                    which.display()
-                )
-            })?;
+            let corners = find_corners(&g, size, false)?
+                .ok_or_else(|| MeasureError::NoBoard { image: which.to_path_buf(), size })?;
             let bp = plane_from_board(cam, &board, &corners)?;
             let in_image = board_image.is_none();
             (plane_pose(&bp, input.pivot, input.extent), Some((board, bp, in_image)))
         }
         PlaneFrom::Pose { rvec, tvec } => {
             if tvec[2] <= 0.0 {
-                bail!("--plane-tvec: the platform must be in front of the camera (tz > 0), found tz = {}", tvec[2]);
+                return Err(MeasureError::PlaneBehind { tz: tvec[2] });
             }
             (PlanePose::from_rvec_tvec(rvec, tvec, input.pivot, input.extent), None)
         }
@@ -84,8 +80,8 @@ pub fn teach(cam: &CameraModel, input: &TeachInput, orb: &OrbConfig) -> Result<T
     let mut kf = build_reference(cam, image, plane, orb).map_err(|e| {
         // OrbExtractor::extract fails inside OpenCV (an empty descriptor Mat)
         // when the image has no corner at all: say what that means.
-        if format!("{e:#}").contains("Mat is not continuous") {
-            anyhow!("{named}: ORB found no corners at all — 0 features on the platform (need {MIN_REFERENCE_FEATURES}): the surface is too plain, dark or out of focus")
+        if chain_mentions(&e, "Mat is not continuous") {
+            MeasureError::NoCorners { image: input.image_path.to_path_buf(), need: MIN_REFERENCE_FEATURES }
         } else {
             e
         }
@@ -94,8 +90,17 @@ pub fn teach(cam: &CameraModel, input: &TeachInput, orb: &OrbConfig) -> Result<T
     if let Some((board, bp, true)) = &board {
         dropped = drop_board_features(&mut kf, board, bp);
         if kf.len() < MIN_REFERENCE_FEATURES {
-            bail!("{named}: without the board's own features only {} remain on the platform (need {MIN_REFERENCE_FEATURES}): the board hides the texture — photograph the platform again without the board and pass the board photo as --board-image", kf.len());
+            return Err(MeasureError::BoardHidesTexture {
+                image: input.image_path.to_path_buf(),
+                found: kf.len(),
+                need: MIN_REFERENCE_FEATURES,
+            });
         }
     }
     Ok(Taught { plane, keyframe: kf, board_features_dropped: dropped, board_rms_px: board.map(|(_, bp, _)| bp.rms_px) })
+}
+
+/// Whether `e` or one of its sources says `text`.
+fn chain_mentions(e: &(dyn std::error::Error + 'static), text: &str) -> bool {
+    std::iter::successors(Some(e), |e| e.source()).any(|e| e.to_string().contains(text))
 }

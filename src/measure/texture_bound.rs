@@ -13,8 +13,8 @@
 use super::bound::{Fisher, PixelSpace};
 use super::refine::{KeyframeRefiner, RefineConfig};
 use crate::camera::CameraModel;
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::reference::{ReferenceKeyframe, TextureBound};
-use anyhow::{ensure, Context, Result};
 use nalgebra::{Matrix2, Matrix6};
 
 /// The sensor noise a bound is computed for.
@@ -135,14 +135,17 @@ pub fn texture_bound(
     noise: Noise,
     speckle: Option<&[u8]>,
 ) -> Result<TextureBound> {
-    ensure!(noise.sigma > 0.0 && noise.sigma.is_finite(), "the sensor noise must be > 0 (found {})", noise.sigma);
+    ensure!(noise.sigma > 0.0 && noise.sigma.is_finite(), MeasureError::BadNoise { sigma: noise.sigma });
     let px = PlatformPixels::of(kf, cam);
-    ensure!(!px.is_empty(), "no pixel of the reference image lies on the platform: check platform_extent");
+    ensure!(!px.is_empty(), MeasureError::NoPlatformPixel { part: "texture bound" });
     let img = px.image(kf);
     let ref_var = noise.reference_var();
     let platform = px.information(kf, cam, img, ref_var, noise, |_| true);
     // The refined points' windows, where the point sits in this image.
-    let refiner = KeyframeRefiner::new(kf, cam, refine).context("the refined points for the texture bound")?;
+    let refiner = KeyframeRefiner::new(kf, cam, refine).map_err(|e| MeasureError::Building {
+        what: "the refined points for the texture bound",
+        source: Box::new(e),
+    })?;
     let (w, h) = (kf.width as i64, kf.height as i64);
     let mut in_window = vec![false; img.len()];
     let half = refine.window_px as i64 / 2;
@@ -161,10 +164,10 @@ pub fn texture_bound(
         }
     }
     let points = px.information(kf, cam, img, ref_var, noise, |i| in_window[i]);
-    let weak = || anyhow::anyhow!("the reference's texture does not determine the tilt: no texture on the platform");
+    let weak = || MeasureError::NoTexture;
     let speckle_deg = match speckle {
         Some(s) => {
-            ensure!(s.len() == img.len(), "the speckle image is {} bytes, the reference {}", s.len(), img.len());
+            MeasureError::check_len("texture bound", "the speckle image", s.len(), img.len())?;
             px.information(kf, cam, s, 0.0, noise, |_| true).tilt_sigma_deg()
         }
         None => None,

@@ -4,7 +4,7 @@
 //! this stage is a pinhole camera with `CameraModel::intrinsics()`.
 
 use crate::camera::CameraModel;
-use anyhow::{ensure, Context, Result};
+use crate::measure::error::{MeasureError, Result};
 use opencv::core::{self, Mat, Scalar, Size};
 use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
@@ -24,7 +24,7 @@ impl Undistorter {
         let (mut map1, mut map2) = (Mat::default(), Mat::default());
         let size = Size::new(cam.width as i32, cam.height as i32);
         calib3d::init_undistort_rectify_map(&k, &d, &core::no_array(), &k, size, core::CV_16SC2, &mut map1, &mut map2)
-            .context("building the undistortion lookup table")?;
+            .map_err(MeasureError::opencv_while("building the undistortion lookup table"))?;
         Ok(Undistorter { map1, map2, width: cam.width as i32, height: cam.height as i32 })
     }
 
@@ -32,9 +32,15 @@ impl Undistorter {
         (self.width * self.height) as usize
     }
 
+    /// A sensor frame of this camera's size, or the error that names both sizes.
+    fn check_frame(&self, src: &[u8]) -> Result<()> {
+        MeasureError::check_len("undistort", "the frame", src.len(), self.pixels())
+    }
+
     /// Rectify `src` into `dst` (both `width*height` gray bytes).
     pub fn apply(&self, src: &[u8], dst: &mut [u8]) -> Result<()> {
-        ensure!(src.len() == self.pixels() && dst.len() == self.pixels(), "undistort: frame size mismatch");
+        self.check_frame(src)?;
+        MeasureError::check_len("undistort", "the output", dst.len(), self.pixels())?;
         // SAFETY: dst is a live, exclusive buffer of width*height bytes for the whole call.
         unsafe { self.apply_raw(src, dst.as_mut_ptr()) }
     }
@@ -46,7 +52,7 @@ impl Undistorter {
     /// # Safety
     /// `dst` must point to `width*height` writable bytes not aliased elsewhere.
     pub unsafe fn apply_raw(&self, src: &[u8], dst: *mut u8) -> Result<()> {
-        ensure!(src.len() == self.pixels(), "undistort: frame has {} bytes, expected {}", src.len(), self.pixels());
+        self.check_frame(src)?;
         let src_mat = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, src)?;
         let mut dst_mat = Mat::new_rows_cols_with_data_unsafe(
             self.height,
@@ -75,7 +81,7 @@ impl Undistorter {
     /// # Safety
     /// As `apply_raw`.
     pub unsafe fn apply_box_raw(&self, src: &[u8], dst: *mut u8, b: [u32; 4]) -> Result<()> {
-        ensure!(src.len() == self.pixels(), "undistort: frame has {} bytes, expected {}", src.len(), self.pixels());
+        self.check_frame(src)?;
         let (w, h) = (self.width as usize, self.height as usize);
         let [x0, y0, x1, y1] =
             [b[0].min(w as u32), b[1].min(h as u32), b[2].min(w as u32), b[3].min(h as u32)].map(|v| v as usize);
@@ -152,11 +158,19 @@ const BORDER: u32 = u32::MAX >> FRAC_BITS;
 impl RegionRectifier {
     pub fn new(und: &Undistorter) -> Result<Self> {
         let n = und.pixels();
-        let xy: &[core::Vec2s] = und.map1.data_typed().context("undistort map1 (CV_16SC2)")?;
-        let frac: &[u16] = und.map2.data_typed().context("undistort map2 (CV_16UC1)")?;
-        ensure!(xy.len() == n && frac.len() == n, "undistort maps of unexpected size");
+        let xy: &[core::Vec2s] =
+            und.map1.data_typed().map_err(MeasureError::opencv_while("undistort map1 (CV_16SC2)"))?;
+        let frac: &[u16] = und.map2.data_typed().map_err(MeasureError::opencv_while("undistort map2 (CV_16UC1)"))?;
+        if xy.len() != n || frac.len() != n {
+            return Err(MeasureError::Misuse { part: "undistort", problem: "maps of unexpected size" });
+        }
         let (w, h) = (und.width, und.height);
-        ensure!((n as u64) < BORDER as u64, "undistort: {w}x{h} is too large for the region rectifier's table");
+        if (n as u64) >= BORDER as u64 {
+            return Err(MeasureError::DoesNotFit {
+                key: "camera.width/height",
+                problem: format!("undistort: {w}x{h} is too large for the region rectifier's table"),
+            });
+        }
         let packed = xy
             .iter()
             .zip(frac)

@@ -31,8 +31,8 @@ pub enum InstallError {
     Busy,
     #[error("the new reference is for {got_w}x{got_h} images, the camera delivers {want_w}x{want_h}")]
     WrongSize { got_w: u32, got_h: u32, want_w: u32, want_h: u32 },
-    #[error("building the stages' state for the new reference: {0:#}")]
-    Build(anyhow::Error),
+    #[error("building the stages' state for the new reference: {}", crate::rt::error_chain::chain(.0))]
+    Build(crate::measure::MeasureError),
 }
 
 impl ReferenceControl {

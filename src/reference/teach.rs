@@ -4,9 +4,9 @@
 //! carries enough, well-spread features.
 
 use super::{PlanePose, ReferenceKeyframe, MIN_REFERENCE_FEATURES};
+use crate::camera::chessboard::BoardError;
 use crate::camera::chessboard::{board_pose, Board};
 use crate::camera::CameraModel;
-use anyhow::Result;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 /// The platform frame found from a board.
@@ -27,7 +27,7 @@ pub struct BoardPlane {
 }
 
 /// The platform frame from the board's corners (distorted pixels).
-pub fn plane_from_board(cam: &CameraModel, board: &Board, corners: &[[f32; 2]]) -> Result<BoardPlane> {
+pub fn plane_from_board(cam: &CameraModel, board: &Board, corners: &[[f32; 2]]) -> Result<BoardPlane, BoardError> {
     let (r_b, t_b, rms) = board_pose(cam, board, corners)?;
     let c = board.centre();
     let origin = r_b * Vector3::new(c[0], c[1], c[2]) + t_b;

@@ -1,6 +1,8 @@
-//! Real-time plumbing: clock, threads, channels, latest-value handoffs, whole-file writes.
+//! Real-time plumbing: clock, threads, channels, latest-value handoffs, whole-file writes,
+//! an error chain on one line.
 pub mod channel;
 pub mod clock;
+pub mod error_chain;
 pub mod files;
 pub mod handoff;
 pub mod latest;

@@ -9,16 +9,21 @@
 //! constructor that wraps OpenCV calls [`single_threaded`] first, and a
 //! caller arriving while it runs waits for it.
 
-use anyhow::{anyhow, Result};
 use std::sync::OnceLock;
 
-static SET: OnceLock<Result<(), String>> = OnceLock::new();
+static SET: OnceLock<Result<(), (i32, String)>> = OnceLock::new();
+
+/// OpenCV refused to run on the calling thread only.
+#[derive(Debug, thiserror::Error)]
+#[error("opencv set_num_threads(1)")]
+pub struct PoolError(#[source] pub opencv::Error);
 
 /// Make OpenCV run every call on the calling thread (once per process; cheap after).
-pub fn single_threaded() -> Result<()> {
-    SET.get_or_init(|| opencv::core::set_num_threads(1).map_err(|e| e.to_string()))
+pub fn single_threaded() -> Result<(), PoolError> {
+    // opencv::Error is not Clone: its code and message are kept for every later caller.
+    SET.get_or_init(|| opencv::core::set_num_threads(1).map_err(|e| (e.code, e.message)))
         .clone()
-        .map_err(|e| anyhow!("opencv set_num_threads(1): {e}"))
+        .map_err(|(code, message)| PoolError(opencv::Error::new(code, message)))
 }
 
 #[cfg(test)]

@@ -2,6 +2,7 @@
 //! frame source's, the measurement library's) so the log and the run's
 //! error show the whole chain, and a caller can match on the kind.
 
+use crate::measure::MeasureError;
 use crate::messages::StageId;
 use crate::rt::channel::ChannelError;
 use crate::source::SourceError;
@@ -26,7 +27,7 @@ pub enum StageError {
     Source(#[source] SourceError),
     /// The measurement library (crate::measure) refused or failed.
     #[error(transparent)]
-    Measure(Box<dyn std::error::Error + Send + Sync + 'static>),
+    Measure(#[from] MeasureError),
     /// `--inject-faults stage_error`.
     #[error("an injected error (fault stage_error)")]
     Injected,
@@ -35,12 +36,6 @@ pub enum StageError {
     /// This stage set up, but another did not: all stop before the first frame.
     #[error("another stage failed to start")]
     PeerFailedToStart,
-}
-
-impl From<anyhow::Error> for StageError {
-    fn from(e: anyhow::Error) -> Self {
-        StageError::Measure(e.into())
-    }
 }
 
 /// A stage that failed, and why.
@@ -52,14 +47,4 @@ pub struct StageFailed {
     pub source: StageError,
 }
 
-/// `e` and its sources, joined by ": " (as anyhow's `{:#}` shows a chain).
-pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
-    let mut out = e.to_string();
-    let mut next = e.source();
-    while let Some(s) = next {
-        out.push_str(": ");
-        out.push_str(&s.to_string());
-        next = s.source();
-    }
-    out
-}
+pub use crate::rt::error_chain::chain;

@@ -7,8 +7,8 @@ use super::select::{select, Selection};
 use super::DirectConfig;
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::reference::ReferenceKeyframe;
-use anyhow::{ensure, Result};
 use nalgebra::{Matrix6, SMatrix, SVector, Vector3, Vector6};
 use opencv::core::{self, Size};
 use opencv::prelude::*;
@@ -136,23 +136,20 @@ impl DirectAligner {
     /// Pick the reference's pixels and size the buffers. `cam` is the camera
     /// the keyframes come from; `sensor`: they come unrectified.
     pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, cfg: &DirectConfig, sensor: bool) -> Result<Self> {
-        cfg.check().map_err(|e| anyhow::anyhow!("{e}"))?;
+        cfg.check().map_err(MeasureError::config("direct"))?;
         ensure!(
             cam.width == reference.width && cam.height == reference.height,
-            "[direct]: the camera is {}x{} but the reference image {}x{}: teach the reference again with this camera",
-            cam.width,
-            cam.height,
-            reference.width,
-            reference.height
+            MeasureError::CameraMismatch {
+                part: "[direct]",
+                camera: [cam.width, cam.height],
+                reference: [reference.width, reference.height]
+            }
         );
         let (w, h) = (cam.width as i32, cam.height as i32);
         // The rectified reference: its pixels' points on the plane are exact,
         // and the lens maps them into sensor frames.
         let source = &reference.image;
-        ensure!(
-            source.len() == (w * h) as usize,
-            "the reference keyframe carries no image to align with: build it again with `tiltcam reference`"
-        );
+        ensure!(source.len() == (w * h) as usize, MeasureError::NoReferenceImage { purpose: "align with" });
         // The frames' buffers blur the reference first, as the frames will be.
         let mut images = Images::new(w, h, cfg.blur_sigma)?;
         let sel = select(reference, images.load(&core::Mat::new_rows_cols_with_data::<u8>(h, w, source)?)?, cfg)?;

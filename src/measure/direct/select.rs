@@ -3,8 +3,8 @@
 //! its brightness and the block it belongs to (for the covariance).
 
 use super::DirectConfig;
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::reference::ReferenceKeyframe;
-use anyhow::{ensure, Result};
 
 /// Pixels this far (px) inside the platform's extent only: a window that
 /// straddles the edge sees the floor once the platform tilts.
@@ -70,10 +70,7 @@ pub(super) fn select(reference: &ReferenceKeyframe, img: &[f32], cfg: &DirectCon
             }
         }
     }
-    ensure!(
-        !best.is_empty(),
-        "[direct]: no pixel of the reference image lies on the platform: check platform_extent in reference.yaml"
-    );
+    ensure!(!best.is_empty(), MeasureError::NoPlatformPixel { part: "[direct]" });
     let mut g: Vec<f32> = best.iter().map(|b| b.0).collect();
     let p90 = g.len() * 9 / 10;
     let floor = *g.select_nth_unstable_by(p90, |a, b| a.total_cmp(b)).1;
@@ -90,8 +87,13 @@ pub(super) fn select(reference: &ReferenceKeyframe, img: &[f32], cfg: &DirectCon
     s.clusters = cols * h.div_ceil(cfg.cluster_px as usize);
     ensure!(
         s.plane_xy.len() >= 100,
-        "[direct]: only {} textured pixels on the reference platform (need 100): the platform's texture is too weak for the direct method; set [direct] enabled = false",
-        s.plane_xy.len()
+        MeasureError::TooFewPoints {
+            part: "[direct]",
+            what: "textured pixels",
+            found: s.plane_xy.len(),
+            need: 100,
+            hint: "the platform's texture is too weak for the direct method; set [direct] enabled = false"
+        }
     );
     Ok(s)
 }

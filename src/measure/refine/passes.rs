@@ -6,8 +6,8 @@
 use super::photometry::{fit_photometry, highpass, median};
 use super::{plane_homography, FbCheck, KeyframeRefiner, RefineStats};
 use crate::geometry::Se3;
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::messages::Correspondence;
-use anyhow::{ensure, Result};
 use nalgebra::Vector3;
 use opencv::core::{self, Mat, Point2f, TermCriteria};
 use opencv::video;
@@ -21,13 +21,7 @@ impl KeyframeRefiner {
     /// (platform → camera, e.g. ORB + RANSAC + LM). Writes the surviving
     /// points as 2D–3D pairs into `out` (the first `tracked` of them).
     pub fn refine(&mut self, rect_frame: &[u8], initial: &Se3, out: &mut [Correspondence]) -> Result<RefineStats> {
-        ensure!(
-            rect_frame.len() == (self.width * self.height) as usize,
-            "refine: the frame has {} bytes, expected {}x{}",
-            rect_frame.len(),
-            self.width,
-            self.height
-        );
+        MeasureError::check_len("refine", "the frame", rect_frame.len(), (self.width * self.height) as usize)?;
         let mut stats = RefineStats { gain: 1.0, ..Default::default() };
         self.last = None;
         // Reference pixel → frame pixel, as the initial pose sees the plane.
@@ -194,11 +188,17 @@ impl KeyframeRefiner {
     /// that come home into `out` again. Returns that call's stats, updated.
     pub fn check_backward(&mut self, rect_frame: &[u8], out: &mut [Correspondence]) -> Result<RefineStats> {
         let Some(mut stats) = self.last.filter(|s| !s.fb_checked && !s.lost && s.attempted > 0) else {
-            anyhow::bail!("refine: check_backward needs a refine call whose forward tracks were not checked yet");
+            return Err(MeasureError::Misuse {
+                part: "refine",
+                problem: "check_backward needs a refine call whose forward tracks were not checked yet",
+            });
         };
         ensure!(
             rect_frame.len() == (self.width * self.height) as usize,
-            "refine: check_backward got a frame of another size than refine's"
+            MeasureError::Misuse {
+                part: "refine",
+                problem: "check_backward got a frame of another size than refine's"
+            }
         );
         // The frame's pyramid again, now with the derivatives the backward pass needs.
         let (win, levels) = (self.win(), self.cfg.levels);

@@ -2,7 +2,7 @@
 //! gain and offset per point (or one pair for the frame) from the moments of
 //! the LK windows, and the optional high-pass against glare and vignetting.
 
-use anyhow::Result;
+use crate::measure::error::Result;
 use opencv::core::{self, Mat, Point, Point2f, Size};
 use opencv::imgproc;
 use opencv::prelude::*;

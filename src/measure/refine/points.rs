@@ -2,8 +2,8 @@
 //! corner per grid cell, clear of the platform's edges. The refiner picks its
 //! points with it, and the tracker its grid (`seed_points = "grid"`).
 
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::reference::ReferenceKeyframe;
-use anyhow::{ensure, Result};
 use opencv::core::{self, Mat, Point, Scalar, Size};
 use opencv::imgproc;
 use opencv::prelude::*;
@@ -46,7 +46,7 @@ pub(crate) fn pick_points(
     // Constant 0 border: the image edge counts as off the platform.
     imgproc::erode(&on_platform, &mut mask, &kernel, Point::new(-1, -1), 1, core::BORDER_CONSTANT, Scalar::all(0.0))?;
     let area = core::count_non_zero(&mask)? as f64;
-    ensure!(area > 0.0, "refine: no part of the reference image is on the platform far enough from its edges: check platform_extent in reference.yaml");
+    ensure!(area > 0.0, MeasureError::NoPlatformInterior { part: "refine" });
     let mut eig = Mat::default();
     imgproc::corner_min_eigen_val(rect, &mut eig, 5, 3, core::BORDER_REFLECT_101)?;
     let mb = mask.data_bytes()?;

@@ -6,10 +6,10 @@
 use super::{FbCheck, KeyframeRefiner, RefineConfig, RefineStats};
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
+use crate::measure::error::Result;
 use crate::messages::Correspondence;
 use crate::messages::MAX_CORRESPONDENCES;
 use crate::reference::ReferenceKeyframe;
-use anyhow::Result;
 
 /// What became of a keyframe's sub-pixel refinement.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]

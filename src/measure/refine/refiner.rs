@@ -7,8 +7,8 @@ use super::photometry::highpass;
 use super::{pick_points, plane_homography, RefineConfig};
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::reference::ReferenceKeyframe;
-use anyhow::{ensure, Context, Result};
 use nalgebra::Matrix3;
 use opencv::core::{self, Mat, Point2f, Scalar, Size, Vector};
 use opencv::prelude::*;
@@ -98,38 +98,44 @@ impl KeyframeRefiner {
     /// `cam` is the camera the keyframes are rectified with: it must be the
     /// reference's.
     pub fn new(reference: &ReferenceKeyframe, cam: &CameraModel, cfg: &RefineConfig) -> Result<Self> {
-        cfg.check().map_err(|e| anyhow::anyhow!("{e}"))?;
+        cfg.check().map_err(MeasureError::config("refine"))?;
         let (w, h) = (reference.width as i32, reference.height as i32);
         ensure!(
             reference.image.len() == (w * h) as usize,
-            "the reference keyframe carries no image to refine against: build it again with `tiltcam reference`"
+            MeasureError::NoReferenceImage { purpose: "refine against" }
         );
         ensure!(
             cam.width == reference.width && cam.height == reference.height,
-            "refine: the camera is {}x{} but the reference image {}x{}: teach the reference again with this camera",
-            cam.width,
-            cam.height,
-            reference.width,
-            reference.height
+            MeasureError::CameraMismatch {
+                part: "refine",
+                camera: [cam.width, cam.height],
+                reference: [reference.width, reference.height]
+            }
         );
         let k = reference.intrinsics;
         let ki = cam.intrinsics();
         ensure!(
-            (k.fx - ki.fx).abs() < 1e-6 * k.fx && (k.fy - ki.fy).abs() < 1e-6 * k.fy && (k.cx - ki.cx).abs() < 1e-6 && (k.cy - ki.cy).abs() < 1e-6,
-            "refine: the reference was taught with other intrinsics than the camera's: teach the reference again with this camera.yaml"
+            (k.fx - ki.fx).abs() < 1e-6 * k.fx
+                && (k.fy - ki.fy).abs() < 1e-6 * k.fy
+                && (k.cx - ki.cx).abs() < 1e-6
+                && (k.cy - ki.cy).abs() < 1e-6,
+            MeasureError::IntrinsicsMismatch { part: "refine" }
         );
         let k_mat = k.matrix();
         let ref_pose = Se3::new(reference.plane.r_ref, reference.plane.t_ref);
-        let h_ref_inv =
-            plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
+        let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().ok_or(MeasureError::PlaneEdgeOn)?;
         let rect = Mat::new_rows_cols_with_data::<u8>(h, w, &reference.image)?.try_clone()?;
         let (ref_px, points) =
             pick_points(&rect, reference, cfg.points, cfg.window_px / 2 + 3 + cfg.highpass_px / 2, cfg.min_quality)?;
         ensure!(
             ref_px.len() >= cfg.min_points,
-            "refine: only {} good-to-track points on the reference platform (need {}): check the platform extent, the lighting and the focus, or lower refine.min_points (refine.enabled = false measures from ORB alone)",
-            ref_px.len(),
-            cfg.min_points
+            MeasureError::TooFewPoints {
+                part: "refine",
+                what: "good-to-track points",
+                found: ref_px.len(),
+                need: cfg.min_points,
+                hint: "check the platform extent, the lighting and the focus, or lower refine.min_points (refine.enabled = false measures from ORB alone)"
+            }
         );
         let source = if cfg.highpass_px > 0 {
             // High-passed once, in the reference's own geometry; the warp
@@ -165,7 +171,10 @@ impl KeyframeRefiner {
         let capacity = (tiles_per_row * (h / tile)).max(0) as usize;
         ensure!(
             n <= capacity,
-            "refine: {n} points of {tile}x{tile} px tiles do not fit a {w}x{h} template mosaic ({capacity} do): lower refine.points, refine.window_px or refine.levels"
+            MeasureError::DoesNotFit {
+                key: "refine.points",
+                problem: format!("refine: {n} points of {tile}x{tile} px tiles do not fit a {w}x{h} template mosaic ({capacity} do): lower refine.points, refine.window_px or refine.levels")
+            }
         );
         Ok(KeyframeRefiner {
             cfg: cfg.clone(),

@@ -5,7 +5,7 @@
 
 use super::KeyframeRefiner;
 use crate::geometry::Se3;
-use anyhow::Result;
+use crate::measure::error::Result;
 use nalgebra::Matrix3;
 
 /// The homography a pose induces from the platform plane (x, y, z = 0, metres)

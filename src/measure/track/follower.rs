@@ -6,10 +6,10 @@
 use super::{TrackMethod, TrackStats, Tracker, TrackingConfig};
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
+use crate::measure::error::Result;
 use crate::measure::pose::PoseConfig;
 use crate::messages::Correspondence;
 use crate::reference::ReferenceKeyframe;
-use anyhow::Result;
 
 /// What measures the track stage's frames, by `[tracking] method`; built
 /// from a reference (again on re-reference, off the stage's thread).

@@ -3,8 +3,8 @@
 //! the rectified runs LK reads, applied to the frame.
 
 use super::Tracker;
+use crate::measure::error::Result;
 use crate::measure::lk_frame::view_rows_mut;
-use anyhow::Result;
 use opencv::core::Point2f;
 use opencv::prelude::*;
 

@@ -5,11 +5,10 @@
 
 use super::templates::rectify_box;
 use super::{TrackMode, Tracker};
+use crate::measure::error::Result;
 use crate::measure::lk_frame::{scharr_windows, view_rows};
-use anyhow::Result;
-use opencv::core::{self, Mat, Point2f, Vector};
+use opencv::core::{Mat, Point2f, Vector};
 use opencv::prelude::*;
-use opencv::video;
 
 /// warp_templates with rectify_windows: times a track's box may be rectified
 /// again after its window in one frame (the slack: `tracker::BOX_SLACK_PX`).
@@ -118,16 +117,7 @@ impl Tracker {
         if levels > 0 {
             // Frame mode keeps this pyramid as the next template: it must not share the frame buffer.
             let (reuse, win) = (reference_mode, self.win());
-            video::build_optical_flow_pyramid(
-                &self.full.img,
-                &mut self.frame_pyr,
-                win,
-                levels,
-                true,
-                core::BORDER_REFLECT_101,
-                core::BORDER_CONSTANT,
-                reuse,
-            )?;
+            super::tracker::lk_pyramid(&self.full.img, &mut self.frame_pyr, win, levels, reuse)?;
         }
         let tmpl: &Vector<Mat> = match (reference_mode, self.cfg.prewarp) {
             (true, true) => &self.tmpl_pyr,

@@ -2,7 +2,7 @@
 //! once, with an n×1 `Mat` header over them, so a tracked frame makes no FFI
 //! call per point and builds no header.
 
-use anyhow::{ensure, Result};
+use crate::measure::error::{ensure, MeasureError, Result};
 use opencv::core::{self, DataType, Mat};
 use opencv::prelude::*;
 
@@ -32,7 +32,7 @@ impl<T: DataType + Default> PointBuf<T> {
 
     /// Use the first `n` elements (rebuilds the header if `n` changed).
     pub(super) fn set_len(&mut self, n: usize) -> Result<()> {
-        ensure!(n <= self.cap, "{n} points do not fit a buffer of {}", self.cap);
+        ensure!(n <= self.cap, MeasureError::TooManyPoints { n, capacity: self.cap });
         if n == self.len {
             return Ok(());
         }
@@ -66,10 +66,10 @@ impl<T: DataType + Default> PointBuf<T> {
 
     /// An output LK wrote: fail loudly if OpenCV reallocated it instead of
     /// writing in place (then the buffer would not hold the results).
-    pub(super) fn ensure_in_place(&self, what: &str) -> Result<()> {
+    pub(super) fn ensure_in_place(&self, what: &'static str) -> Result<()> {
         ensure!(
             self.len == 0 || self.mat.data() == self.ptr.cast::<u8>().cast_const(),
-            "track: LK reallocated its {what} output instead of writing in place"
+            MeasureError::Reallocated { output: what }
         );
         Ok(())
     }

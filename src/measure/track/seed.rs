@@ -5,10 +5,9 @@
 
 use super::{SeedPoints, TrackMode, Tracker};
 use crate::geometry::Se3;
+use crate::measure::error::{MeasureError, Result};
 use crate::messages::Correspondence;
-use anyhow::{Context, Result};
-use opencv::core::{self, Mat, Point2f};
-use opencv::video;
+use opencv::core::{Mat, Point2f};
 
 /// Grid for spreading the seeded points.
 const SEED_GRID: (usize, usize) = (8, 6);
@@ -65,20 +64,14 @@ impl Tracker {
         }
         (self.grid, self.grid_mask) = (grid, grid_mask);
         if self.cfg.mode == TrackMode::Frame {
-            let img = image.context("frame-to-frame tracking needs the keyframe's image")?;
+            let img = image.ok_or(MeasureError::Misuse {
+                part: "track",
+                problem: "frame-to-frame tracking needs the keyframe's image",
+            })?;
             let m = Mat::new_rows_cols_with_data::<u8>(self.height, self.width, img)?;
             let win = self.win();
             // With derivatives: it is the next frame's template.
-            video::build_optical_flow_pyramid(
-                &m,
-                &mut self.prev_pyr,
-                win,
-                self.cfg.pyramid_levels,
-                true,
-                core::BORDER_REFLECT_101,
-                core::BORDER_CONSTANT,
-                false,
-            )?;
+            super::tracker::lk_pyramid(&m, &mut self.prev_pyr, win, self.cfg.pyramid_levels, false)?;
         }
         self.set_point_count(self.points.len())?;
         // Tile j now belongs to another track.

@@ -4,7 +4,7 @@
 //! the sensor image around where its window is.
 
 use super::Tracker;
-use anyhow::Result;
+use crate::measure::error::Result;
 use opencv::prelude::*;
 
 /// A tile is warped again when an element of its affine moved by more than

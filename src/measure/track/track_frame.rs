@@ -9,12 +9,12 @@ use super::lk_passes::TileFrame;
 use super::templates::rectify_box;
 use super::{TrackMode, Tracker};
 use crate::geometry::Se3;
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::measure::refine::plane_homography;
 use crate::messages::Correspondence;
-use anyhow::{ensure, Result};
 use opencv::core::{self, Mat, Point2f, Size};
+use opencv::imgproc;
 use opencv::prelude::*;
-use opencv::{imgproc, video};
 
 /// What one `track` call found.
 #[derive(Debug, Clone, Copy, Default)]
@@ -64,7 +64,7 @@ impl Tracker {
         pred: &Se3,
         out: &mut [Correspondence],
     ) -> Result<TrackStats> {
-        ensure!(frame.len() == (self.width * self.height) as usize, "track: frame size mismatch");
+        MeasureError::check_len("track", "the frame", frame.len(), (self.width * self.height) as usize)?;
         let sensor = frame;
         let mut stats = TrackStats { gain: 1.0, ..Default::default() };
         if !self.seeded {
@@ -191,16 +191,7 @@ impl Tracker {
             if prewarp {
                 self.warped.convert_to(&mut self.adjusted, core::CV_8U, gain, offset)?;
                 let win = self.win();
-                video::build_optical_flow_pyramid(
-                    &self.adjusted,
-                    &mut self.tmpl_pyr,
-                    win,
-                    self.cfg.pyramid_levels,
-                    true,
-                    core::BORDER_REFLECT_101,
-                    core::BORDER_CONSTANT,
-                    true,
-                )?;
+                super::tracker::lk_pyramid(&self.adjusted, &mut self.tmpl_pyr, win, self.cfg.pyramid_levels, true)?;
                 frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0, 0.0)?;
             } else if boxed {
                 // Nothing to write: LK compares the templates through the photometry.
@@ -214,7 +205,10 @@ impl Tracker {
         } else {
             frame_mat.convert_to(&mut self.full.img, core::CV_8U, 1.0, 0.0)?;
         }
-        ensure!(self.full.img.rows() == h && self.full.img.is_submatrix(), "track: the frame buffer was reallocated");
+        ensure!(
+            self.full.img.rows() == h && self.full.img.is_submatrix(),
+            MeasureError::Misuse { part: "track", problem: "the frame buffer was reallocated" }
+        );
         drop(frame_mat);
         if warp {
             self.warp_tiles()?;

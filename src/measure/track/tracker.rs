@@ -9,12 +9,12 @@ use super::point_buf::PointBuf;
 use super::{SeedPoints, TrackingConfig};
 use crate::camera::{CameraModel, Intrinsics};
 use crate::geometry::Se3;
+use crate::measure::error::{ensure, MeasureError, Result};
 use crate::measure::lk_frame::FullRes;
 use crate::measure::refine::plane_homography;
 use crate::messages::Correspondence;
 use crate::messages::MAX_CORRESPONDENCES;
 use crate::reference::ReferenceKeyframe;
-use anyhow::{ensure, Context, Result};
 use nalgebra::{Matrix3, Vector3};
 use opencv::core::{self, Mat, Point2f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
@@ -141,14 +141,13 @@ const GRID_MIN_QUALITY: f64 = 0.02;
 
 impl Tracker {
     pub fn new(cfg: &TrackingConfig, reference: &ReferenceKeyframe, cam: &CameraModel) -> Result<Self> {
-        cfg.check().map_err(|e| anyhow::anyhow!("{e}"))?;
+        cfg.check().map_err(MeasureError::config("tracking"))?;
         let (w, h) = (reference.width as i32, reference.height as i32);
-        ensure!(reference.image.len() == (w * h) as usize, "the reference keyframe carries no image to track against");
+        ensure!(reference.image.len() == (w * h) as usize, MeasureError::NoReferenceImage { purpose: "track against" });
         let k = reference.intrinsics;
         let k_mat = k.matrix();
         let ref_pose = Se3::new(reference.plane.r_ref, reference.plane.t_ref);
-        let h_ref_inv =
-            plane_homography(&k_mat, &ref_pose).try_inverse().context("the reference plane is seen edge-on")?;
+        let h_ref_inv = plane_homography(&k_mat, &ref_pose).try_inverse().ok_or(MeasureError::PlaneEdgeOn)?;
         let sensor_geometry = cfg.sensor_frames && !cfg.rectify_windows;
         let rectifier = match cfg.sensor_frames && cfg.rectify_windows {
             // The boxes LK reads (`TRACK_BOX_MARGIN_PX`), and with the
@@ -180,8 +179,10 @@ impl Tracker {
         let box_side = cfg.window_px as usize + 1 + 2 * BOX_SLACK_PX;
         ensure!(
             box_side <= w as usize && box_side <= h as usize,
-            "tracking: window_px = {} does not fit a {w}x{h} image",
-            cfg.window_px
+            MeasureError::DoesNotFit {
+                key: "tracking.window_px",
+                problem: format!("tracking: window_px = {} does not fit a {w}x{h} image", cfg.window_px)
+            }
         );
         // LK reads whole padded rows: room past the last row.
         let box_stride = box_side * box_side + crate::measure::lk::ROW_OVERREAD;
@@ -256,9 +257,13 @@ impl Tracker {
             )?;
             ensure!(
                 points.len() >= cfg.min_tracks,
-                "tracking: only {} good-to-track points on the reference platform for seed_points = \"grid\" (min_tracks = {}): check the platform extent, the lighting and the focus",
-                points.len(),
-                cfg.min_tracks
+                MeasureError::TooFewPoints {
+                    part: "tracking",
+                    what: "good-to-track points for seed_points = \"grid\"",
+                    found: points.len(),
+                    need: cfg.min_tracks,
+                    hint: "check the platform extent, the lighting and the focus, or lower tracking.min_tracks"
+                }
             );
             t.grid = px
                 .iter()
@@ -291,19 +296,9 @@ impl Tracker {
     }
 
     fn build_pyr_ref(&mut self) -> Result<()> {
-        let win = self.win();
         // With the derivatives: LK then does not recompute them for the fixed template every frame.
-        video::build_optical_flow_pyramid(
-            &self.reference,
-            &mut self.ref_pyr,
-            win,
-            self.cfg.pyramid_levels,
-            true,
-            core::BORDER_REFLECT_101,
-            core::BORDER_CONSTANT,
-            true,
-        )?;
-        Ok(())
+        let win = self.win();
+        lk_pyramid(&self.reference, &mut self.ref_pyr, win, self.cfg.pyramid_levels, true)
     }
 
     pub fn config(&self) -> &TrackingConfig {
@@ -351,6 +346,29 @@ impl Tracker {
         self.er.set_len(n)?;
         self.erb.set_len(n)
     }
+}
+
+/// The image pyramid LK tracks on, with its derivatives (so LK does not
+/// compute them again), reflected at the image's edges; `reuse`: the levels
+/// may be headers on `img` (it must outlive `pyr`'s use).
+pub(super) fn lk_pyramid(
+    img: &impl core::ToInputArray,
+    pyr: &mut Vector<Mat>,
+    win: Size,
+    levels: i32,
+    reuse: bool,
+) -> Result<()> {
+    video::build_optical_flow_pyramid(
+        img,
+        pyr,
+        win,
+        levels,
+        true,
+        core::BORDER_REFLECT_101,
+        core::BORDER_CONSTANT,
+        reuse,
+    )?;
+    Ok(())
 }
 
 /// The rectified reference image distorted back into the sensor's geometry:
