@@ -23,7 +23,16 @@ fn strided_len(stride: usize, row: usize, height: usize) -> usize {
     }
 }
 
-fn check(src: &[u8], stride: usize, row: usize, w: usize, h: usize, out: &[u8]) -> Result<(), ConvertError> {
+/// Check the buffers, then `gray(line, out_row)` for each line: `row`
+/// bytes of `src` in, `w` gray pixels of `out` written.
+fn each_row(
+    src: &[u8],
+    stride: usize,
+    row: usize,
+    (w, h): (usize, usize),
+    out: &mut [u8],
+    gray: impl Fn(&[u8], &mut [u8]),
+) -> Result<(), ConvertError> {
     if out.len() < w * h {
         return Err(ConvertError::OutputTooSmall { needed: w * h, got: out.len() });
     }
@@ -33,6 +42,9 @@ fn check(src: &[u8], stride: usize, row: usize, w: usize, h: usize, out: &[u8]) 
     let needed = strided_len(stride, row, h);
     if src.len() < needed {
         return Err(ConvertError::Truncated { needed, got: src.len(), width: w, height: h, stride });
+    }
+    for y in 0..h {
+        gray(&src[y * stride..y * stride + row], &mut out[y * w..(y + 1) * w]);
     }
     Ok(())
 }
@@ -46,16 +58,11 @@ pub fn grey_to_gray(
     height: usize,
     out: &mut [u8],
 ) -> Result<(), ConvertError> {
-    check(src, stride, width, width, height, out)?;
-    if stride == width {
+    if stride == width && src.len() >= width * height && out.len() >= width * height {
         out[..width * height].copy_from_slice(&src[..width * height]);
         return Ok(());
     }
-    for y in 0..height {
-        let s = &src[y * stride..y * stride + width];
-        out[y * width..(y + 1) * width].copy_from_slice(s);
-    }
-    Ok(())
+    each_row(src, stride, width, (width, height), out, |line, o| o.copy_from_slice(line))
 }
 
 /// YUYV 4:2:2 (Y0 U Y1 V …) with `stride` bytes per line → the Y plane,
@@ -67,57 +74,68 @@ pub fn yuyv_to_gray(
     height: usize,
     out: &mut [u8],
 ) -> Result<(), ConvertError> {
-    let row = 2 * width;
-    check(src, stride, row, width, height, out)?;
-    for y in 0..height {
-        let s = &src[y * stride..y * stride + row];
-        let o = &mut out[y * width..(y + 1) * width];
-        for (d, px) in o.iter_mut().zip(s.chunks_exact(2)) {
+    each_row(src, stride, 2 * width, (width, height), out, |line, o| {
+        for (d, px) in o.iter_mut().zip(line.chunks_exact(2)) {
             *d = px[0];
         }
-    }
-    Ok(())
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// A strided test image: pixel (x, y) = (x + 7y) mod 256, padding bytes 0xEE.
-    fn grey_image(w: usize, h: usize, stride: usize) -> Vec<u8> {
+    /// The test images' gray level at (x, y).
+    fn luma(x: usize, y: usize) -> u8 {
+        ((x + 7 * y) % 256) as u8
+    }
+
+    /// A strided test image of `N` bytes a pixel, `bytes(x, y)` each, padding bytes 0xEE.
+    fn strided<const N: usize>(w: usize, h: usize, stride: usize, bytes: impl Fn(usize, usize) -> [u8; N]) -> Vec<u8> {
         let mut v = vec![0xEE; stride * h];
         for y in 0..h {
             for x in 0..w {
-                v[y * stride + x] = ((x + 7 * y) % 256) as u8;
+                v[y * stride + N * x..][..N].copy_from_slice(&bytes(x, y));
             }
         }
         v
+    }
+
+    fn grey_image(w: usize, h: usize, stride: usize) -> Vec<u8> {
+        strided(w, h, stride, |x, y| [luma(x, y)])
+    }
+
+    /// YUYV with Y the luma, U = 0x80, V = 0x40.
+    fn yuyv_image(w: usize, h: usize, stride: usize) -> Vec<u8> {
+        strided(w, h, stride, |x, y| [luma(x, y), if x % 2 == 0 { 0x80 } else { 0x40 }])
     }
 
     fn expected(w: usize, h: usize) -> Vec<u8> {
-        (0..h).flat_map(|y| (0..w).map(move |x| ((x + 7 * y) % 256) as u8)).collect()
+        (0..h).flat_map(|y| (0..w).map(move |x| luma(x, y))).collect()
     }
 
-    /// YUYV with Y as above, U = 0x80 | x, V = 0x40, padding 0xEE.
-    fn yuyv_image(w: usize, h: usize, stride: usize) -> Vec<u8> {
-        let mut v = vec![0xEE; stride * h];
-        for y in 0..h {
-            for x in 0..w {
-                v[y * stride + 2 * x] = ((x + 7 * y) % 256) as u8;
-                v[y * stride + 2 * x + 1] = if x % 2 == 0 { 0x80 } else { 0x40 };
-            }
+    type Convert = fn(&[u8], usize, usize, usize, &mut [u8]) -> Result<(), ConvertError>;
+
+    /// `convert` gives the tight gray frame from `image(w, h, stride)`, for each (w, h, stride).
+    fn converts_every_layout(
+        convert: Convert,
+        image: fn(usize, usize, usize) -> Vec<u8>,
+        layouts: &[(usize, usize, usize)],
+    ) {
+        for &(w, h, stride) in layouts {
+            let mut out = vec![0u8; w * h];
+            convert(&image(w, h, stride), stride, w, h, &mut out).unwrap();
+            assert_eq!(out, expected(w, h), "{w}x{h} stride {stride}");
         }
-        v
     }
 
     #[test]
     fn grey_tight_and_strided() {
-        for (w, h, stride) in [(8, 4, 8), (7, 5, 16), (1, 1, 1), (13, 3, 64), (640, 2, 704)] {
-            let src = grey_image(w, h, stride);
-            let mut out = vec![0u8; w * h];
-            grey_to_gray(&src, stride, w, h, &mut out).unwrap();
-            assert_eq!(out, expected(w, h), "{w}x{h} stride {stride}");
-        }
+        converts_every_layout(
+            grey_to_gray,
+            grey_image,
+            &[(8, 4, 8), (7, 5, 16), (1, 1, 1), (13, 3, 64), (640, 2, 704)],
+        );
     }
 
     #[test]
@@ -142,12 +160,8 @@ mod tests {
 
     #[test]
     fn yuyv_takes_the_y_plane() {
-        for (w, h, stride) in [(8, 4, 16), (7, 5, 14), (7, 5, 20), (1, 1, 2), (640, 2, 1280), (3, 3, 64)] {
-            let src = yuyv_image(w, h, stride);
-            let mut out = vec![0u8; w * h];
-            yuyv_to_gray(&src, stride, w, h, &mut out).unwrap();
-            assert_eq!(out, expected(w, h), "{w}x{h} stride {stride}");
-        }
+        let layouts = [(8, 4, 16), (7, 5, 14), (7, 5, 20), (1, 1, 2), (640, 2, 1280), (3, 3, 64)];
+        converts_every_layout(yuyv_to_gray, yuyv_image, &layouts);
     }
 
     #[test]
