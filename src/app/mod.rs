@@ -204,12 +204,12 @@ pub fn ctl(socket: &Path, request: control::ControlRequest) -> Result<ExitCode> 
             println!("{answer}");
             Ok(ExitCode::SUCCESS)
         }
-        Err(e) if e.to_string().contains("is the appliance running") => {
-            eprintln!("tiltcam ctl: {e:#}");
+        Err(e @ control::ControlError::NotRunning { .. }) => {
+            eprintln!("tiltcam ctl: {e}");
             Ok(ExitCode::from(2))
         }
         Err(e) => {
-            eprintln!("tiltcam ctl: {request}: {e:#}", request = request.line());
+            eprintln!("tiltcam ctl: {request}: {:#}", anyhow::Error::from(e), request = request.line());
             Ok(ExitCode::from(1))
         }
     }

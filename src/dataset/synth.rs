@@ -19,14 +19,13 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Instant;
 
-use anyhow::{bail, Context};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
 use super::hard::{plan_hard, plan_refuse, SceneChoice, HARD_CASES, REFUSE_CASES};
 use super::reference::{write_reference_yaml, Reference};
 use super::truth::{write_truth_csv, TruthRow};
-use super::{write_png_gray, CAMERA_FILE, IMAGES_DIR, REFERENCE_FILE, TRUTH_FILE};
+use super::{write_png_gray, FileError, CAMERA_FILE, IMAGES_DIR, REFERENCE_FILE, TRUTH_FILE};
 use crate::camera::files::write_camera_yaml;
 use crate::camera::CameraModel;
 use crate::geometry::tilt::Tilt;
@@ -211,16 +210,43 @@ impl Progress {
     }
 }
 
+/// Why a synthetic dataset was not written: the option at fault, or the
+/// file and what was being done with it.
+#[derive(Debug, thiserror::Error)]
+pub enum SynthError {
+    #[error("noise sigma must be >= 0 gray levels, got {sigma}")]
+    NoiseSigma { sigma: f64 },
+    #[error("max tilt must be in [0, 45] degrees, got {deg}")]
+    MaxTilt { deg: f64 },
+    #[error("count must be at least 1")]
+    NoImages,
+    #[error("{} already holds a dataset ({} or {} exists): choose a new directory, or overwrite it on purpose", dir.display(), TRUTH_FILE, CAMERA_FILE)]
+    Exists { dir: PathBuf },
+    /// `doing`: create, list or remove the old.
+    #[error("cannot {doing} {}", path.display())]
+    Io {
+        doing: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The scene config the renderer refused (its message names the key).
+    #[error("{problem}")]
+    Scene { problem: String },
+    #[error(transparent)]
+    File(#[from] FileError),
+}
+
 /// Render a dataset into `out` (created if needed): camera.yaml,
 /// reference.yaml + images/reference.png, images/NNNNNN.png, truth.csv
 /// (written last).
-pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions) -> anyhow::Result<Summary> {
+pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions) -> Result<Summary, SynthError> {
     let t_start = Instant::now();
     if !(opts.noise_sigma.is_finite() && opts.noise_sigma >= 0.0) {
-        bail!("noise sigma must be >= 0 gray levels, got {}", opts.noise_sigma);
+        return Err(SynthError::NoiseSigma { sigma: opts.noise_sigma });
     }
     if !(opts.max_tilt_deg.is_finite() && opts.max_tilt_deg >= 0.0 && opts.max_tilt_deg <= 45.0) {
-        bail!("max tilt must be in [0, 45] degrees, got {}", opts.max_tilt_deg);
+        return Err(SynthError::MaxTilt { deg: opts.max_tilt_deg });
     }
     let count = opts.count.unwrap_or(match kind {
         SynthKind::Classes21 => 10,
@@ -229,23 +255,21 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
         SynthKind::Refuse => 10,
     });
     if count == 0 {
-        bail!("count must be at least 1");
+        return Err(SynthError::NoImages);
     }
     if (out.join(TRUTH_FILE).exists() || out.join(CAMERA_FILE).exists()) && !opts.overwrite {
-        bail!(
-            "{} already holds a dataset ({} or {} exists): choose a new directory, or overwrite it on purpose",
-            out.display(),
-            TRUTH_FILE,
-            CAMERA_FILE
-        );
+        return Err(SynthError::Exists { dir: out.to_path_buf() });
     }
     let img_dir = out.join(IMAGES_DIR);
-    std::fs::create_dir_all(&img_dir).with_context(|| format!("cannot create {}", img_dir.display()))?;
+    let io = |doing, path: &Path| {
+        let path = path.to_path_buf();
+        move |source| SynthError::Io { doing, path, source }
+    };
+    std::fs::create_dir_all(&img_dir).map_err(io("create", &img_dir))?;
     if opts.overwrite {
-        for e in std::fs::read_dir(&img_dir).with_context(|| format!("cannot list {}", img_dir.display()))?.flatten() {
+        for e in std::fs::read_dir(&img_dir).map_err(io("list", &img_dir))?.flatten() {
             if e.file_name().to_string_lossy().to_ascii_lowercase().ends_with(".png") {
-                std::fs::remove_file(e.path())
-                    .with_context(|| format!("cannot remove the old {}", e.path().display()))?;
+                std::fs::remove_file(e.path()).map_err(io("remove the old", &e.path()))?;
             }
         }
     }
@@ -289,7 +313,7 @@ pub fn write_synthetic_dataset(out: &Path, kind: SynthKind, opts: &SynthOptions)
     };
 
     let cam = &opts.camera;
-    let renderer = Renderer::try_new(cam, &opts.scene).map_err(anyhow::Error::msg)?;
+    let renderer = Renderer::try_new(cam, &opts.scene).map_err(|problem| SynthError::Scene { problem })?;
     let (w, h) = (cam.width, cam.height);
     let mut buf = vec![0u8; w as usize * h as usize];
 
@@ -377,7 +401,7 @@ fn render_hard_images(
     buf: &mut [u8],
     rows: &mut Vec<TruthRow>,
     progress: &mut Progress,
-) -> anyhow::Result<f64> {
+) -> Result<f64, SynthError> {
     let cam = &opts.camera;
     let mut ws = Workspace::new(cam.width, cam.height);
     let mut other: Option<Renderer> = None;
@@ -398,7 +422,7 @@ fn render_hard_images(
                         texture_seed: opts.scene.texture_seed ^ OTHER_SCENE_TEXTURE_SALT,
                         ..opts.scene.clone()
                     };
-                    other = Some(Renderer::try_new(cam, &scene).map_err(anyhow::Error::msg)?);
+                    other = Some(Renderer::try_new(cam, &scene).map_err(|problem| SynthError::Scene { problem })?);
                 }
                 other.as_ref().expect("built above")
             }

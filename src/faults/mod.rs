@@ -15,7 +15,6 @@ pub mod observer;
 pub mod source;
 
 use crate::messages::StageId;
-use anyhow::{bail, Result};
 use serde::Serialize;
 use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
 use std::time::Duration;
@@ -67,20 +66,15 @@ impl FaultKind {
         FaultKind::StageError,
     ];
 
-    /// What "all" injects: every fault the appliance recovers from
-    /// (stage_error ends the run).
-    pub const DRILL: [FaultKind; 10] = [
-        FaultKind::CameraStall,
-        FaultKind::CameraVanish,
-        FaultKind::CorruptFrames,
-        FaultKind::BlackFrames,
-        FaultKind::SaturatedFrames,
-        FaultKind::StaleFrames,
-        FaultKind::StageStall,
-        FaultKind::SlowStage,
-        FaultKind::CpuHog,
-        FaultKind::PlcAway,
-    ];
+    /// What "all" injects: every fault the appliance recovers from, which
+    /// is `ALL` but its last, stage_error (it ends the run).
+    pub const DRILL: [FaultKind; 10] = {
+        assert!(matches!(Self::ALL[Self::ALL.len() - 1], FaultKind::StageError), "stage_error must come last in ALL");
+        match Self::ALL.first_chunk() {
+            Some(drill) => *drill,
+            None => unreachable!(),
+        }
+    };
 
     pub fn name(self) -> &'static str {
         match self {
@@ -148,6 +142,19 @@ impl FaultKind {
     }
 }
 
+/// Why `--inject-faults` and its options were refused (the option is named in each).
+#[derive(Debug, thiserror::Error)]
+pub enum FaultArgsError {
+    #[error("--inject-faults: unknown fault {name:?}; use \"all\" or some of {}", FaultKind::ALL.map(FaultKind::name).join(", "))]
+    UnknownFault { name: String },
+    #[error("--inject-faults: no fault named")]
+    NoFault,
+    #[error("--fault-every ({every_s} s) must be longer than --fault-duration ({duration_s} s), both > 0")]
+    Timing { every_s: f64, duration_s: f64 },
+    #[error("--fault-stage {named:?}: use undistort, orb, match, pose or track")]
+    Stage { named: String },
+}
+
 /// What to inject and when: fault `i` (of `faults`, in turn) starts at
 /// `first_after + i * every` and lasts `duration` (the PLC stays away `plc_away`).
 #[derive(Debug, Clone, Serialize)]
@@ -181,7 +188,7 @@ mod secs {
 impl FaultPlan {
     /// `spec`: "all" (`FaultKind::DRILL`), or fault names separated by
     /// commas (see `FaultKind::name`).
-    pub fn parse(spec: &str, every_s: f64, duration_s: f64) -> Result<Self> {
+    pub fn parse(spec: &str, every_s: f64, duration_s: f64) -> Result<Self, FaultArgsError> {
         let faults = if spec.trim() == "all" {
             FaultKind::DRILL.to_vec()
         } else {
@@ -189,22 +196,19 @@ impl FaultPlan {
             for name in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
                 match FaultKind::parse(name) {
                     Some(k) => v.push(k),
-                    None => bail!(
-                        "--inject-faults: unknown fault {name:?}; use \"all\" or some of {}",
-                        FaultKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>().join(", ")
-                    ),
+                    None => return Err(FaultArgsError::UnknownFault { name: name.to_string() }),
                 }
             }
             v
         };
         if faults.is_empty() {
-            bail!("--inject-faults: no fault named");
+            return Err(FaultArgsError::NoFault);
         }
         // Written so that NaN fails too.
         if duration_s.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
             || every_s.partial_cmp(&duration_s) != Some(std::cmp::Ordering::Greater)
         {
-            bail!("--fault-every ({every_s} s) must be longer than --fault-duration ({duration_s} s), both > 0");
+            return Err(FaultArgsError::Timing { every_s, duration_s });
         }
         // The PLC stays away 5 s (the drill) unless the slot is shorter.
         let plc_away = Duration::from_secs_f64(5.0_f64.min(every_s * 0.5).max(duration_s.min(every_s * 0.5)));
@@ -248,7 +252,7 @@ pub struct FaultArgs {
 }
 
 impl FaultArgs {
-    pub fn plan(&self) -> Result<Option<FaultPlan>> {
+    pub fn plan(&self) -> Result<Option<FaultPlan>, FaultArgsError> {
         let plan = self
             .inject_faults
             .as_deref()
@@ -259,7 +263,7 @@ impl FaultArgs {
             if self.fault_stage.is_empty() { Some(StageId::Orb) } else { StageId::from_name(&self.fault_stage) };
         let stage = match named {
             Some(s) if !matches!(s, StageId::Capture | StageId::Writer) => s,
-            _ => bail!("--fault-stage {:?}: use undistort, orb, match, pose or track", self.fault_stage),
+            _ => return Err(FaultArgsError::Stage { named: self.fault_stage.clone() }),
         };
         Ok(Some(FaultPlan { count: self.fault_count, stage, ..plan }))
     }

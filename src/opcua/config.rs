@@ -1,6 +1,6 @@
 //! `[opcua]` of rt-config (`--opcua URL` on `run` and `demo` sets `endpoint`).
 
-use anyhow::{bail, Context, Result};
+use super::error::OpcuaConfigError;
 use serde::Deserialize;
 use std::net::{IpAddr, SocketAddr, ToSocketAddrs};
 use std::path::PathBuf;
@@ -48,25 +48,28 @@ pub struct Endpoint {
 
 impl Endpoint {
     /// Parse "opc.tcp://HOST:PORT" (an optional trailing "/").
-    pub fn parse(url: &str) -> Result<Endpoint> {
+    pub fn parse(url: &str) -> Result<Endpoint, OpcuaConfigError> {
         let Some(rest) = url.strip_prefix("opc.tcp://") else {
-            bail!("[opcua] endpoint = {url:?}: it must start with opc.tcp:// (e.g. \"opc.tcp://127.0.0.1:4840\")");
+            return Err(OpcuaConfigError::EndpointScheme { url: url.into() });
         };
         let hostport = rest.trim_end_matches('/');
         if hostport.contains('/') {
-            bail!("[opcua] endpoint = {url:?}: no path after the port (the server's endpoints are at \"/\")");
+            return Err(OpcuaConfigError::EndpointPath { url: url.into() });
         }
         let Some((host, port)) = hostport.rsplit_once(':') else {
-            bail!("[opcua] endpoint = {url:?}: give the port, e.g. opc.tcp://{hostport}:4840");
+            return Err(OpcuaConfigError::EndpointNoPort { url: url.into(), hostport: hostport.into() });
         };
-        let port: u16 =
-            port.parse().with_context(|| format!("[opcua] endpoint = {url:?}: the port {port:?} is not a number"))?;
+        let port: u16 = port.parse().map_err(|source| OpcuaConfigError::EndpointPort {
+            url: url.into(),
+            port: port.into(),
+            source,
+        })?;
         let host = host.trim_start_matches('[').trim_end_matches(']').to_string();
         let addr = (host.as_str(), port)
             .to_socket_addrs()
-            .with_context(|| format!("[opcua] endpoint = {url:?}: cannot resolve {host:?}"))?
+            .map_err(|source| OpcuaConfigError::EndpointResolve { url: url.into(), host: host.clone(), source })?
             .next()
-            .with_context(|| format!("[opcua] endpoint = {url:?}: {host:?} has no address"))?;
+            .ok_or_else(|| OpcuaConfigError::EndpointNoAddress { url: url.into(), host: host.clone() })?;
         Ok(Endpoint { host, addr })
     }
 
@@ -98,9 +101,9 @@ impl OpcuaConfig {
     }
 
     /// Refuse a range that would make the EURange (and the percent deadband) meaningless.
-    pub fn check(&self) -> Result<()> {
+    pub fn check(&self) -> Result<(), OpcuaConfigError> {
         if !(self.range_deg.is_finite() && self.range_deg > 0.0) {
-            bail!("[opcua] range_deg = {}: it must be a positive number of degrees", self.range_deg);
+            return Err(OpcuaConfigError::RangeDeg { range_deg: self.range_deg });
         }
         if let Some(e) = &self.endpoint {
             Endpoint::parse(e)?;

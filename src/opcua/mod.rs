@@ -15,6 +15,7 @@
 //! supervisor's alarm. No stage does anything for it.
 
 pub mod config;
+pub mod error;
 pub mod model;
 pub mod quality;
 pub mod server;

@@ -2,7 +2,7 @@
 //! `name:password` a line, mode 0600) and the server's authenticator, which
 //! lets anonymous sessions browse, read and subscribe but never execute.
 
-use anyhow::{bail, Context, Result};
+use super::error::OpcuaConfigError;
 use async_trait::async_trait;
 use opcua::server::authenticator::{AuthManager, DefaultAuthenticator, Password, UserToken};
 use opcua::server::{ServerEndpoint, ServerUserToken};
@@ -28,14 +28,15 @@ impl User {
 /// Read `[opcua] users_file`: refused unless only its owner may read it
 /// (mode 0600 or 0400); `#` starts a comment; every user needs a password
 /// of at least 8 characters.
-pub fn read_users(path: &Path) -> Result<Vec<User>> {
-    let what = || format!("[opcua] users_file = {}", path.display());
-    let meta = std::fs::metadata(path).with_context(|| format!("{}: cannot read it", what()))?;
+pub fn read_users(path: &Path) -> Result<Vec<User>, OpcuaConfigError> {
+    let path_buf = || path.to_path_buf();
+    let meta = std::fs::metadata(path).map_err(|source| OpcuaConfigError::UsersMissing { path: path_buf(), source })?;
     let mode = meta.permissions().mode() & 0o777;
     if mode & 0o077 != 0 {
-        bail!("{}: mode {mode:04o} lets others read it; `chmod 600 {}`", what(), path.display());
+        return Err(OpcuaConfigError::UsersMode { path: path_buf(), mode });
     }
-    let text = std::fs::read_to_string(path).with_context(what)?;
+    let text =
+        std::fs::read_to_string(path).map_err(|source| OpcuaConfigError::UsersRead { path: path_buf(), source })?;
     let mut users: Vec<User> = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
@@ -43,19 +44,19 @@ pub fn read_users(path: &Path) -> Result<Vec<User>> {
             continue;
         }
         let Some((name, password)) = line.split_once(':') else {
-            bail!("{}, line {}: write `name:password`", what(), i + 1);
+            return Err(OpcuaConfigError::UsersSyntax { path: path_buf(), line: i + 1 });
         };
         let (name, password) = (name.trim(), password.trim());
         if name.is_empty() || password.chars().count() < 8 {
-            bail!("{}, line {}: a user needs a name and a password of at least 8 characters", what(), i + 1);
+            return Err(OpcuaConfigError::UsersWeak { path: path_buf(), line: i + 1 });
         }
         if users.iter().any(|u| u.name == name) {
-            bail!("{}, line {}: user {name:?} is there twice", what(), i + 1);
+            return Err(OpcuaConfigError::UsersTwice { path: path_buf(), line: i + 1, name: name.into() });
         }
         users.push(User { name: name.into(), password: password.into() });
     }
     if users.is_empty() {
-        bail!("{}: no user in it (one `name:password` a line)", what());
+        return Err(OpcuaConfigError::UsersEmpty { path: path_buf() });
     }
     Ok(users)
 }

@@ -8,6 +8,7 @@
 //! and compares (`measure::classify::cross_check`);
 //! the supervisor reads the streaks and raises alarm 32.
 
+use super::error::PipelineError;
 use crate::camera::CameraModel;
 use crate::measure::classify::classifier::{Classifier, ClassifierModel};
 use crate::measure::classify::cross_check::{CrossCheckCounters, CrossCheckReport, CrossChecker};
@@ -15,7 +16,6 @@ use crate::messages::Measurement;
 use crate::rt::clock::monotonic_ns;
 use crate::stages::Shared;
 use crate::telemetry::check_frames::CheckFrames;
-use anyhow::{Context, Result};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -53,15 +53,12 @@ impl CrossCheck {
         camera: &CameraModel,
         shared: &Arc<Shared>,
         rt_cores: Vec<usize>,
-    ) -> Result<Self> {
-        let named = || format!("[classifier] model = {:?}", spec.model_dir.display().to_string());
+    ) -> Result<Self, PipelineError> {
         if !spec.model.info.classes.iter().any(|c| crate::measure::classify::class_tilt(c).is_some()) {
-            anyhow::bail!(
-                "{}: none of its classes is a tilt (0, x+K, y+K): nothing to compare the measurement with",
-                named()
-            );
+            return Err(PipelineError::NoTiltClass { model: spec.model_dir });
         }
-        let classifier = Classifier::new(spec.model, camera).with_context(named)?;
+        let classifier = Classifier::new(spec.model, camera)
+            .map_err(|source| PipelineError::Classifier { model: spec.model_dir.clone(), source })?;
         let counters = Arc::new(CrossCheckCounters::default());
         let mut checker = CrossChecker::new(classifier, counters.clone());
         let interval_ns = (1e9 / spec.rate_hz) as u64;
@@ -95,7 +92,7 @@ impl CrossCheck {
                     }
                 }
             })
-            .context("starting the cross-check thread")?;
+            .map_err(|source| PipelineError::Spawn { thread: "cross-check", source })?;
         Ok(CrossCheck { stop, thread, counters })
     }
 

@@ -13,6 +13,7 @@
 
 pub mod appliance;
 pub mod cross_check;
+pub mod error;
 pub mod opcua;
 pub mod plc;
 pub mod reference;
@@ -24,6 +25,7 @@ pub mod table;
 mod web;
 
 pub use appliance::{Appliance, ApplianceReport, ApplianceSpec};
+pub use error::PipelineError;
 pub use opcua::OpcuaReport;
 pub use plc::PlcLink;
 pub use reference::{InstallError, ReferenceControl};

@@ -1,11 +1,11 @@
 //! The appliance's PLC link: where the writer sends (a PLC, the built-in
 //! simulator, or nowhere), and what the summary says about it at the end.
 
+use super::error::PipelineError;
 use crate::plc::client::{PlcClientConfig, WriterStats};
 use crate::plc::registers::{decode, WordOrder};
 use crate::plc::server::PlcSimulator;
 use crate::telemetry::summary::{PlcSummary, ReceivedBlock};
-use anyhow::{anyhow, Result};
 
 /// Where the PLC writer sends the measurements.
 #[derive(Debug, Clone)]
@@ -39,9 +39,8 @@ impl PlcLink {
 }
 
 /// What the simulator holds at the end, decoded with the writer's word order.
-pub(super) fn received_block(sim: &PlcSimulator, order: WordOrder) -> Result<ReceivedBlock> {
-    let b = decode(&sim.snapshot(), order)
-        .map_err(|e| anyhow!("the PLC simulator holds a block that does not decode: {e:?}"))?;
+pub(super) fn received_block(sim: &PlcSimulator, order: WordOrder) -> Result<ReceivedBlock, PipelineError> {
+    let b = decode(&sim.snapshot(), order).map_err(PipelineError::SimulatorBlock)?;
     Ok(ReceivedBlock {
         writes_received: sim.writes_received(),
         heartbeat: b.heartbeat,

@@ -14,16 +14,18 @@
 //! The asks come from the supervisor's dispatcher (`supervisor::dispatch`)
 //! on a channel; the desk runs one job at a time and answers whoever asked.
 
+use super::reference::InstallError;
 use super::reference::ReferenceControl;
 use crate::measure::orb::OrbExtractor;
+use crate::measure::MeasureError;
 use crate::plc::client::WriterShared;
 use crate::reference::file::{write_keyframe, KeyframeFile};
 use crate::reference::live::SnapshotPose;
 use crate::reference::teach::check_texture;
 use crate::reference::{PlanePose, ReferenceKeyframe};
+use crate::rt::error_chain::chain;
 use crate::supervisor::dispatch::{Asker, ReReference, ReReferenceAsk};
 use crate::telemetry::summary::ReReferenceRecord;
-use anyhow::{anyhow, bail, Context, Result};
 use crossbeam::channel::Receiver;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -33,6 +35,44 @@ use std::time::{Duration, Instant};
 
 const NOTHING_TO_RELOAD: &str =
     "nothing to reload: this appliance has no [reference] file (the synthetic cell's reference is made at start)";
+
+/// Why a re-reference did not take effect (the previous reference stays).
+#[derive(Debug, thiserror::Error)]
+pub enum ReReferenceError {
+    #[error("starting the re-reference thread")]
+    Spawn(#[source] std::io::Error),
+    #[error("the re-reference thread panicked")]
+    Panicked,
+    #[error("{NOTHING_TO_RELOAD}")]
+    NothingToReload,
+    /// The reference file to reload, or the one written.
+    #[error(transparent)]
+    File(#[from] crate::camera::files::FileError),
+    #[error("the new reference is too weak, the previous one stays: {}", advice.join("; "))]
+    TooWeak { advice: Vec<String> },
+    #[error(transparent)]
+    Install(#[from] InstallError),
+    /// `back`: whether the previous reference could be put back.
+    #[error("no valid measurement against the new reference within {:.1} s: {back}", within.as_secs_f64())]
+    NotMeasured { within: Duration, back: String },
+    /// `last`: what the last attempt saw.
+    #[error("the platform cannot be measured now ({last}): re-reference needs a clear, valid view; the previous reference stays")]
+    NoView { last: String },
+    #[error("keyframe {seq} has no valid pose")]
+    NoPose { seq: u64 },
+    #[error(transparent)]
+    Measure(#[from] MeasureError),
+    #[error("building the reference from the keyframe to teach from")]
+    Teach(#[source] MeasureError),
+    #[error("keeping the previous reference as {}", prev.display())]
+    KeepPrevious {
+        prev: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+type Result<T, E = ReReferenceError> = std::result::Result<T, E>;
 
 /// A re-reference that took effect.
 #[derive(Debug, Clone)]
@@ -112,7 +152,7 @@ impl Job {
         let handle = std::thread::Builder::new()
             .name("re-reference".into())
             .spawn(move || run(request, &ctl, file.as_deref(), timeouts))
-            .context("starting the re-reference thread")?;
+            .map_err(ReReferenceError::Spawn)?;
         Ok(Job { request, handle })
     }
 
@@ -121,7 +161,7 @@ impl Job {
     }
 
     pub fn join(self) -> Result<Outcome> {
-        self.handle.join().map_err(|_| anyhow!("the re-reference thread panicked"))?
+        self.handle.join().map_err(|_| ReReferenceError::Panicked)?
     }
 }
 
@@ -135,7 +175,7 @@ pub fn run(request: ReReference, ctl: &ReferenceControl, file: Option<&Path>, ti
             (teach(ctl, &previous, &image, &sp)?, Some(sp))
         }
         ReReference::Reload => {
-            let path = file.ok_or_else(|| anyhow!(NOTHING_TO_RELOAD))?;
+            let path = file.ok_or(ReReferenceError::NothingToReload)?;
             let kff = crate::reference::file::read_keyframe(path)?;
             kff.check_camera(ctl.camera(), &path.display().to_string())?;
             (kff.keyframe, None)
@@ -143,7 +183,7 @@ pub fn run(request: ReReference, ctl: &ReferenceControl, file: Option<&Path>, ti
     };
     let tex = check_texture(&new);
     if !tex.ok() {
-        bail!("the new reference is too weak, the previous one stays: {}", tex.advice.join("; "));
+        return Err(ReReferenceError::TooWeak { advice: tex.advice });
     }
     let new = Arc::new(new);
     let epoch = ctl.install(new.clone())?;
@@ -152,10 +192,7 @@ pub fn run(request: ReReference, ctl: &ReferenceControl, file: Option<&Path>, ti
             .install(previous.clone())
             .map(|e| format!("the previous reference is back (epoch {e})"))
             .unwrap_or_else(|e| format!("putting the previous reference back failed too: {e}"));
-        bail!(
-            "no valid measurement against the new reference within {:.1} s: {back}",
-            timeouts.first_valid.as_secs_f64()
-        );
+        return Err(ReReferenceError::NotMeasured { within: timeouts.first_valid, back });
     }
     ctl.collect_retired();
     let saved = match (request, file) {
@@ -205,7 +242,7 @@ fn snapshot(ctl: &ReferenceControl, t: Timeouts) -> Result<(Vec<u8>, SnapshotPos
             }
         }
     }
-    bail!("the platform cannot be measured now ({last}): re-reference needs a clear, valid view; the previous reference stays")
+    Err(ReReferenceError::NoView { last })
 }
 
 /// The new reference from a keyframe and its measured pose: that pose is the
@@ -218,26 +255,25 @@ pub fn teach(
     image: &[u8],
     sp: &SnapshotPose,
 ) -> Result<ReferenceKeyframe> {
-    let pose = sp.pose.ok_or_else(|| anyhow!("keyframe {} has no valid pose", sp.seq))?;
+    let pose = sp.pose.ok_or(ReReferenceError::NoPose { seq: sp.seq })?;
     let plane =
         PlanePose { r_ref: pose.rot, t_ref: pose.t, pivot: previous.plane.pivot, extent: previous.plane.extent };
     let cam = ctl.camera();
     if !ctl.vision().orb.sensor_frames {
         let mut orb = OrbExtractor::for_reference(&ctl.vision().orb)?;
-        return crate::measure::reference::from_undistorted(
+        return Ok(crate::measure::reference::from_undistorted(
             image,
             cam.width,
             cam.height,
             &cam.intrinsics(),
             plane,
             &mut orb,
-        );
+        )?);
     }
     // Keyframes on sensor frames: the snapshot is the sensor image, rectified
     // here (off the stage threads) as commissioning does; the sensor image
     // stays with the reference (what tracking on sensor frames follows).
-    crate::measure::reference::build_reference(cam, image, plane, &ctl.vision().orb)
-        .context("building the reference from the keyframe to teach from")
+    crate::measure::reference::build_reference(cam, image, plane, &ctl.vision().orb).map_err(ReReferenceError::Teach)
 }
 
 /// Has a valid measurement against `epoch` come out within `timeout`?
@@ -269,7 +305,7 @@ fn save(path: &Path, ctl: &ReferenceControl, kf: &ReferenceKeyframe, taught: Opt
         let prev = PathBuf::from(format!("{}.prev", path.display()));
         // Whole or absent like the reference itself: a crash mid-copy never leaves half a .prev.
         let keep = std::fs::read(path).and_then(|b| crate::rt::files::write_atomic(&prev, &b));
-        keep.with_context(|| format!("keeping the previous reference as {}", prev.display()))?;
+        keep.map_err(|source| ReReferenceError::KeepPrevious { prev, source })?;
     }
     write_keyframe(path, &f)?;
     Ok(())
@@ -329,7 +365,7 @@ impl Desk {
                 tracing::info!(?request, "re-reference started");
                 self.job = Some((job, asker, Instant::now()));
             }
-            Err(e) => asker.answer(Err(format!("{e:#}")), &self.writer),
+            Err(e) => asker.answer(Err(chain(&e)), &self.writer),
         }
     }
 
@@ -350,7 +386,7 @@ impl Desk {
             let epoch = self.ctl.shared().control.reference_epoch.load(Ordering::Acquire);
             let (ok, message) = match &result {
                 Ok(o) => (true, o.describe()),
-                Err(e) => (false, format!("re-reference failed: {e:#}")),
+                Err(e) => (false, format!("re-reference failed: {}", chain(e))),
             };
             eprintln!("tiltcam: {message}");
             let alarm = crate::messages::AlarmCode::ReReferenceFailed;

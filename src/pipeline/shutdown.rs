@@ -5,8 +5,8 @@
 //! in time, or that panics while ending, is named in the run's error; a hung
 //! one is left to the process's exit.
 
+use super::error::PipelineError;
 use super::table::ThreadEntry;
-use anyhow::{anyhow, Result};
 use crossbeam::channel::RecvTimeoutError;
 use std::sync::{Arc, Mutex};
 
@@ -56,14 +56,11 @@ impl Shutdown {
     }
 
     /// Ok when every part ended in time and cleanly; else the error names each that did not.
-    pub(super) fn finish(self) -> Result<()> {
+    pub(super) fn finish(self) -> Result<(), PipelineError> {
         if self.problems.is_empty() {
             return Ok(());
         }
-        Err(anyhow!(
-            "the appliance did not end cleanly: {} (see the log above for what was going on)",
-            self.problems.join("; ")
-        ))
+        Err(PipelineError::Unclean { problems: self.problems })
     }
 }
 

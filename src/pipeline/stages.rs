@@ -2,6 +2,7 @@
 //! services, started together (they meet at a barrier before the first
 //! frame) and drained in order on stop.
 
+use super::error::PipelineError;
 use super::reference::ReferenceControl;
 use super::table::{self, ThreadEntry, ThreadsConfig};
 use crate::camera::CameraModel;
@@ -16,10 +17,11 @@ use crate::source::FrameSource;
 use crate::stages::capture::SourceEvents;
 use crate::stages::{self, Budgets, ReferenceHandoffs, Shared, StageContext, StageReport};
 use crate::telemetry::FrameCounts;
-use anyhow::{anyhow, Result};
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Barrier};
 use std::time::{Duration, Instant};
+
+type Result<T, E = PipelineError> = std::result::Result<T, E>;
 
 pub struct PipelineSpec {
     /// Name space of this appliance's shared-memory links (unique per run in tests).
@@ -92,13 +94,14 @@ impl StageStarter {
         tap: Option<crossbeam::channel::Sender<Measurement>>,
     ) -> Result<StageStarter> {
         if source.width() != spec.camera.width || source.height() != spec.camera.height {
-            return Err(anyhow!(
-                "the source {} delivers {}x{} but the camera calibration is for {}x{}: calibrate at the resolution you capture",
-                source.describe(), source.width(), source.height(), spec.camera.width, spec.camera.height
-            ));
+            return Err(PipelineError::SourceSize {
+                described: source.describe(),
+                delivers: [source.width(), source.height()],
+                calibrated: [spec.camera.width, spec.camera.height],
+            });
         }
         if spec.vision.tracking.enabled && spec.vision.tracking.mode != crate::measure::track::TrackMode::Reference {
-            return Err(anyhow!("tracking.mode = \"frame\" is an offline baseline (cargo bench --bench tracking); the appliance tracks against the reference: use mode = \"reference\""));
+            return Err(PipelineError::FrameTracking);
         }
         crate::rt::opencv::single_threaded()?;
         channel::cleanup_dead_nodes();
@@ -210,12 +213,9 @@ impl StageStarter {
     /// Start the thread of the stage `row` names.
     pub(super) fn spawn(&mut self, row: &ThreadEntry) -> Result<()> {
         let table::Part::Stage(stage) = row.part else {
-            return Err(anyhow!("{}: not a stage", row.name));
+            return Err(PipelineError::NotAStage { row: row.name });
         };
-        let at =
-            self.bodies.iter().position(|(s, _)| *s == stage).ok_or_else(|| {
-                anyhow!("the {} stage is started twice, or is not a stage of the pipeline", stage.name())
-            })?;
+        let at = self.bodies.iter().position(|(s, _)| *s == stage).ok_or(PipelineError::StageTwice { stage })?;
         let (_, body) = self.bodies.swap_remove(at);
         let t = spawn_stage(row.name, &row.thread, self.policy, body)?;
         self.threads.push((t, row.end_within));
@@ -225,8 +225,8 @@ impl StageStarter {
     /// The pipeline, once every stage is started.
     pub(super) fn running(self) -> Result<Running> {
         if !self.bodies.is_empty() {
-            let names: Vec<&str> = self.bodies.iter().map(|(s, _)| s.name()).collect();
-            return Err(anyhow!("the pipeline cannot run without its {} stage(s): not started", names.join(", ")));
+            let missing = self.bodies.iter().map(|(s, _)| s.name()).collect();
+            return Err(PipelineError::StagesMissing { missing });
         }
         Ok(Running { shared: self.shared, threads: self.threads, references: self.references })
     }
@@ -294,7 +294,7 @@ impl Running {
             errors.push(format!("stage threads that did not end: {}", late.join(", ")));
         }
         if !errors.is_empty() {
-            return Err(anyhow!("pipeline failed: {}", errors.join("; ")));
+            return Err(PipelineError::Failed { failures: errors });
         }
         stages.sort_by_key(|r| r.stage);
         let best_effort = grants.iter().any(|(_, g)| g.degraded);

@@ -50,7 +50,7 @@ fn actions_through(socket: PathBuf) -> ActionRunner {
             Action::ReReference => ControlRequest::ReReference { reload: false },
             Action::ForceKeyframe => ControlRequest::ForceKeyframe,
         };
-        control::send(&socket, request).map_err(|e| format!("{e:#}"))
+        control::send(&socket, request).map_err(|e| crate::rt::error_chain::chain(&e))
     })
 }
 

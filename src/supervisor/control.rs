@@ -17,7 +17,6 @@
 //! thread ("control"); the supervisor's dispatcher (`dispatch.rs`) carries
 //! the requests out, never a stage.
 
-use anyhow::{anyhow, bail, Context, Result};
 use crossbeam::channel::{bounded, Receiver, RecvTimeoutError, Sender};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -95,23 +94,56 @@ pub struct ControlSocket {
     thread: Option<JoinHandle<()>>,
 }
 
+/// The control socket could not be set up, or `tiltcam ctl` got no answer:
+/// each names the socket's path.
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    #[error("{}: another tiltcam is listening there (give this one another --control path)", path.display())]
+    InUse { path: PathBuf },
+    /// `doing`: what failed on `path` (removing a stale socket, creating its folder, listening).
+    #[error("{}: {doing}", path.display())]
+    Setup {
+        path: PathBuf,
+        doing: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("starting the control socket thread")]
+    Thread(#[source] std::io::Error),
+    /// `error`: why the connection failed (in the message: it says what to do after it).
+    #[error("{}: {error}: is the appliance running (tiltcam run / demo), with this control socket?", path.display())]
+    NotRunning { path: PathBuf, error: std::io::Error },
+    #[error("{}: no answer", path.display())]
+    NoAnswer {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The appliance refused the request: its reason.
+    #[error("{reason}")]
+    Refused { reason: String },
+    #[error("{}: unexpected answer {answer:?}", path.display())]
+    Unexpected { path: PathBuf, answer: String },
+}
+
 impl ControlSocket {
     /// Listen on `path`. A socket file left by an appliance that died is
     /// replaced; one that a running appliance answers on is refused.
-    pub fn bind(path: &Path) -> Result<Self> {
+    pub fn bind(path: &Path) -> Result<Self, ControlError> {
+        let setup = |path: &Path, doing| {
+            let path = path.to_path_buf();
+            move |source| ControlError::Setup { path, doing, source }
+        };
         if path.exists() {
             if UnixStream::connect(path).is_ok() {
-                bail!("{}: another tiltcam is listening there (give this one another --control path)", path.display());
+                return Err(ControlError::InUse { path: path.to_path_buf() });
             }
-            std::fs::remove_file(path)
-                .with_context(|| format!("{}: removing the stale control socket", path.display()))?;
+            std::fs::remove_file(path).map_err(setup(path, "removing the stale control socket"))?;
         }
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .with_context(|| format!("{}: creating the control socket's folder", dir.display()))?;
+            std::fs::create_dir_all(dir).map_err(setup(dir, "creating the control socket's folder"))?;
         }
-        let listener =
-            UnixListener::bind(path).with_context(|| format!("{}: cannot listen for `tiltcam ctl`", path.display()))?;
+        let listener = UnixListener::bind(path).map_err(setup(path, "cannot listen for `tiltcam ctl`"))?;
         let (tx, rx) = bounded::<Pending>(4);
         let stop = Arc::new(AtomicBool::new(false));
         let st = stop.clone();
@@ -128,7 +160,7 @@ impl ControlSocket {
                     }
                 }
             })
-            .context("starting the control socket thread")?;
+            .map_err(ControlError::Thread)?;
         Ok(ControlSocket { path: path.to_path_buf(), requests: rx, stop, thread: Some(thread) })
     }
 
@@ -228,20 +260,20 @@ fn wait_answer(answer: &Receiver<Result<String, String>>, stop: &AtomicBool) -> 
 }
 
 /// `tiltcam ctl`: send one request, return the appliance's answer (Err on `error …`).
-pub fn send(path: &Path, request: ControlRequest) -> Result<String> {
-    let mut conn = UnixStream::connect(path).map_err(|e| {
-        anyhow!("{}: {e}: is the appliance running (tiltcam run / demo), with this control socket?", path.display())
-    })?;
-    conn.set_read_timeout(Some(REPLY_TIMEOUT + Duration::from_secs(2)))?;
-    conn.write_all(format!("{}\n", request.line()).as_bytes())?;
+pub fn send(path: &Path, request: ControlRequest) -> Result<String, ControlError> {
+    let no_answer = |source| ControlError::NoAnswer { path: path.to_path_buf(), source };
+    let mut conn =
+        UnixStream::connect(path).map_err(|error| ControlError::NotRunning { path: path.to_path_buf(), error })?;
+    conn.set_read_timeout(Some(REPLY_TIMEOUT + Duration::from_secs(2))).map_err(no_answer)?;
+    conn.write_all(format!("{}\n", request.line()).as_bytes()).map_err(no_answer)?;
     let mut line = String::new();
-    BufReader::new(conn).read_line(&mut line).with_context(|| format!("{}: no answer", path.display()))?;
+    BufReader::new(conn).read_line(&mut line).map_err(no_answer)?;
     let line = line.trim_end();
     match line.split_once(' ') {
         Some(("ok", rest)) => Ok(rest.to_string()),
-        Some(("error", rest)) => bail!("{rest}"),
+        Some(("error", rest)) => Err(ControlError::Refused { reason: rest.to_string() }),
         _ if line == "ok" => Ok(String::new()),
-        _ => bail!("{}: unexpected answer {line:?}", path.display()),
+        _ => Err(ControlError::Unexpected { path: path.to_path_buf(), answer: line.to_string() }),
     }
 }
 

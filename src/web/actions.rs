@@ -5,7 +5,7 @@
 //! the token, a re-reference also the confirmation; whatever is refused is
 //! refused with the reason and logged, and so is whatever is done.
 
-use anyhow::{bail, Context, Result};
+use super::error::WebError;
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::os::unix::fs::PermissionsExt;
@@ -43,21 +43,17 @@ pub const TOKEN_HEADER: &str = "x-tiltcam-token";
 
 /// Read the token from `path`: refused unless only its owner may read it
 /// (mode 0600 or 0400), and unless it holds at least 16 characters.
-pub fn read_token(path: &Path) -> Result<String> {
-    let meta =
-        std::fs::metadata(path).with_context(|| format!("[web] token_file = {}: cannot read it", path.display()))?;
+pub fn read_token(path: &Path) -> Result<String, WebError> {
+    let meta = std::fs::metadata(path).map_err(|source| WebError::TokenMissing { path: path.to_path_buf(), source })?;
     let mode = meta.permissions().mode() & 0o777;
     if mode & 0o077 != 0 {
-        bail!(
-            "[web] token_file = {}: mode {mode:04o} lets others read it; `chmod 600 {}` (owner: root or the service user)",
-            path.display(),
-            path.display()
-        );
+        return Err(WebError::TokenMode { path: path.to_path_buf(), mode });
     }
-    let token = std::fs::read_to_string(path).with_context(|| format!("[web] token_file = {}", path.display()))?;
+    let token =
+        std::fs::read_to_string(path).map_err(|source| WebError::TokenRead { path: path.to_path_buf(), source })?;
     let token = token.trim().to_string();
     if token.len() < 16 {
-        bail!("[web] token_file = {}: the token must be at least 16 characters", path.display());
+        return Err(WebError::TokenShort { path: path.to_path_buf() });
     }
     Ok(token)
 }

@@ -4,10 +4,10 @@
 //! the commissioning aids measured on the platform's box (focus, exposure),
 //! encoded as JPEG. Runs on the web thread only.
 
+use super::error::WebError;
 use crate::camera::CameraModel;
 use crate::messages::InvalidReason;
 use crate::telemetry::view_frames::{ViewImage, ViewOverlay};
-use anyhow::{Context, Result};
 use nalgebra::{Matrix3, Vector3};
 use opencv::core::{Mat, Point, Scalar, Vector};
 use opencv::prelude::*;
@@ -105,9 +105,9 @@ pub fn aids(img: &ViewImage, region: [i64; 4]) -> Aids {
 }
 
 /// Draw `overlay` (when it is this frame's) over `img` and encode it.
-pub fn render(img: &ViewImage, overlay: Option<&ViewOverlay>, scene: &Scene) -> Result<Rendered> {
+pub fn render(img: &ViewImage, overlay: Option<&ViewOverlay>, scene: &Scene) -> Result<Rendered, WebError> {
     let gray = Mat::new_rows_cols_with_data::<u8>(img.height as i32, img.width as i32, &img.pixels)
-        .context("web: the frame as an image")?;
+        .map_err(|source| WebError::Render { what: "the frame as an image", source })?;
     let mut out = Mat::default();
     imgproc::cvt_color_def(&gray, &mut out, imgproc::COLOR_GRAY2BGR)?;
     let overlay = overlay.filter(|o| o.head.seq == img.seq);
@@ -184,7 +184,8 @@ pub fn render(img: &ViewImage, overlay: Option<&ViewOverlay>, scene: &Scene) -> 
     }
     let mut jpeg = Vector::<u8>::new();
     let params = Vector::<i32>::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY]);
-    imgcodecs::imencode(".jpg", &out, &mut jpeg, &params).context("web: JPEG encoding")?;
+    imgcodecs::imencode(".jpg", &out, &mut jpeg, &params)
+        .map_err(|source| WebError::Render { what: "JPEG encoding", source })?;
     Ok(Rendered { seq: img.seq, jpeg: jpeg.to_vec(), aids })
 }
 

@@ -6,6 +6,7 @@
 
 use super::actions::Lock;
 use super::config::WebConfig;
+use super::error::WebError;
 use super::readback::{self, ReadBack};
 use super::render::{self, Aids};
 use super::routes;
@@ -13,7 +14,6 @@ use super::status::Sampler;
 use super::view::ApplianceView;
 use crate::rt::clock::monotonic_ns;
 use crate::telemetry::view_frames::{ViewImage, ViewOverlay};
-use anyhow::{Context, Result};
 use prometheus_client::registry::Registry;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -58,14 +58,13 @@ impl WebServer {
     /// Listen on `cfg.listen` and serve the appliance `view` from a new
     /// thread named "web". `rt_cores`: the cores the stages are pinned to,
     /// which the web thread keeps off. Returns once the socket listens.
-    pub fn start(cfg: &WebConfig, view: ApplianceView, rt_cores: Vec<usize>) -> Result<WebServer> {
-        let listen = cfg.listen.context("[web] listen is not set")?;
+    pub fn start(cfg: &WebConfig, view: ApplianceView, rt_cores: Vec<usize>) -> Result<WebServer, WebError> {
+        let listen = cfg.listen.ok_or(WebError::NoListen)?;
         let token = cfg.token_file.as_deref().map(super::actions::read_token).transpose()?;
-        let listener = std::net::TcpListener::bind(listen).with_context(|| {
-            format!("[web] listen = \"{listen}\": cannot listen there (in use, or not this host's address?)")
-        })?;
-        listener.set_nonblocking(true).context("web: the listening socket")?;
-        let addr = listener.local_addr().context("web: the listening socket's address")?;
+        let listener = std::net::TcpListener::bind(listen).map_err(|source| WebError::Listen { listen, source })?;
+        let socket = |what| move |source| WebError::Socket { what, source };
+        listener.set_nonblocking(true).map_err(socket("the listening socket"))?;
+        let addr = listener.local_addr().map_err(socket("the listening socket's address"))?;
         let (stop_tx, stopping) = watch::channel(false);
         let read_back_at = view.plc_registers.filter(|_| cfg.read_back_plc);
         let state = Arc::new(WebState {
@@ -91,7 +90,7 @@ impl WebServer {
                 };
                 rt.block_on(serve(listener, state, tolerance, read_back_at));
             })
-            .context("web: starting its thread")?;
+            .map_err(socket("starting its thread"))?;
         Ok(WebServer { addr, stop: stop_tx, thread: Some(thread) })
     }
 
@@ -169,7 +168,7 @@ async fn render_frames(state: Arc<WebState>) {
                 *state.aids.lock().unwrap_or_else(|e| e.into_inner()) = Some(r.aids);
                 state.jpeg.send_replace(Some(Arc::new(Jpeg { seq: r.seq, bytes: r.jpeg.into() })));
             }
-            Err(e) => tracing::warn!("web: the live image: {e:#}"),
+            Err(e) => tracing::warn!("web: the live image: {}", crate::rt::error_chain::chain(&e)),
         }
     }
 }
