@@ -70,7 +70,7 @@ def main():
     rows.append(
         eval_row(
             "tiltcam's renderer, 200 images, tilts in ±10°, each a keyframe",
-            "tiltcam synth --kind continuous --count 200 --out D; tiltcam eval --dataset D",
+            "tiltcam synth --kind continuous --count 200 --out D && tiltcam eval --dataset D",
             load(f"{a.dir}/eval-continuous.json"),
         )
     )
