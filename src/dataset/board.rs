@@ -5,7 +5,6 @@
 //! about the platform normal by `turn_deg` when asked (a board laid askew),
 //! its corner grid centred `offset_mm` from the platform origin.
 
-use anyhow::{bail, Result};
 use nalgebra::{Rotation3, Vector3};
 use rand::rngs::SmallRng;
 use rand::SeedableRng;
@@ -91,12 +90,12 @@ impl BoardPlacement {
 
     /// Refuse a board that does not lie wholly on the platform's top face
     /// or that the camera does not see whole.
-    pub fn check(&self, renderer: &Renderer) -> Result<()> {
+    pub fn check(&self, renderer: &Renderer) -> Result<(), BoardPlacementError> {
         if !(self.square_mm.is_finite() && self.square_mm > 0.0) {
-            bail!("--square {}: the side of a square in millimetres must be > 0", self.square_mm);
+            return Err(BoardPlacementError::Square { mm: self.square_mm });
         }
         if !(self.turn_deg.is_finite() && self.turn_deg.abs() <= 45.0) {
-            bail!("--board-turn {}: give a turn about the platform normal within ±45°", self.turn_deg);
+            return Err(BoardPlacementError::Turn { deg: self.turn_deg });
         }
         let scene = renderer.scene();
         let cam = renderer.camera();
@@ -111,20 +110,14 @@ impl BoardPlacement {
             let b = Vector3::new(bx, by, 0.0);
             let p = r_p * b + t_p;
             if p.x < ex0 || p.x > ex1 || p.y < ey0 || p.y > ey1 {
-                bail!(
-                    "--board {} --square {} at --board-offset {},{} mm: its paper ({:.0} x {:.0} mm) reaches off the platform \
-                     (x {:.0}..{:.0}, y {:.0}..{:.0} mm): use a smaller board or another offset",
-                    self.size,
-                    self.square_mm,
-                    self.offset_mm[0],
-                    self.offset_mm[1],
-                    (x1 - x0) * 1e3,
-                    (y1 - y0) * 1e3,
-                    ex0 * 1e3,
-                    ex1 * 1e3,
-                    ey0 * 1e3,
-                    ey1 * 1e3
-                );
+                return Err(BoardPlacementError::OffPlatform {
+                    board: format!(
+                        "--board {} --square {} at --board-offset {},{} mm",
+                        self.size, self.square_mm, self.offset_mm[0], self.offset_mm[1]
+                    ),
+                    paper_mm: [(x1 - x0) * 1e3, (y1 - y0) * 1e3],
+                    extent_mm: [ex0 * 1e3, ex1 * 1e3, ey0 * 1e3, ey1 * 1e3],
+                });
             }
             let inside = cam.project_distorted(&(r_c * b + t_c)).is_some_and(|q| {
                 q.x >= VIEW_MARGIN_PX
@@ -133,11 +126,9 @@ impl BoardPlacement {
                     && q.y <= cam.height as f64 - 1.0 - VIEW_MARGIN_PX
             });
             if !inside {
-                bail!(
-                    "--board {} --square {}: a corner of its paper is out of the camera's view: use a smaller board or move it with --board-offset",
-                    self.size,
-                    self.square_mm
-                );
+                return Err(BoardPlacementError::OutOfView {
+                    board: format!("--board {} --square {}", self.size, self.square_mm),
+                });
             }
         }
         Ok(())
@@ -182,4 +173,20 @@ pub fn render_board_image(
             *v = (*v as f64 + noise_sigma * n).round().clamp(0.0, 255.0) as u8;
         }
     }
+}
+
+/// Why a board cannot be rendered where it was asked for (`BoardPlacement::check`).
+#[derive(Debug, thiserror::Error)]
+pub enum BoardPlacementError {
+    #[error("--square {mm}: the side of a square in millimetres must be > 0")]
+    Square { mm: f64 },
+    #[error("--board-turn {deg}: give a turn about the platform normal within ±45°")]
+    Turn { deg: f64 },
+    #[error(
+        "{board}: its paper ({:.0} x {:.0} mm) reaches off the platform (x {:.0}..{:.0}, y {:.0}..{:.0} mm): use a smaller board or another offset",
+        paper_mm[0], paper_mm[1], extent_mm[0], extent_mm[1], extent_mm[2], extent_mm[3]
+    )]
+    OffPlatform { board: String, paper_mm: [f64; 2], extent_mm: [f64; 4] },
+    #[error("{board}: a corner of its paper is out of the camera's view: use a smaller board or move it with --board-offset")]
+    OutOfView { board: String },
 }

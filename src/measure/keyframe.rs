@@ -25,11 +25,11 @@ use super::pose::{PoseConfig, PoseOutcome, PoseSolver};
 use super::refine::{platform_coverage, KeyframeRefinement, RefineVerdict};
 use crate::camera::CameraModel;
 use crate::geometry::Se3;
+use crate::measure::error::Result;
 use crate::messages::Correspondence;
 use crate::messages::InvalidReason;
 use crate::messages::{MAX_CORRESPONDENCES, MAX_FEATURES};
 use crate::reference::{PlanePose, ReferenceKeyframe};
-use anyhow::Result;
 
 /// How many of the refined points' σ the direct tilt may move from theirs
 /// (beyond `[direct] max_change_deg`) and still replace it.

@@ -18,6 +18,7 @@
 
 pub mod certificate;
 pub mod config;
+pub mod error;
 pub mod events;
 pub mod model;
 pub mod quality;
