@@ -8,11 +8,36 @@ use super::chessboard::Board;
 use super::file_storage::{write_text, FileStorageWriter};
 use super::files::{write_camera_fields, FileError};
 use super::CameraModel;
-use anyhow::{bail, Context, Result};
 use opencv::calib3d;
 use opencv::core::{self, Mat, Point2f, Point3f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 use std::path::Path;
+
+/// Why a calibration could not be made or written.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationError {
+    #[error(
+        "only {views} view{} with the whole board: calibration needs at least {MIN_VIEWS} (10–20 are usual), from different angles and positions",
+        if *views == 1 { "" } else { "s" }
+    )]
+    TooFewViews { views: usize },
+    #[error("OpenCV calibrateCamera")]
+    Calibrate(#[source] opencv::Error),
+    #[error(transparent)]
+    OpenCv(#[from] opencv::Error),
+    #[error(transparent)]
+    Pool(#[from] crate::rt::opencv::PoolError),
+    #[error(transparent)]
+    File(#[from] FileError),
+    #[error("{}: cannot write", path.display())]
+    Write {
+        path: std::path::PathBuf,
+        #[source]
+        source: FileError,
+    },
+}
+
+type Result<T, E = CalibrationError> = std::result::Result<T, E>;
 
 /// One view of the board: its name (the image file) and its refined corners.
 #[derive(Debug, Clone, PartialEq)]
@@ -221,7 +246,7 @@ fn fit(views: &[&View], board: &Board, width: u32, height: u32, flags: i32) -> R
         flags,
         crit,
     )
-    .context("OpenCV calibrateCamera")?;
+    .map_err(CalibrationError::Calibrate)?;
     let kv = mat_f64(&k)?;
     let dv = mat_f64(&d)?;
     let mut dist = [0.0; 5];
@@ -297,11 +322,7 @@ pub fn calibrate(
 ) -> Result<Calibration> {
     crate::rt::opencv::single_threaded()?;
     if views.len() < MIN_VIEWS {
-        bail!(
-            "only {} view{} with the whole board: calibration needs at least {MIN_VIEWS} (10–20 are usual), from different angles and positions",
-            views.len(),
-            if views.len() == 1 { "" } else { "s" }
-        );
+        return Err(CalibrationError::TooFewViews { views: views.len() });
     }
     let flags = if opts.fix_k3 { calib3d::CALIB_FIX_K3 } else { 0 };
     let all: Vec<&View> = views.iter().collect();
@@ -402,7 +423,7 @@ impl Calibration {
     }
 
     pub fn write_camera_yaml(&self, path: &Path) -> Result<()> {
-        let text = self.camera_yaml().with_context(|| format!("{}: cannot write", path.display()))?;
+        let text = self.camera_yaml().map_err(|source| CalibrationError::Write { path: path.to_path_buf(), source })?;
         write_text(path, &text)?;
         Ok(())
     }

@@ -6,11 +6,40 @@
 //! over it.
 
 use super::config::OpcuaConfig;
-use anyhow::{anyhow, bail, Result};
 use opcua::crypto::{CertificateStore, X509Data, X509};
 use opcua::types::{ApplicationDescription, ApplicationType, LocalizedText, UAString};
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
+
+/// Why the server's certificate could not be read or made: the file, and what to do.
+#[derive(Debug, thiserror::Error)]
+pub enum CertificateError {
+    #[error("{}: the OPC UA server's certificate is there but not its private key {}: put the key back, or make both again with `tiltcam opcua-cert --force` (clients must then trust the new one)", cert.display(), key.display())]
+    NoKey { cert: PathBuf, key: PathBuf },
+    #[error("{}: the OPC UA server's private key is there but not its certificate {}: put it back, or make both again with `tiltcam opcua-cert --force`", key.display(), cert.display())]
+    NoCertificate { key: PathBuf, cert: PathBuf },
+    /// async-opcua's crypto errors carry their reason as text.
+    #[error("{}: not a DER certificate ({detail}): replace it, or `tiltcam opcua-cert --force`", cert.display())]
+    NotDer { cert: PathBuf, detail: String },
+    #[error("{}: not a PEM private key ({detail}): replace it, or `tiltcam opcua-cert --force`", key.display())]
+    NotPem { key: PathBuf, detail: String },
+    #[error("[opcua] pki_dir = {}: {detail}", pki.display())]
+    Pki { pki: PathBuf, detail: String },
+    #[error("{}: cannot make the private key's folder", dir.display())]
+    KeyFolder {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: cannot make the key its owner's alone (mode 0600)", key.display())]
+    KeyMode {
+        key: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+type Result<T, E = CertificateError> = std::result::Result<T, E>;
 
 /// Where the store keeps the certificate and the key (async-opcua's own layout).
 pub const CERTIFICATE_FILE: &str = "own/cert.der";
@@ -53,23 +82,14 @@ pub fn read(pki_dir: &Path) -> Result<Option<X509>> {
     let (cert, key) = (certificate_path(pki_dir), private_key_path(pki_dir));
     match (cert.exists(), key.exists()) {
         (false, false) => return Ok(None),
-        (true, false) => bail!(
-            "{}: the OPC UA server's certificate is there but not its private key {}: put the key back, or make both again with `tiltcam opcua-cert --force` (clients must then trust the new one)",
-            cert.display(),
-            key.display()
-        ),
-        (false, true) => bail!(
-            "{}: the OPC UA server's private key is there but not its certificate {}: put it back, or make both again with `tiltcam opcua-cert --force`",
-            key.display(),
-            cert.display()
-        ),
+        (true, false) => return Err(CertificateError::NoKey { cert, key }),
+        (false, true) => return Err(CertificateError::NoCertificate { key, cert }),
         (true, true) => {}
     }
-    let certificate = CertificateStore::read_cert(&cert).map_err(|e| {
-        anyhow!("{}: not a DER certificate ({e}): replace it, or `tiltcam opcua-cert --force`", cert.display())
-    })?;
+    let certificate = CertificateStore::read_cert(&cert)
+        .map_err(|e| CertificateError::NotDer { cert: cert.clone(), detail: e.to_string() })?;
     if let Err(e) = CertificateStore::read_pkey(&key) {
-        bail!("{}: not a PEM private key ({e}): replace it, or `tiltcam opcua-cert --force`", key.display());
+        return Err(CertificateError::NotPem { key, detail: e.to_string() });
     }
     Ok(Some(certificate))
 }
@@ -86,13 +106,13 @@ pub fn make(cfg: &OpcuaConfig, days: u32, force: bool) -> Result<Outcome> {
         }
     }
     let store = CertificateStore::new(pki);
-    store.ensure_pki_path().map_err(|e| anyhow!("[opcua] pki_dir = {}: {e}", pki.display()))?;
+    store.ensure_pki_path().map_err(|e| CertificateError::Pki { pki: pki.clone(), detail: e.to_string() })?;
     // The key's folder is its owner's alone before the key is written into it.
     let key = private_key_path(pki);
     let private = key.parent().unwrap_or(pki);
     std::fs::create_dir_all(private)
         .and_then(|()| std::fs::set_permissions(private, std::fs::Permissions::from_mode(0o700)))
-        .map_err(|e| anyhow!("{}: cannot make the private key's folder: {e}", private.display()))?;
+        .map_err(|source| CertificateError::KeyFolder { dir: private.to_path_buf(), source })?;
     let description = ApplicationDescription {
         application_uri: UAString::from(application_uri(cfg)),
         application_name: LocalizedText::new("", APPLICATION_NAME),
@@ -106,9 +126,9 @@ pub fn make(cfg: &OpcuaConfig, days: u32, force: bool) -> Result<Outcome> {
     data.certificate_duration_days = days;
     let (certificate, _) = store
         .create_and_store_application_instance_cert(&data, true)
-        .map_err(|e| anyhow!("[opcua] pki_dir = {}: cannot make the certificate: {e}", pki.display()))?;
+        .map_err(|e| CertificateError::Pki { pki: pki.clone(), detail: format!("cannot make the certificate: {e}") })?;
     std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600))
-        .map_err(|e| anyhow!("{}: {e}", key.display()))?;
+        .map_err(|source| CertificateError::KeyMode { key: key.clone(), source })?;
     Ok(Outcome::Made { thumbprint: certificate.thumbprint().as_hex_string() })
 }
 

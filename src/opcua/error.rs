@@ -53,3 +53,40 @@ pub enum OpcuaConfigError {
     #[error("[opcua] users_file = {}: no user in it (one `name:password` a line)", path.display())]
     UsersEmpty { path: PathBuf },
 }
+
+/// Why the OPC UA server did not start.
+#[derive(Debug, thiserror::Error)]
+pub enum OpcuaServerError {
+    #[error(transparent)]
+    Config(#[from] OpcuaConfigError),
+    #[error(transparent)]
+    Certificate(#[from] super::certificate::CertificateError),
+    #[error("[opcua] endpoint is not set")]
+    NoEndpoint,
+    #[error("[opcua] endpoint = {url:?} is not loopback, where anonymous access is refused: set [opcua] users_file for the secure endpoint")]
+    AnonymousRemote { url: String },
+    #[error("[opcua] endpoint = {url:?}: cannot listen there (in use, or not this host's address?)")]
+    Listen {
+        url: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("opcua: {what}")]
+    Socket {
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// async-opcua's builder says what it refused as text.
+    #[error("opcua: the server: {detail}")]
+    Build { detail: String },
+    #[error("opcua: the tiltcam {what} is missing")]
+    Missing { what: &'static str },
+    #[error("opcua: starting its thread")]
+    Thread(#[source] std::io::Error),
+    /// What the server's thread reported instead of starting (its whole chain).
+    #[error("{detail}")]
+    Start { detail: String },
+    #[error("opcua: the server did not start within 60 s")]
+    StartTimeout,
+}

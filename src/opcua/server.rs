@@ -7,6 +7,7 @@
 
 use super::certificate::{self, Outcome};
 use super::config::{Endpoint, OpcuaConfig};
+use super::error::OpcuaServerError;
 use super::events::AlarmEvents;
 use super::model::{self, Identity, Nodes};
 use super::quality::{device_health, value_status, DeviceHealth};
@@ -16,7 +17,6 @@ use crate::plc::client::{WriterShared, E2E_HIGHEST_US, E2E_LOWEST_US, E2E_SIGFIG
 use crate::rt::clock::monotonic_ns;
 use crate::rt::latest::Latest;
 use crate::telemetry::live::LiveLatency;
-use anyhow::{anyhow, bail, Context, Result};
 use hdrhistogram::Histogram;
 use opcua::nodes::Event;
 use opcua::server::diagnostics::NamespaceMetadata;
@@ -93,9 +93,12 @@ struct Prepared {
     inputs: OpcuaInputs,
 }
 
+/// A built server: its handle, the publisher and the slot it reads.
+type Built = (Server, ServerHandle, Publisher, Arc<Latest<Measurement>>);
+
 impl Prepared {
     /// The server, its model and methods, and the publisher (inside the runtime).
-    fn build(self) -> Result<(Server, ServerHandle, Publisher, Arc<Latest<Measurement>>)> {
+    fn build(self) -> Result<Built, OpcuaServerError> {
         let Prepared { cfg, endpoint, users, inputs } = self;
         let serial = cfg.serial();
         let namespace = cfg.namespace();
@@ -110,12 +113,12 @@ impl Prepared {
             ),
         }
         let (server, handle) =
-            builder(&cfg, &endpoint, &users).build().map_err(|e| anyhow!("opcua: the server: {e}"))?;
+            builder(&cfg, &endpoint, &users).build().map_err(|e| OpcuaServerError::Build { detail: e.to_string() })?;
         let manager = handle
             .node_managers()
             .get_of_type::<SimpleNodeManager>()
-            .context("opcua: the tiltcam node manager is missing")?;
-        let ns = handle.get_namespace_index(&namespace).context("opcua: the tiltcam namespace is missing")?;
+            .ok_or(OpcuaServerError::Missing { what: "node manager" })?;
+        let ns = handle.get_namespace_index(&namespace).ok_or(OpcuaServerError::Missing { what: "namespace" })?;
         let who = Identity {
             manufacturer: "tiltcam developers".into(),
             model: "tiltcam vision inclinometer".into(),
@@ -186,21 +189,19 @@ fn builder(cfg: &OpcuaConfig, endpoint: &Endpoint, users: &[User]) -> ServerBuil
 impl OpcuaServer {
     /// Listen on `cfg.endpoint` and serve the model from a new thread named
     /// "opcua". Returns once the socket listens.
-    pub fn start(cfg: &OpcuaConfig, inputs: OpcuaInputs) -> Result<OpcuaServer> {
+    pub fn start(cfg: &OpcuaConfig, inputs: OpcuaInputs) -> Result<OpcuaServer, OpcuaServerError> {
         cfg.check()?;
-        let url = cfg.endpoint.as_deref().context("[opcua] endpoint is not set")?;
+        let url = cfg.endpoint.as_deref().ok_or(OpcuaServerError::NoEndpoint)?;
         let endpoint = Endpoint::parse(url)?;
         let users = cfg.users_file.as_deref().map(read_users).transpose()?.unwrap_or_default();
         if users.is_empty() && !endpoint.is_loopback() {
-            bail!(
-                "[opcua] endpoint = {url:?} is not loopback, where anonymous access is refused: set [opcua] users_file for the secure endpoint"
-            );
+            return Err(OpcuaServerError::AnonymousRemote { url: url.to_string() });
         }
-        let listener = std::net::TcpListener::bind(endpoint.addr).with_context(|| {
-            format!("[opcua] endpoint = {url:?}: cannot listen there (in use, or not this host's address?)")
-        })?;
-        listener.set_nonblocking(true).context("opcua: the listening socket")?;
-        let bound = listener.local_addr().context("opcua: the listening socket's address")?;
+        let listener = std::net::TcpListener::bind(endpoint.addr)
+            .map_err(|source| OpcuaServerError::Listen { url: url.to_string(), source })?;
+        let socket = |what| move |source| OpcuaServerError::Socket { what, source };
+        listener.set_nonblocking(true).map_err(socket("the listening socket"))?;
+        let bound = listener.local_addr().map_err(socket("the listening socket's address"))?;
         let endpoint = Endpoint { addr: bound, ..endpoint };
         let prepared = Prepared { cfg: cfg.clone(), endpoint: endpoint.clone(), users, inputs };
         let (ready_tx, ready) = std::sync::mpsc::sync_channel::<Result<ServerHandle, String>>(1);
@@ -229,7 +230,7 @@ impl OpcuaServer {
                 let (server, handle, publisher, latest) = match prepared.build() {
                     Ok(p) => p,
                     Err(e) => {
-                        let _ = ready_tx.send(Err(format!("{e:#}")));
+                        let _ = ready_tx.send(Err(crate::rt::error_chain::chain(&e)));
                         return None;
                     }
                 };
@@ -251,11 +252,11 @@ impl OpcuaServer {
                     publishing.await.ok()
                 })
             })
-            .context("opcua: starting its thread")?;
+            .map_err(OpcuaServerError::Thread)?;
         let handle = match ready.recv_timeout(Duration::from_secs(60)) {
             Ok(Ok(h)) => h,
-            Ok(Err(e)) => bail!("{e}"),
-            Err(_) => bail!("opcua: the server did not start within 60 s"),
+            Ok(Err(detail)) => return Err(OpcuaServerError::Start { detail }),
+            Err(_) => return Err(OpcuaServerError::StartTimeout),
         };
         Ok(OpcuaServer { url: format!("opc.tcp://{}:{}/", endpoint.host, bound.port()), handle, thread: Some(thread) })
     }

@@ -30,7 +30,7 @@ pub fn start_live_report(
         plan.every,
     )?;
     reporter.add_collectors(stages, e2e);
-    LiveReport::start(reporter, snapshot)
+    Ok(LiveReport::start(reporter, snapshot)?)
 }
 
 fn written(dir: &Path) {

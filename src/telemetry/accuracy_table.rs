@@ -3,11 +3,11 @@
 //! (docs/accuracy.md) made from what that run measured.
 
 use super::eval::{evaluate, EvalReport, WrongImage, GOOD_MATCH_PX, WRONG_DEG};
+use super::eval_error::EvalError;
 use super::Axes;
 use crate::dataset::{write_synthetic_dataset, SynthKind, SynthOptions};
 use crate::measure::baseline::Method;
 use crate::measure::chain::VisionConfig;
-use anyhow::{Context, Result};
 use serde::Serialize;
 use std::time::Instant;
 
@@ -125,13 +125,13 @@ fn load_average() -> Option<f64> {
 }
 
 /// Render every set of `opts` and measure it with every method.
-pub fn accuracy_table(opts: &TableOptions) -> Result<AccuracyTable> {
+pub fn accuracy_table(opts: &TableOptions) -> Result<AccuracyTable, EvalError> {
     let t0 = Instant::now();
     if opts.sets.is_empty() || opts.methods.is_empty() {
-        anyhow::bail!("eval-table: need at least one set (--sets) and one method (--methods)");
+        return Err(EvalError::Table { problem: "need at least one set (--sets) and one method (--methods)" });
     }
     if opts.count == 0 {
-        anyhow::bail!("eval-table: --count must be at least 1");
+        return Err(EvalError::Table { problem: "--count must be at least 1" });
     }
     let temp = opts.keep.is_none();
     let root = match &opts.keep {
@@ -162,8 +162,11 @@ pub fn accuracy_table(opts: &TableOptions) -> Result<AccuracyTable> {
                 progress: false,
                 ..SynthOptions::default()
             };
-            let summary = write_synthetic_dataset(&dir, kind, &so)
-                .with_context(|| format!("eval-table: rendering the {kind} set into {}", dir.display()))?;
+            let summary = write_synthetic_dataset(&dir, kind, &so).map_err(|source| EvalError::Render {
+                kind: kind.to_string(),
+                dir: dir.clone(),
+                source: Box::new(source),
+            })?;
             if opts.progress {
                 eprintln!("eval-table: {summary}");
             }

@@ -6,6 +6,7 @@
 
 use super::datasheet::Datasheet;
 use super::eval_bound::{BoundMeter, EvalBound};
+use super::eval_error::EvalError;
 use super::eval_reference::eval_reference;
 use super::per_image::PerImage;
 use super::{Axes, ErrorStats};
@@ -16,7 +17,6 @@ use crate::measure::baseline::{baseline_tilt, unscreened, Method};
 use crate::measure::chain::{Chain, ChainTimes, VisionConfig};
 use crate::messages::{Correspondence, InvalidReason};
 use crate::reference::PlanePose;
-use anyhow::Result;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -159,7 +159,7 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 }
 
 /// [`evaluate_against`] the dataset's own reference.
-pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bool) -> Result<EvalReport> {
+pub fn evaluate(dir: &Path, vision: &VisionConfig, method: Method, screening: bool) -> Result<EvalReport, EvalError> {
     evaluate_against(dir, vision, method, screening, None)
 }
 
@@ -171,7 +171,7 @@ pub fn evaluate_against(
     method: Method,
     screening: bool,
     reference: Option<&Path>,
-) -> Result<EvalReport> {
+) -> Result<EvalReport, EvalError> {
     // One thread, as in the appliance's stage threads: the CPU time of this
     // thread is then the whole cost of an image.
     crate::rt::opencv::single_threaded()?;

@@ -12,13 +12,13 @@
 //! least RMS error an unbiased measurement could have on them. The frames'
 //! gain is not taken out (a darker frame has less contrast for its noise).
 
+use super::eval_error::EvalError;
 use super::Axes;
 use crate::camera::CameraModel;
 use crate::measure::noise::single_image_sigma;
 use crate::measure::refine::RefineConfig;
 use crate::measure::texture_bound::{texture_bound, Noise};
 use crate::reference::{ReferenceKeyframe, TextureBound};
-use anyhow::{anyhow, Result};
 use serde::Serialize;
 
 /// What eval reports of the bound.
@@ -49,11 +49,10 @@ pub struct BoundMeter {
 
 impl BoundMeter {
     /// The bound of `kf` (a dataset's reference: one image, its noise estimated from it).
-    pub fn new(kf: &ReferenceKeyframe, cam: &CameraModel, refine: &RefineConfig) -> Result<Self> {
+    pub fn new(kf: &ReferenceKeyframe, cam: &CameraModel, refine: &RefineConfig) -> Result<Self, EvalError> {
         let img = if kf.sensor_image.len() == kf.image.len() { &kf.sensor_image } else { &kf.image };
         let (width, height) = (kf.width as usize, kf.height as usize);
-        let sigma = single_image_sigma(img, width, height)
-            .ok_or_else(|| anyhow!("the reference image is clipped everywhere: no noise to measure"))?;
+        let sigma = single_image_sigma(img, width, height).ok_or(EvalError::NoNoise)?;
         let reference = texture_bound(kf, cam, refine, Noise { sigma, frames: 1 }, None)?;
         Ok(BoundMeter { reference, width, height, sum_factor: 0.0, sum_sigma: 0.0, frames: 0 })
     }

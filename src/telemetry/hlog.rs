@@ -10,7 +10,7 @@
 //! queue wait in front of it, `e2e` for capture → registers acknowledged by
 //! the PLC.
 
-use anyhow::{anyhow, bail, Context, Result};
+use super::report::ReportError;
 use base64::Engine as _;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, IntervalLogWriterBuilder, LogEntry, Tag};
 use hdrhistogram::serialization::{Deserializer, V2DeflateSerializer};
@@ -56,13 +56,13 @@ pub fn append_interval(
     h: &Histogram<u64>,
     start: Duration,
     length: Duration,
-) -> Result<()> {
-    let tag = Tag::new(tag).ok_or_else(|| anyhow!("{tag:?} cannot be an interval-log tag (no ',', ' ', CR or LF)"))?;
+) -> Result<(), ReportError> {
+    let tag = Tag::new(tag).ok_or_else(|| ReportError::Tag { tag: tag.to_string() })?;
     let mut ser = V2DeflateSerializer::new();
     // An empty builder writes no header lines: only the interval.
-    let mut w = IntervalLogWriterBuilder::new().begin_log_with(out, &mut ser)?;
-    w.write_histogram(h, start, length, Some(tag))
-        .map_err(|e| anyhow!("writing the {} interval: {e}", tag.as_str()))?;
+    let write = |detail: String| ReportError::HlogWrite { tag: tag.as_str().to_string(), detail };
+    let mut w = IntervalLogWriterBuilder::new().begin_log_with(out, &mut ser).map_err(|e| write(e.to_string()))?;
+    w.write_histogram(h, start, length, Some(tag)).map_err(|e| write(e.to_string()))?;
     Ok(())
 }
 
@@ -87,30 +87,22 @@ pub struct Hlog {
 impl Hlog {
     /// Parse and decode every interval (hdrhistogram's interval log iterator,
     /// then base64 and the V2 / V2+deflate deserializer).
-    pub fn parse(bytes: &[u8]) -> Result<Hlog> {
+    pub fn parse(bytes: &[u8]) -> Result<Hlog, ReportError> {
         let mut log = Hlog::default();
         let mut de = Deserializer::new();
         for (i, e) in IntervalLogIterator::new(bytes).enumerate() {
-            match e.map_err(|e| anyhow!("entry {}: {e:?}", i + 1))? {
+            match e.map_err(|e| ReportError::HlogEntry { at: format!("entry {}", i + 1), detail: format!("{e:?}") })? {
                 LogEntry::StartTime(t) => log.start_time_s = Some(t.as_secs_f64()),
                 LogEntry::BaseTime(t) => log.base_time_s = Some(t.as_secs_f64()),
                 LogEntry::Interval(ilh) => {
                     let tag = ilh.tag().map(|t| t.as_str().to_string());
-                    let raw =
-                        base64::engine::general_purpose::STANDARD.decode(ilh.encoded_histogram()).map_err(|e| {
-                            anyhow!(
-                                "interval {} ({}): base64: {e}",
-                                log.intervals.len() + 1,
-                                tag.as_deref().unwrap_or("untagged")
-                            )
-                        })?;
-                    let histogram: Histogram<u64> = de.deserialize(&mut &raw[..]).map_err(|e| {
-                        anyhow!(
-                            "interval {} ({}): histogram: {e:?}",
-                            log.intervals.len() + 1,
-                            tag.as_deref().unwrap_or("untagged")
-                        )
-                    })?;
+                    let at = format!("interval {} ({})", log.intervals.len() + 1, tag.as_deref().unwrap_or("untagged"));
+                    let raw = base64::engine::general_purpose::STANDARD
+                        .decode(ilh.encoded_histogram())
+                        .map_err(|e| ReportError::HlogEntry { at: at.clone(), detail: format!("base64: {e}") })?;
+                    let histogram: Histogram<u64> = de
+                        .deserialize(&mut &raw[..])
+                        .map_err(|e| ReportError::HlogEntry { at, detail: format!("histogram: {e:?}") })?;
                     log.intervals.push(Interval {
                         tag,
                         start: ilh.start_timestamp(),
@@ -123,22 +115,23 @@ impl Hlog {
         Ok(log)
     }
 
-    pub fn read(path: &std::path::Path) -> Result<Hlog> {
-        let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read the interval log", path.display()))?;
-        Self::parse(&bytes).with_context(|| format!("{}: not a readable HdrHistogram interval log", path.display()))
+    pub fn read(path: &std::path::Path) -> Result<Hlog, ReportError> {
+        let bytes = std::fs::read(path).map_err(|source| ReportError::Io {
+            doing: "read the interval log",
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&bytes).map_err(|e| ReportError::HlogFile { path: path.to_path_buf(), source: Box::new(e) })
     }
 
     /// Every tag's intervals added together (untagged intervals under "").
-    pub fn merged(&self) -> Result<BTreeMap<String, Histogram<u64>>> {
+    pub fn merged(&self) -> Result<BTreeMap<String, Histogram<u64>>, ReportError> {
         let mut out: BTreeMap<String, Histogram<u64>> = BTreeMap::new();
         for iv in &self.intervals {
             let key = iv.tag.clone().unwrap_or_default();
             let h = out.entry(key.clone()).or_insert_with(crate::telemetry::new_histogram);
             if let Err(e) = h.add(&iv.histogram) {
-                bail!(
-                    "tag {key:?}: interval at {:.3} s does not fit the report's histogram range: {e:?}",
-                    iv.start.as_secs_f64()
-                );
+                return Err(ReportError::Range { tag: key, start_s: iv.start.as_secs_f64(), detail: format!("{e:?}") });
             }
         }
         Ok(out)

@@ -6,6 +6,7 @@ pub mod check_frames;
 pub mod datasheet;
 pub mod eval;
 pub mod eval_bound;
+pub mod eval_error;
 pub mod eval_reference;
 pub mod hlog;
 pub mod interval;

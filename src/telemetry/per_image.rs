@@ -73,9 +73,9 @@ pub fn csv_string(rows: &[PerImage]) -> String {
     s
 }
 
-pub fn write_csv(path: &Path, rows: &[PerImage]) -> anyhow::Result<()> {
-    use anyhow::Context;
-    std::fs::write(path, csv_string(rows)).with_context(|| format!("--per-image {}: cannot write", path.display()))
+pub fn write_csv(path: &Path, rows: &[PerImage]) -> Result<(), super::eval_error::EvalError> {
+    std::fs::write(path, csv_string(rows))
+        .map_err(|source| super::eval_error::EvalError::PerImage { path: path.to_path_buf(), source })
 }
 
 #[cfg(test)]

@@ -19,6 +19,7 @@
 //! on disk (files.rs), the [`Reporter`] (reporter.rs) and the report thread
 //! of a running pipeline (live.rs).
 
+mod error;
 mod files;
 mod live;
 mod plot;
@@ -26,6 +27,7 @@ mod reporter;
 pub mod rotation;
 mod text;
 
+pub use error::ReportError;
 pub use files::{load, load_json, rerender, write_files, LoadedReport, ReportJsonError};
 pub use live::{LiveReport, ReportPlan, DEFAULT_REPORT_EVERY};
 pub use plot::{fmt_us, render_svg};
@@ -37,7 +39,6 @@ use super::Percentiles;
 use crate::messages::StageId;
 use crate::telemetry::FrameCounts;
 use crate::telemetry::StageReport;
-use anyhow::Result;
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -202,7 +203,7 @@ impl RunHistograms {
     }
 
     /// Every tag of an interval log added up: `STAGE` service, `STAGE.wait`, `e2e`.
-    pub fn from_hlog(log: &Hlog) -> Result<Self> {
+    pub fn from_hlog(log: &Hlog) -> Result<Self, ReportError> {
         let mut out = RunHistograms::default();
         for (tag, h) in log.merged()? {
             if tag == E2E_TAG {

@@ -2,19 +2,19 @@
 //! report.svg so a reader never sees half a file, reading a report back,
 //! and `tiltcam report DIR`'s re-rendering.
 
+use super::error::{io, ReportError};
 use super::{render_svg, render_text, ReportJson, RunHistograms, JSON_FILE, PLOT_FILE, TEXT_FILE};
-use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 
 /// Write `bytes` to `dir/name` whole (`rt::files::write_atomic`), so a
 /// reader never sees half a report.
-pub(super) fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<()> {
+pub(super) fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), ReportError> {
     let p = dir.join(name);
-    crate::rt::files::write_atomic(&p, bytes).with_context(|| format!("{}: cannot write", p.display()))
+    crate::rt::files::write_atomic(&p, bytes).map_err(io("write", &p))
 }
 
 /// Write report.json, report.txt and report.svg (not the interval log).
-pub fn write_files(dir: &Path, meta: &ReportJson, h: &RunHistograms) -> Result<()> {
+pub fn write_files(dir: &Path, meta: &ReportJson, h: &RunHistograms) -> Result<(), ReportError> {
     write_atomic(dir, JSON_FILE, (serde_json::to_string_pretty(meta)? + "\n").as_bytes())?;
     write_atomic(dir, TEXT_FILE, render_text(meta, h).as_bytes())?;
     write_atomic(dir, PLOT_FILE, render_svg(meta, h).as_bytes())?;
@@ -37,15 +37,17 @@ pub struct ReportJsonError {
     pub source: serde_json::Error,
 }
 
-pub fn load_json(dir: &Path) -> Result<ReportJson> {
+pub fn load_json(dir: &Path) -> Result<ReportJson, ReportError> {
     let p = dir.join(JSON_FILE);
-    let text = std::fs::read_to_string(&p).with_context(|| {
-        format!("{}: cannot read (is {} a report directory from `tiltcam run --report`?)", p.display(), dir.display())
+    let text = std::fs::read_to_string(&p).map_err(|source| ReportError::NotAReport {
+        path: p.clone(),
+        dir: dir.to_path_buf(),
+        source,
     })?;
     Ok(serde_json::from_str(&text).map_err(|source| ReportJsonError { line: source.line(), path: p, source })?)
 }
 
-pub fn load(dir: &Path) -> Result<LoadedReport> {
+pub fn load(dir: &Path) -> Result<LoadedReport, ReportError> {
     let meta = load_json(dir)?;
     let log = super::rotation::read_set(dir)?;
     Ok(LoadedReport { meta, histograms: RunHistograms::from_hlog(&log)? })
@@ -53,7 +55,7 @@ pub fn load(dir: &Path) -> Result<LoadedReport> {
 
 /// `tiltcam report DIR`: render report.txt and report.svg again from
 /// report.json and report.hlog; returns the text.
-pub fn rerender(dir: &Path) -> Result<String> {
+pub fn rerender(dir: &Path) -> Result<String, ReportError> {
     let r = load(dir)?;
     let text = render_text(&r.meta, &r.histograms);
     write_atomic(dir, TEXT_FILE, text.as_bytes())?;
@@ -71,10 +73,10 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join(JSON_FILE), "{\n  \"tiltcam\": \"0.1.0\",\n  \"frames\": 7\n}\n").unwrap();
         let err = load_json(&dir).unwrap_err();
-        let e = err.downcast_ref::<ReportJsonError>().expect("a ReportJsonError");
+        let ReportError::Json(e) = &err else { panic!("expected a ReportJsonError, got {err:?}") };
         assert_eq!((e.path.as_path(), e.line), (dir.join(JSON_FILE).as_path(), 3));
         assert!(e.source.is_data(), "{:?}", e.source);
-        let text = format!("{err:#}");
+        let text = crate::rt::error_chain::chain(&err);
         assert!(
             text.starts_with(&format!("{}:3: ", dir.join(JSON_FILE).display())) && text.contains("FramesJson"),
             "{text}"

@@ -2,8 +2,8 @@
 //! report thread that writes the periodic reports and, at the end, the
 //! end-of-run one.
 
+use super::ReportError;
 use super::{ReportJson, Reporter, RunHistograms, Snapshot};
-use anyhow::{anyhow, Context, Result};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -35,7 +35,10 @@ impl LiveReport {
     /// Create the report directory and start the thread. `reporter` has its
     /// collectors added; `snapshot()` gives what a report says besides the
     /// histograms (called on the report thread at each tick).
-    pub fn start(reporter: Reporter, snapshot: impl Fn() -> Snapshot + Send + 'static) -> Result<LiveReport> {
+    pub fn start(
+        reporter: Reporter,
+        snapshot: impl Fn() -> Snapshot + Send + 'static,
+    ) -> Result<LiveReport, ReportError> {
         use std::sync::atomic::Ordering;
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let (s2, dir) = (stop.clone(), reporter.dir().to_path_buf());
@@ -59,7 +62,7 @@ impl LiveReport {
                 }
                 reporter
             })
-            .context("starting the report thread")?;
+            .map_err(ReportError::Thread)?;
         Ok(LiveReport { dir, stop, thread })
     }
 
@@ -69,9 +72,9 @@ impl LiveReport {
 
     /// Stop the thread (after the tick it may be writing) and write the
     /// end-of-run report from the run's cumulative histograms.
-    pub fn finish(self, snap: &Snapshot, fin: &RunHistograms) -> Result<ReportJson> {
+    pub fn finish(self, snap: &Snapshot, fin: &RunHistograms) -> Result<ReportJson, ReportError> {
         self.stop.store(true, std::sync::atomic::Ordering::Release);
-        let reporter = self.thread.join().map_err(|_| anyhow!("the report thread panicked"))?;
+        let reporter = self.thread.join().map_err(|_| ReportError::Panicked)?;
         reporter.finish(crate::rt::clock::monotonic_ns(), snap, fin)
     }
 }

@@ -3,6 +3,7 @@
 //! reports), and at the end of a run logs what the cumulative histograms
 //! hold beyond them, so the log always adds up to the final figures.
 
+use super::error::{io, ReportError};
 use super::files::write_files;
 use super::{
     report_json, stage_rank, ReportJson, RunHistograms, Snapshot, StageHistograms, CPU_PREFIX, E2E_TAG, JSON_FILE,
@@ -11,7 +12,8 @@ use super::{
 use crate::messages::StageId;
 use crate::telemetry::hlog::{self, HLOG_FILE};
 use crate::telemetry::interval::{IntervalCollector, StageInterval};
-use anyhow::{Context, Result};
+
+type Result<T, E = ReportError> = std::result::Result<T, E>;
 use hdrhistogram::{AdditionError, Histogram, SubtractionError};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -77,15 +79,19 @@ impl Reporter {
     /// Create (or empty) `dir` and start the interval log. `start_ns`: the
     /// run's start on the monotonic clock, `start_wall` the same instant on the
     /// wall clock; `every`: period of the periodic reports (None: only at exit).
-    pub fn create(dir: &Path, start_wall: SystemTime, start_ns: u64, every: Option<Duration>) -> Result<Reporter> {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("{}: cannot create the report directory", dir.display()))?;
+    pub fn create(
+        dir: &Path,
+        start_wall: SystemTime,
+        start_ns: u64,
+        every: Option<Duration>,
+    ) -> Result<Reporter, ReportError> {
+        std::fs::create_dir_all(dir).map_err(io("create the report directory", dir))?;
         for f in [JSON_FILE, TEXT_FILE, PLOT_FILE] {
             let _ = std::fs::remove_file(dir.join(f));
         }
         let head = hlog::header(start_wall, &[&format!("tiltcam {} latency report: one tag per stage (service time), STAGE.wait (queue wait), e2e (capture -> PLC ack); values in microseconds", env!("CARGO_PKG_VERSION"))]);
-        std::fs::write(dir.join(HLOG_FILE), &head)
-            .with_context(|| format!("{}: cannot write", dir.join(HLOG_FILE).display()))?;
+        let log = dir.join(HLOG_FILE);
+        std::fs::write(&log, &head).map_err(io("write", &log))?;
         super::rotation::remove_rotated(dir);
         let every_ns = every.filter(|d| !d.is_zero()).map(|d| d.as_nanos() as u64);
         Ok(Reporter {
@@ -165,11 +171,8 @@ impl Reporter {
         use super::rotation::{rotate_if_full, HLOG_KEEP, HLOG_MAX_BYTES};
         rotate_if_full(&self.dir, bytes.len(), &self.head, HLOG_MAX_BYTES, HLOG_KEEP)?;
         let p = self.dir.join(HLOG_FILE);
-        let mut f = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&p)
-            .with_context(|| format!("{}: cannot append", p.display()))?;
-        f.write_all(bytes).with_context(|| format!("{}: cannot append", p.display()))?;
+        let mut f = std::fs::OpenOptions::new().append(true).open(&p).map_err(io("append to", &p))?;
+        f.write_all(bytes).map_err(io("append to", &p))?;
         Ok(())
     }
 
@@ -374,11 +377,11 @@ mod tests {
             ..Default::default()
         };
         let err = reporter.finish(start_ns + 2_000_000, &Snapshot::default(), &fin).unwrap_err();
-        match err.downcast_ref::<IntervalSumError>() {
-            Some(IntervalSumError::NotInFinal { tag, .. }) => assert_eq!(tag, "orb"),
-            other => panic!("expected NotInFinal for orb, got {other:?} ({err:#})"),
+        match &err {
+            ReportError::Sum(IntervalSumError::NotInFinal { tag, .. }) => assert_eq!(tag, "orb"),
+            other => panic!("expected NotInFinal for orb, got {other:?}"),
         }
-        let text = format!("{err:#}");
+        let text = crate::rt::error_chain::chain(&err);
         assert!(text.contains("must record every value into both") && text.contains("The other histogram"), "{text}");
         std::fs::remove_dir_all(&dir).ok();
     }

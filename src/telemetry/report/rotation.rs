@@ -7,8 +7,8 @@
 //! report.json holds the run's totals; a report rendered again from the set
 //! covers the intervals it still holds.
 
+use super::error::{io, ReportError};
 use crate::telemetry::hlog::{Hlog, HLOG_FILE};
-use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 
 /// The size at which `report.hlog` rotates (the demo writes a few hundred
@@ -40,7 +40,13 @@ pub fn remove_rotated(dir: &Path) {
 /// Before appending `incoming` bytes: rotate if they would take
 /// `report.hlog` past `max_bytes`, keeping `keep` rotated files; the new
 /// log starts with `header`. True if it rotated.
-pub fn rotate_if_full(dir: &Path, incoming: usize, header: &str, max_bytes: u64, keep: usize) -> Result<bool> {
+pub fn rotate_if_full(
+    dir: &Path,
+    incoming: usize,
+    header: &str,
+    max_bytes: u64,
+    keep: usize,
+) -> Result<bool, ReportError> {
     let current = dir.join(HLOG_FILE);
     let size = std::fs::metadata(&current).map(|m| m.len()).unwrap_or(0);
     if size <= header.len() as u64 || size + incoming as u64 <= max_bytes {
@@ -51,21 +57,21 @@ pub fn rotate_if_full(dir: &Path, incoming: usize, header: &str, max_bytes: u64,
         _ => Ok(()),
     };
     let oldest = rotated(dir, keep.max(1));
-    gone(std::fs::remove_file(&oldest)).with_context(|| format!("{}: cannot remove", oldest.display()))?;
+    gone(std::fs::remove_file(&oldest)).map_err(io("remove", &oldest))?;
     for k in (1..keep.max(1)).rev() {
         let (from, to) = (rotated(dir, k), rotated(dir, k + 1));
-        gone(std::fs::rename(&from, &to)).with_context(|| format!("{}: cannot rename", from.display()))?;
+        gone(std::fs::rename(&from, &to)).map_err(io("rename", &from))?;
     }
     let newest = rotated(dir, 1);
-    std::fs::rename(&current, &newest).with_context(|| format!("{}: cannot rename", current.display()))?;
+    std::fs::rename(&current, &newest).map_err(io("rename", &current))?;
     crate::rt::files::write_atomic(&current, header.as_bytes())
-        .with_context(|| format!("{}: cannot start the next interval log", current.display()))?;
+        .map_err(io("start the next interval log in", &current))?;
     Ok(true)
 }
 
 /// The interval log of a report directory: the rotated files, oldest first,
 /// then `report.hlog`, as one log (the start and base time of the oldest).
-pub fn read_set(dir: &Path) -> Result<Hlog> {
+pub fn read_set(dir: &Path) -> Result<Hlog, ReportError> {
     let mut files: Vec<PathBuf> = (1..=HLOG_KEEP).rev().map(|k| rotated(dir, k)).filter(|p| p.exists()).collect();
     files.push(dir.join(HLOG_FILE));
     let mut set = Hlog::default();
