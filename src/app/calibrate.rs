@@ -106,7 +106,7 @@ pub fn views_of_folder(dir: &Path, board: BoardSize, progress: bool) -> Result<F
         let img = match read_gray(f) {
             Ok(i) => i,
             Err(e) => {
-                out.unreadable.push((name, format!("{e:#}")));
+                out.unreadable.push((name, crate::rt::error_chain::chain(&e)));
                 continue;
             }
         };

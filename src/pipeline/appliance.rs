@@ -264,7 +264,9 @@ impl Appliance {
                             );
                             control_socket = Some(c);
                         }
-                        Err(e) => eprintln!("tiltcam: warning: no control socket: {e:#}"),
+                        Err(e) => {
+                            eprintln!("tiltcam: warning: no control socket: {}", crate::rt::error_chain::chain(&e))
+                        }
                     }
                 }
                 Part::CrossCheck => {

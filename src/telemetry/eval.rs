@@ -180,7 +180,7 @@ pub fn evaluate_against(
     let reference = Arc::new(reference);
     let plane = reference.plane;
     let mut bound = BoundMeter::new(&reference, &ds.camera, &vision.refine)
-        .map_err(|e| eprintln!("tiltcam eval: no texture bound: {e:#}"))
+        .map_err(|e| eprintln!("tiltcam eval: no texture bound: {}", crate::rt::error_chain::chain(&e)))
         .ok();
     let used = if screening { vision.clone() } else { unscreened(vision) };
     let mut chain = Chain::new(&ds.camera, reference.clone(), &used)?;

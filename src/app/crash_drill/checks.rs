@@ -52,7 +52,9 @@ pub fn check_files(reference: &Path, report_dir: &Path) -> FileCheck {
         Ok(t) if t.trim_end().ends_with("</svg>") => Ok(()),
         _ => Err("not a whole SVG (no closing </svg>)".into()),
     });
-    c.check(&report_dir.join("report.hlog"), |b| Hlog::parse(b).map(|_| ()).map_err(|e| format!("{e:#}")));
+    c.check(&report_dir.join("report.hlog"), |b| {
+        Hlog::parse(b).map(|_| ()).map_err(|e| crate::rt::error_chain::chain(&e))
+    });
     for dir in [reference.parent(), Some(report_dir)].into_iter().flatten() {
         if let Ok(d) = std::fs::read_dir(dir) {
             c.partial_temporaries +=

@@ -53,7 +53,11 @@ impl LiveReport {
                         // A report that cannot be written (disk full) must not stop the appliance: say so once, try again next time.
                         if let Err(e) = reporter.tick(now, &snapshot()) {
                             if !warned {
-                                tracing::warn!("periodic latency report in {}: {e:#}", reporter.dir().display());
+                                tracing::warn!(
+                                    "periodic latency report in {}: {}",
+                                    reporter.dir().display(),
+                                    crate::rt::error_chain::chain(&e)
+                                );
                                 warned = true;
                             }
                         }
