@@ -24,7 +24,8 @@ pub const KEYFRAME_FILE: &str = "reference.tkf";
 /// The reference image's path in a reference directory (DATASET.md layout).
 pub const REFERENCE_IMAGE: &str = "images/reference.png";
 
-fn parse_list<const N: usize>(s: &str, what: &str) -> Result<[f64; N], String> {
+/// `N` comma-separated finite numbers, for clap's `value_parser`; `what` names the option in the error.
+pub(super) fn parse_list<const N: usize>(s: &str, what: &str) -> Result<[f64; N], String> {
     let v: Vec<f64> = s
         .split(',')
         .map(|x| x.trim().parse::<f64>())

@@ -10,15 +10,7 @@ use anyhow::{anyhow, Result};
 use std::path::Path;
 
 fn offset2(s: &str) -> Result<[f64; 2], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| format!("--board-offset '{s}': expected X,Y in millimetres on the platform (e.g. 40,-25)"))?;
-    match v[..] {
-        [x, y] if x.is_finite() && y.is_finite() => Ok([x, y]),
-        _ => Err(format!("--board-offset '{s}': expected two numbers X,Y in millimetres")),
-    }
+    super::commission::parse_list::<2>(s, "--board-offset (X,Y in millimetres on the platform, e.g. 40,-25)")
 }
 
 /// `tiltcam synth`'s commissioning board: a photo of a chessboard lying on

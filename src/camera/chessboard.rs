@@ -84,6 +84,12 @@ impl Board {
     pub fn centre(&self) -> [f64; 3] {
         [(self.cols - 1) as f64 * self.square_m / 2.0, (self.rows - 1) as f64 * self.square_m / 2.0, 0.0]
     }
+    /// The printed paper, board frame: the squares and one square of white
+    /// around them, as [x0, x1, y0, y1] (metres).
+    pub fn paper(&self) -> [f64; 4] {
+        let s = self.square_m;
+        [-2.0 * s, (self.cols as f64 + 1.0) * s, -2.0 * s, (self.rows as f64 + 1.0) * s]
+    }
 }
 
 /// An 8-bit gray image in memory.
@@ -262,8 +268,8 @@ impl BoardAt {
             rt: r.transpose(),
             t: *t,
             s,
-            // paper: one square of white around the squares; squares: index floor(x/s)+1 in 0..=cols
-            paper: [-2.0 * s, (board.cols as f64 + 1.0) * s, -2.0 * s, (board.rows as f64 + 1.0) * s],
+            paper: board.paper(),
+            // squares: index floor(x/s)+1 in 0..=cols
             squares: [-s, board.cols as f64 * s, -s, board.rows as f64 * s],
         }
     }

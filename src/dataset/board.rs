@@ -99,10 +99,7 @@ impl BoardPlacement {
         }
         let scene = renderer.scene();
         let cam = renderer.camera();
-        let board = self.board();
-        let s = board.square_m;
-        let (x0, x1) = (-2.0 * s, (board.cols as f64 + 1.0) * s);
-        let (y0, y1) = (-2.0 * s, (board.rows as f64 + 1.0) * s);
+        let [x0, x1, y0, y1] = self.board().paper();
         let (r_p, t_p) = self.in_platform();
         let (r_c, t_c) = self.pose(scene);
         let [ex0, ex1, ey0, ey1] = scene.platform_extent;

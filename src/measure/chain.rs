@@ -107,13 +107,7 @@ impl ChainTimes {
     }
 
     pub fn total_us(&self) -> f64 {
-        self.undistort_us
-            + self.orb_us
-            + self.match_us
-            + self.pose_us
-            + self.refine_us
-            + self.refine_pose_us
-            + self.direct_us
+        self.steps().iter().map(|(_, us)| us).sum()
     }
 }
 

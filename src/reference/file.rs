@@ -542,18 +542,24 @@ mod tests {
         g.check_camera(&CameraModel::study(), "reference.tkf").unwrap();
     }
 
+    /// `f` as an older version wrote it: the header cut to its first
+    /// `header` bytes (the newer fields are at its end), the CRC made again.
+    fn with_older_header(f: &KeyframeFile, header: usize) -> Vec<u8> {
+        let mut b = to_bytes(f);
+        b.drain(16 + header..16 + HEADER_WRITTEN);
+        b[12..16].copy_from_slice(&(header as u32).to_le_bytes());
+        let n = b.len() - 4;
+        let crc = crc32(&b[..n]);
+        b[n..].copy_from_slice(&crc.to_le_bytes());
+        b
+    }
+
     #[test]
     fn first_files_without_a_sensor_image_still_read() {
         let mut f = sample();
         f.keyframe.sensor_image.clear();
-        let mut b = to_bytes(&f);
         // The first files: a 337-byte header without the sensor image's size.
-        b.drain(16 + HEADER_V1..16 + HEADER_WRITTEN);
-        b[12..16].copy_from_slice(&(HEADER_V1 as u32).to_le_bytes());
-        let n = b.len() - 4;
-        let crc = crc32(&b[..n]);
-        b[n..].copy_from_slice(&crc.to_le_bytes());
-        let g = from_bytes(&b, "old.tkf").unwrap();
+        let g = from_bytes(&with_older_header(&f, HEADER_V1), "old.tkf").unwrap();
         assert_eq!(g.keyframe.image, f.keyframe.image);
         assert!(g.keyframe.sensor_image.is_empty());
         assert_eq!(g.keyframe.texture, None);
@@ -562,14 +568,8 @@ mod tests {
     #[test]
     fn files_without_a_texture_bound_still_read() {
         let f = sample();
-        let mut b = to_bytes(&f);
         // The files before the texture bound: a 341-byte header.
-        b.drain(16 + HEADER_SENSOR..16 + HEADER_WRITTEN);
-        b[12..16].copy_from_slice(&(HEADER_SENSOR as u32).to_le_bytes());
-        let n = b.len() - 4;
-        let crc = crc32(&b[..n]);
-        b[n..].copy_from_slice(&crc.to_le_bytes());
-        let g = from_bytes(&b, "old.tkf").unwrap();
+        let g = from_bytes(&with_older_header(&f, HEADER_SENSOR), "old.tkf").unwrap();
         assert_eq!(g.keyframe.sensor_image, f.keyframe.sensor_image);
         assert_eq!(g.keyframe.texture, None);
     }

@@ -377,9 +377,9 @@ fn step_medians(steps: &[ChainTimes]) -> BTreeMap<&'static str, f64> {
         .iter()
         .enumerate()
         .map(|(k, name)| {
-            let mut v: Vec<f64> = steps.iter().map(|t| t.steps()[k].1).collect();
-            v.sort_by(f64::total_cmp);
-            (*name, if v.is_empty() { 0.0 } else { v[v.len() / 2] / 1e3 })
+            let mut ms: Vec<f64> = steps.iter().map(|t| t.steps()[k].1 / 1e3).collect();
+            ms.sort_by(f64::total_cmp);
+            (*name, quantile(&ms, 0.5))
         })
         .collect()
 }

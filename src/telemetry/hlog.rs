@@ -116,11 +116,7 @@ impl Hlog {
     }
 
     pub fn read(path: &std::path::Path) -> Result<Hlog, ReportError> {
-        let bytes = std::fs::read(path).map_err(|source| ReportError::Io {
-            doing: "read the interval log",
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let bytes = std::fs::read(path).map_err(super::report::error::io("read the interval log", path))?;
         Self::parse(&bytes).map_err(|e| ReportError::HlogFile { path: path.to_path_buf(), source: Box::new(e) })
     }
 

@@ -19,7 +19,7 @@
 //! on disk (files.rs), the [`Reporter`] (reporter.rs) and the report thread
 //! of a running pipeline (live.rs).
 
-mod error;
+pub(crate) mod error;
 mod files;
 mod live;
 mod plot;

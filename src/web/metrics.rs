@@ -102,6 +102,11 @@ fn histogram(m: &mut MetricEncoder, c: &LiveCounts) -> Result<(), Error> {
     m.encode_histogram::<NoLabelSet>(c.sum_us as f64 / 1e6, c.count, &buckets, None)
 }
 
+/// A histogram without labels, in seconds, from live counts in µs.
+fn histogram_of(enc: &mut DescriptorEncoder, name: &str, help: &str, c: &LiveCounts) -> Result<(), Error> {
+    histogram(&mut enc.encode_descriptor(name, help, Some(&Unit::Seconds), MetricType::Histogram)?, c)
+}
+
 fn family<'a, S: EncodeLabelSet>(m: &'a mut MetricEncoder, labels: &'a S) -> Result<MetricEncoder<'a>, Error> {
     m.encode_family(labels)
 }
@@ -227,22 +232,20 @@ impl ApplianceCollector {
             histogram(&mut family(&mut h, &[("kind", name)])?, &self.view.latency.frame_cpu[k as usize].read())?;
         }
         if self.view.has_plc {
-            let mut h = enc.encode_descriptor(
+            histogram_of(
+                enc,
                 "tiltcam_end_to_end_latency",
                 "Capture to the PLC's acknowledgement of the write, per measurement.",
-                Some(&Unit::Seconds),
-                MetricType::Histogram,
+                &self.view.writer.e2e_live.read(),
             )?;
-            histogram(&mut h, &self.view.writer.e2e_live.read())?;
         }
         if self.view.has_opcua {
-            let mut h = enc.encode_descriptor(
+            histogram_of(
+                enc,
                 "tiltcam_opcua_publish_latency",
                 "Capture to the value handed to the OPC UA server's subscriptions, per measurement.",
-                Some(&Unit::Seconds),
-                MetricType::Histogram,
+                &self.view.latency.opcua_publish.read(),
             )?;
-            histogram(&mut h, &self.view.latency.opcua_publish.read())?;
         }
         Ok(())
     }

@@ -58,10 +58,6 @@ pub fn grey_to_gray(
     height: usize,
     out: &mut [u8],
 ) -> Result<(), ConvertError> {
-    if stride == width && src.len() >= width * height && out.len() >= width * height {
-        out[..width * height].copy_from_slice(&src[..width * height]);
-        return Ok(());
-    }
     each_row(src, stride, width, (width, height), out, |line, o| o.copy_from_slice(line))
 }
 
