@@ -211,9 +211,18 @@ async def as_user(url, user, password, server_pki, work, out):
         health = Recorder({children["DeviceHealth"][0].nodeid: "DeviceHealth"})
         sub = await client.create_subscription(PUBLISH_MS, health)
         await sub.subscribe_data_change([children["DeviceHealth"][0]], queuesize=100, sampling_interval=0)
-        await asyncio.sleep(0.3)
+        # The call only once the subscription delivers (its first value), so
+        # that a short re-reference cannot begin and end before it is live.
+        seen = health.seen["DeviceHealth"]
+        deadline = time.time() + 10
+        while not seen and time.time() < deadline:
+            await asyncio.sleep(0.05)
         out["rereference_call"] = await device.call_method(children["ReReference"][0])
-        await asyncio.sleep(0.5)
+        # Until the health is back where it started (or 5 s).
+        deadline = time.time() + 5
+        while time.time() < deadline and not (len(seen) > 1 and seen[-1][0] == seen[0][0]):
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.2)
         await sub.delete()
         out["rereference_health"] = [v for v, *_ in health.seen["DeviceHealth"]]
     finally:
