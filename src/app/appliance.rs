@@ -160,7 +160,7 @@ pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<ApplianceRepo
     let mut appliance = Appliance::start(spec, source, Arc::new(reference))?;
     let mut rows = LiveRows::new(opts.every, appliance.writer().clone(), appliance.has_plc());
     appliance.run(&INTERRUPTED, |m| rows.show(m));
-    appliance.finish()
+    Ok(appliance.finish()?)
 }
 
 /// The live rows: every `every`-th measurement, true against measured tilt

@@ -4,6 +4,7 @@
 //! campaign), started from the thread table (`table.rs`), watched while the
 //! run goes on, and ended in order, each part within its time.
 
+use super::error::ApplianceError;
 use super::plc::{self, PlcLink};
 use super::rereference::Desk;
 use super::shutdown::Shutdown;
@@ -25,7 +26,6 @@ use crate::supervisor::dispatch::Dispatcher;
 use crate::supervisor::{Supervisor, SupervisorStats};
 use crate::telemetry::report::{LiveReport, ReportPlan, Snapshot};
 use crate::telemetry::summary::{Summary, SummaryInputs, Tally};
-use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -33,6 +33,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
+type Result<T, E = ApplianceError> = std::result::Result<T, E>;
 
 /// Everything the appliance is started with, besides its source and reference.
 pub struct ApplianceSpec {
@@ -149,7 +150,7 @@ impl Appliance {
             opcua,
         } = spec;
         if faults.is_some() && plc.client().is_none() && server.is_none() {
-            bail!("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve");
+            return Err(ApplianceError::FaultsWithoutPlc);
         }
         // Fault injection wraps the camera (the other faults act on the running parts).
         let fault_switch = Arc::new(FaultSwitch::default());
@@ -161,7 +162,7 @@ impl Appliance {
         eprintln!("tiltcam: {source_name}; reference keyframe: {} platform features", reference.len());
         let policy = pipeline.rt_policy;
         let locked = match lock_memory {
-            true => crate::rt::memory::lock_memory(policy).map_err(|e| anyhow!("{e}"))?,
+            true => crate::rt::memory::lock_memory(policy)?,
             false => false,
         };
         let wanted = PartsWanted {
@@ -203,7 +204,7 @@ impl Appliance {
             match row.part {
                 Part::PlcSimulator => {
                     let s = PlcSimulator::start("127.0.0.1:0")
-                        .context("starting the built-in PLC simulator on loopback")?;
+                        .map_err(ApplianceError::part("the built-in PLC simulator on loopback"))?;
                     if let PlcLink::Simulator(c) = &mut plc {
                         c.addr = s.local_addr();
                     }
@@ -219,7 +220,7 @@ impl Appliance {
                     };
                     let latest = shared.handoffs.latest.clone();
                     let w = PlcWriter::spawn_with(c, latest, writer_shared.clone(), writer_stop.clone(), setup)
-                        .context("starting the PLC writer")?;
+                        .map_err(ApplianceError::part("the PLC writer"))?;
                     writer = Some(w);
                 }
                 Part::Reporter => {
@@ -245,7 +246,7 @@ impl Appliance {
                         serve.stale_after = c.stale_after;
                     }
                     let sm = ServerMode::start(serve, shared.handoffs.latest.clone(), writer_shared.clone())
-                        .context("starting server mode")?;
+                        .map_err(ApplianceError::part("server mode"))?;
                     eprintln!("tiltcam: serving the registers (Modbus TCP server mode) on {}", sm.local_addr());
                     server_mode = Some(sm);
                 }
@@ -320,8 +321,7 @@ impl Appliance {
                         cross_check: checker.as_ref().map(|c: &super::cross_check::CrossCheck| c.counters().clone()),
                     };
                     let stop = supervisor_stop.clone();
-                    let t = spawn_stage(row.name, &row.thread, policy, move || sup.run(&stop))
-                        .map_err(|e| anyhow!("starting the supervisor: {e}"))?;
+                    let t = spawn_stage(row.name, &row.thread, policy, move || sup.run(&stop))?;
                     best_effort.store(degraded || t.grant().degraded, Ordering::Release);
                     supervisor = Some(t);
                 }
@@ -343,7 +343,7 @@ impl Appliance {
                     };
                     let view = super::web::view(&shared, wiring);
                     let w = crate::web::WebServer::start(cfg, view, super::web::rt_cores(&pipeline.threads))
-                        .context("starting the web server ([web] / --web)")?;
+                        .map_err(ApplianceError::Web)?;
                     eprintln!("tiltcam: web page and /metrics on http://{}/", w.local_addr());
                     web_server = Some(w);
                 }
@@ -351,8 +351,7 @@ impl Appliance {
                     let cfg = opcua.as_ref().expect("an opcua row only with [opcua] endpoint");
                     let rt_cores = super::web::rt_cores(&pipeline.threads);
                     let inputs = super::opcua::inputs(&shared, &writer_shared, opcua_tx.clone(), rt_cores);
-                    let o = crate::opcua::OpcuaServer::start(cfg, inputs)
-                        .context("starting the OPC UA server ([opcua] / --opcua)")?;
+                    let o = crate::opcua::OpcuaServer::start(cfg, inputs).map_err(ApplianceError::Opcua)?;
                     eprintln!("tiltcam: OPC UA server on {}", o.url());
                     opcua_server = Some(o);
                 }
@@ -366,7 +365,7 @@ impl Appliance {
                     };
                     let room = crate::faults::observer::record_room(seconds, frame_period_ns, 2.0);
                     let observer = Observer::spawn(addr, map, Duration::from_millis(2), room)
-                        .context("starting the register observer")?;
+                        .map_err(ApplianceError::part("the register observer"))?;
                     // The campaign takes the simulator (to take it away and bring it back).
                     let setup = CampaignSetup {
                         plan,
@@ -376,11 +375,11 @@ impl Appliance {
                         frame_period_ns,
                         run_ends_ns: seconds.map(|s| monotonic_ns() + (s * 1e9) as u64),
                     };
-                    campaign = Some((Campaign::start(setup).context("starting the fault injector")?, observer));
+                    campaign =
+                        Some((Campaign::start(setup).map_err(ApplianceError::part("the fault injector"))?, observer));
                 }
             }
         }
-        let missing = |what: &str| anyhow!("the thread table has no {what} row");
         Ok(Appliance {
             source_name,
             seconds,
@@ -398,9 +397,9 @@ impl Appliance {
             sim,
             live_report,
             server: server_mode,
-            desk: desk.ok_or_else(|| missing("re-reference"))?,
+            desk: desk.ok_or_else(|| ApplianceError::MissingRow("re-reference"))?,
             control: control_socket,
-            supervisor: supervisor.ok_or_else(|| missing("supervisor"))?,
+            supervisor: supervisor.ok_or_else(|| ApplianceError::MissingRow("supervisor"))?,
             supervisor_stop,
             faults: campaign,
             web: web_server,
@@ -538,7 +537,7 @@ impl Appliance {
                 report.grants.iter().map(|(n, g)| (n.clone(), g.detail.clone())).collect();
             let mut best_effort = report.best_effort || (lock_memory && !locked);
             if let Some(g) = writer_grant.lock().unwrap_or_else(|e| e.into_inner()).take() {
-                let g = g.map_err(|e| anyhow!("{e}"))?;
+                let g = g?;
                 best_effort |= g.degraded;
                 grants.insert("plc_writer".into(), g.detail);
             }

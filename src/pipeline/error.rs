@@ -60,3 +60,44 @@ pub enum PipelineError {
     #[error("pipeline failed: {}", failures.join("; "))]
     Failed { failures: Vec<String> },
 }
+
+/// Starting or ending the whole appliance: the part that would not start,
+/// with the cause underneath.
+#[derive(Debug, thiserror::Error)]
+pub enum ApplianceError {
+    /// `--inject-faults` without anything to read the registers from.
+    #[error("--inject-faults needs a PLC link to watch: plc.mode = \"simulator\" or \"client\", or --serve")]
+    FaultsWithoutPlc,
+    /// A part around the stages (a server, a thread) would not start.
+    #[error("starting {part}")]
+    Part {
+        part: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// `[rt] lock_memory`, or a thread's real-time settings, refused outright.
+    #[error(transparent)]
+    Rt(#[from] crate::rt::thread::RtError),
+    /// `[web] listen` / `--web`.
+    #[error("starting the web server ([web] / --web)")]
+    Web(#[source] crate::web::error::WebError),
+    /// `[opcua] endpoint` / `--opcua`.
+    #[error("starting the OPC UA server ([opcua] / --opcua)")]
+    Opcua(#[source] crate::opcua::error::OpcuaServerError),
+    /// `--report DIR`: the latency report.
+    #[error(transparent)]
+    Report(#[from] crate::telemetry::report::ReportError),
+    /// The stages, or the pipeline as a whole.
+    #[error(transparent)]
+    Pipeline(#[from] PipelineError),
+    /// The thread table has no row for a part every appliance needs.
+    #[error("the thread table has no {0} row")]
+    MissingRow(&'static str),
+}
+
+impl ApplianceError {
+    /// `map_err` for a part whose start fails with an io error.
+    pub(super) fn part(part: &'static str) -> impl FnOnce(std::io::Error) -> ApplianceError {
+        move |source| ApplianceError::Part { part, source }
+    }
+}

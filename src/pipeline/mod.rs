@@ -25,7 +25,7 @@ pub mod table;
 mod web;
 
 pub use appliance::{Appliance, ApplianceReport, ApplianceSpec};
-pub use error::PipelineError;
+pub use error::{ApplianceError, PipelineError};
 pub use opcua::OpcuaReport;
 pub use plc::PlcLink;
 pub use reference::{InstallError, ReferenceControl};

@@ -3,9 +3,9 @@
 //! run, and the end-of-run report with the run's final figures.
 
 use crate::telemetry::interval::{IntervalCollector, StageInterval};
+use crate::telemetry::report::ReportError;
 use crate::telemetry::report::{self, LiveReport, ReportJson, ReportPlan, RunHistograms, Snapshot};
 use crate::telemetry::summary::Summary;
-use anyhow::Result;
 use hdrhistogram::Histogram;
 use std::path::Path;
 
@@ -22,7 +22,7 @@ pub fn start_live_report(
     stages: Vec<(crate::messages::StageId, IntervalCollector<StageInterval>)>,
     e2e: Option<IntervalCollector<Histogram<u64>>>,
     snapshot: impl Fn() -> Snapshot + Send + 'static,
-) -> Result<LiveReport> {
+) -> Result<LiveReport, ReportError> {
     let mut reporter = report::Reporter::create(
         &plan.dir,
         std::time::SystemTime::now(),
@@ -30,7 +30,7 @@ pub fn start_live_report(
         plan.every,
     )?;
     reporter.add_collectors(stages, e2e);
-    Ok(LiveReport::start(reporter, snapshot)?)
+    LiveReport::start(reporter, snapshot)
 }
 
 fn written(dir: &Path) {
@@ -46,7 +46,11 @@ fn written(dir: &Path) {
 
 /// The end-of-run report after periodic ones ([`start_live_report`]): the
 /// interval log goes on, the other files get the run's final figures.
-pub fn finish_live_report(live: LiveReport, snap: &Snapshot, histograms: &RunHistograms) -> Result<ReportJson> {
+pub fn finish_live_report(
+    live: LiveReport,
+    snap: &Snapshot,
+    histograms: &RunHistograms,
+) -> Result<ReportJson, ReportError> {
     let dir = live.dir().to_path_buf();
     let r = live.finish(snap, histograms)?;
     written(&dir);
@@ -55,7 +59,7 @@ pub fn finish_live_report(live: LiveReport, snap: &Snapshot, histograms: &RunHis
 
 /// The end-of-run report of a run without periodic reports: one interval
 /// per tag covering the whole run.
-pub fn write_run_report(dir: &Path, s: &Summary) -> Result<()> {
+pub fn write_run_report(dir: &Path, s: &Summary) -> Result<(), ReportError> {
     let h: &RunHistograms = &s.histograms;
     report::write_final(dir, &s.snapshot(), h, s.seconds)?;
     written(dir);
