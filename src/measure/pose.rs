@@ -224,9 +224,7 @@ impl PoseSolver {
 /// rad is 0.00006° of tilt, fifty times below the demo's RMS error) or an
 /// accepted step that lowers the cost by less than a millionth. The
 /// solver's own defaults (1e-10, 1e-12) run on where nothing measurable
-/// changes: on the demo profile (bench/tracking.rs, rt-config/demo.toml)
-/// 6.65 → 4.83 LM iterations per solve from the last pose, ~100 → ~75 µs,
-/// and RMS and max error the same to 0.0001°.
+/// changes, and cost LM iterations on every tracked frame.
 const LM_MIN_STEP: f64 = 1e-6;
 /// `huber_sigmas`: re-estimations of the width at most, and its floor (px).
 const SCALE_ROUNDS: usize = 4;

@@ -1,6 +1,8 @@
 //! What the keyframe stages and the tracker hand on: ORB features, and the
 //! screened 2D–3D pairs the pose is solved from. Plain `#[repr(C)]` data of
-//! fixed capacity, sent through shared memory as it is.
+//! fixed capacity, sent through shared memory as it is: arrays with a
+//! count rather than `heapless::Vec`, because iceoryx2 sends only
+//! `#[repr(C)]` types that are `ZeroCopySend`, which heapless's are not.
 
 use super::frame::FrameHeader;
 use bytemuck::Zeroable;

@@ -73,7 +73,7 @@ pub struct KeyframeRefiner {
     /// levels = 0: the mosaic in a bordered buffer and its Scharr
     /// derivatives computed only in the windows LK reads (`[img, deriv]`
     /// as LK's one-level template pyramid), instead of a pyramid built
-    /// with the derivatives of the whole frame-sized mosaic (0.34 ms a keyframe).
+    /// with the derivatives of the whole frame-sized mosaic, most of which LK never reads.
     pub(super) tmpl_full: Option<crate::measure::lk_frame::FullRes>,
     pub(super) frame_pyr: Vector<Mat>,
     /// The last `refine`'s stats, while its forward tracks may still be checked backward.

@@ -29,8 +29,8 @@ pub struct RefineFollower {
 
 /// Pixels beyond the LK window's half that a point's box covers: LK's
 /// steps from the prediction (a tracked frame starts within a pixel or two)
-/// and the bilinear sample's neighbour. 120 boxes of 23x23 px cost about
-/// half a full-frame remap (measured 0.25–0.3 ms against 0.5 ms, one thread).
+/// and the bilinear sample's neighbour. Remapping only these boxes, not
+/// the whole frame, is what makes a tracked frame cheap.
 const BOX_MARGIN_PX: i32 = 4;
 
 impl Follower {
