@@ -1,7 +1,7 @@
 //! Calibration files and what they mean for the [`CameraModel`]:
 //! `camera.yaml` in OpenCV's FileStorage YAML (read and written by OpenCV's
 //! own `cv::FileStorage`, see [`file_storage`](super::file_storage)), and ROS
-//! `camera_info` YAML (see [`ros_camera_info`](super::ros_camera_info)).
+//! `camera_info` YAML (see [`super::ros_camera_info`]).
 //! This file holds the mapping: field names ↔ CameraModel, and the checks.
 
 use std::fmt;

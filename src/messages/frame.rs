@@ -101,7 +101,7 @@ pub struct FrameHeader {
     /// frame (a keyframe's own seq): a tracked frame whose tracks are not yet
     /// seeded from it knows a keyframe is on its way.
     pub key_seq: u64,
-    /// FRAME_KIND_KEYFRAME or FRAME_KIND_TRACKED (crate::measurement).
+    /// FRAME_KIND_KEYFRAME or FRAME_KIND_TRACKED (above).
     pub kind: u8,
     /// `DropReason` of a frame a stage could not pass on: the stage sends
     /// the pose stage an empty set marked with it, so the PLC sees an invalid

@@ -16,7 +16,7 @@
 //! | 10, 11 | sigma_x, sigma_y | UINT16 | 0.001°, rounded, saturated to 65.535° |
 //! | 12–13 | frame_seq | UINT32 | sequence number of the measured frame (low 32 bits) |
 //! | 14–15 | latency_us | UINT32 | capture → registers, this measurement |
-//! | 16 | invalid_reason | UINT16 | 0 when valid, else [`crate::measurement::InvalidReason`] code |
+//! | 16 | invalid_reason | UINT16 | 0 when valid, else [`crate::messages::InvalidReason`] code |
 //! | 17 | inliers | UINT16 | correspondences used |
 //! | 18–19 | reserved | | always 0 |
 //! | 20 | command | UINT16 | written by the PLC ([`COMMAND_RE_REFERENCE`] …); tiltcam clears it |

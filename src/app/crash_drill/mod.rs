@@ -1,7 +1,7 @@
 //! `tiltcam crash-drill`: `tiltcam run` killed with SIGKILL at random
 //! moments — during its start, in steady state, during a re-reference
 //! (asked over the control socket), during its shutdown (after SIGTERM) —
-//! and started again each time as the shipped unit starts it ([`unit`]).
+//! and started again each time as the shipped unit starts it ([`mod@unit`]).
 //! After every kill the files the appliance writes must parse; every
 //! restart must measure validly within `valid_within`; no run may find the
 //! shared memory of an earlier one still in /dev/shm, nor the iceoryx2 root
