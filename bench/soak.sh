@@ -6,10 +6,13 @@
 # only, whatever else runs on the machine). At the end it checks the run's
 # summary and fault report and says PASSED or FAILED:
 #   - RSS, fds and shm bytes flat within 2 %: the median of the last tenth
-#     of the samples against the median of the first tenth after the first
-#     60 s (start-up is not a leak). A fault's passing excursion (plc_away
-#     stops the built-in PLC simulator and its sockets for 5 s) is not
-#     growth; the min and max are printed beside it;
+#     of the samples against the median of the first tenth after every fault
+#     kind has occurred once (and at least 60 s in): start-up and each kind's
+#     first occurrence allocate once (cpu_hog's threads' stacks, which the C
+#     library keeps for reuse; plc_away's new simulator), which is not a
+#     leak. A fault's passing excursion (plc_away stops the built-in PLC
+#     simulator and its sockets for 5 s) is not growth; the min and max are
+#     printed beside it;
 #   - accounting exact (captured = measured + dropped), valid_but_wrong 0;
 #   - every fault passed (visible within 2 frame periods, no valid frame
 #     during it) and the fault report's own verdict.
@@ -17,9 +20,12 @@
 #   bash bench/soak.sh [SECONDS] [OUT-DIR]      (OUT-DIR default /var/tmp/tiltcam-soak)
 #
 # TILTCAM: the binary (default target/release/tiltcam under CARGO_TARGET_DIR).
+# FAULT_EVERY: seconds between faults (default 30; a short soak with 10 runs
+# every fault kind several times in 10 minutes).
 set -euo pipefail
 here="$(cd "$(dirname "$0")/.." && pwd)"
 seconds="${1:-3600}"
+fault_every="${FAULT_EVERY:-30}"
 out="${2:-/var/tmp/tiltcam-soak}"
 bin="${TILTCAM:-${CARGO_TARGET_DIR:-$here/target}/release/tiltcam}"
 [ -x "$bin" ] || { echo "soak: no binary at $bin (cargo build --release, or set TILTCAM)" >&2; exit 2; }
@@ -29,7 +35,7 @@ samples="$out/samples.csv"
 echo "t_s,rss_kb,fds,shm_files,shm_bytes" >"$samples"
 
 RUNTIME_DIRECTORY="$out/runtime" nice -n 10 "$bin" run --config "$here/rt-config/demo.toml" \
-    --seconds "$seconds" --inject-faults all --fault-every 30 --fault-duration 3 \
+    --seconds "$seconds" --inject-faults all --fault-every "$fault_every" --fault-duration 3 \
     --report "$out/report" --json "$out/summary.json" --control "$out/runtime/control.sock" \
     >"$out/stdout.log" 2>"$out/stderr.log" &
 pid=$!
@@ -58,13 +64,21 @@ python3 - "$samples" "$out/summary.json" "$out/report/faults.json" "$code" <<'EO
 import csv, json, statistics, sys
 samples, summary, faults, code = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 rows = [r for r in csv.DictReader(open(samples))]
-late = [r for r in rows if int(r["t_s"]) >= 60]
+fr = json.load(open(faults))
+# When every kind of the plan had occurred once and was over (campaign time,
+# which starts a little after the process; one more sample period of margin).
+firsts = {}
+for r in fr["faults"]:
+    firsts.setdefault(r["fault"], r["injected_s"] + r["lasted_s"])
+settled = max(firsts.values()) + 10 if len(firsts) == len(fr["plan"]["faults"]) else 0
+since = max(60, settled)
+late = [r for r in rows if int(r["t_s"]) >= since]
 ok = True
 def flat(name):
     global ok
     v = [int(r[name]) for r in late]
     if not v:
-        print(f"{name}: no samples after 60 s"); ok = False; return
+        print(f"{name}: no samples after {since:.0f} s"); ok = False; return
     lo, hi = min(v), max(v)
     tenth = max(1, len(v) // 10)
     early, late_ = statistics.median(v[:tenth]), statistics.median(v[-tenth:])
@@ -75,7 +89,7 @@ def flat(name):
           f"({'flat' if good else 'NOT flat'} within 2 %); min {lo}, max {hi}, first {v[0]}, last {v[-1]}")
 for n in ["rss_kb", "fds", "shm_files", "shm_bytes"]:
     flat(n)
-print(f"samples: {len(rows)} ({len(late)} after the first 60 s)")
+print(f"samples: {len(rows)} ({len(late)} from {since:.0f} s on" + (", when every fault kind had occurred once)" if settled else ")"))
 s = json.load(open(summary))
 f = s["frames"]
 dropped = sum(f["dropped"].values())
@@ -83,7 +97,6 @@ balanced = f["captured"] == f["measured"] + dropped
 print(f"accounting: captured {f['captured']} = measured {f['measured']} + dropped {dropped} ({'exact' if balanced else 'NOT exact'}); dropped by reason {f['dropped']}")
 vbw = s.get("valid_but_wrong")
 print(f"valid_but_wrong: {vbw}")
-fr = json.load(open(faults))
 worst = fr.get("worst_visible_periods")
 failed = [r for r in fr["faults"] if not r["ok"]]
 print(f"faults: {fr['passed']} of {fr['injected']} passed; worst visible after {worst} frame periods; alarm codes seen {fr['alarm_codes_seen']}, status bits {fr['status_bits_seen']}")
