@@ -201,18 +201,14 @@ pub fn ipc_root() -> Option<String> {
     Some(format!("{}/iceoryx2/", first.trim_end_matches('/')))
 }
 
-/// Remove what crashed earlier runs left in shared memory and the temp folder.
+/// Remove what crashed earlier runs left in shared memory and in the
+/// iceoryx2 root ([`super::stale_nodes`]).
 pub fn cleanup_dead_nodes() {
-    if let Ok(n) = NodeBuilder::new().config(&quiet_config()).create::<ipc::Service>() {
-        let state = n.try_cleanup_dead_nodes();
-        if state.failed_cleanups > 0 {
-            tracing::warn!(
-                freed = state.cleanups,
-                failed = state.failed_cleanups,
-                "iceoryx2: some dead runs' shared memory could not be freed (see /dev/shm and the iceoryx2 root)"
-            );
-        }
+    let config = quiet_config();
+    if let Some(root) = ipc_root() {
+        super::stale_nodes::install_as_global(&config, &root);
     }
+    super::stale_nodes::free_dead_nodes(&config);
 }
 
 impl Links {

@@ -9,5 +9,6 @@ pub mod latest;
 pub mod memory;
 pub mod notify;
 pub mod opencv;
+pub mod stale_nodes;
 pub mod thread;
 pub mod triple;
