@@ -27,10 +27,9 @@ fn five_kills_and_a_clean_stop_leave_whole_files_and_no_shared_memory() {
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap_or_default())
         .unwrap_or_else(|e| panic!("no figures ({e}):\n{text}"));
     // Known and open (docs/reliability.md): a run killed while iceoryx2 is
-    // creating one of its nodes leaves that node (5 files in the iceoryx2
-    // root, 1 segment in /dev/shm) which later starts fail to free, and
-    // say so in the log. The drill counts it as a failure; here it may be
-    // the only one, and it must stay at one node.
+    // creating a service leaves that service's unfinished static config in
+    // the iceoryx2 root, which later starts do not free. The drill counts
+    // it as a failure; here it may be the only one, and it must stay small.
     let failures: Vec<&str> = r["failures"].as_array().unwrap().iter().map(|f| f.as_str().unwrap()).collect();
     let half_made_node = |f: &&str| {
         f.contains("1 shared-memory files of earlier runs")
@@ -47,7 +46,7 @@ fn five_kills_and_a_clean_stop_leave_whole_files_and_no_shared_memory() {
         .filter(|&n| n > 0)
         .collect();
     let one_run = *ipc.iter().min().unwrap();
-    assert!(ipc.iter().all(|&n| n <= one_run + 5), "more than one half-made node left: {ipc:?}\n{text}");
+    assert!(ipc.iter().all(|&n| n <= one_run + 5), "more than one run's cut-short files left: {ipc:?}\n{text}");
     let cycles = r["cycles"].as_array().unwrap();
     let phases: Vec<&str> = cycles.iter().map(|c| c["phase"].as_str().unwrap()).collect();
     assert_eq!(phases, ["start", "steady", "re_reference", "shutdown", "start", "clean_stop"], "{text}");
