@@ -16,6 +16,7 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
+use tiltcam::camera::corner_map::CornerMap;
 use tiltcam::camera::files::read_camera_yaml;
 use tiltcam::camera::CameraModel;
 use tiltcam::dataset::{read_reference_yaml, Dataset};
@@ -154,6 +155,7 @@ print(json.dumps({
     "dist": reprs(n("distortion_coefficients").mat().ravel()),
     "names": [n("image_names").at(i).string() for i in range(n("image_names").size())],
     "opencv_version": n("opencv_version").string(),
+    "corner_coverage": n("corner_coverage").mat().astype(int).tolist(),
 }))
 "#;
 
@@ -170,6 +172,14 @@ fn cv2_file_storage_reads_what_calibrate_writes() {
     assert_eq!(numbers(&v["dist"]), ours.dist);
     assert_eq!(v["names"].as_array().unwrap().len(), 14);
     assert_eq!(v["opencv_version"], opencv::core::get_version_string().unwrap());
+    // The corners' coverage: a grid of whole counts cv2 reads as a matrix, the
+    // same as tiltcam reads, holding every corner of the 14 views (9 x 6 each).
+    let grid: Vec<Vec<u32>> = serde_json::from_value(v["corner_coverage"].clone()).unwrap();
+    let map = CornerMap::read_file(yaml).unwrap().expect("calibrate records the corners' coverage");
+    assert_eq!((grid.len(), grid[0].len()), (map.rows, map.cols));
+    assert_eq!(grid.concat(), map.counts, "cv2 reads other counts than tiltcam");
+    assert_eq!(map.counts.iter().sum::<u32>(), 14 * 9 * 6);
+    assert!(map.counts.iter().any(|&n| n == 0), "the views leave cells of the image without a corner: {grid:?}");
 }
 
 const PYYAML_READ: &str = r#"

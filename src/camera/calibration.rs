@@ -167,6 +167,8 @@ pub struct Calibration {
     /// One standard deviation of fx fy cx cy k1 k2 p1 p2 k3.
     pub std_dev: [f64; 9],
     pub coverage: Coverage,
+    /// Where the kept views' corners fell, on a finer grid (kept in camera.yaml).
+    pub corners: super::corner_map::CornerMap,
     pub board: Board,
     pub flags: i32,
     /// Plain-language warnings about the result (empty: nothing to add).
@@ -391,6 +393,7 @@ pub fn calibrate(
         dropped,
         std_dev: f.std_dev,
         coverage,
+        corners: super::corner_map::CornerMap::of(width, height, used.iter().map(|v| v.corners.as_slice())),
         board: *board,
         flags,
         advice,
@@ -416,6 +419,7 @@ impl Calibration {
         w.matrix("std_dev_intrinsics", 1, self.std_dev.len(), &self.std_dev)?;
         w.matrix("per_view_reprojection_errors", 1, errs.len(), &errs)?;
         w.strings("image_names", &names)?;
+        self.corners.write(&mut w)?;
         if let Ok(v) = core::get_version_string() {
             w.string("opencv_version", &v)?;
         }

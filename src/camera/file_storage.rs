@@ -334,6 +334,14 @@ impl FileStorageWriter {
             .and_then(|m| self.fs.write_mat(key, &m));
         self.cv(key, r)
     }
+    /// An `!!opencv-matrix` of whole numbers (`dt: i`), row-major `data`.
+    pub fn int_matrix(&mut self, key: &str, rows: usize, cols: usize, data: &[i32]) -> Result<(), FileError> {
+        assert_eq!(rows * cols, data.len(), "{key}: {rows} x {cols} matrix from {} numbers", data.len());
+        let r = Mat::from_slice(data)
+            .and_then(|m| m.reshape(1, rows as i32)?.try_clone())
+            .and_then(|m| self.fs.write_mat(key, &m));
+        self.cv(key, r)
+    }
     /// A flow list of numbers, `key: [ a, b, c ]`.
     pub fn list(&mut self, key: &str, values: &[f64]) -> Result<(), FileError> {
         let r = (|| {

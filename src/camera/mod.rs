@@ -1,6 +1,7 @@
 //! The camera: its model, its calibration files and (commissioning) its calibration.
 pub mod calibration;
 pub mod chessboard;
+pub mod corner_map;
 pub mod file_storage;
 pub mod files;
 pub mod live;
