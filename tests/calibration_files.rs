@@ -179,7 +179,7 @@ fn cv2_file_storage_reads_what_calibrate_writes() {
     assert_eq!((grid.len(), grid[0].len()), (map.rows, map.cols));
     assert_eq!(grid.concat(), map.counts, "cv2 reads other counts than tiltcam");
     assert_eq!(map.counts.iter().sum::<u32>(), 14 * 9 * 6);
-    assert!(map.counts.iter().any(|&n| n == 0), "the views leave cells of the image without a corner: {grid:?}");
+    assert!(map.counts.contains(&0), "the views leave cells of the image without a corner: {grid:?}");
 }
 
 const PYYAML_READ: &str = r#"

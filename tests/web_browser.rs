@@ -61,12 +61,25 @@ fn the_page_shows_the_demo_and_guards_its_actions() {
     std::fs::set_permissions(&token_file, std::fs::Permissions::from_mode(0o600)).unwrap();
     let shots = dir.join("shots");
     std::fs::create_dir_all(&shots).unwrap();
+    // The demo's synthetic camera is a real calibration, so the page has a coverage map to draw.
+    let camera = dir.join("camera.yaml");
+    let chessboard = support::shared_data("chessboard").expect("shared/data/chessboard (the calibration's photos)");
+    let calibrated = Command::new(env!("CARGO_BIN_EXE_tiltcam"))
+        .args(["calibrate", "--board", "9x6", "--square", "24", "--images"])
+        .arg(&chessboard)
+        .arg("--out")
+        .arg(&camera)
+        .output()
+        .unwrap();
+    assert!(calibrated.status.success(), "calibrate: {}", String::from_utf8_lossy(&calibrated.stderr));
     let demo = WebDemo::start(
         "web-browser",
         1,
         &[
             "--seconds",
             "300",
+            "--camera",
+            camera.to_str().unwrap(),
             "--web-token",
             token_file.to_str().unwrap(),
             "--inject-faults",
@@ -127,6 +140,15 @@ fn the_page_shows_the_demo_and_guards_its_actions() {
     // The newest measurement's σ (0 while a frame is invalid).
     let (x, y) = axis_pair(texture, "achieved σ");
     assert!((0.0..1.0).contains(&x) && (0.0..1.0).contains(&y), "achieved σ {x} / {y} in {texture}");
+
+    // The coverage map is drawn: cells with the calibration's corners (green) and without.
+    let coverage = &steps["coverage"];
+    let drawn = &coverage["drawn"];
+    let (reached, cells) = (drawn["reached"].as_u64().unwrap(), drawn["cells"].as_u64().unwrap());
+    assert!(reached > 0 && reached < cells, "cells with corners: {coverage}");
+    assert!(drawn["green_px"].as_u64().unwrap() > 0 && drawn["empty_px"].as_u64().unwrap() > 0, "{coverage}");
+    let verdict = coverage["verdict"].as_str().unwrap();
+    assert!(verdict.contains("cells under the platform's box"), "{verdict}");
 
     let refused = steps["re-reference without token"]["answer"].as_str().unwrap();
     assert!(refused.starts_with("refused"), "{refused}");

@@ -118,6 +118,7 @@ pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, camera: CameraModel) -
         web: Some(crate::web::WebConfig {
             listen: opts.web.or(cfg.web.listen),
             token_file: opts.web_token.clone().or_else(|| cfg.web.token_file.as_ref().map(|f| cfg.resolve(f))),
+            camera_file: cfg.camera.file.as_ref().map(|f| cfg.resolve(f)),
             ..cfg.web.clone()
         }),
         cross_check: None,

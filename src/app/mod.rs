@@ -81,6 +81,10 @@ pub struct DemoOptions {
     /// The web page's Edit mode token, in a file only its owner may read (chmod 600).
     #[arg(long, value_name = "FILE")]
     pub web_token: Option<PathBuf>,
+    /// Render the synthetic cell with this camera calibration (camera.yaml from
+    /// `tiltcam calibrate`) instead of the built-in model; the page then shows its coverage map.
+    #[arg(long, value_name = "FILE")]
+    pub camera: Option<PathBuf>,
     #[command(flatten)]
     pub faults: crate::faults::FaultArgs,
     /// Serve OPC UA on this endpoint, e.g. opc.tcp://127.0.0.1:4840 (port 0: any free port).
@@ -136,6 +140,9 @@ pub fn demo(o: DemoOptions) -> Result<ExitCode> {
     let mut cfg = AppConfig::parse(DEMO_CONFIG, Path::new("rt-config/demo.toml (built in)"))?;
     cfg.path = None;
     cfg.source.fps = o.fps;
+    if o.camera.is_some() {
+        cfg.camera.file = o.camera.clone();
+    }
     if o.no_tracking {
         cfg.tracking.enabled = false;
     }

@@ -44,6 +44,17 @@ fn platform_extent(reference: &ReferenceKeyframe) -> [f64; 4] {
     }
 }
 
+/// The platform's box on the sensor: around the reference's features, lens distortion put back.
+fn platform_box_px(reference: &ReferenceKeyframe, cam: &CameraModel) -> Option<[f64; 4]> {
+    let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    for p in &reference.pixels {
+        let (xd, yd) = cam.distort_normalized((p[0] as f64 - cam.cx) / cam.fx, (p[1] as f64 - cam.cy) / cam.fy);
+        let (u, v) = (cam.fx * xd + cam.cx, cam.fy * yd + cam.cy);
+        b = [b[0].min(u), b[1].min(v), b[2].max(u), b[3].max(v)];
+    }
+    b[0].is_finite().then_some(b)
+}
+
 /// The page's actions, as `tiltcam ctl` sends them to the control socket.
 fn actions_through(socket: PathBuf) -> ActionRunner {
     Arc::new(move |a| {
@@ -71,6 +82,7 @@ pub(super) fn view(shared: &Arc<Shared>, w: WebWiring) -> ApplianceView {
         plc_registers: w.plc_registers,
         actions: w.control.map(actions_through),
         texture: w.reference.texture,
+        platform_box_px: platform_box_px(w.reference, w.camera),
     }
 }
 

@@ -19,10 +19,14 @@ pub struct WebConfig {
     /// Read the register block back from the PLC once a second (over a
     /// second Modbus connection) to show what it holds.
     pub read_back_plc: bool,
+    /// The calibration file the camera model was read from (`camera.file`;
+    /// None: the built-in model), for the coverage map. Not a key of `[web]`.
+    #[serde(skip)]
+    pub camera_file: Option<PathBuf>,
 }
 
 impl Default for WebConfig {
     fn default() -> Self {
-        WebConfig { listen: None, tolerance_deg: 0.5, token_file: None, read_back_plc: true }
+        WebConfig { listen: None, tolerance_deg: 0.5, token_file: None, read_back_plc: true, camera_file: None }
     }
 }

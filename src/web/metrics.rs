@@ -317,6 +317,7 @@ mod tests {
             plc_registers: None,
             actions: None,
             texture: None,
+            platform_box_px: None,
         }
     }
 

@@ -15,6 +15,7 @@
 pub mod actions;
 pub mod alarms;
 pub mod config;
+pub mod coverage;
 pub mod error;
 pub mod metrics;
 pub mod readback;

@@ -34,6 +34,7 @@ pub(super) fn router(state: Arc<WebState>) -> Router {
         .route("/frame.jpg", get(one_frame))
         .route("/events", get(events))
         .route("/api/status", get(status))
+        .route("/api/coverage", get(coverage))
         .route("/api/edit", post(enter_edit))
         .route("/api/run", post(leave_edit))
         .route("/api/action/{name}", post(action))
@@ -108,6 +109,11 @@ async fn events(State(s): State<Arc<WebState>>) -> Sse<impl Stream<Item = Result
 async fn status(State(s): State<Arc<WebState>>) -> Response {
     let json = s.status.borrow().clone();
     ([(header::CONTENT_TYPE, "application/json")], json.as_str().to_string()).into_response()
+}
+
+/// The calibration's coverage map and the platform's box on it.
+async fn coverage(State(s): State<Arc<WebState>>) -> Response {
+    ([(header::CONTENT_TYPE, "application/json")], s.coverage.clone()).into_response()
 }
 
 fn token(headers: &HeaderMap) -> Option<&str> {

@@ -43,6 +43,8 @@ pub(super) struct WebState {
     pub aids: Mutex<Option<Aids>>,
     pub read_back: Arc<Mutex<ReadBack>>,
     pub lock: Mutex<Lock>,
+    /// `/api/coverage`, as JSON (read once at start).
+    pub coverage: String,
     /// True once the server is asked to stop: the streams end.
     pub stopping: watch::Receiver<bool>,
 }
@@ -67,7 +69,11 @@ impl WebServer {
         let addr = listener.local_addr().map_err(socket("the listening socket's address"))?;
         let (stop_tx, stopping) = watch::channel(false);
         let read_back_at = view.plc_registers.filter(|_| cfg.read_back_plc);
+        let source = super::coverage::CalibrationSource::of(cfg.camera_file.as_deref());
+        let coverage = serde_json::to_string(&super::coverage::answer(&source, view.platform_box_px))
+            .unwrap_or_else(|e| format!("{{\"verdict\": \"the coverage map: {e}\"}}"));
         let state = Arc::new(WebState {
+            coverage,
             registry: super::metrics::registry(view.clone()),
             jpeg: watch::channel(None).0,
             status: watch::channel(Arc::new(String::from("{}"))).0,

@@ -47,4 +47,7 @@ pub struct ApplianceView {
     /// The accuracy the reference's texture allows (the texture check),
     /// when the reference carries it.
     pub texture: Option<crate::reference::TextureBound>,
+    /// The platform's box on the sensor (x0, y0, x1, y1 px) where the
+    /// reference saw it (None: the reference has no features).
+    pub platform_box_px: Option<[f64; 4]>,
 }

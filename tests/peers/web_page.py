@@ -87,6 +87,18 @@ def main():
             "document.getElementById('texture').innerText.includes('bound, refined points')", timeout=WAIT_MS
         )
         step("texture", text=page.inner_text("#texture"))
+        # The calibration's coverage map: drawn on its canvas, the pixels read back.
+        page.wait_for_function("document.getElementById('coverage').dataset.reached !== undefined", timeout=WAIT_MS)
+        step("coverage", verdict=page.inner_text("#coverage-verdict"), drawn=page.evaluate(
+            """(() => { const c = document.getElementById('coverage');
+                        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                        let green = 0, dark_red = 0;
+                        for (let i = 0; i < d.length; i += 4) {
+                          if (d[i + 1] > 120 && d[i + 1] > d[i] + 40) green++;
+                          if (d[i] === 0x4a && d[i + 1] === 0x1f) dark_red++;
+                        }
+                        return { reached: Number(c.dataset.reached), cells: Number(c.dataset.cells),
+                                 green_px: green, empty_px: dark_red }; })()"""))
         page.screenshot(path=f"{shots}/page.jpg", type="jpeg", quality=80, full_page=True)
 
         # Run mode, no token: refused.

@@ -19,6 +19,14 @@ pub fn repo() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
 }
 
+/// A folder of the shared data (shared/data/NAME beside the checkout, or /work/shared/data/NAME).
+#[allow(dead_code)] // not every test file needs it
+pub fn shared_data(name: &str) -> Option<PathBuf> {
+    let beside = repo().join("../shared/data").join(name);
+    let work = std::path::Path::new("/work/shared/data").join(name);
+    [beside, work].into_iter().find(|p| p.is_dir())
+}
+
 /// A file of the checkout, by its path from the top.
 #[allow(dead_code)] // not every test file needs it
 pub fn repo_file(rel: &str) -> PathBuf {

@@ -184,4 +184,36 @@ $("reref").onclick = () => {
   const sure = window.confirm("Re-reference: the platform as it is now becomes the level reference. Is it level?");
   if (sure) post("/api/action/re-reference", { confirm: true });
 };
+// The calibration's coverage map: the grid of corner counts, the platform's box over it.
+function drawCoverage(c) {
+  const canvas = $("coverage");
+  $("coverage-verdict").textContent = c.verdict;
+  const m = c.map;
+  if (!m) { canvas.classList.add("hidden"); return; }
+  canvas.height = Math.round(canvas.width * m.height / m.width);
+  const g = canvas.getContext("2d");
+  const sx = canvas.width / m.width, sy = canvas.height / m.height;
+  const cw = canvas.width / m.cols, ch = canvas.height / m.rows;
+  const most = Math.max(1, ...m.counts);
+  let reached = 0;
+  g.font = "9px sans-serif"; g.textAlign = "center"; g.textBaseline = "middle";
+  for (let r = 0; r < m.rows; r++) for (let k = 0; k < m.cols; k++) {
+    const n = m.counts[r * m.cols + k];
+    reached += n > 0;
+    const shade = 0.25 + 0.75 * Math.log1p(n) / Math.log1p(most);
+    g.fillStyle = n > 0 ? `rgba(60, 200, 100, ${shade})` : "#4a1f1f";
+    g.fillRect(k * cw + 0.5, r * ch + 0.5, cw - 1, ch - 1);
+    if (n > 0) { g.fillStyle = "#e6e6e6"; g.fillText(String(n), (k + 0.5) * cw, (r + 0.5) * ch); }
+  }
+  if (c.platform_box) {
+    const [x0, y0, x1, y1] = c.platform_box;
+    g.strokeStyle = "#fab41e"; g.lineWidth = 2;
+    g.strokeRect(x0 * sx, y0 * sy, (x1 - x0) * sx, (y1 - y0) * sy);
+  }
+  canvas.dataset.reached = reached;
+  canvas.dataset.cells = m.counts.length;
+}
+
+fetch("/api/coverage").then((r) => r.json()).then(drawCoverage)
+  .catch((e) => { $("coverage-verdict").textContent = "the coverage map: " + e; });
 connect();
