@@ -141,6 +141,13 @@ fn the_page_shows_the_demo_and_guards_its_actions() {
     let (x, y) = axis_pair(texture, "achieved σ");
     assert!((0.0..1.0).contains(&x) && (0.0..1.0).contains(&y), "achieved σ {x} / {y} in {texture}");
 
+    // The live image's points, by what became of them: every reason in the legend, points kept.
+    let legend = &steps["points"]["legend"];
+    for reason in ["kept", "fit outlier", "lost by LK", "forward-backward", "patch differs", "left the image"] {
+        assert!(legend[reason].is_u64(), "{reason} in the legend: {legend}");
+    }
+    assert!(legend["kept"].as_u64().unwrap() > 0, "points kept: {legend}");
+
     // The coverage map is drawn: cells with the calibration's corners (green) and without.
     let coverage = &steps["coverage"];
     let drawn = &coverage["drawn"];

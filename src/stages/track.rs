@@ -98,6 +98,12 @@ fn run_loop(
             None => TrackStats { lost: true, ..Default::default() },
         };
         drop(input);
+        // The web page's overlay of this frame: the tracks refused, and why.
+        if shared.handoffs.view.wants_overlay(hdr.seq) {
+            if let Some(r) = tracker.refused() {
+                shared.handoffs.view.offer_refused(hdr.seq, r);
+            }
+        }
         // Ask for a keyframe, unless one newer than the seed is already on its
         // way (at start-up, or while a requested keyframe is being measured):
         // it will seed the tracks, or ask again itself if it fails.

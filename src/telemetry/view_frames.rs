@@ -8,6 +8,7 @@
 //! watches (the web thread renews `watch` while a browser shows the image),
 //! and at most one frame per `MIN_INTERVAL_NS` is copied while somebody does.
 
+use crate::measure::track::{PointReason, Refusals};
 use crate::messages::{Correspondence, MAX_CORRESPONDENCES};
 use crate::rt::triple::TripleBuffer;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -63,13 +64,21 @@ impl ViewImage {
     }
 }
 
-/// A point the pose was fitted to: where it was seen (undistorted pixels)
-/// and whether the fit kept it.
+/// A point drawn on the live image: where it was (undistorted pixels) and
+/// what became of it (kept or refused by the fit, or refused by the tracker, and why).
 #[derive(Debug, Default, Clone, Copy, PartialEq)]
 pub struct ViewPoint {
     pub u: f32,
     pub v: f32,
-    pub inlier: bool,
+    pub reason: PointReason,
+}
+
+/// The tracks the track stage refused on one frame (tracked frames of the
+/// tracks method), for drawing beside the fit's points.
+#[derive(Debug, Default, Clone)]
+pub struct ViewRefused {
+    pub seq: u64,
+    pub refusals: Refusals,
 }
 
 /// What the pose stage measured on one frame, for drawing over it.
@@ -104,6 +113,7 @@ pub struct ViewFrames {
     /// Sized once for the camera (`size_for`), before the stages start.
     image: OnceLock<TripleBuffer<ViewImage>>,
     overlay: OnceLock<TripleBuffer<ViewOverlay>>,
+    refused: OnceLock<TripleBuffer<ViewRefused>>,
     /// Monotonic ns until which frames are offered (0: never watched).
     watched_until_ns: AtomicU64,
     /// When the capture stage last offered a frame, and its seq.
@@ -117,6 +127,7 @@ impl ViewFrames {
         let len = (width * height) as usize;
         let _ = self.image.set(ViewImage::slot(len));
         let _ = self.overlay.set(TripleBuffer::new(ViewOverlay::default));
+        let _ = self.refused.set(TripleBuffer::new(ViewRefused::default));
     }
 
     /// The web thread: keep the frames coming for `WATCH_NS` from `now_ns`.
@@ -154,13 +165,30 @@ impl ViewFrames {
             o.points.clear();
             for want_inlier in [true, false] {
                 for (p, &inl) in pairs.iter().zip(inliers.iter().chain(std::iter::repeat(&false))) {
-                    if inl == want_inlier && o.points.push(ViewPoint { u: p.u, v: p.v, inlier: inl }).is_err() {
+                    let reason = if inl { PointReason::Kept } else { PointReason::FitOutlier };
+                    if inl == want_inlier && o.points.push(ViewPoint { u: p.u, v: p.v, reason }).is_err() {
                         return true;
                     }
                 }
             }
             true
         });
+    }
+
+    /// Track stage: the tracks it refused on frame `seq` (whose image was
+    /// offered: `wants_overlay`). A copy into the slot; never blocks or allocates.
+    pub fn offer_refused(&self, seq: u64, refusals: &Refusals) {
+        let Some(slot) = self.refused.get() else { return };
+        slot.write(|r| {
+            r.seq = seq;
+            r.refusals.clone_from(refusals);
+            true
+        });
+    }
+
+    /// The web thread: the newest refusals offered since the last call.
+    pub fn take_refused(&self) -> Option<ViewRefused> {
+        self.refused.get()?.read_new(|r| r.clone())
     }
 
     /// The web thread: the newest frame offered since the last call.
@@ -194,7 +222,13 @@ mod tests {
         v.offer_overlay(OverlayHead { seq: 2, ..Default::default() }, &pairs, &[false, true]);
         let o = v.take_overlay().unwrap();
         assert_eq!((o.head.seq, o.pairs), (2, 2));
-        assert_eq!(o.points[0], ViewPoint { u: 2.0, v: 0.0, inlier: true }, "inliers first");
+        assert_eq!(o.points[0], ViewPoint { u: 2.0, v: 0.0, reason: PointReason::Kept }, "inliers first");
+        assert_eq!(o.points[1].reason, PointReason::FitOutlier);
+        let mut refused = Refusals::default();
+        refused.push([3.0, 4.0], PointReason::ForwardBackward);
+        v.offer_refused(2, &refused);
+        let r = v.take_refused().unwrap();
+        assert_eq!((r.seq, r.refusals.counts[PointReason::ForwardBackward as usize]), (2, 1));
         v.offer_image(9, 1_000 + WATCH_NS + 1, 4, 2, &px);
         assert!(v.take_image(|_| ()).is_none(), "the watch ran out");
     }

@@ -6,8 +6,9 @@
 
 use super::error::WebError;
 use crate::camera::CameraModel;
+use crate::measure::track::PointReason;
 use crate::messages::InvalidReason;
-use crate::telemetry::view_frames::{ViewImage, ViewOverlay};
+use crate::telemetry::view_frames::{ViewImage, ViewOverlay, ViewRefused};
 use nalgebra::{Matrix3, Vector3};
 use opencv::core::{Mat, Point, Scalar, Vector};
 use opencv::prelude::*;
@@ -32,7 +33,19 @@ pub struct Aids {
     pub clipped_dark: f64,
     /// Where they were measured: x0, y0, x1, y1 (sensor pixels).
     pub region: [u32; 4],
+    /// The live image's points by what became of them, in `PointReason::ALL`'s order.
+    pub points: [u32; 6],
 }
+
+/// Each `PointReason`'s colour (r, g, b), in `PointReason::ALL`'s order (app.js has the same).
+pub const REASON_RGB: [(f64, f64, f64); 6] = [
+    (40.0, 220.0, 80.0),   // kept
+    (240.0, 50.0, 50.0),   // fit outlier
+    (230.0, 80.0, 230.0),  // lost by LK
+    (60.0, 220.0, 230.0),  // forward-backward
+    (255.0, 150.0, 40.0),  // patch differs
+    (200.0, 200.0, 200.0), // left the image
+];
 
 /// One rendered frame.
 pub struct Rendered {
@@ -101,11 +114,17 @@ pub fn aids(img: &ViewImage, region: [i64; 4]) -> Aids {
         clipped_bright: bright as f64 / n,
         clipped_dark: dark as f64 / n,
         region: [x0 as u32, y0 as u32, x1 as u32, y1 as u32],
+        points: [0; 6],
     }
 }
 
-/// Draw `overlay` (when it is this frame's) over `img` and encode it.
-pub fn render(img: &ViewImage, overlay: Option<&ViewOverlay>, scene: &Scene) -> Result<Rendered, WebError> {
+/// Draw `overlay` and the tracks `refused` (each when it is this frame's) over `img` and encode it.
+pub fn render(
+    img: &ViewImage,
+    overlay: Option<&ViewOverlay>,
+    refused: Option<&ViewRefused>,
+    scene: &Scene,
+) -> Result<Rendered, WebError> {
     let gray = Mat::new_rows_cols_with_data::<u8>(img.height as i32, img.width as i32, &img.pixels)
         .map_err(|source| WebError::Render { what: "the frame as an image", source })?;
     let mut out = Mat::default();
@@ -121,7 +140,7 @@ pub fn render(img: &ViewImage, overlay: Option<&ViewOverlay>, scene: &Scene) -> 
         ],
         None => [0, 0, img.width as i64, img.height as i64],
     };
-    let aids = aids(img, region);
+    let mut aids = aids(img, region);
     let (green, red, amber, blue, white) = (
         bgr(40.0, 220.0, 80.0),
         bgr(240.0, 50.0, 50.0),
@@ -133,19 +152,26 @@ pub fn render(img: &ViewImage, overlay: Option<&ViewOverlay>, scene: &Scene) -> 
     let text = |m: &mut Mat, s: &str, at: Point, c: Scalar| {
         imgproc::put_text(m, s, at, imgproc::FONT_HERSHEY_SIMPLEX, 0.55, c, 1, imgproc::LINE_AA, false)
     };
+    let colour = |r: PointReason| {
+        let (r, g, b) = REASON_RGB[r as usize];
+        bgr(r, g, b)
+    };
     if let Some(o) = overlay {
-        // The points the fit was given: kept (green) and refused as outliers (red).
+        // The tracks the tracker refused (crosses, by reason), then the points the
+        // fit was given: kept (green circles) and refused as outliers (red dots).
+        if let Some(r) = refused.filter(|r| r.seq == img.seq) {
+            for &([u, v], why) in &r.refusals.points {
+                let at = scene.distort(u, v);
+                imgproc::draw_marker(&mut out, at, colour(why), imgproc::MARKER_TILTED_CROSS, 6, 1, imgproc::LINE_8)?;
+            }
+            for (n, &c) in aids.points.iter_mut().zip(&r.refusals.counts) {
+                *n += c;
+            }
+        }
         for p in &o.points {
-            let c = if p.inlier { green } else { red };
-            imgproc::circle(
-                &mut out,
-                scene.distort(p.u, p.v),
-                2,
-                c,
-                if p.inlier { 1 } else { -1 },
-                imgproc::LINE_8,
-                0,
-            )?;
+            let kept = p.reason == PointReason::Kept;
+            let fill = if kept { 1 } else { -1 };
+            imgproc::circle(&mut out, scene.distort(p.u, p.v), 2, colour(p.reason), fill, imgproc::LINE_8, 0)?;
         }
         if let (Some(c), Some(pose)) = (&outline, &o.head.pose) {
             for i in 0..4 {
@@ -175,10 +201,16 @@ pub fn render(img: &ViewImage, overlay: Option<&ViewOverlay>, scene: &Scene) -> 
             ),
         };
         text(&mut out, &status, Point::new(8, 20), if h.valid { white } else { red })?;
-        let kept = o.points.iter().filter(|p| p.inlier).count();
-        let legend =
-            format!("{} pairs: {} kept (green), {} refused by the fit (red)", o.pairs, kept, o.points.len() - kept);
-        text(&mut out, &legend, Point::new(8, img.height as i32 - 10), white)?;
+        let kept = o.points.iter().filter(|p| p.reason == PointReason::Kept).count() as u32;
+        aids.points[PointReason::Kept as usize] = kept;
+        aids.points[PointReason::FitOutlier as usize] = o.pairs.saturating_sub(kept);
+        // The legend: each reason in its colour with its count, bottom left.
+        let mut y = img.height as i32 - 10;
+        for why in PointReason::ALL.iter().rev() {
+            let line = format!("{} {}", aids.points[*why as usize], why.name());
+            text(&mut out, &line, Point::new(8, y), colour(*why))?;
+            y -= 18;
+        }
     } else {
         text(&mut out, &format!("#{}  (no measurement of this frame)", img.seq), Point::new(8, 20), amber)?;
     }
@@ -217,7 +249,7 @@ mod tests {
         let head = OverlayHead { seq: 5, valid: true, pose: Some(pose), ..Default::default() };
         let overlay = ViewOverlay { head, ..Default::default() };
         let scene = Scene { camera: cam, platform: [-0.05, -0.05, 0.05, 0.05] };
-        let r = render(&img, Some(&overlay), &scene).unwrap();
+        let r = render(&img, Some(&overlay), None, &scene).unwrap();
         assert_eq!(&r.jpeg[..2], &[0xFF, 0xD8], "a JPEG starts with SOI");
         let [x0, _, x1, _] = r.aids.region;
         assert!(

@@ -13,7 +13,7 @@ use super::routes;
 use super::status::Sampler;
 use super::view::ApplianceView;
 use crate::rt::clock::monotonic_ns;
-use crate::telemetry::view_frames::{ViewImage, ViewOverlay};
+use crate::telemetry::view_frames::{ViewImage, ViewOverlay, ViewRefused};
 use prometheus_client::registry::Registry;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -146,6 +146,7 @@ async fn serve(
 async fn render_frames(state: Arc<WebState>) {
     let mut tick = tokio::time::interval(FRAME_PERIOD);
     let mut overlay: Option<ViewOverlay> = None;
+    let mut refused: Option<ViewRefused> = None;
     let mut pending: Option<(ViewImage, u32)> = None;
     loop {
         tick.tick().await;
@@ -158,6 +159,9 @@ async fn render_frames(state: Arc<WebState>) {
         if let Some(o) = frames.take_overlay() {
             overlay = Some(o);
         }
+        if let Some(r) = frames.take_refused() {
+            refused = Some(r);
+        }
         if let Some(img) = frames.take_image(|i| ViewImage { pixels: i.pixels.clone(), ..*i }) {
             pending = Some((img, 0));
         }
@@ -169,7 +173,7 @@ async fn render_frames(state: Arc<WebState>) {
             pending = Some((img, waited + 1));
             continue;
         }
-        match render::render(&img, overlay.as_ref(), &state.view.scene) {
+        match render::render(&img, overlay.as_ref(), refused.as_ref(), &state.view.scene) {
             Ok(r) => {
                 *state.aids.lock().unwrap_or_else(|e| e.into_inner()) = Some(r.aids);
                 state.jpeg.send_replace(Some(Arc::new(Jpeg { seq: r.seq, bytes: r.jpeg.into() })));

@@ -73,6 +73,14 @@ impl Follower {
         }
     }
 
+    /// The tracks the last frame refused, and why (the tracks method; the refiner keeps none).
+    pub fn refused(&self) -> Option<&super::Refusals> {
+        match self {
+            Follower::Tracks(t) => Some(t.refused()),
+            Follower::Refine(_) => None,
+        }
+    }
+
     /// Is there something to follow the platform with? (The refiner always has its grid.)
     pub fn is_seeded(&self) -> bool {
         match self {

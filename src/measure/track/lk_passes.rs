@@ -28,6 +28,27 @@ impl Tracker {
             && self.inside([b.x, b.y])
     }
 
+    /// Why live point `i` is refused on this frame, the test of `track_ok`
+    /// with the frame's relative patch limit `max_err` (None: kept, or not tried).
+    pub(super) fn refusal(&self, i: usize, fb2: f32, max_err: f32) -> Option<super::PointReason> {
+        use super::PointReason as R;
+        let (a, b, c) = (self.p0.as_slice()[i], self.p1.as_slice()[i], self.pb.as_slice()[i]);
+        let er = self.er.as_slice()[i];
+        if !self.live[i] {
+            None
+        } else if self.st.as_slice()[i] != 1 {
+            Some(R::LostByLk)
+        } else if self.stb.as_slice()[i] != 1 || (c.x - a.x).powi(2) + (c.y - a.y).powi(2) > fb2 {
+            Some(R::ForwardBackward)
+        } else if er > self.cfg.max_patch_error || er > max_err {
+            Some(R::PatchDiffers)
+        } else if !self.inside([b.x, b.y]) {
+            Some(R::LeftImage)
+        } else {
+            None
+        }
+    }
+
     /// Our LK of every live track's template tile into the frame at full
     /// resolution, from `p1` (forward only: warp_templates goes with the
     /// relative patch check, `fb_check = false`), the templates through

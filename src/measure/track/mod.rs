@@ -36,13 +36,15 @@
 //! - `gain.rs`: the frame's gain and offset against the reference;
 //! - `templates.rs`: `warp_templates`' tiles and `rectify_windows`' per-track boxes;
 //! - `lk_passes.rs`: the LK passes (OpenCV's pyramidal LK, our LK over the tiles);
-//! - `point_buf.rs`: the per-point buffers LK writes in place.
+//! - `point_buf.rs`: the per-point buffers LK writes in place;
+//! - `refusal.rs`: the tracks a frame refused and why (for the web page's overlay).
 
 mod config;
 mod follower;
 mod gain;
 mod lk_passes;
 mod point_buf;
+mod refusal;
 mod seed;
 mod templates;
 mod track_frame;
@@ -50,6 +52,7 @@ mod tracker;
 
 pub use config::{SeedPoints, TrackMethod, TrackMode, TrackingConfig};
 pub use follower::{tracked_pose_config, tracked_refine_config, Follower, RefineFollower};
+pub use refusal::{PointReason, Refusals, REFUSED_POINTS};
 pub use track_frame::TrackStats;
 pub use tracker::Tracker;
 

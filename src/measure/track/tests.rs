@@ -71,6 +71,11 @@ fn a_jump_beyond_full_resolution_is_tracked_with_the_pyramid() {
     let st = tr.track(&far, &pose(0.0, 0.0), &mut out).unwrap();
     assert!(st.retried, "{st:?}");
     assert!(st.tracked >= cfg.min_tracks, "{st:?}");
+    // Every track tried is kept or refused with the tracker's reason (never the fit's).
+    let refused = tr.refused();
+    let (all, fit) = (refused.counts.iter().sum::<u32>(), refused.counts[0] + refused.counts[1]);
+    assert_eq!((st.tracked + all as usize, fit), (st.attempted, 0), "{st:?} {:?}", refused.counts);
+    assert_eq!(refused.points.len(), (all as usize).min(super::REFUSED_POINTS));
     assert!(near_truth(&cam, &out[..st.tracked], &pose(9.0, 0.0), 0.5) * 10 >= st.tracked * 9, "{st:?}");
 
     // Without the full-resolution attempt: the same jump, tracked in one pass, no retry.

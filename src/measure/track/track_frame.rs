@@ -66,6 +66,7 @@ impl Tracker {
     ) -> Result<TrackStats> {
         MeasureError::check_len("track", "the frame", frame.len(), (self.width * self.height) as usize)?;
         let sensor = frame;
+        self.refused.clear();
         let mut stats = TrackStats { gain: 1.0, ..Default::default() };
         if !self.seeded {
             stats.lost = true;
@@ -274,6 +275,13 @@ impl Tracker {
         let mut keep = 0usize;
         for i in 0..n {
             if !self.track_ok(i, fb2) || self.er.as_slice()[i] > max_err {
+                if let Some(why) = self.refusal(i, fb2, max_err) {
+                    // Lost ones where they were looked for, the others where they were found.
+                    let found = matches!(why, super::PointReason::PatchDiffers | super::PointReason::LeftImage);
+                    let q = if found { self.p1.as_slice()[i] } else { self.pred_px[i] };
+                    let at = self.rectified(q.x, q.y);
+                    self.refused.push(at, why);
+                }
                 continue;
             }
             let b = self.p1.as_slice()[i];

@@ -84,6 +84,8 @@ pub struct Tracker {
     /// whether it is inside the image (only those are tried and kept).
     pub(super) pred_px: Vec<Point2f>,
     pub(super) live: Vec<bool>,
+    /// The tracks the last frame refused, and why.
+    pub(super) refused: super::Refusals,
     /// Template positions, forward results, backward results.
     pub(super) p0: PointBuf<Point2f>,
     pub(super) p1: PointBuf<Point2f>,
@@ -243,6 +245,7 @@ impl Tracker {
             grid: Vec::new(),
             grid_mask: Vec::new(),
             errs: Vec::with_capacity(n),
+            refused: Default::default(),
             seeded: false,
         };
         t.build_pyr_ref()?;
@@ -303,6 +306,11 @@ impl Tracker {
 
     pub fn config(&self) -> &TrackingConfig {
         &self.cfg
+    }
+
+    /// The tracks the last tracked frame refused, and why.
+    pub fn refused(&self) -> &super::Refusals {
+        &self.refused
     }
 
     pub fn is_seeded(&self) -> bool {

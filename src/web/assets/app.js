@@ -76,6 +76,24 @@ function plot(id, series, band) {
 
 let dropReasons = [];
 
+// The live image's points by what became of them: the names and colours render.rs draws them in.
+const POINT_REASONS = [
+  ["kept", "rgb(40, 220, 80)"], ["fit outlier", "rgb(240, 50, 50)"], ["lost by LK", "rgb(230, 80, 230)"],
+  ["forward-backward", "rgb(60, 220, 230)"], ["patch differs", "rgb(255, 150, 40)"], ["left the image", "rgb(200, 200, 200)"],
+];
+
+function pointsLegend(aids) {
+  const items = POINT_REASONS.map(([name, colour], i) => {
+    const span = document.createElement("span");
+    span.className = "reason";
+    span.style.color = colour;
+    span.dataset.reason = name;
+    span.textContent = `● ${name}: ${aids ? aids.points[i] : "–"}`;
+    return span;
+  });
+  $("points-legend").replaceChildren(...items);
+}
+
 function show(s) {
   history.push(s);
   while (history.length && history[0].t_s < s.t_s - HISTORY_S) history.shift();
@@ -103,6 +121,7 @@ function show(s) {
   for (const [k, v] of Object.entries(s.dropped)) frames.push(["dropped: " + k, v]);
   for (const [k, v] of Object.entries(s.invalid)) frames.push(["refused: " + k, v]);
   table("frames", frames);
+  pointsLegend(s.aids);
   table("aids", s.aids ? [
     ["focus (gradient energy)", fmt(s.aids.focus, 1)],
     ["clipped bright / dark", fmt(100 * s.aids.clipped_bright, 2) + " % / " + fmt(100 * s.aids.clipped_dark, 2) + " %"],
