@@ -8,10 +8,12 @@
 //!
 //! - `source`: the camera wrapper that stalls, vanishes or spoils frames.
 //! - `observer`: polls the PLC's registers (Modbus TCP) every few ms.
-//! - `campaign`: the schedule thread, the CPU hog, the PLC restart, the report.
+//! - `campaign`: the schedule thread, the CPU hog, the PLC restart.
+//! - `report`: each fault held against the registers and the measurements.
 
 pub mod campaign;
 pub mod observer;
+pub mod report;
 pub mod source;
 
 use crate::messages::StageId;
