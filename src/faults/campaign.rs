@@ -28,6 +28,9 @@ pub struct CampaignSetup {
     /// When the run will end (monotonic ns), if it is bounded: no fault starts
     /// that could not run its course and recover before then.
     pub run_ends_ns: Option<u64>,
+    /// To the supervisor's dispatcher: the drill asks for re-references and
+    /// acknowledges alarms as an operator would (`tiltcam ctl`'s requests).
+    pub requests: crossbeam::channel::Sender<crate::supervisor::control::Pending>,
 }
 
 /// The running campaign.

@@ -10,7 +10,7 @@ use super::rereference::Desk;
 use super::shutdown::Shutdown;
 use super::stages::{PipelineSpec, Running, StageStarter};
 use super::table::{self, Part, PartsWanted, ThreadEntry};
-use crate::faults::campaign::{Campaign, CampaignReport, CampaignSetup};
+use crate::faults::campaign::{Campaign, CampaignReport};
 use crate::faults::observer::Observer;
 use crate::faults::{FaultPlan, FaultSwitch};
 use crate::messages::{Measurement, StageId, STAGE_COUNT};
@@ -199,7 +199,8 @@ impl Appliance {
         let best_effort = Arc::new(AtomicBool::new(false));
         let (mut web_server, mut checker, mut opcua_server) = (None, None, None);
         let mut cross_check = cross_check;
-        let (opcua_tx, opcua_rx) = super::opcua::command_channel();
+        let (opcua_tx, opcua_rx) = crate::supervisor::control::request_channel();
+        let (drill_tx, drill_rx) = crate::supervisor::control::request_channel();
         for row in &rows {
             match row.part {
                 Part::PlcSimulator => {
@@ -289,6 +290,7 @@ impl Appliance {
                         pipeline: shared.clone(),
                         control: control_socket.as_ref().map(ControlSocket::requests),
                         opcua: wanted.opcua.then(|| opcua_rx.clone()),
+                        drill: faults.is_some().then(|| drill_rx.clone()),
                         rereference: ask_tx.clone(),
                     };
                     // Best-effort if any thread started so far, or the memory lock, was refused
@@ -356,27 +358,22 @@ impl Appliance {
                     opcua_server = Some(o);
                 }
                 Part::Faults => {
-                    let plan = faults.clone().expect("a faults row only with --inject-faults");
-                    // The register observer reads what the PLC sees.
-                    let (addr, map) = match (plc.client(), &server_mode) {
+                    // The observer reads what the PLC sees; the campaign takes the simulator.
+                    let registers = match (plc.client(), &server_mode) {
                         (Some(c), _) => (c.addr, c.map),
                         (None, Some(sm)) => (sm.local_addr(), Default::default()),
                         (None, None) => unreachable!("checked before anything started"),
                     };
-                    let room = crate::faults::observer::record_room(seconds, frame_period_ns, 2.0);
-                    let observer = Observer::spawn(addr, map, Duration::from_millis(2), room)
-                        .map_err(ApplianceError::part("the register observer"))?;
-                    // The campaign takes the simulator (to take it away and bring it back).
-                    let setup = CampaignSetup {
-                        plan,
+                    campaign = Some(super::fault_drill::start(super::fault_drill::DrillStart {
+                        plan: faults.clone().expect("a faults row only with --inject-faults"),
+                        registers,
+                        seconds,
+                        frame_period_ns,
                         switch: fault_switch.clone(),
                         shared: shared.clone(),
                         sim: sim.take(),
-                        frame_period_ns,
-                        run_ends_ns: seconds.map(|s| monotonic_ns() + (s * 1e9) as u64),
-                    };
-                    campaign =
-                        Some((Campaign::start(setup).map_err(ApplianceError::part("the fault injector"))?, observer));
+                        requests: drill_tx.clone(),
+                    })?);
                 }
             }
         }

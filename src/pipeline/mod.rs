@@ -14,6 +14,7 @@
 pub mod appliance;
 pub mod cross_check;
 pub mod error;
+mod fault_drill;
 pub mod opcua;
 pub mod plc;
 pub mod reference;

@@ -5,16 +5,11 @@
 
 use crate::opcua::{Command, CommandRunner, OpcuaInputs, OpcuaStats};
 use crate::plc::client::WriterShared;
-use crate::supervisor::control::{ControlRequest, Pending, REPLY_TIMEOUT};
+use crate::supervisor::control::{self, ControlRequest, Pending};
 use crate::telemetry::Percentiles;
-use crossbeam::channel::{bounded, Receiver, RecvTimeoutError, Sender, TrySendError};
+use crossbeam::channel::Sender;
 use serde::Serialize;
 use std::sync::Arc;
-
-/// The methods' requests, from the server to the supervisor's dispatcher.
-pub(super) fn command_channel() -> (Sender<Pending>, Receiver<Pending>) {
-    bounded(4)
-}
 
 /// What the server reads: the pose stage's slot, the supervisor's alarm
 /// (the writer's shared state), the live latency record for `/metrics`.
@@ -42,17 +37,7 @@ fn commands_through(requests: Sender<Pending>) -> CommandRunner {
             Command::ForceKeyframe => ControlRequest::ForceKeyframe,
             Command::AckAlarms => ControlRequest::AckAlarms,
         };
-        let (reply, answer) = bounded(1);
-        match requests.try_send(Pending::new(request, reply)) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_)) => return Err("busy: too many requests waiting".into()),
-            Err(TrySendError::Disconnected(_)) => return Err("the appliance is stopping".into()),
-        }
-        match answer.recv_timeout(REPLY_TIMEOUT) {
-            Ok(r) => r,
-            Err(RecvTimeoutError::Timeout) => Err("no answer from the appliance in time".into()),
-            Err(RecvTimeoutError::Disconnected) => Err("the appliance is stopping".into()),
-        }
+        control::ask(&requests, request)
     })
 }
 

@@ -240,6 +240,28 @@ fn serve_one(conn: UnixStream, tx: &Sender<Pending>, stop: &AtomicBool) {
     let _ = conn.write_all(text.as_bytes());
 }
 
+/// A channel of requests to the dispatcher, for a part of the appliance
+/// that asks as an operator would (the OPC UA methods, the fault drill).
+pub fn request_channel() -> (Sender<Pending>, Receiver<Pending>) {
+    bounded(4)
+}
+
+/// Hand `request` to the dispatcher on `requests` and wait for its answer,
+/// at most `REPLY_TIMEOUT` (a re-reference answers when the job is done).
+pub fn ask(requests: &Sender<Pending>, request: ControlRequest) -> Result<String, String> {
+    let (reply, answer) = bounded(1);
+    match requests.try_send(Pending::new(request, reply)) {
+        Ok(()) => {}
+        Err(crossbeam::channel::TrySendError::Full(_)) => return Err("busy: too many requests waiting".into()),
+        Err(crossbeam::channel::TrySendError::Disconnected(_)) => return Err("the appliance is stopping".into()),
+    }
+    match answer.recv_timeout(REPLY_TIMEOUT) {
+        Ok(r) => r,
+        Err(RecvTimeoutError::Timeout) => Err("no answer from the appliance in time".into()),
+        Err(RecvTimeoutError::Disconnected) => Err("the appliance is stopping".into()),
+    }
+}
+
 /// The answer to a request handed over, within `REPLY_TIMEOUT`; looks at
 /// `stop` in between, so that stopping the socket never waits that long.
 fn wait_answer(answer: &Receiver<Result<String, String>>, stop: &AtomicBool) -> Result<String, String> {

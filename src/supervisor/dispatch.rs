@@ -101,6 +101,8 @@ pub struct Dispatcher {
     pub control: Option<Receiver<Pending>>,
     /// Requests from the OPC UA server's methods, if it runs.
     pub opcua: Option<Receiver<Pending>>,
+    /// Requests from the fault drill (`--inject-faults`), if it runs.
+    pub drill: Option<Receiver<Pending>>,
     /// To the pipeline's re-reference desk.
     pub rereference: Sender<ReReferenceAsk>,
 }
@@ -115,6 +117,9 @@ impl Dispatcher {
             self.socket_request(p);
         }
         if let Some(p) = self.opcua.as_ref().and_then(|c| c.try_recv().ok()) {
+            self.socket_request(p);
+        }
+        if let Some(p) = self.drill.as_ref().and_then(|c| c.try_recv().ok()) {
             self.socket_request(p);
         }
     }
@@ -232,6 +237,7 @@ mod tests {
             pipeline: pipeline.clone(),
             control: None,
             opcua: None,
+            drill: None,
             rereference: tx,
         };
         d.plc_command(COMMAND_FORCE_KEYFRAME);

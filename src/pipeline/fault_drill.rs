@@ -1,0 +1,51 @@
+//! The fault drill's parts in the running appliance (`--inject-faults`): the
+//! register observer, which reads what the PLC sees, and the campaign
+//! thread, which asks the dispatcher for re-references and acknowledgements
+//! on a channel of its own, as an operator would.
+
+use super::error::ApplianceError;
+use crate::faults::campaign::{Campaign, CampaignSetup};
+use crate::faults::observer::Observer;
+use crate::faults::{FaultPlan, FaultSwitch};
+use crate::plc::registers::RegisterMapConfig;
+use crate::plc::server::PlcSimulator;
+use crate::rt::clock::monotonic_ns;
+use crate::stages::Shared;
+use crate::supervisor::control::Pending;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// What the drill is started with.
+pub(super) struct DrillStart {
+    pub plan: FaultPlan,
+    /// Where the observer reads the registers, and their layout.
+    pub registers: (SocketAddr, RegisterMapConfig),
+    pub seconds: Option<f64>,
+    pub frame_period_ns: u64,
+    pub switch: Arc<FaultSwitch>,
+    pub shared: Arc<Shared>,
+    /// The built-in simulator, which `plc_away` takes away and brings back.
+    pub sim: Option<PlcSimulator>,
+    /// To the supervisor's dispatcher.
+    pub requests: crossbeam::channel::Sender<Pending>,
+}
+
+/// Start the observer, then the campaign.
+pub(super) fn start(d: DrillStart) -> Result<(Campaign, Observer), ApplianceError> {
+    let (addr, map) = d.registers;
+    let room = crate::faults::observer::record_room(d.seconds, d.frame_period_ns, 2.0);
+    let observer = Observer::spawn(addr, map, Duration::from_millis(2), room)
+        .map_err(ApplianceError::part("the register observer"))?;
+    let setup = CampaignSetup {
+        plan: d.plan,
+        switch: d.switch,
+        shared: d.shared,
+        sim: d.sim,
+        frame_period_ns: d.frame_period_ns,
+        run_ends_ns: d.seconds.map(|s| monotonic_ns() + (s * 1e9) as u64),
+        requests: d.requests,
+    };
+    let campaign = Campaign::start(setup).map_err(ApplianceError::part("the fault injector"))?;
+    Ok((campaign, observer))
+}
