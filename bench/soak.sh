@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The soak (issue 17 item 8): `tiltcam run` on the demo cell for SECONDS
-# (default 3600) with a fault every 30 s (--inject-faults all), niced, while
+# (default 3600) with a fault every 30 s (--inject-faults recoverable), niced, while
 # this script samples the process every 10 s: RSS (VmRSS), open file
 # descriptors, and the /dev/shm files it has mapped (count and bytes: its own
 # only, whatever else runs on the machine). At the end it checks the run's
@@ -35,7 +35,7 @@ samples="$out/samples.csv"
 echo "t_s,rss_kb,fds,shm_files,shm_bytes" >"$samples"
 
 RUNTIME_DIRECTORY="$out/runtime" nice -n 10 "$bin" run --config "$here/rt-config/demo.toml" \
-    --seconds "$seconds" --inject-faults all --fault-every "$fault_every" --fault-duration 3 \
+    --seconds "$seconds" --inject-faults recoverable --fault-every "$fault_every" --fault-duration 3 \
     --report "$out/report" --json "$out/summary.json" --control "$out/runtime/control.sock" \
     >"$out/stdout.log" 2>"$out/stderr.log" &
 pid=$!

@@ -127,10 +127,11 @@ fn running_best_effort_shows_alarm_60_and_bit_3_until_acknowledged() {
 
 /// `tiltcam demo --inject-faults stage_error --fault-stage pose`: the pose
 /// stage's loop fails 2 s into the run. The process logs the stage and the
-/// error, exits non-zero, and the pymodbus PLC holds alarm 23 with bit 6
-/// and valid clear.
+/// error and ends the run; the pymodbus PLC holds alarm 23 with bit 6 and
+/// valid clear. The exit status is the drill's verdict (0: alarm 23 in time
+/// and the run ended within 1 s of the failure).
 #[test]
-fn a_failing_stage_leaves_alarm_23_in_the_pymodbus_plc_and_exits_non_zero() {
+fn a_failing_stage_leaves_alarm_23_in_the_pymodbus_plc_and_ends_the_run() {
     let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
     let mut plc = PyPlc::start(free_port());
     let t0 = Instant::now();
@@ -150,8 +151,11 @@ fn a_failing_stage_leaves_alarm_23_in_the_pymodbus_plc_and_exits_non_zero() {
         .unwrap();
     let ran = t0.elapsed();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "a failed stage is a failed run\n{err}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "the drill's verdict: its stage failure met its targets\n{stdout}\n{err}");
     assert!(err.contains("the pose stage failed") && err.contains("an injected error"), "{err}");
+    assert!(err.contains("the drill's stage_error ended the run: pose:"), "{err}");
+    assert!(stdout.contains("the run ended") && stdout.contains("passed 1/1"), "{stdout}");
     assert!(ran < Duration::from_secs(20), "the run ended at the failure, not at --seconds: {ran:?}");
     let d = plc.decoded(WordOrder::Abcd, 0);
     assert_eq!(u(&d, "alarm_code"), 23, "{d}");

@@ -23,7 +23,8 @@ static APPLIANCE: std::sync::Mutex<()> = std::sync::Mutex::new(());
 fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
     let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
     let cfg = AppConfig::parse(DEMO_CONFIG, Path::new("demo.toml")).unwrap();
-    // All ten faults of the drill, one every 2.5 s, 0.8 s each (the PLC stays away 1.25 s).
+    // Every fault of the drill, one every 2.5 s, 0.8 s each (the PLC stays
+    // away 1.25 s), stage_error last: it ends the run.
     let plan = FaultPlan::parse("all", 2.5, 0.8).unwrap();
     let seconds = plan.first_after.as_secs_f64() + plan.every.as_secs_f64() * plan.faults.len() as f64;
     let opts = RunOptions {
@@ -38,12 +39,20 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
     report.print();
     assert!(s.frames.balanced(), "accounting: {:?}", s.frames);
     assert_eq!(s.valid_but_wrong, 0, "a spoilt frame was measured valid");
+    let failure = run.stage_failure.as_deref().expect("stage_error ended the run");
+    assert!(failure.starts_with("orb:") && failure.contains("an injected error"), "{failure}");
     let injected: Vec<FaultKind> = report.faults.iter().map(|r| r.fault).collect();
-    for k in FaultKind::DRILL {
-        assert!(injected.contains(&k), "{} was not injected: {injected:?}", k.name());
-    }
+    assert_eq!(injected, FaultKind::ALL, "every fault, in order, stage_error last");
     for r in &report.faults {
-        assert!(r.skipped.is_none(), "{r:?}");
+        // A best-effort run (some real-time request refused) has no SCHED_FIFO to lose.
+        if r.fault == FaultKind::RtLost && s.best_effort {
+            continue;
+        }
+        assert!(r.skipped.is_none() && r.problem.is_none(), "{r:?}");
+        if r.fault == FaultKind::StageError {
+            assert!(r.run_ended_after_ms.is_some(), "{r:?}");
+            continue;
+        }
         if r.fault.must_be_visible() {
             let p = r
                 .visible_after_periods
@@ -65,17 +74,16 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
     assert!(report.all_passed(), "passed {}/{}", report.passed, report.injected);
     // Every alarm the drill causes reached the registers, read over Modbus:
     // 10 camera_stall, 11 camera_vanish, 12 corrupt_frames, 20 stage_stall,
-    // 21 slow_stage, 22 stale_frames, 31 black and saturated frames, 50 plc_away.
-    for code in [10, 11, 12, 20, 21, 22, 31, 50] {
+    // 21 slow_stage, 22 stale_frames, 23 stage_error, 31 black and saturated
+    // frames, 43 rereference_blind, 50 plc_away, 60 rt_lost (or a best-effort run).
+    for code in [10, 11, 12, 20, 21, 22, 23, 31, 43, 50, 60] {
         assert!(report.alarm_codes_seen.contains(&code), "alarm {code} never shown: {:?}", report.alarm_codes_seen);
     }
-    // Valid, keyframe, tracking, deadline (21, 22), camera (10-12), stage (20), alarm active.
-    for bit in [0, 1, 2, 4, 5, 6, 15] {
+    // Valid, keyframe, tracking, degraded (60), deadline (21, 22), camera
+    // (10-12), stage (20, 23), reference (43), alarm active.
+    for bit in [0, 1, 2, 3, 4, 5, 6, 8, 15] {
         assert!(report.status_bits_seen.contains(&bit), "status bit {bit} never set: {:?}", report.status_bits_seen);
     }
-    // Best-effort (some real-time request refused) is bit 3 and alarm 60 from the start.
-    assert_eq!(report.status_bits_seen.contains(&3), s.best_effort, "{:?}", report.status_bits_seen);
-    assert_eq!(report.alarm_codes_seen.contains(&60), s.best_effort, "{:?}", report.alarm_codes_seen);
     let alarms: Vec<&str> = run.supervisor.faults.iter().map(|f| f.alarm).collect();
     for a in ["camera_stalled", "camera_lost", "camera_bad_frames", "stage_stalled", "frames_dropped"] {
         assert!(alarms.contains(&a), "no {a} alarm raised: {alarms:?}");

@@ -110,6 +110,9 @@ fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> 
     if let Some(f) = &run.faults {
         f.print();
     }
+    if let Some(cause) = &run.stage_failure {
+        eprintln!("tiltcam: the drill's stage_error ended the run: {cause}");
+    }
     if let Some(p) = json {
         crate::rt::files::write_atomic(p, (serde_json::to_string_pretty(run)? + "\n").as_bytes())
             .with_context(|| format!("{}: cannot write the JSON summary", p.display()))?;
@@ -124,6 +127,8 @@ fn finish(run: &ApplianceReport, json: Option<&Path>, report: Option<&Path>) -> 
             eprintln!("fault report written to {}", p.display());
         }
     }
+    // With --inject-faults the exit status is the drill's verdict; its own
+    // stage_error is judged there (alarm 23 in time, the run ended within 1 s).
     let faults_ok = run.faults.as_ref().is_none_or(|f| f.all_passed());
     Ok(if run.summary.frames.balanced() && faults_ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }

@@ -10,7 +10,10 @@ use crate::messages::Measurement;
 use crate::messages::StageId;
 use crate::plc::server::PlcSimulator;
 use crate::rt::clock::monotonic_ns;
+use crate::rt::thread::set_thread_sched;
 use crate::stages::Shared;
+use crate::supervisor::control::{ask, ControlRequest, Pending};
+use crossbeam::channel::Sender;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -31,6 +34,8 @@ pub struct CampaignSetup {
     /// To the supervisor's dispatcher: the drill asks for re-references and
     /// acknowledges alarms as an operator would (`tiltcam ctl`'s requests).
     pub requests: crossbeam::channel::Sender<crate::supervisor::control::Pending>,
+    /// The threads granted SCHED_FIFO (`rt_lost` takes one's away).
+    pub realtime: crate::rt::thread::SchedWatch,
 }
 
 /// The running campaign.
@@ -148,6 +153,7 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
             plc_back_ns: 0,
             plc_written_ns: 0,
             skipped: None,
+            problem: None,
         };
         tracing::warn!("fault injection: {} for {:.1} s", fault.name(), plan.duration.as_secs_f64());
         let end = injected_ns + plan.duration.as_nanos() as u64;
@@ -177,9 +183,37 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
             }
             FaultKind::StageError => {
                 // The stage fails at its next turn; the appliance ends the run.
-                s.shared.health.inject_error[plan.stage].store(true, Ordering::Release);
-                sleep_until(end, &stop);
+                let h = &s.shared.health;
+                h.inject_error[plan.stage].store(true, Ordering::Release);
+                while h.failed_at_ns().is_none() && monotonic_ns() < end && !stop.load(Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                match h.failed_at_ns() {
+                    Some(at) => {
+                        w.onset_ns = at;
+                        w.cleared_ns = at;
+                    }
+                    None => w.problem = Some(format!("the {} stage did not fail at its next turn", plan.stage.name())),
+                }
+                // Nothing runs after a failed stage: the run ends.
+                windows.push(w);
+                break;
             }
+            FaultKind::RereferenceBlind => {
+                s.switch.set_camera(Some(FaultKind::BlackFrames));
+                // The desk averages the newest frames: let them all be black.
+                sleep_until(injected_ns + BLIND_FRAMES * s.frame_period_ns, &stop);
+                let answer = ask(&s.requests, ControlRequest::ReReference { reload: false });
+                // The desk latches alarm 43 before it answers: the refusal is the onset.
+                w.onset_ns = monotonic_ns();
+                if let Ok(said) = answer {
+                    w.problem = Some(format!("a re-reference on black frames was accepted: {said}"));
+                }
+                sleep_until(end, &stop);
+                s.switch.set_camera(None);
+                acknowledge(&s.requests, &mut w);
+            }
+            FaultKind::RtLost => rt_lost(&s, plan.stage, end, &stop, &mut w),
             FaultKind::CpuHog => {
                 // Small stacks: under mlockall every stack page is resident, and
                 // the C library keeps a joined thread's stack for reuse.
@@ -235,6 +269,35 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
     s.shared.health.slow_until_ns[StageId::Undistort].store(0, Ordering::Relaxed);
     rss.push(rss_kb());
     (windows, s.sim, rss)
+}
+
+/// Frame periods of black before the blind re-reference is asked for.
+const BLIND_FRAMES: u64 = 5;
+
+/// The operator acknowledges alarms (PLC command 2, `tiltcam ctl ack-alarms`).
+fn acknowledge(requests: &Sender<Pending>, w: &mut Window) {
+    if let Err(e) = ask(requests, ControlRequest::AckAlarms) {
+        w.problem.get_or_insert(format!("acknowledging alarms was refused: {e}"));
+    }
+}
+
+/// `rt_lost`: the stage's thread runs SCHED_OTHER until `end`, then gets
+/// its SCHED_FIFO back, and the operator acknowledges alarm 60.
+fn rt_lost(s: &CampaignSetup, stage: StageId, end: u64, stop: &AtomicBool, w: &mut Window) {
+    let Some(t) = s.realtime.threads().iter().find(|t| t.name == stage.name()) else {
+        w.skipped = Some(format!("the {} stage was not granted SCHED_FIFO: no real-time to lose", stage.name()));
+        return;
+    };
+    if let Err(e) = set_thread_sched(t.tid, libc::SCHED_OTHER, 0) {
+        w.skipped =
+            Some(format!("the {} stage (tid {}) could not be lowered to SCHED_OTHER: {e}", stage.name(), t.tid));
+        return;
+    }
+    sleep_until(end, stop);
+    if let Err(e) = set_thread_sched(t.tid, libc::SCHED_FIFO, t.priority) {
+        w.problem = Some(format!("the {} stage did not get SCHED_FIFO {} back: {e}", stage.name(), t.priority));
+    }
+    acknowledge(&s.requests, w);
 }
 
 /// A CPU hog's stack: it only spins.

@@ -48,13 +48,22 @@ pub enum FaultKind {
     CpuHog,
     /// The PLC's Modbus server goes away, then comes back (built-in simulator only).
     PlcAway,
+    /// A re-reference is asked for while the camera sees black: the desk
+    /// refuses it (alarm 43, latched) and the reference in force stays;
+    /// the drill then acknowledges alarms, as the operator would.
+    RereferenceBlind,
+    /// A stage (`--fault-stage`) is lowered from SCHED_FIFO to SCHED_OTHER
+    /// while running, as `chrt -o -p 0 TID` would: status bit 3 while it
+    /// lasts, alarm 60 until acknowledged. Needs a stage granted SCHED_FIFO.
+    RtLost,
     /// A stage's loop (`--fault-stage`) fails with an error: alarm 23, and
-    /// the appliance ends with a non-zero exit. Not part of "all".
+    /// the appliance ends the run. The last fault of "all"; not in "recoverable".
     StageError,
 }
 
 impl FaultKind {
-    pub const ALL: [FaultKind; 11] = [
+    /// What "all" injects, in this order: every fault, stage_error last (it ends the run).
+    pub const ALL: [FaultKind; 13] = [
         FaultKind::CameraStall,
         FaultKind::CameraVanish,
         FaultKind::CorruptFrames,
@@ -65,12 +74,15 @@ impl FaultKind {
         FaultKind::SlowStage,
         FaultKind::CpuHog,
         FaultKind::PlcAway,
+        FaultKind::RereferenceBlind,
+        FaultKind::RtLost,
         FaultKind::StageError,
     ];
 
-    /// What "all" injects: every fault the appliance recovers from, which
-    /// is `ALL` but its last, stage_error (it ends the run).
-    pub const DRILL: [FaultKind; 10] = {
+    /// What "recoverable" injects (a soak goes round it for hours): every
+    /// fault the appliance recovers from, which is `ALL` but its last,
+    /// stage_error.
+    pub const RECOVERABLE: [FaultKind; 12] = {
         assert!(matches!(Self::ALL[Self::ALL.len() - 1], FaultKind::StageError), "stage_error must come last in ALL");
         match Self::ALL.first_chunk() {
             Some(drill) => *drill,
@@ -90,6 +102,8 @@ impl FaultKind {
             FaultKind::SlowStage => "slow_stage",
             FaultKind::CpuHog => "cpu_hog",
             FaultKind::PlcAway => "plc_away",
+            FaultKind::RereferenceBlind => "rereference_blind",
+            FaultKind::RtLost => "rt_lost",
             FaultKind::StageError => "stage_error",
         }
     }
@@ -109,6 +123,8 @@ impl FaultKind {
             FaultKind::CameraVanish => Some(AlarmCode::CameraLost),
             FaultKind::StageStall => Some(AlarmCode::StageStalled),
             FaultKind::StageError => Some(AlarmCode::StageFailed),
+            FaultKind::RereferenceBlind => Some(AlarmCode::ReReferenceFailed),
+            FaultKind::RtLost => Some(AlarmCode::RealtimeUnavailable),
             _ => None,
         }
     }
@@ -120,6 +136,13 @@ impl FaultKind {
         // A slow stage's measurements are late, not wrong: alarm 21 follows
         // once the late ones are a rate (the last second's), not within two periods.
         !matches!(self, FaultKind::CpuHog | FaultKind::PlcAway | FaultKind::SlowStage)
+    }
+
+    /// Does the fault spoil what is measured, so that no block may be valid
+    /// while it shows? A stage without real-time still measures correctly:
+    /// late perhaps (alarms 21, 22 would say so), not wrong.
+    pub fn spoils_measurements(self) -> bool {
+        !matches!(self, FaultKind::RtLost)
     }
 
     /// Handled by the camera wrapper.
@@ -147,7 +170,7 @@ impl FaultKind {
 /// Why `--inject-faults` and its options were refused (the option is named in each).
 #[derive(Debug, thiserror::Error)]
 pub enum FaultArgsError {
-    #[error("--inject-faults: unknown fault {name:?}; use \"all\" or some of {}", FaultKind::ALL.map(FaultKind::name).join(", "))]
+    #[error("--inject-faults: unknown fault {name:?}; use \"all\", \"recoverable\" or some of {}", FaultKind::ALL.map(FaultKind::name).join(", "))]
     UnknownFault { name: String },
     #[error("--inject-faults: no fault named")]
     NoFault,
@@ -188,11 +211,14 @@ mod secs {
 }
 
 impl FaultPlan {
-    /// `spec`: "all" (`FaultKind::DRILL`), or fault names separated by
-    /// commas (see `FaultKind::name`).
+    /// `spec`: "all" (`FaultKind::ALL`), "recoverable"
+    /// (`FaultKind::RECOVERABLE`), or fault names separated by commas (see
+    /// `FaultKind::name`).
     pub fn parse(spec: &str, every_s: f64, duration_s: f64) -> Result<Self, FaultArgsError> {
         let faults = if spec.trim() == "all" {
-            FaultKind::DRILL.to_vec()
+            FaultKind::ALL.to_vec()
+        } else if spec.trim() == "recoverable" {
+            FaultKind::RECOVERABLE.to_vec()
         } else {
             let mut v = Vec::new();
             for name in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
@@ -231,15 +257,17 @@ impl FaultPlan {
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct FaultArgs {
     /// Inject faults while running and report on each (when injected, when the
-    /// registers showed it, when they showed recovery): "all", or some of
-    /// camera_stall, camera_vanish, corrupt_frames, black_frames,
+    /// registers showed it, when they showed recovery): "all" (every one, in
+    /// this order, stage_error last), "recoverable" (all but stage_error), or
+    /// some of camera_stall, camera_vanish, corrupt_frames, black_frames,
     /// saturated_frames, stale_frames, stage_stall, slow_stage, cpu_hog,
-    /// plc_away (comma-separated); and stage_error (not in "all": the
-    /// appliance ends with alarm 23 and a non-zero exit).
+    /// plc_away, rereference_blind, rt_lost, stage_error (comma-separated).
+    /// stage_error ends the run (alarm 23); the exit status is the drill's
+    /// verdict, 0 when every fault met its targets.
     #[arg(long, value_name = "FAULTS")]
     pub inject_faults: Option<String>,
-    /// The stage stage_stall stops and stage_error fails: undistort, orb,
-    /// match, pose or track.
+    /// The stage stage_stall stops, rt_lost lowers and stage_error fails:
+    /// undistort, orb, match, pose or track.
     #[arg(long, default_value = "orb", value_name = "STAGE")]
     pub fault_stage: String,
     /// One fault every this many seconds, in turn.
@@ -310,8 +338,10 @@ mod tests {
     #[test]
     fn plans_parse_names_and_refuse_unknown_ones() {
         let p = FaultPlan::parse("all", 30.0, 3.0).unwrap();
-        assert_eq!(p.faults, FaultKind::DRILL);
-        assert!(!p.faults.contains(&FaultKind::StageError), "stage_error ends the run: not in all");
+        assert_eq!(p.faults, FaultKind::ALL);
+        assert_eq!(p.faults.last(), Some(&FaultKind::StageError), "stage_error ends the run: last");
+        let p = FaultPlan::parse("recoverable", 30.0, 3.0).unwrap();
+        assert!(!p.faults.contains(&FaultKind::StageError) && p.faults.len() == FaultKind::ALL.len() - 1);
         assert_eq!(p.plc_away, Duration::from_secs(5));
         let p = FaultPlan::parse("camera_stall, black_frames", 4.0, 1.0).unwrap();
         assert_eq!(p.faults, vec![FaultKind::CameraStall, FaultKind::BlackFrames]);

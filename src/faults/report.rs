@@ -24,6 +24,9 @@ pub(super) struct Window {
     pub(super) plc_back_ns: u64,
     pub(super) plc_written_ns: u64,
     pub(super) skipped: Option<String>,
+    /// What went wrong that the registers cannot show (e.g. a re-reference
+    /// on black frames accepted): the fault fails.
+    pub(super) problem: Option<String>,
 }
 
 /// One published measurement as the report needs it.
@@ -62,6 +65,11 @@ pub struct FaultRecord {
     /// PLC away: its return → first write received, ms (target ≤ 1000).
     pub writes_resumed_after_ms: Option<f64>,
     pub skipped: Option<String>,
+    /// What went wrong that the registers cannot show.
+    pub problem: Option<String>,
+    /// stage_error: the failure → the run's end, ms (target ≤ 1000; the
+    /// appliance fills it in once it has ended).
+    pub run_ended_after_ms: Option<f64>,
     pub ok: bool,
 }
 
@@ -89,7 +97,20 @@ pub struct CampaignReport {
     pub status_bits_seen: Vec<u8>,
 }
 
+/// A stage failure must end the run within this (systemd then restarts it).
+pub const RUN_END_AFTER_FAILURE_MS: f64 = 1000.0;
+
 impl CampaignReport {
+    /// The injected stage failure ended the run `ms` after it happened:
+    /// stage_error passes only if that is within `RUN_END_AFTER_FAILURE_MS`.
+    pub fn note_run_ended(&mut self, ms: f64) {
+        for r in self.faults.iter_mut().filter(|r| r.fault == FaultKind::StageError && r.skipped.is_none()) {
+            r.run_ended_after_ms = Some(ms);
+            r.ok &= ms <= RUN_END_AFTER_FAILURE_MS;
+        }
+        self.passed = self.faults.iter().filter(|r| r.ok).count();
+    }
+
     pub fn all_passed(&self) -> bool {
         self.passed == self.injected
     }
@@ -130,6 +151,12 @@ impl CampaignReport {
             );
             if let Some(why) = &r.skipped {
                 println!("      skipped: {why}");
+            }
+            if let Some(what) = &r.problem {
+                println!("      failed: {what}");
+            }
+            if let Some(ms) = r.run_ended_after_ms {
+                println!("      the run ended {ms:.0} ms after the stage failed");
             }
         }
         println!("  alarm codes seen: {:?}; status bits seen: {:?}", self.alarm_codes_seen, self.status_bits_seen);
@@ -178,7 +205,7 @@ pub(super) fn judge(w: &Window, seen: &[Seen], measured: &[Measured], period_ns:
         .collect();
     let captured_before_onset =
         |seq: u32| near.iter().rev().find(|m| m.seq == seq).is_some_and(|m| m.t_capture_ns < w.onset_ns);
-    let valid_blocks_while_shown = match visible {
+    let valid_blocks_while_shown = match visible.filter(|_| w.fault.spoils_measurements()) {
         Some(v) => seen
             .iter()
             .filter(|s| s.t_ns > v.t_ns && s.t_ns < w.cleared_ns && s.reachable && s.valid)
@@ -191,6 +218,8 @@ pub(super) fn judge(w: &Window, seen: &[Seen], measured: &[Measured], period_ns:
     let valid_bad = during.iter().filter(|m| m.valid && m.spoilt).count() as u64;
     let writes_resumed = (w.fault == FaultKind::PlcAway && w.plc_written_ns != 0)
         .then(|| ms(w.plc_written_ns.saturating_sub(w.plc_back_ns)));
+    // A failed stage ends the run: it is judged on its end instead (`note_run_ended`).
+    let recovered_ok = recovered.is_some() || w.fault == FaultKind::StageError;
     let visible_ok = !w.fault.must_be_visible() || visible_after.is_some_and(|v| v <= 2 * period_ns);
     let resumed_ok = w.fault != FaultKind::PlcAway || writes_resumed.is_some_and(|m| m <= 1000.0);
     FaultRecord {
@@ -206,12 +235,15 @@ pub(super) fn judge(w: &Window, seen: &[Seen], measured: &[Measured], period_ns:
         valid: during.iter().filter(|m| m.valid).count() as u64,
         writes_resumed_after_ms: writes_resumed,
         ok: w.skipped.is_none()
+            && w.problem.is_none()
             && visible_ok
             && resumed_ok
-            && recovered.is_some()
+            && recovered_ok
             && valid_bad == 0
             && valid_blocks_while_shown == 0,
         skipped: w.skipped.clone(),
+        problem: w.problem.clone(),
+        run_ended_after_ms: None,
     }
 }
 
@@ -243,6 +275,7 @@ mod tests {
             plc_back_ns: 0,
             plc_written_ns: 0,
             skipped: None,
+            problem: None,
         }
     }
 

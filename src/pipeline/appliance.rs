@@ -8,80 +8,32 @@ use super::error::ApplianceError;
 use super::plc::{self, PlcLink};
 use super::rereference::Desk;
 use super::shutdown::Shutdown;
-use super::stages::{PipelineSpec, Running, StageStarter};
+use super::stages::{Running, StageStarter};
 use super::table::{self, Part, PartsWanted, ThreadEntry};
-use crate::faults::campaign::{Campaign, CampaignReport};
+use crate::faults::campaign::Campaign;
 use crate::faults::observer::Observer;
-use crate::faults::{FaultPlan, FaultSwitch};
+use crate::faults::FaultSwitch;
 use crate::messages::{Measurement, StageId, STAGE_COUNT};
 use crate::plc::client::{PlcWriter, WriterShared, WriterStats};
 use crate::plc::serve::{ServeConfig, ServerMode};
-use crate::plc::server::{PlcServerConfig, PlcSimulator};
+use crate::plc::server::PlcSimulator;
 use crate::reference::ReferenceKeyframe;
 use crate::rt::clock::monotonic_ns;
-use crate::rt::thread::{spawn_stage, RtError, RtGrant, StageThread};
+use crate::rt::thread::{spawn_stage, RtError, RtGrant, SchedWatch, StageThread};
 use crate::source::FrameSource;
 use crate::supervisor::control::ControlSocket;
 use crate::supervisor::dispatch::Dispatcher;
 use crate::supervisor::{Supervisor, SupervisorStats};
-use crate::telemetry::report::{LiveReport, ReportPlan, Snapshot};
+use crate::telemetry::report::{LiveReport, Snapshot};
 use crate::telemetry::summary::{Summary, SummaryInputs, Tally};
-use serde::Serialize;
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 type Result<T, E = ApplianceError> = std::result::Result<T, E>;
 
-/// Everything the appliance is started with, besides its source and reference.
-pub struct ApplianceSpec {
-    pub pipeline: PipelineSpec,
-    /// The camera's frame rate (the watchdog's period, the fault timing).
-    pub fps: f64,
-    pub plc: PlcLink,
-    /// Server mode: serve the registers to a PLC that polls.
-    pub server: Option<PlcServerConfig>,
-    /// `--report DIR`: latency reports while running and at the end.
-    pub report: Option<ReportPlan>,
-    /// `--inject-faults`: the faults to inject, and their timing.
-    pub faults: Option<FaultPlan>,
-    /// Listen for `tiltcam ctl` here.
-    pub control: Option<PathBuf>,
-    /// `[reference] file`: what a re-reference saves to and reloads from.
-    pub reference_file: Option<PathBuf>,
-    /// How long the run lasts (None: until the source ends or the caller stops it).
-    pub seconds: Option<f64>,
-    /// `[rt] lock_memory`: mlockall before the threads start.
-    pub lock_memory: bool,
-    /// `[alarms]`: when the supervisor's rate and streak alarms are raised.
-    pub alarms: crate::supervisor::conditions::AlarmLimits,
-    /// `[web]` / `--web`: serve the page and `/metrics` (when it has `listen`).
-    pub web: Option<crate::web::WebConfig>,
-    /// `[classifier] model`: the classifier's cross-check (alarm 32).
-    pub cross_check: Option<super::cross_check::CrossCheckSpec>,
-    /// `[opcua]` / `--opcua`: the OPC UA server (when it has an `endpoint`).
-    pub opcua: Option<crate::opcua::OpcuaConfig>,
-}
-
-/// The run's report (`tiltcam demo --json`): the telemetry summary, and
-/// what the supervisor, server mode and the fault campaign add.
-#[derive(Debug, Clone, Serialize)]
-pub struct ApplianceReport {
-    #[serde(flatten)]
-    pub summary: Summary,
-    /// Alarms the watchdog raised during the run (when, and when they cleared).
-    pub supervisor: SupervisorStats,
-    /// Server mode: blocks published for polling PLCs.
-    pub served_blocks: Option<u64>,
-    /// `--inject-faults`: every fault, when the registers showed it and its recovery.
-    pub faults: Option<CampaignReport>,
-    /// `[classifier] model`: what the cross-check classified and compared.
-    pub cross_check: Option<crate::measure::classify::cross_check::CrossCheckReport>,
-    /// The OPC UA server: what it published, and its publish latency.
-    pub opcua: Option<super::opcua::OpcuaReport>,
-}
+pub use super::spec::{ApplianceReport, ApplianceSpec};
 
 type WriterGrant = Arc<Mutex<Option<Result<RtGrant, RtError>>>>;
 
@@ -321,6 +273,7 @@ impl Appliance {
                         watched,
                         dispatch: Some(dispatch),
                         cross_check: checker.as_ref().map(|c: &super::cross_check::CrossCheck| c.counters().clone()),
+                        rt_watch: SchedWatch::new(stages.grants().iter().map(|(n, g)| (n.as_str(), g))),
                     };
                     let stop = supervisor_stop.clone();
                     let t = spawn_stage(row.name, &row.thread, policy, move || sup.run(&stop))?;
@@ -373,6 +326,7 @@ impl Appliance {
                         shared: shared.clone(),
                         sim: sim.take(),
                         requests: drill_tx.clone(),
+                        realtime: SchedWatch::new(stages.grants().iter().map(|(n, g)| (n.as_str(), g))),
                     })?);
                 }
             }
@@ -506,7 +460,14 @@ impl Appliance {
             }
             None => SupervisorStats::default(),
         };
-        let pipeline = running.join();
+        let health = running.health();
+        let (partial, failures) = running.join_partly();
+        // The drill's own stage_error ends the run as a real failure would, but it is no failure of the run.
+        let drill_failure = super::fault_drill::injected_failure(fault_report.as_ref(), &health, &failures);
+        let pipeline = match failures.is_empty() || drill_failure.is_some() {
+            true => Ok(partial),
+            false => Err(super::error::PipelineError::Failed { failures }),
+        };
         let elapsed_s = (monotonic_ns() - t_start) as f64 / 1e9;
         let served = server.and_then(|sm| end.within(&row(Part::Server), move || sm.stop()));
         // Measurements still in the tap after the pipeline drained.
@@ -582,8 +543,13 @@ impl Appliance {
         if let Some(w) = written {
             w?;
         }
+        if let (Some(f), Some(at)) = (fault_report.as_mut(), health.failed_at_ns().filter(|_| drill_failure.is_some()))
+        {
+            f.note_run_ended((monotonic_ns().saturating_sub(at)) as f64 / 1e6);
+        }
         Ok(ApplianceReport {
             summary,
+            stage_failure: drill_failure,
             supervisor: supervisor_stats,
             served_blocks: served.map(|s| s.blocks),
             faults: fault_report,

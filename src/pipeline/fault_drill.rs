@@ -4,14 +4,15 @@
 //! on a channel of its own, as an operator would.
 
 use super::error::ApplianceError;
-use crate::faults::campaign::{Campaign, CampaignSetup};
+use crate::faults::campaign::{Campaign, CampaignReport, CampaignSetup};
 use crate::faults::observer::Observer;
-use crate::faults::{FaultPlan, FaultSwitch};
+use crate::faults::{FaultKind, FaultPlan, FaultSwitch};
 use crate::plc::registers::RegisterMapConfig;
 use crate::plc::server::PlcSimulator;
 use crate::rt::clock::monotonic_ns;
 use crate::stages::Shared;
 use crate::supervisor::control::Pending;
+use crate::supervisor::health::StageHealth;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
@@ -29,6 +30,8 @@ pub(super) struct DrillStart {
     pub sim: Option<PlcSimulator>,
     /// To the supervisor's dispatcher.
     pub requests: crossbeam::channel::Sender<Pending>,
+    /// The threads granted SCHED_FIFO.
+    pub realtime: crate::rt::thread::SchedWatch,
 }
 
 /// Start the observer, then the campaign.
@@ -45,7 +48,24 @@ pub(super) fn start(d: DrillStart) -> Result<(Campaign, Observer), ApplianceErro
         frame_period_ns: d.frame_period_ns,
         run_ends_ns: d.seconds.map(|s| monotonic_ns() + (s * 1e9) as u64),
         requests: d.requests,
+        realtime: d.realtime,
     };
     let campaign = Campaign::start(setup).map_err(ApplianceError::part("the fault injector"))?;
     Ok((campaign, observer))
+}
+
+/// The drill's injected stage failure, when it is the only way the stages
+/// failed: the drill injected stage_error, the stage it named failed first,
+/// and every failure is that stage's. Its text, for the report.
+pub(super) fn injected_failure(
+    faults: Option<&CampaignReport>,
+    health: &StageHealth,
+    failures: &[String],
+) -> Option<String> {
+    let faults = faults?;
+    let injected = faults.faults.iter().any(|r| r.fault == FaultKind::StageError && r.skipped.is_none());
+    let stage = faults.plan.stage;
+    let only_that_stage = failures.iter().all(|f| f.starts_with(&format!("{}:", stage.name())));
+    (injected && health.failed_stage() == Some(stage) && !failures.is_empty() && only_that_stage)
+        .then(|| failures.join("; "))
 }

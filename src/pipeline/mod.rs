@@ -21,6 +21,7 @@ pub mod reference;
 pub mod report;
 pub mod rereference;
 mod shutdown;
+mod spec;
 pub mod stages;
 pub mod table;
 mod web;

@@ -252,6 +252,11 @@ impl Running {
         self.shared.control.stop.store(true, Ordering::SeqCst);
     }
 
+    /// The stages' signs of life (which stage failed, and when).
+    pub fn health(&self) -> Arc<crate::supervisor::health::StageHealth> {
+        self.shared.health.clone()
+    }
+
     /// Has the capture stage ended by itself (finite source, error)?
     pub fn capture_done(&self) -> bool {
         self.shared.health.done[StageId::Capture].load(Ordering::Acquire)
@@ -262,6 +267,16 @@ impl Running {
     /// within its time (`table::STAGE_END_WITHIN`): a stage that does not
     /// end by then is named in the error (and left running).
     pub fn join(self) -> Result<PipelineReport> {
+        let (report, failures) = self.join_partly();
+        match failures.is_empty() {
+            true => Ok(report),
+            false => Err(PipelineError::Failed { failures }),
+        }
+    }
+
+    /// As `join`, but the report of the stages that ended well comes back
+    /// with the failures (each named with why), for a run that failed on purpose.
+    pub fn join_partly(self) -> (PipelineReport, Vec<String>) {
         self.stop();
         let asked = Instant::now();
         let mut stages = Vec::new();
@@ -293,11 +308,10 @@ impl Running {
         if !late.is_empty() {
             errors.push(format!("stage threads that did not end: {}", late.join(", ")));
         }
-        if !errors.is_empty() {
-            return Err(PipelineError::Failed { failures: errors });
-        }
         stages.sort_by_key(|r| r.stage);
         let best_effort = grants.iter().any(|(_, g)| g.degraded);
-        Ok(PipelineReport { frames: self.shared.accounting.snapshot(), stages, source_events, grants, best_effort })
+        let report =
+            PipelineReport { frames: self.shared.accounting.snapshot(), stages, source_events, grants, best_effort };
+        (report, errors)
     }
 }

@@ -12,15 +12,18 @@
 //!
 //! The spawning API is here; applying a spec to the calling thread is in
 //! `thread/apply.rs`, errno names in `thread/errno.rs`, and per-thread and
-//! per-process CPU time (for CPU-per-frame accounting) in `thread/cpu_time.rs`.
+//! per-process CPU time (for CPU-per-frame accounting) in `thread/cpu_time.rs`,
+//! the policy read back while running in `thread/sched_watch.rs`.
 
 mod apply;
 mod cpu_time;
 mod errno;
+mod sched_watch;
 
 pub use apply::{current_affinity, current_sched, keep_off_cores, policy_name, prefault_stack};
 pub use cpu_time::{current_thread_cpu_time_ns, process_cpu_time_ns};
 pub use errno::{errno_name, errno_text};
+pub use sched_watch::{set_thread_sched, thread_sched, SchedWatch, WatchedThread};
 
 use apply::{apply_to_current_thread, Applied};
 use cpu_time::clock_ns;

@@ -35,6 +35,8 @@ pub struct StageHealth {
     /// The first stage whose loop failed (an error or a panic), as
     /// `StageId::index() + 1`; 0: none.
     failed_stage: AtomicU8,
+    /// When (monotonic ns) the first stage failed; 0: none did.
+    failed_at_ns: AtomicU64,
     /// Fault injection (`stage_error`): the stage's next turn fails with an error.
     pub inject_error: [AtomicBool; STAGE_COUNT],
     /// Fault injection (`slow_stage`): until this monotonic time (ns; 0 =
@@ -59,8 +61,16 @@ impl StageHealth {
     /// `stage` failed while running: every stage stops, the watchdog raises
     /// stage_failed naming the first stage that failed.
     pub fn fail(&self, stage: StageId) {
-        let _ = self.failed_stage.compare_exchange(0, stage.index() as u8 + 1, Ordering::AcqRel, Ordering::Acquire);
+        let first = self.failed_stage.compare_exchange(0, stage.index() as u8 + 1, Ordering::AcqRel, Ordering::Acquire);
+        if first.is_ok() {
+            self.failed_at_ns.store(monotonic_ns(), Ordering::Release);
+        }
         self.failed.store(true, Ordering::SeqCst);
+    }
+
+    /// When the first stage failed (monotonic ns), if one did.
+    pub fn failed_at_ns(&self) -> Option<u64> {
+        Some(self.failed_at_ns.load(Ordering::Acquire)).filter(|&t| t != 0)
     }
 
     /// The first stage that failed while running, if one did.

@@ -88,6 +88,9 @@ pub struct Supervisor {
     pub dispatch: Option<Dispatcher>,
     /// The classifier's cross-check, when it runs (alarm 32).
     pub cross_check: Option<Arc<crate::measure::classify::cross_check::CrossCheckCounters>>,
+    /// The threads granted SCHED_FIFO: one that loses it while running sets
+    /// status bit 3 while it lasts and latches alarm 60.
+    pub rt_watch: crate::rt::thread::SchedWatch,
 }
 
 impl Supervisor {
@@ -104,7 +107,7 @@ impl Supervisor {
         let tick = Duration::from_nanos((period / 8).clamp(1_000_000, 10_000_000));
         let mut current = Health { alarm: AlarmCode::None, stalled_stage: None };
         let mut conditions = conditions::Conditions::new(self.limits);
-        let mut base_status = 0;
+        let (mut started_best_effort, mut rt_lost) = (false, false);
         let mut alarm_log = alarm_log::AlarmLog::new(alarm_log::ALARM_LOG_EVERY);
         if let Some(n) = &notifier {
             let _ = n.ready();
@@ -112,11 +115,32 @@ impl Supervisor {
         while !stop.load(Ordering::Relaxed) {
             std::thread::sleep(tick);
             let now = monotonic_ns();
-            if base_status == 0 && self.best_effort.load(Ordering::Acquire) {
-                base_status = crate::plc::registers::STATUS_DEGRADED;
+            if !started_best_effort && self.best_effort.load(Ordering::Acquire) {
+                started_best_effort = true;
                 self.latched.latch(AlarmCode::RealtimeUnavailable);
                 tracing::warn!("running best-effort: status bit 3 (degraded) set, alarm 60 raised until acknowledged");
             }
+            match (self.rt_watch.lost(), rt_lost) {
+                (Some(t), false) => {
+                    rt_lost = true;
+                    self.latched.latch(AlarmCode::RealtimeUnavailable);
+                    tracing::warn!(
+                        thread = t.name.as_str(),
+                        tid = t.tid,
+                        "a thread lost SCHED_FIFO {} while running: status bit 3 (degraded) while it lasts, alarm 60 until acknowledged",
+                        t.priority
+                    );
+                }
+                (None, true) => {
+                    rt_lost = false;
+                    tracing::info!("every real-time thread runs SCHED_FIFO again (alarm 60 stays until acknowledged)");
+                }
+                _ => {}
+            }
+            let base_status = match started_best_effort || rt_lost {
+                true => crate::plc::registers::STATUS_DEGRADED,
+                false => 0,
+            };
             let pipeline = wd.check(&self.health, &self.accounting, now);
             let link = self.plc_client.then(|| {
                 let c = self.writer.counters();
