@@ -62,26 +62,5 @@ for r in $(seq "$rounds"); do
     done
 done
 
-python3 - "$out" "$rounds" "$browser_nice" <<'PY' | tee "$out/table.md"
-import json, sys, statistics
-out, rounds = sys.argv[1], int(sys.argv[2])
-cases = ["no-web", "web-idle", "3-browsers"]
-runs = {c: [json.load(open(f"{out}/{c}-{r}.json")) for r in range(1, rounds + 1)] for c in cases}
-def med(c, f):
-    return statistics.median(f(s) for s in runs[c])
-rows = [("e2e p99 (µs)", lambda s: s["e2e_us"]["p99"]),
-        ("e2e p99.9 (µs)", lambda s: s["e2e_us"]["p999"]),
-        ("CPU per keyframe, median (ms)", lambda s: s["cpu_ms_per_frame"]["keyframe_median"]),
-        ("CPU per tracked frame, median (ms)", lambda s: s["cpu_ms_per_frame"]["tracked_median"])]
-for st in sorted(runs["no-web"][0]["stages"]):
-    rows.append((f"{st} service p99 (µs)", lambda s, st=st: s["stages"][st]["p99_us"]))
-rows += [("frames captured", lambda s: s["frames"]["captured"]),
-         ("frames dropped", lambda s: sum(s["frames"]["dropped"].values()))]
-print(f"median of {rounds} rounds per case; browsers at nice {sys.argv[3]}\n")
-print("| figure | " + " | ".join(cases) + " | 3-browsers vs no-web |")
-print("|---|" + "---|" * (len(cases) + 1))
-for name, f in rows:
-    vals = [med(c, f) for c in cases]
-    rel = f"{100 * (vals[2] - vals[0]) / vals[0]:+.1f} %" if vals[0] else "–"
-    print(f"| {name} | " + " | ".join(f"{v:g}" for v in vals) + f" | {rel} |")
-PY
+python3 bench/python/side_by_side.py "$out" "$rounds" "browsers at nice $browser_nice" no-web web-idle 3-browsers \
+    | tee "$out/table.md"

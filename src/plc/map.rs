@@ -91,7 +91,11 @@ const STATUS: [(u16, &str, &str); 10] = [
     (r::STATUS_VALID, "valid", "this measurement may be used"),
     (r::STATUS_KEYFRAME, "keyframe", "measured on a keyframe (ORB + matching)"),
     (r::STATUS_TRACKING, "tracking", "measured on a tracked frame"),
-    (r::STATUS_DEGRADED, "degraded", "running best-effort: a real-time request refused at start, or SCHED_FIFO lost (alarm 60)"),
+    (
+        r::STATUS_DEGRADED,
+        "degraded",
+        "running best-effort: a real-time request refused at start, or SCHED_FIFO lost (alarm 60)",
+    ),
     (r::STATUS_DEADLINE_MISSED, "behind", "deadlines missed or frames dropped (alarms 21, 22)"),
     (r::STATUS_CAMERA_FAULT, "camera_fault", "camera stalled, lost or bad frames (alarms 10-12)"),
     (r::STATUS_STAGE_STALLED, "stage_fault", "a stage stalled or failed (alarms 20, 23)"),

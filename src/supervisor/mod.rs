@@ -107,7 +107,7 @@ impl Supervisor {
         let tick = Duration::from_nanos((period / 8).clamp(1_000_000, 10_000_000));
         let mut current = Health { alarm: AlarmCode::None, stalled_stage: None };
         let mut conditions = conditions::Conditions::new(self.limits);
-        let (mut started_best_effort, mut rt_lost) = (false, false);
+        let (mut started_best_effort, mut rt_lost, mut last_rt_check) = (false, false, 0u64);
         let mut alarm_log = alarm_log::AlarmLog::new(alarm_log::ALARM_LOG_EVERY);
         if let Some(n) = &notifier {
             let _ = n.ready();
@@ -120,22 +120,28 @@ impl Supervisor {
                 self.latched.latch(AlarmCode::RealtimeUnavailable);
                 tracing::warn!("running best-effort: status bit 3 (degraded) set, alarm 60 raised until acknowledged");
             }
-            match (self.rt_watch.lost(), rt_lost) {
-                (Some(t), false) => {
-                    rt_lost = true;
-                    self.latched.latch(AlarmCode::RealtimeUnavailable);
-                    tracing::warn!(
-                        thread = t.name.as_str(),
-                        tid = t.tid,
-                        "a thread lost SCHED_FIFO {} while running: status bit 3 (degraded) while it lasts, alarm 60 until acknowledged",
-                        t.priority
-                    );
+            // Once a frame period: seen within two, at two syscalls per thread.
+            if now.saturating_sub(last_rt_check) >= period {
+                last_rt_check = now;
+                match (self.rt_watch.lost(), rt_lost) {
+                    (Some(t), false) => {
+                        rt_lost = true;
+                        self.latched.latch(AlarmCode::RealtimeUnavailable);
+                        tracing::warn!(
+                            thread = t.name.as_str(),
+                            tid = t.tid,
+                            "a thread lost SCHED_FIFO {} while running: status bit 3 (degraded) while it lasts, alarm 60 until acknowledged",
+                            t.priority
+                        );
+                    }
+                    (None, true) => {
+                        rt_lost = false;
+                        tracing::info!(
+                            "every real-time thread runs SCHED_FIFO again (alarm 60 stays until acknowledged)"
+                        );
+                    }
+                    _ => {}
                 }
-                (None, true) => {
-                    rt_lost = false;
-                    tracing::info!("every real-time thread runs SCHED_FIFO again (alarm 60 stays until acknowledged)");
-                }
-                _ => {}
             }
             let base_status = match started_best_effort || rt_lost {
                 true => crate::plc::registers::STATUS_DEGRADED,
