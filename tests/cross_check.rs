@@ -12,6 +12,10 @@
 //!   method reads 0° where the platform is at 5°. The classifier still
 //!   sees x+5: alarm 32 and status bit 9 reach the PLC.
 //! - The negative: the demo's whole tilt script, no mistake: no alarm 32.
+//! - The fault drill makes the same mistake itself (`--inject-faults
+//!   wrong_reference`): it holds the synthetic platform at +5°, asks for the
+//!   re-reference as an operator would, and puts the level back; its
+//!   register observer reads 32 and bit 9 from the built-in simulator.
 
 mod support;
 
@@ -22,6 +26,7 @@ use std::time::{Duration, Instant};
 use support::pyplc::{free_port, wait_until, PyPlc};
 use tiltcam::app::appliance::{run_appliance, RunOptions};
 use tiltcam::app::config::AppConfig;
+use tiltcam::faults::{FaultKind, FaultPlan};
 use tiltcam::messages::AlarmCode;
 use tiltcam::plc::registers::{
     offset, WordOrder, COMMAND_RESULT_DONE, COMMAND_RE_REFERENCE, STATUS_IMPLAUSIBLE, STATUS_VALID,
@@ -156,4 +161,40 @@ fn a_demo_without_the_mistake_raises_no_alarm_32() {
     assert!(run.supervisor.faults.iter().all(|e| e.alarm != "classifier_disagrees"), "{:?}", run.supervisor.faults);
     assert!(c.compared >= 4 && c.agreed > c.disagreed, "too few frames compared to mean anything: {c:?}");
     assert!(c.not_compared_between_classes > 0, "the ramps and the cone pass between the classes: {c:?}");
+}
+
+/// The drill's own wrong reference on the demo's tilt script: alarm 32 and
+/// bit 9 seen, the record ok, and no frame of the mistake counted valid_but_wrong.
+#[test]
+fn the_drills_wrong_reference_shows_alarm_32_and_bit_9_and_leaves_the_accuracy_alone() {
+    let cfg = config("demo");
+    let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
+    let plan = FaultPlan::parse("wrong_reference", 8.0, 2.0).unwrap();
+    let seconds = plan.first_after.as_secs_f64() + plan.every.as_secs_f64();
+    let opts = RunOptions {
+        seconds: Some(seconds),
+        instance: Some(format!("cross-check-drill-{}", std::process::id())),
+        faults: Some(plan),
+        ..Default::default()
+    };
+    let run = run_appliance(&cfg, &opts).unwrap();
+    let report = run.faults.as_ref().expect("a fault report");
+    report.print();
+    let r = &report.faults[0];
+    assert_eq!((r.fault, report.faults.len()), (FaultKind::WrongReference, 1), "{:?}", report.faults);
+    assert!(r.skipped.is_none() && r.ok, "{r:?}");
+    // Its target: 3 checks in a row at 4 Hz, plus one check.
+    assert_eq!(r.visible_within_ms, 1000.0, "{r:?}");
+    assert!(r.valid > 0, "measured validly against the wrong reference: {r:?}");
+    assert!(report.alarm_codes_seen.contains(&(CLASSIFIER_DISAGREES as u16)), "{:?}", report.alarm_codes_seen);
+    assert!(report.status_bits_seen.contains(&9), "{:?}", report.status_bits_seen);
+    let s = &run.summary;
+    eprintln!(
+        "valid_with_truth {}, valid_but_wrong {}, after a re-reference {}, against the moved reference {}",
+        s.valid_with_truth, s.valid_but_wrong, s.valid_after_rereference, s.valid_against_moved_reference
+    );
+    assert_eq!(s.valid_but_wrong, 0, "the drill's own mistake counted as valid_but_wrong");
+    assert!(s.valid_against_moved_reference > 0, "the frames of the mistake are counted apart");
+    assert!(s.frames.balanced(), "{:?}", s.frames);
+    assert!(run.supervisor.faults.iter().any(|e| e.alarm == "classifier_disagrees"), "{:?}", run.supervisor.faults);
 }

@@ -23,7 +23,7 @@ static APPLIANCE: std::sync::Mutex<()> = std::sync::Mutex::new(());
 fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
     let _one_at_a_time = APPLIANCE.lock().unwrap_or_else(|e| e.into_inner());
     let cfg = AppConfig::parse(DEMO_CONFIG, Path::new("demo.toml")).unwrap();
-    // All ten faults of the drill, one every 2.5 s, 0.8 s each (the PLC stays away 1.25 s).
+    // All eleven faults of the drill, one every 2.5 s, 0.8 s each (the PLC stays away 1.25 s).
     let plan = FaultPlan::parse("all", 2.5, 0.8).unwrap();
     let seconds = plan.first_after.as_secs_f64() + plan.every.as_secs_f64() * plan.faults.len() as f64;
     let opts = RunOptions {
@@ -43,6 +43,11 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
         assert!(injected.contains(&k), "{} was not injected: {injected:?}", k.name());
     }
     for r in &report.faults {
+        // The demo has no [classifier] model (tests/cross_check.rs runs wrong_reference with one).
+        if r.fault == FaultKind::WrongReference {
+            assert!(r.skipped.as_ref().is_some_and(|why| why.contains("[classifier] model")), "{r:?}");
+            continue;
+        }
         assert!(r.skipped.is_none(), "{r:?}");
         if r.fault.must_be_visible() {
             let p = r

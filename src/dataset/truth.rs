@@ -51,7 +51,8 @@ impl TruthRow {
         Truth {
             known: 1,
             expect_invalid: (self.expect == Expect::Invalid) as u8,
-            _pad: [0; 6],
+            reference_moved: 0,
+            _pad: [0; 5],
             tilt_x_deg: self.tilt.tilt_x_deg,
             tilt_y_deg: self.tilt.tilt_y_deg,
             yaw_deg: self.tilt.yaw_deg,

@@ -31,6 +31,12 @@ pub struct CampaignSetup {
     /// To the supervisor's dispatcher: the drill asks for re-references and
     /// acknowledges alarms as an operator would (`tiltcam ctl`'s requests).
     pub requests: crossbeam::channel::Sender<crate::supervisor::control::Pending>,
+    /// The synthetic cell's platform hold (None: a camera or a recording),
+    /// the cross-check's pace (None: no `[classifier] model`), and whether
+    /// `[reference] file` is set: what `wrong_reference` needs.
+    pub hold: Option<Arc<crate::source::synthetic::TiltHold>>,
+    pub cross_check: Option<super::wrong_reference::CrossCheckPace>,
+    pub reference_file: bool,
 }
 
 /// The running campaign.
@@ -87,7 +93,8 @@ impl Campaign {
             frame_period_ms: self.frame_period_ns as f64 / 1e6,
             passed: faults.iter().filter(|r| r.ok).count(),
             injected: faults.iter().filter(|r| r.skipped.is_none()).count(),
-            worst_visible_periods: worst(|r| r.visible_after_periods),
+            // Of the faults judged on two frame periods (wrong_reference has the cross-check's pace).
+            worst_visible_periods: worst(|r| r.visible_after_periods.filter(|_| !r.fault.measurement_stays_valid())),
             worst_recovery_ms: worst(|r| r.recovered_after_ms),
             worst_writes_resumed_ms: worst(|r| r.writes_resumed_after_ms),
             rss_kb_first: rss.first().copied().unwrap_or(0),
@@ -113,7 +120,7 @@ pub fn rss_kb() -> u64 {
 }
 
 /// Sleep until `t_ns` or until asked to stop; false when stopped.
-fn sleep_until(t_ns: u64, stop: &AtomicBool) -> bool {
+pub(super) fn sleep_until(t_ns: u64, stop: &AtomicBool) -> bool {
     loop {
         if stop.load(Ordering::Relaxed) {
             return false;
@@ -134,7 +141,11 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
     for i in 0..plan.count.unwrap_or(usize::MAX) {
         let fault = plan.faults[i % plan.faults.len()];
         let start = t0_ns + (plan.first_after + plan.every * i as u32).as_nanos() as u64;
-        let needs = plan.duration.max(plan.plc_away).as_nanos() as u64 + 1_000_000_000;
+        let course = match (fault, s.cross_check) {
+            (FaultKind::WrongReference, Some(pace)) => pace.course(plan.duration),
+            _ => plan.duration.max(plan.plc_away),
+        };
+        let needs = course.as_nanos() as u64 + 1_000_000_000;
         if s.run_ends_ns.is_some_and(|end| start + needs > end) || !sleep_until(start, &stop) {
             break;
         }
@@ -147,6 +158,7 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
             cleared_ns: 0,
             plc_back_ns: 0,
             plc_written_ns: 0,
+            visible_within_ns: 2 * s.frame_period_ns,
             skipped: None,
         };
         tracing::warn!("fault injection: {} for {:.1} s", fault.name(), plan.duration.as_secs_f64());
@@ -214,6 +226,20 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
                 }
                 None => w.skipped = Some("plc_away needs the built-in PLC simulator (plc.mode = \"simulator\"); a real PLC has to be unplugged by hand".into()),
             },
+            FaultKind::WrongReference => {
+                let parts = super::wrong_reference::WrongReferenceParts {
+                    hold: s.hold.as_ref(),
+                    pace: s.cross_check,
+                    reference_file: s.reference_file,
+                    requests: &s.requests,
+                    latched: &s.shared.alarms,
+                };
+                match super::wrong_reference::missing(&parts, plan.every, plan.duration) {
+                    Some(why) => w.skipped = Some(why),
+                    None => super::wrong_reference::inject(&parts, &mut w, plan.duration, &stop),
+                }
+                w.visible_within_ns = s.cross_check.map_or(0, |p| p.visible_within().as_nanos() as u64);
+            }
             _ => unreachable!("every fault kind is handled"),
         }
         // A stall the stage ends itself at its deadline: over then, not when
@@ -222,6 +248,7 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
         // its deadline, and the other faults end when cleared here.
         w.cleared_ns = match fault {
             FaultKind::StageStall => end.min(monotonic_ns()),
+            FaultKind::WrongReference if w.cleared_ns != 0 => w.cleared_ns,
             _ => monotonic_ns(),
         };
         if stop.load(Ordering::Relaxed) && w.skipped.is_none() {
@@ -231,6 +258,9 @@ fn inject(mut s: CampaignSetup, stop: Arc<AtomicBool>, t0_ns: u64) -> (Vec<Windo
     }
     // Never leave a fault behind.
     s.switch.set_camera(None);
+    if let Some(hold) = &s.hold {
+        hold.release();
+    }
     s.shared.health.stall_until_ns[plan.stage].store(0, Ordering::Relaxed);
     s.shared.health.slow_until_ns[StageId::Undistort].store(0, Ordering::Relaxed);
     rss.push(rss_kb());

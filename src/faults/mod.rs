@@ -10,11 +10,13 @@
 //! - `observer`: polls the PLC's registers (Modbus TCP) every few ms.
 //! - `campaign`: the schedule thread, the CPU hog, the PLC restart.
 //! - `report`: each fault held against the registers and the measurements.
+//! - `wrong_reference`: a re-reference taught at +5° on purpose (alarm 32).
 
 pub mod campaign;
 pub mod observer;
 pub mod report;
 pub mod source;
+pub mod wrong_reference;
 
 use crate::messages::StageId;
 use serde::Serialize;
@@ -48,13 +50,18 @@ pub enum FaultKind {
     CpuHog,
     /// The PLC's Modbus server goes away, then comes back (built-in simulator only).
     PlcAway,
+    /// The platform held at +5° and a re-reference taught there, as an
+    /// operator might by mistake: the measurement reads 0° and stays valid,
+    /// the classifier's cross-check disagrees (alarm 32, bit 9). Needs the
+    /// synthetic cell and `[classifier] model` (campaign's wrong_reference.rs).
+    WrongReference,
     /// A stage's loop (`--fault-stage`) fails with an error: alarm 23, and
     /// the appliance ends with a non-zero exit. Not part of "all".
     StageError,
 }
 
 impl FaultKind {
-    pub const ALL: [FaultKind; 11] = [
+    pub const ALL: [FaultKind; 12] = [
         FaultKind::CameraStall,
         FaultKind::CameraVanish,
         FaultKind::CorruptFrames,
@@ -65,12 +72,13 @@ impl FaultKind {
         FaultKind::SlowStage,
         FaultKind::CpuHog,
         FaultKind::PlcAway,
+        FaultKind::WrongReference,
         FaultKind::StageError,
     ];
 
     /// What "all" injects: every fault the appliance recovers from, which
     /// is `ALL` but its last, stage_error (it ends the run).
-    pub const DRILL: [FaultKind; 10] = {
+    pub const DRILL: [FaultKind; 11] = {
         assert!(matches!(Self::ALL[Self::ALL.len() - 1], FaultKind::StageError), "stage_error must come last in ALL");
         match Self::ALL.first_chunk() {
             Some(drill) => *drill,
@@ -90,6 +98,7 @@ impl FaultKind {
             FaultKind::SlowStage => "slow_stage",
             FaultKind::CpuHog => "cpu_hog",
             FaultKind::PlcAway => "plc_away",
+            FaultKind::WrongReference => "wrong_reference",
             FaultKind::StageError => "stage_error",
         }
     }
@@ -109,6 +118,7 @@ impl FaultKind {
             FaultKind::CameraVanish => Some(AlarmCode::CameraLost),
             FaultKind::StageStall => Some(AlarmCode::StageStalled),
             FaultKind::StageError => Some(AlarmCode::StageFailed),
+            FaultKind::WrongReference => Some(AlarmCode::ClassifierDisagrees),
             _ => None,
         }
     }
@@ -120,6 +130,13 @@ impl FaultKind {
         // A slow stage's measurements are late, not wrong: alarm 21 follows
         // once the late ones are a rate (the last second's), not within two periods.
         !matches!(self, FaultKind::CpuHog | FaultKind::PlcAway | FaultKind::SlowStage)
+    }
+
+    /// Is the measurement meant to stay valid while the fault is shown? A
+    /// wrong reference is the mistake only the cross-check sees: the
+    /// geometric method measures validly against it.
+    pub fn measurement_stays_valid(self) -> bool {
+        self == FaultKind::WrongReference
     }
 
     /// Handled by the camera wrapper.
@@ -234,7 +251,7 @@ pub struct FaultArgs {
     /// registers showed it, when they showed recovery): "all", or some of
     /// camera_stall, camera_vanish, corrupt_frames, black_frames,
     /// saturated_frames, stale_frames, stage_stall, slow_stage, cpu_hog,
-    /// plc_away (comma-separated); and stage_error (not in "all": the
+    /// plc_away, wrong_reference (comma-separated); and stage_error (not in "all": the
     /// appliance ends with alarm 23 and a non-zero exit).
     #[arg(long, value_name = "FAULTS")]
     pub inject_faults: Option<String>,

@@ -8,6 +8,9 @@
 //! after the fault cleared. Targets: visible within two frame periods, no
 //! valid measurement of a spoilt frame, no valid block between visible and
 //! cleared, recovered, and (PLC away) writes again within 1 s of its return.
+//! A wrong reference (`wrong_reference`) is the exception: it is measured
+//! validly by design, so shown means its own alarm 32, within the
+//! cross-check's pace (`CrossCheckPace::visible_within`), valid blocks and all.
 
 use super::observer::Seen;
 use super::{FaultKind, FaultPlan};
@@ -23,6 +26,9 @@ pub(super) struct Window {
     /// PLC away: when the simulator listened again, and when the first write reached it.
     pub(super) plc_back_ns: u64,
     pub(super) plc_written_ns: u64,
+    /// The visibility target: two frame periods, or the cross-check's own
+    /// for wrong_reference (`CrossCheckPace::visible_within`).
+    pub(super) visible_within_ns: u64,
     pub(super) skipped: Option<String>,
 }
 
@@ -47,6 +53,9 @@ pub struct FaultRecord {
     /// Onset → first block showing the fault, ms and frame periods.
     pub visible_after_ms: Option<f64>,
     pub visible_after_periods: Option<f64>,
+    /// The target for `visible_after_ms`: two frame periods, or for
+    /// wrong_reference the cross-check's streak at its rate plus one check.
+    pub visible_within_ms: f64,
     /// Cleared → first healthy block, ms.
     pub recovered_after_ms: Option<f64>,
     /// Valid measurements of frames this fault spoilt (must be 0).
@@ -73,6 +82,8 @@ pub struct CampaignReport {
     /// Faults whose every target held / all that were injected.
     pub passed: usize,
     pub injected: usize,
+    /// Of the faults whose target is two frame periods (not wrong_reference:
+    /// its record holds its own target, `visible_within_ms`).
     pub worst_visible_periods: Option<f64>,
     pub worst_recovery_ms: Option<f64>,
     pub worst_writes_resumed_ms: Option<f64>,
@@ -178,7 +189,8 @@ pub(super) fn judge(w: &Window, seen: &[Seen], measured: &[Measured], period_ns:
         .collect();
     let captured_before_onset =
         |seq: u32| near.iter().rev().find(|m| m.seq == seq).is_some_and(|m| m.t_capture_ns < w.onset_ns);
-    let valid_blocks_while_shown = match visible {
+    // A wrong reference is measured validly by design: only the cross-check can see it.
+    let valid_blocks_while_shown = match visible.filter(|_| !w.fault.measurement_stays_valid()) {
         Some(v) => seen
             .iter()
             .filter(|s| s.t_ns > v.t_ns && s.t_ns < w.cleared_ns && s.reachable && s.valid)
@@ -191,7 +203,7 @@ pub(super) fn judge(w: &Window, seen: &[Seen], measured: &[Measured], period_ns:
     let valid_bad = during.iter().filter(|m| m.valid && m.spoilt).count() as u64;
     let writes_resumed = (w.fault == FaultKind::PlcAway && w.plc_written_ns != 0)
         .then(|| ms(w.plc_written_ns.saturating_sub(w.plc_back_ns)));
-    let visible_ok = !w.fault.must_be_visible() || visible_after.is_some_and(|v| v <= 2 * period_ns);
+    let visible_ok = !w.fault.must_be_visible() || visible_after.is_some_and(|v| v <= w.visible_within_ns);
     let resumed_ok = w.fault != FaultKind::PlcAway || writes_resumed.is_some_and(|m| m <= 1000.0);
     FaultRecord {
         fault: w.fault,
@@ -199,6 +211,7 @@ pub(super) fn judge(w: &Window, seen: &[Seen], measured: &[Measured], period_ns:
         lasted_s: (w.cleared_ns.saturating_sub(w.injected_ns)) as f64 / 1e9,
         visible_after_ms: visible_after.map(ms),
         visible_after_periods: visible_after.map(|v| v as f64 / period_ns as f64),
+        visible_within_ms: ms(w.visible_within_ns),
         recovered_after_ms: recovered.map(ms),
         valid_measurements_of_faulty_frames: valid_bad,
         valid_blocks_while_shown,
@@ -242,6 +255,7 @@ mod tests {
             cleared_ns: cleared_ms * MS,
             plc_back_ns: 0,
             plc_written_ns: 0,
+            visible_within_ns: 66 * MS,
             skipped: None,
         }
     }
@@ -315,6 +329,23 @@ mod tests {
         let r = judge(&window(FaultKind::StageStall, 1000, 2000), &seen, &frames, 33 * MS, 0);
         assert_eq!(r.visible_after_ms, None);
         assert!(!r.ok);
+    }
+
+    #[test]
+    fn a_wrong_reference_is_judged_on_alarm_32_within_the_cross_checks_pace_and_stays_valid() {
+        let a32 = crate::messages::AlarmCode::ClassifierDisagrees.code();
+        let status_32 = |t_ms| Seen { status: 1 | 1 << 9 | 1 << 15, ..block(t_ms, true, a32) };
+        let seen = [block(1000, true, 0), block(2000, true, 0), status_32(2900), status_32(4000), block(5500, true, 0)];
+        let mut w = window(FaultKind::WrongReference, 1000, 4500);
+        w.visible_within_ns = 1000 * MS;
+        let r = judge(&w, &seen, &[], 33 * MS, 0);
+        assert_eq!((r.visible_after_ms, r.valid_blocks_while_shown, r.visible_within_ms), (Some(1900.0), 0, 1000.0));
+        assert!(!r.ok, "shown after 1.9 s, the target 1 s: {r:?}");
+        w.visible_within_ns = 2000 * MS;
+        let r = judge(&w, &seen, &[], 33 * MS, 0);
+        assert!(r.ok, "{r:?}");
+        assert_eq!(alarm_codes_seen(&seen), [a32]);
+        assert_eq!(status_bits_seen(&seen), [0, 9, 15]);
     }
 
     #[test]

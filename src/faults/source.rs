@@ -37,6 +37,9 @@ impl FrameSource for FaultySource {
     fn describe(&self) -> String {
         format!("{} (with fault injection)", self.inner.describe())
     }
+    fn tilt_hold(&self) -> Option<Arc<crate::source::synthetic::TiltHold>> {
+        self.inner.tilt_hold()
+    }
 
     fn next_frame(&mut self, out: &mut [u8]) -> Result<FrameMeta, SourceError> {
         match self.switch.camera() {

@@ -72,7 +72,12 @@ pub struct Truth {
     pub known: u8,
     /// 1 when the frame should be refused (DATASET.md `expect=invalid`).
     pub expect_invalid: u8,
-    pub _pad: [u8; 6],
+    /// 1 when the frame was measured against a reference taught on purpose
+    /// away from the scene's level (the fault drill's `wrong_reference`):
+    /// the tilt fields are still against the scene's level, so no report
+    /// holds the measurement against them.
+    pub reference_moved: u8,
+    pub _pad: [u8; 5],
     pub tilt_x_deg: f64,
     pub tilt_y_deg: f64,
     pub yaw_deg: f64,

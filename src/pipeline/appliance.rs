@@ -154,6 +154,8 @@ impl Appliance {
         }
         // Fault injection wraps the camera (the other faults act on the running parts).
         let fault_switch = Arc::new(FaultSwitch::default());
+        let pace = cross_check.as_ref().map(|c| (alarms.disagreement_streak, c.rate_hz));
+        let wrong_reference = (source.tilt_hold(), pace, reference_file.is_some());
         let source: Box<dyn FrameSource> = match &faults {
             Some(_) => Box::new(crate::faults::source::FaultySource::new(source, fault_switch.clone())),
             None => source,
@@ -373,6 +375,7 @@ impl Appliance {
                         shared: shared.clone(),
                         sim: sim.take(),
                         requests: drill_tx.clone(),
+                        wrong_reference: wrong_reference.clone(),
                     })?);
                 }
             }

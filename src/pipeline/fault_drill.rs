@@ -6,10 +6,12 @@
 use super::error::ApplianceError;
 use crate::faults::campaign::{Campaign, CampaignSetup};
 use crate::faults::observer::Observer;
+use crate::faults::wrong_reference::CrossCheckPace;
 use crate::faults::{FaultPlan, FaultSwitch};
 use crate::plc::registers::RegisterMapConfig;
 use crate::plc::server::PlcSimulator;
 use crate::rt::clock::monotonic_ns;
+use crate::source::synthetic::TiltHold;
 use crate::stages::Shared;
 use crate::supervisor::control::Pending;
 use std::net::SocketAddr;
@@ -29,11 +31,16 @@ pub(super) struct DrillStart {
     pub sim: Option<PlcSimulator>,
     /// To the supervisor's dispatcher.
     pub requests: crossbeam::channel::Sender<Pending>,
+    /// What `wrong_reference` needs: the synthetic cell's platform hold, the
+    /// cross-check's pace (`[alarms] disagreement_streak`, `[classifier]
+    /// rate_hz`; None without a model), and whether `[reference] file` is set.
+    pub wrong_reference: (Option<Arc<TiltHold>>, Option<(u64, f64)>, bool),
 }
 
 /// Start the observer, then the campaign.
 pub(super) fn start(d: DrillStart) -> Result<(Campaign, Observer), ApplianceError> {
     let (addr, map) = d.registers;
+    let (hold, pace, reference_file) = d.wrong_reference;
     let room = crate::faults::observer::record_room(d.seconds, d.frame_period_ns, 2.0);
     let observer = Observer::spawn(addr, map, Duration::from_millis(2), room)
         .map_err(ApplianceError::part("the register observer"))?;
@@ -45,6 +52,9 @@ pub(super) fn start(d: DrillStart) -> Result<(Campaign, Observer), ApplianceErro
         frame_period_ns: d.frame_period_ns,
         run_ends_ns: d.seconds.map(|s| monotonic_ns() + (s * 1e9) as u64),
         requests: d.requests,
+        hold,
+        cross_check: pace.map(|(streak, rate_hz)| CrossCheckPace { streak, rate_hz }),
+        reference_file,
     };
     let campaign = Campaign::start(setup).map_err(ApplianceError::part("the fault injector"))?;
     Ok((campaign, observer))

@@ -50,4 +50,9 @@ pub trait FrameSource: Send {
     fn next_frame(&mut self, out: &mut [u8]) -> Result<FrameMeta, SourceError>;
     /// A short human name ("synthetic", "replay DIR", "v4l2 /dev/video0").
     fn describe(&self) -> String;
+    /// The synthetic cell's platform hold (None: a camera or a recording,
+    /// whose platform nobody here can move).
+    fn tilt_hold(&self) -> Option<std::sync::Arc<synthetic::TiltHold>> {
+        None
+    }
 }

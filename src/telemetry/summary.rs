@@ -102,6 +102,10 @@ pub struct Summary {
     /// Valid measurements against a re-referenced level: not compared with
     /// the synthetic truth (which stays against the scene's level).
     pub valid_after_rereference: u64,
+    /// Valid measurements against a reference the fault drill taught on
+    /// purpose away from the level (`wrong_reference`, `Truth::reference_moved`):
+    /// the drill's own mistake, counted apart and not compared with the truth.
+    pub valid_against_moved_reference: u64,
     /// The raw histograms, for the latency report (`--report DIR`); not in the JSON summary.
     #[serde(skip)]
     pub histograms: RunHistograms,
@@ -176,6 +180,8 @@ pub struct Tally {
     kinds: [KindStats; 2],
     /// Valid measurements against a later reference (not compared with the truth).
     after_rereference: u64,
+    /// Valid measurements against a reference the drill moved on purpose.
+    against_moved_reference: u64,
 }
 
 impl Default for Tally {
@@ -186,6 +192,7 @@ impl Default for Tally {
             pipeline_us: super::new_histogram(),
             kinds: [KindStats::new(), KindStats::new()],
             after_rereference: 0,
+            against_moved_reference: 0,
         }
     }
 }
@@ -193,9 +200,14 @@ impl Default for Tally {
 impl Tally {
     pub fn note(&mut self, m: &Measurement) {
         self.pipeline_us.saturating_record(m.t_measured_ns.saturating_sub(m.t_capture_ns) / 1000);
+        let moved = m.truth.reference_moved == 1;
         let first_reference = m.ref_epoch <= 1;
-        self.kinds[(m.kind as usize).min(1)].add(m, first_reference);
+        self.kinds[(m.kind as usize).min(1)].add(m, first_reference && !moved);
         if !m.is_valid() {
+            return;
+        }
+        if moved {
+            self.against_moved_reference += 1;
             return;
         }
         if !first_reference {
@@ -268,7 +280,7 @@ impl Summary {
         let frame_cpu_ms = |k: usize, q: f64| {
             histograms.frame_cpu_us.get(FRAME_KIND_NAMES[k]).map_or(0.0, |h| h.value_at_quantile(q) as f64 / 1e3)
         };
-        let Tally { errors, valid_but_wrong, pipeline_us, kinds, after_rereference } = i.tally;
+        let Tally { errors, valid_but_wrong, pipeline_us, kinds, after_rereference, against_moved_reference } = i.tally;
         Summary {
             source: i.source,
             seconds: i.seconds,
@@ -318,6 +330,7 @@ impl Summary {
             plc: i.plc,
             rereferences: i.rereferences,
             valid_after_rereference: after_rereference,
+            valid_against_moved_reference: against_moved_reference,
             histograms,
         }
     }
@@ -352,6 +365,9 @@ impl Summary {
             self.rms_deg.tilt_x, self.rms_deg.tilt_y, self.max_abs_deg.tilt_x, self.max_abs_deg.tilt_y, self.valid_with_truth, self.valid_but_wrong);
         if self.valid_after_rereference > 0 {
             println!("          {} valid frames after a re-reference are not compared with the truth (it stays against the scene's level)", self.valid_after_rereference);
+        }
+        if self.valid_against_moved_reference > 0 {
+            println!("          {} valid frames against the fault drill's wrong reference are not compared with the truth (its own mistake)", self.valid_against_moved_reference);
         }
         for r in &self.rereferences {
             println!(
@@ -448,6 +464,10 @@ mod tests {
         t.note(&measurement(2, FRAME_KIND_TRACKED, 1, (2.0, 0.0), (1.0, 0.0)));
         // After a re-reference the level moved: counted, not compared.
         t.note(&measurement(3, FRAME_KIND_TRACKED, 2, (0.0, 0.0), (5.0, 0.0)));
+        // Against the drill's wrong reference (taught at +5° on purpose): counted apart, even at epoch 1.
+        let mut moved = measurement(4, FRAME_KIND_TRACKED, 1, (0.0, 0.0), (5.0, 0.0));
+        moved.truth.reference_moved = 1;
+        t.note(&moved);
         let s = Summary::build(SummaryInputs {
             source: "unit test".into(),
             seconds: 1.0,
@@ -465,10 +485,11 @@ mod tests {
         assert_eq!(s.valid_with_truth, 2);
         assert_eq!(s.valid_but_wrong, 1, "the tracked frame off by 1°");
         assert_eq!(s.valid_after_rereference, 1);
+        assert_eq!(s.valid_against_moved_reference, 1);
         assert!((s.max_abs_deg.tilt_x - 1.0).abs() < 1e-9, "{:?}", s.max_abs_deg);
         assert_eq!(s.frame_kinds["keyframe"].measurements, 1);
-        assert_eq!(s.frame_kinds["tracked"].measurements, 2);
-        assert_eq!(s.pipeline_us.count, 3);
+        assert_eq!(s.frame_kinds["tracked"].measurements, 3);
+        assert_eq!(s.pipeline_us.count, 4);
         assert_eq!(s.fps, 3.0);
     }
 }

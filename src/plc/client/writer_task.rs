@@ -38,7 +38,8 @@ const NO_MEASUREMENT: Measurement = Measurement {
     truth: crate::messages::Truth {
         known: 0,
         expect_invalid: 0,
-        _pad: [0; 6],
+        reference_moved: 0,
+        _pad: [0; 5],
         tilt_x_deg: 0.0,
         tilt_y_deg: 0.0,
         yaw_deg: 0.0,

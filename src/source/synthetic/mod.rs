@@ -21,6 +21,7 @@
 
 pub mod effects;
 pub mod floor;
+pub mod hold;
 mod markings;
 pub mod noise;
 pub mod profile;
@@ -42,6 +43,7 @@ use crate::rt::clock::{monotonic_ns, sleep_until_ns};
 use crate::source::{FrameMeta, FrameSource, SourceError};
 
 pub use effects::{render_hard, Content, Exposure, Glare, HardFrame, Optics, RobotArm, Sensor, Workspace};
+pub use hold::TiltHold;
 pub use profile::{tilt, Overlay, Segment, TiltProfile};
 pub use render::{frame_seed, FrameParams, Renderer};
 pub use texture::Texture;
@@ -298,6 +300,8 @@ pub struct SyntheticOptions {
     /// covered (a dark, flat, noisy frame), and the truth says the frame must
     /// be refused (`expect_invalid`). None by default.
     pub occlusions: Vec<(f64, f64)>,
+    /// The platform held at a tilt, and the moved-reference mark (the fault drill's).
+    pub hold: Arc<TiltHold>,
 }
 
 impl Default for SyntheticOptions {
@@ -311,6 +315,7 @@ impl Default for SyntheticOptions {
             late_policy: LatePolicy::SkipStale,
             timeout: Duration::from_secs(2),
             occlusions: Vec::new(),
+            hold: Arc::default(),
         }
     }
 }
@@ -342,6 +347,7 @@ pub struct SyntheticSource {
     fps: f64,
     noise_sigma: f64,
     renderer: Arc<Renderer>,
+    hold: Arc<TiltHold>,
 }
 
 impl SyntheticSource {
@@ -385,6 +391,7 @@ impl SyntheticSource {
         let keep = renderer.clone();
         let (fps, sigma, seed, limit) = (opts.fps, opts.noise_sigma, opts.seed, opts.frame_limit);
         let occlusions = opts.occlusions.clone();
+        let hold = opts.hold.clone();
         let thread = std::thread::Builder::new()
             .name("synth-render".into())
             .spawn(move || {
@@ -392,7 +399,10 @@ impl SyntheticSource {
                 while limit.is_none_or(|l| index < l) && !stop2.load(Ordering::Relaxed) {
                     let Ok(mut pixels) = free_rx.recv() else { break };
                     let t = index as f64 / fps;
-                    let tl = profile.at(t);
+                    let tl = match hold.held() {
+                        Some((x, y)) => crate::geometry::tilt::Tilt { tilt_x_deg: x, tilt_y_deg: y, yaw_deg: 0.0 },
+                        None => profile.at(t),
+                    };
                     let covered = occlusions.iter().any(|&(a, b)| t >= a && t < b);
                     if covered {
                         cover(&mut pixels, frame_seed(seed, index), sigma);
@@ -403,7 +413,8 @@ impl SyntheticSource {
                     let truth = Truth {
                         known: 1,
                         expect_invalid: covered as u8,
-                        _pad: [0; 6],
+                        reference_moved: hold.reference_moved() as u8,
+                        _pad: [0; 5],
                         tilt_x_deg: tl.tilt_x_deg,
                         tilt_y_deg: tl.tilt_y_deg,
                         yaw_deg: tl.yaw_deg,
@@ -432,6 +443,7 @@ impl SyntheticSource {
             fps: opts.fps,
             noise_sigma: opts.noise_sigma,
             renderer: keep,
+            hold: opts.hold,
         })
     }
 
@@ -522,6 +534,10 @@ impl FrameSource for SyntheticSource {
         self.recycle(frame.pixels);
         self.delivered += 1;
         Ok(meta)
+    }
+
+    fn tilt_hold(&self) -> Option<Arc<TiltHold>> {
+        Some(self.hold.clone())
     }
 
     fn describe(&self) -> String {
