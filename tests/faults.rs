@@ -48,6 +48,11 @@ fn every_fault_reaches_the_registers_in_time_and_the_appliance_recovers() {
         if r.fault == FaultKind::RtLost && s.best_effort {
             continue;
         }
+        // The demo has no [classifier] model (tests/cross_check.rs runs wrong_reference with one).
+        if r.fault == FaultKind::WrongReference {
+            assert!(r.skipped.as_ref().is_some_and(|why| why.contains("[classifier] model")), "{r:?}");
+            continue;
+        }
         assert!(r.skipped.is_none() && r.problem.is_none(), "{r:?}");
         if r.fault == FaultKind::StageError {
             assert!(r.run_ended_after_ms.is_some(), "{r:?}");

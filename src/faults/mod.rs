@@ -10,11 +10,13 @@
 //! - `observer`: polls the PLC's registers (Modbus TCP) every few ms.
 //! - `campaign`: the schedule thread, the CPU hog, the PLC restart.
 //! - `report`: each fault held against the registers and the measurements.
+//! - `wrong_reference`: a re-reference taught at +5° on purpose (alarm 32).
 
 pub mod campaign;
 pub mod observer;
 pub mod report;
 pub mod source;
+pub mod wrong_reference;
 
 use crate::messages::StageId;
 use serde::Serialize;
@@ -56,6 +58,11 @@ pub enum FaultKind {
     /// while running, as `chrt -o -p 0 TID` would: status bit 3 while it
     /// lasts, alarm 60 until acknowledged. Needs a stage granted SCHED_FIFO.
     RtLost,
+    /// The platform held at +5° and a re-reference taught there, as an
+    /// operator might by mistake: the measurement reads 0° and stays valid,
+    /// the classifier's cross-check disagrees (alarm 32, bit 9). Needs the
+    /// synthetic cell and `[classifier] model` (campaign's wrong_reference.rs).
+    WrongReference,
     /// A stage's loop (`--fault-stage`) fails with an error: alarm 23, and
     /// the appliance ends the run. The last fault of "all"; not in "recoverable".
     StageError,
@@ -63,7 +70,7 @@ pub enum FaultKind {
 
 impl FaultKind {
     /// What "all" injects, in this order: every fault, stage_error last (it ends the run).
-    pub const ALL: [FaultKind; 13] = [
+    pub const ALL: [FaultKind; 14] = [
         FaultKind::CameraStall,
         FaultKind::CameraVanish,
         FaultKind::CorruptFrames,
@@ -76,13 +83,14 @@ impl FaultKind {
         FaultKind::PlcAway,
         FaultKind::RereferenceBlind,
         FaultKind::RtLost,
+        FaultKind::WrongReference,
         FaultKind::StageError,
     ];
 
     /// What "recoverable" injects (a soak goes round it for hours): every
     /// fault the appliance recovers from, which is `ALL` but its last,
     /// stage_error.
-    pub const RECOVERABLE: [FaultKind; 12] = {
+    pub const RECOVERABLE: [FaultKind; 13] = {
         assert!(matches!(Self::ALL[Self::ALL.len() - 1], FaultKind::StageError), "stage_error must come last in ALL");
         match Self::ALL.first_chunk() {
             Some(drill) => *drill,
@@ -104,6 +112,7 @@ impl FaultKind {
             FaultKind::PlcAway => "plc_away",
             FaultKind::RereferenceBlind => "rereference_blind",
             FaultKind::RtLost => "rt_lost",
+            FaultKind::WrongReference => "wrong_reference",
             FaultKind::StageError => "stage_error",
         }
     }
@@ -125,6 +134,7 @@ impl FaultKind {
             FaultKind::StageError => Some(AlarmCode::StageFailed),
             FaultKind::RereferenceBlind => Some(AlarmCode::ReReferenceFailed),
             FaultKind::RtLost => Some(AlarmCode::RealtimeUnavailable),
+            FaultKind::WrongReference => Some(AlarmCode::ClassifierDisagrees),
             _ => None,
         }
     }
@@ -138,11 +148,13 @@ impl FaultKind {
         !matches!(self, FaultKind::CpuHog | FaultKind::PlcAway | FaultKind::SlowStage)
     }
 
-    /// Does the fault spoil what is measured, so that no block may be valid
-    /// while it shows? A stage without real-time still measures correctly:
-    /// late perhaps (alarms 21, 22 would say so), not wrong.
-    pub fn spoils_measurements(self) -> bool {
-        !matches!(self, FaultKind::RtLost)
+    /// Is the measurement meant to stay valid while the fault is shown, so
+    /// that "no valid block while shown" does not apply? A stage without
+    /// real-time still measures correctly: late perhaps (alarms 21, 22 would
+    /// say so), not wrong. A wrong reference is the mistake only the
+    /// cross-check sees: the geometric method measures validly against it.
+    pub fn measurement_stays_valid(self) -> bool {
+        matches!(self, FaultKind::RtLost | FaultKind::WrongReference)
     }
 
     /// Handled by the camera wrapper.
@@ -261,9 +273,9 @@ pub struct FaultArgs {
     /// this order, stage_error last), "recoverable" (all but stage_error), or
     /// some of camera_stall, camera_vanish, corrupt_frames, black_frames,
     /// saturated_frames, stale_frames, stage_stall, slow_stage, cpu_hog,
-    /// plc_away, rereference_blind, rt_lost, stage_error (comma-separated).
-    /// stage_error ends the run (alarm 23); the exit status is the drill's
-    /// verdict, 0 when every fault met its targets.
+    /// plc_away, rereference_blind, rt_lost, wrong_reference, stage_error
+    /// (comma-separated). stage_error ends the run (alarm 23); the exit
+    /// status is the drill's verdict, 0 when every fault met its targets.
     #[arg(long, value_name = "FAULTS")]
     pub inject_faults: Option<String>,
     /// The stage stage_stall stops, rt_lost lowers and stage_error fails:
