@@ -26,15 +26,14 @@ fn five_kills_and_a_clean_stop_leave_whole_files_and_no_shared_memory() {
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap_or_default())
         .unwrap_or_else(|e| panic!("no figures ({e}):\n{text}"));
-    // Known and open (docs/reliability.md): a run killed while iceoryx2 is
-    // creating a service leaves that service's unfinished static config in
-    // the iceoryx2 root, which later starts do not free. The drill counts
-    // it as a failure; here it may be the only one, and it must stay small.
+    // A run killed while iceoryx2 made a node may leave one segment that the
+    // drill counts before the next start frees it; nothing else may fail.
+    // A service whose creation a kill cut is removed at the next start
+    // (rt::cut_services), so every run finds the root holding one run's files.
     let failures: Vec<&str> = r["failures"].as_array().unwrap().iter().map(|f| f.as_str().unwrap()).collect();
     let half_made_node = |f: &&str| {
         f.contains("1 shared-memory files of earlier runs")
             || f.contains("1 shared-memory files left after the clean stop")
-            || f.contains("files in the iceoryx2 root")
     };
     assert!(failures.iter().all(half_made_node), "{text}");
     assert!(out.status.success() || !failures.is_empty(), "{text}");
@@ -46,7 +45,10 @@ fn five_kills_and_a_clean_stop_leave_whole_files_and_no_shared_memory() {
         .filter(|&n| n > 0)
         .collect();
     let one_run = *ipc.iter().min().unwrap();
-    assert!(ipc.iter().all(|&n| n <= one_run + 5), "more than one run's cut-short files left: {ipc:?}\n{text}");
+    assert!(
+        ipc.iter().all(|&n| n == one_run),
+        "a run found more than one run's files in the iceoryx2 root: {ipc:?}\n{text}"
+    );
     let cycles = r["cycles"].as_array().unwrap();
     let phases: Vec<&str> = cycles.iter().map(|c| c["phase"].as_str().unwrap()).collect();
     assert_eq!(phases, ["start", "steady", "re_reference", "shutdown", "start", "clean_stop"], "{text}");

@@ -17,6 +17,9 @@
 //! node is dead (its monitor says so), so nothing will finish the file: it is
 //! marked finished here, and iceoryx2's own cleanup then frees whatever the
 //! tag names, the tag and the node.
+//!
+//! A run killed while iceoryx2 was creating a service leaves that service's
+//! static config unfinished: [`super::cut_services`] removes those first.
 
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
@@ -50,6 +53,7 @@ pub fn install_as_global(config: &Config, root: &str) -> bool {
 
 /// Free every dead node under `config`'s root; logs the ones that could not be.
 pub fn free_dead_nodes(config: &Config) {
+    super::cut_services::remove_cut_services(config);
     let (mut freed, mut failed) = (0usize, Vec::new());
     let node_dir = std::path::PathBuf::from(config.global.node_dir().to_string());
     let listed = Node::<ipc::Service>::list(config, |state| {
@@ -86,12 +90,12 @@ pub fn free_dead_nodes(config: &Config) {
 }
 
 /// A node's folder in the root is its id in decimal; iceoryx2 shows the id in hex.
-fn node_folder(hex_id: &str) -> String {
+pub(super) fn node_folder(hex_id: &str) -> String {
     u128::from_str_radix(hex_id, 16).map_or_else(|_| hex_id.to_string(), |v| v.to_string())
 }
 
 /// Mode of a file iceoryx2 is still writing (owner read-write); a finished one is owner read-only.
-const UNFINISHED_MODE: u32 = 0o600;
+pub(super) const UNFINISHED_MODE: u32 = 0o600;
 const FINISHED_MODE: u32 = 0o400;
 
 /// Mark the unfinished files in a dead node's folder finished (see the module's doc).
