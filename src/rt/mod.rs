@@ -2,6 +2,7 @@
 //! an error chain on one line.
 pub mod channel;
 pub mod clock;
+pub mod cut_nodes;
 pub mod cut_services;
 pub mod error_chain;
 pub mod files;

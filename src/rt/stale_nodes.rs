@@ -20,6 +20,8 @@
 //!
 //! A run killed while iceoryx2 was creating a service leaves that service's
 //! static config unfinished: [`super::cut_services`] removes those first.
+//! One killed before its node's monitor token existed leaves a node folder
+//! iceoryx2 never lists: [`super::cut_nodes`] removes those.
 
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
@@ -54,6 +56,7 @@ pub fn install_as_global(config: &Config, root: &str) -> bool {
 /// Free every dead node under `config`'s root; logs the ones that could not be.
 pub fn free_dead_nodes(config: &Config) {
     super::cut_services::remove_cut_services(config);
+    super::cut_nodes::remove_cut_nodes(config);
     let (mut freed, mut failed) = (0usize, Vec::new());
     let node_dir = std::path::PathBuf::from(config.global.node_dir().to_string());
     let listed = Node::<ipc::Service>::list(config, |state| {
