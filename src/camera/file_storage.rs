@@ -9,7 +9,7 @@
 
 use std::path::Path;
 
-use opencv::core::{self, FileNode, FileStorage, FileStorage_Mode, Mat, Vector};
+use opencv::core::{self, DataType, FileNode, FileStorage, FileStorage_Mode, Mat, Vector};
 use opencv::prelude::*;
 
 use super::files::FileError;
@@ -328,14 +328,14 @@ impl FileStorageWriter {
     }
     /// An `!!opencv-matrix` of doubles (`dt: d`), row-major `data`.
     pub fn matrix(&mut self, key: &str, rows: usize, cols: usize, data: &[f64]) -> Result<(), FileError> {
-        assert_eq!(rows * cols, data.len(), "{key}: {rows} x {cols} matrix from {} numbers", data.len());
-        let r = Mat::from_slice(data)
-            .and_then(|m| m.reshape(1, rows as i32)?.try_clone())
-            .and_then(|m| self.fs.write_mat(key, &m));
-        self.cv(key, r)
+        self.typed_matrix(key, rows, cols, data)
     }
     /// An `!!opencv-matrix` of whole numbers (`dt: i`), row-major `data`.
     pub fn int_matrix(&mut self, key: &str, rows: usize, cols: usize, data: &[i32]) -> Result<(), FileError> {
+        self.typed_matrix(key, rows, cols, data)
+    }
+    /// An `!!opencv-matrix` whose `dt` is OpenCV's name of `T`, row-major `data`.
+    fn typed_matrix<T: DataType>(&mut self, key: &str, rows: usize, cols: usize, data: &[T]) -> Result<(), FileError> {
         assert_eq!(rows * cols, data.len(), "{key}: {rows} x {cols} matrix from {} numbers", data.len());
         let r = Mat::from_slice(data)
             .and_then(|m| m.reshape(1, rows as i32)?.try_clone())
