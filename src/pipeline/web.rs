@@ -14,6 +14,7 @@ use crate::supervisor::control::{self, ControlRequest};
 use crate::web::actions::{Action, ActionRunner};
 use crate::web::render::Scene;
 use crate::web::ApplianceView;
+use nalgebra::Point2;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -48,9 +49,10 @@ fn platform_extent(reference: &ReferenceKeyframe) -> [f64; 4] {
 fn platform_box_px(reference: &ReferenceKeyframe, cam: &CameraModel) -> Option<[f64; 4]> {
     let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     for p in &reference.pixels {
-        let (xd, yd) = cam.distort_normalized((p[0] as f64 - cam.cx) / cam.fx, (p[1] as f64 - cam.cy) / cam.fy);
-        let (u, v) = (cam.fx * xd + cam.cx, cam.fy * yd + cam.cy);
-        b = [b[0].min(u), b[1].min(v), b[2].max(u), b[3].max(v)];
+        let ray = cam.intrinsics().normalize(&Point2::new(p[0] as f64, p[1] as f64)).to_homogeneous();
+        // a unit-depth ray is always in front of the camera
+        let Some(px) = cam.project_distorted(&ray) else { continue };
+        b = [b[0].min(px.x), b[1].min(px.y), b[2].max(px.x), b[3].max(px.y)];
     }
     b[0].is_finite().then_some(b)
 }
@@ -98,4 +100,42 @@ pub(super) fn rt_cores(threads: &ThreadsConfig) -> Vec<usize> {
     cores.sort_unstable();
     cores.dedup();
     cores
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reference::PlanePose;
+
+    /// The box is the one the hand-written formula (normalise, distort, back
+    /// to pixels) gave before `platform_box_px` called the camera model.
+    #[test]
+    fn platform_box_is_the_distorted_box_of_the_reference_pixels() {
+        let mut cam = CameraModel::study();
+        cam.dist = [-0.25, 3.84, 1.5e-3, -2.0e-3, 0.4];
+        let pixels = vec![[12.5, 20.0], [690.0, 33.25], [352.18, 197.85], [40.0, 380.0], [701.0, 390.5]];
+        let n = pixels.len();
+        let reference = ReferenceKeyframe {
+            plane: PlanePose::from_rvec_tvec([2.7, 0.0, 0.0], [0.0, 0.0, 0.9], [0.0; 3], None),
+            intrinsics: cam.intrinsics(),
+            width: cam.width,
+            height: cam.height,
+            pixels: pixels.clone(),
+            points: vec![[0.0; 3]; n],
+            descriptors: vec![[0; 32]; n],
+            image: Vec::new(),
+            sensor_image: Vec::new(),
+            texture: None,
+        };
+        let mut expected = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+        for p in &pixels {
+            let (x, y) = ((p[0] as f64 - cam.cx) / cam.fx, (p[1] as f64 - cam.cy) / cam.fy);
+            let (xd, yd) = cam.distort_normalized(x, y);
+            let (u, v) = (cam.fx * xd + cam.cx, cam.fy * yd + cam.cy);
+            expected = [expected[0].min(u), expected[1].min(v), expected[2].max(u), expected[3].max(v)];
+        }
+        assert_eq!(platform_box_px(&reference, &cam), Some(expected));
+        let empty = ReferenceKeyframe { pixels: Vec::new(), ..reference };
+        assert_eq!(platform_box_px(&empty, &cam), None);
+    }
 }
