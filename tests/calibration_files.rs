@@ -16,8 +16,8 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
-use tiltcam::camera::corner_map::CornerMap;
-use tiltcam::camera::files::read_camera_yaml;
+use tiltcam::camera::corner_map::CalibrationSource;
+use tiltcam::camera::files::{read_calibration, read_camera_yaml};
 use tiltcam::camera::CameraModel;
 use tiltcam::dataset::{read_reference_yaml, Dataset};
 
@@ -175,7 +175,9 @@ fn cv2_file_storage_reads_what_calibrate_writes() {
     // The corners' coverage: a grid of whole counts cv2 reads as a matrix, the
     // same as tiltcam reads, holding every corner of the 14 views (9 x 6 each).
     let grid: Vec<Vec<u32>> = serde_json::from_value(v["corner_coverage"].clone()).unwrap();
-    let map = CornerMap::read_file(yaml).unwrap().expect("calibrate records the corners' coverage");
+    let CalibrationSource::Recorded(map) = read_calibration(yaml).unwrap().coverage else {
+        panic!("calibrate records the corners' coverage")
+    };
     assert_eq!((grid.len(), grid[0].len()), (map.rows, map.cols));
     assert_eq!(grid.concat(), map.counts, "cv2 reads other counts than tiltcam");
     assert_eq!(map.counts.iter().sum::<u32>(), 14 * 9 * 6);

@@ -81,7 +81,8 @@ fn counts() -> [u64; STAGE_COUNT] {
 #[test]
 fn stage_loops_allocate_only_iceoryx2s_one_block_per_loaned_sample() {
     let cfg = AppConfig::parse(tiltcam::app::DEMO_CONFIG, Path::new("demo.toml")).unwrap();
-    let (cam, source, reference) = tiltcam::app::source::build_source(&cfg).unwrap();
+    let (calibration, source, reference) = tiltcam::app::source::build_source(&cfg).unwrap();
+    let cam = calibration.model;
     let spec = tiltcam::pipeline::PipelineSpec {
         instance: format!("test-stage-alloc-{}", std::process::id()),
         camera: cam,

@@ -3,7 +3,7 @@
 //! it), the live rows while it runs, and Ctrl-C.
 
 use super::config::{AppConfig, PlcMode};
-use crate::camera::CameraModel;
+use crate::camera::files::Calibration;
 use crate::messages::Measurement;
 use crate::pipeline::cross_check::CrossCheckSpec;
 use crate::pipeline::{Appliance, ApplianceReport, ApplianceSpec, PipelineSpec, PlcLink};
@@ -94,12 +94,12 @@ fn server_config(cfg: &AppConfig, opts: &RunOptions) -> Option<PlcServerConfig> 
     }
 }
 
-/// The appliance as `cfg` and `opts` say, for a source that `camera` describes.
-pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, camera: CameraModel) -> ApplianceSpec {
+/// The appliance as `cfg` and `opts` say, for a source that `calibration` describes.
+pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, calibration: Calibration) -> ApplianceSpec {
     ApplianceSpec {
         pipeline: PipelineSpec {
             instance: opts.instance.clone().unwrap_or_else(|| format!("p{}", std::process::id())),
-            camera,
+            camera: calibration.model,
             vision: cfg.vision(),
             threads: cfg.threads.clone(),
             rt_policy: cfg.rt.policy,
@@ -118,7 +118,7 @@ pub fn appliance_spec(cfg: &AppConfig, opts: &RunOptions, camera: CameraModel) -
         web: Some(crate::web::WebConfig {
             listen: opts.web.or(cfg.web.listen),
             token_file: opts.web_token.clone().or_else(|| cfg.web.token_file.as_ref().map(|f| cfg.resolve(f))),
-            camera_file: cfg.camera.file.as_ref().map(|f| cfg.resolve(f)),
+            calibration: calibration.coverage,
             ..cfg.web.clone()
         }),
         cross_check: None,
@@ -143,8 +143,9 @@ fn cross_check_spec(cfg: &AppConfig) -> Result<Option<CrossCheckSpec>> {
 /// Run the appliance until `seconds` pass, the source ends, or Ctrl-C.
 pub fn run_appliance(cfg: &AppConfig, opts: &RunOptions) -> Result<ApplianceReport> {
     install_signal_handlers();
-    let (cam, source, mut reference) = super::source::build_source(cfg)?;
-    let mut spec = appliance_spec(cfg, opts, cam);
+    let (calibration, source, mut reference) = super::source::build_source(cfg)?;
+    let cam = calibration.model;
+    let mut spec = appliance_spec(cfg, opts, calibration);
     // The page's texture check on the synthetic cell (a taught reference carries its own).
     let web_listens = spec.web.as_ref().is_some_and(|w| w.listen.is_some());
     if web_listens && reference.texture.is_none() && matches!(cfg.source.kind, super::config::SourceKind::Synthetic) {

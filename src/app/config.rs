@@ -2,6 +2,8 @@
 //! optional except where said; unknown keys are errors, so a typo never
 //! silently falls back to a default. Errors name the file, the line and the key.
 
+use crate::camera::corner_map::CalibrationSource;
+use crate::camera::files::{read_calibration, Calibration};
 use crate::camera::CameraModel;
 use crate::measure::chain::VisionConfig;
 use crate::messages::STAGE_COUNT;
@@ -243,11 +245,17 @@ impl AppConfig {
     }
 
     pub fn camera_model(&self) -> Result<CameraModel> {
+        Ok(self.calibration()?.model)
+    }
+
+    /// The camera model and what its calibration recorded of the corners'
+    /// coverage (the web page's map), from one read of `camera.file`.
+    pub fn calibration(&self) -> Result<Calibration> {
         if let Some(f) = &self.camera.file {
-            return Ok(crate::camera::files::read_camera_yaml(&self.resolve(f))?);
+            return Ok(read_calibration(&self.resolve(f))?);
         }
         match self.camera.model.as_deref() {
-            None | Some("study") => Ok(CameraModel::study()),
+            None | Some("study") => Ok(Calibration { model: CameraModel::study(), coverage: CalibrationSource::BuiltIn }),
             Some(other) => bail!("camera.model = {other:?}: the only built-in model is \"study\"; for your camera use camera.file = \"camera.yaml\""),
         }
     }

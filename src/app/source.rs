@@ -3,6 +3,8 @@
 //! reference made at commissioning (`[reference] file`).
 
 use super::config::{AppConfig, SourceKind};
+use crate::camera::corner_map::CalibrationSource;
+use crate::camera::files::Calibration;
 use crate::camera::CameraModel;
 use crate::measure::reference::synthetic_reference;
 use crate::reference::file::read_keyframe;
@@ -16,12 +18,14 @@ use anyhow::{anyhow, bail, Result};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// The source and the reference keyframe it is measured against.
-pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource>, ReferenceKeyframe)> {
+/// The source, the camera model and calibration it is seen with, and the
+/// reference keyframe it is measured against.
+pub fn build_source(cfg: &AppConfig) -> Result<(Calibration, Box<dyn FrameSource>, ReferenceKeyframe)> {
     let vision = cfg.vision();
     match cfg.source.kind {
         SourceKind::Synthetic => {
-            let cam = cfg.camera_model()?;
+            let calibration = cfg.calibration()?;
+            let cam = calibration.model;
             let scene = SceneConfig::default();
             let renderer = Arc::new(Renderer::new(&cam, &scene));
             // The commissioned reference when one is given, else the cell's level image.
@@ -37,14 +41,18 @@ pub fn build_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource
             };
             let src = SyntheticSource::with_renderer(renderer, profile_named(&cfg.source.profile)?, opts)
                 .map_err(|e| anyhow!("{e}"))?;
-            Ok((cam, Box::new(src), reference))
+            Ok((calibration, Box::new(src), reference))
         }
         SourceKind::Replay => {
             let dir = cfg.resolve(cfg.source.dir.as_ref().expect("checked at load"));
             // A recording measured against the commissioned reference, when one is given.
-            super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb, |cam| {
-                commissioned_reference(cfg, cam)
-            })
+            let (model, src, reference) =
+                super::replay::open(&dir, cfg.source.fps, cfg.source.looping, &vision.orb, |cam| {
+                    commissioned_reference(cfg, cam)
+                })?;
+            // The dataset brings its camera model; the coverage is `camera.file`'s, if one is given.
+            let coverage = CalibrationSource::of(cfg.camera.file.as_ref().map(|f| cfg.resolve(f)).as_deref());
+            Ok((Calibration { model, coverage }, src, reference))
         }
         SourceKind::V4l2 => v4l2_source(cfg),
     }
@@ -70,15 +78,16 @@ fn profile_named(name: &str) -> Result<TiltProfile> {
 
 /// The V4L2 source of `tiltcam run`, with the reference keyframe of
 /// `[reference] file`, checked against the camera calibration.
-pub fn v4l2_source(cfg: &AppConfig) -> Result<(CameraModel, Box<dyn FrameSource>, ReferenceKeyframe)> {
-    let cam = cfg.camera_model()?;
+pub fn v4l2_source(cfg: &AppConfig) -> Result<(Calibration, Box<dyn FrameSource>, ReferenceKeyframe)> {
+    let calibration = cfg.calibration()?;
+    let cam = calibration.model;
     let kf = commissioned_reference(cfg, &cam)?.ok_or_else(|| {
         anyhow!("source.kind = \"v4l2\" needs the level reference made at commissioning: add [reference] file = \"…/reference.tkf\" (written by `tiltcam reference`)")
     })?;
     let device = cfg.source.device.clone().unwrap_or_else(|| PathBuf::from("/dev/video0"));
     let fps = cfg.source.fps.round().max(1.0) as u32;
     let src = V4l2Source::open(&V4l2Config::new(&device, cam.width, cam.height, fps)).map_err(|e| anyhow!("{e}"))?;
-    Ok((cam, Box::new(src), kf))
+    Ok((calibration, Box::new(src), kf))
 }
 
 /// `[reference] file`'s keyframe for `cam`, if the config names one.

@@ -99,12 +99,46 @@ impl CornerMap {
 
     /// Read it from the calibration file at `path` (None: none recorded, or a
     /// ROS camera_info file, which has no place for it).
-    pub fn read_file(path: &Path) -> Result<Option<Self>, FileError> {
+    fn read_file(path: &Path) -> Result<Option<Self>, FileError> {
         let text = std::fs::read_to_string(path).map_err(|e| FileError::io(path, &e))?;
         if !text.trim_start_matches('\u{feff}').starts_with("%YAML") {
             return Ok(None);
         }
         Self::read(&FileStorageReader::from_text(&text, &path.display().to_string())?)
+    }
+}
+
+/// Where a camera model came from, and what it recorded of its calibration's corners.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum CalibrationSource {
+    /// A calibration file with its corners' coverage.
+    Recorded(CornerMap),
+    /// A calibration file without one (written before `tiltcam calibrate` kept it, or by another tool).
+    NotRecorded,
+    /// No calibration file: the built-in camera model (the demo's synthetic
+    /// camera renders its frames with exactly this model; no chessboard was ever seen).
+    #[default]
+    BuiltIn,
+    /// The coverage could not be read (the error); the camera model may still be good.
+    Unreadable(String),
+}
+
+impl CalibrationSource {
+    /// What reading a calibration file's map gave.
+    pub fn of_read(read: Result<Option<CornerMap>, FileError>) -> Self {
+        match read {
+            Ok(Some(m)) => CalibrationSource::Recorded(m),
+            Ok(None) => CalibrationSource::NotRecorded,
+            Err(e) => CalibrationSource::Unreadable(e.to_string()),
+        }
+    }
+
+    /// What `file` (None: the built-in model) records, read for the map
+    /// alone: for a camera model that did not come from it (a replayed
+    /// dataset brings its own).
+    pub fn of(file: Option<&Path>) -> Self {
+        let Some(f) = file else { return CalibrationSource::BuiltIn };
+        Self::of_read(CornerMap::read_file(f))
     }
 }
 

@@ -7,6 +7,7 @@
 use std::fmt;
 use std::path::Path;
 
+use super::corner_map::{CalibrationSource, CornerMap};
 use super::file_storage::{write_text, Field, FileStorageReader, FileStorageWriter, Matrix};
 use super::model::CameraModel;
 use super::ros_camera_info;
@@ -72,6 +73,29 @@ pub fn read_camera_yaml(path: &Path) -> Result<CameraModel, FileError> {
     parse_camera_yaml(&text, &path.display().to_string())
 }
 
+/// A camera model and what its calibration file recorded of the corners' coverage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Calibration {
+    pub model: CameraModel,
+    pub coverage: CalibrationSource,
+}
+
+/// Read a calibration file once: its camera model (as [`read_camera_yaml`])
+/// and its `corner_coverage`. A bad coverage does not refuse the model: the
+/// coverage names what is wrong with it.
+pub fn read_calibration(path: &Path) -> Result<Calibration, FileError> {
+    let text = std::fs::read_to_string(path).map_err(|e| FileError::io(path, &e))?;
+    let file = path.display().to_string();
+    if !is_file_storage(&text) {
+        // camera_info has no place for the coverage
+        let model = camera_model(ros_camera_info::parse(&text, &file)?, &file)?;
+        return Ok(Calibration { model, coverage: CalibrationSource::NotRecorded });
+    }
+    let r = FileStorageReader::from_text(&text, &file)?;
+    let model = camera_model(file_storage_fields(&r)?, &file)?;
+    Ok(Calibration { model, coverage: CalibrationSource::of_read(CornerMap::read(&r)) })
+}
+
 /// Is `text` OpenCV FileStorage YAML? It starts with a `%YAML` directive,
 /// which camera_info files do not have.
 fn is_file_storage(text: &str) -> bool {
@@ -80,13 +104,15 @@ fn is_file_storage(text: &str) -> bool {
 
 /// Parse the text of a calibration file; `file` names it in errors.
 pub fn parse_camera_yaml(text: &str, file: &str) -> Result<CameraModel, FileError> {
-    let fields =
-        if is_file_storage(text) { file_storage_fields(text, file)? } else { ros_camera_info::parse(text, file)? };
+    let fields = if is_file_storage(text) {
+        file_storage_fields(&FileStorageReader::from_text(text, file)?)?
+    } else {
+        ros_camera_info::parse(text, file)?
+    };
     camera_model(fields, file)
 }
 
-fn file_storage_fields(text: &str, file: &str) -> Result<CalibrationFields, FileError> {
-    let r = FileStorageReader::from_text(text, file)?;
+fn file_storage_fields(r: &FileStorageReader) -> Result<CalibrationFields, FileError> {
     let mut distortion = None;
     for key in DISTORTION_KEYS {
         if let Some(m) = r.matrix(key)? {

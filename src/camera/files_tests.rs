@@ -247,3 +247,41 @@ fn malformed_camera_info_names_file_line_and_field() {
     assert!(err(&format!("{ROS}image_width: 5\n"))
         .starts_with("left.yaml:21: image_width: duplicate mapping key: image_width"));
 }
+
+/// One read gives the model `read_camera_yaml` gives and the coverage
+/// `CalibrationSource::of` gives (a bad coverage leaves the model good).
+#[test]
+fn read_calibration_gives_the_model_and_its_coverage_at_once() {
+    let dir = std::env::temp_dir().join(format!("tiltcam-calibration-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cam = CameraModel::study();
+    let map = CornerMap::of(cam.width, cam.height, [&[[10.0, 10.0], [700.0, 390.0]][..]]);
+    let mut w = FileStorageWriter::new("camera.yaml").unwrap();
+    write_camera_fields(&mut w, &cam).unwrap();
+    map.write(&mut w).unwrap();
+    let with_map = w.finish().unwrap();
+    let bad_map = with_map
+        .replace("corner_coverage: !!opencv-matrix\n   rows: 12", "corner_coverage: !!opencv-matrix\n   rows: 6");
+    // None: the coverage is unreadable, and says so naming its key
+    let cases = [
+        ("with.yaml", with_map, Some(CalibrationSource::Recorded(map))),
+        ("without.yaml", camera_yaml_string(&cam).unwrap(), Some(CalibrationSource::NotRecorded)),
+        ("ros.yaml", ros_camera_info_string(&cam, "cam").unwrap(), Some(CalibrationSource::NotRecorded)),
+        ("bad.yaml", bad_map, None),
+    ];
+    for (name, text, expected) in cases {
+        let p = dir.join(name);
+        std::fs::write(&p, &text).unwrap();
+        let c = read_calibration(&p).unwrap();
+        assert_eq!((c.model, &c.coverage), (read_camera_yaml(&p).unwrap(), &CalibrationSource::of(Some(&p))), "{name}");
+        match expected {
+            Some(coverage) => assert_eq!(c.coverage, coverage, "{name}"),
+            None => assert!(
+                matches!(&c.coverage, CalibrationSource::Unreadable(e) if e.contains("corner_coverage: rows x cols")),
+                "{:?}",
+                c.coverage
+            ),
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,5 +1,6 @@
 //! `[web]` of rt-config (`--web ADDR` on `run` and `demo` sets `listen`).
 
+use crate::camera::corner_map::CalibrationSource;
 use serde::Deserialize;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -19,14 +20,20 @@ pub struct WebConfig {
     /// Read the register block back from the PLC once a second (over a
     /// second Modbus connection) to show what it holds.
     pub read_back_plc: bool,
-    /// The calibration file the camera model was read from (`camera.file`;
-    /// None: the built-in model), for the coverage map. Not a key of `[web]`.
+    /// What the camera model's calibration recorded of its corners (read
+    /// with the model), for the coverage map. Not a key of `[web]`.
     #[serde(skip)]
-    pub camera_file: Option<PathBuf>,
+    pub calibration: CalibrationSource,
 }
 
 impl Default for WebConfig {
     fn default() -> Self {
-        WebConfig { listen: None, tolerance_deg: 0.5, token_file: None, read_back_plc: true, camera_file: None }
+        WebConfig {
+            listen: None,
+            tolerance_deg: 0.5,
+            token_file: None,
+            read_back_plc: true,
+            calibration: CalibrationSource::BuiltIn,
+        }
     }
 }

@@ -2,38 +2,12 @@
 //! sensor the calibration's chessboard corners were (camera.yaml's
 //! `corner_coverage`), against where the platform's box lies, and the
 //! share of the box's cells the calibration reached. The lens model is
-//! fitted where the corners were and extrapolated elsewhere. Read once when
-//! the server starts and served as JSON at `/api/coverage`.
+//! fitted where the corners were and extrapolated elsewhere. Read with the
+//! camera model (`camera::files::read_calibration`), answered once when the
+//! server starts and served as JSON at `/api/coverage`.
 
-use crate::camera::corner_map::CornerMap;
+use crate::camera::corner_map::{CalibrationSource, CornerMap};
 use serde::Serialize;
-use std::path::Path;
-
-/// Where the camera model came from, and what it recorded of its calibration.
-#[derive(Debug, Clone)]
-pub enum CalibrationSource {
-    /// A calibration file with its corners' coverage.
-    Recorded(CornerMap),
-    /// A calibration file without one (written before `tiltcam calibrate` kept it, or by another tool).
-    NotRecorded,
-    /// No calibration file: the built-in camera model (the demo's synthetic
-    /// camera renders its frames with exactly this model; no chessboard was ever seen).
-    BuiltIn,
-    /// The file could not be read again (the error).
-    Unreadable(String),
-}
-
-impl CalibrationSource {
-    /// What `file` (the config's `camera.file`; None: the built-in model) records.
-    pub fn of(file: Option<&Path>) -> Self {
-        let Some(f) = file else { return CalibrationSource::BuiltIn };
-        match CornerMap::read_file(f) {
-            Ok(Some(m)) => CalibrationSource::Recorded(m),
-            Ok(None) => CalibrationSource::NotRecorded,
-            Err(e) => CalibrationSource::Unreadable(e.to_string()),
-        }
-    }
-}
 
 /// `/api/coverage`.
 #[derive(Debug, Clone, Serialize)]
@@ -59,6 +33,7 @@ pub fn answer(source: &CalibrationSource, platform_box: Option<[f64; 4]>) -> Cov
             .into(),
         CalibrationSource::Unreadable(e) => format!("the calibration file cannot be read again: {e}"),
         CalibrationSource::Recorded(m) => {
+            a.map = Some(m.clone());
             let reached = m.counts.iter().filter(|&&n| n > 0).count();
             let whole = format!("{reached} of {} cells of the image", m.counts.len());
             match platform_box {
@@ -81,9 +56,6 @@ pub fn answer(source: &CalibrationSource, platform_box: Option<[f64; 4]>) -> Cov
             }
         }
     };
-    if let CalibrationSource::Recorded(m) = source {
-        a.map = Some(m.clone());
-    }
     a
 }
 

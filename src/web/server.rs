@@ -69,8 +69,7 @@ impl WebServer {
         let addr = listener.local_addr().map_err(socket("the listening socket's address"))?;
         let (stop_tx, stopping) = watch::channel(false);
         let read_back_at = view.plc_registers.filter(|_| cfg.read_back_plc);
-        let source = super::coverage::CalibrationSource::of(cfg.camera_file.as_deref());
-        let coverage = serde_json::to_string(&super::coverage::answer(&source, view.platform_box_px))
+        let coverage = serde_json::to_string(&super::coverage::answer(&cfg.calibration, view.platform_box_px))
             .unwrap_or_else(|e| format!("{{\"verdict\": \"the coverage map: {e}\"}}"));
         let state = Arc::new(WebState {
             coverage,

@@ -77,7 +77,8 @@ pub fn prepare_cell(unit: &UnitMirror) -> Result<Cell> {
 fn commission(cfg: &AppConfig, path: &Path) -> Result<()> {
     let mut uncommissioned = cfg.clone();
     uncommissioned.reference.file = None;
-    let (camera, _, keyframe) = crate::app::source::build_source(&uncommissioned)?;
+    let (calibration, _, keyframe) = crate::app::source::build_source(&uncommissioned)?;
+    let camera = calibration.model;
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).with_context(|| format!("{}: cannot create", d.display()))?;
     }
