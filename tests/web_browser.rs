@@ -147,6 +147,10 @@ fn the_page_shows_the_demo_and_guards_its_actions() {
         assert!(legend[reason].is_u64(), "{reason} in the legend: {legend}");
     }
     assert!(legend["kept"].as_u64().unwrap() > 0, "points kept: {legend}");
+    // in the colours the overlay draws them in, as the server gives them
+    for r in tiltcam::web::render::reason_colours() {
+        assert_eq!(steps["points"]["colours"][r.name], r.colour.as_str(), "{}'s colour", r.name);
+    }
 
     // The coverage map is drawn: cells with the calibration's corners (green) and without.
     let coverage = &steps["coverage"];

@@ -37,7 +37,8 @@ pub struct Aids {
     pub points: [u32; 6],
 }
 
-/// Each `PointReason`'s colour (r, g, b), in `PointReason::ALL`'s order (app.js has the same).
+/// Each `PointReason`'s colour (r, g, b), in `PointReason::ALL`'s order (the
+/// page's legend takes them from `/api/point_reasons`).
 pub const REASON_RGB: [(f64, f64, f64); 6] = [
     (40.0, 220.0, 80.0),   // kept
     (240.0, 50.0, 50.0),   // fit outlier
@@ -46,6 +47,23 @@ pub const REASON_RGB: [(f64, f64, f64); 6] = [
     (255.0, 150.0, 40.0),  // patch differs
     (200.0, 200.0, 200.0), // left the image
 ];
+
+/// A `PointReason` as the page's legend lists it: its name and the colour the overlay draws it in.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ReasonColour {
+    pub name: &'static str,
+    /// CSS: `rgb(r, g, b)`.
+    pub colour: String,
+}
+
+/// Every `PointReason` in `PointReason::ALL`'s order (that of `Aids::points`), for `/api/point_reasons`.
+pub fn reason_colours() -> Vec<ReasonColour> {
+    let colour = |r: PointReason| {
+        let (red, green, blue) = REASON_RGB[r as usize];
+        format!("rgb({red}, {green}, {blue})")
+    };
+    PointReason::ALL.iter().map(|&r| ReasonColour { name: r.name(), colour: colour(r) }).collect()
+}
 
 /// One rendered frame.
 pub struct Rendered {
@@ -237,6 +255,14 @@ mod tests {
         assert!(a.focus > 0.0);
         let flat = aids(&img, [0, 0, 3, 6]);
         assert_eq!(flat.focus, 0.0, "no edge inside x 0..3: {flat:?}");
+    }
+
+    #[test]
+    fn the_legend_lists_every_reason_in_its_overlay_colour() {
+        let legend = reason_colours();
+        let names: Vec<&str> = legend.iter().map(|r| r.name).collect();
+        assert_eq!(names, ["kept", "fit outlier", "lost by LK", "forward-backward", "patch differs", "left the image"]);
+        assert_eq!((legend[0].colour.as_str(), legend[5].colour.as_str()), ("rgb(40, 220, 80)", "rgb(200, 200, 200)"));
     }
 
     #[test]

@@ -35,6 +35,7 @@ pub(super) fn router(state: Arc<WebState>) -> Router {
         .route("/events", get(events))
         .route("/api/status", get(status))
         .route("/api/coverage", get(coverage))
+        .route("/api/point_reasons", get(|| async { Json(super::render::reason_colours()) }))
         .route("/api/edit", post(enter_edit))
         .route("/api/run", post(leave_edit))
         .route("/api/action/{name}", post(action))

@@ -88,15 +88,16 @@ def main():
         )
         step("texture", text=page.inner_text("#texture"))
         # The live image's points by what became of them: the legend's counts over a few seconds, most seen.
-        legend = {}
+        legend, colours = {}, {}
         for _ in range(10):
-            for name, n in page.evaluate(
+            for name, n, colour in page.evaluate(
                 """() => [...document.querySelectorAll('#points-legend .reason')]
-                          .map((s) => [s.dataset.reason, s.innerText.split(': ').pop()])"""
+                          .map((s) => [s.dataset.reason, s.innerText.split(': ').pop(), s.style.color])"""
             ):
                 legend[name] = max(legend.get(name, 0), int(n) if n.isdigit() else 0)
+                colours[name] = colour
             time.sleep(0.3)
-        step("points", legend=legend)
+        step("points", legend=legend, colours=colours)
         # The calibration's coverage map: drawn on its canvas, the pixels read back.
         page.wait_for_function("document.getElementById('coverage').dataset.reached !== undefined", timeout=WAIT_MS)
         step("coverage", verdict=page.inner_text("#coverage-verdict"), drawn=page.evaluate(

@@ -76,14 +76,12 @@ function plot(id, series, band) {
 
 let dropReasons = [];
 
-// The live image's points by what became of them: the names and colours render.rs draws them in.
-const POINT_REASONS = [
-  ["kept", "rgb(40, 220, 80)"], ["fit outlier", "rgb(240, 50, 50)"], ["lost by LK", "rgb(230, 80, 230)"],
-  ["forward-backward", "rgb(60, 220, 230)"], ["patch differs", "rgb(255, 150, 40)"], ["left the image", "rgb(200, 200, 200)"],
-];
+// The live image's points by what became of them: the names and colours the
+// overlay draws them in, as the server gives them (/api/point_reasons).
+let pointReasons = [];
 
 function pointsLegend(aids) {
-  const items = POINT_REASONS.map(([name, colour], i) => {
+  const items = pointReasons.map(({ name, colour }, i) => {
     const span = document.createElement("span");
     span.className = "reason";
     span.style.color = colour;
@@ -233,6 +231,10 @@ function drawCoverage(c) {
   canvas.dataset.cells = m.counts.length;
 }
 
+fetch("/api/point_reasons").then((r) => r.json()).then((reasons) => {
+  pointReasons = reasons;
+  if (history.length) pointsLegend(history[history.length - 1].aids);
+});
 fetch("/api/coverage").then((r) => r.json()).then(drawCoverage)
   .catch((e) => { $("coverage-verdict").textContent = "the coverage map: " + e; });
 connect();
