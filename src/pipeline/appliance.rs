@@ -35,6 +35,10 @@ type Result<T, E = ApplianceError> = std::result::Result<T, E>;
 
 pub use super::spec::{ApplianceReport, ApplianceSpec};
 
+/// How long a failed run waits at most for alarm 23 to reach the PLC
+/// before it stops (the whole end must stay within 1 s of the failure).
+const FAILURE_SHOWN_WITHIN: Duration = Duration::from_millis(300);
+
 type WriterGrant = Arc<Mutex<Option<Result<RtGrant, RtError>>>>;
 
 /// The running appliance.
@@ -392,6 +396,31 @@ impl Appliance {
             self.tally.note(&m);
             on_measurement(&m);
         }
+        if self.running.health().failed_stage().is_some() {
+            self.let_the_plc_see_the_failure();
+        }
+    }
+
+    /// A stage failed: before anything stops, let a block with alarm 23
+    /// reach the PLC (the supervisor raises it within a tick, the writer's
+    /// next write carries it), within `FAILURE_SHOWN_WITHIN` at most.
+    fn let_the_plc_see_the_failure(&self) {
+        let give_up = monotonic_ns() + FAILURE_SHOWN_WITHIN.as_nanos() as u64;
+        let wait = |done: &dyn Fn() -> bool| {
+            while !done() && monotonic_ns() < give_up {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        };
+        let w = &self.writer_shared;
+        wait(&|| w.alarm() == crate::messages::AlarmCode::StageFailed);
+        let written = w.counters().written;
+        match self.writer.is_some() {
+            true => wait(&|| w.counters().written > written),
+            // Server mode: the PLC polls.
+            false => wait(&|| false),
+        }
+        // Whoever reads the registers (a polling PLC, the drill's observer) a few polls more.
+        std::thread::sleep(Duration::from_millis(10));
     }
 
     /// End every part, in order, each within its time; the run's report.
