@@ -98,10 +98,19 @@ print(f"accounting: captured {f['captured']} = measured {f['measured']} + droppe
 vbw = s.get("valid_but_wrong")
 print(f"valid_but_wrong: {vbw}")
 worst = fr.get("worst_visible_periods")
-failed = [r for r in fr["faults"] if not r["ok"]]
+# A skipped fault (one the configuration cannot have, e.g. wrong_reference
+# without [classifier] model) was not injected: said apart, not a failure.
+skipped = {}
+for r in fr["faults"]:
+    if r["skipped"] is not None:
+        skipped.setdefault((r["fault"], r["skipped"]), 0)
+        skipped[(r["fault"], r["skipped"])] += 1
+failed = [r for r in fr["faults"] if not r["ok"] and r["skipped"] is None]
 print(f"faults: {fr['passed']} of {fr['injected']} passed; worst visible after {worst} frame periods; alarm codes seen {fr['alarm_codes_seen']}, status bits {fr['status_bits_seen']}")
+for (kind, why), n in skipped.items():
+    print(f"  skipped {n} times: {kind}: {why}")
 for r in failed[:10]:
-    print(f"  failed: {r['fault']} at {r['injected_s']:.1f} s: visible after {r['visible_after_periods']} periods, valid during {r['valid_measurements_of_faulty_frames']}, skipped {r['skipped']}")
+    print(f"  failed: {r['fault']} at {r['injected_s']:.1f} s: visible after {r['visible_after_periods']} periods, valid during {r['valid_measurements_of_faulty_frames']}, problem {r.get('problem')}")
 ok &= balanced and vbw == 0 and not failed and fr["passed"] == fr["injected"] and code == 0
 ok &= worst is not None and worst <= 2.0
 print("soak PASSED" if ok else "soak FAILED")

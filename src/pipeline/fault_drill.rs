@@ -79,3 +79,77 @@ pub(super) fn injected_failure(
     (injected && health.failed_stage() == Some(stage) && !failures.is_empty() && only_that_stage)
         .then(|| failures.join("; "))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::faults::campaign::FaultRecord;
+    use crate::messages::StageId;
+
+    fn record(fault: FaultKind, skipped: Option<&str>) -> FaultRecord {
+        FaultRecord {
+            fault,
+            injected_s: 1.0,
+            lasted_s: 0.0,
+            visible_after_ms: Some(5.0),
+            visible_after_periods: Some(0.15),
+            visible_within_ms: 66.7,
+            recovered_after_ms: None,
+            valid_measurements_of_faulty_frames: 0,
+            valid_blocks_while_shown: 0,
+            measurements: 0,
+            valid: 0,
+            writes_resumed_after_ms: None,
+            skipped: skipped.map(str::to_string),
+            problem: None,
+            run_ended_after_ms: None,
+            ok: true,
+        }
+    }
+
+    fn report(faults: Vec<FaultRecord>) -> CampaignReport {
+        let mut plan = FaultPlan::parse("stage_error", 4.0, 1.0).unwrap();
+        plan.stage = StageId::Pose;
+        CampaignReport {
+            plan,
+            frame_period_ms: 33.3,
+            passed: faults.len(),
+            injected: faults.len(),
+            faults,
+            worst_visible_periods: None,
+            worst_recovery_ms: None,
+            worst_writes_resumed_ms: None,
+            rss_kb_first: 0,
+            rss_kb_last: 0,
+            rss_kb_max: 0,
+            rss_kb: Vec::new(),
+            register_blocks_seen: 0,
+            alarm_codes_seen: Vec::new(),
+            status_bits_seen: Vec::new(),
+        }
+    }
+
+    /// Only the drill's own stage_error ends a run as a report; any other
+    /// stage failure stays the run's error (tiltcam exits 2, systemd restarts it).
+    #[test]
+    fn only_the_injected_failure_of_the_named_stage_is_the_drills() {
+        let pose_failed = StageHealth::default();
+        pose_failed.fail(StageId::Pose);
+        let failures = ["pose: an injected error".to_string()];
+        let injected = report(vec![record(FaultKind::StageError, None)]);
+        assert_eq!(injected_failure(Some(&injected), &pose_failed, &failures).as_deref(), Some(failures[0].as_str()));
+        // No drill, or a drill that injected no stage_error: a real failure.
+        assert_eq!(injected_failure(None, &pose_failed, &failures), None);
+        let other = report(vec![record(FaultKind::CameraStall, None)]);
+        assert_eq!(injected_failure(Some(&other), &pose_failed, &failures), None);
+        let skipped = report(vec![record(FaultKind::StageError, Some("the run ended"))]);
+        assert_eq!(injected_failure(Some(&skipped), &pose_failed, &failures), None);
+        // Another stage failed first, or failed too: a real failure.
+        let orb_failed = StageHealth::default();
+        orb_failed.fail(StageId::Orb);
+        assert_eq!(injected_failure(Some(&injected), &orb_failed, &failures), None);
+        let both = ["pose: an injected error".to_string(), "orb: cannot run ORB".to_string()];
+        assert_eq!(injected_failure(Some(&injected), &pose_failed, &both), None);
+        assert_eq!(injected_failure(Some(&injected), &StageHealth::default(), &[]), None);
+    }
+}
