@@ -90,18 +90,21 @@ impl Campaign {
         let (windows, sim, rss) = self.thread.join().unwrap_or_else(|_| (Vec::new(), None, Vec::new()));
         let faults: Vec<FaultRecord> =
             windows.iter().map(|w| judge(w, seen, &self.measured, self.frame_period_ns, self.t0_ns)).collect();
-        let worst = |f: fn(&FaultRecord) -> Option<f64>| {
+        let worst = |f: &dyn Fn(&FaultRecord) -> Option<f64>| {
             faults.iter().filter_map(f).fold(None, |a: Option<f64>, x| Some(a.map_or(x, |a| a.max(x))))
         };
+        let two_periods_ms = (2 * self.frame_period_ns) as f64 / 1e6;
         let report = CampaignReport {
             plan: self.plan,
             frame_period_ms: self.frame_period_ns as f64 / 1e6,
             passed: faults.iter().filter(|r| r.ok).count(),
             injected: faults.iter().filter(|r| r.skipped.is_none()).count(),
-            // Of the faults judged on two frame periods (wrong_reference has the cross-check's pace).
-            worst_visible_periods: worst(|r| r.visible_after_periods.filter(|_| !r.fault.measurement_stays_valid())),
-            worst_recovery_ms: worst(|r| r.recovered_after_ms),
-            worst_writes_resumed_ms: worst(|r| r.writes_resumed_after_ms),
+            // Of the faults whose target is two frame periods (wrong_reference has the cross-check's pace).
+            worst_visible_periods: worst(&|r| {
+                r.visible_after_periods.filter(|_| r.visible_within_ms <= two_periods_ms)
+            }),
+            worst_recovery_ms: worst(&|r| r.recovered_after_ms),
+            worst_writes_resumed_ms: worst(&|r| r.writes_resumed_after_ms),
             rss_kb_first: rss.first().copied().unwrap_or(0),
             rss_kb_last: rss.last().copied().unwrap_or(0),
             rss_kb_max: rss.iter().copied().max().unwrap_or(0),
